@@ -1,0 +1,99 @@
+"""The `oed` command line: plugins, evaluate, plot, run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from oed.errors import InputError, OedError
+
+
+def _print_matrix(name: str, m: np.ndarray) -> None:
+    print(f"{name} =")
+    for row in m:
+        print("  [" + "  ".join(f"{v: .6e}" for v in row) + "]")
+
+
+def cmd_plugins(args) -> int:
+    from oed.plugins import KINDS, registry
+
+    reg = registry()
+    for kind in KINDS:
+        print(f"{kind}:")
+        if not reg.entries[kind]:
+            print("  (none)")
+        for name, entry in sorted(reg.entries[kind].items()):
+            doc = (getattr(entry.factory, "__doc__", "") or "").strip().splitlines()
+            summary = doc[0] if doc else ""
+            print(f"  {name:<20} plugin '{entry.plugin}' from {entry.package}   {summary}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from oed.case import load_case
+    from oed.evaluation import evaluate_case
+
+    case = load_case(args.case)
+    evaluation, _ = evaluate_case(case)
+    if args.json:
+        print(json.dumps({"case": case.name, **evaluation.to_dict()}))
+        return 0
+    print(f"case: {case.title}")
+    print(f"discretization: {evaluation.discretization}")
+    print(f"theta: {case.theta.tolist()}   horizon: [0, {case.horizon}]   sensors: {len(case.sensors)}   "
+          f"actuators: {len(case.actuators)}")
+    _print_matrix("FIM", evaluation.fim)
+    for name, value in evaluation.criteria.items():
+        print(f"  {name:<7} = {'singular FIM' if value is None else f'{value:.6g}'}")
+    print(f"({evaluation.seconds:.2f} s)")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from oed.case import load_case
+    from oed.plotting import plot_field_and_paths
+
+    case = load_case(args.case)
+    solution = case.solve()
+    plot_field_and_paths(solution, case.sensors, case.actuators, time=args.time, title=case.title, out=args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="oed", description="Optimal experiment design for PDE systems")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("plugins", help="list every model, criterion, vehicle, transcription and solver")
+    p.set_defaults(func=cmd_plugins)
+    p = sub.add_parser("evaluate", help="FIM and criteria of the sensors in a case file")
+    p.add_argument("case")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_evaluate)
+    p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
+    p.add_argument("case")
+    p.add_argument("-o", "--output", default="oed-plot.png")
+    p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
+    p.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"oed: error: {exc}", file=sys.stderr)
+        return 2
+    except OedError as exc:
+        print(f"oed: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("oed: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

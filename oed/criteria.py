@@ -1,0 +1,39 @@
+"""The design-criterion interface: a scalar Psi(M) to be minimized.
+
+Every criterion is posed for minimization, so "better design" always means
+"smaller Psi". Implementations (D, A, E, Turing) live in plugins.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+
+
+class Criterion(ABC):
+    """Psi(M) and dPsi/dM for a symmetric positive definite FIM M.
+
+    The gradient G is the symmetric matrix with dPsi = trace(G dM) for every
+    symmetric perturbation dM.
+    """
+
+    name: str
+    description: str
+
+    @abstractmethod
+    def value(self, fim: np.ndarray) -> float: ...
+
+    @abstractmethod
+    def gradient(self, fim: np.ndarray) -> np.ndarray: ...
+
+    def __call__(self, fim: np.ndarray) -> float:
+        return self.value(fim)
+
+
+def is_positive_definite(fim: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(fim)
+        return True
+    except np.linalg.LinAlgError:
+        return False

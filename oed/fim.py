@@ -1,0 +1,59 @@
+"""Fisher information of a sensor fleet (eq. 8) and the svec/Smat maps (eq. 32).
+
+M = sum_j (1/sigma_j^2) int_T g(x_j(t), t) g(x_j(t), t)^T dt.  With sigma_j = 1
+this is eq. 8 as printed. The time integral is the trapezoidal rule on the
+solution's own time nodes (error O(dt^2), the order of the time stepping).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from oed.fleet import Sensor
+from oed.model import Solution
+
+
+def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarray) -> np.ndarray:
+    """Integrand of eq. 8, sum_j g g^T / sigma_j^2, at times t: shape (len(t), m, m)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    m = len(solution.parameter_names)
+    rate = np.zeros((t.size, m, m))
+    for sensor in sensors:
+        g = solution.evaluate(sensor.path.position(t), t).g
+        rate += np.einsum("ti,tj->tij", g, g) / sensor.sigma**2
+    return rate
+
+
+def fisher_information(solution: Solution, sensors: Sequence[Sensor]) -> np.ndarray:
+    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the solution's horizon."""
+    t = solution.times
+    return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
+
+
+def svec(a: np.ndarray) -> np.ndarray:
+    """Stack the lower triangle column by column (eq. 32): A11, A21, ..., Am1, A22, ..."""
+    a = np.asarray(a)
+    m = a.shape[-1]
+    rows, cols = lower_triangle_indices(m)
+    return a[..., rows, cols]
+
+
+def smat(v: np.ndarray) -> np.ndarray:
+    """The symmetric matrix A with svec(A) = v."""
+    v = np.asarray(v)
+    m = int(round((np.sqrt(8 * v.shape[-1] + 1) - 1) / 2))
+    if m * (m + 1) // 2 != v.shape[-1]:
+        raise ValueError(f"length {v.shape[-1]} is not m(m+1)/2 for any m")
+    rows, cols = lower_triangle_indices(m)
+    a = np.zeros(v.shape[:-1] + (m, m), dtype=v.dtype)
+    a[..., rows, cols] = v
+    a[..., cols, rows] = v
+    return a
+
+
+def lower_triangle_indices(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, col) of the lower triangle in svec order (column-major)."""
+    cols, rows = np.triu_indices(m)  # row-major upper triangle = column-major lower triangle
+    return rows, cols

@@ -1,0 +1,70 @@
+"""Every hook an `oed` plugin can implement, in one place.
+
+A plugin is a module (or object) listed under the entry-point group ``oed``
+in its package metadata, e.g. in pyproject.toml::
+
+    [project.entry-points.oed]
+    mymodel = "my_package.oed_plugin"
+
+and implementing any of the hooks below with ``@oed.hookimpl``. Our own
+diffusion model, criteria, vehicles and transcriptions use exactly these hooks.
+Each hook returns a dict mapping a public name (used in case files) to a
+factory; names must be unique across all installed plugins.
+"""
+
+import pluggy
+
+hookspec = pluggy.HookspecMarker("oed")
+
+
+# -- the model ------------------------------------------------------------
+
+@hookspec
+def oed_models():
+    """Return {name: factory}; ``factory(**options)`` builds an `oed.model.PDEModel`.
+
+    ``options`` are the keys of a case file's ``[model]`` table other than
+    ``name`` and ``theta``. The factory raises `oed.errors.InputError` for a
+    bad option, naming it.
+    """
+
+
+# -- the design criterion -------------------------------------------------
+
+@hookspec
+def oed_criteria():
+    """Return {name: factory}; ``factory()`` builds an `oed.criteria.Criterion`.
+
+    The criterion is posed for minimization and provides value and gradient.
+    """
+
+
+# -- the vehicles ---------------------------------------------------------
+
+@hookspec
+def oed_vehicles():
+    """Return {name: factory}; ``factory(**options)`` builds an `oed.vehicles.VehicleDynamics`.
+
+    ``options`` are the keys of a case file's ``[design.vehicle]`` table other
+    than ``name`` (e.g. bounds on the controls).
+    """
+
+
+# -- the optimizers -------------------------------------------------------
+
+@hookspec
+def oed_transcriptions():
+    """Return {name: factory}; ``factory(**options)`` builds a trajectory optimizer.
+
+    The optimizer has ``optimize(problem) -> Design`` (see `oed.design`).
+    """
+
+
+@hookspec
+def oed_solvers():
+    """Return {name: solve}; ``solve(model, options=dict, tee=bool)`` solves a Pyomo model.
+
+    It returns an object with ``status`` (the solver's own word), ``optimal``
+    (True only for a proven local optimum, never for "acceptable"),
+    ``iterations`` and ``objective``, and loads the solution into the model.
+    """

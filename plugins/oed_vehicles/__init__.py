@@ -1,0 +1,90 @@
+"""Vehicle dynamics as an `oed` plugin: single and double integrators, differential drive."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from oed import hookimpl
+from oed.errors import InputError
+from oed.vehicles import Bounds, VehicleDynamics
+
+
+def _positive(field: str, value: float) -> float:
+    value = float(value)
+    if not (np.isfinite(value) and value > 0):
+        raise InputError(field, f"must be a number > 0, got {value}")
+    return value
+
+
+class SingleIntegrator(VehicleDynamics):
+    """dx/dt = u, each |u_k| <= max_speed (eqs. 50-51; the paper's 0.7)."""
+
+    name = "single_integrator"
+    state_names = ("x1", "x2")
+    control_names = ("u1", "u2")
+    position_indices = (0, 1)
+
+    def __init__(self, max_speed: float = 0.7):
+        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
+
+    @property
+    def control_bounds(self):
+        return Bounds((-self.max_speed,) * 2, (self.max_speed,) * 2)
+
+    def rhs(self, state, control, math=np):
+        return [control[0], control[1]]
+
+
+class DoubleIntegrator(VehicleDynamics):
+    """d2x/dt2 = u with |u_k| <= max_acceleration and |v_k| <= max_speed; starts at rest."""
+
+    name = "double_integrator"
+    state_names = ("x1", "x2", "v1", "v2")
+    control_names = ("a1", "a2")
+    position_indices = (0, 1)
+
+    def __init__(self, max_acceleration: float = 5.0, max_speed: float = 0.7):
+        self.max_acceleration = _positive("design.vehicle.max_acceleration", max_acceleration)
+        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
+
+    @property
+    def control_bounds(self):
+        return Bounds((-self.max_acceleration,) * 2, (self.max_acceleration,) * 2)
+
+    @property
+    def state_bounds(self):
+        inf, v = np.inf, self.max_speed
+        return Bounds((-inf, -inf, -v, -v), (inf, inf, v, v))
+
+    def rhs(self, state, control, math=np):
+        return [state[2], state[3], control[0], control[1]]
+
+
+class DifferentialDrive(VehicleDynamics):
+    """Unicycle: x1' = v cos(phi), x2' = v sin(phi), phi' = omega (MAS-net robots)."""
+
+    name = "differential_drive"
+    state_names = ("x1", "x2", "phi")
+    control_names = ("v", "omega")
+    position_indices = (0, 1)
+
+    def __init__(self, max_speed: float = 0.7, max_turn_rate: float = 10.0, reverse: bool = True):
+        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
+        self.max_turn_rate = _positive("design.vehicle.max_turn_rate", max_turn_rate)
+        self.reverse = bool(reverse)
+
+    @property
+    def control_bounds(self):
+        low = -self.max_speed if self.reverse else 0.0
+        return Bounds((low, -self.max_turn_rate), (self.max_speed, self.max_turn_rate))
+
+    def rhs(self, state, control, math=np):
+        return [control[0] * math.cos(state[2]), control[0] * math.sin(state[2]), control[1]]
+
+
+VEHICLES = {v.name: v for v in (SingleIntegrator, DoubleIntegrator, DifferentialDrive)}
+
+
+@hookimpl
+def oed_vehicles():
+    return dict(VEHICLES)
