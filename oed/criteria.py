@@ -30,6 +30,19 @@ class Criterion(ABC):
     def __call__(self, fim: np.ndarray) -> float:
         return self.value(fim)
 
+    def nlp_objective(self, fim, block, guess: np.ndarray):
+        """A smooth Pyomo expression of Psi for an NLP transcription.
+
+        `fim` is an m x m nested list of Pyomo expressions, `block` a Pyomo
+        Block on which auxiliary variables and constraints may be declared, and
+        `guess` a numeric FIM to initialize them. Criteria without one cannot
+        be used as an NLP objective.
+        """
+        raise NotImplementedError(f"criterion '{self.name}' has no smooth NLP formulation")
+
+    def nlp_initialize(self, block, guess: np.ndarray) -> None:
+        """Re-initialize the auxiliary variables of `nlp_objective` for a new guess."""
+
 
 def is_positive_definite(fim: np.ndarray) -> bool:
     try:

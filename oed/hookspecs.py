@@ -62,9 +62,12 @@ def oed_transcriptions():
 
 @hookspec
 def oed_solvers():
-    """Return {name: solve}; ``solve(model, options=dict, tee=bool)`` solves a Pyomo model.
+    """Return {name: factory}; ``factory(model, options=dict, tee=bool)`` prepares a Pyomo model.
 
-    It returns an object with ``status`` (the solver's own word), ``optimal``
-    (True only for a proven local optimum, never for "acceptable"),
-    ``iterations`` and ``objective``, and loads the solution into the model.
+    The prepared object's ``solve()`` starts from the model's current variable
+    values, loads the solution into the model, and returns an object with
+    ``status`` (the solver's own word), ``optimal`` (True only for a proven
+    local optimum, never for "acceptable"), ``iterations``, ``objective`` and
+    ``timings``. It may be called again after the values (not the structure)
+    of the model changed, e.g. for a multi-start.
     """

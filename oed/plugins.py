@@ -19,6 +19,8 @@ from oed.errors import PluginError
 
 GROUP = "oed"
 KINDS = ("models", "criteria", "vehicles", "transcriptions", "solvers")
+NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "transcriptions": "transcription",
+        "solvers": "solver"}
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,7 @@ class Registry:
                     if name in self.entries[kind]:
                         other = self.entries[kind][name]
                         raise PluginError(
-                            f"{kind[:-1] if kind != 'criteria' else 'criterion'} '{name}' is provided by both "
+                            f"{NOUN[kind]} '{name}' is provided by both "
                             f"plugin '{other.plugin}' and plugin '{impl.plugin_name}'"
                         )
                     self.entries[kind][name] = Entry(kind, name, factory, impl.plugin_name, packages.get(impl.plugin_name, '?'))
@@ -67,7 +69,7 @@ class Registry:
             return self.entries[kind][name]
         except KeyError:
             allowed = ", ".join(sorted(self.entries[kind])) or "(none installed)"
-            raise InputError(field, f"unknown {kind} plugin '{name}'; installed: {allowed}") from None
+            raise InputError(field, f"unknown {NOUN[kind]} '{name}'; installed: {allowed}") from None
 
     def create(self, kind: str, name: str, field: str, **options):
         return self.get(kind, name, field).create(**options)
@@ -94,13 +96,21 @@ def discover() -> Registry:
         try:
             manager.register(plugin, name=ep.name)
         except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {origin} breaks a hook contract: {exc}") from exc
+            raise PluginError(f"plugin {origin} breaks a hook contract: {_one_line(exc)}") from exc
+        unknown = [caller.name for caller in manager.get_hookcallers(plugin) or [] if not caller.has_spec()]
+        if unknown:  # pluggy would only notice at check_pending(), without naming the entry point
+            raise PluginError(f"plugin {origin} implements unknown hook(s) {', '.join(unknown)}; "
+                              f"known hooks: {', '.join(_hook_names())}")
         packages[ep.name] = f"{ep.dist.name} {ep.dist.version}" if ep.dist else "?"
-    try:
-        manager.check_pending()  # hooks with the oed_ prefix that no spec defines
-    except pluggy.PluginValidationError as exc:
-        raise PluginError(f"a plugin implements an unknown hook: {exc}") from exc
     return Registry(manager, packages)
+
+
+def _one_line(exc: Exception) -> str:
+    return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+
+
+def _hook_names() -> list[str]:
+    return sorted(name for name in dir(hookspecs) if name.startswith("oed_"))
 
 
 @functools.lru_cache(maxsize=1)

@@ -28,6 +28,9 @@ class VehicleDynamics(ABC):
     #: indices of the spatial coordinates within the state
     position_indices: tuple[int, ...]
 
+    #: fixed initial values of non-position states, e.g. starting at rest
+    initial_conditions: dict[int, float] = {}
+
     @property
     @abstractmethod
     def control_bounds(self) -> Bounds: ...

@@ -16,6 +16,53 @@ from oed import hookimpl
 from oed.criteria import Criterion
 
 
+# -- smooth NLP formulations (eqs. 39-43 need Psi of the terminal FIM states) --
+
+def _cholesky_factor(block, fim, shift=None):
+    """Lower-triangular L with fim - shift I = L L^T; L_ii >= 0 keeps it unique."""
+    import pyomo.environ as pyo
+
+    m = len(fim)
+    pairs = [(a, b) for a in range(m) for b in range(a + 1)]
+    block.L = pyo.Var(pairs)
+    for a in range(m):
+        block.L[a, a].setlb(0.0)
+    block.factor = pyo.Constraint(pairs, rule=lambda blk, a, b: sum(blk.L[a, c] * blk.L[b, c] for c in range(b + 1))
+                                  == fim[a][b] - (shift if shift is not None and a == b else 0))
+    return block.L
+
+
+def _init_cholesky(block, guess):
+    m = guess.shape[0]
+    try:
+        l0 = np.linalg.cholesky(guess)
+    except np.linalg.LinAlgError:
+        l0 = np.sqrt(max(np.trace(guess) / m, 1e-12)) * np.eye(m)
+    for (a, b), var in block.L.items():
+        var.set_value(max(float(l0[a, b]), var.lb) if a == b else float(l0[a, b]))
+
+
+def _inverse(block, fim):
+    """X with fim X = I (all m^2 entries: symmetric X would make the equations redundant)."""
+    import pyomo.environ as pyo
+
+    m = len(fim)
+    idx = [(a, b) for a in range(m) for b in range(m)]
+    block.X = pyo.Var(idx)
+    block.inverse = pyo.Constraint(idx, rule=lambda blk, a, b: sum(fim[a][c] * blk.X[c, b] for c in range(m))
+                                   == (1.0 if a == b else 0.0))
+    return block.X
+
+
+def _init_inverse(block, guess):
+    try:
+        x0 = np.linalg.inv(guess)
+    except np.linalg.LinAlgError:
+        x0 = np.eye(guess.shape[0])
+    for (a, b), var in block.X.items():
+        var.set_value(float(x0[a, b]))
+
+
 class DOptimal(Criterion):
     """D-optimality: -log det M (eq. 10)."""
 
@@ -28,6 +75,18 @@ class DOptimal(Criterion):
 
     def gradient(self, fim):
         return -np.linalg.inv(fim)
+
+    def nlp_objective(self, fim, block, guess):
+        import pyomo.environ as pyo
+
+        L = _cholesky_factor(block, fim)
+        for a in range(len(fim)):  # log needs L_ii > 0
+            L[a, a].setlb(1e-10)
+        self.nlp_initialize(block, guess)
+        return -2 * sum(pyo.log(L[a, a]) for a in range(len(fim)))
+
+    def nlp_initialize(self, block, guess):
+        _init_cholesky(block, guess)
 
 
 class AOptimal(Criterion):
@@ -42,6 +101,14 @@ class AOptimal(Criterion):
     def gradient(self, fim):
         inv = np.linalg.inv(fim)
         return -inv @ inv
+
+    def nlp_objective(self, fim, block, guess):
+        X = _inverse(block, fim)
+        self.nlp_initialize(block, guess)
+        return sum(X[a, a] for a in range(len(fim)))
+
+    def nlp_initialize(self, block, guess):
+        _init_inverse(block, guess)
 
 
 class EOptimal(Criterion):
@@ -58,6 +125,19 @@ class EOptimal(Criterion):
         _, vectors = np.linalg.eigh(fim)
         v = vectors[:, 0]
         return -np.outer(v, v)
+
+    def nlp_objective(self, fim, block, guess):
+        import pyomo.environ as pyo
+
+        block.lam = pyo.Var()
+        _cholesky_factor(block, fim, shift=block.lam)
+        self.nlp_initialize(block, guess)
+        return -block.lam
+
+    def nlp_initialize(self, block, guess):
+        lam0 = 0.9 * float(np.linalg.eigvalsh(guess)[0])  # keeps M - lam I positive definite
+        block.lam.set_value(lam0)
+        _init_cholesky(block, guess - lam0 * np.eye(guess.shape[0]))
 
 
 class Turing(Criterion):
@@ -76,6 +156,19 @@ class Turing(Criterion):
         norm, norm_inv = np.linalg.norm(fim), np.linalg.norm(inv)
         # d||M^-1||_F = -tr(M^-3 dM) / ||M^-1||_F for symmetric M
         return (norm_inv * fim / norm - norm * (inv @ inv @ inv) / norm_inv) / m
+
+    def nlp_objective(self, fim, block, guess):
+        import pyomo.environ as pyo
+
+        m = len(fim)
+        X = _inverse(block, fim)
+        self.nlp_initialize(block, guess)
+        norm = pyo.sqrt(sum(fim[a][b] ** 2 for a in range(m) for b in range(m)))
+        norm_inv = pyo.sqrt(sum(X[a, b] ** 2 for a in range(m) for b in range(m)))
+        return norm * norm_inv / m
+
+    def nlp_initialize(self, block, guess):
+        _init_inverse(block, guess)
 
 
 CRITERIA = {c.name: c for c in (DOptimal, AOptimal, EOptimal, Turing)}

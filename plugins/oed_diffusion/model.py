@@ -40,8 +40,8 @@ BASES: dict[str, tuple[Basis, tuple[float, ...]]] = {
 FORCINGS = ("wave", "none")
 # The grid that puts every FIM entry of the paper's cases within 0.5% of the
 # converged value (docs/convergence.md).
-DEFAULT_NX = 40
-DEFAULT_NT = 80
+DEFAULT_NX = 60
+DEFAULT_NT = 120
 
 
 class Diffusion2D(PDEModel):

@@ -42,6 +42,7 @@ class DoubleIntegrator(VehicleDynamics):
     state_names = ("x1", "x2", "v1", "v2")
     control_names = ("a1", "a2")
     position_indices = (0, 1)
+    initial_conditions = {2: 0.0, 3: 0.0}  # at rest
 
     def __init__(self, max_acceleration: float = 5.0, max_speed: float = 0.7):
         self.max_acceleration = _positive("design.vehicle.max_acceleration", max_acceleration)

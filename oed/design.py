@@ -1,0 +1,175 @@
+"""The optimal sensor-trajectory problem (section 2.3) and its result.
+
+`SensorDesignProblem` states what is to be optimized, independent of any
+transcription: the high-fidelity solution the sensitivities come from, the
+vehicles, the criterion, the admissible region (eqs. 13-15), the minimum
+distance (eq. 16), fixed or free initial positions (eqs. 17-18) and an optional
+prior FIM. A transcription plugin turns it into an NLP and returns a `Design`,
+which always carries the solver's status and the criterion re-evaluated with
+the high-fidelity FIM.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path as FilePath
+from typing import Any
+
+import numpy as np
+
+from oed.errors import InputError
+from oed.evaluation import criteria_values
+from oed.fim import fisher_information
+from oed.fleet import Path, Sensor
+from oed.model import Box, Solution
+from oed.plugins import registry
+from oed.vehicles import VehicleDynamics
+
+
+@dataclass
+class SensorDesignProblem:
+    solution: Solution
+    domain: Box  # the model's spatial domain
+    vehicle: VehicleDynamics
+    initial_positions: np.ndarray  # (N, d): fixed values, or starting guesses when free
+    sigmas: np.ndarray  # (N,)
+    criterion: str = "D"
+    region: Box | None = None  # admissible region; default: the model's domain
+    fixed_initial: bool = True
+    min_distance: float = 0.0
+    prior_fim: np.ndarray | None = None
+    names: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        self.initial_positions = np.atleast_2d(np.asarray(self.initial_positions, dtype=float))
+        n = len(self.initial_positions)
+        self.sigmas = np.broadcast_to(np.asarray(self.sigmas, dtype=float), (n,)).copy()
+        self.names = tuple(self.names) or tuple(f"s{j + 1}" for j in range(n))
+        if self.region is None:
+            self.region = self.domain
+        elif not (np.all(np.array(self.region.lower) >= np.array(self.domain.lower))
+                  and np.all(np.array(self.region.upper) <= np.array(self.domain.upper))
+                  and np.all(np.array(self.region.lower) < np.array(self.region.upper))):
+            raise InputError("design.region", f"must be a non-empty box inside the domain "
+                             f"{list(self.domain.lower)}..{list(self.domain.upper)}")
+        if self.criterion not in registry().entries["criteria"]:
+            raise InputError("design.criterion", f"unknown criterion '{self.criterion}'; installed: "
+                             f"{', '.join(registry().names('criteria'))}")
+        for j, sigma in enumerate(self.sigmas):
+            if not sigma > 0:
+                raise InputError(f"sensors[{j}].sigma", f"must be > 0, got {sigma}")
+        inside = self.region.contains(self.initial_positions)
+        for j in np.flatnonzero(~inside):
+            raise InputError(f"sensors[{j}]", f"start {self.initial_positions[j].tolist()} lies outside the admissible "
+                             f"region {list(self.region.lower)}..{list(self.region.upper)}")
+        self._check_min_distance()
+        m = len(self.solution.parameter_names)
+        if self.prior_fim is not None:
+            prior = np.asarray(self.prior_fim, dtype=float)
+            if prior.shape != (m, m) or not np.allclose(prior, prior.T) or np.linalg.eigvalsh(prior)[0] < -1e-12:
+                raise InputError("design.prior_fim", f"must be a symmetric positive semidefinite {m}x{m} matrix")
+            self.prior_fim = prior
+
+    def _check_min_distance(self):
+        r = self.min_distance
+        if not (math.isfinite(r) and r >= 0):
+            raise InputError("design.min_distance", f"must be a number >= 0, got {r}")
+        if r == 0 or len(self.initial_positions) < 2:
+            return
+        width = np.array(self.region.upper) - np.array(self.region.lower)
+        n = len(self.initial_positions)
+        # N discs of radius R/2 with centres in the region must fit: a necessary area bound.
+        area_needed = n * math.pi * (r / 2) ** 2
+        area_avail = float(np.prod(width + r)) if width.size == 2 else math.inf
+        if r > float(np.linalg.norm(width)) or area_needed > area_avail:
+            raise InputError("design.min_distance", f"{r} is infeasible: {n} vehicles {r} apart do not fit in the region")
+        if self.fixed_initial:
+            for i in range(n):
+                for j in range(i + 1, n):
+                    d = float(np.linalg.norm(self.initial_positions[i] - self.initial_positions[j]))
+                    if d < r:
+                        raise InputError("design.min_distance", f"{r} is infeasible: the fixed starts of sensors {i} and {j} "
+                                         f"are only {d:.4g} apart")
+
+    @property
+    def horizon(self) -> float:
+        return float(self.solution.times[-1])
+
+    def sensors_along(self, times: np.ndarray, positions: np.ndarray) -> list[Sensor]:
+        """Sensors following sampled positions (N, K, d) at `times`."""
+        return [Sensor(Path(times, positions[j]), self.sigmas[j], self.names[j]) for j in range(len(positions))]
+
+    def hifi_fim(self, times: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The FIM of sampled trajectories from the high-fidelity solution (+ prior)."""
+        fim = fisher_information(self.solution, self.sensors_along(times, positions))
+        return fim if self.prior_fim is None else fim + self.prior_fim
+
+
+@dataclass
+class Design:
+    """An optimized design: trajectories, the solver's word, and both criterion values."""
+
+    criterion: str
+    status: str
+    optimal: bool
+    iterations: int
+    times: np.ndarray  # (K,)
+    positions: np.ndarray  # (N, K, d)
+    controls: np.ndarray  # (N, K, r), piecewise constant per element
+    states: np.ndarray  # (N, K, ns)
+    fim_nlp: np.ndarray
+    fim_hifi: np.ndarray
+    criteria_nlp: dict
+    criteria_hifi: dict
+    names: tuple[str, ...] = ()
+    starts: list[dict] = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)  # transcription details: NLP size, surrogate error
+
+    @classmethod
+    def from_trajectories(cls, problem: SensorDesignProblem, fim_nlp: np.ndarray, **kw) -> "Design":
+        fim_hifi = problem.hifi_fim(kw["times"], kw["positions"])
+        return cls(
+            criterion=problem.criterion,
+            fim_nlp=fim_nlp,
+            fim_hifi=fim_hifi,
+            criteria_nlp=criteria_values(fim_nlp),
+            criteria_hifi=criteria_values(fim_hifi),
+            names=problem.names,
+            **kw,
+        )
+
+    @property
+    def value_hifi(self) -> float:
+        v = self.criteria_hifi[self.criterion]
+        return math.inf if v is None else v
+
+    def to_dict(self) -> dict:
+        return {
+            "criterion": self.criterion,
+            "status": self.status,
+            "optimal": self.optimal,
+            "iterations": self.iterations,
+            "criteria_hifi": self.criteria_hifi,
+            "criteria_nlp": self.criteria_nlp,
+            "fim_hifi": self.fim_hifi.tolist(),
+            "fim_nlp": self.fim_nlp.tolist(),
+            "trajectories": {
+                "times": self.times.tolist(),
+                "sensors": {name: self.positions[j].tolist() for j, name in enumerate(self.names)},
+            },
+            "starts": self.starts,
+            "timings": {k: round(v, 4) for k, v in self.timings.items()},
+            "info": self.info,
+        }
+
+    def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
+        folder = FilePath(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
+        paths["json"].write_text(json.dumps(self.to_dict(), indent=1))
+        np.savez(paths["npz"], times=self.times, positions=self.positions, controls=self.controls, states=self.states,
+                 fim_hifi=self.fim_hifi, fim_nlp=self.fim_nlp, names=np.array(self.names))
+        return paths

@@ -1,0 +1,1 @@
+../plugin_fixture/_fixture_backend.py

@@ -1,0 +1,426 @@
+"""Tests for the Pyomo -> NL -> CasADi/Ipopt solver layer.
+
+Every check is against an independent truth: closed-form optima, analytic
+optimal-control solutions, or Pyomo's own evaluation of the model.
+"""
+
+import math
+import os
+import sys
+import tempfile
+
+import numpy as np
+import pytest
+
+pyo = pytest.importorskip("pyomo.environ")
+ca = pytest.importorskip("casadi")
+
+try:
+    from oed_pyomo import nlsolve
+except ImportError:  # plugin not installed: use the source tree
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "plugins"))
+    from oed_pyomo import nlsolve
+
+from pyomo.dae import ContinuousSet, DerivativeVar
+from pyomo.repn.plugins.nl_writer import NLWriter
+
+solve = nlsolve.solve_casadi_ipopt
+TIGHT = {"tol": 1e-10}
+
+
+def rosenbrock(x0=-1.2, y0=1.0, xub=2.0):
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=x0, bounds=(-1.5, xub))
+    m.y = pyo.Var(initialize=y0, bounds=(-0.5, 3.0))
+    m.obj = pyo.Objective(expr=(1 - m.x) ** 2 + 100 * (m.y - m.x**2) ** 2)
+    return m
+
+
+def kkt_quadratic():
+    """min sum a_i x_i^2 s.t. sum x_i = 1  ->  x_i = (1/a_i)/sum(1/a_j)."""
+    a = {1: 1.0, 2: 2.0, 3: 3.0}
+    m = pyo.ConcreteModel()
+    m.I = pyo.RangeSet(3)
+    m.x = pyo.Var(m.I, initialize=0.0)
+    m.obj = pyo.Objective(expr=sum(a[i] * m.x[i] ** 2 for i in m.I))
+    m.c = pyo.Constraint(expr=sum(m.x[i] for i in m.I) == 1)
+    return m, a
+
+
+def kkt_truth(a):
+    s = sum(1 / v for v in a.values())
+    x = {i: (1 / v) / s for i, v in a.items()}
+    return x, 1 / s
+
+
+# --- small NLPs with known optima -------------------------------------------
+
+
+def test_rosenbrock_unconstrained_optimum():
+    m = rosenbrock()
+    r = solve(m, options=TIGHT)
+    assert r.optimal and r.status == "Solve_Succeeded"
+    assert m.x.value == pytest.approx(1.0, abs=1e-6)
+    assert m.y.value == pytest.approx(1.0, abs=1e-6)
+    assert r.objective == pytest.approx(0.0, abs=1e-10)
+    assert r.iterations > 0
+    assert set(r.timings) >= {"nl_write", "casadi_build", "ipopt"}
+    assert all(t >= 0 for t in r.timings.values())
+    assert (r.n_variables, r.n_constraints) == (2, 0)
+
+
+def test_rosenbrock_active_bound():
+    # With x <= 0.5 the optimum is y = x^2, x = 0.5, f = (1 - 0.5)^2.
+    m = rosenbrock(x0=0.0, y0=0.0, xub=0.5)
+    r = solve(m, options=TIGHT)
+    assert r.optimal
+    assert m.x.value == pytest.approx(0.5, abs=1e-6)
+    assert m.y.value == pytest.approx(0.25, abs=1e-6)
+    assert r.objective == pytest.approx(0.25, abs=1e-8)
+
+
+def test_constrained_quadratic_kkt():
+    m, a = kkt_quadratic()
+    r = solve(m, options=TIGHT)
+    x, f = kkt_truth(a)
+    assert r.optimal and r.n_constraints == 1
+    for i in m.I:
+        assert m.x[i].value == pytest.approx(x[i], abs=1e-8)
+    assert r.objective == pytest.approx(f, abs=1e-8)
+
+
+def test_maximize_sense():
+    # max x*y + 5 s.t. x + y = 2  ->  x = y = 1, objective +6 (not -6).
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(bounds=(0, None), initialize=0.5)
+    m.y = pyo.Var(bounds=(0, None), initialize=0.5)
+    m.c = pyo.Constraint(expr=m.x + m.y == 2)
+    m.obj = pyo.Objective(expr=m.x * m.y + 5, sense=pyo.maximize)
+    r = solve(m, options=TIGHT)
+    assert r.optimal
+    assert r.objective == pytest.approx(6.0, abs=1e-8)
+    assert (m.x.value, m.y.value) == (pytest.approx(1, abs=1e-6), pytest.approx(1, abs=1e-6))
+
+
+def test_fixed_variable_keeps_value():
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.0)
+    m.y = pyo.Var(initialize=0.0)
+    m.z = pyo.Var(initialize=0.7)
+    m.z.fix()
+    m.obj = pyo.Objective(expr=(m.x - m.z) ** 2 + (m.y - 2 * m.z) ** 2 + m.z**2)
+    r = solve(m, options=TIGHT)
+    assert r.optimal and r.n_variables == 2
+    assert m.z.fixed and m.z.value == 0.7
+    assert m.x.value == pytest.approx(0.7, abs=1e-8)
+    assert m.y.value == pytest.approx(1.4, abs=1e-8)
+    assert r.objective == pytest.approx(0.49, abs=1e-10)
+
+
+def test_infeasible_reports_status():
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.1)
+    m.y = pyo.Var(initialize=0.1)
+    m.disk = pyo.Constraint(expr=m.x**2 + m.y**2 <= 1)
+    m.far = pyo.Constraint(expr=m.x + m.y >= 3)
+    m.obj = pyo.Objective(expr=m.x + m.y)
+    r = solve(m)
+    assert not r.optimal
+    assert r.status == "Infeasible_Problem_Detected"
+
+
+def test_max_iter_and_acceptable_are_not_optimal():
+    r = solve(rosenbrock(), options={"max_iter": 3})
+    assert r.status == "Maximum_Iterations_Exceeded" and not r.optimal
+    assert r.iterations == 3
+    # Only the acceptable test can be met (tol unreachable), acceptable is loose.
+    r = solve(rosenbrock(), options={"tol": 1e-30, "acceptable_tol": 1e-2,
+                                      "acceptable_iter": 1})
+    assert r.status == "Solved_To_Acceptable_Level" and not r.optimal
+
+
+def test_initial_guess_is_honoured():
+    # (x^2 - 1)^2 has minima at +1 and -1; the start decides which one.
+    for x0, xstar in [(0.8, 1.0), (-0.8, -1.0)]:
+        m = pyo.ConcreteModel()
+        m.x = pyo.Var(initialize=x0)
+        m.obj = pyo.Objective(expr=(m.x**2 - 1) ** 2)
+        assert solve(m).optimal
+        assert m.x.value == pytest.approx(xstar, abs=1e-6)
+    # With zero iterations Ipopt returns the start point itself.
+    m = rosenbrock(x0=-0.3125, y0=0.625)
+    m.x.setlb(None), m.y.setlb(None), m.x.setub(None), m.y.setub(None)
+    solve(m, options={"max_iter": 0})
+    assert (m.x.value, m.y.value) == (-0.3125, 0.625)
+
+
+def test_linear_presolve_recovers_eliminated_variables():
+    # y = 2x + 1 is eliminated by presolve; min (x-1)^2 + (y-1)^2
+    # -> min (x-1)^2 + 4x^2 -> x = 0.2, y = 1.4, f = 0.8.
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.0)
+    m.y = pyo.Var(initialize=0.0)
+    m.link = pyo.Constraint(expr=m.y == 2 * m.x + 1)
+    m.obj = pyo.Objective(expr=(m.x - 1) ** 2 + (m.y - 1) ** 2)
+    r = solve(m, options=TIGHT, writer_config={"linear_presolve": True})
+    assert r.optimal and r.n_variables == 1 and r.n_constraints == 0
+    assert m.x.value == pytest.approx(0.2, abs=1e-8)
+    assert m.y.value == pytest.approx(1.4, abs=1e-8)
+    assert r.objective == pytest.approx(0.8, abs=1e-10)
+    # Default (no presolve): both are columns, same answer.
+    m.x.value = m.y.value = 0.0
+    r = solve(m, options=TIGHT)
+    assert r.n_variables == 2 and m.y.value == pytest.approx(1.4, abs=1e-8)
+
+
+def test_presolve_through_named_expressions():
+    # Chained eliminations (y = 2x + 1, z = y - 3) inside nested Expressions:
+    # obj = y^2 + y + z + x^2 = 5x^2 + 8x  ->  x = -0.8, obj = -3.2.
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.0)
+    m.y = pyo.Var(initialize=0.0)
+    m.z = pyo.Var(initialize=0.0)
+    m.link = pyo.Constraint(expr=m.y == 2 * m.x + 1)
+    m.link2 = pyo.Constraint(expr=m.z == m.y - 3)
+    m.e = pyo.Expression(expr=m.y**2 + m.y + m.z)
+    m.e2 = pyo.Expression(expr=m.e + m.x**2)
+    m.c = pyo.Constraint(expr=pyo.exp(m.e) <= 1e6)
+    m.obj = pyo.Objective(expr=m.e2)
+    r = solve(m, options=TIGHT, writer_config={"linear_presolve": True})
+    assert r.optimal and r.n_variables == 1
+    assert (m.x.value, m.y.value, m.z.value) == (
+        pytest.approx(-0.8, abs=1e-8), pytest.approx(-0.6, abs=1e-8), pytest.approx(-3.6, abs=1e-8))
+    assert r.objective == pytest.approx(-3.2, abs=1e-10)
+
+
+def test_unsupported_operator_gives_clear_error():
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.5)
+    m.obj = pyo.Objective(expr=pyo.Expr_if(IF=m.x >= 0, THEN=m.x**2, ELSE=-m.x))
+    with pytest.raises(RuntimeError, match="import_nl"):
+        solve(m)
+
+
+def test_scaling_factor_suffix_is_undone():
+    m, a = kkt_quadratic()
+    m.scaling_factor = pyo.Suffix(direction=pyo.Suffix.EXPORT)
+    m.scaling_factor[m.x[1]] = 10.0
+    m.scaling_factor[m.x[3]] = 0.01
+    m.scaling_factor[m.c] = 5.0
+    m.scaling_factor[m.obj] = 3.0
+    r = solve(m, options=TIGHT)
+    x, f = kkt_truth(a)
+    assert r.optimal
+    for i in m.I:
+        assert m.x[i].value == pytest.approx(x[i], abs=1e-7)
+    assert r.objective == pytest.approx(f, abs=1e-8)
+
+
+def test_export_suffix_does_not_break_import():
+    m, a = kkt_quadratic()
+    m.ipopt_zL_in = pyo.Suffix(direction=pyo.Suffix.EXPORT)
+    m.ipopt_zL_in[m.x[1]] = 0.0
+    assert solve(m).optimal
+    assert m.ipopt_zL_in.active  # restored after writing
+
+
+# --- named Expressions (NL "defined variables") -------------------------------
+
+
+def nested_expression_model(depth=6):
+    """KKT quadratic whose pieces are hidden in Expressions `depth` deep."""
+    a = {1: 1.0, 2: 2.0, 3: 3.0}
+    m = pyo.ConcreteModel()
+    m.I = pyo.RangeSet(3)
+    m.L = pyo.RangeSet(depth)
+    m.x = pyo.Var(m.I, initialize=0.2)
+    m.sq = pyo.Expression(m.I, rule=lambda m, i: m.x[i] ** 2)
+    # Each level adds and removes a linear and a nonlinear term so that
+    # the defined variables carry both linear and nonlinear parts.
+    def level(m, k, i):
+        prev = m.sq[i] if k == 1 else m.lev[k - 1, i]
+        return prev + 0.5 * m.x[i] - 0.5 * m.x[i] + 0.1 * pyo.sin(m.x[i]) - 0.1 * pyo.sin(m.x[i])
+    m.lev = pyo.Expression(m.L, m.I, rule=level)
+    m.cost = pyo.Expression(expr=sum(a[i] * m.lev[depth, i] for i in m.I))
+    m.total = pyo.Expression(expr=sum(m.x[i] for i in m.I))
+    m.c = pyo.Constraint(expr=m.total == 1)
+    # Inactive nonlinear constraints sharing the same subexpressions.
+    m.c_exp = pyo.Constraint(expr=pyo.exp(m.cost) + m.lev[depth, 1] <= 10)
+    m.c_log = pyo.Constraint(expr=pyo.log(1 + m.cost) - m.total >= -5)
+    m.obj = pyo.Objective(expr=m.cost)
+    return m, a
+
+
+def test_nested_expressions_solve():
+    m, a = nested_expression_model()
+    r = solve(m, options=TIGHT)
+    x, f = kkt_truth(a)
+    assert r.optimal and r.n_constraints == 3
+    for i in m.I:
+        assert m.x[i].value == pytest.approx(x[i], abs=1e-8)
+    assert r.objective == pytest.approx(f, abs=1e-8)
+
+
+def test_nl_import_matches_pyomo_evaluation():
+    """CasADi's reading of the NL file must agree with Pyomo's evaluation."""
+    m, _ = nested_expression_model(depth=4)
+    m.y = pyo.Var(initialize=0.5, bounds=(0.1, 2))
+    m.e_mix = pyo.Expression(expr=m.y ** m.x[1] / (1 + m.x[2] ** 2) + pyo.tanh(m.lev[2, 3]))
+    m.c_mix = pyo.Constraint(expr=pyo.sqrt(m.y) * pyo.cos(m.e_mix) - m.x[3] / m.y <= 3)
+    m.obj.expr = m.cost + m.e_mix * m.y - 2.5
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "m.nl")
+        with open(path, "w") as f:
+            info = NLWriter().write(m, f, linear_presolve=False)
+        nlp = ca.NlpBuilder()
+        nlp.import_nl(path, {})
+    fg = ca.Function("fg", [ca.vertcat(*nlp.x)], [nlp.f, ca.vertcat(*nlp.g)]).expand()
+    rng = np.random.default_rng(0)
+
+    def both(xv):
+        for var, v in zip(info.variables, xv):
+            var.set_value(float(v))
+        f, g = fg(xv)
+        return (float(f), g.full().ravel(),
+                pyo.value(m.obj), np.array([pyo.value(c.body) for c in info.constraints]))
+
+    ref = both(rng.uniform(0.2, 1.0, len(info.variables)))
+    for _ in range(5):
+        f, g, fp, gp = both(rng.uniform(0.2, 1.0, len(info.variables)))
+        assert f == pytest.approx(fp, rel=1e-12, abs=1e-12)
+        # The writer moves constants into the bounds: compare differences.
+        np.testing.assert_allclose(g - ref[1], gp - ref[3], rtol=1e-10, atol=1e-12)
+
+
+# --- pyomo.dae optimal control with analytic solutions ------------------------
+
+
+def _dae_model(nfe=10, ncp=3):
+    m = pyo.ConcreteModel()
+    m.t = ContinuousSet(bounds=(0, 1))
+    m.x = pyo.Var(m.t, initialize=0.0)
+    m.q = pyo.Var(m.t, initialize=0.0)  # running cost as a state: exact quadrature
+    m.u = pyo.Var(m.t, initialize=0.0)
+    m.dx = DerivativeVar(m.x, wrt=m.t)
+    m.dq = DerivativeVar(m.q, wrt=m.t)
+    return m
+
+
+def _discretize(m, nfe=10, ncp=3):
+    pyo.TransformationFactory("dae.collocation").apply_to(
+        m, wrt=m.t, nfe=nfe, ncp=ncp, scheme="LAGRANGE-RADAU")
+
+
+def test_dae_min_energy_transfer():
+    # min int u^2, x' = u, x(0) = 0, x(1) = 1  ->  u = 1, x = t, cost 1.
+    m = _dae_model()
+    m.ode = pyo.Constraint(m.t, rule=lambda m, t: m.dx[t] == m.u[t] if t > 0 else pyo.Constraint.Skip)
+    m.cost = pyo.Constraint(m.t, rule=lambda m, t: m.dq[t] == m.u[t] ** 2 if t > 0 else pyo.Constraint.Skip)
+    m.x[0].fix(0.0)
+    m.q[0].fix(0.0)
+    m.xf = pyo.Constraint(expr=m.x[1] == 1.0)
+    m.obj = pyo.Objective(expr=m.q[1])
+    _discretize(m)
+    r = solve(m, options=TIGHT)
+    assert r.optimal
+    assert r.objective == pytest.approx(1.0, abs=1e-8)
+    # pyomo.dae stores collocation points rounded to 6 decimals while the
+    # collocation weights use the exact roots, hence 1e-6 rather than 1e-8.
+    for t in m.t:
+        assert m.x[t].value == pytest.approx(t, abs=1e-6)
+        if t > 0:
+            assert m.u[t].value == pytest.approx(1.0, abs=1e-7)
+
+
+def test_dae_lq_regulator():
+    # min int (x^2 + u^2), x' = u, x(0) = 1, free end:
+    # x = cosh(1-t)/cosh(1), u = -sinh(1-t)/cosh(1), cost tanh(1).
+    m = _dae_model()
+    m.ode = pyo.Constraint(m.t, rule=lambda m, t: m.dx[t] == m.u[t] if t > 0 else pyo.Constraint.Skip)
+    m.cost = pyo.Constraint(
+        m.t, rule=lambda m, t: m.dq[t] == m.x[t] ** 2 + m.u[t] ** 2 if t > 0 else pyo.Constraint.Skip)
+    m.x[0].fix(1.0)
+    m.q[0].fix(0.0)
+    m.obj = pyo.Objective(expr=m.q[1])
+    _discretize(m, nfe=10, ncp=3)
+    r = solve(m, options=TIGHT)
+    assert r.optimal and r.iterations > 0
+    # Radau, ncp=3 (order 5), h=0.1: measured errors are cost ~1e-9,
+    # x ~1e-7 (incl. the 6-decimal rounding of m.t), u ~2e-5 (lower stage order).
+    assert r.objective == pytest.approx(math.tanh(1.0), abs=1e-7)
+    c1 = math.cosh(1.0)
+    x_err = max(abs(m.x[t].value - math.cosh(1 - t) / c1) for t in m.t)
+    u_err = max(abs(m.u[t].value + math.sinh(1 - t) / c1) for t in m.t if t > 0)
+    assert x_err < 1e-6
+    assert u_err < 5e-5
+    # x0, q0 fixed; u0, dx0, dq0 appear in no active constraint -> not written
+    assert r.n_variables == len(m.t) * 5 - 5
+
+
+def test_undiscretized_dae_is_rejected():
+    m = _dae_model()
+    m.ode = pyo.Constraint(m.t, rule=lambda m, t: m.dx[t] == m.u[t])
+    m.obj = pyo.Objective(expr=m.x[1] ** 2)
+    with pytest.raises(RuntimeError, match="not discretized"):
+        solve(m)
+
+
+# --- API details ----------------------------------------------------------------
+
+
+def test_no_active_objective_raises():
+    m = rosenbrock()
+    m.obj.deactivate()
+    with pytest.raises(RuntimeError, match="no active objective"):
+        solve(m)
+
+
+def test_dispatch_and_available():
+    avail = nlsolve.available_solvers()
+    assert set(avail) == {"casadi-ipopt", "ipopt"} and avail["casadi-ipopt"]
+    m, a = kkt_quadratic()
+    assert nlsolve.solve(m, "casadi-ipopt", options=TIGHT).optimal
+    with pytest.raises(ValueError, match="casadi-ipopt"):
+        nlsolve.solve(m, solver="snopt")
+
+
+def test_pyomo_status_mapping():
+    f = nlsolve._status_from_pyomo
+    assert f("Ipopt 3.14.16: Optimal Solution Found", None) == "Solve_Succeeded"
+    assert f("Ipopt 3.14.16: Solved To Acceptable Level.", None) == "Solved_To_Acceptable_Level"
+    assert f("Ipopt 3.14.16: Converged to a locally infeasible point. Problem may be infeasible.",
+             None) == "Infeasible_Problem_Detected"
+    assert f("Ipopt 3.14.16: Maximum Number of Iterations Exceeded.", None) == "Maximum_Iterations_Exceeded"
+    assert f(None, pyo.TerminationCondition.maxIterations) == "Maximum_Iterations_Exceeded"
+    assert nlsolve._iterations_from_log("Number of Iterations....: 14\n") == 14
+    assert nlsolve._iterations_from_log("") == -1
+
+
+@pytest.mark.skipif(not nlsolve.available_solvers()["ipopt"], reason="no ipopt executable")
+def test_ipopt_executable_agrees():
+    m, a = kkt_quadratic()
+    r = nlsolve.solve(m, "ipopt", options=TIGHT)
+    x, f = kkt_truth(a)
+    assert r.optimal and r.solver == "ipopt"
+    assert r.objective == pytest.approx(f, abs=1e-8)
+    for i in m.I:
+        assert m.x[i].value == pytest.approx(x[i], abs=1e-7)
+
+
+def test_all_fixed_and_trivially_infeasible():
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=2.0)
+    m.x.fix()
+    m.obj = pyo.Objective(expr=m.x**2 + 1)
+    r = solve(m)
+    assert r.optimal and r.n_variables == 0 and r.objective == 5.0
+    m.bad = pyo.Constraint(expr=m.x >= 3)  # only fixed variables, violated
+    r = solve(m)
+    assert r.status == "Infeasible_Problem_Detected" and not r.optimal
+
+
+@pytest.mark.skipif(nlsolve.available_solvers()["ipopt"], reason="ipopt executable present")
+def test_ipopt_executable_missing_raises():
+    m, _ = kkt_quadratic()
+    with pytest.raises(RuntimeError, match="no ipopt executable"):
+        nlsolve.solve(m, "ipopt")

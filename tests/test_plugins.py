@@ -1,0 +1,243 @@
+"""Plugin discovery: third-party packages are found like the built-ins.
+
+The fixture packages in tests/plugin_fixture (a G-like criterion, plugin
+``demo``) and tests/plugin_broken (a hook contract broken, plugin ``broken``)
+are really installed with pip, into a temporary directory, offline; `oed` then
+runs in a subprocess with that directory on PYTHONPATH, so discovery goes
+through the installed package metadata (entry-point group ``oed``) exactly as
+for a package from PyPI. Each install happens once per module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import oed.plugins
+from oed.cli import main
+from oed.errors import PluginError
+
+ROOT = Path(__file__).resolve().parent.parent
+TESTS = Path(__file__).resolve().parent
+BUILTIN_CRITERIA = ("A", "D", "E", "turing")
+
+
+def _normalize(name: str) -> str:
+    """A distribution name as PEP 503 compares it."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _pip_install(fixture: Path, tmp: Path) -> Path:
+    """Install a fixture package into tmp/site offline; return tmp/site."""
+    # Build from a copy: a setuptools build in the tree leaves build/ and
+    # *.egg-info behind, and the source tree is shared with other work.
+    source = tmp / "src"
+    shutil.copytree(fixture, source, ignore=shutil.ignore_patterns("__pycache__", "build", "*.egg-info"))
+    site = tmp / "site"
+    result = subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index",
+         "--disable-pip-version-check", "--no-input", "--quiet", "--target", str(site), str(source)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert result.returncode == 0, f"pip install of {fixture.name} failed:\n{result.stdout}\n{result.stderr}"
+    return site
+
+
+def _run(args: list[str], site: Path | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
+    """Run `python <args>` from the repository root, with `site` first on PYTHONPATH."""
+    env = dict(os.environ)
+    if site is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(site), *filter(None, [env.get("PYTHONPATH")])])
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout)
+
+
+def _plugin_lines(stdout: str) -> dict[tuple[str, str], str]:
+    """`oed plugins` output as {(kind, name): line}."""
+    lines, kind = {}, None
+    for line in stdout.splitlines():
+        if line and not line.startswith(" "):
+            kind = line.rstrip(":")
+        elif line.strip() and line.strip() != "(none)":
+            lines[(kind, line.split()[0])] = line
+    return lines
+
+
+def _package_of(line: str) -> tuple[str, str]:
+    """(plugin, package distribution name) from one `oed plugins` line."""
+    match = re.search(r"plugin '([^']+)' from (\S+) (\S+)", line)
+    assert match, f"no \"plugin '...' from <package> <version>\" in: {line!r}"
+    return match.group(1), match.group(2)
+
+
+@pytest.fixture(scope="module")
+def demo_site(tmp_path_factory) -> Path:
+    return _pip_install(TESTS / "plugin_fixture", tmp_path_factory.mktemp("demo"))
+
+
+@pytest.fixture(scope="module")
+def broken_site(tmp_path_factory) -> Path:
+    return _pip_install(TESTS / "plugin_broken", tmp_path_factory.mktemp("broken"))
+
+
+@pytest.fixture(scope="module")
+def demo_listing(demo_site) -> subprocess.CompletedProcess:
+    return _run(["-m", "oed.cli", "plugins"], site=demo_site)
+
+
+# -- the built-ins are plugins like any other ----------------------------------
+
+def test_builtins_are_entry_points_of_package_oed():
+    eps = {ep.name: ep for ep in entry_points(group="oed")}
+    for name, module in (("diffusion", "oed_diffusion"), ("criteria", "oed_criteria"), ("vehicles", "oed_vehicles")):
+        assert name in eps, f"built-in plugin '{name}' is not an entry point of group 'oed': {sorted(eps)}"
+        assert eps[name].value == module
+        assert eps[name].dist is not None and _normalize(eps[name].dist.name) == "oed"
+
+
+def test_oed_plugins_lists_builtins_from_package_oed():
+    result = _run(["-m", "oed.cli", "plugins"])
+    assert result.returncode == 0, result.stderr
+    lines = _plugin_lines(result.stdout)
+    assert _package_of(lines[("models", "diffusion2d")]) == ("diffusion", "oed")
+    for name in BUILTIN_CRITERIA:
+        assert _package_of(lines[("criteria", name)]) == ("criteria", "oed")
+    assert ("criteria", "G") not in lines  # the fixture is not installed in this environment
+
+
+# -- a third-party package, installed ---------------------------------------------
+
+def test_installed_plugin_is_listed_next_to_builtins(demo_listing):
+    assert demo_listing.returncode == 0, demo_listing.stderr
+    assert demo_listing.stderr == ""
+    lines = _plugin_lines(demo_listing.stdout)
+    plugin, package = _package_of(lines[("criteria", "G")])
+    assert plugin == "demo"
+    assert _normalize(package) == "oed-demo-plugin"
+    assert "0.0.1" in lines[("criteria", "G")]
+    assert "1/lambda_min" in lines[("criteria", "G")]  # the class docstring's summary
+    for name in BUILTIN_CRITERIA:
+        assert _package_of(lines[("criteria", name)]) == ("criteria", "oed")
+    assert _package_of(lines[("models", "diffusion2d")]) == ("diffusion", "oed")
+
+
+EVALUATE_G = r"""
+import json, sys
+import numpy as np
+from oed.criteria import Criterion
+from oed.plugins import registry
+
+entry = registry().get("criteria", "G", "criterion")
+criterion = entry.create()
+matrices = [np.array(m) for m in json.loads(sys.argv[1])]
+print(json.dumps({
+    "plugin": entry.plugin,
+    "package": entry.package,
+    "is_criterion": isinstance(criterion, Criterion),
+    "values": [float(criterion.value(m)) for m in matrices],
+    "called": float(criterion(matrices[0])),
+    "gradient": np.asarray(criterion.gradient(matrices[0])).tolist(),
+}))
+"""
+
+
+def test_installed_criterion_evaluates_a_known_matrix(demo_site):
+    # M = Q diag(0.5, 2, 7) Q^T: G(M) = 1/lambda_min = 2 and dG/dM = -q q^T / lambda_min^2
+    # for the eigenvector q of 0.5; the gradient is also checked by central differences.
+    q, _ = np.linalg.qr(np.array([[1.0, 2.0, 0.5], [-1.0, 0.3, 2.0], [0.2, -1.0, 1.0]]))
+    m = q @ np.diag([0.5, 2.0, 7.0]) @ q.T
+    m = (m + m.T) / 2
+    s = np.array([[0.3, -0.2, 0.1], [-0.2, 0.5, 0.4], [0.1, 0.4, -0.6]])  # a symmetric direction
+    h = 1e-6
+    result = _run(["-c", EVALUATE_G, json.dumps([m.tolist(), (m + h * s).tolist(), (m - h * s).tolist()])], site=demo_site)
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["plugin"] == "demo"
+    assert _normalize(out["package"].split()[0]) == "oed-demo-plugin"
+    assert out["is_criterion"]
+    value, plus, minus = out["values"]
+    assert value == pytest.approx(2.0, rel=1e-12)
+    assert out["called"] == value
+    gradient = np.array(out["gradient"])
+    expected = -np.outer(q[:, 0], q[:, 0]) / 0.5**2
+    np.testing.assert_allclose(gradient, expected, atol=1e-12)
+    assert np.trace(gradient @ s) == pytest.approx((plus - minus) / (2 * h), rel=1e-6)
+
+
+def test_installed_criterion_is_reported_by_evaluate(demo_site):
+    # `oed evaluate` reports every installed criterion, the plugin's too.
+    result = _run(["-m", "oed.cli", "evaluate", "cases/static_center.toml", "--json"], site=demo_site)
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    fim = np.array(out["fim"])
+    assert {*BUILTIN_CRITERIA, "G"} <= set(out["criteria"])
+    assert out["criteria"]["G"] == pytest.approx(1.0 / np.linalg.eigvalsh(fim)[0], rel=1e-8)
+
+
+# -- a broken plugin is named, in one line ------------------------------------------
+
+@pytest.fixture(scope="module")
+def broken_listing(broken_site) -> subprocess.CompletedProcess:
+    return _run(["-m", "oed.cli", "plugins"], site=broken_site)
+
+
+def test_broken_plugin_is_named_without_traceback(broken_listing):
+    assert broken_listing.returncode not in (0, 2)  # 1: a plugin's fault, not the user's input
+    assert "Traceback" not in broken_listing.stderr
+    assert broken_listing.stderr.startswith("oed: error: ")
+    assert "'broken = oed_broken_plugin'" in broken_listing.stderr  # the entry point
+    assert "oed-broken-plugin" in broken_listing.stderr  # its package
+    assert "optoins" in broken_listing.stderr  # what is wrong with it
+    assert broken_listing.stdout == ""
+
+
+def test_broken_plugin_error_is_one_line(broken_listing):
+    assert len(broken_listing.stderr.strip().splitlines()) == 1, broken_listing.stderr
+
+
+# -- the other ways a plugin breaks, in-process with a fake entry point ----------------
+
+@pytest.fixture
+def extra_entry_point(monkeypatch):
+    """Add entry points (name -> module in tests/plugin_broken) to the real ones of group 'oed'."""
+    monkeypatch.syspath_prepend(str(TESTS / "plugin_broken"))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)  # leave the source tree clean
+    real = list(entry_points(group="oed"))
+
+    def install(name: str, module: str) -> None:
+        fake = EntryPoint(name=name, value=module, group="oed")
+        monkeypatch.setattr(oed.plugins, "entry_points", lambda group: [*real, fake] if group == "oed" else [])
+
+    oed.plugins.registry.cache_clear()
+    yield install
+    oed.plugins.registry.cache_clear()
+    for module in [m for m in sys.modules if m == "oed_broken_plugin" or m.startswith("oed_broken_plugin.")]:
+        del sys.modules[module]
+
+
+def test_plugin_that_fails_to_import_is_named(extra_entry_point, capsys):
+    extra_entry_point("broken_import", "oed_broken_plugin.import_fails")
+    with pytest.raises(PluginError, match=r"entry point 'broken_import = oed_broken_plugin.import_fails'.*"
+                                          r"ModuleNotFoundError.*oed_no_such_dependency"):
+        oed.plugins.discover()
+    assert main(["plugins"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.startswith("oed: error: ") and "broken_import" in captured.err
+    assert len(captured.err.strip().splitlines()) == 1, captured.err
+
+
+def test_plugin_with_misspelt_hook_name_is_named(extra_entry_point):
+    extra_entry_point("misspelt", "oed_broken_plugin.misspelt_hook")
+    with pytest.raises(PluginError) as info:
+        oed.plugins.discover()
+    assert "oed_criterion" in str(info.value)  # the misspelt hook
+    assert "'misspelt" in str(info.value)  # the entry point
