@@ -1,1 +1,0 @@
-../plugin_fixture/_fixture_backend.py
