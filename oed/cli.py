@@ -63,6 +63,57 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    from pathlib import Path
+
+    from oed.case import load_case
+    from oed.design import optimizer_from_case, problem_from_case
+    from oed.plotting import plot_design
+
+    case = load_case(args.case)
+    out = Path(args.output or Path("results") / case.name)
+    progress = not args.quiet
+    optimizer = optimizer_from_case(case, progress=progress)
+    if progress:
+        print(f"[oed] {case.title}", file=sys.stderr)
+        print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
+    solution = case.solve()
+    problem = problem_from_case(case, solution)
+    out.mkdir(parents=True, exist_ok=True)
+
+    def save_start(design, report):  # an interrupted run keeps every finished start
+        design.save(out / "starts", stem=f"start{report['start']}")
+
+    design = optimizer.optimize(problem, on_start=save_start)
+    files = design.save(out)
+    files["png"] = out / "design.png"
+    plot_design(solution, design, case.actuators, title=case.title, out=files["png"])
+    summary = {"case": case.name, **design.to_dict(), "files": {k: str(v) for k, v in files.items()}}
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"case: {case.title}")
+    print(f"status: {design.status} ({design.iterations} iterations; optimal: {design.optimal})")
+    print(f"criterion {design.criterion}: high fidelity {design.criteria_hifi[design.criterion]:.6g}, "
+          f"NLP {design.criteria_nlp[design.criterion]:.6g}")
+    for name in design.criteria_hifi:
+        print(f"  {name:<7} hifi {_fmt(design.criteria_hifi[name])}   nlp {_fmt(design.criteria_nlp[name])}")
+    spread = design.info.get("spread")
+    if spread:
+        print(f"starts: {spread['optimal_starts']}/{spread['starts']} optimal; best {spread['best']:.6g}, "
+              f"worst {spread['worst']:.6g}")
+    for key, value in design.info.items():
+        if key not in ("spread",):
+            print(f"{key}: {value}")
+    print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in design.timings.items()))
+    print("wrote " + ", ".join(str(v) for v in files.values()))
+    return 0
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.6g}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="oed", description="Optimal experiment design for PDE systems")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -77,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default="oed-plot.png")
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
     p.set_defaults(func=cmd_plot)
+    p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
+    p.add_argument("case")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=cmd_run)
     return parser
 
 

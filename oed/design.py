@@ -173,3 +173,66 @@ class Design:
         np.savez(paths["npz"], times=self.times, positions=self.positions, controls=self.controls, states=self.states,
                  fim_hifi=self.fim_hifi, fim_nlp=self.fim_nlp, names=np.array(self.names))
         return paths
+
+
+# -- from a case file -----------------------------------------------------------
+
+DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "prior_fim", "vehicle", "transcription"}
+
+
+def problem_from_case(case, solution: Solution | None = None) -> SensorDesignProblem:
+    """The sensor-trajectory problem a case file's [design] table describes (docs/case-files.md)."""
+    from oed.case import create_plugin
+
+    table = case.design
+    for key in table:
+        if key not in DESIGN_KEYS:
+            raise InputError(f"design.{key}", f"unknown key; allowed here: {', '.join(sorted(DESIGN_KEYS))}")
+    if not case.sensors:
+        raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
+    criterion = table.get("criterion", "D")
+    if not isinstance(criterion, str) or criterion not in registry().entries["criteria"]:
+        raise InputError("design.criterion", f"unknown criterion {criterion!r}; installed: "
+                         f"{', '.join(registry().names('criteria'))}")
+    starts = table.get("initial_positions", "fixed")
+    if starts not in ("fixed", "free"):
+        raise InputError("design.initial_positions", f"must be \"fixed\" or \"free\", got {starts!r}")
+    vehicle_table = dict(table.get("vehicle", {"name": "single_integrator"}))
+    vehicle_name = vehicle_table.pop("name", "single_integrator")
+    vehicle = create_plugin("vehicles", vehicle_name, "design.vehicle", vehicle_table)
+    region = case.model.domain
+    if "region" in table:
+        r = table["region"]
+        if not isinstance(r, dict) or set(r) != {"lower", "upper"}:
+            raise InputError("design.region", "must be a table {lower = [x1, x2], upper = [x1, x2]}")
+        region = Box(tuple(map(float, r["lower"])), tuple(map(float, r["upper"])))
+    min_distance = table.get("min_distance", 0.0)
+    if isinstance(min_distance, bool) or not isinstance(min_distance, (int, float)):
+        raise InputError("design.min_distance", f"must be a number >= 0, got {min_distance!r}")
+    prior = table.get("prior_fim")
+    return SensorDesignProblem(
+        solution=solution if solution is not None else case.solve(),
+        domain=case.model.domain,
+        vehicle=vehicle,
+        initial_positions=np.array([s.path.position([0.0])[0] for s in case.sensors]),
+        sigmas=np.array([s.sigma for s in case.sensors]),
+        criterion=criterion,
+        region=region,
+        fixed_initial=starts == "fixed",
+        min_distance=float(min_distance),
+        prior_fim=None if prior is None else np.array(prior, dtype=float),
+        names=tuple(s.name for s in case.sensors),
+    )
+
+
+def optimizer_from_case(case, progress: bool = True):
+    """The transcription plugin named in [design.transcription] (default pyomo_dae), with its options.
+
+    Every transcription takes a `progress` flag: messages on stderr while it works.
+    """
+    from oed.case import create_plugin
+
+    options = dict(case.design.get("transcription", {}))
+    name = options.pop("name", "pyomo_dae")
+    options.setdefault("progress", progress)
+    return create_plugin("transcriptions", name, "design.transcription", options)

@@ -54,3 +54,16 @@ def plot_field_and_paths(solution, sensors, actuators=(), time: float | None = N
         fig.savefig(out, dpi=120)
         plt.close(fig)
     return fig
+
+
+def plot_design(solution, design, actuators=(), title: str = "", out=None, fixed_sensors=()):
+    """The optimized trajectories over the field, as `plot_field_and_paths` draws them."""
+    sensors = [*fixed_sensors]
+    from oed.fleet import Path, Sensor
+
+    for j, name in enumerate(design.names):
+        sensors.append(Sensor(Path(design.times, design.positions[j]) if design.positions.shape[1] > 1
+                              else Path.static(design.positions[j, 0]), name=name))
+    value = design.criteria_hifi.get(design.criterion)
+    label = f"{title}\nPsi_{design.criterion} = {value:.5g} (high fidelity), {design.status}" if value is not None else title
+    return plot_field_and_paths(solution, sensors, actuators, title=label, out=out)

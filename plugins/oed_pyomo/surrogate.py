@@ -55,14 +55,20 @@ class ChebyshevField:
         t2 = chebyshev.chebvander(xi[:, 1], self.degree)
         return np.einsum("pa,pb,pmab->pm", t1, t2, self.coefficients[np.asarray(k)])
 
+    def on_grid(self, s1: np.ndarray, s2: np.ndarray) -> np.ndarray:
+        """g on the tensor grid s1 x s2 (fractions of the domain) at every fitted time: (K, m, n1, n2)."""
+        v1 = chebyshev.chebvander(2 * np.asarray(s1) - 1, self.degree)
+        v2 = chebyshev.chebvander(2 * np.asarray(s2) - 1, self.degree)
+        return np.einsum("ia,tmab,jb->tmij", v1, self.coefficients, v2)
+
     def error(self, solution: Solution, n_check: int = 37, _exact=None) -> dict:
-        """Max |g_surrogate - g_hifi| over an offset grid at every fitted time, relative to max |g_hifi|."""
-        points, k, exact = _exact if _exact is not None else check_values(solution, self.times, self.domain, n_check)
-        approx = self.evaluate(points, k)
-        scale = np.abs(exact).max(axis=0)
-        rel = np.abs(approx - exact).max(axis=0) / np.where(scale > 0, scale, 1.0)
+        """Max |g_surrogate - g_hifi| on an offset grid at every fitted time, relative to max |g_hifi|."""
+        s, exact = _exact if _exact is not None else check_values(solution, self.times, self.domain, n_check)
+        approx = self.on_grid(s, s)
+        scale = np.abs(exact).max(axis=(0, 2, 3))
+        rel = np.abs(approx - exact).max(axis=(0, 2, 3)) / np.where(scale > 0, scale, 1.0)
         return {"degree": self.degree, "max_rel_error": float(rel.max()), "per_parameter": rel.tolist(),
-                "check_points": int(len(points))}
+                "check_points": int(exact.shape[0] * s.size**2)}
 
     @classmethod
     def fit_to_tolerance(cls, solution, times, domain, tolerance=1e-3, degrees=(12, 16, 20, 24, 28, 32, 40)):
@@ -100,13 +106,13 @@ class ChebyshevField:
 
 
 def check_values(solution, times, domain, n_check=37):
-    """High-fidelity g on an n_check^2 grid offset from the Chebyshev nodes, at every time."""
+    """Fractions s of an n_check^2 grid offset from the Chebyshev nodes, and hifi g there: (K, m, n, n)."""
     lo, hi = np.array(domain.lower), np.array(domain.upper)
     s = (np.arange(n_check) + 0.5) / n_check
     x1, x2 = np.meshgrid(lo[0] + s * (hi[0] - lo[0]), lo[1] + s * (hi[1] - lo[1]), indexing="ij")
     pts = np.tile(np.column_stack([x1.ravel(), x2.ravel()]), (len(times), 1))
-    n = x1.size
-    return pts, np.repeat(np.arange(len(times)), n), solution.evaluate(pts, np.repeat(times, n)).g
+    g = solution.evaluate(pts, np.repeat(times, x1.size)).g
+    return s, g.reshape(len(times), n_check, n_check, -1).transpose(0, 3, 1, 2)
 
 
 def _horner(coefficients, z):

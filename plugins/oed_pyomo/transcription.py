@@ -43,7 +43,7 @@ class TrajectoryOptions:
     seed: int = 0
     solver: str = "casadi-ipopt"
     max_iter: int = 1000
-    tol: float = 1e-8
+    tol: float = 1e-6  # Ipopt's KKT tolerance; the surrogate's own error is ~1e-3
     progress: bool = True
 
     def __post_init__(self):
