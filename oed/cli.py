@@ -74,11 +74,8 @@ def cmd_run(args) -> int:
     out = Path(args.output or Path("results") / case.name)
     progress = not args.quiet
     optimizer = optimizer_from_case(case, progress=progress)
-    if progress:
-        print(f"[oed] {case.title}", file=sys.stderr)
-        print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
-    solution = case.solve()
-    problem = problem_from_case(case, solution)
+    problem = problem_from_case(case, progress=progress)
+    solution = problem.solution
     out.mkdir(parents=True, exist_ok=True)
 
     def save_start(design, report):  # an interrupted run keeps every finished start
@@ -102,6 +99,8 @@ def cmd_run(args) -> int:
     if spread:
         print(f"starts: {spread['optimal_starts']}/{spread['starts']} optimal; best {spread['best']:.6g}, "
               f"worst {spread['worst']:.6g}")
+    for a, b, gap in design.coinciding():
+        print(f"sensors {a} and {b} share a trajectory (never more than {gap:.2g} apart)")
     for key, value in design.info.items():
         if key not in ("spread",):
             print(f"{key}: {value}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any
@@ -26,6 +27,33 @@ from oed.fleet import Path, Sensor
 from oed.model import Box, Solution
 from oed.plugins import registry
 from oed.vehicles import VehicleDynamics
+
+
+def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_initial: bool) -> None:
+    """Starts inside the admissible region; a minimum distance (eq. 16) that can be met."""
+    inside = region.contains(starts)
+    for j in np.flatnonzero(~inside):
+        raise InputError(f"sensors[{j}]", f"start {starts[j].tolist()} lies outside the admissible "
+                         f"region {list(region.lower)}..{list(region.upper)}")
+    r = min_distance
+    if not (math.isfinite(r) and r >= 0):
+        raise InputError("design.min_distance", f"must be a number >= 0, got {r}")
+    n = len(starts)
+    if r == 0 or n < 2:
+        return
+    width = np.array(region.upper) - np.array(region.lower)
+    # N discs of radius R/2 centred in the region must fit: a necessary area bound.
+    area_needed = n * math.pi * (r / 2) ** 2
+    area_available = float(np.prod(width + r)) if width.size == 2 else math.inf
+    if r > float(np.linalg.norm(width)) or area_needed > area_available:
+        raise InputError("design.min_distance", f"{r} is infeasible: {n} vehicles {r} apart do not fit in the region")
+    if fixed_initial:
+        for i in range(n):
+            for j in range(i + 1, n):
+                d = float(np.linalg.norm(starts[i] - starts[j]))
+                if d < r:
+                    raise InputError("design.min_distance", f"{r} is infeasible: the fixed starts of sensors {i} and "
+                                     f"{j} are only {d:.4g} apart")
 
 
 @dataclass
@@ -60,38 +88,13 @@ class SensorDesignProblem:
         for j, sigma in enumerate(self.sigmas):
             if not sigma > 0:
                 raise InputError(f"sensors[{j}].sigma", f"must be > 0, got {sigma}")
-        inside = self.region.contains(self.initial_positions)
-        for j in np.flatnonzero(~inside):
-            raise InputError(f"sensors[{j}]", f"start {self.initial_positions[j].tolist()} lies outside the admissible "
-                             f"region {list(self.region.lower)}..{list(self.region.upper)}")
-        self._check_min_distance()
+        check_geometry(self.initial_positions, self.region, self.min_distance, self.fixed_initial)
         m = len(self.solution.parameter_names)
         if self.prior_fim is not None:
             prior = np.asarray(self.prior_fim, dtype=float)
             if prior.shape != (m, m) or not np.allclose(prior, prior.T) or np.linalg.eigvalsh(prior)[0] < -1e-12:
                 raise InputError("design.prior_fim", f"must be a symmetric positive semidefinite {m}x{m} matrix")
             self.prior_fim = prior
-
-    def _check_min_distance(self):
-        r = self.min_distance
-        if not (math.isfinite(r) and r >= 0):
-            raise InputError("design.min_distance", f"must be a number >= 0, got {r}")
-        if r == 0 or len(self.initial_positions) < 2:
-            return
-        width = np.array(self.region.upper) - np.array(self.region.lower)
-        n = len(self.initial_positions)
-        # N discs of radius R/2 with centres in the region must fit: a necessary area bound.
-        area_needed = n * math.pi * (r / 2) ** 2
-        area_avail = float(np.prod(width + r)) if width.size == 2 else math.inf
-        if r > float(np.linalg.norm(width)) or area_needed > area_avail:
-            raise InputError("design.min_distance", f"{r} is infeasible: {n} vehicles {r} apart do not fit in the region")
-        if self.fixed_initial:
-            for i in range(n):
-                for j in range(i + 1, n):
-                    d = float(np.linalg.norm(self.initial_positions[i] - self.initial_positions[j]))
-                    if d < r:
-                        raise InputError("design.min_distance", f"{r} is infeasible: the fixed starts of sensors {i} and {j} "
-                                         f"are only {d:.4g} apart")
 
     @property
     def horizon(self) -> float:
@@ -141,6 +144,16 @@ class Design:
             **kw,
         )
 
+    def coinciding(self, tolerance: float = 1e-2) -> list[tuple[str, str, float]]:
+        """Pairs of sensors whose trajectories stay within `tolerance` of each other all the time."""
+        out = []
+        for i in range(len(self.positions)):
+            for j in range(i + 1, len(self.positions)):
+                gap = float(np.linalg.norm(self.positions[i] - self.positions[j], axis=-1).max())
+                if gap <= tolerance:
+                    out.append((self.names[i], self.names[j], gap))
+        return out
+
     @property
     def value_hifi(self) -> float:
         v = self.criteria_hifi[self.criterion]
@@ -160,6 +173,7 @@ class Design:
                 "times": self.times.tolist(),
                 "sensors": {name: self.positions[j].tolist() for j, name in enumerate(self.names)},
             },
+            "shared_trajectories": [{"sensors": [a, b], "max_gap": gap} for a, b, gap in self.coinciding()],
             "starts": self.starts,
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "info": self.info,
@@ -180,8 +194,11 @@ class Design:
 DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "prior_fim", "vehicle", "transcription"}
 
 
-def problem_from_case(case, solution: Solution | None = None) -> SensorDesignProblem:
-    """The sensor-trajectory problem a case file's [design] table describes (docs/case-files.md)."""
+def problem_from_case(case, solution: Solution | None = None, progress: bool = False) -> SensorDesignProblem:
+    """The sensor-trajectory problem a case file's [design] table describes (docs/case-files.md).
+
+    Everything is validated before the PDE is solved (unless `solution` is given).
+    """
     from oed.case import create_plugin
 
     table = case.design
@@ -210,11 +227,17 @@ def problem_from_case(case, solution: Solution | None = None) -> SensorDesignPro
     if isinstance(min_distance, bool) or not isinstance(min_distance, (int, float)):
         raise InputError("design.min_distance", f"must be a number >= 0, got {min_distance!r}")
     prior = table.get("prior_fim")
+    starts_xy = np.array([s.path.position([0.0])[0] for s in case.sensors])
+    check_geometry(starts_xy, region, float(min_distance), starts == "fixed")
+    if solution is None:
+        if progress:
+            print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
+        solution = case.solve()
     return SensorDesignProblem(
-        solution=solution if solution is not None else case.solve(),
+        solution=solution,
         domain=case.model.domain,
         vehicle=vehicle,
-        initial_positions=np.array([s.path.position([0.0])[0] for s in case.sensors]),
+        initial_positions=starts_xy,
         sigmas=np.array([s.sigma for s in case.sensors]),
         criterion=criterion,
         region=region,

@@ -63,7 +63,7 @@ class Guess:
     """A consistent starting point: states, controls, sensitivities and FIM states."""
 
     states: np.ndarray  # (N, K, ns)
-    controls: np.ndarray  # (N, nu)
+    controls: np.ndarray  # (N, K, nu)
     g: np.ndarray  # (N, K, m)
     r: np.ndarray  # (K, m(m+1)/2), unscaled
 
@@ -221,18 +221,33 @@ class SensorTrajectoryOptimizer:
             yield starts, rng.uniform(0.2, 0.8, size=(n, nu)) * side
 
     def guess(self, problem, field, times, starts, controls) -> Guess:
+        """Constant controls from the starts, simulated and clipped into the region."""
         vehicle = problem.vehicle
         pos = list(vehicle.position_indices)
         lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
         n = len(starts)
         states = np.zeros((n, times.size, len(vehicle.state_names)))
-        g = np.zeros((n, times.size, field.coefficients.shape[1]))
-        m = g.shape[2]
+        per_time = np.repeat(np.asarray(controls)[:, None, :], times.size, axis=1)
+        for j in range(n):
+            states[j] = vehicle.simulate(vehicle.initial_state(starts[j]), times, per_time[j])
+            states[j][:, pos] = np.clip(states[j][:, pos], lo, hi)  # a guess only: keep it admissible
+        return self.guess_from_states(problem, field, times, states, per_time)
+
+    def guess_from_design(self, problem, field, times, design) -> Guess:
+        """A previous design (e.g. the last plan, or another criterion's optimum) as the start."""
+        states = np.array([[np.interp(times, design.times, design.states[j, :, q]) for q in range(design.states.shape[2])]
+                           for j in range(design.states.shape[0])]).transpose(0, 2, 1)
+        later = np.clip(np.searchsorted(design.times, times, side="left"), 0, design.times.size - 1)
+        return self.guess_from_states(problem, field, times, states, design.controls[:, later, :])
+
+    def guess_from_states(self, problem, field, times, states, controls) -> Guess:
+        """Sensitivities and FIM states consistent with the given vehicle states."""
+        pos = list(problem.vehicle.position_indices)
+        n, m = states.shape[0], field.coefficients.shape[1]
         rows, cols = lower_triangle_indices(m)
+        g = np.zeros((n, times.size, m))
         rate = np.zeros((times.size, len(rows)))
         for j in range(n):
-            states[j] = vehicle.simulate(vehicle.initial_state(starts[j]), times, np.repeat(controls[j][None], times.size, 0))
-            states[j][:, pos] = np.clip(states[j][:, pos], lo, hi)  # a guess only: keep it admissible
             g[j] = field.evaluate(states[j][:, pos], np.arange(times.size))
             g[j, 0] = 0.0
             rate += g[j][:, rows] * g[j][:, cols] / problem.sigmas[j] ** 2
@@ -248,7 +263,7 @@ class SensorTrajectoryOptimizer:
                     if not model.s[j, q, t].fixed:
                         model.s[j, q, t].set_value(float(guess.states[j, k, q]), skip_validation=True)
                 for q in model.U:
-                    model.u[j, q, t].set_value(float(guess.controls[j, q]), skip_validation=True)
+                    model.u[j, q, t].set_value(float(guess.controls[j, k, q]), skip_validation=True)
                 for i in model.P:
                     model.g[j, i, t].set_value(float(guess.g[j, k, i]))
         for q in model.R:
@@ -258,10 +273,11 @@ class SensorTrajectoryOptimizer:
 
     # -- the run -------------------------------------------------------------------
 
-    def optimize(self, problem: SensorDesignProblem, on_start=None) -> Design:
+    def optimize(self, problem: SensorDesignProblem, on_start=None, warm_start: Design | None = None) -> Design:
         """Every start solved; the best optimal one (by its high-fidelity criterion) returned.
 
-        `on_start(design, report)` is called after each start, e.g. to save it.
+        `warm_start`, a previous design, is tried first. `on_start(design, report)`
+        is called after each start, e.g. to save it.
         """
         opts = self.options
         solve = registry().get("solvers", opts.solver, "design.transcription.solver").factory
@@ -282,7 +298,11 @@ class SensorTrajectoryOptimizer:
 
         all_starts = list(self.starts(problem))
         prior = self._prior(problem)
-        first = self.guess(problem, field, times, *all_starts[0])
+        if warm_start is not None:
+            all_starts.insert(0, None)
+            first = self.guess_from_design(problem, field, times, warm_start)
+        else:
+            first = self.guess(problem, field, times, *all_starts[0])
         m = len(prior)
         scale = max(float(np.trace(first.fim + prior)) / m, 1e-12)
         clock = time.perf_counter()
@@ -293,9 +313,9 @@ class SensorTrajectoryOptimizer:
         prepare = registry().get("solvers", opts.solver, "design.transcription.solver").factory
         solver = None
         best, reports = None, []
-        for k, (starts, controls) in enumerate(all_starts):
+        for k, start in enumerate(all_starts):
             clock = time.perf_counter()
-            guess = first if k == 0 else self.guess(problem, field, times, starts, controls)
+            guess = first if k == 0 else self.guess(problem, field, times, *start)
             self.apply_guess(model, guess, times, scale)
             # a tiny ridge keeps the criterion's auxiliary variables defined at a singular guess
             fim_guess = guess.fim + prior + 1e-8 * scale * np.eye(m)
@@ -318,7 +338,7 @@ class SensorTrajectoryOptimizer:
                       "criterion_hifi": design.criteria_hifi[problem.criterion],
                       "ipopt_seconds": round(result.timings.get("ipopt", 0.0), 3)}
             reports.append(report)
-            self._say(f"start {k + 1}/{opts.starts}: {result.status}, {result.iterations} iterations, "
+            self._say(f"start {k + 1}/{len(all_starts)}: {result.status}, {result.iterations} iterations, "
                       f"Psi_{problem.criterion}: nlp {_fmt(report['criterion_nlp'])}, "
                       f"high-fidelity {_fmt(report['criterion_hifi'])}")
             if on_start is not None:

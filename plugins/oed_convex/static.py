@@ -1,0 +1,447 @@
+"""The stationary-sensor baseline: approximate design on a candidate grid, then rounding.
+
+For every candidate point x_k of a grid over the admissible region, M_k is the
+FIM (eq. 8, sigma = 1) of one stationary sensor there. A design of N
+stationary sensors with precisions p_j = 1/sigma_j^2 at points k(j) has the FIM
+
+    M = sum_j p_j M_{k(j)} + M_prior.
+
+Its convex relaxation (Kiefer's approximate design) replaces the assignment by
+weights u_k >= 0 with sum_k u_k = 1 and
+
+    M(u) = P sum_k u_k M_k + M_prior,      P = sum_j p_j,
+
+which contains every assignment of the N sensors (u_k = the share of the total
+precision at point k), so its optimum bounds the best stationary design: the
+criterion of the relaxed optimum is <= that of any N stationary sensors on the
+grid. With equal sigmas, w = N u are "sensor counts" (reported as `weight`).
+The criteria are concave in u: log det (D), -trace M^-1 (A), lambda_min (E);
+Turing's measure is not and is refused. Several sensors may share a point: the
+noise is uncorrelated (section 2.2), so two sensors at one point simply double
+its information (cf. Fig. 2b); `max_per_point` caps it.
+
+Rounding: Pukelsheim & Rieder's efficient apportionment of N w over the support
+(w_k > 1e-3 N), then (option `polish`) a steepest-descent exchange: one sensor
+at a time moves to the candidate that lowers the criterion most, until none
+does. The design returned is the rounded one; its criterion is re-evaluated
+with the high-fidelity FIM (eq. 8 through the real solution) like any other
+transcription's. `Design.optimal` is the conic solver's word on the
+relaxation; the relaxation's bound and the rounding loss are in
+``design.info["relaxation"]``.
+
+Static sensors never move, so the vehicle model is not used (a sensor at rest
+is admissible for every vehicle whose zero control holds it still).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from oed.design import Design, SensorDesignProblem
+from oed.errors import InputError, SolverError
+
+CONVEX_CRITERIA = ("D", "A", "E")
+SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
+REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
+DEFAULT_SOLVER = "CLARABEL"
+FALLBACK_SOLVER = "SCS"
+
+
+@dataclass
+class StaticOptions:
+    candidates: int = 21  # candidate points per axis of the grid over the admissible region
+    solver: str = DEFAULT_SOLVER  # a cvxpy solver with exponential and PSD cones
+    progress: bool = True
+    max_per_point: int | None = None  # at most this many sensors at one point (default: no cap)
+    polish: bool = True  # exchange polish of the rounded design
+
+    def __post_init__(self):
+        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
+            raise InputError("design.transcription.candidates", f"must be an integer >= 2, got {self.candidates!r}")
+        if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
+                                               or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
+            raise InputError("design.transcription.max_per_point",
+                             f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
+        for name in ("progress", "polish"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError(f"design.transcription.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        if not isinstance(self.solver, str) or not self.solver:
+            raise InputError("design.transcription.solver", f"must be a cvxpy solver name, got {self.solver!r}")
+
+
+class StaticConvexDesigner:
+    """Stationary sensors by convex relaxation on a candidate grid, rounded to N points."""
+
+    def __init__(self, **options):
+        known = StaticOptions.__dataclass_fields__
+        for key in options:
+            if key not in known:
+                raise InputError(f"design.transcription.{key}", f"unknown option; allowed: {', '.join(known)}")
+        self.options = StaticOptions(**options)
+        self.solver, self.solver_note = self._resolve_solver(self.options.solver)
+
+    @staticmethod
+    def _resolve_solver(name: str) -> tuple[str, str]:
+        import cvxpy as cp
+
+        installed = cp.installed_solvers()
+        upper = name.upper()
+        if upper in installed:
+            return upper, ""
+        if upper == DEFAULT_SOLVER and FALLBACK_SOLVER in installed:
+            return FALLBACK_SOLVER, f"{DEFAULT_SOLVER} is not installed; using {FALLBACK_SOLVER}"
+        raise InputError("design.transcription.solver",
+                         f"cvxpy solver {name!r} is not installed; installed: {', '.join(installed)}")
+
+    def _say(self, message: str) -> None:
+        if self.options.progress:
+            print(f"[oed] {message}", file=sys.stderr, flush=True)
+
+    # -- candidates -----------------------------------------------------------------
+
+    def candidate_points(self, problem: SensorDesignProblem) -> np.ndarray:
+        """The grid of `candidates` points per axis over the admissible region, (K, d), first axis slowest."""
+        lo, hi = np.array(problem.region.lower, float), np.array(problem.region.upper, float)
+        axes = [np.linspace(lo[i], hi[i], self.options.candidates) for i in range(lo.size)]
+        return np.column_stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
+
+    @staticmethod
+    def candidate_fims(solution, points: np.ndarray, batch: int = 60000) -> np.ndarray:
+        """M_k = int g(x_k, t) g(x_k, t)^T dt for every point, (K, m, m): eq. 8 with sigma = 1.
+
+        One `solution.evaluate` per block of times covers all points (at most
+        `batch` evaluations a call); the time rule is the trapezoid on the
+        solution's nodes, as in `oed.fim.fisher_information`.
+        """
+        t = np.asarray(solution.times, float)
+        dt = np.diff(t)
+        weights = np.zeros(t.size)
+        weights[:-1] += dt / 2
+        weights[1:] += dt / 2
+        k, m = len(points), len(solution.parameter_names)
+        out = np.zeros((k, m, m))
+        per = max(1, batch // max(k, 1))
+        for start in range(0, t.size, per):
+            ts = t[start:start + per]
+            g = solution.evaluate(np.tile(points, (ts.size, 1)), np.repeat(ts, k)).g.reshape(ts.size, k, m)
+            out += np.einsum("t,tki,tkj->kij", weights[start:start + per], g, g)
+        return (out + out.transpose(0, 2, 1)) / 2
+
+    # -- the run --------------------------------------------------------------------
+
+    def check(self, problem: SensorDesignProblem) -> None:
+        if problem.criterion not in CONVEX_CRITERIA:
+            raise InputError("design.criterion", f"static_convex needs a criterion concave in the weights "
+                             f"({', '.join(CONVEX_CRITERIA)}); '{problem.criterion}' is not")
+        if problem.fixed_initial:
+            raise InputError("design.initial_positions", "static_convex chooses the sensor locations: set "
+                             "initial_positions = \"free\" (with \"fixed\" nothing is left to choose; "
+                             "`oed evaluate` gives that design)")
+        if problem.min_distance > 0:
+            raise InputError("design.min_distance", "static_convex cannot keep sensors apart (several may share a "
+                             "point); use 0")
+        n, cap = len(problem.sigmas), self.options.max_per_point
+        if cap is not None and n > cap * self.options.candidates ** problem.region.dim:
+            raise InputError("design.transcription.max_per_point",
+                             f"{n} sensors do not fit on the grid with at most {cap} per point")
+
+    def optimize(self, problem: SensorDesignProblem, on_start=None) -> Design:
+        """Relax, solve, round; `on_start(design, report)` is called once with the result."""
+        self.check(problem)
+        opts, crit = self.options, problem.criterion
+        timings = {}
+        n = len(problem.sigmas)
+        m = len(problem.solution.parameter_names)
+        prec = 1.0 / problem.sigmas**2
+        total = float(prec.sum())
+        prior = np.zeros((m, m)) if problem.prior_fim is None else np.asarray(problem.prior_fim, float)
+        if self.solver_note:
+            self._say(self.solver_note)
+
+        clock = time.perf_counter()
+        points = self.candidate_points(problem)
+        fims = self.candidate_fims(problem.solution, points)
+        timings["candidate_fims"] = time.perf_counter() - clock
+        k = len(points)
+        mean_trace = float(np.mean(np.trace(fims, axis1=1, axis2=2)))
+        if not mean_trace > 0:
+            raise SolverError("static_convex: no candidate point carries any information (all M_k = 0)")
+        self._say(f"{k} candidate points ({opts.candidates} per axis), FIMs in {timings['candidate_fims']:.2f} s")
+
+        # scaled so that the relaxed FIM has mean eigenvalue ~1: X = M(u) / scale
+        scale = total * mean_trace / m
+        unit = fims * (total / scale)
+        cap = None
+        if opts.max_per_point is not None:  # at most c sensors at a point: u_k <= (c largest precisions) / P
+            cap = float(np.sort(prec)[::-1][:opts.max_per_point].sum()) / total
+        clock = time.perf_counter()
+        u, status, iterations, dual = self.relax(crit, unit, prior / scale, cap)
+        timings["convex_solve"] = time.perf_counter() - clock
+        optimal = status == "optimal"
+        fim_relaxed = total * np.einsum("k,kij->ij", u, fims) + prior
+        psi_relaxed = float(_batch_values(crit, fim_relaxed[None])[0])
+        w = n * u
+        self._say(f"relaxation ({self.solver}): {status}, {iterations} iterations, Psi_{crit} {psi_relaxed:.6g}, "
+                  f"{int(np.sum(w > SUPPORT_TOL * n))} support points, {timings['convex_solve']:.2f} s")
+
+        clock = time.perf_counter()
+        counts = efficient_rounding(w, n, opts.max_per_point)
+        idx = _assign(counts, u, prec)
+        psi_apportioned = float(_batch_values(crit, (prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
+        moves = 0
+        if opts.polish:
+            idx, moves = exchange_polish(crit, fims, prior, prec, idx, opts.max_per_point)
+        timings["rounding"] = time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        located = points[idx]
+        positions = np.repeat(located[:, None, :], 2, axis=1)
+        design = Design.from_trajectories(
+            problem, fim_relaxed, status=status, optimal=optimal, iterations=iterations,
+            times=np.array([0.0, problem.horizon]), positions=positions,
+            controls=np.zeros((n, 2, 0)), states=positions.copy(),
+        )
+        timings["hifi_check"] = time.perf_counter() - clock
+        psi = design.criteria_hifi[crit]
+        fim_grid = prior + np.einsum("j,jab->ab", prec, fims[idx])
+        fim_check = float(np.abs(design.fim_hifi - fim_grid).max() / np.abs(design.fim_hifi).max())
+
+        listed = np.flatnonzero(w > REPORT_TOL * n)
+        listed = listed[np.argsort(-w[listed])]
+        relaxation = {
+            "criterion": crit,
+            "psi_relaxed": psi_relaxed,
+            "psi_apportioned": psi_apportioned,
+            "psi_design": psi,
+            "rounding_loss": None if psi is None else psi - psi_relaxed,
+            "efficiency": _efficiency(crit, psi_relaxed, psi, m),
+            "support": [{"point": [round(float(c), 10) for c in points[i]], "weight": float(w[i])} for i in listed],
+            "equivalence": equivalence_check(crit, unit, u, prior / scale, dual, cap),
+            "solver": self.solver,
+            "status": status,
+            "iterations": iterations,
+            "candidates": int(k),
+            "grid_per_axis": opts.candidates,
+            "max_per_point": opts.max_per_point,
+            "polish_moves": moves,
+            "fim_check": fim_check,  # rounded design: candidate-grid FIM vs high-fidelity re-evaluation
+            "note": "weights are sensor counts (sum N, relaxed); `optimal` is the conic solver's word on the "
+                    "relaxation; psi_relaxed bounds every stationary design on the grid",
+        }
+        if self.solver_note:
+            relaxation["solver_note"] = self.solver_note
+        design.info["relaxation"] = relaxation
+        design.timings = timings
+        self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{crit} {_fmt(psi_apportioned)} apportioned, "
+                  f"{_fmt(psi)} final (high fidelity); loss {_fmt(relaxation['rounding_loss'])}, "
+                  f"efficiency {_fmt(relaxation['efficiency'])}")
+        report = {"start": 0, "status": status, "optimal": optimal, "iterations": iterations,
+                  "criterion_nlp": design.criteria_nlp[crit], "criterion_hifi": psi,
+                  "solver_seconds": round(timings["convex_solve"], 3)}
+        design.starts = [report]
+        if on_start is not None:
+            on_start(design, report)
+        return design
+
+    def relax(self, crit: str, unit: np.ndarray, prior: np.ndarray, cap: float | None):
+        """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior.
+
+        Returns (u, cvxpy status, iterations, dual matrix of the E constraint or None).
+        """
+        import cvxpy as cp
+
+        k, m = unit.shape[0], unit.shape[1]
+        u = cp.Variable(k, nonneg=True)
+        flat = cp.reshape(unit.reshape(k, m * m).T @ u, (m, m), order="C") + prior
+        x = cp.Variable((m, m), symmetric=True)
+        constraints = [cp.sum(u) == 1, x == flat]
+        if cap is not None:
+            constraints.append(u <= cap)
+        psd = None
+        if crit == "D":
+            objective = cp.Maximize(cp.log_det(x))
+        elif crit == "A":
+            objective = cp.Minimize(cp.tr_inv(x))
+        else:  # E: max t with X - t I >= 0; the constraint's dual is the equivalence theorem's matrix
+            t = cp.Variable()
+            psd = x - t * np.eye(m) >> 0
+            constraints.append(psd)
+            objective = cp.Maximize(t)
+        problem = cp.Problem(objective, constraints)
+        try:
+            problem.solve(solver=self.solver)
+        except cp.error.SolverError as exc:
+            raise SolverError(f"static_convex: cvxpy solver {self.solver} failed: {exc}") from None
+        status = str(problem.status)
+        if u.value is None or status not in ("optimal", "optimal_inaccurate"):
+            raise SolverError(f"static_convex: the relaxation was not solved (cvxpy status: {status})")
+        stats = problem.solver_stats
+        iterations = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
+        weights = np.clip(np.asarray(u.value, float), 0.0, None)
+        if cap is not None:
+            weights = np.minimum(weights, cap)
+        weights /= weights.sum()
+        dual = None if psd is None or psd.dual_value is None else np.asarray(psd.dual_value, float)
+        return weights, status, iterations, dual
+
+
+# -- rounding ---------------------------------------------------------------------------
+
+def efficient_rounding(w: np.ndarray, n: int, cap: int | None = None) -> np.ndarray:
+    """Integer counts (sum n) from weights w (sum n): Pukelsheim & Rieder (1992), Biometrika 79, 763-770.
+
+    On the support S (w_k > 1e-3 n, l points): n_k = ceil((n - l/2) w_k / n),
+    then decrease where (n_k - 1)/w_k is largest or increase where n_k/w_k is
+    smallest until the sum is n. With a cap, excess counts move to the point
+    with the smallest n_k/w_k that has room (beyond the support, by weight).
+    """
+    w = np.asarray(w, float)
+    order = np.argsort(-w, kind="stable")
+    support = order[w[order] > SUPPORT_TOL * n]
+    if support.size == 0:
+        support = order[:1]
+    share = w[support] / w[support].sum()
+    counts = np.maximum(np.ceil((n - support.size / 2) * share), 0).astype(int)
+    while counts.sum() > n:  # ties (e.g. all n_k = 1 when l > n): the point with the least weight gives
+        live = np.flatnonzero(counts > 0)
+        j = max(live, key=lambda i: ((counts[i] - 1) / share[i], counts[i] / share[i]))
+        counts[j] -= 1
+    while counts.sum() < n:
+        counts[int(np.argmin(counts / share))] += 1
+    out = np.zeros(w.size, int)
+    out[support] = counts
+    if cap is not None:
+        extra = [i for i in order if out[i] == 0 and i not in set(support.tolist())]
+        while np.any(out > cap):
+            j = int(np.argmax(out - cap))
+            out[j] -= 1
+            room = [i for i in support if out[i] < cap]
+            if room:
+                target = min(room, key=lambda i: (out[i] / max(w[i], 1e-300), -w[i]))
+            else:
+                target = extra.pop(0)
+                support = np.append(support, target)
+            out[target] += 1
+    return out
+
+
+def _assign(counts: np.ndarray, u: np.ndarray, prec: np.ndarray) -> np.ndarray:
+    """Sensor j -> candidate index: the most precise sensors to the points with most weight per sensor."""
+    slots = [(u[k] / c, k) for k in np.flatnonzero(counts) for c in [counts[k]] for _ in range(c)]
+    slots.sort(key=lambda s: (-s[0], s[1]))
+    idx = np.empty(len(prec), int)
+    for (_, k), j in zip(slots, np.argsort(-prec, kind="stable")):
+        idx[j] = k
+    return idx
+
+
+def exchange_polish(crit, fims, prior, prec, idx, cap=None, max_moves=None):
+    """Steepest descent over single-sensor moves (and swaps of unequal sensors) on the grid."""
+    idx = np.array(idx)
+    n, k = len(idx), len(fims)
+    fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
+    value = float(_batch_values(crit, fim[None])[0])
+    hetero = not np.allclose(prec, prec[0])
+    moves = 0
+    for _ in range(max_moves or 100 * n):
+        best, action = value, None
+        counts = np.bincount(idx, minlength=k)
+        for j in range(n):
+            rest = fim - prec[j] * fims[idx[j]]
+            vals = _batch_values(crit, rest[None] + prec[j] * fims)
+            if cap is not None:
+                room = counts.copy()
+                room[idx[j]] -= 1
+                vals[room >= cap] = np.inf
+            vals[idx[j]] = np.inf
+            c = int(np.argmin(vals))
+            if _better(vals[c], best):
+                best, action = float(vals[c]), ("move", j, c)
+        if hetero:
+            for a in range(n):
+                for b in range(a + 1, n):
+                    if idx[a] == idx[b] or prec[a] == prec[b]:
+                        continue
+                    trial = fim + (prec[a] - prec[b]) * (fims[idx[b]] - fims[idx[a]])
+                    v = float(_batch_values(crit, trial[None])[0])
+                    if _better(v, best):
+                        best, action = v, ("swap", a, b)
+        if action is None:
+            break
+        if action[0] == "move":
+            idx[action[1]] = action[2]
+        else:
+            idx[action[1]], idx[action[2]] = idx[action[2]], idx[action[1]]
+        fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
+        value = float(_batch_values(crit, fim[None])[0])
+        moves += 1
+    return idx, moves
+
+
+def _better(candidate: float, current: float) -> bool:
+    if not math.isfinite(candidate):
+        return False
+    if not math.isfinite(current):
+        return True
+    return candidate < current - 1e-10 * max(1.0, abs(current))
+
+
+# -- criteria on batches and optimality checks --------------------------------------------
+
+def _batch_values(crit: str, mats: np.ndarray) -> np.ndarray:
+    """Psi of many FIMs at once, as the criteria plugin defines them (inf where singular)."""
+    if crit == "D":
+        sign, logdet = np.linalg.slogdet(mats)
+        return np.where(sign > 0, -logdet, np.inf)
+    lam = np.linalg.eigvalsh(mats)
+    if crit == "A":
+        with np.errstate(divide="ignore"):
+            return np.where(lam[:, 0] > 0, np.sum(1.0 / np.where(lam > 0, lam, 1.0), axis=1), np.inf)
+    return -lam[:, 0]
+
+
+def equivalence_check(crit, unit, u, prior, dual, cap):
+    """The equivalence theorem (Kiefer & Wolfowitz; general form): at the optimum
+
+        d_k = trace(G unit_k) <= sum_l u_l d_l   for every point k below the cap,
+
+    with equality on the support; G = X^-1 (D), X^-2 (A) or the dual matrix of
+    X - t I >= 0 (E). Reported as ratios d_k / sum_l u_l d_l (1 at the optimum).
+    """
+    x = np.einsum("k,kij->ij", u, unit) + prior
+    if crit == "D":
+        g = np.linalg.inv(x)
+    elif crit == "A":
+        inv = np.linalg.inv(x)
+        g = inv @ inv
+    elif dual is not None:
+        g = (dual + dual.T) / 2
+    else:
+        return {"available": False}
+    d = np.einsum("ij,kij->k", g, unit)
+    base = float(u @ d)
+    ratio = d / base
+    free = np.ones(u.size, bool) if cap is None else u < cap * (1 - 1e-6)
+    support = u > SUPPORT_TOL
+    return {"max_ratio": float(ratio[free].max()) if free.any() else None,
+            "support_ratio_min": float(ratio[support].min()), "support_ratio_max": float(ratio[support].max())}
+
+
+def _efficiency(crit, psi_relaxed, psi, m):
+    """The rounded design's efficiency against the relaxed bound, in (0, 1]."""
+    if psi is None or not math.isfinite(psi):
+        return 0.0
+    if crit == "D":
+        return float(math.exp(-(psi - psi_relaxed) / m))  # (det M / det M_relaxed)^(1/m)
+    if crit == "A":
+        return float(psi_relaxed / psi)
+    return float(psi / psi_relaxed)  # E: lambda_min / lambda_min relaxed (both Psi < 0)
+
+
+def _fmt(value):
+    return "n/a" if value is None else f"{value:.5g}"

@@ -1,0 +1,203 @@
+"""The pyomo.dae sensor-trajectory transcription against independent checks.
+
+Small settings throughout (PDE nx=30, 8 Radau elements of 2 points, surrogate
+degree 16) so each solve takes a few seconds; the published cases run with the
+defaults in the slow reproduction tests.
+"""
+
+import numpy as np
+import pytest
+
+from oed.case import case_from_dict
+from oed.cli import main
+from oed.design import SensorDesignProblem, problem_from_case
+from oed.errors import InputError
+from oed.evaluation import criteria_values
+from oed.fim import fisher_information
+from oed.fleet import Path, Sensor
+from oed.model import Box
+from oed.plugins import registry
+from oed_diffusion.model import Diffusion2D
+from oed_pyomo.surrogate import ChebyshevField
+from oed_pyomo.transcription import SensorTrajectoryOptimizer
+
+FIG2_STARTS = np.array([[0.1, 0.1], [0.1, 0.5], [0.1, 0.9]])  # section 6.1
+FAST = dict(nfe=8, ncp=2, degree=16, starts=1, progress=False)
+
+
+@pytest.fixture(scope="module")
+def solution():
+    return Diffusion2D(nx=30, nt=60).solve((0.1, 0.6, 0.8), 1.0)
+
+
+def problem(solution, criterion="D", vehicle="single_integrator", **kw):
+    vehicle = registry().create("vehicles", vehicle, "vehicle", **kw.pop("vehicle_options", {}))
+    return SensorDesignProblem(solution, Box((0, 0), (1, 1)), vehicle, kw.pop("starts", FIG2_STARTS), np.ones(3),
+                               criterion, **kw)
+
+
+@pytest.fixture(scope="module")
+def d_design(solution):
+    return SensorTrajectoryOptimizer(**FAST).optimize(problem(solution))
+
+
+def test_d_optimal_trajectories_beat_staying_put_and_respect_the_constraints(solution, d_design):
+    static = fisher_information(solution, [Sensor(Path.static(p)) for p in FIG2_STARTS])
+    assert d_design.optimal and d_design.status == "Solve_Succeeded" and d_design.iterations > 0
+    assert d_design.criteria_hifi["D"] < criteria_values(static)["D"] - 3  # measured: 3.72 against 10.5
+    # eq. 51: |u_k| <= 0.7 (Ipopt relaxes bounds by 1e-8 relative) ...
+    assert np.abs(d_design.controls).max() <= 0.7 * (1 + 1e-7)
+    # ... so no coordinate moves faster than 0.7 between collocation points (pyomo.dae
+    # stores the points rounded to 6 decimals, hence the 1e-5 slack)
+    speed = np.abs(np.diff(d_design.positions, axis=1)) / np.diff(d_design.times)[None, :, None]
+    assert speed.max() <= 0.7 + 1e-5
+    assert np.all(d_design.positions >= -1e-8) and np.all(d_design.positions <= 1 + 1e-8)
+    np.testing.assert_allclose(d_design.positions[:, 0], FIG2_STARTS, atol=1e-12)  # fixed starts
+
+
+def test_nlp_criterion_matches_the_high_fidelity_recheck(d_design):
+    # The NLP integrates the surrogate (error ~1e-3) by Radau quadrature; the
+    # re-check integrates the PDE solution along the same path by the trapezoidal rule.
+    assert d_design.criteria_nlp["D"] == pytest.approx(d_design.criteria_hifi["D"], abs=0.02)
+    np.testing.assert_allclose(d_design.fim_nlp, d_design.fim_hifi, rtol=2e-2)
+
+
+def test_hifi_recheck_is_the_evaluate_path(solution, d_design):
+    sensors = [Sensor(Path(d_design.times, d_design.positions[j])) for j in range(3)]
+    assert criteria_values(fisher_information(solution, sensors)) == d_design.criteria_hifi
+
+
+@pytest.mark.parametrize("criterion", ["A", "E", "turing"])
+def test_each_criterion_design_is_at_least_as_good_as_the_d_design_in_its_own_criterion(solution, d_design, criterion):
+    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, criterion), warm_start=d_design)
+    assert design.optimal
+    assert design.criteria_hifi[criterion] <= d_design.criteria_hifi[criterion] + 1e-6
+    # measured: A 26.75 vs 27.55, E -0.0692 vs -0.0567, turing 7.81 vs 27.9
+
+
+def test_warm_start_from_the_optimum_returns_it(solution, d_design):
+    again = SensorTrajectoryOptimizer(**{**FAST, "starts": 1}).optimize(problem(solution), warm_start=d_design)
+    assert again.starts[0]["criterion_hifi"] == pytest.approx(d_design.criteria_hifi["D"], abs=1e-5)
+    # Ipopt restarts its barrier, so not zero iterations, but fewer than from the cold start
+    assert again.starts[0]["iterations"] < d_design.starts[0]["iterations"], (again.starts, d_design.starts)
+
+
+def test_minimum_distance_holds_at_every_collocation_time(solution):
+    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, min_distance=0.3))
+    assert design.optimal
+    for i in range(3):
+        for j in range(i + 1, 3):
+            gap = np.linalg.norm(design.positions[i] - design.positions[j], axis=-1)
+            assert gap.min() >= 0.3 - 1e-6
+
+
+def test_free_starts_are_at_least_as_good_as_fixed(solution, d_design):
+    free = SensorTrajectoryOptimizer(**{**FAST, "starts": 2}).optimize(problem(solution, fixed_initial=False),
+                                                                       warm_start=d_design)
+    assert free.criteria_hifi["D"] <= d_design.criteria_hifi["D"] + 1e-6
+
+
+def test_prior_fim_enters_the_objective(solution, d_design):
+    prior = 0.05 * np.eye(3)
+    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, prior_fim=prior), warm_start=d_design)
+    sensors = [Sensor(Path(design.times, design.positions[j])) for j in range(3)]
+    np.testing.assert_allclose(design.fim_hifi, fisher_information(solution, sensors) + prior, rtol=1e-12)
+    assert design.criteria_hifi["D"] < d_design.criteria_hifi["D"]  # more information in total
+
+
+@pytest.mark.parametrize("vehicle, options", [
+    ("double_integrator", {"max_acceleration": 5.0, "max_speed": 0.7}),
+    ("differential_drive", {"max_speed": 0.7, "max_turn_rate": 10.0}),
+])
+def test_other_vehicles_solve_and_obey_their_dynamics(solution, vehicle, options):
+    prob = problem(solution, vehicle=vehicle, vehicle_options=options)
+    design = SensorTrajectoryOptimizer(**FAST).optimize(prob)
+    assert design.optimal
+    # Independent check of the collocated dynamics: integrate the optimal
+    # piecewise-constant controls with RK4 and compare the positions.
+    dyn = prob.vehicle
+    for j in range(3):
+        element_ends = design.times[:: FAST["ncp"]]
+        controls = np.array([design.controls[j, np.searchsorted(design.times, t) + 1] for t in element_ends[:-1]])
+        fine_times = np.linspace(0, 1, 8 * 40 + 1)
+        fine_controls = controls[np.minimum((fine_times[:-1] * 8).astype(int), 7)]
+        states = dyn.simulate(design.states[j, 0], fine_times, fine_controls)
+        ends = states[::40][:, list(dyn.position_indices)]
+        np.testing.assert_allclose(ends, design.positions[j, :: FAST["ncp"]], atol=2e-3)
+    if vehicle == "double_integrator":
+        speed = np.abs(design.states[:, :, 2:4])
+        assert speed.max() <= 0.7 + 1e-6
+        np.testing.assert_allclose(design.states[:, 0, 2:4], 0.0, atol=1e-12)  # starts at rest
+
+
+def test_surrogate_error_is_measured_and_falls_with_degree(solution):
+    times = np.linspace(0.1, 1.0, 5)
+    errors = [ChebyshevField.fit(solution, times, p, Box((0, 0), (1, 1))).error(solution)["max_rel_error"]
+              for p in (8, 12, 16, 24)]
+    assert errors[-1] < 2e-3
+    assert all(b < a for a, b in zip(errors, errors[1:]))
+
+
+def test_surrogate_is_exact_on_a_polynomial_field():
+    """A field that is itself a polynomial of degree <= p is reproduced to roundoff."""
+
+    class PolynomialSolution:
+        times = np.array([0.0, 1.0])
+        parameter_names = ("a",)
+
+        def evaluate(self, x, t):
+            from oed.model import FieldValues
+
+            x = np.atleast_2d(x)
+            g = (x[:, 0] ** 3 * x[:, 1] - 2 * x[:, 1] ** 4 + 0.5) * np.asarray(t)
+            return FieldValues(y=g, g=g[:, None])
+
+    field = ChebyshevField.fit(PolynomialSolution(), np.array([0.5]), 6, Box((0, 0), (1, 1)))
+    x = np.random.default_rng(1).random((20, 2))
+    exact = (x[:, 0] ** 3 * x[:, 1] - 2 * x[:, 1] ** 4 + 0.5) * 0.5
+    np.testing.assert_allclose(field.evaluate(x, np.zeros(20, int))[:, 0], exact, atol=1e-13)
+    # and the Pyomo (Horner, power basis) form agrees with the Chebyshev form
+    from oed_pyomo.surrogate import _horner2
+
+    mono = field.monomial_coefficients()[0, 0]
+    np.testing.assert_allclose([_horner2(mono, 2 * p[0] - 1, 2 * p[1] - 1) for p in x], exact, atol=1e-12)
+
+
+# -- bad input: one clear line naming the field ---------------------------------
+
+CASE = {
+    "model": {"name": "diffusion2d", "theta": [0.1, 0.6, 0.8], "nx": 12, "nt": 12},
+    "sensors": [{"static": [0.1, 0.1]}, {"static": [0.1, 0.5]}, {"static": [0.1, 0.9]}],
+    "design": {"criterion": "D", "vehicle": {"name": "single_integrator", "max_speed": 0.7}},
+}
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"design": {"vehicle": {"name": "single_integrator", "max_speed": 0.0}}}, "design.vehicle.max_speed"),
+    ({"design": {"vehicle": {"name": "single_integrator", "max_speed": -1}}}, "design.vehicle.max_speed"),
+    ({"design": {"criterion": "Q"}}, "design.criterion"),
+    ({"design": {"min_distance": 2.0}}, "design.min_distance"),
+    ({"design": {"min_distance": 0.5}}, "design.min_distance"),  # fixed starts only 0.4 apart
+    ({"design": {"region": {"lower": [0.2, 0.0], "upper": [1.0, 1.0]}}}, "sensors[0]"),  # start outside
+    ({"design": {"vehicle": {"name": "hovercraft"}}}, "design.vehicle.name"),
+    ({"design": {"transcription": {"nfe": 0}}}, "design.transcription.nfe"),
+    ({"design": {"transcription": {"colour": 1}}}, "design.transcription.colour"),
+])
+def test_bad_design_input_names_the_field(change, field):
+    data = {**CASE, "design": {**CASE["design"], **change["design"]}}
+    with pytest.raises(InputError) as info:
+        case = case_from_dict(data)
+        problem_from_case(case)
+        from oed.design import optimizer_from_case
+
+        optimizer_from_case(case)
+    assert info.value.field == field
+
+
+def test_bad_design_input_exits_2_with_one_line(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
+                    '[design.vehicle]\nname = "single_integrator"\nmax_speed = 0\n')
+    assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "design.vehicle.max_speed" in err[0] and "> 0" in err[0]
