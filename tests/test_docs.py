@@ -1,0 +1,18 @@
+"""The documentation's tutorials run as tests: every python block, in order, in one namespace."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+TUTORIALS = sorted(DOCS.glob("tutorial-*.md"))
+
+
+@pytest.mark.parametrize("page", TUTORIALS, ids=[p.stem for p in TUTORIALS])
+def test_tutorial_runs(page, capsys):
+    blocks = re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)
+    assert blocks, f"{page.name} has no python blocks"
+    namespace = {"__name__": "tutorial"}
+    for i, block in enumerate(blocks):
+        exec(compile(block, f"{page.name}[block {i + 1}]", "exec"), namespace)

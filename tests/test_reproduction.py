@@ -1,0 +1,63 @@
+"""The published cases end to end through the command line (slow: about 30 s each).
+
+The paper reports no Psi values for Fig. 2; it reports that in Fig. 2b two
+sensors share a trajectory, and that the sensors follow the wave along x1.
+These are checked, along with status, the high-fidelity re-check and the
+gain over sensors that stay at their starts.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow
+
+
+def run(case: str, out: Path) -> dict:
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(ROOT / "cases" / case), "--json", "-q",
+                           "-o", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def evaluate(case: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "evaluate", str(ROOT / "cases" / case), "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+@pytest.fixture(scope="module")
+def fig2a(tmp_path_factory):
+    return run("fig2a.toml", tmp_path_factory.mktemp("fig2a"))
+
+
+@pytest.fixture(scope="module")
+def fig2b(tmp_path_factory):
+    return run("fig2b.toml", tmp_path_factory.mktemp("fig2b"))
+
+
+def test_fig2a(fig2a):
+    assert fig2a["status"] == "Solve_Succeeded" and fig2a["optimal"]
+    static = evaluate("fig2a.toml")["criteria"]["D"]  # the same sensors kept at their starts
+    assert fig2a["criteria_hifi"]["D"] < static - 5  # measured 3.675 against 10.50
+    assert abs(fig2a["criteria_nlp"]["D"] - fig2a["criteria_hifi"]["D"]) < 5e-3
+    paths = np.array(list(fig2a["trajectories"]["sensors"].values()))
+    np.testing.assert_allclose(paths[:, 0], [[0.1, 0.1], [0.1, 0.5], [0.1, 0.9]], atol=1e-9)
+    # the sensors follow the wave 20 exp(-50 (x1 - t)^2) along x1 (section 6.3)
+    assert np.all(paths[:, -1, 0] > 0.6)
+    for name in ("json", "npz", "png"):
+        assert Path(fig2a["files"][name]).stat().st_size > 1000
+
+
+def test_fig2b_two_sensors_share_a_trajectory(fig2a, fig2b):
+    assert fig2b["status"] == "Solve_Succeeded"
+    # free starts can only help (measured 3.543 against 3.675)
+    assert fig2b["criteria_hifi"]["D"] <= fig2a["criteria_hifi"]["D"] + 1e-6
+    shared = fig2b["shared_trajectories"]
+    assert len(shared) == 1 and shared[0]["max_gap"] < 1e-2  # as the paper reports for Fig. 2b
