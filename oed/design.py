@@ -29,12 +29,20 @@ from oed.plugins import registry
 from oed.vehicles import VehicleDynamics
 
 
-def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_initial: bool) -> None:
+def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_initial: bool, keep_out=()) -> None:
     """Starts inside the admissible region; a minimum distance (eq. 16) that can be met."""
     inside = region.contains(starts)
     for j in np.flatnonzero(~inside):
         raise InputError(f"sensors[{j}]", f"start {starts[j].tolist()} lies outside the admissible "
                          f"region {list(region.lower)}..{list(region.upper)}")
+    for k, (centre, radius) in enumerate(keep_out):
+        if not (math.isfinite(radius) and radius > 0):
+            raise InputError(f"design.keep_out[{k}].radius", f"must be a number > 0, got {radius}")
+        if fixed_initial:
+            for j, p in enumerate(starts):
+                if np.linalg.norm(p - np.asarray(centre)) < radius:
+                    raise InputError(f"sensors[{j}]", f"start {p.tolist()} lies inside keep-out disc {k} "
+                                     f"(centre {list(centre)}, radius {radius})")
     r = min_distance
     if not (math.isfinite(r) and r >= 0):
         raise InputError("design.min_distance", f"must be a number >= 0, got {r}")
@@ -69,6 +77,8 @@ class SensorDesignProblem:
     min_distance: float = 0.0
     prior_fim: np.ndarray | None = None
     names: tuple[str, ...] = ()
+    #: discs (centre, radius) the vehicles must stay out of: b(x) = r^2 - |x - c|^2 <= 0 (eq. 14)
+    keep_out: tuple[tuple[tuple[float, float], float], ...] = ()
 
     def __post_init__(self):
         self.initial_positions = np.atleast_2d(np.asarray(self.initial_positions, dtype=float))
@@ -88,7 +98,7 @@ class SensorDesignProblem:
         for j, sigma in enumerate(self.sigmas):
             if not sigma > 0:
                 raise InputError(f"sensors[{j}].sigma", f"must be > 0, got {sigma}")
-        check_geometry(self.initial_positions, self.region, self.min_distance, self.fixed_initial)
+        check_geometry(self.initial_positions, self.region, self.min_distance, self.fixed_initial, self.keep_out)
         m = len(self.solution.parameter_names)
         if self.prior_fim is not None:
             prior = np.asarray(self.prior_fim, dtype=float)
@@ -191,7 +201,8 @@ class Design:
 
 # -- from a case file -----------------------------------------------------------
 
-DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "prior_fim", "vehicle", "transcription"}
+DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "prior_fim", "vehicle",
+               "transcription"}
 
 
 def problem_from_case(case, solution: Solution | None = None, progress: bool = False) -> SensorDesignProblem:
@@ -227,8 +238,13 @@ def problem_from_case(case, solution: Solution | None = None, progress: bool = F
     if isinstance(min_distance, bool) or not isinstance(min_distance, (int, float)):
         raise InputError("design.min_distance", f"must be a number >= 0, got {min_distance!r}")
     prior = table.get("prior_fim")
+    keep_out = []
+    for k, disc in enumerate(table.get("keep_out", [])):
+        if not isinstance(disc, dict) or set(disc) != {"centre", "radius"}:
+            raise InputError(f"design.keep_out[{k}]", "must be a table {centre = [x1, x2], radius = r}")
+        keep_out.append((tuple(map(float, disc["centre"])), float(disc["radius"])))
     starts_xy = np.array([s.path.position([0.0])[0] for s in case.sensors])
-    check_geometry(starts_xy, region, float(min_distance), starts == "fixed")
+    check_geometry(starts_xy, region, float(min_distance), starts == "fixed", keep_out)
     if solution is None:
         if progress:
             print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
@@ -245,6 +261,7 @@ def problem_from_case(case, solution: Solution | None = None, progress: bool = F
         min_distance=float(min_distance),
         prior_fim=None if prior is None else np.array(prior, dtype=float),
         names=tuple(s.name for s in case.sensors),
+        keep_out=tuple(keep_out),
     )
 
 

@@ -201,3 +201,15 @@ def test_bad_design_input_exits_2_with_one_line(tmp_path, capsys):
     assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "design.vehicle.max_speed" in err[0] and "> 0" in err[0]
+
+
+def test_keep_out_disc_is_avoided(solution, d_design):
+    # the D-optimal paths cross the centre region; a disc there must be avoided (eq. 14)
+    centre, radius = (0.45, 0.45), 0.15
+    assert np.linalg.norm(d_design.positions - np.array(centre), axis=-1).min() < radius  # the constraint binds
+    design = SensorTrajectoryOptimizer(**{**FAST, "starts": 2}).optimize(
+        problem(solution, keep_out=((centre, radius),)))
+    assert design.optimal
+    gaps = np.linalg.norm(design.positions - np.array(centre), axis=-1)
+    assert gaps.min() >= radius - 1e-6
+    assert design.criteria_hifi["D"] >= d_design.criteria_hifi["D"] - 1e-6  # a constraint cannot help

@@ -168,6 +168,11 @@ class SensorTrajectoryOptimizer:
         model.field = pyo.Constraint(model.J, model.P, model.t, rule=field_rule)
         model.dynamics = pyo.Constraint(model.J, model.S, model.t, rule=dynamics_rule)
         model.fim_states = pyo.Constraint(model.R, model.t, rule=fim_rule)
+        if problem.keep_out:  # eq. 14 with b(x) = r^2 - |x - c|^2
+            discs = range(len(problem.keep_out))
+            model.keep_out = pyo.Constraint(model.J, discs, model.t, rule=lambda mdl, j, d, t: sum(
+                (mdl.s[j, k, t] - problem.keep_out[d][0][i]) ** 2 for i, k in enumerate(pos))
+                >= problem.keep_out[d][1] ** 2)
         if problem.min_distance > 0:  # eq. 16
             n = len(problem.initial_positions)
             pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
