@@ -101,8 +101,19 @@ def cmd_run(args) -> int:
               f"worst {spread['worst']:.6g}")
     for a, b, gap in design.coinciding():
         print(f"sensors {a} and {b} share a trajectory (never more than {gap:.2g} apart)")
-    for key, value in design.info.items():
-        if key not in ("spread",):
+    info = design.info
+    if "surrogate" in info:
+        sur = info["surrogate"]
+        print(f"surrogate of g: Chebyshev degree {sur['degree']}, max relative error {sur['max_rel_error']:.2e} "
+              f"against the PDE solution ({sur['check_points']} check points)")
+    if "collocation" in info:
+        col = info["collocation"]
+        print(f"collocation: {col['scheme']}, {col['nfe']} elements x {col['ncp']} points")
+    if "nlp_size" in info:
+        print(f"NLP: {info['nlp_size']['variables']} variables, {info['nlp_size']['constraints']} constraints "
+              f"({info.get('solver', '?')})")
+    for key, value in info.items():
+        if key not in ("surrogate", "collocation", "nlp_size", "solver", "spread"):
             print(f"{key}: {value}")
     print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in design.timings.items()))
     print("wrote " + ", ".join(str(v) for v in files.values()))

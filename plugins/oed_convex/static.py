@@ -29,7 +29,9 @@ transcription's. `Design.optimal` is the conic solver's word on the
 relaxation; the relaxation's bound and the rounding loss are in
 ``design.info["relaxation"]``.
 
-Static sensors never move, so the vehicle model is not used (a sensor at rest
+Keep-out discs (eq. 14) remove the candidates inside them; a minimum distance
+(eq. 16) is refused, since the relaxation lets sensors share a point. Static
+sensors never move, so the vehicle model is not used (a sensor at rest
 is admissible for every vehicle whose zero control holds it still).
 """
 
@@ -105,10 +107,19 @@ class StaticConvexDesigner:
     # -- candidates -----------------------------------------------------------------
 
     def candidate_points(self, problem: SensorDesignProblem) -> np.ndarray:
-        """The grid of `candidates` points per axis over the admissible region, (K, d), first axis slowest."""
+        """The grid of `candidates` points per axis over the admissible region, (K, d), first axis slowest.
+
+        Points strictly inside a keep-out disc (eq. 14: |x - c| < r) are left out.
+        """
         lo, hi = np.array(problem.region.lower, float), np.array(problem.region.upper, float)
         axes = [np.linspace(lo[i], hi[i], self.options.candidates) for i in range(lo.size)]
-        return np.column_stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
+        points = np.column_stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
+        points = np.clip(np.round(points, 12), lo, hi)  # 0.3, not 0.30000000000000004
+        for centre, radius in getattr(problem, "keep_out", ()):
+            points = points[np.linalg.norm(points - np.asarray(centre, float), axis=1) >= radius]
+        if len(points) == 0:
+            raise InputError("design.keep_out", "no candidate point of the grid lies outside the keep-out discs")
+        return points
 
     @staticmethod
     def candidate_fims(solution, points: np.ndarray, batch: int = 60000) -> np.ndarray:
@@ -145,10 +156,6 @@ class StaticConvexDesigner:
         if problem.min_distance > 0:
             raise InputError("design.min_distance", "static_convex cannot keep sensors apart (several may share a "
                              "point); use 0")
-        n, cap = len(problem.sigmas), self.options.max_per_point
-        if cap is not None and n > cap * self.options.candidates ** problem.region.dim:
-            raise InputError("design.transcription.max_per_point",
-                             f"{n} sensors do not fit on the grid with at most {cap} per point")
 
     def optimize(self, problem: SensorDesignProblem, on_start=None) -> Design:
         """Relax, solve, round; `on_start(design, report)` is called once with the result."""
@@ -168,6 +175,9 @@ class StaticConvexDesigner:
         fims = self.candidate_fims(problem.solution, points)
         timings["candidate_fims"] = time.perf_counter() - clock
         k = len(points)
+        if opts.max_per_point is not None and n > opts.max_per_point * k:
+            raise InputError("design.transcription.max_per_point",
+                             f"{n} sensors do not fit on {k} candidate points with at most {opts.max_per_point} each")
         mean_trace = float(np.mean(np.trace(fims, axis1=1, axis2=2)))
         if not mean_trace > 0:
             raise SolverError("static_convex: no candidate point carries any information (all M_k = 0)")
@@ -180,13 +190,14 @@ class StaticConvexDesigner:
         if opts.max_per_point is not None:  # at most c sensors at a point: u_k <= (c largest precisions) / P
             cap = float(np.sort(prec)[::-1][:opts.max_per_point].sum()) / total
         clock = time.perf_counter()
-        u, status, iterations, dual = self.relax(crit, unit, prior / scale, cap)
+        u, status, iterations, dual, solver, retry_note = self.relax(crit, unit, prior / scale, cap)
+        notes = "; ".join(x for x in (self.solver_note, retry_note) if x)
         timings["convex_solve"] = time.perf_counter() - clock
         optimal = status == "optimal"
         fim_relaxed = total * np.einsum("k,kij->ij", u, fims) + prior
         psi_relaxed = float(_batch_values(crit, fim_relaxed[None])[0])
         w = n * u
-        self._say(f"relaxation ({self.solver}): {status}, {iterations} iterations, Psi_{crit} {psi_relaxed:.6g}, "
+        self._say(f"relaxation ({solver}): {status}, {iterations} iterations, Psi_{crit} {psi_relaxed:.6g}, "
                   f"{int(np.sum(w > SUPPORT_TOL * n))} support points, {timings['convex_solve']:.2f} s")
 
         clock = time.perf_counter()
@@ -222,7 +233,7 @@ class StaticConvexDesigner:
             "efficiency": _efficiency(crit, psi_relaxed, psi, m),
             "support": [{"point": [round(float(c), 10) for c in points[i]], "weight": float(w[i])} for i in listed],
             "equivalence": equivalence_check(crit, unit, u, prior / scale, dual, cap),
-            "solver": self.solver,
+            "solver": solver,
             "status": status,
             "iterations": iterations,
             "candidates": int(k),
@@ -233,8 +244,8 @@ class StaticConvexDesigner:
             "note": "weights are sensor counts (sum N, relaxed); `optimal` is the conic solver's word on the "
                     "relaxation; psi_relaxed bounds every stationary design on the grid",
         }
-        if self.solver_note:
-            relaxation["solver_note"] = self.solver_note
+        if notes:
+            relaxation["solver_note"] = notes
         design.info["relaxation"] = relaxation
         design.timings = timings
         self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{crit} {_fmt(psi_apportioned)} apportioned, "
@@ -251,15 +262,16 @@ class StaticConvexDesigner:
     def relax(self, crit: str, unit: np.ndarray, prior: np.ndarray, cap: float | None):
         """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior.
 
-        Returns (u, cvxpy status, iterations, dual matrix of the E constraint or None).
+        Returns (u, cvxpy status, iterations, dual matrix of the E constraint or None, solver used, note).
         """
         import cvxpy as cp
 
         k, m = unit.shape[0], unit.shape[1]
         u = cp.Variable(k, nonneg=True)
         flat = cp.reshape(unit.reshape(k, m * m).T @ u, (m, m), order="C") + prior
-        x = cp.Variable((m, m), symmetric=True)
-        constraints = [cp.sum(u) == 1, x == flat]
+        # symmetric by construction (an extra symmetric variable tied by X == flat made Clarabel stall)
+        x = (flat + flat.T) / 2
+        constraints = [cp.sum(u) == 1]
         if cap is not None:
             constraints.append(u <= cap)
         psd = None
@@ -273,10 +285,19 @@ class StaticConvexDesigner:
             constraints.append(psd)
             objective = cp.Maximize(t)
         problem = cp.Problem(objective, constraints)
+        solver, note = self.solver, ""
         try:
-            problem.solve(solver=self.solver)
+            problem.solve(solver=solver)
         except cp.error.SolverError as exc:
-            raise SolverError(f"static_convex: cvxpy solver {self.solver} failed: {exc}") from None
+            if solver == FALLBACK_SOLVER or FALLBACK_SOLVER not in cp.installed_solvers():
+                raise SolverError(f"static_convex: cvxpy solver {solver} failed: {exc}") from None
+            note = f"{solver} failed ({exc}); retried with {FALLBACK_SOLVER}"
+            self._say(note)
+            solver = FALLBACK_SOLVER
+            try:
+                problem.solve(solver=solver)
+            except cp.error.SolverError as exc2:
+                raise SolverError(f"static_convex: cvxpy solvers failed: {note}; {exc2}") from None
         status = str(problem.status)
         if u.value is None or status not in ("optimal", "optimal_inaccurate"):
             raise SolverError(f"static_convex: the relaxation was not solved (cvxpy status: {status})")
@@ -287,7 +308,7 @@ class StaticConvexDesigner:
             weights = np.minimum(weights, cap)
         weights /= weights.sum()
         dual = None if psd is None or psd.dual_value is None else np.asarray(psd.dual_value, float)
-        return weights, status, iterations, dual
+        return weights, status, iterations, dual, solver, note
 
 
 # -- rounding ---------------------------------------------------------------------------
