@@ -104,7 +104,7 @@ def cmd_run(args) -> int:
     info = design.info
     if "surrogate" in info:
         sur = info["surrogate"]
-        print(f"surrogate of g: Chebyshev degree {sur['degree']}, max relative error {sur['max_rel_error']:.2e} "
+        print(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error {sur['max_rel_error']:.2e} "
               f"against the PDE solution ({sur['check_points']} check points)")
     if "collocation" in info:
         col = info["collocation"]

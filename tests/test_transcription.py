@@ -130,6 +130,18 @@ def test_other_vehicles_solve_and_obey_their_dynamics(solution, vehicle, options
         np.testing.assert_allclose(design.states[:, 0, 2:4], 0.0, atol=1e-12)  # starts at rest
 
 
+def test_compression_keeps_the_measured_error_within_tolerance(solution):
+    times = np.linspace(0.1, 1.0, 5)
+    field, err = ChebyshevField.fit_to_tolerance(solution, times, Box((0, 0), (1, 1)), tolerance=2e-3)
+    assert err["rank"] < err["degree"] + 1 and err["max_rel_error"] <= 2e-3
+    # re-measured independently on a finer grid of points than the fit's check grid
+    x = np.random.default_rng(2).random((400, 2))
+    for k, t in enumerate(times):
+        exact = solution.evaluate(x, np.full(400, t)).g
+        approx = field.evaluate(x, np.full(400, k))
+        assert np.abs(approx - exact).max() <= 3e-3 * np.abs(exact).max()
+
+
 def test_surrogate_error_is_measured_and_falls_with_degree(solution):
     times = np.linspace(0.1, 1.0, 5)
     errors = [ChebyshevField.fit(solution, times, p, Box((0, 0), (1, 1))).error(solution)["max_rel_error"]
@@ -156,11 +168,12 @@ def test_surrogate_is_exact_on_a_polynomial_field():
     x = np.random.default_rng(1).random((20, 2))
     exact = (x[:, 0] ** 3 * x[:, 1] - 2 * x[:, 1] ** 4 + 0.5) * 0.5
     np.testing.assert_allclose(field.evaluate(x, np.zeros(20, int))[:, 0], exact, atol=1e-13)
-    # and the Pyomo (Horner, power basis) form agrees with the Chebyshev form
-    from oed_pyomo.surrogate import _horner2
-
-    mono = field.monomial_coefficients()[0, 0]
-    np.testing.assert_allclose([_horner2(mono, 2 * p[0] - 1, 2 * p[1] - 1) for p in x], exact, atol=1e-12)
+    # and the form written into the NLP (modes and weights by Horner's rule) agrees, also at low rank
+    for f in (field, field.compressed(3)):
+        nlp_form = [f.field_expressions(f.mode_expressions(p[0], 0), p[1], 0)[0] for p in x]
+        np.testing.assert_allclose(nlp_form, f.evaluate(x, np.zeros(20, int))[:, 0], atol=1e-12)
+    # x1^3 x2 - 2 x2^4 + 0.5 has rank 2 as a bilinear form in (powers of x1, powers of x2)
+    np.testing.assert_allclose(field.compressed(2).evaluate(x, np.zeros(20, int))[:, 0], exact, atol=1e-12)
 
 
 # -- bad input: one clear line naming the field ---------------------------------

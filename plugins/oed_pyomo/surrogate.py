@@ -5,8 +5,17 @@ in space by a tensor-product Chebyshev polynomial of degree p,
 
     g_i(x, t_k) ~ sum_{a,b <= p} C[k, i, a, b] T_a(xi_1) T_b(xi_2),  xi = 2 (x - lo) / (hi - lo) - 1,
 
-at the (p+1)^2 Chebyshev-Lobatto points. A polynomial is C-infinity in x, so
-Ipopt sees exact first and second derivatives. Its error against the
+at the (p+1)^2 Chebyshev-Lobatto points, then compressed to rank R: the
+stacked matrix [C_1 ... C_m] of each time is projected on its R leading left
+singular vectors U, so that
+
+    g_i(x, t_k) ~ sum_{r < R} u_r(xi_1) w_ir(xi_2),   u_r = U_r . T(xi_1),  w_ir = (U_r^T C_i) . T(xi_2).
+
+The R modes u_r are shared by all m sensitivities; in the NLP each is one
+named expression, which cuts the expression size from m (p+1)^2 to about
+(m + 1) R (p+1) multiply-adds per sensor and time (4x less for Fig. 2a) at no
+loss of smoothness: everything is a polynomial, so Ipopt gets exact first and
+second derivatives. The error of exactly this representation against the
 high-fidelity solution is measured on an independent grid (`error`).
 """
 
@@ -23,12 +32,17 @@ from oed.model import Box, Solution
 @dataclass
 class ChebyshevField:
     times: np.ndarray  # (K,)
-    coefficients: np.ndarray  # (K, m, p+1, p+1)
+    coefficients: np.ndarray  # (K, m, p+1, p+1): the (possibly rank-R projected) Chebyshev coefficients
     domain: Box
+    modes: np.ndarray | None = None  # (K, p+1, R): U, orthonormal columns; None: full rank
 
     @property
     def degree(self) -> int:
         return self.coefficients.shape[-1] - 1
+
+    @property
+    def rank(self) -> int:
+        return self.degree + 1 if self.modes is None else self.modes.shape[-1]
 
     @classmethod
     def fit(cls, solution: Solution, times: np.ndarray, degree: int, domain: Box) -> "ChebyshevField":
@@ -43,6 +57,14 @@ class ChebyshevField:
         v_inv = np.linalg.inv(chebyshev.chebvander(xi, degree))
         coefficients = np.einsum("ak,tmkl,bl->tmab", v_inv, g, v_inv)
         return cls(times, coefficients, domain)
+
+    def compressed(self, rank: int) -> "ChebyshevField":
+        """The rank-`rank` projection described in the module docstring."""
+        n = self.degree + 1
+        stacked = np.concatenate(list(np.moveaxis(self.coefficients, 1, 0)), axis=2)  # (K, n, m n)
+        u = np.linalg.svd(stacked, full_matrices=False)[0][:, :, :rank]  # (K, n, R)
+        projected = np.einsum("kar,kbr,kmbc->kmac", u, u, self.coefficients)
+        return ChebyshevField(self.times, projected, self.domain, u if rank < n else None)
 
     def reference_coordinates(self, x: np.ndarray) -> np.ndarray:
         lo, hi = np.array(self.domain.lower), np.array(self.domain.upper)
@@ -67,42 +89,60 @@ class ChebyshevField:
         approx = self.on_grid(s, s)
         scale = np.abs(exact).max(axis=(0, 2, 3))
         rel = np.abs(approx - exact).max(axis=(0, 2, 3)) / np.where(scale > 0, scale, 1.0)
-        return {"degree": self.degree, "max_rel_error": float(rel.max()), "per_parameter": rel.tolist(),
-                "check_points": int(exact.shape[0] * s.size**2)}
+        return {"degree": self.degree, "rank": self.rank, "max_rel_error": float(rel.max()),
+                "per_parameter": rel.tolist(), "check_points": int(exact.shape[0] * s.size**2)}
 
     @classmethod
     def fit_to_tolerance(cls, solution, times, domain, tolerance=1e-3, degrees=(12, 16, 20, 24, 28, 32, 40)):
-        """The lowest listed degree whose measured relative error is within `tolerance`."""
+        """The lowest listed degree, then the lowest rank, whose measured relative error is within `tolerance`."""
         exact = check_values(solution, times, domain)
         for degree in degrees:
-            field = cls.fit(solution, times, degree, domain)
-            err = field.error(solution, _exact=exact)
+            full = cls.fit(solution, times, degree, domain)
+            err = full.error(solution, _exact=exact)
             if err["max_rel_error"] <= tolerance:
                 break
-        return field, err
+        else:
+            return full, err
+        for rank in range(1, degree + 1):
+            field = full.compressed(rank)
+            err_rank = field.error(solution, _exact=exact)
+            if err_rank["max_rel_error"] <= tolerance:
+                return field, err_rank
+        return full, err
 
-    def monomial_coefficients(self) -> np.ndarray:
-        """The same polynomials in the power basis of xi: (K, m, p+1, p+1)."""
-        n = self.degree + 1
-        to_power = np.zeros((n, n))  # column a: T_a in the power basis
-        for a in range(n):
-            to_power[: a + 1, a] = chebyshev.cheb2poly(np.eye(n)[a])[: a + 1]
-        return np.einsum("ia,jb,tmab->tmij", to_power, to_power, self.coefficients)
+    # -- in the Pyomo model ------------------------------------------------
 
-    def pyomo_expressions(self, x1, x2, k: int):
-        """The m sensitivities at Pyomo expressions (x1, x2) and fitted time index k.
+    def power_form(self):
+        """Per time: the modes u_r and the weights w_ir in the power basis of xi.
 
-        Nested Horner form in the power basis: a tree of (p+1)^2 multiply-adds
-        with no shared subexpressions, which the NL writer would otherwise copy
-        out exponentially (the Chebyshev recurrence shares every term). Powers
-        of xi in [-1, 1] lose at most ~2^p * 1e-16 relative, below 1e-9 for p <= 30.
+        Returns (K, p+1, R) and (K, m, p+1, R) arrays. Powers of xi in [-1, 1]
+        lose at most ~2^p * 1e-16 relative, below 1e-9 for p <= 30.
         """
-        if not hasattr(self, "_monomial"):
-            self._monomial = self.monomial_coefficients()
-        lo, hi = np.array(self.domain.lower), np.array(self.domain.upper)
-        z1 = (2 / (hi[0] - lo[0])) * x1 - (2 * lo[0] / (hi[0] - lo[0]) + 1)
-        z2 = (2 / (hi[1] - lo[1])) * x2 - (2 * lo[1] / (hi[1] - lo[1]) + 1)
-        return [_horner2(c, z1, z2) for c in self._monomial[k]]
+        if not hasattr(self, "_power_form"):
+            n = self.degree + 1
+            to_power = np.zeros((n, n))  # column a: T_a in the power basis
+            for a in range(n):
+                to_power[: a + 1, a] = chebyshev.cheb2poly(np.eye(n)[a])[: a + 1]
+            u = self.modes if self.modes is not None else np.broadcast_to(np.eye(n), (len(self.times), n, n))
+            w = np.einsum("kar,kmab->kmbr", u, self.coefficients)  # w_ir in Chebyshev coefficients of xi_2
+            self._power_form = (np.einsum("ia,kar->kir", to_power, u), np.einsum("ib,kmbr->kmir", to_power, w))
+        return self._power_form
+
+    def mode_expressions(self, x1, k: int) -> list:
+        """The R modes u_r(xi_1) at time index k, by Horner's rule (no shared subtrees to copy out)."""
+        u, _ = self.power_form()
+        z1 = self._reference(x1, 0)
+        return [_horner(u[k, :, r], z1) for r in range(u.shape[-1])]
+
+    def field_expressions(self, modes, x2, k: int) -> list:
+        """The m sensitivities sum_r u_r w_ir(xi_2), given the (named) mode expressions."""
+        _, w = self.power_form()
+        z2 = self._reference(x2, 1)
+        return [sum(modes[r] * _horner(w[k, i, :, r], z2) for r in range(w.shape[-1])) for i in range(w.shape[1])]
+
+    def _reference(self, x, axis: int):
+        lo, hi = self.domain.lower[axis], self.domain.upper[axis]
+        return (2 / (hi - lo)) * x - (2 * lo / (hi - lo) + 1)
 
 
 def check_values(solution, times, domain, n_check=37):
@@ -119,12 +159,4 @@ def _horner(coefficients, z):
     expr = float(coefficients[-1])
     for c in coefficients[-2::-1]:
         expr = expr * z + float(c)
-    return expr
-
-
-def _horner2(c, z1, z2):
-    """sum_ab c[a, b] z1^a z2^b as Horner in z2 of Horner polynomials in z1."""
-    expr = _horner(c[:, -1], z1)
-    for b in range(c.shape[1] - 2, -1, -1):
-        expr = expr * z2 + _horner(c[:, b], z1)
     return expr

@@ -10,7 +10,7 @@ so that M = scale * Smat(r(t_f)) + M_prior (eq. 36); `scale` (the guess's mean
 FIM eigenvalue) keeps r of order one. The objective is the criterion of M
 (eq. 39) in the smooth form its plugin supplies. g_j(t) = g(x_j(t), t) comes
 from a Chebyshev surrogate of the high-fidelity solution fitted at the
-collocation times (`surrogate.py`). Collocation is Lagrange-Radau by default:
+collocation times and compressed to low rank (`surrogate.py`). Collocation is Lagrange-Radau by default:
 with ncp points per element it integrates r with order 2 ncp - 1 in time.
 """
 
@@ -37,7 +37,7 @@ class TrajectoryOptions:
     nfe: int = 20  # finite elements
     ncp: int = 3  # collocation points per element
     scheme: str = "LAGRANGE-RADAU"
-    surrogate_tolerance: float = 2e-3  # relative error of the Chebyshev fit
+    surrogate_tolerance: float = 2e-3  # relative error of the (compressed) Chebyshev fit of g
     degree: int = 0  # fixed surrogate degree (0: the lowest meeting the tolerance)
     starts: int = 4  # multi-start: the given start at rest plus random ones
     seed: int = 0
@@ -141,14 +141,24 @@ class SensorTrajectoryOptimizer:
             model.r[q, 0.0].fix(0.0)
 
         t_index = {t: k for k, t in enumerate(times)}
-        cache = {}  # one expression tree per (sensor, time), shared by its m components
+        cache = {}  # each rule builds all components of a (sensor, time) at once
+
+        def modes_rule(mdl, j, t, r):
+            if ("u", j, t) not in cache:
+                cache["u", j, t] = field.mode_expressions(mdl.s[j, pos[0], t], t_index[t])
+            return cache["u", j, t][r]
+
+        # the surrogate's modes u_r(x1) as named expressions, shared by the m components of g
+        later = [t for t in model.t if t != 0.0]  # Radau collocation never uses t = 0, and g(x, 0) = 0
+        model.field_modes = pyo.Expression(model.J, later, range(field.rank), rule=modes_rule)
 
         def field_rule(mdl, j, i, t):
-            if t == 0.0:  # Radau collocation never uses t = 0, and g(x, 0) = 0
+            if t == 0.0:
                 return pyo.Constraint.Skip
-            if (j, t) not in cache:
-                cache[j, t] = field.pyomo_expressions(mdl.s[j, pos[0], t], mdl.s[j, pos[1], t], t_index[t])
-            return mdl.g[j, i, t] == cache[j, t][i]
+            if ("g", j, t) not in cache:
+                modes = [mdl.field_modes[j, t, r] for r in range(field.rank)]
+                cache["g", j, t] = field.field_expressions(modes, mdl.s[j, pos[1], t], t_index[t])
+            return mdl.g[j, i, t] == cache["g", j, t][i]
 
         def dynamics_rule(mdl, j, k, t):
             if t == 0.0:
@@ -292,13 +302,11 @@ class SensorTrajectoryOptimizer:
         timings["model_build"] += time.perf_counter() - clock
 
         clock = time.perf_counter()
-        if opts.degree:
-            field = ChebyshevField.fit(problem.solution, times, opts.degree, problem.domain)
-            err = field.error(problem.solution)
-        else:
-            field, err = ChebyshevField.fit_to_tolerance(problem.solution, times, problem.domain, opts.surrogate_tolerance)
+        degrees = {"degrees": (opts.degree,)} if opts.degree else {}
+        field, err = ChebyshevField.fit_to_tolerance(problem.solution, times, problem.domain, opts.surrogate_tolerance,
+                                                     **degrees)
         timings["surrogate_fit"] = time.perf_counter() - clock
-        self._say(f"surrogate: Chebyshev degree {err['degree']}, max relative error {err['max_rel_error']:.2e} against "
+        self._say(f"surrogate: Chebyshev degree {err['degree']}, rank {err['rank']}, max relative error {err['max_rel_error']:.2e} against "
                   f"the high-fidelity sensitivities ({err['check_points']} check points, {times.size} collocation times)")
 
         all_starts = list(self.starts(problem))
