@@ -81,7 +81,12 @@ def cmd_run(args) -> int:
     def save_start(design, report):  # an interrupted run keeps every finished start
         design.save(out / "starts", stem=f"start{report['start']}")
 
-    design = optimizer.optimize(problem, on_start=save_start)
+    try:
+        design = optimizer.optimize(problem, on_start=save_start)
+    except KeyboardInterrupt:
+        print(f"oed: interrupted before any start finished; finished starts (if any) are in {out / 'starts'}",
+              file=sys.stderr)
+        return 130
     files = design.save(out)
     files["png"] = out / "design.png"
     plot_design(solution, design, case.actuators, title=case.title, out=files["png"])

@@ -339,7 +339,14 @@ class SensorTrajectoryOptimizer:
             timings["model_build"] += time.perf_counter() - clock
             if solver is None:  # built once: later starts change values only
                 solver = prepare(model, options={"max_iter": opts.max_iter, "tol": opts.tol}, tee=False)
-            result = solver.solve()
+            try:
+                result = solver.solve()
+            except KeyboardInterrupt:
+                if best is None:
+                    raise
+                self._say(f"interrupted: returning the best of the {len(reports)} finished starts")
+                best.info["interrupted"] = True
+                break
             for key in ("nl_write", "casadi_build"):
                 timings[key] = result.timings.get(key, 0.0)
             timings["ipopt"] += result.timings.get("ipopt", 0.0)
@@ -380,9 +387,15 @@ class SensorTrajectoryOptimizer:
         controls = np.array([[[pyo.value(model.u[j, q, t]) for q in model.U] for t in times] for j in model.J])
         r_final = np.array([pyo.value(model.r[q, times[-1]]) for q in model.R])
         fim_nlp = scale * smat(r_final) + self._prior(problem)
+        # Ipopt may overstep a bound by its bound_relax_factor (1e-8); keep the re-check inside the region
+        lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
+        positions = states[:, :, list(vehicle.position_indices)]
+        if np.any(positions < lo - 1e-6) or np.any(positions > hi + 1e-6):
+            raise SolverError(f"the solver returned positions outside the region by more than 1e-6 ({result.status})")
+        positions = np.clip(positions, lo, hi)
         design = Design.from_trajectories(
             problem, fim_nlp, status=result.status, optimal=result.optimal, iterations=result.iterations,
-            times=times, positions=states[:, :, list(vehicle.position_indices)], controls=controls, states=states,
+            times=times, positions=positions, controls=controls, states=states,
         )
         design.info["nlp_size"] = {"variables": result.n_variables, "constraints": result.n_constraints}
         return design
