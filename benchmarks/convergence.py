@@ -254,7 +254,7 @@ def main(argv=None) -> int:
 
     print()
     print(f"== Summary (tolerance {TOLERANCE:.1%} on every FIM entry, reference M* above)")
-    print(f"   err_M per configuration; solve_s = one 'wave' + one 'table1' solve")
+    print("   err_M per configuration; solve_s = one 'wave' + one 'table1' solve")
     print(f"   {'nx':>4} {'nt':>4} {'solve_s':>8}  " + " ".join(f"{name:>9}" for name in CONFIGS) + f"  {'worst':>9}  all")
 
     def summary_row(run):

@@ -6,7 +6,6 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
-import inspect
 import math
 import sys
 from dataclasses import dataclass, field
@@ -23,7 +22,7 @@ else:  # pragma: no cover
 from oed.errors import InputError
 from oed.fleet import Actuator, Path, Sensor
 from oed.model import PDEModel
-from oed.plugins import registry
+from oed.plugins import create_plugin, registry
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
@@ -67,7 +66,7 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         raise InputError("model.name", f"required: the name of a model plugin ({', '.join(registry().names('models'))})")
     theta = model_table.pop("theta", None)
     options = {**model_table, **_table(data, "grid")}
-    model = _create("models", model_name, "model", options)
+    model = create_plugin("models", model_name, "model", options)
 
     horizon_table = _table(data, "horizon")
     _no_unknown_keys(horizon_table, {"tf"}, "horizon")
@@ -106,26 +105,6 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
 
 
 # -- field helpers ------------------------------------------------------------
-
-def _create(kind: str, name: str, where: str, options: dict):
-    """Build a plugin object, turning a bad keyword into an error naming the field."""
-    entry = registry().get(kind, name, f"{where}.name")
-    try:
-        parameters = inspect.signature(entry.factory).parameters
-    except (TypeError, ValueError):
-        parameters = {}
-    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
-    if parameters and not takes_any:
-        for key in options:
-            if key not in parameters:
-                allowed = ", ".join(k for k in parameters if k != "self") or "none"
-                raise InputError(f"{where}.{key}", f"unknown option of {kind[:-1]} '{name}'; allowed: {allowed}")
-    return entry.create(**options)
-
-
-def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
-    return _create(kind, name, where, options or {})
-
 
 def _table(data: dict, key: str, required: bool = False) -> dict:
     value = data.get(key)

@@ -25,7 +25,7 @@ from oed.evaluation import criteria_values
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 from oed.model import Box, Solution
-from oed.plugins import registry
+from oed.plugins import create_plugin, registry
 from oed.vehicles import VehicleDynamics
 
 
@@ -210,8 +210,6 @@ def problem_from_case(case, solution: Solution | None = None, progress: bool = F
 
     Everything is validated before the PDE is solved (unless `solution` is given).
     """
-    from oed.case import create_plugin
-
     table = case.design
     for key in table:
         if key not in DESIGN_KEYS:
@@ -270,8 +268,6 @@ def optimizer_from_case(case, progress: bool = True):
 
     Every transcription takes a `progress` flag: messages on stderr while it works.
     """
-    from oed.case import create_plugin
-
     options = dict(case.design.get("transcription", {}))
     name = options.pop("name", "pyomo_dae")
     options.setdefault("progress", progress)

@@ -8,6 +8,7 @@ in a `PluginError`.
 from __future__ import annotations
 
 import functools
+import inspect
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Callable
@@ -76,6 +77,25 @@ class Registry:
 
     def names(self, kind: str) -> list[str]:
         return sorted(self.entries[kind])
+
+
+def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
+    """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field."""
+    from oed.errors import InputError
+
+    options = options or {}
+    entry = registry().get(kind, name, f"{where}.name")
+    try:
+        parameters = inspect.signature(entry.factory).parameters
+    except (TypeError, ValueError):
+        parameters = {}
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    if parameters and not takes_any:
+        for key in options:
+            if key not in parameters:
+                allowed = ", ".join(k for k in parameters if k != "self") or "none"
+                raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
+    return entry.create(**options)
 
 
 def discover() -> Registry:

@@ -174,7 +174,7 @@ def test_bad_input_end_to_end_has_no_traceback(tmp_path):
     assert result.returncode == 2
     assert result.stdout == ""
     assert "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines() == [f"oed: error: sensors[0].sigma: must be > 0.0, got 0.0"]
+    assert result.stderr.strip().splitlines() == ["oed: error: sensors[0].sigma: must be > 0.0, got 0.0"]
 
 
 # -- plot -------------------------------------------------------------------------

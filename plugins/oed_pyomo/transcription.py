@@ -295,7 +295,7 @@ class SensorTrajectoryOptimizer:
         is called after each start, e.g. to save it.
         """
         opts = self.options
-        solve = registry().get("solvers", opts.solver, "design.transcription.solver").factory
+        registry().get("solvers", opts.solver, "design.transcription.solver")  # an unknown name fails before any work
         timings = dict.fromkeys(("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check"), 0.0)
         clock = time.perf_counter()
         model, times = self.discretize(problem)
