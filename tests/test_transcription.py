@@ -170,7 +170,8 @@ def test_surrogate_is_exact_on_a_polynomial_field():
     np.testing.assert_allclose(field.evaluate(x, np.zeros(20, int))[:, 0], exact, atol=1e-13)
     # and the form written into the NLP (modes and weights by Horner's rule) agrees, also at low rank
     for f in (field, field.compressed(3)):
-        nlp_form = [f.field_expressions(f.mode_expressions(p[0], 0), p[1], 0)[0] for p in x]
+        nlp_form = [f.field_expressions(f.mode_expressions(f.reference(p[0], 0), 0), f.reference(p[1], 1), 0)[0]
+                    for p in x]
         np.testing.assert_allclose(nlp_form, f.evaluate(x, np.zeros(20, int))[:, 0], atol=1e-12)
     # x1^3 x2 - 2 x2^4 + 0.5 has rank 2 as a bilinear form in (powers of x1, powers of x2)
     np.testing.assert_allclose(field.compressed(2).evaluate(x, np.zeros(20, int))[:, 0], exact, atol=1e-12)

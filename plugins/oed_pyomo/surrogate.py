@@ -55,7 +55,7 @@ class ChebyshevField:
         g = solution.evaluate(points, np.repeat(times, n)).g  # (K*n, m)
         g = g.reshape(times.size, degree + 1, degree + 1, -1).transpose(0, 3, 1, 2)
         v_inv = np.linalg.inv(chebyshev.chebvander(xi, degree))
-        coefficients = np.einsum("ak,tmkl,bl->tmab", v_inv, g, v_inv)
+        coefficients = np.einsum("ak,tmkl,bl->tmab", v_inv, g, v_inv, optimize=True)
         return cls(times, coefficients, domain)
 
     def compressed(self, rank: int) -> "ChebyshevField":
@@ -63,7 +63,7 @@ class ChebyshevField:
         n = self.degree + 1
         stacked = np.concatenate(list(np.moveaxis(self.coefficients, 1, 0)), axis=2)  # (K, n, m n)
         u = np.linalg.svd(stacked, full_matrices=False)[0][:, :, :rank]  # (K, n, R)
-        projected = np.einsum("kar,kbr,kmbc->kmac", u, u, self.coefficients)
+        projected = np.einsum("kar,kbr,kmbc->kmac", u, u, self.coefficients, optimize=True)
         return ChebyshevField(self.times, projected, self.domain, u if rank < n else None)
 
     def reference_coordinates(self, x: np.ndarray) -> np.ndarray:
@@ -81,7 +81,7 @@ class ChebyshevField:
         """g on the tensor grid s1 x s2 (fractions of the domain) at every fitted time: (K, m, n1, n2)."""
         v1 = chebyshev.chebvander(2 * np.asarray(s1) - 1, self.degree)
         v2 = chebyshev.chebvander(2 * np.asarray(s2) - 1, self.degree)
-        return np.einsum("ia,tmab,jb->tmij", v1, self.coefficients, v2)
+        return np.einsum("ia,tmab,jb->tmij", v1, self.coefficients, v2, optimize=True)
 
     def error(self, solution: Solution, n_check: int = 37, _exact=None) -> dict:
         """Max |g_surrogate - g_hifi| on an offset grid at every fitted time, relative to max |g_hifi|."""
@@ -128,21 +128,20 @@ class ChebyshevField:
             self._power_form = (np.einsum("ia,kar->kir", to_power, u), np.einsum("ib,kmbr->kmir", to_power, w))
         return self._power_form
 
-    def mode_expressions(self, x1, k: int) -> list:
-        """The R modes u_r(xi_1) at time index k, by Horner's rule (no shared subtrees to copy out)."""
-        u, _ = self.power_form()
-        z1 = self._reference(x1, 0)
-        return [_horner(u[k, :, r], z1) for r in range(u.shape[-1])]
-
-    def field_expressions(self, modes, x2, k: int) -> list:
-        """The m sensitivities sum_r u_r w_ir(xi_2), given the (named) mode expressions."""
-        _, w = self.power_form()
-        z2 = self._reference(x2, 1)
-        return [sum(modes[r] * _horner(w[k, i, :, r], z2) for r in range(w.shape[-1])) for i in range(w.shape[1])]
-
-    def _reference(self, x, axis: int):
+    def reference(self, x, axis: int):
+        """xi = 2 (x - lo) / (hi - lo) - 1 along `axis`, for numbers or Pyomo expressions."""
         lo, hi = self.domain.lower[axis], self.domain.upper[axis]
         return (2 / (hi - lo)) * x - (2 * lo / (hi - lo) + 1)
+
+    def mode_expressions(self, xi1, k: int) -> list:
+        """The R modes u_r(xi_1) at time index k, by Horner's rule (no shared subtrees to copy out)."""
+        u, _ = self.power_form()
+        return [_horner(u[k, :, r], xi1) for r in range(u.shape[-1])]
+
+    def field_expressions(self, modes, xi2, k: int) -> list:
+        """The m sensitivities sum_r u_r w_ir(xi_2), given the (named) mode expressions."""
+        _, w = self.power_form()
+        return [sum(modes[r] * _horner(w[k, i, :, r], xi2) for r in range(w.shape[-1])) for i in range(w.shape[1])]
 
 
 def check_values(solution, times, domain, n_check=37):

@@ -145,11 +145,14 @@ class SensorTrajectoryOptimizer:
 
         def modes_rule(mdl, j, t, r):
             if ("u", j, t) not in cache:
-                cache["u", j, t] = field.mode_expressions(mdl.s[j, pos[0], t], t_index[t])
+                cache["u", j, t] = field.mode_expressions(mdl.field_xi[j, 0, t], t_index[t])
             return cache["u", j, t][r]
 
-        # the surrogate's modes u_r(x1) as named expressions, shared by the m components of g
+        # Named expressions are written once and shared (the NL writer copies out anything
+        # else): the reference coordinates, and the modes u_r(xi_1) used by all m components of g.
         later = [t for t in model.t if t != 0.0]  # Radau collocation never uses t = 0, and g(x, 0) = 0
+        model.field_xi = pyo.Expression(model.J, [0, 1], later,
+                                        rule=lambda mdl, j, a, t: field.reference(mdl.s[j, pos[a], t], a))
         model.field_modes = pyo.Expression(model.J, later, range(field.rank), rule=modes_rule)
 
         def field_rule(mdl, j, i, t):
@@ -157,7 +160,7 @@ class SensorTrajectoryOptimizer:
                 return pyo.Constraint.Skip
             if ("g", j, t) not in cache:
                 modes = [mdl.field_modes[j, t, r] for r in range(field.rank)]
-                cache["g", j, t] = field.field_expressions(modes, mdl.s[j, pos[1], t], t_index[t])
+                cache["g", j, t] = field.field_expressions(modes, mdl.field_xi[j, 1, t], t_index[t])
             return mdl.g[j, i, t] == cache["g", j, t][i]
 
         def dynamics_rule(mdl, j, k, t):
