@@ -298,7 +298,7 @@ class SensorTrajectoryOptimizer:
         is called after each start, e.g. to save it.
         """
         opts = self.options
-        registry().get("solvers", opts.solver, "design.transcription.solver")  # an unknown name fails before any work
+        prepare = registry().get("solvers", opts.solver, "design.transcription.solver").factory  # fails before any work
         timings = dict.fromkeys(("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check"), 0.0)
         clock = time.perf_counter()
         model, times = self.discretize(problem)
@@ -312,26 +312,22 @@ class SensorTrajectoryOptimizer:
         self._say(f"surrogate: Chebyshev degree {err['degree']}, rank {err['rank']}, max relative error {err['max_rel_error']:.2e} against "
                   f"the high-fidelity sensitivities ({err['check_points']} check points, {times.size} collocation times)")
 
-        all_starts = list(self.starts(problem))
         prior = self._prior(problem)
+        guesses = [self.guess(problem, field, times, *start) for start in self.starts(problem)]
         if warm_start is not None:
-            all_starts.insert(0, None)
-            first = self.guess_from_design(problem, field, times, warm_start)
-        else:
-            first = self.guess(problem, field, times, *all_starts[0])
+            guesses.insert(0, self.guess_from_design(problem, field, times, warm_start))
         m = len(prior)
-        scale = max(float(np.trace(first.fim + prior)) / m, 1e-12)
+        # r is scaled by the guesses' mean eigenvalue; the largest, in case a start sees nothing
+        scale = max(max(float(np.trace(g.fim + prior)) / m for g in guesses), 1e-12)
         clock = time.perf_counter()
         self.constrain(model, problem, field, times, scale)
         timings["model_build"] += time.perf_counter() - clock
 
         criterion = registry().create("criteria", problem.criterion, "design.criterion")
-        prepare = registry().get("solvers", opts.solver, "design.transcription.solver").factory
         solver = None
         best, reports = None, []
-        for k, start in enumerate(all_starts):
+        for k, guess in enumerate(guesses):
             clock = time.perf_counter()
-            guess = first if k == 0 else self.guess(problem, field, times, *start)
             self.apply_guess(model, guess, times, scale)
             # a tiny ridge keeps the criterion's auxiliary variables defined at a singular guess
             fim_guess = guess.fim + prior + 1e-8 * scale * np.eye(m)
@@ -341,6 +337,7 @@ class SensorTrajectoryOptimizer:
                 criterion.nlp_initialize(model.criterion, fim_guess)
             timings["model_build"] += time.perf_counter() - clock
             if solver is None:  # built once: later starts change values only
+                self._say("building the NLP and its exact derivatives (once for all starts) ...")
                 solver = prepare(model, options={"max_iter": opts.max_iter, "tol": opts.tol}, tee=False)
             try:
                 result = solver.solve()
@@ -361,7 +358,7 @@ class SensorTrajectoryOptimizer:
                       "criterion_hifi": design.criteria_hifi[problem.criterion],
                       "ipopt_seconds": round(result.timings.get("ipopt", 0.0), 3)}
             reports.append(report)
-            self._say(f"start {k + 1}/{len(all_starts)}: {result.status}, {result.iterations} iterations, "
+            self._say(f"start {k + 1}/{len(guesses)}: {result.status}, {result.iterations} iterations, "
                       f"Psi_{problem.criterion}: nlp {_fmt(report['criterion_nlp'])}, "
                       f"high-fidelity {_fmt(report['criterion_hifi'])}")
             if on_start is not None:
