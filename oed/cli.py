@@ -106,6 +106,10 @@ def cmd_run(args) -> int:
               f"worst {spread['worst']:.6g}")
     for a, b, gap in design.coinciding():
         print(f"sensors {a} and {b} share a trajectory (never more than {gap:.2g} apart)")
+    sharing = [r for r in design.starts if r.get("optimal") and r.get("shared_trajectories")]
+    if sharing and not design.coinciding():
+        print(f"no two sensors share the best trajectories; {len(sharing)} other optimal start(s) have a shared "
+              f"trajectory, best of them {min(r['criterion_hifi'] for r in sharing):.6g}")
     info = design.info
     if "surrogate" in info:
         sur = info["surrogate"]

@@ -2,8 +2,9 @@
 
 The paper reports no Psi values for Fig. 2; it reports that in Fig. 2b two
 sensors share a trajectory, and that the sensors follow the wave along x1.
-These are checked, along with status, the high-fidelity re-check and the
-gain over sensors that stay at their starts.
+These are checked (the shared trajectory as one of the local optima we find),
+along with status, the high-fidelity re-check and the gain over sensors that
+stay at their starts.
 """
 
 import json
@@ -55,9 +56,36 @@ def test_fig2a(fig2a):
         assert Path(fig2a["files"][name]).stat().st_size > 1000
 
 
-def test_fig2b_two_sensors_share_a_trajectory(fig2a, fig2b):
+def test_fig2b_free_starts_and_the_shared_trajectory(fig2a, fig2b):
+    """Paper: in Fig. 2b two sensors share a trajectory.
+
+    Ours: that design is a local optimum (found by most starts), but the best start finds a
+    design with three distinct paths that is better, on the default and on a 3x finer grid.
+    """
     assert fig2b["status"] == "Solve_Succeeded"
-    # free starts can only help (measured 3.543 against 3.675)
+    # free starts can only help (measured 3.535 against 3.675)
     assert fig2b["criteria_hifi"]["D"] <= fig2a["criteria_hifi"]["D"] + 1e-6
-    shared = fig2b["shared_trajectories"]
-    assert len(shared) == 1 and shared[0]["max_gap"] < 1e-2  # as the paper reports for Fig. 2b
+    sharing = [r for r in fig2b["starts"] if r["optimal"] and r["shared_trajectories"]]
+    assert sharing, "no optimal start has two sensors on one trajectory"
+    assert all(r["criterion_hifi"] >= fig2b["criteria_hifi"]["D"] - 1e-9 for r in fig2b["starts"] if r["optimal"])
+    if fig2b["shared_trajectories"]:
+        return  # the best design is the paper's
+    # the best and the best sharing design, re-evaluated on a grid 3x finer in space and time
+    from oed.evaluation import criteria_values
+    from oed.fim import fisher_information
+    from oed.fleet import Path as SensorPath, Sensor
+    from oed_diffusion.model import Diffusion2D
+
+    fine = Diffusion2D(nx=180, nt=360).solve([0.1, 0.6, 0.8], 1.0)
+    folder = Path(fig2b["files"]["json"]).parent / "starts"
+
+    def fine_d(start: int) -> float:
+        data = np.load(folder / f"start{start}.npz")
+        sensors = [Sensor(SensorPath(data["times"], p), 1.0) for p in data["positions"]]
+        return criteria_values(fisher_information(fine, sensors))["D"]
+
+    best = min((r for r in fig2b["starts"] if r["optimal"]), key=lambda r: r["criterion_hifi"])
+    shared = min(sharing, key=lambda r: r["criterion_hifi"])
+    gap_default = shared["criterion_hifi"] - best["criterion_hifi"]  # measured 7.7e-3
+    gap_fine = fine_d(shared["start"]) - fine_d(best["start"])  # measured 7.9e-3 at 160 x 320
+    assert gap_default > 0 and gap_fine > 0.5 * gap_default

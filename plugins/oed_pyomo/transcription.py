@@ -356,11 +356,13 @@ class SensorTrajectoryOptimizer:
             report = {"start": k, "status": result.status, "optimal": result.optimal, "iterations": result.iterations,
                       "criterion_nlp": design.criteria_nlp[problem.criterion],
                       "criterion_hifi": design.criteria_hifi[problem.criterion],
-                      "ipopt_seconds": round(result.timings.get("ipopt", 0.0), 3)}
+                      "ipopt_seconds": round(result.timings.get("ipopt", 0.0), 3),
+                      "shared_trajectories": [[a, b] for a, b, _ in design.coinciding()]}
             reports.append(report)
+            shared = "".join(f", {a} = {b}" for a, b in report["shared_trajectories"])
             self._say(f"start {k + 1}/{len(guesses)}: {result.status}, {result.iterations} iterations, "
                       f"Psi_{problem.criterion}: nlp {_fmt(report['criterion_nlp'])}, "
-                      f"high-fidelity {_fmt(report['criterion_hifi'])}")
+                      f"high-fidelity {_fmt(report['criterion_hifi'])}{shared}")
             if on_start is not None:
                 on_start(design, report)
             if result.optimal and (best is None or design.value_hifi < best.value_hifi):
