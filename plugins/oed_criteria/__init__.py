@@ -42,25 +42,39 @@ def _init_cholesky(block, guess):
         var.set_value(max(float(l0[a, b]), var.lb) if a == b else float(l0[a, b]))
 
 
-def _inverse(block, fim):
-    """X with fim X = I (all m^2 entries: symmetric X would make the equations redundant)."""
+def _cholesky_inverse(block, L, m):
+    """Lower-triangular W = L^-1 (L W = I), so M^-1 = W^T W; defined wherever L_ii > 0."""
     import pyomo.environ as pyo
 
-    m = len(fim)
-    idx = [(a, b) for a in range(m) for b in range(m)]
-    block.X = pyo.Var(idx)
-    block.inverse = pyo.Constraint(idx, rule=lambda blk, a, b: sum(fim[a][c] * blk.X[c, b] for c in range(m))
+    pairs = [(a, b) for a in range(m) for b in range(a + 1)]
+    block.W = pyo.Var(pairs)
+    block.inverse = pyo.Constraint(pairs, rule=lambda blk, a, b: sum(L[a, c] * blk.W[c, b] for c in range(b, a + 1))
                                    == (1.0 if a == b else 0.0))
-    return block.X
+    return block.W
 
 
-def _init_inverse(block, guess):
-    try:
-        x0 = np.linalg.inv(guess)
-    except np.linalg.LinAlgError:
-        x0 = np.eye(guess.shape[0])
-    for (a, b), var in block.X.items():
-        var.set_value(float(x0[a, b]))
+def _init_cholesky_inverse(block, guess):
+    _init_cholesky(block, guess)
+    m = guess.shape[0]
+    l0 = np.zeros((m, m))
+    for (a, b), var in block.L.items():
+        l0[a, b] = var.value
+    w0 = np.linalg.inv(l0)
+    for (a, b), var in block.W.items():
+        var.set_value(float(w0[a, b]))
+
+
+def _positive_definite_inverse(block, fim):
+    """M = L L^T with L_ii >= 1e-10 and W = L^-1: M stays positive definite at every iterate.
+
+    An unconstrained inverse X with M X = I would let Ipopt wander through indefinite
+    M, where trace(M^-1) is unbounded below.
+    """
+    m = len(fim)
+    L = _cholesky_factor(block, fim)
+    for a in range(m):
+        L[a, a].setlb(1e-10)
+    return L, _cholesky_inverse(block, L, m)
 
 
 class DOptimal(Criterion):
@@ -103,12 +117,12 @@ class AOptimal(Criterion):
         return -inv @ inv
 
     def nlp_objective(self, fim, block, guess):
-        X = _inverse(block, fim)
+        _, W = _positive_definite_inverse(block, fim)
         self.nlp_initialize(block, guess)
-        return sum(X[a, a] for a in range(len(fim)))
+        return sum(w**2 for w in W.values())  # trace(W^T W) = ||W||_F^2
 
     def nlp_initialize(self, block, guess):
-        _init_inverse(block, guess)
+        _init_cholesky_inverse(block, guess)
 
 
 class EOptimal(Criterion):
@@ -161,14 +175,15 @@ class Turing(Criterion):
         import pyomo.environ as pyo
 
         m = len(fim)
-        X = _inverse(block, fim)
+        _, W = _positive_definite_inverse(block, fim)
         self.nlp_initialize(block, guess)
+        inverse = [[sum(W[c, a] * W[c, b] for c in range(max(a, b), m)) for b in range(m)] for a in range(m)]
         norm = pyo.sqrt(sum(fim[a][b] ** 2 for a in range(m) for b in range(m)))
-        norm_inv = pyo.sqrt(sum(X[a, b] ** 2 for a in range(m) for b in range(m)))
+        norm_inv = pyo.sqrt(sum(inverse[a][b] ** 2 for a in range(m) for b in range(m)))
         return norm * norm_inv / m
 
     def nlp_initialize(self, block, guess):
-        _init_inverse(block, guess)
+        _init_cholesky_inverse(block, guess)
 
 
 CRITERIA = {c.name: c for c in (DOptimal, AOptimal, EOptimal, Turing)}
