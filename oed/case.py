@@ -6,7 +6,6 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
-import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
@@ -23,8 +22,9 @@ from oed.errors import InputError
 from oed.fleet import Actuator, Path, Sensor
 from oed.model import PDEModel
 from oed.plugins import create_plugin, registry
+from oed.validate import list_of_tables, no_unknown_keys, number, points, table, vector
 
-TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
+TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
@@ -38,7 +38,6 @@ class Case:
     sensors: list[Sensor]
     actuators: list[Actuator]
     design: dict = field(default_factory=dict)
-    online: dict = field(default_factory=dict)
     source: str = ""
 
     def solve(self):
@@ -51,6 +50,8 @@ def load_case(path: str | FilePath) -> Case:
         text = path.read_text()
     except OSError as exc:
         raise InputError(str(path), f"cannot read the case file ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise InputError(str(path), "cannot read the case file: it is not UTF-8 text (TOML must be)") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -59,37 +60,45 @@ def load_case(path: str | FilePath) -> Case:
 
 
 def case_from_dict(data: dict, name: str = "case") -> Case:
-    _no_unknown_keys(data, TOP_LEVEL, "")
-    model_table = dict(_table(data, "model", required=True))
+    no_unknown_keys(data, TOP_LEVEL, "")
+    model_table = dict(table(data, "model", required=True))
     model_name = model_table.pop("name", None)
     if not isinstance(model_name, str):
         raise InputError("model.name", f"required: the name of a model plugin ({', '.join(registry().names('models'))})")
     theta = model_table.pop("theta", None)
-    options = {**model_table, **_table(data, "grid")}
+    grid = table(data, "grid")
+    for key in grid:
+        if key in model_table:
+            raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
+    options = {**model_table, **grid}
     model = create_plugin("models", model_name, "model", options)
 
-    horizon_table = _table(data, "horizon")
-    _no_unknown_keys(horizon_table, {"tf"}, "horizon")
-    tf = _number(horizon_table.get("tf", 1.0), "horizon.tf", low=0.0, low_open=True)
+    horizon_table = table(data, "horizon")
+    no_unknown_keys(horizon_table, {"tf"}, "horizon")
+    tf = number(horizon_table.get("tf", 1.0), "horizon.tf", low=0.0, low_open=True)
 
-    theta = model.nominal_theta if theta is None else model.check_theta(_vector(theta, "model.theta"), "model.theta")
+    theta = model.nominal_theta if theta is None else model.check_theta(vector(theta, "model.theta"), "model.theta")
 
     sensors = []
-    for j, table in enumerate(_list_of_tables(data, "sensors")):
+    for j, entry in enumerate(list_of_tables(data, "sensors")):
         where = f"sensors[{j}]"
-        _no_unknown_keys(table, PATH_KEYS | {"name", "sigma"}, where)
-        sigma = _number(table.get("sigma", 1.0), f"{where}.sigma", low=0.0, low_open=True)
-        path = _path(table, where, tf, model)
-        sensors.append(Sensor(path, sigma, str(table.get("name", f"s{j + 1}"))))
+        no_unknown_keys(entry, PATH_KEYS | {"name", "sigma"}, where)
+        sigma = number(entry.get("sigma", 1.0), f"{where}.sigma", low=0.0, low_open=True)
+        path = _path(entry, where, tf, model)
+        sensors.append(Sensor(path, sigma, str(entry.get("name", f"s{j + 1}"))))
+    names = [s.name for s in sensors]
+    for j, sensor_name in enumerate(names):
+        if names.index(sensor_name) != j:
+            raise InputError(f"sensors[{j}].name", f"{sensor_name!r} is already the name of sensors[{names.index(sensor_name)}]; names must be unique")
     actuators = []
-    for k, table in enumerate(_list_of_tables(data, "actuators")):
+    for k, entry in enumerate(list_of_tables(data, "actuators")):
         where = f"actuators[{k}]"
-        _no_unknown_keys(table, PATH_KEYS | {"name", "amplitude", "width"}, where)
-        options = {key: _number(table[key], f"{where}.{key}") for key in ("amplitude", "width") if key in table}
+        no_unknown_keys(entry, PATH_KEYS | {"name", "amplitude", "width"}, where)
+        options = {key: number(entry[key], f"{where}.{key}") for key in ("amplitude", "width") if key in entry}
         if "width" in options and options["width"] <= 0:
             raise InputError(f"{where}.width", f"must be > 0, got {options['width']}")
-        path = _path(table, where, tf, model)
-        actuators.append(Actuator(path, str(table.get("name", f"a{k + 1}")), options))
+        path = _path(entry, where, tf, model)
+        actuators.append(Actuator(path, str(entry.get("name", f"a{k + 1}")), options))
     return Case(
         name=name,
         title=str(data.get("title", name)),
@@ -98,63 +107,12 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         horizon=tf,
         sensors=sensors,
         actuators=actuators,
-        design=_table(data, "design"),
-        online=_table(data, "online"),
+        design=table(data, "design"),
         source=str(data.get("source", "")),
     )
 
 
-# -- field helpers ------------------------------------------------------------
-
-def _table(data: dict, key: str, required: bool = False) -> dict:
-    value = data.get(key)
-    if value is None:
-        if required:
-            raise InputError(key, "required table is missing")
-        return {}
-    if not isinstance(value, dict):
-        raise InputError(key, f"must be a table, got {type(value).__name__}")
-    return value
-
-
-def _list_of_tables(data: dict, key: str) -> list[dict]:
-    value = data.get(key, [])
-    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-        raise InputError(key, "must be an array of tables ([[%s]])" % key)
-    return value
-
-
-def _no_unknown_keys(table: dict, allowed: set, where: str) -> None:
-    for key in table:
-        if key not in allowed:
-            name = f"{where}.{key}" if where else key
-            raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
-
-
-def _number(value: Any, where: str, low: float = -math.inf, low_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(where, f"must be a finite number, got {value!r}")
-    if value < low or (low_open and value == low):
-        raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
-    return float(value)
-
-
-def _vector(value: Any, where: str) -> np.ndarray:
-    if not isinstance(value, list):
-        raise InputError(where, f"must be an array of numbers, got {value!r}")
-    return np.array([_number(v, f"{where}[{i}]") for i, v in enumerate(value)])
-
-
-def _points(value: Any, where: str, dim: int) -> np.ndarray:
-    if not isinstance(value, list) or not value:
-        raise InputError(where, f"must be a non-empty array of [x1, x2] points, got {value!r}")
-    points = []
-    for i, p in enumerate(value):
-        if not isinstance(p, list) or len(p) != dim:
-            raise InputError(f"{where}[{i}]", f"must be a point with {dim} coordinates, got {p!r}")
-        points.append(_vector(p, f"{where}[{i}]"))
-    return np.array(points)
-
+# -- paths ------------------------------------------------------------------
 
 def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
     """One of: static = [x1, x2]; waypoints = [[..], ..]; times = [..] with points = [[..], ..]."""
@@ -164,21 +122,23 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
         raise InputError(where, "give exactly one of: static = [x1, x2], waypoints = [[x1, x2], ...], "
                                 "or times = [...] with points = [[x1, x2], ...]")
     kind = given[0]
+    if "points" in table and kind != "times":
+        raise InputError(f"{where}.points", "only goes with times = [...]; with static or waypoints leave it out")
     if kind == "static":
-        path = Path.static(_points([table["static"]], f"{where}.static", dim)[0])
+        path = Path.static(points([table["static"]], f"{where}.static", dim)[0])
     elif kind == "waypoints":
-        points = _points(table["waypoints"], f"{where}.waypoints", dim)
-        path = Path.waypoints(points, 0.0, tf) if len(points) > 1 else Path.static(points[0])
+        nodes = points(table["waypoints"], f"{where}.waypoints", dim)
+        path = Path.waypoints(nodes, 0.0, tf) if len(nodes) > 1 else Path.static(nodes[0])
     else:
         if "points" not in table:
             raise InputError(f"{where}.points", "required together with times")
-        times = _vector(table["times"], f"{where}.times")
-        points = _points(table["points"], f"{where}.points", dim)
-        if len(times) != len(points):
-            raise InputError(f"{where}.times", f"has {len(times)} entries but points has {len(points)}")
+        times = vector(table["times"], f"{where}.times")
+        nodes = points(table["points"], f"{where}.points", dim)
+        if len(times) != len(nodes):
+            raise InputError(f"{where}.times", f"has {len(times)} entries but points has {len(nodes)}")
         if np.any(np.diff(times) <= 0) or times[0] < 0 or times[-1] > tf:
             raise InputError(f"{where}.times", f"must increase strictly within [0, {tf}]")
-        path = Path(times, points)
+        path = Path(times, nodes)
     field_name = f"{where}.{kind if kind != 'times' else 'points'}"
     path.check_inside(model.domain, field_name)
     return path

@@ -32,11 +32,37 @@ def cmd_plugins(args) -> int:
     return 0
 
 
-def cmd_evaluate(args) -> int:
+def _load(path: str, sensors_needed: bool = False):
+    """The case, with its [design] table checked too (a typo there must not wait for `oed run`)."""
     from oed.case import load_case
+    from oed.design import design_settings, optimizer_from_case
+
+    case = load_case(path)
+    if sensors_needed and not case.sensors:
+        raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
+    if case.design:
+        design_settings(case)
+        optimizer_from_case(case, progress=False)
+    return case
+
+
+def _output_file(path: str):
+    from pathlib import Path
+
+    out = Path(path)
+    if out.is_dir():
+        raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError("--output", f"cannot create the folder {out.parent} ({exc.strerror})") from None
+    return out
+
+
+def cmd_evaluate(args) -> int:
     from oed.evaluation import evaluate_case
 
-    case = load_case(args.case)
+    case = _load(args.case, sensors_needed=True)
     evaluation, _ = evaluate_case(case)
     if args.json:
         print(json.dumps({"case": case.name, **evaluation.to_dict()}))
@@ -53,10 +79,12 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from oed.case import load_case
     from oed.plotting import plot_field_and_paths
 
-    case = load_case(args.case)
+    case = _load(args.case)
+    if args.time is not None and not 0 <= args.time <= case.horizon:
+        raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
+    args.output = _output_file(args.output)
     solution = case.solve()
     plot_field_and_paths(solution, case.sensors, case.actuators, time=args.time, title=case.title, out=args.output)
     print(f"wrote {args.output}")
@@ -72,11 +100,16 @@ def cmd_run(args) -> int:
 
     case = load_case(args.case)
     out = Path(args.output or Path("results") / case.name)
+    if out.exists() and not out.is_dir():
+        raise InputError("--output", f"{out} is a file; give a folder for the results")
     progress = not args.quiet
     optimizer = optimizer_from_case(case, progress=progress)
     problem = problem_from_case(case, progress=progress)
     solution = problem.solution
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError("--output", f"cannot create the folder {out} ({exc.strerror})") from None
 
     def save_start(design, report):  # an interrupted run keeps every finished start
         design.save(out / "starts", stem=f"start{report['start']}")

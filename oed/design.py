@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
 from typing import Any
@@ -26,6 +27,8 @@ from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 from oed.model import Box, Solution
 from oed.plugins import create_plugin, registry
+from oed.validate import list_of_tables, matrix, no_unknown_keys, number, vector
+from oed.validate import table as validate_table
 from oed.vehicles import VehicleDynamics
 
 
@@ -79,6 +82,7 @@ class SensorDesignProblem:
     names: tuple[str, ...] = ()
     #: discs (centre, radius) the vehicles must stay out of: b(x) = r^2 - |x - c|^2 <= 0 (eq. 14)
     keep_out: tuple[tuple[tuple[float, float], float], ...] = ()
+    pde_seconds: float = 0.0  # wall time of the high-fidelity solve, for the time split
 
     def __post_init__(self):
         self.initial_positions = np.atleast_2d(np.asarray(self.initial_positions, dtype=float))
@@ -205,15 +209,10 @@ DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep
                "transcription"}
 
 
-def problem_from_case(case, solution: Solution | None = None, progress: bool = False) -> SensorDesignProblem:
-    """The sensor-trajectory problem a case file's [design] table describes (docs/case-files.md).
-
-    Everything is validated before the PDE is solved (unless `solution` is given).
-    """
+def design_settings(case) -> dict:
+    """Everything of a case file's [design] table but the PDE solution, validated (docs/case-files.md)."""
     table = case.design
-    for key in table:
-        if key not in DESIGN_KEYS:
-            raise InputError(f"design.{key}", f"unknown key; allowed here: {', '.join(sorted(DESIGN_KEYS))}")
+    no_unknown_keys(table, DESIGN_KEYS, "design")
     if not case.sensors:
         raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
     criterion = table.get("criterion", "D")
@@ -223,44 +222,61 @@ def problem_from_case(case, solution: Solution | None = None, progress: bool = F
     starts = table.get("initial_positions", "fixed")
     if starts not in ("fixed", "free"):
         raise InputError("design.initial_positions", f"must be \"fixed\" or \"free\", got {starts!r}")
-    vehicle_table = dict(table.get("vehicle", {"name": "single_integrator"}))
+    vehicle_table = dict(validate_table(table, "vehicle", where="design") or {"name": "single_integrator"})
     vehicle_name = vehicle_table.pop("name", "single_integrator")
     vehicle = create_plugin("vehicles", vehicle_name, "design.vehicle", vehicle_table)
-    region = case.model.domain
+    domain = case.model.domain
+    dim = domain.dim
+    region = domain
     if "region" in table:
-        r = table["region"]
-        if not isinstance(r, dict) or set(r) != {"lower", "upper"}:
-            raise InputError("design.region", "must be a table {lower = [x1, x2], upper = [x1, x2]}")
-        region = Box(tuple(map(float, r["lower"])), tuple(map(float, r["upper"])))
-    min_distance = table.get("min_distance", 0.0)
-    if isinstance(min_distance, bool) or not isinstance(min_distance, (int, float)):
-        raise InputError("design.min_distance", f"must be a number >= 0, got {min_distance!r}")
-    prior = table.get("prior_fim")
+        r = validate_table(table, "region", where="design")
+        no_unknown_keys(r, {"lower", "upper"}, "design.region")
+        lower, upper = (vector(r.get(k), f"design.region.{k}", dim) for k in ("lower", "upper"))
+        if not (np.all(lower >= np.array(domain.lower)) and np.all(upper <= np.array(domain.upper))
+                and np.all(lower < upper)):
+            raise InputError("design.region", f"must be a non-empty box (lower < upper) inside the domain "
+                             f"{list(domain.lower)}..{list(domain.upper)}, got {lower.tolist()}..{upper.tolist()}")
+        region = Box(tuple(lower), tuple(upper))
+    min_distance = number(table.get("min_distance", 0.0), "design.min_distance", low=0.0)
+    m = len(case.model.parameters)
+    prior = None if "prior_fim" not in table else matrix(table["prior_fim"], "design.prior_fim", (m, m))
     keep_out = []
-    for k, disc in enumerate(table.get("keep_out", [])):
-        if not isinstance(disc, dict) or set(disc) != {"centre", "radius"}:
-            raise InputError(f"design.keep_out[{k}]", "must be a table {centre = [x1, x2], radius = r}")
-        keep_out.append((tuple(map(float, disc["centre"])), float(disc["radius"])))
+    for k, disc in enumerate(list_of_tables(table, "keep_out", where="design")):
+        where = f"design.keep_out[{k}]"
+        no_unknown_keys(disc, {"centre", "radius"}, where)
+        keep_out.append((tuple(vector(disc.get("centre"), f"{where}.centre", dim)),
+                         number(disc.get("radius"), f"{where}.radius", low=0.0, low_open=True)))
     starts_xy = np.array([s.path.position([0.0])[0] for s in case.sensors])
-    check_geometry(starts_xy, region, float(min_distance), starts == "fixed", keep_out)
-    if solution is None:
-        if progress:
-            print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
-        solution = case.solve()
-    return SensorDesignProblem(
-        solution=solution,
-        domain=case.model.domain,
+    check_geometry(starts_xy, region, min_distance, starts == "fixed", keep_out)
+    return dict(
+        domain=domain,
         vehicle=vehicle,
         initial_positions=starts_xy,
         sigmas=np.array([s.sigma for s in case.sensors]),
         criterion=criterion,
         region=region,
         fixed_initial=starts == "fixed",
-        min_distance=float(min_distance),
-        prior_fim=None if prior is None else np.array(prior, dtype=float),
+        min_distance=min_distance,
+        prior_fim=prior,
         names=tuple(s.name for s in case.sensors),
         keep_out=tuple(keep_out),
     )
+
+
+def problem_from_case(case, solution: Solution | None = None, progress: bool = False) -> SensorDesignProblem:
+    """The sensor-trajectory problem a case file's [design] table describes (docs/case-files.md).
+
+    Everything is validated before the PDE is solved (unless `solution` is given).
+    """
+    settings = design_settings(case)
+    pde_seconds = 0.0
+    if solution is None:
+        if progress:
+            print("[oed] solving the PDE and its sensitivities ...", file=sys.stderr, flush=True)
+        clock = time.perf_counter()
+        solution = case.solve()
+        pde_seconds = time.perf_counter() - clock
+    return SensorDesignProblem(solution=solution, pde_seconds=pde_seconds, **settings)
 
 
 def optimizer_from_case(case, progress: bool = True):
@@ -268,7 +284,7 @@ def optimizer_from_case(case, progress: bool = True):
 
     Every transcription takes a `progress` flag: messages on stderr while it works.
     """
-    options = dict(case.design.get("transcription", {}))
+    options = dict(validate_table(case.design, "transcription", where="design"))
     name = options.pop("name", "pyomo_dae")
     options.setdefault("progress", progress)
     return create_plugin("transcriptions", name, "design.transcription", options)

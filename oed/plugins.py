@@ -82,6 +82,7 @@ class Registry:
 def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
     """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field."""
     from oed.errors import InputError
+    from oed.validate import check_options
 
     options = options or {}
     entry = registry().get(kind, name, f"{where}.name")
@@ -95,6 +96,7 @@ def create_plugin(kind: str, name: str, where: str, options: dict | None = None)
             if key not in parameters:
                 allowed = ", ".join(k for k in parameters if k != "self") or "none"
                 raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
+    check_options(entry.factory, options, where)
     return entry.create(**options)
 
 

@@ -121,6 +121,27 @@ BAD = {
     "kappa-not-positive": ("theta = [0.1, 0.6, 0.8]", "theta = [0.1, -0.6, 0.0]", "model.theta"),
     "unknown-top-level-key": ("[model]", 'colour = "red"\n\n[model]', "colour"),
     "unknown-model-option": ('forcing = "wave"', 'forcing = "wave"\nnxx = 3', "model.nxx"),
+    # wrong types and non-finite values: refused, never converted or ignored
+    "sigma-string": ("sigma = 0.01", 'sigma = "0.01"', "sensors[0].sigma"),
+    "amplitude-string": ('forcing = "wave"', 'forcing = "wave"\nwave_amplitude = "big"', "model.wave_amplitude"),
+    "amplitude-nan": ('forcing = "wave"', 'forcing = "wave"\nwave_amplitude = nan', "model.wave_amplitude"),
+    "forcing-number": ('forcing = "wave"', "forcing = 3", "model.forcing"),
+    "nominal-not-array": ('forcing = "wave"', 'forcing = "wave"\nnominal = 3', "model.nominal"),
+    "theta-overflow": ("theta = [0.1, 0.6, 0.8]", "theta = [1e308, 1e308, 1e308]", "model.theta[0]"),
+    "grid-option-twice": ('forcing = "wave"', 'forcing = "wave"\nnx = 8', "grid.nx"),
+    "duplicate-sensor-name": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[[sensors]]\nname = "s1"\nstatic = [0.2, 0.2]', "sensors[1].name"),
+    "points-without-times": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\npoints = [[0.1, 0.1]]', "sensors[0].points"),
+    "online-not-supported": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[online]\nrounds = 3', "online"),
+    # [design] is checked by evaluate too
+    "design-criterion": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\ncriterion = "Q"', "design.criterion"),
+    "design-vehicle-not-a-table": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\nvehicle = "single_integrator"', "design.vehicle"),
+    "design-speed-bool": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design.vehicle]\nname = "single_integrator"\nmax_speed = true', "design.vehicle.max_speed"),
+    "design-region-short": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\nregion = {lower = [0.0], upper = [1.0, 1.0]}', "design.region.lower"),
+    "design-region-empty": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\nregion = {lower = [0.6, 0.0], upper = [0.4, 1.0]}', "design.region"),
+    "design-prior-ragged": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\nprior_fim = [[1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]', "design.prior_fim[0]"),
+    "design-keep-out-radius-string": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[[design.keep_out]]\ncentre = [0.2, 0.2]\nradius = "big"', "design.keep_out[0].radius"),
+    "design-tol-negative": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design.transcription]\ntol = -1.0', "design.transcription.tol"),
+    "design-seed-string": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design.transcription]\nseed = "x"', "design.transcription.seed"),
 }
 
 
@@ -186,3 +207,35 @@ def test_plot_writes_a_png(tmp_path, capsys):
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(data) > 10_000
+
+
+def test_a_case_file_that_is_not_utf8_is_named(tmp_path, capsys):
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\xff\xfe\x00model")
+    assert main(["evaluate", str(path)]) == 2
+    line = _error_line(capsys)
+    assert str(path) in line and "UTF-8" in line, line
+
+
+def test_plot_time_outside_the_horizon_names_the_option(tmp_path, capsys):
+    path = tmp_path / "good.toml"
+    path.write_text(GOOD)
+    assert main(["plot", str(path), "--time", "5", "-o", str(tmp_path / "x.png")]) == 2
+    assert _error_line(capsys).startswith("oed: error: --time: must lie in [0, 1.0]")
+
+
+def test_plot_creates_the_output_folder(tmp_path, capsys):
+    path = tmp_path / "good.toml"
+    path.write_text(GOOD)
+    out = tmp_path / "new" / "folder" / "x.png"
+    assert main(["plot", str(path), "-o", str(out)]) == 0
+    assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_run_into_an_existing_file_names_the_option(tmp_path, capsys):
+    path = tmp_path / "good.toml"
+    path.write_text(GOOD)
+    taken = tmp_path / "taken"
+    taken.write_text("")
+    assert main(["run", str(path), "-q", "-o", str(taken)]) == 2
+    assert _error_line(capsys).startswith("oed: error: --output: ")

@@ -12,6 +12,8 @@ import tempfile
 import numpy as np
 import pytest
 
+from oed.errors import SolverError
+
 pyo = pytest.importorskip("pyomo.environ")
 ca = pytest.importorskip("casadi")
 
@@ -422,5 +424,6 @@ def test_all_fixed_and_trivially_infeasible():
 @pytest.mark.skipif(nlsolve.available_solvers()["ipopt"], reason="ipopt executable present")
 def test_ipopt_executable_missing_raises():
     m, _ = kkt_quadratic()
-    with pytest.raises(RuntimeError, match="no ipopt executable"):
+    with pytest.raises(SolverError, match="no ipopt executable"):
         nlsolve.solve(m, "ipopt")
+    assert "PATH" in nlsolve.IpoptExecutable.unavailable_reason()

@@ -5,6 +5,8 @@ degree 16) so each solve takes a few seconds; the published cases run with the
 defaults in the slow reproduction tests.
 """
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -69,10 +71,13 @@ def test_hifi_recheck_is_the_evaluate_path(solution, d_design):
 
 @pytest.mark.parametrize("criterion", ["A", "E", "turing"])
 def test_each_criterion_design_is_at_least_as_good_as_the_d_design_in_its_own_criterion(solution, d_design, criterion):
-    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, criterion), warm_start=d_design)
-    assert design.optimal
+    # cold: from the sensors at rest, as `oed run` starts, not from the D optimum
+    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, criterion))
+    assert design.optimal and design.status == "Solve_Succeeded", design.starts
     assert design.criteria_hifi[criterion] <= d_design.criteria_hifi[criterion] + 1e-6
     # measured: A 26.75 vs 27.55, E -0.0692 vs -0.0567, turing 7.81 vs 27.9
+    # the NLP's smooth form is the criterion: the two agree up to the surrogate's error
+    assert design.criteria_nlp[criterion] == pytest.approx(design.criteria_hifi[criterion], rel=3e-2)
 
 
 def test_warm_start_from_the_optimum_returns_it(solution, d_design):
@@ -98,11 +103,16 @@ def test_free_starts_are_at_least_as_good_as_fixed(solution, d_design):
 
 
 def test_prior_fim_enters_the_objective(solution, d_design):
-    prior = 0.05 * np.eye(3)
+    # A prior that already knows theta1 well: the optimum must move to learn theta2 and theta3,
+    # so, started from the prior-free optimum, it strictly improves -log det(M + prior) and the paths change.
+    prior = np.diag([20 * d_design.fim_hifi[0, 0], 0.0, 0.0])
     design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, prior_fim=prior), warm_start=d_design)
+    assert design.optimal
     sensors = [Sensor(Path(design.times, design.positions[j])) for j in range(3)]
     np.testing.assert_allclose(design.fim_hifi, fisher_information(solution, sensors) + prior, rtol=1e-12)
-    assert design.criteria_hifi["D"] < d_design.criteria_hifi["D"]  # more information in total
+    with_prior = criteria_values(d_design.fim_hifi + prior)["D"]
+    assert design.criteria_hifi["D"] < with_prior - 1e-3  # measured -1.384 against -1.131
+    assert np.abs(design.positions - d_design.positions).max() > 1e-2  # measured 0.15
 
 
 @pytest.mark.parametrize("vehicle, options", [
@@ -193,6 +203,14 @@ CASE = {
     ({"design": {"min_distance": 2.0}}, "design.min_distance"),
     ({"design": {"min_distance": 0.5}}, "design.min_distance"),  # fixed starts only 0.4 apart
     ({"design": {"region": {"lower": [0.2, 0.0], "upper": [1.0, 1.0]}}}, "sensors[0]"),  # start outside
+    ({"design": {"region": {"lower": [0.5, 0.0], "upper": [0.0, 1.0]}}}, "design.region"),  # empty
+    ({"design": {"vehicle": {"name": "differential_drive", "reverse": "no"}}}, "design.vehicle.reverse"),
+    ({"design": {"vehicle": {"name": "single_integrator", "max_speed": "0.7"}}}, "design.vehicle.max_speed"),
+    ({"design": {"keep_out": [{"centre": [0.5, 0.5, 0.5], "radius": 0.1}]}}, "design.keep_out[0].centre"),
+    ({"design": {"prior_fim": "identity"}}, "design.prior_fim"),
+    ({"design": {"transcription": {"surrogate_tolerance": "x"}}}, "design.transcription.surrogate_tolerance"),
+    ({"design": {"transcription": {"progress": "yes"}}}, "design.transcription.progress"),
+    ({"design": {"transcription": "pyomo_dae"}}, "design.transcription"),
     ({"design": {"vehicle": {"name": "hovercraft"}}}, "design.vehicle.name"),
     ({"design": {"transcription": {"nfe": 0}}}, "design.transcription.nfe"),
     ({"design": {"transcription": {"colour": 1}}}, "design.transcription.colour"),
@@ -227,3 +245,17 @@ def test_keep_out_disc_is_avoided(solution, d_design):
     gaps = np.linalg.norm(design.positions - np.array(centre), axis=-1)
     assert gaps.min() >= radius - 1e-6
     assert design.criteria_hifi["D"] >= d_design.criteria_hifi["D"] - 1e-6  # a constraint cannot help
+
+
+def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solution):
+    # 3 sensors 1.3 apart pass the area bound but cannot fit in the unit square (at most 1.035)
+    with pytest.raises(InputError) as info:
+        SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, fixed_initial=False, min_distance=1.3))
+    assert info.value.field == "design.min_distance" and "Ipopt" in info.value.message
+
+
+@pytest.mark.skipif(shutil.which("ipopt") is not None, reason="an ipopt executable is on the PATH")
+def test_an_unavailable_solver_is_refused_before_any_work():
+    with pytest.raises(InputError) as info:
+        SensorTrajectoryOptimizer(solver="ipopt")
+    assert info.value.field == "design.transcription.solver" and "PATH" in info.value.message

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed.design import Design, SensorDesignProblem
+from oed.validate import build_options
 from oed.errors import InputError, SolverError
 
 CONVEX_CRITERIA = ("D", "A", "E")
@@ -80,11 +81,7 @@ class StaticConvexDesigner:
     """Stationary sensors by convex relaxation on a candidate grid, rounded to N points."""
 
     def __init__(self, **options):
-        known = StaticOptions.__dataclass_fields__
-        for key in options:
-            if key not in known:
-                raise InputError(f"design.transcription.{key}", f"unknown option; allowed: {', '.join(known)}")
-        self.options = StaticOptions(**options)
+        self.options = build_options(StaticOptions, options, "design.transcription")
         self.solver, self.solver_note = self._resolve_solver(self.options.solver)
 
     @staticmethod

@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from oed import spline
-from oed.errors import InputError
+from oed.errors import InputError, SolverError
 from oed.fleet import Actuator
 from oed.model import Box, Discretization, FieldValues, Parameter, PDEModel, Solution
 
@@ -38,6 +38,7 @@ BASES: dict[str, tuple[Basis, tuple[float, ...]]] = {
     "constant": ((lambda x1, x2: np.ones_like(x1),), (0.5,)),
 }
 FORCINGS = ("wave", "none")
+THETA_BOUND = 1e6
 # The grid that puts every FIM entry of the paper's cases within 0.5% of the
 # converged value (docs/convergence.md).
 DEFAULT_NX = 60
@@ -72,8 +73,11 @@ class Diffusion2D(PDEModel):
         nominal = tuple(default_nominal if nominal is None else nominal)
         if len(nominal) != len(self.basis):
             raise InputError("model.nominal", f"needs {len(self.basis)} values, got {len(nominal)}")
-        self.parameters = tuple(Parameter(f"theta{i + 1}", float(v)) for i, v in enumerate(nominal))
-        if isinstance(forcing, str) and forcing not in FORCINGS:
+        # |theta_i| <= THETA_BOUND: beyond, dt * kappa / h^2 makes any practical grid meaningless
+        self.parameters = tuple(Parameter(f"theta{i + 1}", float(v), -THETA_BOUND, THETA_BOUND)
+                                for i, v in enumerate(nominal))
+        self.check_theta(self.nominal_theta, "model.nominal")
+        if not callable(forcing) and forcing not in FORCINGS:
             raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable in Python), got '{forcing}'")
         self.forcing = forcing
         for field_name, value, low in (("model.nx", nx, 4), ("model.nt", nt, 2)):
@@ -125,6 +129,8 @@ class Diffusion2D(PDEModel):
         x1, x2 = np.meshgrid(fine, fine, indexing="ij")
         k = self.kappa(theta, x1, x2)
         i = int(np.argmin(k))
+        if not np.all(np.isfinite(k)):
+            raise InputError("model.theta", f"kappa = theta . phi overflows for theta = {theta.tolist()}")
         if not k.flat[i] > 0:
             raise InputError(
                 "model.theta",
@@ -159,7 +165,11 @@ class Diffusion2D(PDEModel):
         ops = self.operators()
         a = sum(t * op for t, op in zip(theta, ops))
         eye = sp.identity(n * n, format="csc")
-        lu = splu((eye - dt / 2 * a).tocsc())
+        try:
+            lu = splu((eye - dt / 2 * a).tocsc())
+        except RuntimeError as exc:  # e.g. an exactly singular matrix
+            raise SolverError(f"the Crank-Nicolson matrix I - dt/2 A(theta) cannot be factorized for theta = "
+                              f"{theta.tolist()} ({exc})") from None
         explicit = (eye + dt / 2 * a).tocsr()
         x1, x2 = np.meshgrid(self.nodes[1:-1], self.nodes[1:-1], indexing="ij")
         x1, x2 = x1.ravel(), x2.ravel()

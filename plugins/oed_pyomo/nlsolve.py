@@ -45,6 +45,8 @@ import pyomo.environ as pyo
 from pyomo.common.errors import InfeasibleConstraintException
 from pyomo.repn.plugins.nl_writer import NLWriter
 
+from oed.errors import SolverError
+
 __all__ = [
     'SolveResult',
     'solve_casadi_ipopt',
@@ -254,6 +256,13 @@ class IpoptExecutable:
     def __init__(self, model, *, options=None, tee=False):
         self.model, self.options, self.tee = model, options, tee
 
+    @staticmethod
+    def unavailable_reason() -> str | None:
+        """Why this solver cannot run here (None when it can)."""
+        if pyo.SolverFactory('ipopt').available(exception_flag=False):
+            return None
+        return "no ipopt executable found on the PATH (the default casadi-ipopt needs none)"
+
     def solve(self) -> SolveResult:
         return solve_ipopt_executable(self.model, options=self.options, tee=self.tee)
 
@@ -307,7 +316,7 @@ def solve_ipopt_executable(model, *, options=None, tee=False):
     _check_dae_discretized(model)
     opt = pyo.SolverFactory('ipopt')
     if not opt.available(exception_flag=False):
-        raise RuntimeError("no ipopt executable found on the PATH")
+        raise SolverError("no ipopt executable found on the PATH")
     opt.options.update(options or {})
     t0 = time.perf_counter()
     results = opt.solve(model, tee=tee, load_solutions=False)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed.design import Design, SensorDesignProblem
+from oed.validate import build_options
 from oed.errors import InputError, SolverError
 from oed.fim import lower_triangle_indices, smat
 from oed.plugins import registry
@@ -53,6 +54,10 @@ class TrajectoryOptions:
                 raise InputError(f"design.transcription.{name}", f"must be an integer >= {low}, got {value!r}")
         if self.scheme not in SCHEMES:
             raise InputError("design.transcription.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
+        if self.seed < 0:
+            raise InputError("design.transcription.seed", f"must be an integer >= 0, got {self.seed}")
+        if not 0 < self.tol < 1:
+            raise InputError("design.transcription.tol", f"must lie in (0, 1), got {self.tol}")
         if not 0 < self.surrogate_tolerance < 1:
             raise InputError("design.transcription.surrogate_tolerance",
                              f"must lie in (0, 1), got {self.surrogate_tolerance}")
@@ -76,11 +81,12 @@ class SensorTrajectoryOptimizer:
     """Optimize N sensor trajectories by direct collocation; multi-start; hifi re-check."""
 
     def __init__(self, **options):
-        known = TrajectoryOptions.__dataclass_fields__
-        for key in options:
-            if key not in known:
-                raise InputError(f"design.transcription.{key}", f"unknown option; allowed: {', '.join(known)}")
-        self.options = TrajectoryOptions(**options)
+        self.options = build_options(TrajectoryOptions, options, "design.transcription")
+        solver = registry().get("solvers", self.options.solver, "design.transcription.solver").factory
+        reason = getattr(solver, "unavailable_reason", lambda: None)()
+        if reason:  # before any PDE solve or NLP build
+            raise InputError("design.transcription.solver", f"{self.options.solver!r} cannot run here: {reason}")
+        self.prepare = solver
 
     def _say(self, message: str) -> None:
         if self.options.progress:
@@ -298,8 +304,9 @@ class SensorTrajectoryOptimizer:
         is called after each start, e.g. to save it.
         """
         opts = self.options
-        prepare = registry().get("solvers", opts.solver, "design.transcription.solver").factory  # fails before any work
-        timings = dict.fromkeys(("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check"), 0.0)
+        prepare = self.prepare
+        timings = {"pde": problem.pde_seconds}
+        timings |= dict.fromkeys(("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check"), 0.0)
         clock = time.perf_counter()
         model, times = self.discretize(problem)
         timings["model_build"] += time.perf_counter() - clock
@@ -369,6 +376,11 @@ class SensorTrajectoryOptimizer:
                 best = design
         if best is None:
             statuses = ", ".join(sorted({r["status"] for r in reports}))
+            if statuses == "Infeasible_Problem_Detected" and (problem.min_distance > 0 or problem.keep_out):
+                fields = [f for f, used in (("design.min_distance", problem.min_distance > 0),
+                                            ("design.keep_out", bool(problem.keep_out))) if used]
+                raise InputError(" / ".join(fields), f"Ipopt finds no admissible trajectories from any of the "
+                                 f"{len(reports)} starts: the vehicles cannot keep these constraints in the region")
             raise SolverError(f"no start of {len(reports)} reached a locally optimal solution (Ipopt statuses: {statuses})")
         values = [r["criterion_hifi"] for r in reports if r["optimal"] and r["criterion_hifi"] is not None]
         best.starts = reports

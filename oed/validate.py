@@ -1,0 +1,154 @@
+"""Checks of values read from case files: each failure is an `InputError` naming its field.
+
+The helpers take a value as TOML gives it (numbers, strings, booleans, arrays,
+tables) and the dotted field name to blame. `check_options` checks a plugin's
+options against the annotations of its constructor, so every plugin gets type
+errors as one clear line without writing the checks itself.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import types
+import typing
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from oed.errors import InputError
+
+
+def table(data: dict, key: str, required: bool = False, where: str = "") -> dict:
+    value = data.get(key)
+    name = f"{where}.{key}" if where else key
+    if value is None:
+        if required:
+            raise InputError(name, "required table is missing")
+        return {}
+    if not isinstance(value, dict):
+        raise InputError(name, f"must be a table, got {type(value).__name__}")
+    return value
+
+
+def list_of_tables(data: dict, key: str, where: str = "") -> list[dict]:
+    value = data.get(key, [])
+    name = f"{where}.{key}" if where else key
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise InputError(name, f"must be an array of tables ([[{name}]])")
+    return value
+
+
+def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
+    for key in data:
+        if key not in allowed:
+            name = f"{where}.{key}" if where else key
+            raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
+
+
+def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(where, f"must be a finite number, got {value!r}")
+    if value < low or (low_open and value == low):
+        raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
+    if value > high:
+        raise InputError(where, f"must be <= {high}, got {value}")
+    return float(value)
+
+
+def vector(value: Any, where: str, size: int | None = None) -> np.ndarray:
+    if not isinstance(value, list) or (size is not None and len(value) != size):
+        expected = "an array of numbers" if size is None else f"an array of {size} numbers"
+        raise InputError(where, f"must be {expected}, got {value!r}")
+    return np.array([number(v, f"{where}[{i}]") for i, v in enumerate(value)], dtype=float)
+
+
+def points(value: Any, where: str, dim: int) -> np.ndarray:
+    if not isinstance(value, list) or not value:
+        raise InputError(where, f"must be a non-empty array of [x1, x2] points, got {value!r}")
+    out = []
+    for i, p in enumerate(value):
+        if not isinstance(p, list) or len(p) != dim:
+            raise InputError(f"{where}[{i}]", f"must be a point with {dim} coordinates, got {p!r}")
+        out.append(vector(p, f"{where}[{i}]"))
+    return np.array(out)
+
+
+def matrix(value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
+    if not isinstance(value, list) or len(value) != shape[0]:
+        raise InputError(where, f"must be a {shape[0]}x{shape[1]} array of arrays of numbers, got {value!r}")
+    return np.array([vector(row, f"{where}[{i}]", shape[1]) for i, row in enumerate(value)])
+
+
+# -- plugin options -----------------------------------------------------------
+
+_SCALARS = {float: "a finite number", int: "an integer", bool: "true or false", str: "a string"}
+
+
+def _accepts(value: Any, hint: Any) -> bool | None:
+    """Whether `value` fits `hint`; None when the hint is not one a case file can express."""
+    if hint is Any:
+        return True
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is str:
+        return isinstance(value, str)
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        verdicts = [_accepts(value, h) for h in typing.get_args(hint)]
+        if any(v for v in verdicts):
+            return True
+        return None if all(v is None for v in verdicts) else False
+    if origin in (list, tuple, Sequence, typing.Sequence):
+        args = [a for a in typing.get_args(hint) if a is not Ellipsis] or [Any]
+        if not isinstance(value, (list, tuple)):
+            return False
+        verdicts = [_accepts(v, args[0]) for v in value]
+        return None if any(v is None for v in verdicts) else all(verdicts)
+    return None
+
+
+def _describe(hint: Any) -> str:
+    if hint in _SCALARS:
+        return _SCALARS[hint]
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        known = [_describe(h) for h in typing.get_args(hint) if h is not type(None) and _describe(h)]
+        return " or ".join(known)
+    if origin in (list, tuple, Sequence, typing.Sequence):
+        inner = _describe(typing.get_args(hint)[0]) if typing.get_args(hint) else "value"
+        return f"an array of {inner.removeprefix('a ').removeprefix('an ')}s" if inner else ""
+    return ""
+
+
+def option_hints(factory) -> dict[str, Any]:
+    """The annotated keyword options of a plugin class or function (dataclasses included)."""
+    target = factory.__init__ if inspect.isclass(factory) and not hasattr(factory, "__dataclass_fields__") else factory
+    try:
+        hints = typing.get_type_hints(target)
+    except Exception:  # unresolvable annotations: no type checks, never a crash
+        return {}
+    hints.pop("return", None)
+    return hints
+
+
+def check_options(factory, options: dict, where: str) -> None:
+    """Raise `InputError` for an option whose value does not fit the factory's annotation."""
+    hints = option_hints(factory)
+    for key, value in options.items():
+        if key in hints and _accepts(value, hints[key]) is False:
+            raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {value!r}")
+
+
+def build_options(options_type, options: dict, where: str):
+    """Build an options dataclass from a case-file table: unknown keys and wrong types are named."""
+    no_unknown_keys(options, set(options_type.__dataclass_fields__), where)
+    check_options(options_type, options, where)
+    return options_type(**options)
