@@ -22,7 +22,7 @@ from oed.errors import InputError
 from oed.fleet import Actuator, Path, Sensor
 from oed.model import PDEModel
 from oed.plugins import create_plugin, registry
-from oed.validate import list_of_tables, no_unknown_keys, number, points, table, vector
+from oed.validate import list_of_tables, no_unknown_keys, number, points, table, text, vector
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
@@ -85,7 +85,7 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         no_unknown_keys(entry, PATH_KEYS | {"name", "sigma"}, where)
         sigma = number(entry.get("sigma", 1.0), f"{where}.sigma", low=0.0, low_open=True)
         path = _path(entry, where, tf, model)
-        sensors.append(Sensor(path, sigma, str(entry.get("name", f"s{j + 1}"))))
+        sensors.append(Sensor(path, sigma, text(entry.get("name", f"s{j + 1}"), f"{where}.name")))
     names = [s.name for s in sensors]
     for j, sensor_name in enumerate(names):
         if names.index(sensor_name) != j:
@@ -98,17 +98,17 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         if "width" in options and options["width"] <= 0:
             raise InputError(f"{where}.width", f"must be > 0, got {options['width']}")
         path = _path(entry, where, tf, model)
-        actuators.append(Actuator(path, str(entry.get("name", f"a{k + 1}")), options))
+        actuators.append(Actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name"), options))
     return Case(
         name=name,
-        title=str(data.get("title", name)),
+        title=text(data.get("title", name), "title"),
         model=model,
         theta=theta,
         horizon=tf,
         sensors=sensors,
         actuators=actuators,
         design=table(data, "design"),
-        source=str(data.get("source", "")),
+        source=text(data["source"], "source") if "source" in data else "",
     )
 
 

@@ -47,6 +47,12 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
             raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
+def text(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(where, f"must be a non-empty string, got {value!r}")
+    return value
+
+
 def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InputError(where, f"must be a finite number, got {value!r}")

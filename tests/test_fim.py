@@ -49,7 +49,7 @@ def test_static_node_sensor_equals_quadrature_of_node_history(model, solution, i
     # an independent rule: the difference is the trapezoid's O(dt^2) error
     by_simpson = simpson(outer, x=t, axis=0)
     relative = np.abs(fim - by_simpson).max() / np.abs(by_simpson).max()
-    assert relative < 1e-3, relative  # measured: 4e-7 .. 9e-6 at nt = 200 (by hand trapezoid: <= 2e-15)
+    assert relative < 5e-5, relative  # measured: 4e-7 .. 9e-6 at nt = 200 (by hand trapezoid: <= 2e-15)
     assert np.abs(fim).max() > 0
 
 

@@ -5,7 +5,10 @@
 - E: -lambda_min(M); minimizing it maximizes the smallest eigenvalue, i.e.
   shrinks the longest axis of the confidence ellipsoid.
 - turing: Turing's measure of conditioning (1/m) ||M||_F ||M^-1||_F, which is
-  >= 1 with equality exactly when M is a multiple of the identity.
+  >= 1 with equality exactly when M is a multiple of the identity. It does not
+  change when M is scaled, so it rewards balance, not amount, of information:
+  on Fig. 2a's setting its optimum has -log det M = 11.8 against 3.68 for the
+  D-optimum. Use it with care, or with a prior FIM.
 """
 
 from __future__ import annotations

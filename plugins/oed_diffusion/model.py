@@ -188,6 +188,9 @@ class Diffusion2D(PDEModel):
             fields[k + 1, 1:] = lu.solve(rhs).T
             f_old = f_new
 
+        if not np.all(np.isfinite(fields[-1])):  # non-finite values persist to the last step
+            raise SolverError(f"the solution overflowed (theta = {theta.tolist()}, horizon {horizon}, "
+                              f"nx = {n}, nt = {nt}): the inputs are far outside the model's useful range")
         full = np.zeros((nt + 1, m + 1, n + 2, n + 2))
         full[:, :, 1:-1, 1:-1] = fields.reshape(nt + 1, m + 1, n, n)
         discretization = Discretization(
