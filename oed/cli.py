@@ -99,7 +99,10 @@ def cmd_run(args) -> int:
     from oed.plotting import plot_design
 
     case = load_case(args.case)
-    out = Path(args.output or Path("results") / case.name)
+    if args.criterion is not None:  # compare criteria on one case without editing it
+        case.design["criterion"] = args.criterion
+        case.title = f"{case.title} [run with criterion {args.criterion}]"
+    out = Path(args.output or Path("results") / (case.name + (f"_{args.criterion}" if args.criterion else "")))
     if out.exists() and not out.is_dir():
         raise InputError("--output", f"{out} is a file; give a folder for the results")
     progress = not args.quiet
@@ -185,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.set_defaults(func=cmd_run)
     return parser
 
