@@ -117,8 +117,11 @@ def cmd_run(args) -> int:
     def save_start(design, report):  # an interrupted run keeps every finished start
         design.save(out / "starts", stem=f"start{report['start']}")
 
+    from oed.plugins import accepts
+
+    extra = {"on_start": save_start} if accepts(optimizer.optimize, "on_start") else {}
     try:
-        design = optimizer.optimize(problem, on_start=save_start)
+        design = optimizer.optimize(problem, **extra)
     except KeyboardInterrupt:
         print(f"oed: interrupted before any start finished; finished starts (if any) are in {out / 'starts'}",
               file=sys.stderr)

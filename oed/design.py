@@ -26,7 +26,7 @@ from oed.evaluation import criteria_values
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 from oed.model import Box, Solution
-from oed.plugins import create_plugin, registry
+from oed.plugins import accepts, create_plugin, registry
 from oed.validate import list_of_tables, matrix, no_unknown_keys, number, vector
 from oed.validate import table as validate_table
 from oed.vehicles import VehicleDynamics
@@ -37,7 +37,7 @@ def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_i
     inside = region.contains(starts)
     for j in np.flatnonzero(~inside):
         raise InputError(f"sensors[{j}]", f"start {starts[j].tolist()} lies outside the admissible "
-                         f"region {list(region.lower)}..{list(region.upper)}")
+                         f"region {region}")
     for k, (centre, radius) in enumerate(keep_out):
         if not (math.isfinite(radius) and radius > 0):
             raise InputError(f"design.keep_out[{k}].radius", f"must be a number > 0, got {radius}")
@@ -45,7 +45,7 @@ def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_i
             for j, p in enumerate(starts):
                 if np.linalg.norm(p - np.asarray(centre)) < radius:
                     raise InputError(f"sensors[{j}]", f"start {p.tolist()} lies inside keep-out disc {k} "
-                                     f"(centre {list(centre)}, radius {radius})")
+                                     f"(centre {[float(c) for c in centre]}, radius {radius})")
     r = min_distance
     if not (math.isfinite(r) and r >= 0):
         raise InputError("design.min_distance", f"must be a number >= 0, got {r}")
@@ -95,7 +95,7 @@ class SensorDesignProblem:
                   and np.all(np.array(self.region.upper) <= np.array(self.domain.upper))
                   and np.all(np.array(self.region.lower) < np.array(self.region.upper))):
             raise InputError("design.region", f"must be a non-empty box inside the domain "
-                             f"{list(self.domain.lower)}..{list(self.domain.upper)}")
+                             f"{self.domain}")
         if self.criterion not in registry().entries["criteria"]:
             raise InputError("design.criterion", f"unknown criterion '{self.criterion}'; installed: "
                              f"{', '.join(registry().names('criteria'))}")
@@ -235,7 +235,7 @@ def design_settings(case) -> dict:
         if not (np.all(lower >= np.array(domain.lower)) and np.all(upper <= np.array(domain.upper))
                 and np.all(lower < upper)):
             raise InputError("design.region", f"must be a non-empty box (lower < upper) inside the domain "
-                             f"{list(domain.lower)}..{list(domain.upper)}, got {lower.tolist()}..{upper.tolist()}")
+                             f"{domain}, got {lower.tolist()}..{upper.tolist()}")
         region = Box(tuple(lower), tuple(upper))
     min_distance = number(table.get("min_distance", 0.0), "design.min_distance", low=0.0)
     m = len(case.model.parameters)
@@ -286,5 +286,6 @@ def optimizer_from_case(case, progress: bool = True):
     """
     options = dict(validate_table(case.design, "transcription", where="design"))
     name = options.pop("name", "pyomo_dae")
-    options.setdefault("progress", progress)
+    if accepts(registry().get("transcriptions", name, "design.transcription.name").factory, "progress"):
+        options.setdefault("progress", progress)
     return create_plugin("transcriptions", name, "design.transcription", options)

@@ -61,7 +61,7 @@ class Path:
             k = int(np.argmax(outside))
             raise InputError(
                 field_name,
-                f"point {self.points[k].tolist()} lies outside the region {list(region.lower)}..{list(region.upper)}",
+                f"point {self.points[k].tolist()} lies outside the region {region}",
             )
 
 

@@ -56,7 +56,12 @@ def oed_vehicles():
 def oed_transcriptions():
     """Return {name: factory}; ``factory(**options)`` builds a trajectory optimizer.
 
-    The optimizer has ``optimize(problem) -> Design`` (see `oed.design`).
+    ``options`` are the case file's ``[design.transcription]`` table, plus
+    ``progress`` (bool: messages on stderr while it works) when the factory
+    accepts it. The optimizer has ``optimize(problem, on_start=None) -> Design``
+    (see `oed.design`); if it accepts ``on_start``, it calls
+    ``on_start(design, report)`` after each start, so that an interrupted run
+    keeps what it finished. Both extras are optional for a plugin.
     """
 
 

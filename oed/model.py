@@ -38,6 +38,13 @@ class Box:
     lower: tuple[float, ...]
     upper: tuple[float, ...]
 
+    def __post_init__(self):
+        object.__setattr__(self, "lower", tuple(float(v) for v in self.lower))
+        object.__setattr__(self, "upper", tuple(float(v) for v in self.upper))
+
+    def __str__(self) -> str:
+        return f"{list(self.lower)}..{list(self.upper)}"
+
     @property
     def dim(self) -> int:
         return len(self.lower)

@@ -79,6 +79,15 @@ class Registry:
         return sorted(self.entries[kind])
 
 
+def accepts(function, name: str) -> bool:
+    """Whether `function` takes a keyword argument `name` (or any keyword)."""
+    try:
+        parameters = inspect.signature(function).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+
+
 def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
     """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field."""
     from oed.errors import InputError
@@ -88,10 +97,10 @@ def create_plugin(kind: str, name: str, where: str, options: dict | None = None)
     entry = registry().get(kind, name, f"{where}.name")
     try:
         parameters = inspect.signature(entry.factory).parameters
-    except (TypeError, ValueError):
-        parameters = {}
-    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
-    if parameters and not takes_any:
+    except (TypeError, ValueError):  # no signature to check against (some builtins)
+        parameters = None
+    takes_any = parameters is not None and any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    if parameters is not None and not takes_any:
         for key in options:
             if key not in parameters:
                 allowed = ", ".join(k for k in parameters if k != "self") or "none"

@@ -277,3 +277,13 @@ def test_default_grid_within_half_percent_of_converged(paper_fims):
     relative = np.abs(default - converged) / np.abs(converged)
     # measured at nx=40, nt=80: M11 -0.63%, which is why the default is finer
     assert np.max(relative) <= 5e-3, relative
+
+
+def test_boundary_values_are_the_dirichlet_data_exactly():
+    solution = Diffusion2D(nx=10, nt=10).solve()
+    edge = np.array([[0.0, 0.3], [1.0, 0.7], [0.4, 0.0], [0.6, 1.0], [0.0, 0.0]])
+    values = solution.evaluate(edge, np.full(len(edge), 0.5))
+    assert np.all(values.y == 0.0) and np.all(values.g == 0.0)
+    # so a sensor on the boundary learns nothing: its FIM is exactly singular, not 1e-33
+    fim = fisher_information(solution, [Sensor(Path.static([0.0, 0.5]))])
+    assert np.all(fim == 0.0)

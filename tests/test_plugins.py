@@ -241,3 +241,42 @@ def test_plugin_with_misspelt_hook_name_is_named(extra_entry_point):
         oed.plugins.discover()
     assert "oed_criterion" in str(info.value)  # the misspelt hook
     assert "'misspelt" in str(info.value)  # the entry point
+
+
+# -- a third party's transcription, written to the hook's contract only --------------
+
+STAY_PUT = """\
+[model]
+name = "diffusion2d"
+nx = 12
+nt = 12
+
+[[sensors]]
+static = [0.3, 0.4]
+
+[[sensors]]
+static = [0.7, 0.2]
+
+[design.transcription]
+name = "stay_put"
+"""
+
+
+def test_installed_transcription_runs_through_oed_run(demo_site, tmp_path):
+    case = tmp_path / "stay.toml"
+    case.write_text(STAY_PUT)
+    run = _run(["-m", "oed.cli", "run", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    assert run.returncode == 0, run.stderr
+    evaluate = _run(["-m", "oed.cli", "evaluate", str(case), "--json"], site=demo_site)
+    assert evaluate.returncode == 0, evaluate.stderr
+    # sensors kept at their starts: the run's high-fidelity re-check is `oed evaluate` of the case
+    np.testing.assert_allclose(json.loads(run.stdout)["fim_hifi"], json.loads(evaluate.stdout)["fim"], rtol=1e-12)
+
+
+def test_option_to_a_transcription_without_options_names_the_field(demo_site, tmp_path):
+    case = tmp_path / "stay.toml"
+    case.write_text(STAY_PUT + "nfe = 3\n")
+    run = _run(["-m", "oed.cli", "run", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == [
+        "oed: error: design.transcription.nfe: unknown option of transcription 'stay_put'; allowed: none"]

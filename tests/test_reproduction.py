@@ -87,5 +87,5 @@ def test_fig2b_free_starts_and_the_shared_trajectory(fig2a, fig2b):
     best = min((r for r in fig2b["starts"] if r["optimal"]), key=lambda r: r["criterion_hifi"])
     shared = min(sharing, key=lambda r: r["criterion_hifi"])
     gap_default = shared["criterion_hifi"] - best["criterion_hifi"]  # measured 7.7e-3
-    gap_fine = fine_d(shared["start"]) - fine_d(best["start"])  # measured 7.9e-3 at 160 x 320
+    gap_fine = fine_d(shared["start"]) - fine_d(best["start"])  # measured 7.9e-3 (3.53835 - 3.53047)
     assert gap_default > 0 and gap_fine > 0.5 * gap_default

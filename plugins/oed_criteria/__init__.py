@@ -135,7 +135,7 @@ class EOptimal(Criterion):
     description = "-lambda_min(M) (maximizes the smallest eigenvalue)"
 
     def value(self, fim):
-        return -float(np.linalg.eigvalsh(fim)[0])
+        return 0.0 - float(np.linalg.eigvalsh(fim)[0])  # 0.0 - : never print "-0"
 
     def gradient(self, fim):
         # Exact where the smallest eigenvalue is simple.

@@ -236,6 +236,9 @@ class DiffusionSolution(Solution):
         block = (1 - w)[:, None, None, None] * self._coef[k[:, None, None], idx1, idx2]
         block += w[:, None, None, None] * self._coef[(k + 1)[:, None, None], idx1, idx2]
         values = np.einsum("pa,pb,pabf->pf", b1, b2, block)
+        # Dirichlet data: y = g = 0 on the boundary exactly, not up to the spline's roundoff
+        # (which would make a boundary sensor's FIM 1e-33 instead of singular)
+        values[np.any((x <= 0.0) | (x >= 1.0), axis=1)] = 0.0
         out = FieldValues(y=values[:, 0], g=values[:, 1:])
         if gradient:
             d1 = np.einsum("pa,pb,pabf->pf", db1, b2, block) * n

@@ -1,4 +1,4 @@
-"""A third-party `oed` plugin for the tests: the criterion "G".
+"""A third-party `oed` plugin for the tests: the criterion "G" and the transcription "stay_put".
 
 G(M) = lambda_max(M^-1) = 1 / lambda_min(M), the largest variance of a linear
 combination of the estimates with unit coefficients (the longest axis of the
@@ -11,6 +11,7 @@ import numpy as np
 
 from oed import hookimpl
 from oed.criteria import Criterion
+from oed.design import Design
 
 
 class GLike(Criterion):
@@ -34,3 +35,22 @@ class GLike(Criterion):
 @hookimpl
 def oed_criteria():
     return {"G": GLike}
+
+
+class StayPut:
+    """Keeps every sensor at its start: the smallest transcription the contract allows."""
+
+    def __init__(self):  # no options, no progress flag
+        pass
+
+    def optimize(self, problem):  # no on_start
+        times = np.array([0.0, problem.horizon])
+        positions = np.repeat(problem.initial_positions[:, None, :], 2, axis=1)
+        return Design.from_trajectories(problem, problem.hifi_fim(times, positions), status="not optimized",
+                                        optimal=True, iterations=0, times=times, positions=positions,
+                                        controls=np.zeros((len(positions), 2, 0)), states=positions)
+
+
+@hookimpl
+def oed_transcriptions():
+    return {"stay_put": StayPut}
