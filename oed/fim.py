@@ -32,6 +32,28 @@ def fisher_information(solution: Solution, sensors: Sequence[Sensor]) -> np.ndar
     return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
 
 
+def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """FIM of stationary sensors at `points` (N, d) and its derivative in each coordinate.
+
+    Returns M (m, m), as `fisher_information` computes it, and dM (N, d, m, m) with
+    dM[j, k] = (1/sigma_j^2) int (dg/dx_k g^T + g dg/dx_k^T) dt at x_j, by the same rule.
+    """
+    t = np.asarray(solution.times, dtype=float)
+    weights = np.zeros(t.size)
+    weights[:-1] += np.diff(t) / 2
+    weights[1:] += np.diff(t) / 2
+    points = np.atleast_2d(np.asarray(points, dtype=float))
+    n, d = points.shape
+    values = solution.evaluate(np.tile(points, (t.size, 1)), np.repeat(t, n), gradient=True)
+    m = values.g.shape[-1]
+    g = values.g.reshape(t.size, n, m)
+    dg = values.dg.reshape(t.size, n, m, d)
+    precision = 1.0 / np.asarray(sigmas, dtype=float) ** 2
+    fim = np.einsum("t,j,tja,tjb->ab", weights, precision, g, g)
+    half = np.einsum("t,j,tjak,tjb->jkab", weights, precision, dg, g)
+    return fim, half + half.transpose(0, 1, 3, 2)
+
+
 def svec(a: np.ndarray) -> np.ndarray:
     """Stack the lower triangle column by column (eq. 32): A11, A21, ..., Am1, A22, ..."""
     a = np.asarray(a)

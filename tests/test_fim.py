@@ -148,3 +148,20 @@ def test_sensor_sigma_must_be_positive(sigma):
         Sensor(Path.static([0.5, 0.5]), sigma, name="s1")
     assert "sigma" in str(info.value)
     assert info.value.field == "s1.sigma"
+
+
+def test_static_fim_gradient_matches_central_differences(solution):
+    from oed.fim import static_fim_and_gradient
+
+    points, sigmas, h = np.array([[0.3, 0.4], [0.7, 0.2]]), np.array([1.0, 0.5]), 1e-6
+    fim, dfim = static_fim_and_gradient(solution, points, sigmas)
+    direct = fisher_information(solution, [Sensor(Path.static(p), s) for p, s in zip(points, sigmas)])
+    np.testing.assert_allclose(fim, direct, rtol=1e-12)
+    for j in range(2):
+        for k in range(2):
+            step = np.zeros_like(points)
+            step[j, k] = h
+            fd = (static_fim_and_gradient(solution, points + step, sigmas)[0]
+                  - static_fim_and_gradient(solution, points - step, sigmas)[0]) / (2 * h)
+            # measured 5e-11 .. 2e-10: the O(h^2) truncation of the quotient
+            np.testing.assert_allclose(dfim[j, k], fd, atol=1e-7 * np.abs(fd).max())

@@ -68,7 +68,8 @@ def designs(model, solution):
     out = {}
     for criterion in ("D", "A", "E"):
         calls = []
-        design = StaticConvexDesigner(progress=False).optimize(
+        # on the grid: these tests check the relaxation and the rounding
+        design = StaticConvexDesigner(progress=False, refine=False).optimize(
             make_problem(model, solution, criterion), on_start=lambda d, r: calls.append((d, r)))
         out[criterion] = (design, calls)
     return out
@@ -234,3 +235,26 @@ def test_case_file(solution):
     problem = problem_from_case(case, solution)
     assert problem.criterion == "D" and not problem.fixed_initial and len(problem.sigmas) == 3
     np.testing.assert_array_equal(problem.sigmas, 1.0)
+
+
+@pytest.mark.parametrize("criterion", ["D", "A"])
+def test_off_grid_refinement_reaches_a_stationary_point(model, solution, designs, criterion):
+    grid_design, _ = designs[criterion]
+    design = StaticConvexDesigner(progress=False).optimize(make_problem(model, solution, criterion))
+    refine = design.info["relaxation"]["refine"]
+    assert refine["success"], refine
+    assert refine["psi_grid"] == pytest.approx(grid_design.criteria_hifi[criterion], rel=1e-12)
+    assert design.criteria_hifi[criterion] <= grid_design.criteria_hifi[criterion]
+    assert design.criteria_hifi[criterion] == pytest.approx(refine["psi_refined"], rel=1e-12)
+    # first-order optimality, checked by central differences of the criterion of eq. 8:
+    # zero derivative in every coordinate not held at a bound of the region
+    points, h = design.positions[:, 0].copy(), 1e-5
+    for j in range(N):
+        for k in range(2):
+            if min(points[j, k], 1 - points[j, k]) < 1e-6:
+                continue
+            step = np.zeros_like(points)
+            step[j, k] = h
+            up, down = (criteria_values(fisher_information(solution, [Sensor(Path.static(p)) for p in q]),
+                                        [criterion])[criterion] for q in (points + step, points - step))
+            assert abs(up - down) / (2 * h) < 1e-3 * max(1.0, abs(design.criteria_hifi[criterion])), (j, k)

@@ -23,7 +23,10 @@ its information (cf. Fig. 2b); `max_per_point` caps it.
 Rounding: Pukelsheim & Rieder's efficient apportionment of N w over the support
 (w_k > 1e-3 N), then (option `polish`) a steepest-descent exchange: one sensor
 at a time moves to the candidate that lowers the criterion most, until none
-does. The design returned is the rounded one; its criterion is re-evaluated
+does; then (option `refine`) a local gradient method moves the points off the
+grid (L-BFGS-B in the region, SLSQP with keep-out discs), with the exact
+gradient of the criterion through the spatial derivatives of g. The design
+returned is the refined one (the rounded one with `refine = false`); its criterion is re-evaluated
 with the high-fidelity FIM (eq. 8 through the real solution) like any other
 transcription's. `Design.optimal` is the conic solver's word on the
 relaxation; the relaxation's bound and the rounding loss are in
@@ -62,6 +65,7 @@ class StaticOptions:
     progress: bool = True
     max_per_point: int | None = None  # at most this many sensors at one point (default: no cap)
     polish: bool = True  # exchange polish of the rounded design
+    refine: bool = True  # then move the points off the grid by a local gradient method
 
     def __post_init__(self):
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
@@ -70,7 +74,7 @@ class StaticOptions:
                                                or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
             raise InputError("design.transcription.max_per_point",
                              f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
-        for name in ("progress", "polish"):
+        for name in ("progress", "polish", "refine"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"design.transcription.{name}", f"must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.solver, str) or not self.solver:
@@ -206,8 +210,20 @@ class StaticConvexDesigner:
             idx, moves = exchange_polish(crit, fims, prior, prec, idx, opts.max_per_point)
         timings["rounding"] = time.perf_counter() - clock
 
-        clock = time.perf_counter()
         located = points[idx]
+        psi_grid = float(_batch_values(crit, (prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
+        self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{crit} {_fmt(psi_apportioned)} apportioned, "
+                  f"{_fmt(psi_grid)} polished; loss {_fmt(psi_grid - psi_relaxed)}, "
+                  f"efficiency {_fmt(_efficiency(crit, psi_relaxed, psi_grid, m))}")
+        refined = None
+        if opts.refine:
+            clock = time.perf_counter()
+            located, refined = refine_off_grid(problem, located, prior)
+            timings["refine"] = time.perf_counter() - clock
+            self._say(f"off-grid refinement ({refined['method']}): {refined['message']}, {refined['iterations']} "
+                      f"iterations, Psi_{crit} {_fmt(refined['psi_grid'])} -> {_fmt(refined['psi_refined'])}")
+
+        clock = time.perf_counter()
         positions = np.repeat(located[:, None, :], 2, axis=1)
         design = Design.from_trajectories(
             problem, fim_relaxed, status=status, optimal=optimal, iterations=iterations,
@@ -218,6 +234,8 @@ class StaticConvexDesigner:
         psi = design.criteria_hifi[crit]
         fim_grid = prior + np.einsum("j,jab->ab", prec, fims[idx])
         fim_check = float(np.abs(design.fim_hifi - fim_grid).max() / np.abs(design.fim_hifi).max())
+        if refined is not None:  # the check compares the grid design, which has moved
+            fim_check = None
 
         listed = np.flatnonzero(w > REPORT_TOL * n)
         listed = listed[np.argsort(-w[listed])]
@@ -226,8 +244,8 @@ class StaticConvexDesigner:
             "psi_relaxed": psi_relaxed,
             "psi_apportioned": psi_apportioned,
             "psi_design": psi,
-            "rounding_loss": None if psi is None else psi - psi_relaxed,
-            "efficiency": _efficiency(crit, psi_relaxed, psi, m),
+            "rounding_loss": None if psi_grid is None else psi_grid - psi_relaxed,  # on the grid, after polish
+            "efficiency": _efficiency(crit, psi_relaxed, psi_grid, m),
             "support": [{"point": [round(float(c), 10) for c in points[i]], "weight": float(w[i])} for i in listed],
             "equivalence": equivalence_check(crit, unit, u, prior / scale, dual, cap),
             "solver": solver,
@@ -238,16 +256,16 @@ class StaticConvexDesigner:
             "max_per_point": opts.max_per_point,
             "polish_moves": moves,
             "fim_check": fim_check,  # rounded design: candidate-grid FIM vs high-fidelity re-evaluation
+            "refine": refined,
             "note": "weights are sensor counts (sum N, relaxed); `optimal` is the conic solver's word on the "
-                    "relaxation; psi_relaxed bounds every stationary design on the grid",
+                    "relaxation; psi_relaxed bounds every stationary design on the grid (the off-grid "
+                    "refinement may go below it)",
         }
         if notes:
             relaxation["solver_note"] = notes
         design.info["relaxation"] = relaxation
         design.timings = timings
-        self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{crit} {_fmt(psi_apportioned)} apportioned, "
-                  f"{_fmt(psi)} final (high fidelity); loss {_fmt(relaxation['rounding_loss'])}, "
-                  f"efficiency {_fmt(relaxation['efficiency'])}")
+        self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
         report = {"start": 0, "status": status, "optimal": optimal, "iterations": iterations,
                   "criterion_nlp": design.criteria_nlp[crit], "criterion_hifi": psi,
                   "solver_seconds": round(timings["convex_solve"], 3)}
@@ -309,6 +327,61 @@ class StaticConvexDesigner:
 
 
 # -- rounding ---------------------------------------------------------------------------
+
+def refine_off_grid(problem: SensorDesignProblem, points: np.ndarray, prior: np.ndarray):
+    """Move N stationary sensors off the grid to a local optimum of the criterion.
+
+    The criterion of M(x) + prior and its exact gradient (chain rule through
+    `oed.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
+    SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
+    report; the points are kept if the local method makes things worse.
+    """
+    from scipy.optimize import minimize
+
+    from oed.fim import static_fim_and_gradient
+    from oed.plugins import registry
+
+    criterion = registry().create("criteria", problem.criterion, "design.criterion")
+    n, d = points.shape
+    lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
+
+    z0 = points.ravel().astype(float)
+    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas)[0] + prior
+    # a ridge far below the design's information keeps trial points of the line search
+    # where M is singular (e.g. on the Dirichlet boundary) finite and informative
+    ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
+
+    def value_and_gradient(z, ridge=ridge):
+        fim, dfim = static_fim_and_gradient(problem.solution, z.reshape(n, d), problem.sigmas)
+        fim = fim + prior + ridge
+        return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
+
+    psi_grid = float(criterion.value(fim0))
+    bounds = [(lo[k], hi[k]) for _ in range(n) for k in range(d)]
+    keep_out = tuple(getattr(problem, "keep_out", ()))
+    if keep_out:
+        constraints = [{"type": "ineq", "fun": lambda z, j=j, c=np.asarray(c, float), r=r:
+                        float(np.sum((z.reshape(n, d)[j] - c) ** 2) - r**2)}
+                       for j in range(n) for c, r in keep_out]
+        result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
+                          constraints=constraints, options={"maxiter": 200, "ftol": 1e-12})
+    else:
+        result = minimize(value_and_gradient, z0, jac=True, method="L-BFGS-B", bounds=bounds,
+                          options={"maxiter": 200, "gtol": 1e-9})
+    z = np.clip(result.x, np.tile(lo, n), np.tile(hi, n))
+    psi = value_and_gradient(z, ridge=0.0)[0]
+    kept = psi <= psi_grid
+    report = {
+        "method": "SLSQP" if keep_out else "L-BFGS-B",
+        "success": bool(result.success),
+        "message": str(result.message),
+        "iterations": int(result.nit),
+        "psi_grid": psi_grid,
+        "psi_refined": psi if kept else psi_grid,
+        "max_move": float(np.abs(z - z0).max()) if kept else 0.0,
+    }
+    return (z.reshape(n, d) if kept else points), report
+
 
 def efficient_rounding(w: np.ndarray, n: int, cap: int | None = None) -> np.ndarray:
     """Integer counts (sum n) from weights w (sum n): Pukelsheim & Rieder (1992), Biometrika 79, 763-770.
