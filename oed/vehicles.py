@@ -45,6 +45,14 @@ class VehicleDynamics(ABC):
     def rhs(self, state: Sequence[Any], control: Sequence[Any], math: Any = np) -> list[Any]:
         """ds/dt as a list, one entry per state; `math` provides sin, cos."""
 
+    def first_guess_control(self) -> np.ndarray:
+        """Constant control of the first start (default zero: at rest).
+
+        A vehicle whose dynamics are degenerate at zero control (a unicycle at
+        v = 0 cannot tell its heading) returns a moving one instead.
+        """
+        return np.zeros(len(self.control_names))
+
     def initial_state(self, position: Sequence[float]) -> np.ndarray:
         """A state at rest at `position` (other states zero)."""
         s = np.zeros(len(self.state_names))

@@ -40,7 +40,7 @@ class TrajectoryOptions:
     scheme: str = "LAGRANGE-RADAU"
     surrogate_tolerance: float = 2e-3  # relative error of the (compressed) Chebyshev fit of g
     degree: int = 0  # fixed surrogate degree (0: the lowest meeting the tolerance)
-    starts: int = 4  # multi-start: the given start at rest plus random ones
+    starts: int = 4  # multi-start: the given start (at rest) plus random ones
     seed: int = 0
     solver: str = "casadi-ipopt"
     max_iter: int = 1000
@@ -229,14 +229,15 @@ class SensorTrajectoryOptimizer:
     # -- initial guesses -----------------------------------------------------------
 
     def starts(self, problem: SensorDesignProblem):
-        """Start 0: the given starts at rest; then random constant controls (and random free starts)."""
+        """Start 0: the given starts with the vehicle's first-guess control (at rest for integrators);
+        then random constant controls (and random free starts)."""
         rng = np.random.default_rng(self.options.seed)
         cb = problem.vehicle.control_bounds
         lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
         n, nu = len(problem.initial_positions), len(cb.lower)
         for k in range(self.options.starts):
             if k == 0:
-                yield problem.initial_positions.copy(), np.zeros((n, nu))
+                yield problem.initial_positions.copy(), np.tile(problem.vehicle.first_guess_control(), (n, 1))
                 continue
             starts = problem.initial_positions.copy()
             if not problem.fixed_initial:

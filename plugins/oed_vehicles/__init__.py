@@ -79,6 +79,10 @@ class DifferentialDrive(VehicleDynamics):
         low = -self.max_speed if self.reverse else 0.0
         return Bounds((low, -self.max_turn_rate), (self.max_speed, self.max_turn_rate))
 
+    def first_guess_control(self):
+        # at v = 0 the heading does not enter the dynamics and Ipopt stalls; drive ahead at half speed
+        return np.array([self.max_speed / 2, 0.0])
+
     def rhs(self, state, control, math=np):
         return [control[0] * math.cos(state[2]), control[0] * math.sin(state[2]), control[1]]
 
