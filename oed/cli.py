@@ -162,10 +162,24 @@ def cmd_run(args) -> int:
               f"({info.get('solver', '?')})")
     for key, value in info.items():
         if key not in ("surrogate", "collocation", "nlp_size", "solver", "spread"):
-            print(f"{key}: {value}")
+            _print_info(key, value)
     print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in design.timings.items()))
     print("wrote " + ", ".join(str(v) for v in files.values()))
     return 0
+
+
+def _print_info(key: str, value) -> None:
+    """A plugin's extra report, one line per table; lists are left to design.json."""
+    if not isinstance(value, dict):
+        print(f"{key}: {value}")
+        return
+    scalars = [f"{k} {_fmt(v) if isinstance(v, float) else v}" for k, v in value.items()
+               if v is None or isinstance(v, (str, int, float, bool))]
+    if scalars:
+        print(f"{key}: " + ", ".join(scalars))
+    for k, v in value.items():
+        if isinstance(v, dict):
+            _print_info(f"{key}.{k}", v)
 
 
 def _fmt(value) -> str:

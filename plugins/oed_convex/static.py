@@ -162,7 +162,7 @@ class StaticConvexDesigner:
         """Relax, solve, round; `on_start(design, report)` is called once with the result."""
         self.check(problem)
         opts, crit = self.options, problem.criterion
-        timings = {}
+        timings = {"pde": problem.pde_seconds}
         n = len(problem.sigmas)
         m = len(problem.solution.parameter_names)
         prec = 1.0 / problem.sigmas**2
