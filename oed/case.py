@@ -101,14 +101,14 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         actuators.append(Actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name"), options))
     return Case(
         name=name,
-        title=text(data.get("title", name), "title"),
+        title=text(data.get("title", name), "title", empty=True) or name,
         model=model,
         theta=theta,
         horizon=tf,
         sensors=sensors,
         actuators=actuators,
         design=table(data, "design"),
-        source=text(data["source"], "source") if "source" in data else "",
+        source=text(data["source"], "source", empty=True) if "source" in data else "",
     )
 
 

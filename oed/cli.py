@@ -40,8 +40,8 @@ def _load(path: str, sensors_needed: bool = False):
     case = load_case(path)
     if sensors_needed and not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
-    if case.design:
-        design_settings(case)
+    if case.design:  # the table alone: whether its solver is installed matters to `oed run` only
+        design_settings(case, geometry=False)
         optimizer_from_case(case, progress=False)
     return case
 
@@ -107,6 +107,9 @@ def cmd_run(args) -> int:
         raise InputError("--output", f"{out} is a file; give a folder for the results")
     progress = not args.quiet
     optimizer = optimizer_from_case(case, progress=progress)
+    reason = getattr(optimizer, "unavailable_reason", lambda: None)()
+    if reason:  # before the PDE solve
+        raise InputError("design.transcription.solver", reason)
     problem = problem_from_case(case, progress=progress)
     solution = problem.solution
     try:
@@ -169,12 +172,12 @@ def cmd_run(args) -> int:
 
 
 def _print_info(key: str, value) -> None:
-    """A plugin's extra report, one line per table; lists are left to design.json."""
+    """A plugin's extra report, one line per table; lists inside tables are left to design.json."""
     if not isinstance(value, dict):
         print(f"{key}: {value}")
         return
-    scalars = [f"{k} {_fmt(v) if isinstance(v, float) else v}" for k, v in value.items()
-               if v is None or isinstance(v, (str, int, float, bool))]
+    scalars = [f"{k} {_fmt(float(v)) if isinstance(v, (float, np.floating)) else v}" for k, v in value.items()
+               if v is None or isinstance(v, (str, int, float, bool, np.generic))]
     if scalars:
         print(f"{key}: " + ", ".join(scalars))
     for k, v in value.items():

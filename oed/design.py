@@ -67,6 +67,13 @@ def check_geometry(starts: np.ndarray, region: Box, min_distance: float, fixed_i
                                      f"{j} are only {d:.4g} apart")
 
 
+def check_prior(prior, m: int) -> np.ndarray:
+    prior = np.asarray(prior, dtype=float)
+    if prior.shape != (m, m) or not np.allclose(prior, prior.T) or np.linalg.eigvalsh(prior)[0] < -1e-12:
+        raise InputError("design.prior_fim", f"must be a symmetric positive semidefinite {m}x{m} matrix")
+    return prior
+
+
 @dataclass
 class SensorDesignProblem:
     solution: Solution
@@ -103,12 +110,8 @@ class SensorDesignProblem:
             if not sigma > 0:
                 raise InputError(f"sensors[{j}].sigma", f"must be > 0, got {sigma}")
         check_geometry(self.initial_positions, self.region, self.min_distance, self.fixed_initial, self.keep_out)
-        m = len(self.solution.parameter_names)
         if self.prior_fim is not None:
-            prior = np.asarray(self.prior_fim, dtype=float)
-            if prior.shape != (m, m) or not np.allclose(prior, prior.T) or np.linalg.eigvalsh(prior)[0] < -1e-12:
-                raise InputError("design.prior_fim", f"must be a symmetric positive semidefinite {m}x{m} matrix")
-            self.prior_fim = prior
+            self.prior_fim = check_prior(self.prior_fim, len(self.solution.parameter_names))
 
     @property
     def horizon(self) -> float:
@@ -209,11 +212,15 @@ DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep
                "transcription"}
 
 
-def design_settings(case) -> dict:
-    """Everything of a case file's [design] table but the PDE solution, validated (docs/case-files.md)."""
+def design_settings(case, geometry: bool = True) -> dict:
+    """Everything of a case file's [design] table but the PDE solution, validated (docs/case-files.md).
+
+    `geometry=False` checks the table alone (keys, names, types), not whether the
+    case's sensors make a feasible start: `oed evaluate` and `oed plot` do that.
+    """
     table = case.design
     no_unknown_keys(table, DESIGN_KEYS, "design")
-    if not case.sensors:
+    if geometry and not case.sensors:
         raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
     criterion = table.get("criterion", "D")
     if not isinstance(criterion, str) or criterion not in registry().entries["criteria"]:
@@ -239,15 +246,16 @@ def design_settings(case) -> dict:
         region = Box(tuple(lower), tuple(upper))
     min_distance = number(table.get("min_distance", 0.0), "design.min_distance", low=0.0)
     m = len(case.model.parameters)
-    prior = None if "prior_fim" not in table else matrix(table["prior_fim"], "design.prior_fim", (m, m))
+    prior = None if "prior_fim" not in table else check_prior(matrix(table["prior_fim"], "design.prior_fim", (m, m)), m)
     keep_out = []
     for k, disc in enumerate(list_of_tables(table, "keep_out", where="design")):
         where = f"design.keep_out[{k}]"
         no_unknown_keys(disc, {"centre", "radius"}, where)
         keep_out.append((tuple(vector(disc.get("centre"), f"{where}.centre", dim)),
                          number(disc.get("radius"), f"{where}.radius", low=0.0, low_open=True)))
-    starts_xy = np.array([s.path.position([0.0])[0] for s in case.sensors])
-    check_geometry(starts_xy, region, min_distance, starts == "fixed", keep_out)
+    starts_xy = np.array([s.path.position([0.0])[0] for s in case.sensors]).reshape(-1, dim)
+    if geometry:
+        check_geometry(starts_xy, region, min_distance, starts == "fixed", keep_out)
     return dict(
         domain=domain,
         vehicle=vehicle,

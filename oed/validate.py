@@ -47,9 +47,9 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
             raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
-def text(value: Any, where: str) -> str:
-    if not isinstance(value, str) or not value.strip():
-        raise InputError(where, f"must be a non-empty string, got {value!r}")
+def text(value: Any, where: str, empty: bool = False) -> str:
+    if not isinstance(value, str) or (not empty and not value.strip()):
+        raise InputError(where, f"must be a {'' if empty else 'non-empty '}string, got {value!r}")
     return value
 
 
@@ -111,12 +111,17 @@ def _accepts(value: Any, hint: Any) -> bool | None:
         verdicts = [_accepts(value, h) for h in typing.get_args(hint)]
         if any(v for v in verdicts):
             return True
-        return None if all(v is None for v in verdicts) else False
+        return None if any(v is None for v in verdicts) else False  # a branch we cannot check: no verdict
     if origin in (list, tuple, Sequence, typing.Sequence):
-        args = [a for a in typing.get_args(hint) if a is not Ellipsis] or [Any]
+        args = typing.get_args(hint)
         if not isinstance(value, (list, tuple)):
             return False
-        verdicts = [_accepts(v, args[0]) for v in value]
+        if origin is tuple and args and Ellipsis not in args:  # tuple[A, B]: one type per position
+            if len(value) != len(args):
+                return False
+            verdicts = [_accepts(v, a) for v, a in zip(value, args)]
+        else:
+            verdicts = [_accepts(v, args[0] if args else Any) for v in value]
         return None if any(v is None for v in verdicts) else all(verdicts)
     return None
 
@@ -129,8 +134,16 @@ def _describe(hint: Any) -> str:
         known = [_describe(h) for h in typing.get_args(hint) if h is not type(None) and _describe(h)]
         return " or ".join(known)
     if origin in (list, tuple, Sequence, typing.Sequence):
-        inner = _describe(typing.get_args(hint)[0]) if typing.get_args(hint) else "value"
-        return f"an array of {inner.removeprefix('a ').removeprefix('an ')}s" if inner else ""
+        args = typing.get_args(hint)
+        if origin is tuple and args and Ellipsis not in args:
+            parts = [_describe(a) for a in args]
+            return f"an array [{', '.join(parts)}]" if all(parts) else ""
+        inner = _describe(args[0]) if args else "a value"
+        if not inner:
+            return ""
+        inner = inner.removeprefix("a ").removeprefix("an ")
+        plural = "arrays" + inner[len("array"):] if inner.startswith("array ") else inner + "s"
+        return f"an array of {plural}"
     return ""
 
 

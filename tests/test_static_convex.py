@@ -218,8 +218,10 @@ def test_refusals(model, solution):
         with pytest.raises(InputError) as err:
             StaticConvexDesigner(**{key: value})
         assert err.value.field == f"design.transcription.{key}"
+    missing = StaticConvexDesigner(solver="NO_SUCH_SOLVER", progress=False)
+    assert "not installed" in missing.unavailable_reason()  # `oed run` asks before solving the PDE
     with pytest.raises(InputError) as err:
-        StaticConvexDesigner(solver="NO_SUCH_SOLVER")
+        missing.optimize(make_problem(model, solution, "D"))
     assert err.value.field == "design.transcription.solver"
     fixed = make_problem(model, solution, "D")
     fixed.fixed_initial = True

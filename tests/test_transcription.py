@@ -255,7 +255,16 @@ def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solutio
 
 
 @pytest.mark.skipif(shutil.which("ipopt") is not None, reason="an ipopt executable is on the PATH")
-def test_an_unavailable_solver_is_refused_before_any_work():
-    with pytest.raises(InputError) as info:
-        SensorTrajectoryOptimizer(solver="ipopt")
-    assert info.value.field == "design.transcription.solver" and "PATH" in info.value.message
+def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys):
+    optimizer = SensorTrajectoryOptimizer(solver="ipopt")  # a valid choice, just not runnable here
+    assert "PATH" in optimizer.unavailable_reason()
+
+    path = tmp_path / "ipopt.toml"
+    path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
+                    '[design.transcription]\nsolver = "ipopt"\n')
+    assert main(["evaluate", str(path)]) == 0  # evaluate does not need the solver
+    capsys.readouterr()
+    assert main(["run", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("oed: error: design.transcription.solver: 'ipopt' cannot run here")
+    assert not (tmp_path / "out").exists()  # refused before the PDE solve and any output

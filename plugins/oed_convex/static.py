@@ -88,8 +88,16 @@ class StaticConvexDesigner:
         self.options = build_options(StaticOptions, options, "design.transcription")
         self.solver, self.solver_note = self._resolve_solver(self.options.solver)
 
+    def unavailable_reason(self) -> str | None:
+        """Why the chosen cvxpy solver cannot run here (None if it can); `oed run` asks before any work."""
+        if self.solver is not None:
+            return None
+        import cvxpy as cp
+
+        return f"cvxpy solver {self.options.solver!r} is not installed; installed: {', '.join(cp.installed_solvers())}"
+
     @staticmethod
-    def _resolve_solver(name: str) -> tuple[str, str]:
+    def _resolve_solver(name: str) -> tuple[str | None, str]:
         import cvxpy as cp
 
         installed = cp.installed_solvers()
@@ -98,8 +106,7 @@ class StaticConvexDesigner:
             return upper, ""
         if upper == DEFAULT_SOLVER and FALLBACK_SOLVER in installed:
             return FALLBACK_SOLVER, f"{DEFAULT_SOLVER} is not installed; using {FALLBACK_SOLVER}"
-        raise InputError("design.transcription.solver",
-                         f"cvxpy solver {name!r} is not installed; installed: {', '.join(installed)}")
+        return None, ""
 
     def _say(self, message: str) -> None:
         if self.options.progress:
@@ -160,6 +167,9 @@ class StaticConvexDesigner:
 
     def optimize(self, problem: SensorDesignProblem, on_start=None) -> Design:
         """Relax, solve, round; `on_start(design, report)` is called once with the result."""
+        reason = self.unavailable_reason()
+        if reason:
+            raise InputError("design.transcription.solver", reason)
         self.check(problem)
         opts, crit = self.options, problem.criterion
         timings = {"pde": problem.pde_seconds}
@@ -216,7 +226,13 @@ class StaticConvexDesigner:
                   f"{_fmt(psi_grid)} polished; loss {_fmt(psi_grid - psi_relaxed)}, "
                   f"efficiency {_fmt(_efficiency(crit, psi_relaxed, psi_grid, m))}")
         refined = None
-        if opts.refine:
+        if opts.refine and opts.max_per_point is not None:
+            refined = {"method": "none", "success": True, "iterations": 0, "psi_grid": psi_grid,
+                       "psi_refined": psi_grid, "max_move": 0.0,
+                       "message": "skipped: max_per_point limits sensors per grid point, which moving off the "
+                                  "grid cannot keep"}
+            self._say(f"off-grid refinement {refined['message']}")
+        elif opts.refine:
             clock = time.perf_counter()
             located, refined = refine_off_grid(problem, located, prior)
             timings["refine"] = time.perf_counter() - clock
@@ -234,7 +250,7 @@ class StaticConvexDesigner:
         psi = design.criteria_hifi[crit]
         fim_grid = prior + np.einsum("j,jab->ab", prec, fims[idx])
         fim_check = float(np.abs(design.fim_hifi - fim_grid).max() / np.abs(design.fim_hifi).max())
-        if refined is not None:  # the check compares the grid design, which has moved
+        if refined is not None and refined["max_move"] > 0:  # the check compares the grid design, which has moved
             fim_check = None
 
         listed = np.flatnonzero(w > REPORT_TOL * n)

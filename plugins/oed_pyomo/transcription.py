@@ -82,11 +82,12 @@ class SensorTrajectoryOptimizer:
 
     def __init__(self, **options):
         self.options = build_options(TrajectoryOptions, options, "design.transcription")
-        solver = registry().get("solvers", self.options.solver, "design.transcription.solver").factory
-        reason = getattr(solver, "unavailable_reason", lambda: None)()
-        if reason:  # before any PDE solve or NLP build
-            raise InputError("design.transcription.solver", f"{self.options.solver!r} cannot run here: {reason}")
-        self.prepare = solver
+        self.prepare = registry().get("solvers", self.options.solver, "design.transcription.solver").factory
+
+    def unavailable_reason(self) -> str | None:
+        """Why the chosen solver cannot run on this machine (None if it can); `oed run` asks before any work."""
+        reason = getattr(self.prepare, "unavailable_reason", lambda: None)()
+        return f"{self.options.solver!r} cannot run here: {reason}" if reason else None
 
     def _say(self, message: str) -> None:
         if self.options.progress:
@@ -199,7 +200,12 @@ class SensorTrajectoryOptimizer:
                 (mdl.s[i, k, t] - mdl.s[j, k, t]) ** 2 for k in pos) >= problem.min_distance**2)
 
     def set_objective(self, model, problem: SensorDesignProblem, scale: float, fim_guess: np.ndarray) -> None:
-        """Psi(M) with M = scale Smat(r(t_f)) + prior (eqs. 36, 39); replaces a previous one."""
+        """Psi of M / scale = Smat(r(t_f)) + prior / scale (eqs. 36, 39); replaces a previous one.
+
+        The criterion sees M in units of `scale` (entries of order one whatever
+        the sigmas), which changes Psi by a constant or a positive factor (D, A,
+        E) or not at all (Turing), never the optimal trajectories.
+        """
         import pyomo.environ as pyo
 
         for name in ("objective", "criterion"):
@@ -212,11 +218,11 @@ class SensorTrajectoryOptimizer:
         fim = [[None] * m for _ in range(m)]
         for q in range(len(rows)):
             a, b = int(rows[q]), int(cols[q])
-            fim[a][b] = fim[b][a] = scale * model.r[q, tf] + float(prior[a, b])
+            fim[a][b] = fim[b][a] = model.r[q, tf] + float(prior[a, b]) / scale
         criterion = registry().create("criteria", problem.criterion, "design.criterion")
         model.criterion = pyo.Block()  # auxiliary variables of the criterion's smooth form
         try:
-            expr = criterion.nlp_objective(fim, model.criterion, fim_guess)
+            expr = criterion.nlp_objective(fim, model.criterion, fim_guess / scale)
         except NotImplementedError as exc:
             raise InputError("design.criterion", str(exc)) from None
         model.objective = pyo.Objective(expr=expr, sense=pyo.minimize)
@@ -305,6 +311,9 @@ class SensorTrajectoryOptimizer:
         is called after each start, e.g. to save it.
         """
         opts = self.options
+        reason = self.unavailable_reason()
+        if reason:
+            raise InputError("design.transcription.solver", reason)
         prepare = self.prepare
         timings = {"pde": problem.pde_seconds}
         timings |= dict.fromkeys(("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check"), 0.0)
@@ -342,7 +351,7 @@ class SensorTrajectoryOptimizer:
             if solver is None:
                 self.set_objective(model, problem, scale, fim_guess)
             else:
-                criterion.nlp_initialize(model.criterion, fim_guess)
+                criterion.nlp_initialize(model.criterion, fim_guess / scale)
             timings["model_build"] += time.perf_counter() - clock
             if solver is None:  # built once: later starts change values only
                 self._say("building the NLP and its exact derivatives (once for all starts) ...")
@@ -381,7 +390,8 @@ class SensorTrajectoryOptimizer:
                 fields = [f for f, used in (("design.min_distance", problem.min_distance > 0),
                                             ("design.keep_out", bool(problem.keep_out))) if used]
                 raise InputError(" / ".join(fields), f"Ipopt finds no admissible trajectories from any of the "
-                                 f"{len(reports)} starts: the vehicles cannot keep these constraints in the region")
+                                 f"{len(reports)} starts: most likely the vehicles cannot keep these constraints "
+                                 f"in the region")
             raise SolverError(f"no start of {len(reports)} reached a locally optimal solution (Ipopt statuses: {statuses})")
         values = [r["criterion_hifi"] for r in reports if r["optimal"] and r["criterion_hifi"] is not None]
         best.starts = reports
