@@ -50,6 +50,7 @@ import numpy as np
 
 from oed.case import load_case
 from oed.design import optimizer_from_case, problem_from_case
+from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig2a.toml"
 STAGES = ("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check")
@@ -62,16 +63,6 @@ def load(path: Path, **transcription):
     table.update({k: v for k, v in transcription.items() if v is not None})
     case.design["transcription"] = table
     return case
-
-
-def best_of(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        gc.collect()
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def one_run(path: Path, solution=None, **transcription):

@@ -51,6 +51,7 @@ from scipy.sparse.linalg import splu
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, Diffusion2D, DiffusionSolution
+from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path
 
 THETA = np.array([0.1, 0.6, 0.8])
 SENSORS = [Sensor(Path.static(p)) for p in ([0.1, 0.1], [0.1, 0.5], [0.1, 0.9])]
@@ -123,16 +124,6 @@ def run_fd(model, scheme):
 def run_state_only(model):
     times = np.linspace(0.0, HORIZON, model.nt + 1)
     return solve_state(model.operators(), THETA, forcing_history(model, times), HORIZON / model.nt)
-
-
-def best_of(fn, repeats: int) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        gc.collect()
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def peak_mb(fn) -> float:

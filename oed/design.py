@@ -290,7 +290,7 @@ def problem_from_case(case, solution: Solution | None = None, progress: bool = F
 def optimizer_from_case(case, progress: bool = True):
     """The transcription plugin named in [design.transcription] (default pyomo_dae), with its options.
 
-    Every transcription takes a `progress` flag: messages on stderr while it works.
+    A transcription that accepts a `progress` flag gets it: messages on stderr while it works.
     """
     options = dict(validate_table(case.design, "transcription", where="design"))
     name = options.pop("name", "pyomo_dae")

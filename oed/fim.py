@@ -32,6 +32,15 @@ def fisher_information(solution: Solution, sensors: Sequence[Sensor]) -> np.ndar
     return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
 
 
+def trapezoid_weights(t: np.ndarray) -> np.ndarray:
+    """Weights w with sum_k w_k f(t_k) = np.trapezoid(f, t): the time rule of eq. 8 here."""
+    dt = np.diff(np.asarray(t, dtype=float))
+    weights = np.zeros(dt.size + 1)
+    weights[:-1] += dt / 2
+    weights[1:] += dt / 2
+    return weights
+
+
 def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FIM of stationary sensors at `points` (N, d) and its derivative in each coordinate.
 
@@ -39,9 +48,7 @@ def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.n
     dM[j, k] = (1/sigma_j^2) int (dg/dx_k g^T + g dg/dx_k^T) dt at x_j, by the same rule.
     """
     t = np.asarray(solution.times, dtype=float)
-    weights = np.zeros(t.size)
-    weights[:-1] += np.diff(t) / 2
-    weights[1:] += np.diff(t) / 2
+    weights = trapezoid_weights(t)
     points = np.atleast_2d(np.asarray(points, dtype=float))
     n, d = points.shape
     values = solution.evaluate(np.tile(points, (t.size, 1)), np.repeat(t, n), gradient=True)

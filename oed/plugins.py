@@ -79,13 +79,20 @@ class Registry:
         return sorted(self.entries[kind])
 
 
-def accepts(function, name: str) -> bool:
-    """Whether `function` takes a keyword argument `name` (or any keyword)."""
+def _keywords(function) -> tuple[list[str] | None, bool]:
+    """(parameter names, takes **kwargs) of `function`; (None, False) if it has no signature."""
     try:
         parameters = inspect.signature(function).parameters
-    except (TypeError, ValueError):
-        return False
-    return name in parameters or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    except (TypeError, ValueError):  # some builtins
+        return None, False
+    return [k for k in parameters if k != "self"], any(p.kind is inspect.Parameter.VAR_KEYWORD
+                                                       for p in parameters.values())
+
+
+def accepts(function, name: str) -> bool:
+    """Whether `function` takes a keyword argument `name` (or any keyword)."""
+    names, takes_any = _keywords(function)
+    return takes_any or (names is not None and name in names)
 
 
 def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
@@ -95,15 +102,11 @@ def create_plugin(kind: str, name: str, where: str, options: dict | None = None)
 
     options = options or {}
     entry = registry().get(kind, name, f"{where}.name")
-    try:
-        parameters = inspect.signature(entry.factory).parameters
-    except (TypeError, ValueError):  # no signature to check against (some builtins)
-        parameters = None
-    takes_any = parameters is not None and any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
-    if parameters is not None and not takes_any:
+    names, takes_any = _keywords(entry.factory)
+    if names is not None and not takes_any:
         for key in options:
-            if key not in parameters:
-                allowed = ", ".join(k for k in parameters if k != "self") or "none"
+            if key not in names:
+                allowed = ", ".join(names) or "none"
                 raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
     check_options(entry.factory, options, where)
     return entry.create(**options)

@@ -50,6 +50,7 @@ import numpy as np
 from oed.design import Design, SensorDesignProblem
 from oed.validate import build_options
 from oed.errors import InputError, SolverError
+from oed.fim import trapezoid_weights
 
 CONVEX_CRITERIA = ("D", "A", "E")
 SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
@@ -138,10 +139,7 @@ class StaticConvexDesigner:
         solution's nodes, as in `oed.fim.fisher_information`.
         """
         t = np.asarray(solution.times, float)
-        dt = np.diff(t)
-        weights = np.zeros(t.size)
-        weights[:-1] += dt / 2
-        weights[1:] += dt / 2
+        weights = trapezoid_weights(t)
         k, m = len(points), len(solution.parameter_names)
         out = np.zeros((k, m, m))
         per = max(1, batch // max(k, 1))
