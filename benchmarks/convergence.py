@@ -40,7 +40,8 @@ import scipy
 from scipy.optimize import brentq
 
 from oed.fim import fisher_information
-from oed.fleet import Actuator, Path, Sensor
+from oed.fleet import Path, Sensor
+from oed_diffusion.model import GaussianSource
 from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, Diffusion2D
 
 TOLERANCE = 0.005  # 0.5 %
@@ -52,7 +53,7 @@ SOLVES = {
     "table1": dict(
         nominal=(0.1, -0.05, 0.2),
         forcing="none",
-        actuators=(Actuator(Path.waypoints([[0.3, 0.7], [0.7, 0.3]], 0.0, 1.0)),),
+        actuators=(GaussianSource(Path.waypoints([[0.3, 0.7], [0.7, 0.3]], 0.0, 1.0)),),
     ),
 }
 

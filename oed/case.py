@@ -19,8 +19,9 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from oed.errors import InputError
-from oed.fleet import Actuator, Path, Sensor
-from oed.model import PDEModel
+from oed.fleet import Sensor
+from oed.geometry import Path
+from oed.model import Actuator, PDEModel
 from oed.plugins import create_plugin, registry
 from oed.validate import list_of_tables, no_unknown_keys, number, points, table, text, vector
 
@@ -93,12 +94,10 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
     actuators = []
     for k, entry in enumerate(list_of_tables(data, "actuators")):
         where = f"actuators[{k}]"
-        no_unknown_keys(entry, PATH_KEYS | {"name", "amplitude", "width"}, where)
-        options = {key: number(entry[key], f"{where}.{key}") for key in ("amplitude", "width") if key in entry}
-        if "width" in options and options["width"] <= 0:
-            raise InputError(f"{where}.width", f"must be > 0, got {options['width']}")
+        no_unknown_keys(entry, PATH_KEYS | {"name"} | model.actuator_options(), where)
+        options = {key: value for key, value in entry.items() if key not in PATH_KEYS | {"name"}}
         path = _path(entry, where, tf, model)
-        actuators.append(Actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name"), options))
+        actuators.append(model.actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name"), options, where))
     return Case(
         name=name,
         title=text(data.get("title", name), "title", empty=True) or name,

@@ -1,24 +1,28 @@
-"""The abstract PDE model: parameters, a solve, and a solution field.
+"""The abstract PDE model: parameters, inputs, a solve, and a solution field.
 
-Data flow: a `PDEModel` is solved for a parameter vector theta (and optional
-moving actuators) into a `Solution`, which evaluates the state y and its
-parameter sensitivities g = dy/dtheta at arbitrary points (x, t), with spatial
-gradients. Everything downstream (FIM, criteria, optimizers) only uses this.
+Data flow: a `PDEModel` is solved for a parameter vector theta and its inputs
+(mobile actuators, each a typed `Actuator` the model itself builds and
+validates) into a `Solution`, which evaluates the state y and its parameter
+sensitivities g = dy/dtheta at arbitrary points (x, t), with spatial
+gradients, and pulls gradients with respect to those values back to the
+actuators' paths. Everything downstream (FIM, criteria, optimizers) only uses
+this interface.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from oed.errors import InputError
+from oed.geometry import Box, Path, Window
 
-if TYPE_CHECKING:
-    from oed.fleet import Actuator
+__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "Parameter", "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -29,29 +33,6 @@ class Parameter:
     nominal: float
     lower: float = -math.inf
     upper: float = math.inf
-
-
-@dataclass(frozen=True)
-class Box:
-    """An axis-aligned box, the spatial domain or an admissible region."""
-
-    lower: tuple[float, ...]
-    upper: tuple[float, ...]
-
-    def __post_init__(self):
-        object.__setattr__(self, "lower", tuple(float(v) for v in self.lower))
-        object.__setattr__(self, "upper", tuple(float(v) for v in self.upper))
-
-    def __str__(self) -> str:
-        return f"{list(self.lower)}..{list(self.upper)}"
-
-    @property
-    def dim(self) -> int:
-        return len(self.lower)
-
-    def contains(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-        p = np.atleast_2d(points)
-        return np.all((p >= np.array(self.lower) - tol) & (p <= np.array(self.upper) + tol), axis=1)
 
 
 @dataclass
@@ -82,24 +63,55 @@ class Discretization:
         return f"{self.method} ({grid}); order {self.order_space} in space, {self.order_time} in time. {self.notes}".strip()
 
 
+@dataclass(frozen=True)
+class Actuator:
+    """A mobile input of a model on a path; models subclass it with their own settings.
+
+    The model builds it (`PDEModel.actuator`) and so validates its settings;
+    an optimizer moves it with `moved(path)`, keeping everything else.
+    """
+
+    path: Path
+    name: str = ""
+
+    def moved(self, path: Path) -> "Actuator":
+        return dataclasses.replace(self, path=path)
+
+
 class Solution(ABC):
-    """State and sensitivities of one solve, evaluable anywhere in the domain."""
+    """State and sensitivities of one solve, evaluable anywhere in the domain and the window."""
 
     #: time nodes of the solve; FIM quadrature uses them
     times: np.ndarray
     discretization: Discretization
     theta: np.ndarray
     parameter_names: tuple[str, ...]
+    #: the actuators the solve was driven by, in the order `pullback` returns gradients
+    actuators: tuple[Actuator, ...] = ()
+
+    @property
+    def window(self) -> Window:
+        return Window(self.times[0], self.times[-1])
 
     @abstractmethod
     def evaluate(self, x: np.ndarray, t: np.ndarray, gradient: bool = False) -> FieldValues:
         """y and g at points x (P, d) and times t (P,), vectorized; gradients if asked."""
 
+    def pullback(self, x: np.ndarray, t: np.ndarray, g_bar: np.ndarray, y_bar: np.ndarray | None = None) -> list[np.ndarray]:
+        """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) with respect to each
+        actuator's path points: a list of arrays shaped like `actuator.path.points`.
+
+        This is how a criterion's gradient reaches the inputs (`oed.gradients`).
+        Models whose solutions cannot do it raise NotImplementedError.
+        """
+        raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
+
 
 class PDEModel(ABC):
     """A PDE whose parameters theta are to be estimated.
 
-    Subclasses set `name`, `parameters` and `domain` and implement `solve`.
+    Subclasses set `name`, `parameters` and `domain` and implement `solve`;
+    models driven by mobile actuators also implement `actuator`.
     """
 
     name: str
@@ -125,6 +137,29 @@ class PDEModel(ABC):
                 raise InputError(f"{field_name}[{i}]", f"{p.name} must lie in [{p.lower}, {p.upper}], got {value}")
         return theta
 
+    def check_admissible(self, theta: np.ndarray, field_name: str = "theta") -> None:
+        """Raise InputError if the PDE is not well posed at theta (e.g. a diffusivity <= 0 somewhere).
+
+        Estimators call it before every solve, so that a least-squares step never
+        evaluates the PDE outside its admissible set. Default: `check_theta`.
+        """
+        self.check_theta(theta, field_name)
+
+    def actuator(self, path: Path, name: str, options: dict[str, Any], where: str) -> Actuator:
+        """A typed actuator input from a case file's [[actuators]] entry (its keys other than the path).
+
+        Raises InputError naming `where`.key for a bad option. Default: the model takes no actuators.
+        """
+        raise InputError(where, f"model '{self.name}' takes no actuators")
+
+    def actuator_options(self) -> set[str]:
+        """The keys `actuator` accepts (for the case loader's unknown-key check)."""
+        return set()
+
     @abstractmethod
-    def solve(self, theta: Sequence[float] | None, horizon: float, actuators: Sequence["Actuator"] = ()) -> Solution:
-        """Solve state and sensitivities on [0, horizon] for theta (nominal if None)."""
+    def solve(self, theta: Sequence[float] | None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
+        """Solve state and sensitivities on [0, horizon] for theta (nominal if None), driven by the actuators.
+
+        The initial state is the model's own (t = 0); a plan over a later window
+        [t0, tf] uses the part of this solution inside it.
+        """

@@ -16,14 +16,7 @@ from oed.errors import InputError
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 
-try:
-    from oed_diffusion.model import Diffusion2D
-except ImportError:  # plugin not installed: use the source tree
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "plugins"))
-    from oed_diffusion.model import Diffusion2D
+from oed_diffusion.model import Diffusion2D, GaussianSource
 
 PI = np.pi
 THETA = np.array([0.1, 0.6, 0.8])  # kappa = theta1 + theta2 x1 + theta3 x2 (section 6.1 nominal values)
@@ -176,7 +169,7 @@ def test_sensitivities_match_finite_differences_wave():
 
 
 def test_sensitivities_match_finite_differences_moving_actuator():
-    actuator = oed.fleet.Actuator(oed.fleet.Path.waypoints([[0.2, 0.3], [0.7, 0.6]], 0, 1))
+    actuator = GaussianSource(oed.fleet.Path.waypoints([[0.2, 0.3], [0.7, 0.6]], 0, 1))
     model = Diffusion2D(forcing="none", nx=16, nt=32)
     theta = (0.1, -0.05, 0.2)
     worst = fd_sensitivity_disagreement(model, theta, [actuator])

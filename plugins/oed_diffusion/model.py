@@ -25,10 +25,12 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from dataclasses import dataclass
+
 from oed import spline
 from oed.errors import InputError, SolverError
-from oed.fleet import Actuator
-from oed.model import Box, Discretization, FieldValues, Parameter, PDEModel, Solution
+from oed.geometry import Box, Path
+from oed.model import Actuator, Discretization, FieldValues, Parameter, PDEModel, Solution
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
@@ -43,6 +45,25 @@ THETA_BOUND = 1e6
 # converged value (docs/convergence.md).
 DEFAULT_NX = 60
 DEFAULT_NT = 120
+
+
+@dataclass(frozen=True)
+class GaussianSource(Actuator):
+    """A mobile source amplitude * exp(-width |x - x_a(t)|^2) (eq. 54)."""
+
+    amplitude: float = 1000.0
+    width: float = 50.0
+
+    def __post_init__(self):
+        where = self.name or "actuator"
+        if not (np.isfinite(self.amplitude) and self.amplitude > 0):
+            raise InputError(f"{where}.amplitude", f"must be a number > 0, got {self.amplitude}")
+        if not (np.isfinite(self.width) and self.width > 0):
+            raise InputError(f"{where}.width", f"must be a number > 0, got {self.width}")
+
+    def forcing(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+        a1, a2 = self.path.position(t)[0]
+        return self.amplitude * np.exp(-self.width * ((x1 - a1) ** 2 + (x2 - a2) ** 2))
 
 
 class Diffusion2D(PDEModel):
@@ -83,13 +104,33 @@ class Diffusion2D(PDEModel):
         for field_name, value, low in (("model.nx", nx, 4), ("model.nt", nt, 2)):
             if not isinstance(value, (int, np.integer)) or value < low:
                 raise InputError(field_name, f"must be an integer >= {low}, got {value!r}")
-        for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width)):
+        for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width),
+                                  ("model.actuator_amplitude", actuator_amplitude)):
             if not value > 0:
                 raise InputError(field_name, f"must be > 0, got {value}")
         self.nx, self.nt = int(nx), int(nt)
         self.wave = (float(wave_amplitude), float(wave_width))
-        self.actuator = (float(actuator_amplitude), float(actuator_width))
+        self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
+
+    # -- inputs ------------------------------------------------------------
+
+    def actuator_options(self) -> set[str]:
+        return {"amplitude", "width"}
+
+    def actuator(self, path: Path, name: str, options: dict, where: str) -> GaussianSource:
+        """A Gaussian source (eq. 54); `amplitude` and `width` default to the model's."""
+        for key in options:
+            if key not in self.actuator_options():
+                raise InputError(f"{where}.{key}", f"unknown option of a {self.name} actuator; allowed: amplitude, width")
+        values = {}
+        for key, default in (("amplitude", self.source_defaults[0]), ("width", self.source_defaults[1])):
+            value = options.get(key, default)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+                raise InputError(f"{where}.{key}", f"must be a number > 0, got {value!r}")
+            values[key] = float(value)
+        path.check_inside(self.domain, where, "the domain")
+        return GaussianSource(path, name, **values)
 
     # -- grid and operators ------------------------------------------------
 
@@ -122,7 +163,7 @@ class Diffusion2D(PDEModel):
     def kappa(self, theta: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
         return sum(t * phi(x1, x2) for t, phi in zip(theta, self.basis))
 
-    def _check_kappa(self, theta: np.ndarray) -> None:
+    def _check_kappa(self, theta: np.ndarray, field_name: str = "model.theta") -> None:
         # Nodes and face midpoints of the full grid; for a linear kappa this
         # includes the corners, where its minimum lies, so the check is exact.
         fine = np.linspace(0.0, 1.0, 2 * self.nx + 3)
@@ -130,10 +171,10 @@ class Diffusion2D(PDEModel):
         k = self.kappa(theta, x1, x2)
         i = int(np.argmin(k))
         if not np.all(np.isfinite(k)):
-            raise InputError("model.theta", f"kappa = theta . phi overflows for theta = {theta.tolist()}")
+            raise InputError(field_name, f"kappa = theta . phi overflows for theta = {theta.tolist()}")
         if not k.flat[i] > 0:
             raise InputError(
-                "model.theta",
+                field_name,
                 f"kappa = theta . phi must be > 0 everywhere in the domain; it is {k.flat[i]:.4g} "
                 f"at x = ({x1.flat[i]:.3g}, {x2.flat[i]:.3g}) for theta = {theta.tolist()}",
             )
@@ -145,19 +186,23 @@ class Diffusion2D(PDEModel):
         elif self.forcing == "wave":
             amplitude, width = self.wave
             f += amplitude * np.exp(-width * (x1 - t) ** 2)
-        amplitude, width = self.actuator
         for actuator in actuators:
-            a1, a2 = actuator.path.position(t)[0]
-            f += actuator.options.get("amplitude", amplitude) * np.exp(
-                -actuator.options.get("width", width) * ((x1 - a1) ** 2 + (x2 - a2) ** 2)
-            )
+            f += actuator.forcing(t, x1, x2)
         return f
 
     # -- the solve -----------------------------------------------------------
 
+    def check_admissible(self, theta, field_name: str = "model.theta") -> None:
+        self._check_kappa(self.check_theta(theta, field_name), field_name)
+
     def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> "DiffusionSolution":
         theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
+        actuators = tuple(actuators)
+        for k, actuator in enumerate(actuators):
+            if not isinstance(actuator, GaussianSource):
+                raise InputError(f"actuators[{k}]", f"{self.name} is driven by Gaussian sources (eq. 54), "
+                                 f"got {type(actuator).__name__}; build them with model.actuator(...)")
         if not horizon > 0:
             raise InputError("horizon.tf", f"must be > 0, got {horizon}")
         n, nt = self.nx, self.nt
@@ -200,14 +245,15 @@ class Diffusion2D(PDEModel):
             order_time=2,
             notes="sensitivities: exact derivative of the discrete scheme",
         )
-        return DiffusionSolution(times, full, theta, self.parameter_names, discretization)
+        return DiffusionSolution(times, full, theta, self.parameter_names, discretization, actuators)
 
 
 class DiffusionSolution(Solution):
     """Fields on the grid at every time step, evaluated by cubic splines in space."""
 
-    def __init__(self, times, node_fields, theta, parameter_names, discretization):
+    def __init__(self, times, node_fields, theta, parameter_names, discretization, actuators=()):
         self.times = times
+        self.actuators = tuple(actuators)
         self.node_fields = node_fields  # (nt+1, m+1, n+2, n+2), boundary included
         self.theta = theta
         self.parameter_names = tuple(parameter_names)
