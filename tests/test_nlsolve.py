@@ -23,6 +23,7 @@ except ImportError:  # plugin not installed: use the source tree
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "plugins"))
     from oed_pyomo import nlsolve
 
+from pyomo.common.collections import ComponentMap
 from pyomo.dae import ContinuousSet, DerivativeVar
 from pyomo.repn.plugins.nl_writer import NLWriter
 
@@ -427,3 +428,330 @@ def test_ipopt_executable_missing_raises():
     with pytest.raises(SolverError, match="no ipopt executable"):
         nlsolve.solve(m, "ipopt")
     assert "PATH" in nlsolve.IpoptExecutable.unavailable_reason()
+
+
+# --- parameters: one build, many parameter values ------------------------------
+
+InputError = pytest.importorskip("oed.errors").InputError
+
+
+def param_var(value):
+    """A parameter as the NLP layer wants it: a Var with lb = ub = value, not fixed."""
+    return pyo.Var(initialize=value, bounds=(value, value))
+
+
+def projection_model():
+    """min a (x1 - p1)^2 + (x2 - p2)^2  s.t.  x1 + x2 <= c, with parameters p, c, a."""
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var([1, 2], initialize=0.0)
+    m.p = pyo.Var([1, 2], initialize=0.0, bounds=(0.0, 0.0))
+    m.c = param_var(1.0)
+    m.a = param_var(1.0)
+    m.obj = pyo.Objective(expr=m.a * (m.x[1] - m.p[1]) ** 2 + (m.x[2] - m.p[2]) ** 2)
+    m.budget = pyo.Constraint(expr=m.x[1] + m.x[2] <= m.c)
+    return m
+
+
+def projection_truth(p1, p2, c, a):
+    # KKT: 2a(x1 - p1) + lam = 0, 2(x2 - p2) + lam = 0, lam >= 0 complementary to x1 + x2 <= c.
+    lam = max(0.0, 2 * (p1 + p2 - c) / (1 + 1 / a))
+    x1, x2 = p1 - lam / (2 * a), p2 - lam / 2
+    return (x1, x2), a * (x1 - p1) ** 2 + (x2 - p2) ** 2
+
+
+# Active bounds and inequalities exactly (Ipopt relaxes them by 1e-8 by default).
+EXACT = {"tol": 1e-10, "bound_relax_factor": 0.0}
+PROJECTION_CASES = [(1.0, 2.0, 1.0, 1.0), (0.3, -0.2, 1.0, 4.0), (2.5, 0.5, -1.0, 0.25), (-1.0, 3.0, 0.5, 2.0)]
+
+
+def test_parameters_one_build_many_values_closed_form():
+    m = projection_model()
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a], options=EXACT)
+    assert solver.n_parameters == 4 and [v.name for v in solver.parameters] == ["p[1]", "p[2]", "c", "a"]
+    assert [v.name for v in solver.decision_variables] == ["x[1]", "x[2]"]
+    build = dict(solver.timings)
+    for k, (p1, p2, c, a) in enumerate(PROJECTION_CASES):
+        if k % 3 == 0:  # the model's values (lb = ub kept by the caller)
+            for var, val in ((m.p[1], p1), (m.p[2], p2), (m.c, c), (m.a, a)):
+                var.setlb(val), var.setub(val)
+                var.set_value(val)
+            r = solver.solve()
+        elif k % 3 == 1:  # a mapping (VarData are unhashable: a ComponentMap)
+            r = solver.solve(ComponentMap([(m.p[1], p1), (m.p[2], p2), (m.c, c), (m.a, a)]))
+        else:  # values in the order given
+            r = solver.solve(np.array([p1, p2, c, a]))
+        (x1, x2), f = projection_truth(p1, p2, c, a)
+        assert r.optimal and (r.n_variables, r.n_constraints, r.n_parameters) == (2, 1, 4)
+        assert (m.x[1].value, m.x[2].value) == (pytest.approx(x1, abs=1e-8), pytest.approx(x2, abs=1e-8))
+        assert r.objective == pytest.approx(f, abs=1e-9)
+        # the model now describes the problem just solved: value = lb = ub
+        for var, val in ((m.p[1], p1), (m.p[2], p2), (m.c, c), (m.a, a)):
+            assert var.value == val and var.bounds == (val, val)
+        assert set(r.timings) >= {"nl_write", "casadi_build", "ipopt", "parameter_update", "model_io"}
+        assert {k: r.timings[k] for k in build} == build  # built once
+    # a mapping overrides only what it names
+    r = solver.solve(ComponentMap([(m.c, 10.0)]))
+    (x1, x2), _ = projection_truth(m.p[1].value, m.p[2].value, 10.0, m.a.value)
+    assert r.optimal and m.x[1].value == pytest.approx(x1, abs=1e-8)
+
+
+def test_parameters_equal_a_fresh_build_with_fixed_values():
+    """A nonlinear model, parameters in objective and constraints, against today's route with fix()."""
+    def model():
+        m = pyo.ConcreteModel()
+        m.x = pyo.Var([1, 2, 3], initialize=0.5, bounds=(-3, 3))
+        m.k = pyo.Var([1, 2], initialize=1.0, bounds=(1.0, 1.0))
+        m.r = param_var(1.0)
+        m.disk = pyo.Constraint(expr=m.x[1] ** 2 + m.k[1] * m.x[2] ** 2 <= m.r ** 2)
+        m.link = pyo.Constraint(expr=m.x[3] == pyo.exp(m.k[2] * m.x[1]) - 1)
+        m.obj = pyo.Objective(expr=(m.x[1] - 2) ** 2 + m.k[2] * (m.x[2] - 1) ** 4 + m.x[3] ** 2 * m.r)
+        return m
+
+    m = model()
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.k, m.r], options=TIGHT)
+    for values in ([1.0, 1.0, 1.0], [2.0, 0.5, 0.8], [0.7, 1.5, 1.3]):
+        for v in m.x.values():
+            v.set_value(0.5)
+        r = solver.solve(values)
+        fresh = model()
+        for var, val in zip([fresh.k[1], fresh.k[2], fresh.r], values):
+            var.setlb(val), var.setub(val)
+            var.fix(val)
+        rf = solve(fresh, options=TIGHT)
+        assert r.optimal and rf.optimal and rf.n_variables == r.n_variables == 3
+        assert r.objective == pytest.approx(rf.objective, abs=1e-10)
+        for i in m.x:
+            assert m.x[i].value == pytest.approx(fresh.x[i].value, abs=1e-7)
+
+
+def test_parameters_with_scaling_factors():
+    m = projection_model()
+    m.scaling_factor = pyo.Suffix(direction=pyo.Suffix.EXPORT)
+    m.scaling_factor[m.x[1]] = 10.0
+    m.scaling_factor[m.x[2]] = -0.5  # a negative factor swaps the bounds
+    m.scaling_factor[m.p[2]] = 4.0
+    m.scaling_factor[m.c] = 0.01
+    m.scaling_factor[m.budget] = 3.0
+    m.x[2].setub(0.25)
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a], options=EXACT)
+    for p1, p2, c, a in PROJECTION_CASES:
+        r = solver.solve([p1, p2, c, a])
+        (x1, x2), f = projection_truth(p1, p2, c, a)
+        if x2 > 0.25:  # the bound is active: x2 = 0.25, x1 = min(p1, c - 0.25)
+            x2 = 0.25
+            x1 = min(p1, c - x2)
+            f = a * (x1 - p1) ** 2 + (x2 - p2) ** 2
+        assert r.optimal
+        assert (m.x[1].value, m.x[2].value) == (pytest.approx(x1, abs=1e-8), pytest.approx(x2, abs=1e-8))
+        assert r.objective == pytest.approx(f, abs=1e-9)
+
+
+def test_decision_bounds_are_read_at_each_solve():
+    m = projection_model()
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a], options=EXACT)
+    values = [1.0, 2.0, 10.0, 1.0]  # budget inactive: x = p
+    assert solver.solve(values).optimal and m.x[2].value == pytest.approx(2.0, abs=1e-8)
+    m.x[2].setub(1.5)  # now active
+    assert solver.solve(values).optimal and m.x[2].value == pytest.approx(1.5, abs=1e-9)
+    m.x[2].setub(None)
+    m.x[1].setlb(0.25), m.x[1].setub(0.25)  # a column pinned by lb = ub
+    assert solver.solve(values).optimal and m.x[1].value == pytest.approx(0.25, abs=1e-12)
+    m.x[1].setlb(None), m.x[1].setub(None)
+    m.x[1].fix(-0.5)  # fix() after the build: lb = ub = its value
+    r = solver.solve(values)
+    assert r.optimal and m.x[1].value == -0.5 and m.x[2].value == pytest.approx(2.0, abs=1e-8)
+    assert r.objective == pytest.approx(1.5**2, abs=1e-9)
+
+
+def test_parameters_with_linear_presolve():
+    # y = 2x + 1 is presolved away; the parameter p must stay a parameter although lb = ub:
+    # min (x - p)^2 + (y - 1)^2 = (x - p)^2 + 4 x^2  ->  x = p/5, y = 2p/5 + 1, f = 4p^2/5.
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.0)
+    m.y = pyo.Var(initialize=0.0)
+    m.p = param_var(1.0)
+    m.link = pyo.Constraint(expr=m.y == 2 * m.x + 1)
+    m.obj = pyo.Objective(expr=(m.x - m.p) ** 2 + (m.y - 1) ** 2)
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p], options=TIGHT, writer_config={"linear_presolve": True})
+    assert m.p.bounds == (1.0, 1.0)  # lifted only while the file was written
+    for p in (1.0, -2.0, 3.5):
+        r = solver.solve([p])
+        assert r.optimal and r.n_variables == 1 and r.n_constraints == 0
+        assert (m.x.value, m.y.value) == (pytest.approx(p / 5, abs=1e-8), pytest.approx(2 * p / 5 + 1, abs=1e-8))
+        assert r.objective == pytest.approx(4 * p**2 / 5, abs=1e-10)
+
+
+def test_unused_parameter_is_reported():
+    m = projection_model()
+    m.spare = param_var(3.0)
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a, m.spare], options=TIGHT)
+    assert solver.unused_parameters == [m.spare]
+    r = solver.solve([1.0, 2.0, 1.0, 1.0, 7.0])
+    assert r.optimal and m.spare.value == 7.0
+    assert m.x[1].value == pytest.approx(projection_truth(1.0, 2.0, 1.0, 1.0)[0][0], abs=1e-8)
+
+
+# pyomo.dae: x' = u on [t0, t0 + T] in normalized time tau in [0, 1] (t = t0 + T tau),
+# min int (x - t)^2 + u^2 dt, x(t0) = x0, free end. With e = x - t and s = t - t0:
+# e'' = e, e(0) = a = x0 - t0, u(T) = 0 i.e. e'(T) = -1, so e = a cosh s + b sinh s with
+# b = -(1 + a sinh T) / cosh T, u = e' + 1, and the cost (e^2 + e'^2 = (a^2+b^2) cosh 2s + 2ab sinh 2s)
+#   J = (a^2 + b^2) sinh(2T)/2 + ab (cosh(2T) - 1) + 2 (e(T) - a) + T.
+
+def tracking_truth(x0, t0, T):
+    a = x0 - t0
+    b = -(1 + a * math.sinh(T)) / math.cosh(T)
+    e = lambda s: a * math.cosh(s) + b * math.sinh(s)
+    cost = (a * a + b * b) * math.sinh(2 * T) / 2 + a * b * (math.cosh(2 * T) - 1) + 2 * (e(T) - a) + T
+    return (lambda t: e(t - t0) + t), (lambda t: a * math.sinh(t - t0) + b * math.cosh(t - t0) + 1), cost
+
+
+def tracking_model(nfe=10, ncp=3):
+    m = pyo.ConcreteModel()
+    m.tau = ContinuousSet(bounds=(0, 1))
+    m.t0 = param_var(0.0)
+    m.T = param_var(1.0)
+    m.x = pyo.Var(m.tau, initialize=0.0)
+    m.q = pyo.Var(m.tau, initialize=0.0)
+    m.u = pyo.Var(m.tau, initialize=0.0)
+    m.dx = DerivativeVar(m.x, wrt=m.tau)
+    m.dq = DerivativeVar(m.q, wrt=m.tau)
+    skip = pyo.Constraint.Skip
+    m.ode = pyo.Constraint(m.tau, rule=lambda m, s: m.dx[s] == m.T * m.u[s] if s > 0 else skip)
+    m.cost = pyo.Constraint(m.tau, rule=lambda m, s: m.dq[s] == m.T * (
+        (m.x[s] - m.t0 - m.T * s) ** 2 + m.u[s] ** 2) if s > 0 else skip)
+    m.q[0].fix(0.0)
+    m.x[0].setlb(1.0), m.x[0].setub(1.0)  # x(t0): a parameter
+    m.obj = pyo.Objective(expr=m.q[1])
+    pyo.TransformationFactory("dae.collocation").apply_to(m, wrt=m.tau, nfe=nfe, ncp=ncp, scheme="LAGRANGE-RADAU")
+    return m
+
+
+TRACKING_CASES = [(1.0, 0.0, 1.0), (0.5, 0.3, 0.7), (-0.4, 1.2, 2.0), (2.0, -0.5, 0.5)]
+
+
+def test_dae_start_state_and_horizon_as_parameters():
+    m = tracking_model()
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.x[0], m.t0, m.T], options=TIGHT)
+    # x0 is a parameter, q0 fixed; u0, dx0, dq0 are in no constraint
+    assert solver.n_parameters == 3 and len(solver.decision_variables) == len(m.tau) * 5 - 5
+    for x0, t0, T in TRACKING_CASES:
+        r = solver.solve([x0, t0, T])
+        x_true, u_true, cost = tracking_truth(x0, t0, T)
+        assert r.optimal, r.status
+        # Radau, ncp = 3, 10 elements of length T/10. Measured for these cases (T <= 2): cost error <= 9.4e-8;
+        # x <= 1.4e-6, which is the 6-decimal rounding of the tau points (pyomo.dae; the weights use the exact
+        # roots) times T |x'|, not the scheme (nfe = 20 gives the same); u <= 1.9e-4 (stage order 3: 2.5e-5
+        # at nfe = 20).
+        assert r.objective == pytest.approx(cost, abs=3e-7)
+        assert max(abs(m.x[s].value - x_true(t0 + T * s)) for s in m.tau) < 3e-6
+        assert max(abs(m.u[s].value - u_true(t0 + T * s)) for s in m.tau if s > 0) < 4e-4
+        # and equal to a fresh, non-parametric build with the values fixed
+        fresh = m.clone()
+        for var in (fresh.x[0], fresh.t0, fresh.T):
+            var.fix()
+        x_par = [m.x[s].value for s in m.tau]
+        rf = solve(fresh, options=TIGHT)
+        assert rf.optimal and rf.objective == pytest.approx(r.objective, abs=1e-10)
+        assert np.allclose([fresh.x[s].value for s in fresh.tau], x_par, atol=1e-8)
+
+
+def test_warm_start_with_multipliers_not_slower():
+    m = tracking_model()
+    for s in m.tau:
+        m.u[s].setlb(-0.8)  # an active bound on part of the path, so lam_x matters
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.x[0], m.t0, m.T], options=TIGHT)
+    base = np.array([2.0, 0.0, 1.0])
+    r0 = solver.solve(base)
+    assert r0.optimal and r0.warm is not None
+    assert r0.warm.lam_x.shape == (len(solver.decision_variables),) and r0.warm.lam_g.shape == (r0.n_constraints,)
+    assert any(abs(m.u[s].value + 0.8) < 1e-6 for s in m.tau if s > 0)
+    start = [(v, v.value) for v in solver.decision_variables]
+    for k, factor in enumerate((1.05, 0.95, 1.10)):
+        values = base * factor
+        for v, val in start:
+            v.set_value(val, skip_validation=True)
+        cold = solver.solve(values)
+        x_cold = [m.x[s].value for s in m.tau]
+        for v, val in start:
+            v.set_value(val, skip_validation=True)
+        warm = solver.solve(values, warm=r0.warm)
+        print(f"re-solve at {factor} x (x0, t0, T): {cold.iterations} iterations from the primal start, "
+              f"{warm.iterations} with the multipliers too")
+        assert cold.optimal and warm.optimal
+        assert warm.iterations <= cold.iterations
+        assert warm.objective == pytest.approx(cold.objective, abs=1e-9)
+        assert np.allclose([m.x[s].value for s in m.tau], x_cold, atol=1e-7)
+    assert "warm_build" in warm.timings
+    # a dict form of the multipliers, and a model without constraints
+    assert solver.solve(base, warm={"lam_x": r0.warm.lam_x, "lam_g": r0.warm.lam_g}).optimal
+    mr = rosenbrock()
+    rs = nlsolve.CasadiIpopt(mr, options=TIGHT)
+    r = rs.solve()
+    assert rs.solve(warm=r.warm).optimal and mr.x.value == pytest.approx(1.0, abs=1e-6)
+
+
+# --- parameters: clear errors ------------------------------------------------
+
+
+def test_fixed_parameter_is_rejected():
+    m = projection_model()
+    m.c.fix(1.0)
+    with pytest.raises(InputError, match=r"parameters: 'c' is fixed.*lb = ub"):
+        nlsolve.CasadiIpopt(m, parameters=[m.p, m.c])
+
+
+def test_parameter_only_constraint_is_rejected():
+    m = projection_model()
+    m.sane = pyo.Constraint(expr=m.c * m.a <= 10)
+    with pytest.raises(InputError, match=r"constraint 'sane' depends on parameters only"):
+        nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a])
+
+
+def test_parameter_eliminated_by_presolve_is_rejected():
+    m = projection_model()
+    m.tie = pyo.Constraint(expr=2 * m.x[1] - m.p[1] == 0)  # presolve solves for the coefficient nearer 1: p[1]
+    with pytest.raises(InputError, match=r"'p\[1\]' was eliminated by the NL writer's linear presolve"):
+        nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a], writer_config={"linear_presolve": True})
+    assert m.p[1].bounds == (0.0, 0.0)  # restored
+    assert nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a]).n_parameters == 4  # fine without presolve
+
+
+def test_bad_parameters_and_values_are_named():
+    m = projection_model()
+    other = projection_model()
+    m.k = pyo.Param(initialize=1.0, mutable=True)
+    with pytest.raises(InputError, match=r"parameters: entry 0 .* not a Pyomo Var"):
+        nlsolve.CasadiIpopt(m, parameters=[m.k])
+    with pytest.raises(InputError, match="belongs to another model"):
+        nlsolve.CasadiIpopt(m, parameters=[other.c])
+    with pytest.raises(InputError, match="'c' is given twice"):
+        nlsolve.CasadiIpopt(m, parameters=[m.c, m.p, m.c])
+    solver = nlsolve.CasadiIpopt(m, parameters=[m.p, m.c, m.a])
+    with pytest.raises(InputError, match=r"parameter_values: needs 4 values .* got shape \(3,\)"):
+        solver.solve([1.0, 2.0, 3.0])
+    with pytest.raises(InputError, match="parameter_values: 'x\\[1\\]' is not one of the parameters"):
+        solver.solve(ComponentMap([(m.x[1], 1.0)]))
+    with pytest.raises(InputError, match="parameter_values: 'c' needs a finite value, got nan"):
+        solver.solve([0.0, 0.0, float("nan"), 1.0])
+    m.a.set_value(None)
+    with pytest.raises(InputError, match="parameters: 'a' needs a finite value, got None"):
+        solver.solve()
+    m.a.set_value(1.0)
+    r = solver.solve()
+    with pytest.raises(InputError, match=r"warm.lam_x: needs 2 finite values, got 3"):
+        solver.solve(warm={"lam_x": [0, 0, 0], "lam_g": [0]})
+    with pytest.raises(InputError, match="warm: needs lam_x and lam_g"):
+        solver.solve(warm=[r.warm.lam_x])
+    with pytest.raises(InputError, match="warm: the ipopt executable route takes no multipliers"):
+        nlsolve.IpoptExecutable(m, parameters=[m.c]).solve(warm=r.warm)
+
+
+@pytest.mark.skipif(not nlsolve.available_solvers()["ipopt"], reason="no ipopt executable")
+def test_ipopt_executable_with_parameters():
+    m = projection_model()
+    solver = nlsolve.IpoptExecutable(m, parameters=[m.p, m.c, m.a], options=TIGHT)
+    for p1, p2, c, a in PROJECTION_CASES:
+        r = solver.solve([p1, p2, c, a])
+        (x1, x2), f = projection_truth(p1, p2, c, a)
+        assert r.optimal and r.objective == pytest.approx(f, abs=1e-8)
+        assert m.x[1].value == pytest.approx(x1, abs=1e-7)

@@ -26,6 +26,26 @@ Limits of CasADi's NL importer: no if-then-else (``Expr_if``), no
 segments and only one objective.  Export suffixes are therefore hidden
 from the writer (``scaling_factor`` and ``dual`` are still used).
 
+Parameters (``CasadiIpopt(model, parameters=[...])``): quantities that change
+between solves are ordinary Pyomo ``Var``s declared with lb = ub (not
+``fix()``ed: fixed variables are not written, their values would be baked into
+the NL file as constants).  After ``import_nl`` their columns are moved from
+``x`` into the parameter vector ``p`` of ``nlpsol``, so the derivatives are
+built once over the decision columns only, and a new parameter value is a
+new numeric input, not a new NLP.  A parameter counts by its value; its bounds
+are not read.  With ``linear_presolve`` the parameters' bounds are lifted
+while the file is written (the presolve would otherwise substitute every lb =
+ub variable by a constant); a parameter the presolve still eliminates, through
+a linear equality with one other variable, is an error.
+
+The bounds of the decision columns are re-read from the model at every solve
+(a fixed column counts as lb = ub = its value), so a caller may pin or free a
+column between solves; constraint bounds and the values of fixed variables
+are frozen in the NL file.  ``result.warm`` carries Ipopt's multipliers;
+``solve(warm=result.warm)`` passes them back with ``warm_start_init_point``
+(a second Ipopt function, built at the first warm solve from the first one's
+derivative functions, so its build costs a fraction of the first).
+
 The fallback ``solver='ipopt'`` uses a real Ipopt executable via Pyomo when
 one is on the PATH.
 """
@@ -38,22 +58,40 @@ import re
 import tempfile
 import time
 import warnings
+from collections.abc import Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
+import numpy as np
 import pyomo.environ as pyo
 from pyomo.common.errors import InfeasibleConstraintException
 from pyomo.repn.plugins.nl_writer import NLWriter
 
-from oed.errors import SolverError
+from oed.errors import InputError, SolverError
 
 __all__ = [
     'SolveResult',
+    'WarmStart',
+    'CasadiIpopt',
     'solve_casadi_ipopt',
     'solve_ipopt_executable',
     'available_solvers',
     'solve',
 ]
+
+
+@dataclass
+class WarmStart:
+    """Multipliers of a finished solve, to start the next one from (Ipopt's ``warm_start_init_point``).
+
+    In the solver's own space: NL order and NL scaling, ``lam_x`` for the
+    decision columns (CasADi's sign: negative where a lower bound is active,
+    positive at an upper one), ``lam_g`` for the constraint rows. They fit only
+    the `CasadiIpopt` that returned them.
+    """
+
+    lam_x: np.ndarray
+    lam_g: np.ndarray
 
 
 @dataclass
@@ -63,8 +101,15 @@ class SolveResult:
     ``status`` is Ipopt's return status name (e.g. ``'Solve_Succeeded'``);
     ``optimal`` is True only for ``'Solve_Succeeded'``.  ``objective`` is in
     the sense of the Pyomo objective (a maximum stays a maximum).
-    ``n_variables``/``n_constraints`` count what Ipopt saw.  ``timings`` holds
-    seconds for ``'nl_write'``, ``'casadi_build'`` and ``'ipopt'``.
+    ``n_variables``/``n_constraints`` count what Ipopt saw (decision columns
+    and rows; parameters are not variables).  ``timings`` holds seconds for
+    ``'nl_write'``, ``'casadi_build'`` and ``'ipopt'`` (every solver), and for
+    the CasADi route also ``'parameter_update'`` (parameter values read,
+    checked and, when passed, stored in the model), ``'model_io'`` (start
+    point and bounds read from the model, solution loaded back) and, once the
+    warm-start variant exists, ``'warm_build'``.  ``warm`` holds the final
+    multipliers for ``solve(warm=...)`` (None when there was no Ipopt run);
+    ``n_parameters`` counts the parameters given.
     """
 
     solver: str
@@ -75,6 +120,8 @@ class SolveResult:
     n_variables: int
     n_constraints: int
     timings: dict = field(default_factory=dict)
+    warm: WarmStart | None = None
+    n_parameters: int = 0
 
 
 def _single_active_objective(model):
@@ -139,32 +186,153 @@ def _ipopt_opts(options, tee):
     return opts
 
 
+class _Parameters:
+    """The NLP parameters: Pyomo VarData in the order given, and their values for a solve."""
+
+    def __init__(self, parameters, model):
+        from pyomo.core.base.var import VarData
+
+        self.vars, seen = [], set()
+        for k, obj in enumerate(parameters):
+            if getattr(obj, 'ctype', None) is not pyo.Var:
+                raise InputError('parameters', f"entry {k} ({obj!r}) is not a Pyomo Var or VarData")
+            datas = list(obj.values()) if obj.is_indexed() else [obj]
+            if datas and obj.model() is not model:  # one look per component
+                raise InputError('parameters', f"'{obj.name}' belongs to another model than '{model.name}'")
+            for v in datas:
+                if not isinstance(v, VarData):
+                    raise InputError('parameters', f"entry {k} ({obj!r}) is not a Pyomo Var or VarData")
+                if v.fixed:
+                    raise InputError('parameters', f"'{v.name}' is fixed, and the NL writer does not write fixed "
+                                     "variables: declare a parameter with lb = ub (setlb, setub) instead of fix()")
+                if id(v) in seen:
+                    raise InputError('parameters', f"'{v.name}' is given twice")
+                seen.add(id(v))
+                self.vars.append(v)
+        self.position = {id(v): i for i, v in enumerate(self.vars)}
+
+    def __len__(self):
+        return len(self.vars)
+
+    def values(self, given=None, *, store_bounds=False):
+        """Values in the order given: the model's, overridden by `given` (a mapping VarData -> value, or all values).
+
+        Values passed in are stored in the model as value = lb = ub, so that it
+        stays a plain description of the problem solved (with `store_bounds`,
+        the model's own values are written to the bounds too).
+        """
+        if given is None:
+            vals, changed = np.array([v.value for v in self.vars], dtype=float), ()  # None -> nan
+        elif isinstance(given, Mapping):
+            vals = np.array([v.value for v in self.vars], dtype=float)
+            changed = []
+            for key, val in given.items():
+                i = self.position.get(id(key))
+                if i is None:
+                    raise InputError('parameter_values', f"{getattr(key, 'name', key)!r} is not one of the parameters")
+                try:
+                    vals[i] = val
+                except (TypeError, ValueError):
+                    raise InputError('parameter_values', f"'{key.name}' must be a number, got {val!r}") from None
+                changed.append(i)
+        else:
+            try:
+                vals = np.array(given, dtype=float)
+            except (TypeError, ValueError):
+                raise InputError('parameter_values', "must be a mapping VarData -> value or "
+                                 f"{len(self)} numbers, got {type(given).__name__}") from None
+            if vals.shape != (len(self),):
+                raise InputError('parameter_values', f"needs {len(self)} values (one per parameter, in the order "
+                                 f"given), got shape {vals.shape}")
+            changed = range(len(self))
+        bad = np.flatnonzero(~np.isfinite(vals))
+        if bad.size:
+            v = self.vars[bad[0]]
+            where = 'parameter_values' if bad[0] in changed else 'parameters'
+            raise InputError(where, f"'{v.name}' needs a finite value, got {v.value if where == 'parameters' else vals[bad[0]]}")
+        for i in (range(len(self)) if store_bounds else changed):
+            v, x = self.vars[i], float(vals[i])
+            v.set_value(x, skip_validation=True)
+            v.setlb(x)
+            v.setub(x)
+        return vals
+
+
+@contextmanager
+def _bounds_lifted(variables):
+    """Variables without bounds for a while: the linear presolve substitutes any lb = ub variable by a constant."""
+    saved = [(v, v.lower, v.upper) for v in variables]
+    for v, _, _ in saved:
+        v.setlb(None)
+        v.setub(None)
+    try:
+        yield
+    finally:
+        for v, lb, ub in saved:
+            v.lower, v.upper = lb, ub
+
+
+def _as_column(values, n, where):
+    try:
+        arr = np.asarray(values, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(where, f"must be {n} numbers, got {type(values).__name__}") from None
+    if arr.size != n or not np.all(np.isfinite(arr)):
+        raise InputError(where, f"needs {n} finite values, got {arr.size}"
+                         + ("" if arr.size != n else " with non-finite entries"))
+    return arr
+
+
+# Ipopt's warm start: take the multipliers as given, push the start only slightly
+# into the interior (Ipopt's 1e-3 undoes much of a good start) and begin with a
+# small barrier parameter (the default 0.1 first leaves the optimum the
+# multipliers describe: more iterations than a cold start, measured).  The
+# caller's `options` override these.
+WARM_START_OPTIONS = {'warm_start_init_point': 'yes', 'warm_start_bound_push': 1e-6,
+                      'warm_start_bound_frac': 1e-6, 'warm_start_mult_bound_push': 1e-6, 'mu_init': 1e-6}
+
+
 class CasadiIpopt:
-    """An NLP built once from a Pyomo model, solvable from many starting points.
+    """An NLP built once from a Pyomo model, solvable from many starting points and parameter values.
 
     The NL file is written and imported, and the Ipopt function (expanded to
     SX) is built, at construction; `solve()` starts from the model's current
     variable values, so a multi-start pays for the build once. The model's
-    structure must not change in between (values may).
+    structure must not change in between (values and the bounds of decision
+    variables may).
+
+    ``parameters``: Pyomo Var components (expanded) or VarData, declared with
+    lb = ub and not fixed, that become the parameter vector p of the NLP
+    (module docstring). ``solve(parameter_values)`` then solves for new values
+    without a rebuild. Attributes: ``parameters`` (the VarData in order),
+    ``decision_variables`` (the Ipopt columns, NL order),
+    ``unused_parameters`` (parameters that appear in no active constraint or
+    objective: their values are stored in the model but change nothing).
     """
 
-    def __init__(self, model, *, options=None, tee=False, writer_config=None):
+    def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None):
         import casadi as ca
 
         self.model = model
         self.objective = _single_active_objective(model)
         _check_dae_discretized(model)
         self.tee = tee
+        self._params = _Parameters(parameters, model)
+        self.parameters = self._params.vars
+        self.unused_parameters = []
+        self.decision_variables = []
         wcfg = {'linear_presolve': False, **(writer_config or {})}
         wcfg['symbolic_solver_labels'] = False  # NL comments break the importer
         self.timings = {}
         self.infeasible = False
-        self.solver = None
+        self.solver = self._warm_solver = None
+        lifted = self.parameters if wcfg['linear_presolve'] else ()
         with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
             nl_path = os.path.join(tmp, 'model.nl')
             t0 = time.perf_counter()
             try:
-                with _hide_export_suffixes(model), open(nl_path, 'w', newline='\n', encoding='utf-8') as f:
+                with _hide_export_suffixes(model), _bounds_lifted(lifted), \
+                        open(nl_path, 'w', newline='\n', encoding='utf-8') as f:
                     self.info = NLWriter().write(model, f, **wcfg)
             except InfeasibleConstraintException:
                 # Presolve / trivial-constraint check proved infeasibility.
@@ -172,9 +340,12 @@ class CasadiIpopt:
                 self.timings.update(nl_write=time.perf_counter() - t0, casadi_build=0.0)
                 return
             self.timings['nl_write'] = time.perf_counter() - t0
-            if self.info.external_function_libraries:
+            info = self.info
+            if info.external_function_libraries:
                 raise RuntimeError("ExternalFunctions are not supported by casadi import_nl")
-            if not self.info.variables:  # everything fixed or presolved away
+            param_cols, decision_cols = self._split_columns(info)
+            self.decision_variables = [info.variables[i] for i in decision_cols]
+            if not decision_cols:  # everything fixed, presolved away, or a parameter
                 self.timings['casadi_build'] = 0.0
                 return
             t0 = time.perf_counter()
@@ -188,37 +359,141 @@ class CasadiIpopt:
                 ) from err
         if any(nlp.discrete):
             warnings.warn("Ipopt ignores integrality: discrete variables are relaxed")
-        x = ca.vertcat(*nlp.x)
+        # Every nlp.x[i] is a scalar symbolic primitive, so any subset stacks into a valid nlpsol input.
+        x = ca.vertcat(*[nlp.x[i] for i in decision_cols])
+        p = ca.vertcat(*[nlp.x[i] for i in param_cols]) if param_cols else ca.MX(0, 1)
         g = ca.vertcat(*nlp.g) if nlp.g else ca.MX(0, 1)
-        self.solver = ca.nlpsol('solver', 'ipopt', {'x': x, 'f': nlp.f, 'g': g}, {
-            'expand': True,
+        if param_cols and g.numel():
+            self._check_rows_see_decisions(g, x)
+        scale = np.asarray(info.scaling.variables, dtype=float) if info.scaling else np.ones(len(info.variables))
+        self._decision_scale, self._parameter_scale = scale[decision_cols], scale[param_cols]
+        self._g_bounds = dict(lbg=np.asarray(nlp.g_lb, dtype=float), ubg=np.asarray(nlp.g_ub, dtype=float))
+        self._ipopt_options = _ipopt_opts(options, tee)
+        self._nlpsol_options = {
             'print_time': bool(tee),
             'error_on_fail': False,  # report failures through the status instead
-            'ipopt': _ipopt_opts(options, tee),
-        })
-        self.bounds = dict(lbx=nlp.x_lb, ubx=nlp.x_ub, lbg=nlp.g_lb, ubg=nlp.g_ub)
+            # lam_p (d Lagrangian / dp) is never used, and its derivative function costs build time.
+            'calc_lam_p': False,
+            'no_nlp_grad': True,
+        }
+        self.solver = ca.nlpsol('solver', 'ipopt', {'x': x, 'p': p, 'f': nlp.f, 'g': g}, {
+            **self._nlpsol_options, 'expand': True, 'ipopt': self._ipopt_options})
         self.timings['casadi_build'] = time.perf_counter() - t0
 
-    def solve(self) -> SolveResult:
+    def _split_columns(self, info):
+        """NL columns of the parameters (in their order) and of the decision variables (NL order)."""
+        column = {id(v): i for i, v in enumerate(info.variables)}
+        eliminated = {id(v) for v, _ in info.eliminated_vars}
+        param_cols, used = [], []
+        for v in self.parameters:
+            i = column.get(id(v))
+            if i is not None:
+                param_cols.append(i)
+                used.append(True)
+                continue
+            if id(v) in eliminated:
+                raise InputError('parameters', f"'{v.name}' was eliminated by the NL writer's linear presolve (it sits "
+                                 "in a linear equality with one other variable); pass writer_config="
+                                 "{'linear_presolve': False}")
+            self.unused_parameters.append(v)
+            used.append(False)
+        self._parameter_used = np.array(used, dtype=bool)
+        is_param = np.zeros(len(info.variables), dtype=bool)
+        is_param[param_cols] = True
+        return param_cols, np.flatnonzero(~is_param).tolist()
+
+    def _check_rows_see_decisions(self, g, x):
+        import casadi as ca
+
+        # A row of parameters only has an empty Jacobian row: Ipopt cannot satisfy it, nor say why.
+        blind = [i for i, seen in enumerate(ca.which_depends(g, x, 1, True)) if not seen]
+        if blind:
+            names = ', '.join(f"'{self.info.constraints[i].name}'" for i in blind[:5])
+            more = f" and {len(blind) - 5} more" if len(blind) > 5 else ""
+            raise InputError('parameters', f"constraint {names}{more} depends on parameters only (no decision "
+                             "variable): deactivate it, or make one of its variables a decision variable")
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self._params)
+
+    def _warm_variant(self):
+        """The same NLP with Ipopt's warm start, built from the first solver's (expanded) functions."""
+        if self._warm_solver is None:
+            import casadi as ca
+
+            t0 = time.perf_counter()
+            base = self.solver
+            self._warm_solver = ca.nlpsol('solver_warm', 'ipopt', base.oracle(), {
+                **self._nlpsol_options,
+                'grad_f': base.get_function('nlp_grad_f'),
+                'jac_g': base.get_function('nlp_jac_g'),
+                'hess_lag': base.get_function('nlp_hess_l'),
+                'ipopt': {**WARM_START_OPTIONS, **self._ipopt_options, 'warm_start_init_point': 'yes'},
+            })
+            self.timings['warm_build'] = time.perf_counter() - t0
+        return self._warm_solver
+
+    def _bounds_and_start(self):
+        """lbx, ubx, x0 of the decision columns from the model, in NL scaling (fixed: lb = ub = value)."""
+        vs, s = self.decision_variables, self._decision_scale
+        values = np.array([v.value for v in vs], dtype=float)  # None -> nan
+        bounds = np.array([(v.value, v.value) if v.fixed else v.bounds for v in vs], dtype=float).reshape(-1, 2)
+        lb = np.where(np.isnan(bounds[:, 0]), -np.inf, bounds[:, 0]) * s
+        ub = np.where(np.isnan(bounds[:, 1]), np.inf, bounds[:, 1]) * s
+        flip = s < 0  # a negative scaling factor swaps the bounds, as in the NL writer
+        lb[flip], ub[flip] = ub[flip], lb[flip].copy()
+        return lb, ub, np.where(np.isnan(values), 0.0, values) * s
+
+    def _warm_arrays(self, warm):
+        lam_x = warm['lam_x'] if isinstance(warm, Mapping) else getattr(warm, 'lam_x', None)
+        lam_g = warm['lam_g'] if isinstance(warm, Mapping) else getattr(warm, 'lam_g', None)
+        if lam_x is None or lam_g is None:
+            raise InputError('warm', f"needs lam_x and lam_g (e.g. a previous result.warm), got {type(warm).__name__}")
+        return (_as_column(lam_x, len(self.decision_variables), 'warm.lam_x'),
+                _as_column(lam_g, len(self._g_bounds['lbg']), 'warm.lam_g'))
+
+    def solve(self, parameter_values=None, warm=None) -> SolveResult:
+        """Solve from the model's current values; load the solution into the model.
+
+        ``parameter_values``: None (the parameters' values in the model), a
+        mapping {VarData: value} (overrides those; the rest keep the model's),
+        or one value per parameter in the order given. Values passed are stored
+        in the model as value = lb = ub. ``warm``: a previous ``result.warm``
+        (or a mapping with ``lam_x``, ``lam_g``) for an Ipopt warm start.
+        """
         info, obj = getattr(self, 'info', None), self.objective
+        t0 = time.perf_counter()
+        pvals = self._params.values(parameter_values)
+        timings = {**self.timings, 'parameter_update': time.perf_counter() - t0}
+        n_par = len(self._params)
         if self.infeasible:
             return SolveResult('casadi-ipopt', 'Infeasible_Problem_Detected', False, 0, math.nan, 0, 0,
-                               {**self.timings, 'ipopt': 0.0})
+                               {**timings, 'ipopt': 0.0}, n_parameters=n_par)
         if self.solver is None:
             _load_eliminated(info)
             return SolveResult('casadi-ipopt', 'Solve_Succeeded', True, 0, _objective_value(obj, math.nan), 0,
-                               len(info.constraints), {**self.timings, 'ipopt': 0.0})
-        scale = info.scaling.variables if info.scaling else [1.0] * len(info.variables)
-        x0 = [(0.0 if v.value is None else float(v.value)) * s for v, s in zip(info.variables, scale)]
+                               len(info.constraints), {**timings, 'ipopt': 0.0}, n_parameters=n_par)
+        solver, args = self.solver, {}
+        if warm is not None:
+            lam_x, lam_g = self._warm_arrays(warm)
+            solver, args = self._warm_variant(), {'lam_x0': lam_x, 'lam_g0': lam_g}
+            timings['warm_build'] = self.timings['warm_build']
         t0 = time.perf_counter()
-        sol = self.solver(x0=x0, **self.bounds)
-        timings = {**self.timings, 'ipopt': time.perf_counter() - t0}
-        stats = self.solver.stats()
+        lbx, ubx, x0 = self._bounds_and_start()
+        io = time.perf_counter() - t0
+        p = pvals[self._parameter_used] * self._parameter_scale
+        t0 = time.perf_counter()
+        sol = solver(x0=x0, lbx=lbx, ubx=ubx, p=p, **self._g_bounds, **args)
+        timings['ipopt'] = time.perf_counter() - t0
+        stats = solver.stats()
 
-        xs = sol['x'].full().ravel()
-        for var, val, s in zip(info.variables, xs, scale):
-            var.set_value(float(val) / s, skip_validation=True)
+        t0 = time.perf_counter()
+        xs = sol['x'].full().ravel() / self._decision_scale
+        for var, val in zip(self.decision_variables, xs.tolist()):
+            var.set_value(val, skip_validation=True)
         _load_eliminated(info)
+        timings['model_io'] = io + time.perf_counter() - t0
 
         # CasADi minimizes sign*f; undo the sign and any objective scaling for
         # the fallback used when Pyomo cannot evaluate the objective.
@@ -231,9 +506,11 @@ class CasadiIpopt:
             optimal=status == 'Solve_Succeeded',
             iterations=int(stats.get('iter_count', -1)),
             objective=_objective_value(obj, sign * float(sol['f']) / oscale),
-            n_variables=len(info.variables),
+            n_variables=len(self.decision_variables),
             n_constraints=len(info.constraints),
             timings=timings,
+            warm=WarmStart(sol['lam_x'].full().ravel(), sol['lam_g'].full().ravel()),
+            n_parameters=n_par,
         )
 
 
@@ -251,10 +528,16 @@ def solve_casadi_ipopt(model, *, options=None, tee=False, writer_config=None):
 
 
 class IpoptExecutable:
-    """The same interface over an ipopt executable (each solve writes the model anew)."""
+    """The same interface over an ipopt executable (each solve writes the model anew).
 
-    def __init__(self, model, *, options=None, tee=False):
+    Parameters are stored in the model as value = lb = ub before each solve,
+    so the executable sees them as fixed columns; it takes no multipliers.
+    """
+
+    def __init__(self, model, *, parameters=(), options=None, tee=False):
         self.model, self.options, self.tee = model, options, tee
+        self._params = _Parameters(parameters, model)
+        self.parameters = self._params.vars
 
     @staticmethod
     def unavailable_reason() -> str | None:
@@ -263,8 +546,16 @@ class IpoptExecutable:
             return None
         return "no ipopt executable found on the PATH (the default casadi-ipopt needs none)"
 
-    def solve(self) -> SolveResult:
-        return solve_ipopt_executable(self.model, options=self.options, tee=self.tee)
+    def solve(self, parameter_values=None, warm=None) -> SolveResult:
+        if warm is not None:
+            raise InputError('warm', "the ipopt executable route takes no multipliers (solver 'casadi-ipopt' does)")
+        t0 = time.perf_counter()
+        self._params.values(parameter_values, store_bounds=True)
+        update = time.perf_counter() - t0
+        result = solve_ipopt_executable(self.model, options=self.options, tee=self.tee)
+        result.timings['parameter_update'] = update
+        result.n_parameters = len(self._params)
+        return result
 
 
 # Ipopt's AMPL messages (sol file) -> ApplicationReturnStatus names.
