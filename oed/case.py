@@ -20,10 +20,10 @@ else:  # pragma: no cover
 
 from oed.errors import InputError
 from oed.fleet import Sensor
-from oed.geometry import Path
+from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel
-from oed.plugins import create_plugin, registry
-from oed.validate import list_of_tables, no_unknown_keys, number, points, table, text, vector
+from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.validate import table as validate_table
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
@@ -40,12 +40,14 @@ class Case:
     actuators: list[Actuator]
     design: dict = field(default_factory=dict)
     source: str = ""
+    registry: Any = None  # the plugins the case was loaded with
 
     def solve(self):
+        """The PDE solution of the case as given (sensors and actuators on their paths)."""
         return self.model.solve(self.theta, self.horizon, self.actuators)
 
 
-def load_case(path: str | FilePath) -> Case:
+def load_case(path: str | FilePath, registry=None) -> Case:
     path = FilePath(path)
     try:
         text = path.read_text()
@@ -53,26 +55,37 @@ def load_case(path: str | FilePath) -> Case:
         raise InputError(str(path), f"cannot read the case file ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise InputError(str(path), "cannot read the case file: it is not UTF-8 text (TOML must be)") from None
+    return case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+
+
+def parse_toml(text: str, where: str) -> dict:
+    """TOML text as a dict; malformed or absurdly nested text is an InputError naming `where`."""
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise InputError(str(path), f"malformed TOML: {exc}") from None
-    return case_from_dict(data, name=path.stem)
+        raise InputError(where, f"malformed TOML: {exc}") from None
+    except RecursionError:
+        raise InputError(where, "malformed TOML: nested too deeply to read") from None
 
 
-def case_from_dict(data: dict, name: str = "case") -> Case:
+def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
+    """A case from parsed TOML; plugins come from `registry` (default: every installed one)."""
+    if registry is None:
+        from oed.plugins import default_registry
+
+        registry = default_registry()
     no_unknown_keys(data, TOP_LEVEL, "")
     model_table = dict(table(data, "model", required=True))
     model_name = model_table.pop("name", None)
     if not isinstance(model_name, str):
-        raise InputError("model.name", f"required: the name of a model plugin ({', '.join(registry().names('models'))})")
+        raise InputError("model.name", f"required: the name of a model plugin ({', '.join(registry.names('models'))})")
     theta = model_table.pop("theta", None)
     grid = table(data, "grid")
     for key in grid:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
-    model = create_plugin("models", model_name, "model", options)
+    model = registry.create("models", model_name, "model", options)
 
     horizon_table = table(data, "horizon")
     no_unknown_keys(horizon_table, {"tf"}, "horizon")
@@ -108,6 +121,7 @@ def case_from_dict(data: dict, name: str = "case") -> Case:
         actuators=actuators,
         design=table(data, "design"),
         source=text(data["source"], "source", empty=True) if "source" in data else "",
+        registry=registry,
     )
 
 
@@ -141,3 +155,127 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
     field_name = f"{where}.{kind if kind != 'times' else 'points'}"
     path.check_inside(model.domain, field_name)
     return path
+
+
+# -- the [design] table ---------------------------------------------------------
+
+DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "prior_fim", "vehicle",
+               "transcription", "planner", "optimize", "actuators", "window"}
+ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
+DEFAULT_PLANNER = "pyomo_dae"
+
+
+@dataclass
+class RoleSettings:
+    vehicle: Any
+    region: Box
+    fixed_start: bool
+    min_distance: float
+
+
+def design_spec(case: Case, registry) -> dict:
+    """Everything of a case file's [design] table, validated, as keyword arguments of `DesignProblem`
+    (docs/case-files.md). Checks the table alone: whether the fleet's starts are feasible is
+    `DesignProblem`'s check, so `oed evaluate` and `oed plot` can check the table without it."""
+    from oed.problem import Distances, Vehicle, check_prior
+
+    table = case.design
+    no_unknown_keys(table, DESIGN_KEYS, "design")
+    criterion = registry.criterion(table.get("criterion", "D"), "design.criterion")
+    optimize = table.get("optimize", ["sensors"])
+    if (not isinstance(optimize, list) or not optimize or any(r not in ("sensors", "actuators") for r in optimize)
+            or len(set(optimize)) != len(optimize)):
+        raise InputError("design.optimize", f"must be a list of \"sensors\" and/or \"actuators\", got {optimize!r}")
+    domain = case.model.domain
+    sensors = _role_settings(table, "design", registry, domain, default_free=False, keys=None)
+    actuator_table = validate_table(table, "actuators", where="design")
+    no_unknown_keys(actuator_table, ACTUATOR_KEYS, "design.actuators")
+    actuators = _role_settings(actuator_table, "design.actuators", registry, domain, default_free=True, keys=None)
+    to_sensors = number(actuator_table.get("min_distance_to_sensors", 0.0), "design.actuators.min_distance_to_sensors",
+                        low=0.0)
+    m = len(case.model.parameters)
+    prior = None if "prior_fim" not in table else check_prior(matrix(table["prior_fim"], "design.prior_fim", (m, m)), m)
+    keep_out = []
+    for k, disc in enumerate(list_of_tables(table, "keep_out", where="design")):
+        where = f"design.keep_out[{k}]"
+        no_unknown_keys(disc, {"centre", "radius"}, where)
+        keep_out.append((tuple(vector(disc.get("centre"), f"{where}.centre", domain.dim)),
+                         number(disc.get("radius"), f"{where}.radius", low=0.0, low_open=True)))
+    window = Window(0.0, case.horizon)
+    if "window" in table:
+        t0, tf = vector(table["window"], "design.window", 2)
+        if not 0 <= t0 < tf <= case.horizon:
+            raise InputError("design.window", f"must be [t0, tf] with 0 <= t0 < tf <= {case.horizon} (the horizon), "
+                             f"got {[t0, tf]}")
+        window = Window(t0, tf)
+    vehicles = []
+    for j, sensor in enumerate(case.sensors):
+        designed = "sensors" in optimize
+        vehicles.append(Vehicle("sensor", sensor.name, sensor.path, sensors.vehicle if designed else None,
+                                sensors.fixed_start, sensor.sigma, None, sensors.region if designed else None, j))
+    for k, actuator in enumerate(case.actuators):
+        designed = "actuators" in optimize
+        vehicles.append(Vehicle("actuator", actuator.name, actuator.path, actuators.vehicle if designed else None,
+                                actuators.fixed_start, 1.0, actuator, actuators.region if designed else None, k))
+    for role in optimize:
+        if not any(v.role == role[:-1] for v in vehicles):
+            raise InputError("design.optimize", f"asks to design {role}, but the case has no [[{role}]]")
+    return dict(model=case.model, vehicles=vehicles, criterion=criterion, theta=case.theta, window=window,
+                criteria=registry.criteria(), prior_fim=prior, keep_out=keep_out,
+                distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors))
+
+
+def _role_settings(table: dict, where: str, registry, domain: Box, default_free: bool, keys) -> RoleSettings:
+    starts = table.get("initial_positions", "free" if default_free else "fixed")
+    if starts not in ("fixed", "free"):
+        raise InputError(f"{where}.initial_positions", f"must be \"fixed\" or \"free\", got {starts!r}")
+    vehicle_table = dict(validate_table(table, "vehicle", where=where) or {"name": "single_integrator"})
+    vehicle_name = vehicle_table.pop("name", "single_integrator")
+    vehicle = registry.create("vehicles", vehicle_name, f"{where}.vehicle", vehicle_table)
+    region = domain
+    if "region" in table:
+        r = validate_table(table, "region", where=where)
+        no_unknown_keys(r, {"lower", "upper"}, f"{where}.region")
+        lower, upper = (vector(r.get(k), f"{where}.region.{k}", domain.dim) for k in ("lower", "upper"))
+        region = Box(tuple(lower), tuple(upper))
+        if not region.inside(domain):
+            raise InputError(f"{where}.region", f"must be a non-empty box (lower < upper) inside the domain "
+                             f"{domain}, got {lower.tolist()}..{upper.tolist()}")
+    min_distance = number(table.get("min_distance", 0.0), f"{where}.min_distance", low=0.0)
+    return RoleSettings(vehicle, region, starts == "fixed", min_distance)
+
+
+def design_problem(case: Case, registry):
+    """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry."""
+    from oed.problem import DesignProblem
+
+    spec = design_spec(case, registry)
+    if not any(v.designed for v in spec["vehicles"]):
+        raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
+    return DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)
+
+
+def planner_table(case: Case) -> tuple[str, dict]:
+    """(the table's name, its options): [design.planner], or its older name [design.transcription]."""
+    given = [k for k in ("planner", "transcription") if k in case.design]
+    if len(given) == 2:
+        raise InputError("design.transcription", "give the planner once, as [design.planner] "
+                         "([design.transcription] is its older name)")
+    key = given[0] if given else "planner"
+    return f"design.{key}", dict(validate_table(case.design, key, where="design"))
+
+
+def planner_from_case(case: Case, registry):
+    """The planner named in [design.planner] (default pyomo_dae), built with its options."""
+    where, options = planner_table(case)
+    name = options.pop("name", DEFAULT_PLANNER)
+    try:
+        return registry.create("planners", name, where, options, registry)
+    except InputError as exc:  # planners name their options design.planner.*; say it as the case does
+        raise renamed(exc, "design.planner", where) from None
+
+
+def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
+    if alias == prefix or not exc.field.startswith(prefix):
+        return exc
+    return InputError(alias + exc.field[len(prefix):], exc.message)

@@ -1,14 +1,20 @@
-"""The `oed` command line: plugins, evaluate, plot, run."""
+"""The `oed` command line: a thin layer over `oed.api`.
+
+Exit status: 0 done, 1 a solver or plugin failed (or a write failed), 2 bad
+input (one line naming the field), 130 interrupted (what finished is kept).
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import logging
 import sys
 
 import numpy as np
 
-from oed.errors import InputError, OedError
+from oed.errors import InputError, Interrupted, OedError
+
+log = logging.getLogger("oed")
 
 
 def _print_matrix(name: str, m: np.ndarray) -> None:
@@ -17,57 +23,34 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
         print("  [" + "  ".join(f"{v: .6e}" for v in row) + "]")
 
 
-def cmd_plugins(args) -> int:
-    from oed.plugins import KINDS, registry
+def _json(obj) -> str:
+    from oed.storage import dumps
 
-    reg = registry()
+    return dumps(obj)
+
+
+def cmd_plugins(args) -> int:
+    from oed.plugins import KINDS, default_registry
+
+    reg = default_registry()
     for kind in KINDS:
         print(f"{kind}:")
         if not reg.entries[kind]:
             print("  (none)")
         for name, entry in sorted(reg.entries[kind].items()):
-            doc = (getattr(entry.factory, "__doc__", "") or "").strip().splitlines()
-            summary = doc[0] if doc else ""
-            print(f"  {name:<20} plugin '{entry.plugin}' from {entry.package}   {summary}")
+            print(f"  {name:<20} plugin '{entry.plugin}' from {entry.package}   {entry.summary}")
     return 0
 
 
-def _load(path: str, sensors_needed: bool = False):
-    """The case, with its [design] table checked too (a typo there must not wait for `oed run`)."""
-    from oed.case import load_case
-    from oed.design import design_settings, optimizer_from_case
-
-    case = load_case(path)
-    if sensors_needed and not case.sensors:
-        raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
-    if case.design:  # the table alone: whether its solver is installed matters to `oed run` only
-        design_settings(case, geometry=False)
-        optimizer_from_case(case, progress=False)
-    return case
-
-
-def _output_file(path: str):
-    from pathlib import Path
-
-    out = Path(path)
-    if out.is_dir():
-        raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError("--output", f"cannot create the folder {out.parent} ({exc.strerror})") from None
-    return out
-
-
 def cmd_evaluate(args) -> int:
-    from oed.evaluation import evaluate_case
+    import oed
 
-    case = _load(args.case, sensors_needed=True)
-    evaluation, _ = evaluate_case(case)
+    case = oed.load_case(args.case)
+    evaluation = oed.evaluate(case)
     if args.json:
-        print(json.dumps({"case": case.name, **evaluation.to_dict()}))
+        print(_json({"case": case.name, **evaluation.to_dict()}))
         return 0
-    print(f"case: {case.title}")
+    print(f"case: {_safe(case.title)}")
     print(f"discretization: {evaluation.discretization}")
     print(f"theta: {case.theta.tolist()}   horizon: [0, {case.horizon}]   sensors: {len(case.sensors)}   "
           f"actuators: {len(case.actuators)}")
@@ -78,85 +61,68 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def cmd_plot(args) -> int:
-    from oed.plotting import plot_field_and_paths
+def _figure_file(path: str):
+    from pathlib import Path
 
-    case = _load(args.case)
+    from oed.plotting import FORMATS
+
+    out = Path(path)
+    if out.is_dir():
+        raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
+    suffix = out.suffix.lstrip(".").lower()
+    if not suffix:
+        out = out.with_suffix(".png")
+    elif suffix not in FORMATS:
+        raise InputError("--output", f"{path}: a figure is written as {', '.join('.' + f for f in FORMATS)}, "
+                         f"not .{suffix}")
+    return out
+
+
+def cmd_plot(args) -> int:
+    import oed
+
+    case = oed.load_case(args.case)
     if args.time is not None and not 0 <= args.time <= case.horizon:
         raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
-    args.output = _output_file(args.output)
-    solution = case.solve()
-    plot_field_and_paths(solution, case.sensors, case.actuators, time=args.time, title=case.title, out=args.output)
-    print(f"wrote {args.output}")
+    out = _figure_file(args.output)
+    oed.plot_case(case, out, time=args.time)
+    print(f"wrote {out}")
     return 0
 
 
 def cmd_run(args) -> int:
-    from pathlib import Path
+    import oed
 
-    from oed.case import load_case
-    from oed.design import optimizer_from_case, problem_from_case
-    from oed.plotting import plot_design
-
-    case = load_case(args.case)
-    if args.criterion is not None:  # compare criteria on one case without editing it
-        case.design["criterion"] = args.criterion
-        case.title = f"{case.title} [run with criterion {args.criterion}]"
-    out = Path(args.output or Path("results") / (case.name + (f"_{args.criterion}" if args.criterion else "")))
-    if out.exists() and not out.is_dir():
-        raise InputError("--output", f"{out} is a file; give a folder for the results")
-    progress = not args.quiet
-    optimizer = optimizer_from_case(case, progress=progress)
-    reason = getattr(optimizer, "unavailable_reason", lambda: None)()
-    if reason:  # before the PDE solve
-        raise InputError("design.transcription.solver", reason)
-    problem = problem_from_case(case, progress=progress)
-    solution = problem.solution
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError("--output", f"cannot create the folder {out} ({exc.strerror})") from None
-
-    def save_start(design, report):  # an interrupted run keeps every finished start
-        design.save(out / "starts", stem=f"start{report['start']}")
-
-    from oed.plugins import accepts
-
-    extra = {"on_start": save_start} if accepts(optimizer.optimize, "on_start") else {}
-    try:
-        design = optimizer.optimize(problem, **extra)
-    except KeyboardInterrupt:
-        print(f"oed: interrupted before any start finished; finished starts (if any) are in {out / 'starts'}",
-              file=sys.stderr)
-        return 130
-    files = design.save(out)
-    files["png"] = out / "design.png"
-    plot_design(solution, design, case.actuators, title=case.title, out=files["png"])
-    summary = {"case": case.name, **design.to_dict(), "files": {k: str(v) for k, v in files.items()}}
+    case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
+                                  command=["oed", *sys.argv[1:]] if sys.argv[1:] else None)
+    code = 130 if result.interrupted else 0
     if args.json:
-        print(json.dumps(summary))
-        return 0
-    print(f"case: {case.title}")
-    print(f"status: {design.status} ({design.iterations} iterations; optimal: {design.optimal})")
-    print(f"criterion {design.criterion}: high fidelity {design.criteria_hifi[design.criterion]:.6g}, "
-          f"NLP {design.criteria_nlp[design.criterion]:.6g}")
-    for name in design.criteria_hifi:
-        print(f"  {name:<7} hifi {_fmt(design.criteria_hifi[name])}   nlp {_fmt(design.criteria_nlp[name])}")
-    spread = design.info.get("spread")
-    if spread:
+        print(_json(oed.summary(case, result, files)))
+        return code
+    plan = result.plan
+    print(f"case: {_safe(case.title)}")
+    if result.interrupted:
+        print(f"interrupted: the best of {len(result.starts)} finished start(s) is kept")
+    print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
+    print(f"criterion {plan.criterion}: high fidelity {_fmt(plan.criteria_hifi.get(plan.criterion))}, "
+          f"model {_fmt(plan.criteria_model.get(plan.criterion))}")
+    for name in plan.criteria_hifi:
+        print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}   model {_fmt(plan.criteria_model.get(name))}")
+    spread = result.info.get("spread")
+    if spread and spread.get("best") is not None:
         print(f"starts: {spread['optimal_starts']}/{spread['starts']} optimal; best {spread['best']:.6g}, "
               f"worst {spread['worst']:.6g}")
-    for a, b, gap in design.coinciding():
-        print(f"sensors {a} and {b} share a trajectory (never more than {gap:.2g} apart)")
-    sharing = [r for r in design.starts if r.get("optimal") and r.get("shared_trajectories")]
-    if sharing and not design.coinciding():
-        print(f"no two sensors share the best trajectories; {len(sharing)} other optimal start(s) have a shared "
+    for a, b, gap in plan.coinciding():
+        print(f"{_safe(a)} and {_safe(b)} share a trajectory (never more than {gap:.2g} apart)")
+    sharing = [r for r in result.starts if r.get("optimal") and r.get("shared_trajectories")]
+    if sharing and not plan.coinciding():
+        print(f"no two vehicles share the best trajectories; {len(sharing)} other optimal start(s) have a shared "
               f"trajectory, best of them {min(r['criterion_hifi'] for r in sharing):.6g}")
-    info = design.info
+    info = plan.info
     if "surrogate" in info:
         sur = info["surrogate"]
-        print(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error {sur['max_rel_error']:.2e} "
-              f"against the PDE solution ({sur['check_points']} check points)")
+        print(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error "
+              f"{sur['max_rel_error']:.2e} against the PDE solution ({sur['check_points']} check points)")
     if "collocation" in info:
         col = info["collocation"]
         print(f"collocation: {col['scheme']}, {col['nfe']} elements x {col['ncp']} points")
@@ -164,20 +130,20 @@ def cmd_run(args) -> int:
         print(f"NLP: {info['nlp_size']['variables']} variables, {info['nlp_size']['constraints']} constraints "
               f"({info.get('solver', '?')})")
     for key, value in info.items():
-        if key not in ("surrogate", "collocation", "nlp_size", "solver", "spread"):
+        if key not in ("surrogate", "collocation", "nlp_size", "solver"):
             _print_info(key, value)
-    print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in design.timings.items()))
+    print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
     print("wrote " + ", ".join(str(v) for v in files.values()))
-    return 0
+    return code
 
 
 def _print_info(key: str, value) -> None:
     """A plugin's extra report, one line per table; lists inside tables are left to design.json."""
     if not isinstance(value, dict):
-        print(f"{key}: {value}")
+        print(f"{key}: {_safe(str(value))}")
         return
-    scalars = [f"{k} {_fmt(float(v)) if isinstance(v, (float, np.floating)) else v}" for k, v in value.items()
-               if v is None or isinstance(v, (str, int, float, bool, np.generic))]
+    scalars = [f"{k} {_fmt(float(v)) if isinstance(v, (float, np.floating)) else _safe(str(v))}"
+               for k, v in value.items() if v is None or isinstance(v, (str, int, float, bool, np.generic))]
     if scalars:
         print(f"{key}: " + ", ".join(scalars))
     for k, v in value.items():
@@ -186,13 +152,21 @@ def _print_info(key: str, value) -> None:
 
 
 def _fmt(value) -> str:
-    return "n/a" if value is None else f"{value:.6g}"
+    return "n/a" if value is None or not np.isfinite(value) else f"{value:.6g}"
+
+
+def _safe(text: str) -> str:
+    """Text from a case file without terminal control characters (escape sequences print as \\x1b...)."""
+    return "".join(c if c.isprintable() or c in "\t" else repr(c)[1:-1] for c in str(text))
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from oed import __version__
+
     parser = argparse.ArgumentParser(prog="oed", description="Optimal experiment design for PDE systems")
+    parser.add_argument("--version", action="version", version=f"oed {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("plugins", help="list every model, criterion, vehicle, transcription and solver")
+    p = sub.add_parser("plugins", help="list every model, criterion, vehicle, planner and solver")
     p.set_defaults(func=cmd_plugins)
     p = sub.add_parser("evaluate", help="FIM and criteria of the sensors in a case file")
     p.add_argument("case")
@@ -200,28 +174,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
     p.add_argument("case")
-    p.add_argument("-o", "--output", default="oed-plot.png")
+    p.add_argument("-o", "--output", default="oed-plot.png", help="figure file (.png, .pdf or .svg)")
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
     p.add_argument("case")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in the folder")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.set_defaults(func=cmd_run)
     return parser
 
 
+class _Stderr(logging.StreamHandler):
+    """Progress lines on whatever sys.stderr is at the time (tests replace it)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
+def _configure_logging(quiet: bool) -> None:
+    if not any(isinstance(h, _Stderr) for h in log.handlers):
+        handler = _Stderr()
+        handler.setFormatter(logging.Formatter("[oed] %(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    _configure_logging(getattr(args, "quiet", False))
     try:
         return args.func(args)
     except InputError as exc:
-        print(f"oed: error: {exc}", file=sys.stderr)
+        print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
+    except Interrupted as exc:
+        print(f"oed: {exc}", file=sys.stderr)
+        return 130
     except OedError as exc:
-        print(f"oed: error: {exc}", file=sys.stderr)
+        print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)

@@ -23,3 +23,15 @@ class PluginError(OedError):
 
 class SolverError(OedError):
     """A numerical solver failed; the message carries its status."""
+
+
+class OutputError(OedError):
+    """A result could not be written; names the path. Earlier results there are left intact."""
+
+    def __init__(self, path: str, message: str):
+        self.path = path
+        super().__init__(f"{path}: {message}")
+
+
+class Interrupted(OedError):
+    """The run was stopped (Ctrl-C or SIGTERM) before anything could be kept."""

@@ -1,4 +1,4 @@
-"""Evaluate a design at high fidelity: PDE solve -> FIM -> every criterion."""
+"""Evaluate sensors at high fidelity: PDE solve -> FIM (eq. 8) -> every criterion."""
 
 from __future__ import annotations
 
@@ -10,21 +10,9 @@ import numpy as np
 
 from oed.fim import fisher_information
 from oed.fleet import Sensor
+from oed.geometry import Window
 from oed.model import Solution
-from oed.plugins import registry
-
-
-def criteria_values(fim: np.ndarray, names: Sequence[str] | None = None) -> dict[str, float | None]:
-    """Every installed criterion of M; None where M is singular for it."""
-    out = {}
-    for name in names or registry().names("criteria"):
-        criterion = registry().create("criteria", name, "criterion")
-        try:
-            value = float(criterion.value(fim))
-        except np.linalg.LinAlgError:
-            value = None
-        out[name] = value if value is not None and np.isfinite(value) else None
-    return out
+from oed.problem import criteria_values
 
 
 @dataclass
@@ -43,15 +31,18 @@ class Evaluation:
         }
 
 
-def evaluate_sensors(solution: Solution, sensors: Sequence[Sensor]) -> Evaluation:
+def evaluate_sensors(solution: Solution, sensors: Sequence[Sensor], criteria: dict,
+                     window: Window | None = None) -> Evaluation:
     start = time.perf_counter()
-    fim = fisher_information(solution, sensors)
-    return Evaluation(fim, criteria_values(fim), solution.discretization.describe(), time.perf_counter() - start)
+    fim = fisher_information(solution, sensors, window)
+    return Evaluation(fim, criteria_values(fim, criteria), solution.discretization.describe(),
+                      time.perf_counter() - start)
 
 
-def evaluate_case(case) -> tuple[Evaluation, Solution]:
+def evaluate_case(case, criteria: dict) -> tuple[Evaluation, Solution]:
+    """The case's sensors on their given paths, driven by its actuators on theirs."""
     start = time.perf_counter()
     solution = case.solve()
-    evaluation = evaluate_sensors(solution, case.sensors)
+    evaluation = evaluate_sensors(solution, case.sensors, criteria)
     evaluation.seconds = time.perf_counter() - start
     return evaluation, solution

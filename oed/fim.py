@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from oed.fleet import Sensor
+from oed.geometry import Window
 from oed.model import Solution
 
 
@@ -26,9 +27,12 @@ def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarra
     return rate
 
 
-def fisher_information(solution: Solution, sensors: Sequence[Sensor]) -> np.ndarray:
-    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the solution's horizon."""
-    t = solution.times
+def fisher_information(solution: Solution, sensors: Sequence[Sensor], window: Window | None = None) -> np.ndarray:
+    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the window (default: the solution's horizon).
+
+    Trapezoid rule on the solution's time nodes inside the window plus its end points.
+    """
+    t = solution.times if window is None else window.nodes(solution.times)
     return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
 
 
@@ -41,13 +45,14 @@ def trapezoid_weights(t: np.ndarray) -> np.ndarray:
     return weights
 
 
-def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.ndarray,
+                            window: Window | None = None) -> tuple[np.ndarray, np.ndarray]:
     """FIM of stationary sensors at `points` (N, d) and its derivative in each coordinate.
 
-    Returns M (m, m), as `fisher_information` computes it, and dM (N, d, m, m) with
+    Returns M (m, m), as `fisher_information` computes it (over the window), and dM (N, d, m, m) with
     dM[j, k] = (1/sigma_j^2) int (dg/dx_k g^T + g dg/dx_k^T) dt at x_j, by the same rule.
     """
-    t = np.asarray(solution.times, dtype=float)
+    t = np.asarray(solution.times if window is None else window.nodes(solution.times), dtype=float)
     weights = trapezoid_weights(t)
     points = np.atleast_2d(np.asarray(points, dtype=float))
     n, d = points.shape

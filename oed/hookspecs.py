@@ -7,9 +7,14 @@ in its package metadata, e.g. in pyproject.toml::
     mymodel = "my_package.oed_plugin"
 
 and implementing any of the hooks below with ``@oed.hookimpl``. Our own
-diffusion model, criteria, vehicles and transcriptions use exactly these hooks.
+diffusion model, criteria, vehicles and planners use exactly these hooks.
 Each hook returns a dict mapping a public name (used in case files) to a
-factory; names must be unique across all installed plugins.
+factory; names must be unique across all installed plugins of a kind.
+
+A factory may be given lazily as ``oed.plugins.lazy("package.module:Name",
+"one-line summary")``: discovery then imports nothing, and the module (with
+its heavy dependencies, e.g. Pyomo) is imported only when a case uses it. A
+missing package is reported in one line naming it.
 """
 
 import pluggy
@@ -23,9 +28,10 @@ hookspec = pluggy.HookspecMarker("oed")
 def oed_models():
     """Return {name: factory}; ``factory(**options)`` builds an `oed.model.PDEModel`.
 
-    ``options`` are the keys of a case file's ``[model]`` table other than
-    ``name`` and ``theta``. The factory raises `oed.errors.InputError` for a
-    bad option, naming it.
+    ``options`` are the keys of a case file's ``[model]`` and ``[grid]`` tables
+    other than ``name`` and ``theta``. The factory raises `oed.errors.InputError`
+    for a bad option, naming it. The model builds its own actuator inputs
+    (`PDEModel.actuator`) from ``[[actuators]]`` entries.
     """
 
 
@@ -35,7 +41,9 @@ def oed_models():
 def oed_criteria():
     """Return {name: factory}; ``factory()`` builds an `oed.criteria.Criterion`.
 
-    The criterion is posed for minimization and provides value and gradient.
+    The criterion is posed for minimization and provides value and gradient
+    dPsi/dM; a smooth NLP form (`nlp_objective`) makes it usable by the Pyomo.dae
+    planner too.
     """
 
 
@@ -45,23 +53,24 @@ def oed_criteria():
 def oed_vehicles():
     """Return {name: factory}; ``factory(**options)`` builds an `oed.vehicles.VehicleDynamics`.
 
-    ``options`` are the keys of a case file's ``[design.vehicle]`` table other
-    than ``name`` (e.g. bounds on the controls).
+    ``options`` are the keys of a case file's vehicle table (``[design.vehicle]``,
+    ``[design.actuators.vehicle]``) other than ``name`` (e.g. bounds on the controls).
     """
 
 
-# -- the optimizers -------------------------------------------------------
+# -- the planners ---------------------------------------------------------
 
 @hookspec
-def oed_transcriptions():
-    """Return {name: factory}; ``factory(**options)`` builds a trajectory optimizer.
+def oed_planners():
+    """Return {name: factory}; ``factory(registry, **options)`` builds an `oed.planner.Planner`.
 
-    ``options`` are the case file's ``[design.transcription]`` table, plus
-    ``progress`` (bool: messages on stderr while it works) when the factory
-    accepts it. The optimizer has ``optimize(problem, on_start=None) -> Design``
-    (see `oed.design`); if it accepts ``on_start``, it calls
-    ``on_start(design, report)`` after each start, so that an interrupted run
-    keeps what it finished. Both extras are optional for a plugin.
+    ``registry`` is the `oed.plugins.Registry` in use (for a planner that needs
+    other plugins, e.g. an NLP solver); ``options`` are the case file's
+    ``[design.planner]`` table (formerly ``[design.transcription]``) other than
+    ``name``. The planner follows the lifecycle of `oed.planner.Planner`:
+    ``setup(problem)`` once, then ``make_step(theta, window, start_state,
+    prior_fim, warm)`` per plan, each returning a frozen `oed.planner.Plan`
+    with the solver's status and the criterion re-checked at high fidelity.
     """
 
 
@@ -74,5 +83,6 @@ def oed_solvers():
     ``status`` (the solver's own word), ``optimal`` (True only for a proven
     local optimum, never for "acceptable"), ``iterations``, ``objective`` and
     ``timings``. It may be called again after the values (not the structure)
-    of the model changed, e.g. for a multi-start.
+    of the model changed, e.g. for a multi-start. A factory may have
+    ``unavailable_reason() -> str | None`` saying why it cannot run here.
     """

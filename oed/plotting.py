@@ -1,6 +1,7 @@
 """Figures in the paper's style: the field, sensor paths in red, actuator paths in blue.
 
-Static sensors are a red x; a moving vehicle's start is marked o and its end v.
+Static vehicles are an x; a moving vehicle's start is marked o and its end v
+(Figs. 2 and 4-8). Figures are written atomically (`oed.storage`).
 """
 
 from __future__ import annotations
@@ -9,6 +10,10 @@ import textwrap
 from typing import Sequence
 
 import numpy as np
+
+from oed.geometry import Path
+
+FORMATS = ("png", "pdf", "svg")
 
 
 def _pyplot():
@@ -20,7 +25,7 @@ def _pyplot():
     return plt
 
 
-def draw_paths(ax, paths: Sequence, color: str, label: str, times: np.ndarray) -> None:
+def draw_paths(ax, paths: Sequence[Path], color: str, label: str, times: np.ndarray) -> None:
     for j, path in enumerate(paths):
         tag = label if j == 0 else None
         if path.is_static:
@@ -32,8 +37,9 @@ def draw_paths(ax, paths: Sequence, color: str, label: str, times: np.ndarray) -
         ax.plot(*xy[-1], "v", color=color, ms=8)
 
 
-def plot_field_and_paths(solution, sensors, actuators=(), time: float | None = None, title: str = "", out=None):
-    """Contours of the state y at `time` (default: the final time) with the fleet's paths."""
+def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths: Sequence[Path] = (),
+                         time: float | None = None, title: str = "", out=None, window=None):
+    """Contours of the state y at `time` (default: the final time) with the fleet's paths over `window`."""
     plt = _pyplot()
     t = solution.times[-1] if time is None else time
     grid = np.linspace(0, 1, 101)
@@ -42,28 +48,31 @@ def plot_field_and_paths(solution, sensors, actuators=(), time: float | None = N
     fig, ax = plt.subplots(figsize=(5.6, 5))
     contour = ax.contourf(x1, x2, y, levels=20, cmap="viridis")
     fig.colorbar(contour, ax=ax, label=f"state y(x, t={t:.3g})")
-    times = np.linspace(0, solution.times[-1], 201)
-    draw_paths(ax, [s.path for s in sensors], "red", "sensors", times)
-    draw_paths(ax, [a.path for a in actuators], "blue", "actuators", times)
+    t0, tf = (solution.times[0], solution.times[-1]) if window is None else (window.t0, window.tf)
+    times = np.linspace(t0, tf, 201)
+    draw_paths(ax, sensor_paths, "red", "sensors", times)
+    draw_paths(ax, actuator_paths, "blue", "actuators", times)
     ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="$x_1$", ylabel="$x_2$", aspect="equal")
     ax.set_title(textwrap.fill(title, 48), fontsize=9)
-    if sensors or actuators:
+    if len(sensor_paths) or len(actuator_paths):
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     if out is not None:
-        fig.savefig(out, dpi=120)
+        from oed import storage
+
+        storage.write_figure(out, fig)
         plt.close(fig)
     return fig
 
 
-def plot_design(solution, design, actuators=(), title: str = "", out=None, fixed_sensors=()):
-    """The optimized trajectories over the field, as `plot_field_and_paths` draws them."""
-    sensors = [*fixed_sensors]
-    from oed.fleet import Path, Sensor
-
-    for j, name in enumerate(design.names):
-        sensors.append(Sensor(Path(design.times, design.positions[j]) if design.positions.shape[1] > 1
-                              else Path.static(design.positions[j, 0]), name=name))
-    value = design.criteria_hifi.get(design.criterion)
-    label = f"{title}\nPsi_{design.criterion} = {value:.5g} (high fidelity), {design.status}" if value is not None else title
-    return plot_field_and_paths(solution, sensors, actuators, title=label, out=out)
+def plot_design(problem, result, title: str = "", out=None):
+    """The optimized trajectories over the field they produce, with the vehicles that were given."""
+    plan = result.plan
+    sensors, actuators = problem.fleet_along(plan.trajectories)
+    solution = problem.solve(plan.theta, actuators)
+    value = plan.criteria_hifi.get(plan.criterion)
+    label = title
+    if value is not None:
+        label = f"{title}\nPsi_{plan.criterion} = {value:.5g} (high fidelity), {plan.status}"
+    return plot_field_and_paths(solution, [s.path for s in sensors], [a.path for a in actuators], title=label,
+                                out=out, window=plan.window)

@@ -1,13 +1,23 @@
 """Plugin discovery through pluggy and the registry of what plugins provide.
 
 Built-ins and third-party packages are found the same way: entry points of the
-group ``oed``. A plugin that fails to import or breaks a hook contract is named
-in a `PluginError`.
+group ``oed``::
+
+    manager = pluggy.PluginManager("oed")
+    manager.add_hookspecs(oed.hookspecs)
+    ... register every entry point ...
+
+A plugin that fails to import or breaks a hook contract is named in a
+`PluginError`. Factories may be lazy (`lazy`), so discovery imports no heavy
+package; a factory is imported when it is first used, and a missing package
+is named in one line. The `Registry` is passed explicitly to whatever needs
+plugins; `default_registry()` is the one the command line and `oed.api` use.
 """
 
 from __future__ import annotations
 
 import functools
+import importlib
 import inspect
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -16,28 +26,70 @@ from typing import Any, Callable
 import pluggy
 
 from oed import hookspecs
-from oed.errors import PluginError
+from oed.errors import InputError, PluginError
 
 GROUP = "oed"
-KINDS = ("models", "criteria", "vehicles", "transcriptions", "solvers")
-NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "transcriptions": "transcription",
+KINDS = ("models", "criteria", "vehicles", "planners", "solvers")
+NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "planners": "planner",
         "solvers": "solver"}
 
 
 @dataclass(frozen=True)
+class Lazy:
+    """A factory named by "module:attribute", imported on first use."""
+
+    target: str
+    summary: str = ""
+
+    def load(self) -> Callable[..., Any]:
+        module, _, attribute = self.target.partition(":")
+        return getattr(importlib.import_module(module), attribute)
+
+
+def lazy(target: str, summary: str = "") -> Lazy:
+    """A factory imported only when used: ``lazy("my_package.planner:MyPlanner", "what it does")``."""
+    if ":" not in target:
+        raise PluginError(f"lazy factory {target!r} must be 'module:attribute'")
+    return Lazy(target, summary)
+
+
+@dataclass
 class Entry:
     kind: str
     name: str
-    factory: Callable[..., Any]
+    provided: Any  # a factory, or a Lazy one
     plugin: str  # entry-point name
     package: str  # distribution providing it, with version
 
-    def create(self, **options):
-        return self.factory(**options)
+    @property
+    def factory(self) -> Callable[..., Any]:
+        if isinstance(self.provided, Lazy):
+            try:
+                self.provided = self.provided.load()
+            except ModuleNotFoundError as exc:
+                missing = (exc.name or "?").split(".")[0]
+                raise PluginError(f"{NOUN[self.kind]} '{self.name}' (plugin '{self.plugin}' from {self.package}) "
+                                  f"needs the Python package '{missing}', which is not installed "
+                                  f"(pip install {missing})") from None
+            except Exception as exc:
+                raise PluginError(f"{NOUN[self.kind]} '{self.name}' (plugin '{self.plugin}' from {self.package}) "
+                                  f"failed to load: {type(exc).__name__}: {exc}") from exc
+        return self.provided
+
+    @property
+    def summary(self) -> str:
+        """First line of the factory's docstring, without importing a lazy one."""
+        if isinstance(self.provided, Lazy):
+            return self.provided.summary
+        doc = (getattr(self.provided, "__doc__", "") or "").strip().splitlines()
+        return doc[0] if doc else ""
+
+    def create(self, *args, **options):
+        return self.factory(*args, **options)
 
 
 class Registry:
-    """All models, criteria, vehicles, transcriptions and solvers, by name."""
+    """All models, criteria, vehicles, planners and solvers, by name."""
 
     def __init__(self, manager: pluggy.PluginManager, packages: dict[str, str]):
         self.manager = manager
@@ -61,22 +113,48 @@ class Registry:
                             f"{NOUN[kind]} '{name}' is provided by both "
                             f"plugin '{other.plugin}' and plugin '{impl.plugin_name}'"
                         )
-                    self.entries[kind][name] = Entry(kind, name, factory, impl.plugin_name, packages.get(impl.plugin_name, '?'))
+                    if not (callable(factory) or isinstance(factory, Lazy)):
+                        raise PluginError(f"plugin '{impl.plugin_name}': {NOUN[kind]} '{name}' is not a factory "
+                                          f"(got {type(factory).__name__})")
+                    self.entries[kind][name] = Entry(kind, name, factory, impl.plugin_name,
+                                                     packages.get(impl.plugin_name, '?'))
 
-    def get(self, kind: str, name: str, field: str) -> Entry:
-        from oed.errors import InputError
-
-        try:
-            return self.entries[kind][name]
-        except KeyError:
+    def get(self, kind: str, name: Any, field: str) -> Entry:
+        if not isinstance(name, str) or name not in self.entries[kind]:
             allowed = ", ".join(sorted(self.entries[kind])) or "(none installed)"
-            raise InputError(field, f"unknown {NOUN[kind]} '{name}'; installed: {allowed}") from None
-
-    def create(self, kind: str, name: str, field: str, **options):
-        return self.get(kind, name, field).create(**options)
+            raise InputError(field, f"unknown {NOUN[kind]} {name!r}; installed: {allowed}")
+        return self.entries[kind][name]
 
     def names(self, kind: str) -> list[str]:
         return sorted(self.entries[kind])
+
+    def create(self, kind: str, name: str, where: str, options: dict | None = None, *args):
+        """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field.
+
+        `args` go before the options (a planner's registry).
+        """
+        from oed.validate import check_options
+
+        options = dict(options or {})
+        entry = self.get(kind, name, f"{where}.name")
+        factory = entry.factory
+        names, takes_any = _keywords(factory)
+        if names is not None and not takes_any:
+            allowed_names = names[len(args):]
+            for key in options:
+                if key not in allowed_names:
+                    allowed = ", ".join(allowed_names) or "none"
+                    raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
+        check_options(factory, options, where)
+        return factory(*args, **options)
+
+    def criterion(self, name: str, field: str = "design.criterion"):
+        """The criterion plugin `name`, built; an unknown name is an InputError naming `field`."""
+        return self.get("criteria", name, field).factory()
+
+    def criteria(self) -> dict:
+        """Every installed criterion, built: {name: Criterion}."""
+        return {name: self.criterion(name, "criteria") for name in self.names("criteria")}
 
 
 def _keywords(function) -> tuple[list[str] | None, bool]:
@@ -87,29 +165,6 @@ def _keywords(function) -> tuple[list[str] | None, bool]:
         return None, False
     return [k for k in parameters if k != "self"], any(p.kind is inspect.Parameter.VAR_KEYWORD
                                                        for p in parameters.values())
-
-
-def accepts(function, name: str) -> bool:
-    """Whether `function` takes a keyword argument `name` (or any keyword)."""
-    names, takes_any = _keywords(function)
-    return takes_any or (names is not None and name in names)
-
-
-def create_plugin(kind: str, name: str, where: str, options: dict | None = None):
-    """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field."""
-    from oed.errors import InputError
-    from oed.validate import check_options
-
-    options = options or {}
-    entry = registry().get(kind, name, f"{where}.name")
-    names, takes_any = _keywords(entry.factory)
-    if names is not None and not takes_any:
-        for key in options:
-            if key not in names:
-                allowed = ", ".join(names) or "none"
-                raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
-    check_options(entry.factory, options, where)
-    return entry.create(**options)
 
 
 def discover() -> Registry:
@@ -148,6 +203,6 @@ def _hook_names() -> list[str]:
 
 
 @functools.lru_cache(maxsize=1)
-def registry() -> Registry:
-    """The process-wide registry, built on first use."""
+def default_registry() -> Registry:
+    """The registry of every installed plugin, built on first use (the command line's and `oed.api`'s)."""
     return discover()

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from oed.criteria import Criterion
-from oed.plugins import registry
+from oed.plugins import default_registry
 
 NAMES = ("D", "A", "E", "turing")
 
 
 def criterion(name) -> Criterion:
-    c = registry().create("criteria", name, "criterion")
+    c = default_registry().criterion(name)
     assert isinstance(c, Criterion)
     return c
 
@@ -49,7 +49,7 @@ CASES = [(m, seed) for m in (1, 2, 3, 5) for seed in range(3)]
 
 
 def test_all_four_are_registered():
-    assert set(NAMES) <= set(registry().names("criteria"))
+    assert set(NAMES) <= set(default_registry().names("criteria"))
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -133,9 +133,9 @@ EVALUATE_G = r"""
 import json, sys
 import numpy as np
 from oed.criteria import Criterion
-from oed.plugins import registry
+from oed.plugins import default_registry
 
-entry = registry().get("criteria", "G", "criterion")
+entry = default_registry().get("criteria", "G", "criterion")
 criterion = entry.create()
 matrices = [np.array(m) for m in json.loads(sys.argv[1])]
 print(json.dumps({
@@ -216,9 +216,9 @@ def extra_entry_point(monkeypatch):
         fake = EntryPoint(name=name, value=module, group="oed")
         monkeypatch.setattr(oed.plugins, "entry_points", lambda group: [*real, fake] if group == "oed" else [])
 
-    oed.plugins.registry.cache_clear()
+    oed.plugins.default_registry.cache_clear()
     yield install
-    oed.plugins.registry.cache_clear()
+    oed.plugins.default_registry.cache_clear()
     for module in [m for m in sys.modules if m == "oed_broken_plugin" or m.startswith("oed_broken_plugin.")]:
         del sys.modules[module]
 
@@ -243,7 +243,7 @@ def test_plugin_with_misspelt_hook_name_is_named(extra_entry_point):
     assert "'misspelt" in str(info.value)  # the entry point
 
 
-# -- a third party's transcription, written to the hook's contract only --------------
+# -- a third party's planner and PDE model, written to the hooks' contracts only -------
 
 STAY_PUT = """\
 [model]
@@ -257,12 +257,12 @@ static = [0.3, 0.4]
 [[sensors]]
 static = [0.7, 0.2]
 
-[design.transcription]
+[design.planner]
 name = "stay_put"
 """
 
 
-def test_installed_transcription_runs_through_oed_run(demo_site, tmp_path):
+def test_installed_planner_runs_through_oed_run(demo_site, tmp_path):
     case = tmp_path / "stay.toml"
     case.write_text(STAY_PUT)
     run = _run(["-m", "oed.cli", "run", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site)
@@ -273,10 +273,89 @@ def test_installed_transcription_runs_through_oed_run(demo_site, tmp_path):
     np.testing.assert_allclose(json.loads(run.stdout)["fim_hifi"], json.loads(evaluate.stdout)["fim"], rtol=1e-12)
 
 
-def test_option_to_a_transcription_without_options_names_the_field(demo_site, tmp_path):
+def test_option_to_a_planner_without_options_names_the_field(demo_site, tmp_path):
     case = tmp_path / "stay.toml"
-    case.write_text(STAY_PUT + "nfe = 3\n")
+    case.write_text(STAY_PUT.replace("[design.planner]", "[design.transcription]") + "nfe = 3\n")
     run = _run(["-m", "oed.cli", "run", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines() == [
-        "oed: error: design.transcription.nfe: unknown option of transcription 'stay_put'; allowed: none"]
+        "oed: error: design.transcription.nfe: unknown option of planner 'stay_put'; allowed: none"]
+
+
+def test_a_planner_whose_package_is_missing_is_named_in_one_line(demo_site, tmp_path):
+    listing = _run(["-m", "oed.cli", "plugins"], site=demo_site)
+    assert listing.returncode == 0 and "needs_missing" in listing.stdout  # discovery imports nothing
+    case = tmp_path / "missing.toml"
+    case.write_text(STAY_PUT.replace('"stay_put"', '"needs_missing"'))
+    run = _run(["-m", "oed.cli", "run", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == [
+        "oed: error: planner 'needs_missing' (plugin 'demo' from oed-demo-plugin 0.0.1) needs the Python package "
+        "'oed_no_such_dependency', which is not installed (pip install oed_no_such_dependency)"]
+
+
+DECAY = """\
+[model]
+name = "decay2d"
+theta = [1.5, 3.0]
+
+[[sensors]]
+name = "a"
+sigma = 0.5
+static = [0.3, 0.4]
+
+[[sensors]]
+name = "b"
+waypoints = [[0.2, 0.2], [0.8, 0.6]]
+"""
+
+
+def _decay_fim(theta, sensors):
+    """eq. 8 of the analytic field, integrated by scipy's adaptive quadrature (independent of the plugin)."""
+    from scipy.integrate import quad
+
+    a, k = theta
+    fim = np.zeros((2, 2))
+    for path, sigma in sensors:
+        def g(t):
+            x1, x2 = path(t)
+            phi = np.sin(np.pi * x1) * np.sin(np.pi * x2)
+            return np.array([phi * (1 - np.exp(-k * t)), phi * a * t * np.exp(-k * t)])
+        for i in range(2):
+            for j in range(2):
+                fim[i, j] += quad(lambda t: g(t)[i] * g(t)[j], 0, 1, epsabs=1e-13)[0] / sigma**2
+    return fim
+
+
+def test_third_party_pde_model_is_evaluated_like_ours(demo_site, tmp_path):
+    case = tmp_path / "decay.toml"
+    case.write_text(DECAY)
+    run = _run(["-m", "oed.cli", "evaluate", str(case), "--json"], site=demo_site)
+    assert run.returncode == 0, run.stderr
+    expected = _decay_fim((1.5, 3.0), [(lambda t: (0.3, 0.4), 0.5),
+                                       (lambda t: (0.2 + 0.6 * t, 0.2 + 0.4 * t), 1.0)])
+    # the plugin's trapezoid rule on 400 steps: O(dt^2) ~ 1e-6 relative
+    np.testing.assert_allclose(json.loads(run.stdout)["fim"], expected, rtol=1e-5)
+
+
+def test_third_party_pde_model_is_designed_by_our_planner(demo_site, tmp_path):
+    # our pyomo_dae planner on a model it has never seen: the sensors should go where
+    # sin(pi x1) sin(pi x2) is largest, the centre, as fast as they may (|u| <= 0.7)
+    case = tmp_path / "decay.toml"
+    case.write_text(DECAY.replace('waypoints = [[0.2, 0.2], [0.8, 0.6]]', 'static = [0.2, 0.2]') + """
+[design]
+criterion = "D"
+
+[design.planner]
+nfe = 8
+ncp = 2
+starts = 1
+""")
+    run = _run(["-m", "oed.cli", "run", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site,
+               timeout=300)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert out["optimal"], out["status"]
+    for name in ("a", "b"):
+        end = np.array(out["trajectories"]["sensors"][name][-1])
+        assert np.linalg.norm(end - 0.5) < 0.02, (name, end)

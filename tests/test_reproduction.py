@@ -71,7 +71,7 @@ def test_fig2b_free_starts_and_the_shared_trajectory(fig2a, fig2b):
     if fig2b["shared_trajectories"]:
         return  # the best design is the paper's
     # the best and the best sharing design, re-evaluated on a grid 3x finer in space and time
-    from oed.evaluation import criteria_values
+    from support import criteria_values
     from oed.fim import fisher_information
     from oed.fleet import Path as SensorPath, Sensor
     from oed_diffusion.model import Diffusion2D

@@ -20,15 +20,13 @@ from pathlib import Path as FilePath
 import numpy as np
 import pytest
 
-from oed.case import load_case
-from oed.design import SensorDesignProblem, optimizer_from_case, problem_from_case
+from oed.case import design_problem, load_case, planner_from_case
 from oed.errors import InputError
-from oed.evaluation import criteria_values
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
-from oed.plugins import registry
-from oed_convex.static import StaticConvexDesigner, efficient_rounding
+from oed_convex.static import StaticConvexPlanner, efficient_rounding
 from oed_diffusion.model import Diffusion2D
+from support import REGISTRY, criteria_values, run, sensor_problem
 
 ROOT = FilePath(__file__).resolve().parent.parent
 N, M_PARAMS, GRID = 3, 3, 21
@@ -58,9 +56,24 @@ def fims(solution, grid):
 
 
 def make_problem(model, solution, criterion="D", sigmas=1.0, starts=STARTS, **kw):
-    vehicle = registry().create("vehicles", "single_integrator", "design.vehicle", max_speed=0.7)
-    return SensorDesignProblem(solution=solution, domain=model.domain, vehicle=vehicle, initial_positions=starts,
-                               sigmas=sigmas, criterion=criterion, fixed_initial=False, **kw)
+    return sensor_problem(model, starts, criterion, vehicle_options={"max_speed": 0.7}, solution=solution,
+                          sigmas=sigmas, fixed_start=False, **kw)
+
+
+class Design:
+    """A plan as these tests read it (the old result's names)."""
+
+    def __init__(self, result):
+        plan = result.plan
+        self.result, self.plan = result, plan
+        self.status, self.optimal, self.iterations = plan.status, plan.optimal, plan.iterations
+        self.info, self.fim_nlp, self.fim_hifi = plan.info, plan.fim_model, plan.fim_hifi
+        self.criteria_hifi, self.positions, self.times = plan.criteria_hifi, plan.positions, plan.times
+        self.controls = np.array(plan.controls)
+
+
+def optimize(problem, **options):
+    return Design(run(problem, StaticConvexPlanner(**options)))
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +82,9 @@ def designs(model, solution):
     for criterion in ("D", "A", "E"):
         calls = []
         # on the grid: these tests check the relaxation and the rounding
-        design = StaticConvexDesigner(progress=False, refine=False).optimize(
-            make_problem(model, solution, criterion), on_start=lambda d, r: calls.append((d, r)))
-        out[criterion] = (design, calls)
+        result = run(make_problem(model, solution, criterion), StaticConvexPlanner(refine=False),
+                     on_start=lambda plan, report: calls.append((plan, report)))
+        out[criterion] = (Design(result), calls)
     return out
 
 
@@ -90,7 +103,7 @@ def neg_logdet(m):
 
 
 def test_candidate_fims_equal_fisher_information(solution, grid, fims):
-    vectorized = StaticConvexDesigner.candidate_fims(solution, grid)
+    vectorized = StaticConvexPlanner.candidate_fims(solution, grid)
     np.testing.assert_allclose(vectorized, fims, rtol=1e-11, atol=1e-13 * np.abs(fims).max())
 
 
@@ -111,7 +124,7 @@ def test_d_optimal_relaxation_satisfies_kiefer_wolfowitz(designs, grid, fims):
     assert relax["psi_relaxed"] == pytest.approx(neg_logdet(design.fim_nlp), abs=1e-12)
     assert relax["psi_relaxed"] == pytest.approx(neg_logdet(N * xi), abs=1e-4)  # weights < 1e-6 N unreported
     assert relax["equivalence"]["max_ratio"] == pytest.approx(d.max() / M_PARAMS, abs=1e-4)
-    assert len(calls) == 1 and calls[0][0] is design and calls[0][1]["status"] == "optimal"
+    assert len(calls) == 1 and calls[0][0] is design.plan and calls[0][1]["status"] == "optimal"
 
 
 def test_relaxation_bounds_every_stationary_design(designs, grid, fims):
@@ -175,13 +188,13 @@ def test_a_and_e_optimal_and_better_than_naive(designs, solution, grid, fims):
 
 def test_cap_and_unequal_sigmas(model, solution):
     problem = make_problem(model, solution, "D", starts=[[0.5, 0.5]] * 6)
-    free = StaticConvexDesigner(progress=False).optimize(problem)
-    capped = StaticConvexDesigner(progress=False, max_per_point=1).optimize(problem)
+    free = optimize(problem)
+    capped = optimize(problem, max_per_point=1)
     points = capped.positions[:, 0]
     assert len({tuple(p) for p in points}) == 6  # at most one sensor a point
     assert all(e["weight"] <= 1 + 1e-6 for e in capped.info["relaxation"]["support"])
     assert free.info["relaxation"]["psi_relaxed"] <= capped.info["relaxation"]["psi_relaxed"] + 1e-9
-    noisy = StaticConvexDesigner(progress=False).optimize(make_problem(model, solution, "D", sigmas=[0.5, 1.0, 2.0]))
+    noisy = optimize(make_problem(model, solution, "D", sigmas=[0.5, 1.0, 2.0]))
     assert noisy.optimal
     assert noisy.info["relaxation"]["psi_relaxed"] <= noisy.criteria_hifi["D"] + 1e-9
     sensors = [Sensor(Path.static(p), s) for p, s in zip(noisy.positions[:, 0], [0.5, 1.0, 2.0])]
@@ -191,7 +204,7 @@ def test_cap_and_unequal_sigmas(model, solution):
 def test_keep_out_removes_candidates(model, solution, designs):
     free, _ = designs["D"]
     disc = ((0.3, 0.55), 0.12)  # around a support point of the unconstrained optimum
-    design = StaticConvexDesigner(progress=False).optimize(make_problem(model, solution, "D", keep_out=(disc,)))
+    design = optimize(make_problem(model, solution, "D", keep_out=(disc,)))
     points = [e["point"] for e in design.info["relaxation"]["support"]] + design.positions[:, 0].tolist()
     assert all(np.linalg.norm(np.subtract(p, disc[0])) >= disc[1] for p in points)
     assert design.info["relaxation"]["candidates"] < GRID**2
@@ -209,40 +222,47 @@ def test_efficient_rounding():
 
 def test_refusals(model, solution):
     with pytest.raises(InputError) as err:
-        StaticConvexDesigner(progress=False).optimize(make_problem(model, solution, "turing"))
+        optimize(make_problem(model, solution, "turing"))
     assert err.value.field == "design.criterion"
     with pytest.raises(InputError) as err:
-        StaticConvexDesigner(bogus=1)
-    assert err.value.field == "design.transcription.bogus"
-    for key, value in (("candidates", 1), ("candidates", 2.5), ("max_per_point", 0), ("progress", "yes")):
+        StaticConvexPlanner(bogus=1)
+    assert err.value.field == "design.planner.bogus"
+    for key, value in (("candidates", 1), ("candidates", 2.5), ("max_per_point", 0), ("polish", "yes")):
         with pytest.raises(InputError) as err:
-            StaticConvexDesigner(**{key: value})
-        assert err.value.field == f"design.transcription.{key}"
-    missing = StaticConvexDesigner(solver="NO_SUCH_SOLVER", progress=False)
+            StaticConvexPlanner(**{key: value})
+        assert err.value.field == f"design.planner.{key}"
+    missing = StaticConvexPlanner(solver="NO_SUCH_SOLVER")
     assert "not installed" in missing.unavailable_reason()  # `oed run` asks before solving the PDE
     with pytest.raises(InputError) as err:
-        missing.optimize(make_problem(model, solution, "D"))
-    assert err.value.field == "design.transcription.solver"
-    fixed = make_problem(model, solution, "D")
-    fixed.fixed_initial = True
+        run(make_problem(model, solution, "D"), missing)
+    assert err.value.field == "design.planner"
+    fixed = sensor_problem(model, STARTS, "D", solution=solution, fixed_start=True)
     with pytest.raises(InputError) as err:
-        StaticConvexDesigner(progress=False).optimize(fixed)
+        run(fixed, StaticConvexPlanner())
     assert err.value.field == "design.initial_positions"
 
 
 def test_case_file(solution):
     case = load_case(ROOT / "cases" / "fig2a_static.toml")
-    optimizer = optimizer_from_case(case, progress=False)
-    assert isinstance(optimizer, StaticConvexDesigner) and optimizer.options.candidates == 21
-    problem = problem_from_case(case, solution)
-    assert problem.criterion == "D" and not problem.fixed_initial and len(problem.sigmas) == 3
-    np.testing.assert_array_equal(problem.sigmas, 1.0)
+    planner = planner_from_case(case, REGISTRY)
+    assert isinstance(planner, StaticConvexPlanner) and planner.options.candidates == 21
+    problem = design_problem(case, REGISTRY)
+    assert problem.criterion.name == "D" and not any(v.fixed_start for v in problem.designed)
+    assert [v.sigma for v in problem.designed] == [1.0, 1.0, 1.0]
+
+
+def test_old_table_name_is_still_named_in_errors(tmp_path):
+    text = (ROOT / "cases" / "fig2a_static.toml").read_text().replace("candidates = 21", "candidates = 1")
+    (tmp_path / "c.toml").write_text(text)
+    with pytest.raises(InputError) as err:
+        planner_from_case(load_case(tmp_path / "c.toml"), REGISTRY)
+    assert err.value.field == "design.transcription.candidates"
 
 
 @pytest.mark.parametrize("criterion", ["D", "A"])
 def test_off_grid_refinement_reaches_a_stationary_point(model, solution, designs, criterion):
     grid_design, _ = designs[criterion]
-    design = StaticConvexDesigner(progress=False).optimize(make_problem(model, solution, criterion))
+    design = optimize(make_problem(model, solution, criterion))
     refine = design.info["relaxation"]["refine"]
     assert refine["success"], refine
     assert refine["psi_grid"] == pytest.approx(grid_design.criteria_hifi[criterion], rel=1e-12)

@@ -28,9 +28,8 @@ grid (L-BFGS-B in the region, SLSQP with keep-out discs), with the exact
 gradient of the criterion through the spatial derivatives of g. The design
 returned is the refined one (the rounded one with `refine = false`); its criterion is re-evaluated
 with the high-fidelity FIM (eq. 8 through the real solution) like any other
-transcription's. `Design.optimal` is the conic solver's word on the
-relaxation; the relaxation's bound and the rounding loss are in
-``design.info["relaxation"]``.
+planner's. `Plan.optimal` is the conic solver's word on the relaxation; the
+relaxation's bound and the rounding loss are in ``plan.info["relaxation"]``.
 
 Keep-out discs (eq. 14) remove the candidates inside them; a minimum distance
 (eq. 16) is refused, since the relaxation lets sensors share a point. Static
@@ -40,17 +39,22 @@ is admissible for every vehicle whose zero control holds it still).
 
 from __future__ import annotations
 
+import logging
 import math
-import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from oed.design import Design, SensorDesignProblem
-from oed.validate import build_options
 from oed.errors import InputError, SolverError
 from oed.fim import trapezoid_weights
+from oed.geometry import Box, Window
+from oed.planner import Plan, Planner
+from oed.problem import DesignProblem, Trajectories
+from oed.validate import build_options
+
+log = logging.getLogger("oed")
+WHERE = "design.planner"
 
 CONVEX_CRITERIA = ("D", "A", "E")
 SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
@@ -60,34 +64,57 @@ FALLBACK_SOLVER = "SCS"
 
 
 @dataclass
+class StaticSetting:
+    """What the baseline needs of a problem at one plan: the solution, region, sensors, criterion, window."""
+
+    solution: object
+    region: Box
+    sigmas: np.ndarray
+    criterion: object
+    keep_out: tuple
+    window: Window
+
+
+@dataclass
 class StaticOptions:
     candidates: int = 21  # candidate points per axis of the grid over the admissible region
     solver: str = DEFAULT_SOLVER  # a cvxpy solver with exponential and PSD cones
-    progress: bool = True
     max_per_point: int | None = None  # at most this many sensors at one point (default: no cap)
     polish: bool = True  # exchange polish of the rounded design
     refine: bool = True  # then move the points off the grid by a local gradient method
 
     def __post_init__(self):
         if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
-            raise InputError("design.transcription.candidates", f"must be an integer >= 2, got {self.candidates!r}")
+            raise InputError(f"{WHERE}.candidates", f"must be an integer >= 2, got {self.candidates!r}")
         if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
                                                or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
-            raise InputError("design.transcription.max_per_point",
+            raise InputError(f"{WHERE}.max_per_point",
                              f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
-        for name in ("progress", "polish", "refine"):
+        for name in ("polish", "refine"):
             if not isinstance(getattr(self, name), bool):
-                raise InputError(f"design.transcription.{name}", f"must be true or false, got {getattr(self, name)!r}")
+                raise InputError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.solver, str) or not self.solver:
-            raise InputError("design.transcription.solver", f"must be a cvxpy solver name, got {self.solver!r}")
+            raise InputError(f"{WHERE}.solver", f"must be a cvxpy solver name, got {self.solver!r}")
 
 
-class StaticConvexDesigner:
+class StaticConvexPlanner(Planner):
     """Stationary sensors by convex relaxation on a candidate grid, rounded to N points."""
 
-    def __init__(self, **options):
-        self.options = build_options(StaticOptions, options, "design.transcription")
-        self.solver, self.solver_note = self._resolve_solver(self.options.solver)
+    def __init__(self, registry=None, **options):
+        self.options = build_options(StaticOptions, options, WHERE)
+        self._solver = None  # resolved on first use: checking a case must not import cvxpy
+        self.problem = None
+
+    @property
+    def solver(self) -> str | None:
+        if self._solver is None:
+            self._solver = self._resolve_solver(self.options.solver)
+        return self._solver[0]
+
+    @property
+    def solver_note(self) -> str:
+        self.solver  # noqa: B018 -- resolves it
+        return self._solver[1]
 
     def unavailable_reason(self) -> str | None:
         """Why the chosen cvxpy solver cannot run here (None if it can); `oed run` asks before any work."""
@@ -110,12 +137,11 @@ class StaticConvexDesigner:
         return None, ""
 
     def _say(self, message: str) -> None:
-        if self.options.progress:
-            print(f"[oed] {message}", file=sys.stderr, flush=True)
+        log.info(message)
 
     # -- candidates -----------------------------------------------------------------
 
-    def candidate_points(self, problem: SensorDesignProblem) -> np.ndarray:
+    def candidate_points(self, problem: StaticSetting) -> np.ndarray:
         """The grid of `candidates` points per axis over the admissible region, (K, d), first axis slowest.
 
         Points strictly inside a keep-out disc (eq. 14: |x - c| < r) are left out.
@@ -131,14 +157,14 @@ class StaticConvexDesigner:
         return points
 
     @staticmethod
-    def candidate_fims(solution, points: np.ndarray, batch: int = 60000) -> np.ndarray:
+    def candidate_fims(solution, points: np.ndarray, batch: int = 60000, window: Window | None = None) -> np.ndarray:
         """M_k = int g(x_k, t) g(x_k, t)^T dt for every point, (K, m, m): eq. 8 with sigma = 1.
 
         One `solution.evaluate` per block of times covers all points (at most
         `batch` evaluations a call); the time rule is the trapezoid on the
         solution's nodes, as in `oed.fim.fisher_information`.
         """
-        t = np.asarray(solution.times, float)
+        t = np.asarray(solution.times if window is None else window.nodes(solution.times), float)
         weights = trapezoid_weights(t)
         k, m = len(points), len(solution.parameter_names)
         out = np.zeros((k, m, m))
@@ -151,41 +177,58 @@ class StaticConvexDesigner:
 
     # -- the run --------------------------------------------------------------------
 
-    def check(self, problem: SensorDesignProblem) -> None:
-        if problem.criterion not in CONVEX_CRITERIA:
+    def setup(self, problem: DesignProblem) -> None:
+        """Checks only: nothing is built before a plan."""
+        crit = problem.criterion.name
+        if crit not in CONVEX_CRITERIA:
             raise InputError("design.criterion", f"static_convex needs a criterion concave in the weights "
-                             f"({', '.join(CONVEX_CRITERIA)}); '{problem.criterion}' is not")
-        if problem.fixed_initial:
+                             f"({', '.join(CONVEX_CRITERIA)}); '{crit}' is not")
+        designed = problem.designed
+        if any(v.role != "sensor" for v in designed) or problem.moves_the_source:
+            raise InputError("design.optimize", "static_convex places sensors only: optimize = [\"sensors\"]")
+        if any(v.fixed_start for v in designed):
             raise InputError("design.initial_positions", "static_convex chooses the sensor locations: set "
                              "initial_positions = \"free\" (with \"fixed\" nothing is left to choose; "
                              "`oed evaluate` gives that design)")
-        if problem.min_distance > 0:
+        if problem.distances.sensors > 0:
             raise InputError("design.min_distance", "static_convex cannot keep sensors apart (several may share a "
                              "point); use 0")
+        if any(v.region != designed[0].region for v in designed):
+            raise InputError("design.region", "static_convex needs one admissible region for all sensors")
+        self.problem = problem
 
-    def optimize(self, problem: SensorDesignProblem, on_start=None) -> Design:
-        """Relax, solve, round; `on_start(design, report)` is called once with the result."""
-        reason = self.unavailable_reason()
-        if reason:
-            raise InputError("design.transcription.solver", reason)
-        self.check(problem)
-        opts, crit = self.options, problem.criterion
-        timings = {"pde": problem.pde_seconds}
+    def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
+        """Relax, solve, round, refine over the window; stationary sensors have no start to keep."""
+        if self.problem is None:
+            raise SolverError("the planner is not set up: call setup(problem) first")
+        if start_state is not None:
+            raise InputError("design.planner", "static_convex places stationary sensors; it cannot re-plan from "
+                             "given vehicle states")
+        full = self.problem
+        theta = full.theta if theta is None else np.asarray(theta, float)
+        clock = time.perf_counter()
+        solves = full.stats["pde_solves"]
+        solution = full.solve(theta)
+        timings = {"pde": time.perf_counter() - clock if full.stats["pde_solves"] > solves else 0.0}
+        designed = full.designed
+        problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), full.criterion,
+                                full.keep_out, window)
+        opts, crit = self.options, full.criterion.name
         n = len(problem.sigmas)
-        m = len(problem.solution.parameter_names)
+        m = len(solution.parameter_names)
         prec = 1.0 / problem.sigmas**2
         total = float(prec.sum())
-        prior = np.zeros((m, m)) if problem.prior_fim is None else np.asarray(problem.prior_fim, float)
+        prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, float)
         if self.solver_note:
             self._say(self.solver_note)
 
         clock = time.perf_counter()
         points = self.candidate_points(problem)
-        fims = self.candidate_fims(problem.solution, points)
+        fims = self.candidate_fims(solution, points, window=window)
         timings["candidate_fims"] = time.perf_counter() - clock
         k = len(points)
         if opts.max_per_point is not None and n > opts.max_per_point * k:
-            raise InputError("design.transcription.max_per_point",
+            raise InputError(f"{WHERE}.max_per_point",
                              f"{n} sensors do not fit on {k} candidate points with at most {opts.max_per_point} each")
         mean_trace = float(np.mean(np.trace(fims, axis1=1, axis2=2)))
         if not mean_trace > 0:
@@ -238,16 +281,13 @@ class StaticConvexDesigner:
                       f"iterations, Psi_{crit} {_fmt(refined['psi_grid'])} -> {_fmt(refined['psi_refined'])}")
 
         clock = time.perf_counter()
+        times = np.array([window.t0, window.tf])
         positions = np.repeat(located[:, None, :], 2, axis=1)
-        design = Design.from_trajectories(
-            problem, fim_relaxed, status=status, optimal=optimal, iterations=iterations,
-            times=np.array([0.0, problem.horizon]), positions=positions,
-            controls=np.zeros((n, 2, 0)), states=positions.copy(),
-        )
+        check = full.recheck(Trajectories(times, positions), theta, window, prior)
         timings["hifi_check"] = time.perf_counter() - clock
-        psi = design.criteria_hifi[crit]
+        psi = check.criteria[crit]
         fim_grid = prior + np.einsum("j,jab->ab", prec, fims[idx])
-        fim_check = float(np.abs(design.fim_hifi - fim_grid).max() / np.abs(design.fim_hifi).max())
+        fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
         if refined is not None and refined["max_move"] > 0:  # the check compares the grid design, which has moved
             fim_check = None
 
@@ -277,16 +317,13 @@ class StaticConvexDesigner:
         }
         if notes:
             relaxation["solver_note"] = notes
-        design.info["relaxation"] = relaxation
-        design.timings = timings
         self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
-        report = {"start": 0, "status": status, "optimal": optimal, "iterations": iterations,
-                  "criterion_nlp": design.criteria_nlp[crit], "criterion_hifi": psi,
-                  "solver_seconds": round(timings["convex_solve"], 3)}
-        design.starts = [report]
-        if on_start is not None:
-            on_start(design, report)
-        return design
+        states = tuple(positions[j].copy() for j in range(n))
+        return Plan(window=window, times=times, names=full.names, roles=tuple(v.role for v in designed),
+                    states=states, controls=tuple(np.zeros((2, 0)) for _ in range(n)), positions=positions,
+                    theta=theta, criterion=crit, status=status, optimal=optimal, iterations=iterations,
+                    fim_model=fim_relaxed, fim_hifi=check.fim, criteria_model=full.criteria_values(fim_relaxed),
+                    criteria_hifi=check.criteria, timings=timings, info={"relaxation": relaxation})
 
     def relax(self, crit: str, unit: np.ndarray, prior: np.ndarray, cap: float | None):
         """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior.
@@ -342,7 +379,7 @@ class StaticConvexDesigner:
 
 # -- rounding ---------------------------------------------------------------------------
 
-def refine_off_grid(problem: SensorDesignProblem, points: np.ndarray, prior: np.ndarray):
+def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarray):
     """Move N stationary sensors off the grid to a local optimum of the criterion.
 
     The criterion of M(x) + prior and its exact gradient (chain rule through
@@ -353,20 +390,19 @@ def refine_off_grid(problem: SensorDesignProblem, points: np.ndarray, prior: np.
     from scipy.optimize import minimize
 
     from oed.fim import static_fim_and_gradient
-    from oed.plugins import registry
 
-    criterion = registry().create("criteria", problem.criterion, "design.criterion")
+    criterion = problem.criterion
     n, d = points.shape
     lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
 
     z0 = points.ravel().astype(float)
-    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas)[0] + prior
+    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas, problem.window)[0] + prior
     # a ridge far below the design's information keeps trial points of the line search
     # where M is singular (e.g. on the Dirichlet boundary) finite and informative
     ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
 
     def value_and_gradient(z, ridge=ridge):
-        fim, dfim = static_fim_and_gradient(problem.solution, z.reshape(n, d), problem.sigmas)
+        fim, dfim = static_fim_and_gradient(problem.solution, z.reshape(n, d), problem.sigmas, problem.window)
         fim = fim + prior + ridge
         return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
 

@@ -1,17 +1,19 @@
-"""Pyomo.dae transcriptions of the optimal-measurement problem (eqs. 35-43) and NLP solvers."""
+"""Pyomo.dae planners of the optimal-measurement problem (eqs. 35-43) and NLP solvers.
+
+Everything is registered lazily: discovering plugins does not import Pyomo.
+"""
 
 from oed import hookimpl
+from oed.plugins import lazy
 
 
 @hookimpl
-def oed_transcriptions():
-    from oed_pyomo.transcription import SensorTrajectoryOptimizer
-
-    return {"pyomo_dae": SensorTrajectoryOptimizer}
+def oed_planners():
+    return {"pyomo_dae": lazy("oed_pyomo.planner:PyomoDaePlanner",
+                              "Sensor trajectories by pyomo.dae collocation of eqs. 35-43 (Ipopt), NLP built once per run")}
 
 
 @hookimpl
 def oed_solvers():
-    from oed_pyomo import nlsolve
-
-    return {"casadi-ipopt": nlsolve.CasadiIpopt, "ipopt": nlsolve.IpoptExecutable}
+    return {"casadi-ipopt": lazy("oed_pyomo.nlsolve:CasadiIpopt", "Ipopt bundled with CasADi, via Pyomo's NL writer"),
+            "ipopt": lazy("oed_pyomo.nlsolve:IpoptExecutable", "an ipopt executable on the PATH, via Pyomo")}

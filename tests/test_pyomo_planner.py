@@ -1,4 +1,4 @@
-"""The pyomo.dae sensor-trajectory transcription against independent checks.
+"""The pyomo.dae sensor-trajectory planner against independent checks.
 
 Small settings throughout (PDE nx=30, 8 Radau elements of 2 points, surrogate
 degree 16) so each solve takes a few seconds; the published cases run with the
@@ -10,37 +10,52 @@ import shutil
 import numpy as np
 import pytest
 
-from oed.case import case_from_dict
+from oed.case import case_from_dict, design_problem, planner_from_case
 from oed.cli import main
-from oed.design import SensorDesignProblem, problem_from_case
 from oed.errors import InputError
-from oed.evaluation import criteria_values
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
-from oed.model import Box
-from oed.plugins import registry
+from oed.geometry import Box, Window
 from oed_diffusion.model import Diffusion2D
+from oed_pyomo.planner import PyomoDaePlanner
 from oed_pyomo.surrogate import ChebyshevField
-from oed_pyomo.transcription import SensorTrajectoryOptimizer
+from support import REGISTRY, criteria_values, run, sensor_problem
 
 FIG2_STARTS = np.array([[0.1, 0.1], [0.1, 0.5], [0.1, 0.9]])  # section 6.1
-FAST = dict(nfe=8, ncp=2, degree=16, starts=1, progress=False)
+FAST = dict(nfe=8, ncp=2, degree=16, starts=1)
+MODEL = Diffusion2D(nx=30, nt=60)
 
 
 @pytest.fixture(scope="module")
 def solution():
-    return Diffusion2D(nx=30, nt=60).solve((0.1, 0.6, 0.8), 1.0)
+    return MODEL.solve((0.1, 0.6, 0.8), 1.0)
 
 
 def problem(solution, criterion="D", vehicle="single_integrator", **kw):
-    vehicle = registry().create("vehicles", vehicle, "vehicle", **kw.pop("vehicle_options", {}))
-    return SensorDesignProblem(solution, Box((0, 0), (1, 1)), vehicle, kw.pop("starts", FIG2_STARTS), np.ones(3),
-                               criterion, **kw)
+    return sensor_problem(MODEL, kw.pop("starts", FIG2_STARTS), criterion, vehicle, kw.pop("vehicle_options", {}),
+                          solution=solution, **kw)
+
+
+class Design:
+    """A run's best plan as these tests read it."""
+
+    def __init__(self, result):
+        plan = result.plan
+        self.result, self.plan, self.starts = result, plan, result.starts
+        self.status, self.optimal, self.iterations = plan.status, plan.optimal, plan.iterations
+        self.info, self.fim_nlp, self.fim_hifi = plan.info, plan.fim_model, plan.fim_hifi
+        self.criteria_nlp, self.criteria_hifi = plan.criteria_model, plan.criteria_hifi
+        self.positions, self.times = plan.positions, plan.times
+        self.controls, self.states = np.array(plan.controls), np.array(plan.states)
+
+
+def optimize(problem, **options):
+    return Design(run(problem, PyomoDaePlanner(REGISTRY, **{**FAST, **options})))
 
 
 @pytest.fixture(scope="module")
 def d_design(solution):
-    return SensorTrajectoryOptimizer(**FAST).optimize(problem(solution))
+    return optimize(problem(solution))
 
 
 def test_d_optimal_trajectories_beat_staying_put_and_respect_the_constraints(solution, d_design):
@@ -72,7 +87,7 @@ def test_hifi_recheck_is_the_evaluate_path(solution, d_design):
 @pytest.mark.parametrize("criterion", ["A", "E", "turing"])
 def test_each_criterion_design_is_at_least_as_good_as_the_d_design_in_its_own_criterion(solution, d_design, criterion):
     # cold: from the sensors at rest, as `oed run` starts, not from the D optimum
-    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, criterion))
+    design = optimize(problem(solution, criterion))
     assert design.optimal and design.status == "Solve_Succeeded", design.starts
     assert design.criteria_hifi[criterion] <= d_design.criteria_hifi[criterion] + 1e-6
     # measured: A 26.75 vs 27.55, E -0.0692 vs -0.0567, turing 7.81 vs 27.9
@@ -80,15 +95,21 @@ def test_each_criterion_design_is_at_least_as_good_as_the_d_design_in_its_own_cr
     assert design.criteria_nlp[criterion] == pytest.approx(design.criteria_hifi[criterion], rel=3e-2)
 
 
+def warm_plan(prob, warm, **options):
+    planner = PyomoDaePlanner(REGISTRY, **{**FAST, **options})
+    planner.setup(prob)
+    return planner.make_step(prob.theta, prob.window, None, prob.prior_fim, warm)
+
+
 def test_warm_start_from_the_optimum_returns_it(solution, d_design):
-    again = SensorTrajectoryOptimizer(**{**FAST, "starts": 1}).optimize(problem(solution), warm_start=d_design)
-    assert again.starts[0]["criterion_hifi"] == pytest.approx(d_design.criteria_hifi["D"], abs=1e-5)
+    again = warm_plan(problem(solution), d_design.plan)
+    assert again.criteria_hifi["D"] == pytest.approx(d_design.criteria_hifi["D"], abs=1e-5)
     # Ipopt restarts its barrier, so not zero iterations, but fewer than from the cold start
-    assert again.starts[0]["iterations"] < d_design.starts[0]["iterations"], (again.starts, d_design.starts)
+    assert again.iterations < d_design.starts[0]["iterations"], (again.iterations, d_design.starts)
 
 
 def test_minimum_distance_holds_at_every_collocation_time(solution):
-    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, min_distance=0.3))
+    design = optimize(problem(solution, min_distance=0.3))
     assert design.optimal
     for i in range(3):
         for j in range(i + 1, 3):
@@ -97,16 +118,15 @@ def test_minimum_distance_holds_at_every_collocation_time(solution):
 
 
 def test_free_starts_are_at_least_as_good_as_fixed(solution, d_design):
-    free = SensorTrajectoryOptimizer(**{**FAST, "starts": 2}).optimize(problem(solution, fixed_initial=False),
-                                                                       warm_start=d_design)
-    assert free.criteria_hifi["D"] <= d_design.criteria_hifi["D"] + 1e-6
+    free = warm_plan(problem(solution, fixed_start=False), d_design.plan)
+    assert free.optimal and free.criteria_hifi["D"] <= d_design.criteria_hifi["D"] + 1e-6
 
 
 def test_prior_fim_enters_the_objective(solution, d_design):
     # A prior that already knows theta1 well: the optimum must move to learn theta2 and theta3,
     # so, started from the prior-free optimum, it strictly improves -log det(M + prior) and the paths change.
     prior = np.diag([20 * d_design.fim_hifi[0, 0], 0.0, 0.0])
-    design = SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, prior_fim=prior), warm_start=d_design)
+    design = warm_plan(problem(solution, prior_fim=prior), d_design.plan)
     assert design.optimal
     sensors = [Sensor(Path(design.times, design.positions[j])) for j in range(3)]
     np.testing.assert_allclose(design.fim_hifi, fisher_information(solution, sensors) + prior, rtol=1e-12)
@@ -121,11 +141,11 @@ def test_prior_fim_enters_the_objective(solution, d_design):
 ])
 def test_other_vehicles_solve_and_obey_their_dynamics(solution, vehicle, options):
     prob = problem(solution, vehicle=vehicle, vehicle_options=options)
-    design = SensorTrajectoryOptimizer(**FAST).optimize(prob)
+    design = optimize(prob)
     assert design.optimal
     # Independent check of the collocated dynamics: integrate the optimal
     # piecewise-constant controls with RK4 and compare the positions.
-    dyn = prob.vehicle
+    dyn = prob.designed[0].dynamics
     for j in range(3):
         element_ends = design.times[:: FAST["ncp"]]
         controls = np.array([design.controls[j, np.searchsorted(design.times, t) + 1] for t in element_ends[:-1]])
@@ -209,7 +229,12 @@ CASE = {
     ({"design": {"keep_out": [{"centre": [0.5, 0.5, 0.5], "radius": 0.1}]}}, "design.keep_out[0].centre"),
     ({"design": {"prior_fim": "identity"}}, "design.prior_fim"),
     ({"design": {"transcription": {"surrogate_tolerance": "x"}}}, "design.transcription.surrogate_tolerance"),
-    ({"design": {"transcription": {"progress": "yes"}}}, "design.transcription.progress"),
+    ({"design": {"transcription": {"progress": "yes"}}}, "design.transcription.progress"),  # no such option
+    ({"design": {"planner": {"nfe": 0}}}, "design.planner.nfe"),
+    ({"design": {"planner": {"nfe": 4}, "transcription": {"nfe": 4}}}, "design.transcription"),
+    ({"design": {"optimize": ["vehicles"]}}, "design.optimize"),
+    ({"design": {"optimize": ["actuators"]}}, "design.optimize"),  # the case has none
+    ({"design": {"window": [0.5, 2.0]}}, "design.window"),
     ({"design": {"transcription": "pyomo_dae"}}, "design.transcription"),
     ({"design": {"vehicle": {"name": "hovercraft"}}}, "design.vehicle.name"),
     ({"design": {"transcription": {"nfe": 0}}}, "design.transcription.nfe"),
@@ -219,10 +244,8 @@ def test_bad_design_input_names_the_field(change, field):
     data = {**CASE, "design": {**CASE["design"], **change["design"]}}
     with pytest.raises(InputError) as info:
         case = case_from_dict(data)
-        problem_from_case(case)
-        from oed.design import optimizer_from_case
-
-        optimizer_from_case(case)
+        design_problem(case, REGISTRY)
+        planner_from_case(case, REGISTRY)
     assert info.value.field == field
 
 
@@ -239,8 +262,7 @@ def test_keep_out_disc_is_avoided(solution, d_design):
     # the D-optimal paths cross the centre region; a disc there must be avoided (eq. 14)
     centre, radius = (0.45, 0.45), 0.15
     assert np.linalg.norm(d_design.positions - np.array(centre), axis=-1).min() < radius  # the constraint binds
-    design = SensorTrajectoryOptimizer(**{**FAST, "starts": 2}).optimize(
-        problem(solution, keep_out=((centre, radius),)))
+    design = optimize(problem(solution, keep_out=((centre, radius),)), starts=2)
     assert design.optimal
     gaps = np.linalg.norm(design.positions - np.array(centre), axis=-1)
     assert gaps.min() >= radius - 1e-6
@@ -250,13 +272,13 @@ def test_keep_out_disc_is_avoided(solution, d_design):
 def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solution):
     # 3 sensors 1.3 apart pass the area bound but cannot fit in the unit square (at most 1.035)
     with pytest.raises(InputError) as info:
-        SensorTrajectoryOptimizer(**FAST).optimize(problem(solution, fixed_initial=False, min_distance=1.3))
-    assert info.value.field == "design.min_distance" and "Ipopt" in info.value.message
+        optimize(problem(solution, fixed_start=False, min_distance=1.3))
+    assert info.value.field == "design.min_distance" and "no admissible trajectories" in info.value.message
 
 
 @pytest.mark.skipif(shutil.which("ipopt") is not None, reason="an ipopt executable is on the PATH")
 def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys):
-    optimizer = SensorTrajectoryOptimizer(solver="ipopt")  # a valid choice, just not runnable here
+    optimizer = PyomoDaePlanner(REGISTRY, solver="ipopt")  # a valid choice, just not runnable here
     assert "PATH" in optimizer.unavailable_reason()
 
     path = tmp_path / "ipopt.toml"
@@ -268,3 +290,46 @@ def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("oed: error: design.transcription.solver: 'ipopt' cannot run here")
     assert not (tmp_path / "out").exists()  # refused before the PDE solve and any output
+
+
+# -- the lifecycle: built once, re-planned over the rest of the window ----------------
+
+def test_replan_from_the_vehicles_states_over_the_rest_of_the_window(solution, d_design):
+    prob = problem(solution)
+    planner = PyomoDaePlanner(REGISTRY, **FAST)
+    planner.setup(prob)
+    nlp = planner.solver
+    first = planner.make_step(prob.theta, prob.window)
+    assert first.optimal and first.criteria_hifi["D"] == pytest.approx(d_design.criteria_hifi["D"], abs=1e-6)
+    # half way: the vehicles are where the first plan put them; the information of [0, 0.5] is the prior
+    t = 0.5
+    states = first.state_at(t)
+    past = fisher_information(solution, [Sensor(first.path(n)) for n in first.names], Window(0.0, t))
+    second = planner.make_step(prob.theta, Window(t, 1.0), states, past, warm=first)
+    assert planner.solver is nlp  # re-planned without a new NLP
+    assert second.optimal and second.window == Window(t, 1.0)
+    assert second.times[0] == pytest.approx(t) and second.times[-1] == pytest.approx(1.0)
+    np.testing.assert_allclose(second.positions[:, 0], np.array(states), atol=1e-9)  # starts where they are
+    # the re-plan's high-fidelity FIM is the past plus eq. 8 over [0.5, 1] along its paths
+    future = fisher_information(solution, [Sensor(second.path(n)) for n in second.names], Window(t, 1.0))
+    np.testing.assert_allclose(second.fim_hifi, past + future, rtol=1e-10)
+    # nothing to gain by re-planning at the same theta: the first plan's rest is (near) optimal already
+    assert second.criteria_hifi["D"] <= first.criteria_hifi["D"] + 2e-3
+    assert second.criteria_hifi["D"] >= first.criteria_hifi["D"] - 2e-2
+    # a new theta: a PDE solve, a refit, a warm solve -- and the plan moves
+    moved = planner.make_step([0.12, 0.55, 0.85], Window(t, 1.0), states, past, warm=second)
+    assert moved.optimal and planner.solver is nlp
+    assert np.abs(moved.positions - second.positions).max() > 1e-3
+
+
+def test_replan_agrees_with_a_fresh_build_for_that_window(solution):
+    # an independent route to the same optimum: a new planner whose problem starts at t = 0.4
+    t, starts = 0.4, np.array([[0.3, 0.2], [0.35, 0.5], [0.3, 0.8]])
+    prob = problem(solution, starts=starts)
+    planner = PyomoDaePlanner(REGISTRY, **FAST, rank=8)  # one surrogate structure for both
+    planner.setup(prob)
+    replan = planner.make_step(prob.theta, Window(t, 1.0), list(starts), None)
+    fresh_problem = problem(solution, starts=starts, window=Window(t, 1.0))
+    fresh = run(fresh_problem, PyomoDaePlanner(REGISTRY, **FAST, rank=8)).plan
+    assert replan.optimal and fresh.optimal
+    assert replan.criteria_hifi["D"] == pytest.approx(fresh.criteria_hifi["D"], abs=1e-6)

@@ -1,0 +1,161 @@
+"""The Python interface, one import away; the command line is a thin layer over it.
+
+    import oed
+
+    case = oed.load_case("cases/fig2a.toml")
+    print(oed.evaluate(case).criteria)          # the sensors as given
+    result = oed.optimize(case)                 # every start of the case's planner; the best kept
+    result.save("out")                          # design.json + design.npz
+    again = oed.load_result("out")
+    oed.plot_result(case, result, "out/design.png")
+
+`run` is what `oed run` does: the same, into a run folder with a manifest,
+each start saved as it finishes, stopped cleanly by Ctrl-C. Plugins come from
+`registry` (default: every installed one, `oed.plugins.default_registry()`).
+Progress goes to `logging.getLogger("oed")`.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Callable
+
+from oed.case import Case, design_problem as _design_problem, design_spec, load_case as _load_case, planner_from_case, planner_table
+from oed.design import DesignResult, load_result, optimize as _optimize
+from oed.errors import InputError
+from oed.evaluation import Evaluation, evaluate_case
+from oed.plugins import Registry, default_registry
+from oed.problem import DesignProblem
+
+log = logging.getLogger("oed")
+
+__all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
+           "plot_result", "summary"]
+
+
+def _registry(registry: Registry | None) -> Registry:
+    return default_registry() if registry is None else registry
+
+
+def load_case(path: str | Path, registry: Registry | None = None, check_design: bool = True) -> Case:
+    """A case file, validated (its [design] table too, unless `check_design` is false)."""
+    registry = _registry(registry)
+    case = _load_case(path, registry)
+    case.registry = registry
+    if check_design and case.design:
+        design_spec(case, registry)
+        planner_from_case(case, registry)
+    return case
+
+
+def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
+    """A case from TOML text (what a case file holds), validated like `load_case`."""
+    from oed.case import case_from_dict, parse_toml
+
+    registry = _registry(registry)
+    case = case_from_dict(parse_toml(text, name), name=name, registry=registry)
+    if check_design and case.design:
+        design_spec(case, registry)
+        planner_from_case(case, registry)
+    return case
+
+
+def evaluate(case: Case, registry: Registry | None = None) -> Evaluation:
+    """FIM (eq. 8) and every installed criterion of the case's sensors on their given paths."""
+    registry = _registry(registry or getattr(case, "registry", None))
+    if not case.sensors:
+        raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
+    return evaluate_case(case, registry.criteria())[0]
+
+
+def design_problem(case: Case, registry: Registry | None = None) -> DesignProblem:
+    """The design problem of the case's [design] table (validated, geometry included, before any solve)."""
+    return _design_problem(case, _registry(registry or getattr(case, "registry", None)))
+
+
+def build_planner(case: Case, registry: Registry | None = None):
+    """The case's planner ([design.planner], default pyomo_dae), not yet set up."""
+    registry = _registry(registry or getattr(case, "registry", None))
+    built = planner_from_case(case, registry)
+    reason = built.unavailable_reason()
+    if reason:  # before any work
+        raise InputError(f"{planner_table(case)[0]}.solver", reason)
+    return built
+
+
+def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None = None,
+             on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None) -> DesignResult:
+    """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion."""
+    if isinstance(case, DesignProblem):
+        if planner is None:
+            raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
+        return _optimize(case, planner, on_start=on_start, should_stop=should_stop)
+    design = design_problem(case, registry)
+    return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop)
+
+
+def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict:
+    """The JSON summary `oed run --json` prints."""
+    out = {"case": case.name, **result.to_dict()}
+    if files:
+        out["files"] = {k: str(v) for k, v in files.items()}
+    return out
+
+
+def run(case_path: str | Path, output: str | Path | None = None, *, criterion: str | None = None,
+        overwrite: bool = False, registry: Registry | None = None, command: list[str] | None = None,
+        plot: bool = True):
+    """What `oed run` does: validate, solve every start into a run folder, save, plot.
+
+    Returns (case, result, files). Stops cleanly on the first Ctrl-C/SIGTERM
+    after the current solver call (the result is then marked interrupted).
+    """
+    from oed import storage
+    from oed.interrupt import stop_requests
+    from oed.runs import RunFolder
+
+    registry = _registry(registry)
+    case = load_case(case_path, registry, check_design=False)
+    if criterion is not None:  # compare criteria on one case without editing it
+        case.design["criterion"] = criterion
+        case.title = f"{case.title} [run with criterion {criterion}]"
+    design = design_problem(case, registry)
+    chosen = build_planner(case, registry)
+    out = Path(output or Path("results") / (case.name + (f"_{criterion}" if criterion else "")))
+    text = Path(case_path).read_text()
+    with RunFolder(out, case_path=str(case_path), case_text=text, command=command or ["oed", "run", str(case_path)],
+                   overwrite=overwrite) as folder, stop_requests() as stop:
+        def save_start(plan, report):  # an interrupted run keeps every finished start
+            start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
+            folder.wrote(*start.save(out / "starts", stem=f"start{report['start']}").values())
+
+        result = _optimize(design, chosen, on_start=save_start, should_stop=stop)
+        result.info["run"] = folder.stamp()
+        files = result.save(out)
+        folder.wrote(*files.values())
+        if plot:
+            files["png"] = out / "design.png"
+            plot_result(design, result, files["png"], title=case.title)
+            folder.wrote(files["png"])
+        folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
+        files["manifest"] = out / "manifest.json"
+    return case, result, files
+
+
+def plot_case(case: Case, out: str | Path, time: float | None = None):
+    """The case's field with its sensors (red) and actuators (blue) on their given paths."""
+    from oed.plotting import plot_field_and_paths
+
+    solution = case.solve()
+    return plot_field_and_paths(solution, [s.path for s in case.sensors], [a.path for a in case.actuators],
+                                time=time, title=case.title, out=out)
+
+
+def plot_result(case_or_problem, result: DesignResult, out: str | Path | None = None, title: str = ""):
+    """A design's trajectories over the field they produce (actuators moved as designed)."""
+    from oed.plotting import plot_design
+
+    design = case_or_problem if isinstance(case_or_problem, DesignProblem) else design_problem(case_or_problem)
+    title = title or (getattr(case_or_problem, "title", "") if not isinstance(case_or_problem, DesignProblem) else "")
+    return plot_design(design, result, title=title, out=out)

@@ -1,0 +1,198 @@
+"""The planner lifecycle and its product, the plan (in the style of do-mpc's components).
+
+A `Planner` is configured by its options, then::
+
+    planner.setup(problem)                       # builds once (e.g. the NLP)
+    plan = planner.make_step(theta, window, start_state, prior_fim, warm)
+
+and `make_step` may be called again and again: with a new estimate theta, the
+rest of the horizon as window, the vehicles' current states as start and the
+information already gathered as prior (the interlaced scheme, section 5). A
+`Plan` is frozen: the trajectories of the designed vehicles on the window,
+the solver's status and iterations, and the criterion both in the planner's
+own model and re-checked at high fidelity (`DesignProblem.recheck`).
+
+`initial_guesses()` lists the starting points of a multi-start (each passed to
+`make_step` as `warm`); `oed.design.optimize` runs them and keeps the best.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from oed.geometry import Path, Window
+from oed.problem import DesignProblem, Trajectories
+
+
+@dataclass(frozen=True)
+class Guess:
+    """A starting point for a planner: states and controls of each designed vehicle at `times`."""
+
+    times: np.ndarray  # (K,)
+    states: tuple[np.ndarray, ...]  # per vehicle (K, ns)
+    controls: tuple[np.ndarray, ...]  # per vehicle (K, nu), the control acting on (t_{k-1}, t_k]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Trajectories of the designed vehicles on a window, with the solver's word and the criterion."""
+
+    window: Window
+    times: np.ndarray  # (K,)
+    names: tuple[str, ...]
+    roles: tuple[str, ...]
+    states: tuple[np.ndarray, ...]  # per vehicle (K, ns)
+    controls: tuple[np.ndarray, ...]  # per vehicle (K, nu)
+    positions: np.ndarray  # (N, K, d)
+    theta: np.ndarray  # the estimate the plan was made for
+    criterion: str
+    status: str
+    optimal: bool
+    iterations: int
+    fim_model: np.ndarray  # the planner's own FIM (prior included)
+    fim_hifi: np.ndarray  # re-checked at high fidelity (prior included)
+    criteria_model: dict
+    criteria_hifi: dict
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("times", "positions", "theta", "fim_model", "fim_hifi"):
+            value = np.array(getattr(self, name), dtype=float)
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def value_hifi(self) -> float:
+        v = self.criteria_hifi.get(self.criterion)
+        return math.inf if v is None else v
+
+    @property
+    def value_model(self) -> float:
+        v = self.criteria_model.get(self.criterion)
+        return math.inf if v is None else v
+
+    @property
+    def trajectories(self) -> Trajectories:
+        return Trajectories(self.times, self.positions)
+
+    def path(self, name: str) -> Path:
+        j = self.names.index(name)
+        return self.trajectories.path(j)
+
+    def state_at(self, t: float) -> tuple[np.ndarray, ...]:
+        """Each vehicle's state at time t (linear between the plan's times)."""
+        return tuple(np.array([np.interp(t, self.times, s[:, q]) for q in range(s.shape[1])]) for s in self.states)
+
+    def coinciding(self, tolerance: float = 1e-2) -> list[tuple[str, str, float]]:
+        """Pairs of same-role vehicles whose trajectories stay within `tolerance` of each other all the time."""
+        out = []
+        for i in range(len(self.names)):
+            for j in range(i + 1, len(self.names)):
+                if self.roles[i] != self.roles[j]:
+                    continue
+                gap = float(np.linalg.norm(self.positions[i] - self.positions[j], axis=-1).max())
+                if gap <= tolerance:
+                    out.append((self.names[i], self.names[j], gap))
+        return out
+
+
+class Planner(ABC):
+    """Plans trajectories for a `DesignProblem`: `setup` once, then `make_step` per plan."""
+
+    #: the problem given to `setup`
+    problem: DesignProblem
+    #: seconds spent by `setup`, by stage (e.g. nl_write, casadi_build)
+    setup_timings: dict = {}
+
+    def unavailable_reason(self) -> str | None:
+        """Why this planner cannot run on this machine (None if it can); asked before any work."""
+        return None
+
+    @abstractmethod
+    def setup(self, problem: DesignProblem) -> None:
+        """Check the problem against what the planner can do (InputError naming the field) and build."""
+
+    @abstractmethod
+    def make_step(self, theta: Sequence[float], window: Window, start_state: Sequence[np.ndarray] | None = None,
+                  prior_fim: np.ndarray | None = None, warm: Any = None) -> Plan:
+        """Plan over `window` for `theta`.
+
+        `start_state`: each designed vehicle's state at window.t0 (fixed); None
+        uses the problem's starts, fixed or free as the problem says. `prior_fim`
+        is added to the planned FIM (None: the problem's). `warm`: a `Guess` or a
+        previous `Plan` to start from (None: the planner's own first guess).
+        Raises `oed.errors.SolverError` only when no plan can be formed at all;
+        a solver that stops without proving optimality returns a plan with
+        `optimal = False` and its status.
+        """
+
+    def initial_guesses(self) -> list:
+        """Starting points of a multi-start, each passed to `make_step` as `warm` (default: one, the planner's)."""
+        return [None]
+
+
+# -- starting points -------------------------------------------------------------
+
+def default_guesses(problem: DesignProblem, count: int, seed: int = 0, window: Window | None = None,
+                    starts: Sequence[np.ndarray] | None = None, samples: int = 101) -> list[Guess]:
+    """Start 0: every vehicle from its start with its dynamics' first-guess control (at rest for integrators);
+    then random constant controls at 20-80% of a bound, each sign equally likely (and uniformly random
+    starts in the region where starts are free).
+
+    `starts` (each designed vehicle's state at window.t0) fixes the starts, e.g. for a re-plan.
+    Trajectories are simulated by the vehicles' own dynamics on `samples` times over the window and
+    clipped into the admissible region (a guess only).
+    """
+    rng = np.random.default_rng(seed)
+    window = window or problem.window
+    times = np.linspace(window.t0, window.tf, samples)
+    vehicles = problem.designed
+    n = len(vehicles)
+    d = problem.model.domain.dim
+    nu = max(len(v.dynamics.control_names) for v in vehicles)
+    lo = np.array([v.region.lower for v in vehicles])
+    hi = np.array([v.region.upper for v in vehicles])
+    free = np.array([not v.fixed_start and starts is None for v in vehicles])
+    given = [None] * n if starts is None else [np.asarray(s, dtype=float) for s in starts]
+    low_u = np.array([np.pad(v.dynamics.control_bounds.lower, (0, nu - len(v.dynamics.control_names))) for v in vehicles])
+    up_u = np.array([np.pad(v.dynamics.control_bounds.upper, (0, nu - len(v.dynamics.control_names))) for v in vehicles])
+    guesses = []
+    for k in range(count):
+        positions = np.array([v.start(window.t0) for v in vehicles]).reshape(n, d)
+        if k == 0:
+            controls = [v.dynamics.first_guess_control() for v in vehicles]
+        else:
+            if free.any():  # one draw for the whole fleet, as the first version of this planner did
+                positions = np.where(free[:, None], rng.uniform(lo, hi, size=(n, d)), positions)
+            side = np.where(rng.random((n, nu)) < 0.5, low_u, up_u)
+            u = rng.uniform(0.2, 0.8, size=(n, nu)) * side
+            controls = [u[j, :len(v.dynamics.control_names)] for j, v in enumerate(vehicles)]
+        states, per_vehicle = [], []
+        for j, v in enumerate(vehicles):
+            dynamics = v.dynamics
+            s0 = given[j] if given[j] is not None else dynamics.initial_state(positions[j])
+            per_time = np.tile(controls[j], (times.size, 1))
+            s = dynamics.simulate(s0, times, per_time)
+            pos = list(dynamics.position_indices)
+            s[:, pos] = np.clip(s[:, pos], lo[j], hi[j])
+            states.append(s)
+            per_vehicle.append(per_time)
+        guesses.append(Guess(times, tuple(states), tuple(per_vehicle)))
+    return guesses
+
+
+def resample(guess, times: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """A guess's (or plan's) states and controls at other times: states linear, controls from the interval
+    that contains each time (held constant beyond the guess's span)."""
+    states, controls = [], []
+    later = np.clip(np.searchsorted(guess.times, times, side="left"), 0, guess.times.size - 1)
+    for s, u in zip(guess.states, guess.controls):
+        states.append(np.column_stack([np.interp(times, guess.times, s[:, q]) for q in range(s.shape[1])]))
+        controls.append(np.asarray(u)[later])
+    return states, controls

@@ -1,0 +1,481 @@
+"""The Mayer-form sensor-trajectory problem (eqs. 35-43) as a pyomo.dae NLP, built once, re-solved per plan.
+
+Time is normalized: tau in [0, 1] and t = t0 + T tau on the plan's window
+[t0, t0 + T]. Variables on the collocation grid: the vehicle states s_j and
+controls u_j (piecewise constant on each finite element), the sensitivities
+g_j at each sensor, and the FIM states r with
+
+    scale * dr/dtau = T svec( sum_j g_j g_j^T / sigma_j^2 ),   r(0) = 0        (eq. 35)
+    ds_j/dtau = T f(s_j, u_j)                                                   (eq. 11)
+
+so that M = scale * Smat(r(1)) + M_prior (eq. 36); `scale` (the first
+guess's largest mean FIM eigenvalue) keeps r of order one. The objective is
+the criterion of M (eq. 39) in the smooth form its plugin supplies. g_j(t) =
+g(x_j(t), t) comes from a Chebyshev surrogate of the high-fidelity solution
+fitted at the collocation times and compressed to low rank (`surrogate.py`).
+Collocation is Lagrange-Radau by default: with ncp points per element it
+integrates r with order 2 ncp - 1 in time.
+
+Everything that changes between plans is an NLP parameter, not part of the
+structure: the surrogate's coefficients, T, the scale and the prior (Pyomo
+variables with lb = ub, moved into CasADi's parameter vector). Starts are
+decision variables whose bounds pin them where they are fixed. So `setup`
+writes and differentiates the NLP once, and `make_step` is a PDE solve (or a
+cached one), a refit at fixed degree and rank, and a warm-started Ipopt solve.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from oed.criteria import Criterion
+from oed.errors import InputError, SolverError
+from oed.fim import lower_triangle_indices, smat, svec
+from oed.geometry import Window
+from oed.planner import Guess, Plan, Planner, default_guesses, resample
+from oed.problem import DesignProblem, Trajectories
+from oed.validate import build_options
+from oed_pyomo.surrogate import ChebyshevField
+
+log = logging.getLogger("oed")
+
+SCHEMES = ("LAGRANGE-RADAU", "LAGRANGE-LEGENDRE")
+WHERE = "design.planner"
+
+
+@dataclass
+class PyomoOptions:
+    nfe: int = 20  # finite elements
+    ncp: int = 3  # collocation points per element
+    scheme: str = "LAGRANGE-RADAU"
+    surrogate_tolerance: float = 2e-3  # relative error of the (compressed) Chebyshev fit of g
+    degree: int = 0  # fixed surrogate degree (0: the lowest meeting the tolerance)
+    rank: int = 0  # fixed surrogate rank (0: the lowest meeting the tolerance at that degree)
+    starts: int = 4  # multi-start: the given start (at rest) plus random ones
+    seed: int = 0
+    solver: str = "casadi-ipopt"
+    max_iter: int = 1000
+    tol: float = 1e-6  # Ipopt's KKT tolerance; the surrogate's own error is ~1e-3
+
+    def __post_init__(self):
+        for name, low in (("nfe", 1), ("ncp", 1), ("starts", 1), ("max_iter", 1), ("degree", 0), ("rank", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
+        if self.scheme not in SCHEMES:
+            raise InputError(f"{WHERE}.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+        if not 0 < self.tol < 1:
+            raise InputError(f"{WHERE}.tol", f"must lie in (0, 1), got {self.tol}")
+        if not 0 < self.surrogate_tolerance < 1:
+            raise InputError(f"{WHERE}.surrogate_tolerance", f"must lie in (0, 1), got {self.surrogate_tolerance}")
+
+
+class PyomoDaePlanner(Planner):
+    """Sensor trajectories by pyomo.dae collocation of eqs. 35-43 (Ipopt), NLP built once per run."""
+
+    def __init__(self, registry, **options):
+        self.options = build_options(PyomoOptions, options, WHERE)
+        # the entry only: its module (and Pyomo) is imported when the planner is used, not when a case is checked
+        self.solver_entry = registry.get("solvers", self.options.solver, f"{WHERE}.solver")
+        self.problem = None
+
+    @property
+    def prepare(self):
+        return self.solver_entry.factory
+
+    def unavailable_reason(self) -> str | None:
+        reason = getattr(self.prepare, "unavailable_reason", lambda: None)()
+        return f"{self.options.solver!r} cannot run here: {reason}" if reason else None
+
+    def initial_guesses(self) -> list:
+        return default_guesses(self.problem, self.options.starts, self.options.seed)
+
+    # -- setup: the NLP, once -----------------------------------------------------
+
+    def setup(self, problem: DesignProblem) -> None:
+        self.check(problem)
+        self.problem = problem
+        opts = self.options
+        timings = dict.fromkeys(("model_build", "surrogate_fit", "nl_write", "casadi_build"), 0.0)
+        clock = time.perf_counter()
+        model, tau = self.discretize(problem)
+        timings["model_build"] += time.perf_counter() - clock
+        self.model, self.tau = model, tau
+
+        # degree and rank from the first plan's setting; later plans refit at these
+        clock = time.perf_counter()
+        solution = problem.solve(problem.theta)
+        times = problem.window.t0 + problem.window.duration * tau
+        degrees = {"degrees": (opts.degree,)} if opts.degree else {}
+        if opts.degree and opts.rank:
+            field = ChebyshevField.fit(solution, times, opts.degree, problem.model.domain)
+            if opts.rank < opts.degree + 1:
+                field = field.compressed(opts.rank)
+            err = field.error(solution)
+        else:
+            field, err = ChebyshevField.fit_to_tolerance(solution, times, problem.model.domain,
+                                                         opts.surrogate_tolerance, **degrees)
+        self.degree, self.rank = field.degree, min(field.rank, field.degree + 1)
+        timings["surrogate_fit"] += time.perf_counter() - clock
+        log.info(f"surrogate: Chebyshev degree {err['degree']}, rank {err['rank']}, max relative error "
+                 f"{err['max_rel_error']:.2e} against the high-fidelity sensitivities ({err['check_points']} check "
+                 f"points, {times.size} collocation times)")
+
+        clock = time.perf_counter()
+        self.declare_parameters(model, field)
+        self.constrain(model, problem, field)
+        guess = default_guesses(problem, 1)[0]
+        self.set_parameters(model, field, problem.window, 1.0, np.zeros((len(model.P),) * 2))
+        states, controls = resample(guess, times)
+        g, r = self.consistent(problem, field, times, states)
+        prior0 = np.zeros((len(model.P),) * 2) if problem.prior_fim is None else problem.prior_fim
+        scale = self.reference_scale = self.fim_scale(smat(r[-1]), prior0)
+        self.set_objective(model, problem, (smat(r[-1]) + prior0) / scale)
+        timings["model_build"] += time.perf_counter() - clock
+
+        log.info("building the NLP and its exact derivatives (once for every plan) ...")
+        parameters = [model.cu, model.cw, model.duration, model.scale, model.prior]
+        self.solver = self.prepare(model, parameters=parameters, options={"max_iter": opts.max_iter, "tol": opts.tol},
+                                   tee=False)
+        for key in ("nl_write", "casadi_build"):
+            timings[key] += getattr(self.solver, "timings", {}).get(key, 0.0)
+        self.setup_timings = timings
+        self.surrogate_error = err
+        self._last = None  # (plan, multipliers) of the last solve, for a warm re-plan
+
+    def check(self, problem: DesignProblem) -> None:
+        designed = problem.designed
+        if any(v.role == "actuator" for v in designed):
+            raise InputError("design.optimize", "the pyomo_dae planner designs sensors for given actuators; to move "
+                             "actuators use a planner that carries the source's dependence on them")
+        kinds = {type(v.dynamics) for v in designed}
+        if len(kinds) > 1 or len({(v.dynamics.state_names, v.dynamics.control_names) for v in designed}) > 1:
+            raise InputError("design.vehicle", "the pyomo_dae planner needs one vehicle type for all designed sensors")
+        if any(v.region != designed[0].region for v in designed):
+            raise InputError("design.region", "the pyomo_dae planner needs one admissible region for all sensors")
+        if type(problem.criterion).nlp_objective is Criterion.nlp_objective:
+            raise InputError("design.criterion", f"criterion '{problem.criterion.name}' has no smooth NLP formulation "
+                             f"(nlp_objective), so the pyomo_dae planner cannot optimize it")
+
+    def discretize(self, problem: DesignProblem):
+        """The variables on the collocation grid of tau in [0, 1]; constraints come in `constrain`."""
+        import pyomo.dae as dae
+        import pyomo.environ as pyo
+
+        opts = self.options
+        vehicle = problem.designed[0].dynamics
+        m = len(problem.parameter_names)
+        model = pyo.ConcreteModel("sensor_trajectories")
+        model.t = dae.ContinuousSet(bounds=(0.0, 1.0))
+        model.J = pyo.RangeSet(0, len(problem.designed) - 1)
+        model.S = pyo.RangeSet(0, len(vehicle.state_names) - 1)
+        model.U = pyo.RangeSet(0, len(vehicle.control_names) - 1)
+        model.P = pyo.RangeSet(0, m - 1)
+        model.R = pyo.RangeSet(0, m * (m + 1) // 2 - 1)
+        model.s = pyo.Var(model.J, model.S, model.t)
+        model.u = pyo.Var(model.J, model.U, model.t)
+        model.g = pyo.Var(model.J, model.P, model.t, initialize=0.0)
+        model.r = pyo.Var(model.R, model.t, initialize=0.0)
+        model.ds = dae.DerivativeVar(model.s, wrt=model.t)
+        model.dr = dae.DerivativeVar(model.r, wrt=model.t)
+        discretizer = pyo.TransformationFactory("dae.collocation")
+        discretizer.apply_to(model, nfe=opts.nfe, ncp=opts.ncp, scheme=opts.scheme)
+        discretizer.reduce_collocation_points(model, var=model.u, ncp=1, contset=model.t)
+        return model, np.array(sorted(model.t))
+
+    def declare_parameters(self, model, field: ChebyshevField) -> None:
+        """The NLP parameters: surrogate coefficients (power form), T, scale, prior (in units of scale)."""
+        import pyomo.environ as pyo
+
+        n, rank = self.degree + 1, self.rank
+        later = [k for k, t in enumerate(self.tau) if t > 0.0]  # Radau never uses tau = 0, and g(x, 0) = 0
+        m = len(model.P)
+        model.cu = pyo.Var(later, range(n), range(rank), initialize=0.0)
+        model.cw = pyo.Var(later, range(m), range(n), range(rank), initialize=0.0)
+        model.duration = pyo.Var(initialize=1.0)
+        model.scale = pyo.Var(initialize=1.0)
+        model.prior = pyo.Var(model.R, initialize=0.0)
+        self.later = later
+
+    def set_parameters(self, model, field: ChebyshevField, window: Window, scale: float, prior: np.ndarray) -> None:
+        u, w = field.power_form()
+
+        def pin(var, value):
+            value = float(value)
+            var.set_value(value, skip_validation=True)
+            var.setlb(value)
+            var.setub(value)
+
+        for k in self.later:
+            for a in range(self.degree + 1):
+                for r in range(self.rank):
+                    pin(model.cu[k, a, r], u[k, a, r])
+                    for i in model.P:
+                        pin(model.cw[k, i, a, r], w[k, i, a, r])
+        pin(model.duration, window.duration)
+        pin(model.scale, scale)
+        for q, value in enumerate(svec(prior / scale)):
+            pin(model.prior[q], value)
+
+    def constrain(self, model, problem: DesignProblem, field: ChebyshevField) -> None:
+        """Bounds, dynamics (eq. 11), FIM states (eq. 35), region and distances (eqs. 13-16)."""
+        import pyomo.environ as pyo
+
+        vehicles = problem.designed
+        vehicle = vehicles[0].dynamics
+        region = vehicles[0].region
+        pos = vehicle.position_indices
+        lo, hi = np.array(region.lower), np.array(region.upper)
+        sb, cb = vehicle.state_bounds, vehicle.control_bounds
+        for j in model.J:
+            for t in model.t:
+                for k in model.S:
+                    low, up = sb.lower[k], sb.upper[k]
+                    if k in pos:
+                        low, up = max(low, lo[pos.index(k)]), min(up, hi[pos.index(k)])
+                    model.s[j, k, t].setlb(None if math.isinf(low) else low)
+                    model.s[j, k, t].setub(None if math.isinf(up) else up)
+                for k in model.U:
+                    model.u[j, k, t].setlb(cb.lower[k])
+                    model.u[j, k, t].setub(cb.upper[k])
+            for k, value in vehicle.initial_conditions.items():
+                model.s[j, k, 0.0].fix(value)
+        for q in model.R:
+            model.r[q, 0.0].fix(0.0)
+        self.region_bounds = (lo, hi)
+
+        t_index = {t: k for k, t in enumerate(self.tau)}
+        cache = {}  # each rule builds all components of a (sensor, time) at once
+
+        def coefficients_u(k, r):
+            return [model.cu[k, a, r] for a in range(self.degree + 1)]
+
+        def coefficients_w(k, i, r):
+            return [model.cw[k, i, a, r] for a in range(self.degree + 1)]
+
+        def modes_rule(mdl, j, t, r):
+            k = t_index[t]
+            return _horner(coefficients_u(k, r), mdl.field_xi[j, 0, t])
+
+        # Named expressions are written once and shared (the NL writer copies out anything
+        # else): the reference coordinates, and the modes u_r(xi_1) used by all m components of g.
+        later = [t for t in model.t if t != 0.0]
+        model.field_xi = pyo.Expression(model.J, [0, 1], later,
+                                        rule=lambda mdl, j, a, t: field.reference(mdl.s[j, pos[a], t], a))
+        model.field_modes = pyo.Expression(model.J, later, range(self.rank), rule=modes_rule)
+
+        def field_rule(mdl, j, i, t):
+            if t == 0.0:
+                return pyo.Constraint.Skip
+            k = t_index[t]
+            if ("g", j, t) not in cache:
+                xi2 = mdl.field_xi[j, 1, t]
+                cache["g", j, t] = [sum(mdl.field_modes[j, t, r] * _horner(coefficients_w(k, c, r), xi2)
+                                        for r in range(self.rank)) for c in mdl.P]
+            return mdl.g[j, i, t] == cache["g", j, t][i]
+
+        def dynamics_rule(mdl, j, k, t):
+            if t == 0.0:
+                return pyo.Constraint.Skip
+            rhs = vehicle.rhs([mdl.s[j, q, t] for q in mdl.S], [mdl.u[j, q, t] for q in mdl.U], pyo)
+            return mdl.ds[j, k, t] == mdl.duration * rhs[k]
+
+        rows, cols = lower_triangle_indices(len(model.P))
+        weights = [1.0 / v.sigma**2 for v in vehicles]
+
+        def fim_rule(mdl, q, t):
+            if t == 0.0:
+                return pyo.Constraint.Skip
+            a, b = int(rows[q]), int(cols[q])
+            return mdl.scale * mdl.dr[q, t] == mdl.duration * sum(
+                float(weights[j]) * mdl.g[j, a, t] * mdl.g[j, b, t] for j in mdl.J)
+
+        model.field = pyo.Constraint(model.J, model.P, model.t, rule=field_rule)
+        model.dynamics = pyo.Constraint(model.J, model.S, model.t, rule=dynamics_rule)
+        model.fim_states = pyo.Constraint(model.R, model.t, rule=fim_rule)
+        if problem.keep_out:  # eq. 14 with b(x) = r^2 - |x - c|^2
+            discs = range(len(problem.keep_out))
+            model.keep_out = pyo.Constraint(model.J, discs, model.t, rule=lambda mdl, j, d, t: sum(
+                (mdl.s[j, k, t] - problem.keep_out[d][0][i]) ** 2 for i, k in enumerate(pos))
+                >= problem.keep_out[d][1] ** 2)
+        r_min = problem.distances.sensors
+        if r_min > 0 and len(vehicles) > 1:  # eq. 16
+            n = len(vehicles)
+            pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+            model.distance = pyo.Constraint(pairs, model.t, rule=lambda mdl, i, j, t: sum(
+                (mdl.s[i, k, t] - mdl.s[j, k, t]) ** 2 for k in pos) >= r_min**2)
+
+    def set_objective(self, model, problem: DesignProblem, fim_guess_scaled: np.ndarray) -> None:
+        """Psi of M / scale = Smat(r(1)) + prior / scale (eqs. 36, 39).
+
+        The criterion sees M in units of `scale` (entries of order one whatever
+        the sigmas), which changes Psi by a constant or a positive factor (D, A,
+        E) or not at all (Turing), never the optimal trajectories.
+        """
+        import pyomo.environ as pyo
+
+        m = len(model.P)
+        rows, cols = lower_triangle_indices(m)
+        fim = [[None] * m for _ in range(m)]
+        for q in range(len(rows)):
+            a, b = int(rows[q]), int(cols[q])
+            fim[a][b] = fim[b][a] = model.r[q, 1.0] + model.prior[q]
+        model.criterion = pyo.Block()  # auxiliary variables of the criterion's smooth form
+        expr = problem.criterion.nlp_objective(fim, model.criterion, fim_guess_scaled + 1e-8 * np.eye(m))
+        model.objective = pyo.Objective(expr=expr, sense=pyo.minimize)
+
+    # -- make_step: one plan -----------------------------------------------------------
+
+    def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
+        problem, model, opts = self.problem, self.model, self.options
+        if problem is None:
+            raise SolverError("the planner is not set up: call setup(problem) first")
+        timings = dict.fromkeys(("pde", "surrogate_fit", "model_build", "ipopt", "hifi_check"), 0.0)
+        theta = np.asarray(problem.theta if theta is None else theta, dtype=float)
+        m = len(model.P)
+        prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, dtype=float)
+        times = window.t0 + window.duration * self.tau
+
+        clock = time.perf_counter()
+        solves = problem.stats["pde_solves"]
+        solution = problem.solve(theta)
+        timings["pde"] = time.perf_counter() - clock if problem.stats["pde_solves"] > solves else 0.0
+        clock = time.perf_counter()
+        field = ChebyshevField.fit(solution, times, self.degree, problem.model.domain)
+        if self.rank < self.degree + 1:
+            field = field.compressed(self.rank)
+        timings["surrogate_fit"] = time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        fixed = start_state is not None
+        if warm is None:
+            warm = default_guesses(problem, 1, window=window, starts=start_state)[0]
+        states, controls = resample(warm, times)
+        if fixed:  # the plan starts where the vehicles are
+            for j, s0 in enumerate(start_state):
+                states[j][0] = np.asarray(s0, dtype=float)
+        g, r = self.consistent(problem, field, times, states)
+        # r in units of the guess's mean eigenvalue, never far below the first plan's (a start that sees nothing)
+        scale = max(self.fim_scale(smat(r[-1]), prior), 1e-3 * self.reference_scale)
+        self.set_parameters(model, field, window, scale, prior)
+        self.pin_starts(model, problem, window, states, fixed)
+        self.apply_guess(model, states, controls, g, r / scale)
+        problem.criterion.nlp_initialize(model.criterion, (smat(r[-1]) + prior) / scale + 1e-8 * np.eye(m))
+        timings["model_build"] = time.perf_counter() - clock
+
+        multipliers = self._last[1] if self._last is not None and warm is self._last[0] else None
+        result = self.solver.solve(warm=multipliers) if multipliers is not None else self.solver.solve()
+        timings["ipopt"] = result.timings.get("ipopt", 0.0)
+        timings["parameter_update"] = result.timings.get("parameter_update", 0.0)
+
+        clock = time.perf_counter()
+        plan = self.read_plan(model, problem, window, times, theta, scale, prior, result, solution, field)
+        timings["hifi_check"] = time.perf_counter() - clock
+        plan.timings.update(timings)
+        self._last = (plan, getattr(result, "warm", None))
+        return plan
+
+    def pin_starts(self, model, problem, window, states, fixed: bool) -> None:
+        """Starts are decision variables: pinned by their bounds where fixed (eqs. 17-18), free in the region."""
+        lo, hi = self.region_bounds
+        vehicles = problem.designed
+        vehicle = vehicles[0].dynamics
+        pos = vehicle.position_indices
+        for j, v in enumerate(vehicles):
+            for k in model.S:
+                var = model.s[j, k, 0.0]
+                if var.fixed:  # initial conditions of non-position states
+                    continue
+                pinned = fixed or v.fixed_start or window.t0 > problem.window.t0 or k not in pos
+                if pinned:
+                    value = float(states[j][0, k])
+                    var.setlb(value)
+                    var.setub(value)
+                    var.set_value(value, skip_validation=True)
+                else:
+                    i = pos.index(k)
+                    var.setlb(float(lo[i]))
+                    var.setub(float(hi[i]))
+
+    # -- guesses -----------------------------------------------------------------
+
+    @staticmethod
+    def fim_scale(fim_guess: np.ndarray, prior: np.ndarray) -> float:
+        m = fim_guess.shape[0]
+        return max(float(np.trace(fim_guess + prior)) / m, 1e-12)
+
+    def consistent(self, problem, field, times, states):
+        """Sensitivities (N, K, m) and FIM states (K, m(m+1)/2) consistent with the vehicle states."""
+        vehicles = problem.designed
+        pos = list(vehicles[0].dynamics.position_indices)
+        m = field.coefficients.shape[1]
+        rows, cols = lower_triangle_indices(m)
+        g = np.zeros((len(vehicles), times.size, m))
+        rate = np.zeros((times.size, len(rows)))
+        for j, v in enumerate(vehicles):
+            g[j] = field.evaluate(states[j][:, pos], np.arange(times.size))
+            if times[0] == 0.0:
+                g[j, 0] = 0.0
+            rate += g[j][:, rows] * g[j][:, cols] / v.sigma**2
+        r = np.concatenate([np.zeros((1, len(rows))),
+                            np.cumsum((rate[1:] + rate[:-1]) / 2 * np.diff(times)[:, None], axis=0)])
+        return g, r
+
+    def apply_guess(self, model, states, controls, g, r_scaled) -> None:
+        for j in model.J:
+            for k, t in enumerate(self.tau):
+                for q in model.S:
+                    if not model.s[j, q, t].fixed:
+                        model.s[j, q, t].set_value(float(states[j][k, q]), skip_validation=True)
+                for q in model.U:
+                    model.u[j, q, t].set_value(float(controls[j][k, q]), skip_validation=True)
+                for i in model.P:
+                    model.g[j, i, t].set_value(float(g[j, k, i]))
+        for q in model.R:
+            for k, t in enumerate(self.tau):
+                if not model.r[q, t].fixed:
+                    model.r[q, t].set_value(float(r_scaled[k, q]))
+
+    # -- the plan --------------------------------------------------------------------
+
+    def read_plan(self, model, problem, window, times, theta, scale, prior, result, solution, field) -> Plan:
+        import pyomo.environ as pyo
+
+        vehicles = problem.designed
+        vehicle = vehicles[0].dynamics
+        states = [np.array([[pyo.value(model.s[j, q, t]) for q in model.S] for t in self.tau]) for j in model.J]
+        controls = [np.array([[pyo.value(model.u[j, q, t]) for q in model.U] for t in self.tau]) for j in model.J]
+        r_final = np.array([pyo.value(model.r[q, 1.0]) for q in model.R])
+        fim_model = scale * smat(r_final) + prior
+        # Ipopt may overstep a bound by its bound_relax_factor (1e-8); keep the re-check inside the region
+        lo, hi = self.region_bounds
+        positions = np.array([s[:, list(vehicle.position_indices)] for s in states])
+        if np.any(positions < lo - 1e-6) or np.any(positions > hi + 1e-6):
+            raise SolverError(f"the solver returned positions outside the region by more than 1e-6 ({result.status})")
+        positions = np.clip(positions, lo, hi)
+        check = problem.recheck(Trajectories(times, positions), theta, window, prior)
+        info = {"nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
+                "surrogate": {**self.surrogate_error, "degree": self.degree, "rank": self.rank},
+                "collocation": {"scheme": self.options.scheme, "nfe": self.options.nfe, "ncp": self.options.ncp,
+                                "points": int(times.size)},
+                "solver": self.options.solver}
+        return Plan(window=window, times=times, names=problem.names, roles=tuple(v.role for v in vehicles),
+                    states=tuple(states), controls=tuple(controls), positions=positions, theta=theta,
+                    criterion=problem.criterion.name, status=result.status, optimal=result.optimal,
+                    iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
+                    criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
+                    timings={}, info=info)
+
+
+def _horner(coefficients, z):
+    expr = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        expr = expr * z + c
+    return expr

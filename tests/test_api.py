@@ -1,0 +1,83 @@
+"""The Python interface and the lightness of discovery: what a notebook user relies on."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import oed
+from oed.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BLOCKED = """
+import sys
+for name in ("pyomo", "cvxpy", "casadi"):
+    sys.modules[name] = None  # importing it now fails, as if it were not installed
+from oed.cli import main
+code = main(sys.argv[1:])
+print("HEAVY", sorted(m for m in ("pyomo", "cvxpy", "casadi") if sys.modules.get(m) is not None))
+sys.exit(code)
+"""
+
+
+def _blocked(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", BLOCKED, *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+def test_plugins_and_evaluate_work_without_pyomo_cvxpy_and_casadi():
+    listing = _blocked("plugins")
+    assert listing.returncode == 0, listing.stderr
+    assert "pyomo_dae" in listing.stdout and "static_convex" in listing.stdout  # listed, not imported
+    evaluate = _blocked("evaluate", "cases/fig2a.toml", "--json")
+    assert evaluate.returncode == 0, evaluate.stderr
+    out = json.loads(evaluate.stdout.splitlines()[0])
+    assert out["criteria"]["D"] == pytest.approx(10.4951, abs=1e-4)  # Fig. 2a's starts, as `oed evaluate` prints
+    assert evaluate.stdout.splitlines()[-1] == "HEAVY []"
+
+
+def test_a_run_without_pyomo_names_the_missing_package_in_one_line():
+    run = _blocked("run", "cases/fig2a.toml", "-q", "-o", "/nonexistent/never-written")
+    assert run.returncode == 1 and "Traceback" not in run.stderr
+    (line,) = run.stderr.strip().splitlines()
+    assert "needs the Python package 'pyomo'" in line and "pip install pyomo" in line
+
+
+def test_import_oed_is_light():
+    done = subprocess.run([sys.executable, "-c", "import sys, oed; print(sorted(m for m in ('numpy', 'scipy', "
+                           "'pyomo', 'cvxpy', 'matplotlib', 'casadi') if m in sys.modules))"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == "[]", done.stdout + done.stderr
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.strip() == f"oed {oed.__version__}"
+
+
+def test_case_evaluate_and_result_round_trip(tmp_path):
+    case = oed.load_case(ROOT / "cases" / "fig2a_static.toml")
+    evaluation = oed.evaluate(case)
+    assert evaluation.criteria["D"] == pytest.approx(10.4951, abs=1e-4)
+    problem = oed.design_problem(case)
+    assert problem.names == ("s1", "s2", "s3") and problem.criterion.name == "D"
+    result = oed.optimize(problem, oed.build_planner(case))
+    result.save(tmp_path)
+    again = oed.load_result(tmp_path)
+    assert again.plan.criteria_hifi == result.plan.criteria_hifi
+    np.testing.assert_array_equal(again.plan.positions, result.plan.positions)
+    assert again.plan.names == result.plan.names and again.plan.window == result.plan.window
+
+
+def test_result_json_is_strict(tmp_path):
+    # a singular FIM has infinite criteria: written as null, never as the invalid token Infinity
+    case = tmp_path / "edge.toml"
+    case.write_text('[model]\nname = "diffusion2d"\nnx = 8\nnt = 8\n[[sensors]]\nstatic = [0.0, 0.5]\n')
+    assert main(["evaluate", str(case), "--json"]) == 0
