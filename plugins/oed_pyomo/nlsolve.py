@@ -359,9 +359,10 @@ class CasadiIpopt:
                 ) from err
         if any(nlp.discrete):
             warnings.warn("Ipopt ignores integrality: discrete variables are relaxed")
-        # Every nlp.x[i] is a scalar symbolic primitive, so any subset stacks into a valid nlpsol input.
-        x = ca.vertcat(*[nlp.x[i] for i in decision_cols])
-        p = ca.vertcat(*[nlp.x[i] for i in param_cols]) if param_cols else ca.MX(0, 1)
+        # Every column is a scalar symbolic primitive, so any subset stacks into a valid nlpsol input.
+        columns = nlp.x  # (each access of nlp.x converts the whole list)
+        x = ca.vertcat(*[columns[i] for i in decision_cols])
+        p = ca.vertcat(*[columns[i] for i in param_cols]) if param_cols else ca.MX(0, 1)
         g = ca.vertcat(*nlp.g) if nlp.g else ca.MX(0, 1)
         if param_cols and g.numel():
             self._check_rows_see_decisions(g, x)
