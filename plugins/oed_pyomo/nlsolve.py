@@ -36,7 +36,9 @@ new numeric input, not a new NLP.  A parameter counts by its value; its bounds
 are not read.  With ``linear_presolve`` the parameters' bounds are lifted
 while the file is written (the presolve would otherwise substitute every lb =
 ub variable by a constant); a parameter the presolve still eliminates, through
-a linear equality with one other variable, is an error.
+a linear equality with one other variable, is an error; and decision
+variables with lb = ub at the build are presolved into constants, so their
+bounds are frozen (keep the presolve off, the default, to pin columns later).
 
 The bounds of the decision columns are re-read from the model at every solve
 (a fixed column counts as lb = ub = its value), so a caller may pin or free a
@@ -284,10 +286,11 @@ def _as_column(values, n, where):
 
 
 # Ipopt's warm start: take the multipliers as given, push the start only slightly
-# into the interior (Ipopt's 1e-3 undoes much of a good start) and begin with a
-# small barrier parameter (the default 0.1 first leaves the optimum the
-# multipliers describe: more iterations than a cold start, measured).  The
-# caller's `options` override these.
+# into the interior and begin with a small barrier parameter.  Measured on
+# benchmarks/bench_parametric_nlp.py (9 re-plans): Ipopt's own warm-start
+# values (mu_init 0.1, pushes 1e-3) took 14-22 iterations, more than the cold
+# start's 9-21; these take 6-9 (mu_init 1e-5: 7-10, 1e-7: 4-8).  The caller's
+# `options` override them.
 WARM_START_OPTIONS = {'warm_start_init_point': 'yes', 'warm_start_bound_push': 1e-6,
                       'warm_start_bound_frac': 1e-6, 'warm_start_mult_bound_push': 1e-6, 'mu_init': 1e-6}
 
@@ -458,8 +461,9 @@ class CasadiIpopt:
         """Solve from the model's current values; load the solution into the model.
 
         ``parameter_values``: None (the parameters' values in the model), a
-        mapping {VarData: value} (overrides those; the rest keep the model's),
-        or one value per parameter in the order given. Values passed are stored
+        mapping VarData -> value (a ``pyomo.common.collections.ComponentMap``:
+        VarData are not hashable; it overrides those, the rest keep the
+        model's), or one value per parameter in the order given. Values passed are stored
         in the model as value = lb = ub. ``warm``: a previous ``result.warm``
         (or a mapping with ``lam_x``, ``lam_g``) for an Ipopt warm start.
         """
