@@ -19,9 +19,9 @@ from oed import hookspecs
 from oed.errors import PluginError
 
 GROUP = "oed"
-KINDS = ("models", "criteria", "vehicles", "transcriptions", "solvers")
+KINDS = ("models", "criteria", "vehicles", "transcriptions", "solvers", "simulators", "estimators")
 NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "transcriptions": "transcription",
-        "solvers": "solver"}
+        "solvers": "solver", "simulators": "simulator", "estimators": "estimator"}
 
 
 @dataclass(frozen=True)
