@@ -82,7 +82,8 @@ def oed_solvers():
 
 @hookspec
 def oed_simulators():
-    """Return {name: factory}; ``factory(model_factory, theta_true, horizon=, actuators=, **options)`` builds the true system.
+    """Return {name: factory}; ``factory(model_factory, theta_true, horizon=, actuators=, **options)``
+    builds the true system of an online experiment.
 
     ``model_factory(**grid)`` builds the case's model (its [model] options
     bound) on the simulator's own grid; ``horizon`` and ``actuators`` are the

@@ -61,7 +61,8 @@ class SimulatorSettings:
         if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0):
             raise InputError("simulator.horizon", f"must be a number > 0, got {self.horizon!r}")
         if self.sample_every > self.horizon:
-            raise InputError("simulator.sample_every", f"must be <= the horizon {self.horizon}, got {self.sample_every}")
+            raise InputError("simulator.sample_every",
+                             f"must be <= the horizon {self.horizon}, got {self.sample_every}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise InputError("simulator.seed", f"must be an integer >= 0, got {self.seed!r}")
         if not isinstance(self.noise, bool):
