@@ -98,6 +98,21 @@ def test_noise_free_data_recover_theta_true(exact_data):
                                np.linalg.inv(sample_information(estimate.solution, exact_data)), rtol=1e-8)
 
 
+def test_actuator_driven_data_recover_theta_true():
+    """Section 6.2's setting: no wave, a mobile Gaussian source (eq. 54) drives the field."""
+    import functools
+
+    from oed_diffusion.model import GaussianSource
+
+    source = GaussianSource(Path.waypoints([[0.2, 0.8], [0.8, 0.2]], 0.0, 1.0), "a1")
+    sim = PDESimulator(functools.partial(Diffusion2D, forcing="none"), THETA_TRUE, sample_every=0.02, noise=False,
+                       grid=GRID, actuators=[source]).setup()
+    est = LeastSquaresEstimator(Diffusion2D(forcing="none", **GRID), THETA0, actuators=[source]).setup()
+    estimate = est.make_step(sim.make_step(0.0, 1.0, fleet()))
+    assert estimate.success and np.abs(estimate.theta_hat - THETA_TRUE).max() < 1e-8
+    assert estimate.solution.actuators == (source,)
+
+
 def test_data_accumulate_and_the_next_step_starts_from_the_last_estimate():
     sim = PDESimulator(Diffusion2D, THETA_TRUE, sample_every=0.02, noise=False, grid=GRID).setup()
     model = SpyDiffusion(**GRID)

@@ -224,3 +224,21 @@ def test_sample_fim_tends_to_eq8_over_dt(design_solution):
     assert np.all(np.abs(order_corrected - 2) < 0.2), order_corrected  # measured 2.00, 2.02, 2.07
     # |ratio - 1| measured 2.0e-3, 8.4e-4, 3.8e-4, 1.8e-4
     assert np.all(np.abs(np.array(ratios) - 1) < 3e-3) and np.all(np.abs(ratios[-1] - 1) < 3e-4)
+
+
+def test_truth_driven_by_actuators_with_the_case_options_bound():
+    """The case route: the model factory with its [model] options bound, the case's actuators passed on."""
+    import functools
+
+    from oed_diffusion.model import GaussianSource
+
+    source = GaussianSource(Path.waypoints([[0.2, 0.2], [0.8, 0.8]], 0.0, 1.0), "a1")
+    factory = functools.partial(Diffusion2D, forcing="none")
+    sim = PDESimulator(factory, THETA_TRUE, sample_every=1.0 / GRID["nt"], noise=False, grid=GRID,
+                       actuators=[source]).setup()
+    model = Diffusion2D(forcing="none", **GRID)
+    i, j = 10, 10
+    data = sim.make_step(0.0, 1.0, [Sensor(Path.static([model.nodes[i], model.nodes[j]]), 1e-3)])
+    truth = model.solve(THETA_TRUE, 1.0, [source])
+    np.testing.assert_allclose(data.values, truth.node_fields[1:, 0, i, j], rtol=1e-12, atol=1e-14)
+    assert data.values.max() > 1.0  # the source drives the field (no wave: forcing 'none')

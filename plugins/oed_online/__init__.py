@@ -10,7 +10,17 @@
   Fisher information (the prior of the next plan), with its relation to eq. 8.
 
 Both follow one lifecycle: construct with settings, ``setup()``, then
-``make_step(...)`` once per segment of the experiment.
+``make_step(...)`` once per segment of the experiment::
+
+    truth = PDESimulator(Diffusion2D, theta_true=(0.15, 0.5, 0.7), sample_every=0.01, seed=1).setup()
+    estimator = LeastSquaresEstimator(Diffusion2D(), theta0=(0.1, 0.6, 0.8)).setup()
+    for t_start, t_end in segments:                       # e.g. (0, 0.2), (0.2, 0.4), ...
+        sensors = ...                                     # planned for estimator.theta over [t_start, 1]
+        estimate = estimator.make_step(truth.make_step(t_start, t_end, sensors))
+        prior = sample_information(estimate.solution, estimator.data)  # past data at theta_hat
+
+(`prior` is in units of samples; eq. 8's FIM of the rest of the window is
+(1/dt) times smaller per unit time: see `oed_online.measurements`.)
 """
 
 from oed import hookimpl
