@@ -177,15 +177,15 @@ def test_monte_carlo_covariance_is_the_gauss_newton_covariance(monte_carlo):
 def test_nominal_95_percent_intervals_cover_95_percent(monte_carlo):
     estimates, _ = monte_carlo
     n = len(estimates)
-    low, high = stats.binom.ppf([0.0005, 0.9995], n, 0.95)  # 99.9% of Binomial(100, 0.95): [88, 99]
+    low, high = stats.binom.ppf([0.0005, 0.9995], n, 0.95)  # 99.9% of Binomial(100, 0.95): [87, 100]
     z = stats.norm.ppf(0.975)
     inside = np.array([np.abs(e.theta_hat - THETA_TRUE) <= z * e.standard_errors for e in estimates])
     for i, count in enumerate(inside.sum(axis=0)):  # measured 99, 98, 95
-        assert low <= count <= max(high, n), f"theta{i + 1}: {count} of {n} intervals cover"
+        assert low <= count <= high, f"theta{i + 1}: {count} of {n} intervals cover"
     radius = stats.chi2.ppf(0.95, 3)
     ellipsoid = sum((e.theta_hat - THETA_TRUE) @ np.linalg.solve(e.covariance, e.theta_hat - THETA_TRUE) <= radius
                     for e in estimates)
-    assert low <= ellipsoid <= max(high, n)  # measured 97
+    assert low <= ellipsoid <= high  # measured 97
 
 
 # -- data of a finer grid: the bias is the grid error ------------------------------------------------
