@@ -29,9 +29,9 @@ from oed import hookspecs
 from oed.errors import InputError, PluginError
 
 GROUP = "oed"
-KINDS = ("models", "criteria", "vehicles", "planners", "solvers")
+KINDS = ("models", "criteria", "vehicles", "planners", "solvers", "simulators", "estimators")
 NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "planners": "planner",
-        "solvers": "solver"}
+        "solvers": "solver", "simulators": "simulator", "estimators": "estimator"}
 
 
 @dataclass(frozen=True)

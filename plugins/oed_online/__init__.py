@@ -1,0 +1,42 @@
+"""The online experiment's true system and estimator (section 5) as an `oed` plugin.
+
+- simulator ``pde`` (`PDESimulator`): the PDE at theta_true on its own, finer
+  grid, solved once; samples the sensors' actual paths on a global clock with
+  seeded Gaussian noise of each sensor's sigma (eq. 4).
+- estimator ``least_squares`` (`LeastSquaresEstimator`): nonlinear least squares
+  over all data so far (eqs. 44-45) with the exact Jacobian of the sensitivities,
+  never solving the PDE outside its admissible set.
+- `Measurements`, the samples both speak, and `sample_information`, their
+  Fisher information (the prior of the next plan), with its relation to eq. 8.
+
+Both follow one lifecycle: construct with settings, ``setup()``, then
+``make_step(...)`` once per segment of the experiment::
+
+    truth = PDESimulator(Diffusion2D, theta_true=(0.15, 0.5, 0.7), sample_every=0.01, seed=1).setup()
+    estimator = LeastSquaresEstimator(Diffusion2D(), theta0=(0.1, 0.6, 0.8)).setup()
+    for t_start, t_end in segments:                       # e.g. (0, 0.2), (0.2, 0.4), ...
+        sensors = ...                                     # planned for estimator.theta over [t_start, 1]
+        estimate = estimator.make_step(truth.make_step(t_start, t_end, sensors))
+        prior = sample_information(estimate.solution, estimator.data)  # past data at theta_hat
+
+(`prior` is in units of samples; eq. 8's FIM of the rest of the window is
+(1/dt) times smaller per unit time: see `oed_online.measurements`.)
+"""
+
+from oed import hookimpl
+from oed_online.estimator import Estimate, LeastSquaresEstimator
+from oed_online.measurements import Measurements, sample_information
+from oed_online.simulator import PDESimulator
+
+
+@hookimpl
+def oed_simulators():
+    return {"pde": PDESimulator}
+
+
+@hookimpl
+def oed_estimators():
+    return {"least_squares": LeastSquaresEstimator}
+
+
+__all__ = ["Estimate", "LeastSquaresEstimator", "Measurements", "PDESimulator", "sample_information"]
