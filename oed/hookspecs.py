@@ -76,14 +76,16 @@ def oed_planners():
 
 @hookspec
 def oed_solvers():
-    """Return {name: factory}; ``factory(model, options=dict, tee=bool)`` prepares a Pyomo model.
+    """Return {name: factory}; ``factory(model, parameters=(), options=dict, tee=bool)`` prepares a Pyomo model.
 
-    The prepared object's ``solve()`` starts from the model's current variable
-    values, loads the solution into the model, and returns an object with
-    ``status`` (the solver's own word), ``optimal`` (True only for a proven
-    local optimum, never for "acceptable"), ``iterations``, ``objective`` and
-    ``timings``. It may be called again after the values (not the structure)
-    of the model changed, e.g. for a multi-start. A factory may have
+    ``parameters`` are Pyomo variables with lb = ub that change between solves
+    (the NLP is built once; their values are read at each solve). The prepared
+    object's ``solve(parameter_values=None, warm=None)`` starts from the model's
+    current variable values (and ``warm``, the multipliers a previous solve
+    returned as ``result.warm``), loads the solution into the model, and returns
+    an object with ``status`` (the solver's own word), ``optimal`` (True only
+    for a proven local optimum, never for "acceptable"), ``iterations``,
+    ``objective``, ``timings`` and ``warm``. A factory may have
     ``unavailable_reason() -> str | None`` saying why it cannot run here.
     """
 

@@ -24,19 +24,29 @@ Both follow one lifecycle: construct with settings, ``setup()``, then
 """
 
 from oed import hookimpl
-from oed_online.estimator import Estimate, LeastSquaresEstimator
-from oed_online.measurements import Measurements, sample_information
-from oed_online.simulator import PDESimulator
+from oed.plugins import lazy
 
 
 @hookimpl
 def oed_simulators():
-    return {"pde": PDESimulator}
+    return {"pde": lazy("oed_online.simulator:PDESimulator",
+                        "The true system: the PDE at theta_true on a finer grid, sampled with seeded noise")}
 
 
 @hookimpl
 def oed_estimators():
-    return {"least_squares": LeastSquaresEstimator}
+    return {"least_squares": lazy("oed_online.estimator:LeastSquaresEstimator",
+                                  "Nonlinear least squares (eqs. 44-45) with the exact Jacobian of the sensitivities")}
+
+
+def __getattr__(name):  # the package's classes, imported on first use (discovery stays light)
+    modules = {"Estimate": "estimator", "LeastSquaresEstimator": "estimator", "Measurements": "measurements",
+               "sample_information": "measurements", "PDESimulator": "simulator"}
+    if name in modules:
+        import importlib
+
+        return getattr(importlib.import_module(f"oed_online.{modules[name]}"), name)
+    raise AttributeError(f"module 'oed_online' has no attribute {name!r}")
 
 
 __all__ = ["Estimate", "LeastSquaresEstimator", "Measurements", "PDESimulator", "sample_information"]
