@@ -21,7 +21,7 @@ from scipy import stats
 
 from oed.errors import InputError, SolverError
 from oed.fleet import Path, Sensor
-from oed.plugins import create_plugin, registry
+from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import LeastSquaresEstimator, Measurements, PDESimulator, sample_information
 
@@ -326,12 +326,12 @@ def test_bad_measurements_name_their_field():
 
 
 def test_estimator_plugin_is_registered_and_checks_option_types():
-    assert registry().get("estimators", "least_squares", "name").factory is LeastSquaresEstimator
+    assert default_registry().get("estimators", "least_squares", "name").factory is LeastSquaresEstimator
     model = Diffusion2D(**GRID)
-    est = create_plugin("estimators", "least_squares", "online.estimator",
+    est = default_registry().create("estimators", "least_squares", "online.estimator",
                         {"model": model, "theta0": list(THETA0), "max_evaluations": 20})
     assert est.settings.max_evaluations == 20
     with pytest.raises(InputError) as err:
-        create_plugin("estimators", "least_squares", "online.estimator",
+        default_registry().create("estimators", "least_squares", "online.estimator",
                       {"model": model, "theta0": list(THETA0), "xtol": "tight"})
     assert err.value.field == "online.estimator.xtol"

@@ -15,7 +15,7 @@ import pytest
 from oed.errors import InputError
 from oed.fim import fisher_information, information_rate
 from oed.fleet import Path, Sensor
-from oed.plugins import create_plugin, registry
+from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import Measurements, PDESimulator, sample_information
 
@@ -164,14 +164,14 @@ def test_steps_must_follow_each_other_inside_the_horizon():
 
 
 def test_plugins_are_registered_and_built_from_a_table():
-    reg = registry()
+    reg = default_registry()
     assert reg.get("simulators", "pde", "name").factory is PDESimulator
-    sim = create_plugin("simulators", "pde", "online.simulator",
+    sim = default_registry().create("simulators", "pde", "online.simulator",
                         {"model_factory": Diffusion2D, "theta_true": list(THETA_TRUE), "sample_every": 0.05,
                          "seed": 1, "grid": GRID})
     assert sim.settings.sample_every == 0.05 and sim.model.nx == GRID["nx"]
     with pytest.raises(InputError) as err:
-        create_plugin("simulators", "pde", "online.simulator",
+        default_registry().create("simulators", "pde", "online.simulator",
                       {"model_factory": Diffusion2D, "theta_true": list(THETA_TRUE), "sample_evry": 0.05})
     assert err.value.field == "online.simulator.sample_evry"
 
