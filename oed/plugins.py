@@ -167,8 +167,12 @@ def _keywords(function) -> tuple[list[str] | None, bool]:
                                                        for p in parameters.values())
 
 
-def discover() -> Registry:
-    """Load every plugin of the entry-point group and collect what it provides."""
+def discover(extra: dict[str, Any] | None = None) -> Registry:
+    """Load every plugin of the entry-point group and collect what it provides.
+
+    `extra` registers more plugins by name (modules or objects with hook
+    implementations), e.g. one being written in a notebook, before packaging it.
+    """
     manager = pluggy.PluginManager(GROUP)
     packages: dict[str, str] = {}
     manager.add_hookspecs(hookspecs)
@@ -191,6 +195,12 @@ def discover() -> Registry:
             raise PluginError(f"plugin {origin} implements unknown hook(s) {', '.join(unknown)}; "
                               f"known hooks: {', '.join(_hook_names())}")
         packages[ep.name] = f"{ep.dist.name} {ep.dist.version}" if ep.dist else "?"
+    for name, plugin in (extra or {}).items():
+        try:
+            manager.register(plugin, name=name)
+        except (pluggy.PluginValidationError, ValueError) as exc:
+            raise PluginError(f"plugin '{name}' breaks a hook contract: {_one_line(exc)}") from exc
+        packages[name] = "(registered in this process)"
     return Registry(manager, packages)
 
 

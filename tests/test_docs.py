@@ -1,4 +1,4 @@
-"""The documentation's tutorials run as tests: every python block, in order, in one namespace."""
+"""The documentation's tutorials (and the plugin guide) run as tests: every python block, in order, in one namespace."""
 
 import re
 from pathlib import Path
@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-TUTORIALS = sorted(DOCS.glob("tutorial-*.md"))
+TUTORIALS = sorted(DOCS.glob("tutorial-*.md")) + [DOCS / "plugins.md"]
 
 
 @pytest.mark.parametrize("page", TUTORIALS, ids=[p.stem for p in TUTORIALS])
