@@ -2,7 +2,9 @@
 
 Every expected number comes from an independent truth: a manufactured exact
 solution (derived by hand below), central finite differences of the scheme in
-theta or of the spline in x, or the asymptotic order of the discretization.
+theta, of the spline in x or of the computed values in the actuators' paths
+(for the adjoint), a plain implementation of the scheme, or the asymptotic
+order of the discretization.
 Grids are small so the whole file runs in a few seconds.
 """
 
@@ -10,13 +12,16 @@ import re
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.sparse.linalg import splu
 
 import oed.fleet
+from oed import spline
 from oed.errors import InputError
 from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 
-from oed_diffusion.model import Diffusion2D, GaussianSource
+from oed_diffusion.model import Diffusion2D, DiffusionSolution, GaussianSource
 
 PI = np.pi
 THETA = np.array([0.1, 0.6, 0.8])  # kappa = theta1 + theta2 x1 + theta3 x2 (section 6.1 nominal values)
@@ -197,6 +202,160 @@ def test_spatial_gradient_of_sensitivities_matches_finite_differences():
         # measured: 3.0e-9 (x1) and 2.6e-9 (x2) for dg; 1.5e-9, 1.3e-9 for dy
         assert np.max(np.abs(values.dg[:, :, k] - fd_g)) < 1e-6 * np.max(np.abs(values.dg[:, :, k]))
         assert np.max(np.abs(values.dy[:, k] - fd_y)) < 1e-6 * np.max(np.abs(values.dy[:, k]))
+
+
+# -- the stepping: the plain Crank-Nicolson scheme, reorganized ------------------
+
+
+def plain_crank_nicolson(model, theta, horizon=1.0, actuators=()):
+    """The scheme as written in the module docstring, step by step: (nt+1, m+1, n+2, n+2) node fields.
+
+    Default LU ordering, the explicit product with I + dt/2 A, the state and then its
+    sensitivities at every step: the straightforward implementation, kept as a reference.
+    """
+    n, nt = model.nx, model.nt
+    dt = horizon / nt
+    ops = model.operators()
+    a = sum(t * op for t, op in zip(theta, ops))
+    eye = sp.identity(n * n, format="csc")
+    lu = splu((eye - dt / 2 * a).tocsc())
+    explicit = (eye + dt / 2 * a).tocsr()
+    x1, x2 = np.meshgrid(model.nodes[1:-1], model.nodes[1:-1], indexing="ij")
+    x1, x2 = x1.ravel(), x2.ravel()
+    times = np.linspace(0.0, horizon, nt + 1)
+    m = len(theta)
+    fields = np.zeros((nt + 1, m + 1, n * n))
+    for k in range(nt):
+        f = model._source(times[k], actuators, x1, x2) + model._source(times[k + 1], actuators, x1, x2)
+        y_old, g_old = fields[k, 0], fields[k, 1:]
+        y_new = lu.solve(explicit @ y_old + dt / 2 * f)
+        rhs = explicit @ g_old.T + dt / 2 * np.column_stack([op @ (y_old + y_new) for op in ops])
+        fields[k + 1, 0] = y_new
+        fields[k + 1, 1:] = lu.solve(rhs).T
+    full = np.zeros((nt + 1, m + 1, n + 2, n + 2))
+    full[:, :, 1:-1, 1:-1] = fields.reshape(nt + 1, m + 1, n, n)
+    return full
+
+
+@pytest.mark.parametrize("case", ["default grid, wave", "two actuators"])
+def test_stepping_equals_the_plain_scheme(case):
+    """Lagged 4-column solves, I + dt/2 A = 2I - (I - dt/2 A) and the MMD ordering change only roundoff."""
+    if case == "default grid, wave":
+        model, theta, actuators = Diffusion2D(), THETA, ()
+    else:
+        model, theta = Diffusion2D(forcing="none", nx=14, nt=28), np.array([0.1, -0.05, 0.2])
+        actuators = (GaussianSource(Path.waypoints([[0.2, 0.3], [0.7, 0.6], [0.4, 0.8]], 0, 1)),
+                     GaussianSource(Path.static([0.6, 0.3]), amplitude=300.0, width=30.0))
+    solution = model.solve(theta, 1.0, actuators)
+    reference = plain_crank_nicolson(model, theta, 1.0, actuators)
+    assert solution.node_fields.shape == reference.shape
+    for f in range(reference.shape[1]):
+        scale = np.abs(reference[:, f]).max()
+        assert scale > 0
+        # measured: 6.1e-15 .. 1.5e-14 (default grid), 1.8e-15 .. 4.5e-15 (actuators)
+        assert np.abs(solution.node_fields[:, f] - reference[:, f]).max() <= 1e-12 * scale, f
+    # and the spline coefficients (fitted in a different layout) match the reference fit
+    rng = np.random.default_rng(5)
+    x, t = rng.uniform(0, 1, (50, 2)), rng.uniform(0, 1, 50)
+    coef = np.moveaxis(spline.fit_coefficients(reference, (2, 3)), 1, 3)
+    k, w = spline.locate(t * model.nt, model.nt)
+    i1, u1 = spline.locate(x[:, 0] * (model.nx + 1), model.nx + 1)
+    i2, u2 = spline.locate(x[:, 1] * (model.nx + 1), model.nx + 1)
+    b1, b2 = spline.basis(u1)[0], spline.basis(u2)[0]
+    expected = np.zeros((50, reference.shape[1]))
+    for p in range(50):
+        block = (1 - w[p]) * coef[k[p], i1[p]:i1[p] + 4, i2[p]:i2[p] + 4] + w[p] * coef[k[p] + 1, i1[p]:i1[p] + 4, i2[p]:i2[p] + 4]
+        expected[p] = np.einsum("a,b,abf->f", b1[p], b2[p], block)
+    values = solution.evaluate(x, t)
+    np.testing.assert_allclose(values.y, expected[:, 0], rtol=0, atol=1e-12 * np.abs(expected[:, 0]).max())
+    np.testing.assert_allclose(values.g, expected[:, 1:], rtol=0, atol=1e-12 * np.abs(expected[:, 1:]).max())
+
+
+# -- pullback: the discrete adjoint ------------------------------------------------
+
+ADJOINT_THETA = np.array([0.1, -0.05, 0.2])  # section 6.2
+
+
+def adjoint_case():
+    model = Diffusion2D(forcing="wave", nx=14, nt=28)  # the wave does not depend on the actuators
+    actuators = (GaussianSource(Path.waypoints([[0.2, 0.3], [0.7, 0.6], [0.4, 0.8]], 0.1, 0.9)),
+                 GaussianSource(Path.static([0.6, 0.3]), amplitude=300.0, width=30.0))
+    rng = np.random.default_rng(11)
+    x, t = rng.uniform(0, 1, (40, 2)), rng.uniform(0, 1, 40)
+    x[:3] = [[0.0, 0.4], [0.3, 1.0], [1.0, 1.0]]  # on the boundary: Dirichlet zeros, no gradient
+    t[3:7] = [0.0, 1.0, 0.5, 1 / 28]  # the ends of the horizon and time nodes
+    x[5] = model.nodes[[4, 9]]  # a grid node
+    return model, actuators, x, t, rng.standard_normal((40, 3)), rng.standard_normal(40)
+
+
+def functional(model, actuators, x, t, g_bar, y_bar):
+    values = model.solve(ADJOINT_THETA, 1.0, actuators).evaluate(x, t)
+    return float(np.sum(g_bar * values.g) + np.sum(y_bar * values.y))
+
+
+def fd_actuator_gradients(model, actuators, x, t, g_bar, y_bar, step):
+    out = []
+    for i, actuator in enumerate(actuators):
+        fd = np.zeros_like(actuator.path.points)
+        for idx in np.ndindex(fd.shape):
+            moved = []
+            for sign in (1, -1):
+                points = actuator.path.points.copy()
+                points[idx] += sign * step
+                inputs = list(actuators)
+                inputs[i] = actuator.moved(Path(actuator.path.times, points))
+                moved.append(functional(model, inputs, x, t, g_bar, y_bar))
+            fd[idx] = (moved[0] - moved[1]) / (2 * step)
+        out.append(fd)
+    return out
+
+
+def test_pullback_matches_finite_differences():
+    model, actuators, x, t, g_bar, y_bar = adjoint_case()
+    solution = model.solve(ADJOINT_THETA, 1.0, actuators)
+    gradients = solution.pullback(x, t, g_bar, y_bar)
+    assert [g.shape for g in gradients] == [(3, 2), (1, 2)]
+    errors = {}
+    for step in (1e-4, 5e-5):
+        fd = fd_actuator_gradients(model, actuators, x, t, g_bar, y_bar, step)
+        errors[step] = np.array([np.abs(g - f).max() / np.abs(g).max() for g, f in zip(gradients, fd)])
+    # measured: 1.1e-7, 1.8e-7 at step 1e-4 and 2.8e-8, 4.4e-8 at 5e-5 (ratios 4.001, 3.999):
+    # the residual is the central quotient's O(step^2) truncation
+    assert np.all(errors[5e-5] <= 1e-6), errors
+    assert np.all((errors[1e-4] / errors[5e-5] > 3.5) & (errors[1e-4] / errors[5e-5] < 4.5)), errors
+
+
+def test_pullback_of_the_state_alone_and_of_g_alone_add_up():
+    model, actuators, x, t, g_bar, y_bar = adjoint_case()
+    solution = model.solve(ADJOINT_THETA, 1.0, actuators)
+    both = solution.pullback(x, t, g_bar, y_bar)
+    only_g = solution.pullback(x, t, g_bar)
+    only_y = solution.pullback(x, t, np.zeros_like(g_bar), y_bar)
+    for b, g, y in zip(both, only_g, only_y):
+        np.testing.assert_allclose(b, g + y, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+    # boundary points see the Dirichlet zeros: their cotangents change nothing
+    bumped = g_bar.copy()
+    bumped[:3] += 100.0
+    for b, c in zip(only_g, solution.pullback(x, t, bumped)):
+        np.testing.assert_array_equal(b, c)
+
+
+def test_pullback_inputs_and_limits():
+    model, actuators, x, t, g_bar, y_bar = adjoint_case()
+    assert model.solve(ADJOINT_THETA, 1.0).pullback(x, t, g_bar) == []  # no actuators, nothing to pull back to
+    solution = model.solve(ADJOINT_THETA, 1.0, actuators)
+    with pytest.raises(InputError) as info:
+        solution.pullback(x, t, g_bar[:, :2])
+    assert info.value.field == "g_bar"
+    with pytest.raises(InputError) as info:
+        solution.pullback(x, t, g_bar, y_bar[:5])
+    assert info.value.field == "y_bar"
+    with pytest.raises(InputError):
+        solution.pullback([[1.5, 0.5]], [0.5], g_bar[:1])
+    rebuilt = DiffusionSolution(solution.times, solution.node_fields, solution.theta, solution.parameter_names,
+                                solution.discretization, actuators)  # fields alone, no factorization
+    with pytest.raises(NotImplementedError):
+        rebuilt.pullback(x, t, g_bar)
 
 
 # -- kappa must be positive ----------------------------------------------------

@@ -10,11 +10,19 @@ second order. Because kappa is linear in theta, the operator is
 A(theta) = sum_i theta_i A_i and the sensitivities g_i = dy/dtheta_i solve the
 exactly differentiated scheme (eq. 49 discretized the same way):
 
+    (I - dt/2 A) y^{k+1}   = (I + dt/2 A) y^k   + dt/2 (F^k + F^{k+1}),
     (I - dt/2 A) g_i^{k+1} = (I + dt/2 A) g_i^k + dt/2 A_i (y^k + y^{k+1}),
 
-sharing the one LU factorization of I - dt/2 A with the state. Between nodes the
-fields are evaluated by cubic B-splines in space (error O(h^4)) and linearly in
-time (error O(dt^2)).
+sharing the one LU factorization of I - dt/2 A with the state. The stepping
+writes I + dt/2 A = 2 I - (I - dt/2 A), so a step is u^{k+1} = LU^-1(2 u^k + r) - u^k
+(no matrix-vector product with I + dt/2 A), and the sensitivities run one step
+behind the state: step k solves [y^{k+1}, g^k] as one 4-column right-hand side.
+
+Between nodes the fields are evaluated by cubic B-splines in space (error
+O(h^4)) and linearly in time (error O(dt^2)). `DiffusionSolution.pullback` is
+the discrete adjoint of exactly this chain (forcing -> Crank-Nicolson (y, g) ->
+spline evaluation), so input gradients are exact derivatives of the computed
+values, at the cost of about one more solve.
 """
 
 from __future__ import annotations
@@ -45,6 +53,8 @@ THETA_BOUND = 1e6
 # converged value (docs/convergence.md).
 DEFAULT_NX = 60
 DEFAULT_NT = 120
+# Fill-reducing column ordering of the LU of I - dt/2 A (see Diffusion2D.solve)
+PERMC_SPEC = "MMD_AT_PLUS_A"
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,24 @@ class GaussianSource(Actuator):
     def forcing(self, t: float, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
         a1, a2 = self.path.position(t)[0]
         return self.amplitude * np.exp(-self.width * ((x1 - a1) ** 2 + (x2 - a2) ** 2))
+
+    def forcing_pullback(self, times: np.ndarray, nodes: np.ndarray, f_bar: np.ndarray) -> np.ndarray:
+        """Gradient of sum_k sum_ij f_bar[k, i, j] forcing(times[k], nodes[i], nodes[j]) w.r.t. path.points.
+
+        f_bar (K_t, n, n) is a cotangent of the source on the tensor grid nodes x nodes.
+        With e = exp(-width |x - a|^2), d forcing / d a = amplitude e 2 width (x - a); the
+        Gaussian factors in x1 and x2 separately, so each time costs O(n^2).
+        """
+        a = self.path.position(times)  # (K_t, 2)
+        e1 = np.exp(-self.width * (nodes[None, :] - a[:, :1]) ** 2)  # (K_t, n) along x1
+        e2 = np.exp(-self.width * (nodes[None, :] - a[:, 1:]) ** 2)  # along x2
+        h = np.einsum("kij,kj->ki", f_bar, e2)  # sum over x2 of f_bar e2
+        h2 = np.einsum("kij,kj->ki", f_bar, e2 * nodes)  # ... times x2
+        s0 = np.einsum("ki,ki->k", h, e1)
+        s1 = np.einsum("ki,ki->k", h, e1 * nodes)
+        s2 = np.einsum("ki,ki->k", h2, e1)
+        d_position = 2 * self.width * self.amplitude * np.column_stack([s1 - a[:, 0] * s0, s2 - a[:, 1] * s0])
+        return self.path.interpolation_weights(times).T @ d_position
 
 
 class Diffusion2D(PDEModel):
@@ -207,37 +235,56 @@ class Diffusion2D(PDEModel):
             raise InputError("horizon.tf", f"must be > 0, got {horizon}")
         n, nt = self.nx, self.nt
         dt = horizon / nt
+        half = dt / 2
         ops = self.operators()
         a = sum(t * op for t, op in zip(theta, ops))
-        eye = sp.identity(n * n, format="csc")
         try:
-            lu = splu((eye - dt / 2 * a).tocsc())
+            # Minimum degree on A + A^T: 40% fewer LU nonzeros than the default COLAMD on this
+            # 5-point matrix (measured by benchmarks/bench_sensitivities.py), and so faster solves.
+            lu = splu((sp.identity(n * n, format="csc") - half * a).tocsc(), permc_spec=PERMC_SPEC)
         except RuntimeError as exc:  # e.g. an exactly singular matrix
             raise SolverError(f"the Crank-Nicolson matrix I - dt/2 A(theta) cannot be factorized for theta = "
                               f"{theta.tolist()} ({exc})") from None
-        explicit = (eye + dt / 2 * a).tocsr()
+        stepping = Stepping(lu, sp.vstack(ops, format="csr"), dt, self.nodes[1:-1])
         x1, x2 = np.meshgrid(self.nodes[1:-1], self.nodes[1:-1], indexing="ij")
         x1, x2 = x1.ravel(), x2.ravel()
         times = np.linspace(0.0, horizon, nt + 1)
 
         m = len(theta)
-        fields = np.zeros((nt + 1, m + 1, n * n))  # [y, g_1..g_m] at interior nodes
+        # (time, x1, x2, field) with field = y, g_1..g_m; the boundary stays 0 (Dirichlet data)
+        fields = np.zeros((nt + 1, n + 2, n + 2, m + 1))
+        grid = fields[:, 1:-1, 1:-1, :]  # a view: the interior nodes
+        # column-major right-hand sides, as SuperLU takes and returns them: no copies between steps
+        rhs = np.empty((n * n, m + 1), order="F")
+        y_old = np.zeros(n * n)  # y^{k-1}
+        g_old = np.zeros((n * n, m), order="F")  # g^{k-1}
+
+        def store(k, field, values):
+            grid[k, :, :, field] = values.reshape(n, n)
+
         f_old = self._source(0.0, actuators, x1, x2)
-        for k in range(nt):
-            f_new = self._source(times[k + 1], actuators, x1, x2)
-            y_old, g_old = fields[k, 0], fields[k, 1:]
-            y_new = lu.solve(explicit @ y_old + dt / 2 * (f_old + f_new))
-            y_sum = y_old + y_new
-            rhs = (explicit @ g_old.T) + dt / 2 * np.column_stack([op @ y_sum for op in ops])
-            fields[k + 1, 0] = y_new
-            fields[k + 1, 1:] = lu.solve(rhs).T
-            f_old = f_new
+        f_new = self._source(times[1], actuators, x1, x2)
+        y = lu.solve(half * (f_old + f_new))  # y^1 (y^0 = 0)
+        store(1, 0, y)
+        for k in range(1, nt):  # solve [y^{k+1}, g^k] at once
+            f_old, f_new = f_new, self._source(times[k + 1], actuators, x1, x2)
+            np.multiply(y, 2, out=rhs[:, 0])
+            rhs[:, 0] += half * (f_old + f_new)
+            np.multiply(g_old, 2, out=rhs[:, 1:])
+            rhs[:, 1:] += half * stepping.apply_operators(y_old + y)
+            x = lu.solve(rhs)
+            y_old, y = y, x[:, 0] - y
+            g_old = x[:, 1:] - g_old
+            store(k + 1, 0, y)
+            for i in range(m):
+                store(k, 1 + i, g_old[:, i])
+        g = lu.solve(2 * g_old + half * stepping.apply_operators(y_old + y)) - g_old
+        for i in range(m):
+            store(nt, 1 + i, g[:, i])
 
         if not np.all(np.isfinite(fields[-1])):  # non-finite values persist to the last step
             raise SolverError(f"the solution overflowed (theta = {theta.tolist()}, horizon {horizon}, "
                               f"nx = {n}, nt = {nt}): the inputs are far outside the model's useful range")
-        full = np.zeros((nt + 1, m + 1, n + 2, n + 2))
-        full[:, :, 1:-1, 1:-1] = fields.reshape(nt + 1, m + 1, n, n)
         discretization = Discretization(
             method="finite differences (5-point, conservative) + Crank-Nicolson; cubic-spline evaluation",
             grid={"nx": n, "nt": nt, "h": round(self.h, 6), "dt": round(dt, 6)},
@@ -245,24 +292,69 @@ class Diffusion2D(PDEModel):
             order_time=2,
             notes="sensitivities: exact derivative of the discrete scheme",
         )
-        return DiffusionSolution(times, full, theta, self.parameter_names, discretization, actuators)
+        return DiffusionSolution(times, np.moveaxis(fields, 3, 1), theta, self.parameter_names, discretization,
+                                 actuators, stepping)
+
+
+@dataclass(frozen=True)
+class Stepping:
+    """What the adjoint sweep reuses of a forward solve: the LU of I - dt/2 A, the A_i, dt, the nodes."""
+
+    lu: object  # scipy.sparse.linalg.SuperLU
+    operators: sp.csr_matrix  # [A_1; ...; A_m] stacked, (m N, N)
+    dt: float
+    nodes: np.ndarray  # interior node coordinates along one axis
+
+    def apply_operators(self, v: np.ndarray) -> np.ndarray:
+        """[A_1 v, ..., A_m v] as columns (N, m)."""
+        return (self.operators @ v).reshape(-1, v.size).T
+
+    def apply_operators_transposed(self, w: np.ndarray) -> np.ndarray:
+        """sum_i A_i^T w[:, i] for w (N, m): the transpose of `apply_operators`."""
+        return self.operators.T @ w.T.ravel()
+
+
+@dataclass(frozen=True)
+class _Location:
+    """Where evaluation points fall: time interval and weight, spline cells and bases, boundary mask."""
+
+    k: np.ndarray  # time interval [t_k, t_k+1]
+    w: np.ndarray  # weight of t_k+1
+    i1: np.ndarray
+    i2: np.ndarray
+    b1: np.ndarray  # (P, 4) B-spline weights along x1
+    b2: np.ndarray
+    db1: np.ndarray  # d/du
+    db2: np.ndarray
+    on_boundary: np.ndarray  # (P,) bool: y = g = 0 there exactly
 
 
 class DiffusionSolution(Solution):
-    """Fields on the grid at every time step, evaluated by cubic splines in space."""
+    """Fields on the grid at every time step, evaluated by cubic splines in space.
 
-    def __init__(self, times, node_fields, theta, parameter_names, discretization, actuators=()):
+    `node_fields` is (nt+1, m+1, n+2, n+2): [y, g_1..g_m] at all nodes, boundary included.
+    Solutions from `Diffusion2D.solve` carry its `Stepping`, which `pullback` needs.
+    """
+
+    def __init__(self, times, node_fields, theta, parameter_names, discretization, actuators=(), stepping=None):
         self.times = times
         self.actuators = tuple(actuators)
-        self.node_fields = node_fields  # (nt+1, m+1, n+2, n+2), boundary included
+        self.node_fields = node_fields
         self.theta = theta
         self.parameter_names = tuple(parameter_names)
         self.discretization = discretization
         self.n_intervals = node_fields.shape[-1] - 1
-        # coefficients laid out (time, c1, c2, field) so one gather takes a 4x4 block of all fields
-        self._coef = np.ascontiguousarray(np.moveaxis(spline.fit_coefficients(node_fields, (2, 3)), 1, 3))
+        self._stepping = stepping
+        self._fit = spline.coefficient_matrix(node_fields.shape[-1])  # (n+4, n+2): node values -> coefficients
+        # coefficients laid out (time, c1, c2, field) so one gather takes a 4x4 block of all fields;
+        # c = B V B^T per time and field, as two batched matrix products (solve's fields are already in
+        # this layout, so the moveaxis below copies nothing)
+        values = np.ascontiguousarray(np.moveaxis(node_fields, 1, 3))
+        nt1, n2, _, f = values.shape
+        c = np.matmul(self._fit, values.reshape(nt1, n2, n2 * f)).reshape(nt1 * (n2 + 2), n2, f)
+        self._coef = np.matmul(self._fit, c).reshape(nt1, n2 + 2, n2 + 2, f)
 
-    def evaluate(self, x, t, gradient=False) -> FieldValues:
+    def _locate(self, x, t) -> _Location:
         x = np.atleast_2d(np.asarray(x, dtype=float))
         t = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
         if np.any((x < -1e-9) | (x > 1 + 1e-9)):
@@ -277,18 +369,112 @@ class DiffusionSolution(Solution):
         i2, u2 = spline.locate(x[:, 1] * n, n)
         b1, db1 = spline.basis(u1)
         b2, db2 = spline.basis(u2)
+        return _Location(k, w, i1, i2, b1, b2, db1, db2, np.any((x <= 0.0) | (x >= 1.0), axis=1))
+
+    def evaluate(self, x, t, gradient=False) -> FieldValues:
+        at = self._locate(x, t)
+        n, w = self.n_intervals, at.w
         r = np.arange(4)
-        idx1, idx2 = (i1[:, None] + r)[:, :, None], (i2[:, None] + r)[:, None, :]
-        block = (1 - w)[:, None, None, None] * self._coef[k[:, None, None], idx1, idx2]
-        block += w[:, None, None, None] * self._coef[(k + 1)[:, None, None], idx1, idx2]
-        values = np.einsum("pa,pb,pabf->pf", b1, b2, block)
+        idx1, idx2 = (at.i1[:, None] + r)[:, :, None], (at.i2[:, None] + r)[:, None, :]
+        block = (1 - w)[:, None, None, None] * self._coef[at.k[:, None, None], idx1, idx2]
+        block += w[:, None, None, None] * self._coef[(at.k + 1)[:, None, None], idx1, idx2]
+        values = np.einsum("pa,pb,pabf->pf", at.b1, at.b2, block)
         # Dirichlet data: y = g = 0 on the boundary exactly, not up to the spline's roundoff
         # (which would make a boundary sensor's FIM 1e-33 instead of singular)
-        values[np.any((x <= 0.0) | (x >= 1.0), axis=1)] = 0.0
+        values[at.on_boundary] = 0.0
         out = FieldValues(y=values[:, 0], g=values[:, 1:])
         if gradient:
-            d1 = np.einsum("pa,pb,pabf->pf", db1, b2, block) * n
-            d2 = np.einsum("pa,pb,pabf->pf", b1, db2, block) * n
+            d1 = np.einsum("pa,pb,pabf->pf", at.db1, at.b2, block) * n
+            d2 = np.einsum("pa,pb,pabf->pf", at.b1, at.db2, block) * n
             out.dy = np.stack([d1[:, 0], d2[:, 0]], axis=-1)
             out.dg = np.stack([d1[:, 1:], d2[:, 1:]], axis=-1)
         return out
+
+    def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
+        """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) w.r.t. each actuator's path.points.
+
+        The discrete adjoint of exactly what `evaluate` and `Diffusion2D.solve` compute, in
+        reverse order: (1) the evaluation transposed (time weights, spline bases, the
+        coefficient fit B V B^T, the Dirichlet zeros) gives cotangents c^k of the fields at
+        the interior nodes; (2) one backward sweep of the adjoint Crank-Nicolson system with
+        the forward LU (M = I - dt/2 A, E = I + dt/2 A, mu^{nt+1} = lambda^{nt+1} = 0):
+
+            M^T mu^k     = c_g^k + E^T mu^{k+1}
+            M^T lambda^k = c_y^k + E^T lambda^{k+1} + dt/2 sum_i A_i^T (mu_i^k + mu_i^{k+1}),
+
+        lagged like the forward sweep; (3) dJ/dF^k = dt/2 (lambda^k + lambda^{k+1}) is taken
+        through each Gaussian source to its position at t_k and through the path's
+        interpolation weights to its points. Cost: about one forward solve.
+        """
+        if self._stepping is None:
+            raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
+                                      "Diffusion2D.solve to pull gradients back")
+        at = self._locate(x, t)
+        p, m = at.k.size, len(self.parameter_names)
+        g_bar = np.asarray(g_bar, dtype=float)
+        if g_bar.shape != (p, m):
+            raise InputError("g_bar", f"must have shape ({p}, {m}) (points x parameters), got {g_bar.shape}")
+        cotangent = np.zeros((p, m + 1))
+        cotangent[:, 1:] = g_bar
+        if y_bar is not None:
+            y_bar = np.asarray(y_bar, dtype=float)
+            if y_bar.shape != (p,):
+                raise InputError("y_bar", f"must have shape ({p},), got {y_bar.shape}")
+            cotangent[:, 0] = y_bar
+        cotangent[at.on_boundary] = 0.0  # the values there are constants (the Dirichlet zeros)
+        if not self.actuators:
+            return []
+        f_bar = self._adjoint_sweep(self._node_cotangents(at, cotangent))
+        n = self.n_intervals - 1
+        f_bar = f_bar.reshape(-1, n, n)
+        return [actuator.forcing_pullback(self.times, self._stepping.nodes, f_bar) for actuator in self.actuators]
+
+    def _node_cotangents(self, at: _Location, cotangent: np.ndarray) -> np.ndarray:
+        """Transpose of evaluate's values: cotangents (nt+1, N, m+1) of the fields at the interior nodes.
+
+        A point's value is sum_ab b1_a b2_b C[k, i1+a, i2+b] with C = B V B^T (time-weighted), so
+        its cotangent reaches the nodal values V as the rank-one (B_rows^T b1)(B_rows^T b2)^T.
+        """
+        n = self.n_intervals - 1
+        interior_fit = self._fit[:, 1:-1]  # boundary values are the Dirichlet data, not unknowns
+        r = np.arange(4)
+        u1 = np.einsum("pa,pac->pc", at.b1, interior_fit[at.i1[:, None] + r])  # (P, n)
+        u2 = np.einsum("pa,pac->pc", at.b2, interior_fit[at.i2[:, None] + r])
+        nodes = np.concatenate([at.k, at.k + 1])  # each point reaches two time nodes
+        weights = np.concatenate([1 - at.w, at.w])
+        point = np.concatenate([np.arange(at.k.size)] * 2)
+        keep = weights != 0
+        nodes, weights, point = nodes[keep], weights[keep], point[keep]
+        order = np.argsort(nodes, kind="stable")
+        nodes, weights, point = nodes[order], weights[order], point[order]
+        out = np.zeros((self.times.size, n * n, cotangent.shape[1]))
+        starts = np.flatnonzero(np.r_[True, nodes[1:] != nodes[:-1]])
+        for start, stop in zip(starts, np.r_[starts[1:], nodes.size]):
+            q = point[start:stop]
+            scaled = (weights[start:stop, None] * cotangent[q])[:, None, :] * u2[q][:, :, None]  # (Q, n, F)
+            out[nodes[start]] = (u1[q].T @ scaled.reshape(q.size, -1)).reshape(n * n, -1)
+        return out
+
+    def _adjoint_sweep(self, c: np.ndarray) -> np.ndarray:
+        """dJ/dF^k (nt+1, N) from field cotangents c (nt+1, N, m+1), by the transposed scheme."""
+        st = self._stepping
+        lu, half, nt = st.lu, st.dt / 2, self.times.size - 1
+        c_y, c_g = c[:, :, 0], c[:, :, 1:]
+        f_bar = np.zeros(c_y.shape)
+        rhs = np.empty((c.shape[1], c.shape[2]), order="F")
+        # E^T v + r = 2 v + r - M^T v: each step is u^k = M^-T (2 u^{k+1} + r) - u^{k+1}
+        lam_next = np.zeros(c.shape[1])  # lambda^{k+2}
+        mu_after = np.zeros(c_g.shape[1:])  # mu^{k+2}
+        mu_next = lu.solve(np.asfortranarray(c_g[nt]), trans="T")  # mu^{nt}
+        for k in range(nt - 1, 0, -1):  # solve [lambda^{k+1}, mu^k] at once
+            rhs[:, 0] = c_y[k + 1] + 2 * lam_next + half * st.apply_operators_transposed(mu_next + mu_after)
+            rhs[:, 1:] = c_g[k] + 2 * mu_next
+            x = lu.solve(rhs, trans="T")
+            lam = x[:, 0] - lam_next  # lambda^{k+1}
+            f_bar[k + 1] = half * (lam + lam_next)
+            lam_next, mu_after, mu_next = lam, mu_next, x[:, 1:] - mu_next
+        lam = lu.solve(c_y[1] + 2 * lam_next + half * st.apply_operators_transposed(mu_next + mu_after),
+                       trans="T") - lam_next  # lambda^1
+        f_bar[1] = half * (lam + lam_next)
+        f_bar[0] = half * lam
+        return f_bar
