@@ -2,7 +2,10 @@
 
 M = sum_j (1/sigma_j^2) int_T g(x_j(t), t) g(x_j(t), t)^T dt.  With sigma_j = 1
 this is eq. 8 as printed. The time integral is the trapezoidal rule on the
-solution's own time nodes (error O(dt^2), the order of the time stepping).
+solution's own time nodes (error O(dt^2), the order of the time stepping); over
+a window [t0, tf] it runs on the nodes inside it plus t0 and tf
+(`quadrature_nodes`), so FIMs of adjacent windows that meet at a node add up to
+the FIM of their union.
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.errors import InputError
 from oed.fleet import Sensor
+from oed.geometry import Window
 from oed.model import Solution
 
 
@@ -26,9 +31,25 @@ def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarra
     return rate
 
 
-def fisher_information(solution: Solution, sensors: Sequence[Sensor]) -> np.ndarray:
-    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the solution's horizon."""
-    t = solution.times
+def quadrature_nodes(solution: Solution, window: Window | None = None) -> np.ndarray:
+    """The time nodes of eq. 8's trapezoidal rule: the solution's, or `window.nodes` of them.
+
+    Weights: `trapezoid_weights` of these nodes. A window must lie inside the solution's.
+    """
+    if window is None:
+        return np.asarray(solution.times, dtype=float)
+    if not isinstance(window, Window):
+        raise InputError("window", f"must be an oed.geometry.Window, got {type(window).__name__}")
+    span = solution.window
+    tol = 1e-12 * max(1.0, abs(span.tf))
+    if window.t0 < span.t0 - tol or window.tf > span.tf + tol:
+        raise InputError("window", f"{window} must lie inside the solution's time span {span}")
+    return window.nodes(solution.times)
+
+
+def fisher_information(solution: Solution, sensors: Sequence[Sensor], window: Window | None = None) -> np.ndarray:
+    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the solution's horizon, or over `window`."""
+    t = quadrature_nodes(solution, window)
     return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
 
 

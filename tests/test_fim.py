@@ -1,8 +1,9 @@
 """Tests of the Fisher information matrix (oed/fim.py, eq. 8) and svec/smat (eq. 32).
 
 Truths: direct quadrature of the grid sensitivities (independent of the spline
-and of `information_rate`), the 1/sigma^2 scaling, additivity over sensors, and
-hand-written svec examples.
+and of `information_rate`), the exact integral of their piecewise-linear time
+interpolant over a window, the 1/sigma^2 scaling, additivity over sensors and
+over adjacent windows, and hand-written svec examples.
 """
 
 import numpy as np
@@ -12,6 +13,7 @@ from scipy.integrate import simpson
 from oed.errors import InputError
 from oed.fim import fisher_information, information_rate, lower_triangle_indices, smat, svec
 from oed.fleet import Path, Sensor
+from oed.geometry import Window
 
 try:
     from oed_diffusion.model import Diffusion2D
@@ -165,3 +167,65 @@ def test_static_fim_gradient_matches_central_differences(solution):
                   - static_fim_and_gradient(solution, points - step, sigmas)[0]) / (2 * h)
             # measured 5e-11 .. 2e-10: the O(h^2) truncation of the quotient
             np.testing.assert_allclose(dfim[j, k], fd, atol=1e-7 * np.abs(fd).max())
+
+
+# -- the FIM over a time window --------------------------------------------------
+
+
+def test_no_window_is_the_whole_horizon(solution):
+    sensors = [Sensor(Path.waypoints([[0.2, 0.8], [0.7, 0.2]], 0.0, 1.0)), Sensor(Path.static([0.5, 0.5]), 0.5)]
+    whole = fisher_information(solution, sensors)
+    np.testing.assert_array_equal(fisher_information(solution, sensors, Window(0.0, 1.0)), whole)
+    t = solution.times
+    np.testing.assert_array_equal(whole, np.trapezoid(information_rate(solution, sensors, t), t, axis=0))
+
+
+@pytest.mark.parametrize("k", [1, 57, 120, 199])
+def test_windows_meeting_at_a_node_add_up(solution, k):
+    sensors = [Sensor(Path.waypoints([[0.1, 0.1], [0.9, 0.5], [0.5, 0.9]], 0.0, 1.0)), Sensor(Path.static([0.4, 0.3]))]
+    a = solution.times[k]
+    left = fisher_information(solution, sensors, Window(0.0, a))
+    right = fisher_information(solution, sensors, Window(a, 1.0))
+    whole = fisher_information(solution, sensors)
+    np.testing.assert_allclose(left + right, whole, rtol=1e-13, atol=1e-15 * np.abs(whole).max())
+    assert np.abs(left).max() > 0 and np.abs(right).max() > 0
+
+
+def test_windowed_fim_against_the_exact_integral_of_the_interpolant(model):
+    """At a grid node the sensitivities are linear in time between steps (as evaluate interpolates them).
+
+    The exact integral of g g^T of that piecewise-linear g over [t0, tf], with g(t0), g(tf)
+    interpolated by hand, is an independent rule; the trapezoid's error against it is
+    -(1/6) sum (dt_i)(dg_i dg_i^T), O(dt^2), and the windowed FIM reproduces by-hand
+    trapezoid sums on [t0, inner nodes, tf] to roundoff.
+    """
+    window = Window(0.2371, 0.8133)  # neither end is a time node
+    errors = []
+    for nt in (100, 200):
+        fine = Diffusion2D(nx=9, nt=nt)
+        solution = fine.solve(None, 1.0)
+        fim = fisher_information(solution, [node_sensor(fine, 3, 6)], window)
+        t = solution.times
+        history = solution.node_fields[:, 1:, 3, 6]
+        nodes = np.concatenate([[window.t0], t[(t > window.t0) & (t < window.tf)], [window.tf]])
+        g = np.column_stack([np.interp(nodes, t, history[:, i]) for i in range(3)])
+        outer = np.einsum("ti,tj->tij", g, g)
+        np.testing.assert_allclose(fim, np.trapezoid(outer, nodes, axis=0), rtol=1e-12)
+        # exact: int_a^b u v = (b - a)/6 (2 u_a v_a + u_a v_b + u_b v_a + 2 u_b v_b) for linear u, v
+        ga, gb, dt = g[:-1], g[1:], np.diff(nodes)
+        exact = np.einsum("t,tij->ij", dt / 6, 2 * np.einsum("ti,tj->tij", ga, ga) + np.einsum("ti,tj->tij", ga, gb)
+                          + np.einsum("ti,tj->tij", gb, ga) + 2 * np.einsum("ti,tj->tij", gb, gb))
+        errors.append(np.abs(fim - exact).max() / np.abs(exact).max())
+    # measured: 7.6e-5 (nt = 100), 1.9e-5 (nt = 200): order 1.99
+    assert errors[0] < 2e-4, errors
+    assert 1.8 < np.log2(errors[0] / errors[1]) < 2.2, errors
+
+
+def test_window_outside_the_solution_is_named(solution):
+    sensors = [Sensor(Path.static([0.5, 0.5]))]
+    with pytest.raises(InputError) as info:
+        fisher_information(solution, sensors, Window(0.5, 1.5))
+    assert info.value.field == "window" and "[0, 1]" in str(info.value)
+    with pytest.raises(InputError) as info:
+        fisher_information(solution, sensors, (0.0, 0.5))
+    assert info.value.field == "window"
