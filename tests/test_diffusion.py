@@ -264,7 +264,8 @@ def test_stepping_equals_the_plain_scheme(case):
     b1, b2 = spline.basis(u1)[0], spline.basis(u2)[0]
     expected = np.zeros((50, reference.shape[1]))
     for p in range(50):
-        block = (1 - w[p]) * coef[k[p], i1[p]:i1[p] + 4, i2[p]:i2[p] + 4] + w[p] * coef[k[p] + 1, i1[p]:i1[p] + 4, i2[p]:i2[p] + 4]
+        cell = (slice(i1[p], i1[p] + 4), slice(i2[p], i2[p] + 4))
+        block = (1 - w[p]) * coef[k[p]][cell] + w[p] * coef[k[p] + 1][cell]
         expected[p] = np.einsum("a,b,abf->f", b1[p], b2[p], block)
     values = solution.evaluate(x, t)
     np.testing.assert_allclose(values.y, expected[:, 0], rtol=0, atol=1e-12 * np.abs(expected[:, 0]).max())
