@@ -8,6 +8,7 @@ order of the discretization.
 Grids are small so the whole file runs in a few seconds.
 """
 
+import pickle
 import re
 
 import numpy as np
@@ -339,6 +340,22 @@ def test_pullback_of_the_state_alone_and_of_g_alone_add_up():
     bumped[:3] += 100.0
     for b, c in zip(only_g, solution.pullback(x, t, bumped)):
         np.testing.assert_array_equal(b, c)
+
+
+def test_pullback_reuses_the_lu_as_its_transpose_and_survives_pickling():
+    model, actuators, x, t, g_bar, y_bar = adjoint_case()
+    solution = model.solve(ADJOINT_THETA, 1.0, actuators)
+    stepping = solution._stepping
+    # the A_i are exactly symmetric, so M^T x = b is solved with the forward LU as it is
+    assert stepping.transposed == "N" and (stepping.matrix != stepping.matrix.T).nnz == 0
+    expected = solution.pullback(x, t, g_bar, y_bar)
+    stepping.transposed = "T"  # SuperLU's own transposed solve: the same up to roundoff
+    for a, b in zip(expected, solution.pullback(x, t, g_bar, y_bar)):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
+    stepping.transposed = "N"
+    copy = pickle.loads(pickle.dumps(solution))  # the SuperLU object stays behind and is rebuilt
+    for a, b in zip(expected, copy.pullback(x, t, g_bar, y_bar)):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12 * np.abs(a).max())
 
 
 def test_pullback_inputs_and_limits():

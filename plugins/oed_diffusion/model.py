@@ -140,6 +140,7 @@ class Diffusion2D(PDEModel):
         self.wave = (float(wave_amplitude), float(wave_width))
         self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
+        self._stacked = None
 
     # -- inputs ------------------------------------------------------------
 
@@ -187,6 +188,14 @@ class Diffusion2D(PDEModel):
                 for phi in self.basis
             ]
         return self._operators
+
+    def _stacked_operators(self) -> tuple[sp.csr_matrix, sp.csr_matrix, bool]:
+        """[A_1; ...; A_m] (m N x N), its transpose, and whether every A_i is exactly symmetric."""
+        if self._stacked is None:
+            ops = self.operators()
+            stack = sp.vstack(ops, format="csr")
+            self._stacked = (stack, stack.T.tocsr(), all((op != op.T).nnz == 0 for op in ops))
+        return self._stacked
 
     def kappa(self, theta: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
         return sum(t * phi(x1, x2) for t, phi in zip(theta, self.basis))
@@ -241,11 +250,15 @@ class Diffusion2D(PDEModel):
         try:
             # Minimum degree on A + A^T: 40% fewer LU nonzeros than the default COLAMD on this
             # 5-point matrix (measured by benchmarks/bench_sensitivities.py), and so faster solves.
-            lu = splu((sp.identity(n * n, format="csc") - half * a).tocsc(), permc_spec=PERMC_SPEC)
+            matrix = (sp.identity(n * n, format="csc") - half * a).tocsc()
+            lu = splu(matrix, permc_spec=PERMC_SPEC)
         except RuntimeError as exc:  # e.g. an exactly singular matrix
             raise SolverError(f"the Crank-Nicolson matrix I - dt/2 A(theta) cannot be factorized for theta = "
                               f"{theta.tolist()} ({exc})") from None
-        stepping = Stepping(lu, sp.vstack(ops, format="csr"), dt, self.nodes[1:-1])
+        stack, stack_t, symmetric = self._stacked_operators()
+        # I - dt/2 A is symmetric with the A_i (-D^T diag(phi) D), and then its LU solves the adjoint's
+        # transposed systems as they are: SuperLU's transposed solve handles one column at a time
+        stepping = Stepping(matrix, lu, "N" if symmetric else "T", stack, stack_t, dt, self.nodes[1:-1])
         x1, x2 = np.meshgrid(self.nodes[1:-1], self.nodes[1:-1], indexing="ij")
         x1, x2 = x1.ravel(), x2.ravel()
         times = np.linspace(0.0, horizon, nt + 1)
@@ -296,22 +309,41 @@ class Diffusion2D(PDEModel):
                                  actuators, stepping)
 
 
-@dataclass(frozen=True)
 class Stepping:
-    """What the adjoint sweep reuses of a forward solve: the LU of I - dt/2 A, the A_i, dt, the nodes."""
+    """What the adjoint sweep reuses of a forward solve: the LU of M = I - dt/2 A, the A_i, dt, the nodes.
 
-    lu: object  # scipy.sparse.linalg.SuperLU
-    operators: sp.csr_matrix  # [A_1; ...; A_m] stacked, (m N, N)
-    dt: float
-    nodes: np.ndarray  # interior node coordinates along one axis
+    A pickled copy leaves the LU (a SuperLU object) behind and factorizes M again when needed.
+    """
+
+    def __init__(self, matrix: sp.csc_matrix, lu, transposed: str, operators: sp.csr_matrix,
+                 operators_t: sp.csr_matrix, dt: float, nodes: np.ndarray):
+        self.matrix = matrix  # M
+        self._lu = lu  # scipy.sparse.linalg.SuperLU of M
+        self.transposed = transposed  # the `trans` that solves M^T x = b with it: "N" when M is symmetric
+        self.operators = operators  # [A_1; ...; A_m] stacked, (m N, N)
+        self.operators_t = operators_t  # its transpose
+        self.dt = dt
+        self.nodes = nodes  # interior node coordinates along one axis
+
+    @property
+    def lu(self):
+        if self._lu is None:
+            self._lu = splu(self.matrix, permc_spec=PERMC_SPEC)
+        return self._lu
+
+    def __getstate__(self):
+        return {**self.__dict__, "_lu": None}
 
     def apply_operators(self, v: np.ndarray) -> np.ndarray:
         """[A_1 v, ..., A_m v] as columns (N, m)."""
         return (self.operators @ v).reshape(-1, v.size).T
 
     def apply_operators_transposed(self, w: np.ndarray) -> np.ndarray:
-        """sum_i A_i^T w[:, i] for w (N, m): the transpose of `apply_operators`."""
-        return self.operators.T @ w.T.ravel()
+        """sum_i A_i^T w_i for w (m, N): the transpose of `apply_operators`."""
+        return self.operators_t @ w.ravel()
+
+    def solve_transposed(self, b: np.ndarray) -> np.ndarray:
+        return self.lu.solve(b, trans=self.transposed)
 
 
 @dataclass(frozen=True)
@@ -391,7 +423,7 @@ class DiffusionSolution(Solution):
         return out
 
     def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
-        """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) w.r.t. each actuator's path.points.
+        """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) w.r.t. each actuator's points.
 
         The discrete adjoint of exactly what `evaluate` and `Diffusion2D.solve` compute, in
         reverse order: (1) the evaluation transposed (time weights, spline bases, the
@@ -406,9 +438,6 @@ class DiffusionSolution(Solution):
         through each Gaussian source to its position at t_k and through the path's
         interpolation weights to its points. Cost: about one forward solve.
         """
-        if self._stepping is None:
-            raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
-                                      "Diffusion2D.solve to pull gradients back")
         at = self._locate(x, t)
         p, m = at.k.size, len(self.parameter_names)
         g_bar = np.asarray(g_bar, dtype=float)
@@ -424,13 +453,16 @@ class DiffusionSolution(Solution):
         cotangent[at.on_boundary] = 0.0  # the values there are constants (the Dirichlet zeros)
         if not self.actuators:
             return []
+        if self._stepping is None:
+            raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
+                                      "Diffusion2D.solve to pull gradients back")
         f_bar = self._adjoint_sweep(self._node_cotangents(at, cotangent))
         n = self.n_intervals - 1
         f_bar = f_bar.reshape(-1, n, n)
         return [actuator.forcing_pullback(self.times, self._stepping.nodes, f_bar) for actuator in self.actuators]
 
     def _node_cotangents(self, at: _Location, cotangent: np.ndarray) -> np.ndarray:
-        """Transpose of evaluate's values: cotangents (nt+1, N, m+1) of the fields at the interior nodes.
+        """Transpose of evaluate's values: cotangents (nt+1, m+1, N) of the fields at the interior nodes.
 
         A point's value is sum_ab b1_a b2_b C[k, i1+a, i2+b] with C = B V B^T (time-weighted), so
         its cotangent reaches the nodal values V as the rank-one (B_rows^T b1)(B_rows^T b2)^T.
@@ -447,34 +479,37 @@ class DiffusionSolution(Solution):
         nodes, weights, point = nodes[keep], weights[keep], point[keep]
         order = np.argsort(nodes, kind="stable")
         nodes, weights, point = nodes[order], weights[order], point[order]
-        out = np.zeros((self.times.size, n * n, cotangent.shape[1]))
+        out = np.zeros((self.times.size, cotangent.shape[1], n, n))
         starts = np.flatnonzero(np.r_[True, nodes[1:] != nodes[:-1]])
         for start, stop in zip(starts, np.r_[starts[1:], nodes.size]):
             q = point[start:stop]
-            scaled = (weights[start:stop, None] * cotangent[q])[:, None, :] * u2[q][:, :, None]  # (Q, n, F)
-            out[nodes[start]] = (u1[q].T @ scaled.reshape(q.size, -1)).reshape(n * n, -1)
-        return out
+            scaled = (weights[start:stop, None] * cotangent[q]).T[:, :, None] * u1[q][None]  # (F, Q, n)
+            out[nodes[start]] = np.matmul(scaled.transpose(0, 2, 1), u2[q])
+        return out.reshape(self.times.size, cotangent.shape[1], n * n)
 
     def _adjoint_sweep(self, c: np.ndarray) -> np.ndarray:
-        """dJ/dF^k (nt+1, N) from field cotangents c (nt+1, N, m+1), by the transposed scheme."""
+        """dJ/dF^k (nt+1, N) from field cotangents c (nt+1, m+1, N), by the transposed scheme."""
         st = self._stepping
-        lu, half, nt = st.lu, st.dt / 2, self.times.size - 1
-        c_y, c_g = c[:, :, 0], c[:, :, 1:]
+        half, nt = st.dt / 2, self.times.size - 1
+        c_y, c_g = c[:, 0], c[:, 1:]
         f_bar = np.zeros(c_y.shape)
-        rhs = np.empty((c.shape[1], c.shape[2]), order="F")
+        # right-hand sides [lambda | mu_1..mu_m] column-major, as SuperLU takes them; mu^T (m, N) views
+        rhs = np.empty(c.shape[1:][::-1], order="F")
         # E^T v + r = 2 v + r - M^T v: each step is u^k = M^-T (2 u^{k+1} + r) - u^{k+1}
-        lam_next = np.zeros(c.shape[1])  # lambda^{k+2}
+        lam_next = np.zeros(c.shape[2])  # lambda^{k+2}
         mu_after = np.zeros(c_g.shape[1:])  # mu^{k+2}
-        mu_next = lu.solve(np.asfortranarray(c_g[nt]), trans="T")  # mu^{nt}
+        mu_next = st.solve_transposed(c_g[nt].T).T  # mu^{nt}
         for k in range(nt - 1, 0, -1):  # solve [lambda^{k+1}, mu^k] at once
-            rhs[:, 0] = c_y[k + 1] + 2 * lam_next + half * st.apply_operators_transposed(mu_next + mu_after)
-            rhs[:, 1:] = c_g[k] + 2 * mu_next
-            x = lu.solve(rhs, trans="T")
+            np.multiply(lam_next, 2, out=rhs[:, 0])
+            rhs[:, 0] += c_y[k + 1] + half * st.apply_operators_transposed(mu_next + mu_after)
+            np.multiply(mu_next.T, 2, out=rhs[:, 1:])
+            rhs[:, 1:] += c_g[k].T
+            x = st.solve_transposed(rhs)
             lam = x[:, 0] - lam_next  # lambda^{k+1}
             f_bar[k + 1] = half * (lam + lam_next)
-            lam_next, mu_after, mu_next = lam, mu_next, x[:, 1:] - mu_next
-        lam = lu.solve(c_y[1] + 2 * lam_next + half * st.apply_operators_transposed(mu_next + mu_after),
-                       trans="T") - lam_next  # lambda^1
+            lam_next, mu_after, mu_next = lam, mu_next, x[:, 1:].T - mu_next
+        lam = st.solve_transposed(c_y[1] + 2 * lam_next
+                                  + half * st.apply_operators_transposed(mu_next + mu_after)) - lam_next  # lambda^1
         f_bar[1] = half * (lam + lam_next)
         f_bar[0] = half * lam
         return f_bar
