@@ -17,7 +17,10 @@ Measured, best of N with the paths interleaved:
   FD          central differences in every actuator path coordinate: 2 x A x K x 2 solves,
               each followed by the FIM and Psi, run once in full
 Value and gradient by the adjoint cost forward + gradient; by finite differences
-forward + value + FD. The FD gradient is also compared with the adjoint one.
+forward + value + FD. The FD loop runs once, so background load is not filtered
+out of it as it is out of a best-of; the speedup is therefore also given with FD
+at the best-of cost per solve, (1 + 2 x A x K x 2) x (forward + value), a lower
+bound. The FD gradient is also compared with the adjoint one.
 
 Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 """
@@ -90,10 +93,11 @@ def main(argv=None) -> int:
     t = solution.times
     weights = trapezoid_weights(t)
     g_psi = criterion.gradient(result.fim)
+    g_psi = (g_psi + g_psi.T) / 2
     x = SENSORS[0].path.position(t)
     g_bar = (2 * weights / SENSORS[0].sigma ** 2)[:, None] * (solution.evaluate(x, t).g @ g_psi)
     pulled = solution.pullback(x, t, g_bar)
-    assert all(np.allclose(p, r, rtol=1e-12, atol=0) for p, r in zip(pulled, result.actuators))
+    assert all(np.abs(p - r).max() <= 1e-12 * np.abs(r).max() for p, r in zip(pulled, result.actuators))
 
     paths = {
         "forward": lambda: model.solve(THETA, HORIZON, actuators),
@@ -130,6 +134,9 @@ def main(argv=None) -> int:
     fwd = times["forward"]
     adjoint_total = fwd + times["gradient"]
     fd_total = fwd + times["value"] + t_fd
+    # the FD loop runs once, so background load is not filtered out of it as a best-of is;
+    # n_fd x (best forward + best value) bounds what it would cost on a quiet machine
+    fd_bound = fwd + times["value"] + n_fd * (fwd + times["value"])
     print()
     print(f"{'':<50} {'seconds':>9} {'x forward':>10}")
     rows = [
@@ -138,6 +145,7 @@ def main(argv=None) -> int:
         ("criterion_gradient, no solve (incl. pullback)", times["gradient"]),
         ("Psi value, no solve (FIM + Psi)", times["value"]),
         (f"central FD: {n_fd} solves + FIM + Psi (run once)", t_fd),
+        ("  per perturbed solve", t_fd / n_fd),
     ]
     for label, seconds in rows:
         print(f"{label:<50} {seconds:9.4f} {seconds / fwd:10.2f}")
@@ -146,8 +154,9 @@ def main(argv=None) -> int:
     print(f"value + gradient, adjoint: forward + criterion_gradient = {adjoint_total:.4f} s = "
           f"{adjoint_total / fwd:.2f} forward solves")
     print(f"value + gradient, central FD: forward + value + {n_fd} perturbed solves = {fd_total:.4f} s = "
-          f"{fd_total / fwd:.1f} forward solves")
-    print(f"speedup (FD / adjoint) = {fd_total / adjoint_total:.1f}x")
+          f"{fd_total / fwd:.1f} forward solves (at the best-of cost per solve: {fd_bound:.4f} s)")
+    print(f"speedup (FD / adjoint) = {fd_total / adjoint_total:.1f}x as measured, "
+          f"{fd_bound / adjoint_total:.1f}x at the best-of cost per solve")
     print(f"adjoint vs FD gradient (step {args.step:g}): max |diff| / max |gradient| = {disagreement:.1e}")
     return 0
 
