@@ -199,7 +199,7 @@ def profile_solve(model: Diffusion2D, lines: int = 12) -> str:
     model.solve(THETA, HORIZON)
     profiler.disable()
     out = io.StringIO()
-    pstats.Stats(profiler, stream=out).sort_stats("tottime").print_stats(lines)
+    pstats.Stats(profiler, stream=out).strip_dirs().sort_stats("tottime").print_stats(lines)
     return out.getvalue()
 
 
@@ -363,7 +363,7 @@ def main(argv=None) -> int:
         ("exact (Diffusion2D.solve)", "exact", "1 (+3 sens.)", 1, m_exact, None),
         ("FD central", "FD central", "7", 7, m_central, g_err_c),
         ("FD forward", "FD forward", "4", 4, m_forward, g_err_f),
-        ("state only (no sens., floor)", "state only", "1", 1, None, None),
+        ("state only (no sensitivities)", "state only", "1", 1, None, None),
     ]
     print()
     print(f"{'method':<30} {'solves':>12} {'LUs':>4} {'to FIM s':>9} {'solver s':>9} {'peak MB':>8} "
