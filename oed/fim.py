@@ -2,7 +2,10 @@
 
 M = sum_j (1/sigma_j^2) int_T g(x_j(t), t) g(x_j(t), t)^T dt.  With sigma_j = 1
 this is eq. 8 as printed. The time integral is the trapezoidal rule on the
-solution's own time nodes (error O(dt^2), the order of the time stepping).
+solution's own time nodes (error O(dt^2), the order of the time stepping); over
+a window [t0, tf] it runs on the nodes inside it plus t0 and tf
+(`quadrature_nodes`), so FIMs of adjacent windows that meet at a node add up to
+the FIM of their union.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.errors import InputError
 from oed.fleet import Sensor
 from oed.geometry import Window
 from oed.model import Solution
@@ -27,12 +31,25 @@ def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarra
     return rate
 
 
-def fisher_information(solution: Solution, sensors: Sequence[Sensor], window: Window | None = None) -> np.ndarray:
-    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the window (default: the solution's horizon).
+def quadrature_nodes(solution: Solution, window: Window | None = None) -> np.ndarray:
+    """The time nodes of eq. 8's trapezoidal rule: the solution's, or `window.nodes` of them.
 
-    Trapezoid rule on the solution's time nodes inside the window plus its end points.
+    Weights: `trapezoid_weights` of these nodes. A window must lie inside the solution's.
     """
-    t = solution.times if window is None else window.nodes(solution.times)
+    if window is None:
+        return np.asarray(solution.times, dtype=float)
+    if not isinstance(window, Window):
+        raise InputError("window", f"must be an oed.geometry.Window, got {type(window).__name__}")
+    span = solution.window
+    tol = 1e-12 * max(1.0, abs(span.tf))
+    if window.t0 < span.t0 - tol or window.tf > span.tf + tol:
+        raise InputError("window", f"{window} must lie inside the solution's time span {span}")
+    return window.nodes(solution.times)
+
+
+def fisher_information(solution: Solution, sensors: Sequence[Sensor], window: Window | None = None) -> np.ndarray:
+    """The FIM of eq. 8 (scaled by 1/sigma^2 per sensor) over the solution's horizon, or over `window`."""
+    t = quadrature_nodes(solution, window)
     return np.trapezoid(information_rate(solution, sensors, t), t, axis=0)
 
 
@@ -52,7 +69,7 @@ def static_fim_and_gradient(solution: Solution, points: np.ndarray, sigmas: np.n
     Returns M (m, m), as `fisher_information` computes it (over the window), and dM (N, d, m, m) with
     dM[j, k] = (1/sigma_j^2) int (dg/dx_k g^T + g dg/dx_k^T) dt at x_j, by the same rule.
     """
-    t = np.asarray(solution.times if window is None else window.nodes(solution.times), dtype=float)
+    t = quadrature_nodes(solution, window)
     weights = trapezoid_weights(t)
     points = np.atleast_2d(np.asarray(points, dtype=float))
     n, d = points.shape
