@@ -1,0 +1,292 @@
+"""The reduced-space planner: path knots as variables, Psi and its exact gradient from the full PDE.
+
+Every designed vehicle (sensor or actuator) is a piecewise-linear path through
+K + 1 knots on the window (`feasible.FeasibleSet`: speed rows, region bounds,
+fixed starts, minimum distances and keep-out discs, all exact for the
+continuous path). The objective is the criterion of the high-fidelity FIM,
+
+    Psi(z) = Psi( M(sensors(z), PDE solution driven by actuators(z)) + prior ),
+
+one PDE solve per new actuator position (`DesignProblem.solve`, cached), and
+its gradient is `oed.gradients.criterion_gradient`: the spatial derivatives of
+the solution for the sensors' knots and the discrete adjoint (about 0.7 of a
+forward solve) for the actuators' knots, the exact derivative of the computed
+Psi. The NLP is solved by SLSQP (scipy; quasi-Newton on the Lagrangian, the
+constraints' Jacobians exact) or by Ipopt (CasADi; the objective as a
+`casadi.Callback`, limited-memory Hessian).
+
+So the planner's own model *is* the high-fidelity model: `criteria_model` and
+`criteria_hifi` agree, and every plan reports its projected-gradient norm
+(`FeasibleSet.projected_gradient_norm`) at that fidelity, with the constraints
+checked densely in time. Started from another planner's plan (`warm`), it
+polishes that plan; from `initial_guesses()` it is a multi-start of its own.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from oed.errors import InputError, SolverError
+from oed.fim import fisher_information
+from oed.geometry import Path, Window
+from oed.gradients import criterion_gradient
+from oed.planner import Guess, Plan, Planner, default_guesses
+from oed.problem import DesignProblem, Trajectories
+from oed.validate import build_options
+from oed_adjoint.feasible import FeasibleSet, check_vehicles
+
+log = logging.getLogger("oed")
+
+WHERE = "design.planner"
+SOLVERS = ("slsqp", "ipopt")
+
+
+@dataclass
+class ReducedSpaceOptions:
+    segments: int = 20  # K: intervals of constant control per vehicle on the window
+    subdivisions: int = 4  # separation rows on each interval subdivided this many times
+    solver: str = "slsqp"  # "slsqp" (scipy) or "ipopt" (CasADi, limited-memory Hessian)
+    max_iter: int = 200
+    tol: float = 1e-8  # SLSQP: change of Psi; Ipopt: its tol
+    starts: int = 4  # multi-start when used on its own: as the pyomo_dae planner's starts
+    seed: int = 0
+    active_tolerance: float = 1e-6  # slack below which a constraint counts as active (projected gradient)
+
+    def __post_init__(self):
+        for name, low in (("segments", 1), ("subdivisions", 1), ("max_iter", 1), ("starts", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+        if self.solver not in SOLVERS:
+            raise InputError(f"{WHERE}.solver", f"must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        for name in ("tol", "active_tolerance"):
+            if not 0 < getattr(self, name) < 1:
+                raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {getattr(self, name)}")
+
+
+class Objective:
+    """Psi(z) and its exact gradient, one PDE solve per distinct actuator position, values cached."""
+
+    def __init__(self, problem: DesignProblem, feasible: FeasibleSet, theta, window: Window, prior):
+        self.problem, self.feasible = problem, feasible
+        self.theta, self.window, self.prior = np.asarray(theta, dtype=float), window, prior
+        self.counts = {"values": 0, "gradients": 0, "pde_solves": 0}
+        self.seconds = {"pde": 0.0, "adjoint": 0.0, "fim": 0.0}
+        designed = {v.name: j for j, v in enumerate(problem.designed)}
+        sensors = [v for v in problem.vehicles if v.role == "sensor"]
+        actuators = [v for v in problem.vehicles if v.role == "actuator"]
+        # where each designed vehicle's gradient comes from: ("sensor" | "actuator", index in the fleet lists)
+        self.source = [None] * len(designed)
+        for i, v in enumerate(sensors):
+            if v.designed:
+                self.source[designed[v.name]] = ("sensor", i)
+        for i, v in enumerate(actuators):
+            if v.designed:
+                self.source[designed[v.name]] = ("actuator", i)
+        self.needs_adjoint = problem.moves_the_source
+        self._key = None
+        self._state = None
+        self.best = (math.inf, None)
+
+    def _fleet(self, z):
+        trajectories = Trajectories(self.feasible.times, self.feasible.positions(z))
+        return self.problem.fleet_along(trajectories)
+
+    def _evaluate(self, z):
+        key = np.asarray(z, dtype=float).tobytes()
+        if key == self._key:
+            return self._state
+        sensors, actuators = self._fleet(z)
+        solves = self.problem.stats["pde_solves"]
+        clock = time.perf_counter()
+        solution = self.problem.solve(self.theta, actuators)
+        self.seconds["pde"] += time.perf_counter() - clock
+        self.counts["pde_solves"] += self.problem.stats["pde_solves"] - solves
+        clock = time.perf_counter()
+        fim = fisher_information(solution, sensors, self.window)
+        if self.prior is not None:
+            fim = fim + self.prior
+        self.seconds["fim"] += time.perf_counter() - clock
+        try:
+            value = float(self.problem.criterion.value(fim))
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            value = math.inf
+        self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None}
+        self.counts["values"] += 1
+        if value < self.best[0]:
+            self.best = (value, np.array(z, dtype=float))
+        return self._state
+
+    def value(self, z) -> float:
+        return self._evaluate(z)["value"]
+
+    def gradient(self, z) -> np.ndarray:
+        state = self._evaluate(z)
+        if state["gradient"] is None:
+            clock = time.perf_counter()
+            if not math.isfinite(state["value"]):
+                raise SolverError("Psi is not finite at this design (singular FIM): no gradient")
+            result = criterion_gradient(state["solution"], state["sensors"], self.problem.criterion, self.prior,
+                                        self.window)
+            out = np.zeros((self.feasible.n_vehicles, self.feasible.n_knots, self.feasible.dim))
+            for j, (role, i) in enumerate(self.source):
+                out[j] = (result.sensors if role == "sensor" else result.actuators)[i]
+            state["gradient"] = out.ravel()
+            self.seconds["adjoint"] += time.perf_counter() - clock
+            self.counts["gradients"] += 1
+        return state["gradient"]
+
+
+class ReducedSpacePlanner(Planner):
+    """Knots of every designed vehicle, exact Psi and gradient from the PDE and its adjoint, SLSQP or Ipopt."""
+
+    def __init__(self, registry=None, **options):
+        self.options = build_options(ReducedSpaceOptions, options, WHERE)
+        self.problem = None
+        self.setup_timings = {}
+
+    def unavailable_reason(self) -> str | None:
+        if self.options.solver == "ipopt":
+            try:
+                import casadi  # noqa: F401
+            except ImportError:
+                return "solver 'ipopt' needs the Python package casadi (pip install casadi)"
+        return None
+
+    def setup(self, problem: DesignProblem) -> None:
+        if not problem.designed:
+            raise InputError("design.optimize", "nothing to design: no vehicle of the fleet is designed")
+        check_vehicles(problem, "reduced_space")
+        if problem.moves_the_source:
+            from oed.model import Solution
+
+            probe = problem.solve(problem.theta)
+            if type(probe).pullback is Solution.pullback:
+                raise InputError("design.optimize", f"model '{problem.model.name}' cannot pull gradients back to its "
+                                 "actuators (Solution.pullback), which the reduced_space planner needs to move them")
+        self.problem = problem
+
+    def initial_guesses(self) -> list:
+        return default_guesses(self.problem, self.options.starts, self.options.seed)
+
+    # -- one plan ----------------------------------------------------------------
+
+    def feasible_set(self, window: Window, fixed: np.ndarray, starts: np.ndarray) -> FeasibleSet:
+        return FeasibleSet(self.problem, window, self.options.segments, self.options.subdivisions, fixed, starts)
+
+    def initial_point(self, feasible: FeasibleSet, warm, window: Window, start_state) -> np.ndarray:
+        """Knots from a `Guess` or a `Plan` (resampled at the knot times), into the box."""
+        if warm is None:
+            warm = default_guesses(self.problem, 1, window=window, starts=start_state)[0]
+        if isinstance(warm, Plan):
+            positions = np.array([Path(warm.times, warm.positions[j]).position(feasible.times)
+                                  for j in range(len(warm.names))])
+        elif isinstance(warm, Guess):
+            positions = []
+            for j, v in enumerate(self.problem.designed):
+                pos = list(v.dynamics.position_indices)
+                positions.append(Path(warm.times, warm.states[j][:, pos]).position(feasible.times))
+            positions = np.array(positions)
+        else:
+            raise InputError("warm", f"must be a Guess or a Plan, got {type(warm).__name__}")
+        z = feasible.flatten(positions)
+        return feasible.project_into_box(z)
+
+    def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
+        problem, opts = self.problem, self.options
+        if problem is None:
+            raise SolverError("the planner is not set up: call setup(problem) first")
+        clock = time.perf_counter()
+        theta = np.asarray(problem.theta if theta is None else theta, dtype=float)
+        prior = problem.prior_fim if prior_fim is None else np.asarray(prior_fim, dtype=float)
+        vehicles = problem.designed
+        d = problem.model.domain.dim
+        later = window.t0 > problem.window.t0
+        if start_state is not None:
+            starts = np.array([np.asarray(s, dtype=float)[list(v.dynamics.position_indices)]
+                               for s, v in zip(start_state, vehicles)])
+            fixed = np.ones(len(vehicles), dtype=bool)
+        else:
+            starts = np.array([v.start(window.t0) for v in vehicles]).reshape(len(vehicles), d)
+            fixed = np.array([v.fixed_start or later for v in vehicles])
+        feasible = self.feasible_set(window, fixed, starts)
+        z0 = self.initial_point(feasible, warm, window, start_state)
+        if fixed.any():  # a warm plan of another planner may start a hair away from a pinned start
+            z0 = np.where(feasible.free(), z0, feasible.lower)
+        objective = Objective(problem, feasible, theta, window, prior)
+        psi0 = objective.value(z0)
+        if not math.isfinite(psi0):
+            raise SolverError(f"Psi_{problem.criterion.name} is not finite at the starting point (singular FIM)")
+        solve = self._slsqp if opts.solver == "slsqp" else self._ipopt
+        z, status, optimal, iterations = solve(objective, feasible, z0)
+        solver_seconds = time.perf_counter() - clock
+        value = objective.value(z)
+        grad = objective.gradient(z)
+        kkt = feasible.projected_gradient_norm(z, grad, opts.active_tolerance)
+        positions = feasible.positions(z)
+        dense = feasible.dense_report(positions)
+        check = problem.recheck(Trajectories(feasible.times, positions), theta, window, prior)
+        dt = np.diff(feasible.times)
+        controls = []
+        for j in range(len(vehicles)):
+            u = np.diff(positions[j], axis=0) / dt[:, None]
+            controls.append(np.vstack([u[:1], u]))  # row k: the control on (t_{k-1}, t_k]; row 0 repeats row 1
+        info = {
+            "projected_gradient_norm": kkt["projected_gradient_norm"],
+            "reduced_space": {"solver": opts.solver, "segments": opts.segments, "variables": int(feasible.size),
+                              "free_variables": kkt["free_variables"],
+                              "psi_start": psi0, "psi": value,
+                              "gradient_norm": kkt["gradient_norm"], "relative_gradient": kkt["relative"],
+                              "active_constraints": kkt["active"], **objective.counts,
+                              "separation_rows": int(feasible.separation_values(z).size)},
+            "constraints": {"feasible": dense["feasible"], "checked_at": dense["samples"],
+                            "region_excess": dense["region_excess"], "speed_excess": dense["speed_excess"],
+                            **{f"min_distance {k}": round(v["min_distance"], 6) for k, v in dense["separations"].items()}},
+        }
+        if not dense["feasible"]:
+            optimal = False
+            status = f"{status} (constraints violated at high fidelity)"
+        timings = {"pde": objective.seconds["pde"], "adjoint": objective.seconds["adjoint"],
+                   "solver": solver_seconds - objective.seconds["pde"] - objective.seconds["adjoint"],
+                   "hifi_check": check.seconds}
+        return Plan(window=window, times=feasible.times, names=problem.names, roles=tuple(v.role for v in vehicles),
+                    states=tuple(positions), controls=tuple(controls), positions=positions, theta=theta,
+                    criterion=problem.criterion.name, status=status, optimal=optimal, iterations=iterations,
+                    fim_model=check.fim, fim_hifi=check.fim, criteria_model=check.criteria,
+                    criteria_hifi=check.criteria, timings=timings, info=info)
+
+    # -- the NLP solvers ------------------------------------------------------------
+
+    def _slsqp(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
+        from scipy.optimize import minimize
+
+        opts = self.options
+        a, low, high = feasible.speed_rows, feasible.speed_low, feasible.speed_high
+        constraints = []
+        if a.size:
+            constraints.append({"type": "ineq", "fun": lambda z: np.concatenate([a @ z - low, high - a @ z]),
+                                "jac": lambda z: np.vstack([a, -a])})
+        if feasible.separations:
+            constraints.append({"type": "ineq", "fun": feasible.separation_values,
+                                "jac": feasible.separation_jacobian})
+        free = feasible.free()
+        bounds = list(zip(feasible.lower, feasible.upper))
+        # SLSQP wants values and gradients at the same points it tries; both come from one cached solve
+        result = minimize(objective.value, z0, jac=objective.gradient, method="SLSQP", bounds=bounds,
+                          constraints=constraints, options={"maxiter": opts.max_iter, "ftol": opts.tol})
+        z = np.clip(result.x, feasible.lower, feasible.upper)
+        z[~free] = feasible.lower[~free]
+        status = "Solve_Succeeded" if result.success else f"SLSQP: {result.message}"
+        return z, status, bool(result.success), int(result.nit)
+
+    def _ipopt(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
+        from oed_adjoint.ipopt import solve_with_ipopt
+
+        return solve_with_ipopt(objective, feasible, z0, self.options)
