@@ -156,6 +156,11 @@ class PDEModel(ABC):
         """The keys `actuator` accepts (for the case loader's unknown-key check)."""
         return set()
 
+    def modal_model(self, theta: Sequence[float], modes: int):
+        """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
+        NLP must carry the field's dependence on moving sources. Default: the model has none."""
+        raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+
     @abstractmethod
     def solve(self, theta: Sequence[float] | None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
         """Solve state and sensitivities on [0, horizon] for theta (nominal if None), driven by the actuators.

@@ -45,7 +45,7 @@ SETUPS = {
 # so that start 0 of the multi-start does not begin with two actuators on top of each other.
 ACTUATOR_GUESSES = [[0.3, 0.3], [0.7, 0.7], [0.3, 0.7]]
 
-PLANNER = "reduced_space"
+PLANNER = "pyomo_modal"
 
 
 def sensor_blocks(setup: int) -> str:

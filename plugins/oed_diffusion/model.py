@@ -227,6 +227,14 @@ class Diffusion2D(PDEModel):
             f += actuator.forcing(t, x1, x2)
         return f
 
+    def modal_model(self, theta, modes: int):
+        """The projection on the `modes` slowest eigenvectors of A(theta) (`oed_diffusion.modal`)."""
+        from oed_diffusion.modal import DiffusionModal
+
+        theta = self.check_theta(theta, "model.theta")
+        self._check_kappa(theta)
+        return DiffusionModal(self, theta, modes)
+
     # -- the solve -----------------------------------------------------------
 
     def check_admissible(self, theta, field_name: str = "model.theta") -> None:

@@ -1,0 +1,81 @@
+"""The modal reduced model of the diffusion model (oed.reduced), on the model's own grid.
+
+A(theta) = sum_i theta_i A_i is the model's 5-point operator on the n^2 interior
+nodes (symmetric), so its eigenvectors are orthonormal and the projection is
+exact linear algebra: the r eigenpairs closest to zero by shift-invert Lanczos
+(scipy's eigsh, sigma = 0), C_i = V^T A_i V, and the source projection of a
+Gaussian (eq. 54) at a,
+
+    s_r(a) = amplitude * sum_ij V_r(x_i, x_j) exp(-width ((x_i - a_1)^2 + (x_j - a_2)^2)),
+
+which is exactly V^T of the forcing the full model puts on its nodes (the
+Gaussian factors, so each point costs O(r n^2) as two small matrix products).
+The modes are evaluated between nodes by the same cubic splines as the model's
+solutions. The only approximation against the full semi-discrete system is the
+truncation to r modes; in time, the full model's Crank-Nicolson and a
+planner's collocation are separate errors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse.linalg import eigsh
+
+from oed.errors import InputError
+from oed.reduced import ModalModel
+
+
+class DiffusionModal(ModalModel):
+    def __init__(self, model, theta, modes: int):
+        from oed_diffusion.model import DiffusionSolution, GaussianSource
+
+        n = model.nx
+        if not isinstance(modes, int) or not 1 <= modes < n * n:
+            raise InputError("modes", f"must be an integer in [1, {n * n - 1}], got {modes!r}")
+        self.theta = np.asarray(theta, dtype=float)
+        self.parameter_names = model.parameter_names
+        self.model = model
+        self._source_type = GaussianSource
+        ops = model.operators()
+        a = sum(t * op for t, op in zip(self.theta, ops)).tocsc()
+        lam, vectors = eigsh(a, k=modes, sigma=0, which="LM")
+        order = np.argsort(-lam)
+        self.eigenvalues = lam[order]
+        self.vectors = vectors[:, order]  # (n^2, r), orthonormal
+        self.couplings = np.array([self.vectors.T @ (op @ self.vectors) for op in ops])
+        self.nodes = model.nodes[1:-1]
+        self.n = n
+        fields = np.zeros((2, modes + 1, n + 2, n + 2))
+        fields[:, 1:, 1:-1, 1:-1] = self.vectors.T.reshape(modes, n, n)
+        # the modes as the "sensitivities" of a two-node solution: the model's own spline evaluation
+        self._modes = DiffusionSolution(np.array([0.0, 1.0]), fields, self.theta, tuple(f"mode{r}" for r in range(modes)),
+                                        None)
+
+    def mode_values(self, x):
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        return self._modes.evaluate(x, np.zeros(x.shape[0])).g
+
+    def mode_gradients(self, x):
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        return self._modes.evaluate(x, np.zeros(x.shape[0]), gradient=True).dg  # (P, r, d)
+
+    def source_projection(self, actuator, x):
+        if not isinstance(actuator, self._source_type):
+            raise InputError("actuators", f"the diffusion model's sources are Gaussians (eq. 54), got "
+                             f"{type(actuator).__name__}")
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        e1 = np.exp(-actuator.width * (self.nodes[None, :] - x[:, :1]) ** 2)  # (P, n)
+        e2 = np.exp(-actuator.width * (self.nodes[None, :] - x[:, 1:]) ** 2)
+        v = self.vectors.T.reshape(-1, self.n, self.n)  # (r, n, n)
+        half = np.einsum("pi,rij->prj", e1, v)
+        return actuator.amplitude * np.einsum("prj,pj->pr", half, e2)
+
+    def forcing_projection(self, t):
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        model = self.model
+        if model.forcing == "none":
+            return np.zeros((t.size, self.modes))
+        x1, x2 = np.meshgrid(self.nodes, self.nodes, indexing="ij")
+        x1, x2 = x1.ravel(), x2.ravel()
+        values = np.array([model._source(tk, (), x1, x2) for tk in t])  # the fixed forcing only
+        return values @ self.vectors
