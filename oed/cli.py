@@ -110,8 +110,9 @@ def cmd_run(args) -> int:
         print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}   model {_fmt(plan.criteria_model.get(name))}")
     spread = result.info.get("spread")
     if spread and spread.get("best") is not None:
+        distinct = f"; {spread['distinct_optima']} distinct local optima" if "distinct_optima" in spread else ""
         print(f"starts: {spread['optimal_starts']}/{spread['starts']} optimal; best {spread['best']:.6g}, "
-              f"worst {spread['worst']:.6g}")
+              f"worst {spread['worst']:.6g}{distinct}")
     for a, b, gap in plan.coinciding():
         print(f"{_safe(a)} and {_safe(b)} share a trajectory (never more than {gap:.2g} apart)")
     sharing = [r for r in result.starts if r.get("optimal") and r.get("shared_trajectories")]

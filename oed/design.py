@@ -84,6 +84,7 @@ class DesignResult:
             "theta": plan.theta.tolist(),
             "criteria_hifi": plan.criteria_hifi,
             "criteria_nlp": plan.criteria_model,
+            "projected_gradient_norm": plan.info.get("projected_gradient_norm"),
             "fim_hifi": plan.fim_hifi.tolist(),
             "fim_nlp": plan.fim_model.tolist(),
             "trajectories": trajectories,
@@ -200,11 +201,38 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         raise SolverError(f"no start of {len(reports)} reached a locally optimal solution (statuses: {statuses})")
     values = [r["criterion_hifi"] for r in reports if r["optimal"] and r["criterion_hifi"] is not None]
     timings["pde"] = problem.stats["pde_seconds"]
+    optima = distinct_optima([p for p in plans if p.optimal and math.isfinite(p.value_hifi)])
     info = {"spread": {"best": min(values) if values else None, "worst": max(values) if values else None,
-                       "optimal_starts": len(values), "starts": len(reports), "planned_starts": len(guesses)}}
+                       "optimal_starts": len(values), "starts": len(reports), "planned_starts": len(guesses),
+                       "distinct_optima": len(optima), "optima": [round(p.value_hifi, 6) for p in optima]}}
     if interrupted:
         log.warning(f"interrupted: keeping the best of the {len(reports)} finished start(s)")
     return DesignResult(best, reports, timings, info, interrupted, given_paths(problem))
+
+
+def distinct_optima(plans: list[Plan], psi_tolerance: float = 1e-4, path_tolerance: float = 0.02) -> list[Plan]:
+    """The distinct local optima among plans, best first: two plans are the same optimum when their Psi at high
+    fidelity agree within `psi_tolerance` (relative, at least absolute) and their paths within `path_tolerance`
+    at every time, up to a relabelling of vehicles of the same role (interchangeable actuators)."""
+    from itertools import permutations
+
+    def same(a: Plan, b: Plan) -> bool:
+        if abs(a.value_hifi - b.value_hifi) > psi_tolerance * max(1.0, abs(b.value_hifi)):
+            return False
+        t = np.linspace(a.window.t0, a.window.tf, 201)
+        pa = np.array([a.path(n).position(t) for n in a.names])
+        pb = np.array([b.path(n).position(t) for n in b.names])
+        for role in set(a.roles):
+            idx = [j for j, r in enumerate(a.roles) if r == role]
+            if not any(np.abs(pa[idx] - pb[list(perm)]).max() <= path_tolerance for perm in permutations(idx)):
+                return False
+        return True
+
+    kept: list[Plan] = []
+    for plan in sorted(plans, key=lambda p: p.value_hifi):
+        if not any(same(plan, other) for other in kept):
+            kept.append(plan)
+    return kept
 
 
 def given_paths(problem: DesignProblem) -> dict:

@@ -234,14 +234,14 @@ class DesignProblem:
         if r == 0 or not a or not b or (role_a == role_b and len(a) < 2):
             return
         if role_a == role_b:
+            from oed.packing import max_separation
+
             region = a[0].region
             n = len(a)
-            width = region.width
-            # n discs of radius r/2 centred in the region must fit: a necessary area bound
-            area_available = float(np.prod(width + r)) if width.size == 2 else math.inf
-            if r > float(np.linalg.norm(width)) or n * math.pi * (r / 2) ** 2 > area_available:
+            fits = max_separation(region.lower, region.upper, n)  # at most this far apart, all of them (oed.packing)
+            if r > fits * (1 + 1e-9):
                 raise InputError(name, f"{r} is infeasible: {n} {PLURAL[role_a]} {r} apart do not fit in the region "
-                                 f"{region}")
+                                 f"{region} (at most {fits:.4g} apart)")
         t0 = self.window.t0
         for i, u in enumerate(a):
             for v in (b[i + 1:] if role_a == role_b else b):

@@ -36,6 +36,11 @@ from oed.geometry import Path, Window
 from oed.problem import DesignProblem, Vehicle
 
 
+# Feasible on the continuous paths means within this (length, or speed) of every constraint: the solvers' own
+# roundoff on the constraints is ~1e-12 (SLSQP) and ~1e-10 (Ipopt with constr_viol_tol 1e-10).
+FEASIBILITY_TOLERANCE = 1e-8
+
+
 @dataclass
 class Separation:
     """Rows q_i - L_i^2/4 >= R^2 for a pair of paths (or a path and a fixed centre) at the sample times."""
@@ -233,8 +238,10 @@ class FeasibleSet:
             gap = float(np.min(np.linalg.norm(at[s.first] - xb, axis=1)))
             worst[s.label] = {"min_distance": gap, "required": s.radius, "field": s.field}
         report["separations"] = worst
-        report["feasible"] = bool(report["region_excess"] <= 1e-9 and report["speed_excess"] <= 1e-9
-                                  and all(v["min_distance"] >= v["required"] * (1 - 1e-9) for v in worst.values()))
+        tol = FEASIBILITY_TOLERANCE
+        report["feasible"] = bool(report["region_excess"] <= tol and report["speed_excess"] <= tol
+                                  and all(v["min_distance"] >= v["required"] - tol for v in worst.values()))
+        report["tolerance"] = tol
         return report
 
     def projected_gradient_norm(self, z: np.ndarray, gradient: np.ndarray, active_tolerance: float = 1e-6) -> dict:

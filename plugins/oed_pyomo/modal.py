@@ -218,6 +218,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
     def setup(self, problem: DesignProblem) -> None:
         self.check(problem)
         self.problem = problem
+        self.best_polished = math.inf
         if self.polisher is not None:
             self.polisher.setup(problem)
         self.build(problem.theta, problem.window)

@@ -1,0 +1,225 @@
+"""Table 1 of section 6.2: the 15 cells (5 sensor setups x 1, 2, 3 free actuators), side by side, timed.
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_table1.py            # the case files as they are
+    python benchmarks/bench_table1.py --planner reduced_space                            # another planner, same cells
+    python benchmarks/bench_table1.py --quick                                            # coarse grid, 1 start (a test)
+
+Each cell is what `oed run cases/table1/<cell>.toml` does (the case's planner and
+starts, re-check at high fidelity, design.json/png into OUT/<cell>/), run one
+after the other in this process. Written: OUT/table.json (every number) and
+OUT/table.md (the table against the paper's, the scale-free comparisons, the
+time split). Speed is reported as wall seconds per cell and per stage, and as
+multiples of one PDE + sensitivities solve with one actuator measured first in
+the same run (the unit, best of 3).
+
+The paper's values are printed in Table 1. Its FIM is scaled differently from
+eq. 8 as printed (ours gives Psi < 0 here), and any constant factor c in M
+shifts every Psi_D by -3 log c, so only differences between cells and the
+ranking are compared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+PAPER = {  # Table 1: Psi_D per setup (case) and number of actuators
+    1: (15.991, 12.582, 11.28), 2: (18.051, 14.273, 13.022), 3: (10.904, 7.36, 5.8136),
+    4: (14.465, 11.095, 9.8976), 5: (12.547, 7.4806, 6.4512),
+}
+SETUPS = (1, 2, 3, 4, 5)
+ACTUATORS = (1, 2, 3)
+
+
+def cell_path(setup: int, actuators: int) -> Path:
+    return ROOT / "cases" / "table1" / f"case{setup}_{actuators}act.toml"
+
+
+def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
+    import oed
+    from oed.case import case_from_dict, design_spec, parse_toml
+
+    data = parse_toml(path.read_text(), str(path))
+    if quick:  # a coarse grid and one start: the whole flow in seconds (the test of this script)
+        data["model"].update(nx=14, nt=24)
+        data["design"]["planner"] = {**data["design"].get("planner", {}), "starts": 1}
+        if data["design"]["planner"].get("name", "pyomo_modal") == "pyomo_modal":
+            data["design"]["planner"].update(modes=12, nfe=4, polish_segments=6)
+    if planner:
+        data["design"]["planner"] = {"name": planner, **planner_options}
+    elif planner_options:
+        data["design"]["planner"] = {**data["design"].get("planner", {}), **planner_options}
+    case = case_from_dict(data, name=path.stem)
+    design_spec(case, case.registry)
+    return case
+
+
+def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner_options: dict, quick: bool) -> dict:
+    import oed
+    from oed.design import optimize
+
+    path = cell_path(setup, actuators)
+    clock = time.perf_counter()
+    case = load(path, planner, planner_options, quick)
+    problem = oed.design_problem(case)
+    chosen = oed.build_planner(case)
+    result = optimize(problem, chosen)
+    wall_design = time.perf_counter() - clock
+    folder = out / path.stem
+    folder.mkdir(parents=True, exist_ok=True)
+    result.save(folder)
+    oed.plot_result(problem, result, folder / "design.png", title=case.title)
+    plan = result.plan
+    spread = result.info.get("spread", {})
+    info = plan.info
+    return {
+        "cell": path.stem, "setup": setup, "actuators": actuators,
+        "planner": case.design.get("planner", {}).get("name", "pyomo_modal"),
+        "psi_hifi": plan.value_hifi, "paper": PAPER[setup][actuators - 1],
+        "status": plan.status, "optimal": plan.optimal,
+        "projected_gradient_norm": info.get("projected_gradient_norm"),
+        "relative_gradient": info.get("reduced_space", {}).get("relative_gradient"),
+        "reduced_model": info.get("reduced_model"),
+        "spread": spread, "wall_seconds": wall_design, "pde_solves": problem.stats["pde_solves"],
+        "timings": {k: round(v, 3) for k, v in result.timings.items()},
+        "starts": [{"psi_hifi": r["criterion_hifi"], "status": r["status"]} for r in result.starts],
+        "constraints": info.get("constraints"),
+    }
+
+
+def unit_seconds(quick: bool) -> float:
+    """One PDE + sensitivities solve with one actuator on a cell's grid, best of 3."""
+    import oed
+
+    case = load(cell_path(1, 1), None, {}, quick)
+    best = math.inf
+    for _ in range(3):
+        clock = time.perf_counter()
+        case.solve()
+        best = min(best, time.perf_counter() - clock)
+    return best
+
+
+def comparisons(rows: list[dict]) -> dict:
+    """Differences between cells and rankings, ours against the paper's (scale-free, see the module docstring)."""
+    ours = {(r["setup"], r["actuators"]): r["psi_hifi"] for r in rows}
+    out = {"actuator_steps": [], "setup_offsets": [], "monotone": {}, "ranking": {}}
+    for s in SETUPS:
+        if all((s, a) in ours for a in ACTUATORS):
+            values = [ours[s, a] for a in ACTUATORS]
+            out["monotone"][s] = bool(values[1] < values[0] and values[2] < values[1])
+            for a in (2, 3):
+                out["actuator_steps"].append({"setup": s, "step": f"{a} - {a - 1}", "ours": ours[s, a] - ours[s, a - 1],
+                                              "paper": PAPER[s][a - 1] - PAPER[s][a - 2]})
+    for a in ACTUATORS:
+        present = [s for s in SETUPS if (s, a) in ours]
+        if 1 in present:
+            for s in present:
+                if s != 1:
+                    out["setup_offsets"].append({"actuators": a, "setup": f"{s} - 1", "ours": ours[s, a] - ours[1, a],
+                                                 "paper": PAPER[s][a - 1] - PAPER[1][a - 1]})
+        if len(present) > 1:
+            ranked_ours = sorted(present, key=lambda s: ours[s, a])
+            ranked_paper = sorted(present, key=lambda s: PAPER[s][a - 1])
+            out["ranking"][a] = {"ours": ranked_ours, "paper": ranked_paper, "agree": ranked_ours == ranked_paper}
+    return out
+
+
+def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
+    by = {(r["setup"], r["actuators"]): r for r in rows}
+    lines = [f"# Table 1, reproduced ({meta['planner']})", "",
+             f"`{meta['command']}` on {meta['date']} ({meta['machine']}); one PDE + sensitivities solve = "
+             f"{meta['unit_seconds']:.3f} s; total wall {meta['total_seconds']:.0f} s.", "",
+             "Psi_D at high fidelity (the paper's value in brackets; its FIM is scaled differently, so compare "
+             "differences):", "",
+             "| actuators | " + " | ".join(f"case {s}" for s in SETUPS) + " |",
+             "|---|" + "---|" * len(SETUPS)]
+    for a in ACTUATORS:
+        cells = []
+        for s in SETUPS:
+            r = by.get((s, a))
+            cells.append("-" if r is None else f"{r['psi_hifi']:.4f} ({PAPER[s][a - 1]:g})")
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines += ["", "Scale-free: Psi(k actuators) - Psi(k - 1) per setup, ours and the paper's:", "",
+              "| setup | step | ours | paper |", "|---|---|---|---|"]
+    lines += [f"| {d['setup']} | {d['step']} | {d['ours']:.3f} | {d['paper']:.3f} |" for d in comp["actuator_steps"]]
+    lines += ["", "Psi(setup k) - Psi(setup 1) at the same number of actuators:", "",
+              "| actuators | setups | ours | paper |", "|---|---|---|---|"]
+    lines += [f"| {d['actuators']} | {d['setup']} | {d['ours']:.3f} | {d['paper']:.3f} |" for d in comp["setup_offsets"]]
+    lines += ["", "Ranking of the setups (best first) per number of actuators:", ""]
+    for a, rk in comp["ranking"].items():
+        lines.append(f"- {a} actuator(s): ours {rk['ours']}, paper {rk['paper']} ({'same' if rk['agree'] else 'differs'})")
+    lines += ["", "Psi decreases with every added actuator: "
+              + ", ".join(f"setup {s}: {'yes' if v else 'NO'}" for s, v in comp["monotone"].items()), "",
+              "Per cell: status, projected-gradient norm (relative to |grad Psi|), distinct local optima among the "
+              "optimal starts, wall time and its split:", "",
+              "| cell | status | pgn (rel.) | optima / starts | reduced model: NLP g error, FIM error | wall s | x PDE | "
+              "stages [s] |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        sp = r["spread"]
+        rm = r.get("reduced_model") or {}
+        model = (f"{rm.get('nlp_g_error', float('nan')):.1e}, {rm.get('fim_error', float('nan')):.1e}"
+                 if rm else "-")
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["timings"].items() if v >= 0.05 and not k.startswith("setup."))
+        pgn = r["projected_gradient_norm"]
+        rel = r["relative_gradient"]
+        lines.append(f"| {r['cell']} | {r['status']} | {pgn:.1e} ({rel:.1e}) | {sp.get('distinct_optima', '?')} / "
+                     f"{sp.get('optimal_starts', '?')} | {model} | {r['wall_seconds']:.1f} | "
+                     f"{r['wall_seconds'] / meta['unit_seconds']:.0f} | {stages} |"
+                     if pgn is not None else f"| {r['cell']} | {r['status']} | - | - | {model} | "
+                     f"{r['wall_seconds']:.1f} | | {stages} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--planner", default=None, help="override the case files' planner")
+    parser.add_argument("--option", action="append", default=[], help="planner option key=value (JSON value)")
+    parser.add_argument("--cells", default="", help="e.g. 1x1,3x2 (setup x actuators); default all 15")
+    parser.add_argument("--quick", action="store_true", help="coarse grid and one start: seconds, for the test")
+    parser.add_argument("-o", "--output", default=str(ROOT / "results" / "table1"))
+    args = parser.parse_args(argv)
+    logging.getLogger("oed").setLevel(logging.WARNING)
+    options = {}
+    for item in args.option:
+        key, _, value = item.partition("=")
+        options[key] = json.loads(value)
+    cells = [(s, a) for s in SETUPS for a in ACTUATORS]
+    if args.cells:
+        cells = [tuple(int(v) for v in c.split("x")) for c in args.cells.split(",")]
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    unit = unit_seconds(args.quick)
+    total = time.perf_counter()
+    rows = []
+    for s, a in cells:
+        row = run_cell(s, a, out, args.planner, options, args.quick)
+        rows.append(row)
+        print(f"{row['cell']:<12} {row['planner']:<14} Psi_D {row['psi_hifi']:9.4f} (paper {row['paper']:g})  "
+              f"pgn {row['projected_gradient_norm'] if row['projected_gradient_norm'] is None else format(row['projected_gradient_norm'], '.1e')}  "
+              f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s", flush=True)
+    meta = {"command": "python benchmarks/bench_table1.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "date": time.strftime("%Y-%m-%d %H:%M"), "unit_seconds": unit, "total_seconds": time.perf_counter() - total,
+            "machine": f"{platform.machine()}, Python {platform.python_version()}",
+            "planner": args.planner or "the case files' planner"}
+    comp = comparisons(rows)
+    (out / "table.json").write_text(json.dumps({"meta": meta, "cells": rows, "comparisons": comp}, indent=1,
+                                               default=float))
+    (out / "table.md").write_text(markdown(rows, comp, meta))
+    print(f"total {meta['total_seconds']:.0f} s; wrote {out / 'table.md'} and {out / 'table.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
