@@ -136,6 +136,17 @@ def comparisons(rows: list[dict]) -> dict:
     return out
 
 
+def stage_split(timings: dict, wall: float) -> dict:
+    """The wall time of a cell by stage: the planner's own timings (setup = the NLP build; polish_* = the
+    reduced-space polish; pde, adjoint = the PDE and adjoint solves of a reduced-space planner), without the
+    driver's summary `pde` (all PDE time, already inside the stages) and the setup's sub-items; other = the rest
+    (the high-fidelity re-check's bookkeeping, saving, plotting)."""
+    summary = "polish_pde" in timings or "ipopt" in timings  # a polished plan: `pde` repeats polish_pde
+    parts = {k: v for k, v in timings.items() if not k.startswith("setup.") and not (k == "pde" and summary)}
+    parts["other"] = max(wall - sum(parts.values()), 0.0)
+    return parts
+
+
 def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     by = {(r["setup"], r["actuators"]): r for r in rows}
     lines = [f"# Table 1, reproduced ({meta['planner']})", "",
@@ -171,7 +182,7 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
         rm = r.get("reduced_model") or {}
         model = (f"{rm.get('nlp_g_error', float('nan')):.1e}, {rm.get('fim_error', float('nan')):.1e}"
                  if rm else "-")
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["timings"].items() if v >= 0.05 and not k.startswith("setup."))
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in stage_split(r["timings"], r["wall_seconds"]).items() if v >= 0.05)
         pgn = r["projected_gradient_norm"]
         rel = r["relative_gradient"]
         lines.append(f"| {r['cell']} | {r['status']} | {pgn:.1e} ({rel:.1e}) | {sp.get('distinct_optima', '?')} / "
@@ -179,6 +190,12 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
                      f"{r['wall_seconds'] / meta['unit_seconds']:.0f} | {stages} |"
                      if pgn is not None else f"| {r['cell']} | {r['status']} | - | - | {model} | "
                      f"{r['wall_seconds']:.1f} | | {stages} |")
+    totals: dict = {}
+    for r in rows:
+        for k, v in stage_split(r["timings"], r["wall_seconds"]).items():
+            totals[k] = totals.get(k, 0.0) + v
+    lines += ["", f"All {len(rows)} cells: {sum(r['wall_seconds'] for r in rows):.0f} s of design, by stage: "
+              + ", ".join(f"{k} {v:.0f} s" for k, v in sorted(totals.items(), key=lambda kv: -kv[1])) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -189,7 +206,12 @@ def main(argv=None) -> int:
     parser.add_argument("--cells", default="", help="e.g. 1x1,3x2 (setup x actuators); default all 15")
     parser.add_argument("--quick", action="store_true", help="coarse grid and one start: seconds, for the test")
     parser.add_argument("-o", "--output", default=str(ROOT / "results" / "table1"))
+    parser.add_argument("--render", action="store_true", help="only rewrite OUT/table.md from OUT/table.json")
     args = parser.parse_args(argv)
+    if args.render:
+        data = json.loads((Path(args.output) / "table.json").read_text())
+        (Path(args.output) / "table.md").write_text(markdown(data["cells"], comparisons(data["cells"]), data["meta"]))
+        return 0
     logging.getLogger("oed").setLevel(logging.WARNING)
     options = {}
     for item in args.option:

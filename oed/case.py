@@ -163,6 +163,7 @@ DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep
                "transcription", "planner", "optimize", "actuators", "window"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
+DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
 
 
 @dataclass
@@ -266,9 +267,10 @@ def planner_table(case: Case) -> tuple[str, dict]:
 
 
 def planner_from_case(case: Case, registry):
-    """The planner named in [design.planner] (default pyomo_dae), built with its options."""
+    """The planner named in [design.planner] (default pyomo_dae; pyomo_modal when actuators are designed)."""
     where, options = planner_table(case)
-    name = options.pop("name", DEFAULT_PLANNER)
+    designs_actuators = "actuators" in (case.design.get("optimize") or [])
+    name = options.pop("name", DEFAULT_ACTUATOR_PLANNER if designs_actuators else DEFAULT_PLANNER)
     try:
         return registry.create("planners", name, where, options, registry)
     except InputError as exc:  # planners name their options design.planner.*; say it as the case does

@@ -187,6 +187,27 @@ def default_guesses(problem: DesignProblem, count: int, seed: int = 0, window: W
     return guesses
 
 
+def with_stacked_actuators(problem: DesignProblem, guesses: list[Guess]) -> list[Guess]:
+    """The last guess with every free designed actuator on the first one's path (when there are two or more).
+
+    The field is linear in the source, so k actuators on one path act as one of k times the amplitude:
+    M = k^2 M_1 and Psi_D = Psi_D(1 actuator) - 3 log k^2 (section 6.2's setting). A multi-start that
+    begins once from such a stacked point keeps that option in reach. Not with a minimum distance between
+    actuators, which forbids it.
+    """
+    vehicles = problem.designed
+    stack = [j for j, v in enumerate(vehicles) if v.role == "actuator" and not v.fixed_start]
+    if len(stack) < 2 or len(guesses) < 2 or problem.distances.actuators > 0:
+        return guesses
+    if len({(vehicles[j].dynamics.state_names, vehicles[j].region) for j in stack}) > 1:
+        return guesses
+    last = guesses[-1]
+    states, controls = list(last.states), list(last.controls)
+    for j in stack[1:]:
+        states[j], controls[j] = states[stack[0]].copy(), controls[stack[0]].copy()
+    return guesses[:-1] + [Guess(last.times, tuple(states), tuple(controls))]
+
+
 def resample(guess, times: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """A guess's (or plan's) states and controls at other times: states linear, controls from the interval
     that contains each time (held constant beyond the guess's span)."""

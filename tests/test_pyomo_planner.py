@@ -270,10 +270,11 @@ def test_keep_out_disc_is_avoided(solution, d_design):
 
 
 def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solution):
-    # 3 sensors 1.3 apart pass the area bound but cannot fit in the unit square (at most 1.035)
+    # 3 sensors 1.3 apart pass the area bound but cannot fit in the unit square (at most sqrt(6) - sqrt(2) =
+    # 1.035): refused when the problem is built (oed/packing.py), before the solver is asked
     with pytest.raises(InputError) as info:
         optimize(problem(solution, fixed_start=False, min_distance=1.3))
-    assert info.value.field == "design.min_distance" and "no admissible trajectories" in info.value.message
+    assert info.value.field == "design.min_distance" and "at most 1.035 apart" in info.value.message
 
 
 @pytest.mark.skipif(shutil.which("ipopt") is not None, reason="an ipopt executable is on the PATH")

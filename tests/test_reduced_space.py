@@ -248,3 +248,19 @@ def test_ipopt_and_slsqp_reach_the_same_optimum(coarse_model):
     assert by_ipopt.optimal, by_ipopt.status
     assert by_ipopt.value_hifi == pytest.approx(by_slsqp.value_hifi, abs=1e-5)
     assert by_ipopt.info["projected_gradient_norm"] <= 1e-3 * by_ipopt.info["reduced_space"]["gradient_norm"]
+
+
+def test_the_last_start_stacks_the_actuators():
+    from oed.planner import with_stacked_actuators
+
+    model = Diffusion2D(forcing="none", nx=8, nt=8)
+    problem = actuator_problem(model, [[0.2, 0.8]], 3)
+    guesses = with_stacked_actuators(problem, default_guesses(problem, 3, seed=4))
+    last = guesses[-1]
+    for j in (1, 2):
+        np.testing.assert_array_equal(last.states[j], last.states[0])
+    assert np.ptp([g.states[0][0] for g in guesses[:2]], axis=0).max() > 0  # the others are left as they were
+    assert not np.array_equal(guesses[0].states[1], guesses[0].states[0])
+    separated = actuator_problem(model, [[0.2, 0.8]], 3, min_distance=0.1)
+    kept = with_stacked_actuators(separated, default_guesses(separated, 3, seed=4))
+    assert not np.array_equal(kept[-1].states[1], kept[-1].states[0])  # a minimum distance forbids stacking

@@ -35,7 +35,7 @@ from oed.errors import InputError, SolverError
 from oed.fim import fisher_information
 from oed.geometry import Path, Window
 from oed.gradients import criterion_gradient
-from oed.planner import Guess, Plan, Planner, default_guesses
+from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories
 from oed.validate import build_options
 from oed_adjoint.feasible import FeasibleSet, check_vehicles
@@ -174,7 +174,9 @@ class ReducedSpacePlanner(Planner):
         self.problem = problem
 
     def initial_guesses(self) -> list:
-        return default_guesses(self.problem, self.options.starts, self.options.seed)
+        """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""
+        return with_stacked_actuators(self.problem, default_guesses(self.problem, self.options.starts,
+                                                                    self.options.seed))
 
     # -- one plan ----------------------------------------------------------------
 

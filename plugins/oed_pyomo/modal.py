@@ -54,7 +54,7 @@ from oed.errors import InputError, SolverError
 from oed.fim import lower_triangle_indices, smat, svec
 from oed.geometry import Box, Path, Window
 from oed.model import FieldValues
-from oed.planner import Guess, Plan, Planner, default_guesses, resample
+from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators, resample
 from oed.problem import DesignProblem, Trajectories
 from oed.validate import build_options
 from oed_pyomo.planner import SCHEMES, PyomoDaePlanner
@@ -174,7 +174,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
         self.best_polished = math.inf
 
     def initial_guesses(self) -> list:
-        return default_guesses(self.problem, self.options.starts, self.options.seed)
+        """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""
+        return with_stacked_actuators(self.problem, default_guesses(self.problem, self.options.starts,
+                                                                    self.options.seed))
 
     # -- checks ------------------------------------------------------------------
 
