@@ -264,3 +264,20 @@ def test_the_last_start_stacks_the_actuators():
     separated = actuator_problem(model, [[0.2, 0.8]], 3, min_distance=0.1)
     kept = with_stacked_actuators(separated, default_guesses(separated, 3, seed=4))
     assert not np.array_equal(kept[-1].states[1], kept[-1].states[0])  # a minimum distance forbids stacking
+
+
+def test_role_problem_freezes_the_other_role_on_the_given_paths():
+    from oed_adjoint.alternation import role_problem
+
+    model = Diffusion2D(forcing="none", nx=8, nt=8)
+    problem = actuator_problem(model, [[0.2, 0.2], [0.2, 0.8]], 1, designed_sensors=True)
+    moved = Path.waypoints([[0.3, 0.3], [0.8, 0.6]], 0, 1)
+    sensors_only = role_problem(problem, "sensor", {"a1": moved})
+    assert [v.role for v in sensors_only.designed] == ["sensor", "sensor"]
+    _, actuators = sensors_only.fleet_along(None)
+    np.testing.assert_array_equal(actuators[0].path.points, moved.points)  # the source moves along them
+    s_path = Path.static([0.6, 0.6])
+    actuators_only = role_problem(problem, "actuator", {"s1": s_path, "s2": s_path})
+    sensors, _ = actuators_only.fleet_along(None)
+    assert [v.role for v in actuators_only.designed] == ["actuator"]
+    np.testing.assert_array_equal(sensors[0].path.points, s_path.points)

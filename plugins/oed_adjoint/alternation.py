@@ -23,8 +23,12 @@ from oed.problem import DesignProblem, Vehicle
 
 def role_problem(problem: DesignProblem, role: str, paths: dict[str, Path]) -> DesignProblem:
     """`problem` with only `role` designed; the other designed vehicles follow `paths` (by name)."""
-    vehicles = [v if not v.designed or v.role == role else replace(v, path=paths[v.name], dynamics=None, region=None)
-                for v in problem.vehicles]
+    def frozen(v: Vehicle) -> Vehicle:
+        path = paths[v.name]
+        source = v.actuator.moved(path) if v.actuator is not None else None  # a given actuator drives its input
+        return replace(v, path=path, actuator=source, dynamics=None, region=None)
+
+    vehicles = [v if not v.designed or v.role == role else frozen(v) for v in problem.vehicles]
     return DesignProblem(problem.model, vehicles, problem.criterion, theta=problem.theta, window=problem.window,
                          criteria=problem.criteria, prior_fim=problem.prior_fim, keep_out=problem.keep_out,
                          distances=problem.distances)
