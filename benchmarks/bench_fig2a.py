@@ -3,25 +3,26 @@
     python benchmarks/bench_fig2a.py [--quick] [--starts N] [--nfe N --ncp N] [--repeats N] [--runs N] [--no-scaling]
 
 What `oed run cases/fig2a.toml` does, without the plot and the files:
-`oed.case.load_case`, `oed.design.optimizer_from_case(case, progress=False)`,
-`oed.design.problem_from_case(case)` (which solves the PDE and its 3
-sensitivities) and `optimizer.optimize(problem)` (multi-start; the best start
-by its high-fidelity criterion is returned).
+`oed.load_case`, `oed.design_problem(case)`, `oed.build_planner(case)` and
+`oed.optimize(problem, planner)`: the planner's setup (PDE solve, surrogate
+degree and rank, NLP written and differentiated once), then a plan from each
+start (refit, Ipopt, high-fidelity re-check); the best start by its
+high-fidelity criterion is returned.
 
 The unit of cost is one PDE + sensitivities solve, `case.solve()`, best of
 --repeats (default 3), measured in the same process before the run. The
 run's wall time is printed in seconds and as a multiple of that unit.
 
-Time split: "PDE" is this script's clock around `problem_from_case` (the PDE
-solve, including the operator assembly of a freshly loaded case); the other
-stages are `design.timings` from the transcription:
-  surrogate_fit  Chebyshev fits to tolerance: degrees, then ranks tried, each checked on a 37x37 grid per time
-  model_build    pyomo.dae discretization, constraints with the surrogate's expressions, guesses
-  nl_write       Pyomo's NL writer (once per run; later starts only change values)
-  casadi_build   NlpBuilder.import_nl + nlpsol('ipopt', expand=True): MX -> SX, derivatives (once per run)
+Time split (the result's timings):
+  PDE            PDE + sensitivity solves (once: the problem caches the solution per theta)
+  surrogate_fit  setup: Chebyshev fits to tolerance (degrees, then ranks, each checked on a 37x37 grid per time);
+                 then one refit at fixed degree and rank per start
+  model_build    setup: pyomo.dae discretization, parameters, constraints; then guesses and parameter values per start
+  nl_write       Pyomo's NL writer (once per run)
+  casadi_build   NlpBuilder.import_nl + nlpsol('ipopt', expand=True) with the parameters in p (once per run)
   ipopt          Ipopt's iterations, summed over the starts
   hifi_check     the FIM of the optimized trajectories from the high-fidelity solution, every start
-  other          wall - everything above (case loading, Design assembly, ...)
+  other          wall - everything above (case loading, plan assembly, ...)
 Imports of pyomo, pyomo.dae and casadi happen before the clock starts and are
 printed separately; a cold `oed run` pays them too.
 
@@ -48,37 +49,51 @@ from pathlib import Path
 
 import numpy as np
 
-from oed.case import load_case
-from oed.design import optimizer_from_case, problem_from_case
+import oed
 from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig2a.toml"
 STAGES = ("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "hifi_check")
 
 
-def load(path: Path, **transcription):
-    """The case with [design.transcription] options overridden in memory (the file is not touched)."""
-    case = load_case(path)
-    table = dict(case.design.get("transcription", {}))
-    table.update({k: v for k, v in transcription.items() if v is not None})
-    case.design["transcription"] = table
+def load(path: Path, **planner):
+    """The case with [design.planner] options overridden in memory (the file is not touched)."""
+    case = oed.load_case(path)
+    key = "transcription" if "transcription" in case.design else "planner"
+    table = dict(case.design.get(key, {}))
+    table.update({k: v for k, v in planner.items() if v is not None})
+    case.design[key] = table
     return case
 
 
-def one_run(path: Path, solution=None, **transcription):
-    """(design, seconds per stage incl. 'PDE' and 'other', wall seconds) of one end-to-end run."""
+class Design:
+    """The best plan with the run's report, under the names this script prints."""
+
+    def __init__(self, result):
+        plan = result.plan
+        self.criterion, self.iterations, self.starts = plan.criterion, plan.iterations, result.starts
+        self.positions, self.fim_hifi = plan.positions, plan.fim_hifi
+        self.criteria_nlp, self.criteria_hifi = plan.criteria_model, plan.criteria_hifi
+        self.info = {**plan.info, **result.info}
+
+
+def one_run(path: Path, solution=None, **planner):
+    """(design, seconds per stage incl. 'PDE' and 'other', wall seconds, solution) of one end-to-end run."""
     gc.collect()
     start = time.perf_counter()
-    case = load(path, **transcription)
-    optimizer = optimizer_from_case(case, progress=False)
-    clock = time.perf_counter()
-    problem = problem_from_case(case, solution=solution)
-    pde = time.perf_counter() - clock
-    design = optimizer.optimize(problem)
+    case = load(path, **planner)
+    problem = oed.design_problem(case)
+    if solution is not None:
+        problem.remember(solution)
+    result = oed.optimize(problem, oed.build_planner(case))
     wall = time.perf_counter() - start
-    split = {"PDE": pde, **{k: design.timings.get(k, 0.0) for k in STAGES}}
+    t = result.timings
+    split = {"PDE": problem.stats["pde_seconds"],
+             **{k: t.get(k, 0.0) + t.get(f"setup.{k}", 0.0) for k in STAGES}}
     split["other"] = wall - sum(split.values())
-    return design, split, wall, problem.solution
+    for r in result.starts:
+        r["ipopt_seconds"] = r.get("solver_seconds", 0.0)
+    return Design(result), split, wall, problem.solve()
 
 
 def expression_size(design, n_sensors: int, n_params: int) -> tuple[int, int, int]:
@@ -126,13 +141,13 @@ def main(argv=None) -> int:
     clock = time.perf_counter()
     import pyomo.dae  # noqa: F401
     import pyomo.environ  # noqa: F401
-    from oed_pyomo import nlsolve, transcription  # noqa: F401
+    from oed_pyomo import nlsolve, planner  # noqa: F401
     imports = time.perf_counter() - clock
 
     case = load(args.case, nfe=nfe, ncp=ncp, starts=args.starts)
-    opts = optimizer_from_case(case, progress=False).options
+    opts = oed.build_planner(case).options
     print(f"# case: {args.case.name}: {case.title}")
-    print(f"# grid nx={getattr(case.model, 'nx', '?')}, nt={getattr(case.model, 'nt', '?')}; transcription nfe={opts.nfe}, ncp={opts.ncp} "
+    print(f"# grid nx={getattr(case.model, 'nx', '?')}, nt={getattr(case.model, 'nt', '?')}; planner nfe={opts.nfe}, ncp={opts.ncp} "
           f"({opts.scheme}), starts={opts.starts}, surrogate tolerance {opts.surrogate_tolerance:g}, "
           f"solver {opts.solver}, tol {opts.tol:g}")
 

@@ -110,8 +110,8 @@ class PyomoDaePlanner(Planner):
         self.model, self.tau = model, tau
 
         # degree and rank from the first plan's setting; later plans refit at these
+        solution = problem.solve(problem.theta)  # (the PDE's time is the problem's, not the surrogate's)
         clock = time.perf_counter()
-        solution = problem.solve(problem.theta)
         times = problem.window.t0 + problem.window.duration * tau
         degrees = {"degrees": (opts.degree,)} if opts.degree else {}
         if opts.degree and opts.rank:
