@@ -1,4 +1,4 @@
-"""The `oed` command line: plugins, evaluate, plot, run."""
+"""The `oed` command line: plugins, evaluate, plot, run, study."""
 
 from __future__ import annotations
 
@@ -171,6 +171,12 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from oed.study import main as study_main
+
+    return study_main(args)
+
+
 def _print_info(key: str, value) -> None:
     """A plugin's extra report, one line per table; lists inside tables are left to design.json."""
     if not isinstance(value, dict):
@@ -210,6 +216,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
+    from oed.study import add_arguments as add_study_arguments
+
+    add_study_arguments(p)
+    p.set_defaults(func=cmd_study)
     return parser
 
 
