@@ -25,6 +25,7 @@ import hashlib
 import io
 import itertools
 import json
+import logging
 import math
 import os
 import re
@@ -494,10 +495,10 @@ def execute_task(task: Task) -> dict:
 
     The case is written to a temporary folder and the command runs in-process
     through `oed.cli.main` with --json (its stdout captured). Returns
-    ``{"id", "digest", "ok", "exit_code", "summary", "error", "seconds", "files", "worker"}``:
+    ``{"id", "digest", "ok", "exit_code", "summary", "error", "seconds", "cpu_seconds", "files", "worker"}``:
     the printed JSON (None if it failed), the error's one line (None if ok), the
-    wall time, the bytes of the command's result files, and host:pid of the
-    process that ran it.
+    wall and CPU time (CPU well below wall: the core was shared), the bytes of
+    the command's result files, and host:pid of the process that ran it.
     """
     from oed import cli
 
@@ -508,7 +509,7 @@ def execute_task(task: Task) -> dict:
         out = Path(tmp) / "out"
         stdout, stderr = io.StringIO(), io.StringIO()
         error = None
-        clock = time.perf_counter()
+        clock, cpu = time.perf_counter(), time.process_time()
         try:
             with redirect_stdout(stdout), redirect_stderr(stderr):
                 code = cli.main(command.argv(str(case_file), str(out)))
@@ -516,7 +517,7 @@ def execute_task(task: Task) -> dict:
             code = exc.code if isinstance(exc.code, int) else 2
         except Exception as exc:  # a bug in a command fails its task, not the worker
             code, error = -1, f"{type(exc).__name__}: {exc}"
-        seconds = time.perf_counter() - clock
+        seconds, cpu_seconds = time.perf_counter() - clock, time.process_time() - cpu
         summary = None
         if code == 0:
             try:
@@ -532,8 +533,8 @@ def execute_task(task: Task) -> dict:
             error = f"the command wrote no {', '.join(missing)}"
         ok = summary is not None and error is None
         return {"id": task.id, "digest": task.digest, "ok": ok, "exit_code": code, "summary": summary if ok else None,
-                "error": None if ok else " ".join(str(error).split()), "seconds": seconds, "files": files,
-                "worker": f"{socket.gethostname()}:{os.getpid()}"}
+                "error": None if ok else " ".join(str(error).split()), "seconds": seconds, "cpu_seconds": cpu_seconds,
+                "files": files, "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 # -- results on the client -----------------------------------------------------------------------
@@ -611,7 +612,8 @@ def store_result(out: Path, task: Task, result: dict) -> dict:
     files = {SUMMARY_FILE: _dumps(summary, indent=1).encode(), **result["files"]}
     for name, data in files.items():
         write_atomic(folder / name, data)
-    marker = {"digest": task.digest, "seconds": result["seconds"], "worker": result.get("worker"),
+    marker = {"digest": task.digest, "seconds": result["seconds"], "cpu_seconds": result.get("cpu_seconds"),
+              "worker": result.get("worker"),
               "files": {n: len(d) for n, d in files.items()}}
     write_atomic(folder / MARKER_FILE, _dumps(marker, indent=1))
     return _row(task, folder, summary, result["seconds"])
@@ -662,9 +664,28 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
             yield client
         return
     n = workers or default_workers()
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                      env=dict(WORKER_ENV)) as cluster, Client(cluster) as client:
+    with _workers_ignore_ctrl_c():
+        # logs at ERROR: a task cancelled on Ctrl-C is no warning; failures are reported per task
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                               env=dict(WORKER_ENV), silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as client:
         yield client
+
+
+@contextmanager
+def _workers_ignore_ctrl_c() -> Iterator[None]:
+    """Worker processes started inside inherit SIGINT ignored: Ctrl-C on a terminal reaches the whole
+    process group, and only this process should answer it (keep what finished, close the cluster)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @dataclass
