@@ -101,6 +101,7 @@ SUMMARY_FILE = "summary.json"  # the command's printed JSON
 CASE_FILE = "case.toml"  # the task as a case file of its own
 MARKER_FILE = "complete.json"  # written last: the task's digest and the sizes of its files
 ERROR_FILE = "error.txt"
+RANGE_KEYS = {"start", "stop", "num", "step"}
 
 
 @dataclass
@@ -191,7 +192,7 @@ def load_study(path: str | Path) -> Study:
     sweep = data.get("sweep", {})
     if not isinstance(sweep, dict):
         raise InputError("sweep", 'must be a table of "dotted.name" = [values]')
-    axes = [Axis(name, _axis_values(name, spec)) for name, spec in sweep.items()]
+    axes = [Axis(name, _axis_values(name, spec)) for name, spec in _flatten(sweep)]
     for axis in axes:
         parse_name(axis.name, _sweep_field(axis.name))
     if combine == "zip" and len({len(a.values) for a in axes}) > 1:
@@ -205,6 +206,16 @@ def load_study(path: str | Path) -> Study:
                                  f'got {plot!r}')
     return Study(name=name, title=title, path=path, bases=bases, command=command, combine=combine, axes=axes,
                  plot=plot)
+
+
+def _flatten(sweep: dict, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """Axes as (dotted name, spec): an unquoted design.vehicle.max_speed = [...] is a nested table in TOML."""
+    for key, spec in sweep.items():
+        name = f"{prefix}.{key}" if prefix else key
+        if isinstance(spec, dict) and not set(spec) & RANGE_KEYS:
+            yield from _flatten(spec, name)
+        else:
+            yield name, spec
 
 
 def _string(value, where: str) -> str:
@@ -433,10 +444,11 @@ def expand(study: Study) -> list[Task]:
     else:
         sweep = list(itertools.product(*(a.values for a in study.axes)))
     combos = [(base, values) for base in study.bases for values in sweep]
-    keys = [(base, json.dumps(values, sort_keys=True)) for base, values in combos]
-    for i, key in enumerate(keys):
-        if keys.index(key) != i:
-            raise InputError("sweep", f"tasks {keys.index(key)} and {i} have the same values {dict(zip(names, combos[i][1]))}; "
+    first: dict[str, int] = {}
+    for i, (base, values) in enumerate(combos):
+        j = first.setdefault(json.dumps([base, values], sort_keys=True), i)
+        if j != i:
+            raise InputError("sweep", f"tasks {j} and {i} have the same values {dict(zip(names, values))}; "
                                       "give each value once")
     ids = _task_ids(study, combos)
     tasks = []
@@ -759,13 +771,16 @@ def _run_tasks(client, tasks: list[Task], out: Path, rows: dict, bar) -> None:
     futures = {client.submit(execute_task, task, key=f"oed-{task.id}-{uuid.uuid4().hex[:8]}", pure=False): task
                for task in tasks}
     done = failed = 0
-    threads, asked = 1, -math.inf
+    threads, asked, waiting = 0, -math.inf, False
     remaining = len(futures)
     finished = as_completed(futures)
     try:
         while remaining:
             if time.monotonic() - asked > 1.0:  # workers may come and go on a shared cluster
-                threads, asked = max(1, sum(client.nthreads().values())), time.monotonic()
+                threads, asked = sum(client.nthreads().values()), time.monotonic()
+                if threads == 0 and not waiting and bar:
+                    bar.message("no Dask workers yet: the tasks wait for workers to join the scheduler")
+                waiting = threads == 0
             if bar:
                 bar.update(done=done, failed=failed, running=min(remaining, threads))
             batch = finished.next_batch(block=False)
@@ -826,6 +841,15 @@ def _cell(value) -> str:
     return _label(value)
 
 
+def _csv_cell(value) -> str:
+    """Full precision: the CSV is for further work."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return ""
+    if isinstance(value, (list, dict)):
+        return json.dumps(value, separators=(",", ":"))
+    return str(value) if not isinstance(value, bool) else _label(value)
+
+
 def criterion_value(row: dict) -> float:
     """The row's own criterion at high fidelity; NaN where it failed or M is singular."""
     value = row["criteria_hifi"].get(row["criterion"])
@@ -850,9 +874,10 @@ def write_table(study: Study, rows: list[dict], out: Path) -> list[Path]:
     writer.writerow(["task", *axes, "status", "criterion", "value_hifi", *[f"{c}_hifi" for c in criteria],
                      "seconds", "results", "error"])
     for row in rows:
-        writer.writerow([row["task"], *[_cell(row["values"].get(a)) for a in axes], row["status"], row["criterion"],
-                         _cell(criterion_value(row)), *[_cell(row["criteria_hifi"].get(c)) for c in criteria],
-                         f"{row['seconds']:.3f}", row["results"], row.get("error", "")])
+        writer.writerow([row["task"], *[_csv_cell(row["values"].get(a)) for a in axes], row["status"],
+                         row["criterion"], _csv_cell(criterion_value(row)),
+                         *[_csv_cell(row["criteria_hifi"].get(c)) for c in criteria], row["seconds"], row["results"],
+                         row.get("error", "")])
     write_atomic(paths[1], buffer.getvalue())
     write_atomic(paths[2], markdown_table(study, rows, axes, out))
     return paths

@@ -160,6 +160,13 @@ combine = "zip"
     validate_tasks(tasks)
 
 
+def test_unquoted_dotted_names_are_axes_too(tmp_path):
+    # in TOML an unquoted dotted key is a nested table: design = {vehicle = {max_speed = [...]}}
+    study = load_study(write(tmp_path, 'base = "base.toml"\n[sweep]\ndesign.vehicle.max_speed = [0.5, 0.6]\n'
+                                       'grid.nt = {start = 10, stop = 12, step = 2}\n'))
+    assert [(a.name, a.values) for a in study.axes] == [("design.vehicle.max_speed", [0.5, 0.6]), ("grid.nt", [10, 12])]
+
+
 def test_zip_of_unequal_axes_is_refused(tmp_path, capsys):
     path = write(tmp_path, 'base = "base.toml"\ncombine = "zip"\n[sweep]\n"model.nx" = [8, 10]\n"model.nt" = [8]\n')
     check_exit_2(capsys, path, "combine", "model.nx 2", "model.nt 1")
@@ -352,7 +359,7 @@ def test_study_on_the_cluster_writes_results_and_table(tmp_path, client):
     assert document["rows"] == strict_json(json.dumps(rows))
     with open(out / "study.csv") as handle:
         table = list(csv.DictReader(handle))
-    assert len(table) == 9 and float(table[0]["D_hifi"]) == pytest.approx(by[(0.5, 1)], rel=1e-5)
+    assert len(table) == 9 and float(table[0]["D_hifi"]) == by[(0.5, 1)]  # full precision
     assert table[0]["sensors[0].sigma"] == "0.5" and table[0]["len(sensors)"] == "1"
     markdown = (out / "study.md").read_text().splitlines()
     assert len(markdown) == 2 + 9 and "Psi_D (hifi)" in markdown[0]
