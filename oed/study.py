@@ -921,11 +921,11 @@ def plot_study(study: Study, rows: list[dict], out: Path) -> Path | None:
     x_pos = {_key(v): (float(v) if numeric else i) for i, v in enumerate(x_values)}
     groups = _values_in_order(rows, axes[1]) if len(axes) == 2 else [None]
 
-    def value_at(x, g) -> float:
-        for row in rows:
-            if _key(row["values"].get(x_name)) == _key(x) and (g is None or _key(row["values"].get(axes[1])) == _key(g)):
-                return criterion_value(row)
-        return math.nan
+    by_values = {(_key(r["values"].get(x_name)), _key(r["values"].get(axes[1])) if len(axes) == 2 else _key(None)):
+                 criterion_value(r) for r in rows}
+
+    def value_at(x, g) -> float:  # NaN: failed, or not run (an interrupted study)
+        return by_values.get((_key(x), _key(g)), math.nan)
 
     fig = Figure(figsize=(11, 4.5) if len(axes) == 2 else (6, 4.5), layout="constrained")
     ax = fig.add_subplot(1, 2 if len(axes) == 2 else 1, 1)
@@ -951,7 +951,7 @@ def plot_study(study: Study, rows: list[dict], out: Path) -> Path | None:
         finite = grid[np.isfinite(grid)]
         middle = (finite.min() + finite.max()) / 2 if finite.size else 0.0
         for (i, j), v in np.ndenumerate(grid):
-            heat.text(j, i, "failed" if not math.isfinite(v) else f"{v:.3g}", ha="center", va="center",
+            heat.text(j, i, "n/a" if not math.isfinite(v) else f"{v:.3g}", ha="center", va="center",
                       fontsize="small", color="white" if math.isfinite(v) and v > middle else "black")
         fig.colorbar(image, ax=heat, label=ylabel)
     fig.suptitle(study.title)

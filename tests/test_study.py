@@ -25,7 +25,6 @@ import numpy as np
 import pytest
 
 from oed.cli import main
-from oed.errors import InputError
 from oed.study import (WORKER_ENV, dask_client, execute_task, expand, load_study, run_study, toml_dumps,
                        validate_tasks)
 
@@ -249,8 +248,8 @@ def test_every_task_is_validated_before_any_runs(tmp_path, capsys):
 
 def test_run_tasks_get_the_checks_of_oed_run(tmp_path, capsys):
     # a fixed start outside the admissible region is refused by `oed run` before its solve
-    path = write(tmp_path, 'base = "base.toml"\n[sweep]\n"design.region" = [{lower = [0.3, 0.0], upper = [1.0, 1.0]}]\n',
-                 base=RUN_BASE)
+    region = '[{lower = [0.3, 0.0], upper = [1.0, 1.0]}]'
+    path = write(tmp_path, f'base = "base.toml"\n[sweep]\n"design.region" = {region}\n', base=RUN_BASE)
     check_exit_2(capsys, path, "task region=", "sensors[0]: start [0.1, 0.5] lies outside the admissible region")
 
 
@@ -289,6 +288,21 @@ def test_case_text_round_trips_every_published_case():
     tricky = {"title": 'quote " backslash \\ tab \t del \x7f', "weird key": {"x.y": [1, {"a": [1.5e-20, -0.0]}]},
               "arr": [{"k": 1, "sub": {"z": True}}, {"k": 2}], "empty": []}
     assert tomllib.loads(toml_dumps(tricky)) == tricky
+
+
+def test_plots_for_one_and_two_axes_only(tmp_path):
+    from oed.study import plot_study
+
+    def rows_of(study):  # a made-up criterion per task: the plot draws what the rows say
+        return [{"values": t.values, "criterion": "D", "criteria_hifi": {"D": float(t.index)}} for t in expand(study)]
+
+    one = load_study(write(tmp_path, 'base = "base.toml"\n[sweep]\n"sensors[0].sigma" = [1.0, 2.0]\n'))
+    assert plot_study(one, rows_of(one), tmp_path / "one.png") == tmp_path / "one.png"
+    assert (tmp_path / "one.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    three = load_study(write(tmp_path, 'base = "base.toml"\n[sweep]\n"sensors[0].sigma" = [1.0, 2.0]\n'
+                                       '"grid.nt" = [10, 12]\n"grid.nx" = [8, 10]\n'))
+    assert plot_study(three, rows_of(three), tmp_path / "three.png") is None
+    assert not (tmp_path / "three.png").exists()
 
 
 # -- one task, in this process --------------------------------------------------------------
@@ -353,7 +367,8 @@ def test_study_on_the_cluster_writes_results_and_table(tmp_path, client):
     for row in rows:
         folder = Path(row["results"])
         assert {p.name for p in folder.iterdir()} == {"case.toml", "summary.json", "complete.json"}
-        assert tomllib.loads((folder / "case.toml").read_text())["sensors"][0]["sigma"] == row["values"]["sensors[0].sigma"]
+        case = tomllib.loads((folder / "case.toml").read_text())
+        assert case["sensors"][0]["sigma"] == row["values"]["sensors[0].sigma"]
         assert not list(folder.glob(".*"))  # no temporary files left
     document = strict_json((out / "study.json").read_text())
     assert document["rows"] == strict_json(json.dumps(rows))
