@@ -102,6 +102,7 @@ CASE_FILE = "case.toml"  # the task as a case file of its own
 MARKER_FILE = "complete.json"  # written last: the task's digest and the sizes of its files
 ERROR_FILE = "error.txt"
 RANGE_KEYS = {"start", "stop", "num", "step"}
+MAX_TASKS = 100_000  # a typo in a range should not fill the disk
 
 
 @dataclass
@@ -198,6 +199,9 @@ def load_study(path: str | Path) -> Study:
     if combine == "zip" and len({len(a.values) for a in axes}) > 1:
         lengths = ", ".join(f"{a.name} {len(a.values)}" for a in axes)
         raise InputError("combine", f'"zip" needs axes of one length; the sweep has {lengths}')
+    count = len(bases) * (len(axes[0].values) if combine == "zip" and axes else math.prod(len(a.values) for a in axes))
+    if count > MAX_TASKS:
+        raise InputError("sweep", f"makes {count} tasks; a study has at most {MAX_TASKS}")
     plot = data.get("plot", "study.png")
     if plot is False:
         plot = None
@@ -248,8 +252,8 @@ def _axis_values(name: str, spec) -> list:
     start, stop = spec["start"], spec["stop"]
     if "num" in spec:
         num = spec["num"]
-        if not isinstance(num, int) or num < 1:
-            raise InputError(f"{where}.num", f"must be an integer >= 1, got {num!r}")
+        if not isinstance(num, int) or not 1 <= num <= MAX_TASKS:
+            raise InputError(f"{where}.num", f"must be an integer in [1, {MAX_TASKS}], got {num!r}")
         if num == 1:
             return [start]
         # 12 significant digits: 0.3..1.0 in 8 steps gives 0.4, not 0.39999999999999997
@@ -261,6 +265,8 @@ def _axis_values(name: str, spec) -> list:
                                                f"give num instead of step), got {spec[key]!r}")
     if step == 0 or (stop - start) * step < 0:
         raise InputError(f"{where}.step", f"must be non-zero and lead from start {start} to stop {stop}, got {step}")
+    if (stop - start) // step + 1 > MAX_TASKS:
+        raise InputError(where, f"has {(stop - start) // step + 1} values; a study has at most {MAX_TASKS} tasks")
     return list(range(start, stop + (1 if step > 0 else -1), step))  # stop included, as in linspace
 
 

@@ -190,7 +190,8 @@ command = "evaluate"
     ("{start = 1, stop = 4, step = 0}", ".step", "non-zero"),
     ("{start = 1, stop = 4, step = -1}", ".step", "lead from start 1 to stop 4"),
     ("{start = 0.5, stop = 4, step = 1}", ".start", "integer"),
-    ("{start = 0.3, stop = 1.0, num = 0}", ".num", "integer >= 1"),
+    ("{start = 0.3, stop = 1.0, num = 0}", ".num", "integer in [1, 100000]"),
+    ("{start = 1, stop = 1000000, step = 1}", "", "has 1000000 values; a study has at most 100000 tasks"),
     ("{start = 0.3, stop = 1.0}", "", "one of num"),
     ("[]", "", "at least one value"),
     ("0.5", "", "list of values"),
@@ -261,6 +262,8 @@ def test_run_tasks_get_the_checks_of_oed_run(tmp_path, capsys):
     ('base = "base.toml"\nsweeps = {}\n', ["sweeps: unknown key"]),
     ('base = "base.toml"\nplot = "a/b.png"\n', ["plot: must be a file name"]),
     ('base = "base.toml"\n[sweep]\n"sensors[0].sigma" = [1.0, 1.0]\n', ["sweep: tasks 0 and 1 have the same values"]),
+    ('base = "base.toml"\n[sweep]\n"model.nx" = {start = 1, stop = 1000, step = 1}\n'
+     '"model.nt" = {start = 1, stop = 1000, step = 1}\n', ["sweep: makes 1000000 tasks; a study has at most 100000"]),
 ])
 def test_bad_study_files(tmp_path, capsys, study, fragments):
     check_exit_2(capsys, write(tmp_path, study), *fragments)
