@@ -762,6 +762,9 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
                     _run_tasks(own, pending, out, rows, ProgressBar(len(pending), stream, label) if progress else None)
         except KeyboardInterrupt:
             interrupted = True
+            for task in pending:  # Ctrl-C may land between a task's marker and its row
+                if task.id not in rows and (row := completed_row(out, task)) is not None:
+                    rows[task.id] = {k: v for k, v in row.items() if k != "reused"}
     ordered = [rows[t.id] for t in tasks if t.id in rows]
     files = write_table(study, ordered, out)
     if study.plot and not interrupted:
