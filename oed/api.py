@@ -130,7 +130,24 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
             start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
             folder.wrote(*start.save(out / "starts", stem=f"start{report['start']}").values())
 
-        result = _optimize(design, chosen, on_start=save_start, should_stop=stop)
+        bar = None
+
+        def progress(optimal, other, total):  # a bar on a terminal, when progress is shown at all
+            nonlocal bar
+            import sys
+
+            from oed.progress import ProgressBar
+
+            if bar is None and sys.stderr.isatty() and log.isEnabledFor(logging.INFO):
+                bar = ProgressBar(total, label="starts")
+            if bar is not None:
+                bar.update(done=optimal, failed=other, running=0 if optimal + other == total else 1)
+
+        try:
+            result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress)
+        finally:
+            if bar is not None:
+                bar.close()
         result.info["run"] = folder.stamp()
         files = result.save(out)
         folder.wrote(*files.values())

@@ -200,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class _Stderr(logging.StreamHandler):
-    """Progress lines on whatever sys.stderr is at the time (tests replace it)."""
+    """Progress lines on whatever sys.stderr is at the time (tests replace it), above an open progress bar."""
 
     @property
     def stream(self):
@@ -209,6 +209,15 @@ class _Stderr(logging.StreamHandler):
     @stream.setter
     def stream(self, value):
         pass
+
+    def emit(self, record):
+        from oed.progress import ProgressBar
+
+        bar = ProgressBar.active
+        if bar is not None and bar.stream is sys.stderr:
+            bar.message(self.format(record))
+        else:
+            super().emit(record)
 
 
 def _configure_logging(quiet: bool) -> None:

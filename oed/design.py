@@ -145,12 +145,14 @@ def start_report(k: int, plan: Plan) -> dict:
 
 
 def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, dict], None] | None = None,
-             should_stop: Callable[[], bool] | None = None, is_set_up: bool = False) -> DesignResult:
+             should_stop: Callable[[], bool] | None = None, is_set_up: bool = False,
+             progress: Callable[[int, int, int], None] | None = None) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
 
     `on_start(plan, report)` is called after each start (e.g. to save it). When
     `should_stop()` turns true, no further start begins; the result is then
     marked interrupted. Raises `Interrupted` if no start finished.
+    `progress(optimal, other, total)` is told the counts of finished starts.
     """
     reason = planner.unavailable_reason()
     if reason:
@@ -160,6 +162,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         planner.setup(problem)
     setup_seconds = time.perf_counter() - clock
     guesses = planner.initial_guesses()
+    if progress is not None:
+        progress(0, 0, len(guesses))
     best, reports, interrupted, plans = None, [], False, []
     timings: dict[str, float] = {"setup": setup_seconds, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
     for k, warm in enumerate(guesses):
@@ -178,6 +182,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
                  f"high fidelity {_fmt(report['criterion_hifi'])}{shared}")
         if on_start is not None:
             on_start(plan, report)
+        if progress is not None:
+            progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(guesses))
         if plan.optimal and (best is None or plan.value_hifi < best.value_hifi):
             best = plan
     if should_stop is not None and should_stop():

@@ -29,6 +29,9 @@ def format_seconds(seconds: float) -> str:
 class ProgressBar:
     """Progress of `total` tasks, drawn on `stream` (default stderr).
 
+    While a terminal bar is open it is `ProgressBar.active`, so that log lines
+    (the command line's handler of `logging.getLogger("oed")`) go above it.
+
     Call `update(done=, failed=, running=)` with the current counts (done
     counts successes only; failed ones are counted apart), `message(line)` for a
     line of its own, `tick()` now and then so the clock on a terminal moves, and
@@ -47,6 +50,8 @@ class ProgressBar:
         self.done = self.failed = self.running = 0
         self._last_plain = None
         self._drawn = False
+        if self.tty:
+            ProgressBar.active = self
 
     @property
     def finished(self) -> int:
@@ -97,8 +102,12 @@ class ProgressBar:
             self._draw()
         self.stream.flush()
 
+    active: "ProgressBar | None" = None
+
     def close(self) -> None:
         """Leave the final state on its own line."""
+        if ProgressBar.active is self:
+            ProgressBar.active = None
         if self.tty:
             self._draw()
             if self._drawn:
