@@ -109,9 +109,10 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     """What `oed run` does: validate, solve every start into a run folder, save, plot.
 
     Returns (case, result, files). Stops cleanly on the first Ctrl-C/SIGTERM
-    after the current solver call (the result is then marked interrupted).
+    after the current solver call (the result is then marked interrupted); the
+    second stops at once and raises `Interrupted` (the finished starts are kept).
     """
-    from oed import storage
+    from oed.errors import Interrupted
     from oed.interrupt import stop_requests
     from oed.runs import RunFolder
 
@@ -123,23 +124,35 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     design = design_problem(case, registry)
     chosen = build_planner(case, registry)
     out = Path(output or Path("results") / (case.name + (f"_{criterion}" if criterion else "")))
-    text = Path(case_path).read_text()
-    with RunFolder(out, case_path=str(case_path), case_text=text, command=command or ["oed", "run", str(case_path)],
-                   overwrite=overwrite) as folder, stop_requests() as stop:
-        def save_start(plan, report):  # an interrupted run keeps every finished start
-            start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
-            folder.wrote(*start.save(out / "starts", stem=f"start{report['start']}").values())
+    saved = []
+    try:
+        with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=Path(case_path).read_bytes(),
+                                                command=command or ["oed", "run", str(case_path)],
+                                                overwrite=overwrite, claim_on_write=True) as folder:
+            def save_start(plan, report):  # an interrupted run keeps every finished start
+                stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
+                folder.claim()
+                start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
+                folder.wrote(*start.save(out / "starts", stem=f"start{report['start']}").values())
+                saved.append(report["start"])
 
-        result = _optimize(design, chosen, on_start=save_start, should_stop=stop)
-        result.info["run"] = folder.stamp()
-        files = result.save(out)
-        folder.wrote(*files.values())
-        if plot:
-            files["png"] = out / "design.png"
-            plot_result(design, result, files["png"], title=case.title)
-            folder.wrote(files["png"])
-        folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
-        files["manifest"] = out / "manifest.json"
+            result = _optimize(design, chosen, on_start=save_start, should_stop=stop)
+            result.info["run"] = folder.stamp()
+            folder.claim()
+            files = result.save(out)
+            folder.wrote(*files.values())
+            saved.append("design")
+            if plot:
+                files["png"] = out / "design.png"
+                plot_result(design, result, files["png"], title=case.title)
+                folder.wrote(files["png"])
+            folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
+            files["manifest"] = out / "manifest.json"
+    except KeyboardInterrupt:  # the second Ctrl-C: stopped at once, the finished starts are kept
+        starts = [k for k in saved if k != "design"]
+        kept = f"the {len(starts)} finished start(s) are in {out / 'starts'}" if starts else "no start had finished"
+        design_file = f"{out / 'design.json'} was written" if "design" in saved else "no design.json was written"
+        raise Interrupted(f"interrupted: stopped at once; {kept}; {design_file}") from None
     return case, result, files
 
 

@@ -94,7 +94,7 @@ def cmd_run(args) -> int:
     import oed
 
     case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                  command=["oed", *sys.argv[1:]] if sys.argv[1:] else None)
+                                  command=["oed", *args.argv])
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))
@@ -200,28 +200,44 @@ class _Stderr(logging.StreamHandler):
         pass
 
 
+class _SafeFormatter(logging.Formatter):
+    """Progress lines carry names from case files: no terminal control characters."""
+
+    def format(self, record) -> str:
+        return _safe(super().format(record))
+
+
 def _configure_logging(quiet: bool) -> None:
     if not any(isinstance(h, _Stderr) for h in log.handlers):
         handler = _Stderr()
-        handler.setFormatter(logging.Formatter("[oed] %(message)s"))
+        handler.setFormatter(_SafeFormatter("[oed] %(message)s"))
         log.addHandler(handler)
         log.propagate = False
     log.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def main(argv=None) -> int:
+    from oed.interrupt import sigterm_as_interrupt
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     _configure_logging(getattr(args, "quiet", False))
     try:
-        return args.func(args)
+        with sigterm_as_interrupt():
+            return args.func(args)
     except InputError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except Interrupted as exc:
-        print(f"oed: {exc}", file=sys.stderr)
+        print(f"oed: {_safe(exc)}", file=sys.stderr)
         return 130
     except OedError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("oed: error: out of memory (the grid or the planner's sizes are too large for this machine)",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)

@@ -96,7 +96,7 @@ class DesignResult:
         }
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
-        """design.json and design.npz in `folder`, each written atomically."""
+        """design.json and design.npz in `folder`, written atomically together (`oed.storage.write_group`)."""
         folder = FilePath(folder)
         plan = self.plan
         arrays = dict(times=plan.times, positions=plan.positions, fim_hifi=plan.fim_hifi, fim_nlp=plan.fim_model,
@@ -107,9 +107,11 @@ class DesignResult:
         if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
             arrays["states"] = np.array(plan.states)
             arrays["controls"] = np.array(plan.controls)
-        paths = {"npz": storage.write_npz(folder / f"{stem}.npz", **arrays)}
-        paths["json"] = storage.write_json(folder / f"{stem}.json", self.to_dict())
-        return {"json": paths["json"], "npz": paths["npz"]}
+        paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
+        # one group: a failed write leaves neither file of this result (nor half of one)
+        storage.write_group({paths["json"]: storage.json_bytes(self.to_dict()),
+                             paths["npz"]: storage.npz_bytes(**arrays)})
+        return paths
 
 
 def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
@@ -167,6 +169,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
             interrupted = True
             break
         plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
+        if should_stop is not None:
+            should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
         for key, value in plan.timings.items():
             timings[key] = timings.get(key, 0.0) + value
         report = start_report(k, plan)

@@ -7,10 +7,20 @@ current solver call; the second stops at once.
                 break
             solver_call()        # not interrupted by the first signal
 
-The first signal only sets a flag (a solver inside C code runs on to the end
-of its call); the run keeps what finished and exits with status 130. The
-second raises KeyboardInterrupt, which unwinds through the atomic writers
-(`oed.storage`), so no file is left half written.
+The first signal only sets a flag. A solver in C code runs on to the end of
+its call: CasADi's Ipopt calls `PyErr_CheckSignals` between iterations, which
+runs this handler; the handler returns without raising, so CasADi sees no
+interrupt and Ipopt goes on. (With Python's default handler the
+KeyboardInterrupt raised there makes CasADi end the solve with status
+NonIpopt_Exception_Thrown and swallow the exception: the start looked failed
+and the run went on.) The run keeps what finished and exits with status 130.
+
+The second signal raises KeyboardInterrupt, which unwinds through the atomic
+writers (`oed.storage`), so no file is left half written. Where C code
+swallows it (CasADi, as above), the next `stop()` raises it again, so a loop
+that asks `stop()` after each solver call stops at once all the same.
+`deferred()` holds signals back for the few milliseconds a run needs to close
+its manifest.
 """
 
 from __future__ import annotations
@@ -22,35 +32,52 @@ from contextlib import contextmanager
 
 log = logging.getLogger("oed")
 
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
 
 class StopRequest:
-    """A flag raised by the first SIGINT/SIGTERM; callable: `stop()` is True once asked."""
+    """A flag raised by the first SIGINT/SIGTERM; callable: `stop()` is True once asked.
+
+    `forced` turns true with the second signal, which raises KeyboardInterrupt;
+    `stop()` raises it again from then on (in case C code swallowed the first one).
+    """
 
     def __init__(self):
         self.requested = False
+        self.forced = False
         self.signal_name = ""
 
     def __call__(self) -> bool:
+        if self.forced:
+            raise KeyboardInterrupt(f"second {self.signal_name}")
         return self.requested
 
     def handle(self, signum, frame):
         name = signal.Signals(signum).name
         if self.requested:
+            self.forced = True
             raise KeyboardInterrupt(f"second {name}")
         self.requested = True
         self.signal_name = name
-        log.warning(f"{name}: stopping after the current solver call and keeping what finished "
-                    f"(press Ctrl-C again to stop at once)")
+        try:  # the handler must never raise anything else into the code it interrupted
+            log.warning(f"{name}: stopping after the current solver call and keeping what finished "
+                        f"(press Ctrl-C again to stop at once)")
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
 
 
 @contextmanager
 def stop_requests():
     """Handle SIGINT and SIGTERM as stop requests inside the block (main thread only; elsewhere a no-op flag)."""
     stop = StopRequest()
-    if threading.current_thread() is not threading.main_thread():
+    if not _in_main_thread():
         yield stop
         return
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
     for s in previous:
         signal.signal(s, stop.handle)
     try:
@@ -58,3 +85,34 @@ def stop_requests():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+@contextmanager
+def deferred():
+    """SIGINT and SIGTERM held back inside the block (delivered when it ends), e.g. while closing a manifest."""
+    if not _in_main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+@contextmanager
+def sigterm_as_interrupt():
+    """Inside the block SIGTERM raises KeyboardInterrupt like Ctrl-C, so a command stopped by it exits
+    with 130 instead of being killed by the signal (unless someone else already handles SIGTERM)."""
+    if not _in_main_thread() or signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+        yield
+        return
+    signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -4,22 +4,34 @@ A run folder holds `manifest.json` (run id, case file and its SHA-256,
 command, `oed` version, start and end time, status, files written) next to
 the results. A folder that holds another run's results is refused unless
 `overwrite`, which first removes that run's files (those its manifest lists,
-and oed's own result names; nothing else). While a run writes, it holds an
-exclusive lock on `.oed.lock` (released by the operating system even if the
-process dies), so a second run into the same folder is refused at once.
+oed's own result names, and temporary files of interrupted writes; nothing
+else). While a run writes, it holds an exclusive lock on `.oed.lock` (an
+flock, released by the operating system even if the process dies), so a
+second run into the same folder is refused at once.
+
+With `claim_on_write`, the folder is claimed (the earlier run's files
+removed, the manifest written) only by `claim()`, which a run calls just
+before its first result file: a run that ends before that (bad input found
+while setting up, Ctrl-C) leaves the folder as it found it, the earlier
+results included.
+
+Statuses: running, done, not optimal, interrupted, failed. A manifest still
+saying "running" whose lock nobody holds is a run that was killed.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import json
 import os
 import shutil
 import uuid
 from pathlib import Path
 
 from oed import __version__, storage
-from oed.errors import InputError, OutputError
+from oed.errors import InputError, Interrupted, OutputError
+from oed.interrupt import deferred
 
 MANIFEST = "manifest.json"
 LOCK = ".oed.lock"
@@ -38,14 +50,19 @@ def _now() -> str:
 class RunFolder:
     """Context manager around a run's output folder (see the module docstring)."""
 
-    def __init__(self, path: str | os.PathLike, *, case_path: str, case_text: str, command: list[str],
-                 overwrite: bool = False, option: str = "--output", resume: bool = False):
+    def __init__(self, path: str | os.PathLike, *, case_path: str, case_text: str | bytes, command: list[str],
+                 overwrite: bool = False, option: str = "--output", resume: bool = False,
+                 claim_on_write: bool = False):
         self.path = Path(path)
-        self.case_path, self.case_text, self.command = case_path, case_text, command
+        self.case_path, self.case_sha256, self.command = case_path, sha256(case_text), command
         self.overwrite, self.option, self.resume = overwrite, option, resume
+        self.claim_on_write = claim_on_write
         self.run_id = uuid.uuid4().hex[:12]
         self.files: list[str] = []
         self._lock = None
+        self._created: list[Path] = []  # folders this run made (removed again if it writes nothing)
+        self._earlier = ""
+        self.started = ""
         self.manifest: dict = {}
 
     # -- entering: lock, refuse or clear, manifest ---------------------------------
@@ -53,84 +70,116 @@ class RunFolder:
     def __enter__(self) -> "RunFolder":
         if self.path.exists() and not self.path.is_dir():
             raise InputError(self.option, f"{self.path} is a file; give a folder for the results")
+        self.started = _now()
+        self._make_folder()
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(self.option, f"cannot create the folder {self.path} ({exc.strerror})") from None
-        self._acquire_lock()
-        try:
-            earlier = self._earlier_results()
-            if earlier and not (self.overwrite or self.resume):
-                raise InputError(self.option, f"{self.path} holds the results of an earlier run ({earlier}); "
+            self._acquire_lock()
+            self._earlier = self._earlier_results()
+            if self._earlier and not (self.overwrite or self.resume):
+                raise InputError(self.option, f"{self.path} holds the results of an earlier run ({self._earlier}); "
                                  f"use --overwrite to replace them, or another folder")
-            if earlier and self.overwrite:
-                self._clear()
             if self.resume:
-                old = self.read_manifest()
-                self.run_id = old.get("run_id", self.run_id)
-            self.manifest = {
-                "run_id": self.run_id, "case": self.case_path, "case_sha256": sha256(self.case_text),
-                "command": self.command, "oed_version": __version__, "started": _now(), "status": "running",
-                "files": [],
-            }
-            storage.write_json(self.path / MANIFEST, self.manifest)
+                self.run_id = self.read_manifest().get("run_id", self.run_id)
+            if not self.claim_on_write:
+                self.claim()
         except BaseException:
             self._release_lock()
             raise
         return self
 
+    def claim(self) -> None:
+        """Make the folder this run's: remove the earlier run's files (with overwrite), write the manifest."""
+        if self.manifest:
+            return
+        if self._earlier and self.overwrite:
+            self._clear()
+        manifest = {"run_id": self.run_id, "case": self.case_path, "case_sha256": self.case_sha256,
+                    "command": self.command, "oed_version": __version__, "started": self.started, "status": "running",
+                    "files": []}
+        storage.write_json(self.path / MANIFEST, manifest)
+        self.manifest = manifest
+
     def __exit__(self, kind, exc, tb):
-        if self.manifest.get("status") == "running":
-            status = "interrupted" if kind is KeyboardInterrupt else "failed"
+        with deferred():  # a second Ctrl-C here waits the milliseconds until the manifest is closed
             try:
-                self.finish(status, note=f"{kind.__name__}: {exc}" if kind else "")
-            except OutputError:
-                pass
-        self._release_lock()
+                if self.manifest.get("status") == "running":
+                    stopped = kind is not None and issubclass(kind, (KeyboardInterrupt, Interrupted))
+                    try:
+                        self.finish("interrupted" if stopped else "failed",
+                                    note=f"{kind.__name__}: {exc}" if kind else "")
+                    except OutputError:  # e.g. the disk is full: the manifest keeps saying "running"
+                        pass
+            finally:
+                self._release_lock()
         return False
 
     def finish(self, status: str, note: str = "") -> None:
-        self.manifest.update(status=status, finished=_now(), files=sorted(set(self.files)))
+        manifest = {**self.manifest, "status": status, "finished": _now(), "files": sorted(set(self.files))}
         if note:
-            self.manifest["note"] = note
-        storage.write_json(self.path / MANIFEST, self.manifest)
+            manifest["note"] = note
+        storage.write_json(self.path / MANIFEST, manifest)
+        self.manifest = manifest  # only once written: a failed write leaves it "running" for __exit__
 
     def wrote(self, *paths) -> None:
         for p in paths:
-            self.files.append(str(Path(p).relative_to(self.path)))
+            self.files.append(Path(p).relative_to(self.path).as_posix())
 
     def stamp(self) -> dict:
         """What each result file records of its run: run id, case and its hash."""
-        return {"run_id": self.run_id, "case": self.case_path, "case_sha256": self.manifest["case_sha256"]}
+        return {"run_id": self.run_id, "case": self.case_path, "case_sha256": self.case_sha256}
 
     def read_manifest(self) -> dict:
-        import json
-
         try:
-            return json.loads((self.path / MANIFEST).read_text())
+            data = json.loads((self.path / MANIFEST).read_text())
         except (OSError, ValueError):
             return {}
+        return data if isinstance(data, dict) else {}
 
     # -- helpers -----------------------------------------------------------------------
 
+    def _make_folder(self) -> None:
+        missing = [p for p in (self.path, *self.path.parents) if not p.exists()]
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(str(self.path), f"cannot create the folder ({exc.strerror})") from None
+        self._created = missing  # innermost first
+
+    def _remove_created(self) -> None:
+        for folder in self._created:
+            try:
+                folder.rmdir()  # only if empty
+            except OSError:
+                break
+        self._created = []
+
     def _earlier_results(self) -> str:
         old = self.read_manifest()
-        if old:
-            return f"run {old.get('run_id', '?')} of {old.get('case', '?')}, {old.get('status', '?')}"
-        present = [n for n in RESULT_NAMES if (self.path / n).exists()]
+        present = [n for n in RESULT_NAMES if n != MANIFEST and (self.path / n).exists()]
+        if old and (old.get("files") or present):
+            status = old.get("status", "?")
+            if status == "running":
+                status = "running when it ended: it was killed"
+            return f"run {old.get('run_id', '?')} of {old.get('case', '?')}, {status}"
         return ", ".join(present)
+
+    def _inside(self, target: Path) -> bool:
+        root = self.path.resolve()
+        return target.resolve() != root and root in target.resolve().parents
 
     def _clear(self) -> None:
         old = self.read_manifest()
-        names = set(RESULT_NAMES) | {f.split("/")[0] for f in old.get("files", [])}
-        for name in names:
-            target = self.path / name
-            if not str(target.resolve()).startswith(str(self.path.resolve())):
+        listed = [self.path / f for f in old.get("files", []) if isinstance(f, str)]
+        temporary = [p for name in RESULT_NAMES for p in self.path.glob(storage.temporary_name(Path(name)) + "*"
+                                                                                   + storage.TEMPORARY_SUFFIX)]
+        for target in [self.path / n for n in RESULT_NAMES] + listed + temporary:
+            if not self._inside(target) or not (target.exists() or target.is_symlink()):
                 continue
             try:
-                if target.is_dir():
-                    shutil.rmtree(target)
-                elif target.exists():
+                if target.is_dir() and not target.is_symlink():
+                    if target.name in RESULT_NAMES and target.parent == self.path:  # oed's own folders only
+                        shutil.rmtree(target)
+                else:
                     target.unlink()
             except OSError as exc:
                 raise OutputError(str(target), f"cannot remove the earlier result ({exc.strerror})") from None
@@ -140,17 +189,26 @@ class RunFolder:
             import fcntl
         except ImportError:  # not POSIX: no lock, the manifest still refuses an occupied folder
             return
-        try:
-            fd = os.open(self.path / LOCK, os.O_CREAT | os.O_RDWR, 0o644)
-        except OSError as exc:
-            raise OutputError(str(self.path / LOCK), f"cannot create the run lock ({exc.strerror})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        lock = self.path / LOCK
+        for _ in range(10):
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
+            except OSError as exc:
+                raise OutputError(str(lock), f"cannot create the run lock ({exc.strerror})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                raise InputError(self.option, f"{self.path} is being written by another run right now; wait for "
+                                 f"it or choose another folder") from None
+            try:  # the lock file may have been removed by the run that held it: then lock the new one
+                if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                    self._lock = fd
+                    return
+            except FileNotFoundError:
+                pass
             os.close(fd)
-            raise InputError(self.option, f"{self.path} is being written by another run right now; wait for it or "
-                             f"choose another folder") from None
-        self._lock = fd
+        raise OutputError(str(lock), "cannot take the run lock (the lock file keeps changing)")
 
     def _release_lock(self) -> None:
         if self._lock is None:
@@ -158,7 +216,12 @@ class RunFolder:
         try:
             import fcntl
 
+            try:
+                os.unlink(self.path / LOCK)  # while still holding it: see _acquire_lock
+            except OSError:
+                pass
             fcntl.flock(self._lock, fcntl.LOCK_UN)
         finally:
             os.close(self._lock)
             self._lock = None
+            self._remove_created()

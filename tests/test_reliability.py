@@ -1,0 +1,588 @@
+"""Runs that survive interruption, full disks and a second run: signals, atomic writes, run folders.
+
+Interruption is tested on real `oed run` subprocesses (signals sent once the
+first start's file exists) and, for what CasADi does with a pending Python
+signal, on an Ipopt solve in this process. Write failures are tested on a
+12 KiB tmpfs (skipped where mounting is not permitted) and, always, by making
+the low-level write fail like a full disk.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oed import storage
+from oed.cli import main
+from oed.errors import OutputError
+from oed.interrupt import StopRequest, deferred, stop_requests
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
+
+# A run with three starts that takes well under a second in this process (coarse grid, tiny NLP).
+TINY = """\
+title = "tiny"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 8
+nt = 8
+[[sensors]]
+static = [0.3, 0.5]
+[design.planner]
+nfe = 4
+starts = STARTS
+degree = 6
+rank = 3
+"""
+
+# Starts of about a second each, nearly all of it inside Ipopt (double integrators kept 0.3 apart, tight
+# tolerance); setup takes about 4 s.
+SLOW = """\
+title = "slow starts"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 30
+nt = 60
+[[sensors]]
+static = [0.1, 0.1]
+[[sensors]]
+static = [0.1, 0.5]
+[[sensors]]
+static = [0.1, 0.9]
+[design]
+min_distance = 0.3
+[design.vehicle]
+name = "double_integrator"
+max_speed = 0.7
+max_acceleration = 2.0
+[design.planner]
+starts = 8
+tol = 1e-9
+"""
+
+
+def tiny_case(tmp_path: Path, starts: int = 3, name: str = "tiny.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(TINY.replace("STARTS", str(starts)))
+    return path
+
+
+def one_error_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("oed: "), lines[0]
+    return lines[0]
+
+
+def temporary_files(folder: Path) -> list[Path]:
+    return [p for p in folder.rglob("*") if p.name.endswith(storage.TEMPORARY_SUFFIX)]
+
+
+def check_files_complete(folder: Path) -> None:
+    """Every file a run left is whole: JSON parses strictly, npz loads, PNG has its header and end."""
+    for p in folder.rglob("*"):
+        if p.suffix == ".json":
+            json.loads(p.read_text(), parse_constant=lambda token: pytest.fail(f"{p}: {token} in JSON"))
+        elif p.suffix == ".npz":
+            with np.load(p) as data:
+                assert data.files
+        elif p.suffix == ".png":
+            data = p.read_bytes()
+            assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[-8:-4] == b"IEND", p
+    assert temporary_files(folder) == []
+
+
+# -- atomic writes: injected failures ---------------------------------------------
+
+def full_disk_after(monkeypatch, writes: int, once: bool = False) -> list:
+    """Make every low-level write after the first `writes` (with `once`: only the next) fail like a full
+    disk, half written."""
+    real = storage._write_data
+    calls = []
+
+    def write(f, data):
+        calls.append(os.readlink(f"/proc/self/fd/{f.fileno()}"))  # the temporary file's name
+        if len(calls) > writes and not (once and len(calls) > writes + 1):
+            f.write(data[: len(data) // 2])
+            f.flush()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(f, data)
+
+    monkeypatch.setattr(storage, "_write_data", write)
+    return calls
+
+
+def test_a_failed_write_keeps_the_earlier_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "design.json"
+    storage.write_json(target, {"run": 1})
+    before = target.read_bytes()
+    full_disk_after(monkeypatch, 0)
+    with pytest.raises(OutputError) as failure:
+        storage.write_json(target, {"run": 2, "data": list(range(1000))})
+    assert str(target) in str(failure.value) and "No space left on device" in str(failure.value)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["design.json"]
+
+
+def test_a_group_write_changes_no_file_when_one_fails(tmp_path, monkeypatch):
+    a, b = tmp_path / "design.json", tmp_path / "design.npz"
+    storage.write_group({a: b"old json", b: b"old npz"})
+    full_disk_after(monkeypatch, 1)  # the first new file is staged, the second fails
+    with pytest.raises(OutputError) as failure:
+        storage.write_group({a: b"new json", b: b"new npz"})
+    assert str(b) in str(failure.value)
+    assert a.read_bytes() == b"old json" and b.read_bytes() == b"old npz"
+    assert temporary_files(tmp_path) == []
+
+
+def test_an_interrupted_write_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "manifest.json"
+    storage.write_json(target, {"status": "running"})
+
+    def interrupted(f, data):
+        f.write(data[:3])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(storage, "_write_data", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        storage.write_json(target, {"status": "done"})
+    assert json.loads(target.read_text()) == {"status": "running"}
+    assert temporary_files(tmp_path) == []
+
+
+def test_result_files_get_the_usual_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        storage._UMASK = None
+        path = storage.write_text(tmp_path / "x.json", "{}")
+    finally:
+        os.umask(old)
+        storage._UMASK = None
+    assert path.stat().st_mode & 0o777 == 0o644  # as open() gives, not mkstemp's 0o600
+
+
+def test_strict_json_writes_non_finite_values_as_null_with_a_note():
+    text = storage.dumps({"fim": np.array([[1.0, np.nan], [np.inf, 2.0]]), "ok": 1.5}, note=True)
+    data = json.loads(text, parse_constant=lambda token: pytest.fail(f"{token} in JSON"))
+    assert data["fim"] == [[1.0, None], [None, 2.0]] and data["ok"] == 1.5
+    assert data["non_finite"]["values"] == ["fim[0][1] = nan", "fim[1][0] = inf"]
+    assert "non_finite" not in json.loads(storage.dumps({"fim": [[1.0]]}, note=True))
+
+
+def count_writes_of_a_run(tmp_path, monkeypatch, case) -> int:
+    calls = full_disk_after(monkeypatch, 10**9)
+    assert main(["run", str(case), "-q", "-o", str(tmp_path / "counted")]) == 0
+    monkeypatch.undo()
+    return len(calls)
+
+
+@pytest.mark.parametrize("once", [False, True], ids=["disk-full-from-then-on", "one-write-fails"])
+def test_a_run_that_cannot_write_names_the_path_and_leaves_whole_files(tmp_path, monkeypatch, capsys, once):
+    case = tiny_case(tmp_path, starts=2)
+    writes = count_writes_of_a_run(tmp_path, monkeypatch, case)
+    # manifest, 2 x (start json + npz), design json + npz, design.png, final manifest
+    assert writes == 9
+    capsys.readouterr()
+    for k in range(writes):  # the write that fails is each one in turn
+        out = tmp_path / f"full{k}"
+        calls = full_disk_after(monkeypatch, k, once)
+        code = main(["run", str(case), "-q", "-o", str(out)])
+        monkeypatch.undo()
+        captured = capsys.readouterr()
+        assert code == 1, (k, captured.err)
+        line = one_error_line(captured.err)
+        failed = Path(calls[k]).name  # the temporary file of the write that failed
+        assert line.startswith(f"oed: error: {out}") and "No space left on device" in line, line
+        assert Path(line.split(": ")[2]).name in failed, (line, failed)
+        check_files_complete(out)
+        assert (out / "design.json").exists() == (out / "design.npz").exists()  # written together or not at all
+        assert not (out / ".oed.lock").exists()
+        manifest = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").exists() else None
+        if k == 0:
+            assert manifest is None  # the run never claimed the folder
+            continue
+        results = sorted(str(p.relative_to(out)) for p in out.rglob("*.*") if p.name != "manifest.json")
+        if once:  # the manifest says what failed and lists what was written
+            assert manifest["status"] == "failed" and "OutputError" in manifest["note"], manifest
+            assert manifest["files"] == results
+        else:  # nothing more could be written: the manifest still says running (and no lock is held)
+            assert manifest["status"] == "running" and manifest["files"] == []
+
+
+# -- atomic writes: a real full disk and a read-only folder -------------------------
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 12 KiB tmpfs (root only); skipped where mounting is not permitted."""
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12k", "tmpfs", str(mount_point)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip() or done.returncode}")
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+def test_a_full_disk_keeps_the_earlier_file(tiny_disk):
+    target = tiny_disk / "design.json"
+    storage.write_json(target, {"small": True})
+    before = target.read_bytes()
+    with pytest.raises(OutputError) as failure:
+        storage.write_bytes(target, os.urandom(64 * 1024))
+    assert str(target) in str(failure.value) and "No space left on device" in str(failure.value)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tiny_disk.iterdir()) == ["design.json"]
+
+
+def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(tiny_disk, tmp_path, capsys):
+    case = tiny_case(tmp_path, starts=2)
+    out = tiny_disk / "out"
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {out}/") and "No space left on device" in line, line
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
+    (tiny_disk / "out").mkdir()
+    subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], check=True)
+    case = tiny_case(tmp_path)
+    assert main(["run", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {tiny_disk / 'out'}/") and "Read-only file system" in line, line
+    assert main(["plot", str(case), "-o", str(tiny_disk / "out" / "x.png")]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {tiny_disk / 'out' / 'x.png'}: cannot write (Read-only"), line
+    assert list((tiny_disk / "out").iterdir()) == []
+
+
+# -- one run, one folder -----------------------------------------------------------
+
+def test_a_folder_with_another_runs_results_is_refused(tmp_path, capsys):
+    case = tiny_case(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: --output: {out} holds the results of an earlier run (run "
+                           f"{manifest['run_id']} of {case}, done)"), line
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_manifest_and_start_files_say_which_run_and_case(tmp_path, capsys):
+    case = tiny_case(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", str(case), "-q", "-o", str(out)]
+    assert main(argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    sha = hashlib.sha256(case.read_bytes()).hexdigest()
+    from oed import __version__
+
+    assert manifest["command"] == ["oed", *argv] and manifest["oed_version"] == __version__
+    assert manifest["case"] == str(case) and manifest["case_sha256"] == sha and manifest["status"] == "done"
+    assert manifest["started"] <= manifest["finished"]
+    on_disk = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file() and p.name != "manifest.json")
+    assert manifest["files"] == on_disk
+    stamp = {"run_id": manifest["run_id"], "case": str(case), "case_sha256": sha}
+    for k in range(3):
+        assert json.loads((out / "starts" / f"start{k}.json").read_text())["info"]["run"] == stamp
+    assert json.loads((out / "design.json").read_text())["info"]["run"] == stamp
+    assert not (out / ".oed.lock").exists()
+
+
+def test_overwrite_clears_the_earlier_run_and_only_its_files(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-q", "-o", str(out)]) == 0
+    first = json.loads((out / "manifest.json").read_text())["run_id"]
+    (out / "my notes.txt").write_text("mine")
+    (out / ".design.json.x1y2.tmp").write_text("left by a killed write")
+    assert main(["run", str(tiny_case(tmp_path, starts=1, name="one.toml")), "-q", "-o", str(out),
+                 "--overwrite"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["run_id"] != first
+    assert sorted(p.name for p in (out / "starts").iterdir()) == ["start0.json", "start0.npz"]
+    assert (out / "my notes.txt").read_text() == "mine"
+    assert temporary_files(out) == []
+    assert json.loads((out / "design.json").read_text())["info"]["run"]["run_id"] == manifest["run_id"]
+
+
+def test_a_run_that_fails_before_writing_leaves_the_folder_as_it_was(tmp_path, capsys, monkeypatch):
+    from oed_diffusion.model import Diffusion2D
+
+    out = tmp_path / "out"
+    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    solves = []
+    real = Diffusion2D.solve
+    monkeypatch.setattr(Diffusion2D, "solve", lambda self, *a, **k: solves.append(1) or real(self, *a, **k))
+    bad = tmp_path / "static_fixed.toml"  # static_convex chooses the locations: fixed starts are refused
+    bad.write_text(TINY.split("[design.planner]")[0] + '[design]\ninitial_positions = "fixed"\n'
+                                                      '[design.planner]\nname = "static_convex"\n')
+    capsys.readouterr()
+    for target in (out, tmp_path / "new" / "folder"):
+        assert main(["run", str(bad), "-q", "-o", str(target), "--overwrite"]) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith("oed: error: design.initial_positions: static_convex chooses"), line
+    assert solves == []  # refused before any PDE solve
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before  # earlier results intact
+    assert not (tmp_path / "new").exists()  # the folders it made are gone again
+
+
+def test_a_folder_locked_by_a_running_run_is_refused(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".oed.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running `oed run` holds
+        assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out), "--overwrite"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == f"oed: error: --output: {out} is being written by another run right now; wait for it or " \
+                   f"choose another folder"
+    assert sorted(p.name for p in out.iterdir()) == [".oed.lock"]
+
+
+def test_a_killed_run_is_named_and_overwrite_replaces_it(tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / "starts").mkdir(parents=True)
+    storage.write_json(out / "manifest.json", {"run_id": "abc", "case": "x.toml", "status": "running",
+                                               "files": ["starts/start0.json"]})
+    storage.write_json(out / "starts" / "start0.json", {})
+    case = tiny_case(tmp_path, starts=1)
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    assert "(run abc of x.toml, running when it ended: it was killed)" in one_error_line(capsys.readouterr().err)
+    assert main(["run", str(case), "-q", "-o", str(out), "--overwrite"]) == 0
+    assert json.loads((out / "manifest.json").read_text())["status"] == "done"
+
+
+# -- interruption: what CasADi does with a pending Python signal --------------------
+
+def _ipopt(n: int = 40_000):
+    """A smooth convex NLP that Ipopt solves in about 20 iterations and half a second."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", n)
+    f = ca.sum1((x - 1) ** 4) + ca.sum1((x[1:] - x[:-1]) ** 2)
+    solver = ca.nlpsol("S", "ipopt", {"x": x, "f": f}, {"ipopt.print_level": 0, "ipopt.sb": "yes",
+                                                         "print_time": False, "error_on_fail": False})
+    return solver, [5.0] * n
+
+
+def _signal_during(solver, x0, delays, stop: StopRequest):
+    seen = []
+    real = stop.handle
+
+    def handle(signum, frame):
+        seen.append(time.perf_counter())
+        real(signum, frame)
+
+    signal.signal(signal.SIGINT, handle)
+    timers = [threading.Timer(d, os.kill, (os.getpid(), signal.SIGINT)) for d in delays]
+    start = time.perf_counter()
+    for t in timers:
+        t.start()
+    solver(x0=x0)
+    end = time.perf_counter()
+    for t in timers:
+        t.join()
+    return solver.stats(), seen, start, end
+
+
+def test_the_first_signal_does_not_abort_ipopt_inside_casadi():
+    solver, x0 = _ipopt()
+    with stop_requests() as stop:
+        stats, seen, start, end = _signal_during(solver, x0, [0.1], stop)
+        assert stop() is True
+    assert len(seen) == 1 and start < seen[0] < end  # CasADi ran the handler in the middle of the solve ...
+    assert stats["return_status"] == "Solve_Succeeded" and stats["iter_count"] > 5  # ... and went on
+
+
+def test_the_second_signal_stops_at_once_even_where_casadi_swallows_it():
+    solver, x0 = _ipopt()
+    with stop_requests() as stop:
+        stats, seen, start, end = _signal_during(solver, x0, [0.05, 0.2], stop)
+        assert len(seen) == 2 and end - seen[1] < 0.2  # the solve ended right after the second signal
+        # CasADi catches the KeyboardInterrupt raised in its signal check and returns a status instead ...
+        assert stats["return_status"] == "NonIpopt_Exception_Thrown"
+        assert stop.forced
+        with pytest.raises(KeyboardInterrupt):  # ... so the next stop() raises it again
+            stop()
+
+
+def test_signals_are_held_back_while_deferred():
+    with stop_requests() as stop:
+        with deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            assert not stop.requested
+        time.sleep(0.05)
+        assert stop.requested
+
+
+# -- interruption: the run, in this process ------------------------------------------
+
+def _signal_in_start(monkeypatch, start: int, signals: int) -> None:
+    """Send SIGINT to this process `signals` times as the planner begins start number `start`."""
+    from oed_pyomo.planner import PyomoDaePlanner
+
+    real, calls = PyomoDaePlanner.make_step, []
+
+    def make_step(self, *args, **kw):
+        calls.append(1)
+        if len(calls) == start + 1:
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)  # the handler runs here
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(PyomoDaePlanner, "make_step", make_step)
+
+
+def test_ctrl_c_in_a_start_lets_it_finish_and_keeps_the_result(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    _signal_in_start(monkeypatch, start=1, signals=1)
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    captured = capsys.readouterr()
+    assert "SIGINT: stopping after the current solver call" in captured.err
+    assert "interrupted: the best of 2 finished start(s) is kept" in captured.out
+    design = json.loads((out / "design.json").read_text())
+    assert design["interrupted"] is True and [s["start"] for s in design["starts"]] == [0, 1]
+    assert design["starts"] == _finished_starts(out)
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
+    check_files_complete(out)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
+def test_ctrl_c_twice_stops_at_once(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    _signal_in_start(monkeypatch, start=1, signals=2)
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == f"oed: interrupted: stopped at once; the 1 finished start(s) are in {out / 'starts'}; " \
+                   f"no design.json was written"
+    assert not (out / "design.json").exists() and len(_finished_starts(out)) == 1
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["note"].startswith("KeyboardInterrupt")
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+def test_ctrl_c_before_any_start_leaves_the_folder_untouched(tmp_path, monkeypatch, capsys):
+    from oed_pyomo.planner import PyomoDaePlanner
+
+    out = tmp_path / "out"
+    real_setup = PyomoDaePlanner.setup
+
+    def setup(self, problem):
+        os.kill(os.getpid(), signal.SIGINT)  # during the setup: no start begins
+        return real_setup(self, problem)
+
+    monkeypatch.setattr(PyomoDaePlanner, "setup", setup)
+    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "oed: interrupted before any start finished"
+    assert not out.exists()
+
+
+# -- interruption: real `oed run` processes -----------------------------------------
+
+def _start_run(case: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out)], cwd=ROOT,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: Path, process: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if process.poll() is not None:
+            pytest.fail(f"the run ended ({process.returncode}) before {path} appeared:\n{process.stderr.read()}")
+        if time.monotonic() > deadline:
+            process.kill()
+            pytest.fail(f"{path} did not appear within {timeout} s")
+        time.sleep(0.02)
+
+
+def _finished_starts(out: Path) -> list[dict]:
+    names = sorted((out / "starts").glob("start*.json"), key=lambda p: int(p.stem[5:]))
+    return [json.loads(p.read_text())["starts"][0] for p in names]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_one_signal_stops_the_run_after_the_current_start(tmp_path, signum):
+    case = tmp_path / "slow.toml"
+    case.write_text(SLOW)
+    out = tmp_path / "out"
+    run = _start_run(case, out)
+    _wait_for(out / "starts" / "start0.json", run)
+    if signum == signal.SIGINT:  # meanwhile a second run into the same folder is refused at once
+        second = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out), "--overwrite"],
+                                cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2 and "is being written by another run right now" in one_error_line(second.stderr)
+        assert run.poll() is None, "the first run ended before the second was tried"
+    time.sleep(0.3)  # into the next start's Ipopt solve
+    run.send_signal(signum)
+    stdout, stderr = run.communicate(timeout=120)
+    assert run.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "KeyboardInterruptException" not in stderr  # no word from CasADi: Ipopt was not aborted
+    assert f"{signal.Signals(signum).name}: stopping after the current solver call" in stderr
+    design = json.loads((out / "design.json").read_text())
+    starts = _finished_starts(out)
+    assert design["interrupted"] is True
+    assert 2 <= len(starts) < 8  # the start running at the signal finished and counts; no later one began
+    assert design["starts"] == starts
+    assert all(s["status"] == "Solve_Succeeded" and s["iterations"] > 0 for s in starts)
+    assert design["criteria_hifi"]["D"] == pytest.approx(min(s["criterion_hifi"] for s in starts), rel=1e-12)
+    assert f"interrupted: the best of {len(starts)} finished start(s) is kept" in stdout
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and "design.json" in manifest["files"]
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+@pytest.mark.slow
+def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
+    case = tmp_path / "slow.toml"
+    case.write_text(SLOW)
+    out = tmp_path / "out"
+    run = _start_run(case, out)
+    _wait_for(out / "starts" / "start0.json", run)
+    time.sleep(0.2)
+    run.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    run.send_signal(signal.SIGINT)
+    stopped = time.monotonic()
+    stdout, stderr = run.communicate(timeout=120)
+    assert time.monotonic() - stopped < 5  # at once: not after the remaining starts
+    assert run.returncode == 130 and "Traceback" not in stderr
+    starts = _finished_starts(out)
+    assert len(starts) >= 1 and all(s["status"] == "Solve_Succeeded" for s in starts)  # the cut start is not kept
+    assert stderr.strip().splitlines()[-1] == (f"oed: interrupted: stopped at once; the {len(starts)} finished "
+                                               f"start(s) are in {out / 'starts'}; no design.json was written")
+    assert not (out / "design.json").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted"
+    assert manifest["files"] == sorted(f"starts/start{k}.{e}" for k in range(len(starts)) for e in ("json", "npz"))
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
