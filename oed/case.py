@@ -85,7 +85,12 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
-    model = registry.create("models", model_name, "model", options)
+    try:
+        model = registry.create("models", model_name, "model", options)
+    except InputError as exc:  # an option given in [grid] is named there
+        key = exc.field[len("model."):].split(".")[0].split("[")[0] if exc.field.startswith("model.") else None
+        raise (renamed(exc, "model", "grid") if key in grid else exc) from None
+    model.check_memory({**{k: "model" for k in model_table}, **{k: "grid" for k in grid}})  # before any solve
 
     horizon_table = table(data, "horizon")
     no_unknown_keys(horizon_table, {"tf"}, "horizon")

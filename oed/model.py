@@ -22,7 +22,7 @@ import numpy as np
 from oed.errors import InputError
 from oed.geometry import Box, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "Parameter", "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,20 @@ class Discretization:
     def describe(self) -> str:
         grid = ", ".join(f"{k}={v}" for k, v in self.grid.items())
         return f"{self.method} ({grid}); order {self.order_space} in space, {self.order_time} in time. {self.notes}".strip()
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The peak memory of one solve, estimated before anything is allocated.
+
+    `options` are the model options that set it, with their values (e.g.
+    {"nx": 60, "nt": 120}); `formula` says how it is computed (shown when a
+    solve is refused, with the limit of `oed.validate.memory_limit`).
+    """
+
+    bytes: int
+    options: dict
+    formula: str = ""
 
 
 @dataclass(frozen=True)
@@ -155,6 +169,23 @@ class PDEModel(ABC):
     def actuator_options(self) -> set[str]:
         """The keys `actuator` accepts (for the case loader's unknown-key check)."""
         return set()
+
+    def memory_estimate(self) -> MemoryEstimate | None:
+        """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.
+
+        Default None: unknown, and no limit applies.
+        """
+        return None
+
+    def check_memory(self, tables: dict[str, str] | None = None) -> None:
+        """Raise InputError naming the size options if one solve would need more than the memory limit.
+
+        `tables` says where each option was given (e.g. {"nx": "grid"}), for the field names; the case
+        loader calls this before anything is solved, and a model's `solve` should too.
+        """
+        from oed.validate import check_memory
+
+        check_memory(self.memory_estimate(), tables)
 
     @abstractmethod
     def solve(self, theta: Sequence[float] | None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
+import re
 import types
 import typing
 from collections.abc import Sequence
@@ -171,3 +173,74 @@ def build_options(options_type, options: dict, where: str):
     no_unknown_keys(options, set(options_type.__dataclass_fields__), where)
     check_options(options_type, options, where)
     return options_type(**options)
+
+
+# -- sizes: the memory of a solve ---------------------------------------------
+
+MEMORY_LIMIT_VARIABLE = "OED_MEMORY_LIMIT"
+#: the default limit: this fraction of the machine's memory (of a container's limit, if lower) for one
+#: solve, leaving the rest to what a run keeps beside it (its NLP, cached solves, the interpreter)
+MEMORY_FRACTION = 0.5
+_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12,
+          "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40, "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+
+
+def machine_memory() -> int | None:
+    """Bytes of physical memory, or of the control group's limit where that is lower; None if unknown."""
+    sizes = []
+    try:
+        sizes.append(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        pass
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as f:
+                sizes.append(int(f.read().strip()))
+        except (OSError, ValueError):  # absent, or "max"
+            pass
+    sizes = [s for s in sizes if s > 0]
+    return min(sizes) if sizes else None
+
+
+def parse_size(text: str, where: str) -> int:
+    """'8GiB', '500 MB', '2g' (K, M, G, T: powers of 1024), '1e9' (bytes) as bytes; InputError otherwise."""
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", text)
+    unit = match.group(2).lower() if match else None
+    if not match or unit not in _UNITS or not 0 < float(match.group(1)) * _UNITS[unit] < 2**63:
+        raise InputError(where, f"must be a memory size such as 8GiB, 500MB or 2G (bytes without a unit), "
+                         f"got {text!r}")
+    return int(float(match.group(1)) * _UNITS[unit])
+
+
+def memory_limit() -> tuple[int, str]:
+    """(bytes one solve may use, where that comes from): OED_MEMORY_LIMIT, else half of the machine's memory."""
+    given = os.environ.get(MEMORY_LIMIT_VARIABLE)
+    if given is not None and given.strip():
+        return parse_size(given, MEMORY_LIMIT_VARIABLE), f"{MEMORY_LIMIT_VARIABLE}={given.strip()}"
+    total = machine_memory()
+    if total is None:
+        return 2**63 - 1, "no limit: the machine's memory is unknown"
+    return int(MEMORY_FRACTION * total), (f"{MEMORY_FRACTION:g} of this machine's {format_bytes(total)}; "
+                                          f"{MEMORY_LIMIT_VARIABLE} sets another")
+
+
+def format_bytes(size: float) -> str:
+    for unit, scale in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if size >= scale:
+            return f"{size / scale:.3g} {unit}"
+    return f"{int(size)} B"
+
+
+def check_memory(estimate, tables: dict[str, str] | None = None) -> None:
+    """InputError naming the options of `estimate` (an `oed.model.MemoryEstimate`) if it exceeds the limit."""
+    if estimate is None:
+        return
+    limit, source = memory_limit()
+    if estimate.bytes <= limit:
+        return
+    tables = tables or {}
+    fields = ", ".join(f"{tables.get(k, 'grid')}.{k}" for k in estimate.options)
+    values = ", ".join(f"{k} = {v}" for k, v in estimate.options.items())
+    formula = f" ({estimate.formula})" if estimate.formula else ""
+    raise InputError(fields, f"one solve with {values} needs about {format_bytes(estimate.bytes)}{formula}, more "
+                     f"than the memory limit of {format_bytes(limit)} ({source}); use a coarser grid")

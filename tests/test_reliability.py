@@ -586,3 +586,126 @@ def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
     assert manifest["files"] == sorted(f"starts/start{k}.{e}" for k in range(len(starts)) for e in ("json", "npz"))
     check_files_complete(out)
     assert not (out / ".oed.lock").exists()
+
+
+# -- sizes: the memory of a solve, and the planners' bounds --------------------------
+
+PEAK = """
+import sys
+from oed_diffusion.model import Diffusion2D
+
+def status(key):  # VmRSS: resident now; VmHWM: its peak (of this process image: a fork's parent is not counted)
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key))
+
+model = Diffusion2D(nx=int(sys.argv[1]), nt=int(sys.argv[2]))
+before = status("VmRSS")
+model.solve()
+print(status("VmHWM") - before, model.memory_estimate().bytes)
+"""
+
+
+@pytest.mark.parametrize("nx, nt", [(60, 120), (120, 40), (40, 480), (300, 4)])
+def test_the_memory_estimate_of_a_solve_is_within_15_percent_of_its_peak(nx, nt):
+    """Measured: the growth of the peak resident memory of a fresh process over one solve.
+
+    The estimate, 8 (m+1)(nt+1)((nx+2)^2 + (nx+2)(nx+4) + (nx+4)^2) + 1700 nx^2 bytes, was within 6% of
+    it here (the default grid: 52.2 MB estimated, 53.9 MB measured, 15.0 kB per interior node), from
+    fields-dominated grids to LU-dominated ones (nt = 4); 15% leaves room for other allocators.
+    """
+    done = subprocess.run([sys.executable, "-c", PEAK, str(nx), str(nt)], capture_output=True, text=True, env=ENV,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    measured, estimate = (int(v) for v in done.stdout.split())
+    assert measured > 30e6  # large enough to be measured above the allocator's noise
+    assert estimate == pytest.approx(measured, rel=0.15), (measured, estimate)
+
+
+def _sized_case(tmp_path, grid: str, where: str = "grid") -> Path:
+    path = tmp_path / "sized.toml"
+    table = grid if where == "model" else f"[grid]\n{grid}"
+    path.write_text(f'[model]\nname = "diffusion2d"\n{table}\n[[sensors]]\nstatic = [0.5, 0.5]\n')
+    return path
+
+
+@pytest.mark.parametrize("grid, where, fields, needs", [
+    ("nx = 100000", "grid", "grid.nx, grid.nt", "121 TiB"),
+    ("nx = 3000", "model", "model.nx, grid.nt", "112 GiB"),
+    ("nx = 8\nnt = 100000000", "grid", "grid.nx, grid.nt", "1.06 TiB"),
+])
+def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, capsys, monkeypatch, grid, where,
+                                                                      fields, needs):
+    import tracemalloc
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "8GiB")
+    case = _sized_case(tmp_path, grid, where)
+    tracemalloc.start()
+    try:
+        for command in (["evaluate", str(case)], ["plot", str(case), "-o", str(tmp_path / "x.png")],
+                        ["run", str(case), "-o", str(tmp_path / "out")]):
+            assert main(command) == 2
+            line = one_error_line(capsys.readouterr().err)
+            assert line.startswith(f"oed: error: {fields}: one solve with nx = ") and f"needs about {needs}" in line
+            assert "more than the memory limit of 8 GiB (OED_MEMORY_LIMIT=8GiB)" in line, line
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6  # nothing of the grid's size was allocated
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "out").exists()
+
+
+def test_the_memory_limit_defaults_to_half_the_machine_and_can_be_set(tmp_path, capsys, monkeypatch):
+    from oed.validate import machine_memory, memory_limit
+
+    monkeypatch.delenv("OED_MEMORY_LIMIT", raising=False)
+    limit, source = memory_limit()
+    with open("/proc/meminfo") as f:
+        total = int(f.readline().split()[1]) * 1024  # MemTotal, an independent reading
+    assert machine_memory() <= total * 1.01 and limit == pytest.approx(machine_memory() / 2, rel=1e-9)
+    assert "0.5 of this machine's" in source
+    case = _sized_case(tmp_path, "nx = 60\nnt = 120")  # 49.8 MiB by the estimate
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "49MiB")
+    assert main(["evaluate", str(case)]) == 2
+    assert "needs about 49.8 MiB" in one_error_line(capsys.readouterr().err)
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "50MiB")
+    assert main(["evaluate", str(case)]) == 0
+    capsys.readouterr()
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "plenty")
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err).startswith("oed: error: OED_MEMORY_LIMIT: must be a memory size")
+
+
+def test_a_model_built_in_python_checks_its_memory_before_solving(monkeypatch):
+    from oed.errors import InputError
+    from oed_diffusion.model import Diffusion2D
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "1GiB")
+    model = Diffusion2D(nx=1000)
+    with pytest.raises(InputError, match=r"^model\.nx, model\.nt: one solve with nx = 1000, nt = 120 needs about"):
+        model.solve()
+
+
+PLANNER_SIZES = {
+    # option = value: the field named, the allowed range in the message
+    "nfe = 10000000": ("design.planner.nfe", "must be an integer in [1, 500], got 10000000"),
+    "starts = 100000000": ("design.planner.starts", "must be an integer in [1, 1000], got 100000000"),
+    "ncp = 50": ("design.planner.ncp", "must be an integer in [1, 10], got 50"),
+    "degree = 1000": ("design.planner.degree", "must be an integer in [0, 64], got 1000"),
+    "max_iter = 10000000000": ("design.planner.max_iter", "must be an integer in [1, 100000], got 10000000000"),
+    "nfe = 400\nncp = 5": ("design.planner.nfe", "nfe x ncp = 400 x 5 collocation points, more than 1000"),
+    'name = "static_convex"\ncandidates = 100000': ("design.planner.candidates",
+                                                    "must be an integer in [2, 201] (points per axis"),
+}
+
+
+@pytest.mark.parametrize("options", sorted(PLANNER_SIZES), ids=lambda o: o.replace("\n", " "))
+def test_planner_sizes_are_bounded_before_any_solve(tmp_path, capsys, options):
+    field, message = PLANNER_SIZES[options]
+    case = tmp_path / "case.toml"
+    case.write_text(TINY.split("[design.planner]")[0] + f"[design]\ninitial_positions = \"free\"\n"
+                    f"[design.planner]\n{options}\n")
+    for command in (["evaluate", str(case)], ["run", str(case), "-o", str(tmp_path / "out")]):
+        assert main(command) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"oed: error: {field}: {message}"), line
+    assert not (tmp_path / "out").exists()

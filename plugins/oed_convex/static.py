@@ -60,6 +60,7 @@ CONVEX_CRITERIA = ("D", "A", "E")
 SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
 REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
 DEFAULT_SOLVER = "CLARABEL"
+MAX_CANDIDATES = 201  # per axis: 40,401 candidate FIMs, one weight each in the relaxation
 FALLBACK_SOLVER = "SCS"
 
 
@@ -84,8 +85,11 @@ class StaticOptions:
     refine: bool = True  # then move the points off the grid by a local gradient method
 
     def __post_init__(self):
-        if isinstance(self.candidates, bool) or not isinstance(self.candidates, int) or self.candidates < 2:
-            raise InputError(f"{WHERE}.candidates", f"must be an integer >= 2, got {self.candidates!r}")
+        if (isinstance(self.candidates, bool) or not isinstance(self.candidates, int)
+                or not 2 <= self.candidates <= MAX_CANDIDATES):
+            raise InputError(f"{WHERE}.candidates", f"must be an integer in [2, {MAX_CANDIDATES}] (points per axis; "
+                             f"{MAX_CANDIDATES}^2 candidates are already finer than any practical PDE grid, and the "
+                             f"off-grid refinement moves the points anyway), got {self.candidates!r}")
         if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
                                                or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
             raise InputError(f"{WHERE}.max_per_point",

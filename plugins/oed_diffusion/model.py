@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from oed import spline
 from oed.errors import InputError, SolverError
 from oed.geometry import Box, Path
-from oed.model import Actuator, Discretization, FieldValues, Parameter, PDEModel, Solution
+from oed.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
@@ -55,6 +55,10 @@ DEFAULT_NX = 60
 DEFAULT_NT = 120
 # Fill-reducing column ordering of the LU of I - dt/2 A (see Diffusion2D.solve)
 PERMC_SPEC = "MMD_AT_PLUS_A"
+# Memory of a solve beside the fields (the operators, the LU of I - dt/2 A, the kappa check): measured
+# 1.6-1.7 kB per interior node where the LU dominates (nx = 300-800, nt = 2-4; tests/test_reliability.py
+# measures the whole estimate)
+BYTES_PER_NODE = 1700
 
 
 @dataclass(frozen=True)
@@ -141,6 +145,19 @@ class Diffusion2D(PDEModel):
         self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
         self._stacked = None
+
+    # -- size ------------------------------------------------------------
+
+    def memory_estimate(self) -> MemoryEstimate:
+        """Peak bytes of one solve: the fields y, g_1..g_m at every node and time step, held together with
+        the spline coefficients built from them and the intermediate of that fit (three arrays of
+        8 (m+1)(nt+1) bytes per (nx+2)^2, (nx+2)(nx+4) and (nx+4)^2 nodes), plus 1.7 kB per interior node for
+        the operators and the LU. At the default grid: 14.5 kB per node, 52 MB (measured: 15.0 kB, 54 MB)."""
+        n, nt, m = self.nx, self.nt, len(self.parameters)
+        fields = 8 * (m + 1) * (nt + 1) * ((n + 2) ** 2 + (n + 2) * (n + 4) + (n + 4) ** 2)
+        return MemoryEstimate(fields + BYTES_PER_NODE * n * n, {"nx": n, "nt": nt},
+                              f"8 (m+1)(nt+1)((nx+2)^2 + (nx+2)(nx+4) + (nx+4)^2) + {BYTES_PER_NODE} nx^2 bytes, "
+                              f"m = {m}")
 
     # -- inputs ------------------------------------------------------------
 
@@ -233,6 +250,7 @@ class Diffusion2D(PDEModel):
         self._check_kappa(self.check_theta(theta, field_name), field_name)
 
     def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> "DiffusionSolution":
+        self.check_memory({"nx": "model", "nt": "model"})  # before anything of the grid's size is allocated
         theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
         actuators = tuple(actuators)

@@ -48,6 +48,14 @@ SCHEMES = ("LAGRANGE-RADAU", "LAGRANGE-LEGENDRE")
 WHERE = "design.planner"
 
 
+# Sane sizes, checked before anything is built: the NLP and its setup time grow linearly with the
+# collocation points nfe x ncp (about 0.08 s each for Fig. 2a); Radau with ncp points is of order
+# 2 ncp - 1, so more than 10 gain nothing in double precision; the surrogate degrees searched go to 40.
+SIZE_BOUNDS = {"nfe": (1, 500), "ncp": (1, 10), "starts": (1, 1000), "max_iter": (1, 100_000),
+               "degree": (0, 64), "rank": (0, 65)}
+MAX_COLLOCATION_POINTS = 1000
+
+
 @dataclass
 class PyomoOptions:
     nfe: int = 20  # finite elements
@@ -63,10 +71,14 @@ class PyomoOptions:
     tol: float = 1e-6  # Ipopt's KKT tolerance; the surrogate's own error is ~1e-3
 
     def __post_init__(self):
-        for name, low in (("nfe", 1), ("ncp", 1), ("starts", 1), ("max_iter", 1), ("degree", 0), ("rank", 0)):
+        for name, (low, high) in SIZE_BOUNDS.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise InputError(f"{WHERE}.{name}", f"must be an integer in [{low}, {high}], got {value!r}")
+        if self.nfe * self.ncp > MAX_COLLOCATION_POINTS:
+            raise InputError(f"{WHERE}.nfe", f"nfe x ncp = {self.nfe} x {self.ncp} collocation points, more than "
+                             f"{MAX_COLLOCATION_POINTS}: the NLP grows with them (Fig. 2a's with 60 takes 5 s to "
+                             f"set up, 180 take 15 s); use fewer elements or points")
         if self.scheme not in SCHEMES:
             raise InputError(f"{WHERE}.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
