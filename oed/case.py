@@ -23,6 +23,7 @@ from oed.fleet import Sensor
 from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel
 from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
@@ -102,7 +103,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
     for j, entry in enumerate(list_of_tables(data, "sensors")):
         where = f"sensors[{j}]"
         no_unknown_keys(entry, PATH_KEYS | {"name", "sigma"}, where)
-        sigma = number(entry.get("sigma", 1.0), f"{where}.sigma", low=0.0, low_open=True)
+        sigma = check_sigma(entry.get("sigma", 1.0), f"{where}.sigma")
         path = _path(entry, where, tf, model)
         sensors.append(Sensor(path, sigma, text(entry.get("name", f"s{j + 1}"), f"{where}.name")))
     names = [s.name for s in sensors]

@@ -26,7 +26,7 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
 def _json(obj) -> str:
     from oed.storage import dumps
 
-    return dumps(obj)
+    return dumps(obj, note=True)  # strict: non-finite numbers as null, listed under "non_finite"
 
 
 def cmd_plugins(args) -> int:
@@ -55,6 +55,9 @@ def cmd_evaluate(args) -> int:
     print(f"theta: {case.theta.tolist()}   horizon: [0, {case.horizon}]   sensors: {len(case.sensors)}   "
           f"actuators: {len(case.actuators)}")
     _print_matrix("FIM", evaluation.fim)
+    if evaluation.rank < evaluation.fim.shape[0]:
+        print(f"FIM rank {evaluation.rank} of {evaluation.fim.shape[0]}: singular (these sensors cannot identify "
+              f"every parameter)")
     for name, value in evaluation.criteria.items():
         print(f"  {name:<7} = {'singular FIM' if value is None else f'{value:.6g}'}")
     print(f"({evaluation.seconds:.2f} s)")

@@ -25,6 +25,11 @@ def _pyplot():
     return plt
 
 
+def _drawable(text: str) -> str:
+    """Text from a case file without control characters (no font has them; escapes show as \\x1b...)."""
+    return "".join(c if c.isprintable() or c in "\n\t" else repr(c)[1:-1] for c in text)
+
+
 def draw_paths(ax, paths: Sequence[Path], color: str, label: str, times: np.ndarray) -> None:
     for j, path in enumerate(paths):
         tag = label if j == 0 else None
@@ -53,7 +58,7 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     draw_paths(ax, sensor_paths, "red", "sensors", times)
     draw_paths(ax, actuator_paths, "blue", "actuators", times)
     ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="$x_1$", ylabel="$x_2$", aspect="equal")
-    ax.set_title(textwrap.fill(title, 48), fontsize=9)
+    ax.set_title(textwrap.fill(_drawable(title), 48), fontsize=9)
     if len(sensor_paths) or len(actuator_paths):
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

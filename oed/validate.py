@@ -65,6 +65,20 @@ def number(value: Any, where: str, low: float = -math.inf, low_open: bool = Fals
     return float(value)
 
 
+#: a sensor's noise standard deviation: the FIM scales with 1/sigma^2, and far outside this range its
+#: entries and criteria overflow or underflow double precision for states of ordinary size
+SIGMA_RANGE = (1e-12, 1e12)
+
+
+def sigma(value: Any, where: str) -> float:
+    value = number(value, where, low=0.0, low_open=True)
+    low, high = SIGMA_RANGE
+    if not low <= value <= high:
+        raise InputError(where, f"must lie in [{low:g}, {high:g}] (the FIM scales with 1/sigma^2: beyond, it "
+                         f"leaves double precision), got {value:g}")
+    return value
+
+
 def vector(value: Any, where: str, size: int | None = None) -> np.ndarray:
     if not isinstance(value, list) or (size is not None and len(value) != size):
         expected = "an array of numbers" if size is None else f"an array of {size} numbers"

@@ -709,3 +709,150 @@ def test_planner_sizes_are_bounded_before_any_solve(tmp_path, capsys, options):
         line = one_error_line(capsys.readouterr().err)
         assert line.startswith(f"oed: error: {field}: {message}"), line
     assert not (tmp_path / "out").exists()
+
+
+# -- hostile input: one line naming the field, exit 2 -------------------------------
+
+SMALL = """\
+title = "small"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 12
+nt = 12
+[[sensors]]
+name = "s1"
+static = [0.5, 0.5]
+sigma = SIGMA
+"""
+
+
+@pytest.mark.parametrize("sigma", ["1e300", "1e-300", "1e13", "1e-13"])
+def test_a_sigma_outside_double_precision_is_refused(tmp_path, capsys, sigma):
+    case = tmp_path / "sigma.toml"
+    case.write_text(SMALL.replace("SIGMA", sigma))
+    assert main(["evaluate", str(case), "--json"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"oed: error: sensors[0].sigma: must lie in [1e-12, 1e+12] (the FIM scales with 1/sigma^2: "
+                    f"beyond, it leaves double precision), got {float(sigma):g}")
+
+
+def test_the_criteria_at_the_ends_of_the_sigma_range_scale_exactly(tmp_path, capsys):
+    """M(sigma) = M(1) / sigma^2, so D = D(1) + m ln sigma^2, A = sigma^2 A(1), E = E(1) / sigma^2, Turing
+    unchanged: at sigma = 1e-12 and 1e12 every criterion still holds these relations to 1e-9."""
+    def criteria(sigma):
+        case = tmp_path / "sigma.toml"
+        case.write_text(SMALL.replace("SIGMA", sigma))
+        assert main(["evaluate", str(case), "--json"]) == 0
+        return json.loads(capsys.readouterr().out)["criteria"]
+
+    one = criteria("1.0")
+    m = 3
+    for sigma in (1e-12, 1e12):
+        got = criteria(repr(sigma))
+        assert got["D"] == pytest.approx(one["D"] + m * np.log(sigma**2), rel=1e-9)
+        assert got["A"] == pytest.approx(one["A"] * sigma**2, rel=1e-9)
+        assert got["E"] == pytest.approx(one["E"] / sigma**2, rel=1e-9)
+        assert got["turing"] == pytest.approx(one["turing"], rel=1e-9)
+
+
+def _strict(text: str):
+    return json.loads(text, parse_constant=lambda token: pytest.fail(f"{token} in JSON output"))
+
+
+def test_a_singular_fim_is_marked_in_strict_json(tmp_path, capsys):
+    case = tmp_path / "edge.toml"  # a sensor on the boundary, where y = g = 0: it learns nothing
+    case.write_text(SMALL.replace("SIGMA", "1.0").replace("static = [0.5, 0.5]", "static = [0.0, 0.5]"))
+    assert main(["evaluate", str(case), "--json"]) == 0
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) == 1
+    data = _strict(out)
+    assert data["fim"] == [[0.0] * 3] * 3 and data["fim_rank"] == 0 and data["singular"] is True
+    assert data["criteria"]["D"] is None and data["criteria"]["A"] is None
+    assert data["note"].startswith("criteria A, D, turing are null: the FIM (rank 0 of 3) is singular")
+    assert main(["evaluate", str(case)]) == 0
+    assert "FIM rank 0 of 3: singular" in capsys.readouterr().out
+
+
+def test_a_fim_that_is_not_finite_is_an_error(tmp_path, capsys, monkeypatch):
+    import oed.evaluation
+
+    monkeypatch.setattr(oed.evaluation, "fisher_information", lambda *a, **k: np.full((3, 3), np.nan))
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0"))
+    assert main(["evaluate", str(case), "--json"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert one_error_line(captured.err).startswith("oed: error: the FIM has non-finite entries")
+
+
+def test_run_json_is_strict(tmp_path, capsys):
+    assert main(["run", str(tiny_case(tmp_path, starts=1)), "-q", "--json", "-o", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) == 1
+    data = _strict(out)
+    assert data["optimal"] is True and data["interrupted"] is False and "non_finite" not in data
+
+
+def test_plot_output_names(tmp_path, capsys):
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0"))
+    assert main(["plot", str(case), "-o", str(tmp_path / "x.txt")]) == 2
+    assert one_error_line(capsys.readouterr().err) == (f"oed: error: --output: {tmp_path / 'x.txt'}: a figure is "
+                                                       f"written as .png, .pdf, .svg, not .txt")
+    assert not (tmp_path / "x.txt").exists()
+    assert main(["plot", str(case), "-o", str(tmp_path / "noext")]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'noext.png'}"
+    assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG" and not (tmp_path / "noext").exists()
+    for suffix, magic in (("pdf", b"%PDF"), ("svg", b"<?xml")):
+        assert main(["plot", str(case), "-o", str(tmp_path / f"x.{suffix}")]) == 0
+        assert (tmp_path / f"x.{suffix}").read_bytes()[:len(magic)] == magic
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("nesting", ["array", "inline-table"])
+def test_deeply_nested_toml_is_one_line(tmp_path, capsys, nesting):
+    depth = 20000
+    value = "[" * depth + "]" * depth if nesting == "array" else "{a = " * depth + "1" + "}" * depth
+    case = tmp_path / "deep.toml"
+    case.write_text(f"title = {value}\n")
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err) == f"oed: error: {case}: malformed TOML: nested too deeply to read"
+
+
+def test_terminal_control_characters_are_never_printed(tmp_path, capsys):
+    evil = "\\u001b[2J\\u001b]0;owned\\u0007"
+    case = tmp_path / "evil.toml"
+    case.write_text(TINY.replace("STARTS", "2").replace('title = "tiny"', f'title = "{evil}"')
+                    .replace("static = [0.3, 0.5]", f'static = [0.3, 0.5]\nname = "{evil}"'))
+    outputs = []
+    assert main(["evaluate", str(case)]) == 0
+    outputs.append(capsys.readouterr())
+    assert main(["run", str(case), "-o", str(tmp_path / "out")]) == 0
+    outputs.append(capsys.readouterr())
+    (tmp_path / "key.toml").write_text(f'"{evil}" = 1\n')
+    assert main(["evaluate", str(tmp_path / "key.toml")]) == 2
+    outputs.append(capsys.readouterr())
+    text = "".join(o.out + o.err for o in outputs)
+    assert "\x1b" not in text and "\x07" not in text
+    assert "\\x1b[2J\\x1b]0;owned\\x07" in outputs[0].out  # shown, escaped
+    assert outputs[1].out.startswith("case: \\x1b[2J")
+    assert outputs[2].err.startswith("oed: error: \\x1b[2J")
+
+
+def test_a_point_outside_the_domain_is_called_so(tmp_path, capsys):
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0").replace("static = [0.5, 0.5]", "static = [1.5, 0.5]"))
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err) == ("oed: error: sensors[0].static: point [1.5, 0.5] lies "
+                                                       "outside the domain [0.0, 0.0]..[1.0, 1.0]")
+
+
+def test_a_sampled_path_holds_its_end_points_outside_its_times(tmp_path):
+    import oed
+
+    case = oed.parse_case(SMALL.replace("SIGMA", "1.0").replace(
+        "static = [0.5, 0.5]", "times = [0.25, 0.5]\npoints = [[0.2, 0.3], [0.6, 0.7]]"))
+    path = case.sensors[0].path
+    np.testing.assert_array_equal(path.position([0.0, 0.1, 0.25, 0.5, 0.9, 1.0]),
+                                  [[0.2, 0.3], [0.2, 0.3], [0.2, 0.3], [0.6, 0.7], [0.6, 0.7], [0.6, 0.7]])
