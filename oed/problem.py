@@ -315,8 +315,9 @@ def criteria_values(fim: np.ndarray, criteria: dict[str, Criterion]) -> dict[str
     out = {}
     for name, criterion in criteria.items():
         try:
-            value = float(criterion.value(fim))
-        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # non-finite is None, below
+                value = float(criterion.value(fim))
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError):
             value = None
         out[name] = value if value is not None and np.isfinite(value) else None
     return out

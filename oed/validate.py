@@ -239,6 +239,8 @@ def memory_limit() -> tuple[int, str]:
 
 
 def format_bytes(size: float) -> str:
+    if size >= 2**60:  # and beyond what a float holds, for absurd integer grid sizes
+        return "more than 1 EiB"
     for unit, scale in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if size >= scale:
             return f"{size / scale:.3g} {unit}"

@@ -251,6 +251,16 @@ class Diffusion2D(PDEModel):
 
     def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> "DiffusionSolution":
         self.check_memory({"nx": "model", "nt": "model"})  # before anything of the grid's size is allocated
+        try:
+            with np.errstate(over="raise", invalid="raise"):  # an overflow is an error here, not a warning
+                return self._solve(theta, horizon, actuators)
+        except FloatingPointError as exc:
+            raise SolverError(f"the solve overflowed double precision ({exc}; horizon.tf = {horizon:g}, theta = "
+                              f"{np.asarray(theta if theta is not None else self.nominal_theta).tolist()}, "
+                              f"nx = {self.nx}, nt = {self.nt}): the horizon or an amplitude is orders of magnitude "
+                              f"outside the model's useful range") from None
+
+    def _solve(self, theta, horizon: float, actuators: Sequence[Actuator]) -> "DiffusionSolution":
         theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
         actuators = tuple(actuators)

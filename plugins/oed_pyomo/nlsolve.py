@@ -376,6 +376,7 @@ class CasadiIpopt:
         self._nlpsol_options = {
             'print_time': bool(tee),
             'error_on_fail': False,  # report failures through the status instead
+            'show_eval_warnings': bool(tee),  # a NaN in a trial point is Ipopt's to handle; its status says the rest
             # lam_p (d Lagrangian / dp) is never used, and its derivative function costs build time.
             'calc_lam_p': False,
             'no_nlp_grad': True,
