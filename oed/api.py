@@ -124,9 +124,13 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     design = design_problem(case, registry)
     chosen = build_planner(case, registry)
     out = Path(output or Path("results") / (case.name + (f"_{criterion}" if criterion else "")))
+    try:
+        case_bytes = Path(case_path).read_bytes()  # for the manifest's hash
+    except OSError as exc:
+        raise InputError(str(case_path), f"cannot read the case file ({exc.strerror})") from None
     saved = []
     try:
-        with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=Path(case_path).read_bytes(),
+        with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=case_bytes,
                                                 command=command or ["oed", "run", str(case_path)],
                                                 overwrite=overwrite, claim_on_write=True) as folder:
             def save_start(plan, report):  # an interrupted run keeps every finished start

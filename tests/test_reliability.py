@@ -856,3 +856,12 @@ def test_a_sampled_path_holds_its_end_points_outside_its_times(tmp_path):
     path = case.sensors[0].path
     np.testing.assert_array_equal(path.position([0.0, 0.1, 0.25, 0.5, 0.9, 1.0]),
                                   [[0.2, 0.3], [0.2, 0.3], [0.2, 0.3], [0.6, 0.7], [0.6, 0.7], [0.6, 0.7]])
+
+
+def test_json_is_written_only_through_the_strict_writer():
+    """`json.dump(s)` writes NaN as an invalid token by default: every JSON oed prints or saves goes through
+    `oed.storage.dumps` (a guard for commands added later, e.g. `oed online`, `oed study`)."""
+    offenders = [f"{p.relative_to(ROOT)}:{n}" for folder in ("oed", "plugins") for p in (ROOT / folder).rglob("*.py")
+                 if p.name != "storage.py" for n, line in enumerate(p.read_text().splitlines(), 1)
+                 if "json.dump" in line]
+    assert offenders == []
