@@ -60,8 +60,8 @@ CONVEX_CRITERIA = ("D", "A", "E")
 SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
 REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
 DEFAULT_SOLVER = "CLARABEL"
-MAX_CANDIDATES = 201  # per axis: 40,401 candidate FIMs, one weight each in the relaxation
 FALLBACK_SOLVER = "SCS"
+MAX_CANDIDATES = 201  # per axis: 40,401 candidate FIMs, one weight each in the relaxation (13 s, 330 MB at nx = 10)
 
 
 @dataclass
