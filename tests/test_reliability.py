@@ -1,10 +1,15 @@
-"""Runs that survive interruption, full disks and a second run: signals, atomic writes, run folders.
+"""Runs that survive interruption, full disks, a second run, huge sizes and hostile input.
 
-Interruption is tested on real `oed run` subprocesses (signals sent once the
-first start's file exists) and, for what CasADi does with a pending Python
-signal, on an Ipopt solve in this process. Write failures are tested on a
-12 KiB tmpfs (skipped where mounting is not permitted) and, always, by making
-the low-level write fail like a full disk.
+Interruption: what CasADi does with a pending Python signal, on an Ipopt
+solve in this process; the whole `oed run` flow in this process (the signals
+sent from inside a start); and, marked slow, real `oed run` subprocesses
+signalled once the first start's file exists, with a second run tried into
+the same folder meanwhile. Write failures: on a 12 KiB tmpfs (skipped where
+mounting is not permitted) and, always, by making the low-level write fail
+like a full disk at every write of a run in turn. Then run folders
+(manifest, refusal, --overwrite, lock), the memory estimate of a solve
+against the measured peak of a fresh process, the planners' size bounds, and
+the smaller kinds of hostile input.
 """
 
 from __future__ import annotations
@@ -265,7 +270,9 @@ def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(tiny_disk, tmp_pa
 
 def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
     (tiny_disk / "out").mkdir()
-    subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], check=True)
+    done = subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot remount the tmpfs read-only: {done.stderr.strip()}")
     case = tiny_case(tmp_path)
     assert main(["run", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
     line = one_error_line(capsys.readouterr().err)
