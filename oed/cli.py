@@ -26,7 +26,7 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
 def _json(obj) -> str:
     from oed.storage import dumps
 
-    return dumps(obj)
+    return dumps(obj, note=True)  # strict: non-finite numbers as null, listed under "non_finite"
 
 
 def cmd_plugins(args) -> int:
@@ -55,6 +55,9 @@ def cmd_evaluate(args) -> int:
     print(f"theta: {case.theta.tolist()}   horizon: [0, {case.horizon}]   sensors: {len(case.sensors)}   "
           f"actuators: {len(case.actuators)}")
     _print_matrix("FIM", evaluation.fim)
+    if evaluation.rank < evaluation.fim.shape[0]:
+        print(f"FIM rank {evaluation.rank} of {evaluation.fim.shape[0]}: singular (these sensors cannot identify "
+              f"every parameter)")
     for name, value in evaluation.criteria.items():
         print(f"  {name:<7} = {'singular FIM' if value is None else f'{value:.6g}'}")
     print(f"({evaluation.seconds:.2f} s)")
@@ -94,7 +97,7 @@ def cmd_run(args) -> int:
     import oed
 
     case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                  command=["oed", *sys.argv[1:]] if sys.argv[1:] else None)
+                                  command=["oed", *args.argv])
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))
@@ -220,28 +223,44 @@ class _Stderr(logging.StreamHandler):
             super().emit(record)
 
 
+class _SafeFormatter(logging.Formatter):
+    """Progress lines carry names from case files: no terminal control characters."""
+
+    def format(self, record) -> str:
+        return _safe(super().format(record))
+
+
 def _configure_logging(quiet: bool) -> None:
     if not any(isinstance(h, _Stderr) for h in log.handlers):
         handler = _Stderr()
-        handler.setFormatter(logging.Formatter("[oed] %(message)s"))
+        handler.setFormatter(_SafeFormatter("[oed] %(message)s"))
         log.addHandler(handler)
         log.propagate = False
     log.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def main(argv=None) -> int:
+    from oed.interrupt import sigterm_as_interrupt
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     _configure_logging(getattr(args, "quiet", False))
     try:
-        return args.func(args)
+        with sigterm_as_interrupt():
+            return args.func(args)
     except InputError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except Interrupted as exc:
-        print(f"oed: {exc}", file=sys.stderr)
+        print(f"oed: {_safe(exc)}", file=sys.stderr)
         return 130
     except OedError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("oed: error: out of memory (the grid or the planner's sizes are too large for this machine)",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)

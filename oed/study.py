@@ -402,7 +402,7 @@ def _label(value) -> str:
     if isinstance(value, list):
         return ",".join(_label(v) for v in value)
     if isinstance(value, dict):
-        return json.dumps(value, separators=(",", ":"), sort_keys=True)
+        return storage.dumps(value, separators=(",", ":"), sort_keys=True)
     return str(value)
 
 
@@ -450,7 +450,7 @@ def expand(study: Study) -> list[Task]:
     combos = [(base, values) for base in study.bases for values in sweep]
     first: dict[str, int] = {}
     for i, (base, values) in enumerate(combos):
-        j = first.setdefault(json.dumps([base, values], sort_keys=True), i)
+        j = first.setdefault(storage.dumps([base, values], sort_keys=True), i)
         if j != i:
             raise InputError("sweep", f"tasks {j} and {i} have the same values {dict(zip(names, values))}; "
                                       "give each value once")
@@ -838,7 +838,7 @@ def _csv_cell(value) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return ""
     if isinstance(value, (list, dict)):
-        return json.dumps(value, separators=(",", ":"))
+        return storage.dumps(value, separators=(",", ":"))
     return str(value) if not isinstance(value, bool) else _label(value)
 
 
@@ -952,7 +952,7 @@ def plot_study(study: Study, rows: list[dict], out: Path) -> Path | None:
 
 
 def _key(value) -> str:
-    return json.dumps(value, sort_keys=True)
+    return storage.dumps(value, sort_keys=True)
 
 
 def _values_in_order(rows: list[dict], name: str) -> list:
