@@ -89,15 +89,26 @@ def stop_requests():
 
 @contextmanager
 def deferred():
-    """SIGINT and SIGTERM held back inside the block (delivered when it ends), e.g. while closing a manifest."""
-    if not _in_main_thread() or not hasattr(signal, "pthread_sigmask"):
+    """SIGINT and SIGTERM held back inside the block (delivered when it ends), e.g. while closing a manifest.
+
+    The handlers are swapped for one that only records the signal, then the
+    recorded signals are raised again: unlike a thread's signal mask, this holds
+    whichever thread of the process the signal arrives at (OpenBLAS's, Dask's).
+    """
+    if not _in_main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, SIGNALS)
+    pending: list[int] = []
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
+    for s in SIGNALS:
+        signal.signal(s, lambda signum, frame: pending.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for signum in pending:
+            signal.raise_signal(signum)
 
 
 def _terminate(signum, frame):
