@@ -19,7 +19,7 @@ hookimpl = pluggy.HookimplMarker("oed")
 __version__ = "0.2.0"
 
 _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case", "plot_result",
-        "summary")
+        "summary", "online")
 
 
 def __getattr__(name):

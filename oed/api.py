@@ -31,7 +31,7 @@ from oed.problem import DesignProblem
 log = logging.getLogger("oed")
 
 __all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
-           "plot_result", "summary"]
+           "plot_result", "summary", "online"]
 
 
 def _registry(registry: Registry | None) -> Registry:
@@ -43,10 +43,20 @@ def load_case(path: str | Path, registry: Registry | None = None, check_design: 
     registry = _registry(registry)
     case = _load_case(path, registry)
     case.registry = registry
-    if check_design and case.design:
+    if check_design:
+        _check_tables(case, registry)
+    return case
+
+
+def _check_tables(case: Case, registry: Registry) -> None:
+    """The [design] and [online] tables, checked though the command may not use them."""
+    if case.design:
         design_spec(case, registry)
         planner_from_case(case, registry)
-    return case
+    if case.online:
+        from oed.online import online_settings
+
+        online_settings(case, registry)
 
 
 def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
@@ -55,9 +65,8 @@ def parse_case(text: str, name: str = "case", registry: Registry | None = None, 
 
     registry = _registry(registry)
     case = case_from_dict(parse_toml(text, name), name=name, registry=registry)
-    if check_design and case.design:
-        design_spec(case, registry)
-        planner_from_case(case, registry)
+    if check_design:
+        _check_tables(case, registry)
     return case
 
 
@@ -141,6 +150,14 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
         folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
         files["manifest"] = out / "manifest.json"
     return case, result, files
+
+
+def online(case_path: str | Path | None = None, output: str | Path | None = None, **options):
+    """What `oed online` does: the case's online experiment (section 5) into a run folder, checkpointed after
+    every segment; `resume=DIR` continues one. Returns an `oed.online_run.OnlineRun` (summary, arrays, files)."""
+    from oed.online_run import run_online
+
+    return run_online(case_path, output, **options)
 
 
 def plot_case(case: Case, out: str | Path, time: float | None = None):

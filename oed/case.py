@@ -25,7 +25,7 @@ from oed.model import Actuator, PDEModel
 from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
 from oed.validate import table as validate_table
 
-TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
+TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
@@ -41,6 +41,9 @@ class Case:
     design: dict = field(default_factory=dict)
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
+    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.online)
+    model_name: str = ""  # the model plugin and its options, to build the model again on another grid
+    model_options: dict = field(default_factory=dict)
 
     def solve(self):
         """The PDE solution of the case as given (sensors and actuators on their paths)."""
@@ -85,6 +88,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
+    model_options = dict(options)
     model = registry.create("models", model_name, "model", options)
 
     horizon_table = table(data, "horizon")
@@ -122,6 +126,9 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         design=table(data, "design"),
         source=text(data["source"], "source", empty=True) if "source" in data else "",
         registry=registry,
+        online=table(data, "online"),
+        model_name=model_name,
+        model_options=model_options,
     )
 
 

@@ -1,4 +1,4 @@
-"""The `oed` command line (plugins, evaluate, plot, run, study): a thin layer over `oed.api`.
+"""The `oed` command line (plugins, evaluate, plot, run, online, study): a thin layer over `oed.api`.
 
 Exit status: 0 done, 1 a solver or plugin failed (or a write failed), 2 bad
 input (one line naming the field), 130 interrupted (what finished is kept).
@@ -137,6 +137,61 @@ def cmd_run(args) -> int:
     return code
 
 
+def cmd_online(args) -> int:
+    from oed.online_run import run_online
+
+    def progress(segment) -> None:
+        log.info(_segment_line(segment))
+
+    result = run_online(args.case, args.output, seed=args.seed, resume=args.resume, overwrite=args.overwrite,
+                        command=["oed", *sys.argv[1:]] if sys.argv[1:] else None, plot=not args.no_plot,
+                        on_segment=progress)
+    code = 130 if result.interrupted else 0
+    summary = result.summary
+    if args.json:
+        print(_json(summary))
+        return code
+    print(f"case: {_safe(summary['title'])}   strategy: {summary['strategy']}   seed: {summary['seed']}")
+    print(f"theta_true = {_vector(summary['theta_true'])}   theta^0 = {_vector(summary['theta0'])}")
+    for segment in summary["segments"]:
+        print(_segment_line(segment))
+        for note in segment["notes"]:
+            print(f"  note: {_safe(note)}")
+    errors = summary["standard_errors"]
+    print(f"theta_hat = {_vector(summary['theta_hat'])}" + (f" +- {_vector(errors, '.2g')}" if errors else "")
+          + f"   ({summary['status']}; final estimate {'converged' if summary['converged'] else 'NOT converged'})")
+    timing = summary["timing"]
+    if timing.get("median_segment_seconds") is not None:
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in timing["median_seconds"].items() if k != "total")
+        print(f"median per segment: {timing['median_segment_seconds']:.3f} s ({stages})")
+    print("wrote " + ", ".join(str(v) for v in result.files.values()))
+    return code
+
+
+def _segment_line(segment) -> str:
+    segment = segment if isinstance(segment, dict) else segment.to_dict()
+    cov = segment["covariance"]
+    errors = None if cov is None else np.sqrt(np.clip(np.diag(np.asarray(cov)), 0, None))
+    line = f"t = {segment['t']:.3g}: {segment['samples']} samples, theta_hat = {_vector(segment['theta_hat'])}"
+    if errors is not None:
+        line += f" +- {_vector(errors, '.2g')}"
+    estimate = segment["estimate"]
+    if estimate is not None:
+        line += f" [{estimate['status']}, {estimate['solves']} solves]"
+    plan = segment["plan"]
+    if plan is not None:
+        line += f"; plan [{plan['window'][0]:g}, {plan['window'][1]:g}]: {plan['status']} ({plan['iterations']} it)"
+    seconds = segment["seconds"]
+    if "total" in seconds:
+        parts = ", ".join(f"{k} {seconds[k]:.3f}" for k in ("pde", "least_squares", "refit", "ipopt") if k in seconds)
+        line += f"; {seconds['total']:.3f} s ({parts})"
+    return line
+
+
+def _vector(values, spec: str = ".6g") -> str:
+    return "(" + ", ".join(format(float(v), spec) for v in values) + ")"
+
+
 def cmd_study(args) -> int:
     from oed.study import main as study_main
 
@@ -191,6 +246,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
+    p.add_argument("case", nargs="?", help="the case file (with an [online] table); not needed with --resume")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seed", type=int, default=None, help="the noise's seed (overrides online.seed)")
+    p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in the folder")
+    p.add_argument("--no-plot", action="store_true", help="write no online.png")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=cmd_online)
     p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
     from oed.study import add_arguments as add_study_arguments
 

@@ -125,3 +125,18 @@ def oed_estimators():
     where ``model.check_admissible`` refuses theta. A failed fit is returned
     with success False and the previous estimate kept, never silently.
     """
+
+
+@hookspec
+def oed_strategies():
+    """Return {name: factory}; ``factory()`` builds an `oed.online.Strategy`: what drives an online experiment.
+
+    A strategy decides, segment by segment, when to estimate and when to
+    re-plan, and for which theta (interlaced: re-plan for each new estimate;
+    open loop: plan once for theta^0; oracle: plan once for the true theta).
+    ``setup(experiment)`` sets up the experiment's planner, simulator and
+    estimator and makes the first plan; ``make_step()`` runs one segment and
+    returns its `oed.online.Segment`; ``checkpoint()``/``restore(...)`` save
+    and continue a run; ``result()`` is its summary. A failed estimate or
+    re-plan keeps the previous one and says so in the segment, never silently.
+    """

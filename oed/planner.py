@@ -136,6 +136,15 @@ class Planner(ABC):
         """Starting points of a multi-start, each passed to `make_step` as `warm` (default: one, the planner's)."""
         return [None]
 
+    def warm_state(self) -> dict[str, np.ndarray] | None:
+        """What a warm start from the last plan uses beyond the plan (e.g. the solver's multipliers), as arrays
+        for a checkpoint; None: nothing (the default)."""
+        return None
+
+    def restore_warm_state(self, plan: Plan, state: dict[str, np.ndarray] | None) -> None:
+        """After `setup`, continue as if `plan` were the last plan made, with `state` from `warm_state()` then:
+        `make_step(..., warm=plan)` starts as it would have in the run that made it (a resumed run)."""
+
 
 # -- starting points -------------------------------------------------------------
 

@@ -29,9 +29,10 @@ from oed import hookspecs
 from oed.errors import InputError, PluginError
 
 GROUP = "oed"
-KINDS = ("models", "criteria", "vehicles", "planners", "solvers", "simulators", "estimators")
+KINDS = ("models", "criteria", "vehicles", "planners", "solvers", "simulators", "estimators", "strategies")
 NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "planners": "planner",
-        "solvers": "solver", "simulators": "simulator", "estimators": "estimator"}
+        "solvers": "solver", "simulators": "simulator", "estimators": "estimator",
+        "strategies": "strategy"}
 
 
 @dataclass(frozen=True)

@@ -131,7 +131,7 @@ BAD = {
     "grid-option-twice": ('forcing = "wave"', 'forcing = "wave"\nnx = 8', "grid.nx"),
     "duplicate-sensor-name": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[[sensors]]\nname = "s1"\nstatic = [0.2, 0.2]', "sensors[1].name"),
     "points-without-times": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\npoints = [[0.1, 0.1]]', "sensors[0].points"),
-    "online-not-supported": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[online]\nrounds = 3', "online"),
+    "online-unknown-key": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[online]\nrounds = 3', "online.rounds"),
     # [design] is checked by evaluate too
     "design-criterion": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\ncriterion = "Q"', "design.criterion"),
     "design-vehicle-not-a-table": ('static = [0.5, 0.5]', 'static = [0.5, 0.5]\n\n[design]\nvehicle = "single_integrator"', "design.vehicle"),

@@ -1,4 +1,4 @@
-"""The online experiment's true system and estimator (section 5) as an `oed` plugin.
+"""The online experiment of section 5 as an `oed` plugin: the true system, the estimator and the strategies.
 
 - simulator ``pde`` (`PDESimulator`): the PDE at theta_true on its own, finer
   grid, solved once; samples the sensors' actual paths on a global clock with
@@ -6,21 +6,23 @@
 - estimator ``least_squares`` (`LeastSquaresEstimator`): nonlinear least squares
   over all data so far (eqs. 44-45) with the exact Jacobian of the sensitivities,
   never solving the PDE outside its admissible set.
-- `Measurements`, the samples both speak, and `sample_information`, their
-  Fisher information (the prior of the next plan), with its relation to eq. 8.
+- strategies ``interlaced`` (section 5.2), ``open_loop`` and ``oracle``
+  (`oed_online.strategies`): the loop plan -> measure -> estimate -> re-plan.
+- `Measurements`, the samples they speak, and `sample_information`, their
+  Fisher information (the prior of the next plan), with its relation to eq. 8
+  (`oed_online.measurements`); the types themselves are the core's (`oed.online`).
 
-Both follow one lifecycle: construct with settings, ``setup()``, then
-``make_step(...)`` once per segment of the experiment::
+Each component follows one lifecycle: construct with settings, ``setup()``,
+then ``make_step(...)`` once per segment of the experiment::
 
     truth = PDESimulator(Diffusion2D, theta_true=(0.15, 0.5, 0.7), sample_every=0.01, seed=1).setup()
     estimator = LeastSquaresEstimator(Diffusion2D(), theta0=(0.1, 0.6, 0.8)).setup()
-    for t_start, t_end in segments:                       # e.g. (0, 0.2), (0.2, 0.4), ...
+    for t_start, t_end in segments:                       # e.g. (0, 0.1), (0.1, 0.2), ...
         sensors = ...                                     # planned for estimator.theta over [t_start, 1]
         estimate = estimator.make_step(truth.make_step(t_start, t_end, sensors))
         prior = sample_information(estimate.solution, estimator.data)  # past data at theta_hat
 
-(`prior` is in units of samples; eq. 8's FIM of the rest of the window is
-(1/dt) times smaller per unit time: see `oed_online.measurements`.)
+which `oed online CASE.toml` runs from a case file (`oed.online_run`).
 """
 
 from oed import hookimpl
@@ -39,9 +41,20 @@ def oed_estimators():
                                   "Nonlinear least squares (eqs. 44-45) with the exact Jacobian of the sensitivities")}
 
 
+@hookimpl
+def oed_strategies():
+    return {"interlaced": lazy("oed_online.strategies:Interlaced",
+                               "Section 5.2: re-estimate and re-plan the rest of the horizon at every re-plan time"),
+            "open_loop": lazy("oed_online.strategies:OpenLoop",
+                              "Baseline: the plan for theta^0 followed to the end, estimated at the end"),
+            "oracle": lazy("oed_online.strategies:Oracle",
+                           "Bound: the plan for the true theta followed to the end, estimated at the end")}
+
+
 def __getattr__(name):  # the package's classes, imported on first use (discovery stays light)
     modules = {"Estimate": "estimator", "LeastSquaresEstimator": "estimator", "Measurements": "measurements",
-               "sample_information": "measurements", "PDESimulator": "simulator"}
+               "sample_information": "measurements", "PDESimulator": "simulator", "Interlaced": "strategies",
+               "OpenLoop": "strategies", "Oracle": "strategies"}
     if name in modules:
         import importlib
 
@@ -49,4 +62,5 @@ def __getattr__(name):  # the package's classes, imported on first use (discover
     raise AttributeError(f"module 'oed_online' has no attribute {name!r}")
 
 
-__all__ = ["Estimate", "LeastSquaresEstimator", "Measurements", "PDESimulator", "sample_information"]
+__all__ = ["Estimate", "Interlaced", "LeastSquaresEstimator", "Measurements", "OpenLoop", "Oracle", "PDESimulator",
+           "sample_information"]

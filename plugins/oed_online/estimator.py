@@ -46,6 +46,7 @@ nothing (`STATIONARITY`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -56,12 +57,12 @@ from scipy.optimize import least_squares
 
 from oed.errors import InputError, SolverError
 from oed.model import Actuator, PDEModel, Solution
-from oed_online.measurements import Measurements
+from oed.online import Estimate, Estimator, Measurements
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator"]
 
 # scipy's status codes of a converged least_squares
-CONVERGED = {1: "gtol", 2: "ftol", 3: "xtol", 4: "ftol+xtol"}
+CONVERGED = {1: "gtol", 2: "ftol", 3: "xtol", 4: "ftol+xtol", -2: "step_tolerance"}
 # A converged fit must be a minimum: a full Gauss-Newton step from it may lower
 # ||r||^2 by at most this fraction (of max(1, ||r||^2): in the standardized
 # residuals a change far below 1 is statistically nothing).
@@ -69,67 +70,16 @@ STATIONARITY = 1e-6
 
 
 @dataclass(frozen=True)
-class Estimate:
-    """One re-estimation of theta.
-
-    On success, theta_hat is the least-squares estimate, covariance is
-    (J^T J)^-1 there and solution the model's `Solution` at theta_hat (reuse it:
-    it is the fit's own solve). On failure (success False, status names why),
-    theta_hat, covariance and solution are those of the previous estimate, kept,
-    and `attempted` is where the failed fit stopped.
-
-    residual_norm is ||r|| of the standardized residuals at theta_hat over all
-    n_data samples; iterations counts accepted steps, evaluations the residual
-    evaluations the solver asked for, solves the PDE solves among them,
-    rejected the trial points outside the admissible set or where the solver
-    failed (no solve). The warm start reuses the previous estimate's solution.
-    """
-
-    theta_hat: np.ndarray
-    covariance: np.ndarray | None
-    success: bool
-    status: str
-    message: str
-    residual_norm: float
-    n_data: int
-    iterations: int
-    evaluations: int
-    solves: int
-    rejected: int
-    seconds: float
-    solution: Solution | None
-    attempted: np.ndarray | None = None
-
-    @property
-    def standard_errors(self) -> np.ndarray | None:
-        return None if self.covariance is None else np.sqrt(np.diag(self.covariance))
-
-    @property
-    def reduced_chi2(self) -> float:
-        """||r||^2 / (n - m): about 1 when the model fits and the sigmas are right."""
-        dof = self.n_data - self.theta_hat.size
-        return self.residual_norm**2 / dof if dof > 0 else math.nan
-
-    def summary(self) -> str:
-        errors = self.standard_errors
-        if errors is None:
-            theta = ", ".join(f"{v:.6g}" for v in self.theta_hat)
-        else:
-            theta = ", ".join(f"{v:.6g} +- {e:.2g}" for v, e in zip(self.theta_hat, errors))
-        state = "ok" if self.success else "FAILED, previous estimate kept"
-        return (f"theta = ({theta}) [{state}: {self.status}] |r| = {self.residual_norm:.4g} "
-                f"over {self.n_data} samples, "
-                f"{self.iterations} iterations, {self.solves} solves, {self.rejected} rejected, {self.seconds:.2f} s")
-
-
-@dataclass(frozen=True)
 class EstimatorSettings:
-    """Tolerances of `least_squares` (relative; see its documentation) and its evaluation budget."""
+    """Tolerances of `least_squares` (relative; see its documentation), its evaluation budget, and a
+    statistical stop: `step_tolerance` > 0 ends the fit at the first point from which a full Gauss-Newton
+    step would move theta by less than that many standard errors (0: scipy's tolerances only)."""
 
     xtol: float = 1e-10
     ftol: float = 1e-10
     gtol: float = 1e-10
     max_evaluations: int = 50
+    step_tolerance: float = 0.0
 
     def __post_init__(self):
         for name in ("xtol", "ftol", "gtol"):
@@ -140,9 +90,13 @@ class EstimatorSettings:
         if isinstance(self.max_evaluations, bool) or not isinstance(self.max_evaluations, (int, np.integer)) \
                 or self.max_evaluations < 1:
             raise InputError("estimator.max_evaluations", f"must be an integer >= 1, got {self.max_evaluations!r}")
+        if isinstance(self.step_tolerance, bool) or not isinstance(self.step_tolerance, (int, float)) \
+                or not 0 <= self.step_tolerance < 1:
+            raise InputError("estimator.step_tolerance", f"must lie in [0, 1) (standard errors), "
+                             f"got {self.step_tolerance!r}")
 
 
-class LeastSquaresEstimator:
+class LeastSquaresEstimator(Estimator):
     """Least-squares re-estimation over all data so far: `setup()`, then `make_step(new_measurements)`.
 
     model: the design's model (its grid is the planner's). theta0: the first
@@ -153,9 +107,9 @@ class LeastSquaresEstimator:
 
     def __init__(self, model: PDEModel, theta0: Sequence[float] | None = None, horizon: float = 1.0,
                  actuators: Sequence[Actuator] = (), xtol: float = 1e-10, ftol: float = 1e-10, gtol: float = 1e-10,
-                 max_evaluations: int = 50):
+                 max_evaluations: int = 50, step_tolerance: float = 0.0):
         self.model = model
-        self.settings = EstimatorSettings(xtol, ftol, gtol, max_evaluations)
+        self.settings = EstimatorSettings(xtol, ftol, gtol, max_evaluations, step_tolerance)
         if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0):
             raise InputError("estimator.horizon", f"must be a number > 0, got {horizon!r}")
         self.horizon = float(horizon)
@@ -173,7 +127,7 @@ class LeastSquaresEstimator:
         self._cache: dict[bytes, tuple[Solution, np.ndarray]] = {}
         self._pinned: set[bytes] = set()
         self._refused: set[bytes] = set()  # thetas rejected in this step
-        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0}
+        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0, "pde_seconds": 0.0}
         self._last_failure = ""
         self._ready = False
 
@@ -188,6 +142,16 @@ class LeastSquaresEstimator:
     def theta(self) -> np.ndarray:
         """The current estimate: theta0 until a step succeeds."""
         return self.theta0.copy() if self.estimate is None else self.estimate.theta_hat.copy()
+
+    def restore(self, data: Measurements, estimate: Estimate | None) -> None:
+        """Continue from a checkpoint: all data so far and the last successful estimate (re-solved there)."""
+        if not self._ready:
+            raise RuntimeError("LeastSquaresEstimator.restore: call setup() first")
+        self.data = data
+        self.estimate = None
+        if estimate is not None:
+            solution = self.model.solve(np.asarray(estimate.theta_hat, dtype=float), self.horizon, self.actuators)
+            self.estimate = dataclasses.replace(estimate, solution=solution)
 
     # -- residual and Jacobian of the data so far --------------------------------
 
@@ -230,6 +194,7 @@ class LeastSquaresEstimator:
             self._refused.add(key)
             self._counts["rejected"] += 1
             return None
+        clock = time.perf_counter()
         try:
             solution = self.model.solve(theta, self.horizon, self.actuators)
         except SolverError as exc:
@@ -237,6 +202,8 @@ class LeastSquaresEstimator:
             self._counts["rejected"] += 1
             self._last_failure = str(exc)
             return None
+        finally:
+            self._counts["pde_seconds"] += time.perf_counter() - clock
         self._counts["solves"] += 1
         self._remember(key, solution, self._residual_of(solution))
         return self._cache[key]
@@ -266,7 +233,7 @@ class LeastSquaresEstimator:
         self._cache.clear()  # residuals of the old data
         self._pinned.clear()
         self._refused.clear()
-        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0}
+        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0, "pde_seconds": 0.0}
         self._last_failure = ""
         start = self.theta
         self._pinned.add(start.tobytes())
@@ -276,10 +243,16 @@ class LeastSquaresEstimator:
 
         if len(self.data) < m:
             return self._failure(start, started, "no_data", f"{len(self.data)} samples cannot determine {m} parameters")
+        if self.settings.step_tolerance > 0 and self._small_step(start):  # the new data moved nothing
+            return self._success(start, started, CONVERGED[-2], "the start is within step_tolerance", 0)
+        callback = None
+        if self.settings.step_tolerance > 0:
+            def callback(intermediate):  # the statistical stop: returning True ends least_squares (status -2)
+                return self._small_step(np.asarray(intermediate.x, dtype=float))
         try:
             result = least_squares(self.residual, start, jac=self.jacobian, method="trf",
                                    xtol=self.settings.xtol, ftol=self.settings.ftol, gtol=self.settings.gtol,
-                                   max_nfev=self.settings.max_evaluations, x_scale="jac")
+                                   max_nfev=self.settings.max_evaluations, x_scale="jac", callback=callback)
         except InputError:  # bad input is the caller's to fix, not a failed fit
             raise
         except (ValueError, np.linalg.LinAlgError) as exc:  # e.g. "Residuals are not finite in the initial point"
@@ -289,7 +262,25 @@ class LeastSquaresEstimator:
         if result.status not in CONVERGED:
             return self._failure(start, started, "max_evaluations" if result.status == 0 else f"status {result.status}",
                                  result.message, attempted=result.x, iterations=iterations)
-        theta_hat = np.array(result.x, dtype=float)
+        return self._success(np.array(result.x, dtype=float), started, CONVERGED[result.status], result.message,
+                             iterations)
+
+    def _small_step(self, theta: np.ndarray) -> bool:
+        """Whether a full Gauss-Newton step from theta (solved: cached) moves it by < step_tolerance standard
+        errors: its chi^2 gain ||P_J r||^2 is the squared length of that step in the metric of (J^T J)^-1."""
+        found = self._solved(theta)
+        if found is None:
+            return False
+        jac = self.jacobian(theta)
+        u, s, _ = np.linalg.svd(jac, full_matrices=False)
+        if s.size < theta.size or s[-1] <= s[0] * max(jac.shape) * np.finfo(float).eps:
+            return False
+        return float(np.sum((u.T @ found[1]) ** 2)) < self.settings.step_tolerance ** 2
+
+    def _success(self, theta_hat: np.ndarray, started: float, status: str, message: str, iterations: int) -> Estimate:
+        """The estimate at theta_hat after checking that it is a minimum with a regular J^T J."""
+        start = self.theta
+        m = start.size
         solution, residual = self._solved(theta_hat)  # cached: the best point is kept
         jac = self.jacobian(theta_hat)
         u, s, vt = np.linalg.svd(jac, full_matrices=False)
@@ -302,20 +293,20 @@ class LeastSquaresEstimator:
         # tiny steps that pass xtol/ftol without a minimum; at a minimum J^T r = 0,
         # so a full Gauss-Newton step (to theta_hat - J^+ r) would gain nothing.
         gain = float(np.sum((u.T @ residual) ** 2))  # ||r||^2 - ||r + J delta||^2 of that step
-        if gain > STATIONARITY * max(1.0, float(residual @ residual)):
+        if gain > max(STATIONARITY * max(1.0, float(residual @ residual)), self.settings.step_tolerance ** 2):
             target = theta_hat - (vt.T / s) @ (u.T @ residual)
             inside = self.admissible(target)
             return self._failure(start, started, "not_stationary" if inside else "boundary",
-                                 f"least_squares stopped ({result.message}) at theta = {theta_hat.tolist()}, "
+                                 f"least_squares stopped ({message}) at theta = {theta_hat.tolist()}, "
                                  f"not a minimum: a Gauss-Newton step to {target.tolist()} "
                                  f"({'inside' if inside else 'outside'} the admissible set) would lower "
                                  f"||r||^2 = {residual @ residual:.6g} by {gain:.3g}",
                                  attempted=theta_hat, iterations=iterations)
         covariance = (vt.T / s**2) @ vt
-        self.estimate = Estimate(theta_hat, covariance, True, CONVERGED[result.status], result.message,
+        self.estimate = Estimate(theta_hat, covariance, True, status, message,
                                  float(np.linalg.norm(residual)), len(self.data), iterations,
                                  self._counts["evaluations"], self._counts["solves"], self._counts["rejected"],
-                                 time.perf_counter() - started, solution)
+                                 time.perf_counter() - started, solution, pde_seconds=self._counts["pde_seconds"])
         return self.estimate
 
     def _failure(self, start: np.ndarray, started: float, status: str, message: str,
@@ -328,7 +319,8 @@ class LeastSquaresEstimator:
         return Estimate(start, previous.covariance if previous is not None else None, False, status, message,
                         residual_norm, len(self.data), iterations, self._counts["evaluations"],
                         self._counts["solves"], self._counts["rejected"], time.perf_counter() - started, solution,
-                        None if attempted is None else np.array(attempted, dtype=float))
+                        None if attempted is None else np.array(attempted, dtype=float),
+                        pde_seconds=self._counts["pde_seconds"])
 
     def _check_data(self, measurements: Measurements) -> None:
         if not isinstance(measurements, Measurements):

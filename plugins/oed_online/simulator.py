@@ -31,7 +31,7 @@ import numpy as np
 from oed.errors import InputError
 from oed.fleet import Sensor
 from oed.model import Actuator, PDEModel, Solution
-from oed_online.measurements import Measurements
+from oed.online import Measurements, Simulator
 
 __all__ = ["PDESimulator", "SimulatorSettings", "TRUTH_GRID"]
 
@@ -71,7 +71,7 @@ class SimulatorSettings:
             raise InputError("simulator.grid", f"must be a table of the model's grid options, got {self.grid!r}")
 
 
-class PDESimulator:
+class PDESimulator(Simulator):
     """The true system: `setup()` solves the PDE at theta_true once; `make_step` samples it.
 
     model_factory(**grid) builds the model of the truth: the design's model
@@ -110,6 +110,14 @@ class PDESimulator:
         """Solve the truth on [0, horizon] (the one PDE solve of the simulator)."""
         self.solution = self.model.solve(np.asarray(self.settings.theta_true), self.settings.horizon, self.actuators)
         return self
+
+    def resume_at(self, t: float) -> None:
+        """Continue at t as if the steps up to t had been taken (the noise is a function of the clock)."""
+        if self.solution is None:
+            raise RuntimeError("PDESimulator.resume_at: call setup() first")
+        if not (isinstance(t, (int, float)) and 0 <= t <= self.settings.horizon):
+            raise InputError("t", f"must lie in [0, {self.settings.horizon:g}], got {t!r}")
+        self.now = float(t)
 
     def clock(self, t_start: float, t_end: float) -> np.ndarray:
         """The clock indices k >= 1 with t_start < k dt <= t_end (up to CLOCK_TOLERANCE dt)."""

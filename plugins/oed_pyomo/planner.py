@@ -382,6 +382,19 @@ class PyomoDaePlanner(Planner):
         self._last = (plan, getattr(result, "warm", None))
         return plan
 
+    def warm_state(self) -> dict[str, np.ndarray] | None:
+        """Ipopt's multipliers after the last plan (lam_x, lam_g), for a checkpoint."""
+        if self._last is None or self._last[1] is None:
+            return None
+        return {"lam_x": np.asarray(self._last[1].lam_x), "lam_g": np.asarray(self._last[1].lam_g)}
+
+    def restore_warm_state(self, plan: Plan, state: dict[str, np.ndarray] | None) -> None:
+        from oed_pyomo.nlsolve import WarmStart
+
+        warm = None if state is None else WarmStart(np.asarray(state["lam_x"], dtype=float),
+                                                     np.asarray(state["lam_g"], dtype=float))
+        self._last = (plan, warm)
+
     def pin_starts(self, model, problem, window, states, fixed: bool) -> None:
         """Starts are decision variables: pinned by their bounds where fixed (eqs. 17-18), free in the region."""
         lo, hi = self.region_bounds

@@ -1,0 +1,154 @@
+"""`oed online`: one online experiment into a run folder, with a checkpoint after every segment.
+
+    run = run_online("cases/fig10.toml", "results/fig10", seed=3)
+    run = run_online(resume="results/fig10")        # continue an interrupted run
+
+The case's [online] table and [design] table are checked first (every field,
+before any solve: `oed.online.build_experiment`). Then, in the run folder
+(`oed.runs.RunFolder`: manifest, lock, refusal or --overwrite), the strategy
+sets up (the truth, the planner's NLP, the first plan) and runs segment by
+segment. After setup and after every segment, `checkpoint/state.npz` holds
+everything needed to continue (the case text, the seed, the measurements, the
+estimates, the plans and the planner's warm start), written atomically, so a
+run killed at any moment resumes from its last finished segment; `--resume DIR`
+continues it and, for the same seed, reproduces the uninterrupted run (the
+noise is a function of the sampling clock, the planner is rebuilt and warm
+started exactly as it was). The first Ctrl-C (or SIGTERM) stops after the
+current segment, keeping everything; the second at once (the last checkpoint
+stays).
+
+What it writes: ``online.json`` (the summary `oed online --json` prints),
+``online.npz`` (measurements, the model at theta_hat at them, the executed paths,
+the estimates over time), ``online.png`` (the three panels of Figs. 9-11),
+``manifest.json`` and ``checkpoint/``. The summary's keys: ``status`` ("done"
+or "interrupted"), ``theta_true``, ``theta_hat``, ``covariance`` and
+``standard_errors`` (final), ``segments`` (per segment ``t``, ``theta_hat``,
+``covariance``, ``seconds`` split by stage, ``estimate`` and ``plan`` with their
+solver's word, ``notes``), ``fim_true`` (the samples' information at theta_true)
+and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``, and the
+settings.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from oed import storage
+from oed.errors import InputError
+from oed.online import Segment, build_experiment
+
+log = logging.getLogger("oed")
+
+CHECKPOINT = Path("checkpoint") / "state.npz"
+FORMAT = 1  # of the checkpoint
+
+
+@dataclass
+class OnlineRun:
+    summary: dict
+    arrays: dict
+    files: dict
+    interrupted: bool
+
+
+def run_online(case_path: str | Path | None = None, output: str | Path | None = None, *, seed: int | None = None,
+               resume: str | Path | None = None, overwrite: bool = False, registry=None,
+               command: list[str] | None = None, plot: bool = True,
+               should_stop: Callable[[], bool] | None = None,
+               on_segment: Callable[[Segment], None] | None = None) -> OnlineRun:
+    """What `oed online` does (module docstring). `should_stop()` is asked between segments besides Ctrl-C."""
+    from oed.api import load_case, parse_case
+    from oed.interrupt import stop_requests
+    from oed.plugins import default_registry
+    from oed.runs import RunFolder, sha256
+
+    registry = default_registry() if registry is None else registry
+    state = arrays = None
+    if resume is not None:
+        if output is not None:
+            raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
+        out = Path(resume)
+        meta, state, arrays = read_checkpoint(out)
+        if case_path is not None and sha256(Path(case_path).read_text()) != sha256(meta["case_text"]):
+            raise InputError("--resume", f"{out} holds a run of another version of the case (its text differs from "
+                             f"{case_path}); resume without CASE, or start a new run")
+        if seed is not None and seed != meta["seed"]:
+            raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
+        seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
+        case = parse_case(text, meta["case_name"], registry, check_design=False)
+    else:
+        if case_path is None:
+            raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
+        case = load_case(case_path, registry, check_design=False)
+        text = Path(case_path).read_text()
+        out = Path(output) if output is not None else Path("results") / case.name
+    experiment = build_experiment(case, registry, seed)  # every field checked: nothing solved yet
+    strategy = experiment.strategy
+    folder = RunFolder(out, case_path=str(case_path), case_text=text,
+                       command=command or ["oed", "online", str(case_path)], overwrite=overwrite,
+                       option="--resume" if resume is not None else "--output", resume=resume is not None)
+    meta = {"format": FORMAT, "case_text": text, "case_name": case.name, "case_path": str(case_path),
+            "seed": experiment.settings.seed, "strategy": strategy.name}
+    with folder, stop_requests() as stop:
+        def asked() -> bool:
+            return stop() or (should_stop is not None and should_stop())
+
+        if state is not None:
+            strategy.restore(experiment, state, arrays)
+            log.info(f"resumed after {len(strategy.segments)} of {len(experiment.settings.boundaries) - 1} segments")
+        else:
+            strategy.setup(experiment)
+            folder.wrote(write_checkpoint(out, meta, strategy))
+        while not strategy.done and not asked():
+            segment = strategy.make_step()
+            folder.wrote(write_checkpoint(out, meta, strategy))
+            if on_segment is not None:
+                on_segment(segment)
+        interrupted = not strategy.done
+        summary, result_arrays = strategy.result()
+        summary = {"case": case.name, "title": case.title, "status": "interrupted" if interrupted else "done",
+                   "interrupted": interrupted, **summary, "run": folder.stamp()}
+        files = {"json": out / "online.json", "npz": out / "online.npz"}
+        if plot:
+            from oed.plotting import plot_online
+
+            files["png"] = out / "online.png"
+            plot_online(summary, result_arrays, files["png"], title=case.title)
+        storage.write_npz(files["npz"], **result_arrays)
+        summary["files"] = {k: str(v) for k, v in files.items()}
+        storage.write_json(files["json"], summary)
+        folder.wrote(*files.values())
+        folder.finish("interrupted" if interrupted else "done")
+    if interrupted:
+        log.warning(f"interrupted after {len(strategy.segments)} segments; continue with: oed online --resume {out}")
+    return OnlineRun(summary, result_arrays, files, interrupted)
+
+
+def write_checkpoint(folder: Path, meta: dict, strategy) -> Path:
+    """Everything to continue, in one file written atomically (a reader sees the old one or the new one)."""
+    state, arrays = strategy.checkpoint()
+    document = {"meta": meta, "state": state}
+    return storage.write_npz(folder / CHECKPOINT, _state=np.array(storage.dumps(document)), **arrays)
+
+
+def read_checkpoint(folder: Path) -> tuple[dict, dict, dict]:
+    """(meta, state, arrays) of a run folder's checkpoint; a missing or unreadable one names --resume."""
+    path = Path(folder) / CHECKPOINT
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+        document = json.loads(str(arrays.pop("_state")))
+    except FileNotFoundError:
+        raise InputError("--resume", f"{folder} holds no checkpoint ({CHECKPOINT}): nothing to resume") from None
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError("--resume", f"cannot read the checkpoint {path} ({exc})") from None
+    meta = document.get("meta", {})
+    if meta.get("format") != FORMAT:
+        raise InputError("--resume", f"{path} is a checkpoint of format {meta.get('format')}, this oed reads {FORMAT}")
+    return meta, document["state"], arrays
