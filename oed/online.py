@@ -499,8 +499,13 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     if reason:
         raise InputError(f"{planner_table(case)[0]}.solver", reason)
 
-    def truth_model(**grid):
-        return registry.create("models", case.model_name, "online.simulator.grid", {**case.model_options, **grid})
+    def truth_model(**grid):  # the case's model on the simulator's grid
+        try:
+            return registry.create("models", case.model_name, "online.simulator.grid", {**case.model_options, **grid})
+        except InputError as exc:
+            if exc.field.startswith("model.") and exc.field[len("model."):].split(".")[0] in grid:
+                raise InputError("online.simulator.grid." + exc.field[len("model."):], exc.message) from None
+            raise
 
     name, options = settings.simulator
     simulator = _renamed(lambda: registry.create(

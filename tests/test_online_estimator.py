@@ -335,3 +335,21 @@ def test_estimator_plugin_is_registered_and_checks_option_types():
         default_registry().create("estimators", "least_squares", "online.estimator",
                       {"model": model, "theta0": list(THETA0), "xtol": "tight"})
     assert err.value.field == "online.estimator.xtol"
+
+
+# -- the statistical stop -------------------------------------------------------------------------------------
+
+def test_step_tolerance_stops_within_that_many_standard_errors_with_fewer_solves():
+    """step_tolerance = 0.01: the fit ends where a Gauss-Newton step would move theta by < 0.01 standard
+    errors; the tightly converged fit (tolerances 1e-10) is then that close, measured in its covariance."""
+    sim = PDESimulator(Diffusion2D, THETA_TRUE, sample_every=0.02, seed=5, grid=GRID).setup()
+    halves = [sim.make_step(0.0, 0.5, fleet()), sim.make_step(0.5, 1.0, fleet())]
+    tight = LeastSquaresEstimator(Diffusion2D(**GRID), THETA0).setup()
+    quick = LeastSquaresEstimator(Diffusion2D(**GRID), THETA0, step_tolerance=0.01).setup()
+    for data in halves:  # as in the online loop: the second step starts from the first one's estimate
+        a, b = tight.make_step(data), quick.make_step(data)
+        assert a.success and b.success and b.status in ("step_tolerance", "ftol", "xtol", "gtol", "ftol+xtol")
+        gap = a.theta_hat - b.theta_hat
+        assert np.sqrt(gap @ np.linalg.solve(a.covariance, gap)) < 0.02  # in standard errors: measured 3e-6, 2e-3
+        assert b.solves <= a.solves  # measured 4 and 5, then 1 and 3
+    assert b.solves == 1 < a.solves  # the warm second step: one solve at the Gauss-Newton point

@@ -111,6 +111,7 @@ class Diffusion2D(PDEModel):
         wave_width: float = 50.0,
         actuator_amplitude: float = 1000.0,
         actuator_width: float = 50.0,
+        richardson: bool = False,
     ):
         if isinstance(basis, str):
             if basis not in BASES:
@@ -137,6 +138,12 @@ class Diffusion2D(PDEModel):
             if not value > 0:
                 raise InputError(field_name, f"must be > 0, got {value}")
         self.nx, self.nt = int(nx), int(nt)
+        if not isinstance(richardson, bool):
+            raise InputError("model.richardson", f"must be true or false, got {richardson!r}")
+        if richardson and ((self.nx + 1) % 2 or self.nt % 2 or (self.nx + 1) // 2 - 1 < 4):
+            raise InputError("model.richardson", f"needs a grid that halves: nx + 1 and nt even, nx >= 9 (e.g. "
+                             f"nx = 61, nt = 122), got nx = {self.nx}, nt = {self.nt}")
+        self.richardson = richardson  # solve twice (h and 2h) and extrapolate: oed_diffusion.richardson
         self.wave = (float(wave_amplitude), float(wave_width))
         self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
@@ -232,7 +239,15 @@ class Diffusion2D(PDEModel):
     def check_admissible(self, theta, field_name: str = "model.theta") -> None:
         self._check_kappa(self.check_theta(theta, field_name), field_name)
 
-    def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> "DiffusionSolution":
+    def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
+        if self.richardson:
+            from oed_diffusion.richardson import extrapolated_solve
+
+            return extrapolated_solve(self, theta, horizon, actuators)
+        return self.solve_on_grid(theta, horizon, actuators)
+
+    def solve_on_grid(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> "DiffusionSolution":
+        """One solve on this grid (what `solve` does without Richardson extrapolation)."""
         theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
         actuators = tuple(actuators)

@@ -247,8 +247,9 @@ class LeastSquaresEstimator(Estimator):
             return self._success(start, started, CONVERGED[-2], "the start is within step_tolerance", 0)
         callback = None
         if self.settings.step_tolerance > 0:
-            def callback(intermediate):  # the statistical stop: returning True ends least_squares (status -2)
-                return self._small_step(np.asarray(intermediate.x, dtype=float))
+            def callback(x):  # the statistical stop: StopIteration ends least_squares with status -2
+                if self._small_step(np.asarray(x, dtype=float)):
+                    raise StopIteration
         try:
             result = least_squares(self.residual, start, jac=self.jacobian, method="trf",
                                    xtol=self.settings.xtol, ftol=self.settings.ftol, gtol=self.settings.gtol,
