@@ -90,7 +90,7 @@ def oed_solvers():
     """
 
 
-# -- the online experiment (section 5.2): the true system and the estimator ----
+# -- the online experiment (section 5.2): the true system, the estimator, the strategy ----
 
 @hookspec
 def oed_simulators():
@@ -102,12 +102,13 @@ def oed_simulators():
     case's; ``options`` are the keys of the case's simulator table other than
     ``name`` (e.g. ``sample_every``, ``seed``, ``grid``). ``setup()`` prepares
     the truth (e.g. one PDE solve). ``make_step(t_start, t_end, sensors)``
-    returns the measurements (``oed_online.Measurements``: times, sensor index,
+    returns the measurements (`oed.online.Measurements`: times, sensor index,
     positions, values, sigma) each `oed.fleet.Sensor` of the list takes along
     its path on (t_start, t_end], with zero-mean Gaussian noise of its sigma;
     a step starts where the last one ended, and steps never repeat or skip a
-    sample. The noise is reproducible from the options (a seed). Bad options
-    raise `oed.errors.InputError` naming them.
+    sample. The noise is reproducible from the options (a seed), and
+    ``resume_at(t)`` continues a run at t (the interface: `oed.online.Simulator`).
+    Bad options raise `oed.errors.InputError` naming them.
     """
 
 
@@ -118,12 +119,14 @@ def oed_estimators():
     ``model`` is the design's `oed.model.PDEModel` (the planner's grid),
     ``theta0`` the first estimate. ``setup()``, then ``make_step(measurements)``
     adds the new measurements to all data so far and re-estimates theta from
-    the last estimate, returning an ``oed_online.Estimate``: theta_hat, its
+    the last estimate, returning an `oed.online.Estimate`: theta_hat, its
     covariance, success, status and message, residual norm, iterations,
     evaluations and solves, seconds, and the model's `Solution` at theta_hat
     (for the next plan, without another solve). It never solves the model
     where ``model.check_admissible`` refuses theta. A failed fit is returned
     with success False and the previous estimate kept, never silently.
+    ``restore(data, estimate)`` continues from a checkpoint (the interface:
+    `oed.online.Estimator`).
     """
 
 

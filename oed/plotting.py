@@ -93,6 +93,11 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
     count = max(len(summary.get("replan_times", [])) + 1, int(segments.max()) + 1 if segments.size else 1)
     colours = colormaps["viridis"](np.linspace(0.0, 0.92, count))
     positions = np.asarray(arrays["path_positions"])
+    if "first_plan_positions" in arrays:  # what the vehicles would have done without re-planning
+        first = np.asarray(arrays["first_plan_positions"])
+        for j in range(first.shape[0]):
+            ax_a.plot(first[j, :, 0], first[j, :, 1], "--", color="0.55", lw=1,
+                      label=r"first plan ($\theta^0$)" if j == 0 else None)
     for j in range(positions.shape[0]):
         for k in np.unique(segments):
             xy = positions[j, segments == k]
@@ -121,7 +126,9 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         ax_b.fill_between(times[ok], theta[ok, i] - 2 * sd[ok], theta[ok, i] + 2 * sd[ok], color=colour, alpha=0.25,
                           lw=0)
         ax_b.axhline(truth[i], color=colour, ls="--", lw=1, label=fr"$\theta_{i + 1}$ true")
-    ax_b.set(xlabel="t", ylabel=r"$\hat\theta$", xlim=(0, 1),
+    values = np.concatenate([theta.ravel(), truth])
+    margin = 0.15 * (values.max() - values.min()) + 0.02  # a band wider than that (the first estimates) is cut
+    ax_b.set(xlabel="t", ylabel=r"$\hat\theta$", xlim=(0, 1), ylim=(values.min() - margin, values.max() + margin),
              title=r"(b) estimates, $\pm 2$ standard deviations")
     ax_b.legend(fontsize=7, ncol=2)
 

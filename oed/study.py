@@ -64,6 +64,8 @@ class Command:
     files: tuple[str, ...] = ()
     #: the key of the printed JSON that holds the criteria at high fidelity
     criteria_key: str = "criteria_hifi"
+    #: a table of its own over all rows, written beside the study's: (study, rows, output folder) -> files
+    report: Callable[[Any, list, Path], list] | None = None
 
 
 def _check_evaluate(case) -> None:
@@ -85,11 +87,27 @@ def _check_run(case) -> None:
     build_planner(case)
 
 
+def _check_online(case) -> None:
+    """What `oed online` checks before its first solve: [online], [design], the planner and its solver."""
+    from oed.online import build_experiment
+
+    build_experiment(case, case.registry)
+
+
+def _online_report(study, rows, out):
+    from oed.montecarlo import report
+
+    return report(study, rows, out)
+
+
 COMMANDS: dict[str, Command] = {
     "run": Command("run", _check_run, lambda case, out: ["run", case, "--json", "-q", "-o", out],
                    files=("design.json", "design.npz", "design.png")),
     "evaluate": Command("evaluate", _check_evaluate, lambda case, out: ["evaluate", case, "--json"],
                         criteria_key="criteria"),
+    # criteria of the samples' FIM at theta_true; report: the Monte Carlo table (oed.montecarlo)
+    "online": Command("online", _check_online, lambda case, out: ["online", case, "--json", "-q", "--no-plot", "-o", out],
+                      files=("online.json",), report=_online_report),
 }
 
 # -- the study file -----------------------------------------------------------------
@@ -750,6 +768,9 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
                     rows[task.id] = {k: v for k, v in row.items() if k != "reused"}
     ordered = [rows[t.id] for t in tasks if t.id in rows]
     files = write_table(study, ordered, out)
+    report = COMMANDS[study.command].report
+    if report is not None and ordered and not interrupted:
+        files.extend(report(study, ordered, out))
     if study.plot and not interrupted:
         picture = plot_study(study, ordered, out / study.plot)
         if picture is not None:

@@ -19,7 +19,9 @@ with data of the 90 x 180 truth grid (theta_true = (0.15, 0.5, 0.7), three
 moving sensors, 150 samples) the largest component is 5.1e-3 on a 20 x 40 grid,
 1.1e-3 on 40 x 80 and 3.3e-4 on the design's 60 x 120: 0.6 standard errors
 at sigma = 1e-3, but 6 at the paper's sigma = 1e-4, where the design grid is
-too coarse for the bias to stay below the noise. The covariance
+too coarse for the bias to stay below the noise. (The online cases therefore
+use the Richardson-extrapolated model, `richardson = true` of the diffusion
+model: its bias is about 25 times smaller, docs/online.md.) The covariance
 (J^T J)^-1 of the standardized residuals is the Gauss-Newton approximation, the
 inverse of the FIM of the samples at theta_hat (`oed_online.sample_information`),
 exact to first order in the noise: over 100 noise seeds the estimates' scatter
@@ -42,6 +44,14 @@ evaluations spent at theta1 = 1e-11; scaled, 7 solves and 1 rejection). A fit
 that still stalls against the boundary, with xtol or ftol met, is reported as
 failed (status 'boundary') unless a full Gauss-Newton step from it would gain
 nothing (`STATIONARITY`).
+
+A statistical stop for the online loop (`step_tolerance` > 0): the fit ends at
+the first point from which a full Gauss-Newton step would move theta by less
+than `step_tolerance` standard errors, i.e. whose chi^2 gain ||P_J r||^2 is
+below step_tolerance^2 (status 'step_tolerance'). Started from the previous
+segment's estimate, the first Gauss-Newton step usually lands there: one PDE
+solve per segment instead of two or three for scipy's 1e-10 tolerances, for a
+difference far below the noise (0.002 standard errors measured, tests).
 """
 
 from __future__ import annotations

@@ -15,7 +15,9 @@ finer than the design's, so that an estimator on the design grid meets a model
 error as it would in practice. Default grid: nx = 90, nt = 180 (h = 1/91,
 dt = 1/180), 1.5x the design's default 60 x 120 in each direction: with the
 scheme's second order, its error in y is (60/90)^2 = 0.44 of the design grid's,
-and one solve takes about a second. Between grid nodes the field is evaluated
+and one solve takes about a second. (The online cases give their own truth: the
+Richardson-extrapolated 89 x 89 x 200 grid, fourth order, against a design
+model extrapolated on 61 x 61 x 200; docs/online.md.) Between grid nodes the field is evaluated
 as the model's `Solution` does (diffusion: cubic splines in space, O(h^4);
 linear in time, O(dt^2)).
 """

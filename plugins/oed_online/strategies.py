@@ -67,12 +67,14 @@ class Loop(Strategy):
         self.data = self.data + new
         segment = Segment(k, t0, t, len(new), len(self.data), [], None, seconds={
             "measure": round(time.perf_counter() - clock, 4)})
+        cpu = time.process_time()
         if self.estimates_at(t):
             self.estimate(segment)  # estimate
         if self.replans and t < self.horizon - TIME_TOLERANCE:
             self.replan(segment)  # re-plan
         seconds = segment.seconds
         seconds["total"] = round(seconds.get("estimate", 0.0) + seconds.get("replan", 0.0), 4)
+        seconds["cpu"] = round(time.process_time() - cpu, 4)  # well below total: the core was shared
         estimate = self.estimator.estimate
         segment.theta_hat = self.estimator.theta.tolist()
         segment.covariance = None if estimate is None or estimate.covariance is None else estimate.covariance.tolist()
@@ -272,7 +274,7 @@ class Loop(Strategy):
         last = next((s.estimate for s in reversed(self._segments) if s.estimate is not None), None)
         sign, logdet = np.linalg.slogdet(fim_true)
         timed = [s.seconds for s in self._segments if "estimate" in s.seconds or "replan" in s.seconds]
-        stages = sorted({k for s in timed for k in s if k != "measure"})
+        stages = sorted({k for s in timed for k in s if k not in ("measure", "total")})
         summary = {
             "strategy": self.name,
             "theta_true": theta_true.tolist(), "theta0": self.problem.theta.tolist(), "theta_hat": theta_hat.tolist(),
@@ -314,7 +316,8 @@ class Loop(Strategy):
                   "estimate_theta": np.array([e[1] for e in estimates]).reshape(-1, m),
                   "estimate_covariance": np.array([np.full((m, m), np.nan) if e[2] is None else np.array(e[2])
                                                    for e in estimates]).reshape(-1, m, m),
-                  "theta_true": theta_true, "fim_true": fim_true}
+                  "theta_true": theta_true, "fim_true": fim_true,
+                  "first_plan_times": self.plans[0].times, "first_plan_positions": self.plans[0].positions}
         return summary, arrays
 
     def executed_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,0 +1,229 @@
+"""The Monte Carlo table of online experiments: many noise seeds per setting, against the Cramer-Rao bound.
+
+A study with ``command = "online"`` (docs/studies.md) runs one `oed online` per
+task; `report` groups its tasks by noise level sigma and strategy (every axis
+but the seed) and, over the seeds of a group, computes:
+
+- the root-mean-square error of theta_hat per component, and the mean error
+  (bias) in units of its own standard error of the mean, sd / sqrt(n);
+- the Fisher information of the samples taken, at theta_true: log10 det M
+  (mean over runs), and the Cramer-Rao bound inv(mean M) (the plans of open
+  loop and oracle do not depend on the noise, so M is the same in every run;
+  the interlaced strategy's plans do);
+- the Monte Carlo covariance of theta_hat against that bound: per component
+  the ratio RMSE / sqrt(CRB_ii), and the efficiency (det CRB / det MSE)^(1/m),
+  1 when the bound is attained, where MSE is the mean of (theta_hat - theta_true)
+  (theta_hat - theta_true)^T;
+- the coverage of the nominal 95% intervals theta_hat_i +- 1.96 se_i (each run's
+  own Gauss-Newton standard errors) and of the 95% ellipsoid (chi^2, m degrees
+  of freedom), with the binomial 95% range of a correct coverage over n runs;
+- the median wall time per segment.
+
+It writes online_mc.json, online_mc.md (the table) and online_mc.png next to
+the study's own table. `python -m oed.montecarlo STUDY_FOLDER` recomputes it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from oed import storage
+
+COVERAGE = 0.95
+Z = 1.959963984540054  # the standard normal's 97.5% quantile
+
+
+def _chi2_95(m: int) -> float:
+    from scipy import stats
+
+    return float(stats.chi2.ppf(COVERAGE, m))
+
+
+def _binomial_range(n: int) -> tuple[float, float]:
+    """The central 95% range of the fraction of n intervals that cover, if each covers with probability 0.95."""
+    from scipy import stats
+
+    low, high = stats.binom.ppf([0.025, 0.975], n, COVERAGE)
+    return float(low) / n, float(high) / n
+
+
+def group_key(summary: dict) -> tuple[float, str, int]:
+    return (float(summary["sigma"][0]), str(summary["strategy"]), int(summary.get("latency", 0)))
+
+
+def statistics_of(summaries: list[dict]) -> dict:
+    """The Monte Carlo statistics of one group of runs (module docstring)."""
+    done = [s for s in summaries if s.get("status") == "done"]
+    ok = [s for s in done if s.get("converged") and s.get("covariance") is not None]
+    n = len(ok)
+    out = {"runs": len(summaries), "used": n, "not_converged": len(done) - n, "failed": len(summaries) - len(done)}
+    if n == 0:
+        return out
+    truth = np.array(ok[0]["theta_true"], dtype=float)
+    m = truth.size
+    errors = np.array([np.array(s["theta_hat"]) - truth for s in ok])
+    fims = np.array([np.array(s["fim_true"]) for s in ok])
+    crb = np.linalg.inv(fims.mean(axis=0))
+    crb_sd = np.sqrt(np.diag(crb))
+    mse = errors.T @ errors / n
+    rmse = np.sqrt(np.diag(mse))
+    mean = errors.mean(axis=0)
+    spread = errors.std(axis=0, ddof=1) if n > 1 else np.full(m, np.nan)
+    se = np.array([np.sqrt(np.diag(np.array(s["covariance"]))) for s in ok])
+    covered = np.abs(errors) <= Z * se
+    inside = [float(e @ np.linalg.solve(np.array(s["covariance"]), e)) <= _chi2_95(m) for e, s in zip(errors, ok)]
+    sign_mse, logdet_mse = np.linalg.slogdet(mse)
+    _, logdet_crb = np.linalg.slogdet(crb)
+    logdets = [s["log10_det_fim_true"] for s in ok if s.get("log10_det_fim_true") is not None]
+    seconds = [s["timing"]["median_segment_seconds"] for s in ok
+               if s.get("timing", {}).get("median_segment_seconds") is not None]
+    out.update({
+        "theta_true": truth.tolist(),
+        "rmse": rmse.tolist(),
+        "crb_sd": crb_sd.tolist(),
+        "rmse_over_crb": (rmse / crb_sd).tolist(),
+        "efficiency": float(math.exp((logdet_crb - logdet_mse) / m)) if sign_mse > 0 else None,
+        "bias": mean.tolist(),
+        "bias_in_standard_errors_of_the_mean": (mean / (spread / math.sqrt(n))).tolist() if n > 1 else None,
+        "mc_sd": spread.tolist(),
+        "mc_covariance": (np.cov(errors.T, ddof=1) if n > 1 else np.full((m, m), np.nan)).tolist(),
+        "crb": crb.tolist(),
+        "coverage": covered.mean(axis=0).tolist(),
+        "coverage_ellipsoid": float(np.mean(inside)),
+        "coverage_range": list(_binomial_range(n)),
+        "log10_det_fim_true": float(np.mean(logdets)) if logdets else None,
+        "log10_det_fim_true_sd": float(np.std(logdets, ddof=1)) if len(logdets) > 1 else None,
+        "median_segment_seconds": statistics.median(seconds) if seconds else None,
+        "seeds": sorted(int(s["seed"]) for s in ok),
+    })
+    return out
+
+
+def collect(out: Path, rows: list[dict]) -> list[dict]:
+    """The summaries of the study's finished tasks (their summary.json)."""
+    summaries = []
+    for row in rows:
+        path = Path(row["results"]) / "summary.json"
+        if not path.is_absolute() and not path.exists():
+            path = out / row["task"] / "summary.json"
+        try:
+            summaries.append(json.loads(path.read_text()))
+        except (OSError, ValueError):
+            continue
+    return summaries
+
+
+def report(study, rows: list[dict], out: Path) -> list[Path]:
+    """online_mc.json, .md and .png of a study of `oed online` tasks (the `report` of COMMANDS["online"])."""
+    summaries = collect(Path(out), rows)
+    groups: dict = {}
+    for summary in summaries:
+        groups.setdefault(group_key(summary), []).append(summary)
+    table = [{"sigma": sigma, "strategy": strategy, "latency": latency, **statistics_of(members)}
+             for (sigma, strategy, latency), members in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]),
+                                                                                              kv[0][2]))]
+    out = Path(out)
+    paths = [out / "online_mc.json", out / "online_mc.md"]
+    storage.write_json(paths[0], {"study": getattr(study, "name", ""), "groups": table})
+    storage.write_text(paths[1], markdown(table))
+    picture = plot(table, out / "online_mc.png", getattr(study, "title", ""))
+    return paths + ([picture] if picture is not None else [])
+
+
+def _order(strategy: str) -> int:
+    return {"interlaced": 0, "open_loop": 1, "oracle": 2}.get(strategy, 3)
+
+
+def _cells(values, spec: str) -> str:
+    return ", ".join(format(v, spec) for v in values) if values is not None else "n/a"
+
+
+def markdown(table: list[dict]) -> str:
+    """The table for reading: one row per sigma and strategy."""
+    head = ("| sigma | strategy | runs | log10 det M(theta_true) | RMSE (theta1, theta2, theta3) | "
+            "CRB sd | RMSE / CRB sd | efficiency | bias / se(mean) | coverage of 95% intervals | ellipsoid |")
+    lines = [head, "|" + "---|" * 11]
+    for g in table:
+        name = g["strategy"] + (f" (latency {g['latency']})" if g.get("latency") else "")
+        if not g.get("used"):
+            lines.append(f"| {g['sigma']:g} | {name} | 0 of {g['runs']} | | | | | | | | |")
+            continue
+        runs = f"{g['used']}" + (f" of {g['runs']}" if g["used"] != g["runs"] else "")
+        logdet = f"{g['log10_det_fim_true']:.3f}" + (f" +- {g['log10_det_fim_true_sd']:.2g}"
+                                                     if g.get("log10_det_fim_true_sd") else "")
+        low, high = g["coverage_range"]
+        lines.append(
+            f"| {g['sigma']:g} | {name} | {runs} | {logdet} | {_cells(g['rmse'], '.2e')} | {_cells(g['crb_sd'], '.2e')} "
+            f"| {_cells(g['rmse_over_crb'], '.2f')} | {g['efficiency']:.2f} | "
+            f"{_cells(g['bias_in_standard_errors_of_the_mean'], '+.1f')} | "
+            f"{_cells([100 * c for c in g['coverage']], '.0f')}% (95% if within {100 * low:.0f}-{100 * high:.0f}%) | "
+            f"{100 * g['coverage_ellipsoid']:.0f}% |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
+    """log10 det M(theta_true) relative to the oracle's, and RMSE / CRB sd, against sigma, per strategy."""
+    from matplotlib.figure import Figure
+
+    used = [g for g in table if g.get("used")]
+    if not used:
+        return None
+    fig = Figure(figsize=(12, 4.2), layout="constrained")
+    ax_det, ax_rmse, ax_cover = fig.subplots(1, 3)
+    sigmas = sorted({g["sigma"] for g in used})
+    oracle = {g["sigma"]: g["log10_det_fim_true"] for g in used if g["strategy"] == "oracle" and not g.get("latency")}
+    for k, strategy in enumerate(sorted({(g["strategy"], g.get("latency", 0)) for g in used},
+                                        key=lambda s: (_order(s[0]), s[1]))):
+        mine = sorted((g for g in used if (g["strategy"], g.get("latency", 0)) == strategy), key=lambda g: g["sigma"])
+        label = strategy[0] + (f", latency {strategy[1]}" if strategy[1] else "")
+        x = [g["sigma"] * (1.08 ** (k - 1)) for g in mine]  # side by side
+        if oracle:
+            ax_det.plot(x, [g["log10_det_fim_true"] - oracle.get(g["sigma"], np.nan) for g in mine], "o-", label=label)
+        ratios = np.array([g["rmse_over_crb"] for g in mine])
+        ax_rmse.plot(x, np.exp(np.log(ratios).mean(axis=1)), "o-", label=label)
+        ax_cover.plot(x, [100 * np.mean(g["coverage"]) for g in mine], "o-", label=label)
+    low, high = used[0]["coverage_range"]
+    ax_cover.axhspan(100 * low, 100 * high, color="0.85", label=f"95% +- binomial range (n = {used[0]['used']})")
+    ax_det.set(xscale="log", xlabel="sigma", ylabel="log10 det M(theta_true) - oracle's",
+               title="information at the truth")
+    ax_rmse.axhline(1.0, color="k", lw=0.8)
+    ax_rmse.set(xscale="log", xlabel="sigma", ylabel="RMSE / CRB sd (geometric mean of 3)",
+                title="error against the Cramer-Rao bound")
+    ax_cover.set(xscale="log", xlabel="sigma", ylabel="coverage of 95% intervals [%] (mean of 3)",
+                 title="coverage", ylim=(0, 102))
+    for ax in (ax_det, ax_rmse, ax_cover):
+        ax.set_xticks(sigmas, [f"{s:g}" for s in sigmas])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    storage.write_figure(out, fig, dpi=110)
+    return out
+
+
+def main(argv=None) -> int:
+    """python -m oed.montecarlo STUDY_FOLDER: the table again from a finished study's study.json."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m oed.montecarlo STUDY_FOLDER", file=sys.stderr)
+        return 2
+    out = Path(argv[0])
+    document = json.loads((out / "study.json").read_text())
+
+    class _Study:
+        name, title = document.get("study", ""), document.get("title", "")
+
+    for path in report(_Study, document["rows"], out):
+        print(f"wrote {path}")
+    print((out / "online_mc.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
