@@ -12,12 +12,20 @@ but the seed) and, over the seeds of a group, computes:
   the interlaced strategy's plans do);
 - the Monte Carlo covariance of theta_hat against that bound: per component
   the ratio RMSE / sqrt(CRB_ii), and the efficiency (det CRB / det MSE)^(1/m),
-  1 when the bound is attained, where MSE is the mean of (theta_hat - theta_true)
-  (theta_hat - theta_true)^T;
+  where MSE is the mean of (theta_hat - theta_true) (theta_hat - theta_true)^T;
+  at the bound n MSE is Wishart(n, CRB), so the efficiency of n runs is not 1
+  but scattered about exp(-(m log 2 + sum_i psi((n - i + 1)/2) - m log n) / m)
+  (1.11 for n = 20, m = 3), which `efficiency_at_the_bound` gives with its
+  95% range;
 - the coverage of the nominal 95% intervals theta_hat_i +- 1.96 se_i (each run's
   own Gauss-Newton standard errors) and of the 95% ellipsoid (chi^2, m degrees
   of freedom), with the binomial 95% range of a correct coverage over n runs;
-- the median wall time per segment.
+- the median wall time per segment;
+- paired with the open-loop run of the same sigma and seed (the noise of a
+  sample depends on the seed, the sensor and the clock tick only, so paired
+  runs see the same noise draws and their difference is mostly the plans'):
+  the mean difference in log10 det M(theta_true) and in the squared error
+  sum_i ((theta_hat_i - theta_true_i) / CRB sd_i)^2, with their standard errors.
 
 It writes online_mc.json, online_mc.md (the table) and online_mc.png next to
 the study's own table. `python -m oed.montecarlo STUDY_FOLDER` recomputes it.
@@ -51,6 +59,18 @@ def _binomial_range(n: int) -> tuple[float, float]:
 
     low, high = stats.binom.ppf([0.025, 0.975], n, COVERAGE)
     return float(low) / n, float(high) / n
+
+
+def efficiency_at_the_bound(n: int, m: int) -> tuple[float, float, float]:
+    """(centre, low, high) of (det CRB / det MSE)^(1/m) over n runs whose errors are N(0, CRB): n MSE ~
+    Wishart(n, CRB), E log det(n MSE) = log det CRB + m log 2 + sum psi((n - i + 1)/2), with variance
+    sum psi'((n - i + 1)/2) (log-normal to first order: the range is +-1.96 of its sd)."""
+    from scipy.special import digamma, polygamma
+
+    halves = [(n - i + 1) / 2 for i in range(1, m + 1)]
+    mean = m * math.log(2) + sum(digamma(h) for h in halves) - m * math.log(n)
+    sd = math.sqrt(sum(polygamma(1, h) for h in halves))
+    return (math.exp(-mean / m), math.exp(-(mean + 1.96 * sd) / m), math.exp(-(mean - 1.96 * sd) / m))
 
 
 def group_key(summary: dict) -> tuple[float, str, int]:
@@ -89,6 +109,7 @@ def statistics_of(summaries: list[dict]) -> dict:
         "crb_sd": crb_sd.tolist(),
         "rmse_over_crb": (rmse / crb_sd).tolist(),
         "efficiency": float(math.exp((logdet_crb - logdet_mse) / m)) if sign_mse > 0 else None,
+        "efficiency_at_the_bound": list(efficiency_at_the_bound(n, m)),
         "bias": mean.tolist(),
         "bias_in_standard_errors_of_the_mean": (mean / (spread / math.sqrt(n))).tolist() if n > 1 else None,
         "mc_sd": spread.tolist(),
@@ -103,6 +124,29 @@ def statistics_of(summaries: list[dict]) -> dict:
         "seeds": sorted(int(s["seed"]) for s in ok),
     })
     return out
+
+
+def paired(members: list[dict], baseline: list[dict]) -> dict | None:
+    """Mean differences (and their standard errors) against the baseline's runs of the same seed."""
+    usable = [s for s in baseline if s.get("converged") and s.get("status") == "done"]
+    by_seed = {int(s["seed"]): s for s in usable}
+    pairs = [(s, by_seed[int(s["seed"])]) for s in members
+             if s.get("converged") and s.get("status") == "done" and int(s["seed"]) in by_seed and s is not
+             by_seed[int(s["seed"])]]
+    if len(pairs) < 2:
+        return None
+    truth = np.array(pairs[0][0]["theta_true"], dtype=float)
+    scale = np.sqrt(np.diag(np.linalg.inv(np.mean([np.array(b["fim_true"]) for _, b in pairs], axis=0))))
+
+    def squared_error(s):
+        return float(np.sum(((np.array(s["theta_hat"]) - truth) / scale) ** 2))
+
+    logdet = np.array([a["log10_det_fim_true"] - b["log10_det_fim_true"] for a, b in pairs])
+    error = np.array([squared_error(a) - squared_error(b) for a, b in pairs])
+    n = len(pairs)
+    return {"pairs": n, "log10_det": [float(logdet.mean()), float(logdet.std(ddof=1) / math.sqrt(n))],
+            "squared_error": [float(error.mean()), float(error.std(ddof=1) / math.sqrt(n))],
+            "squared_error_baseline": float(np.mean([squared_error(b) for _, b in pairs]))}
 
 
 def collect(out: Path, rows: list[dict]) -> list[dict]:
@@ -125,7 +169,8 @@ def report(study, rows: list[dict], out: Path) -> list[Path]:
     groups: dict = {}
     for summary in summaries:
         groups.setdefault(group_key(summary), []).append(summary)
-    table = [{"sigma": sigma, "strategy": strategy, "latency": latency, **statistics_of(members)}
+    table = [{"sigma": sigma, "strategy": strategy, "latency": latency, **statistics_of(members),
+              "paired_vs_open_loop": paired(members, groups.get((sigma, "open_loop", 0), []))}
              for (sigma, strategy, latency), members in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]),
                                                                                               kv[0][2]))]
     out = Path(out)
@@ -147,24 +192,37 @@ def _cells(values, spec: str) -> str:
 def markdown(table: list[dict]) -> str:
     """The table for reading: one row per sigma and strategy."""
     head = ("| sigma | strategy | runs | log10 det M(theta_true) | RMSE (theta1, theta2, theta3) | "
-            "CRB sd | RMSE / CRB sd | efficiency | bias / se(mean) | coverage of 95% intervals | ellipsoid |")
-    lines = [head, "|" + "---|" * 11]
+            "CRB sd | RMSE / CRB sd | efficiency | bias / se(mean) | coverage of 95% intervals | ellipsoid | "
+            "paired with open loop: d log10 det M, d error^2 / CRB |")
+    lines = [head, "|" + "---|" * 12]
     for g in table:
         name = g["strategy"] + (f" (latency {g['latency']})" if g.get("latency") else "")
         if not g.get("used"):
-            lines.append(f"| {g['sigma']:g} | {name} | 0 of {g['runs']} | | | | | | | | |")
+            lines.append(f"| {g['sigma']:g} | {name} | 0 of {g['runs']} | | | | | | | | | |")
             continue
         runs = f"{g['used']}" + (f" of {g['runs']}" if g["used"] != g["runs"] else "")
-        logdet = f"{g['log10_det_fim_true']:.3f}" + (f" +- {g['log10_det_fim_true_sd']:.2g}"
-                                                     if g.get("log10_det_fim_true_sd") else "")
+        spread = g.get("log10_det_fim_true_sd") or 0.0
+        logdet = f"{g['log10_det_fim_true']:.4f}" + (f" +- {spread:.2g}" if spread > 1e-9 else "")
         low, high = g["coverage_range"]
         lines.append(
             f"| {g['sigma']:g} | {name} | {runs} | {logdet} | {_cells(g['rmse'], '.2e')} | {_cells(g['crb_sd'], '.2e')} "
-            f"| {_cells(g['rmse_over_crb'], '.2f')} | {g['efficiency']:.2f} | "
+            f"| {_cells(g['rmse_over_crb'], '.2f')} | {g['efficiency']:.2f} ({_bound(g)}) | "
             f"{_cells(g['bias_in_standard_errors_of_the_mean'], '+.1f')} | "
             f"{_cells([100 * c for c in g['coverage']], '.0f')}% (95% if within {100 * low:.0f}-{100 * high:.0f}%) | "
-            f"{100 * g['coverage_ellipsoid']:.0f}% |")
+            f"{100 * g['coverage_ellipsoid']:.0f}% | {_paired(g.get('paired_vs_open_loop'))} |")
     return "\n".join(lines) + "\n"
+
+
+def _paired(p: dict | None) -> str:
+    if not p:
+        return ""
+    (d, d_se), (e, e_se) = p["log10_det"], p["squared_error"]
+    return f"{d:+.4f} +- {d_se:.1g}; {e:+.2f} +- {e_se:.2f} (of {p['squared_error_baseline']:.2f})"
+
+
+def _bound(g: dict) -> str:
+    centre, low, high = g["efficiency_at_the_bound"]
+    return f"{centre:.2f} at the bound, 95%: {low:.2f}-{high:.2f}"
 
 
 def plot(table: list[dict], out: Path, title: str = "") -> Path | None:

@@ -78,3 +78,20 @@ def test_report_groups_by_sigma_and_strategy(tmp_path):
     assert [(g["strategy"], g["used"]) for g in table] == [("interlaced", 25), ("oracle", 25)]
     text = markdown(table)
     assert text.count("\n") == 4 and "| 0.001 | interlaced | 25 |" in text
+
+
+def test_the_efficiency_of_20_runs_at_the_bound_is_what_the_wishart_law_says():
+    """Draw many sets of n = 20 errors at the bound: their efficiencies scatter about the stated centre and
+    fall inside the stated 95% range about 95% of the time."""
+    from oed.montecarlo import efficiency_at_the_bound
+
+    n, m, sets = 20, 3, 4000
+    rng = np.random.default_rng(7)
+    errors = rng.multivariate_normal(np.zeros(m), C, size=(sets, n))
+    mse = np.einsum("ski,skj->sij", errors, errors) / n
+    efficiency = np.exp((np.linalg.slogdet(C)[1] - np.linalg.slogdet(mse)[1]) / m)
+    centre, low, high = efficiency_at_the_bound(n, m)
+    # not 1 (1.112): the determinant of a sample covariance is biased low
+    assert np.exp(np.mean(np.log(efficiency))) == pytest.approx(centre, rel=0.01)
+    inside = np.mean((efficiency >= low) & (efficiency <= high))
+    assert 0.93 < inside < 0.97, inside
