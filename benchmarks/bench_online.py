@@ -112,8 +112,9 @@ def main() -> int:
     print(f"median per segment (estimate + re-plan, {len(timed['loop'])} segments): loop "
           f"{median['loop']:.3f} s, rebuild {median['rebuild']:.3f} s; rebuild / loop = "
           f"{median['rebuild'] / median['loop']:.1f}x")
+    shared = " (well below 1: the cores were shared, the times are longer than on idle ones)" if cpu < 0.9 else ""
     print(f"target median <= 0.5 s: {'met' if median['loop'] <= 0.5 else 'NOT met'}; the loop's CPU time / wall "
-          f"time {cpu:.2f} (below 1: the cores were shared); PDE solves by the loop's planner: {sum(solves)}")
+          f"time {cpu:.2f}{shared}; PDE solves by the loop's planner: {sum(solves)}")
     final = {r: rows[-1].theta_hat for r, rows in results.items()}
     print(f"final theta_hat: loop {final['loop']}, rebuild {final['rebuild']}")
     return 0

@@ -247,7 +247,12 @@ def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
         ax_rmse.plot(x, np.exp(np.log(ratios).mean(axis=1)), "o-", label=label)
         ax_cover.plot(x, [100 * np.mean(g["coverage"]) for g in mine], "o-", label=label)
     low, high = used[0]["coverage_range"]
-    ax_cover.axhspan(100 * low, 100 * high, color="0.85", label=f"95% +- binomial range (n = {used[0]['used']})")
+    n = used[0]["used"]
+    ax_cover.axhspan(100 * low, 100 * high, color="0.85", label=f"95% +- binomial range (n = {n})")
+    from scipy import stats
+
+    chi = np.sqrt(stats.chi2.ppf([0.025, 0.975], n) / n)  # an sd ratio of n draws at the bound
+    ax_rmse.axhspan(chi[0], chi[1], color="0.85", label=f"one ratio at the bound, 95% (n = {n})")
     ax_det.set(xscale="log", xlabel="sigma", ylabel="log10 det M(theta_true) - oracle's",
                title="information at the truth")
     ax_rmse.axhline(1.0, color="k", lw=0.8)

@@ -142,7 +142,8 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         ax_c.plot(t[mine], z[mine], ".", color=f"C{j}", ms=3, label=f"{label}: z")
         ax_c.plot(t[mine], model[mine], "-", color=f"C{j}", lw=1, label=fr"{label}: y($\hat\theta$)")
     ax_c.set(xlabel="t", ylabel="measurement", xlim=(0, 1), title=r"(c) measurements and the model at $\hat\theta$")
-    ax_c.legend(fontsize=7, ncol=2)
+    if t.size:
+        ax_c.legend(fontsize=7, ncol=2)
     if title:
         fig.suptitle(textwrap.fill(title, 120), fontsize=10)
     fig.tight_layout()

@@ -405,3 +405,13 @@ def test_online_needs_its_table(tmp_path, capsys):
     text = TINY[:TINY.index("[online]")]
     assert main(["online", str(case_file(tmp_path, text=text)), "-o", str(tmp_path / "out")]) == 2
     assert capsys.readouterr().err.startswith("oed: error: online: required")
+
+
+def test_a_run_stopped_before_its_first_segment_keeps_its_first_plan_and_resumes(finished, tmp_path):
+    out = tmp_path / "out"
+    stopped = run_online(case_file(tmp_path), out, should_stop=lambda: True)
+    assert stopped.interrupted and stopped.summary["segments"] == [] and len(stopped.summary["plans"]) == 1
+    assert stopped.summary["theta_hat"] == [0.1, 0.6, 0.8]
+    resumed = run_online(resume=out, plot=False)
+    assert resumed.summary["status"] == "done"
+    np.testing.assert_allclose(resumed.summary["theta_hat"], finished.summary["theta_hat"], rtol=1e-10)
