@@ -7,8 +7,9 @@ noise-free data from several "truth" solutions at theta_true = (0.15, 0.5, 0.7) 
 the least-squares estimator (tolerances 1e-10) on several design models, from theta^0. The difference
 theta_hat - theta_true is the bias the model's discretization error causes; it is printed beside the
 standard errors of sigma = 1e-4 (Fig. 9; they scale with sigma). Models: the plain 60 x 60 x 120 grid
-(the default), Richardson-extrapolated grids (`richardson = true`), and the truths: plain 90 x 90 x 180
-(the simulator's default), extrapolated 89 x 89 x 200 (the cases' truth) and 179 x 179 x 360.
+(the default), Richardson-extrapolated grids (`richardson = true`; with 100 steps the coarse grid's steps,
+0.02 apart, miss every other sample time), and the truths: plain 90 x 90 x 180 (the simulator's default),
+extrapolated 89 x 89 x 200 (the cases' truth) and 179 x 179 x 360.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ def main() -> int:
     models = {"plain 60x120": Diffusion2D(nx=60, nt=120),
               "R 61x122": Diffusion2D(nx=61, nt=122, richardson=True),
               "R 61x200": Diffusion2D(nx=61, nt=200, richardson=True),
+              "R 61x100": Diffusion2D(nx=61, nt=100, richardson=True),  # the coarse steps miss half the samples
               "R 89x200": Diffusion2D(nx=89, nt=200, richardson=True)}
     data = {}
     for name, truth in truths.items():
