@@ -415,3 +415,27 @@ def test_a_run_stopped_before_its_first_segment_keeps_its_first_plan_and_resumes
     resumed = run_online(resume=out, plot=False)
     assert resumed.summary["status"] == "done"
     np.testing.assert_allclose(resumed.summary["theta_hat"], finished.summary["theta_hat"], rtol=1e-10)
+
+
+# -- through oed study ------------------------------------------------------------------------------------
+
+def test_an_online_study_checks_every_task_and_runs_one_in_process(tmp_path, capsys):
+    from oed.study import TaskInputError, execute_task, expand, load_study, validate_tasks
+
+    case_file(tmp_path, name="base")
+    (tmp_path / "mc.toml").write_text('base = "base.toml"\ncommand = "online"\n[sweep]\n'
+                                      '"online.strategy" = ["interlaced", "oracle"]\n"online.seed" = [0, 1]\n')
+    tasks = expand(load_study(tmp_path / "mc.toml"))
+    assert [t.id for t in tasks] == ["strategy=interlaced__seed=0", "strategy=interlaced__seed=1",
+                                     "strategy=oracle__seed=0", "strategy=oracle__seed=1"]
+    validate_tasks(tasks)
+    (tmp_path / "bad.toml").write_text('base = "base.toml"\ncommand = "online"\n[sweep]\n'
+                                       '"online.sample_every" = [0.05, 0.0]\n')
+    with pytest.raises(TaskInputError) as err:
+        validate_tasks(expand(load_study(tmp_path / "bad.toml")))
+    assert err.value.field == "online.sample_every"
+    result = execute_task(tasks[2])
+    assert result["ok"], result["error"]
+    assert result["summary"]["strategy"] == "oracle" and result["summary"]["status"] == "done"
+    assert set(result["files"]) == {"online.json"}
+    assert "D" in result["summary"]["criteria_hifi"]  # the study's table shows Psi_D of the samples at the truth
