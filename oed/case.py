@@ -26,7 +26,7 @@ from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points
 from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
-TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
+TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
@@ -42,6 +42,9 @@ class Case:
     design: dict = field(default_factory=dict)
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
+    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.online)
+    model_name: str = ""  # the model plugin and its options, to build the model again on another grid
+    model_options: dict = field(default_factory=dict)
 
     def solve(self):
         """The PDE solution of the case as given (sensors and actuators on their paths)."""
@@ -86,6 +89,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
+    model_options = dict(options)
     try:
         model = registry.create("models", model_name, "model", options)
     except InputError as exc:  # an option given in [grid] is named there
@@ -128,6 +132,9 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         design=table(data, "design"),
         source=text(data["source"], "source", empty=True) if "source" in data else "",
         registry=registry,
+        online=table(data, "online"),
+        model_name=model_name,
+        model_options=model_options,
     )
 
 
