@@ -23,9 +23,10 @@ from oed.fleet import Sensor
 from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel
 from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
-TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design"}
+TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
@@ -41,6 +42,9 @@ class Case:
     design: dict = field(default_factory=dict)
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
+    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.online)
+    model_name: str = ""  # the model plugin and its options, to build the model again on another grid
+    model_options: dict = field(default_factory=dict)
 
     def solve(self):
         """The PDE solution of the case as given (sensors and actuators on their paths)."""
@@ -85,7 +89,13 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
-    model = registry.create("models", model_name, "model", options)
+    model_options = dict(options)
+    try:
+        model = registry.create("models", model_name, "model", options)
+    except InputError as exc:  # an option given in [grid] is named there
+        key = exc.field[len("model."):].split(".")[0].split("[")[0] if exc.field.startswith("model.") else None
+        raise (renamed(exc, "model", "grid") if key in grid else exc) from None
+    model.check_memory({**{k: "model" for k in model_table}, **{k: "grid" for k in grid}})  # before any solve
 
     horizon_table = table(data, "horizon")
     no_unknown_keys(horizon_table, {"tf"}, "horizon")
@@ -97,7 +107,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
     for j, entry in enumerate(list_of_tables(data, "sensors")):
         where = f"sensors[{j}]"
         no_unknown_keys(entry, PATH_KEYS | {"name", "sigma"}, where)
-        sigma = number(entry.get("sigma", 1.0), f"{where}.sigma", low=0.0, low_open=True)
+        sigma = check_sigma(entry.get("sigma", 1.0), f"{where}.sigma")
         path = _path(entry, where, tf, model)
         sensors.append(Sensor(path, sigma, text(entry.get("name", f"s{j + 1}"), f"{where}.name")))
     names = [s.name for s in sensors]
@@ -122,6 +132,9 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         design=table(data, "design"),
         source=text(data["source"], "source", empty=True) if "source" in data else "",
         registry=registry,
+        online=table(data, "online"),
+        model_name=model_name,
+        model_options=model_options,
     )
 
 

@@ -1,4 +1,4 @@
-"""The `oed` command line: a thin layer over `oed.api`.
+"""The `oed` command line (plugins, evaluate, plot, run, online, study): a thin layer over `oed.api`.
 
 Exit status: 0 done, 1 a solver or plugin failed (or a write failed), 2 bad
 input (one line naming the field), 130 interrupted (what finished is kept).
@@ -26,7 +26,7 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
 def _json(obj) -> str:
     from oed.storage import dumps
 
-    return dumps(obj)
+    return dumps(obj, note=True)  # strict: non-finite numbers as null, listed under "non_finite"
 
 
 def cmd_plugins(args) -> int:
@@ -55,6 +55,9 @@ def cmd_evaluate(args) -> int:
     print(f"theta: {case.theta.tolist()}   horizon: [0, {case.horizon}]   sensors: {len(case.sensors)}   "
           f"actuators: {len(case.actuators)}")
     _print_matrix("FIM", evaluation.fim)
+    if evaluation.rank < evaluation.fim.shape[0]:
+        print(f"FIM rank {evaluation.rank} of {evaluation.fim.shape[0]}: singular (these sensors cannot identify "
+              f"every parameter)")
     for name, value in evaluation.criteria.items():
         print(f"  {name:<7} = {'singular FIM' if value is None else f'{value:.6g}'}")
     print(f"({evaluation.seconds:.2f} s)")
@@ -94,7 +97,7 @@ def cmd_run(args) -> int:
     import oed
 
     case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                  command=["oed", *sys.argv[1:]] if sys.argv[1:] else None)
+                                  command=["oed", *args.argv])
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))
@@ -136,6 +139,67 @@ def cmd_run(args) -> int:
     print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
     print("wrote " + ", ".join(str(v) for v in files.values()))
     return code
+
+
+def cmd_online(args) -> int:
+    from oed.online_run import run_online
+
+    def progress(segment) -> None:
+        log.info(_segment_line(segment))
+
+    result = run_online(args.case, args.output, seed=args.seed, resume=args.resume, overwrite=args.overwrite,
+                        command=["oed", *sys.argv[1:]] if sys.argv[1:] else None, plot=not args.no_plot,
+                        on_segment=progress)
+    code = 130 if result.interrupted else 0
+    summary = result.summary
+    if args.json:
+        print(_json(summary))
+        return code
+    print(f"case: {_safe(summary['title'])}   strategy: {summary['strategy']}   seed: {summary['seed']}")
+    print(f"theta_true = {_vector(summary['theta_true'])}   theta^0 = {_vector(summary['theta0'])}")
+    for segment in summary["segments"]:
+        print(_segment_line(segment))
+        for note in segment["notes"]:
+            print(f"  note: {_safe(note)}")
+    errors = summary["standard_errors"]
+    print(f"theta_hat = {_vector(summary['theta_hat'])}" + (f" +- {_vector(errors, '.2g')}" if errors else "")
+          + f"   ({summary['status']}; final estimate {'converged' if summary['converged'] else 'NOT converged'})")
+    timing = summary["timing"]
+    if timing.get("median_segment_seconds") is not None:
+        stages = ", ".join(f"{k} {v:.3f}" for k, v in timing["median_seconds"].items() if k != "total")
+        print(f"median per segment: {timing['median_segment_seconds']:.3f} s ({stages})")
+    print("wrote " + ", ".join(str(v) for v in result.files.values()))
+    return code
+
+
+def _segment_line(segment) -> str:
+    segment = segment if isinstance(segment, dict) else segment.to_dict()
+    cov = segment["covariance"]
+    errors = None if cov is None else np.sqrt(np.clip(np.diag(np.asarray(cov)), 0, None))
+    line = f"t = {segment['t']:.3g}: {segment['samples']} samples, theta_hat = {_vector(segment['theta_hat'])}"
+    if errors is not None:
+        line += f" +- {_vector(errors, '.2g')}"
+    estimate = segment["estimate"]
+    if estimate is not None:
+        line += f" [{estimate['status']}, {estimate['solves']} solves]"
+    plan = segment["plan"]
+    if plan is not None:
+        line += f"; plan [{plan['window'][0]:g}, {plan['window'][1]:g}]: {plan['status']} ({plan['iterations']} it)"
+    seconds = segment["seconds"]
+    if "total" in seconds:
+        parts = ", ".join(f"{k} {seconds[k]:.3f}" for k in ("pde", "least_squares", "refit", "ipopt") if k in seconds)
+        line += f"; {seconds['total']:.3f} s ({parts})"
+    return line
+
+
+def _vector(values, spec: str = ".6g") -> str:
+    return "(" + ", ".join(format(float(v), spec) for v in values) + ")"
+
+
+def cmd_study(args) -> int:
+    from oed.study import main as study_main
+
+    return study_main(args)
 
 
 def _print_info(key: str, value) -> None:
@@ -186,11 +250,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
+    p.add_argument("case", nargs="?", help="the case file (with an [online] table); not needed with --resume")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--seed", type=int, default=None, help="the noise's seed (overrides online.seed)")
+    p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in the folder")
+    p.add_argument("--no-plot", action="store_true", help="write no online.png")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
+    p.set_defaults(func=cmd_online)
+    p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
+    from oed.study import add_arguments as add_study_arguments
+
+    add_study_arguments(p)
+    p.set_defaults(func=cmd_study)
     return parser
 
 
 class _Stderr(logging.StreamHandler):
-    """Progress lines on whatever sys.stderr is at the time (tests replace it)."""
+    """Progress lines on whatever sys.stderr is at the time (tests replace it), above an open progress bar."""
 
     @property
     def stream(self):
@@ -200,29 +279,54 @@ class _Stderr(logging.StreamHandler):
     def stream(self, value):
         pass
 
+    def emit(self, record):
+        from oed.progress import ProgressBar
+
+        bar = ProgressBar.active
+        if bar is not None and bar.stream is sys.stderr:
+            bar.message(self.format(record))
+        else:
+            super().emit(record)
+
+
+class _SafeFormatter(logging.Formatter):
+    """Progress lines carry names from case files: no terminal control characters."""
+
+    def format(self, record) -> str:
+        return _safe(super().format(record))
+
 
 def _configure_logging(quiet: bool) -> None:
     if not any(isinstance(h, _Stderr) for h in log.handlers):
         handler = _Stderr()
-        handler.setFormatter(logging.Formatter("[oed] %(message)s"))
+        handler.setFormatter(_SafeFormatter("[oed] %(message)s"))
         log.addHandler(handler)
         log.propagate = False
     log.setLevel(logging.WARNING if quiet else logging.INFO)
 
 
 def main(argv=None) -> int:
+    from oed.interrupt import sigterm_as_interrupt
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     _configure_logging(getattr(args, "quiet", False))
     try:
-        return args.func(args)
+        with sigterm_as_interrupt():
+            return args.func(args)
     except InputError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except Interrupted as exc:
-        print(f"oed: {exc}", file=sys.stderr)
+        print(f"oed: {_safe(exc)}", file=sys.stderr)
         return 130
     except OedError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
+        return 1
+    except MemoryError:
+        print("oed: error: out of memory (the grid or the planner's sizes are too large for this machine)",
+              file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)

@@ -97,7 +97,7 @@ class DesignResult:
         }
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
-        """design.json and design.npz in `folder`, each written atomically."""
+        """design.json and design.npz in `folder`, written atomically together (`oed.storage.write_group`)."""
         folder = FilePath(folder)
         plan = self.plan
         arrays = dict(times=plan.times, positions=plan.positions, fim_hifi=plan.fim_hifi, fim_nlp=plan.fim_model,
@@ -108,9 +108,11 @@ class DesignResult:
         if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
             arrays["states"] = np.array(plan.states)
             arrays["controls"] = np.array(plan.controls)
-        paths = {"npz": storage.write_npz(folder / f"{stem}.npz", **arrays)}
-        paths["json"] = storage.write_json(folder / f"{stem}.json", self.to_dict())
-        return {"json": paths["json"], "npz": paths["npz"]}
+        paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
+        # one group: a failed write leaves neither file of this result (nor half of one)
+        storage.write_group({paths["json"]: storage.json_bytes(self.to_dict()),
+                             paths["npz"]: storage.npz_bytes(**arrays)})
+        return paths
 
 
 def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
@@ -146,12 +148,14 @@ def start_report(k: int, plan: Plan) -> dict:
 
 
 def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, dict], None] | None = None,
-             should_stop: Callable[[], bool] | None = None, is_set_up: bool = False) -> DesignResult:
+             should_stop: Callable[[], bool] | None = None, is_set_up: bool = False,
+             progress: Callable[[int, int, int], None] | None = None) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
 
     `on_start(plan, report)` is called after each start (e.g. to save it). When
     `should_stop()` turns true, no further start begins; the result is then
     marked interrupted. Raises `Interrupted` if no start finished.
+    `progress(optimal, other, total)` is told the counts of finished starts.
     """
     reason = planner.unavailable_reason()
     if reason:
@@ -161,6 +165,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         planner.setup(problem)
     setup_seconds = time.perf_counter() - clock
     guesses = planner.initial_guesses()
+    if progress is not None:
+        progress(0, 0, len(guesses))
     best, reports, interrupted, plans = None, [], False, []
     timings: dict[str, float] = {"setup": setup_seconds, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
     for k, warm in enumerate(guesses):
@@ -168,6 +174,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
             interrupted = True
             break
         plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
+        if should_stop is not None:
+            should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
         for key, value in plan.timings.items():
             timings[key] = timings.get(key, 0.0) + value
         report = start_report(k, plan)
@@ -179,6 +187,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
                  f"high fidelity {_fmt(report['criterion_hifi'])}{shared}")
         if on_start is not None:
             on_start(plan, report)
+        if progress is not None:
+            progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(guesses))
         if plan.optimal and (best is None or plan.value_hifi < best.value_hifi):
             best = plan
     if should_stop is not None and should_stop():

@@ -22,7 +22,7 @@ import numpy as np
 from oed.errors import InputError
 from oed.geometry import Box, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "Parameter", "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,20 @@ class Discretization:
     def describe(self) -> str:
         grid = ", ".join(f"{k}={v}" for k, v in self.grid.items())
         return f"{self.method} ({grid}); order {self.order_space} in space, {self.order_time} in time. {self.notes}".strip()
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The peak memory of one solve, estimated before anything is allocated.
+
+    `options` are the model options that set it, with their values (e.g.
+    {"nx": 60, "nt": 120}); `formula` says how it is computed (shown when a
+    solve is refused, with the limit of `oed.validate.memory_limit`).
+    """
+
+    bytes: int
+    options: dict
+    formula: str = ""
 
 
 @dataclass(frozen=True)
@@ -160,6 +174,23 @@ class PDEModel(ABC):
         """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
         NLP must carry the field's dependence on moving sources. Default: the model has none."""
         raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+
+    def memory_estimate(self) -> MemoryEstimate | None:
+        """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.
+
+        Default None: unknown, and no limit applies.
+        """
+        return None
+
+    def check_memory(self, tables: dict[str, str] | None = None) -> None:
+        """Raise InputError naming the size options if one solve would need more than the memory limit.
+
+        `tables` says where each option was given (e.g. {"nx": "grid"}), for the field names; the case
+        loader calls this before anything is solved, and a model's `solve` should too.
+        """
+        from oed.validate import check_memory
+
+        check_memory(self.memory_estimate(), tables)
 
     @abstractmethod
     def solve(self, theta: Sequence[float] | None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:

@@ -1,0 +1,874 @@
+"""Runs that survive interruption, full disks, a second run, huge sizes and hostile input.
+
+Interruption: what CasADi does with a pending Python signal, on an Ipopt
+solve in this process; the whole `oed run` flow in this process (the signals
+sent from inside a start); and, marked slow, real `oed run` subprocesses
+signalled once the first start's file exists, with a second run tried into
+the same folder meanwhile. Write failures: on a 12 KiB tmpfs (skipped where
+mounting is not permitted) and, always, by making the low-level write fail
+like a full disk at every write of a run in turn. Then run folders
+(manifest, refusal, --overwrite, lock), the memory estimate of a solve
+against the measured peak of a fresh process, the planners' size bounds, and
+the smaller kinds of hostile input.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oed import storage
+from oed.cli import main
+from oed.errors import OutputError
+from oed.interrupt import StopRequest, deferred, stop_requests
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
+
+# A run with three starts that takes well under a second in this process (coarse grid, tiny NLP).
+TINY = """\
+title = "tiny"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 8
+nt = 8
+[[sensors]]
+static = [0.3, 0.5]
+[design.planner]
+nfe = 4
+starts = STARTS
+degree = 6
+rank = 3
+"""
+
+# Starts of about a second each, nearly all of it inside Ipopt (double integrators kept 0.3 apart, tight
+# tolerance); setup takes about 4 s.
+SLOW = """\
+title = "slow starts"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 30
+nt = 60
+[[sensors]]
+static = [0.1, 0.1]
+[[sensors]]
+static = [0.1, 0.5]
+[[sensors]]
+static = [0.1, 0.9]
+[design]
+min_distance = 0.3
+[design.vehicle]
+name = "double_integrator"
+max_speed = 0.7
+max_acceleration = 2.0
+[design.planner]
+starts = 8
+tol = 1e-9
+"""
+
+
+def tiny_case(tmp_path: Path, starts: int = 3, name: str = "tiny.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(TINY.replace("STARTS", str(starts)))
+    return path
+
+
+def one_error_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("oed: "), lines[0]
+    return lines[0]
+
+
+def temporary_files(folder: Path) -> list[Path]:
+    return [p for p in folder.rglob("*") if p.name.endswith(storage.TEMPORARY_SUFFIX)]
+
+
+def check_files_complete(folder: Path) -> None:
+    """Every file a run left is whole: JSON parses strictly, npz loads, PNG has its header and end."""
+    for p in folder.rglob("*"):
+        if p.suffix == ".json":
+            json.loads(p.read_text(), parse_constant=lambda token: pytest.fail(f"{p}: {token} in JSON"))
+        elif p.suffix == ".npz":
+            with np.load(p) as data:
+                assert data.files
+        elif p.suffix == ".png":
+            data = p.read_bytes()
+            assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[-8:-4] == b"IEND", p
+    assert temporary_files(folder) == []
+
+
+# -- atomic writes: injected failures ---------------------------------------------
+
+def full_disk_after(monkeypatch, writes: int, once: bool = False) -> list:
+    """Make every low-level write after the first `writes` (with `once`: only the next) fail like a full
+    disk, half written."""
+    real = storage._write_data
+    calls = []
+
+    def write(f, data):
+        calls.append(os.readlink(f"/proc/self/fd/{f.fileno()}"))  # the temporary file's name
+        if len(calls) > writes and not (once and len(calls) > writes + 1):
+            f.write(data[: len(data) // 2])
+            f.flush()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(f, data)
+
+    monkeypatch.setattr(storage, "_write_data", write)
+    return calls
+
+
+def test_a_failed_write_keeps_the_earlier_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "design.json"
+    storage.write_json(target, {"run": 1})
+    before = target.read_bytes()
+    full_disk_after(monkeypatch, 0)
+    with pytest.raises(OutputError) as failure:
+        storage.write_json(target, {"run": 2, "data": list(range(1000))})
+    assert str(target) in str(failure.value) and "No space left on device" in str(failure.value)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["design.json"]
+
+
+def test_a_group_write_changes_no_file_when_one_fails(tmp_path, monkeypatch):
+    a, b = tmp_path / "design.json", tmp_path / "design.npz"
+    storage.write_group({a: b"old json", b: b"old npz"})
+    full_disk_after(monkeypatch, 1)  # the first new file is staged, the second fails
+    with pytest.raises(OutputError) as failure:
+        storage.write_group({a: b"new json", b: b"new npz"})
+    assert str(b) in str(failure.value)
+    assert a.read_bytes() == b"old json" and b.read_bytes() == b"old npz"
+    assert temporary_files(tmp_path) == []
+
+
+def test_an_interrupted_write_leaves_no_temporary(tmp_path, monkeypatch):
+    target = tmp_path / "manifest.json"
+    storage.write_json(target, {"status": "running"})
+
+    def interrupted(f, data):
+        f.write(data[:3])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(storage, "_write_data", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        storage.write_json(target, {"status": "done"})
+    assert json.loads(target.read_text()) == {"status": "running"}
+    assert temporary_files(tmp_path) == []
+
+
+def test_result_files_get_the_usual_permissions(tmp_path):
+    old = os.umask(0o022)
+    try:
+        storage._UMASK = None
+        path = storage.write_text(tmp_path / "x.json", "{}")
+    finally:
+        os.umask(old)
+        storage._UMASK = None
+    assert path.stat().st_mode & 0o777 == 0o644  # as open() gives, not mkstemp's 0o600
+
+
+def test_strict_json_writes_non_finite_values_as_null_with_a_note():
+    text = storage.dumps({"fim": np.array([[1.0, np.nan], [np.inf, 2.0]]), "ok": 1.5}, note=True)
+    data = json.loads(text, parse_constant=lambda token: pytest.fail(f"{token} in JSON"))
+    assert data["fim"] == [[1.0, None], [None, 2.0]] and data["ok"] == 1.5
+    assert data["non_finite"]["values"] == ["fim[0][1] = nan", "fim[1][0] = inf"]
+    assert "non_finite" not in json.loads(storage.dumps({"fim": [[1.0]]}, note=True))
+
+
+def count_writes_of_a_run(tmp_path, monkeypatch, case) -> int:
+    calls = full_disk_after(monkeypatch, 10**9)
+    assert main(["run", str(case), "-q", "-o", str(tmp_path / "counted")]) == 0
+    monkeypatch.undo()
+    return len(calls)
+
+
+@pytest.mark.parametrize("once", [False, True], ids=["disk-full-from-then-on", "one-write-fails"])
+def test_a_run_that_cannot_write_names_the_path_and_leaves_whole_files(tmp_path, monkeypatch, capsys, once):
+    case = tiny_case(tmp_path, starts=2)
+    writes = count_writes_of_a_run(tmp_path, monkeypatch, case)
+    # manifest, 2 x (start json + npz), design json + npz, design.png, final manifest
+    assert writes == 9
+    capsys.readouterr()
+    for k in range(writes):  # the write that fails is each one in turn
+        out = tmp_path / f"full{k}"
+        calls = full_disk_after(monkeypatch, k, once)
+        code = main(["run", str(case), "-q", "-o", str(out)])
+        monkeypatch.undo()
+        captured = capsys.readouterr()
+        assert code == 1, (k, captured.err)
+        line = one_error_line(captured.err)
+        failed = Path(calls[k]).name  # the temporary file of the write that failed
+        assert line.startswith(f"oed: error: {out}") and "No space left on device" in line, line
+        assert Path(line.split(": ")[2]).name in failed, (line, failed)
+        check_files_complete(out)
+        assert (out / "design.json").exists() == (out / "design.npz").exists()  # written together or not at all
+        assert not (out / ".oed.lock").exists()
+        manifest = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").exists() else None
+        if k == 0:
+            assert manifest is None  # the run never claimed the folder
+            continue
+        results = sorted(str(p.relative_to(out)) for p in out.rglob("*.*") if p.name != "manifest.json")
+        if once:  # the manifest says what failed and lists what was written
+            assert manifest["status"] == "failed" and "OutputError" in manifest["note"], manifest
+            assert manifest["files"] == results
+        else:  # nothing more could be written: the manifest still says running (and no lock is held)
+            assert manifest["status"] == "running" and manifest["files"] == []
+
+
+# -- atomic writes: a real full disk and a read-only folder -------------------------
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 12 KiB tmpfs (root only); skipped where mounting is not permitted."""
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12k", "tmpfs", str(mount_point)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip() or done.returncode}")
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+def test_a_full_disk_keeps_the_earlier_file(tiny_disk):
+    target = tiny_disk / "design.json"
+    storage.write_json(target, {"small": True})
+    before = target.read_bytes()
+    with pytest.raises(OutputError) as failure:
+        storage.write_bytes(target, os.urandom(64 * 1024))
+    assert str(target) in str(failure.value) and "No space left on device" in str(failure.value)
+    assert target.read_bytes() == before
+    assert sorted(p.name for p in tiny_disk.iterdir()) == ["design.json"]
+
+
+def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(tiny_disk, tmp_path, capsys):
+    case = tiny_case(tmp_path, starts=2)
+    out = tiny_disk / "out"
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {out}/") and "No space left on device" in line, line
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
+    (tiny_disk / "out").mkdir()
+    done = subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot remount the tmpfs read-only: {done.stderr.strip()}")
+    case = tiny_case(tmp_path)
+    assert main(["run", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {tiny_disk / 'out'}/") and "Read-only file system" in line, line
+    assert main(["plot", str(case), "-o", str(tiny_disk / "out" / "x.png")]) == 1
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {tiny_disk / 'out' / 'x.png'}: cannot write (Read-only"), line
+    assert list((tiny_disk / "out").iterdir()) == []
+
+
+# -- one run, one folder -----------------------------------------------------------
+
+def test_a_folder_with_another_runs_results_is_refused(tmp_path, capsys):
+    case = tiny_case(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: --output: {out} holds the results of an earlier run (run "
+                           f"{manifest['run_id']} of {case}, done)"), line
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+def test_manifest_and_start_files_say_which_run_and_case(tmp_path, capsys):
+    case = tiny_case(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", str(case), "-q", "-o", str(out)]
+    assert main(argv) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    sha = hashlib.sha256(case.read_bytes()).hexdigest()
+    from oed import __version__
+
+    assert manifest["command"] == ["oed", *argv] and manifest["oed_version"] == __version__
+    assert manifest["case"] == str(case) and manifest["case_sha256"] == sha and manifest["status"] == "done"
+    assert manifest["started"] <= manifest["finished"]
+    on_disk = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file() and p.name != "manifest.json")
+    assert manifest["files"] == on_disk
+    stamp = {"run_id": manifest["run_id"], "case": str(case), "case_sha256": sha}
+    for k in range(3):
+        assert json.loads((out / "starts" / f"start{k}.json").read_text())["info"]["run"] == stamp
+    assert json.loads((out / "design.json").read_text())["info"]["run"] == stamp
+    assert not (out / ".oed.lock").exists()
+
+
+def test_overwrite_clears_the_earlier_run_and_only_its_files(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-q", "-o", str(out)]) == 0
+    first = json.loads((out / "manifest.json").read_text())["run_id"]
+    (out / "my notes.txt").write_text("mine")
+    (out / ".design.json.x1y2.tmp").write_text("left by a killed write")
+    assert main(["run", str(tiny_case(tmp_path, starts=1, name="one.toml")), "-q", "-o", str(out),
+                 "--overwrite"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["run_id"] != first
+    assert sorted(p.name for p in (out / "starts").iterdir()) == ["start0.json", "start0.npz"]
+    assert (out / "my notes.txt").read_text() == "mine"
+    assert temporary_files(out) == []
+    assert json.loads((out / "design.json").read_text())["info"]["run"]["run_id"] == manifest["run_id"]
+
+
+def test_a_run_that_fails_before_writing_leaves_the_folder_as_it_was(tmp_path, capsys, monkeypatch):
+    from oed_diffusion.model import Diffusion2D
+
+    out = tmp_path / "out"
+    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    solves = []
+    real = Diffusion2D.solve
+    monkeypatch.setattr(Diffusion2D, "solve", lambda self, *a, **k: solves.append(1) or real(self, *a, **k))
+    bad = tmp_path / "static_fixed.toml"  # static_convex chooses the locations: fixed starts are refused
+    bad.write_text(TINY.split("[design.planner]")[0] + '[design]\ninitial_positions = "fixed"\n'
+                                                      '[design.planner]\nname = "static_convex"\n')
+    capsys.readouterr()
+    for target in (out, tmp_path / "new" / "folder"):
+        assert main(["run", str(bad), "-q", "-o", str(target), "--overwrite"]) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith("oed: error: design.initial_positions: static_convex chooses"), line
+    assert solves == []  # refused before any PDE solve
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before  # earlier results intact
+    assert not (tmp_path / "new").exists()  # the folders it made are gone again
+
+
+def test_a_folder_locked_by_a_running_run_is_refused(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".oed.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running `oed run` holds
+        assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out), "--overwrite"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == f"oed: error: --output: {out} is being written by another run right now; wait for it or " \
+                   f"choose another folder"
+    assert sorted(p.name for p in out.iterdir()) == [".oed.lock"]
+
+
+def test_a_killed_run_is_named_and_overwrite_replaces_it(tmp_path, capsys):
+    out = tmp_path / "out"
+    (out / "starts").mkdir(parents=True)
+    storage.write_json(out / "manifest.json", {"run_id": "abc", "case": "x.toml", "status": "running",
+                                               "files": ["starts/start0.json"]})
+    storage.write_json(out / "starts" / "start0.json", {})
+    case = tiny_case(tmp_path, starts=1)
+    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    assert "(run abc of x.toml, running when it ended: it was killed)" in one_error_line(capsys.readouterr().err)
+    assert main(["run", str(case), "-q", "-o", str(out), "--overwrite"]) == 0
+    assert json.loads((out / "manifest.json").read_text())["status"] == "done"
+
+
+# -- interruption: what CasADi does with a pending Python signal --------------------
+
+def _ipopt(n: int = 40_000):
+    """A smooth convex NLP that Ipopt solves in about 20 iterations and half a second."""
+    import casadi as ca
+
+    x = ca.SX.sym("x", n)
+    f = ca.sum1((x - 1) ** 4) + ca.sum1((x[1:] - x[:-1]) ** 2)
+    solver = ca.nlpsol("S", "ipopt", {"x": x, "f": f}, {"ipopt.print_level": 0, "ipopt.sb": "yes",
+                                                         "print_time": False, "error_on_fail": False})
+    return solver, [5.0] * n
+
+
+def _signal_during(solver, x0, delays, stop: StopRequest):
+    seen = []
+    real = stop.handle
+
+    def handle(signum, frame):
+        seen.append(time.perf_counter())
+        real(signum, frame)
+
+    signal.signal(signal.SIGINT, handle)
+    timers = [threading.Timer(d, os.kill, (os.getpid(), signal.SIGINT)) for d in delays]
+    start = time.perf_counter()
+    for t in timers:
+        t.start()
+    solver(x0=x0)
+    end = time.perf_counter()
+    for t in timers:
+        t.join()
+    return solver.stats(), seen, start, end
+
+
+def test_the_first_signal_does_not_abort_ipopt_inside_casadi():
+    solver, x0 = _ipopt()
+    with stop_requests() as stop:
+        stats, seen, start, end = _signal_during(solver, x0, [0.1], stop)
+        assert stop() is True
+    assert len(seen) == 1 and start < seen[0] < end  # CasADi ran the handler in the middle of the solve ...
+    assert stats["return_status"] == "Solve_Succeeded" and stats["iter_count"] > 5  # ... and went on
+
+
+def test_the_second_signal_stops_at_once_even_where_casadi_swallows_it():
+    solver, x0 = _ipopt()
+    with stop_requests() as stop:
+        stats, seen, start, end = _signal_during(solver, x0, [0.05, 0.2], stop)
+        assert len(seen) == 2 and end - seen[1] < 0.2  # the solve ended right after the second signal
+        # CasADi catches the KeyboardInterrupt raised in its signal check and returns a status instead ...
+        assert stats["return_status"] == "NonIpopt_Exception_Thrown"
+        assert stop.forced
+        with pytest.raises(KeyboardInterrupt):  # ... so the next stop() raises it again
+            stop()
+
+
+def test_signals_are_held_back_while_deferred():
+    with stop_requests() as stop:
+        with deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            assert not stop.requested
+        time.sleep(0.05)
+        assert stop.requested
+
+
+# -- interruption: the run, in this process ------------------------------------------
+
+def _signal_in_start(monkeypatch, start: int, signals: int) -> None:
+    """Send SIGINT to this process `signals` times as the planner begins start number `start`."""
+    from oed_pyomo.planner import PyomoDaePlanner
+
+    real, calls = PyomoDaePlanner.make_step, []
+
+    def make_step(self, *args, **kw):
+        calls.append(1)
+        if len(calls) == start + 1:
+            for _ in range(signals):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.01)  # the handler runs here
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(PyomoDaePlanner, "make_step", make_step)
+
+
+def test_ctrl_c_in_a_start_lets_it_finish_and_keeps_the_result(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    _signal_in_start(monkeypatch, start=1, signals=1)
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    captured = capsys.readouterr()
+    assert "SIGINT: stopping after the current solver call" in captured.err
+    assert "interrupted: the best of 2 finished start(s) is kept" in captured.out
+    design = json.loads((out / "design.json").read_text())
+    assert design["interrupted"] is True and [s["start"] for s in design["starts"]] == [0, 1]
+    assert design["starts"] == _finished_starts(out)
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
+    check_files_complete(out)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+
+
+def test_ctrl_c_twice_stops_at_once(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    _signal_in_start(monkeypatch, start=1, signals=2)
+    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == f"oed: interrupted: stopped at once; the 1 finished start(s) are in {out / 'starts'}; " \
+                   f"no design.json was written"
+    assert not (out / "design.json").exists() and len(_finished_starts(out)) == 1
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and manifest["note"].startswith("KeyboardInterrupt")
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+def test_ctrl_c_before_any_start_leaves_the_folder_untouched(tmp_path, monkeypatch, capsys):
+    from oed_pyomo.planner import PyomoDaePlanner
+
+    out = tmp_path / "out"
+    real_setup = PyomoDaePlanner.setup
+
+    def setup(self, problem):
+        os.kill(os.getpid(), signal.SIGINT)  # during the setup: no start begins
+        return real_setup(self, problem)
+
+    monkeypatch.setattr(PyomoDaePlanner, "setup", setup)
+    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "oed: interrupted before any start finished"
+    assert not out.exists()
+
+
+# -- interruption: real `oed run` processes -----------------------------------------
+
+def _start_run(case: Path, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out)], cwd=ROOT,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(path: Path, process: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if process.poll() is not None:
+            pytest.fail(f"the run ended ({process.returncode}) before {path} appeared:\n{process.stderr.read()}")
+        if time.monotonic() > deadline:
+            process.kill()
+            pytest.fail(f"{path} did not appear within {timeout} s")
+        time.sleep(0.02)
+
+
+def _finished_starts(out: Path) -> list[dict]:
+    names = sorted((out / "starts").glob("start*.json"), key=lambda p: int(p.stem[5:]))
+    return [json.loads(p.read_text())["starts"][0] for p in names]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_one_signal_stops_the_run_after_the_current_start(tmp_path, signum):
+    case = tmp_path / "slow.toml"
+    case.write_text(SLOW)
+    out = tmp_path / "out"
+    run = _start_run(case, out)
+    _wait_for(out / "starts" / "start0.json", run)
+    if signum == signal.SIGINT:  # meanwhile a second run into the same folder is refused at once
+        second = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out), "--overwrite"],
+                                cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+        assert second.returncode == 2 and "is being written by another run right now" in one_error_line(second.stderr)
+        assert run.poll() is None, "the first run ended before the second was tried"
+    time.sleep(0.3)  # into the next start's Ipopt solve
+    run.send_signal(signum)
+    stdout, stderr = run.communicate(timeout=120)
+    assert run.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "KeyboardInterruptException" not in stderr  # no word from CasADi: Ipopt was not aborted
+    assert f"{signal.Signals(signum).name}: stopping after the current solver call" in stderr
+    design = json.loads((out / "design.json").read_text())
+    starts = _finished_starts(out)
+    assert design["interrupted"] is True
+    assert 2 <= len(starts) < 8  # the start running at the signal finished and counts; no later one began
+    assert design["starts"] == starts
+    assert all(s["status"] == "Solve_Succeeded" and s["iterations"] > 0 for s in starts)
+    assert design["criteria_hifi"]["D"] == pytest.approx(min(s["criterion_hifi"] for s in starts), rel=1e-12)
+    assert f"interrupted: the best of {len(starts)} finished start(s) is kept" in stdout
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and "design.json" in manifest["files"]
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+@pytest.mark.slow
+def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
+    case = tmp_path / "slow.toml"
+    case.write_text(SLOW)
+    out = tmp_path / "out"
+    run = _start_run(case, out)
+    _wait_for(out / "starts" / "start0.json", run)
+    time.sleep(0.2)
+    run.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    run.send_signal(signal.SIGINT)
+    stopped = time.monotonic()
+    stdout, stderr = run.communicate(timeout=120)
+    assert time.monotonic() - stopped < 5  # at once: not after the remaining starts
+    assert run.returncode == 130 and "Traceback" not in stderr
+    starts = _finished_starts(out)
+    assert len(starts) >= 1 and all(s["status"] == "Solve_Succeeded" for s in starts)  # the cut start is not kept
+    assert stderr.strip().splitlines()[-1] == (f"oed: interrupted: stopped at once; the {len(starts)} finished "
+                                               f"start(s) are in {out / 'starts'}; no design.json was written")
+    assert not (out / "design.json").exists()
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted"
+    assert manifest["files"] == sorted(f"starts/start{k}.{e}" for k in range(len(starts)) for e in ("json", "npz"))
+    check_files_complete(out)
+    assert not (out / ".oed.lock").exists()
+
+
+# -- sizes: the memory of a solve, and the planners' bounds --------------------------
+
+PEAK = """
+import sys
+from oed_diffusion.model import Diffusion2D
+
+def status(key):  # VmRSS: resident now; VmHWM: its peak (of this process image: a fork's parent is not counted)
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key))
+
+model = Diffusion2D(nx=int(sys.argv[1]), nt=int(sys.argv[2]))
+before = status("VmRSS")
+model.solve()
+print(status("VmHWM") - before, model.memory_estimate().bytes)
+"""
+
+
+@pytest.mark.parametrize("nx, nt", [(60, 120), (120, 40), (40, 480), (300, 4)])
+def test_the_memory_estimate_of_a_solve_is_within_15_percent_of_its_peak(nx, nt):
+    """Measured: the growth of the peak resident memory of a fresh process over one solve.
+
+    The estimate, 8 (m+1)(nt+1)((nx+2)^2 + (nx+2)(nx+4) + (nx+4)^2) + 1700 nx^2 bytes, was within 6% of
+    it here (the default grid: 52.2 MB estimated, 53.9 MB measured, 15.0 kB per interior node), from
+    fields-dominated grids to LU-dominated ones (nt = 4); 15% leaves room for other allocators.
+    """
+    done = subprocess.run([sys.executable, "-c", PEAK, str(nx), str(nt)], capture_output=True, text=True, env=ENV,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    measured, estimate = (int(v) for v in done.stdout.split())
+    assert measured > 30e6  # large enough to be measured above the allocator's noise
+    assert estimate == pytest.approx(measured, rel=0.15), (measured, estimate)
+
+
+def _sized_case(tmp_path, grid: str, where: str = "grid") -> Path:
+    path = tmp_path / "sized.toml"
+    table = grid if where == "model" else f"[grid]\n{grid}"
+    path.write_text(f'[model]\nname = "diffusion2d"\n{table}\n[[sensors]]\nstatic = [0.5, 0.5]\n')
+    return path
+
+
+@pytest.mark.parametrize("grid, where, fields, needs", [
+    ("nx = 100000", "grid", "grid.nx, grid.nt", "121 TiB"),
+    ("nx = 3000", "model", "model.nx, grid.nt", "112 GiB"),
+    ("nx = 8\nnt = 100000000", "grid", "grid.nx, grid.nt", "1.06 TiB"),
+])
+def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, capsys, monkeypatch, grid, where,
+                                                                      fields, needs):
+    import tracemalloc
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "8GiB")
+    case = _sized_case(tmp_path, grid, where)
+    tracemalloc.start()
+    try:
+        for command in (["evaluate", str(case)], ["plot", str(case), "-o", str(tmp_path / "x.png")],
+                        ["run", str(case), "-o", str(tmp_path / "out")]):
+            assert main(command) == 2
+            line = one_error_line(capsys.readouterr().err)
+            assert line.startswith(f"oed: error: {fields}: one solve with nx = ") and f"needs about {needs}" in line
+            assert "more than the memory limit of 8 GiB (OED_MEMORY_LIMIT=8GiB)" in line, line
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50e6  # nothing of the grid's size was allocated
+    assert not (tmp_path / "x.png").exists() and not (tmp_path / "out").exists()
+
+
+def test_the_memory_limit_defaults_to_half_the_machine_and_can_be_set(tmp_path, capsys, monkeypatch):
+    from oed.validate import machine_memory, memory_limit
+
+    monkeypatch.delenv("OED_MEMORY_LIMIT", raising=False)
+    limit, source = memory_limit()
+    with open("/proc/meminfo") as f:
+        total = int(f.readline().split()[1]) * 1024  # MemTotal, an independent reading
+    assert machine_memory() <= total * 1.01 and limit == pytest.approx(machine_memory() / 2, rel=1e-9)
+    assert "0.5 of this machine's" in source
+    case = _sized_case(tmp_path, "nx = 60\nnt = 120")  # 49.8 MiB by the estimate
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "49MiB")
+    assert main(["evaluate", str(case)]) == 2
+    assert "needs about 49.8 MiB" in one_error_line(capsys.readouterr().err)
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "50MiB")
+    assert main(["evaluate", str(case)]) == 0
+    capsys.readouterr()
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "plenty")
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err).startswith("oed: error: OED_MEMORY_LIMIT: must be a memory size")
+
+
+def test_a_model_built_in_python_checks_its_memory_before_solving(monkeypatch):
+    from oed.errors import InputError
+    from oed_diffusion.model import Diffusion2D
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "1GiB")
+    model = Diffusion2D(nx=1000)
+    with pytest.raises(InputError, match=r"^model\.nx, model\.nt: one solve with nx = 1000, nt = 120 needs about"):
+        model.solve()
+
+
+PLANNER_SIZES = {
+    # option = value: the field named, the allowed range in the message
+    "nfe = 10000000": ("design.planner.nfe", "must be an integer in [1, 500], got 10000000"),
+    "starts = 100000000": ("design.planner.starts", "must be an integer in [1, 1000], got 100000000"),
+    "ncp = 50": ("design.planner.ncp", "must be an integer in [1, 10], got 50"),
+    "degree = 1000": ("design.planner.degree", "must be an integer in [0, 64], got 1000"),
+    "max_iter = 10000000000": ("design.planner.max_iter", "must be an integer in [1, 100000], got 10000000000"),
+    "nfe = 400\nncp = 5": ("design.planner.nfe", "nfe x ncp = 400 x 5 collocation points, more than 1000"),
+    'name = "static_convex"\ncandidates = 100000': ("design.planner.candidates",
+                                                    "must be an integer in [2, 201] (points per axis"),
+}
+
+
+@pytest.mark.parametrize("options", sorted(PLANNER_SIZES), ids=lambda o: o.replace("\n", " "))
+def test_planner_sizes_are_bounded_before_any_solve(tmp_path, capsys, options):
+    field, message = PLANNER_SIZES[options]
+    case = tmp_path / "case.toml"
+    case.write_text(TINY.split("[design.planner]")[0] + f"[design]\ninitial_positions = \"free\"\n"
+                    f"[design.planner]\n{options}\n")
+    for command in (["evaluate", str(case)], ["run", str(case), "-o", str(tmp_path / "out")]):
+        assert main(command) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"oed: error: {field}: {message}"), line
+    assert not (tmp_path / "out").exists()
+
+
+# -- hostile input: one line naming the field, exit 2 -------------------------------
+
+SMALL = """\
+title = "small"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 12
+nt = 12
+[[sensors]]
+name = "s1"
+static = [0.5, 0.5]
+sigma = SIGMA
+"""
+
+
+@pytest.mark.parametrize("sigma", ["1e300", "1e-300", "1e13", "1e-13"])
+def test_a_sigma_outside_double_precision_is_refused(tmp_path, capsys, sigma):
+    case = tmp_path / "sigma.toml"
+    case.write_text(SMALL.replace("SIGMA", sigma))
+    assert main(["evaluate", str(case), "--json"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"oed: error: sensors[0].sigma: must lie in [1e-12, 1e+12] (the FIM scales with 1/sigma^2: "
+                    f"beyond, it leaves double precision), got {float(sigma):g}")
+
+
+def test_the_criteria_at_the_ends_of_the_sigma_range_scale_exactly(tmp_path, capsys):
+    """M(sigma) = M(1) / sigma^2, so D = D(1) + m ln sigma^2, A = sigma^2 A(1), E = E(1) / sigma^2, Turing
+    unchanged: at sigma = 1e-12 and 1e12 every criterion still holds these relations to 1e-9."""
+    def criteria(sigma):
+        case = tmp_path / "sigma.toml"
+        case.write_text(SMALL.replace("SIGMA", sigma))
+        assert main(["evaluate", str(case), "--json"]) == 0
+        return json.loads(capsys.readouterr().out)["criteria"]
+
+    one = criteria("1.0")
+    m = 3
+    for sigma in (1e-12, 1e12):
+        got = criteria(repr(sigma))
+        assert got["D"] == pytest.approx(one["D"] + m * np.log(sigma**2), rel=1e-9)
+        assert got["A"] == pytest.approx(one["A"] * sigma**2, rel=1e-9)
+        assert got["E"] == pytest.approx(one["E"] / sigma**2, rel=1e-9)
+        assert got["turing"] == pytest.approx(one["turing"], rel=1e-9)
+
+
+def _strict(text: str):
+    return json.loads(text, parse_constant=lambda token: pytest.fail(f"{token} in JSON output"))
+
+
+def test_a_singular_fim_is_marked_in_strict_json(tmp_path, capsys):
+    case = tmp_path / "edge.toml"  # a sensor on the boundary, where y = g = 0: it learns nothing
+    case.write_text(SMALL.replace("SIGMA", "1.0").replace("static = [0.5, 0.5]", "static = [0.0, 0.5]"))
+    assert main(["evaluate", str(case), "--json"]) == 0
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) == 1
+    data = _strict(out)
+    assert data["fim"] == [[0.0] * 3] * 3 and data["fim_rank"] == 0 and data["singular"] is True
+    assert data["criteria"]["D"] is None and data["criteria"]["A"] is None
+    assert data["note"].startswith("criteria A, D, turing are null: the FIM (rank 0 of 3) is singular")
+    assert main(["evaluate", str(case)]) == 0
+    assert "FIM rank 0 of 3: singular" in capsys.readouterr().out
+
+
+def test_a_fim_that_is_not_finite_is_an_error(tmp_path, capsys, monkeypatch):
+    import oed.evaluation
+
+    monkeypatch.setattr(oed.evaluation, "fisher_information", lambda *a, **k: np.full((3, 3), np.nan))
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0"))
+    assert main(["evaluate", str(case), "--json"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert one_error_line(captured.err).startswith("oed: error: the FIM has non-finite entries")
+
+
+def test_run_json_is_strict(tmp_path, capsys):
+    assert main(["run", str(tiny_case(tmp_path, starts=1)), "-q", "--json", "-o", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert len(out.splitlines()) == 1
+    data = _strict(out)
+    assert data["optimal"] is True and data["interrupted"] is False and "non_finite" not in data
+
+
+def test_plot_output_names(tmp_path, capsys):
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0"))
+    assert main(["plot", str(case), "-o", str(tmp_path / "x.txt")]) == 2
+    assert one_error_line(capsys.readouterr().err) == (f"oed: error: --output: {tmp_path / 'x.txt'}: a figure is "
+                                                       f"written as .png, .pdf, .svg, not .txt")
+    assert not (tmp_path / "x.txt").exists()
+    assert main(["plot", str(case), "-o", str(tmp_path / "noext")]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {tmp_path / 'noext.png'}"
+    assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG" and not (tmp_path / "noext").exists()
+    for suffix, magic in (("pdf", b"%PDF"), ("svg", b"<?xml")):
+        assert main(["plot", str(case), "-o", str(tmp_path / f"x.{suffix}")]) == 0
+        assert (tmp_path / f"x.{suffix}").read_bytes()[:len(magic)] == magic
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("nesting", ["array", "inline-table"])
+def test_deeply_nested_toml_is_one_line(tmp_path, capsys, nesting):
+    depth = 20000
+    value = "[" * depth + "]" * depth if nesting == "array" else "{a = " * depth + "1" + "}" * depth
+    case = tmp_path / "deep.toml"
+    case.write_text(f"title = {value}\n")
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err) == f"oed: error: {case}: malformed TOML: nested too deeply to read"
+
+
+def test_terminal_control_characters_are_never_printed(tmp_path, capsys):
+    evil = "\\u001b[2J\\u001b]0;owned\\u0007"
+    case = tmp_path / "evil.toml"
+    case.write_text(TINY.replace("STARTS", "2").replace('title = "tiny"', f'title = "{evil}"')
+                    .replace("static = [0.3, 0.5]", f'static = [0.3, 0.5]\nname = "{evil}"'))
+    outputs = []
+    assert main(["evaluate", str(case)]) == 0
+    outputs.append(capsys.readouterr())
+    assert main(["run", str(case), "-o", str(tmp_path / "out")]) == 0
+    outputs.append(capsys.readouterr())
+    (tmp_path / "key.toml").write_text(f'"{evil}" = 1\n')
+    assert main(["evaluate", str(tmp_path / "key.toml")]) == 2
+    outputs.append(capsys.readouterr())
+    text = "".join(o.out + o.err for o in outputs)
+    assert "\x1b" not in text and "\x07" not in text
+    assert "\\x1b[2J\\x1b]0;owned\\x07" in outputs[0].out  # shown, escaped
+    assert outputs[1].out.startswith("case: \\x1b[2J")
+    assert outputs[2].err.startswith("oed: error: \\x1b[2J")
+
+
+def test_a_point_outside_the_domain_is_called_so(tmp_path, capsys):
+    case = tmp_path / "case.toml"
+    case.write_text(SMALL.replace("SIGMA", "1.0").replace("static = [0.5, 0.5]", "static = [1.5, 0.5]"))
+    assert main(["evaluate", str(case)]) == 2
+    assert one_error_line(capsys.readouterr().err) == ("oed: error: sensors[0].static: point [1.5, 0.5] lies "
+                                                       "outside the domain [0.0, 0.0]..[1.0, 1.0]")
+
+
+def test_a_sampled_path_holds_its_end_points_outside_its_times(tmp_path):
+    import oed
+
+    case = oed.parse_case(SMALL.replace("SIGMA", "1.0").replace(
+        "static = [0.5, 0.5]", "times = [0.25, 0.5]\npoints = [[0.2, 0.3], [0.6, 0.7]]"))
+    path = case.sensors[0].path
+    np.testing.assert_array_equal(path.position([0.0, 0.1, 0.25, 0.5, 0.9, 1.0]),
+                                  [[0.2, 0.3], [0.2, 0.3], [0.2, 0.3], [0.6, 0.7], [0.6, 0.7], [0.6, 0.7]])
+
+
+def test_json_is_written_only_through_the_strict_writer():
+    """`json.dump(s)` writes NaN as an invalid token by default: every JSON oed prints or saves goes through
+    `oed.storage.dumps` (a guard for commands added later, e.g. `oed online`, `oed study`)."""
+    offenders = [f"{p.relative_to(ROOT)}:{n}" for folder in ("oed", "plugins") for p in (ROOT / folder).rglob("*.py")
+                 if p.name != "storage.py" for n, line in enumerate(p.read_text().splitlines(), 1)
+                 if "json.dump" in line]
+    assert offenders == []
