@@ -12,7 +12,7 @@ time split). Speed is reported as wall seconds per cell and per stage, and as
 multiples of one PDE + sensitivities solve with one actuator measured first in
 the same run (the unit, best of 3).
 
-The paper's values are printed in Table 1. Its FIM is scaled differently from
+The paper's values are the case files' [published] values (Table 1). Its FIM is scaled differently from
 eq. 8 as printed (ours gives Psi < 0 here), and any constant factor c in M
 shifts every Psi_D by -3 log c, so only differences between cells and the
 ranking are compared.
@@ -34,10 +34,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-PAPER = {  # Table 1: Psi_D per setup (case) and number of actuators
-    1: (15.991, 12.582, 11.28), 2: (18.051, 14.273, 13.022), 3: (10.904, 7.36, 5.8136),
-    4: (14.465, 11.095, 9.8976), 5: (12.547, 7.4806, 6.4512),
-}
 SETUPS = (1, 2, 3, 4, 5)
 ACTUATORS = (1, 2, 3)
 
@@ -86,7 +82,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
     return {
         "cell": path.stem, "setup": setup, "actuators": actuators,
         "planner": case.design.get("planner", {}).get("name", "pyomo_modal"),
-        "psi_hifi": plan.value_hifi, "paper": PAPER[setup][actuators - 1],
+        "psi_hifi": plan.value_hifi, "paper": case.published["value"],
         "status": plan.status, "optimal": plan.optimal,
         "projected_gradient_norm": info.get("projected_gradient_norm"),
         "relative_gradient": info.get("reduced_space", {}).get("relative_gradient"),
@@ -114,6 +110,7 @@ def unit_seconds(quick: bool) -> float:
 def comparisons(rows: list[dict]) -> dict:
     """Differences between cells and rankings, ours against the paper's (scale-free, see the module docstring)."""
     ours = {(r["setup"], r["actuators"]): r["psi_hifi"] for r in rows}
+    paper = {(r["setup"], r["actuators"]): r["paper"] for r in rows}  # [published] of the case files
     out = {"actuator_steps": [], "setup_offsets": [], "monotone": {}, "ranking": {}}
     for s in SETUPS:
         if all((s, a) in ours for a in ACTUATORS):
@@ -121,17 +118,17 @@ def comparisons(rows: list[dict]) -> dict:
             out["monotone"][s] = bool(values[1] < values[0] and values[2] < values[1])
             for a in (2, 3):
                 out["actuator_steps"].append({"setup": s, "step": f"{a} - {a - 1}", "ours": ours[s, a] - ours[s, a - 1],
-                                              "paper": PAPER[s][a - 1] - PAPER[s][a - 2]})
+                                              "paper": paper[s, a] - paper[s, a - 1]})
     for a in ACTUATORS:
         present = [s for s in SETUPS if (s, a) in ours]
         if 1 in present:
             for s in present:
                 if s != 1:
                     out["setup_offsets"].append({"actuators": a, "setup": f"{s} - 1", "ours": ours[s, a] - ours[1, a],
-                                                 "paper": PAPER[s][a - 1] - PAPER[1][a - 1]})
+                                                 "paper": paper[s, a] - paper[1, a]})
         if len(present) > 1:
             ranked_ours = sorted(present, key=lambda s: ours[s, a])
-            ranked_paper = sorted(present, key=lambda s: PAPER[s][a - 1])
+            ranked_paper = sorted(present, key=lambda s: paper[s, a])
             out["ranking"][a] = {"ours": ranked_ours, "paper": ranked_paper, "agree": ranked_ours == ranked_paper}
     return out
 
@@ -160,7 +157,7 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
         cells = []
         for s in SETUPS:
             r = by.get((s, a))
-            cells.append("-" if r is None else f"{r['psi_hifi']:.4f} ({PAPER[s][a - 1]:g})")
+            cells.append("-" if r is None else f"{r['psi_hifi']:.4f} ({r['paper']:g})")
         lines.append(f"| {a} | " + " | ".join(cells) + " |")
     lines += ["", "Scale-free: Psi(k actuators) - Psi(k - 1) per setup, ours and the paper's:", "",
               "| setup | step | ours | paper |", "|---|---|---|---|"]

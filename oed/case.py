@@ -26,7 +26,8 @@ from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points
 from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
-TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online"}
+TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online", "published"}
+PUBLISHED_KEYS = {"value", "criterion", "note"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
@@ -43,6 +44,7 @@ class Case:
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
     online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.online)
+    published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)
 
@@ -133,9 +135,28 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         source=text(data["source"], "source", empty=True) if "source" in data else "",
         registry=registry,
         online=table(data, "online"),
+        published=published_value(data),
         model_name=model_name,
         model_options=model_options,
     )
+
+
+def published_value(data: dict) -> dict:
+    """The [published] table: {"value": the source's criterion value, "criterion": its name, "note": ...}.
+
+    Only reported beside ours (e.g. in a study's table); a source may scale its FIM differently.
+    """
+    entry = table(data, "published")
+    if not entry:
+        return {}
+    no_unknown_keys(entry, PUBLISHED_KEYS, "published")
+    if "value" not in entry:
+        raise InputError("published.value", "required: the source's value of the criterion")
+    out = {"value": number(entry["value"], "published.value")}
+    for key in ("criterion", "note"):
+        if key in entry:
+            out[key] = text(entry[key], f"published.{key}")
+    return out
 
 
 # -- paths ------------------------------------------------------------------

@@ -592,6 +592,13 @@ def _criterion_of(task: Task) -> str:
     return design.get("criterion", "D") if isinstance(design, dict) else "D"
 
 
+def _published_of(task: Task) -> float | None:
+    """The case's [published] value (docs/case-files.md), reported beside ours; None if it has none."""
+    published = tomllib.loads(task.case_text).get("published", {})
+    value = published.get("value") if isinstance(published, dict) else None
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
 def _row(task: Task, folder: Path, summary: dict | None, seconds: float, error: str | None = None,
          reused: bool = False) -> dict:
     """One line of the study's table."""
@@ -606,6 +613,9 @@ def _row(task: Task, folder: Path, summary: dict | None, seconds: float, error: 
         "seconds": round(float(seconds), 3),
         "results": str(folder),
     }
+    published = _published_of(task)
+    if published is not None:
+        row["published"] = published
     if error is not None:
         row["error"] = error
     if reused:
@@ -884,12 +894,14 @@ def write_table(study: Study, rows: list[dict], out: Path) -> list[Path]:
 
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
+    published = any("published" in r for r in rows)
     writer.writerow(["task", *axes, "status", "criterion", "value_hifi", *[f"{c}_hifi" for c in criteria],
-                     "seconds", "results", "error"])
+                     *(["published"] if published else []), "seconds", "results", "error"])
     for row in rows:
         writer.writerow([row["task"], *[_csv_cell(row["values"].get(a)) for a in axes], row["status"],
                          row["criterion"], _csv_cell(criterion_value(row)),
-                         *[_csv_cell(row["criteria_hifi"].get(c)) for c in criteria], row["seconds"], row["results"],
+                         *[_csv_cell(row["criteria_hifi"].get(c)) for c in criteria],
+                         *([_csv_cell(row.get("published"))] if published else []), row["seconds"], row["results"],
                          row.get("error", "")])
     write_atomic(paths[1], buffer.getvalue())
     write_atomic(paths[2], markdown_table(study, rows, axes, out))
@@ -901,8 +913,9 @@ def markdown_table(study: Study, rows: list[dict], axes: list[str] | None = None
     axes = axes if axes is not None else _axis_names(rows)
     names = sorted({r["criterion"] for r in rows})
     header = f"Psi_{names[0]} (hifi)" if len(names) == 1 else "Psi (hifi)"
-    lines = [f"| {' | '.join(['task', *axes, 'status', header, 'seconds', 'results'])} |",
-             "|" + "---|" * (len(axes) + 5)]
+    published = ["published"] if any("published" in r for r in rows) else []  # the sources' values, beside ours
+    lines = [f"| {' | '.join(['task', *axes, 'status', header, *published, 'seconds', 'results'])} |",
+             "|" + "---|" * (len(axes) + 5 + len(published))]
     for row in rows:
         value = _cell(criterion_value(row)) + ("" if len(names) == 1 else f" ({row['criterion']})")
         status = row["status"] + (f": {row['error']}" if row.get("error") else "")
@@ -910,7 +923,7 @@ def markdown_table(study: Study, rows: list[dict], axes: list[str] | None = None
         if out is not None:
             results = os.path.relpath(results, out)
         cells = [row["task"], *[_cell(row["values"].get(a)) for a in axes], status.replace("|", "/"), value,
-                 f"{row['seconds']:.2f}", results]
+                 *[_cell(row.get("published")) for _ in published], f"{row['seconds']:.2f}", results]
         lines.append(f"| {' | '.join(cells)} |")
     return "\n".join(lines) + "\n"
 

@@ -543,3 +543,34 @@ def test_unreachable_scheduler_is_one_line(tmp_path, capsys, monkeypatch):
     code = main(["study", str(path), "-o", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("oed: error: --scheduler: cannot reach a Dask scheduler") and "\n" not in err
+
+
+def test_published_values_stand_beside_ours_in_the_table(tmp_path, client):
+    base = BASE + '[published]\nvalue = 12.5\ncriterion = "D"\nnote = "a source\'s value"\n'
+    study = load_study(write(tmp_path, 'base = "base.toml"\ncommand = "evaluate"\n[sweep]\n"len(sensors)" = [1, 2]\n',
+                             base=base))
+    out = tmp_path / "out"
+    result = run_study(study, output=out, client=client, stream=None)
+    assert [r["published"] for r in result.rows] == [12.5, 12.5]
+    header, rule, *lines = (out / "study.md").read_text().splitlines()
+    assert "| published |" in header and len(rule.split("|")) == len(header.split("|"))
+    assert all("| 12.5 |" in line for line in lines)
+    with open(out / "study.csv") as handle:
+        assert [row["published"] for row in csv.DictReader(handle)] == ["12.5", "12.5"]
+
+
+@pytest.mark.parametrize("table, field", [('value = "high"', "published.value"), ("value = 1.0\nsource = 2", "published.source"),
+                                          ('criterion = "D"', "published.value")])
+def test_bad_published_tables_name_the_field(tmp_path, capsys, table, field):
+    path = tmp_path / "case.toml"
+    path.write_text(BASE + "[published]\n" + table + "\n")
+    assert main(["evaluate", str(path)]) == 2
+    assert field in capsys.readouterr().err
+
+
+def test_table1_study_expands_to_the_15_cells_with_their_published_values():
+    tasks = expand(load_study(ROOT / "cases" / "table1" / "study.toml"))
+    assert len(tasks) == 15
+    validate_tasks(tasks)
+    published = {t.id: tomllib.loads(t.case_text)["published"]["value"] for t in tasks}
+    assert published["case1_1act"] == 15.991 and published["case3_3act"] == 5.8136  # Table 1 as printed

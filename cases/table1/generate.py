@@ -47,6 +47,11 @@ ACTUATOR_GUESSES = [[0.3, 0.3], [0.7, 0.7], [0.3, 0.7]]
 
 PLANNER = "pyomo_modal"
 
+# Table 1's Psi_D per setup and number of actuators. Its FIM is scaled differently from eq. 8 as printed
+# (a factor c in M shifts every Psi_D by -3 log c), so only differences between cells compare (docs/actuators.md).
+TABLE_1 = {1: (15.991, 12.582, 11.28), 2: (18.051, 14.273, 13.022), 3: (10.904, 7.36, 5.8136),
+           4: (14.465, 11.095, 9.8976), 5: (12.547, 7.4806, 6.4512)}
+
 
 def sensor_blocks(setup: int) -> str:
     out = []
@@ -100,6 +105,11 @@ def case_text(setup: int, actuators: int) -> str:
         "",
         "[design.planner]",
         f'name = "{PLANNER}"',
+        "",
+        "[published]",
+        f"value = {TABLE_1[setup][actuators - 1]}          # Table 1, case {setup}, {actuators} {plural}",
+        'criterion = "D"',
+        'note = "scaled differently from eq. 8: compare differences between cells"',
         "",
     ]
     return "\n".join(lines)
