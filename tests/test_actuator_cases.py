@@ -189,3 +189,32 @@ def test_max_separation_known_values():
     assert max_separation([0, 0], [1, 1], 1) == math.inf
     # beyond MAX_EXACT only the (weaker) area bound: never below the true value (0.5176 for 8 points)
     assert max_separation([0, 0], [1, 1], 8) >= 0.5176
+
+
+def test_pyomo_modal_designs_sensors_and_actuators_jointly(tmp_path, capsys):
+    """The "modal" formulation: the collocated modal states carry the actuator's effect and the sensors read
+    them at their positions. Checked against the full PDE: the plan's Psi_D at high fidelity beside the NLP's,
+    the reduced model's errors, and the gain over the case as given (every vehicle at rest at its start)."""
+    text = (ROOT / "cases" / "joint" / "fig2a_sensors_1act.toml").read_text()
+    text = text.replace("actuator_width = 50.0        # eq. 54", "actuator_width = 50.0\nnx = 12\nnt = 20")
+    text = text.replace('name = "reduced_space"\nsolver = "slsqp"',
+                        'name = "pyomo_modal"\nmodes = 10\nnfe = 4\nstarts = 1\npolish = ""')
+    path = tmp_path / "joint.toml"
+    path.write_text(text)
+    assert main(["evaluate", str(path), "--json"]) == 0
+    at_rest = json.loads(capsys.readouterr().out)["criteria"]["D"]
+    assert main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["status"] == "Solve_Succeeded" and out["optimal"]
+    model = out["info"]["reduced_model"]
+    assert model["formulation"] == "modal" and 0 < model["fim_error"] < 0.1
+    assert out["criteria_hifi"]["D"] == pytest.approx(out["criteria_nlp"]["D"], abs=0.1)  # measured 0.02
+    assert out["criteria_hifi"]["D"] < at_rest - 10  # measured -30.4 against -11.5: e^19 times det M
+    traj = out["trajectories"]
+    for role, names in (("sensors", ("s1", "s2", "s3")), ("actuators", ("a1",))):
+        assert set(traj[role]) == set(names)
+        for name in names:
+            points = np.asarray(traj[role][name])
+            assert np.ptp(points, axis=0).max() > 0.05  # every vehicle moved
+            velocity = np.diff(points, axis=0) / np.diff(traj["times"])[:, None]
+            assert np.abs(velocity).max() <= 0.7 * (1 + 1e-5)  # |u_k| <= 0.7 (eqs. 51, 56), to Ipopt's tolerance
