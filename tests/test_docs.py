@@ -6,11 +6,12 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-TUTORIALS = sorted(DOCS.glob("tutorial-*.md")) + [DOCS / "plugins.md"]
+TUTORIALS = sorted(DOCS.glob("tutorial-*.md")) + [DOCS / "plugins.md", DOCS.parent / "README.md"]
 
 
 @pytest.mark.parametrize("page", TUTORIALS, ids=[p.stem for p in TUTORIALS])
-def test_tutorial_runs(page, capsys):
+def test_tutorial_runs(page, capsys, monkeypatch):
+    monkeypatch.chdir(DOCS.parent)  # paths in the pages are relative to the repository
     blocks = re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)
     assert blocks, f"{page.name} has no python blocks"
     namespace = {"__name__": "tutorial"}
