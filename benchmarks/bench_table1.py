@@ -111,7 +111,15 @@ def comparisons(rows: list[dict]) -> dict:
     """Differences between cells and rankings, ours against the paper's (scale-free, see the module docstring)."""
     ours = {(r["setup"], r["actuators"]): r["psi_hifi"] for r in rows}
     paper = {(r["setup"], r["actuators"]): r["paper"] for r in rows}  # [published] of the case files
-    out = {"actuator_steps": [], "setup_offsets": [], "monotone": {}, "ranking": {}}
+    out = {"actuator_steps": [], "setup_offsets": [], "monotone": {}, "ranking": {}, "stacking": []}
+    # The field is linear in the source: k actuators on one path give M = k^2 M_1, so any k-actuator optimum
+    # has Psi_D <= Psi_D(1 actuator) - 6 log k, in any scaling of M (a check of ours and of the paper's values).
+    for s in SETUPS:
+        for a in ACTUATORS[1:]:
+            if (s, 1) in ours and (s, a) in ours:
+                out["stacking"].append({"setup": s, "actuators": a, "ours": ours[s, a],
+                                        "bound": ours[s, 1] - 6 * math.log(a), "paper": paper[s, a],
+                                        "paper_bound": paper[s, 1] - 6 * math.log(a)})
     for s in SETUPS:
         if all((s, a) in ours for a in ACTUATORS):
             values = [ours[s, a] for a in ACTUATORS]
@@ -168,6 +176,12 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     lines += ["", "Ranking of the setups (best first) per number of actuators:", ""]
     for a, rk in comp["ranking"].items():
         lines.append(f"- {a} actuator(s): ours {rk['ours']}, paper {rk['paper']} ({'same' if rk['agree'] else 'differs'})")
+    lines += ["", "k actuators stacked on the 1-actuator design reach Psi(1) - 6 log k in any scaling of M; where a "
+              "k-actuator value is above that bound, stacking beats it:", "",
+              "| setup | actuators | ours | bound from ours | paper | bound from the paper's |", "|---|---|---|---|---|---|"]
+    lines += [f"| {d['setup']} | {d['actuators']} | {d['ours']:.4f}{' (above)' if d['ours'] > d['bound'] + 1e-4 else ''} | "
+              f"{d['bound']:.4f} | {d['paper']:g}{' (above)' if d['paper'] > d['paper_bound'] + 1e-4 else ''} | "
+              f"{d['paper_bound']:.4f} |" for d in comp["stacking"]]
     lines += ["", "Psi decreases with every added actuator: "
               + ", ".join(f"setup {s}: {'yes' if v else 'NO'}" for s, v in comp["monotone"].items()), "",
               "Per cell: status, projected-gradient norm (relative to |grad Psi|), distinct local optima among the "

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CASES = ("fig2a_sensors_1act", "fig2a_sensors_2act", "wave_1act")
 
 
-def run_case(name: str, out: Path, options: dict, quick: bool) -> dict:
+def run_case(name: str, out: Path, options: dict, quick: bool, rounds: int = 8) -> dict:
     import oed
     from oed.case import case_from_dict, parse_toml
     from oed.design import DesignResult, optimize
@@ -64,7 +64,7 @@ def run_case(name: str, out: Path, options: dict, quick: bool) -> dict:
                                 "projected_gradient_norm": result.plan.info.get("projected_gradient_norm")}
         if role == "actuator":
             start = {**at_rest, **paths_of(result.plan)}
-    history, alternated = alternate(problem, planner, start, first="sensor")
+    history, alternated = alternate(problem, planner, start, first="sensor", rounds=rounds)
     row["alternation"] = {"psi_hifi": min(h["psi_hifi"] for h in history), "stages": history}
     # joint: multi-start, then from the alternation's paths
     joint = optimize(problem, planner())
@@ -108,6 +108,7 @@ def main(argv=None) -> int:
     parser.add_argument("--solver", default="slsqp")
     parser.add_argument("--starts", type=int, default=4)
     parser.add_argument("--segments", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=40, help="at most this many rounds (2 stages each) of alternation")
     parser.add_argument("--quick", action="store_true", help="coarse grid (a test)")
     parser.add_argument("-o", "--output", default=str(ROOT / "results" / "joint"))
     args = parser.parse_args(argv)
@@ -117,7 +118,7 @@ def main(argv=None) -> int:
     options = {"solver": args.solver, "starts": args.starts, "segments": args.segments}
     rows = []
     for name in args.cases.split(","):
-        row = run_case(name, out, options, args.quick)
+        row = run_case(name, out, options, args.quick, args.rounds)
         rows.append(row)
         j = row["joint"]
         print(f"{name:<20} actuators only {row['actuators_only']['psi_hifi']:.4f}  sensors only "

@@ -22,10 +22,12 @@ import numpy as np
 from oed import storage
 from oed.errors import InputError, Interrupted, SolverError
 from oed.geometry import Window
-from oed.planner import Plan, Planner
+from oed.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.problem import DesignProblem
 
 log = logging.getLogger("oed")
+
+STACKED = object()  # the placeholder of the start made from the one-actuator design (`optimize`)
 
 
 @dataclass
@@ -149,8 +151,14 @@ def start_report(k: int, plan: Plan) -> dict:
 
 def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, dict], None] | None = None,
              should_stop: Callable[[], bool] | None = None, is_set_up: bool = False,
-             progress: Callable[[int, int, int], None] | None = None) -> DesignResult:
+             progress: Callable[[int, int, int], None] | None = None, grow: bool = True) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
+
+    With `grow` and two or more actuators that may share a path (`oed.planner.one_actuator_problem`), and a
+    planner that offers a `sibling`, one more start comes last: the problem with one actuator is optimized
+    (its own multi-start) and every actuator starts on that design. k actuators on one path give
+    M = k^2 M_1 (Psi_D lowered by 6 log k), so the planner descends from a design that is already that good
+    instead of having to find it (`Guess.exact`).
 
     `on_start(plan, report)` is called after each start (e.g. to save it). When
     `should_stop()` turns true, no further start begins; the result is then
@@ -164,7 +172,11 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     if not is_set_up:
         planner.setup(problem)
     setup_seconds = time.perf_counter() - clock
-    guesses = planner.initial_guesses()
+    guesses = list(planner.initial_guesses())
+    single = one_actuator_problem(problem) if grow else None
+    sub_planner = planner.sibling() if single is not None else None
+    if sub_planner is not None:
+        guesses.append(STACKED)  # the last start: the one-actuator design, stacked (made when its turn comes)
     if progress is not None:
         progress(0, 0, len(guesses))
     best, reports, interrupted, plans = None, [], False, []
@@ -173,12 +185,24 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         if should_stop is not None and should_stop():
             interrupted = True
             break
+        grown = warm is STACKED
+        if grown:
+            try:
+                warm = _stacked_start(problem, single, sub_planner, should_stop, timings)
+            except Interrupted:  # stopped while planning the one-actuator problem
+                interrupted = True
+                break
+            except SolverError as exc:
+                log.warning(f"start {k + 1}/{len(guesses)} skipped: the one-actuator problem failed ({exc})")
+                continue
         plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
         if should_stop is not None:
             should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
         for key, value in plan.timings.items():
             timings[key] = timings.get(key, 0.0) + value
         report = start_report(k, plan)
+        if grown:
+            report["from"] = "one actuator, stacked"
         reports.append(report)
         plans.append(plan)
         shared = "".join(f", {a} = {b}" for a, b in report["shared_trajectories"])
@@ -218,6 +242,21 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     if interrupted:
         log.warning(f"interrupted: keeping the best of the {len(reports)} finished start(s)")
     return DesignResult(best, reports, timings, info, interrupted, given_paths(problem))
+
+
+def _stacked_start(problem: DesignProblem, single: DesignProblem, sub_planner: Planner,
+                   should_stop: Callable[[], bool] | None, timings: dict):
+    """The one-actuator problem optimized, its design stacked into a start for `problem`."""
+    clock = time.perf_counter()
+    try:
+        sub = optimize(single, sub_planner, should_stop=should_stop, grow=False)
+    finally:
+        timings["one_actuator"] = timings.get("one_actuator", 0.0) + time.perf_counter() - clock
+    if sub.interrupted:
+        raise Interrupted("interrupted while planning the one-actuator problem")
+    log.info(f"one actuator: Psi_{sub.plan.criterion} {_fmt(sub.plan.value_hifi)} at high fidelity; the last start "
+             f"puts every actuator on its path")
+    return stacked_guess(problem, sub.plan)
 
 
 def distinct_optima(plans: list[Plan], psi_tolerance: float = 1e-4, path_tolerance: float = 0.02) -> list[Plan]:

@@ -36,6 +36,9 @@ class Guess:
     times: np.ndarray  # (K,)
     states: tuple[np.ndarray, ...]  # per vehicle (K, ns)
     controls: tuple[np.ndarray, ...]  # per vehicle (K, nu), the control acting on (t_{k-1}, t_k]
+    #: a feasible design to descend from at full fidelity (e.g. `stacked_guess`): a planner that polishes its own
+    #: plans at full fidelity polishes this start as it is, too, and keeps the better
+    exact: bool = False
 
 
 @dataclass(frozen=True)
@@ -132,6 +135,12 @@ class Planner(ABC):
         `optimal = False` and its status.
         """
 
+    def sibling(self) -> "Planner | None":
+        """A new planner with the same options, not set up, for a sub-problem: the driver plans
+        `one_actuator_problem` with it and starts once more from that plan stacked (`stacked_guess`).
+        Default None: the planner offers none, and the driver skips that start."""
+        return None
+
     def initial_guesses(self) -> list:
         """Starting points of a multi-start, each passed to `make_step` as `warm` (default: one, the planner's)."""
         return [None]
@@ -196,6 +205,18 @@ def default_guesses(problem: DesignProblem, count: int, seed: int = 0, window: W
     return guesses
 
 
+def stackable_actuators(problem: DesignProblem) -> list[int]:
+    """Indices (in `problem.designed`) of the free designed actuators that may share one path: two or more of
+    one kind of vehicle and region, and no minimum distance between actuators (which forbids sharing)."""
+    vehicles = problem.designed
+    stack = [j for j, v in enumerate(vehicles) if v.role == "actuator" and not v.fixed_start]
+    if len(stack) < 2 or problem.distances.actuators > 0:
+        return []
+    if len({(vehicles[j].dynamics.state_names, vehicles[j].region) for j in stack}) > 1:
+        return []
+    return stack
+
+
 def with_stacked_actuators(problem: DesignProblem, guesses: list[Guess]) -> list[Guess]:
     """The last guess with every free designed actuator on the first one's path (when there are two or more).
 
@@ -204,17 +225,40 @@ def with_stacked_actuators(problem: DesignProblem, guesses: list[Guess]) -> list
     begins once from such a stacked point keeps that option in reach. Not with a minimum distance between
     actuators, which forbids it.
     """
-    vehicles = problem.designed
-    stack = [j for j, v in enumerate(vehicles) if v.role == "actuator" and not v.fixed_start]
-    if len(stack) < 2 or len(guesses) < 2 or problem.distances.actuators > 0:
-        return guesses
-    if len({(vehicles[j].dynamics.state_names, vehicles[j].region) for j in stack}) > 1:
+    stack = stackable_actuators(problem)
+    if not stack or len(guesses) < 2:
         return guesses
     last = guesses[-1]
     states, controls = list(last.states), list(last.controls)
     for j in stack[1:]:
         states[j], controls[j] = states[stack[0]].copy(), controls[stack[0]].copy()
     return guesses[:-1] + [Guess(last.times, tuple(states), tuple(controls))]
+
+
+def one_actuator_problem(problem: DesignProblem) -> DesignProblem | None:
+    """`problem` with its stackable actuators reduced to the first (None if it has fewer than two).
+
+    Its optimum, with every stackable actuator on that one path, is a feasible design of `problem` with
+    M = k^2 M_1: for Psi_D, Psi_D(1) - 6 log k (`stacked_guess`), a bound the design of `problem` should meet.
+    """
+    stack = stackable_actuators(problem)
+    if not stack:
+        return None
+    dropped = {problem.designed[j].name for j in stack[1:]}
+    return problem.with_vehicles([v for v in problem.vehicles if v.name not in dropped])
+
+
+def stacked_guess(problem: DesignProblem, plan: Plan) -> Guess:
+    """A start for `problem` from a plan of `one_actuator_problem(problem)`: each designed vehicle where the plan
+    has it, every stackable actuator on the plan's one actuator."""
+    stack = stackable_actuators(problem)
+    lead = problem.designed[stack[0]].name
+    states, controls = [], []
+    for v in problem.designed:
+        j = plan.names.index(lead if v.role == "actuator" and v.name not in plan.names else v.name)
+        states.append(np.array(plan.states[j], dtype=float))
+        controls.append(np.array(plan.controls[j], dtype=float))
+    return Guess(np.array(plan.times, dtype=float), tuple(states), tuple(controls), exact=True)
 
 
 def resample(guess, times: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:

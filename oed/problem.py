@@ -151,6 +151,12 @@ class DesignProblem:
         self.stats = {"pde_solves": 0, "pde_seconds": 0.0}
         self._validate()
 
+    def with_vehicles(self, vehicles: Sequence[Vehicle]) -> "DesignProblem":
+        """The same problem (model, theta, criterion, window, prior, constraints) for another fleet."""
+        return DesignProblem(self.model, vehicles, self.criterion, theta=self.theta, window=self.window,
+                             criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
+                             distances=self.distances, cache_size=self._cache_size)
+
     @classmethod
     def for_sensors(cls, model: PDEModel, starts, criterion: Criterion, vehicle: VehicleDynamics, *,
                     sigmas=1.0, fixed_start: bool = True, region: Box | None = None, min_distance: float = 0.0,

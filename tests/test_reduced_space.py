@@ -281,3 +281,36 @@ def test_role_problem_freezes_the_other_role_on_the_given_paths():
     sensors, _ = actuators_only.fleet_along(None)
     assert [v.role for v in actuators_only.designed] == ["actuator"]
     np.testing.assert_array_equal(sensors[0].path.points, s_path.points)
+
+
+def test_the_driver_starts_last_from_the_one_actuator_design_stacked(coarse_model):
+    """k actuators on one path give M = k^2 M_1 exactly (the field is linear in the source), so the design of
+    two actuators must reach Psi_D(one actuator) - 6 log 2; the driver's last start begins there."""
+    import math
+
+    from oed.design import optimize
+    from oed.planner import one_actuator_problem, stacked_guess
+
+    problem = actuator_problem(coarse_model, [[0.2, 0.8]], 2)
+    single = one_actuator_problem(problem)
+    assert [v.name for v in single.designed] == ["a1"]
+    options = {"segments": 6, "max_iter": 100, "starts": 2}
+    one = optimize(single, ReducedSpacePlanner(REGISTRY, **options))
+    guess = stacked_guess(problem, one.plan)
+    np.testing.assert_array_equal(guess.states[0], guess.states[1])
+    from oed.problem import Trajectories
+
+    stacked = problem.recheck(Trajectories(guess.times, np.stack(guess.states))).criteria["D"]  # exactly
+    assert stacked == pytest.approx(one.plan.value_hifi - 6 * math.log(2), abs=1e-8)
+    two = optimize(problem, ReducedSpacePlanner(REGISTRY, **options))
+    assert [r.get("from") for r in two.starts] == [None, None, "one actuator, stacked"]
+    assert two.info["spread"]["planned_starts"] == 3 and two.timings["one_actuator"] > 0
+    assert two.plan.value_hifi <= stacked + 1e-9
+
+
+def test_no_stacked_start_when_actuators_must_keep_apart(coarse_model):
+    from oed.planner import one_actuator_problem
+
+    assert one_actuator_problem(actuator_problem(coarse_model, [[0.2, 0.8]], 2, min_distance=0.1)) is None
+    assert one_actuator_problem(actuator_problem(coarse_model, [[0.2, 0.8]], 1)) is None
+    assert one_actuator_problem(actuator_problem(coarse_model, [[0.2, 0.8]], 2, fixed=True)) is None

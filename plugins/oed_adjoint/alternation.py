@@ -28,10 +28,7 @@ def role_problem(problem: DesignProblem, role: str, paths: dict[str, Path]) -> D
         source = v.actuator.moved(path) if v.actuator is not None else None  # a given actuator drives its input
         return replace(v, path=path, actuator=source, dynamics=None, region=None)
 
-    vehicles = [v if not v.designed or v.role == role else frozen(v) for v in problem.vehicles]
-    return DesignProblem(problem.model, vehicles, problem.criterion, theta=problem.theta, window=problem.window,
-                         criteria=problem.criteria, prior_fim=problem.prior_fim, keep_out=problem.keep_out,
-                         distances=problem.distances)
+    return problem.with_vehicles([v if not v.designed or v.role == role else frozen(v) for v in problem.vehicles])
 
 
 def guess_from(problem: DesignProblem, paths: dict[str, Path], samples: int = 101) -> Guess:

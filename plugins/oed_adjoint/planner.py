@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -149,6 +149,7 @@ class ReducedSpacePlanner(Planner):
 
     def __init__(self, registry=None, **options):
         self.options = build_options(ReducedSpaceOptions, options, WHERE)
+        self.registry = registry
         self.problem = None
         self.setup_timings = {}
 
@@ -172,6 +173,9 @@ class ReducedSpacePlanner(Planner):
                 raise InputError("design.optimize", f"model '{problem.model.name}' cannot pull gradients back to its "
                                  "actuators (Solution.pullback), which the reduced_space planner needs to move them")
         self.problem = problem
+
+    def sibling(self) -> "ReducedSpacePlanner":
+        return ReducedSpacePlanner(self.registry, **asdict(self.options))
 
     def initial_guesses(self) -> list:
         """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""

@@ -45,7 +45,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -163,6 +163,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
 
     def __init__(self, registry, **options):
         self.options = build_options(ModalOptions, options, WHERE)
+        self.registry = registry
         self.solver_entry = registry.get("solvers", self.options.solver, f"{WHERE}.solver")
         self.polisher = None
         if self.options.polish:
@@ -172,6 +173,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
         self.problem = None
         self.built_for = None
         self.best_polished = math.inf
+
+    def sibling(self) -> "PyomoModalPlanner":
+        return PyomoModalPlanner(self.registry, **asdict(self.options))
 
     def initial_guesses(self) -> list:
         """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""
@@ -738,20 +742,28 @@ class PyomoModalPlanner(PyomoDaePlanner):
         self._last = (plan, getattr(result, "warm", None))
         if self.polisher is None:
             return plan
+        final = plan
         if plan.value_hifi > self.best_polished + self.options.polish_margin:
             log.info(f"not polished: Psi {plan.value_hifi:.5g} at high fidelity, more than polish_margin "
                      f"{self.options.polish_margin:g} above the best polished plan so far ({self.best_polished:.5g})")
             plan.info["pyomo_modal"] = {"polished": False}
-            return plan
-        final = self.polished(plan, theta, window, start_state, prior_fim)
-        self.best_polished = min(self.best_polished, final.value_hifi)
+        else:
+            final = self.polished(plan, theta, window, start_state, prior_fim)
+        if getattr(warm, "exact", False):  # a full-fidelity design to start from: polish it as it is, too
+            direct = self.polished(plan, theta, window, start_state, prior_fim, start=warm)
+            if direct.optimal and (not final.optimal or direct.value_hifi < final.value_hifi):
+                final = direct
+        if final is not plan:
+            self.best_polished = min(self.best_polished, final.value_hifi)
         return final
 
-    def polished(self, plan: Plan, theta, window, start_state, prior_fim) -> Plan:
-        """The NLP's plan polished at full fidelity; the NLP's own numbers kept in info["pyomo_modal"]."""
-        final = self.polisher.make_step(theta, window, start_state, prior_fim, warm=plan)
+    def polished(self, plan: Plan, theta, window, start_state, prior_fim, start=None) -> Plan:
+        """The NLP's plan polished at full fidelity (or `start`, polished instead, the NLP's plan beside it); the
+        NLP's own numbers kept in info["pyomo_modal"]."""
+        final = self.polisher.make_step(theta, window, start_state, prior_fim, warm=plan if start is None else start)
         stage = {"polished": True, "status": plan.status, "iterations": plan.iterations, "optimal": plan.optimal,
-                 "psi_nlp": plan.value_model, "psi_hifi": plan.value_hifi}
+                 "psi_nlp": plan.value_model, "psi_hifi": plan.value_hifi,
+                 "from": "the NLP's plan" if start is None else "the warm start as given (exact)"}
         info = {**final.info, "pyomo_modal": stage,
                 **{k: v for k, v in plan.info.items() if k in ("reduced_model", "nlp_size", "collocation", "fits",
                                                                "solver")}}
