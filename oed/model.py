@@ -170,6 +170,11 @@ class PDEModel(ABC):
         """The keys `actuator` accepts (for the case loader's unknown-key check)."""
         return set()
 
+    def modal_model(self, theta: Sequence[float], modes: int):
+        """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
+        NLP must carry the field's dependence on moving sources. Default: the model has none."""
+        raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+
     def memory_estimate(self) -> MemoryEstimate | None:
         """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.
 
