@@ -21,7 +21,8 @@ import logging
 from pathlib import Path
 from typing import Callable
 
-from oed.case import Case, design_problem as _design_problem, design_spec, load_case as _load_case, planner_from_case, planner_table
+from oed.case import Case, design_problem as _design_problem, design_spec, load_case as _load_case, only_start
+from oed.case import planner_from_case, planner_table
 from oed.design import DesignResult, load_result, optimize as _optimize
 from oed.errors import InputError
 from oed.evaluation import Evaluation, evaluate_case
@@ -101,7 +102,8 @@ def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None
             raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
         return _optimize(case, planner, on_start=on_start, should_stop=should_stop)
     design = design_problem(case, registry)
-    return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop)
+    return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop,
+                     only_start=only_start(case))
 
 
 def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict:
@@ -163,7 +165,8 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                     bar.update(done=optimal, failed=other, running=0 if optimal + other == total else 1)
 
             try:
-                result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress)
+                result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress,
+                                   only_start=only_start(case))
             finally:
                 if bar is not None:
                     bar.close()

@@ -194,7 +194,7 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 # -- the [design] table ---------------------------------------------------------
 
 DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "prior_fim", "vehicle",
-               "transcription", "planner", "optimize", "actuators", "window"}
+               "transcription", "planner", "optimize", "actuators", "window", "only_start"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
 DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
@@ -208,6 +208,15 @@ class RoleSettings:
     min_distance: float
 
 
+def only_start(case: Case) -> int | None:
+    """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
+    of one design out as the tasks of a study; None (the default): every start."""
+    value = case.design.get("only_start")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+        raise InputError("design.only_start", f"must be an integer >= 0 (a start's index), got {value!r}")
+    return value
+
+
 def design_spec(case: Case, registry) -> dict:
     """Everything of a case file's [design] table, validated, as keyword arguments of `DesignProblem`
     (docs/case-files.md). Checks the table alone: whether the fleet's starts are feasible is
@@ -216,6 +225,7 @@ def design_spec(case: Case, registry) -> dict:
 
     table = case.design
     no_unknown_keys(table, DESIGN_KEYS, "design")
+    only_start(case)
     criterion = registry.criterion(table.get("criterion", "D"), "design.criterion")
     optimize = table.get("optimize", ["sensors"])
     if (not isinstance(optimize, list) or not optimize or any(r not in ("sensors", "actuators") for r in optimize)

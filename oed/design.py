@@ -151,7 +151,8 @@ def start_report(k: int, plan: Plan) -> dict:
 
 def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, dict], None] | None = None,
              should_stop: Callable[[], bool] | None = None, is_set_up: bool = False,
-             progress: Callable[[int, int, int], None] | None = None, grow: bool = True) -> DesignResult:
+             progress: Callable[[int, int, int], None] | None = None, grow: bool = True,
+             only_start: int | None = None) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
 
     With `grow` and two or more actuators that may share a path (`oed.planner.one_actuator_problem`), and a
@@ -159,6 +160,9 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     (its own multi-start) and every actuator starts on that design. k actuators on one path give
     M = k^2 M_1 (Psi_D lowered by 6 log k), so the planner descends from a design that is already that good
     instead of having to find it (`Guess.exact`).
+
+    `only_start = k` runs start k alone (its report keeps the index k): the starts of one design fanned out
+    as separate tasks give, together, what the whole multi-start gives.
 
     `on_start(plan, report)` is called after each start (e.g. to save it). When
     `should_stop()` turns true, no further start begins; the result is then
@@ -177,11 +181,17 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     sub_planner = planner.sibling() if single is not None else None
     if sub_planner is not None:
         guesses.append(STACKED)  # the last start: the one-actuator design, stacked (made when its turn comes)
+    indices, planned = list(range(len(guesses))), len(guesses)
+    if only_start is not None:
+        if not 0 <= only_start < len(guesses):
+            raise InputError("design.only_start", f"must be in [0, {len(guesses) - 1}]: the planner makes "
+                             f"{len(guesses)} starts here, got {only_start}")
+        guesses, indices = [guesses[only_start]], [only_start]
     if progress is not None:
         progress(0, 0, len(guesses))
     best, reports, interrupted, plans = None, [], False, []
     timings: dict[str, float] = {"setup": setup_seconds, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
-    for k, warm in enumerate(guesses):
+    for k, warm in zip(indices, guesses):
         if should_stop is not None and should_stop():
             interrupted = True
             break
@@ -193,7 +203,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
                 interrupted = True
                 break
             except SolverError as exc:
-                log.warning(f"start {k + 1}/{len(guesses)} skipped: the one-actuator problem failed ({exc})")
+                log.warning(f"start {k + 1}/{planned} skipped: the one-actuator problem failed ({exc})")
                 continue
         plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
         if should_stop is not None:
@@ -206,7 +216,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         reports.append(report)
         plans.append(plan)
         shared = "".join(f", {a} = {b}" for a, b in report["shared_trajectories"])
-        log.info(f"start {k + 1}/{len(guesses)}: {plan.status}, {plan.iterations} iterations, "
+        log.info(f"start {k + 1}/{planned}: {plan.status}, {plan.iterations} iterations, "
                  f"Psi_{plan.criterion}: model {_fmt(report['criterion_nlp'])}, "
                  f"high fidelity {_fmt(report['criterion_hifi'])}{shared}")
         if on_start is not None:

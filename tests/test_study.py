@@ -574,3 +574,30 @@ def test_table1_study_expands_to_the_15_cells_with_their_published_values():
     validate_tasks(tasks)
     published = {t.id: tomllib.loads(t.case_text)["published"]["value"] for t in tasks}
     assert published["case1_1act"] == 15.991 and published["case3_3act"] == 5.8136  # Table 1 as printed
+
+
+def test_a_multistart_fans_out_as_tasks_with_the_same_starts(tmp_path, client, capsys):
+    """`design.only_start` swept over 0..2: each task is one start of the design, and together they are the
+    multi-start that one `oed run` makes (same start index, same Psi_D at high fidelity)."""
+    base = RUN_BASE.replace("starts = 1", "starts = 3")
+    (tmp_path / "base.toml").write_text(base)
+    assert main(["run", str(tmp_path / "base.toml"), "-o", str(tmp_path / "whole"), "--json", "-q"]) == 0
+    whole = json.loads(capsys.readouterr().out)
+    by_start = {r["start"]: r["criterion_hifi"] for r in whole["starts"]}
+    study = load_study(write(tmp_path, 'base = "base.toml"\n[sweep]\n"design.only_start" = [0, 1, 2]\n', base=base))
+    result = run_study(study, output=tmp_path / "out", client=client, stream=None)
+    assert result.failed == 0
+    for row in result.rows:
+        k = row["values"]["design.only_start"]
+        assert row["criteria_hifi"]["D"] == pytest.approx(by_start[k], rel=1e-9)
+    assert min(r["criteria_hifi"]["D"] for r in result.rows) == pytest.approx(whole["criteria_hifi"]["D"], rel=1e-9)
+
+
+@pytest.mark.parametrize("value, words", [(3, "must be in [0, 2]"), (-1, "integer >= 0"), ("1", "integer >= 0")])
+def test_only_start_out_of_range_is_named(tmp_path, capsys, value, words):
+    path = tmp_path / "case.toml"
+    path.write_text(RUN_BASE.replace("starts = 1", "starts = 3").replace("[design.vehicle]",
+                                                                        f"[design]\nonly_start = {json.dumps(value)}\n[design.vehicle]"))
+    assert main(["run", str(path), "-o", str(tmp_path / "out"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "design.only_start" in err and words in err
