@@ -29,8 +29,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
@@ -43,7 +41,6 @@ def cell_path(setup: int, actuators: int) -> Path:
 
 
 def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
-    import oed
     from oed.case import case_from_dict, design_spec, parse_toml
 
     data = parse_toml(path.read_text(), str(path))
@@ -96,8 +93,6 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
 
 def unit_seconds(quick: bool) -> float:
     """One PDE + sensitivities solve with one actuator on a cell's grid, best of 3."""
-    import oed
-
     case = load(cell_path(1, 1), None, {}, quick)
     best = math.inf
     for _ in range(3):

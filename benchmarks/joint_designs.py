@@ -27,8 +27,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ("fig2a_sensors_1act", "fig2a_sensors_2act", "wave_1act")
 

@@ -302,8 +302,8 @@ def parse_name(name: str, where: str | None = None) -> tuple[bool, list]:
     for part in text.split("."):
         match = _PART.fullmatch(part)
         if not match:
-            raise InputError(where, f"is not a field name: give dotted keys with [index] for arrays, e.g. "
-                                    f"design.vehicle.max_speed, sensors[0].sigma, model.theta[1], or len(sensors)")
+            raise InputError(where, "is not a field name: give dotted keys with [index] for arrays, e.g. "
+                                    "design.vehicle.max_speed, sensors[0].sigma, model.theta[1], or len(sensors)")
         steps.append(match.group(1))
         steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", match.group(2)))
     return bool(length), steps

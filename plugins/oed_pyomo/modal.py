@@ -54,10 +54,11 @@ from oed.errors import InputError, SolverError
 from oed.fim import lower_triangle_indices, smat, svec
 from oed.geometry import Box, Path, Window
 from oed.model import FieldValues
-from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators, resample
+from oed.planner import Plan, default_guesses, resample, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories
 from oed.validate import build_options
-from oed_pyomo.planner import SCHEMES, PyomoDaePlanner
+from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, bound_vehicles, collocate, dynamics_constraint,
+                               fim_constraint, pin, trajectory_model)
 from oed_pyomo.response import BalancedResponse
 from oed_pyomo.surrogate import ChebyshevField
 
@@ -350,23 +351,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         import pyomo.dae as dae
         import pyomo.environ as pyo
 
-        opts = self.options
-        vehicle = problem.designed[0].dynamics
-        m = len(problem.parameter_names)
-        model = pyo.ConcreteModel("modal_design")
-        model.t = dae.ContinuousSet(bounds=(0.0, 1.0))
-        model.J = pyo.RangeSet(0, len(problem.designed) - 1)
-        model.S = pyo.RangeSet(0, len(vehicle.state_names) - 1)
-        model.U = pyo.RangeSet(0, len(vehicle.control_names) - 1)
-        model.P = pyo.RangeSet(0, m - 1)
-        model.R = pyo.RangeSet(0, m * (m + 1) // 2 - 1)
-        model.N = pyo.RangeSet(0, len(problem.of_role("sensor")) - 1)
-        model.s = pyo.Var(model.J, model.S, model.t)
-        model.u = pyo.Var(model.J, model.U, model.t)
-        model.g = pyo.Var(model.N, model.P, model.t, initialize=0.0)
-        model.r = pyo.Var(model.R, model.t, initialize=0.0)
-        model.ds = dae.DerivativeVar(model.s, wrt=model.t)
-        model.dr = dae.DerivativeVar(model.r, wrt=model.t)
+        model = trajectory_model(problem, "modal_design", readers=len(problem.of_role("sensor")))
         if self.formulation == "balanced":
             model.B = pyo.RangeSet(0, self.response.order - 1)
             model.W = pyo.Var(model.B, model.t, initialize=0.0)
@@ -377,18 +362,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
             model.G = pyo.Var(model.P, model.M, model.t, initialize=0.0)
             model.dY = dae.DerivativeVar(model.Y, wrt=model.t)
             model.dG = dae.DerivativeVar(model.G, wrt=model.t)
-        discretizer = pyo.TransformationFactory("dae.collocation")
-        discretizer.apply_to(model, nfe=opts.nfe, ncp=opts.ncp, scheme=opts.scheme)
-        discretizer.reduce_collocation_points(model, var=model.u, ncp=1, contset=model.t)
-        return model, np.array(sorted(model.t))
+        return model, collocate(model, self.options.nfe, self.options.ncp, self.options.scheme)
 
     def set_parameters(self, model, scale: float, prior: np.ndarray) -> None:
-        def pin(var, value):
-            value = float(value)
-            var.set_value(value, skip_validation=True)
-            var.setlb(value)
-            var.setub(value)
-
         pin(model.scale, scale)
         for q, value in enumerate(svec(prior / scale)):
             pin(model.prior[q], value)
@@ -405,23 +381,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         model.scale = pyo.Var(initialize=1.0)
         model.prior = pyo.Var(model.R, initialize=0.0)
 
-        for j, v in enumerate(vehicles):  # each vehicle its own region and control bounds
-            lo, hi = np.array(v.region.lower), np.array(v.region.upper)
-            sb, cb = v.dynamics.state_bounds, v.dynamics.control_bounds
-            for t in model.t:
-                for k in model.S:
-                    low, up = sb.lower[k], sb.upper[k]
-                    if k in pos:
-                        low, up = max(low, lo[pos.index(k)]), min(up, hi[pos.index(k)])
-                    model.s[j, k, t].setlb(None if math.isinf(low) else low)
-                    model.s[j, k, t].setub(None if math.isinf(up) else up)
-                for k in model.U:
-                    model.u[j, k, t].setlb(cb.lower[k])
-                    model.u[j, k, t].setub(cb.upper[k])
-            for k, value in v.dynamics.initial_conditions.items():
-                model.s[j, k, 0.0].fix(value)
-        for q in model.R:
-            model.r[q, 0.0].fix(0.0)
+        bound_vehicles(model, vehicles)  # each vehicle its own region and control bounds
         for n in model.N:
             for i in model.P:
                 model.g[n, i, 0.0].fix(0.0)
@@ -432,25 +392,8 @@ class PyomoModalPlanner(PyomoDaePlanner):
         else:
             self.constrain_modal(model, source, pos, duration)
 
-        def dynamics_rule(mdl, j, k, t):
-            if t == 0.0:
-                return pyo.Constraint.Skip
-            rhs = vehicles[j].dynamics.rhs([mdl.s[j, q, t] for q in mdl.S], [mdl.u[j, q, t] for q in mdl.U], pyo)
-            return mdl.ds[j, k, t] == duration * rhs[k]
-
-        model.dynamics = pyo.Constraint(model.J, model.S, model.t, rule=dynamics_rule)
-
-        rows, cols = lower_triangle_indices(len(model.P))
-        weights = [1.0 / v.sigma**2 for v in self.sensor_vehicles]
-
-        def fim_rule(mdl, q, t):  # eq. 35
-            if t == 0.0:
-                return pyo.Constraint.Skip
-            a, b = int(rows[q]), int(cols[q])
-            return mdl.scale * mdl.dr[q, t] == duration * sum(float(weights[n]) * mdl.g[n, a, t] * mdl.g[n, b, t]
-                                                              for n in mdl.N)
-
-        model.fim_states = pyo.Constraint(model.R, model.t, rule=fim_rule)
+        model.dynamics = dynamics_constraint(model, vehicles, duration)
+        model.fim_states = fim_constraint(model, [v.sigma for v in self.sensor_vehicles], duration)  # eq. 35
 
         # keep-out discs and minimum distances at the collocation points (the polish keeps them exactly)
         if problem.keep_out:

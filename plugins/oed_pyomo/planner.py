@@ -37,7 +37,7 @@ from oed.criteria import Criterion
 from oed.errors import InputError, SolverError
 from oed.fim import lower_triangle_indices, smat, svec
 from oed.geometry import Window
-from oed.planner import Guess, Plan, Planner, default_guesses, resample
+from oed.planner import Plan, Planner, default_guesses, resample
 from oed.problem import DesignProblem, Trajectories
 from oed.validate import build_options
 from oed_pyomo.surrogate import ChebyshevField
@@ -178,29 +178,8 @@ class PyomoDaePlanner(Planner):
 
     def discretize(self, problem: DesignProblem):
         """The variables on the collocation grid of tau in [0, 1]; constraints come in `constrain`."""
-        import pyomo.dae as dae
-        import pyomo.environ as pyo
-
-        opts = self.options
-        vehicle = problem.designed[0].dynamics
-        m = len(problem.parameter_names)
-        model = pyo.ConcreteModel("sensor_trajectories")
-        model.t = dae.ContinuousSet(bounds=(0.0, 1.0))
-        model.J = pyo.RangeSet(0, len(problem.designed) - 1)
-        model.S = pyo.RangeSet(0, len(vehicle.state_names) - 1)
-        model.U = pyo.RangeSet(0, len(vehicle.control_names) - 1)
-        model.P = pyo.RangeSet(0, m - 1)
-        model.R = pyo.RangeSet(0, m * (m + 1) // 2 - 1)
-        model.s = pyo.Var(model.J, model.S, model.t)
-        model.u = pyo.Var(model.J, model.U, model.t)
-        model.g = pyo.Var(model.J, model.P, model.t, initialize=0.0)
-        model.r = pyo.Var(model.R, model.t, initialize=0.0)
-        model.ds = dae.DerivativeVar(model.s, wrt=model.t)
-        model.dr = dae.DerivativeVar(model.r, wrt=model.t)
-        discretizer = pyo.TransformationFactory("dae.collocation")
-        discretizer.apply_to(model, nfe=opts.nfe, ncp=opts.ncp, scheme=opts.scheme)
-        discretizer.reduce_collocation_points(model, var=model.u, ncp=1, contset=model.t)
-        return model, np.array(sorted(model.t))
+        model = trajectory_model(problem, "sensor_trajectories", readers=len(problem.designed))
+        return model, collocate(model, self.options.nfe, self.options.ncp, self.options.scheme)
 
     def declare_parameters(self, model, field: ChebyshevField) -> None:
         """The NLP parameters: surrogate coefficients (power form), T, scale, prior (in units of scale)."""
@@ -218,13 +197,6 @@ class PyomoDaePlanner(Planner):
 
     def set_parameters(self, model, field: ChebyshevField, window: Window, scale: float, prior: np.ndarray) -> None:
         u, w = field.power_form()
-
-        def pin(var, value):
-            value = float(value)
-            var.set_value(value, skip_validation=True)
-            var.setlb(value)
-            var.setub(value)
-
         for k in self.later:
             for a in range(self.degree + 1):
                 for r in range(self.rank):
@@ -241,27 +213,10 @@ class PyomoDaePlanner(Planner):
         import pyomo.environ as pyo
 
         vehicles = problem.designed
-        vehicle = vehicles[0].dynamics
-        region = vehicles[0].region
-        pos = vehicle.position_indices
-        lo, hi = np.array(region.lower), np.array(region.upper)
-        sb, cb = vehicle.state_bounds, vehicle.control_bounds
-        for j in model.J:
-            for t in model.t:
-                for k in model.S:
-                    low, up = sb.lower[k], sb.upper[k]
-                    if k in pos:
-                        low, up = max(low, lo[pos.index(k)]), min(up, hi[pos.index(k)])
-                    model.s[j, k, t].setlb(None if math.isinf(low) else low)
-                    model.s[j, k, t].setub(None if math.isinf(up) else up)
-                for k in model.U:
-                    model.u[j, k, t].setlb(cb.lower[k])
-                    model.u[j, k, t].setub(cb.upper[k])
-            for k, value in vehicle.initial_conditions.items():
-                model.s[j, k, 0.0].fix(value)
-        for q in model.R:
-            model.r[q, 0.0].fix(0.0)
-        self.region_bounds = (lo, hi)
+        region = vehicles[0].region  # one region for all (`check`)
+        pos = vehicles[0].dynamics.position_indices
+        bound_vehicles(model, vehicles)
+        self.region_bounds = (np.array(region.lower), np.array(region.upper))
 
         t_index = {t: k for k, t in enumerate(self.tau)}
         cache = {}  # each rule builds all components of a (sensor, time) at once
@@ -293,25 +248,9 @@ class PyomoDaePlanner(Planner):
                                         for r in range(self.rank)) for c in mdl.P]
             return mdl.g[j, i, t] == cache["g", j, t][i]
 
-        def dynamics_rule(mdl, j, k, t):
-            if t == 0.0:
-                return pyo.Constraint.Skip
-            rhs = vehicle.rhs([mdl.s[j, q, t] for q in mdl.S], [mdl.u[j, q, t] for q in mdl.U], pyo)
-            return mdl.ds[j, k, t] == mdl.duration * rhs[k]
-
-        rows, cols = lower_triangle_indices(len(model.P))
-        weights = [1.0 / v.sigma**2 for v in vehicles]
-
-        def fim_rule(mdl, q, t):
-            if t == 0.0:
-                return pyo.Constraint.Skip
-            a, b = int(rows[q]), int(cols[q])
-            return mdl.scale * mdl.dr[q, t] == mdl.duration * sum(
-                float(weights[j]) * mdl.g[j, a, t] * mdl.g[j, b, t] for j in mdl.J)
-
         model.field = pyo.Constraint(model.J, model.P, model.t, rule=field_rule)
-        model.dynamics = pyo.Constraint(model.J, model.S, model.t, rule=dynamics_rule)
-        model.fim_states = pyo.Constraint(model.R, model.t, rule=fim_rule)
+        model.dynamics = dynamics_constraint(model, vehicles, model.duration)
+        model.fim_states = fim_constraint(model, [v.sigma for v in vehicles], model.duration)
         if problem.keep_out:  # eq. 14 with b(x) = r^2 - |x - c|^2
             discs = range(len(problem.keep_out))
             model.keep_out = pyo.Constraint(model.J, discs, model.t, rule=lambda mdl, j, d, t: sum(
@@ -346,7 +285,7 @@ class PyomoDaePlanner(Planner):
     # -- make_step: one plan -----------------------------------------------------------
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
-        problem, model, opts = self.problem, self.model, self.options
+        problem, model = self.problem, self.model
         if problem is None:
             raise SolverError("the planner is not set up: call setup(problem) first")
         timings = dict.fromkeys(("pde", "surrogate_fit", "model_build", "ipopt", "hifi_check"), 0.0)
@@ -497,6 +436,102 @@ class PyomoDaePlanner(Planner):
                     iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
                     criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
                     timings={}, info=info)
+
+
+def pin(var, value) -> None:
+    """Fix an NLP parameter by lb = ub; after the NL import its column moves into CasADi's parameters `p`."""
+    value = float(value)
+    var.set_value(value, skip_validation=True)
+    var.setlb(value)
+    var.setub(value)
+
+
+def trajectory_model(problem: DesignProblem, name: str, readers: int):
+    """The variables every trajectory NLP shares, on tau in [0, 1]: the designed vehicles' states s and
+    controls u (eq. 11), the sensitivities g read by `readers` sensors, and the FIM states r (eq. 35)."""
+    import pyomo.dae as dae
+    import pyomo.environ as pyo
+
+    vehicle = problem.designed[0].dynamics
+    m = len(problem.parameter_names)
+    model = pyo.ConcreteModel(name)
+    model.t = dae.ContinuousSet(bounds=(0.0, 1.0))
+    model.J = pyo.RangeSet(0, len(problem.designed) - 1)
+    model.S = pyo.RangeSet(0, len(vehicle.state_names) - 1)
+    model.U = pyo.RangeSet(0, len(vehicle.control_names) - 1)
+    model.P = pyo.RangeSet(0, m - 1)
+    model.R = pyo.RangeSet(0, m * (m + 1) // 2 - 1)
+    model.N = pyo.RangeSet(0, readers - 1)
+    model.s = pyo.Var(model.J, model.S, model.t)
+    model.u = pyo.Var(model.J, model.U, model.t)
+    model.g = pyo.Var(model.N, model.P, model.t, initialize=0.0)
+    model.r = pyo.Var(model.R, model.t, initialize=0.0)
+    model.ds = dae.DerivativeVar(model.s, wrt=model.t)
+    model.dr = dae.DerivativeVar(model.r, wrt=model.t)
+    return model
+
+
+def collocate(model, nfe: int, ncp: int, scheme: str) -> np.ndarray:
+    """pyomo.dae collocation of `model` (controls piecewise constant: one value per element); the tau grid."""
+    import pyomo.environ as pyo
+
+    discretizer = pyo.TransformationFactory("dae.collocation")
+    discretizer.apply_to(model, nfe=nfe, ncp=ncp, scheme=scheme)
+    discretizer.reduce_collocation_points(model, var=model.u, ncp=1, contset=model.t)
+    return np.array(sorted(model.t))
+
+
+def bound_vehicles(model, vehicles) -> None:
+    """Each vehicle's state bounds (its region on its position), control bounds and initial conditions,
+    and r(0) = 0."""
+    for j, v in enumerate(vehicles):
+        pos = v.dynamics.position_indices
+        lo, hi = np.array(v.region.lower), np.array(v.region.upper)
+        sb, cb = v.dynamics.state_bounds, v.dynamics.control_bounds
+        for t in model.t:
+            for k in model.S:
+                low, up = sb.lower[k], sb.upper[k]
+                if k in pos:
+                    low, up = max(low, lo[pos.index(k)]), min(up, hi[pos.index(k)])
+                model.s[j, k, t].setlb(None if math.isinf(low) else low)
+                model.s[j, k, t].setub(None if math.isinf(up) else up)
+            for k in model.U:
+                model.u[j, k, t].setlb(cb.lower[k])
+                model.u[j, k, t].setub(cb.upper[k])
+        for k, value in v.dynamics.initial_conditions.items():
+            model.s[j, k, 0.0].fix(value)
+    for q in model.R:
+        model.r[q, 0.0].fix(0.0)
+
+
+def dynamics_constraint(model, vehicles, duration):
+    """ds_j/dtau = T f(s_j, u_j) (eq. 11 on tau = t / T); `duration` T a number or an NLP parameter."""
+    import pyomo.environ as pyo
+
+    def rule(mdl, j, k, t):
+        if t == 0.0:
+            return pyo.Constraint.Skip
+        rhs = vehicles[j].dynamics.rhs([mdl.s[j, q, t] for q in mdl.S], [mdl.u[j, q, t] for q in mdl.U], pyo)
+        return mdl.ds[j, k, t] == duration * rhs[k]
+
+    return pyo.Constraint(model.J, model.S, model.t, rule=rule)
+
+
+def fim_constraint(model, sigmas, duration):
+    """eq. 35 in units of `scale`: scale dr/dtau = T svec(sum_n g_n g_n^T / sigma_n^2) over the readers n."""
+    import pyomo.environ as pyo
+
+    rows, cols = lower_triangle_indices(len(model.P))
+    weights = [1.0 / float(sigma) ** 2 for sigma in sigmas]
+
+    def rule(mdl, q, t):
+        if t == 0.0:
+            return pyo.Constraint.Skip
+        a, b = int(rows[q]), int(cols[q])
+        return mdl.scale * mdl.dr[q, t] == duration * sum(weights[n] * mdl.g[n, a, t] * mdl.g[n, b, t]
+                                                          for n in mdl.N)
+
+    return pyo.Constraint(model.R, model.t, rule=rule)
 
 
 def _horner(coefficients, z):
