@@ -618,25 +618,6 @@ class PyomoModalPlanner(PyomoDaePlanner):
             for q in model.R:
                 model.r[q, t].set_value(float(r_scaled[k, q]))
 
-    def pin_starts(self, model, problem, window, states, fixed: bool) -> None:
-        vehicles = problem.designed
-        pos = list(vehicles[0].dynamics.position_indices)
-        for j, v in enumerate(vehicles):
-            lo, hi = np.array(v.region.lower), np.array(v.region.upper)
-            for k in model.S:
-                var = model.s[j, k, 0.0]
-                if var.fixed:
-                    continue
-                if fixed or v.fixed_start or k not in pos:
-                    value = float(states[j][0, k])
-                    var.setlb(value)
-                    var.setub(value)
-                    var.set_value(value, skip_validation=True)
-                else:
-                    i = pos.index(k)
-                    var.setlb(float(lo[i]))
-                    var.setub(float(hi[i]))
-
     # -- make_step -----------------------------------------------------------------
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:

@@ -347,12 +347,12 @@ class PyomoDaePlanner(Planner):
         self._last = (plan, warm)
 
     def pin_starts(self, model, problem, window, states, fixed: bool) -> None:
-        """Starts are decision variables: pinned by their bounds where fixed (eqs. 17-18), free in the region."""
-        lo, hi = self.region_bounds
+        """Starts are decision variables: pinned by their bounds where fixed (eqs. 17-18), free in the region
+        (each vehicle's own)."""
         vehicles = problem.designed
-        vehicle = vehicles[0].dynamics
-        pos = vehicle.position_indices
+        pos = list(vehicles[0].dynamics.position_indices)
         for j, v in enumerate(vehicles):
+            lo, hi = np.array(v.region.lower), np.array(v.region.upper)
             for k in model.S:
                 var = model.s[j, k, 0.0]
                 if var.fixed:  # initial conditions of non-position states
