@@ -640,12 +640,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
 
         clock = time.perf_counter()
         fixed = start_state is not None
-        if warm is None:
-            warm = default_guesses(problem, 1, window=window, starts=start_state)[0]
-        states, controls = resample(warm, self.times)
-        if fixed:
-            for j, s0 in enumerate(start_state):
-                states[j][0] = np.asarray(s0, dtype=float)
+        warm, states, controls = self.guess_states(problem, window, start_state, warm, self.times)
         field = self.field_guess(states)
         r = self.fim_guess(field["g"])
         scale = max(self.fim_scale(smat(r[-1]), prior), 1e-3 * self.reference_scale)
@@ -655,8 +650,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         problem.criterion.nlp_initialize(model.criterion, (smat(r[-1]) + prior) / scale + 1e-8 * np.eye(m))
         timings["model_build"] = time.perf_counter() - clock
 
-        multipliers = self._last[1] if self._last is not None and warm is self._last[0] else None
-        result = self.solver.solve(warm=multipliers) if multipliers is not None else self.solver.solve()
+        result = self.solve_from(warm)
         timings["ipopt"] = result.timings.get("ipopt", 0.0)
 
         clock = time.perf_counter()

@@ -306,12 +306,7 @@ class PyomoDaePlanner(Planner):
 
         clock = time.perf_counter()
         fixed = start_state is not None
-        if warm is None:
-            warm = default_guesses(problem, 1, window=window, starts=start_state)[0]
-        states, controls = resample(warm, times)
-        if fixed:  # the plan starts where the vehicles are
-            for j, s0 in enumerate(start_state):
-                states[j][0] = np.asarray(s0, dtype=float)
+        warm, states, controls = self.guess_states(problem, window, start_state, warm, times)
         g, r = self.consistent(problem, field, times, states)
         # r in units of the guess's mean eigenvalue, never far below the first plan's (a start that sees nothing)
         scale = max(self.fim_scale(smat(r[-1]), prior), 1e-3 * self.reference_scale)
@@ -321,8 +316,7 @@ class PyomoDaePlanner(Planner):
         problem.criterion.nlp_initialize(model.criterion, (smat(r[-1]) + prior) / scale + 1e-8 * np.eye(m))
         timings["model_build"] = time.perf_counter() - clock
 
-        multipliers = self._last[1] if self._last is not None and warm is self._last[0] else None
-        result = self.solver.solve(warm=multipliers) if multipliers is not None else self.solver.solve()
+        result = self.solve_from(warm)
         timings["ipopt"] = result.timings.get("ipopt", 0.0)
         timings["parameter_update"] = result.timings.get("parameter_update", 0.0)
 
@@ -332,6 +326,23 @@ class PyomoDaePlanner(Planner):
         plan.timings.update(timings)
         self._last = (plan, getattr(result, "warm", None))
         return plan
+
+    @staticmethod
+    def guess_states(problem, window, start_state, warm, times):
+        """(warm, states, controls): the guess (the planner's first if None) at `times`, from where the vehicles
+        are when `start_state` is given."""
+        if warm is None:
+            warm = default_guesses(problem, 1, window=window, starts=start_state)[0]
+        states, controls = resample(warm, times)
+        if start_state is not None:  # the plan starts where the vehicles are
+            for j, s0 in enumerate(start_state):
+                states[j][0] = np.asarray(s0, dtype=float)
+        return warm, states, controls
+
+    def solve_from(self, warm):
+        """Ipopt on the built NLP; with the last plan's multipliers when `warm` is that plan."""
+        multipliers = self._last[1] if self._last is not None and warm is self._last[0] else None
+        return self.solver.solve(warm=multipliers) if multipliers is not None else self.solver.solve()
 
     def warm_state(self) -> dict[str, np.ndarray] | None:
         """Ipopt's multipliers after the last plan (lam_x, lam_g), for a checkpoint."""
