@@ -134,7 +134,7 @@ class LeastSquaresEstimator(Estimator):
         self.theta0 = theta0
         self.estimate: Estimate | None = None
         self.data = Measurements.empty(model.domain.dim)
-        self._cache: dict[bytes, tuple[Solution, np.ndarray]] = {}
+        self._cache: dict[bytes, list] = {}  # theta -> [solution, residual, Jacobian (None until asked)]
         self._pinned: set[bytes] = set()
         self._refused: set[bytes] = set()  # thetas rejected in this step
         self._counts = {"evaluations": 0, "solves": 0, "rejected": 0, "pde_seconds": 0.0}
@@ -187,17 +187,18 @@ class LeastSquaresEstimator(Estimator):
         NaN where `residual` is +inf (scipy asks for J at the start point even then).
         """
         theta = np.array(theta, dtype=float)
-        found = self._solved(theta)
-        if found is None:
+        if self._solved(theta) is None:
             return np.full((len(self.data), theta.size), np.nan)
-        g = found[0].evaluate(self.data.positions, self.data.times).g
-        return -g / self.data.sigma[:, None]
+        entry = self._cache[theta.tobytes()]
+        if entry[2] is None:  # asked by least_squares, the statistical stop and the final check alike
+            entry[2] = -entry[0].evaluate(self.data.positions, self.data.times).g / self.data.sigma[:, None]
+        return entry[2].copy()
 
     def _solved(self, theta: np.ndarray) -> tuple[Solution, np.ndarray] | None:
         """(solution, residual) at theta: cached or one solve; None if theta is inadmissible or the solve fails."""
         key = theta.tobytes()
         if key in self._cache:
-            return self._cache[key]
+            return tuple(self._cache[key][:2])
         if key in self._refused:
             return None
         if not self.admissible(theta):
@@ -216,7 +217,7 @@ class LeastSquaresEstimator(Estimator):
             self._counts["pde_seconds"] += time.perf_counter() - clock
         self._counts["solves"] += 1
         self._remember(key, solution, self._residual_of(solution))
-        return self._cache[key]
+        return tuple(self._cache[key][:2])
 
     def _residual_of(self, solution: Solution) -> np.ndarray:
         return (self.data.values - solution.evaluate(self.data.positions, self.data.times).y) / self.data.sigma
@@ -224,8 +225,8 @@ class LeastSquaresEstimator(Estimator):
     def _remember(self, key: bytes, solution: Solution, residual: np.ndarray) -> None:
         # Keep the start point (pinned), the best point so far (trf only accepts
         # decreases, so it ends there) and the newest (its Jacobian comes next).
-        self._cache[key] = (solution, residual)
-        costs = {k: float(r @ r) for k, (_, r) in self._cache.items()}
+        self._cache[key] = [solution, residual, None]
+        costs = {k: float(entry[1] @ entry[1]) for k, entry in self._cache.items()}
         best = min(costs, key=costs.get)
         for k in list(self._cache):
             if k not in (key, best) and k not in self._pinned:
