@@ -120,9 +120,9 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
 
             files["png"] = out / "online.png"
             plot_online(summary, result_arrays, files["png"], title=case.title)
-        storage.write_npz(files["npz"], **result_arrays)
         summary["files"] = {k: str(v) for k, v in files.items()}
-        storage.write_json(files["json"], summary)
+        storage.write_group({files["npz"]: storage.npz_bytes(**result_arrays),  # both or neither
+                             files["json"]: storage.json_bytes(summary)})
         folder.wrote(*files.values())
         folder.finish("interrupted" if interrupted else "done")
     if interrupted:

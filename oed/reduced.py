@@ -60,10 +60,6 @@ class ModalModel(ABC):
     def forcing_projection(self, t: np.ndarray) -> np.ndarray:
         """V^T F_0(t) of the fixed forcing at times t (T,): shape (T, r) (zeros without one)."""
 
-    def describe(self) -> str:
-        return (f"{self.modes} eigenmodes of A(theta), lambda from {self.eigenvalues[0]:.4g} to "
-                f"{self.eigenvalues[-1]:.4g}")
-
     def simulate(self, actuators: Sequence[Actuator], horizon: float, steps: int) -> tuple[np.ndarray, ...]:
         """(times (steps+1,), y_hat (steps+1, r), g_hat (steps+1, m, r)) by Crank-Nicolson in modal coordinates.
 
@@ -83,7 +79,3 @@ class ModalModel(ABC):
             y[k + 1] = (b * y[k] + dt / 2 * (forcing[k] + forcing[k + 1])) / a
             g[k + 1] = (b * g[k] + dt / 2 * np.einsum("irs,s->ir", self.couplings, y[k] + y[k + 1])) / a
         return times, y, g
-
-    def sensitivities(self, x: np.ndarray, k: np.ndarray, g_hat: np.ndarray) -> np.ndarray:
-        """g at points x (P, d) from the modal sensitivities g_hat (K, m, r) at time indices k (P,): (P, m)."""
-        return np.einsum("pr,pir->pi", self.mode_values(x), g_hat[np.asarray(k)])

@@ -574,19 +574,6 @@ def execute_task(task: Task) -> dict:
 # -- results on the client -----------------------------------------------------------------------
 
 
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write a file so that no reader ever sees part of it (`oed.storage`)."""
-    if isinstance(data, str):
-        storage.write_text(path, data)
-    else:
-        storage.write_bytes(path, data)
-
-
-def _dumps(value, **kw) -> str:
-    """Strict JSON (non-finite numbers as null)."""
-    return storage.dumps(value, **kw)
-
-
 def _criterion_of(task: Task) -> str:
     design = tomllib.loads(task.case_text).get("design", {})
     return design.get("criterion", "D") if isinstance(design, dict) else "D"
@@ -628,23 +615,23 @@ def store_result(out: Path, task: Task, result: dict) -> dict:
     folder = out / task.id
     folder.mkdir(parents=True, exist_ok=True)
     (folder / MARKER_FILE).unlink(missing_ok=True)
-    write_atomic(folder / CASE_FILE, task.case_text)
+    storage.write_text(folder / CASE_FILE, task.case_text)
     if not result["ok"]:
         for name in COMMANDS[task.command].files + (SUMMARY_FILE,):  # no stale results beside an error
             (folder / name).unlink(missing_ok=True)
-        write_atomic(folder / ERROR_FILE, result["error"] + "\n")
+        storage.write_text(folder / ERROR_FILE, result["error"] + "\n")
         return _row(task, folder, None, result["seconds"], error=result["error"])
     (folder / ERROR_FILE).unlink(missing_ok=True)
     summary = dict(result["summary"])
     if "files" in summary:  # the worker's temporary paths mean nothing here
         summary["files"] = {Path(p).suffix.lstrip("."): str(folder / Path(p).name) for p in summary["files"].values()}
-    files = {SUMMARY_FILE: _dumps(summary, indent=1).encode(), **result["files"]}
+    files = {SUMMARY_FILE: storage.dumps(summary, indent=1).encode(), **result["files"]}
     for name, data in files.items():
-        write_atomic(folder / name, data)
+        storage.write_bytes(folder / name, data)
     marker = {"digest": task.digest, "seconds": result["seconds"], "cpu_seconds": result.get("cpu_seconds"),
               "worker": result.get("worker"),
               "files": {n: len(d) for n, d in files.items()}}
-    write_atomic(folder / MARKER_FILE, _dumps(marker, indent=1))
+    storage.write_text(folder / MARKER_FILE, storage.dumps(marker, indent=1))
     return _row(task, folder, summary, result["seconds"])
 
 
@@ -881,7 +868,7 @@ def criterion_value(row: dict) -> float:
 
 def table_json(rows: list[dict]) -> str:
     """`{"rows": [...]}` as strict JSON (non-finite numbers as null)."""
-    return _dumps({"rows": rows})
+    return storage.dumps({"rows": rows})
 
 
 def write_table(study: Study, rows: list[dict], out: Path) -> list[Path]:
@@ -890,7 +877,7 @@ def write_table(study: Study, rows: list[dict], out: Path) -> list[Path]:
     criteria = _criteria_names(rows)
     paths = [out / "study.json", out / "study.csv", out / "study.md"]
     document = {"study": study.name, "title": study.title, "command": study.command, "axes": axes, "rows": rows}
-    write_atomic(paths[0], _dumps(document, indent=1) + "\n")
+    storage.write_text(paths[0], storage.dumps(document, indent=1) + "\n")
 
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
@@ -903,8 +890,8 @@ def write_table(study: Study, rows: list[dict], out: Path) -> list[Path]:
                          *[_csv_cell(row["criteria_hifi"].get(c)) for c in criteria],
                          *([_csv_cell(row.get("published"))] if published else []), row["seconds"], row["results"],
                          row.get("error", "")])
-    write_atomic(paths[1], buffer.getvalue())
-    write_atomic(paths[2], markdown_table(study, rows, axes, out))
+    storage.write_text(paths[1], buffer.getvalue())
+    storage.write_text(paths[2], markdown_table(study, rows, axes, out))
     return paths
 
 
@@ -981,7 +968,7 @@ def plot_study(study: Study, rows: list[dict], out: Path) -> Path | None:
                       fontsize="small", color="white" if math.isfinite(v) and v > middle else "black")
         fig.colorbar(image, ax=heat, label=ylabel)
     fig.suptitle(study.title)
-    fig.savefig(out, dpi=110)
+    storage.write_figure(out, fig, dpi=110)
     return out
 
 
@@ -1025,7 +1012,7 @@ def main(args) -> int:
     if args.check:
         validate_tasks(tasks)
         if args.json:
-            print(_dumps({"tasks": [{"id": t.id, "values": t.values} for t in tasks]}))
+            print(storage.dumps({"tasks": [{"id": t.id, "values": t.values} for t in tasks]}))
         else:
             for task in tasks:
                 print(f"{task.id}: " + ", ".join(f"{k} = {_label(v)}" for k, v in task.values.items()))

@@ -90,10 +90,8 @@ class Objective:
         for i, v in enumerate(actuators):
             if v.designed:
                 self.source[designed[v.name]] = ("actuator", i)
-        self.needs_adjoint = problem.moves_the_source
         self._key = None
         self._state = None
-        self.best = (math.inf, None)
 
     def _fleet(self, z):
         trajectories = Trajectories(self.feasible.times, self.feasible.positions(z))
@@ -120,8 +118,6 @@ class Objective:
             value = math.inf
         self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None}
         self.counts["values"] += 1
-        if value < self.best[0]:
-            self.best = (value, np.array(z, dtype=float))
         return self._state
 
     def value(self, z) -> float:

@@ -55,10 +55,6 @@ class DiffusionModal(ModalModel):
         x = np.atleast_2d(np.asarray(x, dtype=float))
         return self._modes.evaluate(x, np.zeros(x.shape[0])).g
 
-    def mode_gradients(self, x):
-        x = np.atleast_2d(np.asarray(x, dtype=float))
-        return self._modes.evaluate(x, np.zeros(x.shape[0]), gradient=True).dg  # (P, r, d)
-
     def source_projection(self, actuator, x):
         if not isinstance(actuator, self._source_type):
             raise InputError("actuators", f"the diffusion model's sources are Gaussians (eq. 54), got "

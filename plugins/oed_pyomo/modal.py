@@ -45,7 +45,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -269,7 +269,6 @@ class PyomoModalPlanner(PyomoDaePlanner):
         else:
             self.response = None
             directions = np.eye(modal.modes)
-        self.directions = directions
         self.known_forcing = known @ directions  # (K, q) or (K, r)
         timings["response"] = time.perf_counter() - clock
         clock = time.perf_counter()
@@ -689,11 +688,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         for key, value in final.timings.items():
             timings[f"polish_{key}"] = value
         status = final.status if plan.optimal else f"{final.status} (modal NLP: {plan.status})"
-        return Plan(window=final.window, times=final.times, names=final.names, roles=final.roles, states=final.states,
-                    controls=final.controls, positions=final.positions, theta=final.theta, criterion=final.criterion,
-                    status=status, optimal=final.optimal, iterations=plan.iterations + final.iterations,
-                    fim_model=final.fim_model, fim_hifi=final.fim_hifi, criteria_model=final.criteria_model,
-                    criteria_hifi=final.criteria_hifi, timings=timings, info=info)
+        return replace(final, status=status, iterations=plan.iterations + final.iterations, timings=timings, info=info)
 
     def read_plan(self, model, problem, window, theta, scale, prior, result) -> Plan:
         import pyomo.environ as pyo

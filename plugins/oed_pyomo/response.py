@@ -93,10 +93,8 @@ class BalancedResponse:
         self.c = c_out @ right  # (sum_j d_j m, q)
         self.hankel = hankel
         self.order = q
-        self.tolerance = tolerance
         self.m = m
         offsets = np.cumsum([0] + [b.shape[1] * m for b in self.bases])
-        self.offsets = offsets
         # per sensor, time, parameter: the row vector of the reading in w
         self.readout = []
         for j, coords in enumerate(self.coordinates):
