@@ -300,6 +300,23 @@ class DesignProblem:
                 actuators.append(v.input(path))
         return sensors, actuators
 
+    def separations(self) -> list[tuple[int, "int | Vehicle", float, str]]:
+        """Every minimum distance asked (eq. 16): (i, j or a given Vehicle, R, its field), i and j indices in
+        `designed`, each designed pair once (i < j)."""
+        designed = self.designed
+        index = {v.name: j for j, v in enumerate(designed)}
+        out = []
+        for i, u in enumerate(designed):
+            for w in self.vehicles:
+                radius = self.distances.between(u.role, w.role)
+                if w.name == u.name or radius <= 0:
+                    continue
+                if not w.designed:  # a given vehicle: the designed one keeps its distance from it
+                    out.append((i, w, radius, self.distances.field(u.role, w.role)))
+                elif index[w.name] > i:
+                    out.append((i, index[w.name], radius, self.distances.field(u.role, w.role)))
+        return out
+
     def criteria_values(self, fim: np.ndarray) -> dict[str, float | None]:
         return criteria_values(fim, self.criteria)
 

@@ -138,22 +138,11 @@ class FeasibleSet:
 
     def _pairs(self):
         """(designed index, designed index | given Vehicle | (centre,), radius, field) for every separation asked."""
-        problem, distances = self.problem, self.problem.distances
-        designed = {v.name: j for j, v in enumerate(self.vehicles)}
+        problem = self.problem
         out = []
-        for i, u in enumerate(self.vehicles):
-            for w in problem.vehicles:
-                if w.name == u.name:
-                    continue
-                r = distances.between(u.role, w.role)
-                if r <= 0:
-                    continue
-                if w.designed:
-                    j = designed[w.name]
-                    if j > i:
-                        out.append((i, j, r, distances.field(u.role, w.role)))
-                else:  # a given vehicle: the designed one keeps its distance from it
-                    out.append((i, w, r, distances.field(u.role, w.role)))
+        separations = problem.separations()
+        for i in range(len(self.vehicles)):
+            out += [s for s in separations if s[0] == i]
             for k, (centre, radius) in enumerate(problem.keep_out):
                 out.append((i, (np.asarray(centre, dtype=float),), radius, f"design.keep_out[{k}]"))
         return out

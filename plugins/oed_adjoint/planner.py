@@ -36,7 +36,7 @@ from oed.fim import fisher_information
 from oed.geometry import Path, Window
 from oed.gradients import criterion_gradient
 from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
-from oed.problem import DesignProblem, Trajectories
+from oed.problem import DesignProblem, Trajectories, criteria_values
 from oed.validate import build_options
 from oed_adjoint.feasible import FeasibleSet, check_vehicles
 
@@ -112,10 +112,9 @@ class Objective:
         if self.prior is not None:
             fim = fim + self.prior
         self.seconds["fim"] += time.perf_counter() - clock
-        try:
-            value = float(self.problem.criterion.value(fim))
-        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-            value = math.inf
+        criterion = self.problem.criterion
+        value = criteria_values(fim, {criterion.name: criterion})[criterion.name]  # None: singular or not finite
+        value = math.inf if value is None else value
         self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None}
         self.counts["values"] += 1
         return self._state

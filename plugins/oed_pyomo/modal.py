@@ -400,18 +400,8 @@ class PyomoModalPlanner(PyomoDaePlanner):
             model.keep_out = pyo.Constraint(model.J, discs, later, rule=lambda mdl, j, d, t: sum(
                 (mdl.s[j, k, t] - problem.keep_out[d][0][i]) ** 2 for i, k in enumerate(pos))
                 >= problem.keep_out[d][1] ** 2)
-        pairs = []
-        for a, u in enumerate(vehicles):
-            for w in problem.vehicles:
-                radius = problem.distances.between(u.role, w.role)
-                if w.name == u.name or radius <= 0:
-                    continue
-                if w.designed:
-                    b = self.designed_index[w.name]
-                    if b > a:
-                        pairs.append((a, b, radius, None))
-                else:
-                    pairs.append((a, None, radius, w.path.position(self.times)))
+        pairs = [(a, b, radius, None) if isinstance(b, int) else (a, None, radius, b.path.position(self.times))
+                 for a, b, radius, _ in problem.separations()]
         if pairs:
             def distance_rule(mdl, p, t):
                 a, b, radius, other = pairs[p]
