@@ -5,7 +5,7 @@
 Speed-up: a study of 8 `oed run` tasks, Fig. 2a (cases/fig2a.toml) on a coarse
 grid (nx = 20, nt = 40, 10 elements, 1 start), one task per speed bound
 0.3..1.0, run by `oed.study.run_study` on a local cluster of 1 worker and then
-of 2 workers (both made by `oed.study.dask_client`, the cluster `oed study`
+of 2 workers (both made by `oed.study.cluster.client`, the cluster `oed study`
 makes). The tasks are CPU-bound (PDE, NLP build, Ipopt) and take seconds each.
 Before any timing every worker runs one tiny `oed run` task, so imports and the
 first load of Ipopt are not counted. The wall time covers validation, the runs,
@@ -40,9 +40,10 @@ else:  # pragma: no cover
 
 import dask
 
-from oed.study import (Axis, Study, dask_client, execute_task, expand, run_study, store_result, validate_tasks,
-                       write_table)
-from oed.study import Task, toml_dumps
+import tomli_w
+
+from oed.study import Axis, Study, Task, client as dask_client, execute_task, expand, run_study, store_result
+from oed.study import validate_tasks, write_table
 
 ROOT = Path(__file__).resolve().parent.parent
 FIG2A = ROOT / "cases" / "fig2a.toml"
@@ -63,10 +64,10 @@ def make_study(name: str, base: dict, command: str, axes: list[Axis]) -> Study:
 def warm_up() -> None:
     """Imports, plugin discovery and the first Ipopt load, once per worker process."""
     tiny = coarse_fig2a(6, 6, 3)
-    task = Task(id="warm-up", index=0, command="run", values={}, case_text=toml_dumps(tiny))
+    task = Task(id="warm-up", index=0, command="run", values={}, case_text=tomli_w.dumps(tiny))
     result = execute_task(task)
-    if not result["ok"]:
-        raise RuntimeError(f"warm-up task failed: {result['error']}")
+    if not result.ok:
+        raise RuntimeError(f"warm-up task failed: {result.error}")
 
 
 def timed_study(study: Study, workers: int) -> tuple[float, list[dict], float]:
@@ -89,7 +90,7 @@ def in_process(study: Study) -> float:
         start = time.perf_counter()
         tasks = expand(study)
         validate_tasks(tasks)
-        rows = [store_result(Path(out), task, execute_task(task)) for task in tasks]
+        rows = [store_result(Path(out), task, execute_task(task))[0] for task in tasks]
         write_table(study, rows, Path(out))
         seconds = time.perf_counter() - start
     if any(r["status"] == "failed" for r in rows):
@@ -133,9 +134,10 @@ def main() -> None:
     with dask_client(workers=1) as client, tempfile.TemporaryDirectory() as out:
         client.run(warm_up)
         dask_seconds = None
-        for _ in range(args.repeats):
+        for repeat in range(args.repeats):
             start = time.perf_counter()
-            run_study(trivial, output=out, client=client, progress=False, stream=io.StringIO())
+            run_study(trivial, output=Path(out) / f"repeat{repeat}", client=client, progress=False,
+                      stream=io.StringIO())
             elapsed = time.perf_counter() - start
             dask_seconds = elapsed if dask_seconds is None else min(dask_seconds, elapsed)
     n = args.trivial

@@ -197,7 +197,7 @@ def _vector(values, spec: str = ".6g") -> str:
 
 
 def cmd_study(args) -> int:
-    from oed.study import main as study_main
+    from oed.study.cli import main as study_main
 
     return study_main(args)
 
@@ -261,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=cmd_online)
     p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
-    from oed.study import add_arguments as add_study_arguments
+    from oed.study.cli import add_arguments as add_study_arguments
 
     add_study_arguments(p)
     p.set_defaults(func=cmd_study)

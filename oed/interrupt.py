@@ -127,3 +127,17 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextmanager
+def ctrl_c_raises():
+    """Inside the block SIGINT raises KeyboardInterrupt, also in a process that inherited it ignored (a script
+    that starts a command in the background with `&` leaves SIGINT ignored in it); main thread only."""
+    if not _in_main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

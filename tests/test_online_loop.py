@@ -435,7 +435,7 @@ def test_an_online_study_checks_every_task_and_runs_one_in_process(tmp_path, cap
         validate_tasks(expand(load_study(tmp_path / "bad.toml")))
     assert err.value.field == "online.sample_every"
     result = execute_task(tasks[2])
-    assert result["ok"], result["error"]
-    assert result["summary"]["strategy"] == "oracle" and result["summary"]["status"] == "done"
-    assert set(result["files"]) == {"online.json"}
-    assert "D" in result["summary"]["criteria_hifi"]  # the study's table shows Psi_D of the samples at the truth
+    assert result.ok, result.error
+    assert result.summary["strategy"] == "oracle" and result.summary["status"] == "done"
+    assert set(result.files) == {"online.json"}
+    assert "D" in result.summary["criteria_hifi"]  # the study's table shows Psi_D of the samples at the truth

@@ -14,7 +14,6 @@ import itertools
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -25,8 +24,9 @@ import numpy as np
 import pytest
 
 from oed.cli import main
-from oed.study import (WORKER_ENV, dask_client, execute_task, expand, load_study, run_study, toml_dumps,
-                       validate_tasks)
+import tomli_w
+
+from oed.study import WORKER_ENV, client as dask_client, execute_task, expand, load_study, run_study, validate_tasks
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -287,10 +287,10 @@ def test_case_text_round_trips_every_published_case():
         data = tomllib.loads(path.read_text())
         if "sweep" in data:  # a study file, not a case
             continue
-        assert tomllib.loads(toml_dumps(data)) == data, path.name
+        assert tomllib.loads(tomli_w.dumps(data)) == data, path.name
     tricky = {"title": 'quote " backslash \\ tab \t del \x7f', "weird key": {"x.y": [1, {"a": [1.5e-20, -0.0]}]},
               "arr": [{"k": 1, "sub": {"z": True}}, {"k": 2}], "empty": []}
-    assert tomllib.loads(toml_dumps(tricky)) == tricky
+    assert tomllib.loads(tomli_w.dumps(tricky)) == tricky
 
 
 def test_plots_for_one_and_two_axes_only(tmp_path):
@@ -318,16 +318,16 @@ base = "base.toml"
 "design.transcription.max_iter" = [300, 1]
 """, base=RUN_BASE)))
     result = execute_task(good)
-    assert result["ok"] and result["error"] is None and result["exit_code"] == 0
-    assert result["summary"]["status"] == "Solve_Succeeded"
-    assert set(result["files"]) == {"design.json", "design.npz", "design.png"}
-    assert result["files"]["design.png"][:8] == b"\x89PNG\r\n\x1a\n"
-    design = json.loads(result["files"]["design.json"])
-    assert design["criteria_hifi"] == result["summary"]["criteria_hifi"]
+    assert result.ok and result.error is None and result.exit_code == 0
+    assert result.summary["status"] == "Solve_Succeeded"
+    assert set(result.files) == {"design.json", "design.npz", "design.png"}
+    assert result.files["design.png"][:8] == b"\x89PNG\r\n\x1a\n"
+    design = json.loads(result.files["design.json"])
+    assert design["criteria_hifi"] == result.summary["criteria_hifi"]
     failed = execute_task(bad)  # valid input, but Ipopt stops after one iteration: a runtime failure
-    assert not failed["ok"] and failed["summary"] is None and failed["exit_code"] == 1
-    assert "no start of 1 reached a locally optimal solution" in failed["error"]
-    assert "\n" not in failed["error"]
+    assert not failed.ok and failed.summary is None and failed.exit_code == 1
+    assert "no start of 1 reached a locally optimal solution" in failed.error
+    assert "\n" not in failed.error
 
 
 # -- on a local Dask cluster ----------------------------------------------------------------------
@@ -409,7 +409,7 @@ def test_failed_task_is_reported_and_the_others_finish(tmp_path, client, capsys)
     assert "oed: 2 of 4 tasks failed" in captured.err
 
 
-def test_resume_skips_complete_tasks_and_reruns_changed_ones(tmp_path, client):
+def test_resume_skips_complete_tasks_and_reruns_changed_ones(tmp_path, client, capsys):
     import io
 
     path = write(tmp_path, SIGMA_STUDY)
@@ -421,6 +421,31 @@ def test_resume_skips_complete_tasks_and_reruns_changed_ones(tmp_path, client):
     assert again.reused == 9 and all(r.get("reused") for r in again.rows)
     assert [r["criteria_hifi"] for r in again.rows] == [r["criteria_hifi"] for r in first.rows]
     assert markers == {r["task"]: (Path(r["results"]) / "complete.json").stat().st_mtime_ns for r in again.rows}
+
+    # without --resume or --overwrite the folder of an earlier study is refused, and left as it was
+    capsys.readouterr()
+    assert main(["study", str(path), "-o", str(out), "--scheduler", client.scheduler.address]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds the results of an earlier study (9 complete task(s))" in err and "--resume" in err
+    assert "--overwrite" in err and "\n" not in err
+    assert markers == {r["task"]: (Path(r["results"]) / "complete.json").stat().st_mtime_ns for r in again.rows}
+
+    # a result file damaged after its task finished, same size (only its checksum tells): the task runs again
+    damaged = out / "sigma=2.0__len_sensors=3" / "summary.json"
+    text = damaged.read_bytes()
+    digit = text.index(b'"D": ') + 6  # a digit of Psi_D
+    damaged.write_bytes(text[:digit] + (b"1" if text[digit:digit + 1] != b"1" else b"2") + text[digit + 1:])
+    assert damaged.stat().st_size == len(text)
+    repaired = run_study(load_study(path), output=out, client=client, resume=True, stream=io.StringIO())
+    assert repaired.reused == 8 and not repaired.rows[-1].get("reused")
+    assert json.loads(damaged.read_text())["criteria"] == json.loads(text)["criteria"]
+
+    # --overwrite runs every task again
+    overwritten = run_study(load_study(path), output=out, client=client, overwrite=True, stream=io.StringIO())
+    assert overwritten.reused == 0 and [r["criteria_hifi"] for r in overwritten.rows] == [
+        r["criteria_hifi"] for r in first.rows]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "done" and "sigma=0.5__len_sensors=1/complete.json" in manifest["files"]
 
     # a new value is a new task; an incomplete task (a result file lost) runs again
     path.write_text(SIGMA_STUDY.replace("[0.5, 1.0, 2.0]", "[0.5, 1.0, 2.0, 4.0]"))
@@ -457,19 +482,25 @@ def _env() -> dict:
     return dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
 
 
-def test_ctrl_c_keeps_what_finished(tmp_path):
-    # tasks of a few tenths of a second each: interrupt once the first has finished
+def test_ctrl_c_keeps_what_finished_and_a_second_study_is_locked_out(tmp_path, capsys):
+    # tasks of a few tenths of a second each: interrupt once the first has finished. The study is started
+    # with SIGINT ignored, as a script's `oed study ... &` starts it: Ctrl-C must stop it all the same.
     base = BASE.replace("nx = 12", "nx = 40").replace("nt = 24", "nt = 200")
     path = write(tmp_path, 'base = "base.toml"\ncommand = "evaluate"\n[sweep]\n'
                            '"sensors[0].sigma" = {start = 0.5, stop = 2.0, num = 16}\n', base=base)
     out = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "oed.cli", "study", str(path), "-o", str(out), "--workers", "2"],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp_path)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp_path,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.monotonic() + 60
         while not list(out.glob("*/complete.json")) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert list(out.glob("*/complete.json")), "no task finished within a minute"
+        # a second study into the same folder, even with --resume, is refused while the first writes
+        assert main(["study", str(path), "-o", str(out), "--resume", "--workers", "1"]) == 2
+        err = capsys.readouterr().err
+        assert "is being written by another run right now" in err
         process.send_signal(signal.SIGINT)
         stdout, stderr = process.communicate(timeout=60)
     finally:
@@ -481,9 +512,9 @@ def test_ctrl_c_keeps_what_finished(tmp_path):
     assert "interrupted" in stderr
 
 
-def _dask_cli() -> str:
-    sibling = Path(sys.executable).with_name("dask")
-    return str(sibling) if sibling.exists() else (shutil.which("dask") or pytest.skip("no dask command"))
+def _dask_cli() -> list[str]:
+    """The `dask` command of this interpreter (a `dask` on PATH may belong to another environment)."""
+    return [sys.executable, "-m", "dask"]
 
 
 def test_study_through_a_scheduler_and_two_workers(tmp_path, capsys):
@@ -494,14 +525,14 @@ def test_study_through_a_scheduler_and_two_workers(tmp_path, capsys):
     processes = []
     try:
         # --port 0: the system picks free ports; the address is read from the scheduler file
-        processes.append(subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+        processes.append(subprocess.Popen([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                            "--scheduler-file", str(scheduler_file)], env=_env(), cwd=tmp_path,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         deadline = time.monotonic() + 60
         while not scheduler_file.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         for _ in range(2):
-            processes.append(subprocess.Popen([dask, "worker", "--scheduler-file", str(scheduler_file), "--nthreads",
+            processes.append(subprocess.Popen([*dask, "worker", "--scheduler-file", str(scheduler_file), "--nthreads",
                                                "1", "--no-dashboard", "--host", "127.0.0.1"], env=_env(),
                                               cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         address = json.loads(scheduler_file.read_text())["address"]
@@ -535,7 +566,7 @@ def test_study_through_a_scheduler_and_two_workers(tmp_path, capsys):
 def test_unreachable_scheduler_is_one_line(tmp_path, capsys, monkeypatch):
     import socket
 
-    monkeypatch.setattr("oed.study.CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr("oed.study.cluster.CONNECT_TIMEOUT", "1s")
     with socket.socket() as s:  # a port that nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -1,0 +1,79 @@
+"""The Dask cluster a study (or any command that fans out work) runs on.
+
+    with client(workers=2) as c:                    # a local cluster of 2 worker processes
+        ...
+    with client(scheduler="tcp://host:8786") as c:  # an existing scheduler and its workers
+        ...
+
+Local workers are processes of one thread each, with BLAS and OpenMP
+single-threaded (`WORKER_ENV`), started with SIGINT ignored: Ctrl-C on a
+terminal reaches the whole process group, and only the client should answer
+it (keep what finished, close the cluster).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from contextlib import contextmanager
+from typing import Iterator
+
+from oed.errors import InputError
+
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+CONNECT_TIMEOUT = "10s"  # to reach a --scheduler
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover (not Linux)
+        return os.cpu_count() or 1
+
+
+def check_options(workers: int | None, scheduler: str | None) -> None:
+    """--workers and --scheduler as a command line gives them; InputError naming the option."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InputError("--workers", f"must be an integer >= 1, got {workers!r}")
+    if workers is not None and scheduler:
+        raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
+
+
+@contextmanager
+def client(workers: int | None = None, scheduler: str | None = None) -> Iterator:
+    """A `distributed.Client` of the Dask scheduler at `scheduler`, or of a local cluster of `workers`
+    processes (default: one per core this process may use)."""
+    from distributed import Client, LocalCluster
+
+    check_options(workers, scheduler)
+    if scheduler:
+        try:
+            connected = Client(scheduler, timeout=CONNECT_TIMEOUT)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise InputError("--scheduler", f"cannot reach a Dask scheduler at {scheduler} ({exc})") from None
+        with connected:
+            yield connected
+        return
+    with _workers_ignore_ctrl_c():
+        # logs at ERROR: a task cancelled on Ctrl-C is no warning; failures are reported per task
+        cluster = LocalCluster(n_workers=workers or default_workers(), threads_per_worker=1, processes=True,
+                               dashboard_address=None, env=dict(WORKER_ENV), silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as local:
+        yield local
+
+
+@contextmanager
+def _workers_ignore_ctrl_c() -> Iterator[None]:
+    """Worker processes started inside inherit SIGINT ignored (the module docstring says why)."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)

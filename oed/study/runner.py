@@ -1,0 +1,175 @@
+"""Running a study: its tasks on Dask, each one's files stored as it finishes, then the table and the plot.
+
+The output folder is a run folder (`oed.runs.RunFolder`): a lock keeps a
+second study out while one writes, and `manifest.json` lists every file the
+study wrote. A folder that holds an earlier study's results is refused unless
+`resume` (keep the tasks whose results are complete and intact, run the rest)
+or `overwrite` (remove the earlier study's files, run every task).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+from oed.errors import InputError
+from oed.runs import MANIFEST, RunFolder
+from oed.study.cluster import client as dask_client
+from oed.study.commands import COMMANDS
+from oed.study.report import plot_study, write_table
+from oed.study.spec import Study
+from oed.study.store import MARKER_FILE, completed_row, store_result
+from oed.study.tasks import Task, execute_task, expand, failed_outcome, validate_tasks
+
+
+@dataclass
+class StudyResult:
+    rows: list[dict]  # in task order; of finished tasks only when interrupted
+    output: Path
+    files: list[Path]  # the table files and the plot
+    interrupted: bool = False
+    reused: int = 0  # tasks skipped by resume
+
+    @property
+    def failed(self) -> int:
+        return sum(r["status"] == "failed" for r in self.rows)
+
+
+def _earlier_results(out: Path) -> str:
+    """What of an earlier study the folder holds ("" if nothing)."""
+    complete = len(list(out.glob(f"*/{MARKER_FILE}")))
+    if complete:
+        return f"{complete} complete task(s)"
+    return ", ".join(name for name in (MANIFEST, "study.json") if (out / name).exists())
+
+
+def run_study(study: Study, output: str | Path | None = None, client=None, scheduler: str | None = None,
+              workers: int | None = None, resume: bool = False, overwrite: bool = False, progress: bool = True,
+              stream=None, tasks: list[Task] | None = None, command: list[str] | None = None) -> StudyResult:
+    """Expand and validate the study, run its tasks on Dask, and write the results and the table.
+
+    `client`: an existing `distributed.Client` (else one is made: `scheduler`
+    or a local cluster of `workers`). A failed task is reported in one line and
+    the others go on; Ctrl-C keeps the finished ones and returns with
+    `interrupted` set.
+    """
+    from oed.progress import ProgressBar
+
+    if resume and overwrite:
+        raise InputError("--overwrite", "replaces the results that --resume keeps; give one of them")
+    tasks = expand(study) if tasks is None else tasks
+    validate_tasks(tasks)
+    out = Path(output) if output is not None else Path("results") / study.name
+    try:
+        study_text = study.path.read_bytes()  # for the manifest's hash
+    except OSError as exc:
+        raise InputError(str(study.path), f"cannot read the study file ({exc.strerror})") from None
+    folder = RunFolder(out, case_path=str(study.path), case_text=study_text,
+                       command=command or ["oed", "study", str(study.path)], overwrite=overwrite,
+                       resume=not overwrite, claim_on_write=True)
+    stream = stream if stream is not None else sys.stderr
+    with folder:  # locked from here on
+        earlier = _earlier_results(out)
+        if earlier and not (resume or overwrite):
+            raise InputError("--output", f"{out} holds the results of an earlier study ({earlier}); give --resume "
+                             f"to keep what is complete and run the rest, --overwrite to run every task again, "
+                             f"or another folder")
+        folder.claim()
+        if overwrite:  # the earlier study's files are gone (those its manifest lists): its task folders too
+            for old in out.iterdir():
+                if old.is_dir() and not any(old.iterdir()):
+                    old.rmdir()
+        rows: dict[str, dict] = {}
+        if resume:
+            for task in tasks:
+                if (complete := completed_row(out, task)) is not None:
+                    rows[task.id] = complete[0]
+                    folder.wrote(*complete[1])
+        reused = len(rows)
+        pending = [t for t in tasks if t.id not in rows]
+        interrupted = False
+        if progress and reused:
+            print(f"oed study {study.name}: {reused} of {len(tasks)} tasks complete already (--resume)", file=stream)
+        if pending:
+            bar = ProgressBar(len(pending), stream, f"oed study {study.name}") if progress else None
+            try:
+                if client is not None:
+                    _run_tasks(client, pending, out, rows, folder, bar)
+                else:
+                    with dask_client(workers=workers, scheduler=scheduler) as own:
+                        _run_tasks(own, pending, out, rows, folder, bar)
+            except KeyboardInterrupt:
+                interrupted = True
+                for task in pending:  # Ctrl-C may land between a task's marker and its row
+                    if task.id not in rows and (complete := completed_row(out, task)) is not None:
+                        rows[task.id] = {k: v for k, v in complete[0].items() if k != "reused"}
+                        folder.wrote(*complete[1])
+        ordered = [rows[t.id] for t in tasks if t.id in rows]
+        files = write_table(study, ordered, out)
+        report = COMMANDS[study.command].report
+        if report is not None and ordered and not interrupted:
+            files.extend(report(study, ordered, out))
+        if study.plot and not interrupted:
+            picture = plot_study(study, ordered, out / study.plot)
+            if picture is not None:
+                files.append(picture)
+        folder.wrote(*files)
+        result = StudyResult(rows=ordered, output=out, files=files, interrupted=interrupted, reused=reused)
+        folder.finish("interrupted" if interrupted else "done",
+                      note=f"{result.failed} of {len(ordered)} tasks failed" if result.failed else "")
+    return result
+
+
+def _run_tasks(client, tasks: list[Task], out: Path, rows: dict, folder: RunFolder, bar) -> None:
+    from distributed import as_completed
+
+    futures = {client.submit(execute_task, task, key=f"oed-{task.id}-{uuid.uuid4().hex[:8]}", pure=False): task
+               for task in tasks}
+    done = failed = 0
+    threads, asked, waiting = 0, -math.inf, False
+    remaining = len(futures)
+    finished = as_completed(futures)
+    try:
+        while remaining:
+            if time.monotonic() - asked > 1.0:  # workers may come and go on a shared cluster
+                threads, asked = sum(client.nthreads().values()), time.monotonic()
+                if threads == 0 and not waiting and bar:
+                    bar.message("no Dask workers yet: the tasks wait for workers to join the scheduler")
+                waiting = threads == 0
+            if bar:
+                bar.update(done=done, failed=failed, running=min(remaining, threads))
+            batch = finished.next_batch(block=False)
+            if not batch:
+                time.sleep(0.1)
+                if bar:
+                    bar.tick()
+                continue
+            for future in batch:
+                task = futures[future]
+                try:
+                    outcome = future.result()
+                except Exception as exc:  # the worker died (KilledWorker) or could not run it
+                    outcome = failed_outcome(task, f"{type(exc).__name__}: {exc}")
+                future.release()
+                row, written = store_result(out, task, outcome)
+                folder.wrote(*written)
+                rows[task.id] = row
+                remaining -= 1
+                if row["status"] == "failed":
+                    failed += 1
+                    if bar:
+                        bar.message(f"task {task.id} failed: {row['error']}")
+                else:
+                    done += 1
+        if bar:
+            bar.update(done=done, failed=failed, running=0)
+    except BaseException:
+        client.cancel([f for f in futures if not f.done()])
+        raise
+    finally:
+        if bar:
+            bar.close()
