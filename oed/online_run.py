@@ -63,7 +63,7 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
                should_stop: Callable[[], bool] | None = None,
                on_segment: Callable[[Segment], None] | None = None) -> OnlineRun:
     """What `oed online` does (module docstring). `should_stop()` is asked between segments besides Ctrl-C."""
-    from oed.api import load_case, parse_case
+    from oed.case import case_from_dict, load_case, parse_toml
     from oed.interrupt import stop_requests
     from oed.plugins import default_registry
     from oed.runs import RunFolder, sha256
@@ -81,11 +81,11 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
         if seed is not None and seed != meta["seed"]:
             raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
         seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
-        case = parse_case(text, meta["case_name"], registry, check_design=False)
+        case = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
     else:
         if case_path is None:
             raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
-        case = load_case(case_path, registry, check_design=False)
+        case = load_case(case_path, registry)
         text = Path(case_path).read_text()
         out = Path(output) if output is not None else Path("results") / case.name
     experiment = build_experiment(case, registry, seed)  # every field checked: nothing solved yet

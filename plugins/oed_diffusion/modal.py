@@ -26,16 +26,16 @@ from oed.reduced import ModalModel
 
 
 class DiffusionModal(ModalModel):
-    def __init__(self, model, theta, modes: int):
-        from oed_diffusion.model import DiffusionSolution, GaussianSource
-
+    def __init__(self, model, theta, modes: int, *, solution_type, source_type):
+        """`solution_type` and `source_type`: the model's DiffusionSolution and GaussianSource (the model hands
+        them over, so this module needs no import of the model's)."""
         n = model.nx
         if not isinstance(modes, int) or not 1 <= modes < n * n:
             raise InputError("modes", f"must be an integer in [1, {n * n - 1}], got {modes!r}")
         self.theta = np.asarray(theta, dtype=float)
         self.parameter_names = model.parameter_names
         self.model = model
-        self._source_type = GaussianSource
+        self._source_type = source_type
         ops = model.operators()
         a = sum(t * op for t, op in zip(self.theta, ops)).tocsc()
         lam, vectors = eigsh(a, k=modes, sigma=0, which="LM")
@@ -48,7 +48,7 @@ class DiffusionModal(ModalModel):
         fields = np.zeros((2, modes + 1, n + 2, n + 2))
         fields[:, 1:, 1:-1, 1:-1] = self.vectors.T.reshape(modes, n, n)
         # the modes as the "sensitivities" of a two-node solution: the model's own spline evaluation
-        self._modes = DiffusionSolution(np.array([0.0, 1.0]), fields, self.theta, tuple(f"mode{r}" for r in range(modes)),
+        self._modes = solution_type(np.array([0.0, 1.0]), fields, self.theta, tuple(f"mode{r}" for r in range(modes)),
                                         None)
 
     def mode_values(self, x):

@@ -257,7 +257,7 @@ class Diffusion2D(PDEModel):
 
         theta = self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
-        return DiffusionModal(self, theta, modes)
+        return DiffusionModal(self, theta, modes, solution_type=DiffusionSolution, source_type=GaussianSource)
 
     # -- the solve -----------------------------------------------------------
 
