@@ -41,3 +41,46 @@ def planner(name, **options):
 def run(problem, planner_, **kw):
     """The multi-start driver of `oed run`: the best plan, as a DesignResult."""
     return optimize(problem, planner_, **kw)
+
+
+def given_actuators_case(case_path, trajectories: dict, out, model: dict | None = None):
+    """The case file with its actuators on given paths (`trajectories`: "times" and "actuators" {name: points},
+    as design.json holds them) and `model` keys changed, written to `out` (for `oed evaluate`)."""
+    import sys
+    from pathlib import Path
+
+    import tomli_w
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
+    data = tomllib.loads(Path(case_path).read_text())
+    data["model"].update(model or {})
+    for entry in data["actuators"]:
+        for key in ("static", "waypoints"):
+            entry.pop(key, None)
+        entry["times"] = list(trajectories["times"])
+        entry["points"] = trajectories["actuators"][entry["name"]]
+    Path(out).write_text(tomli_w.dumps(data))
+    return Path(out)
+
+
+def modal_g_error(case_path, modes: int) -> float:
+    """max over the parameters of max |g_modal - g| / max |g| at the case's sensors over t: the modal model with
+    `modes` modes stepped like the full model (Crank-Nicolson, the same nt) against the full PDE solution."""
+    from oed.api import load_case
+
+    case = load_case(case_path)
+    full = case.solve()
+    modal = case.model.modal_model(case.theta, modes)
+    t, _, g_modal = modal.simulate(case.actuators, case.horizon, full.times.size - 1)
+    error, scale = 0.0, 0.0
+    for sensor in case.sensors:
+        x = sensor.path.position(t)
+        exact = full.evaluate(x, t).g
+        approx = np.einsum("kr,kir->ki", modal.mode_values(x), g_modal)
+        error = np.maximum(error, np.abs(approx - exact).max(axis=0))
+        scale = np.maximum(scale, np.abs(exact).max(axis=0))
+    return float((error / scale).max())

@@ -19,6 +19,7 @@ import pytest
 
 import oed
 from oed.cli import main
+from support import given_actuators_case, modal_g_error
 
 ROOT = Path(__file__).resolve().parent.parent
 TABLE1 = ROOT / "cases" / "table1"
@@ -105,9 +106,16 @@ def test_oed_run_one_cell_end_to_end(tmp_path, capsys):
     assert out["trajectories"]["sensors"] == {}
     assert out["projected_gradient_norm"] is not None
     assert out["projected_gradient_norm"] <= 1e-3 * out["info"]["reduced_space"]["gradient_norm"]
-    assert out["criteria_hifi"]["D"] == pytest.approx(out["criteria_nlp"]["D"], abs=1e-9)  # polished at hifi
-    model_error = out["info"]["reduced_model"]
-    assert 0 < model_error["nlp_g_error"] < 0.5 and 0 < model_error["fim_error"] < 0.5  # measured, reported
+    # the design's paths as given paths of a case, through `oed evaluate` (the model's own solve and eq. 8,
+    # no planner): the same Psi_D as the run's high-fidelity value
+    given = given_actuators_case(path, out["trajectories"], tmp_path / "given.toml")
+    assert main(["evaluate", str(given), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["criteria"]["D"] == pytest.approx(out["criteria_hifi"]["D"], rel=1e-9)
+    # the reported truncation error of the 12-mode model, measured again here along the final paths (the report's
+    # are the NLP's paths before the polish): the same size, and more modes make it smaller
+    reported = out["info"]["reduced_model"]["modal_g_error"]
+    measured = {modes: modal_g_error(given, modes) for modes in (12, 48)}
+    assert 0.5 < measured[12] / reported < 2 and measured[48] < measured[12] / 5, (reported, measured)
     assert out["info"]["spread"]["distinct_optima"] >= 1
     assert (tmp_path / "out" / "design.png").stat().st_size > 1000
 
@@ -168,15 +176,21 @@ def test_bad_actuator_input_exits_2_naming_the_field_before_any_solve(what, tmp_
 @pytest.mark.slow
 @pytest.mark.parametrize("setup", [1, 2])
 def test_full_cell_single_sensor_stacks_the_actuators(setup, tmp_path, capsys):
-    """With one static sensor, two actuators on one path give M = 4 M_1 exactly (the field is linear in the
-    source), so Psi_D(2 stacked) = Psi_D(1) - 3 log 4: the two-actuator optimum is at least that good."""
+    """Two actuators on one path give M = 4 M_1 exactly (the field is linear in the source), so
+    Psi_D(2 stacked) = Psi_D(1) - 3 log 4: checked by `oed evaluate` on the one-actuator design's path.
+    (The two-actuator optimum is at least that good by construction: its last start is that stacked design.)"""
     one = main(["run", str(TABLE1 / f"case{setup}_1act.toml"), "-o", str(tmp_path / "one"), "--json", "-q"])
-    psi_1 = json.loads(capsys.readouterr().out)["criteria_hifi"]["D"]
+    first = json.loads(capsys.readouterr().out)
     two = main(["run", str(TABLE1 / f"case{setup}_2act.toml"), "-o", str(tmp_path / "two"), "--json", "-q"])
     out = json.loads(capsys.readouterr().out)
     assert one == two == 0
-    assert out["criteria_hifi"]["D"] <= psi_1 - 3 * math.log(4) + 1e-3
     assert out["projected_gradient_norm"] <= 1e-3 * out["info"]["reduced_space"]["gradient_norm"]
+    (a1_path,) = first["trajectories"]["actuators"].values()
+    stacked = {"times": first["trajectories"]["times"], "actuators": {"a1": a1_path, "a2": a1_path}}
+    given = given_actuators_case(TABLE1 / f"case{setup}_2act.toml", stacked, tmp_path / "stacked.toml")
+    assert main(["evaluate", str(given), "--json"]) == 0
+    psi_stacked = json.loads(capsys.readouterr().out)["criteria"]["D"]
+    assert psi_stacked == pytest.approx(first["criteria_hifi"]["D"] - 3 * math.log(4), abs=1e-9)
 
 
 def test_max_separation_known_values():

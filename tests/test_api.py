@@ -30,6 +30,26 @@ def _blocked(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", BLOCKED, *args], capture_output=True, text=True, cwd=ROOT, timeout=120)
 
 
+def _fd_psi_d(case_path, step: float = 1e-5) -> float:
+    """-log det M with g = dy/dtheta by central differences of the PDE solution y at the sensors."""
+    case = oed.load_case(case_path)
+    times = np.asarray(case.solve().times)
+    theta = np.asarray(case.theta, dtype=float)
+    columns = []
+    for i in range(theta.size):
+        h = step * max(1.0, abs(theta[i]))
+        ys = []
+        for sign in (1.0, -1.0):
+            shifted = theta.copy()
+            shifted[i] += sign * h
+            solution = case.model.solve(shifted, case.horizon, case.actuators)
+            ys.append(np.array([solution.evaluate(s.path.position(times), times).y / s.sigma for s in case.sensors]))
+        columns.append((ys[0] - ys[1]) / (2 * h))
+    g = np.stack(columns, axis=-1)  # (sensors, times, parameters)
+    fim = np.trapezoid(np.einsum("sti,stj->tij", g, g), times, axis=0)
+    return -np.linalg.slogdet(fim)[1]
+
+
 def test_plugins_and_evaluate_work_without_pyomo_cvxpy_and_casadi():
     listing = _blocked("plugins")
     assert listing.returncode == 0, listing.stderr
@@ -37,7 +57,9 @@ def test_plugins_and_evaluate_work_without_pyomo_cvxpy_and_casadi():
     evaluate = _blocked("evaluate", "cases/fig2a.toml", "--json")
     assert evaluate.returncode == 0, evaluate.stderr
     out = json.loads(evaluate.stdout.splitlines()[0])
-    assert out["criteria"]["D"] == pytest.approx(10.4951, abs=1e-4)  # Fig. 2a's starts, as `oed evaluate` prints
+    # Independent truth: the FIM of Fig. 2a's starts from central finite differences of y (no sensitivity
+    # equations), eq. 8 by the trapezoidal rule on the solution's nodes; agrees to 1e-8 (FD error O(h^2))
+    assert out["criteria"]["D"] == pytest.approx(_fd_psi_d(ROOT / "cases" / "fig2a.toml"), abs=1e-6)
     assert evaluate.stdout.splitlines()[-1] == "HEAVY []"
 
 

@@ -244,5 +244,5 @@ def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
         if command == "plot" and code != 0:
             assert not (work / "plot.png").exists(), where
         _no_partial_files(work, where)
-    # the generator reaches every outcome: valid cases, solver failures and many kinds of bad input
-    assert seen[2] > CASES / 2 and seen[0] >= 10, seen
+    # the generator reaches valid cases and many kinds of bad input; none ends in a solver failure (exit 1)
+    assert seen[2] > CASES / 2 and seen[0] >= 10 and seen[1] == 0, seen

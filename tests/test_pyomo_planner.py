@@ -5,7 +5,6 @@ degree 16) so each solve takes a few seconds; the published cases run with the
 defaults in the slow reproduction tests.
 """
 
-import shutil
 
 import numpy as np
 import pytest
@@ -79,9 +78,19 @@ def test_nlp_criterion_matches_the_high_fidelity_recheck(d_design):
     np.testing.assert_allclose(d_design.fim_nlp, d_design.fim_hifi, rtol=2e-2)
 
 
-def test_hifi_recheck_is_the_evaluate_path(solution, d_design):
-    sensors = [Sensor(Path(d_design.times, d_design.positions[j])) for j in range(3)]
-    assert criteria_values(fisher_information(solution, sensors)) == d_design.criteria_hifi
+def test_hifi_recheck_is_eq_8_along_the_planned_paths(solution, d_design):
+    # eq. 8 written out here: the planned positions interpolated linearly to the PDE's time nodes, g there
+    # from the PDE solution, the trapezoidal rule in time, then Psi_D = -log det M and Psi_A = tr M^-1
+    t = np.asarray(solution.times)
+    fim = np.zeros((3, 3))
+    for path in d_design.positions:
+        x = np.column_stack([np.interp(t, d_design.times, path[:, k]) for k in range(2)])
+        g = solution.evaluate(x, t).g
+        rate = g[:, :, None] * g[:, None, :]
+        fim += ((rate[1:] + rate[:-1]) / 2 * np.diff(t)[:, None, None]).sum(axis=0)
+    np.testing.assert_allclose(d_design.fim_hifi, fim, rtol=1e-10)
+    assert d_design.criteria_hifi["D"] == pytest.approx(-np.linalg.slogdet(fim)[1], rel=1e-10)
+    assert d_design.criteria_hifi["A"] == pytest.approx(np.trace(np.linalg.inv(fim)), rel=1e-10)
 
 
 @pytest.mark.parametrize("criterion", ["A", "E", "turing"])
@@ -277,20 +286,33 @@ def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solutio
     assert info.value.field == "design.min_distance" and "at most 1.035 apart" in info.value.message
 
 
-@pytest.mark.skipif(shutil.which("ipopt") is not None, reason="an ipopt executable is on the PATH")
-def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys):
-    optimizer = PyomoDaePlanner(REGISTRY, solver="ipopt")  # a valid choice, just not runnable here
-    assert "PATH" in optimizer.unavailable_reason()
+def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys, monkeypatch):
+    # a machine whose CasADi has no Ipopt: the solver says so, and `oed run` refuses before any work
+    import oed_pyomo.nlsolve
 
-    path = tmp_path / "ipopt.toml"
+    monkeypatch.setattr(oed_pyomo.nlsolve.CasadiIpopt, "unavailable_reason",
+                        staticmethod(lambda: "this CasADi was built without Ipopt"), raising=False)
+    optimizer = PyomoDaePlanner(REGISTRY)
+    assert optimizer.unavailable_reason() == "'casadi-ipopt' cannot run here: this CasADi was built without Ipopt"
+
+    path = tmp_path / "case.toml"
     path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
-                    '[design.transcription]\nsolver = "ipopt"\n')
+                    '[design.transcription]\nsolver = "casadi-ipopt"\n')
     assert main(["evaluate", str(path)]) == 0  # evaluate does not need the solver
     capsys.readouterr()
     assert main(["run", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("oed: error: design.transcription.solver: 'ipopt' cannot run here")
+    assert len(err) == 1 and err[0].startswith("oed: error: design.transcription.solver: 'casadi-ipopt' cannot run")
     assert not (tmp_path / "out").exists()  # refused before the PDE solve and any output
+
+
+def test_an_unknown_solver_names_the_installed_ones(tmp_path, capsys):
+    path = tmp_path / "case.toml"
+    path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
+                    '[design.transcription]\nsolver = "ipopt"\n')
+    assert main(["run", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("oed: error: design.transcription.solver:") and "casadi-ipopt" in err and "\n" not in err
 
 
 # -- the lifecycle: built once, re-planned over the rest of the window ----------------

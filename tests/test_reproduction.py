@@ -68,8 +68,8 @@ def test_fig2b_free_starts_and_the_shared_trajectory(fig2a, fig2b):
     sharing = [r for r in fig2b["starts"] if r["optimal"] and r["shared_trajectories"]]
     assert sharing, "no optimal start has two sensors on one trajectory"
     assert all(r["criterion_hifi"] >= fig2b["criteria_hifi"]["D"] - 1e-9 for r in fig2b["starts"] if r["optimal"])
-    if fig2b["shared_trajectories"]:
-        return  # the best design is the paper's
+    # the README's claim: the best of the 8 starts has three distinct paths (3.535), the paper's shared one is not
+    assert not fig2b["shared_trajectories"], "the best design shares a trajectory: the README's Fig. 2b rows are stale"
     # the best and the best sharing design, re-evaluated on a grid 3x finer in space and time
     from support import criteria_values
     from oed.fim import fisher_information
