@@ -12,7 +12,6 @@ import tempfile
 import numpy as np
 import pytest
 
-from oed.errors import SolverError
 
 pyo = pytest.importorskip("pyomo.environ")
 ca = pytest.importorskip("casadi")
@@ -380,34 +379,11 @@ def test_no_active_objective_raises():
 
 def test_dispatch_and_available():
     avail = nlsolve.available_solvers()
-    assert set(avail) == {"casadi-ipopt", "ipopt"} and avail["casadi-ipopt"]
+    assert avail == {"casadi-ipopt": True}
     m, a = kkt_quadratic()
     assert nlsolve.solve(m, "casadi-ipopt", options=TIGHT).optimal
     with pytest.raises(ValueError, match="casadi-ipopt"):
         nlsolve.solve(m, solver="snopt")
-
-
-def test_pyomo_status_mapping():
-    f = nlsolve._status_from_pyomo
-    assert f("Ipopt 3.14.16: Optimal Solution Found", None) == "Solve_Succeeded"
-    assert f("Ipopt 3.14.16: Solved To Acceptable Level.", None) == "Solved_To_Acceptable_Level"
-    assert f("Ipopt 3.14.16: Converged to a locally infeasible point. Problem may be infeasible.",
-             None) == "Infeasible_Problem_Detected"
-    assert f("Ipopt 3.14.16: Maximum Number of Iterations Exceeded.", None) == "Maximum_Iterations_Exceeded"
-    assert f(None, pyo.TerminationCondition.maxIterations) == "Maximum_Iterations_Exceeded"
-    assert nlsolve._iterations_from_log("Number of Iterations....: 14\n") == 14
-    assert nlsolve._iterations_from_log("") == -1
-
-
-@pytest.mark.skipif(not nlsolve.available_solvers()["ipopt"], reason="no ipopt executable")
-def test_ipopt_executable_agrees():
-    m, a = kkt_quadratic()
-    r = nlsolve.solve(m, "ipopt", options=TIGHT)
-    x, f = kkt_truth(a)
-    assert r.optimal and r.solver == "ipopt"
-    assert r.objective == pytest.approx(f, abs=1e-8)
-    for i in m.I:
-        assert m.x[i].value == pytest.approx(x[i], abs=1e-7)
 
 
 def test_all_fixed_and_trivially_infeasible():
@@ -420,14 +396,6 @@ def test_all_fixed_and_trivially_infeasible():
     m.bad = pyo.Constraint(expr=m.x >= 3)  # only fixed variables, violated
     r = solve(m)
     assert r.status == "Infeasible_Problem_Detected" and not r.optimal
-
-
-@pytest.mark.skipif(nlsolve.available_solvers()["ipopt"], reason="ipopt executable present")
-def test_ipopt_executable_missing_raises():
-    m, _ = kkt_quadratic()
-    with pytest.raises(SolverError, match="no ipopt executable"):
-        nlsolve.solve(m, "ipopt")
-    assert "PATH" in nlsolve.IpoptExecutable.unavailable_reason()
 
 
 # --- parameters: one build, many parameter values ------------------------------
@@ -742,16 +710,3 @@ def test_bad_parameters_and_values_are_named():
         solver.solve(warm={"lam_x": [0, 0, 0], "lam_g": [0]})
     with pytest.raises(InputError, match="warm: needs lam_x and lam_g"):
         solver.solve(warm=[r.warm.lam_x])
-    with pytest.raises(InputError, match="warm: the ipopt executable route takes no multipliers"):
-        nlsolve.IpoptExecutable(m, parameters=[m.c]).solve(warm=r.warm)
-
-
-@pytest.mark.skipif(not nlsolve.available_solvers()["ipopt"], reason="no ipopt executable")
-def test_ipopt_executable_with_parameters():
-    m = projection_model()
-    solver = nlsolve.IpoptExecutable(m, parameters=[m.p, m.c, m.a], options=TIGHT)
-    for p1, p2, c, a in PROJECTION_CASES:
-        r = solver.solve([p1, p2, c, a])
-        (x1, x2), f = projection_truth(p1, p2, c, a)
-        assert r.optimal and r.objective == pytest.approx(f, abs=1e-8)
-        assert m.x[1].value == pytest.approx(x1, abs=1e-7)

@@ -18,5 +18,4 @@ def oed_planners():
 
 @hookimpl
 def oed_solvers():
-    return {"casadi-ipopt": lazy("oed_pyomo.nlsolve:CasadiIpopt", "Ipopt bundled with CasADi, via Pyomo's NL writer"),
-            "ipopt": lazy("oed_pyomo.nlsolve:IpoptExecutable", "an ipopt executable on the PATH, via Pyomo")}
+    return {"casadi-ipopt": lazy("oed_pyomo.nlsolve:CasadiIpopt", "Ipopt bundled with CasADi, via Pyomo's NL writer")}

@@ -47,16 +47,12 @@ are frozen in the NL file.  ``result.warm`` carries Ipopt's multipliers;
 ``solve(warm=result.warm)`` passes them back with ``warm_start_init_point``
 (a second Ipopt function, built at the first warm solve from the first one's
 derivative functions, so its build costs a fraction of the first).
-
-The fallback ``solver='ipopt'`` uses a real Ipopt executable via Pyomo when
-one is on the PATH.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import re
 import tempfile
 import time
 import warnings
@@ -69,14 +65,13 @@ import pyomo.environ as pyo
 from pyomo.common.errors import InfeasibleConstraintException
 from pyomo.repn.plugins.nl_writer import NLWriter
 
-from oed.errors import InputError, SolverError
+from oed.errors import InputError
 
 __all__ = [
     'SolveResult',
     'WarmStart',
     'CasadiIpopt',
     'solve_casadi_ipopt',
-    'solve_ipopt_executable',
     'available_solvers',
     'solve',
 ]
@@ -216,12 +211,11 @@ class _Parameters:
     def __len__(self):
         return len(self.vars)
 
-    def values(self, given=None, *, store_bounds=False):
+    def values(self, given=None):
         """Values in the order given: the model's, overridden by `given` (a mapping VarData -> value, or all values).
 
         Values passed in are stored in the model as value = lb = ub, so that it
-        stays a plain description of the problem solved (with `store_bounds`,
-        the model's own values are written to the bounds too).
+        stays a plain description of the problem solved.
         """
         if given is None:
             vals, changed = np.array([v.value for v in self.vars], dtype=float), ()  # None -> nan
@@ -252,7 +246,7 @@ class _Parameters:
             v = self.vars[bad[0]]
             where = 'parameter_values' if bad[0] in changed else 'parameters'
             raise InputError(where, f"'{v.name}' needs a finite value, got {v.value if where == 'parameters' else vals[bad[0]]}")
-        for i in (range(len(self)) if store_bounds else changed):
+        for i in changed:
             v, x = self.vars[i], float(vals[i])
             v.set_value(x, skip_validation=True)
             v.setlb(x)
@@ -533,132 +527,22 @@ def solve_casadi_ipopt(model, *, options=None, tee=False, writer_config=None):
     return CasadiIpopt(model, options=options, tee=tee, writer_config=writer_config).solve()
 
 
-class IpoptExecutable:
-    """The same interface over an ipopt executable (each solve writes the model anew).
-
-    Parameters are stored in the model as value = lb = ub before each solve,
-    so the executable sees them as fixed columns; it takes no multipliers.
-    """
-
-    def __init__(self, model, *, parameters=(), options=None, tee=False):
-        self.model, self.options, self.tee = model, options, tee
-        self._params = _Parameters(parameters, model)
-        self.parameters = self._params.vars
-
-    @staticmethod
-    def unavailable_reason() -> str | None:
-        """Why this solver cannot run here (None when it can)."""
-        if pyo.SolverFactory('ipopt').available(exception_flag=False):
-            return None
-        return "no ipopt executable found on the PATH (the default casadi-ipopt needs none)"
-
-    def solve(self, parameter_values=None, warm=None) -> SolveResult:
-        if warm is not None:
-            raise InputError('warm', "the ipopt executable route takes no multipliers (solver 'casadi-ipopt' does)")
-        t0 = time.perf_counter()
-        self._params.values(parameter_values, store_bounds=True)
-        update = time.perf_counter() - t0
-        result = solve_ipopt_executable(self.model, options=self.options, tee=self.tee)
-        result.timings['parameter_update'] = update
-        result.n_parameters = len(self._params)
-        return result
-
-
-# Ipopt's AMPL messages (sol file) -> ApplicationReturnStatus names.
-_MESSAGE_STATUS = [
-    ('optimal solution found', 'Solve_Succeeded'),
-    ('acceptable level', 'Solved_To_Acceptable_Level'),
-    ('infeasible', 'Infeasible_Problem_Detected'),
-    ('maximum number of iterations', 'Maximum_Iterations_Exceeded'),
-    ('cpu time', 'Maximum_CpuTime_Exceeded'),
-    ('wallclock', 'Maximum_WallTime_Exceeded'),
-    ('too small', 'Search_Direction_Becomes_Too_Small'),
-    ('diverging', 'Diverging_Iterates'),
-    ('requested by user', 'User_Requested_Stop'),
-    ('feasible point for square problem', 'Feasible_Point_Found'),
-    ('restoration phase failed', 'Restoration_Failed'),
-    ('error in step computation', 'Error_In_Step_Computation'),
-    ('invalid number', 'Invalid_Number_Detected'),
-    ('degrees of freedom', 'Not_Enough_Degrees_Of_Freedom'),
-]
-_TC_STATUS = {
-    'optimal': 'Solve_Succeeded',
-    'locallyOptimal': 'Solve_Succeeded',
-    'maxIterations': 'Maximum_Iterations_Exceeded',
-    'maxTimeLimit': 'Maximum_CpuTime_Exceeded',
-    'infeasible': 'Infeasible_Problem_Detected',
-    'locallyInfeasible': 'Infeasible_Problem_Detected',
-    'unbounded': 'Diverging_Iterates',
-    'userInterrupt': 'User_Requested_Stop',
-}
-
-
-def _status_from_pyomo(message, termination_condition):
-    msg = (message or '').lower()
-    for key, status in _MESSAGE_STATUS:
-        if key in msg:
-            return status
-    tc = str(getattr(termination_condition, 'name', termination_condition))
-    return _TC_STATUS.get(tc, tc)
-
-
-def _iterations_from_log(log):
-    m = re.search(r'Number of Iterations\.*:\s*(\d+)', log or '')
-    return int(m.group(1)) if m else -1
-
-
-def solve_ipopt_executable(model, *, options=None, tee=False):
-    """Solve with an Ipopt executable through ``SolverFactory('ipopt')``."""
-    obj = _single_active_objective(model)
-    _check_dae_discretized(model)
-    opt = pyo.SolverFactory('ipopt')
-    if not opt.available(exception_flag=False):
-        raise SolverError("no ipopt executable found on the PATH")
-    opt.options.update(options or {})
-    t0 = time.perf_counter()
-    results = opt.solve(model, tee=tee, load_solutions=False)
-    elapsed = time.perf_counter() - t0
-    if len(results.solution) > 0:
-        # load_from() would warn or raise for non-optimal results.
-        sol_status = results.solver.status
-        results.solver.status = pyo.SolverStatus.ok
-        model.solutions.load_from(results)
-        results.solver.status = sol_status
-    status = _status_from_pyomo(results.solver.message,
-                                results.solver.termination_condition)
-    return SolveResult(
-        solver='ipopt',
-        status=status,
-        optimal=status == 'Solve_Succeeded',
-        iterations=_iterations_from_log(getattr(opt, '_log', '')),
-        objective=_objective_value(obj, math.nan),
-        n_variables=int(results.problem.number_of_variables or 0),
-        n_constraints=int(results.problem.number_of_constraints or 0),
-        # The executable route does writing and solving in one call.
-        timings={'nl_write': 0.0, 'casadi_build': 0.0, 'ipopt': elapsed},
-    )
-
-
 def available_solvers():
-    """Which backends can run here: {'casadi-ipopt': bool, 'ipopt': bool}."""
+    """Which backends can run here: {'casadi-ipopt': bool}."""
     try:
         import casadi
 
         has_casadi = casadi.has_nlpsol('ipopt')
     except ImportError:
         has_casadi = False
-    try:
-        has_exe = bool(pyo.SolverFactory('ipopt').available(exception_flag=False))
-    except Exception:
-        has_exe = False
-    return {'casadi-ipopt': bool(has_casadi), 'ipopt': has_exe}
+    return {'casadi-ipopt': bool(has_casadi)}
 
 
-_SOLVERS = {'casadi-ipopt': solve_casadi_ipopt, 'ipopt': solve_ipopt_executable}
+_SOLVERS = {'casadi-ipopt': solve_casadi_ipopt}
 
 
 def solve(model, solver='casadi-ipopt', **kw):
-    """Dispatch to a backend by name: 'casadi-ipopt' (default) or 'ipopt'."""
+    """Dispatch to a backend by name: 'casadi-ipopt' (the default and only one)."""
     try:
         fn = _SOLVERS[solver]
     except KeyError:
