@@ -22,7 +22,8 @@ import numpy as np
 from oed.errors import InputError
 from oed.geometry import Box, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "LinearConstraints", "MemoryEstimate", "Parameter",
+           "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,22 @@ class MemoryEstimate:
     bytes: int
     options: dict
     formula: str = ""
+
+
+@dataclass(frozen=True)
+class LinearConstraints:
+    """A set of parameters stated as linear inequalities: matrix @ theta >= lower, one row per constraint.
+
+    `labels` says what each row means (shown when a constraint is active at an estimate).
+    """
+
+    matrix: np.ndarray  # (q, m)
+    lower: np.ndarray  # (q,)
+    labels: tuple[str, ...]
+
+    def slack(self, theta: np.ndarray) -> np.ndarray:
+        """matrix @ theta - lower: >= 0 inside the set."""
+        return self.matrix @ np.asarray(theta, dtype=float) - self.lower
 
 
 @dataclass(frozen=True)
@@ -158,6 +175,15 @@ class PDEModel(ABC):
         evaluates the PDE outside its admissible set. Default: `check_theta`.
         """
         self.check_theta(theta, field_name)
+
+    def admissible_constraints(self) -> LinearConstraints | None:
+        """The admissible set as linear inequalities in theta, or None if the model cannot state it so.
+
+        Every theta that satisfies them must pass `check_admissible` (a model keeps a margin from where
+        the PDE stops being well posed), so that an estimator can solve its constrained least-squares
+        problem as such. Default None: estimators learn the set only point by point from `check_admissible`.
+        """
+        return None
 
     def actuator(self, path: Path, name: str, options: dict[str, Any], where: str) -> Actuator:
         """A typed actuator input from a case file's [[actuators]] entry (its keys other than the path).

@@ -213,38 +213,66 @@ def test_bias_against_finer_truth_is_second_order_grid_error():
 
 # -- the admissible set: kappa > 0 ---------------------------------------------------------------------
 
-def test_a_step_across_kappa_zero_is_rejected_without_a_solve():
-    """kappa_min(theta_true) = 0.005: the first Gauss-Newton step from theta0 lands at kappa(0, 0) < 0."""
+def kkt_multipliers(estimate, data, model):
+    """Lagrange multipliers mu of the active constraints at a constrained least-squares estimate, by its
+    first-order condition J^T r = G_A^T mu (r = (z - y) / sigma, J = dr/dtheta), and by how much the condition
+    misses, in the metric of (J^T J)^-1 (the length of the Gauss-Newton step the miss would bring, in
+    standard errors): a minimum of ||r||^2 over G theta >= b has that ~0 and mu >= 0."""
+    jac = -estimate.solution.evaluate(data.positions, data.times).g / data.sigma[:, None]
+    residual = (data.values - estimate.solution.evaluate(data.positions, data.times).y) / data.sigma
+    constraints = model.admissible_constraints()
+    active = np.abs(constraints.slack(estimate.theta_hat)) < 1e-9
+    gradient = jac.T @ residual
+    mu, *_ = np.linalg.lstsq(constraints.matrix[active].T, gradient, rcond=None)
+    miss = constraints.matrix[active].T @ mu - gradient
+    return mu, float(np.sqrt(miss @ np.linalg.solve(jac.T @ jac, miss)))
+
+
+def test_the_admissible_set_is_declared_as_the_corners_of_kappa():
+    constraints = Diffusion2D(**GRID).admissible_constraints()
+    rng = np.random.default_rng(3)
+    for theta in rng.uniform(-1, 1, (200, 3)):
+        assert np.isclose(constraints.slack(theta).min() + constraints.lower[0], kappa_min(theta))
+
+
+def test_a_step_across_kappa_zero_is_cut_at_the_boundary_without_a_solve_outside():
+    """kappa_min(theta_true) = 0.005: the first Gauss-Newton step from theta0 lands at kappa(0, 0) < 0; the
+    constrained step stops at kappa(0, 0) = 1e-6 instead, and the fit goes on from there to the truth."""
     theta_true = (0.005, 0.5, 0.7)
     model = SpyDiffusion(**GRID)
     estimate = LeastSquaresEstimator(model, (0.05, 0.6, 0.8)).setup().make_step(measure(theta_true))
-    assert estimate.rejected >= 1  # measured 1
-    assert all(kappa_min(t) > 0 for t in model.solved), min(kappa_min(t) for t in model.solved)
+    assert estimate.rejected == 0
+    assert all(kappa_min(t) >= 1e-6 * (1 - 1e-9) for t in model.solved), min(kappa_min(t) for t in model.solved)
     assert estimate.success and np.abs(estimate.theta_hat - theta_true).max() < 1e-8
 
 
-def test_data_that_pull_out_of_the_admissible_set_fail_loudly_without_inadmissible_solves():
-    """Data twice the model's: the least-squares fit wants kappa -> 0 (less diffusion, higher field)."""
+def test_data_that_pull_out_of_the_admissible_set_end_at_a_constrained_minimum():
+    """Data twice the model's: the least-squares fit wants kappa -> 0 (less diffusion, higher field). It ends
+    on the boundary kappa(0, 0) = 1e-6 at a point that satisfies the first-order (KKT) conditions, said so."""
     data = measure((0.1, 0.6, 0.8))
     doubled = Measurements(data.times, data.sensor, data.positions, 2 * data.values, data.sigma)
     model = SpyDiffusion(**GRID)
-    start = np.array([0.02, 0.6, 0.8])
-    estimate = LeastSquaresEstimator(model, start).setup().make_step(doubled)
+    estimate = LeastSquaresEstimator(model, np.array([0.02, 0.6, 0.8])).setup().make_step(doubled)
     assert all(kappa_min(t) > 0 for t in model.solved)
-    assert estimate.rejected >= 1 and not estimate.success
-    assert estimate.status in ("boundary", "max_evaluations", "not_stationary") and estimate.message
-    np.testing.assert_array_equal(estimate.theta_hat, start)  # kept
-    assert kappa_min(estimate.attempted) > 0
+    assert estimate.success and estimate.status.endswith("bound") and "kappa(0, 0) >= 1e-06" in estimate.message
+    assert abs(kappa_min(estimate.theta_hat) - 1e-6) < 1e-9
+    mu, mismatch = kkt_multipliers(estimate, doubled, model)
+    assert mismatch < 1e-2 and np.all(mu > 0), (mu, mismatch)  # in standard errors: measured 3.4e-3
 
 
-def test_a_fit_stalled_at_the_boundary_is_not_called_converged():
-    """theta_true = (0.002, 0.1, 0.1), from far away: the trust region creeps to kappa(0, 0) = 0 and stops
-    with xtol/ftol satisfied, but J^T r is not 0 there: reported as status 'boundary'."""
+def test_a_vertex_that_is_a_local_minimum_is_reported_with_its_bounds():
+    """theta_true = (0.002, 0.1, 0.1) from (0.05, 0.6, 0.8): the first Gauss-Newton step ends at the vertex
+    kappa = 1e-6 at all four corners (to 1e-8), a genuine local minimum of the constrained problem (||r||^2 rises
+    from it toward the truth: measured 1.552e8 at the vertex, 1.577e8 a tenth of the way). A local method
+    ends there; the fit says which bounds hold it and its reduced chi^2 (1e6) shows the misfit."""
     model = SpyDiffusion(**GRID)
-    estimate = LeastSquaresEstimator(model, (0.05, 0.6, 0.8)).setup().make_step(measure((0.002, 0.1, 0.1)))
-    assert not estimate.success and estimate.status == "boundary", estimate.summary()
-    assert "outside the admissible set" in estimate.message
-    assert all(kappa_min(t) > 0 for t in model.solved)
+    data = measure((0.002, 0.1, 0.1))
+    estimate = LeastSquaresEstimator(model, (0.05, 0.6, 0.8)).setup().make_step(data)
+    assert estimate.status.endswith("bound") and estimate.message.count(">= 1e-06") >= 2, estimate.summary()
+    assert np.all(Diffusion2D(**GRID).admissible_constraints().slack(estimate.theta_hat) < 1e-8)  # all four corners
+    assert estimate.reduced_chi2 > 1e5
+    mu, mismatch = kkt_multipliers(estimate, data, model)
+    assert mismatch < 1e-2 and np.all(mu >= 0), (mu, mismatch)
 
 
 # -- failures are reported, the previous estimate kept ------------------------------------------------------
@@ -353,3 +381,36 @@ def test_step_tolerance_stops_within_that_many_standard_errors_with_fewer_solves
         assert np.sqrt(gap @ np.linalg.solve(a.covariance, gap)) < 0.02  # in standard errors: measured 3e-6, 2e-3
         assert b.solves <= a.solves  # measured 4 and 5, then 1 and 3
     assert b.solves == 1 < a.solves  # the warm second step: one solve at the Gauss-Newton point
+
+
+# -- the first fit of the online experiment near the admissible set's boundary ----------------------------------
+
+STRAIGHT = [Path.waypoints([[0.1, y], [0.8, y]], 0.0, 1.0) for y in (0.1, 0.5, 0.9)]  # from Fig. 2a's starts
+
+
+@pytest.mark.parametrize("theta_true", [(0.02, 0.3, 0.2), (0.3, 0.2, 0.3), (0.05, 0.3, 1.2), (0.5, -0.2, 0.1)])
+def test_first_fits_near_the_boundary_reach_a_constrained_minimum(theta_true):
+    """sigma = 1e-2, the first segment (0, 0.1] of the online case (30 samples), from theta^0, seeds 0..2:
+    the unconstrained minimum often lies at kappa < 0 (kappa(0, 0) = 0.02 is 0.4 standard errors of theta1
+    from 0). Each fit must end at a minimum of the constrained problem: its status converged, the
+    first-order conditions at a tightly converged fit (J^T r = G_A^T mu, mu >= 0, to 1e-2 standard errors), and ||r||^2 inside the
+    99.9% range of chi^2 with 30 - 3 dof (data and model share the grid: no bias). The trust-region fit
+    this replaces failed on the boundary in 4 of these 12 (measured: seed 2 of the first truth and seed 1
+    of the others, with ||r||^2 of 412-14039 where this fit ends at 23-45)."""
+    sensors = [Sensor(p, 1e-2, f"s{j + 1}") for j, p in enumerate(STRAIGHT)]
+    low, high = stats.chi2.ppf([0.0005, 0.9995], 30 - 3)
+    for seed in range(3):
+        data = PDESimulator(Diffusion2D, theta_true, sample_every=0.01, seed=seed, grid=GRID).setup() \
+            .make_step(0.0, 0.1, sensors)
+        model = SpyDiffusion(**GRID)
+        quick = LeastSquaresEstimator(model, THETA0, step_tolerance=0.01).setup().make_step(data)
+        assert quick.success, (seed, quick.summary())
+        assert all(kappa_min(t) > 1e-6 - 1e-12 for t in model.solved)
+        tight = LeastSquaresEstimator(Diffusion2D(**GRID), THETA0).setup().make_step(data)
+        assert tight.success, (seed, tight.summary())
+        assert low < tight.residual_norm ** 2 < high, (seed, tight.residual_norm ** 2, low, high)
+        if tight.status.endswith("bound"):
+            mu, mismatch = kkt_multipliers(tight, data, model)
+            assert mismatch < 1e-2 and np.all(mu > 0), (seed, mu, mismatch)
+        else:
+            assert np.all(Diffusion2D(**GRID).admissible_constraints().slack(tight.theta_hat) > 0)

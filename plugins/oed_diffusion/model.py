@@ -13,7 +13,18 @@ exactly differentiated scheme (eq. 49 discretized the same way):
     (I - dt/2 A) y^{k+1}   = (I + dt/2 A) y^k   + dt/2 (F^k + F^{k+1}),
     (I - dt/2 A) g_i^{k+1} = (I + dt/2 A) g_i^k + dt/2 A_i (y^k + y^{k+1}),
 
-sharing the one LU factorization of I - dt/2 A with the state. The stepping
+sharing the one LU factorization of I - dt/2 A with the state.
+
+Crank-Nicolson damps the stiff modes only weakly (amplification -> -1), and the
+wave forcing is switched on at t = 0 where it does not vanish on the boundary
+(y = 0 there), so the first steps carry an error that decays slowly: about 1e-3
+in y at t <= 0.05 with 200 steps, against 2e-6 later (docs/online.md).
+`startup_steps = S` (Rannacher's start, default 0: plain Crank-Nicolson)
+replaces the first S steps by 2S backward-Euler steps of dt/2, which damp those
+modes; backward Euler with dt/2 has the very matrix I - dt/2 A, so they reuse
+the one LU. The sensitivities are the exact derivative of this scheme too:
+
+    (I - dt/2 A) y^{k+1/2} = y^k + dt/2 F^{k+1/2},   (I - dt/2 A) g_i^{k+1/2} = g_i^k + dt/2 A_i y^{k+1/2}. The stepping
 writes I + dt/2 A = 2 I - (I - dt/2 A), so a step is u^{k+1} = LU^-1(2 u^k + r) - u^k
 (no matrix-vector product with I + dt/2 A), and the sensitivities run one step
 behind the state: step k solves [y^{k+1}, g^k] as one 4-column right-hand side.
@@ -38,7 +49,8 @@ from dataclasses import dataclass
 from oed import spline
 from oed.errors import InputError, SolverError
 from oed.geometry import Box, Path
-from oed.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
+from oed.model import (Actuator, Discretization, FieldValues, LinearConstraints, MemoryEstimate, Parameter, PDEModel,
+                       Solution)
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
@@ -49,6 +61,9 @@ BASES: dict[str, tuple[Basis, tuple[float, ...]]] = {
 }
 FORCINGS = ("wave", "none")
 THETA_BOUND = 1e6
+# The admissible set an estimator is given (`Diffusion2D.admissible_constraints`): kappa >= KAPPA_MIN, a margin
+# inside the well-posed kappa > 0 that `check_admissible` demands, so that a point on the set's boundary solves.
+KAPPA_MIN = 1e-6
 # The grid that puts every FIM entry of the paper's cases within 0.5% of the
 # converged value (docs/convergence.md).
 DEFAULT_NX = 60
@@ -116,12 +131,15 @@ class Diffusion2D(PDEModel):
         actuator_amplitude: float = 1000.0,
         actuator_width: float = 50.0,
         richardson: bool = False,
+        startup_steps: int = 0,
     ):
         if isinstance(basis, str):
             if basis not in BASES:
                 raise InputError("model.basis", f"must be one of {', '.join(BASES)} (or callables in Python), got '{basis}'")
+            self._basis_name = basis
             basis, default_nominal = BASES[basis]
         else:
+            self._basis_name = None
             default_nominal = (1.0,) + (0.0,) * (len(basis) - 1)
         self.basis = tuple(basis)
         nominal = tuple(default_nominal if nominal is None else nominal)
@@ -148,6 +166,12 @@ class Diffusion2D(PDEModel):
             raise InputError("model.richardson", f"needs a grid that halves: nx + 1 and nt even, nx >= 9 (e.g. "
                              f"nx = 61, nt = 122), got nx = {self.nx}, nt = {self.nt}")
         self.richardson = richardson  # solve twice (h and 2h) and extrapolate: oed_diffusion.richardson
+        limit = self.nt // 2 if richardson else self.nt  # the coarse grid of the extrapolation starts the same way
+        if isinstance(startup_steps, bool) or not isinstance(startup_steps, (int, np.integer)) \
+                or not 0 <= startup_steps <= limit:
+            raise InputError("model.startup_steps", f"must be an integer in [0, {limit}] (Crank-Nicolson steps "
+                             f"started by two backward-Euler half steps each), got {startup_steps!r}")
+        self.startup_steps = int(startup_steps)
         self.wave = (float(wave_amplitude), float(wave_width))
         self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
@@ -224,11 +248,28 @@ class Diffusion2D(PDEModel):
     def kappa(self, theta: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
         return sum(t * phi(x1, x2) for t, phi in zip(theta, self.basis))
 
+    def _check_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where kappa is checked: the nodes and face midpoints of the full grid (x1, x2 as 2-D arrays)."""
+        fine = np.linspace(0.0, 1.0, 2 * self.nx + 3)
+        return np.meshgrid(fine, fine, indexing="ij")
+
+    def admissible_constraints(self) -> LinearConstraints:
+        """kappa(x) = sum_i theta_i phi_i(x) >= KAPPA_MIN, linear in theta: at the domain's four corners for the
+        named bases (a linear or constant kappa has its minimum there), at every point `check_admissible`
+        checks for a basis of callables."""
+        if self._basis_name is not None:
+            points = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+        else:
+            x1, x2 = self._check_points()
+            points = np.column_stack([x1.ravel(), x2.ravel()])
+        matrix = np.column_stack([phi(points[:, 0], points[:, 1]) for phi in self.basis]).astype(float)
+        labels = tuple(f"kappa({a:.3g}, {b:.3g}) >= {KAPPA_MIN:g}" for a, b in points)
+        return LinearConstraints(matrix, np.full(len(points), KAPPA_MIN), labels)
+
     def _check_kappa(self, theta: np.ndarray, field_name: str = "model.theta") -> None:
         # Nodes and face midpoints of the full grid; for a linear kappa this
         # includes the corners, where its minimum lies, so the check is exact.
-        fine = np.linspace(0.0, 1.0, 2 * self.nx + 3)
-        x1, x2 = np.meshgrid(fine, fine, indexing="ij")
+        x1, x2 = self._check_points()
         k = self.kappa(theta, x1, x2)
         i = int(np.argmin(k))
         if not np.all(np.isfinite(k)):
@@ -306,7 +347,8 @@ class Diffusion2D(PDEModel):
         stack, stack_t, symmetric = self._stacked_operators()
         # I - dt/2 A is symmetric with the A_i (-D^T diag(phi) D), and then its LU solves the adjoint's
         # transposed systems as they are: SuperLU's transposed solve handles one column at a time
-        stepping = Stepping(matrix, lu, "N" if symmetric else "T", stack, stack_t, dt, self.nodes[1:-1])
+        stepping = Stepping(matrix, lu, "N" if symmetric else "T", stack, stack_t, dt, self.nodes[1:-1],
+                            min(self.startup_steps, nt - 1))
         x1, x2 = np.meshgrid(self.nodes[1:-1], self.nodes[1:-1], indexing="ij")
         x1, x2 = x1.ravel(), x2.ravel()
         times = np.linspace(0.0, horizon, nt + 1)
@@ -323,11 +365,25 @@ class Diffusion2D(PDEModel):
         def store(k, field, values):
             grid[k, :, :, field] = values.reshape(n, n)
 
-        f_old = self._source(0.0, actuators, x1, x2)
-        f_new = self._source(times[1], actuators, x1, x2)
-        y = lu.solve(half * (f_old + f_new))  # y^1 (y^0 = 0)
-        store(1, 0, y)
-        for k in range(1, nt):  # solve [y^{k+1}, g^k] at once
+        startup = min(self.startup_steps, nt - 1)  # the last step is Crank-Nicolson's: it closes the lag below
+        y = np.zeros(n * n)  # y^k
+        for k in range(startup):  # Rannacher's start: two backward-Euler steps of dt/2 per step
+            for t_new in (times[k] + half, times[k + 1]):
+                y = lu.solve(y + half * self._source(t_new, actuators, x1, x2))
+                g_old = lu.solve(np.asfortranarray(g_old + half * stepping.apply_operators(y)))
+            y_old = y
+            store(k + 1, 0, y)
+            for i in range(m):
+                store(k + 1, 1 + i, g_old[:, i])
+        # g_old = g^startup, y_old = y = y^startup: one Crank-Nicolson step of the state alone, then the lagged loop
+        f_old = self._source(times[startup], actuators, x1, x2)
+        f_new = self._source(times[startup + 1], actuators, x1, x2)
+        if startup == 0:
+            y = lu.solve(half * (f_old + f_new))  # y^1 (y^0 = 0)
+        else:
+            y = lu.solve(2 * y + half * (f_old + f_new)) - y
+        store(startup + 1, 0, y)
+        for k in range(startup + 1, nt):  # solve [y^{k+1}, g^k] at once
             f_old, f_new = f_new, self._source(times[k + 1], actuators, x1, x2)
             np.multiply(y, 2, out=rhs[:, 0])
             rhs[:, 0] += half * (f_old + f_new)
@@ -351,7 +407,9 @@ class Diffusion2D(PDEModel):
             grid={"nx": n, "nt": nt, "h": round(self.h, 6), "dt": round(dt, 6)},
             order_space=2,
             order_time=2,
-            notes="sensitivities: exact derivative of the discrete scheme",
+            notes="sensitivities: exact derivative of the discrete scheme"
+                  + (f"; Rannacher start: the first {startup} steps as {2 * startup} backward-Euler half steps"
+                     if startup else ""),
         )
         return DiffusionSolution(times, np.moveaxis(fields, 3, 1), theta, self.parameter_names, discretization,
                                  actuators, stepping)
@@ -364,7 +422,7 @@ class Stepping:
     """
 
     def __init__(self, matrix: sp.csc_matrix, lu, transposed: str, operators: sp.csr_matrix,
-                 operators_t: sp.csr_matrix, dt: float, nodes: np.ndarray):
+                 operators_t: sp.csr_matrix, dt: float, nodes: np.ndarray, startup: int = 0):
         self.matrix = matrix  # M
         self._lu = lu  # scipy.sparse.linalg.SuperLU of M
         self.transposed = transposed  # the `trans` that solves M^T x = b with it: "N" when M is symmetric
@@ -372,6 +430,7 @@ class Stepping:
         self.operators_t = operators_t  # its transpose
         self.dt = dt
         self.nodes = nodes  # interior node coordinates along one axis
+        self.startup = startup  # Crank-Nicolson steps replaced by backward-Euler half steps (Rannacher)
 
     @property
     def lu(self):
@@ -504,6 +563,9 @@ class DiffusionSolution(Solution):
         if self._stepping is None:
             raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
                                       "Diffusion2D.solve to pull gradients back")
+        if self._stepping.startup:
+            raise NotImplementedError("the discrete adjoint is that of Crank-Nicolson steps only: actuator "
+                                      "gradients need model.startup_steps = 0")
         f_bar = self._adjoint_sweep(self._node_cotangents(at, cotangent))
         n = self.n_intervals - 1
         f_bar = f_bar.reshape(-1, n, n)

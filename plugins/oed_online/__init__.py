@@ -5,7 +5,7 @@
   seeded Gaussian noise of each sensor's sigma (eq. 4).
 - estimator ``least_squares`` (`LeastSquaresEstimator`): nonlinear least squares
   over all data so far (eqs. 44-45) with the exact Jacobian of the sensitivities,
-  never solving the PDE outside its admissible set.
+  constrained to the admissible set the model states (linear inequalities in theta).
 - strategies ``interlaced`` (section 5.2), ``open_loop`` and ``oracle``
   (`oed_online.strategies`): the loop plan -> measure -> estimate -> re-plan.
 - `Measurements`, the samples they speak, and `sample_information`, their

@@ -2,10 +2,10 @@
 
     theta_hat = argmin_theta 1/2 sum_p r_p(theta)^2,   r_p = (z_p - y(x_p, t_p; theta)) / sigma_p,
 
-solved by `scipy.optimize.least_squares` (trust-region reflective, 'trf') with
-the exact Jacobian J = -g / sigma: g = dy/dtheta is the exact derivative of the
-model's discrete scheme at the measurement points (eq. 49 discretized), so J is
-the derivative of the very residual being minimized (4e-10 relative to central
+subject to the model's admissible set, solved by Gauss-Newton with the exact
+Jacobian J = -g / sigma: g = dy/dtheta is the exact derivative of the model's
+discrete scheme at the measurement points (eq. 49 discretized), so J is the
+derivative of the very residual being minimized (4e-10 relative to central
 differences, tests/test_online_estimator.py). The paper interpolated a database
 of offline solves in theta (lsqnonlin); here every residual evaluation is one
 PDE solve on the design model's grid, cached so that the Jacobian at the same
@@ -28,29 +28,35 @@ exact to first order in the noise: over 100 noise seeds the estimates' scatter
 matches it and its 95% intervals cover 94-99% (tests).
 
 The admissible set: the PDE is only well posed where the model says so
-(diffusion: kappa = theta . phi > 0 everywhere, eq. 47). `least_squares` cannot
-be given such a set (only box bounds), so a trial point outside it returns
-residuals of +inf *without a solve*, after `model.check_admissible`; 'trf'
-treats a non-finite residual as a failed step and shrinks its trust region to a
-quarter of that step, so the iteration stays in the set and keeps the geometry
-of the problem. Chosen over a bounded reparametrization, which needs the set's
-shape (the model only answers yes or no) and distorts the Gauss-Newton
-covariance, and over a penalty, which biases estimates near the boundary. A
-trial point where the PDE solver fails (`SolverError`) is rejected the same way.
-Steps are scaled by the Jacobian's column norms (x_scale='jac'): with unit
-scaling the shrunk trust region is a ball and the iterates crept along the
-boundary (from (0.05, 0.6, 0.8) to theta_true = (0.005, 0.5, 0.7): 50
-evaluations spent at theta1 = 1e-11; scaled, 7 solves and 1 rejection). A fit
-that still stalls against the boundary, with xtol or ftol met, is reported as
-failed (status 'boundary') unless a full Gauss-Newton step from it would gain
-nothing (`STATIONARITY`).
+(diffusion: kappa = theta . phi > 0 everywhere, eq. 47). A model that can state
+that set as linear inequalities G theta >= b (`PDEModel.admissible_constraints`;
+diffusion: kappa >= 1e-6 at the domain's four corners, since kappa is linear in
+theta and in x) gets its constrained least-squares problem solved as such: each
+iteration's step minimizes the linearized ||r + J delta|| subject to
+G (theta + delta) >= b, a small inequality-constrained least-squares problem
+solved exactly by Lawson and Hanson's reduction to non-negative least squares
+(`constrained_gauss_newton_step`), and is then halved until ||r||^2 falls by at
+least a quarter of what the linearization predicts (the set is convex, so every
+point of the step stays inside). The fit ends at a point from which that step
+gains nothing (a Karush-Kuhn-Tucker point: J^T r is a non-negative combination
+of the active constraints' normals); if constraints are active there, the
+status says `bound` and the message names them. Before, a trust-region solver
+that only learned the set point by point (+inf residuals outside) crept along
+the boundary and stopped there without a minimum: at theta_true = (0.02, 0.3,
+0.2), sigma = 1e-2, the first fit of the online case failed in 3 of 3 seeds
+(tests/test_online_estimator.py fits those truths). For a model that states no
+such set, a trial point outside it (`model.check_admissible`) or where the
+solver fails (`SolverError`) is a failed trial, without a solve, and the step
+is halved. The problem is not convex: from a start far from the data's theta a
+local method can end in a constrained local minimum (a vertex of the set, with
+a reduced chi^2 that shows the misfit; tested).
 
 A statistical stop for the online loop (`step_tolerance` > 0): the fit ends at
 the first point from which a full Gauss-Newton step would move theta by less
-than `step_tolerance` standard errors, i.e. whose chi^2 gain ||P_J r||^2 is
-below step_tolerance^2 (status 'step_tolerance'). Started from the previous
+than `step_tolerance` standard errors, i.e. whose chi^2 gain ||r||^2 - ||r + J delta||^2
+is below step_tolerance^2 (status 'step_tolerance'). Started from the previous
 segment's estimate, the first Gauss-Newton step usually lands there: one PDE
-solve per segment instead of two or three for scipy's 1e-10 tolerances, for a
+solve per segment instead of two or three for tolerances of 1e-10, for a
 difference far below the noise (0.002 standard errors measured, tests).
 """
 
@@ -63,16 +69,20 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import nnls
 
 from oed.errors import InputError, SolverError
-from oed.model import Actuator, PDEModel, Solution
+from oed.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed.online import Estimate, Estimator, Measurements
 
-__all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator"]
+__all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step"]
 
-# scipy's status codes of a converged least_squares
-CONVERGED = {1: "gtol", 2: "ftol", 3: "xtol", 4: "ftol+xtol", -2: "step_tolerance"}
+STEP_TOLERANCE = "step_tolerance"  # the status of the statistical stop
+# A step along the Gauss-Newton direction is accepted when ||r||^2 falls by at least this share of what the
+# linearization predicts for it (Armijo's condition on the Gauss-Newton model); otherwise it is halved, down to
+# MIN_STEP of the full step.
+SUFFICIENT_DECREASE = 0.25
+MIN_STEP = 1e-6
 # A converged fit must be a minimum: a full Gauss-Newton step from it may lower
 # ||r||^2 by at most this fraction (of max(1, ||r||^2): in the standardized
 # residuals a change far below 1 is statistically nothing).
@@ -81,9 +91,11 @@ STATIONARITY = 1e-6
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Tolerances of `least_squares` (relative; see its documentation), its evaluation budget, and a
-    statistical stop: `step_tolerance` > 0 ends the fit at the first point from which a full Gauss-Newton
-    step would move theta by less than that many standard errors (0: scipy's tolerances only)."""
+    """Tolerances of the Gauss-Newton iteration (relative: ftol on the fall of ||r||^2 in a step against
+    ||r||^2, xtol on a step's length against ||theta||, gtol on the chi^2 gain a constrained Gauss-Newton step
+    would still bring against ||r||^2), its evaluation budget, and a statistical stop: `step_tolerance` > 0
+    ends the fit at the first point from which a full Gauss-Newton step would move theta by less than that
+    many standard errors (0: the tolerances only)."""
 
     xtol: float = 1e-10
     ftol: float = 1e-10
@@ -132,6 +144,7 @@ class LeastSquaresEstimator(Estimator):
             raise InputError("estimator.theta0", f"must be an array of numbers, got {theta0!r}") from None
         model.check_admissible(theta0, "estimator.theta0")
         self.theta0 = theta0
+        self.constraints: LinearConstraints | None = model.admissible_constraints()
         self.estimate: Estimate | None = None
         self.data = Measurements.empty(model.domain.dim)
         self._cache: dict[bytes, list] = {}  # theta -> [solution, residual, Jacobian (None until asked)]
@@ -184,13 +197,13 @@ class LeastSquaresEstimator(Estimator):
     def jacobian(self, theta: Sequence[float]) -> np.ndarray:
         """J = dr/dtheta = -g / sigma at the data so far (the solve cached by `residual` at the same theta).
 
-        NaN where `residual` is +inf (scipy asks for J at the start point even then).
+        NaN where `residual` is +inf.
         """
         theta = np.array(theta, dtype=float)
         if self._solved(theta) is None:
             return np.full((len(self.data), theta.size), np.nan)
         entry = self._cache[theta.tobytes()]
-        if entry[2] is None:  # asked by least_squares, the statistical stop and the final check alike
+        if entry[2] is None:  # asked by the step, the line search and the final check alike
             entry[2] = -entry[0].evaluate(self.data.positions, self.data.times).g / self.data.sigma[:, None]
         return entry[2].copy()
 
@@ -254,40 +267,74 @@ class LeastSquaresEstimator(Estimator):
 
         if len(self.data) < m:
             return self._failure(start, started, "no_data", f"{len(self.data)} samples cannot determine {m} parameters")
-        if self.settings.step_tolerance > 0 and self._small_step(start):  # the new data moved nothing
-            return self._success(start, started, CONVERGED[-2], "the start is within step_tolerance", 0)
-        callback = None
-        if self.settings.step_tolerance > 0:
-            def callback(x):  # the statistical stop: StopIteration ends least_squares with status -2
-                if self._small_step(np.asarray(x, dtype=float)):
-                    raise StopIteration
-        try:
-            result = least_squares(self.residual, start, jac=self.jacobian, method="trf",
-                                   xtol=self.settings.xtol, ftol=self.settings.ftol, gtol=self.settings.gtol,
-                                   max_nfev=self.settings.max_evaluations, x_scale="jac", callback=callback)
-        except InputError:  # bad input is the caller's to fix, not a failed fit
-            raise
-        except (ValueError, np.linalg.LinAlgError) as exc:  # e.g. "Residuals are not finite in the initial point"
-            detail = f" ({self._last_failure})" if self._last_failure else ""
-            return self._failure(start, started, "error", f"least_squares: {exc}{detail}")
-        iterations = max(int(result.njev) - 1, 0)  # Jacobians after the first = accepted steps
-        if result.status not in CONVERGED:
-            return self._failure(start, started, "max_evaluations" if result.status == 0 else f"status {result.status}",
-                                 result.message, attempted=result.x, iterations=iterations)
-        return self._success(np.array(result.x, dtype=float), started, CONVERGED[result.status], result.message,
-                             iterations)
+        theta, residual = start, self.residual(start)
+        if not np.all(np.isfinite(residual)):
+            detail = f" ({self._last_failure})" if self._last_failure else " (outside the admissible set)"
+            return self._failure(start, started, "error", f"the model cannot be solved at the start {start.tolist()}"
+                                                          f"{detail}")
+        cost, iterations = float(residual @ residual), 0
+        while True:
+            step = self._step(theta)
+            if step is None:  # J^T J singular: _success says so
+                return self._success(theta, started, "singular", "", iterations)
+            delta, gain, _ = step
+            if self.settings.step_tolerance > 0 and gain < self.settings.step_tolerance ** 2:
+                return self._success(theta, started, STEP_TOLERANCE, "a Gauss-Newton step would move theta by less "
+                                     f"than step_tolerance = {self.settings.step_tolerance:g} standard errors",
+                                     iterations)
+            if gain <= self.settings.gtol * cost:
+                return self._success(theta, started, "gtol", f"the constrained Gauss-Newton step would lower "
+                                     f"||r||^2 by {gain:.3g} <= gtol ||r||^2", iterations)
+            if float(np.linalg.norm(delta)) <= self.settings.xtol * (self.settings.xtol + float(np.linalg.norm(theta))):
+                return self._success(theta, started, "xtol", f"the Gauss-Newton step {np.linalg.norm(delta):.3g} "
+                                     f"<= xtol (xtol + ||theta||)", iterations)
+            # backtracking along the step, which stays in the (convex) admissible set
+            alpha, jd = 1.0, self.jacobian(theta) @ delta
+            while True:
+                if self._counts["evaluations"] >= self.settings.max_evaluations:
+                    return self._failure(start, started, "max_evaluations",
+                                         f"{self.settings.max_evaluations} residual evaluations spent at theta = "
+                                         f"{theta.tolist()} (||r||^2 = {cost:.6g})", attempted=theta,
+                                         iterations=iterations)
+                trial = theta + alpha * delta
+                trial_residual = self.residual(trial)
+                trial_cost = float(trial_residual @ trial_residual)
+                predicted = cost - float(np.sum((residual + alpha * jd) ** 2))
+                if np.isfinite(trial_cost) and cost - trial_cost >= SUFFICIENT_DECREASE * predicted:
+                    break
+                alpha /= 2
+                if alpha < MIN_STEP and gain <= STATIONARITY * max(1.0, cost):  # what is left is roundoff
+                    return self._success(theta, started, "gtol", f"no step lowers ||r||^2 = {cost:.3g} further, "
+                                         f"and a Gauss-Newton step would gain {gain:.3g}: a minimum to roundoff",
+                                         iterations)
+                if alpha < MIN_STEP:
+                    return self._failure(start, started, "no_descent",
+                                         f"no decrease of ||r||^2 = {cost:.6g} along the Gauss-Newton step from "
+                                         f"theta = {theta.tolist()} down to {alpha:.1e} of it"
+                                         + (f" ({self._last_failure})" if self._last_failure else ""),
+                                         attempted=theta, iterations=iterations)
+            iterations += 1
+            moved = float(np.linalg.norm(trial - theta))
+            decrease = cost - trial_cost
+            theta, residual, cost = trial, trial_residual, trial_cost
+            if decrease <= self.settings.ftol * cost:
+                return self._success(theta, started, "ftol", f"||r||^2 fell by {decrease:.3g} <= ftol ||r||^2",
+                                     iterations)
+            if moved <= self.settings.xtol * (self.settings.xtol + float(np.linalg.norm(theta))):
+                return self._success(theta, started, "xtol", f"theta moved by {moved:.3g} <= xtol (xtol + ||theta||)",
+                                     iterations)
 
-    def _small_step(self, theta: np.ndarray) -> bool:
-        """Whether a full Gauss-Newton step from theta (solved: cached) moves it by < step_tolerance standard
-        errors: its chi^2 gain ||P_J r||^2 is the squared length of that step in the metric of (J^T J)^-1."""
-        found = self._solved(theta)
-        if found is None:
-            return False
+    def _step(self, theta: np.ndarray) -> tuple[np.ndarray, float, tuple[str, ...]] | None:
+        """The constrained Gauss-Newton step from theta (solved: cached): delta minimizing ||r + J delta||
+        subject to the model's linear constraints at theta + delta, its chi^2 gain ||r||^2 - ||r + J delta||^2
+        and the labels of the constraints active there. None if J has not full column rank."""
+        residual = self._solved(theta)[1]
         jac = self.jacobian(theta)
-        u, s, _ = np.linalg.svd(jac, full_matrices=False)
-        if s.size < theta.size or s[-1] <= s[0] * max(jac.shape) * np.finfo(float).eps:
-            return False
-        return float(np.sum((u.T @ found[1]) ** 2)) < self.settings.step_tolerance ** 2
+        if jac.shape[0] < jac.shape[1] or np.linalg.matrix_rank(jac) < jac.shape[1]:
+            return None
+        delta, active = constrained_gauss_newton_step(jac, residual, self.constraints, theta)
+        gain = float(residual @ residual - np.sum((residual + jac @ delta) ** 2))
+        return delta, max(gain, 0.0), active
 
     def _success(self, theta_hat: np.ndarray, started: float, status: str, message: str, iterations: int) -> Estimate:
         """The estimate at theta_hat after checking that it is a minimum with a regular J^T J."""
@@ -301,19 +348,18 @@ class LeastSquaresEstimator(Estimator):
                                  f"J^T J is singular at theta = {theta_hat.tolist()} (singular values of J "
                                  f"{np.array2string(s, precision=3)}): the data so far do not determine theta",
                                  attempted=theta_hat, iterations=iterations)
-        # A trust region squeezed against the admissible set's boundary ends in
-        # tiny steps that pass xtol/ftol without a minimum; at a minimum J^T r = 0,
-        # so a full Gauss-Newton step (to theta_hat - J^+ r) would gain nothing.
-        gain = float(np.sum((u.T @ residual) ** 2))  # ||r||^2 - ||r + J delta||^2 of that step
+        # At a (constrained) minimum the constrained Gauss-Newton step gains nothing: ftol or xtol met by
+        # short steps far from one is not convergence.
+        delta, gain, active = self._step(theta_hat)
         if gain > max(STATIONARITY * max(1.0, float(residual @ residual)), self.settings.step_tolerance ** 2):
-            target = theta_hat - (vt.T / s) @ (u.T @ residual)
-            inside = self.admissible(target)
-            return self._failure(start, started, "not_stationary" if inside else "boundary",
-                                 f"least_squares stopped ({message}) at theta = {theta_hat.tolist()}, "
-                                 f"not a minimum: a Gauss-Newton step to {target.tolist()} "
-                                 f"({'inside' if inside else 'outside'} the admissible set) would lower "
+            return self._failure(start, started, "not_stationary",
+                                 f"the fit stopped ({message}) at theta = {theta_hat.tolist()}, not a minimum: "
+                                 f"a Gauss-Newton step to {(theta_hat + delta).tolist()} would lower "
                                  f"||r||^2 = {residual @ residual:.6g} by {gain:.3g}",
                                  attempted=theta_hat, iterations=iterations)
+        if active:  # a minimum on the admissible set's boundary: legitimate, and said
+            status = f"{status}, bound"
+            message = f"{message}; on the admissible set's boundary: {', '.join(active)} active"
         covariance = (vt.T / s**2) @ vt
         self.estimate = Estimate(theta_hat, covariance, True, status, message,
                                  float(np.linalg.norm(residual)), len(self.data), iterations,
@@ -350,3 +396,40 @@ class LeastSquaresEstimator(Estimator):
         if np.any((times < 0) | (times > self.horizon * (1 + 1e-12))):
             bad = times[(times < 0) | (times > self.horizon * (1 + 1e-12))][0]
             raise InputError("measurements.times", f"must lie in [0, {self.horizon:g}], got {bad:g}")
+
+
+def constrained_gauss_newton_step(jac: np.ndarray, residual: np.ndarray, constraints: LinearConstraints | None,
+                                  theta: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The step delta minimizing ||r + J delta|| subject to G (theta + delta) >= b, and the active rows' labels.
+
+    Lawson and Hanson's reduction (Solving Least Squares Problems, 1974, ch. 23), exact in finitely many
+    steps: with J = Q R and z = R delta + Q^T r, ||r + J delta||^2 = ||z||^2 + const, so the problem is
+    the least-distance program min ||z|| s.t. (G R^-1) z >= h, h = b - G theta + G R^-1 Q^T r; its solution
+    is z = -e[:m] / e[m] with e = E u - f of the non-negative least squares u = argmin_{u >= 0} ||E u - f||,
+    E = [(G R^-1)^T; h^T], f = (0, ..., 0, 1). J must have full column rank.
+    """
+    q, r = np.linalg.qr(jac)
+    qtr = q.T @ residual
+    free = -np.linalg.solve(r, qtr)
+    if constraints is None:
+        return free, ()
+    slack = constraints.slack(theta)
+    if np.all(constraints.matrix @ free + slack >= 0):
+        return free, ()
+    g = np.linalg.solve(r.T, constraints.matrix.T).T  # G R^-1
+    h = -slack + g @ qtr
+    m = jac.shape[1]
+    e_matrix = np.vstack([g.T, h[None, :]])
+    f = np.zeros(m + 1)
+    f[-1] = 1.0
+    u, _ = nnls(e_matrix, f, maxiter=50 * (m + 1) + 10 * len(h))
+    e = e_matrix @ u - f
+    if not abs(e[-1]) > 1e-14:  # E u = f solvable: the constraints contradict each other
+        raise InputError("model.admissible_constraints", "the admissible set is empty")
+    z = -e[:m] / e[-1]
+    delta = np.linalg.solve(r, z - qtr)
+    activity = constraints.matrix @ delta + slack
+    scale = np.abs(constraints.matrix) @ np.abs(theta + delta) + np.abs(constraints.lower)
+    active = tuple(label for label, a, s in zip(constraints.labels, activity, scale)
+                   if a <= 1e-9 * max(s, 1e-300))
+    return delta, active
