@@ -132,6 +132,7 @@ class Diffusion2D(PDEModel):
         actuator_width: float = 50.0,
         richardson: bool = False,
         startup_steps: int = 0,
+        store_every: int = 1,
     ):
         if isinstance(basis, str):
             if basis not in BASES:
@@ -172,6 +173,14 @@ class Diffusion2D(PDEModel):
             raise InputError("model.startup_steps", f"must be an integer in [0, {limit}] (Crank-Nicolson steps "
                              f"started by two backward-Euler half steps each), got {startup_steps!r}")
         self.startup_steps = int(startup_steps)
+        # keep the fields of every store_every-th step only: a reference solution with many steps needs its
+        # values at the sample times, not the memory of every step
+        # (the extrapolation's coarse grid keeps every store_every / 2-th of its steps: the same times)
+        if isinstance(store_every, bool) or not isinstance(store_every, (int, np.integer)) or store_every < 1 \
+                or self.nt % store_every or (richardson and store_every > 1 and store_every % 2):
+            raise InputError("model.store_every", f"must be an integer >= 1 that divides nt = {self.nt}"
+                             + (", and 1 or even with richardson" if richardson else "") + f", got {store_every!r}")
+        self.store_every = int(store_every)
         self.wave = (float(wave_amplitude), float(wave_width))
         self.source_defaults = (float(actuator_amplitude), float(actuator_width))
         self._operators = None
@@ -184,7 +193,7 @@ class Diffusion2D(PDEModel):
         the spline coefficients built from them and the intermediate of that fit (three arrays of
         8 (m+1)(nt+1) bytes per (nx+2)^2, (nx+2)(nx+4) and (nx+4)^2 nodes), plus 1.7 kB per interior node for
         the operators and the LU. At the default grid: 14.5 kB per node, 52 MB (measured: 15.0 kB, 54 MB)."""
-        n, nt, m = self.nx, self.nt, len(self.parameters)
+        n, nt, m = self.nx, self.nt // self.store_every, len(self.parameters)
         fields = 8 * (m + 1) * (nt + 1) * ((n + 2) ** 2 + (n + 2) * (n + 4) + (n + 4) ** 2)
         return MemoryEstimate(fields + BYTES_PER_NODE * n * n, {"nx": n, "nt": nt},
                               f"8 (m+1)(nt+1)((nx+2)^2 + (nx+2)(nx+4) + (nx+4)^2) + {BYTES_PER_NODE} nx^2 bytes, "
@@ -348,14 +357,16 @@ class Diffusion2D(PDEModel):
         # I - dt/2 A is symmetric with the A_i (-D^T diag(phi) D), and then its LU solves the adjoint's
         # transposed systems as they are: SuperLU's transposed solve handles one column at a time
         stepping = Stepping(matrix, lu, "N" if symmetric else "T", stack, stack_t, dt, self.nodes[1:-1],
-                            min(self.startup_steps, nt - 1))
+                            min(self.startup_steps, nt - 1), self.store_every)
         x1, x2 = np.meshgrid(self.nodes[1:-1], self.nodes[1:-1], indexing="ij")
         x1, x2 = x1.ravel(), x2.ravel()
-        times = np.linspace(0.0, horizon, nt + 1)
+        every = self.store_every
+        steps = np.linspace(0.0, horizon, nt + 1)
+        times = steps[::every]  # the stored steps
 
         m = len(theta)
         # (time, x1, x2, field) with field = y, g_1..g_m; the boundary stays 0 (Dirichlet data)
-        fields = np.zeros((nt + 1, n + 2, n + 2, m + 1))
+        fields = np.zeros((nt // every + 1, n + 2, n + 2, m + 1))
         grid = fields[:, 1:-1, 1:-1, :]  # a view: the interior nodes
         # column-major right-hand sides, as SuperLU takes and returns them: no copies between steps
         rhs = np.empty((n * n, m + 1), order="F")
@@ -363,12 +374,13 @@ class Diffusion2D(PDEModel):
         g_old = np.zeros((n * n, m), order="F")  # g^{k-1}
 
         def store(k, field, values):
-            grid[k, :, :, field] = values.reshape(n, n)
+            if k % every == 0:
+                grid[k // every, :, :, field] = values.reshape(n, n)
 
         startup = min(self.startup_steps, nt - 1)  # the last step is Crank-Nicolson's: it closes the lag below
         y = np.zeros(n * n)  # y^k
         for k in range(startup):  # Rannacher's start: two backward-Euler steps of dt/2 per step
-            for t_new in (times[k] + half, times[k + 1]):
+            for t_new in (steps[k] + half, steps[k + 1]):
                 y = lu.solve(y + half * self._source(t_new, actuators, x1, x2))
                 g_old = lu.solve(np.asfortranarray(g_old + half * stepping.apply_operators(y)))
             y_old = y
@@ -376,15 +388,15 @@ class Diffusion2D(PDEModel):
             for i in range(m):
                 store(k + 1, 1 + i, g_old[:, i])
         # g_old = g^startup, y_old = y = y^startup: one Crank-Nicolson step of the state alone, then the lagged loop
-        f_old = self._source(times[startup], actuators, x1, x2)
-        f_new = self._source(times[startup + 1], actuators, x1, x2)
+        f_old = self._source(steps[startup], actuators, x1, x2)
+        f_new = self._source(steps[startup + 1], actuators, x1, x2)
         if startup == 0:
             y = lu.solve(half * (f_old + f_new))  # y^1 (y^0 = 0)
         else:
             y = lu.solve(2 * y + half * (f_old + f_new)) - y
         store(startup + 1, 0, y)
         for k in range(startup + 1, nt):  # solve [y^{k+1}, g^k] at once
-            f_old, f_new = f_new, self._source(times[k + 1], actuators, x1, x2)
+            f_old, f_new = f_new, self._source(steps[k + 1], actuators, x1, x2)
             np.multiply(y, 2, out=rhs[:, 0])
             rhs[:, 0] += half * (f_old + f_new)
             np.multiply(g_old, 2, out=rhs[:, 1:])
@@ -409,7 +421,8 @@ class Diffusion2D(PDEModel):
             order_time=2,
             notes="sensitivities: exact derivative of the discrete scheme"
                   + (f"; Rannacher start: the first {startup} steps as {2 * startup} backward-Euler half steps"
-                     if startup else ""),
+                     if startup else "")
+                  + (f"; fields kept every {every} steps (linear in time between them)" if every > 1 else ""),
         )
         return DiffusionSolution(times, np.moveaxis(fields, 3, 1), theta, self.parameter_names, discretization,
                                  actuators, stepping)
@@ -422,7 +435,7 @@ class Stepping:
     """
 
     def __init__(self, matrix: sp.csc_matrix, lu, transposed: str, operators: sp.csr_matrix,
-                 operators_t: sp.csr_matrix, dt: float, nodes: np.ndarray, startup: int = 0):
+                 operators_t: sp.csr_matrix, dt: float, nodes: np.ndarray, startup: int = 0, every: int = 1):
         self.matrix = matrix  # M
         self._lu = lu  # scipy.sparse.linalg.SuperLU of M
         self.transposed = transposed  # the `trans` that solves M^T x = b with it: "N" when M is symmetric
@@ -431,6 +444,7 @@ class Stepping:
         self.dt = dt
         self.nodes = nodes  # interior node coordinates along one axis
         self.startup = startup  # Crank-Nicolson steps replaced by backward-Euler half steps (Rannacher)
+        self.every = every  # the solution keeps every `every`-th step
 
     @property
     def lu(self):
@@ -563,9 +577,9 @@ class DiffusionSolution(Solution):
         if self._stepping is None:
             raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
                                       "Diffusion2D.solve to pull gradients back")
-        if self._stepping.startup:
-            raise NotImplementedError("the discrete adjoint is that of Crank-Nicolson steps only: actuator "
-                                      "gradients need model.startup_steps = 0")
+        if self._stepping.startup or self._stepping.every > 1:
+            raise NotImplementedError("the discrete adjoint is that of Crank-Nicolson steps, all kept: actuator "
+                                      "gradients need model.startup_steps = 0 and model.store_every = 1")
         f_bar = self._adjoint_sweep(self._node_cotangents(at, cotangent))
         n = self.n_intervals - 1
         f_bar = f_bar.reshape(-1, n, n)

@@ -39,6 +39,7 @@ def coarse_model(model):
         coarse = copy.copy(model)
         coarse.nx, coarse.nt = (model.nx + 1) // 2 - 1, model.nt // 2
         coarse.richardson = False
+        coarse.store_every = max(model.store_every // 2, 1)  # the same stored times
         coarse._operators = coarse._stacked = None
         object.__setattr__(model, "_coarse_model", coarse)
     return coarse

@@ -15,9 +15,14 @@ finer than the design's, so that an estimator on the design grid meets a model
 error as it would in practice. Default grid: nx = 90, nt = 180 (h = 1/91,
 dt = 1/180), 1.5x the design's default 60 x 120 in each direction: with the
 scheme's second order, its error in y is (60/90)^2 = 0.44 of the design grid's,
-and one solve takes about a second. (The online cases give their own truth: the
-Richardson-extrapolated 89 x 89 x 200 grid, fourth order, against a design
-model extrapolated on 61 x 61 x 200; docs/online.md.) Between grid nodes the field is evaluated
+and one solve takes about a second. The online cases give the truth a
+discretization of its own instead: 89 x 89 nodes and 1200 Crank-Nicolson steps,
+Richardson-extrapolated, every 6th step kept (`store_every`), against a design
+model on 61 x 61 nodes and 400 steps with a Rannacher start; sharing the
+model's time grid, as they did before (200 steps each), let the model's early
+time error (1e-3 at t <= 0.05) cancel in the residuals. The truth is within
+2e-5 of two converged references, 6e-6 from t = 0.02 on
+(`python benchmarks/truth_online.py`, docs/online.md). Between grid nodes the field is evaluated
 as the model's `Solution` does (diffusion: cubic splines in space, O(h^4);
 linear in time, O(dt^2)).
 """
