@@ -8,8 +8,9 @@ the least-squares estimator (tolerances 1e-10) on several design models, from th
 theta_hat - theta_true is the bias the model's discretization error causes; it is printed beside the
 standard errors of sigma = 1e-4 (Fig. 9; they scale with sigma). Models: the plain 60 x 60 x 120 grid
 (the default), Richardson-extrapolated grids (`richardson = true`; with 100 steps the coarse grid's steps,
-0.02 apart, miss every other sample time), and the truths: plain 90 x 90 x 180 (the simulator's default),
-extrapolated 89 x 89 x 200 (the cases' truth) and 179 x 179 x 360.
+0.02 apart, miss every other sample time; "R 61x400 s1", the cases' model: 400 steps, one Rannacher step), and
+the truths: plain 90 x 90 x 180 (the simulator's default), extrapolated 89 x 89 x 200 (the cases' former truth),
+179 x 179 x 360 and 89 x 89 x 1200 (the cases' truth).
 """
 
 from __future__ import annotations
@@ -35,12 +36,14 @@ def main() -> int:
     times, sensor, positions = run["data_times"], run["data_sensor"], run["data_positions"]
     truths = {"plain 90x180": Diffusion2D(nx=90, nt=180),
               "R 89x200": Diffusion2D(nx=89, nt=200, richardson=True),
-              "R 179x360": Diffusion2D(nx=179, nt=360, richardson=True)}
+              "R 179x360": Diffusion2D(nx=179, nt=360, richardson=True),
+              "R 89x1200": Diffusion2D(nx=89, nt=1200, richardson=True, store_every=6)}  # the cases' truth
     models = {"plain 60x120": Diffusion2D(nx=60, nt=120),
               "R 61x122": Diffusion2D(nx=61, nt=122, richardson=True),
               "R 61x200": Diffusion2D(nx=61, nt=200, richardson=True),
               "R 61x100": Diffusion2D(nx=61, nt=100, richardson=True),  # the coarse steps miss half the samples
-              "R 89x200": Diffusion2D(nx=89, nt=200, richardson=True)}
+              "R 89x200": Diffusion2D(nx=89, nt=200, richardson=True),
+              "R 61x400 s1": Diffusion2D(nx=61, nt=400, richardson=True, startup_steps=1, store_every=2)}  # cases'
     data = {}
     for name, truth in truths.items():
         clock = time.perf_counter()

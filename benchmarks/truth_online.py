@@ -13,6 +13,11 @@ wave's forcing is switched on at t = 0), from solves of the diffusion model on s
 
 It prints the largest |y - reference| over the seven points at t = 0.01, 0.02, 0.03-0.05, 0.06-0.2 and
 0.21-1, against each reference, with each solve's time. At sigma = 1e-4 an error of 1e-5 is 0.1 sigma.
+
+Then what tests/test_online_truth.py tests: noise-free samples of the truth (three sensors on fixed paths from
+the starts, every 0.01, 300 samples, sigma = 1e-4) fitted by each model; the misfit min ||r||^2 is the
+noncentrality lambda of ||r||^2 of a noisy fit (chi^2 with 297 degrees of freedom shifted by lambda), printed
+with the probability that ||r||^2 falls outside chi^2(297)'s central 99.9% interval.
 """
 
 from __future__ import annotations
@@ -56,7 +61,31 @@ def main() -> int:
                 continue
             error = np.abs(values[name] - values[reference])
             print(f"{name:>44}" + "".join(f"{error[rows].max():11.1e}" for _, rows in BANDS))
+    chi2_consistency()
     return 0
+
+
+def chi2_consistency() -> None:
+    from scipy import stats
+
+    from oed.fleet import Path, Sensor
+    from oed_diffusion.model import Diffusion2D
+    from oed_online import LeastSquaresEstimator, PDESimulator
+
+    sensors = [Sensor(Path.waypoints([[0.1, y], [0.7, y + 0.05]], 0.0, 1.0), 1e-4, f"s{j + 1}")
+               for j, y in enumerate((0.1, 0.5, 0.85))]
+    data = PDESimulator(Diffusion2D, THETA_TRUE, sample_every=0.01, grid=SOLVES["truth (R 89x1200)"],
+                        noise=False).setup().make_step(0.0, 1.0, sensors)
+    dof = len(data) - 3
+    low, high = stats.chi2.ppf([0.0005, 0.9995], dof)
+    print(f"\nnoise-free fit to {len(data)} samples of the truth at sigma = 1e-4; chi^2({dof}) 99.9%: "
+          f"[{low:.1f}, {high:.1f}]")
+    for name in ("model (R 61x400, 1 Rannacher step)", "former model (R 61x200)"):
+        fit = LeastSquaresEstimator(Diffusion2D(**SOLVES[name]), (0.1, 0.6, 0.8)).setup().make_step(data)
+        lam = fit.residual_norm ** 2
+        outside = stats.ncx2.sf(high, dof, lam) + stats.ncx2.cdf(low, dof, lam)
+        print(f"{name:>44}: lambda = {lam:.2f}, mean reduced chi^2 {(dof + lam) / dof:.3f}, "
+              f"P(outside the interval) = {outside:.3g} ({fit.status})")
 
 
 if __name__ == "__main__":

@@ -64,8 +64,8 @@ def test_the_final_fit_at_sigma_1e4_is_chi2_consistent():
         fit = LeastSquaresEstimator(m, THETA0).setup().make_step(exact)
         assert fit.success, fit.summary()
         lam[name] = fit.residual_norm ** 2
-    assert outside(lam["former"]) > 0.999, lam  # the test's power per seed (measured lambda 331, power 1 - 1e-9)
-    assert outside(lam["model"]) < 0.002, lam  # its false alarm rate per seed (measured lambda 0.9)
+    assert outside(lam["former"]) > 0.999, lam  # the test's power per seed (measured lambda 331: 1 to 1e-10)
+    assert outside(lam["model"]) < 0.002, lam  # its false alarm rate per seed (measured lambda 0.87: 0.00102)
 
     for seed in range(3):
         truth = PDESimulator(Diffusion2D, THETA_TRUE, sample_every=0.01, seed=seed, grid=truth_grid)
