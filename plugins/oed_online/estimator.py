@@ -42,8 +42,8 @@ gains nothing (a Karush-Kuhn-Tucker point: J^T r is a non-negative combination
 of the active constraints' normals); if constraints are active there, the
 status says `bound` and the message names them. Before, a trust-region solver
 that only learned the set point by point (+inf residuals outside) crept along
-the boundary and stopped there without a minimum: at theta_true = (0.02, 0.3,
-0.2), sigma = 1e-2, the first fit of the online case failed in 3 of 3 seeds
+the boundary and stopped there without a minimum: in 4 of 12 first fits at
+sigma = 1e-2 of truths near kappa = 0 or far from theta^0
 (tests/test_online_estimator.py fits those truths). For a model that states no
 such set, a trial point outside it (`model.check_admissible`) or where the
 solver fails (`SolverError`) is a failed trial, without a solve, and the step
