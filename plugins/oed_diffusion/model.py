@@ -13,21 +13,27 @@ exactly differentiated scheme (eq. 49 discretized the same way):
     (I - dt/2 A) y^{k+1}   = (I + dt/2 A) y^k   + dt/2 (F^k + F^{k+1}),
     (I - dt/2 A) g_i^{k+1} = (I + dt/2 A) g_i^k + dt/2 A_i (y^k + y^{k+1}),
 
-sharing the one LU factorization of I - dt/2 A with the state.
+sharing the one LU factorization of I - dt/2 A with the state. The stepping
+writes I + dt/2 A = 2 I - (I - dt/2 A), so a step is u^{k+1} = LU^-1(2 u^k + r) - u^k
+(no matrix-vector product with I + dt/2 A), and the sensitivities run one step
+behind the state: step k solves [y^{k+1}, g^k] as one 4-column right-hand side.
 
 Crank-Nicolson damps the stiff modes only weakly (amplification -> -1), and the
 wave forcing is switched on at t = 0 where it does not vanish on the boundary
-(y = 0 there), so the first steps carry an error that decays slowly: about 1e-3
-in y at t <= 0.05 with 200 steps, against 2e-6 later (docs/online.md).
+(y = 0 there), so the first steps carry an error that decays slowly: 2.6e-3
+in y at t = 0.01 with 200 steps (61 x 61, extrapolated), 2.2e-4 up to t = 0.2,
+6e-6 after (`python benchmarks/truth_online.py`, docs/online.md).
 `startup_steps = S` (Rannacher's start, default 0: plain Crank-Nicolson)
 replaces the first S steps by 2S backward-Euler steps of dt/2, which damp those
 modes; backward Euler with dt/2 has the very matrix I - dt/2 A, so they reuse
 the one LU. The sensitivities are the exact derivative of this scheme too:
 
-    (I - dt/2 A) y^{k+1/2} = y^k + dt/2 F^{k+1/2},   (I - dt/2 A) g_i^{k+1/2} = g_i^k + dt/2 A_i y^{k+1/2}. The stepping
-writes I + dt/2 A = 2 I - (I - dt/2 A), so a step is u^{k+1} = LU^-1(2 u^k + r) - u^k
-(no matrix-vector product with I + dt/2 A), and the sensitivities run one step
-behind the state: step k solves [y^{k+1}, g^k] as one 4-column right-hand side.
+    (I - dt/2 A) y^{k+1/2}   = y^k   + dt/2 F^{k+1/2},
+    (I - dt/2 A) g_i^{k+1/2} = g_i^k + dt/2 A_i y^{k+1/2}   (and likewise to k+1).
+
+`store_every = k` keeps the fields of every k-th step only (the memory of nt/k
+steps; linear in time between kept steps), for reference solutions with many
+steps that are sampled at few times.
 
 Between nodes the fields are evaluated by cubic B-splines in space (error
 O(h^4)) and linearly in time (error O(dt^2)). `DiffusionSolution.pullback` is
