@@ -10,7 +10,18 @@ hooks in `oed.hookspecs`, marked with `oed.hookimpl`. The Python interface
 (`oed.load_case`, `oed.evaluate`, `oed.optimize`, `oed.run`, `oed.load_result`,
 `oed.plot_result`, ...) is `oed.api`, imported on first use so that
 ``import oed`` stays light.
+
+The building blocks a plugin or a notebook needs are exported here too, each
+from the one module that defines it (`_EXPORTS`): the interfaces a plugin
+implements (`oed.Criterion`, `oed.PDEModel`, `oed.Solution`, `oed.Parameter`,
+`oed.FieldValues`, `oed.Discretization`), the geometry (`oed.Box`,
+`oed.Window`, `oed.Path`), a sensor (`oed.Sensor`), eq. 8 itself
+(`oed.fisher_information`), the plugin registry (`oed.discover`,
+`oed.default_registry`, `oed.lazy`) and the error of a bad input
+(`oed.InputError`).
 """
+
+import importlib
 
 import pluggy
 
@@ -21,14 +32,27 @@ __version__ = "0.2.0"
 _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case", "plot_result",
         "summary", "online")
 
+_EXPORTS = {  # name -> the module that defines it, imported on first use
+    "Criterion": "oed.criteria",
+    "PDEModel": "oed.model", "Solution": "oed.model", "Parameter": "oed.model", "FieldValues": "oed.model",
+    "Discretization": "oed.model",
+    "Box": "oed.geometry", "Window": "oed.geometry", "Path": "oed.geometry",
+    "Sensor": "oed.fleet",
+    "fisher_information": "oed.fim",
+    "discover": "oed.plugins", "default_registry": "oed.plugins", "lazy": "oed.plugins",
+    "InputError": "oed.errors",
+}
+
 
 def __getattr__(name):
     if name in _API:
         from oed import api
 
         return getattr(api, name)
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
     raise AttributeError(f"module 'oed' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(list(globals()) + list(_API))
+    return sorted(list(globals()) + list(_API) + list(_EXPORTS))
