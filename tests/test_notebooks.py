@@ -48,6 +48,37 @@ def test_notebook_runs_and_its_checks_hold(path, kernel_dir, tmp_path):
     manager = KernelManager(kernel_name="oed-tests", kernel_spec_manager=specs)
     client = nbclient.NotebookClient(notebook, km=manager, timeout=TIMEOUT,
                                      resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()  # raises CellExecutionError, with the cell and its traceback, on any failure
+    try:
+        client.execute()  # raises CellExecutionError, with the cell and its traceback, on any failure
+    finally:
+        if manager.has_kernel:  # a kernel manager passed in is not shut down by the client
+            manager.shutdown_kernel(now=True)
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
+
+
+def test_the_building_blocks_oed_exports_are_those_of_their_modules():
+    """`oed.Criterion` etc. (what the notebooks and plugins use) are the very objects of their defining modules."""
+    import importlib
+
+    import oed
+
+    for name, module in oed._EXPORTS.items():
+        assert getattr(oed, name) is getattr(importlib.import_module(module), name), name
+        assert name in dir(oed)
+
+
+def test_the_documentation_site_builds_without_warnings(tmp_path):
+    """`mkdocs build --strict` (mkdocs.yml): every page, notebook and API page, any warning an error."""
+    pytest.importorskip("mkdocs")
+    pytest.importorskip("mkdocs_jupyter")
+    pytest.importorskip("mkdocstrings")
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+                          cwd=root, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for page in ("index.html", "notebooks/03_mobile_actuators/index.html", "api/model/index.html"):
+        assert (tmp_path / "site" / page).is_file(), page
+    assert "PDEModel" in (tmp_path / "site" / "api" / "model" / "index.html").read_text()

@@ -28,8 +28,8 @@
 #
 # The published cases run on a 60 x 60 grid with 120 time steps and 20
 # collocation elements; here everything is coarser (a 30 x 30 grid, 60 steps,
-# 8 elements, 2 starts, a 11 x 11 candidate grid) so that the notebook runs in
-# about 20 s. The coarse grid moves Psi_D by a few hundredths.
+# 8 elements, 1-2 starts, a 11 x 11 candidate grid) so that the notebook needs
+# about 6 s of CPU time. The coarse grid moves Psi_D by a few hundredths.
 
 # %%
 import matplotlib.pyplot as plt
@@ -135,7 +135,7 @@ assert plan.value_hifi < static.value_hifi - 1  # moving beats the best static s
 # with enough speed to follow the wave, or with free starts.)
 
 # %%
-slow = oed.optimize(mobile(0.3))
+slow = oed.optimize(mobile(0.3, starts=1))
 print(f"mobile (|u| <= 0.3): Psi_D = {slow.value_hifi:.3f}")
 assert slow.optimal
 assert plan.value_hifi < slow.value_hifi < at_starts

@@ -26,11 +26,13 @@
 # 2. the landscape of local optima a multi-start finds for one actuator;
 # 3. the best two actuators against that bound.
 #
-# Coarse settings, so that it runs in about 20 s: a 20 x 20 grid with 40
+# Coarse settings, so that it needs about 15 s of CPU time: a 20 x 20 grid with 40
 # steps (default 60 x 60, 120), a modal reduced model of 12 modes (default 40)
-# on 6 collocation elements, 4 starts, and no full-fidelity polish. The
-# published cells (`cases/table1/`, `docs/actuators.md`) take about a minute
-# each; their values differ from these by some tenths.
+# on 6 collocation elements, 3 starts, and no full-fidelity polish. The
+# published cells (`cases/table1/`, `docs/actuators.md`) use the default grid,
+# 40 modes and a full-fidelity polish; `oed run cases/table1/case3_1act.toml`
+# prints Psi_D = -25.255 for one actuator, 0.65 above this notebook's coarse
+# optimum: compare differences between designs here, not absolute values.
 
 # %%
 import matplotlib.pyplot as plt
@@ -136,7 +138,7 @@ def free_actuators(points, starts):
     return oed.parse_case(text + DESIGN.format(starts=starts), name=f"free{len(points)}")
 
 
-one = oed.optimize(free_actuators([(0.3, 0.3)], starts=4))
+one = oed.optimize(free_actuators([(0.3, 0.3)], starts=3))
 print(f"{'start':>5} {'status':>16} {'iter':>5} {'Psi_D NLP':>10} {'Psi_D PDE':>10}")
 for s in one.starts:
     print(f"{s['start']:5d} {s['status']:>16} {s['iterations']:5d} {s['criterion_nlp']:10.4f} {s['criterion_hifi']:10.4f}")
@@ -154,13 +156,16 @@ assert abs(one.criteria_nlp["D"] - one.value_hifi) < 0.5  # the 12-mode model er
 # With two actuators the planner adds one start of its own: the one-actuator
 # problem optimized and both actuators put on its path, so the search begins
 # at least 6 log 2 below the one-actuator optimum. Its result must keep that
-# bound (up to the reduced model's error).
+# bound (up to the reduced model's error). On this coarse model the best two
+# actuators found are exactly that: both on the one-actuator path (the full
+# model and more starts find designs that split up, `docs/actuators.md`).
 
 # %%
 two = oed.optimize(free_actuators([(0.3, 0.3), (0.7, 0.7)], starts=1))
 bound = one.value_hifi - 6 * np.log(2)
 print(f"two actuators: Psi_D {two.value_hifi:.4f} (bound from stacking the best single design: {bound:.4f})")
 print("starts:", [(s["start"], s.get("from", "given"), round(s["criterion_hifi"], 4)) for s in two.starts])
+print("actuators sharing a path (names, largest gap):", two.plan.coinciding())
 assert two.optimal and two.value_hifi <= bound + 0.01
 
 fig, axes = plt.subplots(1, 2, figsize=(8, 4))
@@ -180,12 +185,13 @@ plt.show()
 # %% [markdown]
 # ## Exercises
 #
-# 1. Run the one-actuator problem with 8 starts and another `seed`. How many
+# 1. Run the one-actuator problem with 8 starts and another `seed`
+#    (`[design.planner] seed = 1`). How many
 #    distinct optima appear, and how often is the best one reached? What does
 #    that say about trusting a single start?
-# 2. Do the two actuators of the best design share a path (look at
-#    `two.plan.coinciding()`), or do they split up? Compare with the paper's
-#    Figs. 4-8.
+# 2. Keep the two actuators apart (`min_distance = 0.2` in
+#    `[design.actuators]`). How much Psi_D does that cost against the stacked
+#    design, and where do they drive? Compare with the paper's Figs. 4-8.
 # 3. Add a third actuator. Is the gain from the second to the third larger or
 #    smaller than 6 log(3/2), the stacking bound's increment?
 # 4. Raise `modes` to 20 and 40. How do the NLP's Psi_D and the PDE's

@@ -25,7 +25,7 @@
 # bound M^-1. A small Monte Carlo over noise seeds checks it within its
 # sampling error.
 #
-# Coarse settings, so that it runs in about 20 s: the model and the "true"
+# Coarse settings, so that it needs about 5 s of CPU time: the model and the "true"
 # system on an 11 x 11 grid with 20 time steps (Fig. 10's case uses 61 x 61 and
 # 200, and a finer truth), a re-plan every 0.25 (Fig. 10: 0.1), samples every
 # 0.05 (0.01), 6 collocation elements. The truth is solved on the model's own
