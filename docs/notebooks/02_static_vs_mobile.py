@@ -119,8 +119,8 @@ print(plan.status, plan.iterations, "iterations;", fast.info["spread"])
 print(f"mobile (|u| <= 0.7): Psi_D in the NLP {plan.criteria_model['D']:.3f}, at high fidelity {plan.value_hifi:.3f}")
 assert plan.optimal
 assert abs(plan.criteria_model["D"] - plan.value_hifi) < 0.02  # the surrogate is faithful
-# the published case (60 x 60 grid, 20 elements) gives 3.675 and its Richardson extrapolation 3.671
-# (README, docs/convergence.md); the coarse grid and collocation stay within 0.15 of it
+# the published case (60 x 60 grid, 20 elements): `oed run cases/fig2a.toml` prints Psi_D = 3.675 at high
+# fidelity; the coarse grid and collocation stay within 0.15 of it
 assert abs(plan.value_hifi - 3.675) < 0.15, plan.value_hifi
 assert plan.value_hifi < static.value_hifi - 1  # moving beats the best static sensors by > e in det M
 

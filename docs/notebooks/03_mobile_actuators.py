@@ -31,7 +31,7 @@
 # on 6 collocation elements, 3 starts, and no full-fidelity polish. The
 # published cells (`cases/table1/`, `docs/actuators.md`) use the default grid,
 # 40 modes and a full-fidelity polish; `oed run cases/table1/case3_1act.toml`
-# prints Psi_D = -25.255 for one actuator, 0.65 above this notebook's coarse
+# prints Psi_D = -25.255 for one actuator, about 0.65 above this notebook's coarse
 # optimum: compare differences between designs here, not absolute values.
 
 # %%

@@ -254,7 +254,8 @@ result = oed.optimize(case)
 plan = result.plan
 print(plan.status, plan.iterations, "iterations; projected-gradient norm",
       plan.info.get("projected_gradient_norm"))
-print(f"Psi_Ds: at the starts {evaluation.criteria['Ds']:.4f}, designed {plan.criteria_hifi['Ds']:.4f}")
+print(f"Psi_Ds: at the starts {evaluation.criteria['Ds']:.4f}, designed {plan.criteria_hifi['Ds']:.4f}, "
+      f"no design below log(3 sigma^2 / 2) = {np.log(0.1**2 * 3 / 2):.4f}")
 assert plan.optimal, plan.status
 assert plan.criteria_hifi["Ds"] < evaluation.criteria["Ds"] - 1
 assert np.isclose(plan.criteria_hifi["Ds"], np.log(np.linalg.inv(plan.fim_hifi)[0, 0]), rtol=1e-10)
