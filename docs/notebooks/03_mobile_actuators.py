@@ -89,17 +89,19 @@ for k in (2, 3):
     assert abs(drop - 6 * np.log(k)) < 1e-8
 
 # %% [markdown]
-# The paper's Table 1, setup 3, reports 10.904 for one actuator and 7.36 for
-# two: a drop of 3.54, less than 6 log 2 = 4.16. Stacking its one-actuator
-# design would have done better, so its two-actuator design is not optimal
+# The paper's Table 1, setup 3, reports 10.904 for one actuator, 7.36 for two
+# and 5.8136 for three: drops of 3.54 and 5.09, less than 4.16 and 6.59.
+# Stacking its one-actuator design would have done better, so its designs
+# with more actuators are not optimal
 # (the paper's values are scaled differently from eq. 8, but a constant
 # scaling of M moves every cell by the same amount and leaves the differences
 # alone).
 
 # %%
 table1_setup3 = {1: 10.904, 2: 7.36, 3: 5.8136}  # Tricaud and Chen, Table 1
-print(f"paper: drop 1 -> 2 actuators {table1_setup3[1] - table1_setup3[2]:.3f} < 6 log 2 = {6 * np.log(2):.3f}")
-assert table1_setup3[1] - table1_setup3[2] < 6 * np.log(2)
+for k in (2, 3):
+    print(f"paper: drop 1 -> {k} actuators {table1_setup3[1] - table1_setup3[k]:.3f}, "
+          f"stacking gives {6 * np.log(k):.3f}")
 
 # %% [markdown]
 # ## One actuator: the landscape of local optima
