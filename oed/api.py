@@ -125,25 +125,25 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     """
     from oed.errors import Interrupted
     from oed.interrupt import stop_requests
+    from oed.case import read_case_text
     from oed.runs import RunFolder
 
     registry = _registry(registry)
-    case = load_case(case_path, registry, check_design=False)
-    if criterion is not None:  # compare criteria on one case without editing it
-        case.design["criterion"] = criterion
-        case.title = f"{case.title} [run with criterion {criterion}]"
-    design = design_problem(case, registry)
-    chosen = build_planner(case, registry)
-    out = Path(output or Path("results") / (case.name + (f"_{criterion}" if criterion else "")))
-    try:
-        case_bytes = Path(case_path).read_bytes()  # for the manifest's hash
-    except OSError as exc:
-        raise InputError(str(case_path), f"cannot read the case file ({exc.strerror})") from None
+    case_text = read_case_text(case_path)  # for the manifest's hash; a FIFO or huge file is refused here
+    out = Path(output or Path("results") / (Path(case_path).stem + (f"_{criterion}" if criterion else "")))
     saved = []
     try:
-        with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=case_bytes,
+        # the folder's lock first: a second run into a busy folder is refused before its own setup
+        with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=case_text,
                                                 command=command or ["oed", "run", str(case_path)],
                                                 overwrite=overwrite, claim_on_write=True) as folder:
+            case = load_case(case_path, registry, check_design=False)
+            if criterion is not None:  # compare criteria on one case without editing it
+                case.design["criterion"] = criterion
+                case.title = f"{case.title} [run with criterion {criterion}]"
+            design = design_problem(case, registry)
+            chosen = build_planner(case, registry)
+
             def save_start(plan, report):  # an interrupted run keeps every finished start
                 stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
                 folder.claim()

@@ -6,6 +6,7 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
+import stat
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
@@ -22,7 +23,7 @@ from oed.errors import InputError
 from oed.fleet import Sensor
 from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel
-from oed.validate import list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
 from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
@@ -53,15 +54,41 @@ class Case:
         return self.model.solve(self.theta, self.horizon, self.actuators)
 
 
-def load_case(path: str | FilePath, registry=None) -> Case:
+#: the largest case file read: the published ones are under 5 kB; a larger file is a mistake (a data file, a
+#: device), refused before it is read
+MAX_CASE_BYTES = 1 << 20
+
+
+def read_case_text(path: str | FilePath, what: str = "case file") -> str:
+    """The text of a case (or study) file; a folder, a FIFO or device, a file over MAX_CASE_BYTES or one that
+    is not UTF-8 is an InputError naming the path (nothing blocks or reads without end)."""
     path = FilePath(path)
     try:
-        text = path.read_text()
+        info = path.stat()
     except OSError as exc:
-        raise InputError(str(path), f"cannot read the case file ({exc.strerror})") from None
+        raise InputError(str(path), f"cannot read the {what} ({exc.strerror})") from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file (a pipe, socket or device)"
+        raise InputError(str(path), f"cannot read the {what}: it is {kind}")
+    if info.st_size > MAX_CASE_BYTES:
+        raise InputError(str(path), f"the {what} has {info.st_size} bytes, more than the limit of {MAX_CASE_BYTES} "
+                         f"(1 MiB); a {what} is a short TOML text")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_CASE_BYTES + 1)  # a file that grows while read is still bounded
+    except OSError as exc:
+        raise InputError(str(path), f"cannot read the {what} ({exc.strerror})") from None
+    if len(data) > MAX_CASE_BYTES:
+        raise InputError(str(path), f"the {what} has more than {MAX_CASE_BYTES} bytes (1 MiB)")
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError:
-        raise InputError(str(path), "cannot read the case file: it is not UTF-8 text (TOML must be)") from None
-    return case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+        raise InputError(str(path), f"cannot read the {what}: it is not UTF-8 text (TOML must be)") from None
+
+
+def load_case(path: str | FilePath, registry=None) -> Case:
+    path = FilePath(path)
+    return case_from_dict(parse_toml(read_case_text(path), str(path)), name=path.stem, registry=registry)
 
 
 def parse_toml(text: str, where: str) -> dict:
@@ -86,6 +113,8 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
     if not isinstance(model_name, str):
         raise InputError("model.name", f"required: the name of a model plugin ({', '.join(registry.names('models'))})")
     theta = model_table.pop("theta", None)
+    if theta is not None and "nominal" in model_table:  # theta is the case's theta^0: nominal would go unused
+        raise InputError("model.nominal", "is the default of model.theta, which is given too; give one of them")
     grid = table(data, "grid")
     for key in grid:
         if key in model_table:
@@ -102,6 +131,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
     horizon_table = table(data, "horizon")
     no_unknown_keys(horizon_table, {"tf"}, "horizon")
     tf = number(horizon_table.get("tf", 1.0), "horizon.tf", low=0.0, low_open=True)
+    model.check_time_step(tf, {**{k: "model" for k in model_table}, **{k: "grid" for k in grid}})
 
     theta = model.nominal_theta if theta is None else model.check_theta(vector(theta, "model.theta"), "model.theta")
 
@@ -111,7 +141,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         no_unknown_keys(entry, PATH_KEYS | {"name", "sigma"}, where)
         sigma = check_sigma(entry.get("sigma", 1.0), f"{where}.sigma")
         path = _path(entry, where, tf, model)
-        sensors.append(Sensor(path, sigma, text(entry.get("name", f"s{j + 1}"), f"{where}.name")))
+        sensors.append(Sensor(path, sigma, text(entry.get("name", f"s{j + 1}"), f"{where}.name", limit=NAME_LIMIT)))
     names = [s.name for s in sensors]
     for j, sensor_name in enumerate(names):
         if names.index(sensor_name) != j:
@@ -122,7 +152,8 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         no_unknown_keys(entry, PATH_KEYS | {"name"} | model.actuator_options(), where)
         options = {key: value for key, value in entry.items() if key not in PATH_KEYS | {"name"}}
         path = _path(entry, where, tf, model)
-        actuators.append(model.actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name"), options, where))
+        actuators.append(model.actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name", limit=NAME_LIMIT),
+                                         options, where))
     return Case(
         name=name,
         title=text(data.get("title", name), "title", empty=True) or name,
@@ -251,7 +282,7 @@ def design_spec(case: Case, registry) -> dict:
         t0, tf = vector(table["window"], "design.window", 2)
         if not 0 <= t0 < tf <= case.horizon:
             raise InputError("design.window", f"must be [t0, tf] with 0 <= t0 < tf <= {case.horizon} (the horizon), "
-                             f"got {[t0, tf]}")
+                             f"got [{t0:g}, {tf:g}]")
         window = Window(t0, tf)
     vehicles = []
     for j, sensor in enumerate(case.sensors):

@@ -72,6 +72,9 @@ def _figure_file(path: str):
     out = Path(path)
     if out.is_dir():
         raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
+    blocking = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
+    if blocking is not None:
+        raise InputError("--output", f"cannot write {path}: {blocking} is a file, not a folder")
     suffix = out.suffix.lstrip(".").lower()
     if not suffix:
         out = out.with_suffix(".png")
@@ -81,15 +84,18 @@ def _figure_file(path: str):
     return out
 
 
+DEFAULT_PLOT = "oed-plot.png"
+
+
 def cmd_plot(args) -> int:
     import oed
 
     case = oed.load_case(args.case)
     if args.time is not None and not 0 <= args.time <= case.horizon:
         raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
-    out = _figure_file(args.output)
+    out = _figure_file(args.output or DEFAULT_PLOT)
     oed.plot_case(case, out, time=args.time)
-    print(f"wrote {out}")
+    print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
     return 0
 
 
@@ -144,8 +150,14 @@ def cmd_run(args) -> int:
 def cmd_online(args) -> int:
     from oed.online_run import run_online
 
+    shown = []  # segments printed as they finished (the summary prints the rest: those of a resumed run's past)
+
     def progress(segment) -> None:
-        log.info(_segment_line(segment))
+        if args.json:  # stdout holds the JSON only: segments are progress on stderr
+            log.info(_segment_line(segment))
+        else:
+            print(_segment_line(segment), flush=True)
+            shown.append(segment.t)
 
     result = run_online(args.case, args.output, seed=args.seed, resume=args.resume, overwrite=args.overwrite,
                         command=["oed", *sys.argv[1:]] if sys.argv[1:] else None, plot=not args.no_plot,
@@ -158,7 +170,8 @@ def cmd_online(args) -> int:
     print(f"case: {_safe(summary['title'])}   strategy: {summary['strategy']}   seed: {summary['seed']}")
     print(f"theta_true = {_vector(summary['theta_true'])}   theta^0 = {_vector(summary['theta0'])}")
     for segment in summary["segments"]:
-        print(_segment_line(segment))
+        if segment["t"] not in shown:
+            print(_segment_line(segment))
         for note in segment["notes"]:
             print(f"  note: {_safe(note)}")
     errors = summary["standard_errors"]
@@ -168,7 +181,10 @@ def cmd_online(args) -> int:
     if timing.get("median_segment_seconds") is not None:
         stages = ", ".join(f"{k} {v:.3f}" for k, v in timing["median_seconds"].items() if k != "total")
         print(f"median per segment: {timing['median_segment_seconds']:.3f} s ({stages})")
-    print("wrote " + ", ".join(str(v) for v in result.files.values()))
+    if result.already_complete:
+        print("the run was complete: nothing resumed; its results are " + ", ".join(str(v) for v in result.files.values()))
+    else:
+        print("wrote " + ", ".join(str(v) for v in result.files.values()))
     return code
 
 
@@ -239,7 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
     p.add_argument("case")
-    p.add_argument("-o", "--output", default="oed-plot.png", help="figure file (.png, .pdf or .svg)")
+    p.add_argument("-o", "--output", default=None,
+                   help=f"figure file (.png, .pdf or .svg; default {DEFAULT_PLOT} in the current folder)")
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
@@ -314,7 +331,12 @@ def main(argv=None) -> int:
     _configure_logging(getattr(args, "quiet", False))
     try:
         with sigterm_as_interrupt():
-            return args.func(args)
+            code = args.func(args)
+            sys.stdout.flush()  # inside the try: a closed pipe is reported here, not at exit
+            return code
+    except BrokenPipeError:  # the reader went away (oed evaluate --json | head -1): stop quietly
+        _silence_stdout()
+        return 1
     except InputError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
@@ -331,6 +353,18 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's flush at exit meets no closed pipe (the recipe of the
+    Python documentation's signal module notes)."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout replaced (tests) or already closed
+        pass
 
 
 if __name__ == "__main__":

@@ -1,5 +1,15 @@
 """Errors that `oed` reports to users as one clear line."""
 
+import re
+
+# numpy >= 2 writes a scalar's repr as np.float64(0.5); a message shows the number as the user wrote it
+_NUMPY_SCALAR = re.compile(r"np\.(?:float|int|uint|bool|complex|str)_?\d*\(([^()]*)\)")
+
+
+def plain(message: str) -> str:
+    """`message` with numpy scalar reprs (np.float64(0.5)) written as plain numbers (0.5)."""
+    return _NUMPY_SCALAR.sub(r"\1", message)
+
 
 class OedError(Exception):
     """Base class of every error `oed` raises on purpose."""
@@ -12,9 +22,11 @@ class InputError(OedError, ValueError):
     """
 
     def __init__(self, field: str, message: str):
+        message = plain(message)
         self.field = field
         self.message = message
-        super().__init__(f"{field}: {message}")
+        # a message that already begins with its field (a file's path, say) names it once
+        super().__init__(message if message.startswith(f"{field}: ") else f"{field}: {message}")
 
 
 class PluginError(OedError):

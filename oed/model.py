@@ -192,6 +192,10 @@ class PDEModel(ABC):
 
         check_memory(self.memory_estimate(), tables)
 
+    def check_time_step(self, horizon: float, tables: dict[str, str] | None = None) -> None:
+        """Raise InputError naming the horizon and the time-grid option if, over [0, horizon], the model's time
+        step is far beyond the range its stated accuracy holds for. Default: no bound is known."""
+
     @abstractmethod
     def solve(self, theta: Sequence[float] | None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
         """Solve state and sensitivities on [0, horizon] for theta (nominal if None), driven by the actuators.

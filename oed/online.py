@@ -368,6 +368,10 @@ DEFAULT_ESTIMATOR = "least_squares"
 DEFAULT_STRATEGY = "interlaced"
 DEFAULT_REPLAN_EVERY = 0.1  # fraction of the horizon (section 6.3 does not say; our choice)
 DEFAULT_SAMPLE_EVERY = 0.01  # fraction of the horizon (not stated in the paper; our choice)
+#: bounds on the work of one run, checked before any solve: every segment re-plans and re-estimates (about
+#: a second each), and each sensor's samples are held in memory and fitted together
+MAX_SEGMENTS = 1000
+MAX_SAMPLES_PER_SENSOR = 100_000
 # keys the loop passes to the simulator and estimator itself; a plugin table must not repeat them
 _GIVEN = {"simulator": {"theta_true", "sample_every", "seed", "horizon", "actuators", "model_factory"},
           "estimator": {"model", "theta0", "horizon", "actuators"}}
@@ -418,19 +422,25 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
         if np.any(times <= 0) or np.any(times >= tf) or np.any(np.diff(times) <= 0):
             raise InputError("online.replan_times", f"must increase strictly inside the horizon (0, {tf:g}), "
                              f"got {times.tolist()}")
+        if times.size >= MAX_SEGMENTS:
+            raise InputError("online.replan_times", f"may hold at most {MAX_SEGMENTS - 1} times (at most "
+                             f"{MAX_SEGMENTS} segments), got {times.size}")
         inner = [float(t) for t in times]
     else:
         every = number(data.get("replan_every", DEFAULT_REPLAN_EVERY * tf), "online.replan_every", low=0.0,
                        low_open=True)
-        if every > tf:
-            raise InputError("online.replan_every", f"must lie in (0, {tf:g}] (the horizon), got {every}")
+        if not tf / MAX_SEGMENTS <= every <= tf:
+            raise InputError("online.replan_every", f"must lie in [{tf / MAX_SEGMENTS:g}, {tf:g}] (the horizon / "
+                             f"{MAX_SEGMENTS}, at most {MAX_SEGMENTS} segments, to the horizon), got {every:g}")
         count = int(math.floor(tf / every * (1 + 1e-12)))
         inner = [float(f"{k * every:.12g}") for k in range(1, count + 1)]
         inner = [t for t in inner if t < tf * (1 - 1e-12)]
     sample_every = number(data.get("sample_every", DEFAULT_SAMPLE_EVERY * tf), "online.sample_every", low=0.0,
                           low_open=True)
-    if sample_every > tf:
-        raise InputError("online.sample_every", f"must lie in (0, {tf:g}] (the horizon), got {sample_every}")
+    if not tf / MAX_SAMPLES_PER_SENSOR <= sample_every <= tf:
+        raise InputError("online.sample_every", f"must lie in [{tf / MAX_SAMPLES_PER_SENSOR:g}, {tf:g}] (the "
+                         f"horizon / {MAX_SAMPLES_PER_SENSOR}, at most {MAX_SAMPLES_PER_SENSOR} samples per "
+                         f"sensor, to the horizon), got {sample_every:g}")
     latency = data.get("latency", 0)
     if isinstance(latency, bool) or latency not in (0, 1):
         raise InputError("online.latency", f"must be 0 (a plan acts at once, as in the paper) or 1 (one segment "
@@ -499,9 +509,15 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     if reason:
         raise InputError(f"{planner_table(case)[0]}.solver", reason)
 
-    def truth_model(**grid):  # the case's model on the simulator's grid
+    def truth_model(**grid):  # the case's model on the simulator's grid, its memory checked before any solve
         try:
-            return registry.create("models", case.model_name, "online.simulator.grid", {**case.model_options, **grid})
+            model = registry.create("models", case.model_name, "online.simulator.grid",
+                                    {**case.model_options, **grid})
+            model.check_memory({key: "online.simulator.grid" if key in grid else "grid" for key in
+                                {**case.model_options, **grid}})
+            model.check_time_step(case.horizon, {key: "online.simulator.grid" if key in grid else "grid"
+                                                 for key in {**case.model_options, **grid}})
+            return model
         except InputError as exc:
             if exc.field.startswith("model.") and exc.field[len("model."):].split(".")[0] in grid:
                 raise InputError("online.simulator.grid." + exc.field[len("model."):], exc.message) from None
@@ -509,14 +525,13 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
 
     name, options = settings.simulator
     simulator = _renamed(lambda: registry.create(
-        "simulators", name, "online.simulator",
-        {**options, "sample_every": settings.sample_every, "seed": settings.seed, "horizon": case.horizon,
-         "actuators": tuple(case.actuators)}, truth_model, tuple(settings.theta_true)))
+        "simulators", name, "online.simulator", options, truth_model, tuple(settings.theta_true),
+        given={"sample_every": settings.sample_every, "seed": settings.seed, "horizon": case.horizon,
+               "actuators": tuple(case.actuators)}))
     name, options = settings.estimator
     estimator = _renamed(lambda: registry.create(
-        "estimators", name, "online.estimator",
-        {**options, "theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)},
-        case.model))
+        "estimators", name, "online.estimator", options, case.model,
+        given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
     strategy = registry.get("strategies", settings.strategy, "online.strategy").factory()
     sigmas = tuple(float(s.sigma) for s in case.sensors)
     return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas)

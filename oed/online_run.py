@@ -33,6 +33,8 @@ from __future__ import annotations
 
 import json
 import logging
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -55,6 +57,7 @@ class OnlineRun:
     arrays: dict
     files: dict
     interrupted: bool
+    already_complete: bool = False  # a --resume of a finished run: its saved results, nothing recomputed
 
 
 def run_online(case_path: str | Path | None = None, output: str | Path | None = None, *, seed: int | None = None,
@@ -64,6 +67,7 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
                on_segment: Callable[[Segment], None] | None = None) -> OnlineRun:
     """What `oed online` does (module docstring). `should_stop()` is asked between segments besides Ctrl-C."""
     from oed.api import load_case, parse_case
+    from oed.case import read_case_text
     from oed.interrupt import stop_requests
     from oed.plugins import default_registry
     from oed.runs import RunFolder, sha256
@@ -74,8 +78,12 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
         if output is not None:
             raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
         out = Path(resume)
+        finished = finished_run(out)
+        if finished is not None:  # nothing to continue: no rebuild, the folder untouched
+            log.info(f"the run in {out} is complete (status done); nothing to resume")
+            return finished
         meta, state, arrays = read_checkpoint(out)
-        if case_path is not None and sha256(Path(case_path).read_text()) != sha256(meta["case_text"]):
+        if case_path is not None and sha256(read_case_text(case_path)) != sha256(meta["case_text"]):
             raise InputError("--resume", f"{out} holds a run of another version of the case (its text differs from "
                              f"{case_path}); resume without CASE, or start a new run")
         if seed is not None and seed != meta["seed"]:
@@ -86,7 +94,7 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
         if case_path is None:
             raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
         case = load_case(case_path, registry, check_design=False)
-        text = Path(case_path).read_text()
+        text = read_case_text(case_path)
         out = Path(output) if output is not None else Path("results") / case.name
     experiment = build_experiment(case, registry, seed)  # every field checked: nothing solved yet
     strategy = experiment.strategy
@@ -100,7 +108,13 @@ def run_online(case_path: str | Path | None = None, output: str | Path | None = 
             return stop() or (should_stop is not None and should_stop())
 
         if state is not None:
-            strategy.restore(experiment, state, arrays)
+            try:
+                strategy.restore(experiment, state, arrays)
+            except InputError:
+                raise
+            except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+                raise InputError("--resume", f"the checkpoint {out / CHECKPOINT} is damaged: its state does not "
+                                 f"fit the run ({type(exc).__name__}: {exc}); start a new run") from None
             log.info(f"resumed after {len(strategy.segments)} of {len(experiment.settings.boundaries) - 1} segments")
         else:
             strategy.setup(experiment)
@@ -137,18 +151,56 @@ def write_checkpoint(folder: Path, meta: dict, strategy) -> Path:
     return storage.write_npz(folder / CHECKPOINT, _state=np.array(storage.dumps(document)), **arrays)
 
 
+#: what a checkpoint's meta must hold, and of which type
+META_TYPES = {"case_text": str, "case_name": str, "case_path": str, "seed": int}
+
+
 def read_checkpoint(folder: Path) -> tuple[dict, dict, dict]:
-    """(meta, state, arrays) of a run folder's checkpoint; a missing or unreadable one names --resume."""
+    """(meta, state, arrays) of a run folder's checkpoint; a missing, truncated, corrupted or empty one is an
+    InputError naming the file (exit 2)."""
     path = Path(folder) / CHECKPOINT
+    if not Path(folder).is_dir():
+        raise InputError("--resume", f"{folder} is not a run folder (no such folder)")
+    if not path.exists():
+        raise InputError("--resume", f"{folder} holds no checkpoint ({CHECKPOINT}): nothing to resume")
     try:
+        if path.stat().st_size == 0:
+            raise ValueError("the file is empty")
         with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+            arrays = {k: data[k] for k in data.files}  # reads (and CRC-checks) every member
         document = json.loads(str(arrays.pop("_state")))
-    except FileNotFoundError:
-        raise InputError("--resume", f"{folder} holds no checkpoint ({CHECKPOINT}): nothing to resume") from None
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError("--resume", f"cannot read the checkpoint {path} ({exc})") from None
-    meta = document.get("meta", {})
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise InputError("--resume", f"cannot read the checkpoint {path}: it is damaged or truncated "
+                         f"({type(exc).__name__}: {exc}); start a new run") from None
+    meta = document.get("meta") if isinstance(document, dict) else None
+    if not isinstance(meta, dict) or not isinstance(document.get("state"), dict):
+        raise InputError("--resume", f"the checkpoint {path} is damaged: it holds no run state")
     if meta.get("format") != FORMAT:
         raise InputError("--resume", f"{path} is a checkpoint of format {meta.get('format')}, this oed reads {FORMAT}")
+    for key, kind in META_TYPES.items():
+        if not isinstance(meta.get(key), kind) or isinstance(meta.get(key), bool):
+            raise InputError("--resume", f"the checkpoint {path} is damaged: its {key} is missing or not a {kind.__name__}")
     return meta, document["state"], arrays
+
+
+def finished_run(folder: Path) -> OnlineRun | None:
+    """The saved result of a completed run in `folder` (its manifest says done), None if it is not one."""
+    from oed.runs import MANIFEST
+
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(manifest, dict) or manifest.get("status") != "done":
+        return None
+    files = {"json": Path(folder) / "online.json", "npz": Path(folder) / "online.npz"}
+    try:
+        summary = json.loads(files["json"].read_text())
+        with np.load(files["npz"], allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise InputError("--resume", f"the run in {folder} is complete, but its results cannot be read "
+                         f"({type(exc).__name__}: {exc}); start a new run with --overwrite") from None
+    if (Path(folder) / "online.png").exists():
+        files["png"] = Path(folder) / "online.png"
+    return OnlineRun(summary, arrays, files, False, already_complete=True)

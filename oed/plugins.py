@@ -129,25 +129,27 @@ class Registry:
     def names(self, kind: str) -> list[str]:
         return sorted(self.entries[kind])
 
-    def create(self, kind: str, name: str, where: str, options: dict | None = None, *args):
+    def create(self, kind: str, name: str, where: str, options: dict | None = None, *args, given: dict | None = None):
         """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field.
 
-        `args` go before the options (a planner's registry).
+        `args` go before the options (a planner's registry); `given` are keyword arguments the caller sets
+        itself (an online experiment's horizon, seed, ...): not the user's options, so never offered as one.
         """
         from oed.validate import check_options
 
         options = dict(options or {})
+        given = dict(given or {})
         entry = self.get(kind, name, f"{where}.name")
         factory = entry.factory
         names, takes_any = _keywords(factory)
         if names is not None and not takes_any:
-            allowed_names = names[len(args):]
+            allowed_names = [k for k in names[len(args):] if k not in given]
             for key in options:
                 if key not in allowed_names:
                     allowed = ", ".join(allowed_names) or "none"
                     raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
         check_options(factory, options, where)
-        return factory(*args, **options)
+        return factory(*args, **options, **given)
 
     def criterion(self, name: str, field: str = "design.criterion"):
         """The criterion plugin `name`, built; an unknown name is an InputError naming `field`."""

@@ -49,15 +49,29 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
             raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
-def text(value: Any, where: str, empty: bool = False) -> str:
+#: the longest text a case file may give: titles and sources (TEXT_LIMIT), names of sensors, actuators and
+#: plugins (NAME_LIMIT); they are printed and drawn, and a figure's title of 10^5 characters takes minutes
+TEXT_LIMIT = 1000
+NAME_LIMIT = 100
+
+
+def text(value: Any, where: str, empty: bool = False, limit: int = TEXT_LIMIT) -> str:
     if not isinstance(value, str) or (not empty and not value.strip()):
-        raise InputError(where, f"must be a {'' if empty else 'non-empty '}string, got {value!r}")
+        raise InputError(where, f"must be a {'' if empty else 'non-empty '}string, got {_short(value)}")
+    if len(value) > limit:
+        raise InputError(where, f"must be at most {limit} characters, got {len(value)}")
     return value
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """repr of a value for a message, cut to `limit` characters (a message is one readable line)."""
+    shown = repr(value)
+    return shown if len(shown) <= limit else shown[:limit] + f"... ({len(shown)} characters)"
 
 
 def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(where, f"must be a finite number, got {value!r}")
+        raise InputError(where, f"must be a finite number, got {_short(value)}")
     if value < low or (low_open and value == low):
         raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
     if value > high:
@@ -82,24 +96,24 @@ def sigma(value: Any, where: str) -> float:
 def vector(value: Any, where: str, size: int | None = None) -> np.ndarray:
     if not isinstance(value, list) or (size is not None and len(value) != size):
         expected = "an array of numbers" if size is None else f"an array of {size} numbers"
-        raise InputError(where, f"must be {expected}, got {value!r}")
+        raise InputError(where, f"must be {expected}, got {_short(value)}")
     return np.array([number(v, f"{where}[{i}]") for i, v in enumerate(value)], dtype=float)
 
 
 def points(value: Any, where: str, dim: int) -> np.ndarray:
     if not isinstance(value, list) or not value:
-        raise InputError(where, f"must be a non-empty array of [x1, x2] points, got {value!r}")
+        raise InputError(where, f"must be a non-empty array of [x1, x2] points, got {_short(value)}")
     out = []
     for i, p in enumerate(value):
         if not isinstance(p, list) or len(p) != dim:
-            raise InputError(f"{where}[{i}]", f"must be a point with {dim} coordinates, got {p!r}")
+            raise InputError(f"{where}[{i}]", f"must be a point with {dim} coordinates, got {_short(p)}")
         out.append(vector(p, f"{where}[{i}]"))
     return np.array(out)
 
 
 def matrix(value: Any, where: str, shape: tuple[int, int]) -> np.ndarray:
     if not isinstance(value, list) or len(value) != shape[0]:
-        raise InputError(where, f"must be a {shape[0]}x{shape[1]} array of arrays of numbers, got {value!r}")
+        raise InputError(where, f"must be a {shape[0]}x{shape[1]} array of arrays of numbers, got {_short(value)}")
     return np.array([vector(row, f"{where}[{i}]", shape[1]) for i, row in enumerate(value)])
 
 
@@ -179,7 +193,7 @@ def check_options(factory, options: dict, where: str) -> None:
     hints = option_hints(factory)
     for key, value in options.items():
         if key in hints and _accepts(value, hints[key]) is False:
-            raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {value!r}")
+            raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {_short(value)}")
 
 
 def build_options(options_type, options: dict, where: str):
@@ -222,7 +236,7 @@ def parse_size(text: str, where: str) -> int:
     unit = match.group(2).lower() if match else None
     if not match or unit not in _UNITS or not 0 < float(match.group(1)) * _UNITS[unit] < 2**63:
         raise InputError(where, f"must be a memory size such as 8GiB, 500MB or 2G (bytes without a unit), "
-                         f"got {text!r}")
+                         f"got {_short(text)}")
     return int(float(match.group(1)) * _UNITS[unit])
 
 

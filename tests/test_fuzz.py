@@ -239,6 +239,7 @@ def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
             assert captured.out == "", f"{where}\n{captured.out}"
             lines = captured.err.strip().splitlines()
             assert len(lines) == 1 and lines[0].startswith("oed: error: "), f"{where}\n{captured.err}"
+            assert "np." not in lines[0] and len(lines[0]) < 2000, f"{where}\n{captured.err}"  # plain, readable
         if command == "run" and code == 2:
             assert not (work / "out").exists(), f"{where}: a refused run left its folder"
         if command == "plot" and code != 0:
@@ -246,3 +247,103 @@ def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
         _no_partial_files(work, where)
     # the generator reaches every outcome: valid cases, solver failures and many kinds of bad input
     assert seen[2] > CASES / 2 and seen[0] >= 10, seen
+
+
+# -- the [online] table: mutated, then the experiment built (every field checked, nothing solved) ---------------
+
+ONLINE_BASE = {
+    **{k: v for k, v in BASE.items() if k not in ("actuators",)},
+    "online": {"theta_true": [0.15, 0.5, 0.7], "replan_every": 0.25, "sample_every": 0.05, "latency": 0, "seed": 0,
+               "strategy": "interlaced", "simulator": {"name": "pde", "grid": {"nx": 8, "nt": 12}, "noise": True},
+               "estimator": {"name": "least_squares", "xtol": 1e-8, "max_evaluations": 20}},
+}
+ONLINE_CASES = 120
+
+
+def mutate_online(rng: random.Random) -> dict:
+    data = copy.deepcopy(ONLINE_BASE)
+    online = data["online"]
+    for _ in range(rng.choice([1, 1, 2])):
+        spots = list(locations(online))
+        container, key = rng.choice(spots)
+        choice = rng.random()
+        if choice < 0.45:
+            container[key] = hostile_value(rng)
+        elif choice < 0.6 and isinstance(container, dict):
+            del container[key]
+        elif choice < 0.75 and isinstance(container, dict):  # stray keys, internal names among them
+            container[rng.choice(["nominal", "horizon", "theta0", "seed", "sample_every", "nx", "colour"])] = \
+                hostile_value(rng)
+        elif isinstance(container.get(key) if isinstance(container, dict) else container[key], (int, float)):
+            container[key] = rng.choice([1e-9, 1e-5, 1e-3, 1e6, 0, -1, 100_000, 2**63 - 1, 0.5])
+        else:
+            container[key] = hostile_value(rng)
+    return data
+
+
+def test_malformed_online_tables_are_refused_before_any_solve(tmp_path, monkeypatch):
+    """Every mutation either builds an experiment or is one InputError naming an online field; no PDE is solved,
+    no warning is raised, and no message shows a numpy repr or lists an internal argument as an option."""
+    from oed.api import parse_case
+    from oed.errors import InputError
+    from oed.online import build_experiment
+    from oed.plugins import default_registry
+    from oed_diffusion.model import Diffusion2D
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", MEMORY_LIMIT)
+
+    def solve(*args, **kwargs):
+        raise AssertionError("a PDE was solved while the experiment was only being built")
+
+    monkeypatch.setattr(Diffusion2D, "solve", solve)
+    registry = default_registry()
+    rng = random.Random(SEED + 1)
+    outcomes = {"built": 0, "refused": 0}
+    for k in range(ONLINE_CASES):
+        data = mutate_online(rng)
+        text = to_toml(data)
+        where = f"online case {k}:\n{text}"
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                case = parse_case(text, "fuzz", registry, check_design=False)
+                build_experiment(case, registry)
+                outcomes["built"] += 1
+            except InputError as exc:
+                outcomes["refused"] += 1
+                message = str(exc)
+                assert "np." not in message and "\n" not in message, where
+                if "allowed:" in message:
+                    assert not {"theta0", "horizon", "seed", "sample_every", "actuators"} & set(
+                        message.split("allowed: ")[1].split(", ")), f"{where}\n{message}"
+        assert not caught, f"{where}\nwarnings: {[str(w.message) for w in caught]}"
+    assert outcomes["built"] >= 5 and outcomes["refused"] > ONLINE_CASES / 2, outcomes
+
+
+# -- damaged checkpoints: random truncations and changed bytes --------------------------------------------------
+
+def test_randomly_damaged_checkpoints_are_one_input_error(tmp_path):
+    from oed import storage
+    from oed.errors import InputError
+    from oed.online_run import CHECKPOINT, FORMAT, read_checkpoint
+
+    meta = {"format": FORMAT, "case_text": "title = 'x'", "case_name": "x", "case_path": "x.toml", "seed": 0}
+    path = storage.write_npz(tmp_path / CHECKPOINT, _state=np.array(storage.dumps({"meta": meta, "state": {}})),
+                             data_values=np.arange(300.0))
+    good = path.read_bytes()
+    rng = random.Random(SEED + 2)
+    refused = 0
+    for k in range(200):
+        data = bytearray(good)
+        if k % 3 == 0:
+            data = data[: rng.randrange(len(data))]
+        else:
+            for _ in range(rng.choice([1, 2, 8])):
+                data[rng.randrange(len(data))] = rng.randrange(256)
+        path.write_bytes(bytes(data))
+        try:
+            read_checkpoint(tmp_path)
+        except InputError as exc:
+            refused += 1
+            assert exc.field == "--resume" and str(path) in exc.message, exc
+    assert refused >= 100, refused

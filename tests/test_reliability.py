@@ -872,3 +872,311 @@ def test_json_is_written_only_through_the_strict_writer():
                  if p.name != "storage.py" for n, line in enumerate(p.read_text().splitlines(), 1)
                  if "json.dump" in line]
     assert offenders == []
+
+
+# -- hostile input, second round: damaged checkpoints, closed pipes, unbounded sizes, silent errors -------------
+
+# An online experiment of two segments that takes a few seconds (coarse grids, a small NLP).
+ONLINE = """\
+title = "online, two segments"
+[model]
+name = "diffusion2d"
+theta = [0.1, 0.6, 0.8]
+[grid]
+nx = 8
+nt = 10
+[[sensors]]
+static = [0.1, 0.1]
+sigma = 1e-3
+[[sensors]]
+static = [0.1, 0.9]
+sigma = 1e-3
+[design.planner]
+nfe = 4
+ncp = 1
+[online]
+theta_true = [0.15, 0.5, 0.7]
+replan_every = 0.5
+sample_every = 0.1
+[online.simulator]
+grid = {nx = 11, nt = 20}
+"""
+
+
+def online_case(tmp_path: Path, text: str = ONLINE, **replacements) -> Path:
+    for old, new in replacements.items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    path = tmp_path / "online.toml"
+    path.write_text(text)
+    return path
+
+
+def refuse_any_solve(monkeypatch):
+    """Make a PDE solve fail the test: what is checked 'before any solve' must not get there."""
+    from oed_diffusion.model import Diffusion2D
+
+    def solve(*args, **kwargs):
+        raise AssertionError("a PDE was solved before the input was refused")
+
+    monkeypatch.setattr(Diffusion2D, "solve", solve)
+
+
+def a_checkpoint(folder: Path) -> Path:
+    """A well-formed checkpoint file (its state is not a real run's: these tests damage it before it is read)."""
+    from oed.online_run import CHECKPOINT, FORMAT
+
+    meta = {"format": FORMAT, "case_text": ONLINE, "case_name": "online", "case_path": "online.toml", "seed": 0}
+    return storage.write_npz(folder / CHECKPOINT, _state=np.array(storage.dumps({"meta": meta, "state": {}})),
+                             data_times=np.linspace(0.0, 1.0, 200))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bytes-changed", "empty", "not-a-zip", "no-meta", "meta-types"])
+def test_a_damaged_checkpoint_is_refused_naming_the_file(tmp_path, capsys, damage):
+    path = a_checkpoint(tmp_path)
+    data = bytearray(path.read_bytes())
+    if damage == "truncated":
+        data = data[: len(data) // 2]
+    elif damage == "bytes-changed":  # inside the stored array: only the CRC-32 notices
+        middle = len(data) // 2
+        data[middle:middle + 4] = bytes(b ^ 0xFF for b in data[middle:middle + 4])
+    elif damage == "empty":
+        data = b""
+    elif damage == "not-a-zip":
+        data = b"\x93NUMPY" + b"\x00" * 100
+    elif damage == "no-meta":
+        storage.write_npz(path, _state=np.array(storage.dumps(["a list, not a document"])))
+        data = path.read_bytes()
+    else:
+        storage.write_npz(path, _state=np.array(storage.dumps({"meta": {"format": 1, "seed": "0"}, "state": {}})))
+        data = path.read_bytes()
+    path.write_bytes(bytes(data))
+    assert main(["online", "--resume", str(tmp_path)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith("oed: error: --resume: ") and str(path) in line, line
+
+
+def test_resume_of_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys, monkeypatch):
+    """A finished run: `oed online` prints each segment line once; --resume then neither rebuilds nor rewrites."""
+    import oed.online_run
+
+    out = tmp_path / "out"
+    assert main(["online", str(online_case(tmp_path)), "-o", str(out), "--no-plot"]) == 0
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    segments = [line for line in lines if line.startswith("t = ")]
+    assert [line.split(":")[0] for line in segments] == ["t = 0.5", "t = 1"], captured.out
+    assert "t = 0.5:" not in captured.err  # the segment lines go to stdout alone
+    manifest = (out / "manifest.json").read_bytes()
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+
+    def no_rebuild(*args, **kwargs):
+        raise AssertionError("a finished run was rebuilt")
+
+    monkeypatch.setattr(oed.online_run, "build_experiment", no_rebuild)
+    assert main(["online", "--resume", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "complete" in captured.err and "nothing resumed" in captured.out
+    assert [line for line in captured.out.splitlines() if line.startswith("t = ")] == segments
+    assert (out / "manifest.json").read_bytes() == manifest
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == stamps
+
+
+def _closed_pipe(argv: list[str]) -> subprocess.CompletedProcess:
+    """Run `oed ARGV` with its stdout a pipe whose reader has gone (what `| head -1` leaves once head exits)."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        return subprocess.run([sys.executable, "-m", "oed.cli", *argv], stdout=write, stderr=subprocess.PIPE,
+                              text=True, cwd=ROOT, env=ENV, timeout=300)
+    finally:
+        os.close(write)
+
+
+@pytest.mark.parametrize("argv", [["evaluate", "cases/fig2a.toml", "--json"],
+                                  ["study", "cases/studies/fig2a_speed_sensors.toml", "--check"]],
+                         ids=["evaluate-json", "study-check"])
+def test_a_closed_pipe_ends_quietly(argv):
+    done = _closed_pipe(argv)
+    assert done.returncode == 1, done.stderr
+    assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize("key, value, allowed", [
+    ("replan_every", "1e-9", "[0.001, 1]"), ("replan_every", "1e-5", "[0.001, 1]"),
+    ("sample_every", "1e-9", "[1e-05, 1]"), ("sample_every", "2.0", "[1e-05, 1]")])
+def test_online_segments_and_samples_are_bounded_before_any_solve(tmp_path, capsys, monkeypatch, key, value, allowed):
+    refuse_any_solve(monkeypatch)
+    old = {"replan_every": "replan_every = 0.5", "sample_every": "sample_every = 0.1"}[key]
+    case = online_case(tmp_path, **{old: f"{key} = {value}"})
+    assert main(["online", str(case), "-o", str(tmp_path / "out")]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: online.{key}: must lie in {allowed}") and f"got {float(value):g}" in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_too_many_replan_times_are_refused(tmp_path, capsys, monkeypatch):
+    refuse_any_solve(monkeypatch)
+    times = ", ".join(f"{k / 2000:g}" for k in range(1, 2000))
+    case = online_case(tmp_path, **{"replan_every = 0.5": f"replan_times = [{times}]"})
+    assert main(["online", str(case)]) == 2
+    assert "online.replan_times: may hold at most 999 times" in one_error_line(capsys.readouterr().err)
+
+
+def test_the_simulators_memory_is_checked_before_any_solve(tmp_path, capsys, monkeypatch):
+    refuse_any_solve(monkeypatch)
+    case = online_case(tmp_path, **{"grid = {nx = 11, nt = 20}": "grid = {nx = 100000}"})
+    assert main(["online", str(case), "-o", str(tmp_path / "out")]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith("oed: error: online.simulator.grid.nx") and "memory limit" in line, line
+
+
+def test_internal_arguments_are_not_offered_as_options(tmp_path, capsys, monkeypatch):
+    refuse_any_solve(monkeypatch)
+    for table in ("simulator", "estimator"):
+        case = online_case(tmp_path, text=ONLINE + f"[online.{table}]\nbogus = 1\n" if table == "estimator" else
+                           ONLINE + "bogus = 1\n")
+        assert main(["online", str(case)]) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert f"online.{table}.bogus: unknown option" in line, line
+        allowed = line.split("allowed: ")[1].split(", ")
+        assert allowed and not {"theta0", "horizon", "seed", "sample_every", "actuators", "theta_true"} & set(allowed)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "folder", "too-large"])
+def test_a_case_file_that_is_no_short_regular_file_is_refused_at_once(tmp_path, kind):
+    """A FIFO would block and /dev/zero read until memory runs out: each is refused in a subprocess's time limit."""
+    if kind == "fifo":
+        path = tmp_path / "case.toml"
+        os.mkfifo(path)
+    elif kind == "device":
+        path = Path("/dev/zero")
+    elif kind == "folder":
+        path = tmp_path
+    else:
+        path = tmp_path / "case.toml"
+        path.write_text("title = 'large'\n" + "# padding\n" * 120_000)
+    for command in (["evaluate"], ["run", "-o", str(tmp_path / "out")]):
+        done = subprocess.run([sys.executable, "-m", "oed.cli", command[0], str(path), *command[1:]],
+                              capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=120)
+        assert done.returncode == 2, done.stderr
+        line = one_error_line(done.stderr)
+        assert line.startswith(f"oed: error: {path}: ") and ("regular file" in line or "folder" in line
+                                                             or "1 MiB" in line), line
+        assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("field, text", [("title", 'title = "{long}"\n'),
+                                         ("sensors[0].name", '[[sensors]]\nname = "{long}"\nstatic = [0.5, 0.5]\n')])
+def test_text_fields_are_bounded(tmp_path, capsys, field, text):
+    case = tmp_path / "case.toml"
+    long = "x" * 200_000
+    case.write_text(text.format(long=long) + '[model]\nname = "diffusion2d"\n[grid]\nnx = 6\nnt = 6\n'
+                    + ('[[sensors]]\nstatic = [0.3, 0.3]\n' if field == "title" else ""))
+    for argv in (["evaluate", str(case)], ["plot", str(case), "-o", str(tmp_path / "p.png")]):
+        assert main(argv) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line == f"oed: error: {field}: must be at most {1000 if field == 'title' else 100} characters, got 200000"
+    assert not (tmp_path / "p.png").exists()
+
+
+def test_a_time_step_far_beyond_the_stated_accuracy_is_refused(tmp_path, capsys):
+    """tf = 1e6 with nt = 40 gave FIM[0,0] 1.52e6 against 2.24e5 at nt = 4000; dt <= 0.25 is accepted."""
+    case = tmp_path / "case.toml"
+    base = '[model]\nname = "diffusion2d"\n[grid]\nnx = 6\nnt = {nt}\n[horizon]\ntf = {tf}\n[[sensors]]\nstatic = [0.3, 0.3]\n'
+    case.write_text(base.format(nt=40, tf=1e6))
+    assert main(["evaluate", str(case)]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.startswith("oed: error: horizon.tf, grid.nt: the time step tf / nt = 1e+06 / 40 = 2.5e+04 is beyond "
+                           "0.25") and "nt >= 4000000" in line, line
+    case.write_text(base.format(nt=40, tf=10.0))  # dt = 0.25: at the bound
+    assert main(["evaluate", str(case), "--json"]) == 0
+    capsys.readouterr()
+
+
+def test_the_time_step_bound_is_where_the_fim_error_grows_past_a_few_percent():
+    """The bound's reason, measured: Crank-Nicolson's error in the FIM against nt = 2560, second order in dt."""
+    from oed.fim import fisher_information
+    from oed.fleet import Sensor
+    from oed.geometry import Path as SensorPath, Window
+    from oed_diffusion.model import MAX_TIME_STEP, Diffusion2D
+
+    sensors = [Sensor(SensorPath.static(p), 1.0) for p in ([0.3, 0.4], [0.7, 0.6], [0.5, 0.2])]
+    theta = np.array([0.1, 0.6, 0.8])
+
+    def fim(nt):
+        solution = Diffusion2D(nx=12, nt=nt).solve(theta, 1.0)
+        return fisher_information(solution, sensors, Window(0.0, 1.0))
+
+    reference = fim(2560)
+    errors = {dt: np.max(np.abs(fim(round(1 / dt)) - reference)) / np.max(np.abs(reference))
+              for dt in (MAX_TIME_STEP / 2, MAX_TIME_STEP, 2 * MAX_TIME_STEP)}
+    assert errors[MAX_TIME_STEP] < 0.05 < 0.2 < errors[2 * MAX_TIME_STEP]
+    assert errors[MAX_TIME_STEP] / errors[MAX_TIME_STEP / 2] == pytest.approx(4, rel=0.25)  # second order
+
+
+def test_unknown_keys_are_errors_even_beside_their_valid_twin(tmp_path, capsys):
+    case = tmp_path / "case.toml"
+    case.write_text('[model]\nname = "diffusion2d"\ntheta = [0.1, 0.6, 0.8]\nnominal = [0.1, 0.6, 0.8]\n'
+                    '[grid]\nnx = 6\nnt = 6\n[[sensors]]\nstatic = [0.3, 0.3]\n')
+    assert main(["evaluate", str(case)]) == 2
+    assert "model.nominal: is the default of model.theta" in one_error_line(capsys.readouterr().err)
+
+
+def test_plot_into_a_path_under_a_file_says_so(tmp_path, capsys):
+    (tmp_path / "FILE").write_text("")
+    case = tiny_case(tmp_path)
+    assert main(["plot", str(case), "-o", str(tmp_path / "FILE" / "x.png")]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == f"oed: error: --output: cannot write {tmp_path / 'FILE' / 'x.png'}: {tmp_path / 'FILE'} is a " \
+                   f"file, not a folder"
+
+
+def test_plot_without_output_says_where_it_wrote(tmp_path, capsys, monkeypatch):
+    case = tiny_case(tmp_path)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    assert main(["plot", str(case)]) == 0
+    out = capsys.readouterr().out
+    assert out.strip() == f"wrote {work / 'oed-plot.png'} (no -o given: the current folder)"
+    assert (work / "oed-plot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_messages_show_numbers_as_numbers(tmp_path, capsys):
+    from oed.errors import InputError
+
+    assert str(InputError("x", f"got {[np.float64(0.5), np.int64(3)]}")) == "x: got [0.5, 3]"
+    case = tiny_case(tmp_path)
+    case.write_text(case.read_text() + "[design]\nwindow = [0.5, 0.25]\n")
+    assert main(["run", str(case), "-o", str(tmp_path / "out")]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "got [0.5, 0.25]" in line and "np." not in line, line
+
+
+def test_a_malformed_study_file_is_named_once(tmp_path, capsys):
+    study = tmp_path / "bad_study.toml"
+    study.write_text("base = [\n")
+    assert main(["study", str(study), "--check"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line.count(str(study)) == 1 and "malformed TOML" in line, line
+
+
+def test_a_busy_folder_is_refused_before_the_case_is_even_read(tmp_path, capsys, monkeypatch):
+    """The lock is taken first: a second `oed run` into a busy folder does none of its own setup."""
+    import oed.api
+
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = os.open(out / ".oed.lock", os.O_CREAT | os.O_RDWR)
+    fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+    def no_setup(*args, **kwargs):
+        raise AssertionError("the case was loaded before the folder's lock was taken")
+
+    monkeypatch.setattr(oed.api, "load_case", no_setup)
+    try:
+        assert main(["run", str(tiny_case(tmp_path)), "-o", str(out)]) == 2
+    finally:
+        os.close(holder)
+    assert "is being written by another run right now" in one_error_line(capsys.readouterr().err)

@@ -27,6 +27,7 @@ values, at the cost of about one more solve.
 
 from __future__ import annotations
 
+import math
 from typing import Callable, Sequence
 
 import numpy as np
@@ -53,6 +54,8 @@ THETA_BOUND = 1e6
 # converged value (docs/convergence.md).
 DEFAULT_NX = 60
 DEFAULT_NT = 120
+# the largest time step accepted (check_time_step): beyond, the FIM's time error exceeds a few percent
+MAX_TIME_STEP = 0.25
 # Fill-reducing column ordering of the LU of I - dt/2 A (see Diffusion2D.solve)
 PERMC_SPEC = "MMD_AT_PLUS_A"
 # Memory of a solve beside the fields (the operators, the LU of I - dt/2 A, the kappa check): measured
@@ -165,6 +168,18 @@ class Diffusion2D(PDEModel):
         return MemoryEstimate(fields + BYTES_PER_NODE * n * n, {"nx": n, "nt": nt},
                               f"8 (m+1)(nt+1)((nx+2)^2 + (nx+2)(nx+4) + (nx+4)^2) + {BYTES_PER_NODE} nx^2 bytes, "
                               f"m = {m}")
+
+    def check_time_step(self, horizon: float, tables: dict[str, str] | None = None) -> None:
+        """dt = horizon / nt must be <= MAX_TIME_STEP: Crank-Nicolson is second order in dt, and at the
+        paper's theta^0 on a 12 x 12 grid the largest error of a FIM entry is 2.3% at dt = 0.25 (0.55% at
+        0.125), but 35% at dt = 0.5 and 91% at dt = 1 (docs/case-files.md)."""
+        dt = horizon / self.nt
+        if dt > MAX_TIME_STEP:
+            nt_field = f"{(tables or {}).get('nt', 'grid')}.nt"
+            raise InputError(f"horizon.tf, {nt_field}", f"the time step tf / nt = {horizon:g} / {self.nt} = {dt:.3g} "
+                             f"is beyond {MAX_TIME_STEP:g}, the largest for which the FIM's time error stays within "
+                             f"a few percent (Crank-Nicolson, second order in dt); use nt >= "
+                             f"{math.ceil(horizon / MAX_TIME_STEP)} or a shorter horizon")
 
     # -- inputs ------------------------------------------------------------
 
