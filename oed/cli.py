@@ -213,8 +213,10 @@ def _vector(values, spec: str = ".6g") -> str:
 
 
 def cmd_study(args) -> int:
+    from oed.case import read_case_text
     from oed.study import main as study_main
 
+    read_case_text(args.study, "study file")  # a FIFO, a device or a huge file is refused before it is read
     return study_main(args)
 
 

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from oed.errors import InputError
 from oed.geometry import Path
 from oed.model import Actuator
+from oed.validate import sigma as check_sigma
 
 __all__ = ["Actuator", "Path", "Sensor"]
 
@@ -25,8 +23,7 @@ class Sensor:
     name: str = ""
 
     def __post_init__(self):
-        if not (np.isfinite(self.sigma) and self.sigma > 0):
-            raise InputError(f"{self.name or 'sensor'}.sigma", f"must be a number > 0, got {self.sigma}")
+        check_sigma(self.sigma, f"{self.name or 'sensor'}.sigma")
 
     def moved(self, path: Path) -> "Sensor":
         return Sensor(path, self.sigma, self.name)

@@ -39,6 +39,7 @@ import numpy as np
 
 from oed.errors import InputError
 from oed.model import Solution
+from oed.validate import SIGMA_RANGE, sigmas as check_sigmas
 
 __all__ = ["Estimate", "Estimator", "Experiment", "Measurements", "OnlineSettings", "Segment", "Simulator",
            "Strategy", "build_experiment", "online_settings", "sample_information"]
@@ -78,9 +79,7 @@ class Measurements:
         for name, array in (("times", times), ("positions", positions), ("values", values)):
             if not np.all(np.isfinite(array)):
                 raise InputError(f"measurements.{name}", "must be finite numbers")
-        if not np.all(np.isfinite(sigma) & (sigma > 0)):
-            bad = sigma[~(np.isfinite(sigma) & (sigma > 0))][0]
-            raise InputError("measurements.sigma", f"must be numbers > 0, got {bad}")
+        check_sigmas(sigma, "measurements.sigma")
         object.__setattr__(self, "times", times)
         object.__setattr__(self, "sensor", sensor.astype(int))
         object.__setattr__(self, "positions", positions)
@@ -499,6 +498,12 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     settings = online_settings(case, registry, seed)
     spec = design_spec(case, registry)
     scale = math.sqrt(settings.sample_every)
+    low, high = SIGMA_RANGE
+    for v in spec["vehicles"]:
+        if v.role == "sensor" and not low <= v.sigma * scale <= high:
+            raise InputError(f"{v.where}.sigma, online.sample_every", f"the plans' sigma sqrt(sample_every) = "
+                             f"{v.sigma:g} sqrt({settings.sample_every:g}) = {v.sigma * scale:.3g} must lie in "
+                             f"[{low:g}, {high:g}], as every sigma (the FIM scales with 1/sigma^2)")
     spec["vehicles"] = [dataclasses.replace(v, sigma=v.sigma * scale) if v.role == "sensor" else v
                         for v in spec["vehicles"]]
     if not any(v.designed for v in spec["vehicles"]):

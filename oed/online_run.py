@@ -166,8 +166,7 @@ def read_checkpoint(folder: Path) -> tuple[dict, dict, dict]:
     try:
         if path.stat().st_size == 0:
             raise ValueError("the file is empty")
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}  # reads (and CRC-checks) every member
+        arrays = _load_npz(path)  # reads (and CRC-checks) every member
         document = json.loads(str(arrays.pop("_state")))
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
         raise InputError("--resume", f"cannot read the checkpoint {path}: it is damaged or truncated "
@@ -196,11 +195,16 @@ def finished_run(folder: Path) -> OnlineRun | None:
     files = {"json": Path(folder) / "online.json", "npz": Path(folder) / "online.npz"}
     try:
         summary = json.loads(files["json"].read_text())
-        with np.load(files["npz"], allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+        arrays = _load_npz(files["npz"])
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
         raise InputError("--resume", f"the run in {folder} is complete, but its results cannot be read "
                          f"({type(exc).__name__}: {exc}); start a new run with --overwrite") from None
     if (Path(folder) / "online.png").exists():
         files["png"] = Path(folder) / "online.png"
     return OnlineRun(summary, arrays, files, False, already_complete=True)
+
+
+def _load_npz(path: Path) -> dict:
+    """Every array of an npz file, read at once; the file is closed even when numpy fails to read it."""
+    with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}

@@ -31,6 +31,7 @@ from oed.fim import fisher_information
 from oed.fleet import Sensor
 from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel, Solution
+from oed.validate import sigma as check_sigma
 from oed.vehicles import VehicleDynamics
 
 ROLES = ("sensor", "actuator")
@@ -60,8 +61,8 @@ class Vehicle:
     def __post_init__(self):
         if self.role not in ROLES:
             raise InputError("role", f"must be one of {', '.join(ROLES)}, got {self.role!r}")
-        if self.role == "sensor" and not (math.isfinite(self.sigma) and self.sigma > 0):
-            raise InputError(f"{self.where}.sigma", f"must be a number > 0, got {self.sigma}")
+        if self.role == "sensor":
+            check_sigma(self.sigma, f"{self.where}.sigma")
         if self.role == "actuator" and self.actuator is None:
             raise InputError(self.where, "an actuator needs the model's input (model.actuator(...))")
 

@@ -85,12 +85,26 @@ SIGMA_RANGE = (1e-12, 1e12)
 
 
 def sigma(value: Any, where: str) -> float:
+    """The one rule for a noise standard deviation (case files, sensors, vehicles, samples, simulators): a
+    finite number > 0 within SIGMA_RANGE."""
+    if isinstance(value, np.floating):
+        value = float(value)
     value = number(value, where, low=0.0, low_open=True)
     low, high = SIGMA_RANGE
     if not low <= value <= high:
         raise InputError(where, f"must lie in [{low:g}, {high:g}] (the FIM scales with 1/sigma^2: beyond, it "
                          f"leaves double precision), got {value:g}")
     return value
+
+
+def sigmas(values: np.ndarray, where: str) -> np.ndarray:
+    """`sigma`'s rule for every entry of an array (one check for all, the first bad entry named)."""
+    values = np.asarray(values, dtype=float)
+    low, high = SIGMA_RANGE
+    bad = ~(np.isfinite(values) & (values >= low) & (values <= high))
+    if np.any(bad):
+        sigma(float(values[bad][0]), where)
+    return values
 
 
 def vector(value: Any, where: str, size: int | None = None) -> np.ndarray:

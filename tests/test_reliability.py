@@ -1180,3 +1180,24 @@ def test_a_busy_folder_is_refused_before_the_case_is_even_read(tmp_path, capsys,
     finally:
         os.close(holder)
     assert "is being written by another run right now" in one_error_line(capsys.readouterr().err)
+
+
+def test_sigma_has_one_rule_everywhere():
+    """Case files, sensors, vehicles, samples and the simulator refuse the same sigmas with the same message."""
+    from oed.errors import InputError
+    from oed.fleet import Sensor
+    from oed.geometry import Path as SensorPath
+    from oed.online import Measurements
+    from oed.problem import Vehicle
+    from oed.validate import sigma
+
+    static = SensorPath.static([0.5, 0.5])
+    for bad in (0.0, -1.0, 1e13, 1e-13, float("nan"), float("inf")):
+        with pytest.raises(InputError) as rule:
+            sigma(bad, "x")
+        checks = [lambda: Sensor(static, bad, "x"), lambda: Vehicle("sensor", "x", static, None, True, bad, None, None, 0),
+                  lambda: Measurements([0.1], [0], [[0.5, 0.5]], [1.0], [bad])]
+        for check in checks:
+            with pytest.raises(InputError) as err:
+                check()
+            assert err.value.message == rule.value.message, (bad, err.value)

@@ -34,6 +34,7 @@ from oed.errors import InputError
 from oed.fleet import Sensor
 from oed.model import Actuator, PDEModel, Solution
 from oed.online import Measurements, Simulator
+from oed.validate import sigma as check_sigma
 
 __all__ = ["PDESimulator", "SimulatorSettings", "TRUTH_GRID"]
 
@@ -147,9 +148,7 @@ class PDESimulator(Simulator):
         t_start, t_end = self._check_step(t_start, t_end)
         sensors = list(sensors)
         for j, sensor in enumerate(sensors):
-            sigma = getattr(sensor, "sigma", None)
-            if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
-                raise InputError(f"sensors[{j}].sigma", f"must be a number > 0, got {sigma!r}")
+            check_sigma(getattr(sensor, "sigma", None), f"sensors[{j}].sigma")
         ticks = self.clock(t_start, t_end)
         self.now = t_end
         if not sensors or ticks.size == 0:

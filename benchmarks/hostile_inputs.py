@@ -1,0 +1,338 @@
+"""A catalogue of hostile inputs and situations, each run as an `oed` subprocess with a time limit.
+
+    python benchmarks/hostile_inputs.py [--fuzz 40] [--timeout 120] [--jobs 2]
+
+Prints one line per input that was not handled cleanly and, last, "N handled cleanly of M". Handled
+cleanly means: the process ended within the time limit with exit status 0, 1, 2 or 130 (or the one the
+entry expects); no traceback and no Python warning on stderr; a failure is one line "oed: ..." on stderr
+(progress lines "[oed] ..." aside); no message shows a numpy repr (np.float64(...)); no temporary file is
+left in the entry's folder; and the entry's own check holds (the field it must name, the folder it must
+leave alone, ...).
+
+The catalogue: the inputs of the second reliability round (damaged checkpoints, closed pipes, unbounded
+online sizes, FIFOs and devices as case files, huge files and text, time steps far beyond the stated
+accuracy, stray keys, the simulator's memory, output paths under a file, internal arguments, a malformed
+study, a finished run resumed, a busy folder), a set of older ones (missing, binary, nested, control
+characters, extreme sigma), and `--fuzz` cases of the fuzz suite's generator (tests/test_fuzz.py: mutated
+and stretched case files for evaluate, plot and run). A grid the fuzzing makes huge is refused by
+OED_MEMORY_LIMIT = 64MiB, as in the fuzz suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg", PYTHONWARNINGS="default")
+
+CASE = """\
+title = "hostile base"
+[model]
+name = "diffusion2d"
+theta = [0.1, 0.6, 0.8]
+[grid]
+nx = 8
+nt = 10
+[horizon]
+tf = 1.0
+[[sensors]]
+name = "s1"
+static = [0.1, 0.1]
+sigma = 1e-3
+[[sensors]]
+name = "s2"
+static = [0.1, 0.9]
+sigma = 1e-3
+[design.planner]
+nfe = 4
+ncp = 1
+starts = 1
+[online]
+theta_true = [0.15, 0.5, 0.7]
+replan_every = 0.5
+sample_every = 0.1
+[online.simulator]
+grid = {nx = 11, nt = 20}
+"""
+
+
+@dataclass
+class Entry:
+    name: str
+    argv: list[str]
+    codes: tuple[int, ...] = (0, 1, 2, 130)
+    check: Callable[["Outcome"], str] | None = None  # returns what is wrong, "" if nothing
+    before: Callable[[Path], object] | None = None  # prepares the situation (returns something to release)
+    pipe_closed: bool = False
+    env: dict = field(default_factory=dict)
+
+
+@dataclass
+class Outcome:
+    code: int | None
+    out: str
+    err: str
+    seconds: float
+    folder: Path
+
+
+def case_file(folder: Path, text: str = CASE, name: str = "case.toml", **replacements) -> Path:
+    for old, new in replacements.items():
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    path = folder / name
+    path.write_text(text, encoding="utf-8", errors="surrogatepass")
+    return path
+
+
+def names_field(field_name: str) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        return "" if f"oed: error: {field_name}" in o.err else f"does not name {field_name}: {o.err.strip()[:200]}"
+    return check
+
+
+def all_of(*checks) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        return next((w for w in (c(o) for c in checks) if w), "")
+    return check
+
+
+def no_folder(path: Path) -> Callable[[Outcome], str]:
+    return lambda o: f"left {path}" if path.exists() else ""
+
+
+def catalogue(work: Path, fuzz: int) -> list[Entry]:
+    entries: list[Entry] = []
+
+    def folder(name: str) -> Path:
+        path = work / name
+        path.mkdir()
+        return path
+
+    def add(name, argv_of, **options):
+        where = folder(name)
+        entries.append(Entry(name, argv_of(where), **options))
+        return where
+
+    # -- item 1: damaged checkpoints, closed pipes ---------------------------------------------------------
+    finished = work / "finished"
+    for damage in ("truncated", "bytes-changed", "empty"):
+        def argv(where, damage=damage):
+            run = where / "run"
+            (run / "checkpoint").mkdir(parents=True)
+            data = bytearray((finished / "checkpoint" / "state.npz").read_bytes())
+            if damage == "truncated":
+                data = data[: len(data) // 3]
+            elif damage == "bytes-changed":
+                data[len(data) // 2: len(data) // 2 + 8] = b"\xff" * 8
+            else:
+                data = b""
+            (run / "checkpoint" / "state.npz").write_bytes(bytes(data))
+            return ["online", "--resume", str(run)]
+        add(f"resume-{damage}-checkpoint", argv, codes=(2,),
+            check=lambda o: "" if "state.npz" in o.err else f"does not name the file: {o.err.strip()[:200]}")
+    add("evaluate-json-closed-pipe", lambda w: ["evaluate", str(case_file(w)), "--json"], codes=(1,),
+        pipe_closed=True)
+    add("study-check-closed-pipe", lambda w: ["study", str(ROOT / "cases/studies/fig2a_speed_sensors.toml"),
+                                              "--check"], codes=(1,), pipe_closed=True)
+
+    # -- item 2: hangs ----------------------------------------------------------------------------------------
+    for key, old, value in (("replan_every", "replan_every = 0.5", "1e-9"), ("replan_every", "replan_every = 0.5", "1e-5"),
+                            ("sample_every", "sample_every = 0.1", "1e-9")):
+        add(f"online-{key}-{value}", lambda w, old=old, key=key, value=value:
+            ["online", str(case_file(w, **{old: f"{key} = {value}"})), "-o", str(w / "out")], codes=(2,),
+            check=all_of(names_field(f"online.{key}: must lie in"), no_folder(work / f"online-{key}-{value}" / "out")))
+    times = ", ".join(f"{k / 5000:g}" for k in range(1, 5000))
+    add("online-5000-replan-times", lambda w: ["online", str(case_file(
+        w, **{"replan_every = 0.5": f"replan_times = [{times}]"}))], codes=(2,), check=names_field("online.replan_times"))
+
+    def fifo(where):
+        os.mkfifo(where / "case.toml")
+        return ["evaluate", str(where / "case.toml")]
+    add("fifo-as-case", fifo, codes=(2,), check=lambda o: "" if "regular file" in o.err else o.err[:200])
+    add("dev-zero-as-case", lambda w: ["evaluate", "/dev/zero"], codes=(2,))
+    add("dev-zero-as-run-case", lambda w: ["run", "/dev/zero", "-o", str(w / "out")], codes=(2,))
+    add("folder-as-case", lambda w: ["evaluate", str(w)], codes=(2,))
+    add("two-megabyte-case", lambda w: ["evaluate", str(case_file(w, text=CASE + "# pad\n" * 400_000))], codes=(2,),
+        check=lambda o: "" if "1 MiB" in o.err else o.err[:200])
+    add("plot-200k-title", lambda w: ["plot", str(case_file(w, **{'"hostile base"': '"' + "T" * 200_000 + '"'})),
+                                      "-o", str(w / "p.png")], codes=(2,), check=names_field("title"))
+    add("200k-sensor-name", lambda w: ["evaluate", str(case_file(w, **{'"s1"': '"' + "n" * 200_000 + '"'}))],
+        codes=(2,), check=names_field("sensors[0].name"))
+
+    # -- item 3: silently wrong -----------------------------------------------------------------------------
+    add("tf-1e6-nt-40", lambda w: ["evaluate", str(case_file(w, **{"tf = 1.0": "tf = 1e6", "nt = 10": "nt = 40"}))],
+        codes=(2,), check=names_field("horizon.tf, grid.nt"))
+    add("nominal-beside-theta", lambda w: ["evaluate", str(case_file(
+        w, **{"theta = [0.1, 0.6, 0.8]\n": "theta = [0.1, 0.6, 0.8]\nnominal = [0.2, 0.6, 0.8]\n"}))], codes=(2,),
+        check=names_field("model.nominal"))
+    add("nx-in-model-and-grid", lambda w: ["evaluate", str(case_file(
+        w, **{"theta = [0.1, 0.6, 0.8]\n": "theta = [0.1, 0.6, 0.8]\nnx = 9\n"}))], codes=(2,),
+        check=names_field("grid.nx"))
+    add("stray-online-key", lambda w: ["online", str(case_file(w, **{"sample_every = 0.1": "sample_every = 0.1\n"
+                                                                                          "samples = 3"}))],
+        codes=(2,), check=names_field("online.samples"))
+
+    # -- item 4: messages ----------------------------------------------------------------------------------
+    add("simulator-grid-nx-100000", lambda w: ["online", str(case_file(
+        w, **{"grid = {nx = 11, nt = 20}": "grid = {nx = 100000}"})), "-o", str(w / "out")], codes=(2,),
+        check=names_field("online.simulator.grid.nx"))
+
+    def under_file(where):
+        (where / "FILE").write_text("")
+        return ["plot", str(case_file(where)), "-o", str(where / "FILE" / "x.png")]
+    add("plot-output-under-a-file", under_file, codes=(2,),
+        check=lambda o: "" if "is a file, not a folder" in o.err else o.err[:200])
+    add("design-window-numbers", lambda w: ["run", str(case_file(w, text=CASE + "[design]\nwindow = [0.5, 0.25]\n")),
+                                            "-o", str(w / "out")], codes=(2,),
+        check=lambda o: "" if "got [0.5, 0.25]" in o.err else o.err[:200])
+    for table in ("simulator", "estimator"):
+        text = CASE + ("bogus = 1\n" if table == "simulator" else "[online.estimator]\nbogus = 1\n")
+        add(f"{table}-unknown-option", lambda w, text=text: ["online", str(case_file(w, text=text))], codes=(2,),
+            check=lambda o: "lists an internal argument" if any(f" {k}," in o.err + "," or f" {k}\n" in o.err
+                                                                for k in ("theta0", "horizon", "seed", "sample_every"))
+            else "")
+
+    def bad_study(where):
+        (where / "study.toml").write_text("base = [\n")
+        return ["study", str(where / "study.toml"), "--check"]
+    add("malformed-study", bad_study, codes=(2,),
+        check=lambda o: "" if o.err.count(str(o.folder / "study.toml")) == 1 else "path not named once: " + o.err[:300])
+
+    # -- item 5: a first run ---------------------------------------------------------------------------------
+    def plot_here(where):
+        return ["plot", str(case_file(where))]
+    add("plot-without-output", plot_here, codes=(0,),
+        check=lambda o: "" if str(o.folder / "oed-plot.png") in o.out else "does not say where: " + o.out[:200])
+
+    def finished_copy(where):
+        import shutil
+
+        shutil.copytree(finished, where / "run")
+        return ["online", "--resume", str(where / "run")]
+    add("resume-finished-run", finished_copy, codes=(0,),
+        check=lambda o: "" if ("complete" in o.err and (o.folder / "run" / "manifest.json").read_bytes()
+                               == (finished / "manifest.json").read_bytes()) else "rebuilt or rewrote: " + o.err[:200])
+
+    def busy(where):
+        (where / "out").mkdir()
+        fd = os.open(where / "out" / ".oed.lock", os.O_CREAT | os.O_RDWR)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
+    entries.append(Entry("run-into-busy-folder", [], codes=(2,), before=busy,
+                         check=lambda o: "" if "another run" in o.err else o.err[:200]))
+    where = folder("run-into-busy-folder")
+    entries[-1].argv = ["run", str(case_file(where)), "-o", str(where / "out")]
+
+    # -- older categories -------------------------------------------------------------------------------------
+    add("missing-case", lambda w: ["evaluate", str(w / "nothing.toml")], codes=(2,))
+    add("binary-case", lambda w: ["evaluate", str((w / "c.toml").write_bytes(b"\xff\xfe\x00") and w / "c.toml")],
+        codes=(2,))
+    add("nested-5000", lambda w: ["evaluate", str(case_file(w, text="a = " + "[" * 5000 + "]" * 5000 + "\n"))],
+        codes=(2,))
+    add("control-characters-title", lambda w: ["evaluate", str(case_file(w, **{'"hostile base"': '"\\u001b[2J"'}))],
+        check=lambda o: "escape printed" if "\x1b" in o.out + o.err else "")
+    add("sigma-1e300", lambda w: ["evaluate", str(case_file(w, **{"sigma = 1e-3\n[[sensors]]": "sigma = 1e300\n[[sensors]]"}))],
+        codes=(2,), check=names_field("sensors[0].sigma"))
+    add("negative-nx", lambda w: ["evaluate", str(case_file(w, **{"nx = 8": "nx = -8"}))], codes=(2,))
+    add("resume-not-a-folder", lambda w: ["online", "--resume", str(w / "none")], codes=(2,))
+
+    # -- the fuzz suite's generator ---------------------------------------------------------------------------
+    from test_fuzz import generate
+
+    for k, command, text in generate(fuzz, 20240611):
+        def argv(where, command=command, text=text):
+            path = case_file(where, text=text)
+            return {"evaluate": ["evaluate", str(path), "--json"], "plot": ["plot", str(path), "-o", str(where / "p.png")],
+                    "run": ["run", str(path), "-q", "--json", "-o", str(where / "out")]}[command]
+        add(f"fuzz-{k}-{command}", argv, env={"OED_MEMORY_LIMIT": "64MiB"})
+    return entries
+
+
+def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
+    where = work / entry.name
+    held = entry.before(where) if entry.before else None
+    command = [sys.executable, "-m", "oed.cli", *entry.argv]
+    env = {**ENV, **entry.env}
+    start = time.perf_counter()
+    try:
+        if entry.pipe_closed:
+            read, write = os.pipe()
+            os.close(read)
+            try:
+                done = subprocess.run(command, stdout=write, stderr=subprocess.PIPE, text=True, cwd=where, env=env,
+                                      timeout=timeout)
+            finally:
+                os.close(write)
+            done.stdout = ""
+        else:
+            done = subprocess.run(command, capture_output=True, text=True, cwd=where, env=env, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return entry, f"no answer within {timeout:g} s"
+    finally:
+        if isinstance(held, int):
+            os.close(held)
+    outcome = Outcome(done.returncode, done.stdout, done.stderr, time.perf_counter() - start, where)
+    return entry, verdict(entry, outcome)
+
+
+def verdict(entry: Entry, o: Outcome) -> str:
+    if o.code not in entry.codes:
+        return f"exit {o.code}, expected {entry.codes}: {o.err.strip()[-300:]}"
+    if "Traceback" in o.err:
+        return "traceback: " + o.err.strip().splitlines()[-1][:300]
+    if "Warning" in o.err:
+        return "warning: " + next(line for line in o.err.splitlines() if "Warning" in line)[:300]
+    if "np.float" in o.out + o.err or "np.int" in o.out + o.err:
+        return "numpy repr in a message: " + o.err.strip()[:300]
+    if o.code not in (0, 130) and not entry.pipe_closed:
+        lines = [line for line in o.err.strip().splitlines() if not line.startswith("[oed]")]
+        if len(lines) != 1 or not lines[0].startswith("oed: "):
+            return f"not one line 'oed: ...' on stderr: {o.err.strip()[:300]}"
+    left = [p for p in o.folder.rglob("*.tmp")]
+    if left:
+        return f"temporary files left: {left[:3]}"
+    return entry.check(o) if entry.check else ""
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--fuzz", type=int, default=40, help="cases of the fuzz generator (default 40)")
+    parser.add_argument("--timeout", type=float, default=120.0, help="seconds per input (default 120)")
+    parser.add_argument("--jobs", type=int, default=2, help="inputs run at a time (default 2)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="oed-hostile-") as tmp:
+        work = Path(tmp)
+        (work / "base").mkdir()
+        print("preparing: one finished online run of two segments (its checkpoint is damaged below) ...",
+              file=sys.stderr, flush=True)
+        subprocess.run([sys.executable, "-m", "oed.cli", "online", str(case_file(work / "base")), "-q", "--no-plot",
+                        "-o", str(work / "finished")], check=True, env=ENV, capture_output=True, timeout=600)
+        entries = catalogue(work, args.fuzz)
+        failures = []
+        start = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            for k, (entry, wrong) in enumerate(pool.map(lambda e: run_entry(e, work, args.timeout), entries), 1):
+                if wrong:
+                    failures.append((entry.name, wrong))
+                    print(f"NOT CLEAN {entry.name}: {wrong}", flush=True)
+                if k % 10 == 0:
+                    print(f"[{k}/{len(entries)}] {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
+    print(f"{len(entries) - len(failures)} handled cleanly of {len(entries)}")
+    return 0 if not failures else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
