@@ -7,19 +7,46 @@ Every criterion is posed for minimization, so "better design" always means
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
+
+
+class ConvexForm(ABC):
+    """A criterion posed as a convex program in a FIM X that is affine in design weights (Kiefer's
+    approximate design), for convex relaxations such as the static_convex planner's.
+
+    The program's optimum is the criterion's: a form of Psi = -log det X maximizes log det X. A criterion
+    offers one by setting `Criterion.convex`; a planner that needs one refuses a criterion without it.
+    """
+
+    @abstractmethod
+    def program(self, x, cp) -> tuple[Any, list]:
+        """(cvxpy objective, extra constraints) of the symmetric affine cvxpy expression `x` (module `cp`)."""
+
+    @abstractmethod
+    def equivalence_matrix(self, x: np.ndarray, constraints: list) -> np.ndarray | None:
+        """G of the equivalence theorem at the solved X: trace(G M_k) is the derivative of the program's
+        objective along a candidate's FIM M_k (X^-1 for log det). `constraints` are those `program` returned,
+        solved (their duals set). None if the solver gave no such matrix."""
+
+    @abstractmethod
+    def efficiency(self, psi_bound: float, psi: float, m: int) -> float:
+        """The efficiency in (0, 1] of a design of criterion value psi against the bound psi_bound (the
+        relaxation's), in the criterion's own scale (e.g. (det M / det M_bound)^(1/m) for D)."""
 
 
 class Criterion(ABC):
     """Psi(M) and dPsi/dM for a symmetric positive definite FIM M.
 
     The gradient G is the symmetric matrix with dPsi = trace(G dM) for every
-    symmetric perturbation dM.
+    symmetric perturbation dM. `convex` is the criterion's `ConvexForm`, None if it has none (Psi not
+    convex in M, or not expressible).
     """
 
     name: str
     description: str
+    convex: ConvexForm | None = None
 
     @abstractmethod
     def value(self, fim: np.ndarray) -> float: ...
@@ -29,6 +56,18 @@ class Criterion(ABC):
 
     def __call__(self, fim: np.ndarray) -> float:
         return self.value(fim)
+
+    def values(self, fims: np.ndarray) -> np.ndarray:
+        """Psi of a stack of FIMs (K, m, m), inf where it is not defined (a singular M, say). Criteria may
+        override it with a vectorized form; this one asks `value` for each."""
+        out = np.empty(len(fims))
+        for k, fim in enumerate(fims):
+            try:
+                value = float(self.value(fim))
+            except np.linalg.LinAlgError:
+                value = np.inf
+            out[k] = value if np.isfinite(value) else np.inf
+        return out
 
     def nlp_objective(self, fim, block, guess: np.ndarray):
         """A smooth Pyomo expression of Psi for an NLP transcription.

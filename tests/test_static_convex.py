@@ -280,3 +280,52 @@ def test_off_grid_refinement_reaches_a_stationary_point(model, solution, designs
             up, down = (criteria_values(fisher_information(solution, [Sensor(Path.static(p)) for p in q]),
                                         [criterion])[criterion] for q in (points + step, points - step))
             assert abs(up - down) / (2 * h) < 1e-3 * max(1.0, abs(design.criteria_hifi[criterion])), (j, k)
+
+
+def test_a_criterion_enters_through_its_convex_form_not_its_name(model, solution, designs):
+    """A third party's criterion with the D form under another name gives the D design; one without a convex
+    form is refused by name, with the criteria that have one."""
+    from oed.problem import DesignProblem
+    from oed_criteria import CRITERIA, DOptimal, Turing
+    from support import vehicle
+
+    class Volume(DOptimal):
+        name = "volume"
+
+    class Balance(Turing):
+        name = "balance"
+
+    def problem_with(criterion):
+        problem = DesignProblem.for_sensors(model, STARTS, criterion, vehicle("single_integrator", max_speed=0.7),
+                                            theta=(0.1, 0.6, 0.8),
+                                            criteria={**{n: c() for n, c in CRITERIA.items()}, criterion.name: criterion},
+                                            fixed_start=False)
+        problem.remember(solution)
+        return problem
+
+    renamed = Design(run(problem_with(Volume()), StaticConvexPlanner(refine=False)))
+    reference = designs["D"][0]
+    np.testing.assert_allclose(renamed.positions, reference.positions, atol=1e-12)
+    assert renamed.info["relaxation"]["psi_relaxed"] == pytest.approx(reference.info["relaxation"]["psi_relaxed"],
+                                                                      rel=1e-9)
+    assert renamed.info["relaxation"]["equivalence"] == pytest.approx(reference.info["relaxation"]["equivalence"])
+    with pytest.raises(InputError) as err:
+        run(problem_with(Balance()), StaticConvexPlanner())
+    assert err.value.field == "design.criterion"
+    assert "'balance' has none" in err.value.message and "criteria with one: A, D, E" in err.value.message
+
+
+def test_batch_values_of_the_criteria_are_their_values():
+    """Criterion.values (the vectorized Psi the rounding uses) against value() matrix by matrix, inf where
+    singular."""
+    from oed_criteria import CRITERIA
+
+    rng = np.random.default_rng(3)
+    a = rng.standard_normal((20, 3, 3))
+    mats = np.concatenate([a @ a.transpose(0, 2, 1) + 1e-3 * np.eye(3), np.zeros((1, 3, 3))])
+    for name in ("D", "A", "E"):
+        criterion = CRITERIA[name]()
+        batch = criterion.values(mats)
+        one_by_one = [criterion.value(m) for m in mats[:-1]]
+        np.testing.assert_allclose(batch[:-1], one_by_one, rtol=1e-9)
+        assert batch[-1] == (0.0 if name == "E" else np.inf)

@@ -15,8 +15,9 @@ which contains every assignment of the N sensors (u_k = the share of the total
 precision at point k), so its optimum bounds the best stationary design: the
 criterion of the relaxed optimum is <= that of any N stationary sensors on the
 grid. With equal sigmas, w = N u are "sensor counts" (reported as `weight`).
-The criteria are concave in u: log det (D), -trace M^-1 (A), lambda_min (E);
-Turing's measure is not and is refused. Several sensors may share a point: the
+The criterion enters through its convex form (`oed.criteria.ConvexForm`, declared as
+`Criterion.convex`): log det (D), -trace M^-1 (A) and lambda_min (E) are concave in u;
+a criterion without one (Turing's measure) is refused by name. Several sensors may share a point: the
 noise is uncorrelated (section 2.2), so two sensors at one point simply double
 its information (cf. Fig. 2b); `max_per_point` caps it.
 
@@ -56,7 +57,6 @@ from oed.validate import build_options
 log = logging.getLogger("oed")
 WHERE = "design.planner"
 
-CONVEX_CRITERIA = ("D", "A", "E")
 SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
 REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
 DEFAULT_SOLVER = "CLARABEL"
@@ -183,10 +183,12 @@ class StaticConvexPlanner(Planner):
 
     def setup(self, problem: DesignProblem) -> None:
         """Checks only: nothing is built before a plan."""
-        crit = problem.criterion.name
-        if crit not in CONVEX_CRITERIA:
-            raise InputError("design.criterion", f"static_convex needs a criterion concave in the weights "
-                             f"({', '.join(CONVEX_CRITERIA)}); '{crit}' is not")
+        criterion = problem.criterion
+        if criterion.convex is None:
+            offered = sorted(name for name, c in (problem.criteria or {}).items() if c.convex is not None)
+            raise InputError("design.criterion", f"static_convex needs a criterion with a convex form "
+                             f"(Criterion.convex); '{criterion.name}' has none"
+                             + (f" (criteria with one: {', '.join(offered)})" if offered else ""))
         designed = problem.designed
         if any(v.role != "sensor" for v in designed) or problem.moves_the_source:
             raise InputError("design.optimize", "static_convex places sensors only: optimize = [\"sensors\"]")
@@ -217,122 +219,159 @@ class StaticConvexPlanner(Planner):
         designed = full.designed
         problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), full.criterion,
                                 full.keep_out, window)
-        opts, crit = self.options, full.criterion.name
-        n = len(problem.sigmas)
         m = len(solution.parameter_names)
-        prec = 1.0 / problem.sigmas**2
-        total = float(prec.sum())
         prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, float)
         if self.solver_note:
             self._say(self.solver_note)
-
-        clock = time.perf_counter()
-        points = self.candidate_points(problem)
-        fims = self.candidate_fims(solution, points, window=window)
-        timings["candidate_fims"] = time.perf_counter() - clock
-        k = len(points)
-        if opts.max_per_point is not None and n > opts.max_per_point * k:
-            raise InputError(f"{WHERE}.max_per_point",
-                             f"{n} sensors do not fit on {k} candidate points with at most {opts.max_per_point} each")
-        mean_trace = float(np.mean(np.trace(fims, axis1=1, axis2=2)))
-        if not mean_trace > 0:
-            raise SolverError("static_convex: no candidate point carries any information (all M_k = 0)")
-        self._say(f"{k} candidate points ({opts.candidates} per axis), FIMs in {timings['candidate_fims']:.2f} s")
-
-        # scaled so that the relaxed FIM has mean eigenvalue ~1: X = M(u) / scale
-        scale = total * mean_trace / m
-        unit = fims * (total / scale)
-        cap = None
-        if opts.max_per_point is not None:  # at most c sensors at a point: u_k <= (c largest precisions) / P
-            cap = float(np.sort(prec)[::-1][:opts.max_per_point].sum()) / total
-        clock = time.perf_counter()
-        u, status, iterations, dual, solver, retry_note = self.relax(crit, unit, prior / scale, cap)
-        notes = "; ".join(x for x in (self.solver_note, retry_note) if x)
-        timings["convex_solve"] = time.perf_counter() - clock
-        optimal = status == "optimal"
-        fim_relaxed = total * np.einsum("k,kij->ij", u, fims) + prior
-        psi_relaxed = float(_batch_values(crit, fim_relaxed[None])[0])
-        w = n * u
-        self._say(f"relaxation ({solver}): {status}, {iterations} iterations, Psi_{crit} {psi_relaxed:.6g}, "
-                  f"{int(np.sum(w > SUPPORT_TOL * n))} support points, {timings['convex_solve']:.2f} s")
-
-        clock = time.perf_counter()
-        counts = efficient_rounding(w, n, opts.max_per_point)
-        idx = _assign(counts, u, prec)
-        psi_apportioned = float(_batch_values(crit, (prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
-        moves = 0
-        if opts.polish:
-            idx, moves = exchange_polish(crit, fims, prior, prec, idx, opts.max_per_point)
-        timings["rounding"] = time.perf_counter() - clock
-
-        located = points[idx]
-        psi_grid = float(_batch_values(crit, (prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
-        self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{crit} {_fmt(psi_apportioned)} apportioned, "
-                  f"{_fmt(psi_grid)} polished; loss {_fmt(psi_grid - psi_relaxed)}, "
-                  f"efficiency {_fmt(_efficiency(crit, psi_relaxed, psi_grid, m))}")
-        refined = None
-        if opts.refine and opts.max_per_point is not None:
-            refined = {"method": "none", "success": True, "iterations": 0, "psi_grid": psi_grid,
-                       "psi_refined": psi_grid, "max_move": 0.0,
-                       "message": "skipped: max_per_point limits sensors per grid point, which moving off the "
-                                  "grid cannot keep"}
-            self._say(f"off-grid refinement {refined['message']}")
-        elif opts.refine:
-            clock = time.perf_counter()
-            located, refined = refine_off_grid(problem, located, prior)
-            timings["refine"] = time.perf_counter() - clock
-            self._say(f"off-grid refinement ({refined['method']}): {refined['message']}, {refined['iterations']} "
-                      f"iterations, Psi_{crit} {_fmt(refined['psi_grid'])} -> {_fmt(refined['psi_refined'])}")
+        points, fims = self._candidates(problem, timings)
+        relaxed = self._relaxed(problem, fims, prior, timings)
+        idx, rounding = self._rounded(problem, fims, prior, relaxed, timings)
+        located, refined = self._refined(problem, points[idx], prior, rounding["psi_grid"], timings)
 
         clock = time.perf_counter()
         times = np.array([window.t0, window.tf])
         positions = np.repeat(located[:, None, :], 2, axis=1)
         check = full.recheck(Trajectories(times, positions), theta, window, prior)
         timings["hifi_check"] = time.perf_counter() - clock
+        crit = full.criterion.name
         psi = check.criteria[crit]
-        fim_grid = prior + np.einsum("j,jab->ab", prec, fims[idx])
+        fim_grid = prior + np.einsum("j,jab->ab", 1.0 / problem.sigmas**2, fims[idx])
         fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
         if refined is not None and refined["max_move"] > 0:  # the check compares the grid design, which has moved
             fim_check = None
+        report = self._report(problem, points, relaxed, rounding, refined, psi, fim_check)
+        self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
+        n = len(designed)
+        states = tuple(positions[j].copy() for j in range(n))
+        return Plan(window=window, times=times, names=full.names, roles=tuple(v.role for v in designed),
+                    states=states, controls=tuple(np.zeros((2, 0)) for _ in range(n)), positions=positions,
+                    theta=theta, criterion=crit, status=relaxed["status"], optimal=relaxed["status"] == "optimal",
+                    iterations=relaxed["iterations"], fim_model=relaxed["fim"], fim_hifi=check.fim,
+                    criteria_model=full.criteria_values(relaxed["fim"]), criteria_hifi=check.criteria,
+                    timings=timings, info={"relaxation": report})
 
+    # -- the stages of a plan: candidates, relaxation, rounding, refinement, report --------------------
+
+    def _candidates(self, problem: StaticSetting, timings: dict) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate points and their FIMs (eq. 8, sigma = 1)."""
+        opts = self.options
+        clock = time.perf_counter()
+        points = self.candidate_points(problem)
+        fims = self.candidate_fims(problem.solution, points, window=problem.window)
+        timings["candidate_fims"] = time.perf_counter() - clock
+        k, n = len(points), len(problem.sigmas)
+        if opts.max_per_point is not None and n > opts.max_per_point * k:
+            raise InputError(f"{WHERE}.max_per_point",
+                             f"{n} sensors do not fit on {k} candidate points with at most {opts.max_per_point} each")
+        if not float(np.mean(np.trace(fims, axis1=1, axis2=2))) > 0:
+            raise SolverError("static_convex: no candidate point carries any information (all M_k = 0)")
+        self._say(f"{k} candidate points ({opts.candidates} per axis), FIMs in {timings['candidate_fims']:.2f} s")
+        return points, fims
+
+    def _relaxed(self, problem: StaticSetting, fims: np.ndarray, prior: np.ndarray, timings: dict) -> dict:
+        """The approximate design: weights u over the candidates (sum 1), its FIM and Psi, the solver's word."""
+        criterion, opts = problem.criterion, self.options
+        prec = 1.0 / problem.sigmas**2
+        total, n, m = float(prec.sum()), len(prec), fims.shape[1]
+        # scaled so that the relaxed FIM has mean eigenvalue ~1: X = M(u) / scale
+        scale = total * float(np.mean(np.trace(fims, axis1=1, axis2=2))) / m
+        unit = fims * (total / scale)
+        cap = None
+        if opts.max_per_point is not None:  # at most c sensors at a point: u_k <= (c largest precisions) / P
+            cap = float(np.sort(prec)[::-1][:opts.max_per_point].sum()) / total
+        clock = time.perf_counter()
+        u, status, iterations, solved, solver, retry_note = self.relax(criterion.convex, unit, prior / scale, cap)
+        timings["convex_solve"] = time.perf_counter() - clock
+        fim = total * np.einsum("k,kij->ij", u, fims) + prior
+        psi = float(criterion.values(fim[None])[0])
+        self._say(f"relaxation ({solver}): {status}, {iterations} iterations, Psi_{criterion.name} {psi:.6g}, "
+                  f"{int(np.sum(n * u > SUPPORT_TOL * n))} support points, {timings['convex_solve']:.2f} s")
+        equivalence = equivalence_check(criterion.convex, unit, u, prior / scale, solved, cap)
+        return {"u": u, "fim": fim, "psi": psi, "status": status, "iterations": iterations, "solver": solver,
+                "note": "; ".join(x for x in (self.solver_note, retry_note) if x), "cap": cap,
+                "equivalence": equivalence}
+
+    def _rounded(self, problem: StaticSetting, fims: np.ndarray, prior: np.ndarray, relaxed: dict, timings: dict):
+        """(sensor -> candidate index, report): efficient apportionment, then the exchange polish."""
+        criterion, opts = problem.criterion, self.options
+        prec = 1.0 / problem.sigmas**2
+        n = len(prec)
+        clock = time.perf_counter()
+        counts = efficient_rounding(n * relaxed["u"], n, opts.max_per_point)
+        idx = _assign(counts, relaxed["u"], prec)
+        psi_apportioned = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
+        moves = 0
+        if opts.polish:
+            idx, moves = exchange_polish(criterion, fims, prior, prec, idx, opts.max_per_point)
+        timings["rounding"] = time.perf_counter() - clock
+        psi_grid = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
+        m = fims.shape[1]
+        efficiency = _efficiency(criterion, relaxed["psi"], psi_grid, m)
+        self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{criterion.name} {_fmt(psi_apportioned)} "
+                  f"apportioned, {_fmt(psi_grid)} polished; loss {_fmt(psi_grid - relaxed['psi'])}, "
+                  f"efficiency {_fmt(efficiency)}")
+        return idx, {"psi_apportioned": psi_apportioned, "psi_grid": psi_grid, "moves": moves,
+                     "efficiency": efficiency}
+
+    def _refined(self, problem: StaticSetting, located: np.ndarray, prior: np.ndarray, psi_grid: float,
+                 timings: dict):
+        """(points, report or None): the rounded points moved off the grid by a local gradient method."""
+        opts, crit = self.options, problem.criterion.name
+        if not opts.refine:
+            return located, None
+        if opts.max_per_point is not None:
+            refined = {"method": "none", "success": True, "iterations": 0, "psi_grid": psi_grid,
+                       "psi_refined": psi_grid, "max_move": 0.0,
+                       "message": "skipped: max_per_point limits sensors per grid point, which moving off the "
+                                  "grid cannot keep"}
+            self._say(f"off-grid refinement {refined['message']}")
+            return located, refined
+        clock = time.perf_counter()
+        located, refined = refine_off_grid(problem, located, prior)
+        timings["refine"] = time.perf_counter() - clock
+        self._say(f"off-grid refinement ({refined['method']}): {refined['message']}, {refined['iterations']} "
+                  f"iterations, Psi_{crit} {_fmt(refined['psi_grid'])} -> {_fmt(refined['psi_refined'])}")
+        return located, refined
+
+    def _report(self, problem: StaticSetting, points: np.ndarray, relaxed: dict, rounding: dict, refined,
+                psi: float, fim_check) -> dict:
+        """What plan.info["relaxation"] says of the relaxation, the rounding and the refinement."""
+        n = len(problem.sigmas)
+        w = n * relaxed["u"]
         listed = np.flatnonzero(w > REPORT_TOL * n)
         listed = listed[np.argsort(-w[listed])]
-        relaxation = {
-            "criterion": crit,
-            "psi_relaxed": psi_relaxed,
-            "psi_apportioned": psi_apportioned,
+        report = {
+            "criterion": problem.criterion.name,
+            "psi_relaxed": relaxed["psi"],
+            "psi_apportioned": rounding["psi_apportioned"],
             "psi_design": psi,
-            "rounding_loss": None if psi_grid is None else psi_grid - psi_relaxed,  # on the grid, after polish
-            "efficiency": _efficiency(crit, psi_relaxed, psi_grid, m),
+            "rounding_loss": rounding["psi_grid"] - relaxed["psi"],  # on the grid, after polish
+            "efficiency": rounding["efficiency"],
             "support": [{"point": [round(float(c), 10) for c in points[i]], "weight": float(w[i])} for i in listed],
-            "equivalence": equivalence_check(crit, unit, u, prior / scale, dual, cap),
-            "solver": solver,
-            "status": status,
-            "iterations": iterations,
-            "candidates": int(k),
-            "grid_per_axis": opts.candidates,
-            "max_per_point": opts.max_per_point,
-            "polish_moves": moves,
+            "equivalence": relaxed["equivalence"],
+            "solver": relaxed["solver"],
+            "status": relaxed["status"],
+            "iterations": relaxed["iterations"],
+            "candidates": int(len(points)),
+            "grid_per_axis": self.options.candidates,
+            "max_per_point": self.options.max_per_point,
+            "polish_moves": rounding["moves"],
             "fim_check": fim_check,  # rounded design: candidate-grid FIM vs high-fidelity re-evaluation
             "refine": refined,
             "note": "weights are sensor counts (sum N, relaxed); `optimal` is the conic solver's word on the "
                     "relaxation; psi_relaxed bounds every stationary design on the grid (the off-grid "
                     "refinement may go below it)",
         }
-        if notes:
-            relaxation["solver_note"] = notes
-        self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
-        states = tuple(positions[j].copy() for j in range(n))
-        return Plan(window=window, times=times, names=full.names, roles=tuple(v.role for v in designed),
-                    states=states, controls=tuple(np.zeros((2, 0)) for _ in range(n)), positions=positions,
-                    theta=theta, criterion=crit, status=status, optimal=optimal, iterations=iterations,
-                    fim_model=fim_relaxed, fim_hifi=check.fim, criteria_model=full.criteria_values(fim_relaxed),
-                    criteria_hifi=check.criteria, timings=timings, info={"relaxation": relaxation})
+        if relaxed["note"]:
+            report["solver_note"] = relaxed["note"]
+        return report
 
-    def relax(self, crit: str, unit: np.ndarray, prior: np.ndarray, cap: float | None):
-        """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior.
+    def relax(self, form, unit: np.ndarray, prior: np.ndarray, cap: float | None):
+        """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior, with the criterion's
+        convex form (`oed.criteria.ConvexForm`) as objective.
 
-        Returns (u, cvxpy status, iterations, dual matrix of the E constraint or None, solver used, note).
+        Returns (u, cvxpy status, iterations, the form's constraints as solved (their duals set), solver used,
+        note).
         """
         import cvxpy as cp
 
@@ -344,17 +383,8 @@ class StaticConvexPlanner(Planner):
         constraints = [cp.sum(u) == 1]
         if cap is not None:
             constraints.append(u <= cap)
-        psd = None
-        if crit == "D":
-            objective = cp.Maximize(cp.log_det(x))
-        elif crit == "A":
-            objective = cp.Minimize(cp.tr_inv(x))
-        else:  # E: max t with X - t I >= 0; the constraint's dual is the equivalence theorem's matrix
-            t = cp.Variable()
-            psd = x - t * np.eye(m) >> 0
-            constraints.append(psd)
-            objective = cp.Maximize(t)
-        problem = cp.Problem(objective, constraints)
+        objective, own = form.program(x, cp)
+        problem = cp.Problem(objective, constraints + own)
         solver, note = self.solver, ""
         try:
             problem.solve(solver=solver)
@@ -377,8 +407,7 @@ class StaticConvexPlanner(Planner):
         if cap is not None:
             weights = np.minimum(weights, cap)
         weights /= weights.sum()
-        dual = None if psd is None or psd.dual_value is None else np.asarray(psd.dual_value, float)
-        return weights, status, iterations, dual, solver, note
+        return weights, status, iterations, own, solver, note
 
 
 # -- rounding ---------------------------------------------------------------------------
@@ -485,12 +514,13 @@ def _assign(counts: np.ndarray, u: np.ndarray, prec: np.ndarray) -> np.ndarray:
     return idx
 
 
-def exchange_polish(crit, fims, prior, prec, idx, cap=None, max_moves=None):
-    """Steepest descent over single-sensor moves (and swaps of unequal sensors) on the grid."""
+def exchange_polish(criterion, fims, prior, prec, idx, cap=None, max_moves=None):
+    """Steepest descent over single-sensor moves (and swaps of unequal sensors) on the grid, with the
+    criterion's batch values (`Criterion.values`)."""
     idx = np.array(idx)
     n, k = len(idx), len(fims)
     fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-    value = float(_batch_values(crit, fim[None])[0])
+    value = float(criterion.values(fim[None])[0])
     hetero = not np.allclose(prec, prec[0])
     moves = 0
     for _ in range(max_moves or 100 * n):
@@ -498,7 +528,7 @@ def exchange_polish(crit, fims, prior, prec, idx, cap=None, max_moves=None):
         counts = np.bincount(idx, minlength=k)
         for j in range(n):
             rest = fim - prec[j] * fims[idx[j]]
-            vals = _batch_values(crit, rest[None] + prec[j] * fims)
+            vals = criterion.values(rest[None] + prec[j] * fims)
             if cap is not None:
                 room = counts.copy()
                 room[idx[j]] -= 1
@@ -513,7 +543,7 @@ def exchange_polish(crit, fims, prior, prec, idx, cap=None, max_moves=None):
                     if idx[a] == idx[b] or prec[a] == prec[b]:
                         continue
                     trial = fim + (prec[a] - prec[b]) * (fims[idx[b]] - fims[idx[a]])
-                    v = float(_batch_values(crit, trial[None])[0])
+                    v = float(criterion.values(trial[None])[0])
                     if _better(v, best):
                         best, action = v, ("swap", a, b)
         if action is None:
@@ -523,7 +553,7 @@ def exchange_polish(crit, fims, prior, prec, idx, cap=None, max_moves=None):
         else:
             idx[action[1]], idx[action[2]] = idx[action[2]], idx[action[1]]
         fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-        value = float(_batch_values(crit, fim[None])[0])
+        value = float(criterion.values(fim[None])[0])
         moves += 1
     return idx, moves
 
@@ -538,35 +568,17 @@ def _better(candidate: float, current: float) -> bool:
 
 # -- criteria on batches and optimality checks --------------------------------------------
 
-def _batch_values(crit: str, mats: np.ndarray) -> np.ndarray:
-    """Psi of many FIMs at once, as the criteria plugin defines them (inf where singular)."""
-    if crit == "D":
-        sign, logdet = np.linalg.slogdet(mats)
-        return np.where(sign > 0, -logdet, np.inf)
-    lam = np.linalg.eigvalsh(mats)
-    if crit == "A":
-        with np.errstate(divide="ignore"):
-            return np.where(lam[:, 0] > 0, np.sum(1.0 / np.where(lam > 0, lam, 1.0), axis=1), np.inf)
-    return -lam[:, 0]
-
-
-def equivalence_check(crit, unit, u, prior, dual, cap):
+def equivalence_check(form, unit, u, prior, solved, cap):
     """The equivalence theorem (Kiefer & Wolfowitz; general form): at the optimum
 
         d_k = trace(G unit_k) <= sum_l u_l d_l   for every point k below the cap,
 
-    with equality on the support; G = X^-1 (D), X^-2 (A) or the dual matrix of
-    X - t I >= 0 (E). Reported as ratios d_k / sum_l u_l d_l (1 at the optimum).
+    with equality on the support; G is the convex form's matrix (X^-1 for D, X^-2 for A, the dual of
+    X - t I >= 0 for E). Reported as ratios d_k / sum_l u_l d_l (1 at the optimum).
     """
     x = np.einsum("k,kij->ij", u, unit) + prior
-    if crit == "D":
-        g = np.linalg.inv(x)
-    elif crit == "A":
-        inv = np.linalg.inv(x)
-        g = inv @ inv
-    elif dual is not None:
-        g = (dual + dual.T) / 2
-    else:
+    g = form.equivalence_matrix(x, solved)
+    if g is None:
         return {"available": False}
     d = np.einsum("ij,kij->k", g, unit)
     base = float(u @ d)
@@ -577,15 +589,11 @@ def equivalence_check(crit, unit, u, prior, dual, cap):
             "support_ratio_min": float(ratio[support].min()), "support_ratio_max": float(ratio[support].max())}
 
 
-def _efficiency(crit, psi_relaxed, psi, m):
-    """The rounded design's efficiency against the relaxed bound, in (0, 1]."""
+def _efficiency(criterion, psi_relaxed, psi, m):
+    """The rounded design's efficiency against the relaxed bound, in (0, 1] (the convex form's measure)."""
     if psi is None or not math.isfinite(psi):
         return 0.0
-    if crit == "D":
-        return float(math.exp(-(psi - psi_relaxed) / m))  # (det M / det M_relaxed)^(1/m)
-    if crit == "A":
-        return float(psi_relaxed / psi)
-    return float(psi / psi_relaxed)  # E: lambda_min / lambda_min relaxed (both Psi < 0)
+    return criterion.convex.efficiency(psi_relaxed, psi, m)
 
 
 def _fmt(value):

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from oed import hookimpl
-from oed.criteria import Criterion
+from oed.criteria import ConvexForm, Criterion
 
 
 # -- smooth NLP formulations (eqs. 39-43 need Psi of the terminal FIM states) --
@@ -80,15 +80,64 @@ def _positive_definite_inverse(block, fim):
     return L, _cholesky_inverse(block, L, m)
 
 
+# -- convex forms (for convex relaxations of the design, e.g. static_convex) --
+
+class LogDet(ConvexForm):
+    """D: maximize log det X; G = X^-1; efficiency (det M / det M_bound)^(1/m)."""
+
+    def program(self, x, cp):
+        return cp.Maximize(cp.log_det(x)), []
+
+    def equivalence_matrix(self, x, constraints):
+        return np.linalg.inv(x)
+
+    def efficiency(self, psi_bound, psi, m):
+        return float(np.exp(-(psi - psi_bound) / m))
+
+
+class TraceInverse(ConvexForm):
+    """A: minimize trace X^-1; G = X^-2; efficiency trace M_bound^-1 / trace M^-1."""
+
+    def program(self, x, cp):
+        return cp.Minimize(cp.tr_inv(x)), []
+
+    def equivalence_matrix(self, x, constraints):
+        inverse = np.linalg.inv(x)
+        return inverse @ inverse
+
+    def efficiency(self, psi_bound, psi, m):
+        return float(psi_bound / psi)
+
+
+class SmallestEigenvalue(ConvexForm):
+    """E: maximize t with X - t I >= 0; G is that constraint's dual; efficiency lambda_min / lambda_min bound."""
+
+    def program(self, x, cp):
+        t = cp.Variable()
+        return cp.Maximize(t), [x - t * np.eye(x.shape[0]) >> 0]
+
+    def equivalence_matrix(self, x, constraints):
+        dual = constraints[0].dual_value
+        return None if dual is None else (np.asarray(dual, float) + np.asarray(dual, float).T) / 2
+
+    def efficiency(self, psi_bound, psi, m):
+        return float(psi / psi_bound)  # both Psi = -lambda_min < 0
+
+
 class DOptimal(Criterion):
     """D-optimality: -log det M (eq. 10)."""
 
     name = "D"
     description = "-log det M (eq. 10)"
+    convex = LogDet()
 
     def value(self, fim):
         sign, logdet = np.linalg.slogdet(fim)
         return -logdet if sign > 0 else np.inf
+
+    def values(self, fims):
+        sign, logdet = np.linalg.slogdet(fims)
+        return np.where(sign > 0, -logdet, np.inf)
 
     def gradient(self, fim):
         return -np.linalg.inv(fim)
@@ -111,6 +160,12 @@ class AOptimal(Criterion):
 
     name = "A"
     description = "trace M^-1"
+    convex = TraceInverse()
+
+    def values(self, fims):
+        lam = np.linalg.eigvalsh(fims)
+        with np.errstate(divide="ignore"):
+            return np.where(lam[:, 0] > 0, np.sum(1.0 / np.where(lam > 0, lam, 1.0), axis=1), np.inf)
 
     def value(self, fim):
         return float(np.trace(np.linalg.inv(fim)))
@@ -133,6 +188,10 @@ class EOptimal(Criterion):
 
     name = "E"
     description = "-lambda_min(M) (maximizes the smallest eigenvalue)"
+    convex = SmallestEigenvalue()
+
+    def values(self, fims):
+        return 0.0 - np.linalg.eigvalsh(fims)[:, 0]
 
     def value(self, fim):
         return 0.0 - float(np.linalg.eigvalsh(fim)[0])  # 0.0 - : never print "-0"
