@@ -88,9 +88,7 @@ def build_planner(case: Case, registry: Registry | None = None):
     """The case's planner ([design.planner], default pyomo_dae), not yet set up."""
     registry = _registry(registry or getattr(case, "registry", None))
     built = planner_from_case(case, registry)
-    reason = built.unavailable_reason()
-    if reason:  # before any work
-        raise InputError(f"{planner_table(case)[0]}.solver", reason)
+    built.require_available(f"{planner_table(case)[0]}.solver")  # before any work
     return built
 
 

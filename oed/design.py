@@ -169,9 +169,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     marked interrupted. Raises `Interrupted` if no start finished.
     `progress(optimal, other, total)` is told the counts of finished starts.
     """
-    reason = planner.unavailable_reason()
-    if reason:
-        raise InputError("design.planner", reason)
+    planner.require_available("design.planner")
     clock = time.perf_counter()
     if not is_set_up:
         planner.setup(problem)

@@ -510,9 +510,7 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
         raise InputError("sensors", "an online experiment needs at least one designed [[sensors]] entry")
     problem = DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)
     planner = planner_from_case(case, registry)
-    reason = planner.unavailable_reason()
-    if reason:
-        raise InputError(f"{planner_table(case)[0]}.solver", reason)
+    planner.require_available(f"{planner_table(case)[0]}.solver")
 
     def truth_model(**grid):  # the case's model on the simulator's grid, its memory checked before any solve
         try:

@@ -25,6 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from oed.errors import InputError
 from oed.geometry import Path, Window
 from oed.problem import DesignProblem, Trajectories
 
@@ -116,6 +117,16 @@ class Planner(ABC):
     def unavailable_reason(self) -> str | None:
         """Why this planner cannot run on this machine (None if it can); asked before any work."""
         return None
+
+    def require_available(self, where: str = "design.planner") -> None:
+        """InputError naming `where` if the planner cannot run here: the one check of `unavailable_reason`,
+        asked once per planner (the first caller, which knows the case's table, names the field)."""
+        if getattr(self, "_available", False):
+            return
+        reason = self.unavailable_reason()
+        if reason:
+            raise InputError(where, reason)
+        self._available = True
 
     @abstractmethod
     def setup(self, problem: DesignProblem) -> None:

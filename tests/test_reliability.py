@@ -1201,3 +1201,36 @@ def test_sigma_has_one_rule_everywhere():
             with pytest.raises(InputError) as err:
                 check()
             assert err.value.message == rule.value.message, (bad, err.value)
+
+
+def test_a_planners_availability_is_asked_once():
+    """api.build_planner asks (naming the case's table); the optimizer and an online experiment reuse its word."""
+    from oed.planner import Planner
+
+    class Counting(Planner):
+        asked = 0
+
+        def unavailable_reason(self):
+            Counting.asked += 1
+            return None
+
+        def setup(self, problem):
+            pass
+
+        def make_step(self, *args, **kwargs):
+            raise NotImplementedError
+
+    planner = Counting()
+    for where in ("design.planner.solver", "design.planner", "design.planner"):
+        planner.require_available(where)
+    assert Counting.asked == 1
+
+    class Missing(Counting):
+        def unavailable_reason(self):
+            return "'ipopt' cannot run here: not on PATH"
+
+    from oed.errors import InputError
+
+    with pytest.raises(InputError) as err:
+        Missing().require_available("design.transcription.solver")
+    assert str(err.value) == "design.transcription.solver: 'ipopt' cannot run here: not on PATH"
