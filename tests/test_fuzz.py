@@ -210,10 +210,21 @@ def _no_partial_files(folder: Path, where: str) -> None:
             assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[-8:-4] == b"IEND", f"{where}: partial {p}"
 
 
+def overflowing(count: int = 3):
+    """Valid case files whose solve leaves double precision (sources of amplitude 1e200 to 1e300): the numeric
+    failures (exit 1) the random mutations almost never reach."""
+    for k, (where, key, value) in enumerate([("model", "wave_amplitude", 1e300), ("model", "wave_amplitude", 1e200),
+                                             ("actuators", "amplitude", 1e300)][:count]):
+        data = copy.deepcopy(BASE)
+        target = data[where][0] if where == "actuators" else data[where]
+        target[key] = value
+        yield CASES + k, "evaluate", to_toml(data)
+
+
 def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("OED_MEMORY_LIMIT", MEMORY_LIMIT)
     seen = {0: 0, 1: 0, 2: 0}
-    for k, command, text in generate(CASES, SEED):
+    for k, command, text in [*generate(CASES, SEED), *overflowing()]:
         work = tmp_path / f"c{k}"
         work.mkdir()
         case = work / "case.toml"
@@ -245,8 +256,8 @@ def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
         if command == "plot" and code != 0:
             assert not (work / "plot.png").exists(), where
         _no_partial_files(work, where)
-    # the generator reaches every outcome: valid cases, solver failures and many kinds of bad input
-    assert seen[2] > CASES / 2 and seen[0] >= 10, seen
+    # every outcome is reached: valid cases, many kinds of bad input, and the numeric failures of overflowing()
+    assert seen[2] > CASES / 2 and seen[0] >= 10 and seen[1] >= 3, seen
 
 
 # -- the [online] table: mutated, then the experiment built (every field checked, nothing solved) ---------------
