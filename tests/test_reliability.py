@@ -993,11 +993,13 @@ def _closed_pipe(argv: list[str]) -> subprocess.CompletedProcess:
         os.close(write)
 
 
-@pytest.mark.parametrize("argv", [["evaluate", "cases/fig2a.toml", "--json"],
-                                  ["study", "cases/studies/fig2a_speed_sensors.toml", "--check"]],
-                         ids=["evaluate-json", "study-check"])
-def test_a_closed_pipe_ends_quietly(argv):
-    done = _closed_pipe(argv)
+@pytest.mark.parametrize("command", ["evaluate-json", "study-check"])
+def test_a_closed_pipe_ends_quietly(tmp_path, command):
+    case = tiny_case(tmp_path)
+    study = tmp_path / "study.toml"
+    study.write_text(f'base = "{case.name}"\ncommand = "evaluate"\n[sweep]\n"sensors[0].sigma" = [1.0, 2.0]\n')
+    done = _closed_pipe(["evaluate", str(case), "--json"] if command == "evaluate-json"
+                        else ["study", str(study), "--check"])
     assert done.returncode == 1, done.stderr
     assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
 
@@ -1043,26 +1045,34 @@ def test_internal_arguments_are_not_offered_as_options(tmp_path, capsys, monkeyp
         assert allowed and not {"theta0", "horizon", "seed", "sample_every", "actuators", "theta_true"} & set(allowed)
 
 
-@pytest.mark.parametrize("kind", ["fifo", "device", "folder", "too-large"])
-def test_a_case_file_that_is_no_short_regular_file_is_refused_at_once(tmp_path, kind):
-    """A FIFO would block and /dev/zero read until memory runs out: each is refused in a subprocess's time limit."""
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_a_case_file_that_would_block_or_read_forever_is_refused_at_once(tmp_path, kind):
+    """A FIFO would block and /dev/zero read until memory runs out: in a subprocess's time limit, each is
+    refused by `oed run` before any folder is made."""
+    path = tmp_path / "case.toml" if kind == "fifo" else Path("/dev/zero")
     if kind == "fifo":
-        path = tmp_path / "case.toml"
         os.mkfifo(path)
-    elif kind == "device":
-        path = Path("/dev/zero")
-    elif kind == "folder":
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(path), "-o", str(tmp_path / "out")],
+                          capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=120)
+    assert done.returncode == 2, done.stderr
+    line = one_error_line(done.stderr)
+    assert line == f"oed: error: {path}: cannot read the case file: it is not a regular file (a pipe, socket or " \
+                   f"device)", line
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["folder", "too-large"])
+def test_a_folder_or_a_huge_file_as_the_case_is_refused(tmp_path, capsys, kind):
+    if kind == "folder":
         path = tmp_path
     else:
         path = tmp_path / "case.toml"
         path.write_text("title = 'large'\n" + "# padding\n" * 120_000)
-    for command in (["evaluate"], ["run", "-o", str(tmp_path / "out")]):
-        done = subprocess.run([sys.executable, "-m", "oed.cli", command[0], str(path), *command[1:]],
-                              capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=120)
-        assert done.returncode == 2, done.stderr
-        line = one_error_line(done.stderr)
-        assert line.startswith(f"oed: error: {path}: ") and ("regular file" in line or "folder" in line
-                                                             or "1 MiB" in line), line
+    for argv in (["evaluate", str(path)], ["run", str(path), "-o", str(tmp_path / "out")],
+                 ["study", str(path), "--check"]):
+        assert main(argv) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert line.startswith(f"oed: error: {path}: ") and ("a folder" in line or "1 MiB" in line), line
         assert not (tmp_path / "out").exists()
 
 
