@@ -171,8 +171,8 @@ class Diffusion2D(PDEModel):
 
     def check_time_step(self, horizon: float, tables: dict[str, str] | None = None) -> None:
         """dt = horizon / nt must be <= MAX_TIME_STEP: Crank-Nicolson is second order in dt, and at the
-        paper's theta^0 on a 12 x 12 grid the largest error of a FIM entry is 2.3% at dt = 0.25 (0.55% at
-        0.125), but 35% at dt = 0.5 and 91% at dt = 1 (docs/case-files.md)."""
+        paper's theta^0 on a 12 x 12 grid the largest relative error of a FIM entry is 2.3% at dt = 0.25
+        (0.55% at 0.125), but 35% at dt = 0.5 (benchmarks/time_step_error.py, docs/case-files.md)."""
         dt = horizon / self.nt
         if dt > MAX_TIME_STEP:
             nt_field = f"{(tables or {}).get('nt', 'grid')}.nt"
