@@ -50,7 +50,7 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
 
 
 #: the longest text a case file may give: titles and sources (TEXT_LIMIT), names of sensors, actuators and
-#: plugins (NAME_LIMIT); they are printed and drawn, and a figure's title of 10^5 characters takes minutes
+#: plugins (NAME_LIMIT); they are printed and drawn, and laying out a very long title takes very long
 TEXT_LIMIT = 1000
 NAME_LIMIT = 100
 
