@@ -166,8 +166,9 @@ class FEMModel(PDEModel):
             raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {basis!r}")
         self.basis_name = basis
         self.kappa_terms, default_nominal = BASES[basis]
-        if forcing not in FORCINGS:
-            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)}, got {forcing!r}")
+        if not callable(forcing) and forcing not in FORCINGS:
+            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable f(x1, x2, t) "
+                             f"in Python), got {forcing!r}")
         self.forcing = forcing
         for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width),
                                   ("model.actuator_amplitude", actuator_amplitude)):
@@ -290,7 +291,9 @@ class FEMModel(PDEModel):
 
     def _source(self, t: float, actuators, xq: np.ndarray) -> np.ndarray:
         f = np.zeros(xq.shape[1])
-        if self.forcing == "wave":
+        if callable(self.forcing):
+            f += self.forcing(xq[0], xq[1], t)
+        elif self.forcing == "wave":
             amplitude, width = self.wave
             f += amplitude * np.exp(-width * (xq[0] - t) ** 2)
         for actuator in actuators:
@@ -405,22 +408,14 @@ class Assembly:
         jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=1)  # (2, 2, T): columns p1 - p0, p2 - p0
         self.origin = p[:, 0].T  # (T, 2)
         self.inverse = np.linalg.inv(np.moveaxis(jac, 2, 0))  # (T, 2, 2)
-        self._finder = mesh.element_finder()
+        self._buckets = _TriangleBuckets(mesh.p, mesh.t)
 
     def locate(self, x: np.ndarray):
         """(element, local basis values (P, k), their gradients (P, k, 2)) at points x (P, 2)."""
-        try:
-            cells = self._finder(x[:, 0].copy(), x[:, 1].copy())
-        except ValueError:
-            inside = np.zeros(x.shape[0], dtype=bool)
-            for i, point in enumerate(x):
-                try:
-                    self._finder(point[:1].copy(), point[1:].copy())
-                    inside[i] = True
-                except ValueError:
-                    pass
-            bad = x[np.argmax(~inside)]
-            raise InputError("x", f"point {bad.tolist()} lies outside the mesh") from None
+        cells = self._buckets.find(x, self.origin, self.inverse)
+        if np.any(cells < 0):
+            bad = x[np.argmax(cells < 0)]
+            raise InputError("x", f"point {bad.tolist()} lies outside the mesh")
         lam12 = np.einsum("pij,pj->pi", self.inverse[cells], x - self.origin[cells])  # (P, 2)
         l1, l2 = lam12[:, 0], lam12[:, 1]
         l0 = 1 - l1 - l2
@@ -439,6 +434,44 @@ class Assembly:
             values[:, 3 + e] = 4 * lam[:, i] * lam[:, j]
             dvalues[:, 3 + e] = 4 * (lam[:, i, None] * grads[:, j] + lam[:, j, None] * grads[:, i])
         return cells, values, dvalues
+
+
+class _TriangleBuckets:
+    """Point location: a uniform grid of buckets over the bounding box, each listing the triangles whose
+    bounding box meets it; a point is in the candidate whose barycentric coordinates are all >= -1e-10."""
+
+    def __init__(self, p: np.ndarray, t: np.ndarray):
+        corners = p[:, t]  # (2, 3, T)
+        self.lower, upper = p.min(axis=1), p.max(axis=1)
+        cells = t.shape[1]
+        self.shape = np.maximum(1, np.round(np.sqrt(cells / 2) * (upper - self.lower)
+                                            / max(upper - self.lower))).astype(int)
+        self.size = (upper - self.lower) / self.shape
+        lo = np.clip(((corners.min(axis=1).T - self.lower) / self.size - 1e-9).astype(int), 0, self.shape - 1)
+        hi = np.clip(((corners.max(axis=1).T - self.lower) / self.size + 1e-9).astype(int), 0, self.shape - 1)
+        lists = [[] for _ in range(int(np.prod(self.shape)))]
+        for e in range(cells):
+            for i in range(lo[e, 0], hi[e, 0] + 1):
+                for j in range(lo[e, 1], hi[e, 1] + 1):
+                    lists[i * self.shape[1] + j].append(e)
+        width = max(len(c) for c in lists)
+        self.candidates = np.full((len(lists), width), -1)
+        for b, c in enumerate(lists):
+            self.candidates[b, :len(c)] = c
+
+    def find(self, x: np.ndarray, origin: np.ndarray, inverse: np.ndarray) -> np.ndarray:
+        """The triangle of each point (P,), -1 outside the mesh."""
+        ij = np.floor((x - self.lower) / self.size).astype(int)
+        outside_box = np.any((ij < 0) | (ij >= self.shape), axis=1) & np.any(
+            (x < self.lower - 1e-12) | (x > self.lower + self.size * self.shape + 1e-12), axis=1)
+        ij = np.clip(ij, 0, self.shape - 1)
+        candidates = self.candidates[ij[:, 0] * self.shape[1] + ij[:, 1]]  # (P, C)
+        safe = np.maximum(candidates, 0)
+        lam = np.einsum("pcij,pcj->pci", inverse[safe], x[:, None, :] - origin[safe])
+        inside = (candidates >= 0) & (lam[..., 0] >= -1e-10) & (lam[..., 1] >= -1e-10) & (lam.sum(axis=2) <= 1 + 1e-10)
+        found = np.where(inside.any(axis=1), candidates[np.arange(x.shape[0]), np.argmax(inside, axis=1)], -1)
+        found[outside_box] = -1
+        return found
 
 
 class Stepping:
