@@ -10,7 +10,11 @@ Nicolson is second order in dt; the P2 space error at N_REF is below 1e-6, which
 from n = N_REF / 1.5 bounds). M* (FD): Richardson of nx = 120/160 as docs/convergence.md. The two
 references are independent discretizations of the same PDE: their distance bounds both.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/fem_convergence.py [--quick]
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/fem_convergence.py [--quick] [--mms]
+
+--mms prints the manufactured-solution errors instead (y = t sin(pi x1) sin(pi x2) with kappa linear,
+wind (0.3, -0.2), reaction 0.5; Crank-Nicolson is exact for y linear in t, so the L2 error at t = 1 is the
+space error) and their observed orders.
 """
 
 from __future__ import annotations
@@ -61,10 +65,42 @@ def fd_fims(nx: int, nt: int) -> tuple[float, dict]:
     return seconds, fims
 
 
+def manufactured_errors() -> None:
+    from skfem import Basis, ElementTriP1
+
+    theta, wind, reaction, pi = (0.1, 0.6, 0.8), (0.3, -0.2), 0.5, np.pi
+
+    def forcing(x1, x2, t):
+        u = np.sin(pi * x1) * np.sin(pi * x2)
+        u1, u2 = pi * np.cos(pi * x1) * np.sin(pi * x2), pi * np.sin(pi * x1) * np.cos(pi * x2)
+        kappa = theta[0] + theta[1] * x1 + theta[2] * x2
+        return u + t * (wind[0] * u1 + wind[1] * u2 - (kappa * (-2 * pi**2 * u) + theta[1] * u1 + theta[2] * u2)
+                        + reaction * u)
+
+    print("element    n   dofs   L2 error   order")
+    for element, sizes in (("P1", (8, 16, 32, 64)), ("P2", (4, 8, 16, 32))):
+        previous = None
+        for n in sizes:
+            model = FEMModel(element=element, n=n, nt=20, nominal=list(theta), forcing=forcing, wind=list(wind),
+                             reaction=reaction)
+            solution = model.solve()
+            x = model.assembled().xq.T
+            weights = Basis(model.mesh.mesh, ElementTriP1(), intorder=6).dx.ravel()
+            exact = np.sin(pi * x[:, 0]) * np.sin(pi * x[:, 1])
+            error = np.sqrt(weights @ (solution.evaluate(x, np.ones(len(x))).y - exact) ** 2)
+            order = "" if previous is None else f"{np.log2(previous / error):.2f}"
+            print(f"{element:>7} {n:4d} {model.n_dofs:6d}  {error:9.3e}   {order}", flush=True)
+            previous = error
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="coarser reference (n = 32), no FD reference")
+    parser.add_argument("--mms", action="store_true", help="the manufactured solution's errors and orders")
     args = parser.parse_args(argv)
+    if args.mms:
+        manufactured_errors()
+        return 0
     n_ref = 32 if args.quick else N_REF
     print(f"# reference: P2, n = {n_ref}, nt = 240 and 480, extrapolated in dt", flush=True)
     _, coarse = fem_fims("P2", n_ref, 240)

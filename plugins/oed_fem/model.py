@@ -55,7 +55,7 @@ DOMAINS = ("unit_square", "polygon", "file")
 # Squares per side of the unit square's default mesh (P2: 2 n^2 triangles, (2n+1)^2 nodes): the mesh whose
 # FIM entries are within 0.5% of the converged value in the paper's settings, at about the FD default's
 # cost (docs/fem.md)
-DEFAULT_N = {"P1": 64, "P2": 24}
+DEFAULT_N = {"P1": 96, "P2": 24}
 DEFAULT_NT = 120
 QUADRATURE_ORDER = 6
 PERMC_SPEC = "MMD_AT_PLUS_A"
