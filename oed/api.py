@@ -203,7 +203,7 @@ def plot_case(case: Case, out: str | Path, time: float | None = None):
 
     solution = case.solve()
     return plot_field_and_paths(solution, [s.path for s in case.sensors], [a.path for a in case.actuators],
-                                time=time, title=case.title, out=out)
+                                time=time, title=case.title, out=out, domain=case.model.domain)
 
 
 def plot_result(case_or_problem, result: DesignResult, out: str | Path | None = None, title: str = ""):

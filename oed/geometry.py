@@ -1,7 +1,9 @@
-"""Space and time: boxes, piecewise-linear paths and time windows.
+"""Space and time: domains, piecewise-linear paths and time windows.
 
-The model, the fleet and the optimizers all speak in these three types, so
-this module depends on nothing else of `oed` but its errors.
+The model, the fleet and the optimizers all speak in these types, so this
+module depends on nothing else of `oed` but its errors. A `Domain` is where a
+model lives and vehicles may go: an axis-aligned `Box` (the unit square of the
+paper) or a `PolygonDomain` with holes (a floor plan; shapely does the geometry).
 
 A `Path` is piecewise linear in time through (time, point) samples: one sample
 is a static location, a few are waypoints, many are a sampled trajectory (an
@@ -12,6 +14,7 @@ point after it ends (docs/case-files.md).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -20,8 +23,63 @@ import numpy as np
 from oed.errors import InputError
 
 
+class Domain(ABC):
+    """A closed spatial domain: what a model is defined on and vehicles must stay in.
+
+    `lower`/`upper` are its bounding box (what surrogates and plots span).
+    """
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+
+    @property
+    def dim(self) -> int:
+        return len(self.lower)
+
+    @property
+    def bounds(self) -> "Box":
+        return Box(self.lower, self.upper)
+
+    @abstractmethod
+    def contains(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+        """(P,) bool: whether each point lies in the closed domain (within tol)."""
+
+    @abstractmethod
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """(P,) distance to the boundary, > 0 inside and < 0 outside."""
+
+    def contains_path(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+        """(K,) bool for a piecewise-linear path through `points`: point k and the segment to it inside.
+
+        Default: the points alone, which suffices for a convex domain.
+        """
+        return self.contains(points, tol)
+
+    def contains_box(self, box: "Box") -> bool:
+        """Whether the whole box (its area, not only its boundary) lies in the domain.
+
+        Default: its corners inside, which suffices for a convex domain.
+        """
+        import itertools
+
+        return bool(np.all(self.contains(np.array(list(itertools.product(*zip(box.lower, box.upper)))))))
+
+    def sample(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        """`count` points uniformly distributed in the domain (rejection from the bounding box)."""
+        lo, hi = np.array(self.lower), np.array(self.upper)
+        out = np.empty((0, self.dim))
+        while out.shape[0] < count:
+            trial = lo + (hi - lo) * rng.random((2 * count + 16, self.dim))
+            out = np.concatenate([out, trial[self.contains(trial, 0.0)]])
+        return out[:count]
+
+    @abstractmethod
+    def draw(self, ax, **style) -> None:
+        """Draw the boundary on matplotlib axes (holes and walls in the style's colour)."""
+
+
 @dataclass(frozen=True)
-class Box:
+class Box(Domain):
     """An axis-aligned box, the spatial domain or an admissible region."""
 
     lower: tuple[float, ...]
@@ -35,10 +93,6 @@ class Box:
         return f"{list(self.lower)}..{list(self.upper)}"
 
     @property
-    def dim(self) -> int:
-        return len(self.lower)
-
-    @property
     def width(self) -> np.ndarray:
         return np.array(self.upper) - np.array(self.lower)
 
@@ -46,11 +100,89 @@ class Box:
         p = np.atleast_2d(points)
         return np.all((p >= np.array(self.lower) - tol) & (p <= np.array(self.upper) + tol), axis=1)
 
-    def inside(self, other: "Box") -> bool:
+    def inside(self, other: Domain) -> bool:
         """Whether this box lies within `other` and is not empty."""
-        return bool(np.all(np.array(self.lower) >= np.array(other.lower))
-                    and np.all(np.array(self.upper) <= np.array(other.upper))
-                    and np.all(np.array(self.lower) < np.array(self.upper)))
+        if not np.all(np.array(self.lower) < np.array(self.upper)):
+            return False
+        if isinstance(other, Box):
+            return bool(np.all(np.array(self.lower) >= np.array(other.lower))
+                        and np.all(np.array(self.upper) <= np.array(other.upper)))
+        return other.contains_box(self)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        p = np.atleast_2d(points)
+        lo, hi = np.array(self.lower), np.array(self.upper)
+        inner = np.minimum(p - lo, hi - p)  # > 0 inside along each axis
+        outside = np.linalg.norm(np.maximum(-inner, 0.0), axis=1)
+        return np.where(outside > 0, -outside, inner.min(axis=1))
+
+    def draw(self, ax, **style) -> None:
+        from matplotlib.patches import Rectangle
+
+        ax.add_patch(Rectangle(self.lower, *self.width, fill=False, **{"edgecolor": "black", **style}))
+
+
+class PolygonDomain(Domain):
+    """A polygon with holes (shapely): a floor plan, a lake; the holes are obstacles.
+
+    `outer` and each hole are vertex lists [[x, y], ...] (not closed).
+    """
+
+    def __init__(self, outer: Sequence[Sequence[float]], holes: Sequence[Sequence[Sequence[float]]] = ()):
+        from shapely.geometry import Polygon
+
+        self.outer = np.asarray(outer, dtype=float)
+        self.holes = tuple(np.asarray(h, dtype=float) for h in holes)
+        self.polygon = Polygon(self.outer, [h for h in self.holes])
+        if not self.polygon.is_valid or self.polygon.area <= 0:
+            raise InputError("domain.polygon", "the outer boundary and holes must form a valid polygon with area > 0")
+        x0, y0, x1, y1 = self.polygon.bounds
+        self.lower, self.upper = (x0, y0), (x1, y1)
+
+    @classmethod
+    def from_shapely(cls, polygon) -> "PolygonDomain":
+        return cls(np.asarray(polygon.exterior.coords)[:-1], [np.asarray(r.coords)[:-1] for r in polygon.interiors])
+
+    def __str__(self) -> str:
+        return f"polygon {self.outer.tolist()} with {len(self.holes)} holes"
+
+    def __reduce__(self):
+        return (PolygonDomain, (self.outer, self.holes))
+
+    def contains(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+        return self.signed_distance(points) >= -tol
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        import shapely
+
+        p = np.atleast_2d(points)
+        distance = shapely.distance(self.polygon.boundary, shapely.points(p))
+        inside = shapely.contains_xy(self.polygon, p[:, 0], p[:, 1])
+        return np.where(inside, distance, -distance)
+
+    def contains_box(self, box: Box) -> bool:
+        import shapely
+
+        return bool(shapely.covered_by(shapely.box(*box.lower, *box.upper), self.polygon.buffer(1e-12)))
+
+    def contains_path(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+        import shapely
+
+        p = np.atleast_2d(points)
+        ok = self.contains(p, tol)
+        if p.shape[0] > 1:
+            region = self.polygon.buffer(max(tol, 1e-12))
+            segments = shapely.linestrings(np.stack([p[:-1], p[1:]], axis=1))
+            ok[1:] &= shapely.covered_by(segments, region)
+        return ok
+
+    def draw(self, ax, **style) -> None:
+        from matplotlib.patches import Polygon as Patch
+
+        style = {"edgecolor": "black", "lw": 1.5, **style}
+        ax.add_patch(Patch(self.outer, closed=True, fill=False, **style))
+        for hole in self.holes:
+            ax.add_patch(Patch(hole, closed=True, facecolor="0.75", **style))
 
 
 @dataclass(frozen=True)
@@ -147,9 +279,10 @@ class Path:
         weights[rows, i + 1] += w
         return weights
 
-    def check_inside(self, region: Box, field_name: str, what: str = "the domain") -> None:
-        # Piecewise linear in a convex box: the samples inside means the whole path is.
-        outside = ~region.contains(self.points)
+    def check_inside(self, region: Domain, field_name: str, what: str = "the domain") -> None:
+        # In a convex box the samples inside means the whole path is; other domains check the segments too
+        outside = ~region.contains_path(self.points)
         if np.any(outside):
             k = int(np.argmax(outside))
-            raise InputError(field_name, f"point {self.points[k].tolist()} lies outside {what} {region}")
+            where = "point" if k == 0 or not region.contains(self.points[k:k + 1])[0] else "segment to point"
+            raise InputError(field_name, f"{where} {self.points[k].tolist()} lies outside {what} {region}")

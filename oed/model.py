@@ -20,9 +20,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Box, Path, Window
+from oed.geometry import Box, Domain, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Domain", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ class PDEModel(ABC):
 
     name: str
     parameters: tuple[Parameter, ...]
-    domain: Box
+    domain: Domain
 
     @property
     def nominal_theta(self) -> np.ndarray:

@@ -43,21 +43,35 @@ def draw_paths(ax, paths: Sequence[Path], color: str, label: str, times: np.ndar
 
 
 def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths: Sequence[Path] = (),
-                         time: float | None = None, title: str = "", out=None, window=None):
-    """Contours of the state y at `time` (default: the final time) with the fleet's paths over `window`."""
+                         time: float | None = None, title: str = "", out=None, window=None, domain=None):
+    """Contours of the state y at `time` (default: the final time) with the fleet's paths over `window`.
+
+    `domain` (default the unit square): the field is drawn where it contains the plotting grid, and
+    its boundary and holes over it.
+    """
+    from oed.geometry import Box
+
     plt = _pyplot()
     t = solution.times[-1] if time is None else time
-    grid = np.linspace(0, 1, 101)
-    x1, x2 = np.meshgrid(grid, grid, indexing="ij")
-    y = solution.evaluate(np.column_stack([x1.ravel(), x2.ravel()]), np.full(x1.size, t)).y.reshape(x1.shape)
-    fig, ax = plt.subplots(figsize=(5.6, 5))
-    contour = ax.contourf(x1, x2, y, levels=20, cmap="viridis")
+    domain = Box((0.0, 0.0), (1.0, 1.0)) if domain is None else domain
+    (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
+    x1, x2 = np.meshgrid(np.linspace(lo1, hi1, 101), np.linspace(lo2, hi2, 101), indexing="ij")
+    points = np.column_stack([x1.ravel(), x2.ravel()])
+    inside = domain.contains(points)
+    y = np.full(x1.size, np.nan)
+    y[inside] = solution.evaluate(points[inside], np.full(int(inside.sum()), t)).y
+    y = y.reshape(x1.shape)
+    width = 5.6 * min(2.0, max(0.6, (hi1 - lo1) / (hi2 - lo2)))
+    fig, ax = plt.subplots(figsize=(width, 5))
+    contour = ax.contourf(x1, x2, np.ma.masked_invalid(y), levels=20, cmap="viridis")
+    if not isinstance(domain, Box):
+        domain.draw(ax)
     fig.colorbar(contour, ax=ax, label=f"state y(x, t={t:.3g})")
     t0, tf = (solution.times[0], solution.times[-1]) if window is None else (window.t0, window.tf)
     times = np.linspace(t0, tf, 201)
     draw_paths(ax, sensor_paths, "red", "sensors", times)
     draw_paths(ax, actuator_paths, "blue", "actuators", times)
-    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="$x_1$", ylabel="$x_2$", aspect="equal")
+    ax.set(xlim=(lo1, hi1), ylim=(lo2, hi2), xlabel="$x_1$", ylabel="$x_2$", aspect="equal")
     ax.set_title(textwrap.fill(_drawable(title), 48), fontsize=9)
     if len(sensor_paths) or len(actuator_paths):
         ax.legend(loc="upper right", fontsize=8)
@@ -80,7 +94,7 @@ def plot_design(problem, result, title: str = "", out=None):
     if value is not None:
         label = f"{title}\nPsi_{plan.criterion} = {value:.5g} (high fidelity), {plan.status}"
     return plot_field_and_paths(solution, [s.path for s in sensors], [a.path for a in actuators], title=label,
-                                out=out, window=plan.window)
+                                out=out, window=plan.window, domain=problem.model.domain)
 
 
 def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):

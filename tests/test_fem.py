@@ -207,3 +207,57 @@ def test_fig2a_optimal_design_scored_by_both_models_differs_by_less_than_one_per
     det_fem = np.linalg.det(fisher_information(FEMModel().solve(THETA), sensors))
     det_fd = np.linalg.det(fisher_information(Diffusion2D().solve(THETA), sensors))
     assert abs(det_fem / det_fd - 1) < 0.01
+
+
+def test_box_and_polygon_domains_agree_with_geometry():
+    from oed.geometry import Box, PolygonDomain
+
+    box = Box((0.0, 0.0), (1.0, 1.0))
+    np.testing.assert_allclose(box.signed_distance(np.array([[0.5, 0.4], [1.3, 0.5], [1.3, 1.4], [0.1, 0.9]])),
+                               [0.4, -0.3, -0.5, 0.1])
+    room = PolygonDomain([[0, 0], [2, 0], [2, 1], [0, 1]], [[[0.6, 0.3], [0.8, 0.3], [0.8, 0.5], [0.6, 0.5]]])
+    np.testing.assert_allclose(room.signed_distance(np.array([[0.7, 0.4], [0.7, 0.7], [2.5, 0.5]])), [-0.1, 0.2, -0.5])
+    # a segment through the pillar leaves the domain although both its ends are inside
+    assert list(room.contains_path(np.array([[0.5, 0.4], [0.9, 0.4], [0.9, 0.9]]))) == [True, False, True]
+    assert not Box((0.5, 0.2), (0.9, 0.6)).inside(room) and Box((0.9, 0.1), (1.9, 0.9)).inside(room)
+    samples = room.sample(4000, np.random.default_rng(1))
+    assert room.contains(samples).all()
+    # uniform: the fraction left of x1 = 1 is its share of the area (0.96 of 1.96)
+    assert abs(np.mean(samples[:, 0] < 1.0) - 0.96 / 1.96) < 0.03
+
+
+def test_the_room_case_meshes_the_floor_plan_and_keeps_sensors_out_of_the_pillars():
+    text = open("cases/fem/room.toml").read()
+    case = oed.parse_case(text)
+    model = case.model
+    from skfem import Basis, ElementTriP1
+
+    area = Basis(model.mesh.mesh, ElementTriP1()).dx.sum()
+    np.testing.assert_allclose(area, 2.0 - 2 * 0.04, rtol=1e-12)
+    door = model.mesh.mesh.p[:, model.mesh.mesh.facets[:, model.mesh.boundaries["door"]]]
+    assert np.all(door[0] == 2.0) and door[1].min() == 0.4 and door[1].max() == 0.7
+    through_pillar = text.replace("[[0.5, 0.6], [1.0, 0.45], [1.6, 0.4]]", "[[0.5, 0.4], [1.0, 0.4], [1.6, 0.4]]")
+    with pytest.raises(InputError) as info:
+        oed.parse_case(through_pillar)
+    assert info.value.field == "sensors[2].waypoints" and "segment" in str(info.value)
+
+
+def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
+    # no flux through walls and pillars: the mass is the injected one while the plume has not reached
+    # the door (t = 0.5, wind 0) and falls below it once it has (t = 2, wind towards the door)
+    def total(wind, tf):
+        model = FEMModel(domain="polygon", polygon=[[0, 0], [2, 0], [2, 1], [0, 1]], h=0.1, element="P1",
+                         holes=[[[0.6, 0.3], [0.8, 0.3], [0.8, 0.5], [0.6, 0.5]]], pieces={"door": [[2, 0.4], [2, 0.7]]},
+                         neumann=["outer", "hole1"], basis="constant", nominal=[0.01], wind=wind, forcing="none", nt=20)
+        source = GaussianSource(Path.static([0.3, 0.6]), amplitude=1.0, width=200.0)
+        solution = model.solve(actuators=(source,), horizon=tf)
+        from skfem import Basis, ElementTriP1
+
+        xq = model.assembled().xq
+        weights = Basis(model.mesh.mesh, ElementTriP1(), intorder=6).dx.ravel()
+        return weights @ solution.evaluate(xq.T, np.full(xq.shape[1], tf)).y, tf * (weights @ source.forcing(0.0, xq))
+
+    mass, injected = total([0.0, 0.0], 0.5)
+    np.testing.assert_allclose(mass, injected, rtol=1e-6)
+    mass, injected = total([1.0, 0.0], 2.0)
+    assert mass < 0.9 * injected

@@ -55,8 +55,12 @@ def _breakpoints(values: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def rectilinear_polygon(outer, holes, spacing: float, where: str) -> Mesh:
-    """The polygon `outer` minus `holes` (vertex lists), all edges parallel to the axes, grid spacing <= spacing."""
+def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict | None = None) -> Mesh:
+    """The polygon `outer` minus `holes` (vertex lists), all edges parallel to the axes, grid spacing <= spacing.
+
+    `pieces` names boundary segments {name: [[x0, y0], [x1, y1]]} (a door in a wall): their facets form
+    that piece and leave outer/holeK.
+    """
     from shapely.geometry import Point, Polygon
 
     rings = [np.asarray(outer, dtype=float)] + [np.asarray(h, dtype=float) for h in holes]
@@ -72,7 +76,14 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str) -> Mesh:
     if not polygon.is_valid or polygon.area <= 0:
         raise InputError(f"{where}.polygon", "outer boundary and holes must form a valid polygon with area > 0 "
                          "(holes inside the outer boundary, not overlapping)")
-    all_vertices = np.concatenate(rings)
+    pieces = dict(pieces or {})
+    segments = {}
+    for name, segment in pieces.items():
+        segment = np.asarray(segment, dtype=float)
+        if segment.shape != (2, 2) or not np.all(np.isfinite(segment)):
+            raise InputError(f"{where}.pieces.{name}", f"must be a segment [[x0, y0], [x1, y1]], got {segment.tolist()}")
+        segments[name] = segment
+    all_vertices = np.concatenate(rings + list(segments.values()))
     xs, ys = _breakpoints(all_vertices[:, 0], spacing), _breakpoints(all_vertices[:, 1], spacing)
     grid = MeshTri.init_tensor(xs, ys)
     centres = grid.p[:, grid.t].mean(axis=1)
@@ -83,12 +94,20 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str) -> Mesh:
     facets = mesh.boundary_facets()
     mid = mesh.p[:, mesh.facets[:, facets]].mean(axis=1)
     boundaries = {}
-    from shapely.geometry import LinearRing
+    from shapely.geometry import LinearRing, LineString
 
+    taken = np.zeros(facets.size, dtype=bool)
+    for name, segment in segments.items():
+        line = LineString(segment)
+        on = np.array([line.distance(Point(x, y)) < 1e-9 for x, y in mid.T])
+        if not on.any():
+            raise InputError(f"{where}.pieces.{name}", f"the segment {segment.tolist()} lies on no boundary edge")
+        boundaries[name] = facets[on]
+        taken |= on
     for k, ring in enumerate(rings):
         line = LinearRing(ring)
         distance = np.array([line.distance(Point(x, y)) for x, y in mid.T])
-        boundaries["outer" if k == 0 else f"hole{k}"] = facets[distance < 1e-9]
+        boundaries["outer" if k == 0 else f"hole{k}"] = facets[(distance < 1e-9) & ~taken]
     return Mesh(mesh, boundaries, _longest_edge(mesh), polygon)
 
 

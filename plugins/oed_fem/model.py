@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from oed.errors import InputError, SolverError
-from oed.geometry import Box, Path
+from oed.geometry import Box, Path, PolygonDomain
 from oed.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
 
 from oed_fem import mesh as meshes
@@ -114,6 +114,7 @@ class FEMModel(PDEModel):
         nt: int = DEFAULT_NT,
         polygon: list | None = None,
         holes: list | None = None,
+        pieces: dict | None = None,
         mesh_file: str = "",
         basis: str = "linear",
         nominal: list | None = None,
@@ -140,7 +141,7 @@ class FEMModel(PDEModel):
         if h is not None:
             h = _number(h, "model.h", 0.0, low_open=True)
         if domain == "unit_square":
-            if polygon is not None or holes is not None or mesh_file:
+            if polygon is not None or holes is not None or pieces is not None or mesh_file:
                 raise InputError("model.domain", "is 'unit_square': give polygon/holes with domain = 'polygon', "
                                  "mesh_file with domain = 'file'")
             self.n = int(n) if n is not None else (max(2, int(np.ceil(1 / h))) if h is not None else DEFAULT_N[element])
@@ -154,14 +155,18 @@ class FEMModel(PDEModel):
                     raise InputError("model.polygon", "required with domain = 'polygon': a list of [x, y] vertices")
                 if h is None:
                     raise InputError("model.h", "required with domain = 'polygon': the grid spacing (> 0)")
-                self.mesh = meshes.rectilinear_polygon(polygon, holes or [], h, "model")
+                if pieces is not None and not isinstance(pieces, dict):
+                    raise InputError("model.pieces", f"must be a table of name = [[x0, y0], [x1, y1]], got {pieces!r}")
+                self.mesh = meshes.rectilinear_polygon(polygon, holes or [], h, "model", pieces)
             else:
                 if not isinstance(mesh_file, str) or not mesh_file:
                     raise InputError("model.mesh_file", "required with domain = 'file': a path meshio reads")
                 self.mesh = meshes.from_file(mesh_file, "model")
             self.n = None
-            lo, hi = self.mesh.mesh.p.min(axis=1), self.mesh.mesh.p.max(axis=1)
-            self.domain = Box(tuple(lo), tuple(hi))
+            if self.mesh.polygon.geom_type != "Polygon":
+                raise InputError(f"model.{'polygon' if domain == 'polygon' else 'mesh_file'}",
+                                 "the mesh must cover one connected polygon (with holes)")
+            self.domain = PolygonDomain.from_shapely(self.mesh.polygon)
         if basis not in BASES:
             raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {basis!r}")
         self.basis_name = basis
