@@ -1,0 +1,70 @@
+"""The FEM model's cost per unknown, and its cost against the FD model at equal FIM error.
+
+Setting: Fig. 2a's three static sensors (theta = 0.1, 0.6, 0.8, the wave; `a-static` of
+benchmarks/convergence.py, the configuration with the largest error), nt = 120 for both models.
+err_M is the worst relative FIM entry error against a reference: P2 on n = 48 with the time step
+extrapolated from nt = 240/480 (benchmarks/fem_convergence.py shows it within 2e-4 of the FD
+model's own converged value). Times are the best of 3 solves, measured in one run, so the ratios are
+meaningful even on a loaded machine; the absolute seconds are not.
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fem.py
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from oed.fim import fisher_information
+from oed.fleet import Path, Sensor
+from oed_diffusion.model import Diffusion2D
+from oed_fem.model import FEMModel
+
+THETA = [0.1, 0.6, 0.8]
+SENSORS = [Sensor(Path.static(p)) for p in ([0.1, 0.1], [0.1, 0.5], [0.1, 0.9])]
+
+
+def timed(model):
+    best, solution = np.inf, None
+    for _ in range(3):
+        start = time.perf_counter()
+        solution = model.solve(THETA)
+        best = min(best, time.perf_counter() - start)
+    return best, fisher_information(solution, SENSORS)
+
+
+def error(fim, ref):
+    scale = np.maximum(np.abs(ref), 1e-3 * np.abs(ref).max())
+    return float(np.max(np.abs(fim - ref) / scale))
+
+
+def main() -> int:
+    coarse = fisher_information(FEMModel(n=48, nt=240).solve(THETA), SENSORS)
+    fine = fisher_information(FEMModel(n=48, nt=480).solve(THETA), SENSORS)
+    ref = fine + (fine - coarse) / 3
+    rows = []
+    print("model          unknowns  solve_s  us/unknown/step   err_M")
+    for label, model, unknowns in (
+            [(f"FD nx={nx}", Diffusion2D(nx=nx), nx * nx) for nx in (20, 30, 40, 60, 80)]
+            + [(f"FEM P1 n={n}", FEMModel(element="P1", n=n), (n - 1) ** 2) for n in (32, 64, 96)]
+            + [(f"FEM P2 n={n}", FEMModel(element="P2", n=n), (2 * n - 1) ** 2) for n in (8, 12, 16, 20, 24)]):
+        seconds, fim = timed(model)
+        err = error(fim, ref)
+        rows.append((label, seconds, err))
+        print(f"{label:<14} {unknowns:8d} {seconds:8.3f}  {1e6 * seconds / unknowns / 120:15.3f}   {err:.2e}", flush=True)
+    print("\nat equal FIM error: for each FD grid, the cheapest FEM mesh at least as accurate")
+    for label, seconds, err in rows:
+        if not label.startswith("FD"):
+            continue
+        better = [(s, l, e) for l, s, e in rows if not l.startswith("FD") and e <= err]
+        if better:
+            s, l, e = min(better)
+            print(f"  {label} (err {err:.2e}, {seconds:.3f} s): {l} (err {e:.2e}, {s:.3f} s), time ratio FEM/FD "
+                  f"{s / seconds:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
