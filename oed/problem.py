@@ -213,6 +213,10 @@ class DesignProblem:
             if names.count(v.name) > 1:
                 raise InputError(f"{v.where}.name", f"{v.name!r} names two vehicles; names must be unique")
             if v.designed:
+                if v.region is not None and not isinstance(v.region, Box):
+                    # the planners keep a vehicle in its region by bounds on its path's knots: exact for a box
+                    raise InputError(_region_field(v.role), f"the domain is a {domain}; the planners keep vehicles "
+                                     f"in a box: give a region {{lower = [...], upper = [...]}} inside the domain")
                 if v.region is None or not v.region.inside(domain):
                     raise InputError(_region_field(v.role), f"must be a non-empty box inside the domain {domain}, "
                                      f"got {v.region}")

@@ -261,3 +261,16 @@ def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
     np.testing.assert_allclose(mass, injected, rtol=1e-6)
     mass, injected = total([1.0, 0.0], 2.0)
     assert mass < 0.9 * injected
+
+
+def test_planning_in_a_polygon_domain_asks_for_a_box_region_inside_it():
+    text = open("cases/fem/room.toml").read()
+    without_region = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
+    with pytest.raises(InputError) as info:
+        oed.design_problem(oed.parse_case(without_region))
+    assert info.value.field == "design.region" and "box" in str(info.value)
+    over_a_pillar = text.replace("upper = [0.55, 0.95]", "upper = [0.9, 0.95]")
+    with pytest.raises(InputError) as info:
+        oed.design_problem(oed.parse_case(over_a_pillar))
+    assert info.value.field == "design.region"
+    assert oed.design_problem(oed.parse_case(text)).designed[0].region.inside(oed.parse_case(text).model.domain)
