@@ -243,12 +243,12 @@ def test_the_room_case_meshes_the_floor_plan_and_keeps_sensors_out_of_the_pillar
 
 
 def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
-    # no flux through walls and pillars: the mass is the injected one while the plume has not reached
-    # the door (t = 0.5, wind 0) and falls below it once it has (t = 2, wind towards the door)
-    def total(wind, tf):
+    # d/dt int y = int f - (flux out through the door): with the door closed (a Neumann piece too) the
+    # mass at t is exactly t int f, for the scheme as for the PDE; open, the wind carries mass out
+    def total(wind, tf, closed):
         model = FEMModel(domain="polygon", polygon=[[0, 0], [2, 0], [2, 1], [0, 1]], h=0.1, element="P1",
                          holes=[[[0.6, 0.3], [0.8, 0.3], [0.8, 0.5], [0.6, 0.5]]], pieces={"door": [[2, 0.4], [2, 0.7]]},
-                         neumann=["outer", "hole1"], basis="constant", nominal=[0.01], wind=wind, forcing="none", nt=20)
+                         neumann=["outer", "hole1"] + (["door"] if closed else []), basis="constant", nominal=[0.01], wind=wind, forcing="none", nt=20)
         source = GaussianSource(Path.static([0.3, 0.6]), amplitude=1.0, width=200.0)
         solution = model.solve(actuators=(source,), horizon=tf)
         from skfem import Basis, ElementTriP1
@@ -257,9 +257,11 @@ def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
         weights = Basis(model.mesh.mesh, ElementTriP1(), intorder=6).dx.ravel()
         return weights @ solution.evaluate(xq.T, np.full(xq.shape[1], tf)).y, tf * (weights @ source.forcing(0.0, xq))
 
-    mass, injected = total([0.0, 0.0], 0.5)
-    np.testing.assert_allclose(mass, injected, rtol=1e-6)
-    mass, injected = total([1.0, 0.0], 2.0)
+    # walls and pillars keep everything in, with or without wind; the open door lets it out
+    for wind in ([0.0, 0.0], [1.0, 0.3]):
+        mass, injected = total(wind, 2.0, closed=True)
+        np.testing.assert_allclose(mass, injected, rtol=1e-10)
+    mass, injected = total([1.0, 0.0], 2.0, closed=False)
     assert mass < 0.9 * injected
 
 
@@ -274,3 +276,12 @@ def test_planning_in_a_polygon_domain_asks_for_a_box_region_inside_it():
         oed.design_problem(oed.parse_case(over_a_pillar))
     assert info.value.field == "design.region"
     assert oed.design_problem(oed.parse_case(text)).designed[0].region.inside(oed.parse_case(text).model.domain)
+
+
+def test_a_pickled_solution_evaluates_as_the_original():
+    import pickle
+
+    solution = FEMModel(n=6, nt=10).solve()
+    x, t = np.array([[0.3, 0.4], [0.71, 0.52]]), np.array([0.5, 0.95])
+    copy = pickle.loads(pickle.dumps(solution))
+    np.testing.assert_array_equal(copy.evaluate(x, t, gradient=True).dg, solution.evaluate(x, t, gradient=True).dg)

@@ -3,7 +3,7 @@
 kappa(x) = sum_i theta_i phi_i(x) (phi = 1, x1, x2: eq. 47 of the paper), a
 constant wind b = (b1, b2) and reaction rate r, each of which can be an unknown
 parameter beside theta (option `unknown`). y = 0 at t = 0 and on the Dirichlet
-part of the boundary; the pieces named in `neumann` have zero flux. Forcing f:
+part of the boundary; the pieces named in `neumann` have zero total flux (diffusive and advective). Forcing f:
 the paper's moving wave 20 exp(-50 (x1 - t)^2) (eq. 48) and/or Gaussian mobile
 actuators 1000 exp(-50 |x - x_a(t)|^2) (eq. 54).
 
@@ -11,7 +11,10 @@ Discretization: continuous Galerkin with P1 or P2 Lagrange triangles
 (scikit-fem), M y' + S(p) y = F(t), where every unknown enters S linearly:
 
     S(p) = sum_j p_j S_j + S_fixed,
-    S_j in {K_i = (phi_i grad u, grad v), C_1 = (d_x1 u, v), C_2 = (d_x2 u, v), M = (u, v)},
+    S_j in {K_i = (phi_i grad u, grad v), C_1 = -(u, d_x1 v), C_2 = -(u, d_x2 v), M = (u, v)},
+
+(the advection in conservative form: the same as (b . grad u, v) where y = 0 on the boundary, and zero
+total flux (kappa grad y - b y) . n on the Neumann pieces, so a closed room keeps its mass),
 
 and Crank-Nicolson in time (as the finite-difference model, so the errors
 compare). The sensitivities g_j = dy/dp_j solve the exactly differentiated scheme
@@ -383,8 +386,10 @@ class Assembly:
             return BilinearForm(form)
 
         operators = [kappa_form(term).assemble(basis) for term in model.kappa_terms]
-        operators.append(BilinearForm(lambda u, v, w: grad(u)[0] * v).assemble(basis))
-        operators.append(BilinearForm(lambda u, v, w: grad(u)[1] * v).assemble(basis))
+        # advection in conservative form, (b . grad y, v) = -(y, b . grad v) for constant b up to the boundary
+        # term, which vanishes on Dirichlet pieces: on Neumann pieces the total flux (kappa grad y - b y) . n is 0
+        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[0]).assemble(basis))
+        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[1]).assemble(basis))
         self.mass = BilinearForm(lambda u, v, w: u * v).assemble(basis)
         operators.append(self.mass)
         self.operators = [op.tocsr() for op in operators]
@@ -522,7 +527,7 @@ class FEMSolution(Solution):
         self._cache: dict = {}
 
     def __getstate__(self):
-        return {**self.__dict__, "_stepping": None, "_cache": {}, "assembly": None}
+        return {**self.__dict__, "_stepping": None, "_cache": {}}  # the LU stays behind: pullback needs a new solve
 
     def _space(self, x: np.ndarray):
         key = x.tobytes()
