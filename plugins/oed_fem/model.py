@@ -61,6 +61,8 @@ DOMAINS = ("unit_square", "polygon", "file")
 DEFAULT_N = {"P1": 96, "P2": 24}
 DEFAULT_NT = 120
 QUADRATURE_ORDER = 6
+# Memory of a solve beside the fields, per triangle (see FEMModel.memory_estimate)
+BYTES_PER_TRIANGLE = {"P1": 4000, "P2": 10500}
 PERMC_SPEC = "MMD_AT_PLUS_A"
 
 
@@ -219,19 +221,18 @@ class FEMModel(PDEModel):
 
     def memory_estimate(self) -> MemoryEstimate:
         """Peak bytes of one solve: the fields y, g_1..g_m at every degree of freedom and time step
-        (8 (m+1)(nt+1) N bytes), the quadrature matrix B and points (Q = 12 points per triangle, 6 or 3
-        basis functions each: 20 bytes per entry), and the operators and LU (about 6 kB per degree of
-        freedom for P2, 3 kB for P1: the LU of M + dt/2 S dominates)."""
+        (8 (m+1)(nt+1) N bytes) plus, per triangle, the assembly (scikit-fem's basis at 12 quadrature
+        points, the quadrature matrix of the forcing) and the operators and their LU: 10.5 kB per P2
+        triangle, 4 kB per P1 triangle, measured as the peak resident memory of a solve (P2 n = 96, nt = 10:
+        207 MB; P1 n = 160, nt = 10: 216 MB; P2 n = 48, nt = 200: 112 MB, estimated 109 MB)."""
         mesh = self.mesh.mesh
         m, nt, n_dofs, cells = len(self.parameters), self.nt, self.n_dofs, mesh.t.shape[1]
-        local = 6 if self.element == "P2" else 3
-        per_dof = 6000 if self.element == "P2" else 3000
-        quadrature = 12 * cells * (20 * local + 24)
-        total = 8 * (m + 1) * (nt + 1) * n_dofs + quadrature + per_dof * n_dofs
-        options = {"nt": nt, "element": self.element, **({"n": self.n} if self.n is not None else {})}
+        per_cell = BYTES_PER_TRIANGLE[self.element]
+        total = 8 * (m + 1) * (nt + 1) * n_dofs + per_cell * cells
+        options = {"nt": nt, "element": self.element, **({"n": self.n} if self.n is not None else {"h": self.mesh.h})}
         return MemoryEstimate(int(total), options,
-                              f"8 (m+1)(nt+1) N + 12 T (20 k + 24) + {per_dof} N bytes, N = {n_dofs} degrees of "
-                              f"freedom, T = {cells} triangles, k = {local}, m = {m}")
+                              f"8 (m+1)(nt+1) N + {per_cell} T bytes, N = {n_dofs} degrees of freedom, "
+                              f"T = {cells} triangles, m = {m}")
 
     # -- inputs ------------------------------------------------------------
 
