@@ -7,7 +7,10 @@ extrapolated from nt = 240/480 (benchmarks/fem_convergence.py shows it within 2e
 model's own converged value). Times are the best of 3 solves, measured in one run, so the ratios are
 meaningful even on a loaded machine; the absolute seconds are not.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fem.py
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fem.py [--memory]
+
+--memory instead compares `FEMModel.memory_estimate` with the growth of the peak resident memory over
+one solve, each in a fresh process (on a machine short of memory the peak can read low).
 """
 
 from __future__ import annotations
@@ -40,7 +43,25 @@ def error(fim, ref):
     return float(np.max(np.abs(fim - ref) / scale))
 
 
+MEMORY_SCRIPT = ("import resource; from oed_fem.model import FEMModel; m = FEMModel(element={!r}, n={}, nt={}); "
+                 "e = m.memory_estimate().bytes; r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; m.solve(); "
+                 "print(e, (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - r) * 1024)")
+
+
+def memory() -> None:
+    import subprocess
+
+    print("element    n    nt   estimate_MB   measured_MB")
+    for element, n, nt in (("P2", 96, 10), ("P1", 160, 10), ("P2", 48, 200), ("P2", 24, 120)):
+        out = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT.format(element, n, nt)], capture_output=True,
+                             text=True, check=True).stdout.split()
+        print(f"{element:>7} {n:4d} {nt:5d}   {int(out[0]) / 1e6:11.1f}   {int(out[1]) / 1e6:11.1f}", flush=True)
+
+
 def main() -> int:
+    if "--memory" in sys.argv[1:]:
+        memory()
+        return 0
     coarse = fisher_information(FEMModel(n=48, nt=240).solve(THETA), SENSORS)
     fine = fisher_information(FEMModel(n=48, nt=480).solve(THETA), SENSORS)
     ref = fine + (fine - coarse) / 3

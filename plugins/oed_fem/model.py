@@ -223,8 +223,9 @@ class FEMModel(PDEModel):
         """Peak bytes of one solve: the fields y, g_1..g_m at every degree of freedom and time step
         (8 (m+1)(nt+1) N bytes) plus, per triangle, the assembly (scikit-fem's basis at 12 quadrature
         points, the quadrature matrix of the forcing) and the operators and their LU: 10.5 kB per P2
-        triangle, 4 kB per P1 triangle, measured as the peak resident memory of a solve (P2 n = 96, nt = 10:
-        207 MB; P1 n = 160, nt = 10: 216 MB; P2 n = 48, nt = 200: 112 MB, estimated 109 MB)."""
+        triangle, 4 kB per P1 triangle, from the peak resident memory of a solve (`python benchmarks/bench_fem.py
+        --memory`: P2 n = 96, nt = 10: 206.1 MB measured, 206.6 estimated; P1 n = 160, nt = 10: 222.6 and 213.9;
+        P2 n = 48, nt = 200: 112.1 and 108.9)."""
         mesh = self.mesh.mesh
         m, nt, n_dofs, cells = len(self.parameters), self.nt, self.n_dofs, mesh.t.shape[1]
         per_cell = BYTES_PER_TRIANGLE[self.element]
