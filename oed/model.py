@@ -20,10 +20,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Box, Path, Window
+from oed.geometry import Box, Domain, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "LinearConstraints", "MemoryEstimate", "Parameter",
-           "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Discretization", "Domain", "FieldValues", "LinearConstraints", "MemoryEstimate",
+           "Parameter", "PDEModel", "Solution"]
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ class PDEModel(ABC):
 
     name: str
     parameters: tuple[Parameter, ...]
-    domain: Box
+    domain: Domain
 
     @property
     def nominal_theta(self) -> np.ndarray:
