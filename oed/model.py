@@ -22,7 +22,8 @@ import numpy as np
 from oed.errors import InputError
 from oed.geometry import Box, Path, Window
 
-__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution"]
+__all__ = ["Actuator", "Box", "Discretization", "FieldValues", "MemoryEstimate", "Parameter", "PDEModel", "Solution",
+           "SourceResponse"]
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,29 @@ class Solution(ABC):
         raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
 
 
+class SourceResponse(ABC):
+    """The sensitivities g at given sensors as a function of the positions of moving sources: the cheap model
+    of actuator designs (`PDEModel.source_response`), exact enough to rank designs and far cheaper than a solve.
+
+    Positions are sampled at `times` (the solve's own times, as the solve samples its sources); observations
+    are at `observation_times` (the FIM's quadrature nodes of the window).
+    """
+
+    times: np.ndarray  # (T,): where each source's position is given
+    observation_times: np.ndarray  # (Q,)
+    sigmas: np.ndarray  # (S,): the sensors' noise levels
+    #: what it approximates and how well, shown with every result
+    error: str
+
+    @abstractmethod
+    def sample(self, positions: np.ndarray) -> np.ndarray:
+        """g (S, Q, m) at the sensors for the sources at `positions` (n_sources, T, d)."""
+
+    @abstractmethod
+    def pullback(self, positions: np.ndarray, g_bar: np.ndarray) -> np.ndarray:
+        """d/d positions (n_sources, T, d) of sum g_bar * g, the exact derivative of `sample`."""
+
+
 class PDEModel(ABC):
     """A PDE whose parameters theta are to be estimated.
 
@@ -174,6 +198,17 @@ class PDEModel(ABC):
         """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
         NLP must carry the field's dependence on moving sources. Default: the model has none."""
         raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+
+    #: the model offers `source_response` (declared, not found by trying)
+    offers_source_response: bool = False
+
+    def source_response(self, theta: Sequence[float], horizon: float, sensors: Sequence, window: Window,
+                        given_actuators: Sequence[Actuator], sources: Sequence[Actuator]) -> SourceResponse:
+        """The cheap model of an actuator design with given sensors: g at the `sensors` over `window` as a
+        function of the positions of `sources` (the designed actuators; their paths are ignored), with the
+        `given_actuators` on their paths. Raises NotImplementedError saying why for a model (or a fleet) it
+        does not cover; `offers_source_response` says whether the model has one at all."""
+        raise NotImplementedError(f"model '{self.name}' offers no source response (cheap actuator model)")
 
     def memory_estimate(self) -> MemoryEstimate | None:
         """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.

@@ -153,6 +153,23 @@ class Diffusion2D(PDEModel):
         self._operators = None
         self._stacked = None
 
+    # -- the cheap model of actuator designs ----------------------------------------
+
+    offers_source_response = True
+
+    def source_response(self, theta, horizon, sensors, window, given_actuators, sources):
+        """Response kernels of static sensors to moving Gaussian sources (`oed_diffusion.response`)."""
+        from oed_diffusion.response import GaussianResponse
+
+        moving = [s for s in sensors if np.ptp(s.path.points, axis=0).max() > 0]
+        if moving:
+            raise NotImplementedError(f"response kernels need static sensors; {len(moving)} of the given sensors move")
+        if self.richardson:
+            raise NotImplementedError("response kernels are of one grid; model.richardson extrapolates two")
+        if not all(isinstance(a, GaussianSource) for a in sources):
+            raise NotImplementedError("response kernels are of Gaussian sources (eq. 54)")
+        return GaussianResponse(self, self.check_theta(theta), horizon, sensors, window, given_actuators, sources)
+
     # -- size ------------------------------------------------------------
 
     def memory_estimate(self) -> MemoryEstimate:

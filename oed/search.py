@@ -1,0 +1,487 @@
+"""The global phase of a design: many seeded starts on a cheap model, local optima clustered, the landscape.
+
+Every planner is local; the design problems here have many local optima. Ahead of the planner's full-fidelity
+polish (`oed.design.optimize`), `global_phase` searches on a model cheap enough for hundreds of local
+optimizations and exact enough to rank designs:
+
+- actuator designs with given sensors: the model's `SourceResponse` (`PDEModel.source_response`: g at the
+  sensors as a function of the sources' positions, e.g. response kernels from one adjoint sweep);
+- sensor designs: the PDE solution itself, solved once (the designed sensors do not change the field), its
+  spline evaluated at the sensors with its exact spatial derivatives (`oed.gradients.criterion_gradient`).
+
+Both give Psi and its exact gradient over the path knots. The variables are the knots of every designed
+vehicle at K + 1 equally spaced times of the window (the path linear between knots, the control constant on each
+interval), under the exact linear constraints of a velocity-controlled vehicle: per-axis speed bounds on knot
+differences and the region's box on every knot (which keeps the whole path inside). Minimum distances and
+keep-out discs are left to the polish.
+
+Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-constant controls), lines, circles and
+spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
+actuators the stacked start (all on one path). Each is optimized locally (SLSQP, at most
+`SearchOptions.iterations` iterations); the best few distinct optima are hopped from (perturbed, re-optimized,
+kept when better) and converged; then the optima are clustered by criterion and path distance
+(`Landscape`). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
+refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from itertools import permutations
+
+import numpy as np
+
+from oed.errors import InputError
+from oed.geometry import Path, Window
+from oed.problem import DesignProblem
+
+log = logging.getLogger("oed")
+
+WHERE = "search"
+KINDS = ("walk", "line", "circle", "spiral", "static")
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """Settings of the global phase; every count seeded and reproducible."""
+
+    starts: int = 200  # seeded starts, each locally optimized on the cheap model
+    seed: int = 0
+    segments: int = 20  # K: intervals of constant control per vehicle
+    iterations: int = 40  # SLSQP iterations per start
+    hop_from: int = 3  # distinct optima basin hopping starts from
+    hops: int = 6  # perturbations tried from each
+    polish: int = 3  # distinct optima handed to the planner
+    psi_tolerance: float = 1e-3  # two optima with Psi this close (absolute) ...
+    path_tolerance: float = 0.05  # ... and paths this close (max over knots) are one optimum
+    refine_tolerance: float = 1e-3  # the control grid is refined while K -> 2K changes Psi by more
+
+    def __post_init__(self):
+        for name, low in (("starts", 1), ("segments", 1), ("iterations", 1), ("hop_from", 0), ("hops", 0),
+                          ("polish", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+        for name in ("psi_tolerance", "path_tolerance", "refine_tolerance"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and 0 < value < 1):
+                raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {value!r}")
+
+
+@dataclass(frozen=True)
+class Optimum:
+    """One distinct local optimum of the cheap model: Psi, how many starts ended there, a representative path."""
+
+    psi: float
+    count: int
+    times: np.ndarray  # (K+1,)
+    knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
+    kinds: tuple[str, ...] = ()  # the kinds of start that reached it
+
+    def to_dict(self) -> dict:
+        return {"psi": self.psi, "count": self.count, "times": self.times.tolist(), "knots": self.knots.tolist(),
+                "kinds": sorted(set(self.kinds))}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Optimum":
+        return cls(float(data["psi"]), int(data["count"]), np.array(data["times"], dtype=float),
+                   np.array(data["knots"], dtype=float), tuple(data.get("kinds", ())))
+
+
+@dataclass(frozen=True)
+class Landscape:
+    """What the global phase found: starts, distinct optima best first, the best basin's share, the cheap model."""
+
+    starts: int
+    optima: tuple[Optimum, ...]
+    model: str  # the cheap model and its stated error
+    criterion: str
+    seconds: float
+    refinement: dict = field(default_factory=dict)  # Psi at K and 2K segments, and the K used
+    options: dict = field(default_factory=dict)
+
+    @property
+    def best_share(self) -> float:
+        return self.optima[0].count / self.starts if self.optima else 0.0
+
+    def describe(self) -> str:
+        """One line: starts, distinct optima, the best basin's share, the best few values."""
+        if not self.optima:
+            return f"global phase: {self.starts} starts, no optimum"
+        values = ", ".join(f"{o.psi:.4f} (x{o.count})" for o in self.optima[:4])
+        ref = self.refinement
+        grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
+                if ref else "")
+        return (f"global phase: {self.starts} starts, {len(self.optima)} distinct optima, best basin "
+                f"{100 * self.best_share:.0f}% of starts; Psi_{self.criterion} {values}{grid} ({self.seconds:.1f} s)")
+
+    def to_dict(self) -> dict:
+        return {"starts": self.starts, "best_share": self.best_share, "model": self.model,
+                "criterion": self.criterion, "seconds": round(self.seconds, 3), "refinement": self.refinement,
+                "options": self.options, "optima": [o.to_dict() for o in self.optima]}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Landscape":
+        return cls(int(data["starts"]), tuple(Optimum.from_dict(o) for o in data["optima"]), data["model"],
+                   data["criterion"], float(data["seconds"]), dict(data.get("refinement", {})),
+                   dict(data.get("options", {})))
+
+
+# -- the feasible knots ---------------------------------------------------------------
+
+def velocity_controlled(problem: DesignProblem) -> str | None:
+    """Why the designed vehicles cannot be parametrized by knots (None when they can: dx/dt = u per axis)."""
+    d = problem.model.domain.dim
+    for v in problem.designed:
+        dyn = v.dynamics
+        if not (len(dyn.state_names) == d == len(dyn.control_names) and tuple(dyn.position_indices) == tuple(range(d))):
+            return f"vehicle {v.name!r} ({dyn.name}) is not velocity-controlled"
+    return None
+
+
+class Knots:
+    """Knots z (N, K+1, d) flattened, their bounds (region, fixed starts) and the speed rows A z in [low, high]."""
+
+    def __init__(self, problem: DesignProblem, window: Window, segments: int):
+        self.vehicles = problem.designed
+        self.n, self.d, self.segments = len(self.vehicles), problem.model.domain.dim, segments
+        self.times = np.linspace(window.t0, window.tf, segments + 1)
+        self.shape = (self.n, segments + 1, self.d)
+        dt = np.diff(self.times)
+        lower, upper = np.empty(self.shape), np.empty(self.shape)
+        self.speed_low, self.speed_high = np.empty((self.n, segments, self.d)), np.empty((self.n, segments, self.d))
+        for j, v in enumerate(self.vehicles):
+            lower[j], upper[j] = v.region.lower, v.region.upper
+            if v.fixed_start or window.t0 > problem.window.t0:
+                lower[j, 0] = upper[j, 0] = v.start(window.t0)
+            bounds = v.dynamics.control_bounds
+            self.speed_low[j] = np.outer(dt, bounds.lower)
+            self.speed_high[j] = np.outer(dt, bounds.upper)
+        self.lower, self.upper = lower.ravel(), upper.ravel()
+        size = lower.size
+        rows = []
+        for j in range(self.n):
+            for k in range(segments):
+                for c in range(self.d):
+                    row = np.zeros(size)
+                    row[np.ravel_multi_index((j, k + 1, c), self.shape)] = 1.0
+                    row[np.ravel_multi_index((j, k, c), self.shape)] = -1.0
+                    rows.append(row)
+        self.rows = np.array(rows)
+        self.low, self.high = self.speed_low.ravel(), self.speed_high.ravel()
+
+    def feasible(self, knots: np.ndarray) -> np.ndarray:
+        """The nearest-by-construction feasible knots: each step clipped to the speed bounds, then into the box
+        (clipping toward a point inside the box never lengthens a step)."""
+        knots = np.array(knots, dtype=float).reshape(self.shape)
+        lower, upper = self.lower.reshape(self.shape), self.upper.reshape(self.shape)
+        out = np.empty_like(knots)
+        out[:, 0] = np.clip(knots[:, 0], lower[:, 0], upper[:, 0])
+        for k in range(self.segments):
+            step = np.clip(knots[:, k + 1] - knots[:, k], self.speed_low[:, k], self.speed_high[:, k])
+            out[:, k + 1] = np.clip(out[:, k] + step, lower[:, k + 1], upper[:, k + 1])
+        return out
+
+    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray) -> tuple["Knots", np.ndarray]:
+        """The same paths on twice as many segments."""
+        fine = Knots(problem, window, 2 * self.segments)
+        return fine, np.array([Path(self.times, k).position(fine.times) for k in knots.reshape(self.shape)])
+
+
+# -- the cheap models ------------------------------------------------------------------
+
+class CheapModel:
+    """Psi over the knots of the designed vehicles and its exact gradient, without a PDE solve per evaluation."""
+
+    description: str
+
+    def value_and_gradient(self, knots_times: np.ndarray, knots: np.ndarray) -> tuple[float, np.ndarray]:
+        raise NotImplementedError
+
+
+class ActuatorCheapModel(CheapModel):
+    """Designed actuators, given sensors: the model's `SourceResponse`."""
+
+    def __init__(self, problem: DesignProblem, theta, window: Window, prior):
+        sensors = [v.sensor() for v in problem.of_role("sensor")]
+        given = [v.input() for v in problem.of_role("actuator") if not v.designed]
+        sources = [v.input() for v in problem.designed]
+        self.response = problem.model.source_response(theta, problem.horizon, sensors, window, given, sources)
+        self.criterion, self.prior = problem.criterion, prior
+        from oed.fim import trapezoid_weights
+
+        self.weights = trapezoid_weights(self.response.observation_times)
+        self.description = self.response.error
+
+    def value_and_gradient(self, knot_times, knots):
+        w_pos = Path(knot_times, knots[0]).interpolation_weights(self.response.times)  # (T, K+1)
+        positions = np.einsum("tk,nkd->ntd", w_pos, knots)
+        g = self.response.sample(positions)  # (S, Q, m)
+        precision = 1.0 / self.response.sigmas ** 2
+        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, precision, g, g)
+        if self.prior is not None:
+            fim = fim + self.prior
+        value = float(self.criterion.value(fim))
+        if not math.isfinite(value):
+            return math.inf, np.zeros_like(knots)
+        grad_m = self.criterion.gradient(fim)
+        grad_m = (grad_m + grad_m.T) / 2
+        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, precision, g, grad_m)
+        d_positions = self.response.pullback(positions, g_bar)
+        return value, np.einsum("tk,ntd->nkd", w_pos, d_positions)
+
+
+class SensorCheapModel(CheapModel):
+    """Designed sensors: the field solved once, its spline at the sensors (exact at high fidelity)."""
+
+    def __init__(self, problem: DesignProblem, theta, window: Window, prior):
+        self.problem, self.window, self.prior = problem, window, prior
+        self.solution = problem.solve(theta)
+        self.index = {v.name: j for j, v in enumerate(problem.designed)}
+        self.description = (f"the PDE solution at theta, solved once ({self.solution.discretization.describe()}); "
+                            "the designed sensors do not change it, so this is the high-fidelity Psi")
+
+    def value_and_gradient(self, knot_times, knots):
+        from oed.gradients import criterion_gradient
+
+        problem = self.problem
+        sensors, rows = [], []
+        for v in problem.of_role("sensor"):
+            if v.designed:
+                sensors.append(v.sensor(Path(knot_times, knots[self.index[v.name]])))
+                rows.append(self.index[v.name])
+            else:
+                sensors.append(v.sensor())
+                rows.append(None)
+        try:
+            result = criterion_gradient(self.solution, sensors, problem.criterion, self.prior, self.window)
+        except InputError:  # a singular FIM
+            return math.inf, np.zeros_like(knots)
+        grad = np.zeros_like(knots)
+        for j, g in zip(rows, result.sensors):
+            if j is not None:
+                grad[j] = g
+        return float(result.value), grad
+
+
+def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[CheapModel | None, str]:
+    """The cheap model of this problem and what it is, or None and why there is none."""
+    reason = velocity_controlled(problem)
+    if reason:
+        return None, reason
+    roles = {v.role for v in problem.designed}
+    if roles == {"sensor"} and not problem.moves_the_source:
+        model = SensorCheapModel(problem, theta, window, prior)
+        return model, model.description
+    if roles == {"sensor"}:
+        return None, "designed sensors with designed actuators: no cheap model of joint designs yet"
+    if roles == {"actuator"}:
+        if not problem.model.offers_source_response:
+            return None, f"model '{problem.model.name}' offers no source response (PDEModel.source_response)"
+        try:
+            model = ActuatorCheapModel(problem, theta, window, prior)
+        except NotImplementedError as exc:
+            return None, str(exc)
+        return model, model.description
+    return None, "joint designs of sensors and actuators: no cheap model yet"
+
+
+# -- starts --------------------------------------------------------------------------
+
+def seed_knots(problem: DesignProblem, space: Knots, options: SearchOptions, model: CheapModel) -> list[tuple[str, np.ndarray]]:
+    """`options.starts` feasible starts (kind, knots), reproducible from `options.seed`."""
+    rng = np.random.default_rng(options.seed)
+    lower, upper = space.lower.reshape(space.shape), space.upper.reshape(space.shape)
+    lo, hi = lower[:, 1], upper[:, 1]  # the region of each vehicle
+    centre = (lo + hi) / 2
+    tau = (space.times - space.times[0]) / max(space.times[-1] - space.times[0], 1e-12)
+    vmax = np.array([np.min(np.abs(np.r_[v.dynamics.control_bounds.lower, v.dynamics.control_bounds.upper]))
+                     for v in space.vehicles])
+    horizon = space.times[-1] - space.times[0]
+    anchors = [centre[0]] + [v.start() for v in problem.of_role("sensor") if not v.designed]
+    statics = best_static(space, model, rng)
+    stackable = [j for j, v in enumerate(space.vehicles) if v.role == "actuator"]
+    out = []
+    for s in range(options.starts):
+        kind = KINDS[s % len(KINDS)]
+        knots = np.empty(space.shape)
+        for j in range(space.n):
+            start = rng.uniform(lo[j], hi[j])
+            if kind == "walk":
+                steps = rng.uniform(space.speed_low[j], space.speed_high[j]) * rng.uniform(0.3, 1.0)
+                knots[j] = start + np.vstack([np.zeros(space.d), np.cumsum(steps, axis=0)])
+            elif kind == "line":
+                direction = rng.normal(size=space.d)
+                speed = rng.uniform(0.2, 1.0) * vmax[j]
+                knots[j] = start + np.outer(tau * horizon * speed, direction / np.linalg.norm(direction))
+            elif kind in ("circle", "spiral"):
+                anchor = np.asarray(anchors[rng.integers(len(anchors))], dtype=float)
+                r0 = rng.uniform(0.05, 0.4)
+                r1 = r0 if kind == "circle" else rng.uniform(0.02, 0.45)
+                radius = r0 + (r1 - r0) * tau
+                turns = rng.uniform(0.1, 1.0) * vmax[j] * horizon / (2 * math.pi * max(r0, r1))
+                angle = rng.uniform(0, 2 * math.pi) + rng.choice([-1, 1]) * 2 * math.pi * turns * tau
+                knots[j] = anchor + np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])[:, :space.d]
+            else:  # static: at rest near one of the best static positions
+                knots[j] = statics[rng.integers(len(statics))] + rng.normal(scale=0.02, size=space.d)
+        if len(stackable) > 1 and s % 4 == 3:  # the stacked start: every actuator on the first one's path
+            kind = f"{kind}, stacked"
+            for j in stackable[1:]:
+                knots[j] = knots[stackable[0]]
+        out.append((kind, space.feasible(knots)))
+    return out
+
+
+def best_static(space: Knots, model: CheapModel, rng, grid: int = 9, keep: int = 5) -> np.ndarray:
+    """The `keep` best positions of one vehicle at rest on a grid over its region (the others at the centre)."""
+    lower, upper = space.lower.reshape(space.shape)[0, 1], space.upper.reshape(space.shape)[0, 1]
+    axes = [np.linspace(lower[c], upper[c], grid + 2)[1:-1] for c in range(space.d)]
+    candidates = np.array(np.meshgrid(*axes, indexing="ij")).reshape(space.d, -1).T
+    centre = (space.lower.reshape(space.shape)[:, 1] + space.upper.reshape(space.shape)[:, 1]) / 2
+    scores = []
+    for p in candidates:
+        knots = np.repeat(centre[:, None, :], space.segments + 1, axis=1)
+        knots[0] = p
+        scores.append(model.value_and_gradient(space.times, space.feasible(knots))[0])
+    return candidates[np.argsort(scores)[:keep]]
+
+
+# -- local optimization ------------------------------------------------------------------
+
+def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int) -> tuple[float, np.ndarray, int]:
+    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, iterations)."""
+    from scipy.optimize import minimize
+
+    cache = {}
+
+    def fun(z):
+        key = z.tobytes()
+        if key not in cache:
+            cache.clear()
+            value, grad = model.value_and_gradient(space.times, z.reshape(space.shape))
+            cache[key] = (value if math.isfinite(value) else 1e30, grad.ravel())
+        return cache[key]
+
+    a = space.rows
+    constraints = [{"type": "ineq", "fun": lambda z: np.concatenate([a @ z - space.low, space.high - a @ z]),
+                    "jac": lambda z: np.vstack([a, -a])}]
+    z0 = knots.ravel()
+    result = minimize(lambda z: fun(z)[0], z0, jac=lambda z: fun(z)[1], method="SLSQP",
+                      bounds=list(zip(space.lower, space.upper)), constraints=constraints,
+                      options={"maxiter": iterations, "ftol": 1e-10})
+    z = space.feasible(np.clip(result.x, space.lower, space.upper))
+    value = model.value_and_gradient(space.times, z)[0]
+    if not value <= fun(z0)[0]:  # SLSQP may stop on a worse point; keep the start then
+        z, value = knots.reshape(space.shape), fun(z0)[0]
+    return float(value), z, int(result.nit)
+
+
+def path_distance(a: np.ndarray, b: np.ndarray, roles: tuple[str, ...]) -> float:
+    """Max over knots of the distance between two designs, minimized over relabellings within a role."""
+    best = 0.0
+    for role in set(roles):
+        idx = [j for j, r in enumerate(roles) if r == role]
+        best = max(best, min(float(np.abs(a[idx] - b[list(p)]).max()) for p in permutations(idx)))
+    return best
+
+
+def cluster(results: list[tuple[float, np.ndarray, str]], times: np.ndarray, roles: tuple[str, ...],
+            options: SearchOptions) -> list[Optimum]:
+    """Local optima grouped: same when Psi within `psi_tolerance` and paths within `path_tolerance`; best first."""
+    groups: list[list] = []
+    for value, knots, kind in sorted(results, key=lambda r: r[0]):
+        if not math.isfinite(value):
+            continue
+        for g in groups:
+            if abs(g[0] - value) <= options.psi_tolerance and path_distance(g[1], knots, roles) <= options.path_tolerance:
+                g[2] += 1
+                g[3].append(kind)
+                break
+        else:
+            groups.append([value, knots, 1, [kind]])
+    return [Optimum(v, c, times, k, tuple(kinds)) for v, k, c, kinds in groups]
+
+
+def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list:
+    return [(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
+
+
+# -- the phase -------------------------------------------------------------------------
+
+@dataclass
+class GlobalPhase:
+    """The landscape and the starts it hands to the planner."""
+
+    landscape: Landscape
+    guesses: list  # `oed.planner.Guess`, best first
+
+
+def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, window: Window | None = None,
+                 prior=None, client=None) -> GlobalPhase | None:
+    """Seeded starts on the cheap model, locally optimized, hopped from, clustered; None (logged) when the
+    problem has no cheap model. `client`: a `distributed.Client` to fan the starts out on (same result)."""
+    from oed.planner import Guess
+
+    clock = time.perf_counter()
+    theta = problem.theta if theta is None else np.asarray(theta, dtype=float)
+    window = window or problem.window
+    prior = problem.prior_fim if prior is None else prior
+    model, description = cheap_model(problem, theta, window, prior)
+    if model is None:
+        log.info(f"global phase skipped: {description}")
+        return None
+    space = Knots(problem, window, options.segments)
+    starts = seed_knots(problem, space, options, model)
+    log.info(f"global phase: {len(starts)} starts on the cheap model ({description})")
+    results = _fan_out(model, space, starts, options.iterations, client)
+    roles = tuple(v.role for v in problem.designed)
+    optima = cluster(results, space.times, roles, options)
+    # basin hopping from the best few: perturb, re-optimize, keep when better
+    rng = np.random.default_rng(options.seed + 1)
+    hopped = []
+    for optimum in optima[:options.hop_from]:
+        current_value, current = optimum.psi, optimum.knots
+        for _ in range(options.hops):
+            trial = space.feasible(current + rng.normal(scale=0.08, size=space.shape))
+            value, knots, _ = local_optimum(model, space, trial, options.iterations)
+            hopped.append((value, knots, "hop"))
+            if value < current_value:
+                current_value, current = value, knots
+    optima = cluster(results + hopped, space.times, roles, options)
+    # converge the best distinct few, then check the control grid on the best
+    converged = [(*local_optimum(model, space, o.knots, 500)[:2], o.kinds[0]) for o in optima[:2 * options.polish]]
+    merged = cluster(results + hopped + converged, space.times, roles, options)
+    best = merged[0]
+    fine, fine_knots = space.refined(problem, window, best.knots)
+    fine_value, _, _ = local_optimum(model, fine, fine_knots, 500)
+    refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
+                  "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
+    landscape = Landscape(len(starts) + len(hopped), tuple(merged), description, problem.criterion.name,
+                          time.perf_counter() - clock, refinement, asdict(options))
+    log.info(landscape.describe())
+    guesses = []
+    for o in merged[:options.polish]:
+        states = tuple(np.array(k) for k in o.knots)
+        dt = np.diff(o.times)
+        controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in o.knots)
+        guesses.append(Guess(o.times, states, controls, exact=True))
+    return GlobalPhase(landscape, guesses)
+
+
+def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, client) -> list:
+    """The local optimizations of every start, here or as Dask tasks in chunks (the same numbers either way)."""
+    if client is None:
+        return _optimize_starts(model, space, starts, iterations)
+    chunk = max(1, len(starts) // (4 * max(1, len(client.scheduler_info().get("workers", {})))))
+    model_future, space_future = client.scatter([model, space], broadcast=True)
+    futures = [client.submit(_optimize_starts, model_future, space_future, starts[i:i + chunk], iterations, pure=False)
+               for i in range(0, len(starts), chunk)]
+    out = []
+    for f in futures:  # in submission order: the same list as without a client
+        out.extend(f.result())
+    return out
