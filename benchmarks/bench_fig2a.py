@@ -91,8 +91,6 @@ def one_run(path: Path, solution=None, **planner):
     split = {"PDE": problem.stats["pde_seconds"],
              **{k: t.get(k, 0.0) + t.get(f"setup.{k}", 0.0) for k in STAGES}}
     split["other"] = wall - sum(split.values())
-    for r in result.starts:
-        r["ipopt_seconds"] = r.get("solver_seconds", 0.0)
     return Design(result), split, wall, problem.solve()
 
 
@@ -183,9 +181,9 @@ def main(argv=None) -> int:
           f"= {modes + weights:,} (uncompressed m (p+1)^2 would be {n_params * (sur['degree'] + 1) ** 2 * n_sensors * carrying:,})")
     print(f"{'start':>5} {'status':<18} {'iter':>5} {'ipopt s':>8} {'Psi_' + crit + ' NLP':>11} {'Psi_' + crit + ' hifi':>11}")
     for r in design.starts:
-        nlp_v = "n/a" if r["criterion_nlp"] is None else f"{r['criterion_nlp']:.6f}"
-        hifi_v = "n/a" if r["criterion_hifi"] is None else f"{r['criterion_hifi']:.6f}"
-        print(f"{r['start']:>5} {r['status']:<18} {r['iterations']:>5} {r['ipopt_seconds']:8.2f} {nlp_v:>11} {hifi_v:>11}")
+        nlp_v = "n/a" if r.criterion_nlp is None else f"{r.criterion_nlp:.6f}"
+        hifi_v = "n/a" if r.criterion_hifi is None else f"{r.criterion_hifi:.6f}"
+        print(f"{r.start:>5} {r.status:<18} {r.iterations:>5} {r.solver_seconds:8.2f} {nlp_v:>11} {hifi_v:>11}")
     best_nlp, best_hifi = design.criteria_nlp[crit], design.criteria_hifi[crit]
     spread = design.info["spread"]
     print(f"best: Psi_{crit} NLP {best_nlp:.6f}, high fidelity {best_hifi:.6f} (NLP - hifi {best_nlp - best_hifi:+.1e}); "

@@ -3,6 +3,10 @@
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_table1.py            # the case files as they are
     python benchmarks/bench_table1.py --planner reduced_space                            # another planner, same cells
     python benchmarks/bench_table1.py --quick                                            # coarse grid, 1 start (a test)
+    python benchmarks/bench_table1.py --no-search                                        # the planner's starts only
+
+Each cell runs the global phase first (`oed.search`: 200 seeded starts on the cheap model, the landscape) and
+the case's planner polishes its best distinct few; `--no-search` leaves the planner's own multi-start.
 
 Each cell is what `oed run cases/table1/<cell>.toml` does (the case's planner and
 starts, re-check at high fidelity, design.json/png into OUT/<cell>/), run one
@@ -58,7 +62,8 @@ def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
     return case
 
 
-def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner_options: dict, quick: bool) -> dict:
+def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner_options: dict, quick: bool,
+             search=None, client=None) -> dict:
     import oed
     from oed.design import optimize
 
@@ -67,7 +72,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
     case = load(path, planner, planner_options, quick)
     problem = oed.design_problem(case)
     chosen = oed.build_planner(case)
-    result = optimize(problem, chosen)
+    result = optimize(problem, chosen, search=search, client=client)
     wall_design = time.perf_counter() - clock
     folder = out / path.stem
     folder.mkdir(parents=True, exist_ok=True)
@@ -86,8 +91,13 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
         "reduced_model": info.get("reduced_model"),
         "spread": spread, "wall_seconds": wall_design, "pde_solves": problem.stats["pde_solves"],
         "timings": {k: round(v, 3) for k, v in result.timings.items()},
-        "starts": [{"psi_hifi": r["criterion_hifi"], "status": r["status"]} for r in result.starts],
+        "starts": [{"psi_hifi": r.criterion_hifi, "status": r.status} for r in result.starts],
         "constraints": info.get("constraints"),
+        "landscape": None if result.landscape is None else {
+            "line": result.landscape.describe(), "starts": result.landscape.starts,
+            "best_share": result.landscape.best_share, "seconds": result.landscape.seconds,
+            "refinement": result.landscape.refinement,
+            "optima": [{"psi": o.psi, "count": o.count} for o in result.landscape.optima]},
     }
 
 
@@ -196,6 +206,10 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
                      f"{r['wall_seconds'] / meta['unit_seconds']:.0f} | {stages} |"
                      if pgn is not None else f"| {r['cell']} | {r['status']} | - | - | {model} | "
                      f"{r['wall_seconds']:.1f} | | {stages} |")
+    if any(r.get("landscape") for r in rows):
+        lines += ["", "The global phase per cell (cheap model; starts, distinct optima, share of the best basin, the "
+                  "best few Psi with their counts, the control grid's refinement K -> 2K):", ""]
+        lines += [f"- {r['cell']}: {r['landscape']['line']}" for r in rows if r.get("landscape")]
     totals: dict = {}
     for r in rows:
         for k, v in stage_split(r["timings"], r["wall_seconds"]).items():
@@ -213,6 +227,9 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="coarse grid and one start: seconds, for the test")
     parser.add_argument("-o", "--output", default=str(ROOT / "results" / "table1"))
     parser.add_argument("--render", action="store_true", help="only rewrite OUT/table.md from OUT/table.json")
+    parser.add_argument("--no-search", action="store_true", help="the planner's own starts only (no global phase)")
+    parser.add_argument("--starts", type=int, default=None, help="the global phase's starts (default 200)")
+    parser.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
     args = parser.parse_args(argv)
     if args.render:
         data = json.loads((Path(args.output) / "table.json").read_text())
@@ -228,11 +245,16 @@ def main(argv=None) -> int:
         cells = [tuple(int(v) for v in c.split("x")) for c in args.cells.split(",")]
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
+    from oed.search import SearchOptions
+
+    given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
+    # --quick (the test of this script) keeps the planner's own starts unless --starts asks for a global phase
+    search = None if args.no_search or (args.quick and not given) else SearchOptions(**given)
     unit = unit_seconds(args.quick)
     total = time.perf_counter()
     rows = []
     for s, a in cells:
-        row = run_cell(s, a, out, args.planner, options, args.quick)
+        row = run_cell(s, a, out, args.planner, options, args.quick, search)
         rows.append(row)
         print(f"{row['cell']:<12} {row['planner']:<14} Psi_D {row['psi_hifi']:9.4f} (paper {row['paper']:g})  "
               f"pgn {row['projected_gradient_norm'] if row['projected_gradient_norm'] is None else format(row['projected_gradient_norm'], '.1e')}  "
@@ -240,7 +262,8 @@ def main(argv=None) -> int:
     meta = {"command": "python benchmarks/bench_table1.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "date": time.strftime("%Y-%m-%d %H:%M"), "unit_seconds": unit, "total_seconds": time.perf_counter() - total,
             "machine": f"{platform.machine()}, Python {platform.python_version()}",
-            "planner": args.planner or "the case files' planner"}
+            "planner": args.planner or "the case files' planner",
+            "search": None if search is None else search.__dict__}
     comp = comparisons(rows)
     (out / "table.json").write_text(json.dumps({"meta": meta, "cells": rows, "comparisons": comp}, indent=1,
                                                default=float))

@@ -95,15 +95,17 @@ def build_planner(case: Case, registry: Registry | None = None):
 
 
 def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None = None,
-             on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None) -> DesignResult:
-    """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion."""
+             on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None,
+             search=None, client=None) -> DesignResult:
+    """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion.
+    `search` (`oed.search.SearchOptions`): the global phase first, its best distinct optima as the starts."""
     if isinstance(case, DesignProblem):
         if planner is None:
             raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
-        return _optimize(case, planner, on_start=on_start, should_stop=should_stop)
+        return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
     design = design_problem(case, registry)
     return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop,
-                     only_start=only_start(case))
+                     only_start=only_start(case), search=search, client=client)
 
 
 def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict:
@@ -116,7 +118,7 @@ def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict
 
 def run(case_path: str | Path, output: str | Path | None = None, *, criterion: str | None = None,
         overwrite: bool = False, registry: Registry | None = None, command: list[str] | None = None,
-        plot: bool = True):
+        plot: bool = True, search=None, client=None):
     """What `oed run` does: validate, solve every start into a run folder, save, plot.
 
     Returns (case, result, files). Stops cleanly on the first Ctrl-C/SIGTERM
@@ -148,8 +150,8 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                 stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
                 folder.claim()
                 start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
-                folder.wrote(*start.save(out / "starts", stem=f"start{report['start']}").values())
-                saved.append(report["start"])
+                folder.wrote(*start.save(out / "starts", stem=f"start{report.start}").values())
+                saved.append(report.start)
 
             bar = None
 
@@ -166,7 +168,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
 
             try:
                 result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress,
-                                   only_start=only_start(case))
+                                   only_start=only_start(case), search=search, client=client)
             finally:
                 if bar is not None:
                     bar.close()

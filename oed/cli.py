@@ -88,16 +88,55 @@ def cmd_plot(args) -> int:
     if args.time is not None and not 0 <= args.time <= case.horizon:
         raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
     out = _figure_file(args.output)
+    if args.top is not None:
+        return _plot_top(args, case, out)
     oed.plot_case(case, out, time=args.time)
     print(f"wrote {out}")
+    return 0
+
+
+def _plot_top(args, case, out) -> int:
+    """`oed plot CASE --top K`: the K best distinct designs of the global phase of the case's result."""
+    from pathlib import Path
+
+    import oed
+    from oed.plotting import plot_landscape
+
+    if args.top < 1:
+        raise InputError("--top", f"must be an integer >= 1, got {args.top}")
+    folder = Path(args.result or Path("results") / case.name)
+    result = oed.load_result(folder)
+    if result.landscape is None:
+        raise InputError("--top", f"the result in {folder} has no landscape: run the case with `oed run --search`")
+    shown = min(args.top, len(result.landscape.optima))
+    plot_landscape(result, shown, title=f"{case.title}: the {shown} best distinct designs of the global phase",
+                   out=out)
+    print(f"wrote {out} ({shown} of {len(result.landscape.optima)} distinct optima)")
     return 0
 
 
 def cmd_run(args) -> int:
     import oed
 
-    case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                  command=["oed", *args.argv])
+    from oed.search import SearchOptions
+
+    if args.workers is not None and args.scheduler:
+        raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
+    given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
+    if not args.search and (given or args.workers is not None or args.scheduler):
+        flag = next(f for f, v in (("--starts", args.starts), ("--seed", args.seed), ("--workers", args.workers),
+                                   ("--scheduler", args.scheduler)) if v is not None)
+        raise InputError(flag, "sets the global phase: add --search")
+    search = SearchOptions(**given) if args.search else None
+    if search is not None and (args.workers is not None or args.scheduler):
+        from oed.study import dask_client
+
+        with dask_client(args.scheduler, args.workers) as client:
+            case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
+                                          command=["oed", *args.argv], search=search, client=client)
+    else:
+        case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
+                                      command=["oed", *args.argv], search=search)
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))
@@ -106,6 +145,8 @@ def cmd_run(args) -> int:
     print(f"case: {_safe(case.title)}")
     if result.interrupted:
         print(f"interrupted: the best of {len(result.starts)} finished start(s) is kept")
+    if result.landscape is not None:
+        print(result.landscape.describe())
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
     print(f"criterion {plan.criterion}: high fidelity {_fmt(plan.criteria_hifi.get(plan.criterion))}, "
           f"model {_fmt(plan.criteria_model.get(plan.criterion))}")
@@ -118,10 +159,10 @@ def cmd_run(args) -> int:
               f"worst {spread['worst']:.6g}{distinct}")
     for a, b, gap in plan.coinciding():
         print(f"{_safe(a)} and {_safe(b)} share a trajectory (never more than {gap:.2g} apart)")
-    sharing = [r for r in result.starts if r.get("optimal") and r.get("shared_trajectories")]
+    sharing = [r for r in result.starts if r.optimal and r.shared_trajectories]
     if sharing and not plan.coinciding():
         print(f"no two vehicles share the best trajectories; {len(sharing)} other optimal start(s) have a shared "
-              f"trajectory, best of them {min(r['criterion_hifi'] for r in sharing):.6g}")
+              f"trajectory, best of them {min(r.criterion_hifi for r in sharing):.6g}")
     info = plan.info
     if "surrogate" in info:
         sur = info["surrogate"]
@@ -241,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("case")
     p.add_argument("-o", "--output", default="oed-plot.png", help="figure file (.png, .pdf or .svg)")
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
+    p.add_argument("--top", type=int, default=None, metavar="K",
+                   help="the K best distinct designs of the result's global phase (oed run --search) side by side")
+    p.add_argument("--result", default=None, metavar="DIR", help="the result folder for --top (default results/CASE)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
     p.add_argument("case")
@@ -249,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in the folder")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
+    p.add_argument("--search", action="store_true",
+                   help="a global phase first: many seeded starts on a cheap model, the planner polishes the best few")
+    p.add_argument("--starts", type=int, default=None,
+                   help="seeded starts of the global phase (default: oed.search.SearchOptions, 200)")
+    p.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, help="the global phase's starts on a local Dask cluster")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="... or on an existing Dask scheduler")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
     p.add_argument("case", nargs="?", help="the case file (with an [online] table); not needed with --resume")

@@ -24,6 +24,7 @@ from oed.errors import InputError, Interrupted, SolverError
 from oed.geometry import Window
 from oed.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.problem import DesignProblem
+from oed.search import Landscape, SearchOptions, global_phase
 
 log = logging.getLogger("oed")
 
@@ -35,11 +36,12 @@ class DesignResult:
     """The outcome of a design run: the best plan, every start's report, timings and details."""
 
     plan: Plan
-    starts: list[dict] = field(default_factory=list)
+    starts: list["StartReport"] = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     interrupted: bool = False
     given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
+    landscape: Landscape | None = None  # what the global phase found (`oed.search`), if it ran
 
     # the plan's main fields, for convenience
     @property
@@ -93,7 +95,8 @@ class DesignResult:
             "given": self.given,
             "shared_trajectories": [{"vehicles": [a, b], "sensors": [a, b], "max_gap": gap}
                                     for a, b, gap in plan.coinciding()],
-            "starts": self.starts,
+            "starts": [r.to_dict() for r in self.starts],
+            "landscape": None if self.landscape is None else self.landscape.to_dict(),
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "info": {**plan.info, **self.info},
         }
@@ -137,29 +140,78 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
         optimal=data["optimal"], iterations=data["iterations"], fim_model=arrays["fim_nlp"],
         fim_hifi=arrays["fim_hifi"], criteria_model=data["criteria_nlp"], criteria_hifi=data["criteria_hifi"],
     )
-    return DesignResult(plan, data.get("starts", []), data.get("timings", {}), data.get("info", {}),
-                        data.get("interrupted", False), data.get("given", {}))
+    landscape = data.get("landscape")
+    return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
+                        data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
+                        None if landscape is None else Landscape.from_dict(landscape))
 
 
-def start_report(k: int, plan: Plan) -> dict:
-    return {"start": k, "status": plan.status, "optimal": plan.optimal, "iterations": plan.iterations,
-            "criterion_nlp": plan.criteria_model.get(plan.criterion),
-            "criterion_hifi": plan.criteria_hifi.get(plan.criterion),
-            "solver_seconds": round(sum(plan.timings.get(k, 0.0) for k in ("ipopt", "solver")), 3),
-            "shared_trajectories": [[a, b] for a, b, _ in plan.coinciding()]}
+@dataclass(frozen=True)
+class StartReport:
+    """One start of a multi-start: the solver's word and the criterion in the planner's model and at high fidelity."""
+
+    start: int
+    status: str
+    optimal: bool
+    iterations: int
+    criterion_nlp: float | None
+    criterion_hifi: float | None
+    solver_seconds: float
+    shared_trajectories: tuple[tuple[str, str], ...] = ()
+    origin: str = ""  # where the start came from beyond the planner's own guesses (e.g. the global phase)
+
+    @classmethod
+    def of(cls, k: int, plan: Plan, origin: str = "") -> "StartReport":
+        return cls(k, plan.status, plan.optimal, plan.iterations, plan.criteria_model.get(plan.criterion),
+                   plan.criteria_hifi.get(plan.criterion),
+                   round(sum(plan.timings.get(key, 0.0) for key in ("ipopt", "solver")), 3),
+                   tuple((a, b) for a, b, _ in plan.coinciding()), origin)
+
+    def describe(self, planned: int, criterion: str) -> str:
+        shared = "".join(f", {a} = {b}" for a, b in self.shared_trajectories)
+        origin = f" [{self.origin}]" if self.origin else ""
+        return (f"start {self.start + 1}/{planned}{origin}: {self.status}, {self.iterations} iterations, "
+                f"Psi_{criterion}: model {_fmt(self.criterion_nlp)}, high fidelity {_fmt(self.criterion_hifi)}{shared}")
+
+    def to_dict(self) -> dict:
+        out = {"start": self.start, "status": self.status, "optimal": self.optimal, "iterations": self.iterations,
+               "criterion_nlp": self.criterion_nlp, "criterion_hifi": self.criterion_hifi,
+               "solver_seconds": self.solver_seconds, "shared_trajectories": [list(p) for p in self.shared_trajectories]}
+        if self.origin:
+            out["from"] = self.origin
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "StartReport":
+        return cls(int(data["start"]), data["status"], bool(data["optimal"]), int(data["iterations"]),
+                   data.get("criterion_nlp"), data.get("criterion_hifi"), float(data.get("solver_seconds", 0.0)),
+                   tuple(tuple(p) for p in data.get("shared_trajectories", ())), data.get("from", ""))
 
 
-def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, dict], None] | None = None,
+@dataclass(frozen=True)
+class Start:
+    """A start to plan from: the planner's `warm` argument (None, a Guess, or `STACKED`) and where it came from."""
+
+    warm: object
+    origin: str = ""
+
+
+def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Plan, StartReport], None] | None = None,
              should_stop: Callable[[], bool] | None = None, is_set_up: bool = False,
              progress: Callable[[int, int, int], None] | None = None, grow: bool = True,
-             only_start: int | None = None) -> DesignResult:
+             only_start: int | None = None, search: SearchOptions | None = None, client=None) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
 
-    With `grow` and two or more actuators that may share a path (`oed.planner.one_actuator_problem`), and a
-    planner that offers a `sibling`, one more start comes last: the problem with one actuator is optimized
-    (its own multi-start) and every actuator starts on that design. k actuators on one path give
-    M = k^2 M_1 (Psi_D lowered by 6 log k), so the planner descends from a design that is already that good
-    instead of having to find it (`Guess.exact`).
+    With `search` (`oed.search.SearchOptions`), the global phase runs first (`oed.search.global_phase`: many
+    seeded starts on a cheap model, the landscape of local optima), and the planner polishes its best distinct
+    few at full fidelity instead of its own guesses; `client` fans its starts out on Dask. Where the problem has
+    no cheap model, the planner's own starts are used (logged).
+
+    Without the global phase, with `grow` and two or more actuators that may share a path
+    (`oed.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
+    problem with one actuator is optimized (its own multi-start) and every actuator starts on that design.
+    k actuators on one path give M = k^2 M_1 (Psi_D lowered by 6 log k), so the planner descends from a design
+    that is already that good instead of having to find it (`Guess.exact`).
 
     `only_start = k` runs start k alone (its report keeps the index k): the starts of one design fanned out
     as separate tasks give, together, what the whole multi-start gives.
@@ -172,86 +224,117 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     reason = planner.unavailable_reason()
     if reason:
         raise InputError("design.planner", reason)
-    clock = time.perf_counter()
-    if not is_set_up:
-        planner.setup(problem)
-    setup_seconds = time.perf_counter() - clock
-    guesses = list(planner.initial_guesses())
-    single = one_actuator_problem(problem) if grow else None
-    sub_planner = planner.sibling() if single is not None else None
-    if sub_planner is not None:
-        guesses.append(STACKED)  # the last start: the one-actuator design, stacked (made when its turn comes)
-    indices, planned = list(range(len(guesses))), len(guesses)
+    timings = _set_up(problem, planner, is_set_up)
+    landscape = None
+    if search is not None:
+        clock = time.perf_counter()
+        phase = global_phase(problem, search, client=client)
+        timings["global_phase"] = time.perf_counter() - clock
+        if phase is not None:
+            landscape = phase.landscape
+            starts = [Start(g, f"global optimum {j + 1}, cheap Psi {o.psi:.5g}")
+                      for j, (g, o) in enumerate(zip(phase.guesses, landscape.optima))]
+    if landscape is None:
+        starts = _planner_starts(problem, planner, grow)
+    indices, planned = list(range(len(starts))), len(starts)
     if only_start is not None:
-        if not 0 <= only_start < len(guesses):
-            raise InputError("design.only_start", f"must be in [0, {len(guesses) - 1}]: the planner makes "
-                             f"{len(guesses)} starts here, got {only_start}")
-        guesses, indices = [guesses[only_start]], [only_start]
+        if not 0 <= only_start < len(starts):
+            raise InputError("design.only_start", f"must be in [0, {len(starts) - 1}]: the planner makes "
+                             f"{len(starts)} starts here, got {only_start}")
+        starts, indices = [starts[only_start]], [only_start]
     if progress is not None:
-        progress(0, 0, len(guesses))
-    best, reports, interrupted, plans = None, [], False, []
-    timings: dict[str, float] = {"setup": setup_seconds, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
-    for k, warm in zip(indices, guesses):
+        progress(0, 0, len(starts))
+    reports, plans, interrupted = [], [], False
+    for k, start in zip(indices, starts):
         if should_stop is not None and should_stop():
             interrupted = True
             break
-        grown = warm is STACKED
-        if grown:
-            try:
-                warm = _stacked_start(problem, single, sub_planner, should_stop, timings)
-            except Interrupted:  # stopped while planning the one-actuator problem
-                interrupted = True
-                break
-            except SolverError as exc:
-                log.warning(f"start {k + 1}/{planned} skipped: the one-actuator problem failed ({exc})")
-                continue
-        plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
-        if should_stop is not None:
-            should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
-        for key, value in plan.timings.items():
-            timings[key] = timings.get(key, 0.0) + value
-        report = start_report(k, plan)
-        if grown:
-            report["from"] = "one actuator, stacked"
+        try:
+            plan = _plan_start(problem, planner, start, should_stop, timings)
+        except Interrupted:  # stopped while planning the one-actuator problem
+            interrupted = True
+            break
+        except SolverError as exc:
+            if start.warm is not STACKED:
+                raise
+            log.warning(f"start {k + 1}/{planned} skipped: the one-actuator problem failed ({exc})")
+            continue
+        report = StartReport.of(k, plan, start.origin)
         reports.append(report)
         plans.append(plan)
-        shared = "".join(f", {a} = {b}" for a, b in report["shared_trajectories"])
-        log.info(f"start {k + 1}/{planned}: {plan.status}, {plan.iterations} iterations, "
-                 f"Psi_{plan.criterion}: model {_fmt(report['criterion_nlp'])}, "
-                 f"high fidelity {_fmt(report['criterion_hifi'])}{shared}")
+        log.info(report.describe(planned, plan.criterion))
         if on_start is not None:
             on_start(plan, report)
         if progress is not None:
-            progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(guesses))
-        if plan.optimal and (best is None or plan.value_hifi < best.value_hifi):
-            best = plan
+            progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(starts))
     if should_stop is not None and should_stop():
         interrupted = True
-    if best is None and interrupted and plans:  # keep the best finished start, marked as not optimal
-        best = min(plans, key=lambda p: p.value_hifi)
-    if best is None:
-        if interrupted:
-            raise Interrupted("interrupted before any start finished")
-        statuses = ", ".join(sorted({r["status"] for r in reports}))
-        constrained = [f for f, used in (("design.min_distance", problem.distances.sensors > 0),
-                                         ("design.actuators.min_distance", problem.distances.actuators > 0),
-                                         ("design.actuators.min_distance_to_sensors",
-                                          problem.distances.actuator_sensor > 0),
-                                         ("design.keep_out", bool(problem.keep_out))) if used]
-        if statuses == "Infeasible_Problem_Detected" and constrained:
-            raise InputError(" / ".join(constrained), f"the solver finds no admissible trajectories from any of the "
-                             f"{len(reports)} starts: most likely the vehicles cannot keep these constraints in the "
-                             f"region")
-        raise SolverError(f"no start of {len(reports)} reached a locally optimal solution (statuses: {statuses})")
-    values = [r["criterion_hifi"] for r in reports if r["optimal"] and r["criterion_hifi"] is not None]
+    best = _best(problem, plans, reports, interrupted)
     timings["pde"] = problem.stats["pde_seconds"]
-    optima = distinct_optima([p for p in plans if p.optimal and math.isfinite(p.value_hifi)])
-    info = {"spread": {"best": min(values) if values else None, "worst": max(values) if values else None,
-                       "optimal_starts": len(values), "starts": len(reports), "planned_starts": len(guesses),
-                       "distinct_optima": len(optima), "optima": [round(p.value_hifi, 6) for p in optima]}}
+    info = {"spread": _spread(plans, reports, len(starts))}
     if interrupted:
-        log.warning(f"interrupted: keeping the best of the {len(reports)} finished start(s)")
-    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem))
+        log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
+    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape)
+
+
+def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[str, float]:
+    """The planner set up (unless it is), and the seconds it took, by stage."""
+    clock = time.perf_counter()
+    if not is_set_up:
+        planner.setup(problem)
+    return {"setup": time.perf_counter() - clock, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
+
+
+def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> list[Start]:
+    """The planner's own guesses, and the stacked one-actuator start last where it applies."""
+    starts = [Start(g) for g in planner.initial_guesses()]
+    single = one_actuator_problem(problem) if grow else None
+    if single is not None and planner.sibling() is not None:
+        starts.append(Start(STACKED, "one actuator, stacked"))  # made when its turn comes
+    return starts
+
+
+def _plan_start(problem: DesignProblem, planner: Planner, start: Start, should_stop, timings: dict) -> Plan:
+    """One start planned over the problem's window; its timings added to `timings`."""
+    warm = start.warm
+    if warm is STACKED:
+        warm = _stacked_start(problem, one_actuator_problem(problem), planner.sibling(), should_stop, timings)
+    plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
+    if should_stop is not None:
+        should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
+    for key, value in plan.timings.items():
+        timings[key] = timings.get(key, 0.0) + value
+    return plan
+
+
+def _best(problem: DesignProblem, plans: list[Plan], reports: list[StartReport], interrupted: bool) -> Plan:
+    """The best optimal plan by its criterion at high fidelity; when interrupted, the best finished one."""
+    optimal = [p for p in plans if p.optimal]
+    if optimal:
+        return min(optimal, key=lambda p: p.value_hifi)
+    if interrupted and plans:  # keep the best finished start, marked as not optimal
+        return min(plans, key=lambda p: p.value_hifi)
+    if interrupted:
+        raise Interrupted("interrupted before any start finished")
+    statuses = ", ".join(sorted({r.status for r in reports}))
+    constrained = [f for f, used in (("design.min_distance", problem.distances.sensors > 0),
+                                     ("design.actuators.min_distance", problem.distances.actuators > 0),
+                                     ("design.actuators.min_distance_to_sensors",
+                                      problem.distances.actuator_sensor > 0),
+                                     ("design.keep_out", bool(problem.keep_out))) if used]
+    if statuses == "Infeasible_Problem_Detected" and constrained:
+        raise InputError(" / ".join(constrained), f"the solver finds no admissible trajectories from any of the "
+                         f"{len(reports)} starts: most likely the vehicles cannot keep these constraints in the "
+                         f"region")
+    raise SolverError(f"no start of {len(reports)} reached a locally optimal solution (statuses: {statuses})")
+
+
+def _spread(plans: list[Plan], reports: list[StartReport], planned: int) -> dict:
+    values = [r.criterion_hifi for r in reports if r.optimal and r.criterion_hifi is not None]
+    optima = distinct_optima([p for p in plans if p.optimal and math.isfinite(p.value_hifi)])
+    return {"best": min(values) if values else None, "worst": max(values) if values else None,
+            "optimal_starts": len(values), "starts": len(reports), "planned_starts": planned,
+            "distinct_optima": len(optima), "optima": [round(p.value_hifi, 6) for p in optima]}
 
 
 def _stacked_start(problem: DesignProblem, single: DesignProblem, sub_planner: Planner,

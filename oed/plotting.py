@@ -158,3 +158,34 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         storage.write_figure(out, fig)
         plt.close(fig)
     return fig
+
+
+def plot_landscape(result, count: int, title: str = "", out=None):
+    """The `count` best distinct optima of a result's global phase side by side (`DesignResult.landscape`):
+    the designed vehicles' paths (sensors red, actuators blue) with the given ones, each panel titled with its
+    Psi on the cheap model and how many starts ended there."""
+    plt = _pyplot()
+    landscape = result.landscape
+    optima = landscape.optima[:count]
+    plan = result.plan
+    fig, axes = plt.subplots(1, len(optima), figsize=(3.6 * len(optima), 3.9), squeeze=False)
+    times = np.linspace(plan.window.t0, plan.window.tf, 201)
+    given = {role: [Path(np.array(p["times"]), np.array(p["points"])) for p in result.given.get(f"{role}s", {}).values()]
+             for role in ("sensor", "actuator")}
+    colours = {"sensor": "red", "actuator": "blue"}
+    for rank, (ax, optimum) in enumerate(zip(axes[0], optima)):
+        for role in ("sensor", "actuator"):
+            mine = [Path(optimum.times, k) for k, r in zip(optimum.knots, plan.roles) if r == role]
+            draw_paths(ax, given[role] + mine, colours[role], f"{role}s", times)
+        ax.set(xlim=(0, 1), ylim=(0, 1), aspect="equal", xticks=[0, 0.5, 1], yticks=[0, 0.5, 1])
+        ax.set_title(f"#{rank + 1}: Psi_{landscape.criterion} {optimum.psi:.4f}\n{optimum.count} of "
+                     f"{landscape.starts} starts", fontsize=9)
+    if title:
+        fig.suptitle(textwrap.fill(_drawable(title), 120), fontsize=10)
+    fig.tight_layout()
+    if out is not None:
+        from oed import storage
+
+        storage.write_figure(out, fig)
+        plt.close(fig)
+    return fig

@@ -42,6 +42,8 @@ log = logging.getLogger("oed")
 
 WHERE = "search"
 KINDS = ("walk", "line", "circle", "spiral", "static")
+DERIVED = ("hop",)
+CONVERGE_ITERATIONS = 500  # optima reached from other optima, not counted as starts of a basin
 
 
 @dataclass(frozen=True)
@@ -51,7 +53,8 @@ class SearchOptions:
     starts: int = 200  # seeded starts, each locally optimized on the cheap model
     seed: int = 0
     segments: int = 20  # K: intervals of constant control per vehicle
-    iterations: int = 40  # SLSQP iterations per start
+    iterations: int = 15  # SLSQP iterations per start (screening: Psi within ~1e-2 of its local optimum)
+    converge: int = 12  # groups of screened optima converged (SLSQP to its tolerance)
     hop_from: int = 3  # distinct optima basin hopping starts from
     hops: int = 6  # perturbations tried from each
     polish: int = 3  # distinct optima handed to the planner
@@ -60,8 +63,8 @@ class SearchOptions:
     refine_tolerance: float = 1e-3  # the control grid is refined while K -> 2K changes Psi by more
 
     def __post_init__(self):
-        for name, low in (("starts", 1), ("segments", 1), ("iterations", 1), ("hop_from", 0), ("hops", 0),
-                          ("polish", 1)):
+        for name, low in (("starts", 1), ("segments", 1), ("iterations", 1), ("converge", 1), ("hop_from", 0),
+                          ("hops", 0), ("polish", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
@@ -78,7 +81,7 @@ class Optimum:
     """One distinct local optimum of the cheap model: Psi, how many starts ended there, a representative path."""
 
     psi: float
-    count: int
+    count: int  # seeded starts whose local optimization ended here
     times: np.ndarray  # (K+1,)
     knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
     kinds: tuple[str, ...] = ()  # the kinds of start that reached it
@@ -118,7 +121,8 @@ class Landscape:
         grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
                 if ref else "")
         return (f"global phase: {self.starts} starts, {len(self.optima)} distinct optima, best basin "
-                f"{100 * self.best_share:.0f}% of starts; Psi_{self.criterion} {values}{grid} ({self.seconds:.1f} s)")
+                f"{100 * self.best_share:.0f}% of starts; cheap Psi_{self.criterion} {values}{grid} "
+                f"({self.seconds:.1f} s)")
 
     def to_dict(self) -> dict:
         return {"starts": self.starts, "best_share": self.best_share, "model": self.model,
@@ -204,6 +208,19 @@ class CheapModel:
         raise NotImplementedError
 
 
+_WEIGHTS: dict = {}
+
+
+def _weights(knot_times: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """The hat weights of knots at `times` (`Path.interpolation_weights`), kept for the few grids a search uses."""
+    key = (knot_times.tobytes(), times.tobytes())
+    if key not in _WEIGHTS:
+        if len(_WEIGHTS) > 16:
+            _WEIGHTS.clear()
+        _WEIGHTS[key] = Path(knot_times, np.zeros((knot_times.size, 1))).interpolation_weights(times)
+    return _WEIGHTS[key]
+
+
 class ActuatorCheapModel(CheapModel):
     """Designed actuators, given sensors: the model's `SourceResponse`."""
 
@@ -219,7 +236,7 @@ class ActuatorCheapModel(CheapModel):
         self.description = self.response.error
 
     def value_and_gradient(self, knot_times, knots):
-        w_pos = Path(knot_times, knots[0]).interpolation_weights(self.response.times)  # (T, K+1)
+        w_pos = _weights(knot_times, self.response.times)  # (T, K+1)
         positions = np.einsum("tk,nkd->ntd", w_pos, knots)
         g = self.response.sample(positions)  # (S, Q, m)
         precision = 1.0 / self.response.sigmas ** 2
@@ -237,36 +254,45 @@ class ActuatorCheapModel(CheapModel):
 
 
 class SensorCheapModel(CheapModel):
-    """Designed sensors: the field solved once, its spline at the sensors (exact at high fidelity)."""
+    """Designed sensors: the field solved once, its spline at the sensors (exact at high fidelity): eq. 8 by the
+    trapezoid rule of `oed.fim` and its gradient as `oed.gradients.criterion_gradient` takes it, in one evaluation
+    of the solution at every sensor and time."""
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior):
-        self.problem, self.window, self.prior = problem, window, prior
+        from oed.fim import quadrature_nodes, trapezoid_weights
+
+        self.criterion, self.prior = problem.criterion, prior
         self.solution = problem.solve(theta)
-        self.index = {v.name: j for j, v in enumerate(problem.designed)}
+        self.times = quadrature_nodes(self.solution, window)
+        self.weights = trapezoid_weights(self.times)
+        sensors = problem.of_role("sensor")
+        self.designed = [j for j, v in enumerate(sensors) if v.designed]
+        self.given = {j: v.path.position(self.times) for j, v in enumerate(sensors) if not v.designed}
+        self.precision = np.array([1.0 / v.sigma ** 2 for v in sensors])
         self.description = (f"the PDE solution at theta, solved once ({self.solution.discretization.describe()}); "
                             "the designed sensors do not change it, so this is the high-fidelity Psi")
 
     def value_and_gradient(self, knot_times, knots):
-        from oed.gradients import criterion_gradient
-
-        problem = self.problem
-        sensors, rows = [], []
-        for v in problem.of_role("sensor"):
-            if v.designed:
-                sensors.append(v.sensor(Path(knot_times, knots[self.index[v.name]])))
-                rows.append(self.index[v.name])
-            else:
-                sensors.append(v.sensor())
-                rows.append(None)
-        try:
-            result = criterion_gradient(self.solution, sensors, problem.criterion, self.prior, self.window)
-        except InputError:  # a singular FIM
+        w_pos = _weights(knot_times, self.times)  # (Q, K+1)
+        n_sensors, q = len(self.precision), self.times.size
+        x = np.empty((n_sensors, q, knots.shape[-1]))
+        for j, p in self.given.items():
+            x[j] = p
+        x[self.designed] = np.einsum("qk,nkd->nqd", w_pos, knots)
+        values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
+        g = values.g.reshape(n_sensors, q, -1)
+        dg = values.dg.reshape(n_sensors, q, g.shape[-1], -1)
+        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, self.precision, g, g)
+        if self.prior is not None:
+            fim = fim + self.prior
+        value = float(self.criterion.value(fim))
+        if not math.isfinite(value):
             return math.inf, np.zeros_like(knots)
-        grad = np.zeros_like(knots)
-        for j, g in zip(rows, result.sensors):
-            if j is not None:
-                grad[j] = g
-        return float(result.value), grad
+        grad_m = self.criterion.gradient(fim)
+        grad_m = (grad_m + grad_m.T) / 2
+        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, self.precision, g, grad_m)
+        d_position = np.einsum("sqa,sqac->sqc", g_bar, dg)[self.designed]
+        return value, np.einsum("qk,nqc->nkc", w_pos, d_position)
 
 
 def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[CheapModel | None, str]:
@@ -390,20 +416,24 @@ def path_distance(a: np.ndarray, b: np.ndarray, roles: tuple[str, ...]) -> float
     return best
 
 
-def cluster(results: list[tuple[float, np.ndarray, str]], times: np.ndarray, roles: tuple[str, ...],
-            options: SearchOptions) -> list[Optimum]:
-    """Local optima grouped: same when Psi within `psi_tolerance` and paths within `path_tolerance`; best first."""
+def cluster(results: list[tuple], times: np.ndarray, roles: tuple[str, ...], psi_tolerance: float,
+            path_tolerance: float) -> list[Optimum]:
+    """Local optima (Psi, knots, kind[, starts]) grouped, best first: the same optimum when Psi agrees within
+    `psi_tolerance` and the paths within `path_tolerance`; each result counts `starts` seeded starts (default 1
+    for a seeded kind, 0 for one derived from other optima)."""
     groups: list[list] = []
-    for value, knots, kind in sorted(results, key=lambda r: r[0]):
+    for item in sorted(results, key=lambda r: r[0]):
+        value, knots, kind = item[:3]
+        weight = item[3] if len(item) > 3 else int(kind not in DERIVED)
         if not math.isfinite(value):
             continue
         for g in groups:
-            if abs(g[0] - value) <= options.psi_tolerance and path_distance(g[1], knots, roles) <= options.path_tolerance:
-                g[2] += 1
+            if abs(g[0] - value) <= psi_tolerance and path_distance(g[1], knots, roles) <= path_tolerance:
+                g[2] += weight
                 g[3].append(kind)
                 break
         else:
-            groups.append([value, knots, 1, [kind]])
+            groups.append([value, knots, weight, [kind]])
     return [Optimum(v, c, times, k, tuple(kinds)) for v, k, c, kinds in groups]
 
 
@@ -438,9 +468,15 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     space = Knots(problem, window, options.segments)
     starts = seed_knots(problem, space, options, model)
     log.info(f"global phase: {len(starts)} starts on the cheap model ({description})")
-    results = _fan_out(model, space, starts, options.iterations, client)
+    screened = _fan_out(model, space, starts, options.iterations, client)
     roles = tuple(v.role for v in problem.designed)
-    optima = cluster(results, space.times, roles, options)
+    # the screened optima grouped loosely, the best groups converged, then grouped again: a basin's count is
+    # the number of starts whose screening ended in a group that converged to it
+    groups = cluster(screened, space.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
+    converged = [(*local_optimum(model, space, g.knots, CONVERGE_ITERATIONS)[:2], g.kinds[0], g.count)
+                 for g in groups[:options.converge]]
+    rest = [(g.psi, g.knots, g.kinds[0], g.count) for g in groups[options.converge:]]
+    optima = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
     # basin hopping from the best few: perturb, re-optimize, keep when better
     rng = np.random.default_rng(options.seed + 1)
     hopped = []
@@ -448,20 +484,19 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         current_value, current = optimum.psi, optimum.knots
         for _ in range(options.hops):
             trial = space.feasible(current + rng.normal(scale=0.08, size=space.shape))
-            value, knots, _ = local_optimum(model, space, trial, options.iterations)
-            hopped.append((value, knots, "hop"))
+            value, knots, _ = local_optimum(model, space, trial, CONVERGE_ITERATIONS)
+            hopped.append((value, knots, "hop", 0))
             if value < current_value:
                 current_value, current = value, knots
-    optima = cluster(results + hopped, space.times, roles, options)
-    # converge the best distinct few, then check the control grid on the best
-    converged = [(*local_optimum(model, space, o.knots, 500)[:2], o.kinds[0]) for o in optima[:2 * options.polish]]
-    merged = cluster(results + hopped + converged, space.times, roles, options)
+    merged = cluster(converged + hopped, space.times, roles, options.psi_tolerance, options.path_tolerance)
+    merged += cluster(rest, space.times, roles, options.psi_tolerance, options.path_tolerance)
+    merged.sort(key=lambda o: o.psi)
     best = merged[0]
     fine, fine_knots = space.refined(problem, window, best.knots)
-    fine_value, _, _ = local_optimum(model, fine, fine_knots, 500)
+    fine_value, _, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS)
     refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
                   "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
-    landscape = Landscape(len(starts) + len(hopped), tuple(merged), description, problem.criterion.name,
+    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
                           time.perf_counter() - clock, refinement, asdict(options))
     log.info(landscape.describe())
     guesses = []

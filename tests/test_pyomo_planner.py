@@ -105,7 +105,7 @@ def test_warm_start_from_the_optimum_returns_it(solution, d_design):
     again = warm_plan(problem(solution), d_design.plan)
     assert again.criteria_hifi["D"] == pytest.approx(d_design.criteria_hifi["D"], abs=1e-5)
     # Ipopt restarts its barrier, so not zero iterations, but fewer than from the cold start
-    assert again.iterations < d_design.starts[0]["iterations"], (again.iterations, d_design.starts)
+    assert again.iterations < d_design.starts[0].iterations, (again.iterations, d_design.starts)
 
 
 def test_minimum_distance_holds_at_every_collocation_time(solution):

@@ -303,7 +303,7 @@ def test_the_driver_starts_last_from_the_one_actuator_design_stacked(coarse_mode
     stacked = problem.recheck(Trajectories(guess.times, np.stack(guess.states))).criteria["D"]  # exactly
     assert stacked == pytest.approx(one.plan.value_hifi - 6 * math.log(2), abs=1e-8)
     two = optimize(problem, ReducedSpacePlanner(REGISTRY, **options))
-    assert [r.get("from") for r in two.starts] == [None, None, "one actuator, stacked"]
+    assert [r.origin for r in two.starts] == ["", "", "one actuator, stacked"]
     assert two.info["spread"]["planned_starts"] == 3 and two.timings["one_actuator"] > 0
     assert two.plan.value_hifi <= stacked + 1e-9
 
