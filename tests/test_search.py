@@ -8,6 +8,8 @@ PDE solves run on coarse grids, so the file takes seconds.
 
 from __future__ import annotations
 
+from pathlib import Path as Path_
+
 import numpy as np
 import pytest
 
@@ -110,3 +112,82 @@ def test_knots_are_made_feasible_exactly():
     assert np.all(knots >= space.lower - 1e-15) and np.all(knots <= space.upper + 1e-15)
     steps = space.rows @ knots
     assert np.all(steps >= space.low - 1e-15) and np.all(steps <= space.high + 1e-15)
+
+
+# -- the search: a problem with several basins, the default start in a worse one -------------------------
+
+def basins_problem():
+    """Table 1's setup 3 on a coarse grid (one actuator, free start): a dense scan (200 starts) finds the best
+    basin at Psi_D ~ -26.28 (the actuator ending at the sensor (0.1, 0.7)) with about a quarter of the starts;
+    the reduced-space planner from its default start, the actuator at rest at (0.3, 0.3), ends in a basin about
+    1.3 worse, and random starts end in one of three others about 0.9 worse."""
+    return actuator_problem(coarse_model(nx=9, nt=20), SENSORS, 1, starts=[[0.3, 0.3]])
+
+
+@pytest.fixture(scope="module")
+def default_start_value():
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = basins_problem()
+    planner = ReducedSpacePlanner()
+    planner.setup(problem)
+    plan = planner.make_step(problem.theta, problem.window)
+    assert plan.optimal
+    return plan.value_hifi
+
+
+def search_design(seed: int):
+    from oed.design import optimize
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = basins_problem()
+    return optimize(problem, ReducedSpacePlanner(), search=SearchOptions(seed=seed))
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
+def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_start_value):
+    result = search_design(seed)
+    landscape = result.landscape
+    assert landscape.starts == 200 and len(landscape.optima) >= 3  # several basins
+    best = result.plan
+    assert best.optimal and best.info["projected_gradient_norm"] < 1e-3
+    # the planner alone stays in its start's basin; the global phase reaches one more than 1 better
+    assert best.value_hifi < default_start_value - 1.0
+    # every seed reaches the same best basin: the best known value of this problem, -26.2797 (seed 0..4 agree)
+    assert best.value_hifi == pytest.approx(-26.2797, abs=2e-3)
+    # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
+    assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
+    assert 0.1 < landscape.best_share < 0.6
+    assert landscape.refinement["within_tolerance"]
+
+
+def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, capsys):
+    """`oed run --search` prints the landscape's line and stores it in design.json; `oed.load_result` reads it
+    back typed; `oed plot --top 2` draws the two best distinct designs; the same seed gives the same landscape."""
+    import json
+
+    import oed
+    from oed.cli import main
+
+    text = (Path_(__file__).parent.parent / "cases" / "table1" / "case3_1act.toml").read_text()
+    text = text.replace('[model]\n', '[model]\nnx = 9\nnt = 20\n').replace('name = "pyomo_modal"', 'name = "reduced_space"')
+    case = tmp_path / "c.toml"
+    case.write_text(text)
+    for k, out in enumerate([tmp_path / "a", tmp_path / "b"]):
+        assert main(["run", str(case), "--search", "--starts", "12", "-o", str(out)]) == 0
+        printed = capsys.readouterr().out
+        assert "global phase: 12 starts" in printed and "best basin" in printed
+    saved = [json.loads((tmp_path / f / "design.json").read_text())["landscape"] for f in "ab"]
+    for entry in saved:
+        entry.pop("seconds")
+    assert saved[0] == saved[1]  # seeded: the same landscape twice
+    result = oed.load_result(tmp_path / "a")
+    assert result.landscape.starts == 12 and result.landscape.optima[0].knots.shape == (1, 21, 2)
+    assert result.starts[0].origin.startswith("global optimum 1")
+    assert result.plan.value_hifi <= result.landscape.optima[0].psi + 1e-3
+    png = tmp_path / "top.png"
+    assert main(["plot", str(case), "--top", "2", "--result", str(tmp_path / "a"), "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["run", str(case), "--seed", "1", "-o", str(tmp_path / "c")]) == 2
+    assert "--seed" in capsys.readouterr().err
