@@ -199,6 +199,8 @@ class PDEModel(ABC):
         NLP must carry the field's dependence on moving sources. Default: the model has none."""
         raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
 
+    #: its solutions pull gradients back to the actuators' paths (`Solution.pullback`), declared
+    offers_pullback: bool = False
     #: the model offers `source_response` (declared, not found by trying)
     offers_source_response: bool = False
 

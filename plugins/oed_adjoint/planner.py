@@ -160,13 +160,10 @@ class ReducedSpacePlanner(Planner):
         if not problem.designed:
             raise InputError("design.optimize", "nothing to design: no vehicle of the fleet is designed")
         check_vehicles(problem, "reduced_space")
-        if problem.moves_the_source:
-            from oed.model import Solution
-
-            probe = problem.solve(problem.theta)
-            if type(probe).pullback is Solution.pullback:
-                raise InputError("design.optimize", f"model '{problem.model.name}' cannot pull gradients back to its "
-                                 "actuators (Solution.pullback), which the reduced_space planner needs to move them")
+        if problem.moves_the_source and not problem.model.offers_pullback:
+            raise InputError("design.optimize", f"model '{problem.model.name}' does not offer the capability "
+                             "'offers_pullback' (Solution.pullback to its actuators' paths), which the reduced_space "
+                             "planner needs to move them")
         self.problem = problem
 
     def sibling(self) -> "ReducedSpacePlanner":

@@ -155,6 +155,7 @@ class Diffusion2D(PDEModel):
 
     # -- the cheap model of actuator designs ----------------------------------------
 
+    offers_pullback = True  # DiffusionSolution.pullback: the discrete adjoint (and its Richardson combination)
     offers_source_response = True
 
     def source_response(self, theta, horizon, sensors, window, given_actuators, sources):
