@@ -17,8 +17,9 @@ tensor cubic B-spline in a (oed.spline, not-a-knot): with the source at a(t_k) s
 
 Error against the full solve: only the spline in the source position (h^4 R''''; R is a Gaussian of width
 50 smoothed by the diffusion) on a grid of at least POSITION_NODES nodes per axis (the model's own when finer),
-and the coefficients' single precision (1e-7 relative): at the default grid 7e-7 of max |g| on Table 1's
-setup 3; tests/test_search.py measures g, Psi and its gradient against the full solve on a coarse grid.
+and the coefficients' single precision (1e-7 relative). At the default grid on Table 1's setup 3
+(`python benchmarks/bench_search.py`): g within 5e-6 of max |g|, Psi_D within 1e-5, its gradient within 2e-4
+of the largest entry; tests/test_search.py checks the same against the full solve on a coarse grid.
 Cost: about one forward solve for the sweep, then an evaluation is a gather of
 (nt^2 / 2) x 16 spline coefficients per sensor and parameter and one sparse sum (milliseconds).
 Sensors must be static: a moving sensor's kernel changes with every observation time.
