@@ -234,6 +234,9 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
             landscape = phase.landscape
             starts = [Start(g, f"global optimum {j + 1}, cheap Psi {o.psi:.5g}")
                       for j, (g, o) in enumerate(zip(phase.guesses, landscape.optima))]
+            if phase.exact:  # the optima themselves are candidates too: the planner's own model may lead it away
+                starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
+                           for j, (g, o) in enumerate(zip(phase.guesses, landscape.optima))]
     if landscape is None:
         starts = _planner_starts(problem, planner, grow)
     indices, planned = list(range(len(starts))), len(starts)
@@ -294,8 +297,36 @@ def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> lis
     return starts
 
 
+@dataclass(frozen=True)
+class AsFound:
+    """A global-phase optimum taken as it is (re-checked at high fidelity), not planned from."""
+
+    guess: object  # `oed.planner.Guess`
+    converged: bool
+
+
+def as_found(problem: DesignProblem, found: AsFound) -> Plan:
+    """The plan of a global-phase optimum of an exact cheap model (sensor designs), re-checked at high fidelity:
+    optimal when the cheap model's SLSQP converged on it (a local optimum of the problem on that control grid)."""
+    from oed.problem import Trajectories
+
+    guess = found.guess
+    positions = np.array(guess.states)
+    check = problem.recheck(Trajectories(guess.times, positions))
+    status = "Solve_Succeeded" if found.converged else "global phase: not converged"
+    return Plan(window=problem.window, times=guess.times, names=problem.names,
+                roles=tuple(v.role for v in problem.designed), states=tuple(guess.states),
+                controls=tuple(guess.controls), positions=positions, theta=problem.theta,
+                criterion=problem.criterion.name, status=status, optimal=found.converged, iterations=0,
+                fim_model=check.fim, fim_hifi=check.fim, criteria_model=check.criteria, criteria_hifi=check.criteria,
+                timings={"hifi_check": check.seconds}, info={"as_found": "the global phase's optimum (SLSQP on the "
+                                                             "knots of the exact cheap model), not re-planned"})
+
+
 def _plan_start(problem: DesignProblem, planner: Planner, start: Start, should_stop, timings: dict) -> Plan:
     """One start planned over the problem's window; its timings added to `timings`."""
+    if isinstance(start.warm, AsFound):
+        return as_found(problem, start.warm)
     warm = start.warm
     if warm is STACKED:
         warm = _stacked_start(problem, one_actuator_problem(problem), planner.sibling(), should_stop, timings)

@@ -84,7 +84,12 @@ class Optimum:
     count: int  # seeded starts whose local optimization ended here
     times: np.ndarray  # (K+1,)
     knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
-    kinds: tuple[str, ...] = ()  # the kinds of start that reached it
+    kinds: tuple[str, ...] = ()  # the kinds of start that reached it (the first: of the representative)
+
+    @property
+    def converged(self) -> bool:
+        """The representative is a local optimum of the cheap model (SLSQP converged on it)."""
+        return bool(self.kinds) and not self.kinds[0].endswith("(not converged)")
 
     def to_dict(self) -> dict:
         return {"psi": self.psi, "count": self.count, "times": self.times.tolist(), "knots": self.knots.tolist(),
@@ -379,8 +384,8 @@ def best_static(space: Knots, model: CheapModel, rng, grid: int = 9, keep: int =
 
 # -- local optimization ------------------------------------------------------------------
 
-def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int) -> tuple[float, np.ndarray, int]:
-    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, iterations)."""
+def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int) -> tuple[float, np.ndarray, bool]:
+    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, whether SLSQP converged)."""
     from scipy.optimize import minimize
 
     cache = {}
@@ -404,7 +409,7 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     value = model.value_and_gradient(space.times, z)[0]
     if not value <= fun(z0)[0]:  # SLSQP may stop on a worse point; keep the start then
         z, value = knots.reshape(space.shape), fun(z0)[0]
-    return float(value), z, int(result.nit)
+    return float(value), z, bool(result.success)
 
 
 def path_distance(a: np.ndarray, b: np.ndarray, roles: tuple[str, ...]) -> float:
@@ -424,7 +429,7 @@ def cluster(results: list[tuple], times: np.ndarray, roles: tuple[str, ...], psi
     groups: list[list] = []
     for item in sorted(results, key=lambda r: r[0]):
         value, knots, kind = item[:3]
-        weight = item[3] if len(item) > 3 else int(kind not in DERIVED)
+        weight = item[3] if len(item) > 3 else int(not kind.startswith(DERIVED))
         if not math.isfinite(value):
             continue
         for g in groups:
@@ -449,6 +454,7 @@ class GlobalPhase:
 
     landscape: Landscape
     guesses: list  # `oed.planner.Guess`, best first
+    exact: bool = False  # the cheap model is the high-fidelity one (sensor designs): its optima are the problem's
 
 
 def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, window: Window | None = None,
@@ -473,8 +479,10 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     # the screened optima grouped loosely, the best groups converged, then grouped again: a basin's count is
     # the number of starts whose screening ended in a group that converged to it
     groups = cluster(screened, space.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
-    converged = [(*local_optimum(model, space, g.knots, CONVERGE_ITERATIONS)[:2], g.kinds[0], g.count)
-                 for g in groups[:options.converge]]
+    converged = []
+    for g in groups[:options.converge]:
+        value, knots, success = local_optimum(model, space, g.knots, CONVERGE_ITERATIONS)
+        converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
     rest = [(g.psi, g.knots, g.kinds[0], g.count) for g in groups[options.converge:]]
     optima = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
     # basin hopping from the best few: perturb, re-optimize, keep when better
@@ -484,8 +492,8 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         current_value, current = optimum.psi, optimum.knots
         for _ in range(options.hops):
             trial = space.feasible(current + rng.normal(scale=0.08, size=space.shape))
-            value, knots, _ = local_optimum(model, space, trial, CONVERGE_ITERATIONS)
-            hopped.append((value, knots, "hop", 0))
+            value, knots, success = local_optimum(model, space, trial, CONVERGE_ITERATIONS)
+            hopped.append((value, knots, "hop" if success else "hop (not converged)", 0))
             if value < current_value:
                 current_value, current = value, knots
     merged = cluster(converged + hopped, space.times, roles, options.psi_tolerance, options.path_tolerance)
@@ -505,7 +513,7 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         dt = np.diff(o.times)
         controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in o.knots)
         guesses.append(Guess(o.times, states, controls, exact=True))
-    return GlobalPhase(landscape, guesses)
+    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel))
 
 
 def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, client) -> list:

@@ -191,3 +191,22 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     assert png.stat().st_size > 10_000
     assert main(["run", str(case), "--seed", "1", "-o", str(tmp_path / "c")]) == 2
     assert "--seed" in capsys.readouterr().err
+
+
+def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
+    """For designed sensors the cheap model is the solved field itself: its Psi is the high-fidelity re-check's
+    (a full solve and eq. 8) to roundoff, and the best plan is never worse than the global phase's optimum."""
+    from oed.design import optimize
+    from oed_adjoint.planner import ReducedSpacePlanner
+    from support import sensor_problem
+
+    model = Diffusion2D(nx=14, nt=24)
+    problem = sensor_problem(model, [[0.2, 0.3], [0.7, 0.6]])
+    result = optimize(problem, ReducedSpacePlanner(segments=10), search=SearchOptions(starts=16, segments=10,
+                                                                                     polish=2))
+    landscape = result.landscape
+    found = [r for r in result.starts if "as found" in r.origin]
+    assert len(found) == 2
+    for report, optimum in zip(found, landscape.optima):
+        assert report.criterion_hifi == pytest.approx(optimum.psi, abs=1e-9)
+    assert result.plan.value_hifi <= landscape.optima[0].psi + 1e-9
