@@ -225,18 +225,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     if reason:
         raise InputError("design.planner", reason)
     timings = _set_up(problem, planner, is_set_up)
-    landscape = None
-    if search is not None:
-        clock = time.perf_counter()
-        phase = global_phase(problem, search, client=client)
-        timings["global_phase"] = time.perf_counter() - clock
-        if phase is not None:
-            landscape = phase.landscape
-            starts = [Start(g, f"global optimum {j + 1}, cheap Psi {o.psi:.5g}")
-                      for j, (g, o) in enumerate(zip(phase.guesses, landscape.optima))]
-            if phase.exact:  # the optima themselves are candidates too: the planner's own model may lead it away
-                starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
-                           for j, (g, o) in enumerate(zip(phase.guesses, landscape.optima))]
+    landscape, starts = _search_starts(problem, search, client, timings) if search is not None else (None, [])
     if landscape is None:
         starts = _planner_starts(problem, planner, grow)
     indices, planned = list(range(len(starts))), len(starts)
@@ -286,6 +275,21 @@ def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[s
     if not is_set_up:
         planner.setup(problem)
     return {"setup": time.perf_counter() - clock, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
+
+
+def _search_starts(problem: DesignProblem, search: SearchOptions, client, timings: dict):
+    """The global phase's landscape and its best distinct optima as starts (None, [] without a cheap model)."""
+    clock = time.perf_counter()
+    phase = global_phase(problem, search, client=client)
+    timings["global_phase"] = time.perf_counter() - clock
+    if phase is None:
+        return None, []
+    optima = phase.landscape.optima
+    starts = [Start(g, f"global optimum {j + 1}, cheap Psi {o.psi:.5g}") for j, (g, o) in enumerate(zip(phase.guesses, optima))]
+    if phase.exact:  # the optima themselves are candidates too: the planner's own model may lead it away
+        starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
+                   for j, (g, o) in enumerate(zip(phase.guesses, optima))]
+    return phase.landscape, starts
 
 
 def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> list[Start]:

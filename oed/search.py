@@ -2,7 +2,7 @@
 
 Every planner is local; the design problems here have many local optima. Ahead of the planner's full-fidelity
 polish (`oed.design.optimize`), `global_phase` searches on a model cheap enough for hundreds of local
-optimizations and exact enough to rank designs:
+optimizations and exact enough to rank designs (`oed.search_models`):
 
 - actuator designs with given sensors: the model's `SourceResponse` (`PDEModel.source_response`: g at the
   sensors as a function of the sources' positions, e.g. response kernels from one adjoint sweep);
@@ -37,6 +37,7 @@ import numpy as np
 from oed.errors import InputError
 from oed.geometry import Path, Window
 from oed.problem import DesignProblem
+from oed.search_models import ActuatorCheapModel, CheapModel, SensorCheapModel, cheap_model, velocity_controlled
 
 log = logging.getLogger("oed")
 
@@ -143,16 +144,6 @@ class Landscape:
 
 # -- the feasible knots ---------------------------------------------------------------
 
-def velocity_controlled(problem: DesignProblem) -> str | None:
-    """Why the designed vehicles cannot be parametrized by knots (None when they can: dx/dt = u per axis)."""
-    d = problem.model.domain.dim
-    for v in problem.designed:
-        dyn = v.dynamics
-        if not (len(dyn.state_names) == d == len(dyn.control_names) and tuple(dyn.position_indices) == tuple(range(d))):
-            return f"vehicle {v.name!r} ({dyn.name}) is not velocity-controlled"
-    return None
-
-
 class Knots:
     """Knots z (N, K+1, d) flattened, their bounds (region, fixed starts) and the speed rows A z in [low, high]."""
 
@@ -200,126 +191,6 @@ class Knots:
         """The same paths on twice as many segments."""
         fine = Knots(problem, window, 2 * self.segments)
         return fine, np.array([Path(self.times, k).position(fine.times) for k in knots.reshape(self.shape)])
-
-
-# -- the cheap models ------------------------------------------------------------------
-
-class CheapModel:
-    """Psi over the knots of the designed vehicles and its exact gradient, without a PDE solve per evaluation."""
-
-    description: str
-
-    def value_and_gradient(self, knots_times: np.ndarray, knots: np.ndarray) -> tuple[float, np.ndarray]:
-        raise NotImplementedError
-
-
-_WEIGHTS: dict = {}
-
-
-def _weights(knot_times: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """The hat weights of knots at `times` (`Path.interpolation_weights`), kept for the few grids a search uses."""
-    key = (knot_times.tobytes(), times.tobytes())
-    if key not in _WEIGHTS:
-        if len(_WEIGHTS) > 16:
-            _WEIGHTS.clear()
-        _WEIGHTS[key] = Path(knot_times, np.zeros((knot_times.size, 1))).interpolation_weights(times)
-    return _WEIGHTS[key]
-
-
-class ActuatorCheapModel(CheapModel):
-    """Designed actuators, given sensors: the model's `SourceResponse`."""
-
-    def __init__(self, problem: DesignProblem, theta, window: Window, prior):
-        sensors = [v.sensor() for v in problem.of_role("sensor")]
-        given = [v.input() for v in problem.of_role("actuator") if not v.designed]
-        sources = [v.input() for v in problem.designed]
-        self.response = problem.model.source_response(theta, problem.horizon, sensors, window, given, sources)
-        self.criterion, self.prior = problem.criterion, prior
-        from oed.fim import trapezoid_weights
-
-        self.weights = trapezoid_weights(self.response.observation_times)
-        self.description = self.response.error
-
-    def value_and_gradient(self, knot_times, knots):
-        w_pos = _weights(knot_times, self.response.times)  # (T, K+1)
-        positions = np.einsum("tk,nkd->ntd", w_pos, knots)
-        g = self.response.sample(positions)  # (S, Q, m)
-        precision = 1.0 / self.response.sigmas ** 2
-        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, precision, g, g)
-        if self.prior is not None:
-            fim = fim + self.prior
-        value = float(self.criterion.value(fim))
-        if not math.isfinite(value):
-            return math.inf, np.zeros_like(knots)
-        grad_m = self.criterion.gradient(fim)
-        grad_m = (grad_m + grad_m.T) / 2
-        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, precision, g, grad_m)
-        d_positions = self.response.pullback(positions, g_bar)
-        return value, np.einsum("tk,ntd->nkd", w_pos, d_positions)
-
-
-class SensorCheapModel(CheapModel):
-    """Designed sensors: the field solved once, its spline at the sensors (exact at high fidelity): eq. 8 by the
-    trapezoid rule of `oed.fim` and its gradient as `oed.gradients.criterion_gradient` takes it, in one evaluation
-    of the solution at every sensor and time."""
-
-    def __init__(self, problem: DesignProblem, theta, window: Window, prior):
-        from oed.fim import quadrature_nodes, trapezoid_weights
-
-        self.criterion, self.prior = problem.criterion, prior
-        self.solution = problem.solve(theta)
-        self.times = quadrature_nodes(self.solution, window)
-        self.weights = trapezoid_weights(self.times)
-        sensors = problem.of_role("sensor")
-        self.designed = [j for j, v in enumerate(sensors) if v.designed]
-        self.given = {j: v.path.position(self.times) for j, v in enumerate(sensors) if not v.designed}
-        self.precision = np.array([1.0 / v.sigma ** 2 for v in sensors])
-        self.description = (f"the PDE solution at theta, solved once ({self.solution.discretization.describe()}); "
-                            "the designed sensors do not change it, so this is the high-fidelity Psi")
-
-    def value_and_gradient(self, knot_times, knots):
-        w_pos = _weights(knot_times, self.times)  # (Q, K+1)
-        n_sensors, q = len(self.precision), self.times.size
-        x = np.empty((n_sensors, q, knots.shape[-1]))
-        for j, p in self.given.items():
-            x[j] = p
-        x[self.designed] = np.einsum("qk,nkd->nqd", w_pos, knots)
-        values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
-        g = values.g.reshape(n_sensors, q, -1)
-        dg = values.dg.reshape(n_sensors, q, g.shape[-1], -1)
-        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, self.precision, g, g)
-        if self.prior is not None:
-            fim = fim + self.prior
-        value = float(self.criterion.value(fim))
-        if not math.isfinite(value):
-            return math.inf, np.zeros_like(knots)
-        grad_m = self.criterion.gradient(fim)
-        grad_m = (grad_m + grad_m.T) / 2
-        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, self.precision, g, grad_m)
-        d_position = np.einsum("sqa,sqac->sqc", g_bar, dg)[self.designed]
-        return value, np.einsum("qk,nqc->nkc", w_pos, d_position)
-
-
-def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[CheapModel | None, str]:
-    """The cheap model of this problem and what it is, or None and why there is none."""
-    reason = velocity_controlled(problem)
-    if reason:
-        return None, reason
-    roles = {v.role for v in problem.designed}
-    if roles == {"sensor"} and not problem.moves_the_source:
-        model = SensorCheapModel(problem, theta, window, prior)
-        return model, model.description
-    if roles == {"sensor"}:
-        return None, "designed sensors with designed actuators: no cheap model of joint designs yet"
-    if roles == {"actuator"}:
-        if not problem.model.offers_source_response:
-            return None, f"model '{problem.model.name}' offers no source response (PDEModel.source_response)"
-        try:
-            model = ActuatorCheapModel(problem, theta, window, prior)
-        except NotImplementedError as exc:
-            return None, str(exc)
-        return model, model.description
-    return None, "joint designs of sensors and actuators: no cheap model yet"
 
 
 # -- starts --------------------------------------------------------------------------
