@@ -124,7 +124,7 @@ def test_d_optimal_relaxation_satisfies_kiefer_wolfowitz(designs, grid, fims):
     assert relax["psi_relaxed"] == pytest.approx(neg_logdet(design.fim_nlp), abs=1e-12)
     assert relax["psi_relaxed"] == pytest.approx(neg_logdet(N * xi), abs=1e-4)  # weights < 1e-6 N unreported
     assert relax["equivalence"]["max_ratio"] == pytest.approx(d.max() / M_PARAMS, abs=1e-4)
-    assert len(calls) == 1 and calls[0][0] is design.plan and calls[0][1]["status"] == "optimal"
+    assert len(calls) == 1 and calls[0][0] is design.plan and calls[0][1].status == "optimal"
 
 
 def test_relaxation_bounds_every_stationary_design(designs, grid, fims):
