@@ -109,6 +109,7 @@ class FEMModel(PDEModel):
     """Advection-diffusion-reaction on P1/P2 triangles, exact forward sensitivities, discrete adjoint."""
 
     name = "fem"
+    offers_pullback = True  # FEMSolution.pullback: the discrete adjoint of the Crank-Nicolson steps
 
     def __init__(
         self,
