@@ -177,7 +177,7 @@ def _objective_value(obj, fallback):
 
 def _load_eliminated(info):
     # Order matters: each expression only uses columns or earlier entries.
-    for var, expr in info.eliminated_vars:
+    for var, expr in (info.eliminated_vars if info is not None else ()):
         var.set_value(pyo.value(expr), skip_validation=True)
 
 
@@ -313,9 +313,7 @@ class CasadiIpopt:
     objective: their values are stored in the model but change nothing).
     """
 
-    def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None):
-        import casadi as ca
-
+    def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None, cache_key=None):
         self.model = model
         self.objective = _single_active_objective(model)
         _check_dae_discretized(model)
@@ -328,7 +326,23 @@ class CasadiIpopt:
         wcfg['symbolic_solver_labels'] = False  # NL comments break the importer
         self.timings = {}
         self.infeasible = False
-        self.solver = self._warm_solver = None
+        self.info = None
+        self.solver = self._warm_solver = self._built = None
+        self._ipopt_options = _ipopt_opts(options, tee)
+        self._nlpsol_options = {
+            'print_time': bool(tee),
+            'error_on_fail': False,  # report failures through the status instead
+            'show_eval_warnings': bool(tee),  # a NaN in a trial point is Ipopt's to handle; its status says the rest
+            # lam_p (d Lagrangian / dp) is never used, and its derivative function costs build time.
+            'calc_lam_p': False,
+            'no_nlp_grad': True,
+        }
+        # The cache holds NLPs written without presolve or scaling: their NL columns are the model's free variables
+        cacheable = cache_key is not None and not wcfg['linear_presolve'] and not _has_scaling(model)
+        self.cache_key = _NLPCache.key(self, cache_key, wcfg) if cacheable else None
+        self.cache = 'off' if self.cache_key is None else 'built'
+        if self.cache_key is not None and _NLPCache.reuse(self):
+            return
         lifted = self.parameters if wcfg['linear_presolve'] else ()
         with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
             nl_path = os.path.join(tmp, 'model.nl')
@@ -348,18 +362,30 @@ class CasadiIpopt:
                 raise RuntimeError("ExternalFunctions are not supported by casadi import_nl")
             param_cols, decision_cols = self._split_columns(info)
             self.decision_variables = [info.variables[i] for i in decision_cols]
+            self._n_rows = len(info.constraints)
             if not decision_cols:  # everything fixed, presolved away, or a parameter
                 self.timings['casadi_build'] = 0.0
                 return
+            scale = np.asarray(info.scaling.variables, dtype=float) if info.scaling else np.ones(len(info.variables))
+            self._decision_scale, self._parameter_scale = scale[decision_cols], scale[param_cols]
             t0 = time.perf_counter()
-            nlp = ca.NlpBuilder()
-            try:
-                nlp.import_nl(nl_path, {})
-            except RuntimeError as err:
-                raise RuntimeError(
-                    "casadi import_nl cannot read this model (unsupported: Expr_if, "
-                    f"atanh/asinh/acosh, logical constraints ...): {err}"
-                ) from err
+            self._build(nl_path, param_cols, decision_cols)
+            self.timings['casadi_build'] = time.perf_counter() - t0
+            if self.cache_key is not None:
+                _NLPCache.store(self, nl_path, param_cols, decision_cols)
+
+    def _build(self, nl_path, param_cols, decision_cols, check_rows=True):
+        """CasADi's Ipopt function from the NL file: decision columns x, parameter columns p (expanded to SX)."""
+        import casadi as ca
+
+        nlp = ca.NlpBuilder()
+        try:
+            nlp.import_nl(nl_path, {})
+        except RuntimeError as err:
+            raise RuntimeError(
+                "casadi import_nl cannot read this model (unsupported: Expr_if, "
+                f"atanh/asinh/acosh, logical constraints ...): {err}"
+            ) from err
         if any(nlp.discrete):
             warnings.warn("Ipopt ignores integrality: discrete variables are relaxed")
         # Every column is a scalar symbolic primitive, so any subset stacks into a valid nlpsol input.
@@ -367,23 +393,11 @@ class CasadiIpopt:
         x = ca.vertcat(*[columns[i] for i in decision_cols])
         p = ca.vertcat(*[columns[i] for i in param_cols]) if param_cols else ca.MX(0, 1)
         g = ca.vertcat(*nlp.g) if nlp.g else ca.MX(0, 1)
-        if param_cols and g.numel():
+        if check_rows and param_cols and g.numel():
             self._check_rows_see_decisions(g, x)
-        scale = np.asarray(info.scaling.variables, dtype=float) if info.scaling else np.ones(len(info.variables))
-        self._decision_scale, self._parameter_scale = scale[decision_cols], scale[param_cols]
         self._g_bounds = dict(lbg=np.asarray(nlp.g_lb, dtype=float), ubg=np.asarray(nlp.g_ub, dtype=float))
-        self._ipopt_options = _ipopt_opts(options, tee)
-        self._nlpsol_options = {
-            'print_time': bool(tee),
-            'error_on_fail': False,  # report failures through the status instead
-            'show_eval_warnings': bool(tee),  # a NaN in a trial point is Ipopt's to handle; its status says the rest
-            # lam_p (d Lagrangian / dp) is never used, and its derivative function costs build time.
-            'calc_lam_p': False,
-            'no_nlp_grad': True,
-        }
         self.solver = ca.nlpsol('solver', 'ipopt', {'x': x, 'p': p, 'f': nlp.f, 'g': g}, {
             **self._nlpsol_options, 'expand': True, 'ipopt': self._ipopt_options})
-        self.timings['casadi_build'] = time.perf_counter() - t0
 
     def _split_columns(self, info):
         """NL columns of the parameters (in their order) and of the decision variables (NL order)."""
@@ -424,6 +438,8 @@ class CasadiIpopt:
 
     def _warm_variant(self):
         """The same NLP with Ipopt's warm start, built from the first solver's (expanded) functions."""
+        if self._warm_solver is None and self._built is not None:
+            self._warm_solver = self._built.warm_solver
         if self._warm_solver is None:
             import casadi as ca
 
@@ -437,6 +453,8 @@ class CasadiIpopt:
                 'ipopt': {**WARM_START_OPTIONS, **self._ipopt_options, 'warm_start_init_point': 'yes'},
             })
             self.timings['warm_build'] = time.perf_counter() - t0
+            if self._built is not None:
+                self._built.warm_solver = self._warm_solver
         return self._warm_solver
 
     def _bounds_and_start(self):
@@ -468,7 +486,7 @@ class CasadiIpopt:
         in the model as value = lb = ub. ``warm``: a previous ``result.warm``
         (or a mapping with ``lam_x``, ``lam_g``) for an Ipopt warm start.
         """
-        info, obj = getattr(self, 'info', None), self.objective
+        info, obj = self.info, self.objective
         t0 = time.perf_counter()
         pvals = self._params.values(parameter_values)
         timings = {**self.timings, 'parameter_update': time.perf_counter() - t0}
@@ -479,12 +497,12 @@ class CasadiIpopt:
         if self.solver is None:
             _load_eliminated(info)
             return SolveResult('casadi-ipopt', 'Solve_Succeeded', True, 0, _objective_value(obj, math.nan), 0,
-                               len(info.constraints), {**timings, 'ipopt': 0.0}, n_parameters=n_par)
+                               self._n_rows, {**timings, 'ipopt': 0.0}, n_parameters=n_par)
         solver, args = self.solver, {}
         if warm is not None:
             lam_x, lam_g = self._warm_arrays(warm)
             solver, args = self._warm_variant(), {'lam_x0': lam_x, 'lam_g0': lam_g}
-            timings['warm_build'] = self.timings['warm_build']
+            timings['warm_build'] = self.timings.get('warm_build', 0.0)
         t0 = time.perf_counter()
         lbx, ubx, x0 = self._bounds_and_start()
         io = time.perf_counter() - t0
@@ -504,7 +522,7 @@ class CasadiIpopt:
         # CasADi minimizes sign*f; undo the sign and any objective scaling for
         # the fallback used when Pyomo cannot evaluate the objective.
         sign = -1.0 if obj.sense == pyo.maximize else 1.0
-        oscale = info.scaling.objectives[0] if info.scaling else 1.0
+        oscale = info.scaling.objectives[0] if info is not None and info.scaling else 1.0
         status = stats.get('return_status', 'Unknown')
         return SolveResult(
             solver='casadi-ipopt',
@@ -513,7 +531,7 @@ class CasadiIpopt:
             iterations=int(stats.get('iter_count', -1)),
             objective=_objective_value(obj, sign * float(sol['f']) / oscale),
             n_variables=len(self.decision_variables),
-            n_constraints=len(info.constraints),
+            n_constraints=self._n_rows,
             timings=timings,
             warm=WarmStart(sol['lam_x'].full().ravel(), sol['lam_g'].full().ravel()),
             n_parameters=n_par,
@@ -540,8 +558,10 @@ class IpoptExecutable:
     so the executable sees them as fixed columns; it takes no multipliers.
     """
 
-    def __init__(self, model, *, parameters=(), options=None, tee=False):
+    def __init__(self, model, *, parameters=(), options=None, tee=False, cache_key=None):
+        # (`cache_key` is accepted for the common interface; this route writes the model anew at every solve)
         self.model, self.options, self.tee = model, options, tee
+        self.cache, self.timings = 'none', {}
         self._params = _Parameters(parameters, model)
         self.parameters = self._params.vars
 
@@ -666,3 +686,227 @@ def solve(model, solver='casadi-ipopt', **kw):
             f"unknown solver {solver!r}; allowed: {', '.join(map(repr, _SOLVERS))}"
         ) from None
     return fn(model, **kw)
+
+
+# -- reuse of built NLPs --------------------------------------------------------------------------------------
+
+
+def _has_scaling(model) -> bool:
+    return any(s.local_name == 'scaling_factor'
+               for s in model.component_objects(pyo.Suffix, active=True, descend_into=True))
+
+
+def _ref(data) -> list:
+    """A component's data as [its component's name in the model, its index]: JSON, found again by `_deref`."""
+    index = data.index()
+    return [data.parent_component().name, list(index) if isinstance(index, tuple) else index]
+
+
+def _deref(model, ref):
+    name, index = ref
+    component = model.find_component(name)
+    if component is None:
+        raise KeyError(name)
+    return component[tuple(index) if isinstance(index, list) else index]
+
+
+def _parameter_runs(parameters) -> list:
+    """The parameters' components in order, run-length coded: [[name, count], ...]."""
+    runs = []
+    for v in parameters:
+        name = v.parent_component().name
+        if runs and runs[-1][0] == name:
+            runs[-1][1] += 1
+        else:
+            runs.append([name, 1])
+    return runs
+
+
+class _Built:
+    """A built NLP that may serve another `CasadiIpopt` of the same structure: its Ipopt functions and columns."""
+
+    def __init__(self, solver, layout: dict, g_bounds: dict):
+        self.solver, self.layout, self.g_bounds = solver, layout, g_bounds
+        self.warm_solver = None
+
+
+class _NLPCache:
+    """NLPs already built, found by their structure's key: in this process (the CasADi functions, so that a
+    study's tasks on one worker build each structure once) and in the user cache folder (`oed.cache`: the NL
+    file and its columns, which saves writing the NL file; CasADi's own serialization of this NLP's expanded
+    derivatives is larger and slower to read than a rebuild).
+
+    The key is the caller's description of what the structure depends on, the model's components and their
+    sizes, the values of its fixed variables (written into the NL file as numbers), the options and the
+    versions of this code, CasADi and Pyomo. And every reuse is checked: at a random point (the parameters at
+    the model's values) the cached objective and a dozen random rows of every constraint component must equal
+    the model's own to 1e-9 relative, or the entry is dropped and the NLP built anew (`CasadiIpopt.cache`
+    says which happened).
+    """
+
+    KIND = 'nlp'
+    IN_MEMORY = 2  # structures kept in this process (their derivative functions take 100-300 MB each)
+    TOLERANCE = 1e-9
+    ROWS_PER_COMPONENT = 12
+    built: dict = {}
+
+    @staticmethod
+    def key(nlp, description, writer_config) -> str:
+        import sys
+
+        import casadi
+        import pyomo.version
+
+        from oed import cache
+
+        model = nlp.model
+        kinds = (pyo.Var, pyo.Constraint, pyo.Objective, pyo.Expression)
+        components = [[c.name, c.ctype.__name__, len(c)]
+                      for c in model.component_objects(kinds, active=True, descend_into=True)]
+        fixed = [[_ref(v), v.value] for v in model.component_data_objects(pyo.Var, descend_into=True) if v.fixed]
+        return cache.key({'description': description, 'components': components, 'fixed': fixed,
+                          'parameters': _parameter_runs(nlp.parameters), 'sense': int(nlp.objective.sense),
+                          'writer': writer_config, 'ipopt': nlp._ipopt_options, 'nlpsol': nlp._nlpsol_options,
+                          'casadi': casadi.__version__, 'pyomo': pyomo.version.version,
+                          'code': cache.source_digest(sys.modules[__name__])})
+
+    @classmethod
+    def reuse(cls, nlp) -> bool:
+        """Adopt a cached NLP of `nlp`'s structure (True), or leave `nlp` to build its own (False)."""
+        from oed import cache
+
+        t0 = time.perf_counter()
+        entry, where = cls.built.get(nlp.cache_key), 'memory'
+        if entry is None:
+            entry, where = cls._from_disk(nlp), 'disk'
+        if entry is None:
+            return False
+        build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        try:
+            cls._adopt(nlp, entry)
+            reason = cls._mismatch(nlp)
+        except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError, OverflowError) as exc:
+            reason = f"its columns do not fit the model ({type(exc).__name__}: {exc})"
+        if reason is not None:
+            import logging
+
+            logging.getLogger('oed').info(f"NLP cache: the entry for this structure is not used ({reason}); "
+                                          "building anew")
+            cls.built.pop(nlp.cache_key, None)
+            cache.discard(cls.KIND, nlp.cache_key)
+            nlp.solver, nlp.decision_variables, nlp.unused_parameters = None, [], []
+            return False
+        cls._remember(nlp.cache_key, entry)
+        nlp._built, nlp.cache = entry, where
+        nlp.timings.update(nl_write=0.0, casadi_build=build, cache_check=time.perf_counter() - t0)
+        return True
+
+    @classmethod
+    def _remember(cls, key, entry) -> None:
+        cls.built.pop(key, None)
+        cls.built[key] = entry
+        while len(cls.built) > cls.IN_MEMORY:
+            cls.built.pop(next(iter(cls.built)))
+
+    @classmethod
+    def store(cls, nlp, nl_path, param_cols, decision_cols) -> None:
+        """Keep the NLP just built: in this process, and its NL file and columns on disk."""
+        from oed import cache
+
+        layout = {'decision': [_ref(v) for v in nlp.decision_variables],
+                  'rows': [_ref(c) for c in nlp.info.constraints],
+                  'param_cols': param_cols, 'decision_cols': decision_cols,
+                  'used': np.flatnonzero(nlp._parameter_used).tolist(), 'n_parameters': len(nlp.parameters)}
+        entry = _Built(nlp.solver, layout, nlp._g_bounds)
+        cls._remember(nlp.cache_key, entry)
+        nlp._built = entry
+        with open(nl_path, 'rb') as f:
+            cache.store(cls.KIND, nlp.cache_key, f.read(), layout=layout, model=nlp.model.name)
+
+    @classmethod
+    def _from_disk(cls, nlp):
+        from oed import cache
+
+        stored = cache.load(cls.KIND, nlp.cache_key)
+        if stored is None:
+            return None
+        layout = stored.meta.get('layout')
+        if not isinstance(layout, dict) or layout.get('n_parameters') != len(nlp.parameters):
+            cache.discard(cls.KIND, nlp.cache_key)
+            return None
+        with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
+            nl_path = os.path.join(tmp, 'model.nl')
+            with open(nl_path, 'wb') as f:
+                f.write(stored.payload)
+            try:
+                nlp._build(nl_path, layout['param_cols'], layout['decision_cols'], check_rows=False)
+            except (RuntimeError, KeyError, IndexError, TypeError) as exc:
+                import logging
+
+                logging.getLogger('oed').info(f"NLP cache: the stored NL file does not import ({exc}); building anew")
+                cache.discard(cls.KIND, nlp.cache_key)
+                nlp.solver = None
+                return None
+        return _Built(nlp.solver, layout, nlp._g_bounds)
+
+    @staticmethod
+    def _adopt(nlp, entry) -> None:
+        layout, model = entry.layout, nlp.model
+        nlp.solver, nlp._g_bounds = entry.solver, entry.g_bounds
+        nlp.decision_variables = [_deref(model, ref) for ref in layout['decision']]
+        nlp._rows = [_deref(model, ref) for ref in layout['rows']]
+        nlp._n_rows = len(nlp._rows)
+        used = np.zeros(len(nlp.parameters), dtype=bool)
+        used[layout['used']] = True
+        nlp._parameter_used = used
+        nlp.unused_parameters = [v for v, u in zip(nlp.parameters, used) if not u]
+        nlp._decision_scale = np.ones(len(nlp.decision_variables))
+        nlp._parameter_scale = np.ones(int(used.sum()))
+
+    @classmethod
+    def _mismatch(cls, nlp) -> str | None:
+        """None if the cached f and g equal the model's at a random point (the parameters at their values)."""
+        variables, rows = nlp.decision_variables, nlp._rows
+        params = {id(v) for v in nlp.parameters}
+        if any(v.fixed or id(v) in params for v in variables):
+            return "a column is fixed or a parameter in this model"
+        if len(rows) != len(nlp._g_bounds['lbg']) or nlp.solver.size1_in(0) != len(variables):
+            return "its sizes differ from the model's"
+        rng = np.random.default_rng(0)
+        x = rng.uniform(0.25, 0.75, len(variables))
+        p = nlp._params.values()[nlp._parameter_used]
+        f_cached, g_cached = (np.asarray(out, dtype=float).ravel() for out in nlp.solver.oracle()(x, p))
+        checked = cls._sample_rows(rows, rng)
+        saved = [v.value for v in variables]
+        try:
+            for v, value in zip(variables, x.tolist()):
+                v.set_value(value, skip_validation=True)
+            f_model = pyo.value(nlp.objective.expr)
+            own = np.array([pyo.value(rows[i].body) for i in checked])
+            shift_own = np.array([pyo.value(rows[i].lower if rows[i].has_lb() else rows[i].upper) for i in checked])
+        finally:
+            for v, value in zip(variables, saved):
+                v.set_value(value, skip_validation=True)
+        sign = -1.0 if nlp.objective.sense == pyo.maximize else 1.0
+        if not abs(float(f_cached[0]) - sign * f_model) <= cls.TOLERANCE * (1 + abs(f_model)):
+            return f"its objective is {float(f_cached[0]):.12g} where the model's is {f_model:.12g}"
+        lbg, ubg = nlp._g_bounds['lbg'][checked], nlp._g_bounds['ubg'][checked]
+        cached = g_cached[checked] - np.where(np.isfinite(lbg), lbg, ubg)
+        bad = np.flatnonzero(~(np.abs(cached - (own - shift_own))
+                               <= cls.TOLERANCE * (1 + np.abs(own) + np.abs(shift_own))))
+        if bad.size:
+            i = checked[bad[0]]
+            return f"{bad.size} of {len(checked)} rows checked differ, e.g. '{rows[i].name}'"
+        return None
+
+    @classmethod
+    def _sample_rows(cls, rows, rng) -> np.ndarray:
+        """Up to ROWS_PER_COMPONENT random rows of every constraint component (Pyomo evaluates about 1000 rows a
+        second here, the NLP has thousands): each family of rows is checked, at a small cost."""
+        families: dict = {}
+        for i, con in enumerate(rows):
+            families.setdefault(id(con.parent_component()), []).append(i)
+        picked = [rng.choice(members, min(cls.ROWS_PER_COMPONENT, len(members)), replace=False)
+                  for members in families.values()]
+        return np.sort(np.concatenate(picked)) if picked else np.zeros(0, dtype=int)

@@ -54,6 +54,10 @@ WHERE = "design.planner"
 SIZE_BOUNDS = {"nfe": (1, 500), "ncp": (1, 10), "starts": (1, 1000), "max_iter": (1, 100_000),
                "degree": (0, 64), "rank": (0, 65)}
 MAX_COLLOCATION_POINTS = 1000
+CACHE_WORDS = {"off": "cache off", "built": "built; kept in the NLP cache",
+               "memory": "reused from this process's NLP cache, checked against the model",
+               "disk": "from the NLP file in the user cache, checked against the model",
+               "none": "the solver writes the model at every solve"}
 
 
 @dataclass
@@ -69,6 +73,7 @@ class PyomoOptions:
     solver: str = "casadi-ipopt"
     max_iter: int = 1000
     tol: float = 1e-6  # Ipopt's KKT tolerance; the surrogate's own error is ~1e-3
+    cache: bool = True  # reuse an NLP of the same structure built before (in this process or the user cache)
 
     def __post_init__(self):
         for name, (low, high) in SIZE_BOUNDS.items():
@@ -83,6 +88,8 @@ class PyomoOptions:
             raise InputError(f"{WHERE}.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.cache, bool):
+            raise InputError(f"{WHERE}.cache", f"must be true or false, got {self.cache!r}")
         if not 0 < self.tol < 1:
             raise InputError(f"{WHERE}.tol", f"must lie in (0, 1), got {self.tol}")
         if not 0 < self.surrogate_tolerance < 1:
@@ -116,6 +123,8 @@ class PyomoDaePlanner(Planner):
         self.problem = problem
         opts = self.options
         timings = dict.fromkeys(("model_build", "surrogate_fit", "nl_write", "casadi_build"), 0.0)
+        log.info(f"setting up the NLP: {opts.nfe} elements x {opts.ncp} collocation points, "
+                 f"{len(problem.designed)} vehicles; then the PDE at theta^0 and its surrogate ...")
         clock = time.perf_counter()
         model, tau = self.discretize(problem)
         timings["model_build"] += time.perf_counter() - clock
@@ -152,15 +161,34 @@ class PyomoDaePlanner(Planner):
         self.set_objective(model, problem, (smat(r[-1]) + prior0) / scale)
         timings["model_build"] += time.perf_counter() - clock
 
-        log.info("building the NLP and its exact derivatives (once for every plan) ...")
+        log.info("building the NLP and its exact derivatives (once for every plan"
+                 + (", or reused from the NLP cache" if opts.cache else "") + ") ...")
         parameters = [model.cu, model.cw, model.duration, model.scale, model.prior]
+        clock = time.perf_counter()
         self.solver = self.prepare(model, parameters=parameters, options={"max_iter": opts.max_iter, "tol": opts.tol},
-                                   tee=False)
-        for key in ("nl_write", "casadi_build"):
-            timings[key] += getattr(self.solver, "timings", {}).get(key, 0.0)
+                                   tee=False, cache_key=self.structure(problem) if opts.cache else None)
+        for key in ("nl_write", "casadi_build", "cache_check"):
+            timings[key] = self.solver.timings.get(key, 0.0)
+        log.info(f"NLP ready in {time.perf_counter() - clock:.1f} s ({CACHE_WORDS[self.solver.cache]})")
         self.setup_timings = timings
         self.surrogate_error = err
         self._last = None  # (plan, multipliers) of the last solve, for a warm re-plan
+
+    def structure(self, problem: DesignProblem) -> dict:
+        """What the NLP's structure and constants depend on beyond its components' sizes (the NLP cache's key):
+        the collocation, the surrogate's size, the sigmas, keep-out discs and distances, the criterion and
+        vehicle types, and the code that writes them."""
+        import sys
+
+        from oed import cache, fim
+
+        vehicles = problem.designed
+        kinds = [type(problem.criterion), type(vehicles[0].dynamics)]
+        return {"planner": type(self).__name__, "nfe": self.options.nfe, "ncp": self.options.ncp,
+                "scheme": self.options.scheme, "degree": self.degree, "rank": self.rank,
+                "sigmas": [float(v.sigma) for v in vehicles], "keep_out": repr(problem.keep_out),
+                "distances": repr(problem.distances), "types": [f"{k.__module__}.{k.__qualname__}" for k in kinds],
+                "code": cache.source_digest(sys.modules[__name__], fim, *(sys.modules[k.__module__] for k in kinds))}
 
     def check(self, problem: DesignProblem) -> None:
         designed = problem.designed

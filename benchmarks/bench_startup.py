@@ -1,0 +1,90 @@
+"""Whole-process time of `oed run cases/fig2a.toml`, first run (cold NLP cache) and second run (warm), as a
+multiple of `oed evaluate cases/fig2a.toml` measured in the same run.
+
+    python benchmarks/bench_startup.py [--rounds 2] [--case cases/fig2a.toml]
+
+Each round, in this order: `oed evaluate CASE` (the baseline: interpreter, imports, case, one PDE solve);
+`oed run CASE` with OED_CACHE_DIR an empty folder (cold: the NLP is written and built, then stored); and
+`oed run CASE` again with the same folder (warm: the NLP file comes from the cache). Every command is a new
+process, timed from its start to its exit (wall time), and its CPU time (user + system of the child) is
+printed beside it, since on a shared machine the wall time carries other processes' load. The ratios of
+each round are printed and the medians over rounds. Goal: warm <= 5x evaluate, cold <= 10x.
+
+The run's Psi_D at high fidelity is checked to be the same in both runs (the cached NLP gives the same plan).
+
+Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+OED = [sys.executable, "-m", "oed.cli"]
+
+
+def timed(args: list[str], env: dict) -> tuple[float, float, str]:
+    """(wall seconds, CPU seconds of the child, stdout) of one process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    done = subprocess.run(args, env=env, cwd=ROOT, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if done.returncode != 0:
+        sys.exit(f"{' '.join(args)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, done.stdout
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--case", default="cases/fig2a.toml")
+    args = parser.parse_args(argv)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+    print(f"case {args.case}; {args.rounds} rounds; load average before: {os.getloadavg()[0]:.1f} "
+          f"on {os.cpu_count()} cores")
+    print(f"{'round':>5} {'evaluate':>16} {'run, cold cache':>22} {'run, warm cache':>22} "
+          f"{'cold/eval':>10} {'warm/eval':>10}")
+    ratios = {"cold": [], "warm": []}
+    psi = set()
+    for k in range(args.rounds):
+        with tempfile.TemporaryDirectory(prefix="oed_bench_cache_") as cache, \
+                tempfile.TemporaryDirectory(prefix="oed_bench_out_") as out:
+            run_env = {**env, "OED_CACHE_DIR": cache}
+            evaluate = timed([*OED, "evaluate", args.case], env)
+            runs = {}
+            for name in ("cold", "warm"):
+                runs[name] = timed([*OED, "run", args.case, "--json", "-o", str(Path(out) / name)], run_env)
+                summary = json.loads(runs[name][2])
+                psi.add(round(summary["criteria_hifi"][summary["criterion"]], 9))
+            row = [f"{k + 1:>5}", f"{evaluate[0]:6.2f} s (cpu {evaluate[1]:5.2f})"]
+            for name in ("cold", "warm"):
+                row.append(f"{runs[name][0]:8.2f} s (cpu {runs[name][1]:5.2f})")
+            for name in ("cold", "warm"):
+                ratios[name].append(runs[name][0] / evaluate[0])
+                row.append(f"{ratios[name][-1]:9.1f}x")
+            print(" ".join(row), flush=True)
+            shutil.rmtree(cache, ignore_errors=True)
+    print(f"median over rounds: cold {statistics.median(ratios['cold']):.1f}x, warm "
+          f"{statistics.median(ratios['warm']):.1f}x of `oed evaluate` (goal: warm <= 5x, cold <= 10x); "
+          f"load average after: {os.getloadavg()[0]:.1f}")
+    if len(psi) != 1:
+        print(f"the runs disagree: Psi at high fidelity {sorted(psi)}")
+        return 1
+    print(f"Psi at high fidelity, every run: {psi.pop():.6f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
