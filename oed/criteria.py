@@ -20,6 +20,8 @@ class Criterion(ABC):
 
     name: str
     description: str
+    #: declared by criteria that implement `nlp_objective` and `nlp_initialize` (the Pyomo.dae planners need them)
+    nlp_form: bool = False
 
     @abstractmethod
     def value(self, fim: np.ndarray) -> float: ...

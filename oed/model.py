@@ -91,6 +91,12 @@ class Actuator:
     def moved(self, path: Path) -> "Actuator":
         return dataclasses.replace(self, path=path)
 
+    def source_shape(self) -> tuple:
+        """What the input is apart from its path and name (its type and settings): actuators of one shape
+        drive the same source along the same path, so a planner fits a source's map once per shape."""
+        return (type(self), *((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                              if f.name not in ("path", "name")))
+
 
 class Solution(ABC):
     """State and sensitivities of one solve, evaluable anywhere in the domain and the window."""
@@ -174,6 +180,11 @@ class PDEModel(ABC):
         """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
         NLP must carry the field's dependence on moving sources. Default: the model has none."""
         raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+
+    @property
+    def spatial_unknowns(self) -> int | None:
+        """The number of unknowns of the spatial discretization (reduced models keep fewer modes), or None."""
+        return None
 
     def memory_estimate(self) -> MemoryEstimate | None:
         """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.

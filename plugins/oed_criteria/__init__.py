@@ -84,6 +84,7 @@ class DOptimal(Criterion):
     """D-optimality: -log det M (eq. 10)."""
 
     name = "D"
+    nlp_form = True
     description = "-log det M (eq. 10)"
 
     def value(self, fim):
@@ -110,6 +111,7 @@ class AOptimal(Criterion):
     """A-optimality: trace M^-1."""
 
     name = "A"
+    nlp_form = True
     description = "trace M^-1"
 
     def value(self, fim):
@@ -132,6 +134,7 @@ class EOptimal(Criterion):
     """E-optimality: -lambda_min(M), minimized."""
 
     name = "E"
+    nlp_form = True
     description = "-lambda_min(M) (maximizes the smallest eigenvalue)"
 
     def value(self, fim):
@@ -161,6 +164,7 @@ class Turing(Criterion):
     """Turing's measure of conditioning (1/m)||M||_F ||M^-1||_F (1 iff M = cI)."""
 
     name = "turing"
+    nlp_form = True
     description = "(1/m) ||M||_F ||M^-1||_F, Turing's measure of conditioning"
 
     def value(self, fim):

@@ -155,6 +155,10 @@ class Diffusion2D(PDEModel):
 
     # -- size ------------------------------------------------------------
 
+    @property
+    def spatial_unknowns(self) -> int:
+        return self.nx * self.nx  # the interior nodes of the nx x nx grid
+
     def memory_estimate(self) -> MemoryEstimate:
         """Peak bytes of one solve: the fields y, g_1..g_m at every node and time step, held together with
         the spline coefficients built from them and the intermediate of that fit (three arrays of

@@ -49,16 +49,16 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from oed.criteria import Criterion
 from oed.errors import InputError, SolverError
-from oed.fim import lower_triangle_indices, smat, svec
+from oed.fim import smat
 from oed.geometry import Box, Path, Window
 from oed.model import FieldValues
 from oed.planner import Plan, default_guesses, resample, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories
 from oed.validate import build_options
-from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, bound_vehicles, collocate, dynamics_constraint,
-                               fim_constraint, pin, trajectory_model)
+from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, collocate,
+                               cumulative_fim, dynamics_constraint, fim_constraint, pin_scale_and_prior,
+                               require_nlp_form, trajectory_model)
 from oed_pyomo.response import BalancedResponse
 from oed_pyomo.surrogate import ChebyshevField
 
@@ -192,9 +192,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         if len({(v.dynamics.state_names, v.dynamics.control_names) for v in designed}) > 1:
             raise InputError("design.actuators.vehicle", "the pyomo_modal planner needs the same kind of vehicle "
                              "(states and controls) for every designed sensor and actuator")
-        if type(problem.criterion).nlp_objective is Criterion.nlp_objective:
-            raise InputError("design.criterion", f"criterion '{problem.criterion.name}' has no smooth NLP formulation "
-                             f"(nlp_objective), so the pyomo_modal planner cannot optimize it")
+        require_nlp_form(problem.criterion, "pyomo_modal")
         if problem.window.t0 != 0.0:
             raise InputError("design.window", "the pyomo_modal planner starts its reduced model from the initial "
                              "state at t = 0, so the window must start at 0")
@@ -210,9 +208,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
             problem.model.modal_model(problem.theta, 1)
         except NotImplementedError as exc:
             raise InputError("design.planner", f"{exc}; use the reduced_space planner") from None
-        n = getattr(problem.model, "nx", None)
-        if n is not None and self.options.modes >= n * n:
-            raise InputError(f"{WHERE}.modes", f"must be below the model's {n * n} unknowns, got {self.options.modes}")
+        unknowns = problem.model.spatial_unknowns
+        if unknowns is not None and self.options.modes >= unknowns:
+            raise InputError(f"{WHERE}.modes", f"must be below the model's {unknowns} unknowns, got {self.options.modes}")
 
     @property
     def formulation(self) -> str:
@@ -284,8 +282,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         for v in self.actuator_vehicles:
             if not v.designed:
                 continue
-            key = (type(v.actuator), getattr(v.actuator, "amplitude", None), getattr(v.actuator, "width", None),
-                   v.region)
+            key = (v.actuator.source_shape(), v.region)
             if key not in fitted:
                 fitted[key] = fit_vector_field(lambda x, a=v.actuator: modal.source_projection(a, x) @ directions,
                                                v.region, opts.fit_tolerance, opts.degree, opts.rank)
@@ -314,9 +311,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
             self.c_y = max(float(np.abs(field["y_hat"]).max()), 1e-12)
             self.c_g = np.maximum(np.abs(field["g_hat"]).max(axis=(0, 2)), 1e-12)
         self.constrain(model, problem, window)
-        r = self.fim_guess(field["g"])
+        r = cumulative_fim(field["g"], self.reader_sigmas(), times)
         m = len(model.P)
-        self.set_parameters(model, 1.0, np.zeros((m, m)))
+        self.set_parameters(model, window, 1.0, np.zeros((m, m)))
         prior0 = np.zeros((m, m)) if problem.prior_fim is None else problem.prior_fim
         self.reference_scale = self.fim_scale(smat(r[-1]), prior0)
         self.set_objective(model, problem, (smat(r[-1]) + prior0) / self.reference_scale)
@@ -363,10 +360,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
             model.dG = dae.DerivativeVar(model.G, wrt=model.t)
         return model, collocate(model, self.options.nfe, self.options.ncp, self.options.scheme)
 
-    def set_parameters(self, model, scale: float, prior: np.ndarray) -> None:
-        pin(model.scale, scale)
-        for q, value in enumerate(svec(prior / scale)):
-            pin(model.prior[q], value)
+    def set_parameters(self, model, window: Window, scale: float, prior: np.ndarray) -> None:
+        """The NLP parameters of a plan: the FIM's scale and the prior (theta and the window are built in)."""
+        pin_scale_and_prior(model, scale, prior)
 
     def constrain(self, model, problem: DesignProblem, window: Window) -> None:
         """Bounds, dynamics, the field (`constrain_balanced` or `constrain_modal`), FIM states, separations."""
@@ -572,81 +568,43 @@ class PyomoModalPlanner(PyomoDaePlanner):
             readings.append(np.einsum("kr,kir->ki", psi, g_hat))
         return {"forcing": forcing, "y_hat": y, "g_hat": g_hat, "g": np.array(readings)}
 
-    def fim_guess(self, g: np.ndarray) -> np.ndarray:
-        """FIM states r (K, m(m+1)/2) of readings g (N, K, m) at the collocation times, by the trapezoid rule."""
-        m = g.shape[2]
-        rows, cols = lower_triangle_indices(m)
-        rate = sum(g[n][:, rows] * g[n][:, cols] / v.sigma**2 for n, v in enumerate(self.sensor_vehicles))
-        return np.concatenate([np.zeros((1, len(rows))),
-                               np.cumsum((rate[1:] + rate[:-1]) / 2 * np.diff(self.times)[:, None], axis=0)])
+    def reader_sigmas(self) -> list[float]:
+        return [v.sigma for v in self.sensor_vehicles]
 
-    def apply_guess(self, model, states, controls, field: dict, r_scaled: np.ndarray) -> None:
-        tau = self.tau
-        for j in model.J:
-            for k, t in enumerate(tau):
-                for q in model.S:
-                    if not model.s[j, q, t].fixed:
-                        model.s[j, q, t].set_value(float(states[j][k, q]), skip_validation=True)
-                for q in model.U:
-                    model.u[j, q, t].set_value(float(controls[j][k, q]), skip_validation=True)
-        g = field["g"]
-        for k, t in enumerate(tau):
+    def guess_field(self, states, times) -> dict:
+        return self.field_guess(states)
+
+    def apply_guess(self, model, states, controls, guess: dict, r_scaled: np.ndarray) -> None:
+        """The shared variables' start (`apply_trajectory_guess`), then the modal or balanced states."""
+        apply_trajectory_guess(model, self.tau, states, controls, guess["g"], r_scaled)
+        for k, t in enumerate(self.tau):
             if t == 0.0:
                 continue
             if self.formulation == "balanced":
                 for q in model.B:
-                    model.W[q, t].set_value(float(field["w"][k, q] / self.c_w[q]))
+                    model.W[q, t].set_value(float(guess["w"][k, q] / self.c_w[q]))
             else:
                 for r in model.M:
-                    model.Y[r, t].set_value(float(field["y_hat"][k, r] / self.c_y))
+                    model.Y[r, t].set_value(float(guess["y_hat"][k, r] / self.c_y))
                     for i in model.P:
-                        model.G[i, r, t].set_value(float(field["g_hat"][k, i, r] / self.c_g[i]))
-            for n in model.N:
-                for i in model.P:
-                    model.g[n, i, t].set_value(float(g[n, k, i]))
-            for q in model.R:
-                model.r[q, t].set_value(float(r_scaled[k, q]))
+                        model.G[i, r, t].set_value(float(guess["g_hat"][k, i, r] / self.c_g[i]))
 
-    # -- make_step -----------------------------------------------------------------
+    # -- make_step (the template of PyomoDaePlanner) ---------------------------------------
 
-    def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
-        problem = self.problem
-        if problem is None:
-            raise SolverError("the planner is not set up: call setup(problem) first")
-        theta = np.asarray(problem.theta if theta is None else theta, dtype=float)
+    def prepare_step(self, theta, window: Window) -> dict:
+        """The reduced model is built for one theta and window: a new one rebuilds the NLP."""
         if window.t0 != 0.0:
             raise InputError("window", "the pyomo_modal planner plans from t = 0 (its reduced model starts at rest)")
-        rebuilt = 0.0
-        if self.built_for != (theta.tobytes(), window):
-            log.info("theta or the window changed: rebuilding the modal NLP")
-            clock = time.perf_counter()
-            self.build(theta, window)
-            rebuilt = time.perf_counter() - clock
-        model = self.model
-        timings = {"rebuild": rebuilt} if rebuilt else {}
-        m = len(model.P)
-        prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, dtype=float)
-
+        if self.built_for == (theta.tobytes(), window):
+            return {}
+        log.info("theta or the window changed: rebuilding the modal NLP")
         clock = time.perf_counter()
-        fixed = start_state is not None
-        warm, states, controls = self.guess_states(problem, window, start_state, warm, self.times)
-        field = self.field_guess(states)
-        r = self.fim_guess(field["g"])
-        scale = max(self.fim_scale(smat(r[-1]), prior), 1e-3 * self.reference_scale)
-        self.set_parameters(model, scale, prior)
-        self.pin_starts(model, problem, window, states, fixed)
-        self.apply_guess(model, states, controls, field, r / scale)
-        problem.criterion.nlp_initialize(model.criterion, (smat(r[-1]) + prior) / scale + 1e-8 * np.eye(m))
-        timings["model_build"] = time.perf_counter() - clock
+        self.build(theta, window)
+        return {"rebuild": time.perf_counter() - clock}
 
-        result = self.solve_from(warm)
-        timings["ipopt"] = result.timings.get("ipopt", 0.0)
-
-        clock = time.perf_counter()
-        plan = self.read_plan(model, problem, window, theta, scale, prior, result)
-        timings["hifi_check"] = time.perf_counter() - clock
-        plan.timings.update(timings)
-        self._last = (plan, getattr(result, "warm", None))
+    def finish_step(self, plan: Plan, theta, window: Window, start_state, prior_fim, warm) -> Plan:
+        """The NLP's plan polished at full fidelity (when near the best polished so far), and an exact warm start
+        polished as it is too."""
         if self.polisher is None:
             return plan
         final = plan
@@ -680,9 +638,10 @@ class PyomoModalPlanner(PyomoDaePlanner):
         status = final.status if plan.optimal else f"{final.status} (modal NLP: {plan.status})"
         return replace(final, status=status, iterations=plan.iterations + final.iterations, timings=timings, info=info)
 
-    def read_plan(self, model, problem, window, theta, scale, prior, result) -> Plan:
+    def read_plan(self, model, window, times, theta, scale, prior, result) -> Plan:
         import pyomo.environ as pyo
 
+        problem = self.problem
         vehicles = problem.designed
         pos = list(vehicles[0].dynamics.position_indices)
         tau, times = self.tau, self.times

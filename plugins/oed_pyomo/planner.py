@@ -153,9 +153,10 @@ class PyomoDaePlanner(Planner):
         self.declare_parameters(model, field)
         self.constrain(model, problem, field)
         guess = default_guesses(problem, 1)[0]
-        self.set_parameters(model, field, problem.window, 1.0, np.zeros((len(model.P),) * 2))
+        self.field = field
+        self.set_parameters(model, problem.window, 1.0, np.zeros((len(model.P),) * 2))
         states, controls = resample(guess, times)
-        g, r = self.consistent(problem, field, times, states)
+        r = cumulative_fim(self.guess_field(states, times)["g"], self.reader_sigmas(), times)
         prior0 = np.zeros((len(model.P),) * 2) if problem.prior_fim is None else problem.prior_fim
         scale = self.reference_scale = self.fim_scale(smat(r[-1]), prior0)
         self.set_objective(model, problem, (smat(r[-1]) + prior0) / scale)
@@ -200,9 +201,7 @@ class PyomoDaePlanner(Planner):
             raise InputError("design.vehicle", "the pyomo_dae planner needs one vehicle type for all designed sensors")
         if any(v.region != designed[0].region for v in designed):
             raise InputError("design.region", "the pyomo_dae planner needs one admissible region for all sensors")
-        if type(problem.criterion).nlp_objective is Criterion.nlp_objective:
-            raise InputError("design.criterion", f"criterion '{problem.criterion.name}' has no smooth NLP formulation "
-                             f"(nlp_objective), so the pyomo_dae planner cannot optimize it")
+        require_nlp_form(problem.criterion, "pyomo_dae")
 
     def discretize(self, problem: DesignProblem):
         """The variables on the collocation grid of tau in [0, 1]; constraints come in `constrain`."""
@@ -223,8 +222,9 @@ class PyomoDaePlanner(Planner):
         model.prior = pyo.Var(model.R, initialize=0.0)
         self.later = later
 
-    def set_parameters(self, model, field: ChebyshevField, window: Window, scale: float, prior: np.ndarray) -> None:
-        u, w = field.power_form()
+    def set_parameters(self, model, window: Window, scale: float, prior: np.ndarray) -> None:
+        """The NLP parameters of a plan: the step's surrogate coefficients (power form), T, scale, prior."""
+        u, w = self.field.power_form()
         for k in self.later:
             for a in range(self.degree + 1):
                 for r in range(self.rank):
@@ -232,9 +232,7 @@ class PyomoDaePlanner(Planner):
                     for i in model.P:
                         pin(model.cw[k, i, a, r], w[k, i, a, r])
         pin(model.duration, window.duration)
-        pin(model.scale, scale)
-        for q, value in enumerate(svec(prior / scale)):
-            pin(model.prior[q], value)
+        pin_scale_and_prior(model, scale, prior)
 
     def constrain(self, model, problem: DesignProblem, field: ChebyshevField) -> None:
         """Bounds, dynamics (eq. 11), FIM states (eq. 35), region and distances (eqs. 13-16)."""
@@ -313,34 +311,29 @@ class PyomoDaePlanner(Planner):
     # -- make_step: one plan -----------------------------------------------------------
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
-        problem, model = self.problem, self.model
+        """One plan, the same steps for every Pyomo.dae planner: the step's data (`prepare_step`), a guess from
+        `warm` and its FIM, the NLP's parameters and start, Ipopt, the plan re-checked at high fidelity
+        (`read_plan`), and what the planner does with it (`finish_step`)."""
+        problem = self.problem
         if problem is None:
             raise SolverError("the planner is not set up: call setup(problem) first")
-        timings = dict.fromkeys(("pde", "surrogate_fit", "model_build", "ipopt", "hifi_check"), 0.0)
         theta = np.asarray(problem.theta if theta is None else theta, dtype=float)
+        timings = self.prepare_step(theta, window)
+        model = self.model
         m = len(model.P)
         prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, dtype=float)
         times = window.t0 + window.duration * self.tau
 
         clock = time.perf_counter()
-        solves = problem.stats["pde_solves"]
-        solution = problem.solve(theta)
-        timings["pde"] = time.perf_counter() - clock if problem.stats["pde_solves"] > solves else 0.0
-        clock = time.perf_counter()
-        field = ChebyshevField.fit(solution, times, self.degree, problem.model.domain)
-        if self.rank < self.degree + 1:
-            field = field.compressed(self.rank)
-        timings["surrogate_fit"] = time.perf_counter() - clock
-
-        clock = time.perf_counter()
         fixed = start_state is not None
         warm, states, controls = self.guess_states(problem, window, start_state, warm, times)
-        g, r = self.consistent(problem, field, times, states)
+        guess = self.guess_field(states, times)
+        r = cumulative_fim(guess["g"], self.reader_sigmas(), times)
         # r in units of the guess's mean eigenvalue, never far below the first plan's (a start that sees nothing)
         scale = max(self.fim_scale(smat(r[-1]), prior), 1e-3 * self.reference_scale)
-        self.set_parameters(model, field, window, scale, prior)
+        self.set_parameters(model, window, scale, prior)
         self.pin_starts(model, problem, window, states, fixed)
-        self.apply_guess(model, states, controls, g, r / scale)
+        self.apply_guess(model, states, controls, guess, r / scale)
         problem.criterion.nlp_initialize(model.criterion, (smat(r[-1]) + prior) / scale + 1e-8 * np.eye(m))
         timings["model_build"] = time.perf_counter() - clock
 
@@ -349,11 +342,43 @@ class PyomoDaePlanner(Planner):
         timings["parameter_update"] = result.timings.get("parameter_update", 0.0)
 
         clock = time.perf_counter()
-        plan = self.read_plan(model, problem, window, times, theta, scale, prior, result, solution, field)
+        plan = self.read_plan(model, window, times, theta, scale, prior, result)
         timings["hifi_check"] = time.perf_counter() - clock
         plan.timings.update(timings)
-        self._last = (plan, getattr(result, "warm", None))
+        self._last = (plan, result.warm)
+        return self.finish_step(plan, theta, window, start_state, prior_fim, warm)
+
+    def prepare_step(self, theta, window: Window) -> dict:
+        """The data of a plan at `theta` over `window` (here: the PDE solution, or a cached one, and the surrogate
+        refitted at the set-up's degree and rank); returns its timings."""
+        problem = self.problem
+        clock = time.perf_counter()
+        solves = problem.stats["pde_solves"]
+        solution = problem.solve(theta)
+        timings = {"pde": time.perf_counter() - clock if problem.stats["pde_solves"] > solves else 0.0}
+        clock = time.perf_counter()
+        field = ChebyshevField.fit(solution, window.t0 + window.duration * self.tau, self.degree,
+                                   problem.model.domain)
+        self.field = field.compressed(self.rank) if self.rank < self.degree + 1 else field
+        timings["surrogate_fit"] = time.perf_counter() - clock
+        return timings
+
+    def finish_step(self, plan: Plan, theta, window: Window, start_state, prior_fim, warm) -> Plan:
+        """The plan `make_step` returns (a planner may polish it)."""
         return plan
+
+    def reader_sigmas(self) -> list[float]:
+        """The noise sigma of each sensor the NLP reads g at (model.N), in order."""
+        return [v.sigma for v in self.problem.designed]
+
+    def guess_field(self, states, times) -> dict:
+        """What the NLP's field variables start from along `states`; "g": the readings (N, K, m)."""
+        vehicles = self.problem.designed
+        pos = list(vehicles[0].dynamics.position_indices)
+        g = np.array([self.field.evaluate(states[j][:, pos], np.arange(times.size)) for j in range(len(vehicles))])
+        if times[0] == 0.0:
+            g[:, 0] = 0.0
+        return {"g": g}
 
     @staticmethod
     def guess_states(problem, window, start_state, warm, times):
@@ -414,43 +439,16 @@ class PyomoDaePlanner(Planner):
         m = fim_guess.shape[0]
         return max(float(np.trace(fim_guess + prior)) / m, 1e-12)
 
-    def consistent(self, problem, field, times, states):
-        """Sensitivities (N, K, m) and FIM states (K, m(m+1)/2) consistent with the vehicle states."""
-        vehicles = problem.designed
-        pos = list(vehicles[0].dynamics.position_indices)
-        m = field.coefficients.shape[1]
-        rows, cols = lower_triangle_indices(m)
-        g = np.zeros((len(vehicles), times.size, m))
-        rate = np.zeros((times.size, len(rows)))
-        for j, v in enumerate(vehicles):
-            g[j] = field.evaluate(states[j][:, pos], np.arange(times.size))
-            if times[0] == 0.0:
-                g[j, 0] = 0.0
-            rate += g[j][:, rows] * g[j][:, cols] / v.sigma**2
-        r = np.concatenate([np.zeros((1, len(rows))),
-                            np.cumsum((rate[1:] + rate[:-1]) / 2 * np.diff(times)[:, None], axis=0)])
-        return g, r
-
-    def apply_guess(self, model, states, controls, g, r_scaled) -> None:
-        for j in model.J:
-            for k, t in enumerate(self.tau):
-                for q in model.S:
-                    if not model.s[j, q, t].fixed:
-                        model.s[j, q, t].set_value(float(states[j][k, q]), skip_validation=True)
-                for q in model.U:
-                    model.u[j, q, t].set_value(float(controls[j][k, q]), skip_validation=True)
-                for i in model.P:
-                    model.g[j, i, t].set_value(float(g[j, k, i]))
-        for q in model.R:
-            for k, t in enumerate(self.tau):
-                if not model.r[q, t].fixed:
-                    model.r[q, t].set_value(float(r_scaled[k, q]))
+    def apply_guess(self, model, states, controls, guess: dict, r_scaled) -> None:
+        """The NLP's start: the vehicles' states and controls, the readings g and the FIM states r."""
+        apply_trajectory_guess(model, self.tau, states, controls, guess["g"], r_scaled)
 
     # -- the plan --------------------------------------------------------------------
 
-    def read_plan(self, model, problem, window, times, theta, scale, prior, result, solution, field) -> Plan:
+    def read_plan(self, model, window, times, theta, scale, prior, result) -> Plan:
         import pyomo.environ as pyo
 
+        problem = self.problem
         vehicles = problem.designed
         vehicle = vehicles[0].dynamics
         states = [np.array([[pyo.value(model.s[j, q, t]) for q in model.S] for t in self.tau]) for j in model.J]
@@ -477,12 +475,58 @@ class PyomoDaePlanner(Planner):
                     timings={}, info=info)
 
 
+def require_nlp_form(criterion: Criterion, planner: str) -> None:
+    """The Pyomo.dae planners' objective is the criterion's smooth NLP form, which a criterion declares."""
+    if not criterion.nlp_form:
+        kind = type(criterion)
+        raise InputError("design.criterion", f"criterion '{criterion.name}' ({kind.__module__}.{kind.__qualname__}) "
+                         f"does not declare a smooth NLP form (nlp_form = True, with nlp_objective and "
+                         f"nlp_initialize), which the {planner} planner optimizes; use the reduced_space planner")
+
+
 def pin(var, value) -> None:
     """Fix an NLP parameter by lb = ub; after the NL import its column moves into CasADi's parameters `p`."""
     value = float(value)
     var.set_value(value, skip_validation=True)
     var.setlb(value)
     var.setub(value)
+
+
+def pin_scale_and_prior(model, scale: float, prior: np.ndarray) -> None:
+    """The parameters every trajectory NLP shares: the FIM's scale and the prior in its units."""
+    pin(model.scale, scale)
+    for q, value in enumerate(svec(prior / scale)):
+        pin(model.prior[q], value)
+
+
+def cumulative_fim(g: np.ndarray, sigmas, times: np.ndarray) -> np.ndarray:
+    """FIM states r (K, m(m+1)/2) of readings g (N, K, m) with noise `sigmas` at `times`: the trapezoid rule
+    of eq. 35, r(t0) = 0; what the NLP's r starts from."""
+    m = g.shape[2]
+    rows, cols = lower_triangle_indices(m)
+    rate = sum(g[n][:, rows] * g[n][:, cols] / float(sigma) ** 2 for n, sigma in enumerate(sigmas))
+    return np.concatenate([np.zeros((1, len(rows))),
+                           np.cumsum((rate[1:] + rate[:-1]) / 2 * np.diff(times)[:, None], axis=0)])
+
+
+def apply_trajectory_guess(model, tau, states, controls, g, r_scaled) -> None:
+    """Start values of the variables every trajectory NLP shares (`trajectory_model`); fixed ones are kept."""
+    for j in model.J:
+        for k, t in enumerate(tau):
+            for q in model.S:
+                if not model.s[j, q, t].fixed:
+                    model.s[j, q, t].set_value(float(states[j][k, q]), skip_validation=True)
+            for q in model.U:
+                model.u[j, q, t].set_value(float(controls[j][k, q]), skip_validation=True)
+    for k, t in enumerate(tau):
+        if t == 0.0:  # g(0) and r(0) are in no constraint (r(0) = 0 is fixed)
+            continue
+        for n in model.N:
+            for i in model.P:
+                model.g[n, i, t].set_value(float(g[n, k, i]))
+        for q in model.R:
+            if not model.r[q, t].fixed:
+                model.r[q, t].set_value(float(r_scaled[k, q]))
 
 
 def trajectory_model(problem: DesignProblem, name: str, readers: int):
