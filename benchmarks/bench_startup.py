@@ -12,6 +12,9 @@ each round are printed and the medians over rounds. Goal: warm <= 5x evaluate, c
 
 The run's Psi_D at high fidelity is checked to be the same in both runs (the cached NLP gives the same plan).
 
+Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker:
+the first builds the NLP, the second reuses it from the process's NLP cache (wall and CPU seconds of each).
+
 Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 """
 
@@ -79,11 +82,31 @@ def main(argv=None) -> int:
     print(f"median over rounds: cold {statistics.median(ratios['cold']):.1f}x, warm "
           f"{statistics.median(ratios['warm']):.1f}x of `oed evaluate` (goal: warm <= 5x, cold <= 10x); "
           f"load average after: {os.getloadavg()[0]:.1f}")
+    in_process(args.case)
     if len(psi) != 1:
         print(f"the runs disagree: Psi at high fidelity {sorted(psi)}")
         return 1
     print(f"Psi at high fidelity, every run: {psi.pop():.6f}")
     return 0
+
+
+def in_process(case_path: str) -> None:
+    os.environ.update(OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    import oed
+
+    with tempfile.TemporaryDirectory(prefix="oed_bench_cache_") as cache:
+        os.environ["OED_CACHE_DIR"] = cache
+        case = oed.load_case(ROOT / case_path)
+        seconds = []
+        for task in ("first task", "second task"):
+            problem, planner = oed.design_problem(case), oed.build_planner(case)
+            wall, cpu = time.perf_counter(), time.process_time()
+            planner.setup(problem)
+            seconds.append((time.perf_counter() - wall, time.process_time() - cpu))
+            print(f"in one process, {task}: planner set-up {seconds[-1][0]:.2f} s (cpu {seconds[-1][1]:.2f}), NLP "
+                  f"{planner.solver.cache}")
+        print(f"set-up of the second task / the first: {seconds[1][0] / seconds[0][0]:.2f} (wall), "
+              f"{seconds[1][1] / seconds[0][1]:.2f} (cpu)")
 
 
 if __name__ == "__main__":

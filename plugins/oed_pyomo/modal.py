@@ -229,6 +229,8 @@ class PyomoModalPlanner(PyomoDaePlanner):
         self.build(problem.theta, problem.window)
 
     def build(self, theta, window: Window) -> None:
+        """The NLP for theta over `window`: the reduced model, what the design does not move, the smooth maps of
+        what it moves, the Pyomo model with its scales and objective, and Ipopt's functions."""
         problem, opts = self.problem, self.options
         timings = dict.fromkeys(("modal_model", "response", "fits", "model_build", "nl_write", "casadi_build"), 0.0)
         clock = time.perf_counter()
@@ -237,13 +239,45 @@ class PyomoModalPlanner(PyomoDaePlanner):
 
         clock = time.perf_counter()
         tau = self.tau = self.collocation_points()
-        times = self.times = window.t0 + window.duration * tau
+        self.times = window.t0 + window.duration * tau
         self.sensor_vehicles = problem.of_role("sensor")
         self.actuator_vehicles = problem.of_role("actuator")
         timings["model_build"] += time.perf_counter() - clock
 
-        # what does not move with the design: the fixed forcing and given actuators; given sensors' modes
         clock = time.perf_counter()
+        directions = self.given_inputs(modal)
+        timings["response"] = time.perf_counter() - clock
+        clock = time.perf_counter()
+        model, tau_model = self.discretize(problem)
+        if not np.allclose(tau_model, tau):
+            raise SolverError("the collocation points changed between two discretizations of the same options")
+        self.model = model
+        timings["model_build"] += time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        self.fit_maps(modal, directions)
+        timings["fits"] = time.perf_counter() - clock
+
+        clock = time.perf_counter()
+        self.scale_and_objective(model, window)
+        timings["model_build"] += time.perf_counter() - clock
+
+        log.info(f"building the NLP ({self.formulation} formulation, {modal.modes} modes, {len(tau)} collocation "
+                 f"points) and its exact derivatives (once for every start) ...")
+        self.solver = self.prepare(model, parameters=[model.scale, model.prior],
+                                   options={"max_iter": opts.max_iter, "tol": opts.tol,
+                                            "hessian_approximation": opts.hessian}, tee=False)
+        for key in ("nl_write", "casadi_build"):
+            timings[key] += self.solver.timings.get(key, 0.0)
+        self.setup_timings = timings
+        self.built_for = (np.asarray(theta, dtype=float).tobytes(), window)
+        self._last = None
+
+    def given_inputs(self, modal) -> np.ndarray:
+        """What does not move with the design (the fixed forcing and given actuators, given sensors' modes) and,
+        for the balanced formulation, the balanced response of the given sensors; returns the directions (r, q)
+        in which the sources enter the NLP's states."""
+        times, opts = self.times, self.options
         known = modal.forcing_projection(times)
         for v in self.actuator_vehicles:
             if not v.designed:
@@ -268,16 +302,12 @@ class PyomoModalPlanner(PyomoDaePlanner):
             self.response = None
             directions = np.eye(modal.modes)
         self.known_forcing = known @ directions  # (K, q) or (K, r)
-        timings["response"] = time.perf_counter() - clock
-        clock = time.perf_counter()
-        model, tau_model = self.discretize(problem)
-        if not np.allclose(tau_model, tau):
-            raise SolverError("the collocation points changed between two discretizations of the same options")
-        self.model = model
-        timings["model_build"] += time.perf_counter() - clock
+        return directions
 
-        # the smooth maps: s(a) (in the kept directions) per distinct source and region, psi(x) of designed sensors
-        clock = time.perf_counter()
+    def fit_maps(self, modal, directions: np.ndarray) -> None:
+        """The smooth maps: s(a) (in the kept directions) per distinct source shape and region, psi(x) of the
+        designed sensors."""
+        opts = self.options
         self.source_fits, self.fit_report, fitted = {}, {}, {}
         for v in self.actuator_vehicles:
             if not v.designed:
@@ -293,15 +323,15 @@ class PyomoModalPlanner(PyomoDaePlanner):
             self.mode_fit, err = fit_vector_field(modal.mode_values, designed_sensors[0].region, opts.fit_tolerance,
                                                   opts.degree, opts.rank)
             self.fit_report["modes psi"] = err
-        timings["fits"] = time.perf_counter() - clock
         for name, err in self.fit_report.items():
             log.info(f"fit of {name}: Chebyshev degree {err['degree']}, rank {err['rank']}, max relative error "
                      f"{err['max_rel_error']:.2e}")
 
-        # scales from the first guess, then the constraints and the objective
-        clock = time.perf_counter()
+    def scale_and_objective(self, model, window: Window) -> None:
+        """The variables' scales from the first guess, then the constraints and the objective."""
+        problem = self.problem
         guess = default_guesses(problem, 1, window=window)[0]
-        states, _ = resample(guess, times)
+        states, _ = resample(guess, self.times)
         field = self.field_guess(states)
         if field.get("w") is not None:
             # one scale for all: balanced states are of comparable size by construction, and a state that the
@@ -311,24 +341,12 @@ class PyomoModalPlanner(PyomoDaePlanner):
             self.c_y = max(float(np.abs(field["y_hat"]).max()), 1e-12)
             self.c_g = np.maximum(np.abs(field["g_hat"]).max(axis=(0, 2)), 1e-12)
         self.constrain(model, problem, window)
-        r = cumulative_fim(field["g"], self.reader_sigmas(), times)
+        r = cumulative_fim(field["g"], self.reader_sigmas(), self.times)
         m = len(model.P)
         self.set_parameters(model, window, 1.0, np.zeros((m, m)))
         prior0 = np.zeros((m, m)) if problem.prior_fim is None else problem.prior_fim
         self.reference_scale = self.fim_scale(smat(r[-1]), prior0)
         self.set_objective(model, problem, (smat(r[-1]) + prior0) / self.reference_scale)
-        timings["model_build"] += time.perf_counter() - clock
-
-        log.info(f"building the NLP ({self.formulation} formulation, {modal.modes} modes, {len(tau)} collocation "
-                 f"points) and its exact derivatives (once for every start) ...")
-        self.solver = self.prepare(model, parameters=[model.scale, model.prior],
-                                   options={"max_iter": opts.max_iter, "tol": opts.tol,
-                                            "hessian_approximation": opts.hessian}, tee=False)
-        for key in ("nl_write", "casadi_build"):
-            timings[key] += getattr(self.solver, "timings", {}).get(key, 0.0)
-        self.setup_timings = timings
-        self.built_for = (np.asarray(theta, dtype=float).tobytes(), window)
-        self._last = None
 
     def collocation_points(self) -> np.ndarray:
         """The points of tau in [0, 1] that `discretize` will use (from a one-variable model)."""
