@@ -334,3 +334,26 @@ def test_replan_agrees_with_a_fresh_build_for_that_window(solution):
     fresh = run(fresh_problem, PyomoDaePlanner(REGISTRY, **FAST, rank=8)).plan
     assert replan.optimal and fresh.optimal
     assert replan.criteria_hifi["D"] == pytest.approx(fresh.criteria_hifi["D"], abs=1e-6)
+
+
+def test_a_criterion_without_a_declared_nlp_form_is_refused_naming_the_capability():
+    from oed.criteria import Criterion
+    from oed.problem import DesignProblem
+    from oed_pyomo.modal import PyomoModalPlanner
+    from support import CRITERIA, vehicle
+
+    class TraceOnly(Criterion):  # no smooth NLP form declared
+        name, description = "trace_only", "-trace M"
+
+        def value(self, fim):
+            return -float(np.trace(fim))
+
+        def gradient(self, fim):
+            return -np.eye(len(fim))
+
+    plain = DesignProblem.for_sensors(MODEL, FIG2_STARTS, TraceOnly(), vehicle("single_integrator"), criteria=CRITERIA)
+    for planner in (PyomoDaePlanner(REGISTRY, **FAST), PyomoModalPlanner(REGISTRY)):
+        with pytest.raises(InputError) as err:
+            planner.check(plain)
+        assert err.value.field == "design.criterion"
+        assert "trace_only" in str(err.value) and "nlp_form" in str(err.value) and "TraceOnly" in str(err.value)
