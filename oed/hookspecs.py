@@ -76,10 +76,16 @@ def oed_planners():
 
 @hookspec
 def oed_solvers():
-    """Return {name: factory}; ``factory(model, parameters=(), options=dict, tee=bool)`` prepares a Pyomo model.
+    """Return {name: factory}; ``factory(model, parameters=(), options=dict, tee=bool, cache_key=None)`` prepares
+    a Pyomo model.
 
     ``parameters`` are Pyomo variables with lb = ub that change between solves
-    (the NLP is built once; their values are read at each solve). The prepared
+    (the NLP is built once; their values are read at each solve). ``cache_key``
+    (a JSON-able description of what the NLP's structure depends on, or None)
+    lets the solver reuse an NLP of that structure it built before; the prepared
+    object says how it came in ``cache`` ("built", "memory", "disk", "off", or
+    "none" for a solver that keeps nothing) and the seconds it took in
+    ``timings``. The prepared
     object's ``solve(parameter_values=None, warm=None)`` starts from the model's
     current variable values (and ``warm``, the multipliers a previous solve
     returned as ``result.warm``), loads the solution into the model, and returns
