@@ -133,8 +133,6 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
         case.design["criterion"] = criterion
         case.title = f"{case.title} [run with criterion {criterion}]"
     design = design_problem(case, registry)
-    # the first progress line: loading the planner imports its optimizer (Pyomo, CasADi: 1-2 s)
-    log.info(f"{case.name}: {len(design.designed)} vehicle(s) to design; loading the planner ...")
     chosen = build_planner(case, registry)
     out = Path(output or Path("results") / (case.name + (f"_{criterion}" if criterion else "")))
     try:

@@ -49,7 +49,9 @@ def _version() -> str:
 
 def key(description: Any) -> str:
     """The SHA-256 (hex) of the package version and `description` (anything JSON can write, in a stable order)."""
-    text = json.dumps([_version(), description], sort_keys=True, separators=(",", ":"), default=repr)
+    from oed.storage import dumps
+
+    text = dumps([_version(), description], sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -116,7 +118,7 @@ def store(kind: str, entry_key: str, payload: bytes, **meta) -> Path | None:
               "sha256": hashlib.sha256(payload).hexdigest()}
     path = path_of(kind, entry_key)
     try:
-        return storage.write_bytes(path, json.dumps(header, sort_keys=True).encode() + b"\n" + payload)
+        return storage.write_bytes(path, storage.dumps(header, sort_keys=True).encode() + b"\n" + payload)
     except (OutputError, OSError) as exc:
         log.info(f"cache: not written ({exc})")
         return None

@@ -200,6 +200,9 @@ def count_writes_of_a_run(tmp_path, monkeypatch, case) -> int:
 @pytest.mark.parametrize("once", [False, True], ids=["disk-full-from-then-on", "one-write-fails"])
 def test_a_run_that_cannot_write_names_the_path_and_leaves_whole_files(tmp_path, monkeypatch, capsys, once):
     case = tiny_case(tmp_path, starts=2)
+    # the run folder's writes only: the NLP cache's entry (written once per structure, a failure only logged)
+    # would make the count depend on which tests ran before
+    case.write_text(case.read_text().replace("[design.planner]\n", "[design.planner]\ncache = false\n"))
     writes = count_writes_of_a_run(tmp_path, monkeypatch, case)
     # manifest, 2 x (start json + npz), design json + npz, design.png, final manifest
     assert writes == 9
