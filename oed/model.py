@@ -108,6 +108,12 @@ class Actuator:
     def moved(self, path: Path) -> "Actuator":
         return dataclasses.replace(self, path=path)
 
+    def source_shape(self) -> tuple:
+        """What the input is apart from its path and name (its type and settings): actuators of one shape
+        drive the same source along the same path, so a planner fits a source's map once per shape."""
+        return (type(self), *((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                              if f.name not in ("path", "name")))
+
 
 class Solution(ABC):
     """State and sensitivities of one solve, evaluable anywhere in the domain and the window."""
@@ -236,6 +242,11 @@ class PDEModel(ABC):
         `given_actuators` on their paths. Raises NotImplementedError saying why for a model (or a fleet) it
         does not cover; `offers_source_response` says whether the model has one at all."""
         raise NotImplementedError(f"model '{self.name}' offers no source response (cheap actuator model)")
+
+    @property
+    def spatial_unknowns(self) -> int | None:
+        """The number of unknowns of the spatial discretization (reduced models keep fewer modes), or None."""
+        return None
 
     def memory_estimate(self) -> MemoryEstimate | None:
         """The peak memory of one `solve` at the model's options (grid sizes), computed without allocating.
