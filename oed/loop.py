@@ -1,0 +1,378 @@
+"""The online experiment's loop (section 5.2, Fig. 1): plan -> measure -> estimate -> re-plan.
+
+`Loop` is the core's strategy: at each segment boundary t_k it measures along
+the active plan, re-estimates theta from all data so far, and re-plans the rest
+[t_k, tf] for the theta it plans for, from where the vehicles are, with the
+information gathered so far (at that theta) as prior. A strategy is a subclass
+that says for which theta it plans and when it estimates and re-plans
+(`plan_theta`, `estimates_at`, `replans`); the plugin `oed_online` holds the
+paper's (interlaced) and its two baselines (open loop, oracle).
+
+What is new against the paper, besides the exact Jacobian and the NLP built
+once: the estimator's last PDE solve at theta_hat is the planner's (put into
+the design problem's cache: one solve per estimate, not two), and latency: with
+``latency = 1`` a plan computed from the data up to t_k takes effect at t_k+1,
+planned from where the vehicles will be then, with the information of
+[t_k, t_k+1] they will gather on the way (along the plan they follow) in the
+prior. A failed estimate keeps the previous one, a failed re-plan the previous
+plan; both are recorded in the segment's notes and logged, never silent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import statistics
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from oed.errors import SolverError
+from oed.estimator import Estimate
+from oed.fim import fisher_information
+from oed.fleet import Sensor
+from oed.geometry import Window
+from oed.measurements import Measurements, sample_information
+from oed.planner import Plan
+from oed.strategy import Segment, Strategy
+
+if TYPE_CHECKING:
+    from oed.online import Experiment
+
+log = logging.getLogger("oed")
+
+__all__ = ["Loop", "TIME_TOLERANCE"]
+
+TIME_TOLERANCE = 1e-9  # boundaries closer than this are the same time
+PATH_SAMPLES = 11  # points per segment of the executed paths in the results
+
+
+class Loop(Strategy):
+    """The loop shared by every strategy; a strategy says for which theta it plans and when it estimates and
+    re-plans (`plan_theta`, `estimates_at`, `replans`)."""
+
+    replans = True
+
+    def plan_theta(self) -> np.ndarray:
+        """The theta the next plan is made for."""
+        return self.estimator.theta
+
+    def estimates_at(self, t: float) -> bool:
+        return True
+
+    # -- one segment: the loop ------------------------------------------------------------------
+
+    def make_step(self) -> Segment:
+        k = len(self._segments)
+        t0, t = self.boundaries[k], self.boundaries[k + 1]
+        clock = time.perf_counter()
+        new = self.simulator.make_step(t0, t, self.sampling_sensors(self.active_plan(t0)))  # measure
+        self.data = self.data + new
+        segment = Segment(k, t0, t, len(new), len(self.data), [], None, seconds={
+            "measure": round(time.perf_counter() - clock, 4)})
+        cpu = time.process_time()
+        if self.estimates_at(t):
+            self.estimate(segment)  # estimate
+        if self.replans and t < self.horizon - TIME_TOLERANCE:
+            self.replan(segment)  # re-plan
+        seconds = segment.seconds
+        seconds["total"] = round(seconds.get("estimate", 0.0) + seconds.get("replan", 0.0), 4)
+        seconds["cpu"] = round(time.process_time() - cpu, 4)  # well below total: the core was shared
+        estimate = self.estimator.estimate
+        segment.theta_hat = self.estimator.theta.tolist()
+        segment.covariance = None if estimate is None or estimate.covariance is None else estimate.covariance.tolist()
+        self._segments.append(segment)
+        for note in segment.notes:
+            log.warning(note)
+        return segment
+
+    def estimate(self, segment: Segment) -> Estimate:
+        """Step 3 of section 5.2: theta from all data so far; its solve at theta_hat goes to the planner."""
+        clock = time.perf_counter()
+        estimate = self.estimator.make_step(self.data.after(self.given))
+        wall = time.perf_counter() - clock
+        self.given = len(self.data)
+        if estimate.solution is not None:
+            self.problem.remember(estimate.solution)  # one solve at theta_hat serves estimator and planner
+        segment.seconds.update(estimate=round(wall, 4), pde=round(estimate.pde_seconds, 4),
+                               least_squares=round(wall - estimate.pde_seconds, 4))
+        segment.pde_solves["estimator"] = estimate.solves
+        segment.estimate = {"success": estimate.success, "status": estimate.status, "message": estimate.message,
+                            "iterations": estimate.iterations, "solves": estimate.solves,
+                            "rejected": estimate.rejected, "residual_norm": estimate.residual_norm,
+                            "reduced_chi2": estimate.reduced_chi2, "samples": estimate.n_data,
+                            "attempted": None if estimate.attempted is None else estimate.attempted.tolist()}
+        if not estimate.success:
+            segment.notes.append(f"t = {segment.t:g}: the estimate failed ({estimate.status}: {estimate.message}); "
+                                 f"keeping theta_hat = {_fmt(estimate.theta_hat)}")
+        return estimate
+
+    def replan(self, segment: Segment) -> Plan | None:
+        """Step 1 of section 5.2 again: the rest of the horizon for theta, from where the vehicles will be."""
+        t = segment.t
+        k = segment.index + 1  # t is boundaries[k]
+        begins = self.boundaries[min(k + self.settings.latency, len(self.boundaries) - 1)]
+        if begins >= self.horizon - TIME_TOLERANCE:
+            return None
+        theta = self.plan_theta()
+        active = self.active_plan(t)
+        clock = time.perf_counter()
+        solves = self.problem.stats["pde_solves"]
+        solution = self.problem.solve(theta)  # the estimator's, from the cache
+        prior = sample_information(solution, self.data)  # the samples so far, at theta
+        if begins > t:  # latency: what the vehicles will gather until the new plan acts, along the active plan
+            prior = prior + fisher_information(solution, self.planning_sensors(active), Window(t, begins))
+        prior_seconds = time.perf_counter() - clock
+        warm = self.last_made if self.last_made is not None else active
+        plan, failure = None, ""
+        try:
+            plan = self.planner.make_step(theta, Window(begins, self.horizon), active.state_at(begins), prior, warm)
+        except SolverError as exc:
+            failure = str(exc)
+        wall = time.perf_counter() - clock
+        adopted = plan is not None and plan.optimal
+        if adopted:
+            self.adopt(plan, begins, t)
+        self.warm_is_last = adopted
+        timings = plan.timings if plan is not None else {}
+        segment.seconds.update(
+            replan=round(wall, 4), prior=round(prior_seconds, 4),
+            pde=round(segment.seconds.get("pde", 0.0) + timings.get("pde", 0.0), 4),
+            refit=round(timings.get("surrogate_fit", 0.0), 4), ipopt=round(timings.get("ipopt", 0.0), 4),
+            nlp_update=round(timings.get("model_build", 0.0) + timings.get("parameter_update", 0.0), 4),
+            hifi_check=round(timings.get("hifi_check", 0.0), 4))
+        segment.pde_solves["planner"] = self.problem.stats["pde_solves"] - solves
+        segment.plan = {"made_at": t, "window": [begins, self.horizon], "theta": theta.tolist(),
+                        "status": plan.status if plan is not None else "error", "optimal": adopted,
+                        "iterations": plan.iterations if plan is not None else 0, "adopted": adopted,
+                        "criterion": self.problem.criterion.name,
+                        "criterion_hifi": plan.criteria_hifi.get(plan.criterion) if plan is not None else None,
+                        "criterion_model": plan.criteria_model.get(plan.criterion) if plan is not None else None}
+        if not adopted:
+            why = failure or f"{plan.status} after {plan.iterations} iterations"
+            segment.notes.append(f"t = {t:g}: the re-plan failed ({why}); the vehicles keep the plan made at "
+                                 f"t = {self.made_at(active):g}")
+        return plan
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def bind(self, experiment: Experiment) -> None:
+        self.experiment = experiment
+        self.settings = experiment.settings
+        self.problem, self.planner = experiment.problem, experiment.planner
+        self.simulator, self.estimator = experiment.simulator, experiment.estimator
+        self.boundaries = experiment.settings.boundaries
+        self.horizon = experiment.horizon
+        self.data = Measurements.empty(self.problem.model.domain.dim)
+        self.given = 0  # samples given to the estimator so far
+        self._segments: list[Segment] = []
+        self.plans: list[Plan] = []
+        self.schedule: list[tuple[float, int, float]] = []  # (acts from, plan index, made at)
+        self.last_made: Plan | None = None
+        self.warm_is_last = False  # whether the planner's last plan is `last_made` (its multipliers apply)
+        self.setup_seconds: dict = {}
+
+    def setup(self, experiment: Experiment) -> None:
+        """The truth, the planner's NLP, and the first plan over [0, tf] (before the experiment starts)."""
+        self.bind(experiment)
+        clock = time.perf_counter()
+        self.simulator.setup()
+        truth = time.perf_counter() - clock
+        clock = time.perf_counter()
+        self.planner.setup(self.problem)
+        built = time.perf_counter() - clock
+        self.estimator.setup()
+        clock = time.perf_counter()
+        plan = self.planner.make_step(self.plan_theta(), Window(0.0, self.horizon))
+        if not plan.optimal:
+            raise SolverError(f"the first plan failed ({plan.status} after {plan.iterations} iterations): an online "
+                              f"experiment needs one to start")
+        self.adopt(plan, 0.0, 0.0)
+        self.warm_is_last = True
+        self.setup_seconds = {"truth": round(truth, 3), "planner_setup": round(built, 3),
+                              "first_plan": round(time.perf_counter() - clock, 3)}
+
+    @property
+    def done(self) -> bool:
+        return len(self._segments) >= len(self.boundaries) - 1
+
+    @property
+    def segments(self) -> list[Segment]:
+        return list(self._segments)
+
+    # -- the plans -------------------------------------------------------------------------------
+
+    def adopt(self, plan: Plan, begins: float, made_at: float) -> None:
+        self.plans.append(plan)
+        self.schedule.append((begins, len(self.plans) - 1, made_at))
+        self.last_made = plan
+
+    def active_plan(self, t: float) -> Plan:
+        """The plan the vehicles follow from t on: the latest one acting by t."""
+        acting = [i for begins, i, _ in self.schedule if begins <= t + TIME_TOLERANCE]
+        return self.plans[acting[-1]]
+
+    def made_at(self, plan: Plan) -> float:
+        return next(made for _, i, made in self.schedule if self.plans[i] is plan)
+
+    def sampling_sensors(self, plan: Plan) -> list[Sensor]:
+        """The fleet along `plan` with the sensors' own sigmas: what the true system is measured with."""
+        sensors, _ = self.problem.fleet_along(plan.trajectories)
+        return [Sensor(s.path, sigma, s.name) for s, sigma in zip(sensors, self.experiment.sigmas)]
+
+    def planning_sensors(self, plan: Plan) -> list[Sensor]:
+        """The fleet along `plan` with the planning sigmas (sigma sqrt(dt)): eq. 8 counts samples."""
+        return self.problem.fleet_along(plan.trajectories)[0]
+
+    # -- checkpoint and restore ------------------------------------------------------------------
+
+    def checkpoint(self) -> tuple[dict, dict[str, np.ndarray]]:
+        estimate = self.estimator.estimate
+        arrays = dict(self.data.arrays("data_"))
+        for i, plan in enumerate(self.plans):
+            arrays.update(_plan_arrays(plan, f"plan{i}_"))
+        warm = self.planner.warm_state() if self.warm_is_last else None
+        for key, value in (warm or {}).items():
+            arrays[f"warm_{key}"] = value
+        state = {"segments": [s.to_dict() for s in self._segments], "given": self.given,
+                 "estimate": None if estimate is None else estimate.to_dict(),
+                 "plans": [_plan_meta(p) for p in self.plans], "schedule": [list(s) for s in self.schedule],
+                 "last_made": None if self.last_made is None else self.plans.index(self.last_made),
+                 "warm": sorted(warm) if warm else None, "setup_seconds": self.setup_seconds}
+        return state, arrays
+
+    def restore(self, experiment: Experiment, state: dict, arrays: dict[str, np.ndarray]) -> None:
+        """Continue from a checkpoint: the same truth and noise, the planner rebuilt and warm as it was, the
+        estimator with its data and last estimate, so the rest of the run is the uninterrupted run's."""
+        self.bind(experiment)
+        self._segments = [Segment.from_dict(s) for s in state["segments"]]
+        self.data = Measurements.from_arrays(arrays, "data_")
+        self.given = int(state["given"])
+        self.setup_seconds = dict(state.get("setup_seconds", {}))
+        self.simulator.setup()
+        self.simulator.resume_at(self.boundaries[len(self._segments)])
+        self.planner.setup(self.problem)
+        self.plans = [_plan_from(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
+        self.schedule = [(float(a), int(i), float(m)) for a, i, m in state["schedule"]]
+        self.last_made = None if state["last_made"] is None else self.plans[state["last_made"]]
+        if state.get("warm") and self.last_made is not None:
+            self.planner.restore_warm_state(self.last_made, {k: arrays[f"warm_{k}"] for k in state["warm"]})
+            self.warm_is_last = True
+        self.estimator.setup()
+        estimate = None if state["estimate"] is None else Estimate.from_dict(state["estimate"])
+        self.estimator.restore(self.data.first(self.given), estimate)
+        if self.estimator.estimate is not None:
+            self.problem.remember(self.estimator.estimate.solution)
+
+    # -- the result --------------------------------------------------------------------------------
+
+    def result(self) -> tuple[dict, dict[str, np.ndarray]]:
+        theta_true = np.asarray(self.settings.theta_true, dtype=float)
+        estimate = self.estimator.estimate
+        theta_hat = self.estimator.theta
+        covariance = None if estimate is None or estimate.covariance is None else np.asarray(estimate.covariance)
+        errors = None if covariance is None else np.sqrt(np.diag(covariance))
+        truth_solution = self.problem.solve(theta_true)
+        fim_true = sample_information(truth_solution, self.data)
+        last = next((s.estimate for s in reversed(self._segments) if s.estimate is not None), None)
+        sign, logdet = np.linalg.slogdet(fim_true)
+        timed = [s.seconds for s in self._segments if "estimate" in s.seconds or "replan" in s.seconds]
+        stages = sorted({k for s in timed for k in s if k not in ("measure", "total")})
+        summary = {
+            "strategy": self.name,
+            "theta_true": theta_true.tolist(), "theta0": self.problem.theta.tolist(), "theta_hat": theta_hat.tolist(),
+            "covariance": None if covariance is None else covariance.tolist(),
+            "standard_errors": None if errors is None else errors.tolist(),
+            "error": (theta_hat - theta_true).tolist(),
+            "final_estimate": last, "converged": bool(last and last["success"]),
+            "samples": len(self.data), "sigma": list(self.experiment.sigmas),
+            "sample_every": self.settings.sample_every, "replan_times": list(self.settings.replan_times),
+            "latency": self.settings.latency, "seed": self.settings.seed,
+            "criterion": self.problem.criterion.name,
+            "fim_true": fim_true.tolist(),
+            "criteria_hifi": self.problem.criteria_values(fim_true),
+            "log10_det_fim_true": logdet / math.log(10) if sign > 0 else None,
+            "plans": [{"made_at": made, "acts_from": begins, "window": [self.plans[i].window.t0,
+                                                                        self.plans[i].window.tf],
+                       "theta": self.plans[i].theta.tolist(), "status": self.plans[i].status,
+                       "iterations": self.plans[i].iterations,
+                       "criterion_hifi": self.plans[i].criteria_hifi.get(self.plans[i].criterion)}
+                      for begins, i, made in self.schedule],
+            "segments": [s.to_dict() for s in self._segments],
+            "timing": {"setup": self.setup_seconds,
+                       "median_segment_seconds": statistics.median(s["total"] for s in timed) if timed else None,
+                       "median_seconds": {k: statistics.median(s.get(k, 0.0) for s in timed) for k in stages}},
+            "discretization": {"design": truth_solution.discretization.describe(),
+                               "truth": _describe(getattr(self.simulator, "solution", None))},
+        }
+        model_solution = estimate.solution if estimate is not None else self.problem.solve(self.problem.theta)
+        times, positions, which = self.executed_paths()
+        estimates = [(0.0, self.problem.theta, None)] + [(s.t, np.array(s.theta_hat), s.covariance)
+                                                        for s in self._segments if s.estimate is not None]
+        m = theta_true.size
+        arrays = {**self.data.arrays("data_"),
+                  "model_values": model_solution.evaluate(self.data.positions, self.data.times).y
+                  if len(self.data) else np.zeros(0),
+                  "path_times": times, "path_positions": positions, "path_segment": which,
+                  "names": np.array(self.problem.names),
+                  "estimate_times": np.array([e[0] for e in estimates]),
+                  "estimate_theta": np.array([e[1] for e in estimates]).reshape(-1, m),
+                  "estimate_covariance": np.array([np.full((m, m), np.nan) if e[2] is None else np.array(e[2])
+                                                   for e in estimates]).reshape(-1, m, m),
+                  "theta_true": theta_true, "fim_true": fim_true,
+                  "first_plan_times": self.plans[0].times, "first_plan_positions": self.plans[0].positions}
+        return summary, arrays
+
+    def executed_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The designed vehicles' positions along the plans they followed: times (K,), (N, K, d), segment (K,)."""
+        times, positions, which = [], [], []
+        n, d = len(self.problem.names), self.problem.model.domain.dim
+        if not self._segments:
+            return np.zeros(0), np.zeros((n, 0, d)), np.zeros(0, dtype=int)
+        for k, (t0, t1) in enumerate(zip(self.boundaries[:len(self._segments)], self.boundaries[1:])):
+            plan = self.active_plan(t0)
+            t = np.linspace(t0, t1, PATH_SAMPLES)
+            times.append(t)
+            positions.append(np.stack([plan.path(name).position(t) for name in plan.names]))
+            which.append(np.full(t.size, k))
+        return np.concatenate(times), np.concatenate(positions, axis=1), np.concatenate(which)
+
+
+# -- plans in a checkpoint ---------------------------------------------------------------------------
+
+def _plan_arrays(plan: Plan, prefix: str) -> dict[str, np.ndarray]:
+    arrays = {f"{prefix}{name}": getattr(plan, name) for name in ("times", "positions", "theta", "fim_model",
+                                                                   "fim_hifi")}
+    for j in range(len(plan.names)):
+        arrays[f"{prefix}states_{j}"] = plan.states[j]
+        arrays[f"{prefix}controls_{j}"] = plan.controls[j]
+    return arrays
+
+
+def _plan_meta(plan: Plan) -> dict:
+    return {"window": [plan.window.t0, plan.window.tf], "names": list(plan.names), "roles": list(plan.roles),
+            "criterion": plan.criterion, "status": plan.status, "optimal": plan.optimal,
+            "iterations": plan.iterations, "criteria_model": plan.criteria_model,
+            "criteria_hifi": plan.criteria_hifi, "timings": plan.timings, "info": plan.info}
+
+
+def _plan_from(meta: dict, arrays, prefix: str) -> Plan:
+    n = len(meta["names"])
+    return Plan(window=Window(*meta["window"]), times=arrays[f"{prefix}times"], names=tuple(meta["names"]),
+                roles=tuple(meta["roles"]), states=tuple(np.asarray(arrays[f"{prefix}states_{j}"]) for j in range(n)),
+                controls=tuple(np.asarray(arrays[f"{prefix}controls_{j}"]) for j in range(n)),
+                positions=arrays[f"{prefix}positions"], theta=arrays[f"{prefix}theta"], criterion=meta["criterion"],
+                status=meta["status"], optimal=meta["optimal"], iterations=meta["iterations"],
+                fim_model=arrays[f"{prefix}fim_model"], fim_hifi=arrays[f"{prefix}fim_hifi"],
+                criteria_model=meta["criteria_model"], criteria_hifi=meta["criteria_hifi"],
+                timings=dict(meta["timings"]), info=dict(meta["info"]))
+
+
+def _describe(solution) -> str | None:
+    discretization = getattr(solution, "discretization", None)
+    return discretization.describe() if discretization is not None else None
+
+
+def _fmt(theta) -> str:
+    return "(" + ", ".join(f"{v:.6g}" for v in np.asarray(theta)) + ")"
