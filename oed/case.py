@@ -6,6 +6,7 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FilePath
@@ -47,6 +48,8 @@ class Case:
     published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)
+    text: str = ""  # the TOML the case was read from (`load_case`): an online run's checkpoint keeps it to resume
+    path: str = ""  # the file it was read from
 
     def solve(self):
         """The PDE solution of the case as given (sensors and actuators on their paths)."""
@@ -61,7 +64,8 @@ def load_case(path: str | FilePath, registry=None) -> Case:
         raise InputError(str(path), f"cannot read the case file ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise InputError(str(path), "cannot read the case file: it is not UTF-8 text (TOML must be)") from None
-    return case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+    case = case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+    return dataclasses.replace(case, text=text, path=str(path))
 
 
 def parse_toml(text: str, where: str) -> dict:
@@ -290,11 +294,17 @@ def _role_settings(table: dict, where: str, registry, domain: Box, default_free:
     return RoleSettings(vehicle, region, starts == "fixed", min_distance)
 
 
-def design_problem(case: Case, registry):
-    """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry."""
+def design_problem(case: Case, registry, sigma_scale: float = 1.0):
+    """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry.
+
+    Each sensor's sigma is multiplied by `sigma_scale` (an online experiment plans with sigma sqrt(dt):
+    `oed.online.OnlineSettings.planning_scale`)."""
     from oed.problem import DesignProblem
 
     spec = design_spec(case, registry)
+    if sigma_scale != 1.0:
+        spec["vehicles"] = [dataclasses.replace(v, sigma=v.sigma * sigma_scale) if v.role == "sensor" else v
+                            for v in spec["vehicles"]]
     if not any(v.designed for v in spec["vehicles"]):
         raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
     return DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)

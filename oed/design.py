@@ -21,7 +21,6 @@ import numpy as np
 
 from oed import storage
 from oed.errors import InputError, Interrupted, SolverError
-from oed.geometry import Window
 from oed.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.problem import DesignProblem
 
@@ -102,11 +101,9 @@ class DesignResult:
         """design.json and design.npz in `folder`, written atomically together (`oed.storage.write_group`)."""
         folder = FilePath(folder)
         plan = self.plan
-        arrays = dict(times=plan.times, positions=plan.positions, fim_hifi=plan.fim_hifi, fim_nlp=plan.fim_model,
-                      theta=plan.theta, names=np.array(plan.names), roles=np.array(plan.roles))
-        for j in range(len(plan.names)):
-            arrays[f"states_{j}"] = plan.states[j]
-            arrays[f"controls_{j}"] = plan.controls[j]
+        _, arrays = plan.to_record()
+        arrays["fim_nlp"] = arrays.pop("fim_model")  # design.npz's name of it
+        arrays.update(names=np.array(plan.names), roles=np.array(plan.roles))
         if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
             arrays["states"] = np.array(plan.states)
             arrays["controls"] = np.array(plan.controls)
@@ -127,16 +124,11 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
         arrays = np.load(folder / f"{stem}.npz")
     except (OSError, ValueError) as exc:
         raise InputError(str(folder), f"no readable result there ({exc})") from None
-    names = tuple(str(n) for n in arrays["names"])
-    plan = Plan(
-        window=Window(*data["window"]), times=arrays["times"], names=names,
-        roles=tuple(str(r) for r in arrays["roles"]),
-        states=tuple(arrays[f"states_{j}"] for j in range(len(names))),
-        controls=tuple(arrays[f"controls_{j}"] for j in range(len(names))),
-        positions=arrays["positions"], theta=arrays["theta"], criterion=data["criterion"], status=data["status"],
-        optimal=data["optimal"], iterations=data["iterations"], fim_model=arrays["fim_nlp"],
-        fim_hifi=arrays["fim_hifi"], criteria_model=data["criteria_nlp"], criteria_hifi=data["criteria_hifi"],
-    )
+    meta = {"window": data["window"], "names": [str(n) for n in arrays["names"]],
+            "roles": [str(r) for r in arrays["roles"]], "criterion": data["criterion"], "status": data["status"],
+            "optimal": data["optimal"], "iterations": data["iterations"], "criteria_model": data["criteria_nlp"],
+            "criteria_hifi": data["criteria_hifi"]}
+    plan = Plan.from_record(meta, {**arrays, "fim_model": arrays["fim_nlp"]})
     return DesignResult(plan, data.get("starts", []), data.get("timings", {}), data.get("info", {}),
                         data.get("interrupted", False), data.get("given", {}))
 

@@ -30,6 +30,11 @@ class Estimate:
     evaluations, solves the PDE solves among them (pde_seconds their time),
     rejected the trial points outside the admissible set or where the solver
     failed (no solve).
+
+    information is the Fisher information of the n_data samples at theta_hat,
+    J^T J of the standardized residuals (= `oed.measurements.sample_information`),
+    when the estimator has it at hand (None otherwise, and on failure): the loop
+    takes it as the next plan's prior instead of computing it again.
     """
 
     theta_hat: np.ndarray
@@ -47,6 +52,7 @@ class Estimate:
     solution: Solution | None
     attempted: np.ndarray | None = None
     pde_seconds: float = 0.0
+    information: np.ndarray | None = None
 
     @property
     def standard_errors(self) -> np.ndarray | None:
@@ -77,7 +83,8 @@ class Estimate:
                 "residual_norm": self.residual_norm, "n_data": self.n_data, "iterations": self.iterations,
                 "evaluations": self.evaluations, "solves": self.solves, "rejected": self.rejected,
                 "seconds": self.seconds, "pde_seconds": self.pde_seconds,
-                "attempted": None if self.attempted is None else np.asarray(self.attempted).tolist()}
+                "attempted": None if self.attempted is None else np.asarray(self.attempted).tolist(),
+                "information": None if self.information is None else np.asarray(self.information).tolist()}
 
     @classmethod
     def from_dict(cls, data: dict, solution: Solution | None = None) -> "Estimate":
@@ -88,7 +95,8 @@ class Estimate:
                    int(data["iterations"]), int(data["evaluations"]), int(data["solves"]), int(data["rejected"]),
                    float(data["seconds"]), solution,
                    None if data.get("attempted") is None else np.array(data["attempted"], dtype=float),
-                   float(data.get("pde_seconds", 0.0)))
+                   float(data.get("pde_seconds", 0.0)),
+                   None if data.get("information") is None else np.array(data["information"], dtype=float))
 
 
 class Estimator(ABC):

@@ -35,7 +35,7 @@ from oed.fleet import Sensor
 from oed.geometry import Window
 from oed.measurements import Measurements, sample_information
 from oed.planner import Plan
-from oed.strategy import Segment, Strategy
+from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
     from oed.online import Experiment
@@ -98,11 +98,7 @@ class Loop(Strategy):
         segment.seconds.update(estimate=round(wall, 4), pde=round(estimate.pde_seconds, 4),
                                least_squares=round(wall - estimate.pde_seconds, 4))
         segment.pde_solves["estimator"] = estimate.solves
-        segment.estimate = {"success": estimate.success, "status": estimate.status, "message": estimate.message,
-                            "iterations": estimate.iterations, "solves": estimate.solves,
-                            "rejected": estimate.rejected, "residual_norm": estimate.residual_norm,
-                            "reduced_chi2": estimate.reduced_chi2, "samples": estimate.n_data,
-                            "attempted": None if estimate.attempted is None else estimate.attempted.tolist()}
+        segment.estimate = EstimateRecord.of(estimate)
         if not estimate.success:
             segment.notes.append(f"t = {segment.t:g}: the estimate failed ({estimate.status}: {estimate.message}); "
                                  f"keeping theta_hat = {_fmt(estimate.theta_hat)}")
@@ -120,7 +116,7 @@ class Loop(Strategy):
         clock = time.perf_counter()
         solves = self.problem.stats["pde_solves"]
         solution = self.problem.solve(theta)  # the estimator's, from the cache
-        prior = sample_information(solution, self.data)  # the samples so far, at theta
+        prior = self.information_so_far(theta, solution)
         if begins > t:  # latency: what the vehicles will gather until the new plan acts, along the active plan
             prior = prior + fisher_information(solution, self.planning_sensors(active), Window(t, begins))
         prior_seconds = time.perf_counter() - clock
@@ -143,17 +139,27 @@ class Loop(Strategy):
             nlp_update=round(timings.get("model_build", 0.0) + timings.get("parameter_update", 0.0), 4),
             hifi_check=round(timings.get("hifi_check", 0.0), 4))
         segment.pde_solves["planner"] = self.problem.stats["pde_solves"] - solves
-        segment.plan = {"made_at": t, "window": [begins, self.horizon], "theta": theta.tolist(),
-                        "status": plan.status if plan is not None else "error", "optimal": adopted,
-                        "iterations": plan.iterations if plan is not None else 0, "adopted": adopted,
-                        "criterion": self.problem.criterion.name,
-                        "criterion_hifi": plan.criteria_hifi.get(plan.criterion) if plan is not None else None,
-                        "criterion_model": plan.criteria_model.get(plan.criterion) if plan is not None else None}
+        segment.plan = PlanRecord(
+            made_at=t, window=(begins, self.horizon), theta=tuple(theta.tolist()),
+            status=plan.status if plan is not None else "error", optimal=adopted,
+            iterations=plan.iterations if plan is not None else 0, adopted=adopted,
+            criterion=self.problem.criterion.name,
+            criterion_hifi=plan.criteria_hifi.get(plan.criterion) if plan is not None else None,
+            criterion_model=plan.criteria_model.get(plan.criterion) if plan is not None else None)
         if not adopted:
             why = failure or f"{plan.status} after {plan.iterations} iterations"
             segment.notes.append(f"t = {t:g}: the re-plan failed ({why}); the vehicles keep the plan made at "
                                  f"t = {self.made_at(active):g}")
         return plan
+
+    def information_so_far(self, theta: np.ndarray, solution) -> np.ndarray:
+        """The FIM of all samples so far at theta (the next plan's prior): the estimator's own J^T J when its
+        last estimate is at theta and saw every sample, else `sample_information` of them at `solution`."""
+        estimate = self.estimator.estimate
+        if (estimate is not None and estimate.information is not None and estimate.n_data == len(self.data)
+                and np.array_equal(estimate.theta_hat, theta)):
+            return estimate.information
+        return sample_information(solution, self.data)
 
     # -- lifecycle -----------------------------------------------------------------------------
 
@@ -222,7 +228,8 @@ class Loop(Strategy):
         return [Sensor(s.path, sigma, s.name) for s, sigma in zip(sensors, self.experiment.sigmas)]
 
     def planning_sensors(self, plan: Plan) -> list[Sensor]:
-        """The fleet along `plan` with the planning sigmas (sigma sqrt(dt)): eq. 8 counts samples."""
+        """The fleet along `plan` with the planning sigmas (sigma times `OnlineSettings.planning_scale`,
+        sqrt(dt)): eq. 8 counts samples."""
         return self.problem.fleet_along(plan.trajectories)[0]
 
     # -- checkpoint and restore ------------------------------------------------------------------
@@ -230,14 +237,17 @@ class Loop(Strategy):
     def checkpoint(self) -> tuple[dict, dict[str, np.ndarray]]:
         estimate = self.estimator.estimate
         arrays = dict(self.data.arrays("data_"))
+        plans = []
         for i, plan in enumerate(self.plans):
-            arrays.update(_plan_arrays(plan, f"plan{i}_"))
+            meta, plan_arrays = plan.to_record(f"plan{i}_")
+            plans.append(meta)
+            arrays.update(plan_arrays)
         warm = self.planner.warm_state() if self.warm_is_last else None
         for key, value in (warm or {}).items():
             arrays[f"warm_{key}"] = value
         state = {"segments": [s.to_dict() for s in self._segments], "given": self.given,
                  "estimate": None if estimate is None else estimate.to_dict(),
-                 "plans": [_plan_meta(p) for p in self.plans], "schedule": [list(s) for s in self.schedule],
+                 "plans": plans, "schedule": [list(s) for s in self.schedule],
                  "last_made": None if self.last_made is None else self.plans.index(self.last_made),
                  "warm": sorted(warm) if warm else None, "setup_seconds": self.setup_seconds}
         return state, arrays
@@ -253,7 +263,7 @@ class Loop(Strategy):
         self.simulator.setup()
         self.simulator.resume_at(self.boundaries[len(self._segments)])
         self.planner.setup(self.problem)
-        self.plans = [_plan_from(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
+        self.plans = [Plan.from_record(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
         self.schedule = [(float(a), int(i), float(m)) for a, i, m in state["schedule"]]
         self.last_made = None if state["last_made"] is None else self.plans[state["last_made"]]
         if state.get("warm") and self.last_made is not None:
@@ -275,7 +285,7 @@ class Loop(Strategy):
         errors = None if covariance is None else np.sqrt(np.diag(covariance))
         truth_solution = self.problem.solve(theta_true)
         fim_true = sample_information(truth_solution, self.data)
-        last = next((s.estimate for s in reversed(self._segments) if s.estimate is not None), None)
+        last = next((s.estimate.to_dict() for s in reversed(self._segments) if s.estimate is not None), None)
         sign, logdet = np.linalg.slogdet(fim_true)
         timed = [s.seconds for s in self._segments if "estimate" in s.seconds or "replan" in s.seconds]
         stages = sorted({k for s in timed for k in s if k not in ("measure", "total")})
@@ -337,36 +347,6 @@ class Loop(Strategy):
             positions.append(np.stack([plan.path(name).position(t) for name in plan.names]))
             which.append(np.full(t.size, k))
         return np.concatenate(times), np.concatenate(positions, axis=1), np.concatenate(which)
-
-
-# -- plans in a checkpoint ---------------------------------------------------------------------------
-
-def _plan_arrays(plan: Plan, prefix: str) -> dict[str, np.ndarray]:
-    arrays = {f"{prefix}{name}": getattr(plan, name) for name in ("times", "positions", "theta", "fim_model",
-                                                                   "fim_hifi")}
-    for j in range(len(plan.names)):
-        arrays[f"{prefix}states_{j}"] = plan.states[j]
-        arrays[f"{prefix}controls_{j}"] = plan.controls[j]
-    return arrays
-
-
-def _plan_meta(plan: Plan) -> dict:
-    return {"window": [plan.window.t0, plan.window.tf], "names": list(plan.names), "roles": list(plan.roles),
-            "criterion": plan.criterion, "status": plan.status, "optimal": plan.optimal,
-            "iterations": plan.iterations, "criteria_model": plan.criteria_model,
-            "criteria_hifi": plan.criteria_hifi, "timings": plan.timings, "info": plan.info}
-
-
-def _plan_from(meta: dict, arrays, prefix: str) -> Plan:
-    n = len(meta["names"])
-    return Plan(window=Window(*meta["window"]), times=arrays[f"{prefix}times"], names=tuple(meta["names"]),
-                roles=tuple(meta["roles"]), states=tuple(np.asarray(arrays[f"{prefix}states_{j}"]) for j in range(n)),
-                controls=tuple(np.asarray(arrays[f"{prefix}controls_{j}"]) for j in range(n)),
-                positions=arrays[f"{prefix}positions"], theta=arrays[f"{prefix}theta"], criterion=meta["criterion"],
-                status=meta["status"], optimal=meta["optimal"], iterations=meta["iterations"],
-                fim_model=arrays[f"{prefix}fim_model"], fim_hifi=arrays[f"{prefix}fim_hifi"],
-                criteria_model=meta["criteria_model"], criteria_hifi=meta["criteria_hifi"],
-                timings=dict(meta["timings"]), info=dict(meta["info"]))
 
 
 def _describe(solution) -> str | None:

@@ -23,7 +23,7 @@ every dt = ``sample_every`` with noise sigma each; their Fisher information is
 `sample_information` (a sum over samples). Eq. 8 integrates over time, so a
 sensor of sigma has (1/dt) times less information per unit time there than its
 samples carry. The experiment therefore plans with sensors of sigma sqrt(dt)
-(`Experiment.problem`): eq. 8 of the remaining window then counts the samples
+(`OnlineSettings.planning_scale`, `Experiment.problem`): eq. 8 of the remaining window then counts the samples
 the plan will take (to first order in dt, `oed_online.measurements`), and the
 prior, the information of the data so far at theta_hat, is added in the same
 unit.
@@ -31,10 +31,9 @@ unit.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -42,9 +41,15 @@ from oed.errors import InputError
 from oed.estimator import Estimate, Estimator
 from oed.measurements import Measurements, sample_information
 from oed.simulator import Simulator
-from oed.strategy import Segment, Strategy
+from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
 
-__all__ = ["Estimate", "Estimator", "Experiment", "Measurements", "OnlineSettings", "Segment", "Simulator",
+if TYPE_CHECKING:
+    from oed.case import Case
+    from oed.planner import Planner
+    from oed.problem import DesignProblem
+
+__all__ = ["Estimate", "EstimateRecord", "Estimator", "Experiment", "Measurements", "OnlineSettings", "PlanRecord",
+           "Segment", "Simulator",
            "Strategy", "build_experiment", "online_settings", "sample_information"]
 
 # -- the [online] table -----------------------------------------------------------------------------
@@ -83,6 +88,12 @@ class OnlineSettings:
     @property
     def replan_times(self) -> tuple[float, ...]:
         return self.boundaries[1:-1]
+
+    @property
+    def planning_scale(self) -> float:
+        """sqrt(dt), dt = sample_every: a sensor of sigma plans with sigma sqrt(dt), so that eq. 8 over a
+        window counts the samples taken there (module docstring); the samples keep sigma."""
+        return math.sqrt(self.sample_every)
 
 
 def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
@@ -151,14 +162,14 @@ class Experiment:
     """Everything an online run needs, built from a case and checked, nothing solved yet.
 
     `problem` is the case's design problem with each sensor's sigma scaled by
-    sqrt(sample_every), so that eq. 8 counts samples (module docstring);
-    `sigmas` are the sensors' own, for the samples.
+    `settings.planning_scale` (sqrt(sample_every)), so that eq. 8 counts samples
+    (module docstring); `sigmas` are the sensors' own, for the samples.
     """
 
-    case: Any
+    case: Case
     settings: OnlineSettings
-    problem: Any  # oed.problem.DesignProblem
-    planner: Any  # oed.planner.Planner, not yet set up
+    problem: DesignProblem
+    planner: Planner  # not yet set up
     simulator: Simulator
     estimator: Estimator
     strategy: Strategy
@@ -171,17 +182,10 @@ class Experiment:
 
 def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     """The experiment a case describes ([online] and [design]), every field checked before any solve."""
-    from oed.case import design_spec, planner_from_case, planner_table
-    from oed.problem import DesignProblem
+    from oed.case import design_problem, planner_from_case, planner_table
 
     settings = online_settings(case, registry, seed)
-    spec = design_spec(case, registry)
-    scale = math.sqrt(settings.sample_every)
-    spec["vehicles"] = [dataclasses.replace(v, sigma=v.sigma * scale) if v.role == "sensor" else v
-                        for v in spec["vehicles"]]
-    if not any(v.designed for v in spec["vehicles"]):
-        raise InputError("sensors", "an online experiment needs at least one designed [[sensors]] entry")
-    problem = DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)
+    problem = design_problem(case, registry, sigma_scale=settings.planning_scale)
     planner = planner_from_case(case, registry)
     reason = planner.unavailable_reason()
     if reason:

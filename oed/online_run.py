@@ -1,6 +1,6 @@
 """`oed online`: one online experiment into a run folder, with a checkpoint after every segment.
 
-    run = run_online("cases/fig10.toml", "results/fig10", seed=3)
+    run = run_online(load_case("cases/fig10.toml"), "results/fig10", seed=3)   # or the path of the case file
     run = run_online(resume="results/fig10")        # continue an interrupted run
 
 The case's [online] table and [design] table are checked first (every field,
@@ -35,13 +35,16 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from oed import storage
 from oed.errors import InputError
 from oed.online import Segment, build_experiment
+
+if TYPE_CHECKING:
+    from oed.case import Case
 
 log = logging.getLogger("oed")
 
@@ -57,36 +60,42 @@ class OnlineRun:
     interrupted: bool
 
 
-def run_online(case_path: str | Path | None = None, output: str | Path | None = None, *, seed: int | None = None,
+def run_online(case: Case | str | Path | None = None, output: str | Path | None = None, *, seed: int | None = None,
                resume: str | Path | None = None, overwrite: bool = False, registry=None,
                command: list[str] | None = None, plot: bool = True,
                should_stop: Callable[[], bool] | None = None,
                on_segment: Callable[[Segment], None] | None = None) -> OnlineRun:
-    """What `oed online` does (module docstring). `should_stop()` is asked between segments besides Ctrl-C."""
-    from oed.case import case_from_dict, load_case, parse_toml
+    """What `oed online` does (module docstring). `case` is a `oed.case.Case` read by `oed.case.load_case` (which
+    keeps the text a checkpoint needs to resume) or its file's path. `should_stop()` is asked between segments
+    besides Ctrl-C."""
+    from oed.case import Case, case_from_dict, load_case, parse_toml
     from oed.interrupt import stop_requests
     from oed.plugins import default_registry
     from oed.runs import RunFolder, sha256
 
     registry = default_registry() if registry is None else registry
+    if case is not None and not isinstance(case, Case):
+        case = load_case(case, registry)
+    if case is not None and not case.text:
+        raise InputError("case", f"the case {case.name!r} comes without its TOML text, which the checkpoint keeps "
+                         "to resume: read it with oed.case.load_case")
     state = arrays = None
     if resume is not None:
         if output is not None:
             raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
         out = Path(resume)
         meta, state, arrays = read_checkpoint(out)
-        if case_path is not None and sha256(Path(case_path).read_text()) != sha256(meta["case_text"]):
+        if case is not None and sha256(case.text) != sha256(meta["case_text"]):
             raise InputError("--resume", f"{out} holds a run of another version of the case (its text differs from "
-                             f"{case_path}); resume without CASE, or start a new run")
+                             f"{case.path or case.name}); resume without CASE, or start a new run")
         if seed is not None and seed != meta["seed"]:
             raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
         seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
         case = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
     else:
-        if case_path is None:
+        if case is None:
             raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
-        case = load_case(case_path, registry)
-        text = Path(case_path).read_text()
+        text, case_path = case.text, case.path or case.name
         out = Path(output) if output is not None else Path("results") / case.name
     experiment = build_experiment(case, registry, seed)  # every field checked: nothing solved yet
     strategy = experiment.strategy

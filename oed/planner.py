@@ -92,6 +92,38 @@ class Plan:
         """Each vehicle's state at time t (linear between the plan's times)."""
         return tuple(np.array([np.interp(t, self.times, s[:, q]) for q in range(s.shape[1])]) for s in self.states)
 
+    # -- the one serializer of a plan (a design's files, an online run's checkpoint) ----------------
+
+    ARRAYS = ("times", "positions", "theta", "fim_model", "fim_hifi")
+
+    def to_record(self, prefix: str = "") -> tuple[dict, dict[str, np.ndarray]]:
+        """(plain JSON values, arrays) that `from_record` turns back into this plan; array keys start
+        with `prefix` (several plans in one file)."""
+        meta = {"window": [self.window.t0, self.window.tf], "names": list(self.names), "roles": list(self.roles),
+                "criterion": self.criterion, "status": self.status, "optimal": self.optimal,
+                "iterations": self.iterations, "criteria_model": self.criteria_model,
+                "criteria_hifi": self.criteria_hifi, "timings": self.timings, "info": self.info}
+        arrays = {f"{prefix}{name}": getattr(self, name) for name in self.ARRAYS}
+        for j in range(len(self.names)):
+            arrays[f"{prefix}states_{j}"] = self.states[j]
+            arrays[f"{prefix}controls_{j}"] = self.controls[j]
+        return meta, arrays
+
+    @classmethod
+    def from_record(cls, meta: dict, arrays, prefix: str = "") -> "Plan":
+        """The plan `to_record` wrote (`timings` and `info` may be missing: empty)."""
+        n = len(meta["names"])
+        return cls(window=Window(*meta["window"]), times=arrays[f"{prefix}times"], names=tuple(meta["names"]),
+                   roles=tuple(meta["roles"]),
+                   states=tuple(np.asarray(arrays[f"{prefix}states_{j}"]) for j in range(n)),
+                   controls=tuple(np.asarray(arrays[f"{prefix}controls_{j}"]) for j in range(n)),
+                   positions=arrays[f"{prefix}positions"], theta=arrays[f"{prefix}theta"],
+                   criterion=meta["criterion"], status=meta["status"], optimal=meta["optimal"],
+                   iterations=meta["iterations"], fim_model=arrays[f"{prefix}fim_model"],
+                   fim_hifi=arrays[f"{prefix}fim_hifi"], criteria_model=meta["criteria_model"],
+                   criteria_hifi=meta["criteria_hifi"], timings=dict(meta.get("timings", {})),
+                   info=dict(meta.get("info", {})))
+
     def coinciding(self, tolerance: float = 1e-2) -> list[tuple[str, str, float]]:
         """Pairs of same-role vehicles whose trajectories stay within `tolerance` of each other all the time."""
         out = []

@@ -1,18 +1,88 @@
-"""The strategy interface of the online experiment and the record of one segment (`Segment`)."""
+"""The strategy interface of the online experiment and the typed record of one segment (`Segment`, with its
+`EstimateRecord` and `PlanRecord`)."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oed.estimator import Estimate
+
 if TYPE_CHECKING:
     from oed.online import Experiment
 
-__all__ = ["Segment", "Strategy"]
+__all__ = ["EstimateRecord", "PlanRecord", "Segment", "Strategy"]
+
+
+@dataclass(frozen=True)
+class EstimateRecord:
+    """The estimator's word on one re-estimation, as a segment keeps it (the `oed.estimator.Estimate` without
+    its solution and covariance, which the segment holds as theta_hat and covariance)."""
+
+    success: bool
+    status: str
+    message: str
+    iterations: int
+    solves: int
+    rejected: int
+    residual_norm: float
+    reduced_chi2: float
+    samples: int
+    attempted: tuple[float, ...] | None = None
+
+    @classmethod
+    def of(cls, estimate: Estimate) -> "EstimateRecord":
+        return cls(estimate.success, estimate.status, estimate.message, estimate.iterations, estimate.solves,
+                   estimate.rejected, estimate.residual_norm, estimate.reduced_chi2, estimate.n_data,
+                   None if estimate.attempted is None else tuple(float(v) for v in estimate.attempted))
+
+    def to_dict(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["attempted"] = None if self.attempted is None else list(self.attempted)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "EstimateRecord":
+        attempted = data.get("attempted")
+        return cls(bool(data["success"]), data["status"], data["message"], int(data["iterations"]),
+                   int(data["solves"]), int(data["rejected"]), _number(data["residual_norm"]),
+                   _number(data["reduced_chi2"]), int(data["samples"]),
+                   None if attempted is None else tuple(float(v) for v in attempted))
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """One re-plan as a segment keeps it: made at `made_at` for `theta`, over `window` (from when it acts to
+    tf), the solver's word, whether the vehicles adopted it, and its criterion (planner's model and high
+    fidelity; None when the planner failed to return a plan, status "error")."""
+
+    made_at: float
+    window: tuple[float, float]
+    theta: tuple[float, ...]
+    status: str
+    optimal: bool
+    iterations: int
+    adopted: bool
+    criterion: str
+    criterion_hifi: float | None
+    criterion_model: float | None
+
+    def to_dict(self) -> dict:
+        data = dataclasses.asdict(self)
+        data.update(window=list(self.window), theta=list(self.theta))
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "PlanRecord":
+        return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
+                   tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
+                   int(data["iterations"]), bool(data["adopted"]), data["criterion"],
+                   _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]))
 
 
 @dataclass
@@ -33,18 +103,33 @@ class Segment:
     samples_total: int
     theta_hat: list[float]
     covariance: list | None
-    estimate: dict | None = None
-    plan: dict | None = None
-    seconds: dict = field(default_factory=dict)
-    pde_solves: dict = field(default_factory=dict)
+    estimate: EstimateRecord | None = None
+    plan: PlanRecord | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+    pde_solves: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Plain JSON values (a checkpoint's and online.json's record of the segment)."""
+        data = dataclasses.asdict(self)
+        data.update(estimate=None if self.estimate is None else self.estimate.to_dict(),
+                    plan=None if self.plan is None else self.plan.to_dict())
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> "Segment":
+        data = dict(data)
+        data["estimate"] = None if data.get("estimate") is None else EstimateRecord.from_dict(data["estimate"])
+        data["plan"] = None if data.get("plan") is None else PlanRecord.from_dict(data["plan"])
         return cls(**data)
+
+
+def _number(value) -> float:
+    return math.nan if value is None else float(value)  # JSON writes NaN as null
+
+
+def _optional_number(value) -> float | None:
+    return None if value is None else float(value)
 
 
 class Strategy(ABC):

@@ -136,9 +136,9 @@ def test_each_plan_adds_the_samples_so_far_at_theta_hat_as_prior(finished, tmp_p
     problem = experiment.problem
     data = Measurements.from_arrays(arrays, "data_")
     state, plan_arrays = online_run.read_checkpoint(finished.files["json"].parent)[1:]
-    from oed_online.strategies import _plan_from
+    from oed.planner import Plan
 
-    plans = [_plan_from(meta, plan_arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
+    plans = [Plan.from_record(meta, plan_arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
     for plan, record in zip(plans[1:], summary["plans"][1:]):
         t = record["made_at"]
         solution = problem.solve(plan.theta)
@@ -173,7 +173,7 @@ def test_the_estimators_solve_serves_the_planner(tmp_path):
         assert segment.pde_solves.get("planner", 0) == 0
         assert len(calls) - before == segment.pde_solves["estimator"], segment.index
         if segment.plan is not None:  # planned for theta_hat, which the estimator solved
-            assert segment.plan["theta"] == segment.theta_hat
+            assert list(segment.plan.theta) == segment.theta_hat
             assert any(np.array_equal(c, segment.theta_hat) for c in calls)
 
 
@@ -223,7 +223,7 @@ def test_latency_one_segment(tmp_path):
     strategy.setup(experiment)
     first = strategy.active_plan(0.0)
     segments = [strategy.make_step() for _ in range(4)]
-    windows = [s.plan["window"] if s.plan else None for s in segments]
+    windows = [list(s.plan.window) if s.plan else None for s in segments]
     assert windows == [[0.5, 1.0], [0.75, 1.0], None, None]  # made at 0.25 and 0.5; none can act after 0.75
     assert strategy.active_plan(0.3) is first  # [0.25, 0.5] still follows the first plan
     second = strategy.active_plan(0.5)
@@ -267,10 +267,10 @@ def test_a_failed_replan_keeps_the_previous_plan_and_says_so(tmp_path):
     assert failures["count"] == 1
     kept = strategy.active_plan(0.25)
     assert strategy.active_plan(0.5) is kept and strategy.active_plan(0.75) is kept
-    assert not segments[1].plan["adopted"] and segments[1].plan["status"] == "Maximum_Iterations_Exceeded"
+    assert not segments[1].plan.adopted and segments[1].plan.status == "Maximum_Iterations_Exceeded"
     assert "re-plan failed (Maximum_Iterations_Exceeded" in segments[1].notes[0]
     assert "keep the plan made at t = 0.25" in segments[1].notes[0]
-    assert segments[2].plan["status"] == "error" and "the NLP solver crashed" in segments[2].notes[0]
+    assert segments[2].plan.status == "error" and "the NLP solver crashed" in segments[2].notes[0]
     logging.getLogger("oed").removeHandler(handler)
     assert any("re-plan failed" in r.getMessage() for r in records)  # logged, not only recorded
     # the vehicles did follow the kept plan over [0.5, 1]
@@ -286,11 +286,11 @@ def test_a_failed_estimate_keeps_the_previous_one_and_says_so(tmp_path):
     strategy = experiment.strategy
     strategy.setup(experiment)
     segment = strategy.make_step()
-    assert not segment.estimate["success"] and segment.estimate["status"] == "max_evaluations"
+    assert not segment.estimate.success and segment.estimate.status == "max_evaluations"
     assert segment.theta_hat == [0.1, 0.6, 0.8]  # theta^0 kept
     assert segment.notes and "the estimate failed (max_evaluations" in segment.notes[0]
     assert "keeping theta_hat = (0.1, 0.6, 0.8)" in segment.notes[0]
-    assert segment.plan["adopted"] and segment.plan["theta"] == [0.1, 0.6, 0.8]
+    assert segment.plan.adopted and list(segment.plan.theta) == [0.1, 0.6, 0.8]
 
 
 @pytest.mark.parametrize("strategy, plans", [("open_loop", 1), ("oracle", 1)])

@@ -7,10 +7,11 @@
   over all data so far (eqs. 44-45) with the exact Jacobian of the sensitivities,
   never solving the PDE outside its admissible set.
 - strategies ``interlaced`` (section 5.2), ``open_loop`` and ``oracle``
-  (`oed_online.strategies`): the loop plan -> measure -> estimate -> re-plan.
+  (`oed_online.strategies`): small subclasses of the core's loop plan -> measure -> estimate -> re-plan
+  (`oed.loop.Loop`).
 - `Measurements`, the samples they speak, and `sample_information`, their
   Fisher information (the prior of the next plan), with its relation to eq. 8
-  (`oed_online.measurements`); the types themselves are the core's (`oed.online`).
+  (`oed_online.measurements`); the types themselves are the core's (`oed.measurements`).
 
 Each component follows one lifecycle: construct with settings, ``setup()``,
 then ``make_step(...)`` once per segment of the experiment::

@@ -318,7 +318,8 @@ class LeastSquaresEstimator(Estimator):
         self.estimate = Estimate(theta_hat, covariance, True, status, message,
                                  float(np.linalg.norm(residual)), len(self.data), iterations,
                                  self._counts["evaluations"], self._counts["solves"], self._counts["rejected"],
-                                 time.perf_counter() - started, solution, pde_seconds=self._counts["pde_seconds"])
+                                 time.perf_counter() - started, solution, pde_seconds=self._counts["pde_seconds"],
+                                 information=jac.T @ jac)  # the samples' FIM at theta_hat: the next plan's prior
         return self.estimate
 
     def _failure(self, start: np.ndarray, started: float, status: str, message: str,

@@ -75,10 +75,10 @@ def observe(folder: Path) -> dict:
 def _plan_changes(summary: dict, folder: Path) -> list[float]:
     """Largest distance between each plan and the one before it, over the new plan's window."""
     from oed.online_run import read_checkpoint
-    from oed_online.strategies import _plan_from
+    from oed.planner import Plan
 
     _, state, arrays = read_checkpoint(folder)
-    plans = [_plan_from(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
+    plans = [Plan.from_record(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
     changes = []
     for before, after in zip(plans[:-1], plans[1:]):
         t = np.linspace(after.window.t0, after.window.tf, 50)

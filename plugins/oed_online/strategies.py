@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.loop import TIME_TOLERANCE, Loop, _plan_from
+from oed.loop import TIME_TOLERANCE, Loop
 
 __all__ = ["Interlaced", "Loop", "OpenLoop", "Oracle"]
 
