@@ -15,6 +15,7 @@ import numpy as np
 
 from oed.errors import InputError
 from oed.model import Solution
+from oed.validate import sigmas as check_sigmas
 
 __all__ = ["Measurements", "sample_information"]
 
@@ -51,9 +52,7 @@ class Measurements:
         for name, array in (("times", times), ("positions", positions), ("values", values)):
             if not np.all(np.isfinite(array)):
                 raise InputError(f"measurements.{name}", "must be finite numbers")
-        if not np.all(np.isfinite(sigma) & (sigma > 0)):
-            bad = sigma[~(np.isfinite(sigma) & (sigma > 0))][0]
-            raise InputError("measurements.sigma", f"must be numbers > 0, got {bad}")
+        check_sigmas(sigma, "measurements.sigma")
         object.__setattr__(self, "times", times)
         object.__setattr__(self, "sensor", sensor.astype(int))
         object.__setattr__(self, "positions", positions)
