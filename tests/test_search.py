@@ -1,0 +1,212 @@
+"""The global phase (oed/search.py) and its cheap models.
+
+Truth: the full PDE solve and its discrete adjoint (the response kernels must reproduce g at the sensors,
+Psi and dPsi/d knots of the same scheme), central finite differences of the kernels' own Psi, and, for the
+search, a problem whose two basins are mapped by a dense scan: the default start lies in the worse one.
+PDE solves run on coarse grids, so the file takes seconds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path as Path_
+
+import numpy as np
+import pytest
+
+from oed.fim import fisher_information
+from oed.geometry import Path, Window
+from oed.gradients import criterion_gradient
+from oed.search import ActuatorCheapModel, Knots, SearchOptions
+from oed_diffusion.model import Diffusion2D
+from oed_diffusion.response import GaussianResponse
+from test_reduced_space import actuator_problem
+
+SENSORS = [[0.1, 0.7], [0.5, 0.2], [0.6, 0.4]]  # Table 1, setup 3
+
+
+def coarse_model(**kw):
+    return Diffusion2D(forcing="none", nominal=(0.1, -0.05, 0.2), nx=kw.pop("nx", 19), nt=kw.pop("nt", 40), **kw)
+
+
+def walk(seed: int, n_knots: int = 11, n: int = 1) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    steps = rng.uniform(-0.06, 0.06, size=(n, n_knots, 2))
+    steps[:, 0] = rng.uniform(0.3, 0.7, size=(n, 2))
+    return np.clip(np.cumsum(steps, axis=1), 0.0, 1.0)
+
+
+def full_psi_and_gradient(problem, times, knots):
+    sensors = [v.sensor() for v in problem.of_role("sensor")]
+    actuators = [v.input(Path(times, k)) for v, k in zip(problem.designed, knots)]
+    solution = problem.model.solve(problem.theta, problem.horizon, actuators)
+    result = criterion_gradient(solution, sensors, problem.criterion, None, problem.window)
+    return solution, result.value, np.array(result.actuators)
+
+
+@pytest.mark.parametrize("n_actuators", [1, 2])
+def test_response_kernels_reproduce_the_full_solve(n_actuators):
+    """g at the sensors, Psi_D and dPsi/d knots from the kernels against a full solve + its discrete adjoint."""
+    problem = actuator_problem(coarse_model(), SENSORS, n_actuators)
+    cheap = ActuatorCheapModel(problem, problem.theta, problem.window, None)
+    times = np.linspace(0.0, 1.0, 11)
+    for seed in range(3):
+        knots = walk(seed, n=n_actuators)
+        solution, psi, grad = full_psi_and_gradient(problem, times, knots)
+        positions = np.array([Path(times, k).position(cheap.response.times) for k in knots])
+        g = cheap.response.sample(positions)
+        t = cheap.response.observation_times
+        g_full = np.array([solution.evaluate(np.tile(p, (t.size, 1)), t).g for p in SENSORS])
+        assert np.abs(g - g_full).max() <= 1e-5 * np.abs(g_full).max()
+        value, gradient = cheap.value_and_gradient(times, knots)
+        assert value == pytest.approx(psi, abs=1e-5)
+        np.testing.assert_allclose(gradient, grad, atol=1e-4 * np.abs(grad).max())
+
+
+def test_response_gradient_matches_finite_differences():
+    """In double precision, the kernels' pullback is the derivative of their own sample (central differences)."""
+    model = coarse_model()
+    problem = actuator_problem(model, SENSORS, 1)
+    sensors = [v.sensor() for v in problem.of_role("sensor")]
+    response = GaussianResponse(model, np.asarray(problem.theta), 1.0, sensors, Window(0.0, 1.0), [],
+                                [v.input() for v in problem.designed], precision=np.float64)
+    positions = Path(np.linspace(0, 1, 11), walk(7)[0]).position(response.times)[None]
+    g_bar = np.random.default_rng(0).normal(size=response.sample(positions).shape)
+    analytic = response.pullback(positions, g_bar)
+    h = 1e-6
+    for j, c in [(0, 0), (5, 1), (17, 0), (33, 1), (40, 0)]:
+        e = np.zeros_like(positions)
+        e[0, j, c] = h
+        fd = ((response.sample(positions + e) - response.sample(positions - e)) * g_bar).sum() / (2 * h)
+        assert analytic[0, j, c] == pytest.approx(fd, rel=1e-6, abs=1e-8 * np.abs(analytic).max())
+
+
+def test_a_moving_sensor_is_refused_with_the_reason():
+    from oed.search import cheap_model
+
+    model = coarse_model()
+    problem = actuator_problem(model, SENSORS, 1)
+    moving = problem.of_role("sensor")[0]
+    import dataclasses
+
+    vehicles = [dataclasses.replace(moving, path=Path(np.array([0.0, 1.0]), np.array([[0.1, 0.2], [0.6, 0.7]])))
+                if v is moving else v for v in problem.vehicles]
+    cheap, why = cheap_model(problem.with_vehicles(vehicles), problem.theta, problem.window, None)
+    assert cheap is None and "static sensors" in why and "1 of the given sensors move" in why
+
+
+def test_search_options_name_the_bad_field():
+    from oed.errors import InputError
+
+    with pytest.raises(InputError, match=r"search\.starts.*>= 1"):
+        SearchOptions(starts=0)
+    with pytest.raises(InputError, match=r"search\.path_tolerance.*\(0, 1\)"):
+        SearchOptions(path_tolerance=2.0)
+
+
+def test_knots_are_made_feasible_exactly():
+    """Every step within the speed bounds and every knot in the region after `Knots.feasible`."""
+    problem = actuator_problem(coarse_model(), SENSORS, 2)
+    space = Knots(problem, problem.window, 10)
+    raw = np.random.default_rng(3).uniform(-0.5, 1.5, size=space.shape)
+    knots = space.feasible(raw).ravel()
+    assert np.all(knots >= space.lower - 1e-15) and np.all(knots <= space.upper + 1e-15)
+    steps = space.rows @ knots
+    assert np.all(steps >= space.low - 1e-15) and np.all(steps <= space.high + 1e-15)
+
+
+# -- the search: a problem with several basins, the default start in a worse one -------------------------
+
+def basins_problem():
+    """Table 1's setup 3 on a coarse grid (one actuator, free start): a dense scan (200 starts) finds the best
+    basin at Psi_D ~ -26.28 (the actuator ending at the sensor (0.1, 0.7)) with about a quarter of the starts;
+    the reduced-space planner from its default start, the actuator at rest at (0.3, 0.3), ends in a basin about
+    1.3 worse, and random starts end in one of three others about 0.9 worse."""
+    return actuator_problem(coarse_model(nx=9, nt=20), SENSORS, 1, starts=[[0.3, 0.3]])
+
+
+@pytest.fixture(scope="module")
+def default_start_value():
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = basins_problem()
+    planner = ReducedSpacePlanner()
+    planner.setup(problem)
+    plan = planner.make_step(problem.theta, problem.window)
+    assert plan.optimal
+    return plan.value_hifi
+
+
+def search_design(seed: int):
+    from oed.design import optimize
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = basins_problem()
+    return optimize(problem, ReducedSpacePlanner(), search=SearchOptions(seed=seed))
+
+
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow),
+                                  pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
+def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_start_value):
+    result = search_design(seed)
+    landscape = result.landscape
+    assert landscape.starts == 200 and len(landscape.optima) >= 3  # several basins
+    best = result.plan
+    assert best.optimal and best.info["projected_gradient_norm"] < 1e-3
+    # the planner alone stays in its start's basin; the global phase reaches one more than 1 better
+    assert best.value_hifi < default_start_value - 1.0
+    # every seed reaches the same best basin: the best known value of this problem, -26.2797 (seed 0..4 agree)
+    assert best.value_hifi == pytest.approx(-26.2797, abs=2e-3)
+    # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
+    assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
+    assert 0.1 < landscape.best_share < 0.6
+    assert landscape.refinement["within_tolerance"]
+
+
+def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, capsys):
+    """`oed run --search` prints the landscape's line and stores it in design.json; `oed.load_result` reads it
+    back typed; `oed plot --top 2` draws the two best distinct designs; the same seed gives the same landscape."""
+    import json
+
+    import oed
+    from oed.cli import main
+
+    text = (Path_(__file__).parent.parent / "cases" / "table1" / "case3_1act.toml").read_text()
+    text = text.replace('[model]\n', '[model]\nnx = 9\nnt = 20\n').replace('name = "pyomo_modal"', 'name = "reduced_space"')
+    case = tmp_path / "c.toml"
+    case.write_text(text)
+    for k, out in enumerate([tmp_path / "a", tmp_path / "b"]):
+        assert main(["run", str(case), "--search", "--starts", "12", "-o", str(out)]) == 0
+        printed = capsys.readouterr().out
+        assert "global phase: 12 starts" in printed and "best basin" in printed
+    saved = [json.loads((tmp_path / f / "design.json").read_text())["landscape"] for f in "ab"]
+    for entry in saved:
+        entry.pop("seconds")
+    assert saved[0] == saved[1]  # seeded: the same landscape twice
+    result = oed.load_result(tmp_path / "a")
+    assert result.landscape.starts == 12 and result.landscape.optima[0].knots.shape == (1, 21, 2)
+    assert result.starts[0].origin.startswith("global optimum 1")
+    assert result.plan.value_hifi <= result.landscape.optima[0].psi + 1e-3
+    png = tmp_path / "top.png"
+    assert main(["plot", str(case), "--top", "2", "--result", str(tmp_path / "a"), "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["run", str(case), "--seed", "1", "-o", str(tmp_path / "c")]) == 2
+    assert "--seed" in capsys.readouterr().err
+
+
+def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
+    """For designed sensors the cheap model is the solved field itself: its Psi is the high-fidelity re-check's
+    (a full solve and eq. 8) to roundoff, and the best plan is never worse than the global phase's optimum."""
+    from oed.design import optimize
+    from oed_adjoint.planner import ReducedSpacePlanner
+    from support import sensor_problem
+
+    model = Diffusion2D(nx=14, nt=24)
+    problem = sensor_problem(model, [[0.2, 0.3], [0.7, 0.6]])
+    result = optimize(problem, ReducedSpacePlanner(segments=10), search=SearchOptions(starts=16, segments=10,
+                                                                                     polish=2))
+    landscape = result.landscape
+    found = [r for r in result.starts if "as found" in r.origin]
+    assert len(found) == 2
+    for report, optimum in zip(found, landscape.optima):
+        assert report.criterion_hifi == pytest.approx(optimum.psi, abs=1e-9)
+    assert result.plan.value_hifi <= landscape.optima[0].psi + 1e-9
