@@ -6,6 +6,7 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
+import dataclasses
 import stat
 import sys
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from oed.fleet import Sensor
 from oed.geometry import Box, Path, Window
 from oed.model import Actuator, PDEModel
 from oed.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.validate import SIGMA_RANGE
 from oed.validate import sigma as check_sigma
 from oed.validate import table as validate_table
 
@@ -48,6 +50,8 @@ class Case:
     published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)
+    text: str = ""  # the TOML the case was read from (`load_case`): an online run's checkpoint keeps it to resume
+    path: str = ""  # the file it was read from
 
     def solve(self):
         """The PDE solution of the case as given (sensors and actuators on their paths)."""
@@ -88,7 +92,9 @@ def read_case_text(path: str | FilePath, what: str = "case file") -> str:
 
 def load_case(path: str | FilePath, registry=None) -> Case:
     path = FilePath(path)
-    return case_from_dict(parse_toml(read_case_text(path), str(path)), name=path.stem, registry=registry)
+    text = read_case_text(path)
+    case = case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+    return dataclasses.replace(case, text=text, path=str(path))
 
 
 def parse_toml(text: str, where: str) -> dict:
@@ -321,11 +327,25 @@ def _role_settings(table: dict, where: str, registry, domain: Box, default_free:
     return RoleSettings(vehicle, region, starts == "fixed", min_distance)
 
 
-def design_problem(case: Case, registry):
-    """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry."""
+def design_problem(case: Case, registry, sigma_scale: float = 1.0, scaled_by: str = ""):
+    """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry.
+
+    Each sensor's sigma is multiplied by `sigma_scale` (an online experiment plans with sigma sqrt(dt):
+    `oed.online.OnlineSettings.planning_scale`); `scaled_by` names the field the scale comes from, for the
+    error when a scaled sigma leaves the range every sigma must keep."""
     from oed.problem import DesignProblem
 
     spec = design_spec(case, registry)
+    if sigma_scale != 1.0:
+        low, high = SIGMA_RANGE
+        for v in spec["vehicles"]:
+            if v.role == "sensor" and not low <= v.sigma * sigma_scale <= high:
+                raise InputError(f"{v.where}.sigma, {scaled_by}",
+                                 f"the plans' sigma = {v.sigma:g} x {sigma_scale:.6g} (the scale of {scaled_by}) "
+                                 f"= {v.sigma * sigma_scale:.3g} must lie in [{low:g}, {high:g}], as every sigma "
+                                 f"(the FIM scales with 1/sigma^2)")
+        spec["vehicles"] = [dataclasses.replace(v, sigma=v.sigma * sigma_scale) if v.role == "sensor" else v
+                            for v in spec["vehicles"]]
     if not any(v.designed for v in spec["vehicles"]):
         raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
     return DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)
