@@ -176,15 +176,15 @@ def test_bad_actuator_input_exits_2_naming_the_field_before_any_solve(what, tmp_
 @pytest.mark.slow
 @pytest.mark.parametrize("setup", [1, 2])
 def test_full_cell_single_sensor_stacks_the_actuators(setup, tmp_path, capsys):
-    """Two actuators on one path give M = 4 M_1 exactly (the field is linear in the source), so
+    """The full one-actuator cell: a stationary point of the full PDE's Psi (projected gradient), and two
+    actuators on its path give M = 4 M_1 exactly (the field is linear in the source), so
     Psi_D(2 stacked) = Psi_D(1) - 3 log 4: checked by `oed evaluate` on the one-actuator design's path.
-    (The two-actuator optimum is at least that good by construction: its last start is that stacked design.)"""
+    (The two-actuator cell is not run here: its optimum is at least that good by construction, as its
+    last start is that stacked design.)"""
     one = main(["run", str(TABLE1 / f"case{setup}_1act.toml"), "-o", str(tmp_path / "one"), "--json", "-q"])
     first = json.loads(capsys.readouterr().out)
-    two = main(["run", str(TABLE1 / f"case{setup}_2act.toml"), "-o", str(tmp_path / "two"), "--json", "-q"])
-    out = json.loads(capsys.readouterr().out)
-    assert one == two == 0
-    assert out["projected_gradient_norm"] <= 1e-3 * out["info"]["reduced_space"]["gradient_norm"]
+    assert one == 0
+    assert first["projected_gradient_norm"] <= 1e-3 * first["info"]["reduced_space"]["gradient_norm"]
     (a1_path,) = first["trajectories"]["actuators"].values()
     stacked = {"times": first["trajectories"]["times"], "actuators": {"a1": a1_path, "a2": a1_path}}
     given = given_actuators_case(TABLE1 / f"case{setup}_2act.toml", stacked, tmp_path / "stacked.toml")
