@@ -224,7 +224,7 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 
 # -- the [design] table ---------------------------------------------------------
 
-DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "prior_fim", "vehicle",
+DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "obstacles", "prior_fim", "vehicle",
                "transcription", "planner", "optimize", "actuators", "window", "only_start"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
@@ -277,6 +277,10 @@ def design_spec(case: Case, registry) -> dict:
         no_unknown_keys(disc, {"centre", "radius"}, where)
         keep_out.append((tuple(vector(disc.get("centre"), f"{where}.centre", domain.dim)),
                          number(disc.get("radius"), f"{where}.radius", low=0.0, low_open=True)))
+    obstacles = obstacle_polygons(table, domain)
+    if obstacles:
+        sensors.region = cut_out(sensors.region, obstacles)
+        actuators.region = cut_out(actuators.region, obstacles)
     window = Window(0.0, case.horizon)
     if "window" in table:
         t0, tf = vector(table["window"], "design.window", 2)
@@ -299,6 +303,46 @@ def design_spec(case: Case, registry) -> dict:
     return dict(model=case.model, vehicles=vehicles, criterion=criterion, theta=case.theta, window=window,
                 criteria=registry.criteria(), prior_fim=prior, keep_out=keep_out,
                 distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors))
+
+
+def obstacle_polygons(table: dict, domain) -> list:
+    """[[design.obstacles]] polygon = [[x1, x2], ...]: regions no designed vehicle may enter (shapely polygons,
+    each valid, with area > 0, meeting the domain's bounding box)."""
+    from shapely.geometry import Polygon, box
+
+    out = []
+    for k, entry in enumerate(list_of_tables(table, "obstacles", where="design")):
+        where = f"design.obstacles[{k}]"
+        no_unknown_keys(entry, {"polygon"}, where)
+        if domain.dim != 2:
+            raise InputError(where, f"obstacle polygons need a 2-d domain, the domain is {domain.dim}-d")
+        vertices = points(entry.get("polygon"), f"{where}.polygon", 2)
+        if len(vertices) < 3:
+            raise InputError(f"{where}.polygon", f"needs at least 3 vertices [x1, x2], got {len(vertices)}")
+        polygon = Polygon(vertices)
+        if not polygon.is_valid or polygon.area <= 0:
+            raise InputError(f"{where}.polygon", "the vertices must form a simple polygon (no self-intersection) "
+                             f"with area > 0, got {vertices.tolist()}")
+        if not polygon.intersects(box(*domain.lower, *domain.upper)):
+            raise InputError(f"{where}.polygon", f"lies outside the domain's bounding box {domain.bounds}")
+        out.append(polygon)
+    return out
+
+
+def cut_out(region, obstacles: list):
+    """The region without the obstacles: a `PolygonDomain` (one connected piece, else an InputError)."""
+    import shapely
+    from shapely.geometry import box
+
+    from oed.geometry import PolygonDomain
+
+    shape = region.polygon if isinstance(region, PolygonDomain) else box(*region.lower, *region.upper)
+    free = shape.difference(shapely.union_all(obstacles))
+    if free.geom_type != "Polygon" or free.area <= 0:
+        pieces = len(getattr(free, "geoms", [free]))
+        raise InputError("design.obstacles", f"the obstacles must leave one connected free region in {region}, "
+                         f"they leave {pieces} pieces")
+    return PolygonDomain.from_shapely(free)
 
 
 def _role_settings(table: dict, where: str, registry, domain: Box, default_free: bool, keys) -> RoleSettings:

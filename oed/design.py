@@ -271,6 +271,7 @@ def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[s
     """The planner set up (unless it is), and the seconds it took, by stage."""
     clock = time.perf_counter()
     if not is_set_up:
+        planner.check_regions(problem)
         planner.setup(problem)
     return {"setup": time.perf_counter() - clock, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
 

@@ -64,6 +64,48 @@ class Domain(ABC):
 
         return bool(np.all(self.contains(np.array(list(itertools.product(*zip(box.lower, box.upper)))))))
 
+    def is_convex_box(self) -> bool:
+        """Whether bounds on a path's knots keep the whole path inside (an axis-aligned box)."""
+        return False
+
+    def within(self, other: "Domain") -> bool:
+        """Whether this domain lies in `other` (default: its bounding box does)."""
+        return self.bounds.inside(other)
+
+    def signed_distance_gradient(self, points: np.ndarray) -> np.ndarray:
+        """(P, d) gradient of `signed_distance` (unit vectors away from the nearest boundary point, into the
+        domain inside it); central differences of step 1e-7 unless a domain knows it exactly."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        out = np.empty_like(p)
+        for c in range(p.shape[1]):
+            e = np.zeros(p.shape[1])
+            e[c] = 1e-7
+            out[:, c] = (self.signed_distance(p + e) - self.signed_distance(p - e)) / 2e-7
+        return out
+
+    def hold_inside(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """The piecewise-linear path through `points` made admissible by halting: every knot whose segment
+        from the previous (kept) knot would leave the domain (or come closer than `margin` to its boundary)
+        is replaced by that previous knot. The first point must lie inside; a halt never breaks a speed
+        bound that admits rest. Used to turn any guess into an admissible start."""
+        p = np.array(np.atleast_2d(points), dtype=float)
+        if not self.contains(p[:1], 0.0)[0]:
+            raise InputError("path.points", f"the first point {p[0].tolist()} lies outside {self}")
+        for k in range(1, p.shape[0]):
+            segment = p[k - 1:k + 1]
+            ok = bool(np.all(self.contains_path(segment, 0.0)))
+            if ok and margin > 0:
+                ok = bool(np.all(self.signed_distance(np.linspace(segment[0], segment[1], 9)) >= margin))
+            if not ok:
+                p[k] = p[k - 1]
+        return p
+
+    def nearest_inside(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Each point if it lies inside (at least `margin` from the boundary), else the nearest such point."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        lo, hi = np.array(self.lower) + margin, np.array(self.upper) - margin
+        return np.clip(p, lo, hi)
+
     def sample(self, count: int, rng: np.random.Generator) -> np.ndarray:
         """`count` points uniformly distributed in the domain (rejection from the bounding box)."""
         lo, hi = np.array(self.lower), np.array(self.upper)
@@ -99,6 +141,9 @@ class Box(Domain):
     def contains(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
         p = np.atleast_2d(points)
         return np.all((p >= np.array(self.lower) - tol) & (p <= np.array(self.upper) + tol), axis=1)
+
+    def is_convex_box(self) -> bool:
+        return True
 
     def inside(self, other: Domain) -> bool:
         """Whether this box lies within `other` and is not empty."""
@@ -159,6 +204,45 @@ class PolygonDomain(Domain):
         distance = shapely.distance(self.polygon.boundary, shapely.points(p))
         inside = shapely.contains_xy(self.polygon, p[:, 0], p[:, 1])
         return np.where(inside, distance, -distance)
+
+    def within(self, other: Domain) -> bool:
+        import shapely
+
+        if isinstance(other, PolygonDomain):
+            return bool(shapely.covered_by(self.polygon, other.polygon.buffer(1e-12)))
+        return self.bounds.inside(other)
+
+    def signed_distance_gradient(self, points: np.ndarray) -> np.ndarray:
+        """Exact: (p - q) / |p - q| for the nearest boundary point q, negated outside (shapely's shortest line)."""
+        import shapely
+
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        lines = shapely.shortest_line(self.polygon.boundary, shapely.points(p))
+        q = shapely.get_coordinates(lines).reshape(-1, 2, 2)[:, 0]
+        away = p - q
+        norm = np.linalg.norm(away, axis=1)
+        inside = shapely.contains_xy(self.polygon, p[:, 0], p[:, 1])
+        sign = np.where(inside, 1.0, -1.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = sign[:, None] * away / norm[:, None]
+        if np.any(norm == 0):  # on the boundary: one-sided differences (the distance is not differentiable there)
+            out[norm == 0] = Domain.signed_distance_gradient(self, p[norm == 0])
+        return out
+
+    def nearest_inside(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        import shapely
+        from shapely.ops import nearest_points
+
+        p = np.atleast_2d(np.asarray(points, dtype=float)).copy()
+        keep = self.signed_distance(p) >= margin
+        if np.all(keep):
+            return p
+        core = self.polygon.buffer(-margin) if margin > 0 else self.polygon
+        if core.is_empty:
+            raise InputError("domain.polygon", f"no point lies {margin:g} inside {self}")
+        for i in np.flatnonzero(~keep):
+            p[i] = np.asarray(nearest_points(core, shapely.Point(p[i]))[0].coords[0])
+        return p
 
     def contains_box(self, box: Box) -> bool:
         import shapely

@@ -114,6 +114,23 @@ class Planner(ABC):
     #: seconds spent by `setup`, by stage (e.g. nl_write, casadi_build)
     setup_timings: dict = {}
 
+    #: whether the planner keeps whole paths (knots and the segments between them) inside a region that is not
+    #: an axis-aligned box: a polygon domain, obstacles cut out of a region. A planner that bounds only its knots
+    #: by a box leaves it False and `check_regions` refuses such problems.
+    keeps_paths_in_nonconvex_regions: bool = False
+
+    def check_regions(self, problem: DesignProblem) -> None:
+        """InputError naming the region field if the problem's regions need a capability this planner lacks."""
+        if self.keeps_paths_in_nonconvex_regions:
+            return
+        for v in problem.designed:
+            if not v.region.is_convex_box():
+                field = "design.region" if v.role == "sensor" else "design.actuators.region"
+                raise InputError(field, f"the region of {v.name} is {v.region}, not a box (a polygon domain or "
+                                 f"obstacles); planner {type(self).__name__} keeps vehicles in a box only (it lacks "
+                                 "the capability keeps_paths_in_nonconvex_regions): use the reduced_space planner, "
+                                 "or give a box region {lower = [...], upper = [...]} without obstacles")
+
     def unavailable_reason(self) -> str | None:
         """Why this planner cannot run on this machine (None if it can); asked before any work."""
         return None

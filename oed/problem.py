@@ -29,7 +29,7 @@ from oed.criteria import Criterion
 from oed.errors import InputError
 from oed.fim import fisher_information
 from oed.fleet import Sensor
-from oed.geometry import Box, Path, Window
+from oed.geometry import Box, Domain, Path, Window
 from oed.model import Actuator, PDEModel, Solution
 from oed.validate import sigma as check_sigma
 from oed.vehicles import VehicleDynamics
@@ -55,7 +55,7 @@ class Vehicle:
     fixed_start: bool = True
     sigma: float = 1.0
     actuator: Actuator | None = None
-    region: Box | None = None
+    region: Domain | None = None  # a Box, or any Domain for planners that keep paths in it
     index: int = 0  # position among the case's [[sensors]] or [[actuators]], for error messages
 
     def __post_init__(self):
@@ -214,12 +214,10 @@ class DesignProblem:
             if names.count(v.name) > 1:
                 raise InputError(f"{v.where}.name", f"{v.name!r} names two vehicles; names must be unique")
             if v.designed:
-                if v.region is not None and not isinstance(v.region, Box):
-                    # the planners keep a vehicle in its region by bounds on its path's knots: exact for a box
-                    raise InputError(_region_field(v.role), f"the domain is a {domain}; the planners keep vehicles "
-                                     f"in a box: give a region {{lower = [...], upper = [...]}} inside the domain")
-                if v.region is None or not v.region.inside(domain):
-                    raise InputError(_region_field(v.role), f"must be a non-empty box inside the domain {domain}, "
+                # a region other than a box (a polygon domain, obstacles) needs a planner that keeps whole paths
+                # inside it (`Planner.keeps_paths_in_nonconvex_regions`, checked by `Planner.check_regions`)
+                if v.region is None or not v.region.within(domain):
+                    raise InputError(_region_field(v.role), f"must be a non-empty region inside the domain {domain}, "
                                      f"got {v.region}")
                 start = v.start(self.window.t0)
                 if not v.region.contains(start)[0]:

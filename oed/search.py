@@ -12,8 +12,9 @@ optimizations and exact enough to rank designs (`oed.search_models`):
 Both give Psi and its exact gradient over the path knots. The variables are the knots of every designed
 vehicle at K + 1 equally spaced times of the window (the path linear between knots, the control constant on each
 interval), under the exact linear constraints of a velocity-controlled vehicle: per-axis speed bounds on knot
-differences and the region's box on every knot (which keeps the whole path inside). Minimum distances and
-keep-out discs are left to the polish.
+differences and the region's box on every knot (which keeps the whole path inside). In a region that is not
+a box (a polygon domain, obstacles) every start and optimum is made admissible by halting where a segment would
+leave it (`Domain.hold_inside`); the walls themselves, minimum distances and keep-out discs are left to the polish.
 
 Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-constant controls), lines, circles and
 spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
@@ -185,6 +186,11 @@ class Knots:
         for k in range(self.segments):
             step = np.clip(knots[:, k + 1] - knots[:, k], self.speed_low[:, k], self.speed_high[:, k])
             out[:, k + 1] = np.clip(out[:, k] + step, lower[:, k + 1], upper[:, k + 1])
+        for j, v in enumerate(self.vehicles):  # a region not a box: a free start moved inside, then halts at walls
+            if not v.region.is_convex_box():
+                if lower[j, 0, 0] < upper[j, 0, 0]:
+                    out[j, 0] = v.region.nearest_inside(out[j, :1], margin=1e-6)[0]
+                out[j] = v.region.hold_inside(out[j])
         return out
 
     def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray) -> tuple["Knots", np.ndarray]:

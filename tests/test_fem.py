@@ -271,12 +271,15 @@ def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
     assert mass < 0.9 * injected
 
 
-def test_planning_in_a_polygon_domain_asks_for_a_box_region_inside_it():
+def test_planning_in_a_polygon_domain_needs_a_planner_that_keeps_paths_in_it_or_a_box_region():
     text = open("cases/fem/room.toml").read()
     without_region = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
+    problem = oed.design_problem(oed.parse_case(without_region))
+    assert not problem.designed[0].region.is_convex_box()  # the room itself, pillars and all
+    box_only = without_region.replace('name = "reduced_space"', 'name = "pyomo_dae"').replace('solver = "slsqp"\n', '')
     with pytest.raises(InputError) as info:
-        oed.design_problem(oed.parse_case(without_region))
-    assert info.value.field == "design.region" and "box" in str(info.value)
+        oed.optimize(oed.parse_case(box_only))
+    assert info.value.field == "design.region" and "keeps_paths_in_nonconvex_regions" in str(info.value)
     over_a_pillar = text.replace("upper = [0.55, 0.95]", "upper = [0.9, 0.95]")
     with pytest.raises(InputError) as info:
         oed.design_problem(oed.parse_case(over_a_pillar))

@@ -9,6 +9,13 @@ constraint below holds for the whole continuous path, not only at the knots:
 - speed (eqs. 12, 21, 56): lower_c dt <= x_{k+1,c} - x_{k,c} <= upper_c dt, linear rows;
 - region (eqs. 13-15, 22-24), an axis-aligned box: bounds on every knot (a piecewise
   linear path lies in a convex box when its knots do);
+- region not a box (a polygon domain with holes, obstacles cut out; eqs. 13-15 with b = -sd): the bounds above
+  hold the knots in its bounding box, and on the same sample times as below the signed distance sd to the
+  region's boundary (1-Lipschitz, > 0 inside) gives the rows sd(x(s_i)) - L_i/2 >= 0 and
+  sd(x(s_{i+1})) - L_i/2 >= 0 with L_i = |x(s_{i+1}) - x(s_i)|: every point of the segment between two samples
+  lies within L_i/2 of one of them, so sd >= 0 on the whole path (knots and segments), conservative by at most
+  L_i/2 (a quarter of a knot step with the default 4 subdivisions). The rows are smooth wherever the nearest
+  boundary point is unique (always near a wall; exact gradients from shapely's nearest point);
 - fixed start (eqs. 17-18 and 30-31 with a given start): lower = upper bound on the first knot;
 - minimum distance R between two vehicles (eq. 16) and keep-out discs (eq. 14 with
   b = r^2 - |x - c|^2): on sample times s_0 < s_1 < ... (the knot times, each
@@ -39,6 +46,8 @@ from oed.problem import DesignProblem, Vehicle
 # Feasible on the continuous paths means within this (length, or speed) of every constraint: the solvers' own
 # roundoff on the constraints is ~1e-12 (SLSQP) and ~1e-10 (Ipopt with constr_viol_tol 1e-10).
 FEASIBILITY_TOLERANCE = 1e-8
+# L_i = sqrt(|step|^2 + floor^2) in the wall rows: differentiable at rest, conservative by floor / 2
+WALL_LENGTH_FLOOR = 1e-9
 
 
 @dataclass
@@ -87,6 +96,7 @@ class FeasibleSet:
         self.samples = self._sample_times(extra_times)
         self.sample_weights = Path(self.times, np.zeros((self.n_knots, 1))).interpolation_weights(self.samples)
         self.separations = [self._separation(*s) for s in self.separations]
+        self.walls = [j for j, v in enumerate(self.vehicles) if not v.region.is_convex_box()]
 
     # -- layout ------------------------------------------------------------------
 
@@ -200,6 +210,58 @@ class FeasibleSet:
                 rows.append(block)
         return np.concatenate(rows) if rows else np.zeros((0, self.size))
 
+    # -- regions that are not boxes ---------------------------------------------------
+
+    def _wall_pieces(self, z, j):
+        x = self.sample_weights @ self.positions(z)[j]  # (S, d)
+        step = np.diff(x, axis=0)
+        length = np.sqrt(np.sum(step**2, axis=1) + WALL_LENGTH_FLOOR**2)
+        return x, step, length
+
+    def wall_values(self, z: np.ndarray) -> np.ndarray:
+        """sd(x(s_i)) - L_i/2 and sd(x(s_{i+1})) - L_i/2 for every vehicle whose region is not a box (>= 0 feasible)."""
+        out = []
+        for j in self.walls:
+            x, _, length = self._wall_pieces(z, j)
+            sd = self.vehicles[j].region.signed_distance(x)
+            out.append(np.concatenate([sd[:-1] - length / 2, sd[1:] - length / 2]))
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def wall_jacobian(self, z: np.ndarray) -> np.ndarray:
+        rows = []
+        w = self.sample_weights
+        wd = np.diff(w, axis=0)
+        for j in self.walls:
+            x, step, length = self._wall_pieces(z, j)
+            g = self.vehicles[j].region.signed_distance_gradient(x)  # (S, d)
+            cols = self.index(j).start + np.arange(self.n_knots)[:, None] * self.dim + np.arange(self.dim)
+            for ends in (slice(0, -1), slice(1, None)):
+                block = np.zeros((step.shape[0], self.size))
+                for c in range(self.dim):
+                    block[:, cols[:, c]] = g[ends, c][:, None] * w[ends] - 0.5 * (step[:, c] / length)[:, None] * wd
+                rows.append(block)
+        return np.concatenate(rows) if rows else np.zeros((0, self.size))
+
+    def admissible(self, z: np.ndarray) -> np.ndarray:
+        """z with every vehicle whose region is not a box made to satisfy its wall rows: a free first knot moved to
+        the nearest point inside, then each knot whose interval would break a row held at the previous knot (a
+        halt, which every speed bound admitting rest allows). Turns any guess into a start that stays inside."""
+        p = self.positions(np.array(z, dtype=float)).copy()
+        fraction = np.linspace(0.0, 1.0, self.subdivisions + 1)[:, None]
+        for j in self.walls:
+            region = self.vehicles[j].region
+            if not self.fixed[j]:
+                p[j, 0] = region.nearest_inside(p[j, :1], margin=1e-6)[0]
+            elif region.signed_distance(p[j, :1])[0] < 0:
+                raise InputError(self.vehicles[j].where, f"start {p[j, 0].tolist()} lies outside the region {region}")
+            for k in range(1, self.n_knots):
+                a, b = p[j, k - 1], p[j, k]
+                pieces = a + fraction * (b - a)
+                half = np.linalg.norm(b - a) / self.subdivisions / 2
+                if np.any(region.signed_distance(pieces) < half):
+                    p[j, k] = a
+        return self.flatten(p)
+
     # -- checks --------------------------------------------------------------------
 
     def project_into_box(self, z: np.ndarray) -> np.ndarray:
@@ -213,14 +275,19 @@ class FeasibleSet:
         report = {"samples": samples}
         region = 0.0
         speed = 0.0
+        segments_inside = True
         for j, v in enumerate(self.vehicles):
             lo, hi = np.array(v.region.lower), np.array(v.region.upper)
             region = max(region, float(np.max(np.maximum(lo - at[j], at[j] - hi))))
+            if j in self.walls:  # the dense samples' distance outside, and every knot and segment exactly
+                region = max(region, float(np.max(-v.region.signed_distance(at[j]))))
+                segments_inside &= bool(np.all(v.region.contains_path(positions[j], FEASIBILITY_TOLERANCE)))
             u = np.diff(positions[j], axis=0) / np.diff(self.times)[:, None]
             b = v.dynamics.control_bounds
             speed = max(speed, float(np.max(np.maximum(np.array(b.lower) - u, u - np.array(b.upper)))))
         report["region_excess"] = max(region, 0.0)
         report["speed_excess"] = max(speed, 0.0)
+        report["segments_inside"] = segments_inside
         worst = {}
         for s in self.separations:
             xb = at[s.second] if s.second is not None else s.other.position(t)
@@ -228,7 +295,7 @@ class FeasibleSet:
             worst[s.label] = {"min_distance": gap, "required": s.radius, "field": s.field}
         report["separations"] = worst
         tol = FEASIBILITY_TOLERANCE
-        report["feasible"] = bool(report["region_excess"] <= tol and report["speed_excess"] <= tol
+        report["feasible"] = bool(report["region_excess"] <= tol and report["speed_excess"] <= tol and segments_inside
                                   and all(v["min_distance"] >= v["required"] - tol for v in worst.values()))
         report["tolerance"] = tol
         return report
@@ -276,6 +343,12 @@ class FeasibleSet:
             for i in np.flatnonzero(values <= active_tolerance):
                 normals.append(jac[i])
                 labels.append("separation")
+        if self.walls:
+            values = self.wall_values(z)
+            jac = self.wall_jacobian(z)
+            for i in np.flatnonzero(values <= active_tolerance):
+                normals.append(jac[i])
+                labels.append("region")
         g_free = g[free]
         if normals:
             n = np.array(normals)[:, free].T  # (free, active)
@@ -285,7 +358,7 @@ class FeasibleSet:
         norm = float(np.linalg.norm(g_free))
         return {"projected_gradient_norm": float(residual), "gradient_norm": norm,
                 "relative": float(residual / norm) if norm > 0 else 0.0,
-                "active": {k: labels.count(k) for k in ("bound", "speed", "separation")},
+                "active": {k: labels.count(k) for k in ("bound", "speed", "separation", "region")},
                 "active_tolerance": active_tolerance, "free_variables": int(free.sum())}
 
 

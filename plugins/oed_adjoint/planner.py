@@ -142,6 +142,8 @@ class Objective:
 class ReducedSpacePlanner(Planner):
     """Knots of every designed vehicle, exact Psi and gradient from the PDE and its adjoint, SLSQP or Ipopt."""
 
+    keeps_paths_in_nonconvex_regions = True  # signed-distance rows on the knots and along every segment (feasible.py)
+
     def __init__(self, registry=None, **options):
         self.options = build_options(ReducedSpaceOptions, options, WHERE)
         self.registry = registry
@@ -160,6 +162,11 @@ class ReducedSpacePlanner(Planner):
         if not problem.designed:
             raise InputError("design.optimize", "nothing to design: no vehicle of the fleet is designed")
         check_vehicles(problem, "reduced_space")
+        walled = [v for v in problem.designed if not v.region.is_convex_box()]
+        if walled and self.options.solver != "slsqp":
+            raise InputError(f"{WHERE}.solver", f"the region of {walled[0].name} is not a box; solver "
+                             f"{self.options.solver!r} keeps paths in a box only: use solver = \"slsqp\", whose "
+                             "signed-distance rows keep them inside any polygon region")
         if problem.moves_the_source and not problem.model.offers_pullback:
             raise InputError("design.optimize", f"model '{problem.model.name}' does not offer the capability "
                              "'offers_pullback' (Solution.pullback to its actuators' paths), which the reduced_space "
@@ -194,8 +201,8 @@ class ReducedSpacePlanner(Planner):
             positions = np.array(positions)
         else:
             raise InputError("warm", f"must be a Guess or a Plan, got {type(warm).__name__}")
-        z = feasible.flatten(positions)
-        return feasible.project_into_box(z)
+        z = feasible.project_into_box(feasible.flatten(positions))
+        return feasible.admissible(z) if feasible.walls else z
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
         problem, opts = self.problem, self.options
@@ -243,9 +250,11 @@ class ReducedSpacePlanner(Planner):
                               "psi_start": psi0, "psi": value,
                               "gradient_norm": kkt["gradient_norm"], "relative_gradient": kkt["relative"],
                               "active_constraints": kkt["active"], **objective.counts,
-                              "separation_rows": int(feasible.separation_values(z).size)},
+                              "separation_rows": int(feasible.separation_values(z).size),
+                              "region_rows": int(feasible.wall_values(z).size)},
             "constraints": {"feasible": dense["feasible"], "checked_at": dense["samples"],
                             "region_excess": dense["region_excess"], "speed_excess": dense["speed_excess"],
+                            "segments_inside": dense["segments_inside"],
                             **{f"min_distance {k}": round(v["min_distance"], 6) for k, v in dense["separations"].items()}},
         }
         if not dense["feasible"]:
@@ -274,6 +283,8 @@ class ReducedSpacePlanner(Planner):
         if feasible.separations:
             constraints.append({"type": "ineq", "fun": feasible.separation_values,
                                 "jac": feasible.separation_jacobian})
+        if feasible.walls:
+            constraints.append({"type": "ineq", "fun": feasible.wall_values, "jac": feasible.wall_jacobian})
         free = feasible.free()
         bounds = list(zip(feasible.lower, feasible.upper))
         # SLSQP wants values and gradients at the same points it tries; both come from one cached solve
