@@ -120,3 +120,32 @@ def test_bad_obstacles_name_their_field(polygon, field, words):
     with pytest.raises(InputError) as info:
         oed.design_problem(oed.parse_case(text))
     assert info.value.field == field and words in str(info.value)
+
+
+def test_the_online_loop_in_the_l_keeps_its_mobile_sensors_inside(tmp_path):
+    from oed.cli import main
+
+    assert main(["online", "cases/fem/online_lshape.toml", "-o", str(tmp_path / "out"), "--no-plot", "-q"]) == 0
+    data = np.load(tmp_path / "out" / "online.npz")
+    domain = PolygonDomain(L_SHAPE)
+    for path in data["path_positions"]:  # the executed paths, knots and segments
+        assert domain.contains_path(path, 1e-8).all()
+    assert domain.contains(data["data_positions"]).all()
+
+
+def test_the_reduced_space_plan_keeps_out_of_an_obstacle_polygon_on_its_way():
+    import shapely
+
+    # a wall across the left leg between the actuator's start and the lower leg, open on its right
+    wall = [[0.0, 0.45], [0.35, 0.45], [0.35, 0.5], [0.0, 0.5]]
+    text = coarse_lshape(f"[[design.obstacles]]\npolygon = {wall}\n\n",
+                         planner='name = "reduced_space"\nsolver = "slsqp"\nsegments = 8\nstarts = 1\nmax_iter = 60\n')
+    text = text.replace("[[0.25, 0.9], [0.25, 0.25], [0.9, 0.25]]", "[[0.15, 0.7], [0.25, 0.25]]")
+    text = text.replace("static = [0.2, 0.8]", "static = [0.1, 0.1]")
+    plan = oed.optimize(oed.parse_case(text)).plan
+    knots = plan.positions[0]
+    obstacle = shapely.Polygon(wall)
+    segments = shapely.linestrings(np.stack([knots[:-1], knots[1:]], axis=1))
+    assert not np.any(shapely.intersects(segments, obstacle.buffer(-1e-9)))  # no segment enters the wall
+    assert PolygonDomain(L_SHAPE).contains_path(knots, 1e-8).all() and plan.info["constraints"]["feasible"]
+    assert plan.info["reduced_space"]["active_constraints"]["region"] >= 1  # it goes round the end of the wall

@@ -90,6 +90,8 @@ class Objective:
         for i, v in enumerate(actuators):
             if v.designed:
                 self.source[designed[v.name]] = ("actuator", i)
+        # sensors whose region is not a box: SLSQP's trial points may leave it, where the model has no field
+        self.walled_sensors = {j: self.source[j][1] for j in feasible.walls if self.source[j][0] == "sensor"}
         self._key = None
         self._state = None
 
@@ -107,6 +109,7 @@ class Objective:
         solution = self.problem.solve(self.theta, actuators)
         self.seconds["pde"] += time.perf_counter() - clock
         self.counts["pde_solves"] += self.problem.stats["pde_solves"] - solves
+        retracted = self._retract(sensors, solution)
         clock = time.perf_counter()
         fim = fisher_information(solution, sensors, self.window)
         if self.prior is not None:
@@ -115,9 +118,28 @@ class Objective:
         criterion = self.problem.criterion
         value = criteria_values(fim, {criterion.name: criterion})[criterion.name]  # None: singular or not finite
         value = math.inf if value is None else value
-        self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None}
+        self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None,
+                                       "retracted": retracted}
         self.counts["values"] += 1
         return self._state
+
+    def _retract(self, sensors, solution) -> dict:
+        """A sensor whose path leaves its region (an infeasible trial point of the solver) is read at the FIM's
+        time nodes moved to the nearest points inside, so Psi stays defined and continuous there; returns the
+        interpolation weights W (nodes, K+1) of each such sensor, whose path gradient is pulled back as W^T g
+        (the projection's own derivative left out: exact wherever the path is inside, as at every feasible z)."""
+        from oed.fim import quadrature_nodes
+
+        retracted = {}
+        for j, i in self.walled_sensors.items():
+            region = self.problem.designed[j].region
+            nodes = quadrature_nodes(solution, self.window)
+            at = sensors[i].path.position(nodes)
+            if np.all(region.contains(at, 0.0)):
+                continue
+            sensors[i] = sensors[i].moved(Path(nodes, region.nearest_inside(at, margin=1e-9)))
+            retracted[j] = Path(self.feasible.times, np.zeros((self.feasible.n_knots, 1))).interpolation_weights(nodes)
+        return retracted
 
     def value(self, z) -> float:
         return self._evaluate(z)["value"]
@@ -132,7 +154,8 @@ class Objective:
                                         self.window)
             out = np.zeros((self.feasible.n_vehicles, self.feasible.n_knots, self.feasible.dim))
             for j, (role, i) in enumerate(self.source):
-                out[j] = (result.sensors if role == "sensor" else result.actuators)[i]
+                g = (result.sensors if role == "sensor" else result.actuators)[i]
+                out[j] = state["retracted"][j].T @ g if j in state["retracted"] else g
             state["gradient"] = out.ravel()
             self.seconds["adjoint"] += time.perf_counter() - clock
             self.counts["gradients"] += 1
