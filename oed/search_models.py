@@ -98,6 +98,9 @@ class SensorCheapModel(CheapModel):
         self.designed = [j for j, v in enumerate(sensors) if v.designed]
         self.given = {j: v.path.position(self.times) for j, v in enumerate(sensors) if not v.designed}
         self.precision = np.array([1.0 / v.sigma ** 2 for v in sensors])
+        # regions that are not boxes: a trial point may leave them, where the model has no field; such sensors
+        # are read at the nearest points inside (the gradient exact wherever the path is inside)
+        self.walls = {k: sensors[j].region for k, j in enumerate(self.designed) if not sensors[j].region.is_convex_box()}
         self.description = (f"the PDE solution at theta, solved once ({self.solution.discretization.describe()}); "
                             "the designed sensors do not change it, so this is the high-fidelity Psi")
 
@@ -108,6 +111,8 @@ class SensorCheapModel(CheapModel):
         for j, p in self.given.items():
             x[j] = p
         x[self.designed] = np.einsum("qk,nkd->nqd", w_pos, knots)
+        for k, region in self.walls.items():
+            x[self.designed[k]] = region.nearest_inside(x[self.designed[k]], margin=1e-9)
         values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
         g = values.g.reshape(n_sensors, q, -1)
         dg = values.dg.reshape(n_sensors, q, g.shape[-1], -1)
