@@ -90,6 +90,8 @@ class Objective:
         for i, v in enumerate(actuators):
             if v.designed:
                 self.source[designed[v.name]] = ("actuator", i)
+        # sensors whose region is not a box: SLSQP's trial points may leave it, where the model has no field
+        self.walled_sensors = {j: self.source[j][1] for j in feasible.walls if self.source[j][0] == "sensor"}
         self._key = None
         self._state = None
 
@@ -107,6 +109,7 @@ class Objective:
         solution = self.problem.solve(self.theta, actuators)
         self.seconds["pde"] += time.perf_counter() - clock
         self.counts["pde_solves"] += self.problem.stats["pde_solves"] - solves
+        retracted = self._retract(sensors, solution)
         clock = time.perf_counter()
         fim = fisher_information(solution, sensors, self.window)
         if self.prior is not None:
@@ -115,9 +118,28 @@ class Objective:
         criterion = self.problem.criterion
         value = criteria_values(fim, {criterion.name: criterion})[criterion.name]  # None: singular or not finite
         value = math.inf if value is None else value
-        self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None}
+        self._key, self._state = key, {"solution": solution, "sensors": sensors, "value": value, "gradient": None,
+                                       "retracted": retracted}
         self.counts["values"] += 1
         return self._state
+
+    def _retract(self, sensors, solution) -> dict:
+        """A sensor whose path leaves its region (an infeasible trial point of the solver) is read at the FIM's
+        time nodes moved to the nearest points inside, so Psi stays defined and continuous there; returns the
+        interpolation weights W (nodes, K+1) of each such sensor, whose path gradient is pulled back as W^T g
+        (the projection's own derivative left out: exact wherever the path is inside, as at every feasible z)."""
+        from oed.fim import quadrature_nodes
+
+        retracted = {}
+        for j, i in self.walled_sensors.items():
+            region = self.problem.designed[j].region
+            nodes = quadrature_nodes(solution, self.window)
+            at = sensors[i].path.position(nodes)
+            if np.all(region.contains(at, 0.0)):
+                continue
+            sensors[i] = sensors[i].moved(Path(nodes, region.nearest_inside(at, margin=1e-9)))
+            retracted[j] = Path(self.feasible.times, np.zeros((self.feasible.n_knots, 1))).interpolation_weights(nodes)
+        return retracted
 
     def value(self, z) -> float:
         return self._evaluate(z)["value"]
@@ -132,7 +154,8 @@ class Objective:
                                         self.window)
             out = np.zeros((self.feasible.n_vehicles, self.feasible.n_knots, self.feasible.dim))
             for j, (role, i) in enumerate(self.source):
-                out[j] = (result.sensors if role == "sensor" else result.actuators)[i]
+                g = (result.sensors if role == "sensor" else result.actuators)[i]
+                out[j] = state["retracted"][j].T @ g if j in state["retracted"] else g
             state["gradient"] = out.ravel()
             self.seconds["adjoint"] += time.perf_counter() - clock
             self.counts["gradients"] += 1
@@ -141,6 +164,8 @@ class Objective:
 
 class ReducedSpacePlanner(Planner):
     """Knots of every designed vehicle, exact Psi and gradient from the PDE and its adjoint, SLSQP or Ipopt."""
+
+    keeps_paths_in_nonconvex_regions = True  # signed-distance rows on the knots and along every segment (feasible.py)
 
     def __init__(self, registry=None, **options):
         self.options = build_options(ReducedSpaceOptions, options, WHERE)
@@ -160,6 +185,11 @@ class ReducedSpacePlanner(Planner):
         if not problem.designed:
             raise InputError("design.optimize", "nothing to design: no vehicle of the fleet is designed")
         check_vehicles(problem, "reduced_space")
+        walled = [v for v in problem.designed if not v.region.is_convex_box()]
+        if walled and self.options.solver != "slsqp":
+            raise InputError(f"{WHERE}.solver", f"the region of {walled[0].name} is not a box; solver "
+                             f"{self.options.solver!r} keeps paths in a box only: use solver = \"slsqp\", whose "
+                             "signed-distance rows keep them inside any polygon region")
         if problem.moves_the_source and not problem.model.offers_pullback:
             raise InputError("design.optimize", f"model '{problem.model.name}' does not offer the capability "
                              "'offers_pullback' (Solution.pullback to its actuators' paths), which the reduced_space "
@@ -194,8 +224,8 @@ class ReducedSpacePlanner(Planner):
             positions = np.array(positions)
         else:
             raise InputError("warm", f"must be a Guess or a Plan, got {type(warm).__name__}")
-        z = feasible.flatten(positions)
-        return feasible.project_into_box(z)
+        z = feasible.project_into_box(feasible.flatten(positions))
+        return feasible.admissible(z) if feasible.walls else z
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
         problem, opts = self.problem, self.options
@@ -243,9 +273,11 @@ class ReducedSpacePlanner(Planner):
                               "psi_start": psi0, "psi": value,
                               "gradient_norm": kkt["gradient_norm"], "relative_gradient": kkt["relative"],
                               "active_constraints": kkt["active"], **objective.counts,
-                              "separation_rows": int(feasible.separation_values(z).size)},
+                              "separation_rows": int(feasible.separation_values(z).size),
+                              "region_rows": int(feasible.wall_values(z).size)},
             "constraints": {"feasible": dense["feasible"], "checked_at": dense["samples"],
                             "region_excess": dense["region_excess"], "speed_excess": dense["speed_excess"],
+                            "segments_inside": dense["segments_inside"],
                             **{f"min_distance {k}": round(v["min_distance"], 6) for k, v in dense["separations"].items()}},
         }
         if not dense["feasible"]:
@@ -274,6 +306,8 @@ class ReducedSpacePlanner(Planner):
         if feasible.separations:
             constraints.append({"type": "ineq", "fun": feasible.separation_values,
                                 "jac": feasible.separation_jacobian})
+        if feasible.walls:
+            constraints.append({"type": "ineq", "fun": feasible.wall_values, "jac": feasible.wall_jacobian})
         free = feasible.free()
         bounds = list(zip(feasible.lower, feasible.upper))
         # SLSQP wants values and gradients at the same points it tries; both come from one cached solve
