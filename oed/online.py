@@ -198,6 +198,7 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     problem = design_problem(case, registry, sigma_scale=settings.planning_scale, scaled_by="online.sample_every")
     planner = planner_from_case(case, registry)
     planner.require_available(f"{planner_table(case)[0]}.solver")
+    planner.check_regions(problem)  # a region the planner cannot keep its paths in is refused before any solve
 
     def truth_model(**grid):  # the case's model on the simulator's grid, its memory checked before any solve
         try:
