@@ -12,13 +12,24 @@ A plugin that fails to import or breaks a hook contract is named in a
 package; a factory is imported when it is first used, and a missing package
 is named in one line. The `Registry` is passed explicitly to whatever needs
 plugins; `default_registry()` is the one the command line and `oed.api` use.
+
+A plugin declares the options it takes: a class attribute ``Options``, a
+dataclass whose fields are the options' names, types and defaults
+(`NoOptions` for none). The declaration is checked when the factory is
+registered (a lazy one: when first loaded), and `Registry.create` checks a
+case's options against it, once: unknown names and wrong types there, value
+ranges in the dataclass's ``__post_init__``. Criteria take no options (they
+are built as ``factory()``). A factory without a declaration still works
+through its constructor's signature, with a `PluginOptionsWarning` naming it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 import inspect
+import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Callable
@@ -33,6 +44,19 @@ KINDS = ("models", "criteria", "vehicles", "planners", "solvers", "simulators", 
 NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "planners": "planner",
         "solvers": "solver", "simulators": "simulator", "estimators": "estimator",
         "strategies": "strategy"}
+
+
+#: kinds whose factories take options from a case file (criteria are built without any)
+TAKES_OPTIONS = tuple(kind for kind in KINDS if kind != "criteria")
+
+
+class PluginOptionsWarning(FutureWarning):
+    """A plugin whose options are read from its constructor's signature instead of a declared `Options`."""
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    """The declared options of a plugin that takes none."""
 
 
 @dataclass(frozen=True)
@@ -75,7 +99,32 @@ class Entry:
             except Exception as exc:
                 raise PluginError(f"{NOUN[self.kind]} '{self.name}' (plugin '{self.plugin}' from {self.package}) "
                                   f"failed to load: {type(exc).__name__}: {exc}") from exc
+            self.check_declaration()
         return self.provided
+
+    @property
+    def label(self) -> str:
+        return f"{NOUN[self.kind]} '{self.name}' (plugin '{self.plugin}' from {self.package})"
+
+    @property
+    def options(self) -> type | None:
+        """The factory's declared `Options` dataclass; None if it declares none (read from its signature)."""
+        declared = getattr(self.factory, "Options", None)
+        return declared if self.kind in TAKES_OPTIONS else None
+
+    def check_declaration(self) -> None:
+        """At registration (a lazy factory: at its first load): `Options`, if declared, must be a dataclass;
+        a factory that declares none is named in a `PluginOptionsWarning`."""
+        if self.kind not in TAKES_OPTIONS:
+            return
+        declared = getattr(self.provided, "Options", None)
+        if declared is None:
+            warnings.warn(f"{self.label} declares no Options: its options are read from its constructor's "
+                          f"signature, which is deprecated; declare a class attribute `Options`, a dataclass of "
+                          f"its options (oed.plugins.NoOptions for none)", PluginOptionsWarning, stacklevel=3)
+        elif not (isinstance(declared, type) and dataclasses.is_dataclass(declared)):
+            raise PluginError(f"{self.label}: Options must be a dataclass of its options "
+                              f"(oed.plugins.NoOptions for none), got {declared!r}")
 
     @property
     def summary(self) -> str:
@@ -117,8 +166,10 @@ class Registry:
                     if not (callable(factory) or isinstance(factory, Lazy)):
                         raise PluginError(f"plugin '{impl.plugin_name}': {NOUN[kind]} '{name}' is not a factory "
                                           f"(got {type(factory).__name__})")
-                    self.entries[kind][name] = Entry(kind, name, factory, impl.plugin_name,
-                                                     packages.get(impl.plugin_name, '?'))
+                    entry = Entry(kind, name, factory, impl.plugin_name, packages.get(impl.plugin_name, '?'))
+                    if not isinstance(factory, Lazy):
+                        entry.check_declaration()
+                    self.entries[kind][name] = entry
 
     def get(self, kind: str, name: Any, field: str) -> Entry:
         if not isinstance(name, str) or name not in self.entries[kind]:
@@ -132,8 +183,10 @@ class Registry:
     def create(self, kind: str, name: str, where: str, options: dict | None = None, *args, given: dict | None = None):
         """Build plugin `name` of `kind` from a case-file table `where`; a bad name or option names its field.
 
-        `args` go before the options (a planner's registry); `given` are keyword arguments the caller sets
-        itself (an online experiment's horizon, seed, ...): not the user's options, so never offered as one.
+        The one check of a case's options against the plugin's declared `Options`: names and types here,
+        value ranges in `Options.__post_init__` when the plugin builds them. `args` go before the options (a
+        planner's registry); `given` are keyword arguments the caller sets itself (an online experiment's
+        horizon, seed, ...): not the user's options, so never offered as one.
         """
         from oed.validate import check_options
 
@@ -141,14 +194,19 @@ class Registry:
         given = dict(given or {})
         entry = self.get(kind, name, f"{where}.name")
         factory = entry.factory
-        names, takes_any = _keywords(factory)
+        declared = entry.options
+        if declared is not None:
+            names, takes_any = [f.name for f in dataclasses.fields(declared)], False
+        else:  # the deprecated path: a factory without `Options`, read from its signature
+            names, takes_any = _keywords(factory)
+            names = None if names is None else names[len(args):]
         if names is not None and not takes_any:
-            allowed_names = [k for k in names[len(args):] if k not in given]
+            allowed_names = [k for k in names if k not in given]
             for key in options:
                 if key not in allowed_names:
                     allowed = ", ".join(allowed_names) or "none"
                     raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
-        check_options(factory, options, where)
+        check_options(declared or factory, options, where)
         return factory(*args, **options, **given)
 
     def criterion(self, name: str, field: str = "design.criterion"):

@@ -2,8 +2,10 @@
 
 The helpers take a value as TOML gives it (numbers, strings, booleans, arrays,
 tables) and the dotted field name to blame. `check_options` checks a plugin's
-options against the annotations of its constructor, so every plugin gets type
-errors as one clear line without writing the checks itself.
+options against the annotations of its declared `Options` dataclass (or, for a
+plugin that declares none, of its constructor), so every plugin gets type
+errors as one clear line without writing the checks itself; `Registry.create`
+calls it.
 """
 
 from __future__ import annotations
@@ -211,7 +213,10 @@ def check_options(factory, options: dict, where: str) -> None:
 
 
 def build_options(options_type, options: dict, where: str):
-    """Build an options dataclass from a case-file table: unknown keys and wrong types are named."""
+    """Build an options dataclass from a case-file table: unknown keys and wrong types are named.
+
+    For a plugin built outside `Registry.create` only: one built through the registry has had its
+    options checked there, against its declared `Options`."""
     no_unknown_keys(options, set(options_type.__dataclass_fields__), where)
     check_options(options_type, options, where)
     return options_type(**options)

@@ -10,6 +10,8 @@ for a package from PyPI. Each install happens once per module.
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import os
 import re
@@ -24,7 +26,7 @@ import pytest
 
 import oed.plugins
 from oed.cli import main
-from oed.errors import PluginError
+from oed.errors import InputError, PluginError
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -359,3 +361,76 @@ starts = 1
     for name in ("a", "b"):
         end = np.array(out["trajectories"]["sensors"][name][-1])
         assert np.linalg.norm(end - 0.5) < 0.02, (name, end)
+
+
+# -- declared options: checked at registration, the one check of a case's options -------
+
+class _Options:
+    """Plugin objects registered in this process (`discover(extra=...)`)."""
+
+    def __init__(self, planners):
+        self.planners = planners
+
+    @oed.hookimpl
+    def oed_planners(self):
+        return dict(self.planners)
+
+
+def test_declared_options_are_the_allowed_names_and_types():
+    @dataclasses.dataclass(frozen=True)
+    class Knobs:
+        steps: int = 3
+        label: str = "a"
+
+    class Declared:
+        Options = Knobs
+
+        def __init__(self, registry, **options):
+            self.options = Knobs(**options)
+
+    registry = oed.plugins.discover(extra={"knobs": _Options({"knobs": Declared})})
+    built = registry.create("planners", "knobs", "design.planner", {"steps": 5}, registry)
+    assert built.options == Knobs(steps=5, label="a")
+    with pytest.raises(InputError) as info:
+        registry.create("planners", "knobs", "design.planner", {"step": 5}, registry)
+    assert info.value.field == "design.planner.step" and "allowed: steps, label" in str(info.value)
+    with pytest.raises(InputError) as info:
+        registry.create("planners", "knobs", "design.planner", {"steps": "many"}, registry)
+    assert info.value.field == "design.planner.steps" and "integer" in str(info.value)
+
+
+def test_options_that_are_not_a_dataclass_name_the_plugin():
+    class Wrong:
+        Options = {"steps": int}
+
+    with pytest.raises(PluginError, match=r"planner 'wrong' \(plugin 'wrongly'.*Options must be a dataclass"):
+        oed.plugins.discover(extra={"wrongly": _Options({"wrong": Wrong})})
+
+
+def test_a_plugin_without_options_works_with_a_warning_naming_it():
+    class Undeclared:
+        def __init__(self, registry, steps: int = 3):
+            self.steps = steps
+
+    with pytest.warns(oed.plugins.PluginOptionsWarning, match=r"planner 'old' \(plugin 'older'.*declares no Options"):
+        registry = oed.plugins.discover(extra={"older": _Options({"old": Undeclared})})
+    assert registry.create("planners", "old", "design.planner", {"steps": 4}, registry).steps == 4
+    with pytest.raises(InputError, match="allowed: steps"):
+        registry.create("planners", "old", "design.planner", {"step": 4}, registry)
+
+
+@pytest.mark.parametrize("kind, name", [("models", "diffusion2d"), ("models", "fem"), ("planners", "static_convex"),
+                                        ("planners", "reduced_space"), ("vehicles", "single_integrator"),
+                                        ("vehicles", "double_integrator"), ("vehicles", "differential_drive")])
+def test_builtin_options_declare_what_the_constructor_takes(kind, name):
+    """The declared `Options` of a built-in: the constructor's keywords with the same defaults (or, for a
+    planner, the dataclass its constructor builds)."""
+    entry = oed.plugins.default_registry().get(kind, name, "name")
+    fields = {f.name: f.default for f in dataclasses.fields(entry.options)}
+    parameters = inspect.signature(entry.factory).parameters
+    keywords = {k: p.default for k, p in parameters.items() if k not in ("self", "registry")
+                and p.kind is not inspect.Parameter.VAR_KEYWORD}
+    if keywords:
+        assert keywords == fields
+    else:
+        assert fields and entry.options() is not None  # built with every default

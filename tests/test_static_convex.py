@@ -26,7 +26,7 @@ from oed.fim import fisher_information
 from oed.fleet import Path, Sensor
 from oed_convex.static import StaticConvexPlanner, efficient_rounding
 from oed_diffusion.model import Diffusion2D
-from support import REGISTRY, criteria_values, run, sensor_problem
+from support import REGISTRY, criteria_values, planner, run, sensor_problem
 
 ROOT = FilePath(__file__).resolve().parent.parent
 N, M_PARAMS, GRID = 3, 3, 21
@@ -224,9 +224,10 @@ def test_refusals(model, solution):
     with pytest.raises(InputError) as err:
         optimize(make_problem(model, solution, "turing"))
     assert err.value.field == "design.criterion"
-    with pytest.raises(InputError) as err:
-        StaticConvexPlanner(bogus=1)
+    with pytest.raises(InputError) as err:  # a case's unknown option: named by the registry, from `Options`
+        planner("static_convex", bogus=1)
     assert err.value.field == "design.planner.bogus"
+    assert "allowed: candidates, solver, max_per_point, polish, refine" in str(err.value)
     for key, value in (("candidates", 1), ("candidates", 2.5), ("max_per_point", 0), ("polish", "yes")):
         with pytest.raises(InputError) as err:
             StaticConvexPlanner(**{key: value})

@@ -37,7 +37,6 @@ from oed.geometry import Path, Window
 from oed.gradients import criterion_gradient
 from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories, criteria_values
-from oed.validate import build_options
 from oed_adjoint.feasible import FeasibleSet, check_vehicles
 
 log = logging.getLogger("oed")
@@ -142,8 +141,10 @@ class Objective:
 class ReducedSpacePlanner(Planner):
     """Knots of every designed vehicle, exact Psi and gradient from the PDE and its adjoint, SLSQP or Ipopt."""
 
+    Options = ReducedSpaceOptions
+
     def __init__(self, registry=None, **options):
-        self.options = build_options(ReducedSpaceOptions, options, WHERE)
+        self.options = ReducedSpaceOptions(**options)  # names and types checked by Registry.create, ranges by it
         self.registry = registry
         self.problem = None
         self.setup_timings = {}

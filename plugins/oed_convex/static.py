@@ -52,7 +52,6 @@ from oed.fim import trapezoid_weights
 from oed.geometry import Box, Window
 from oed.planner import Plan, Planner
 from oed.problem import DesignProblem, Trajectories
-from oed.validate import build_options
 
 log = logging.getLogger("oed")
 WHERE = "design.planner"
@@ -104,8 +103,10 @@ class StaticOptions:
 class StaticConvexPlanner(Planner):
     """Stationary sensors by convex relaxation on a candidate grid, rounded to N points."""
 
+    Options = StaticOptions
+
     def __init__(self, registry=None, **options):
-        self.options = build_options(StaticOptions, options, WHERE)
+        self.options = StaticOptions(**options)  # names and types checked by Registry.create, ranges by it
         self._solver = None  # resolved on first use: checking a case must not import cvxpy
         self.problem = None
 

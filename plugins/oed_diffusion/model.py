@@ -122,10 +122,29 @@ class GaussianSource(Actuator):
         return self.path.interpolation_weights(times).T @ d_position
 
 
+@dataclass(frozen=True)
+class Diffusion2DOptions:
+    """The options of `Diffusion2D`, as a case file's [model] table sets them (ranges checked by the model)."""
+
+    basis: str | Basis = "linear"
+    forcing: str | Callable = "wave"
+    nominal: Sequence[float] | None = None
+    nx: int = DEFAULT_NX
+    nt: int = DEFAULT_NT
+    wave_amplitude: float = 20.0
+    wave_width: float = 50.0
+    actuator_amplitude: float = 1000.0
+    actuator_width: float = 50.0
+    richardson: bool = False
+    startup_steps: int = 0
+    store_every: int = 1
+
+
 class Diffusion2D(PDEModel):
     """The paper's diffusion model, with exact forward sensitivities."""
 
     name = "diffusion2d"
+    Options = Diffusion2DOptions  # the options a case file may set (the constructor's keywords)
     domain = Box((0.0, 0.0), (1.0, 1.0))
 
     def __init__(

@@ -105,10 +105,37 @@ def _number(value, field, low=None, low_open=False):
     return float(value)
 
 
+@dataclass(frozen=True)
+class FEMOptions:
+    """The options of `FEMModel`, as a case file's [model] table sets them (ranges checked by the model)."""
+
+    domain: str = "unit_square"
+    element: str = "P2"
+    n: int | None = None
+    h: float | None = None
+    nt: int = DEFAULT_NT
+    polygon: list | None = None
+    holes: list | None = None
+    pieces: dict | None = None
+    mesh_file: str = ""
+    basis: str = "linear"
+    nominal: list | None = None
+    forcing: str = "wave"
+    wave_amplitude: float = 20.0
+    wave_width: float = 50.0
+    actuator_amplitude: float = 1000.0
+    actuator_width: float = 50.0
+    wind: list | None = None
+    reaction: float = 0.0
+    unknown: list | None = None
+    neumann: list | None = None
+
+
 class FEMModel(PDEModel):
     """Advection-diffusion-reaction on P1/P2 triangles, exact forward sensitivities, discrete adjoint."""
 
     name = "fem"
+    Options = FEMOptions  # the options a case file may set (the constructor's keywords)
     offers_pullback = True  # FEMSolution.pullback: the discrete adjoint of the Crank-Nicolson steps
 
     def __init__(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from oed import hookimpl
@@ -16,10 +18,35 @@ def _positive(field: str, value: float) -> float:
     return value
 
 
+@dataclass(frozen=True)
+class SpeedOptions:
+    """The options of `SingleIntegrator` (checked > 0 by it)."""
+
+    max_speed: float = 0.7
+
+
+@dataclass(frozen=True)
+class DoubleIntegratorOptions:
+    """The options of `DoubleIntegrator` (checked > 0 by it)."""
+
+    max_acceleration: float = 5.0
+    max_speed: float = 0.7
+
+
+@dataclass(frozen=True)
+class DifferentialDriveOptions:
+    """The options of `DifferentialDrive` (speeds checked > 0 by it)."""
+
+    max_speed: float = 0.7
+    max_turn_rate: float = 10.0
+    reverse: bool = True
+
+
 class SingleIntegrator(VehicleDynamics):
     """dx/dt = u, each |u_k| <= max_speed (eqs. 50-51; the paper's 0.7)."""
 
     name = "single_integrator"
+    Options = SpeedOptions  # the options a case file may set (the constructor's keywords)
     state_names = ("x1", "x2")
     control_names = ("u1", "u2")
     position_indices = (0, 1)
@@ -39,6 +66,7 @@ class DoubleIntegrator(VehicleDynamics):
     """d2x/dt2 = u with |u_k| <= max_acceleration and |v_k| <= max_speed; starts at rest."""
 
     name = "double_integrator"
+    Options = DoubleIntegratorOptions  # the options a case file may set (the constructor's keywords)
     state_names = ("x1", "x2", "v1", "v2")
     control_names = ("a1", "a2")
     position_indices = (0, 1)
@@ -65,6 +93,7 @@ class DifferentialDrive(VehicleDynamics):
     """Unicycle: x1' = v cos(phi), x2' = v sin(phi), phi' = omega (MAS-net robots)."""
 
     name = "differential_drive"
+    Options = DifferentialDriveOptions  # the options a case file may set (the constructor's keywords)
     state_names = ("x1", "x2", "phi")
     control_names = ("v", "omega")
     position_indices = (0, 1)

@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from oed import hookimpl
@@ -19,7 +21,7 @@ from oed.criteria import Criterion
 from oed.geometry import Box, Window
 from oed.model import Discretization, FieldValues, Parameter, PDEModel, Solution
 from oed.planner import Plan, Planner
-from oed.plugins import lazy
+from oed.plugins import NoOptions, lazy
 from oed.problem import Trajectories
 
 
@@ -63,10 +65,16 @@ class DecaySolution(Solution):
         return out
 
 
+@dataclass(frozen=True)
+class DecayOptions:
+    steps: int = 400
+
+
 class Decay2D(PDEModel):
     """An analytic field y = theta1 sin(pi x1) sin(pi x2) (1 - exp(-theta2 t)) with exact sensitivities."""
 
     name = "decay2d"
+    Options = DecayOptions
     domain = Box((0.0, 0.0), (1.0, 1.0))
 
     def __init__(self, steps: int = 400):
@@ -81,7 +89,9 @@ class Decay2D(PDEModel):
 class StayPut(Planner):
     """Keeps every designed sensor at its start: the smallest planner the contract allows."""
 
-    def __init__(self, registry):  # no options
+    Options = NoOptions
+
+    def __init__(self, registry):
         self.problem = None
 
     def setup(self, problem):
