@@ -50,6 +50,11 @@ NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "plan
 TAKES_OPTIONS = tuple(kind for kind in KINDS if kind != "criteria")
 
 
+#: built-in packages still read through their constructors' signatures, without the warning (their users
+#: cannot act on it); a package leaves this list when its factories declare `Options`
+UNDECLARED_BUILTINS = frozenset({"oed_pyomo", "oed_online"})
+
+
 class PluginOptionsWarning(FutureWarning):
     """A plugin whose options are read from its constructor's signature instead of a declared `Options`."""
 
@@ -119,6 +124,8 @@ class Entry:
             return
         declared = getattr(self.provided, "Options", None)
         if declared is None:
+            if (getattr(self.provided, "__module__", "") or "").split(".")[0] in UNDECLARED_BUILTINS:
+                return
             warnings.warn(f"{self.label} declares no Options: its options are read from its constructor's "
                           f"signature, which is deprecated; declare a class attribute `Options`, a dataclass of "
                           f"its options (oed.plugins.NoOptions for none)", PluginOptionsWarning, stacklevel=3)
