@@ -45,7 +45,7 @@ def cell_path(setup: int, actuators: int) -> Path:
 
 
 def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
-    from oed.case import case_from_dict, design_spec, parse_toml
+    from oed.case import case_from_dict, parse_toml, read_design
 
     data = parse_toml(path.read_text(), str(path))
     if quick:  # a coarse grid and one start: the whole flow in seconds (the test of this script)
@@ -58,7 +58,7 @@ def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
     elif planner_options:
         data["design"]["planner"] = {**data["design"].get("planner", {}), **planner_options}
     case = case_from_dict(data, name=path.stem)
-    design_spec(case, case.registry)
+    read_design(case, case.registry)
     return case
 
 

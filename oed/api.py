@@ -17,11 +17,12 @@ Progress goes to `logging.getLogger("oed")`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Callable
 
-from oed.case import Case, design_problem as _design_problem, design_spec, load_case as _load_case, only_start
+from oed.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
 from oed.case import planner_from_case, planner_table
 from oed.design import DesignResult, load_result, optimize as _optimize
 from oed.errors import InputError
@@ -42,8 +43,7 @@ def _registry(registry: Registry | None) -> Registry:
 def load_case(path: str | Path, registry: Registry | None = None, check_design: bool = True) -> Case:
     """A case file, validated (its [design] table too, unless `check_design` is false)."""
     registry = _registry(registry)
-    case = _load_case(path, registry)
-    case.registry = registry
+    case = _load_case(path, registry)  # the case keeps the registry it was built with
     if check_design:
         _check_tables(case, registry)
     return case
@@ -52,7 +52,7 @@ def load_case(path: str | Path, registry: Registry | None = None, check_design: 
 def _check_tables(case: Case, registry: Registry) -> None:
     """The [design] and [online] tables, checked though the command may not use them."""
     if case.design:
-        design_spec(case, registry)
+        read_design(case, registry)
         planner_from_case(case, registry)
     if case.online:
         from oed.online import online_settings
@@ -139,8 +139,8 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                                                 overwrite=overwrite, claim_on_write=True) as folder:
             case = load_case(case_path, registry, check_design=False)
             if criterion is not None:  # compare criteria on one case without editing it
-                case.design["criterion"] = criterion
-                case.title = f"{case.title} [run with criterion {criterion}]"
+                case = dataclasses.replace(case, design={**case.design, "criterion": criterion},
+                                           title=f"{case.title} [run with criterion {criterion}]")
             design = design_problem(case, registry)
             chosen = build_planner(case, registry)
 

@@ -6,6 +6,7 @@ sees one clear line instead of a traceback deep in a solver.
 
 from __future__ import annotations
 
+import dataclasses
 import stat
 import sys
 from dataclasses import dataclass, field
@@ -32,8 +33,13 @@ PUBLISHED_KEYS = {"value", "criterion", "note"}
 PATH_KEYS = {"static", "waypoints", "times", "points"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Case:
+    """One experiment as a case file describes it, validated; frozen (a changed copy: `dataclasses.replace`).
+
+    `design` and `online` are the [design] and [online] tables as read; `design_spec` validates the former into
+    a `DesignSpec`."""
+
     name: str
     title: str
     model: PDEModel
@@ -248,10 +254,54 @@ def only_start(case: Case) -> int | None:
     return value
 
 
+@dataclass(frozen=True)
+class DesignSpec:
+    """A case file's [design] table, validated: what a `DesignProblem` is built from (docs/case-files.md)."""
+
+    model: PDEModel
+    vehicles: list  # oed.problem.Vehicle: every sensor and actuator, designed or on its given path
+    criterion: Any  # the criterion minimized (oed.criteria.Criterion)
+    theta: np.ndarray
+    window: Window
+    criteria: dict  # every installed criterion, reported beside it
+    prior_fim: np.ndarray | None
+    keep_out: list  # (centre, radius) discs
+    distances: Any  # oed.problem.Distances
+
+    @property
+    def designed(self) -> list:
+        return [v for v in self.vehicles if v.designed]
+
+    def describe(self) -> str:
+        """One line: what is designed, for which criterion, over which window."""
+        roles = {}
+        for v in self.designed:
+            roles[v.role] = roles.get(v.role, 0) + 1
+        what = ", ".join(f"{n} {role}{'s' if n > 1 else ''}" for role, n in roles.items()) or "nothing"
+        prior = "" if self.prior_fim is None else ", with a prior FIM"
+        return (f"design {what} for Psi_{self.criterion.name} on [{self.window.t0:g}, {self.window.tf:g}] "
+                f"({len(self.vehicles)} vehicles in all, {len(self.keep_out)} keep-out discs{prior})")
+
+    def problem(self):
+        """The `DesignProblem`: this spec and the fleet's geometry checked (feasible starts, distances)."""
+        from oed.problem import DesignProblem
+
+        return DesignProblem(self.model, self.vehicles, self.criterion, theta=self.theta, window=self.window,
+                             criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
+                             distances=self.distances)
+
+
 def design_spec(case: Case, registry) -> dict:
-    """Everything of a case file's [design] table, validated, as keyword arguments of `DesignProblem`
-    (docs/case-files.md). Checks the table alone: whether the fleet's starts are feasible is
-    `DesignProblem`'s check, so `oed evaluate` and `oed plot` can check the table without it."""
+    """`read_design` as the keyword arguments of `DesignProblem`, for callers not yet built on `DesignSpec`
+    (the online experiment's set-up)."""
+    spec = read_design(case, registry)
+    return {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec)}
+
+
+def read_design(case: Case, registry) -> DesignSpec:
+    """Everything of a case file's [design] table, validated (docs/case-files.md). Checks the table alone:
+    whether the fleet's starts are feasible is `DesignProblem`'s check, so `oed evaluate` and `oed plot` can
+    check the table without it."""
     from oed.problem import Distances, Vehicle, check_prior
 
     table = case.design
@@ -296,9 +346,9 @@ def design_spec(case: Case, registry) -> dict:
     for role in optimize:
         if not any(v.role == role[:-1] for v in vehicles):
             raise InputError("design.optimize", f"asks to design {role}, but the case has no [[{role}]]")
-    return dict(model=case.model, vehicles=vehicles, criterion=criterion, theta=case.theta, window=window,
-                criteria=registry.criteria(), prior_fim=prior, keep_out=keep_out,
-                distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors))
+    return DesignSpec(model=case.model, vehicles=vehicles, criterion=criterion, theta=case.theta, window=window,
+                      criteria=registry.criteria(), prior_fim=prior, keep_out=keep_out,
+                      distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors))
 
 
 def _role_settings(table: dict, where: str, registry, domain: Box, default_free: bool, keys) -> RoleSettings:
@@ -323,12 +373,10 @@ def _role_settings(table: dict, where: str, registry, domain: Box, default_free:
 
 def design_problem(case: Case, registry):
     """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry."""
-    from oed.problem import DesignProblem
-
-    spec = design_spec(case, registry)
-    if not any(v.designed for v in spec["vehicles"]):
+    spec = read_design(case, registry)
+    if not spec.designed:
         raise InputError("sensors", "a design needs at least one [[sensors]] entry (its start and sigma)")
-    return DesignProblem(spec.pop("model"), spec.pop("vehicles"), spec.pop("criterion"), **spec)
+    return spec.problem()
 
 
 def planner_table(case: Case) -> tuple[str, dict]:

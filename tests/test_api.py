@@ -103,3 +103,44 @@ def test_result_json_is_strict(tmp_path):
     case = tmp_path / "edge.toml"
     case.write_text('[model]\nname = "diffusion2d"\nnx = 8\nnt = 8\n[[sensors]]\nstatic = [0.0, 0.5]\n')
     assert main(["evaluate", str(case), "--json"]) == 0
+
+
+SPEC_CASE = """
+[model]
+name = "diffusion2d"
+nx = 12
+nt = 12
+
+[[sensors]]
+static = [0.3, 0.4]
+sigma = 0.5
+
+[[sensors]]
+static = [0.7, 0.2]
+
+[design]
+criterion = "A"
+window = [0.25, 0.75]
+keep_out = [{centre = [0.5, 0.5], radius = 0.1}]
+min_distance = 0.05
+"""
+
+
+def test_a_case_is_frozen_and_its_design_table_reads_into_a_design_spec():
+    import dataclasses
+
+    from oed.case import read_design
+
+    case = oed.parse_case(SPEC_CASE)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        case.title = "changed"
+    assert case.registry is oed.plugins.default_registry()  # the registry is part of how the case was built
+    spec = read_design(case, case.registry)
+    assert spec.criterion.name == "A" and (spec.window.t0, spec.window.tf) == (0.25, 0.75)
+    assert [v.sigma for v in spec.designed] == [0.5, 1.0] and spec.distances.sensors == 0.05
+    assert spec.keep_out == [((0.5, 0.5), 0.1)] and spec.prior_fim is None
+    assert spec.describe() == "design 2 sensors for Psi_A on [0.25, 0.75] (2 vehicles in all, 1 keep-out discs)"
+    problem = spec.problem()
+    assert problem.criterion.name == "A" and problem.names == ("s1", "s2")
+    renamed = dataclasses.replace(case, design={**case.design, "criterion": "D"})
+    assert read_design(renamed, case.registry).criterion.name == "D" and case.design["criterion"] == "A"

@@ -38,12 +38,12 @@ def as_printed(summary: dict) -> dict:
 
 def _check_evaluate(case) -> None:
     """What `oed evaluate` checks before its PDE solve (its [design] table too)."""
-    from oed.case import design_spec, planner_from_case
+    from oed.case import planner_from_case, read_design
 
     if not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
     if case.design:
-        design_spec(case, case.registry)
+        read_design(case, case.registry)
         planner_from_case(case, case.registry)
 
 
