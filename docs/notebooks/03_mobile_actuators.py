@@ -143,12 +143,12 @@ def free_actuators(points, starts):
 one = oed.optimize(free_actuators([(0.3, 0.3)], starts=3))
 print(f"{'start':>5} {'status':>16} {'iter':>5} {'Psi_D NLP':>10} {'Psi_D PDE':>10}")
 for s in one.starts:
-    print(f"{s['start']:5d} {s['status']:>16} {s['iterations']:5d} {s['criterion_nlp']:10.4f} {s['criterion_hifi']:10.4f}")
+    print(f"{s.start:5d} {s.status:>16} {s.iterations:5d} {s.criterion_nlp:10.4f} {s.criterion_hifi:10.4f}")
 spread = one.info["spread"]
 print(f"distinct optima: {spread['distinct_optima']} of {spread['starts']} starts, Psi_D: {spread['optima']}")
 
 at_rest = oed.evaluate(actuators_on("static = [0.3, 0.3]", 1)).criteria["D"]
-assert one.optimal and one.value_hifi == min(s["criterion_hifi"] for s in one.starts if s["optimal"])
+assert one.optimal and one.value_hifi == min(s.criterion_hifi for s in one.starts if s.optimal)
 assert one.value_hifi < at_rest - 1  # moving the actuator pays: by more than a factor e in det M
 assert abs(one.criteria_nlp["D"] - one.value_hifi) < 0.5  # the 12-mode model errs by a few tenths here
 
@@ -166,7 +166,7 @@ assert abs(one.criteria_nlp["D"] - one.value_hifi) < 0.5  # the 12-mode model er
 two = oed.optimize(free_actuators([(0.3, 0.3), (0.7, 0.7)], starts=1))
 bound = one.value_hifi - 6 * np.log(2)
 print(f"two actuators: Psi_D {two.value_hifi:.4f} (bound from stacking the best single design: {bound:.4f})")
-print("starts:", [(s["start"], s.get("from", "given"), round(s["criterion_hifi"], 4)) for s in two.starts])
+print("starts:", [(s.start, s.origin or "given", round(s.criterion_hifi, 4)) for s in two.starts])
 print("actuators sharing a path (names, largest gap):", two.plan.coinciding())
 assert two.optimal and two.value_hifi <= bound + 0.01
 
