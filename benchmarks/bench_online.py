@@ -44,7 +44,7 @@ class Rebuilding:
         self.problem = problem
 
     def make_step(self, theta, window, start_state=None, prior_fim=None, warm=None):
-        from oed.online import build_experiment
+        from oed.experiment import build_experiment
 
         clock = time.perf_counter()
         fresh = build_experiment(self.case, self.registry)
@@ -60,7 +60,7 @@ class Rebuilding:
 
 
 def run(case, registry, rebuild: bool, seed: int):
-    from oed.online import build_experiment
+    from oed.experiment import build_experiment
 
     experiment = build_experiment(case, registry, seed)
     if rebuild:

@@ -55,7 +55,7 @@ def _check_tables(case: Case, registry: Registry) -> None:
         read_design(case, registry)
         planner_from_case(case, registry)
     if case.online:
-        from oed.online import online_settings
+        from oed.experiment import online_settings
 
         online_settings(case, registry)
 

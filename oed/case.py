@@ -51,7 +51,7 @@ class Case:
     design: dict = field(default_factory=dict)
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
-    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.online)
+    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.experiment)
     published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)

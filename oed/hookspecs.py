@@ -108,12 +108,12 @@ def oed_simulators():
     case's; ``options`` are the keys of the case's simulator table other than
     ``name`` (e.g. ``sample_every``, ``seed``, ``grid``). ``setup()`` prepares
     the truth (e.g. one PDE solve). ``make_step(t_start, t_end, sensors)``
-    returns the measurements (`oed.online.Measurements`: times, sensor index,
+    returns the measurements (`oed.measurements.Measurements`: times, sensor index,
     positions, values, sigma) each `oed.fleet.Sensor` of the list takes along
     its path on (t_start, t_end], with zero-mean Gaussian noise of its sigma;
     a step starts where the last one ended, and steps never repeat or skip a
     sample. The noise is reproducible from the options (a seed), and
-    ``resume_at(t)`` continues a run at t (the interface: `oed.online.Simulator`).
+    ``resume_at(t)`` continues a run at t (the interface: `oed.simulator.Simulator`).
     Bad options raise `oed.errors.InputError` naming them.
     """
 
@@ -125,27 +125,27 @@ def oed_estimators():
     ``model`` is the design's `oed.model.PDEModel` (the planner's grid),
     ``theta0`` the first estimate. ``setup()``, then ``make_step(measurements)``
     adds the new measurements to all data so far and re-estimates theta from
-    the last estimate, returning an `oed.online.Estimate`: theta_hat, its
+    the last estimate, returning an `oed.estimator.Estimate`: theta_hat, its
     covariance, success, status and message, residual norm, iterations,
     evaluations and solves, seconds, and the model's `Solution` at theta_hat
     (for the next plan, without another solve). It never solves the model
     where ``model.check_admissible`` refuses theta. A failed fit is returned
     with success False and the previous estimate kept, never silently.
     ``restore(data, estimate)`` continues from a checkpoint (the interface:
-    `oed.online.Estimator`).
+    `oed.estimator.Estimator`).
     """
 
 
 @hookspec
 def oed_strategies():
-    """Return {name: factory}; ``factory()`` builds an `oed.online.Strategy`: what drives an online experiment.
+    """Return {name: factory}; ``factory()`` builds an `oed.strategy.Strategy`: what drives an online experiment.
 
     A strategy decides, segment by segment, when to estimate and when to
     re-plan, and for which theta (interlaced: re-plan for each new estimate;
     open loop: plan once for theta^0; oracle: plan once for the true theta).
     ``setup(experiment)`` sets up the experiment's planner, simulator and
     estimator and makes the first plan; ``make_step()`` runs one segment and
-    returns its `oed.online.Segment`; ``checkpoint()``/``restore(...)`` save
+    returns its `oed.strategy.Segment`; ``checkpoint()``/``restore(...)`` save
     and continue a run; ``result()`` is its summary. A failed estimate or
     re-plan keeps the previous one and says so in the segment, never silently.
     """

@@ -38,7 +38,7 @@ from oed.planner import Plan
 from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
-    from oed.online import Experiment
+    from oed.experiment import Experiment
 
 log = logging.getLogger("oed")
 

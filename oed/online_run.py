@@ -4,7 +4,7 @@
     run = run_online(resume="results/fig10")        # continue an interrupted run
 
 The case's [online] table and [design] table are checked first (every field,
-before any solve: `oed.online.build_experiment`). Then, in the run folder
+before any solve: `oed.experiment.build_experiment`). Then, in the run folder
 (`oed.runs.RunFolder`: manifest, lock, refusal or --overwrite), the strategy
 sets up (the truth, the planner's NLP, the first plan) and runs segment by
 segment. After setup and after every segment, `checkpoint/state.npz` holds
@@ -43,7 +43,8 @@ import numpy as np
 
 from oed import storage
 from oed.errors import InputError
-from oed.online import Segment, build_experiment
+from oed.experiment import build_experiment
+from oed.strategy import Segment
 
 if TYPE_CHECKING:
     from oed.case import Case

@@ -14,7 +14,7 @@ import numpy as np
 from oed.estimator import Estimate
 
 if TYPE_CHECKING:
-    from oed.online import Experiment
+    from oed.experiment import Experiment
 
 __all__ = ["EstimateRecord", "PlanRecord", "Segment", "Strategy"]
 

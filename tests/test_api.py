@@ -144,3 +144,14 @@ def test_a_case_is_frozen_and_its_design_table_reads_into_a_design_spec():
     assert problem.criterion.name == "A" and problem.names == ("s1", "s2")
     renamed = dataclasses.replace(case, design={**case.design, "criterion": "D"})
     assert read_design(renamed, case.registry).criterion.name == "D" and case.design["criterion"] == "A"
+
+
+def test_oed_online_stays_the_function_once_an_online_case_is_loaded():
+    """`oed.online` is the Python interface's function; no submodule of that name may shadow it once the
+    online machinery is imported (loading an online case imports it)."""
+    import oed
+
+    oed.load_case(ROOT / "cases" / "fig10.toml")
+    import oed.experiment  # noqa: F401  (the [online] table's module)
+
+    assert callable(oed.online) and oed.online.__module__ == "oed.api"

@@ -297,7 +297,7 @@ def test_malformed_online_tables_are_refused_before_any_solve(tmp_path, monkeypa
     no warning is raised, and no message shows a numpy repr or lists an internal argument as an option."""
     from oed.api import parse_case
     from oed.errors import InputError
-    from oed.online import build_experiment
+    from oed.experiment import build_experiment
     from oed.plugins import default_registry
     from oed_diffusion.model import Diffusion2D
 

@@ -1,4 +1,4 @@
-"""Tests of the online experiment's loop (oed/online.py, oed/online_run.py, plugins/oed_online/strategies.py).
+"""Tests of the online experiment's loop (oed/experiment.py, oed/loop.py, oed/online_run.py, plugins/oed_online/strategies.py).
 
 Truths: the exact relation of the trapezoidal rule to a right Riemann sum on the same nodes (the planned
 FIM counts the samples the plan takes), counts of PDE solves, the uninterrupted run of the same seed (for
@@ -24,7 +24,8 @@ from oed.cli import main
 from oed.errors import SolverError
 from oed.fim import fisher_information, information_rate
 from oed.geometry import Path, Window
-from oed.online import Measurements, build_experiment, sample_information
+from oed.experiment import build_experiment
+from oed.measurements import Measurements, sample_information
 from oed.online_run import run_online
 from oed.plugins import default_registry
 from oed.problem import Trajectories

@@ -19,7 +19,7 @@ from oed import hookimpl
 from oed.api import load_case
 from oed.loop import Loop
 from oed.measurements import sample_information
-from oed.online import build_experiment
+from oed.experiment import build_experiment
 from oed.online_run import run_online
 from oed.plugins import discover
 

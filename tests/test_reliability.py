@@ -1200,7 +1200,7 @@ def test_sigma_has_one_rule_everywhere():
     from oed.errors import InputError
     from oed.fleet import Sensor
     from oed.geometry import Path as SensorPath
-    from oed.online import Measurements
+    from oed.measurements import Measurements
     from oed.problem import Vehicle
     from oed.validate import sigma
 

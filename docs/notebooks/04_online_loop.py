@@ -17,7 +17,7 @@
 # 5 of Tricaud and Chen interlaces: plan for the current estimate, measure along
 # the plan, re-estimate theta by least squares from all data so far, re-plan
 # the rest of the horizon, and so on (their Fig. 1; Figs. 9-11 show runs).
-# `oed.api.online` runs that loop on a case file (`oed online` on the command
+# `oed.online` runs that loop on a case file (`oed online` on the command
 # line; `docs/online.md` says everything).
 #
 # Then we test the promise behind every FIM in this project: with Gaussian
@@ -112,7 +112,7 @@ def case_file(name, design, strategy):
 # where the sensors are, with the samples so far as prior information.
 
 # %%
-run = oed.api.online(case_file("interlaced", MOBILE, "interlaced"), folder / "interlaced", plot=False)
+run = oed.online(case_file("interlaced", MOBILE, "interlaced"), folder / "interlaced", plot=False)
 summary = run.summary
 print(summary["status"], "after", len(summary["segments"]), "segments; theta_hat =", np.round(summary["theta_hat"], 5))
 for segment in summary["segments"]:
@@ -175,7 +175,7 @@ refine = false
 """
 static_case = case_file("open_loop", STATIC, "open_loop")
 N = 30
-runs = [oed.api.online(static_case, folder / f"mc{seed}", seed=seed, plot=False).summary for seed in range(N)]
+runs = [oed.online(static_case, folder / f"mc{seed}", seed=seed, plot=False).summary for seed in range(N)]
 assert all(r["status"] == "done" and r["converged"] for r in runs)
 M = np.array(runs[0]["fim_true"])  # the same design in every run, so the same FIM
 assert all(np.allclose(r["fim_true"], M) for r in runs)

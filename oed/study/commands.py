@@ -71,7 +71,7 @@ def _run(case_file: Path, out: Path) -> dict:
 
 def _check_online(case) -> None:
     """What `oed online` checks before its first solve: [online], [design], the planner and its solver."""
-    from oed.online import build_experiment
+    from oed.experiment import build_experiment
 
     build_experiment(case, case.registry)
 

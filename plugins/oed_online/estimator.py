@@ -73,7 +73,8 @@ from scipy.optimize import nnls
 
 from oed.errors import InputError, SolverError
 from oed.model import Actuator, LinearConstraints, PDEModel, Solution
-from oed.online import Estimate, Estimator, Measurements
+from oed.estimator import Estimate, Estimator
+from oed.measurements import Measurements
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step"]
 

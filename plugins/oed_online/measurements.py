@@ -28,6 +28,6 @@ unit: dt * M_samples in eq. 8's, or M_samples with the window's FIM divided by d
 from __future__ import annotations
 
 # The types live in the core, which the loop and the plugins share; this module keeps their story.
-from oed.online import Measurements, sample_information
+from oed.measurements import Measurements, sample_information
 
 __all__ = ["Measurements", "sample_information"]

@@ -38,7 +38,8 @@ import numpy as np
 from oed.errors import InputError
 from oed.fleet import Sensor
 from oed.model import Actuator, PDEModel, Solution
-from oed.online import Measurements, Simulator
+from oed.measurements import Measurements
+from oed.simulator import Simulator
 from oed.validate import sigma as check_sigma
 
 __all__ = ["PDESimulator", "SimulatorSettings", "TRUTH_GRID"]

@@ -14,7 +14,7 @@ per ``make_step()``: measure along the active plan, estimate, re-plan. Each
 interface has its module (`oed.simulator`, `oed.estimator`, `oed.strategy`;
 the samples are `oed.measurements`); this module holds the case file's
 ``[online]`` table (`OnlineSettings`) and the assembly of an `Experiment` from
-a case, every field checked before any solve, and re-exports the interfaces.
+a case, every field checked before any solve.
 The run itself (run folder, checkpoints, resume, Ctrl-C, results) is
 `oed.online_run`.
 
@@ -38,18 +38,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oed.errors import InputError
-from oed.estimator import Estimate, Estimator
-from oed.measurements import Measurements, sample_information
-from oed.simulator import Simulator
-from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
     from oed.case import Case
+    from oed.estimator import Estimator
     from oed.planner import Planner
     from oed.problem import DesignProblem
+    from oed.simulator import Simulator
 
-__all__ = ["Estimate", "EstimateRecord", "Estimator", "Experiment", "Measurements", "OnlineSettings", "PlanRecord",
-           "Segment", "Simulator", "Strategy", "build_experiment", "online_settings", "sample_information"]
+__all__ = ["Experiment", "OnlineSettings", "build_experiment", "online_settings"]
 
 
 # -- the [online] table -----------------------------------------------------------------------------
@@ -182,7 +179,7 @@ class Experiment:
     planner: Planner  # not yet set up
     simulator: Simulator
     estimator: Estimator
-    strategy: Strategy
+    strategy: "Strategy"  # oed.strategy.Strategy, not imported: its setup() receives this record
     sigmas: tuple[float, ...]
 
     @property
