@@ -35,6 +35,7 @@ from oed.fleet import Sensor
 from oed.geometry import Window
 from oed.measurements import Measurements, sample_information
 from oed.planner import Plan
+from oed.plugins import NoOptions
 from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
@@ -51,6 +52,8 @@ PATH_SAMPLES = 11  # points per segment of the executed paths in the results
 class Loop(Strategy):
     """The loop shared by every strategy; a strategy says for which theta it plans and when it estimates and
     re-plans (`plan_theta`, `estimates_at`, `replans`)."""
+
+    Options = NoOptions  # a strategy is named by [online] strategy and takes no table of options
 
     replans = True
 

@@ -50,9 +50,6 @@ NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "plan
 TAKES_OPTIONS = tuple(kind for kind in KINDS if kind != "criteria")
 
 
-#: built-in packages still read through their constructors' signatures, without the warning (their users
-#: cannot act on it); a package leaves this list when its factories declare `Options`
-UNDECLARED_BUILTINS = frozenset({"oed_pyomo", "oed_online"})
 
 
 class PluginOptionsWarning(FutureWarning):
@@ -123,9 +120,7 @@ class Entry:
         if self.kind not in TAKES_OPTIONS:
             return
         declared = getattr(self.provided, "Options", None)
-        if declared is None:
-            if (getattr(self.provided, "__module__", "") or "").split(".")[0] in UNDECLARED_BUILTINS:
-                return
+        if declared is None:  # every built-in declares its Options; a third party's old plugin still works
             warnings.warn(f"{self.label} declares no Options: its options are read from its constructor's "
                           f"signature, which is deprecated; declare a class attribute `Options`, a dataclass of "
                           f"its options (oed.plugins.NoOptions for none)", PluginOptionsWarning, stacklevel=3)

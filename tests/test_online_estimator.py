@@ -357,11 +357,11 @@ def test_estimator_plugin_is_registered_and_checks_option_types():
     assert default_registry().get("estimators", "least_squares", "name").factory is LeastSquaresEstimator
     model = Diffusion2D(**GRID)
     est = default_registry().create("estimators", "least_squares", "online.estimator",
-                        {"model": model, "theta0": list(THETA0), "max_evaluations": 20})
+                                    {"theta0": list(THETA0), "max_evaluations": 20}, model)
     assert est.settings.max_evaluations == 20
     with pytest.raises(InputError) as err:
         default_registry().create("estimators", "least_squares", "online.estimator",
-                      {"model": model, "theta0": list(THETA0), "xtol": "tight"})
+                                  {"theta0": list(THETA0), "xtol": "tight"}, model)
     assert err.value.field == "online.estimator.xtol"
 
 

@@ -167,12 +167,11 @@ def test_plugins_are_registered_and_built_from_a_table():
     reg = default_registry()
     assert reg.get("simulators", "pde", "name").factory is PDESimulator
     sim = default_registry().create("simulators", "pde", "online.simulator",
-                        {"model_factory": Diffusion2D, "theta_true": list(THETA_TRUE), "sample_every": 0.05,
-                         "seed": 1, "grid": GRID})
+                                    {"sample_every": 0.05, "seed": 1, "grid": GRID}, Diffusion2D, list(THETA_TRUE))
     assert sim.settings.sample_every == 0.05 and sim.model.nx == GRID["nx"]
     with pytest.raises(InputError) as err:
-        default_registry().create("simulators", "pde", "online.simulator",
-                      {"model_factory": Diffusion2D, "theta_true": list(THETA_TRUE), "sample_evry": 0.05})
+        default_registry().create("simulators", "pde", "online.simulator", {"sample_evry": 0.05},
+                                  Diffusion2D, list(THETA_TRUE))
     assert err.value.field == "online.simulator.sample_evry"
 
 

@@ -119,6 +119,21 @@ class EstimatorSettings:
                              f"got {self.step_tolerance!r}")
 
 
+@dataclass
+class LeastSquaresOptions:
+    """What `LeastSquaresEstimator` takes after its model: the [online.estimator] table (the stopping rules) and
+    what the loop sets itself (`theta0`, `horizon`, `actuators`: never offered as options of the table)."""
+
+    theta0: Sequence[float] | None = None
+    horizon: float = 1.0
+    actuators: Sequence[Actuator] = ()
+    xtol: float = 1e-10
+    ftol: float = 1e-10
+    gtol: float = 1e-10
+    max_evaluations: int = 50
+    step_tolerance: float = 0.0
+
+
 class LeastSquaresEstimator(Estimator):
     """Least-squares re-estimation over all data so far: `setup()`, then `make_step(new_measurements)`.
 
@@ -127,6 +142,8 @@ class LeastSquaresEstimator(Estimator):
     each step starts from the last successful estimate. The data accumulate:
     pass each step only the measurements that are new.
     """
+
+    Options = LeastSquaresOptions  # after the positional argument, the model
 
     def __init__(self, model: PDEModel, theta0: Sequence[float] | None = None, horizon: float = 1.0,
                  actuators: Sequence[Actuator] = (), xtol: float = 1e-10, ftol: float = 1e-10, gtol: float = 1e-10,

@@ -80,6 +80,19 @@ class SimulatorSettings:
             raise InputError("simulator.grid", f"must be a table of the model's grid options, got {self.grid!r}")
 
 
+@dataclass
+class PDESimulatorOptions:
+    """What `PDESimulator` takes: its [online.simulator] table (`noise`, `grid`) and what the loop sets itself
+    (`sample_every`, `seed`, `horizon`, `actuators`: never offered as options of the table)."""
+
+    noise: bool = True
+    grid: dict | None = None
+    sample_every: float = 0.01
+    seed: int = 0
+    horizon: float = 1.0
+    actuators: Sequence[Actuator] = ()
+
+
 class PDESimulator(Simulator):
     """The true system: `setup()` solves the PDE at theta_true once; `make_step` samples it.
 
@@ -91,6 +104,8 @@ class PDESimulator(Simulator):
     on the global clock, with noise of each sensor's sigma from `seed`
     (`noise=False`: exact samples, to check an estimator).
     """
+
+    Options = PDESimulatorOptions  # after the two positional arguments, model_factory and theta_true
 
     def __init__(self, model_factory: Callable[..., PDEModel], theta_true: Sequence[float], sample_every: float = 0.01,
                  seed: int = 0, horizon: float = 1.0, actuators: Sequence[Actuator] = (), noise: bool = True,

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+import dataclasses
 import time
 from dataclasses import asdict, dataclass, replace
 
@@ -55,7 +56,6 @@ from oed.geometry import Box, Path, Window
 from oed.model import FieldValues
 from oed.planner import Plan, default_guesses, resample, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories
-from oed.validate import build_options
 from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, collocate,
                                cumulative_fim, dynamics_constraint, fim_constraint, pin_scale_and_prior,
                                require_nlp_form, trajectory_model)
@@ -162,8 +162,10 @@ def fit_vector_field(function, region: Box, tolerance: float, degree: int = 0, r
 class PyomoModalPlanner(PyomoDaePlanner):
     """Actuators (and sensors) by pyomo.dae collocation with a modal reduced model; Ipopt; polished at full fidelity."""
 
+    Options = ModalOptions
+
     def __init__(self, registry, **options):
-        self.options = build_options(ModalOptions, options, WHERE)
+        self.options = ModalOptions(**options)  # names and types checked by Registry.create, ranges by it
         self.registry = registry
         self.solver_entry = registry.get("solvers", self.options.solver, f"{WHERE}.solver")
         self.polisher = None
@@ -629,7 +631,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         if plan.value_hifi > self.best_polished + self.options.polish_margin:
             log.info(f"not polished: Psi {plan.value_hifi:.5g} at high fidelity, more than polish_margin "
                      f"{self.options.polish_margin:g} above the best polished plan so far ({self.best_polished:.5g})")
-            plan.info["pyomo_modal"] = {"polished": False}
+            plan = final = dataclasses.replace(plan, info={**plan.info, "pyomo_modal": {"polished": False}})
         else:
             final = self.polished(plan, theta, window, start_state, prior_fim)
         if getattr(warm, "exact", False):  # a full-fidelity design to start from: polish it as it is, too

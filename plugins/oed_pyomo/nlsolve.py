@@ -65,6 +65,7 @@ import pyomo.environ as pyo
 from pyomo.common.errors import InfeasibleConstraintException
 from pyomo.repn.plugins.nl_writer import NLWriter
 
+from oed.plugins import NoOptions
 from oed.errors import InputError
 
 __all__ = [
@@ -306,6 +307,8 @@ class CasadiIpopt:
     ``unused_parameters`` (parameters that appear in no active constraint or
     objective: their values are stored in the model but change nothing).
     """
+
+    Options = NoOptions  # a solver has no case-file table: its planner hands it Ipopt's options
 
     def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None, cache_key=None):
         self.model = model

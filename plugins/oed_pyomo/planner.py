@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -39,7 +40,6 @@ from oed.fim import lower_triangle_indices, smat, svec
 from oed.geometry import Window
 from oed.planner import Plan, Planner, default_guesses, resample
 from oed.problem import DesignProblem, Trajectories
-from oed.validate import build_options
 from oed_pyomo.surrogate import ChebyshevField
 
 log = logging.getLogger("oed")
@@ -99,8 +99,10 @@ class PyomoOptions:
 class PyomoDaePlanner(Planner):
     """Sensor trajectories by pyomo.dae collocation of eqs. 35-43 (Ipopt), NLP built once per run."""
 
+    Options = PyomoOptions
+
     def __init__(self, registry, **options):
-        self.options = build_options(PyomoOptions, options, WHERE)
+        self.options = PyomoOptions(**options)  # names and types checked by Registry.create, ranges by it
         # the entry only: its module (and Pyomo) is imported when the planner is used, not when a case is checked
         self.solver_entry = registry.get("solvers", self.options.solver, f"{WHERE}.solver")
         self.problem = None
@@ -344,7 +346,7 @@ class PyomoDaePlanner(Planner):
         clock = time.perf_counter()
         plan = self.read_plan(model, window, times, theta, scale, prior, result)
         timings["hifi_check"] = time.perf_counter() - clock
-        plan.timings.update(timings)
+        plan = dataclasses.replace(plan, timings={**plan.timings, **timings})  # a Plan is frozen: a new one
         self._last = (plan, result.warm)
         return self.finish_step(plan, theta, window, start_state, prior_fim, warm)
 
