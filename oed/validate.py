@@ -212,16 +212,6 @@ def check_options(factory, options: dict, where: str) -> None:
             raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {_short(value)}")
 
 
-def build_options(options_type, options: dict, where: str):
-    """Build an options dataclass from a case-file table: unknown keys and wrong types are named.
-
-    For a plugin built outside `Registry.create` only: one built through the registry has had its
-    options checked there, against its declared `Options`."""
-    no_unknown_keys(options, set(options_type.__dataclass_fields__), where)
-    check_options(options_type, options, where)
-    return options_type(**options)
-
-
 # -- sizes: the memory of a solve ---------------------------------------------
 
 MEMORY_LIMIT_VARIABLE = "OED_MEMORY_LIMIT"
