@@ -68,18 +68,25 @@ class ActuatorCheapModel(CheapModel):
         w_pos = _weights(knot_times, self.response.times)  # (T, K+1)
         positions = np.einsum("tk,nkd->ntd", w_pos, knots)
         g = self.response.sample(positions)  # (S, Q, m)
-        precision = 1.0 / self.response.sigmas ** 2
-        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, precision, g, g)
-        if self.prior is not None:
-            fim = fim + self.prior
-        value = float(self.criterion.value(fim))
-        if not math.isfinite(value):
+        value, g_bar = _psi_and_g_bar(self.criterion, self.weights, 1.0 / self.response.sigmas ** 2, g, self.prior)
+        if g_bar is None:
             return math.inf, np.zeros_like(knots)
-        grad_m = self.criterion.gradient(fim)
-        grad_m = (grad_m + grad_m.T) / 2
-        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, precision, g, grad_m)
         d_positions = self.response.pullback(positions, g_bar)
         return value, np.einsum("tk,ntd->nkd", w_pos, d_positions)
+
+
+def _psi_and_g_bar(criterion, weights, precision, g, prior):
+    """Psi of eq. 8 from g at the sensors (S, Q, m) with quadrature `weights` (Q) and 1/sigma^2 `precision` (S),
+    plus a prior, and dPsi/dg; (inf, None) where Psi is not finite."""
+    fim = np.einsum("q,s,sqa,sqb->ab", weights, precision, g, g)
+    if prior is not None:
+        fim = fim + prior
+    value = float(criterion.value(fim))
+    if not math.isfinite(value):
+        return math.inf, None
+    grad_m = criterion.gradient(fim)
+    grad_m = (grad_m + grad_m.T) / 2
+    return value, 2 * np.einsum("q,s,sqa,ab->sqb", weights, precision, g, grad_m)
 
 
 class SensorCheapModel(CheapModel):
@@ -116,15 +123,9 @@ class SensorCheapModel(CheapModel):
         values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
         g = values.g.reshape(n_sensors, q, -1)
         dg = values.dg.reshape(n_sensors, q, g.shape[-1], -1)
-        fim = np.einsum("q,s,sqa,sqb->ab", self.weights, self.precision, g, g)
-        if self.prior is not None:
-            fim = fim + self.prior
-        value = float(self.criterion.value(fim))
-        if not math.isfinite(value):
+        value, g_bar = _psi_and_g_bar(self.criterion, self.weights, self.precision, g, self.prior)
+        if g_bar is None:
             return math.inf, np.zeros_like(knots)
-        grad_m = self.criterion.gradient(fim)
-        grad_m = (grad_m + grad_m.T) / 2
-        g_bar = 2 * np.einsum("q,s,sqa,ab->sqb", self.weights, self.precision, g, grad_m)
         d_position = np.einsum("sqa,sqac->sqc", g_bar, dg)[self.designed]
         return value, np.einsum("qk,nqc->nkc", w_pos, d_position)
 
