@@ -22,47 +22,11 @@ from oed.measurements import sample_information
 from oed.experiment import build_experiment
 from oed.online_run import run_online
 from oed.plugins import discover
+from support import ONLINE_TINY
 
-CASE = """\
-title = "online, coarse, one plan"
-[model]
-name = "diffusion2d"
-theta = [0.1, 0.6, 0.8]
-forcing = "wave"
-[grid]
-nx = 11
-nt = 20
-[horizon]
-tf = 1.0
-[[sensors]]
-name = "s1"
-static = [0.1, 0.1]
-sigma = 1e-3
-[[sensors]]
-name = "s2"
-static = [0.1, 0.5]
-sigma = 1e-3
-[[sensors]]
-name = "s3"
-static = [0.1, 0.9]
-sigma = 1e-3
-[design]
-criterion = "D"
-[design.vehicle]
-name = "single_integrator"
-max_speed = 0.7
-[design.planner]
-nfe = 6
-ncp = 2
-[online]
-theta_true = [0.15, 0.5, 0.7]
-replan_every = 0.5
-sample_every = 0.05
-seed = 0
-strategy = "watch_only"
-[online.simulator]
-grid = {nx = 17, nt = 60}
-"""
+CASE = (ONLINE_TINY.replace('title = "online, coarse"', 'title = "online, coarse, one plan"')
+        .replace("replan_every = 0.25", "replan_every = 0.5").replace("latency = 0\n", "")
+        .replace('strategy = "interlaced"', 'strategy = "watch_only"'))
 THETA_TRUE = np.array([0.15, 0.5, 0.7])
 
 
