@@ -4,11 +4,15 @@ A mesh comes with its named boundary pieces (facet index arrays), which the
 model's `neumann` option refers to: the unit square has left, right, bottom,
 top; a polygon has outer and hole1, hole2, ...; a file has boundary.
 
-Polygons whose edges are all parallel to the axes (rooms, pillars, L shapes)
-are meshed exactly, without a mesh generator: a tensor grid whose lines pass
-through every vertex coordinate, refined to spacing <= h, each cell cut in two
-triangles, keeping the cells inside. Other polygons need a mesh file (meshio
-reads Gmsh, VTK, ...).
+Any polygon with holes is meshed by Shewchuk's Triangle (the `triangle`
+package: a constrained Delaunay triangulation refined to a quality mesh, no
+angle below 30 degrees, no triangle larger than the equilateral one of side h,
+boundary edges split to length <= h first), `mesher = "triangle"`. Polygons
+whose edges are all parallel to the axes (rooms, pillars, L shapes) may instead
+be meshed by a structured grid, `mesher = "grid"`: a tensor grid whose lines
+pass through every vertex coordinate, refined to spacing <= h, each cell cut in
+two triangles, keeping the cells inside. The default, "auto", takes the grid
+for those and Triangle for every other polygon. Mesh files: meshio (Gmsh, VTK, ...).
 """
 
 from __future__ import annotations
@@ -55,34 +59,123 @@ def _breakpoints(values: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(out)
 
 
+MESHERS = ("auto", "triangle", "grid")
+# Triangle's quality bound: no angle below this many degrees (it guarantees termination up to about 33.8)
+MIN_ANGLE = 30.0
+
+
+def _axis_parallel(ring: np.ndarray) -> bool:
+    edges = np.roll(ring, -1, axis=0) - ring
+    return bool(np.all((np.abs(edges[:, 0]) < 1e-12) | (np.abs(edges[:, 1]) < 1e-12)))
+
+
+def _checked_polygon(outer, holes, where: str, pieces: dict | None, minimum: int):
+    """(rings, shapely polygon, named segments) of a polygon given as vertex lists, each checked."""
+    from shapely.geometry import Polygon
+
+    rings = []
+    for k, ring in enumerate([outer] + list(holes)):
+        field = f"{where}.polygon" if k == 0 else f"{where}.holes[{k - 1}]"
+        try:
+            ring = np.asarray(ring, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(field, "must be a list of [x, y] vertices (numbers)") from None
+        if ring.ndim != 2 or ring.shape[1] != 2 or ring.shape[0] < minimum or not np.all(np.isfinite(ring)):
+            raise InputError(field, f"must be a list of at least {minimum} finite [x, y] vertices, got shape "
+                             f"{ring.shape}")
+        rings.append(ring)
+    polygon = Polygon(rings[0], rings[1:])
+    if not polygon.is_valid or polygon.area <= 0:
+        raise InputError(f"{where}.polygon", "outer boundary and holes must form a valid polygon with area > 0 "
+                         "(holes inside the outer boundary, not overlapping)")
+    segments = {}
+    for name, segment in dict(pieces or {}).items():
+        segment = np.asarray(segment, dtype=float)
+        if segment.shape != (2, 2) or not np.all(np.isfinite(segment)):
+            raise InputError(f"{where}.pieces.{name}", f"must be a segment [[x0, y0], [x1, y1]], got {segment.tolist()}")
+        segments[name] = segment
+    return rings, polygon, segments
+
+
+def polygon_mesh(outer, holes, spacing: float, where: str, pieces: dict | None = None, mesher: str = "auto") -> Mesh:
+    """The polygon `outer` minus `holes` (vertex lists) meshed with elements of size about `spacing`
+    (module docstring: `mesher` "auto", "triangle" or "grid").
+
+    `pieces` names boundary segments {name: [[x0, y0], [x1, y1]]} (a door in a wall): their facets form
+    that piece and leave outer/holeK.
+    """
+    if mesher not in MESHERS:
+        raise InputError(f"{where}.mesher", f"must be one of {', '.join(MESHERS)}, got {mesher!r}")
+    rings, polygon, segments = _checked_polygon(outer, holes, where, pieces, 3)
+    rectilinear = all(_axis_parallel(ring) for ring in rings)
+    if mesher == "grid" and not rectilinear:
+        k = next(k for k, ring in enumerate(rings) if not _axis_parallel(ring))
+        raise InputError(f"{where}.polygon" if k == 0 else f"{where}.holes[{k - 1}]",
+                         "mesher = \"grid\" meshes polygons whose edges are parallel to the axes; use mesher = "
+                         "\"triangle\" (or \"auto\") for this one")
+    if mesher == "grid" or (mesher == "auto" and rectilinear):
+        return rectilinear_polygon(outer, holes, spacing, where, pieces)
+    return triangulated_polygon(rings, polygon, segments, spacing, where)
+
+
+def _split_ring(ring: np.ndarray, spacing: float, extra: np.ndarray) -> np.ndarray:
+    """The ring's vertices with the `extra` points that lie on its edges inserted, every edge then split into
+    pieces of length <= spacing."""
+    out = []
+    for p, q in zip(ring, np.roll(ring, -1, axis=0)):
+        d = q - p
+        length = float(np.hypot(*d))
+        stops = [0.0]
+        for e in extra:  # a named piece's end point on this edge (a door's jamb) becomes a vertex
+            s = float(np.dot(e - p, d) / length**2)
+            if 1e-12 < s < 1 - 1e-12 and np.hypot(*(p + s * d - e)) < 1e-10:
+                stops.append(s)
+        stops = sorted(stops) + [1.0]
+        for a, b in zip(stops[:-1], stops[1:]):
+            pieces = max(1, int(np.ceil((b - a) * length / spacing - 1e-9)))
+            out.extend(p + d * s for s in np.linspace(a, b, pieces + 1)[:-1])
+    return np.array(out)
+
+
+def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: str) -> Mesh:
+    """A quality mesh of the polygon by Triangle (module docstring)."""
+    try:
+        import triangle
+    except ImportError:
+        raise InputError(f"{where}.mesher", "meshing this polygon needs the Python package triangle "
+                         "(pip install triangle), or mesher = \"grid\" for polygons with axis-parallel edges") from None
+    from shapely.geometry import Polygon
+
+    extra = np.concatenate(list(segments.values())) if segments else np.zeros((0, 2))
+    vertices, edges, holes, start = [], [], [], 0
+    for k, ring in enumerate(rings):
+        points = _split_ring(ring, spacing, extra)
+        n = points.shape[0]
+        vertices.append(points)
+        edges.append(np.column_stack([start + np.arange(n), start + (np.arange(n) + 1) % n]))
+        if k > 0:
+            holes.append(np.asarray(Polygon(ring).representative_point().coords[0]))
+        start += n
+    data = {"vertices": np.concatenate(vertices), "segments": np.concatenate(edges)}
+    if holes:
+        data["holes"] = np.array(holes)
+    area = np.sqrt(3.0) / 4.0 * spacing**2  # the equilateral triangle of side `spacing`
+    out = triangle.triangulate(data, f"pq{MIN_ANGLE:g}a{area:.12g}")
+    mesh = MeshTri(np.ascontiguousarray(out["vertices"].T), np.ascontiguousarray(out["triangles"].T))
+    return _with_boundaries(mesh, rings, polygon, segments, where)
+
+
 def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict | None = None) -> Mesh:
     """The polygon `outer` minus `holes` (vertex lists), all edges parallel to the axes, grid spacing <= spacing.
 
     `pieces` names boundary segments {name: [[x0, y0], [x1, y1]]} (a door in a wall): their facets form
     that piece and leave outer/holeK.
     """
-    from shapely.geometry import Point, Polygon
-
-    rings = [np.asarray(outer, dtype=float)] + [np.asarray(h, dtype=float) for h in holes]
+    rings, polygon, segments = _checked_polygon(outer, holes, where, pieces, 4)
     for k, ring in enumerate(rings):
-        field = f"{where}.polygon" if k == 0 else f"{where}.holes[{k - 1}]"
-        if ring.ndim != 2 or ring.shape[1] != 2 or ring.shape[0] < 4:
-            raise InputError(field, f"must be a list of at least 4 [x, y] vertices, got shape {ring.shape}")
-        edges = np.roll(ring, -1, axis=0) - ring
-        if not np.all((np.abs(edges[:, 0]) < 1e-12) | (np.abs(edges[:, 1]) < 1e-12)):
-            raise InputError(field, "the FEM model meshes polygons whose edges are parallel to the axes; "
-                             "give other shapes as model.mesh_file (any format meshio reads)")
-    polygon = Polygon(rings[0], rings[1:])
-    if not polygon.is_valid or polygon.area <= 0:
-        raise InputError(f"{where}.polygon", "outer boundary and holes must form a valid polygon with area > 0 "
-                         "(holes inside the outer boundary, not overlapping)")
-    pieces = dict(pieces or {})
-    segments = {}
-    for name, segment in pieces.items():
-        segment = np.asarray(segment, dtype=float)
-        if segment.shape != (2, 2) or not np.all(np.isfinite(segment)):
-            raise InputError(f"{where}.pieces.{name}", f"must be a segment [[x0, y0], [x1, y1]], got {segment.tolist()}")
-        segments[name] = segment
+        if not _axis_parallel(ring):
+            raise InputError(f"{where}.polygon" if k == 0 else f"{where}.holes[{k - 1}]",
+                             "the structured grid meshes polygons whose edges are parallel to the axes")
     all_vertices = np.concatenate(rings + list(segments.values()))
     xs, ys = _breakpoints(all_vertices[:, 0], spacing), _breakpoints(all_vertices[:, 1], spacing)
     grid = MeshTri.init_tensor(xs, ys)
@@ -91,6 +184,13 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict |
 
     outside = np.flatnonzero(~contains_xy(polygon, centres[0], centres[1]))
     mesh = grid.remove_elements(outside) if outside.size else grid
+    return _with_boundaries(mesh, rings, polygon, segments, where)
+
+
+def _with_boundaries(mesh: MeshTri, rings, polygon, segments: dict, where: str) -> Mesh:
+    """The mesh with its named boundary pieces: each named segment's facets, then outer and holeK (the rest)."""
+    from shapely.geometry import Point
+
     facets = mesh.boundary_facets()
     mid = mesh.p[:, mesh.facets[:, facets]].mean(axis=1)
     boundaries = {}

@@ -117,6 +117,7 @@ class FEMOptions:
     polygon: list | None = None
     holes: list | None = None
     pieces: dict | None = None
+    mesher: str = "auto"
     mesh_file: str = ""
     basis: str = "linear"
     nominal: list | None = None
@@ -148,6 +149,7 @@ class FEMModel(PDEModel):
         polygon: list | None = None,
         holes: list | None = None,
         pieces: dict | None = None,
+        mesher: str = "auto",
         mesh_file: str = "",
         basis: str = "linear",
         nominal: list | None = None,
@@ -174,9 +176,9 @@ class FEMModel(PDEModel):
         if h is not None:
             h = _number(h, "model.h", 0.0, low_open=True)
         if domain == "unit_square":
-            if polygon is not None or holes is not None or pieces is not None or mesh_file:
-                raise InputError("model.domain", "is 'unit_square': give polygon/holes with domain = 'polygon', "
-                                 "mesh_file with domain = 'file'")
+            if polygon is not None or holes is not None or pieces is not None or mesh_file or mesher != "auto":
+                raise InputError("model.domain", "is 'unit_square': give polygon/holes (and mesher) with domain = "
+                                 "'polygon', mesh_file with domain = 'file'")
             self.n = int(n) if n is not None else (max(2, int(np.ceil(1 / h))) if h is not None else DEFAULT_N[element])
             self.mesh = meshes.unit_square(self.n)
             self.domain = Box((0.0, 0.0), (1.0, 1.0))
@@ -190,8 +192,10 @@ class FEMModel(PDEModel):
                     raise InputError("model.h", "required with domain = 'polygon': the grid spacing (> 0)")
                 if pieces is not None and not isinstance(pieces, dict):
                     raise InputError("model.pieces", f"must be a table of name = [[x0, y0], [x1, y1]], got {pieces!r}")
-                self.mesh = meshes.rectilinear_polygon(polygon, holes or [], h, "model", pieces)
+                self.mesh = meshes.polygon_mesh(polygon, holes or [], h, "model", pieces, mesher)
             else:
+                if mesher != "auto":
+                    raise InputError("model.mesher", "applies to domain = 'polygon' (a mesh file comes meshed)")
                 if not isinstance(mesh_file, str) or not mesh_file:
                     raise InputError("model.mesh_file", "required with domain = 'file': a path meshio reads")
                 self.mesh = meshes.from_file(mesh_file, "model")
