@@ -168,7 +168,8 @@ def test_a_diffusion2d_case_runs_on_fem_by_changing_the_model_name():
     ({"unknown": ["wind"]}, "model.unknown"),
     ({"neumann": ["north"]}, "model.neumann"),
     ({"nominal": [-1.0, 0.0, 0.0]}, "model.nominal"),
-    ({"domain": "polygon", "polygon": [[0, 0], [1, 0], [0.5, 1], [0, 1]], "h": 0.1}, "model.polygon"),
+    ({"domain": "polygon", "polygon": [[0, 0], [1, 0], [0.5, 1], [0, 1]], "h": 0.1, "mesher": "grid"},
+     "model.polygon"),  # a slanted edge: Triangle meshes it, the structured grid does not
     ({"domain": "disc"}, "model.domain"),
 ])
 def test_bad_options_name_their_field(options, field):
@@ -276,7 +277,10 @@ def test_planning_in_a_polygon_domain_needs_a_planner_that_keeps_paths_in_it_or_
     without_region = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
     problem = oed.design_problem(oed.parse_case(without_region))
     assert not problem.designed[0].region.is_convex_box()  # the room itself, pillars and all
-    box_only = without_region.replace('name = "reduced_space"', 'name = "pyomo_dae"').replace('solver = "slsqp"\n', '')
+    box_only = without_region.split("[design.planner]")[0] + '[design.planner]\nname = "static_convex"\n'
+    from oed_convex.static import StaticConvexPlanner
+
+    assert not StaticConvexPlanner.keeps_paths_in_nonconvex_regions  # stationary points on a grid over a box
     with pytest.raises(InputError) as info:
         oed.optimize(oed.parse_case(box_only))
     assert info.value.field == "design.region" and "keeps_paths_in_nonconvex_regions" in str(info.value)
