@@ -45,6 +45,13 @@ class VehicleDynamics(ABC):
     def rhs(self, state: Sequence[Any], control: Sequence[Any], math: Any = np) -> list[Any]:
         """ds/dt as a list, one entry per state; `math` provides sin, cos."""
 
+    @property
+    def speed_bound(self) -> float | None:
+        """An upper bound on the Euclidean speed |d position / dt| over every admissible state and control, or None
+        if the dynamics cannot say. A planner that constrains positions at discrete times only uses it to bound how
+        far a vehicle can move between two of them (the Pyomo.dae planners' region margin)."""
+        return None
+
     def first_guess_control(self) -> np.ndarray:
         """Constant control of the first start (default zero: at rest).
 

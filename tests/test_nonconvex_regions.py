@@ -95,14 +95,20 @@ OBSTACLE = '[[design.obstacles]]\npolygon = [[0.1, 0.4], [0.4, 0.4], [0.4, 0.45]
 
 
 def test_an_obstacle_polygon_is_cut_out_of_the_region_and_a_box_only_planner_refuses_it():
-    text = coarse_lshape(OBSTACLE, planner='name = "pyomo_modal"\n')
+    text = coarse_lshape(OBSTACLE, planner='name = "static_convex"\n')
     problem = oed.design_problem(oed.parse_case(text))
     region = problem.designed[0].region
     assert not region.contains(np.array([[0.2, 0.42]]))[0] and region.contains(np.array([[0.2, 0.3]]))[0]
     with pytest.raises(InputError) as info:
         oed.optimize(oed.parse_case(text))
     assert info.value.field == "design.actuators.region"
-    assert "PyomoModalPlanner" in str(info.value) and "keeps_paths_in_nonconvex_regions" in str(info.value)
+    assert "StaticConvexPlanner" in str(info.value) and "keeps_paths_in_nonconvex_regions" in str(info.value)
+    # pyomo_modal keeps paths in such regions, but fits its reduced model on the region's bounding box, where
+    # the FEM model has no field: refused, naming the region and the planner to use
+    modal = coarse_lshape(OBSTACLE, planner='name = "pyomo_modal"\n')
+    with pytest.raises(InputError) as info:
+        oed.optimize(oed.parse_case(modal))
+    assert info.value.field in ("design.planner", "design.actuators.region") and "reduced_space" in str(info.value)
     ipopt = coarse_lshape(OBSTACLE, planner='name = "reduced_space"\nsolver = "ipopt"\n')
     with pytest.raises(InputError) as info:
         oed.optimize(oed.parse_case(ipopt))

@@ -56,9 +56,9 @@ from oed.geometry import Box, Path, Window
 from oed.model import FieldValues
 from oed.planner import Plan, default_guesses, resample, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories
-from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, collocate,
-                               cumulative_fim, dynamics_constraint, fim_constraint, pin_scale_and_prior,
-                               require_nlp_form, trajectory_model)
+from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, check_region_margin,
+                               checked_in_regions, collocate, cumulative_fim, dynamics_constraint, fim_constraint,
+                               pin_scale_and_prior, region_constraint, require_nlp_form, trajectory_model)
 from oed_pyomo.response import BalancedResponse
 from oed_pyomo.surrogate import ChebyshevField
 
@@ -90,6 +90,7 @@ class ModalOptions:
     polish_segments: int = 20  # its knots per vehicle
     polish_iter: int = 100  # its iteration limit
     polish_margin: float = 0.05  # polish only plans within this of the best Psi at high fidelity so far (inf: all)
+    region_margin: float = -1.0  # as pyomo_dae's: kept from the outside of a region that is not a box (regions.py)
 
     def __post_init__(self):
         for name, low in (("nfe", 1), ("ncp", 1), ("modes", 1), ("starts", 1), ("max_iter", 1), ("degree", 0),
@@ -109,6 +110,7 @@ class ModalOptions:
         if not (isinstance(self.polish_margin, (int, float)) and not isinstance(self.polish_margin, bool)
                 and self.polish_margin >= 0):
             raise InputError(f"{WHERE}.polish_margin", f"must be a number >= 0 (or inf), got {self.polish_margin!r}")
+        check_region_margin(self.region_margin)
         for name in ("tol", "fit_tolerance", "balanced_tolerance"):
             if not 0 < getattr(self, name) < 1:
                 raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {getattr(self, name)}")
@@ -210,6 +212,13 @@ class PyomoModalPlanner(PyomoDaePlanner):
             problem.model.modal_model(problem.theta, 1)
         except NotImplementedError as exc:
             raise InputError("design.planner", f"{exc}; use the reduced_space planner") from None
+        walled = [v for v in designed if not v.region.is_convex_box()]
+        if walled and not problem.model.domain.is_convex_box():
+            field = "design.region" if walled[0].role == "sensor" else "design.actuators.region"
+            raise InputError(field, f"the pyomo_modal planner fits the reduced model's modes and "
+                             f"sources on the bounding box of {walled[0].name}'s region, where model "
+                             f"'{problem.model.name}' (domain {problem.model.domain}) has no field; use the "
+                             "reduced_space planner")
         unknowns = problem.model.spatial_unknowns
         if unknowns is not None and self.options.modes >= unknowns:
             raise InputError(f"{WHERE}.modes", f"must be below the model's {unknowns} unknowns, got {self.options.modes}")
@@ -316,14 +325,15 @@ class PyomoModalPlanner(PyomoDaePlanner):
                 continue
             key = (v.actuator.source_shape(), v.region)
             if key not in fitted:
+                # on the region's bounding box: the model's domain is a box (`check`), the map is defined there
                 fitted[key] = fit_vector_field(lambda x, a=v.actuator: modal.source_projection(a, x) @ directions,
-                                               v.region, opts.fit_tolerance, opts.degree, opts.rank)
+                                               v.region.bounds, opts.fit_tolerance, opts.degree, opts.rank)
                 self.fit_report[f"source {v.name}"] = fitted[key][1]
             self.source_fits[v.name] = fitted[key][0]
         designed_sensors = [v for v in self.sensor_vehicles if v.designed]
         if designed_sensors:
-            self.mode_fit, err = fit_vector_field(modal.mode_values, designed_sensors[0].region, opts.fit_tolerance,
-                                                  opts.degree, opts.rank)
+            self.mode_fit, err = fit_vector_field(modal.mode_values, designed_sensors[0].region.bounds,
+                                                  opts.fit_tolerance, opts.degree, opts.rank)
             self.fit_report["modes psi"] = err
         for name, err in self.fit_report.items():
             log.info(f"fit of {name}: Chebyshev degree {err['degree']}, rank {err['rank']}, max relative error "
@@ -416,6 +426,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
             model.keep_out = pyo.Constraint(model.J, discs, later, rule=lambda mdl, j, d, t: sum(
                 (mdl.s[j, k, t] - problem.keep_out[d][0][i]) ** 2 for i, k in enumerate(pos))
                 >= problem.keep_out[d][1] ** 2)
+        self.region_rows = region_constraint(model, vehicles, self.tau, duration, self.options.region_margin)
         pairs = [(a, b, radius, None) if isinstance(b, int) else (a, None, radius, b.path.position(self.times))
                  for a, b, radius, _ in problem.separations()]
         if pairs:
@@ -676,8 +687,9 @@ class PyomoModalPlanner(PyomoDaePlanner):
         if np.any(positions < lo - 1e-6) or np.any(positions > hi + 1e-6):
             raise SolverError(f"the solver returned positions outside the region by more than 1e-6 ({result.status})")
         positions = np.clip(positions, lo, hi)
-        check = problem.recheck(Trajectories(times, positions), theta, window, prior)
-        info = {"nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
+        along, region_report, status, optimal = checked_in_regions(vehicles, times, positions, result)
+        check = problem.recheck(along, theta, window, prior)
+        info = {"region": region_report, "nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
                 "collocation": {"scheme": self.options.scheme, "nfe": self.options.nfe, "ncp": self.options.ncp,
                                 "points": int(times.size)},
                 "fits": dict(self.fit_report),
@@ -685,7 +697,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
                 "solver": self.options.solver}
         return Plan(window=window, times=times, names=problem.names, roles=tuple(v.role for v in vehicles),
                     states=tuple(states), controls=tuple(controls), positions=positions, theta=theta,
-                    criterion=problem.criterion.name, status=result.status, optimal=result.optimal,
+                    criterion=problem.criterion.name, status=status, optimal=optimal,
                     iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
                     criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
                     timings={}, info=info)

@@ -40,6 +40,7 @@ from oed.fim import lower_triangle_indices, smat, svec
 from oed.geometry import Window
 from oed.planner import Plan, Planner, default_guesses, resample
 from oed.problem import DesignProblem, Trajectories
+from oed_pyomo import regions
 from oed_pyomo.surrogate import ChebyshevField
 
 log = logging.getLogger("oed")
@@ -74,6 +75,9 @@ class PyomoOptions:
     max_iter: int = 1000
     tol: float = 1e-6  # Ipopt's KKT tolerance; the surrogate's own error is ~1e-3
     cache: bool = True  # reuse an NLP of the same structure built before (in this process or the user cache)
+    # distance kept from the outside of a region that is not a box at every collocation point (regions.py);
+    # negative: half the longest way a vehicle can go between two collocation points (its speed bound)
+    region_margin: float = -1.0
 
     def __post_init__(self):
         for name, (low, high) in SIZE_BOUNDS.items():
@@ -94,12 +98,16 @@ class PyomoOptions:
             raise InputError(f"{WHERE}.tol", f"must lie in (0, 1), got {self.tol}")
         if not 0 < self.surrogate_tolerance < 1:
             raise InputError(f"{WHERE}.surrogate_tolerance", f"must lie in (0, 1), got {self.surrogate_tolerance}")
+        check_region_margin(self.region_margin)
 
 
 class PyomoDaePlanner(Planner):
     """Sensor trajectories by pyomo.dae collocation of eqs. 35-43 (Ipopt), NLP built once per run."""
 
     Options = PyomoOptions
+    #: log-sum-exp rows keep every collocation point outside the convex pieces of the region's complement, with a
+    #: margin that keeps the segments between them outside too; every plan is checked segment by segment (regions.py)
+    keeps_paths_in_nonconvex_regions = True
 
     def __init__(self, registry, **options):
         self.options = PyomoOptions(**options)  # names and types checked by Registry.create, ranges by it
@@ -190,8 +198,9 @@ class PyomoDaePlanner(Planner):
         return {"planner": type(self).__name__, "nfe": self.options.nfe, "ncp": self.options.ncp,
                 "scheme": self.options.scheme, "degree": self.degree, "rank": self.rank,
                 "sigmas": [float(v.sigma) for v in vehicles], "keep_out": repr(problem.keep_out),
+                "regions": [rows.describe() for rows in self.region_rows],
                 "distances": repr(problem.distances), "types": [f"{k.__module__}.{k.__qualname__}" for k in kinds],
-                "code": cache.source_digest(sys.modules[__name__], fim, *(sys.modules[k.__module__] for k in kinds))}
+                "code": cache.source_digest(sys.modules[__name__], fim, regions, *(sys.modules[k.__module__] for k in kinds))}
 
     def check(self, problem: DesignProblem) -> None:
         designed = problem.designed
@@ -284,6 +293,8 @@ class PyomoDaePlanner(Planner):
             model.keep_out = pyo.Constraint(model.J, discs, model.t, rule=lambda mdl, j, d, t: sum(
                 (mdl.s[j, k, t] - problem.keep_out[d][0][i]) ** 2 for i, k in enumerate(pos))
                 >= problem.keep_out[d][1] ** 2)
+        self.region_rows = region_constraint(model, vehicles, self.tau, problem.window.duration,
+                                             self.options.region_margin)
         r_min = problem.distances.sensors
         if r_min > 0 and len(vehicles) > 1:  # eq. 16
             n = len(vehicles)
@@ -392,6 +403,12 @@ class PyomoDaePlanner(Planner):
         if start_state is not None:  # the plan starts where the vehicles are
             for j, s0 in enumerate(start_state):
                 states[j][0] = np.asarray(s0, dtype=float)
+        for j, v in enumerate(problem.designed):  # in a region that is not a box: a start inside, halts at its walls
+            if not v.region.is_convex_box():
+                pos = list(v.dynamics.position_indices)
+                if not v.region.contains(states[j][:1, pos], 0.0)[0]:  # a free start drawn in the bounding box
+                    states[j][0, pos] = v.region.nearest_inside(states[j][:1, pos], margin=1e-9)[0]
+                states[j][:, pos] = v.region.hold_inside(states[j][:, pos])
         return warm, states, controls
 
     def solve_from(self, warm):
@@ -433,6 +450,9 @@ class PyomoDaePlanner(Planner):
                     i = pos.index(k)
                     var.setlb(float(lo[i]))
                     var.setub(float(hi[i]))
+            if hasattr(model, "region_start_margin") and j in model.region_start_margin:
+                free = not (fixed or v.fixed_start or window.t0 > problem.window.t0)
+                pin(model.region_start_margin[j], self.region_rows[j].margin if free else -REGION_ROW_OFF)
 
     # -- guesses -----------------------------------------------------------------
 
@@ -463,18 +483,79 @@ class PyomoDaePlanner(Planner):
         if np.any(positions < lo - 1e-6) or np.any(positions > hi + 1e-6):
             raise SolverError(f"the solver returned positions outside the region by more than 1e-6 ({result.status})")
         positions = np.clip(positions, lo, hi)
-        check = problem.recheck(Trajectories(times, positions), theta, window, prior)
-        info = {"nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
+        along, region_report, status, optimal = checked_in_regions(vehicles, times, positions, result)
+        check = problem.recheck(along, theta, window, prior)
+        info = {"region": region_report,"nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
                 "surrogate": {**self.surrogate_error, "degree": self.degree, "rank": self.rank},
                 "collocation": {"scheme": self.options.scheme, "nfe": self.options.nfe, "ncp": self.options.ncp,
                                 "points": int(times.size)},
                 "solver": self.options.solver}
         return Plan(window=window, times=times, names=problem.names, roles=tuple(v.role for v in vehicles),
                     states=tuple(states), controls=tuple(controls), positions=positions, theta=theta,
-                    criterion=problem.criterion.name, status=result.status, optimal=result.optimal,
+                    criterion=problem.criterion.name, status=status, optimal=optimal,
                     iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
                     criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
                     timings={}, info=info)
+
+
+def check_region_margin(value) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(f"{WHERE}.region_margin", f"must be a length >= 0 (or negative for the automatic margin, "
+                         f"half the longest way between two collocation points), got {value!r}")
+
+
+# the right-hand side of a start's region rows when the start is pinned (the rows then say nothing): below any
+# log-sum-exp inside the bounding box, whose half-plane values are at least minus its diameter
+REGION_ROW_OFF = 1e6
+
+
+def region_constraint(model, vehicles, tau: np.ndarray, duration: float, margin_option: float) -> list:
+    """The log-sum-exp rows that keep each vehicle whose region is not a box outside every convex piece of its
+    complement (regions.py) at every collocation point; a free start is held by the same rows through the pinned
+    `region_start_margin[j]` (the margin, or -REGION_ROW_OFF where the start is given). Returns each vehicle's
+    `RegionRows` (none for a box: its bounds suffice)."""
+    import pyomo.environ as pyo
+
+    rows = []
+    for v in vehicles:
+        if v.region.is_convex_box():
+            rows.append(regions.RegionRows((), 1.0, 0.0))
+        else:
+            margin = regions.collocation_margin(v, tau, duration, margin_option, WHERE)
+            rows.append(regions.RegionRows.of(v.region, margin))
+    walled = [j for j, r in enumerate(rows) if r.pieces]
+    if not walled:
+        return rows
+    pos = vehicles[0].dynamics.position_indices
+    index = [(j, k) for j in walled for k in range(len(rows[j].pieces))]
+    model.region_start_margin = pyo.Var(walled, initialize=0.0)
+    for j in walled:
+        pin(model.region_start_margin[j], -REGION_ROW_OFF)
+
+    def rule(mdl, j, k, t):
+        point = [mdl.s[j, c, t] for c in pos]
+        lse = rows[j].expression(k, point)
+        if t == 0.0:
+            return lse >= mdl.region_start_margin[j] + (rows[j].bound(k) - rows[j].margin)
+        return lse >= rows[j].bound(k)
+
+    model.region = pyo.Constraint(index, model.t, rule=rule)
+    return rows
+
+
+def checked_in_regions(vehicles, times, positions, result):
+    """(trajectories to re-check, the region report, status, optimal) of a plan's positions: a plan whose path
+    leaves a region between (or at) its collocation points is reported in its status and not optimal, and is
+    re-checked along the nearest points inside (the model may have no field outside its domain)."""
+    report = regions.check_plan(vehicles, times, positions)
+    if report["segments_inside"]:
+        return Trajectories(times, positions), report, result.status, result.optimal
+    dense, inside = regions.retracted(vehicles, times, positions)
+    report["rechecked_along"] = "the nearest points inside"
+    status = (f"{result.status}; the path of {', '.join(report['vehicles_outside'])} leaves its region by up to "
+              f"{-report['min_distance_dense']:.2e} between collocation points (re-checked along the nearest points "
+              f"inside)")
+    return Trajectories(dense, inside), report, status, False
 
 
 def require_nlp_form(criterion: Criterion, planner: str) -> None:

@@ -17,6 +17,15 @@ named expression, which cuts the expression size from m (p+1)^2 to about
 loss of smoothness: everything is a polynomial, so Ipopt gets exact first and
 second derivatives. The error of exactly this representation against the
 high-fidelity solution is measured on an independent grid (`error`).
+
+On a domain that is not a box (a polygon with holes: the field exists only on
+its mesh) no field value outside the domain is used. The coefficients are then
+a weighted least-squares fit on the tensor grid of the (2p+1)-degree
+Chebyshev-Lobatto points: weight 1 and the field's value at the points inside
+the domain; at the points outside, weight EXTENSION_WEIGHT and the value at the
+nearest point inside, which only keeps the polynomial near the field's size where
+a solver's iterate may stray before the region rows pull it back (regions.py).
+The error is measured at the check points inside the domain only.
 """
 
 from __future__ import annotations
@@ -27,6 +36,9 @@ import numpy as np
 from numpy.polynomial import chebyshev
 
 from oed.model import Box, Solution
+
+# the weight of the points outside a domain that is not a box, relative to the inside points (module docstring)
+EXTENSION_WEIGHT = 0.1
 
 
 @dataclass
@@ -47,6 +59,8 @@ class ChebyshevField:
     @classmethod
     def fit(cls, solution: Solution, times: np.ndarray, degree: int, domain: Box) -> "ChebyshevField":
         times = np.asarray(times, dtype=float)
+        if not domain.is_convex_box():
+            return cls(times, _least_squares(solution, times, degree, domain), domain)
         xi = np.cos(np.pi * np.arange(degree + 1) / degree)[::-1]  # Chebyshev-Lobatto points
         lo, hi = np.array(domain.lower), np.array(domain.upper)
         x1, x2 = np.meshgrid(lo[0] + (xi + 1) / 2 * (hi[0] - lo[0]), lo[1] + (xi + 1) / 2 * (hi[1] - lo[1]), indexing="ij")
@@ -87,10 +101,12 @@ class ChebyshevField:
         """Max |g_surrogate - g_hifi| on an offset grid at every fitted time, relative to max |g_hifi|."""
         s, exact = _exact if _exact is not None else check_values(solution, self.times, self.domain, n_check)
         approx = self.on_grid(s, s)
-        scale = np.abs(exact).max(axis=(0, 2, 3))
-        rel = np.abs(approx - exact).max(axis=(0, 2, 3)) / np.where(scale > 0, scale, 1.0)
+        inside = np.isfinite(exact[0, 0])  # (n, n): check points in the domain (all of them in a box)
+        exact, approx = exact[:, :, inside], approx[:, :, inside]
+        scale = np.abs(exact).max(axis=(0, 2))
+        rel = np.abs(approx - exact).max(axis=(0, 2)) / np.where(scale > 0, scale, 1.0)
         return {"degree": self.degree, "rank": self.rank, "max_rel_error": float(rel.max()),
-                "per_parameter": rel.tolist(), "check_points": int(exact.shape[0] * s.size**2)}
+                "per_parameter": rel.tolist(), "check_points": int(exact.shape[0] * inside.sum())}
 
     @classmethod
     def fit_to_tolerance(cls, solution, times, domain, tolerance=1e-3, degrees=(12, 16, 20, 24, 28, 32, 40)):
@@ -145,13 +161,39 @@ class ChebyshevField:
 
 
 def check_values(solution, times, domain, n_check=37):
-    """Fractions s of an n_check^2 grid offset from the Chebyshev nodes, and hifi g there: (K, m, n, n)."""
+    """Fractions s of an n_check^2 grid offset from the Chebyshev nodes, and hifi g there: (K, m, n, n), NaN at the
+    points outside a domain that is not a box."""
     lo, hi = np.array(domain.lower), np.array(domain.upper)
     s = (np.arange(n_check) + 0.5) / n_check
     x1, x2 = np.meshgrid(lo[0] + s * (hi[0] - lo[0]), lo[1] + s * (hi[1] - lo[1]), indexing="ij")
-    pts = np.tile(np.column_stack([x1.ravel(), x2.ravel()]), (len(times), 1))
-    g = solution.evaluate(pts, np.repeat(times, x1.size)).g
-    return s, g.reshape(len(times), n_check, n_check, -1).transpose(0, 3, 1, 2)
+    grid = np.column_stack([x1.ravel(), x2.ravel()])
+    inside = np.ones(grid.shape[0], dtype=bool) if domain.is_convex_box() else domain.signed_distance(grid) >= 0
+    pts = np.tile(grid[inside], (len(times), 1))
+    g = solution.evaluate(pts, np.repeat(times, int(inside.sum()))).g.reshape(len(times), int(inside.sum()), -1)
+    out = np.full((len(times), grid.shape[0], g.shape[2]), np.nan)
+    out[:, inside] = g
+    return s, out.reshape(len(times), n_check, n_check, -1).transpose(0, 3, 1, 2)
+
+
+def _least_squares(solution, times, degree: int, domain) -> np.ndarray:
+    """Chebyshev coefficients (K, m, p+1, p+1) of g on a domain that is not a box, from the field inside it only
+    (module docstring): weighted least squares on the (2p+2)^2 Chebyshev-Lobatto grid of its bounding box."""
+    lo, hi = np.array(domain.lower), np.array(domain.upper)
+    n = 2 * degree + 2
+    xi = np.cos(np.pi * np.arange(n) / (n - 1))[::-1]
+    x1, x2 = np.meshgrid(lo[0] + (xi + 1) / 2 * (hi[0] - lo[0]), lo[1] + (xi + 1) / 2 * (hi[1] - lo[1]), indexing="ij")
+    grid = np.column_stack([x1.ravel(), x2.ravel()])
+    inside = domain.signed_distance(grid) >= 0
+    read_at = grid.copy()
+    read_at[~inside] = domain.nearest_inside(grid[~inside], margin=1e-9)
+    g = solution.evaluate(np.tile(read_at, (times.size, 1)), np.repeat(times, grid.shape[0])).g
+    g = g.reshape(times.size, grid.shape[0], -1)  # (K, P, m)
+    weights = np.where(inside, 1.0, EXTENSION_WEIGHT)
+    v = chebyshev.chebvander(xi, degree)  # (n, p+1)
+    design = np.einsum("ia,jb->ijab", v, v).reshape(n * n, (degree + 1) ** 2) * weights[:, None]
+    rhs = (g * weights[None, :, None]).transpose(1, 0, 2).reshape(n * n, -1)  # (P, K m)
+    coefficients = np.linalg.lstsq(design, rhs, rcond=None)[0]  # ((p+1)^2, K m)
+    return coefficients.reshape(degree + 1, degree + 1, times.size, -1).transpose(2, 3, 0, 1)
 
 
 def _horner(coefficients, z):

@@ -58,6 +58,10 @@ class SingleIntegrator(VehicleDynamics):
     def control_bounds(self):
         return Bounds((-self.max_speed,) * 2, (self.max_speed,) * 2)
 
+    @property
+    def speed_bound(self):
+        return float(np.sqrt(2.0) * self.max_speed)  # each component bounded: the diagonal is the fastest
+
     def rhs(self, state, control, math=np):
         return [control[0], control[1]]
 
@@ -85,6 +89,10 @@ class DoubleIntegrator(VehicleDynamics):
         inf, v = np.inf, self.max_speed
         return Bounds((-inf, -inf, -v, -v), (inf, inf, v, v))
 
+    @property
+    def speed_bound(self):
+        return float(np.sqrt(2.0) * self.max_speed)  # each velocity component bounded by max_speed
+
     def rhs(self, state, control, math=np):
         return [state[2], state[3], control[0], control[1]]
 
@@ -107,6 +115,10 @@ class DifferentialDrive(VehicleDynamics):
     def control_bounds(self):
         low = -self.max_speed if self.reverse else 0.0
         return Bounds((low, -self.max_turn_rate), (self.max_speed, self.max_turn_rate))
+
+    @property
+    def speed_bound(self):
+        return float(self.max_speed)
 
     def first_guess_control(self):
         # at v = 0 the heading does not enter the dynamics and Ipopt stalls; drive ahead at half speed
