@@ -7,10 +7,14 @@ extrapolated from nt = 240/480 (benchmarks/fem_convergence.py shows it within 2e
 model's own converged value). Times are the best of 3 solves, measured in one run, so the ratios are
 meaningful even on a loaded machine; the absolute seconds are not.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fem.py [--memory]
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_fem.py [--memory | --room [CASE]]
 
 --memory instead compares `FEMModel.memory_estimate` with the growth of the peak resident memory over
 one solve, each in a fresh process (on a machine short of memory the peak can read low).
+
+--room instead times the planner on the room case (cases/fem/room.toml, or CASE): `oed run`'s design
+(every start, the high-fidelity re-checks), its wall time and the planner's stages, with the load average
+before and after, since on a machine shared with other work the wall time says little without it.
 """
 
 from __future__ import annotations
@@ -58,9 +62,33 @@ def memory() -> None:
         print(f"{element:>7} {n:4d} {nt:5d}   {int(out[0]) / 1e6:11.1f}   {int(out[1]) / 1e6:11.1f}", flush=True)
 
 
+def room(path: str) -> None:
+    import os
+
+    import oed
+
+    case = oed.load_case(path)
+    before = os.getloadavg()
+    print(f"{path}: planner {case.design['planner']['name']}, load average {before[0]:.2f} {before[1]:.2f} "
+          f"{before[2]:.2f} (1, 5, 15 min) on {os.cpu_count()} cores", flush=True)
+    start = time.perf_counter()
+    result = oed.optimize(case)
+    wall = time.perf_counter() - start
+    after = os.getloadavg()
+    print(f"starts {len(result.starts)}, best: {result.status}, Psi_{result.criterion} {result.plan.value_hifi:.6g} "
+          f"at high fidelity")
+    print(f"planner wall time {wall:.1f} s; by stage (s): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in sorted(result.timings.items()) if isinstance(v, (int, float))))
+    print(f"load average after {after[0]:.2f} {after[1]:.2f} {after[2]:.2f}", flush=True)
+
+
 def main() -> int:
     if "--memory" in sys.argv[1:]:
         memory()
+        return 0
+    if "--room" in sys.argv[1:]:
+        rest = sys.argv[sys.argv.index("--room") + 1:]
+        room(rest[0] if rest else "cases/fem/room.toml")
         return 0
     coarse = fisher_information(FEMModel(n=48, nt=240).solve(THETA), SENSORS)
     fine = fisher_information(FEMModel(n=48, nt=480).solve(THETA), SENSORS)
