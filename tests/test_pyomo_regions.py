@@ -75,48 +75,18 @@ def test_pyomo_dae_keeps_fig2a_sensors_out_of_a_slanted_obstacle_on_every_segmen
     assert plan.value_hifi > free.value_hifi  # the obstacle costs information
 
 
-LSHAPE_SENSORS = f"""
-title = "two mobile sensors in the L"
-[model]
-name = "fem"
-domain = "polygon"
-polygon = {L_SHAPE}
-h = 0.1
-element = "P1"
-nt = 40
-theta = [0.1, 0.6, 0.8]
-forcing = "wave"
-[horizon]
-tf = 1.0
-[[sensors]]
-name = "s1"
-static = [0.45, 0.9]
-sigma = 1e-3
-[[sensors]]
-name = "s2"
-static = [0.9, 0.45]
-sigma = 1e-3
-[design]
-criterion = "D"
-initial_positions = "fixed"
-[design.vehicle]
-name = "single_integrator"
-max_speed = 0.7
-[design.planner]
-name = "pyomo_dae"
-nfe = 8
-ncp = 2
-degree = 12
-rank = 6
-starts = 1
-cache = false
-"""
+def coarse_lshape_sensors() -> str:
+    """cases/fem/lshape_sensors.toml on a coarse P1 mesh, fewer collocation points, one start."""
+    text = open("cases/fem/lshape_sensors.toml").read()
+    text = text.replace("h = 0.05", 'h = 0.1\nelement = "P1"\nnt = 40')
+    head = text.split("[design.planner]")[0]
+    return head + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\ncache = false\n'
 
 
 def test_pyomo_dae_plans_fem_sensors_inside_the_l_from_a_surrogate_fitted_inside_it():
     # the FEM solution exists on the mesh only (evaluating it outside raises): the surrogate's fit and its error
     # use points inside the L, and the plan stays inside on every knot and segment
-    case = oed.parse_case(LSHAPE_SENSORS)
+    case = oed.parse_case(coarse_lshape_sensors())
     plan = oed.optimize(case).plan
     domain = PolygonDomain(L_SHAPE)
     assert plan.optimal
