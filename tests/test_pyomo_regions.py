@@ -111,3 +111,25 @@ def test_pyomo_modal_keeps_a_free_actuator_out_of_an_obstacle_polygon():
     assert plan.optimal and plan.info["region"]["segments_inside"]
     assert not crosses(plan.positions[0], shapely.Polygon(wedge))
     assert shapely.distance(shapely.Polygon(wedge), shapely.points(plan.positions[0][:1]))[0] > 0.05  # free start too
+
+
+def test_the_online_loop_re_plans_by_pyomo_dae_inside_the_l(tmp_path):
+    # every re-plan starts where the vehicles are (the start rows switched off) and stays inside the L
+    import json
+
+    from oed.cli import main
+
+    text = open("cases/fem/online_lshape.toml").read()
+    head, rest = text.split("[design.planner]")
+    text = (head + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\n\n'
+            + rest[rest.index("[online]"):])
+    case = tmp_path / "online_l.toml"
+    case.write_text(text)
+    assert main(["online", str(case), "-o", str(tmp_path / "out"), "--no-plot", "-q"]) == 0
+    record = json.loads((tmp_path / "out" / "online.json").read_text())
+    statuses = [plan["status"] for plan in record["plans"]]  # the first plan and the three re-plans
+    assert len(statuses) == 4 and all(s == "Solve_Succeeded" for s in statuses)
+    data = np.load(tmp_path / "out" / "online.npz")
+    domain = PolygonDomain(L_SHAPE)
+    for path in data["path_positions"]:  # the executed paths, knots and segments
+        assert domain.contains_path(path, 1e-8).all()
