@@ -133,3 +133,25 @@ def test_the_online_loop_re_plans_by_pyomo_dae_inside_the_l(tmp_path):
     domain = PolygonDomain(L_SHAPE)
     for path in data["path_positions"]:  # the executed paths, knots and segments
         assert domain.contains_path(path, 1e-8).all()
+
+
+def test_a_plan_cutting_the_corner_between_collocation_points_is_reported_and_rechecked_inside():
+    from types import SimpleNamespace
+
+    from oed_pyomo.planner import checked_in_regions
+
+    domain = PolygonDomain(L_SHAPE)
+    vehicle = SimpleNamespace(name="s1", region=domain)
+    times = np.array([0.0, 0.5, 1.0])
+    positions = np.array([[[0.25, 0.9], [0.45, 0.6], [0.6, 0.45]]])  # knots inside, the last segment cuts the corner
+    assert domain.contains(positions[0]).all() and not domain.contains_path(positions[0]).all()
+    result = SimpleNamespace(status="Solve_Succeeded", optimal=True)
+    along, report, status, optimal = checked_in_regions([vehicle], times, positions, result)
+    assert report["knots_inside"] and not report["segments_inside"] and report["vehicles_outside"] == ["s1"]
+    assert not optimal and "leaves its region by up to" in status and report["min_distance_dense"] < 0
+    assert domain.contains(along.positions[0], 1e-9).all()  # the re-check reads the field inside only
+    inside = positions.copy()
+    inside[0, 2] = [0.45, 0.3]
+    along, report, status, optimal = checked_in_regions([vehicle], times, inside, result)
+    assert report["segments_inside"] and optimal and status == "Solve_Succeeded"
+    np.testing.assert_array_equal(along.positions, inside)  # re-checked as planned

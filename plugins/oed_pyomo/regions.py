@@ -181,7 +181,7 @@ def collocation_margin(vehicle, tau: np.ndarray, duration: float, option: float,
 def check_plan(vehicles, times: np.ndarray, positions: np.ndarray, samples: int = 2001) -> dict:
     """Every vehicle's path (linear between `times`) against its region: knots, segments (exact containment) and
     the signed distance at `samples` times. Returns {"segments_inside", "knots_inside", "min_distance_knots",
-    "min_distance_dense", "samples", "vehicles_outside"}."""
+    "min_distance_dense" (None when every region is a box), "samples", "vehicles_outside"}."""
     dense = np.linspace(times[0], times[-1], samples)
     report = {"segments_inside": True, "knots_inside": True, "min_distance_knots": math.inf,
               "min_distance_dense": math.inf, "samples": samples, "vehicles_outside": []}
@@ -198,6 +198,9 @@ def check_plan(vehicles, times: np.ndarray, positions: np.ndarray, samples: int 
         report["min_distance_dense"] = min(report["min_distance_dense"], float(region.signed_distance(at).min()))
         if not inside:
             report["vehicles_outside"].append(v.name)
+    for key in ("min_distance_knots", "min_distance_dense"):  # no region but boxes: nothing measured (JSON has no inf)
+        if math.isinf(report[key]):
+            report[key] = None
     return report
 
 
