@@ -80,7 +80,8 @@ def coarse_lshape_sensors() -> str:
     text = open("cases/fem/lshape_sensors.toml").read()
     text = text.replace("h = 0.05", 'h = 0.1\nelement = "P1"\nnt = 40')
     head = text.split("[design.planner]")[0]
-    return head + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\ncache = false\n'
+    planner = 'name = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\ncache = false\n'
+    return head + "[design.planner]\n" + planner
 
 
 def test_pyomo_dae_plans_fem_sensors_inside_the_l_from_a_surrogate_fitted_inside_it():

@@ -689,7 +689,8 @@ class PyomoModalPlanner(PyomoDaePlanner):
         positions = np.clip(positions, lo, hi)
         along, region_report, status, optimal = checked_in_regions(vehicles, times, positions, result)
         check = problem.recheck(along, theta, window, prior)
-        info = {"region": region_report, "nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
+        info = {"region": region_report,
+                "nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
                 "collocation": {"scheme": self.options.scheme, "nfe": self.options.nfe, "ncp": self.options.ncp,
                                 "points": int(times.size)},
                 "fits": dict(self.fit_report),

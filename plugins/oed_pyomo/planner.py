@@ -200,7 +200,8 @@ class PyomoDaePlanner(Planner):
                 "sigmas": [float(v.sigma) for v in vehicles], "keep_out": repr(problem.keep_out),
                 "regions": [rows.describe() for rows in self.region_rows],
                 "distances": repr(problem.distances), "types": [f"{k.__module__}.{k.__qualname__}" for k in kinds],
-                "code": cache.source_digest(sys.modules[__name__], fim, regions, *(sys.modules[k.__module__] for k in kinds))}
+                "code": cache.source_digest(sys.modules[__name__], fim, regions,
+                                            *(sys.modules[k.__module__] for k in kinds))}
 
     def check(self, problem: DesignProblem) -> None:
         designed = problem.designed
@@ -485,7 +486,8 @@ class PyomoDaePlanner(Planner):
         positions = np.clip(positions, lo, hi)
         along, region_report, status, optimal = checked_in_regions(vehicles, times, positions, result)
         check = problem.recheck(along, theta, window, prior)
-        info = {"region": region_report,"nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
+        info = {"region": region_report,
+                "nlp_size": {"variables": result.n_variables, "constraints": result.n_constraints},
                 "surrogate": {**self.surrogate_error, "degree": self.degree, "rank": self.rank},
                 "collocation": {"scheme": self.options.scheme, "nfe": self.options.nfe, "ncp": self.options.ncp,
                                 "points": int(times.size)},
