@@ -19,7 +19,10 @@ projection s(a) = V^T F(a) (where an actuator is) and the mode values psi(x)
 error that leaves in g is measured against the full solve (`simulate` and a
 planner's report), never assumed.
 
-A `PDEModel` offers such a model by `modal_model(theta, modes)` (optional).
+A `PDEModel` offers such a model by `modal_model(theta, modes)` (optional). A
+model that also states the exact derivatives of the two maps in the positions,
+d psi/dx and d s/da (`offers_position_gradients`), gives the global phase its
+cheap model of moving sensors and joint designs (`oed.search_models.ModalCheapModel`).
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ class ModalModel(ABC):
     couplings: np.ndarray
     parameter_names: tuple[str, ...]
     theta: np.ndarray
+    #: `mode_values_and_gradients` and `source_projection_and_gradient` are implemented (declared, not tried)
+    offers_position_gradients: bool = False
 
     @property
     def modes(self) -> int:
@@ -55,6 +60,17 @@ class ModalModel(ABC):
     @abstractmethod
     def source_projection(self, actuator: Actuator, x: np.ndarray) -> np.ndarray:
         """s(a) = V^T F(a) for `actuator`'s source placed at the points x (P, d): shape (P, r)."""
+
+    def mode_values_and_gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """psi(x) (P, r) and its exact derivative d psi/dx (P, r, d) at points x (P, d): the derivative of exactly
+        what `mode_values` computes. Optional (`offers_position_gradients`)."""
+        raise NotImplementedError(f"{type(self).__name__} offers no derivative of its modes in x")
+
+    def source_projection_and_gradient(self, actuator: Actuator, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """s(a) (P, r) and its exact derivative ds/da (P, r, d) for `actuator`'s source placed at the points x
+        (P, d): the derivative of exactly what `source_projection` computes. Optional
+        (`offers_position_gradients`)."""
+        raise NotImplementedError(f"{type(self).__name__} offers no derivative of its source projection in a")
 
     @abstractmethod
     def forcing_projection(self, t: np.ndarray) -> np.ndarray:

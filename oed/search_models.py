@@ -4,7 +4,14 @@ gradient, without a PDE solve per evaluation.
 - actuator designs with given sensors: the model's `SourceResponse` (`PDEModel.source_response`, declared by
   `PDEModel.offers_source_response`), whose error the model states;
 - sensor designs: the PDE solution, solved once (the designed sensors do not change the field), evaluated with
-  its spatial derivatives at every sensor and time: the high-fidelity Psi itself.
+  its spatial derivatives at every sensor and time: the high-fidelity Psi itself;
+- everything else that moves a source (given sensors that move, joint designs of sensors and actuators): the
+  model's modal reduced model (`PDEModel.modal_model`, `oed.reduced.ModalModel` with
+  `offers_position_gradients`) for the designed sources' part, the PDE solution for the given inputs' part
+  (`ModalCheapModel`). Its only error is the truncation to MODAL_MODES = 100 modes: at the local optima of
+  Table 1's setups 4 and 5 and the joint wave case on the default grid Psi_D within 2.0e-2 of the full PDE,
+  differences between designs within 1.2e-2, 0.54 at poor designs (`python benchmarks/bench_search_modal.py`).
+  Where the kernels apply they are used: their error is about 1e-5.
 """
 
 from __future__ import annotations
@@ -130,25 +137,168 @@ class SensorCheapModel(CheapModel):
         return value, np.einsum("qk,nqc->nkc", w_pos, d_position)
 
 
+class ModalCheapModel(CheapModel):
+    """Designed actuators and/or sensors on the model's modal reduced model (`oed.reduced.ModalModel`, from
+    `PDEModel.modal_model`), for what the response kernels cannot do: given sensors that move, joint designs.
+
+    The field splits by linearity: the given inputs' part (the fixed forcing, given actuators) is the PDE
+    solution itself, solved once; the designed sources' part is the modal (y_hat, g_hat) system stepped with
+    the solution's own time steps by Crank-Nicolson as `ModalModel.simulate` does (y_hat = P f with P the
+    scheme's lower-triangular propagator per mode, g_hat_i = P C_i y_hat), read by each sensor through
+    psi(x(t)) at the FIM's quadrature nodes (linear in time between steps, as a solution is evaluated). The
+    gradient is the discrete adjoint of exactly that: P^T and C^T backward, then d s/da and d psi/dx
+    (`ModalModel.source_projection_and_gradient`, `mode_values_and_gradients`) and the hat weights of the knots.
+    The only error against the full PDE is the truncation to r modes of the designed sources' part (the
+    sensitivities converge slowly in r: A_i y amplifies the Gaussian source's fine scales); it is measured,
+    never assumed. At the default MODAL_MODES = 100 on the default grid (60 x 60 nodes, 120 steps),
+    `python benchmarks/bench_search_modal.py` on Table 1's setups 4 and 5 and the joint wave case: at the
+    local optima SLSQP reaches on the cheap model from random walks (the designs whose ranking matters) Psi_D
+    within 2.0e-2 of the full PDE and differences of Psi_D between two designs within 1.2e-2; along the random
+    walks themselves (poor designs, M near singular) within 0.54; 7-15 ms per evaluation of Psi and its gradient.
+    60 modes: 6.7e-2 at the optima, 4.5-9 ms; 150 modes: 1.6e-2, 13-27 ms.
+    """
+
+    def __init__(self, problem: DesignProblem, theta, window: Window, prior, modes: int = None):
+        from oed.fim import quadrature_nodes, trapezoid_weights
+
+        modes = MODAL_MODES if modes is None else modes
+        unknowns = problem.model.spatial_unknowns
+        if unknowns is not None:
+            modes = min(modes, unknowns - 1)
+        self.criterion, self.prior = problem.criterion, prior
+        self.modal = problem.model.modal_model(theta, modes)
+        if not self.modal.offers_position_gradients:
+            raise NotImplementedError(f"the modal model of '{problem.model.name}' offers no derivatives of its "
+                                      "modes and source projection in the positions (ModalModel."
+                                      "offers_position_gradients)")
+        given_inputs = [v.input() for v in problem.of_role("actuator") if not v.designed]
+        self.base = problem.solve(theta, given_inputs)  # the given inputs' part, at high fidelity
+        self.step_times = np.asarray(self.base.times, dtype=float)
+        self.times = quadrature_nodes(self.base, window)
+        self.weights = trapezoid_weights(self.times)
+        self.observe = Path(self.step_times, np.zeros((self.step_times.size, 1))).interpolation_weights(self.times)
+        self.propagator = _crank_nicolson_propagator(self.modal.eigenvalues, self.step_times)
+        designed = {v.name: k for k, v in enumerate(problem.designed)}
+        sensors = problem.of_role("sensor")
+        self.precision = np.array([1.0 / v.sigma ** 2 for v in sensors])
+        self.sources = [(designed[v.name], v.input()) for v in problem.of_role("actuator") if v.designed]
+        self.moving = [(j, designed[v.name]) for j, v in enumerate(sensors) if v.designed]
+        self.walls = {j: v.region for j, v in enumerate(sensors) if v.designed and not v.region.is_convex_box()}
+        self.given = {}
+        for j, v in enumerate(sensors):
+            if not v.designed:
+                x = v.path.position(self.times)
+                self.given[j] = (self.base.evaluate(x, self.times).g, self.modal.mode_values(x))
+        self.description = (f"the given inputs' field solved once ({self.base.discretization.describe()}) plus "
+                            f"the designed sources' part on {self.modal.modes} modes, Crank-Nicolson with the "
+                            "solve's steps; at 100 modes on the default grid Psi_D within 2e-2 of the full PDE at "
+                            "local optima (0.54 at poor designs), benchmarks/bench_search_modal.py")
+
+    def value_and_gradient(self, knot_times, knots):
+        # layouts for batched matrix products: per mode (r, T, m) through the propagator, per quadrature node
+        # (Q, r, m) for the readout
+        t_count, q_count = self.step_times.size, self.times.size
+        couplings, propagator = self.modal.couplings, self.propagator
+        m, r = couplings.shape[0], self.modal.modes
+        flat_couplings = couplings.reshape(m * r, r)  # rows (i, r), columns s: C_i[r, s]
+        forcing = np.zeros((t_count, r))
+        derivatives = []
+        if self.sources:
+            w_step = _weights(knot_times, self.step_times)  # (T, K+1)
+            for k, source in self.sources:
+                s, ds = self.modal.source_projection_and_gradient(source, w_step @ knots[k])
+                forcing += s
+                derivatives.append(ds)
+        y = np.matmul(propagator, forcing.T[:, :, None])[:, :, 0]  # (r, T)
+        coupled = (flat_couplings @ y).reshape(m, r, t_count).transpose(1, 2, 0)  # (r, T, m)
+        g_hat = np.matmul(propagator, coupled)  # (r, T, m)
+        g_hat_q = (self.observe @ g_hat.transpose(1, 0, 2).reshape(t_count, r * m)).reshape(q_count, r, m)
+        n_sensors = self.precision.size
+        psi = np.empty((q_count, n_sensors, r))  # psi(x_j(t_q))
+        g = np.empty((q_count, n_sensors, m))  # the given inputs' part, then + psi . g_hat
+        for j, (g_given, psi_j) in self.given.items():
+            psi[:, j], g[:, j] = psi_j, g_given
+        if self.moving:
+            w_obs = _weights(knot_times, self.times)  # (Q, K+1)
+            x = np.concatenate([self._inside(j, w_obs @ knots[k]) for j, k in self.moving])
+            base = self.base.evaluate(x, np.tile(self.times, len(self.moving)), gradient=True)
+            psi_moving, dpsi_moving = self.modal.mode_values_and_gradients(x)
+            columns = [j for j, _ in self.moving]
+            psi[:, columns] = psi_moving.reshape(len(columns), q_count, r).transpose(1, 0, 2)
+            g[:, columns] = base.g.reshape(len(columns), q_count, m).transpose(1, 0, 2)
+        g += np.matmul(psi, g_hat_q)
+        value, g_bar = _psi_and_g_bar(self.criterion, self.weights, self.precision, g.transpose(1, 0, 2), self.prior)
+        if g_bar is None:
+            return math.inf, np.zeros_like(knots)
+        g_bar = g_bar.transpose(1, 0, 2)  # (Q, S, m)
+        gradient = np.zeros_like(knots, dtype=float)
+        if self.moving:
+            d = knots.shape[-1]
+            dg_base = base.dg.reshape(len(columns), q_count, m, d)
+            dpsi_moving = dpsi_moving.reshape(len(columns), q_count, r, d)
+            for n, (j, k) in enumerate(self.moving):
+                dg = dg_base[n] + np.matmul(dpsi_moving[n].transpose(0, 2, 1), g_hat_q).transpose(0, 2, 1)  # (Q, m, d)
+                gradient[k] += w_obs.T @ np.einsum("qi,qic->qc", g_bar[:, j], dg)
+        if self.sources:
+            # the discrete adjoint: g_hat_q -> g_hat -> coupling -> y_hat -> forcing, each step transposed
+            g_hat_q_bar = np.matmul(psi.transpose(0, 2, 1), g_bar)  # (Q, r, m)
+            g_hat_bar = (self.observe.T @ g_hat_q_bar.reshape(q_count, r * m)).reshape(t_count, r, m).transpose(1, 0, 2)
+            coupled_bar = np.matmul(propagator.transpose(0, 2, 1), g_hat_bar)  # (r, T, m)
+            y_bar = flat_couplings.T @ coupled_bar.transpose(2, 0, 1).reshape(m * r, t_count)  # (r, T)
+            forcing_bar = np.matmul(propagator.transpose(0, 2, 1), y_bar[:, :, None])[:, :, 0].T  # (T, r)
+            for (k, _), ds in zip(self.sources, derivatives):
+                gradient[k] += w_step.T @ np.einsum("tr,trc->tc", forcing_bar, ds)
+        return value, gradient
+
+    def _inside(self, j: int, x: np.ndarray) -> np.ndarray:
+        """A designed sensor's trial points, moved to the nearest points inside a region that is not a box."""
+        return self.walls[j].nearest_inside(x, margin=1e-9) if j in self.walls else x
+
+
+MODAL_MODES = 100  # the default of `ModalCheapModel` (class docstring: its measured error)
+
+
+def _crank_nicolson_propagator(eigenvalues: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """P (r, T, T) with z = P u for z' = lambda z + u by Crank-Nicolson on `times` from z(0) = 0, each mode
+    decoupled: z_{k+1} = (1 + dt/2 lambda) / (1 - dt/2 lambda) z_k + dt/2 / (1 - dt/2 lambda) (u_k + u_{k+1})."""
+    dt = np.diff(times)[:, None]
+    lam = np.asarray(eigenvalues, dtype=float)[None, :]
+    alpha = (1 + dt / 2 * lam) / (1 - dt / 2 * lam)  # (T-1, r)
+    beta = (dt / 2) / (1 - dt / 2 * lam)
+    out = np.zeros((lam.size, times.size, times.size))
+    for k in range(times.size - 1):
+        out[:, k + 1] = alpha[k][:, None] * out[:, k]
+        out[:, k + 1, k] += beta[k]
+        out[:, k + 1, k + 1] += beta[k]
+    return out
+
+
 def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[CheapModel | None, str]:
-    """The cheap model of this problem and what it is, or None and why there is none."""
+    """The cheap model of this problem and what it is, or None and why there is none.
+
+    Designed sensors alone: the solved field (exact). Designed actuators with static given sensors: the
+    model's response kernels (`ActuatorCheapModel`, more exact than modes). Everything else with a designed
+    actuator (given sensors that move, joint designs): the modal model (`ModalCheapModel`)."""
     reason = velocity_controlled(problem)
     if reason:
         return None, reason
     roles = {v.role for v in problem.designed}
-    if roles == {"sensor"} and not problem.moves_the_source:
+    if not problem.moves_the_source:
         model = SensorCheapModel(problem, theta, window, prior)
         return model, model.description
-    if roles == {"sensor"}:
-        return None, "designed sensors with designed actuators: no cheap model of joint designs yet"
+    kernels = "joint designs of sensors and actuators"
     if roles == {"actuator"}:
         if not problem.model.offers_source_response:
-            return None, f"model '{problem.model.name}' offers no source response (PDEModel.source_response)"
-        try:
-            model = ActuatorCheapModel(problem, theta, window, prior)
-        except NotImplementedError as exc:
-            return None, str(exc)
-        return model, model.description
-    return None, "joint designs of sensors and actuators: no cheap model yet"
-
-
+            kernels = f"model '{problem.model.name}' offers no source response (PDEModel.source_response)"
+        else:
+            try:
+                model = ActuatorCheapModel(problem, theta, window, prior)
+            except NotImplementedError as exc:
+                kernels = str(exc)
+            else:
+                return model, model.description
+    try:
+        model = ModalCheapModel(problem, theta, window, prior)
+    except NotImplementedError as exc:
+        return None, f"no response kernels ({kernels}) and no modal model ({exc})"
+    return model, f"{model.description} (no response kernels: {kernels})"

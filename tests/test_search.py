@@ -80,20 +80,6 @@ def test_response_gradient_matches_finite_differences():
         assert analytic[0, j, c] == pytest.approx(fd, rel=1e-6, abs=1e-8 * np.abs(analytic).max())
 
 
-def test_a_moving_sensor_is_refused_with_the_reason():
-    from oed.search import cheap_model
-
-    model = coarse_model()
-    problem = actuator_problem(model, SENSORS, 1)
-    moving = problem.of_role("sensor")[0]
-    import dataclasses
-
-    vehicles = [dataclasses.replace(moving, path=Path(np.array([0.0, 1.0]), np.array([[0.1, 0.2], [0.6, 0.7]])))
-                if v is moving else v for v in problem.vehicles]
-    cheap, why = cheap_model(problem.with_vehicles(vehicles), problem.theta, problem.window, None)
-    assert cheap is None and "static sensors" in why and "1 of the given sensors move" in why
-
-
 def test_search_options_name_the_bad_field():
     from oed.errors import InputError
 

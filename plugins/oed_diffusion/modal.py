@@ -11,7 +11,9 @@ Gaussian (eq. 54) at a,
 which is exactly V^T of the forcing the full model puts on its nodes (the
 Gaussian factors, so each point costs O(r n^2) as two small matrix products).
 The modes are evaluated between nodes by the same cubic splines as the model's
-solutions. The only approximation against the full semi-discrete system is the
+solutions. Both maps have exact derivatives in the position (`offers_position_gradients`):
+d psi/dx is the spline's, and d s_r/da_1 = amplitude sum_ij V_r(x_i, x_j) 2 width (x_i - a_1) e1_i e2_j
+(likewise in a_2). The only approximation against the full semi-discrete system is the
 truncation to r modes; in time, the full model's Crank-Nicolson and a
 planner's collocation are separate errors.
 """
@@ -26,6 +28,8 @@ from oed.reduced import ModalModel
 
 
 class DiffusionModal(ModalModel):
+    offers_position_gradients = True
+
     def __init__(self, model, theta, modes: int, *, solution_type, source_type):
         """`solution_type` and `source_type`: the model's DiffusionSolution and GaussianSource (the model hands
         them over, so this module needs no import of the model's)."""
@@ -45,6 +49,8 @@ class DiffusionModal(ModalModel):
         self.couplings = np.array([self.vectors.T @ (op @ self.vectors) for op in ops])
         self.nodes = model.nodes[1:-1]
         self.n = n
+        # V as (x1 node i, (mode r, x2 node j)): the sum over x1 of a source is one matrix product
+        self._by_x1 = np.ascontiguousarray(self.vectors.T.reshape(modes, n, n).transpose(1, 0, 2).reshape(n, -1))
         fields = np.zeros((2, modes + 1, n + 2, n + 2))
         fields[:, 1:, 1:-1, 1:-1] = self.vectors.T.reshape(modes, n, n)
         # the modes as the "sensitivities" of a two-node solution: the model's own spline evaluation
@@ -55,16 +61,35 @@ class DiffusionModal(ModalModel):
         x = np.atleast_2d(np.asarray(x, dtype=float))
         return self._modes.evaluate(x, np.zeros(x.shape[0])).g
 
+    def mode_values_and_gradients(self, x):
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        values = self._modes.evaluate(x, np.zeros(x.shape[0]), gradient=True)
+        return values.g, values.dg
+
     def source_projection(self, actuator, x):
+        return self._project(actuator, x, gradient=False)[0]
+
+    def source_projection_and_gradient(self, actuator, x):
+        return self._project(actuator, x, gradient=True)
+
+    def _project(self, actuator, x, gradient: bool):
+        """s(a) (P, r) of the Gaussian at the points x (P, 2), and ds/da (P, r, 2) if asked."""
         if not isinstance(actuator, self._source_type):
             raise InputError("actuators", f"the diffusion model's sources are Gaussians (eq. 54), got "
                              f"{type(actuator).__name__}")
         x = np.atleast_2d(np.asarray(x, dtype=float))
-        e1 = np.exp(-actuator.width * (self.nodes[None, :] - x[:, :1]) ** 2)  # (P, n)
-        e2 = np.exp(-actuator.width * (self.nodes[None, :] - x[:, 1:]) ** 2)
-        v = self.vectors.T.reshape(-1, self.n, self.n)  # (r, n, n)
-        half = np.einsum("pi,rij->prj", e1, v)
-        return actuator.amplitude * np.einsum("prj,pj->pr", half, e2)
+        p, n, r = x.shape[0], self.n, self.modes
+        d1 = self.nodes[None, :] - x[:, :1]  # (P, n): x_i - a_1
+        d2 = self.nodes[None, :] - x[:, 1:]
+        e1, e2 = np.exp(-actuator.width * d1 ** 2), np.exp(-actuator.width * d2 ** 2)
+        rows = np.vstack([e1, 2 * actuator.width * d1 * e1]) if gradient else e1
+        half = (rows @ self._by_x1).reshape(-1, r, n)  # sum over x1: (P or 2P, r, n)
+        values = actuator.amplitude * np.einsum("prj,pj->pr", half[:p], e2)
+        if not gradient:
+            return values, None
+        da1 = np.einsum("prj,pj->pr", half[p:], e2)
+        da2 = np.einsum("prj,pj->pr", half[:p], 2 * actuator.width * d2 * e2)
+        return values, actuator.amplitude * np.stack([da1, da2], axis=-1)
 
     def forcing_projection(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
