@@ -1,6 +1,6 @@
 """The modal cheap model of the global phase (`oed.search_models.ModalCheapModel`) against the full PDE.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_search_modal.py [--modes 20,40,60,100]
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_search_modal.py [--modes 40,60,100,150]
         [--cases cases/table1/case4_1act.toml,...] [--paths 4]
 
 For cases the response kernels cannot do (moving given sensors: Table 1's setups 4 and 5; joint designs: the
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=",".join(CASES))
-    parser.add_argument("--modes", default="20,40,60,100")
+    parser.add_argument("--modes", default="40,60,100,150")
     parser.add_argument("--paths", type=int, default=4)
     parser.add_argument("--iterations", type=int, default=60, help="SLSQP iterations to the local optima")
     args = parser.parse_args(argv)
