@@ -155,10 +155,12 @@ class ModalCheapModel(CheapModel):
     local optima SLSQP reaches on the cheap model from random walks (the designs whose ranking matters) Psi_D
     within 2.0e-2 of the full PDE and differences of Psi_D between two designs within 1.2e-2; along the random
     walks themselves (poor designs, M near singular) within 0.54; 7-15 ms per evaluation of Psi and its gradient.
-    60 modes: 6.7e-2 at the optima, 4.5-9 ms; 150 modes: 1.6e-2, 13-27 ms.
+    60 modes: 6.7e-2 at the optima, 4.5-9 ms; 150 modes: 1.6e-2, 13-27 ms. The steps are the solution's
+    stored times: a model that keeps every k-th step, extrapolates two grids or starts by backward Euler steps
+    differently from this Crank-Nicolson, an error of its own that the comparison with the full PDE includes.
     """
 
-    def __init__(self, problem: DesignProblem, theta, window: Window, prior, modes: int = None):
+    def __init__(self, problem: DesignProblem, theta, window: Window, prior, modes: int | None = None):
         from oed.fim import quadrature_nodes, trapezoid_weights
 
         modes = MODAL_MODES if modes is None else modes
@@ -182,7 +184,7 @@ class ModalCheapModel(CheapModel):
         sensors = problem.of_role("sensor")
         self.precision = np.array([1.0 / v.sigma ** 2 for v in sensors])
         self.sources = [(designed[v.name], v.input()) for v in problem.of_role("actuator") if v.designed]
-        self.moving = [(j, designed[v.name]) for j, v in enumerate(sensors) if v.designed]
+        self.designed_sensors = [(j, designed[v.name]) for j, v in enumerate(sensors) if v.designed]
         self.walls = {j: v.region for j, v in enumerate(sensors) if v.designed and not v.region.is_convex_box()}
         self.given = {}
         for j, v in enumerate(sensors):
@@ -218,12 +220,12 @@ class ModalCheapModel(CheapModel):
         g = np.empty((q_count, n_sensors, m))  # the given inputs' part, then + psi . g_hat
         for j, (g_given, psi_j) in self.given.items():
             psi[:, j], g[:, j] = psi_j, g_given
-        if self.moving:
+        if self.designed_sensors:
             w_obs = _weights(knot_times, self.times)  # (Q, K+1)
-            x = np.concatenate([self._inside(j, w_obs @ knots[k]) for j, k in self.moving])
-            base = self.base.evaluate(x, np.tile(self.times, len(self.moving)), gradient=True)
+            x = np.concatenate([self._inside(j, w_obs @ knots[k]) for j, k in self.designed_sensors])
+            base = self.base.evaluate(x, np.tile(self.times, len(self.designed_sensors)), gradient=True)
             psi_moving, dpsi_moving = self.modal.mode_values_and_gradients(x)
-            columns = [j for j, _ in self.moving]
+            columns = [j for j, _ in self.designed_sensors]
             psi[:, columns] = psi_moving.reshape(len(columns), q_count, r).transpose(1, 0, 2)
             g[:, columns] = base.g.reshape(len(columns), q_count, m).transpose(1, 0, 2)
         g += np.matmul(psi, g_hat_q)
@@ -232,11 +234,11 @@ class ModalCheapModel(CheapModel):
             return math.inf, np.zeros_like(knots)
         g_bar = g_bar.transpose(1, 0, 2)  # (Q, S, m)
         gradient = np.zeros_like(knots, dtype=float)
-        if self.moving:
+        if self.designed_sensors:
             d = knots.shape[-1]
             dg_base = base.dg.reshape(len(columns), q_count, m, d)
             dpsi_moving = dpsi_moving.reshape(len(columns), q_count, r, d)
-            for n, (j, k) in enumerate(self.moving):
+            for n, (j, k) in enumerate(self.designed_sensors):
                 dg = dg_base[n] + np.matmul(dpsi_moving[n].transpose(0, 2, 1), g_hat_q).transpose(0, 2, 1)  # (Q, m, d)
                 gradient[k] += w_obs.T @ np.einsum("qi,qic->qc", g_bar[:, j], dg)
         if self.sources:
