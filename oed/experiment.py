@@ -32,7 +32,7 @@ unit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -85,6 +85,7 @@ class OnlineSettings:
     strategy: str
     simulator: tuple[str, dict]
     estimator: tuple[str, dict]
+    strategy_options: dict = field(default_factory=dict)  # the [online.strategy] table without its name
 
     @property
     def replan_times(self) -> tuple[float, ...]:
@@ -145,8 +146,14 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     field_name = "--seed" if seed is not None else "online.seed"
     if isinstance(chosen, bool) or not isinstance(chosen, int) or chosen < 0:
         raise InputError(field_name, f"must be an integer >= 0, got {chosen!r}")
-    strategy = text(data.get("strategy", DEFAULT_STRATEGY), "online.strategy")
-    registry.get("strategies", strategy, "online.strategy")
+    strategy = data.get("strategy", DEFAULT_STRATEGY)
+    strategy_options, strategy_field = {}, "online.strategy"
+    if isinstance(strategy, dict):  # [online.strategy]: name and the strategy's options (e.g. the basin rule)
+        strategy_options = dict(strategy)
+        strategy = strategy_options.pop("name", DEFAULT_STRATEGY)
+        strategy_field = "online.strategy.name"
+    strategy = text(strategy, strategy_field)
+    registry.get("strategies", strategy, strategy_field)
     parts = {}
     for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR)):
         options = dict(table(data, kind, where="online"))
@@ -158,7 +165,7 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
                                  "[horizon]); give it there")
         parts[kind] = (name, options)
     return OnlineSettings(theta_true, (0.0, *inner, float(tf)), float(sample_every), int(latency), int(chosen),
-                          strategy, parts["simulator"], parts["estimator"])
+                          strategy, parts["simulator"], parts["estimator"], strategy_options)
 
 
 # -- the experiment ----------------------------------------------------------------------------------
@@ -220,7 +227,7 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
     estimator = _renamed(lambda: registry.create(
         "estimators", name, "online.estimator", options, case.model,
         given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
-    strategy = registry.get("strategies", settings.strategy, "online.strategy").factory()
+    strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
     sigmas = tuple(float(s.sigma) for s in case.sensors)
     return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas)
 

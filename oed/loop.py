@@ -16,46 +16,115 @@ planned from where the vehicles will be then, with the information of
 [t_k, t_k+1] they will gather on the way (along the plan they follow) in the
 prior. A failed estimate keeps the previous one, a failed re-plan the previous
 plan; both are recorded in the segment's notes and logged, never silent.
+
+A warm re-plan stays in the basin of the plan it starts from. A strategy whose
+`Options` are `BasinOptions` (the interlaced one) may change basin at each
+re-plan by a stated rule: a small cheap global phase (`oed.search.global_phase`)
+from where the vehicles are, over the rest of the horizon, at the new estimate,
+with the information so far as prior; when the warm plan's criterion there (its
+rest of the horizon, at high fidelity) is behind the global phase's best by more
+than `basin_threshold`, the polish starts from that best instead of the warm
+plan. Each re-plan's `PlanRecord.basin` says what the rule saw and did.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import statistics
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.errors import SolverError
+from oed.errors import InputError, SolverError
 from oed.estimator import Estimate
 from oed.fim import fisher_information
 from oed.fleet import Sensor
-from oed.geometry import Window
+from oed.geometry import Path, Window
 from oed.measurements import Measurements, sample_information
-from oed.planner import Plan
+from oed.planner import Guess, Plan
 from oed.plugins import NoOptions
-from oed.strategy import EstimateRecord, PlanRecord, Segment, Strategy
+from oed.problem import Trajectories
+from oed.strategy import BasinRecord, EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
     from oed.experiment import Experiment
+    from oed.problem import DesignProblem
 
 log = logging.getLogger("oed")
 
-__all__ = ["Loop", "TIME_TOLERANCE"]
+__all__ = ["BasinOptions", "Loop", "TIME_TOLERANCE"]
 
 TIME_TOLERANCE = 1e-9  # boundaries closer than this are the same time
 PATH_SAMPLES = 11  # points per segment of the executed paths in the results
+BASIN_RULES = ("global", "warm")
+WHERE = "online.strategy"
+
+
+@dataclass(frozen=True)
+class BasinOptions:
+    """How a re-plan may change basin: the options of a strategy that re-plans ([online.strategy] table).
+
+    `basin = "global"` (the default): at every re-plan a cheap global phase runs from where the vehicles are,
+    over the rest of the horizon, at the new estimate, with the information so far as prior; when the plan
+    the re-plan would start from (the last one made) has a criterion, over its rest of the horizon at the new
+    estimate at high fidelity, higher than the global phase's best by more than `basin_threshold` (in units of
+    the criterion: for Psi_D = -log det M, 0.01 is det M 1% larger), the polish starts from that best, else
+    warm as before. Where the problem has no cheap model (`oed.search_models`), the re-plan is warm (logged).
+    `basin = "warm"`: always warm (the paper's scheme).
+
+    The global phase is kept small online, so that a re-plan stays fast: `basin_starts` seeded starts (the
+    offline default is 200) on `basin_segments` intervals of constant control, 15 SLSQP iterations each, the
+    best 2 groups converged, no basin hopping (`oed.search.SearchOptions`); the seed is
+    `basin_seed` plus the re-plan's index, so a run is reproducible and a resumed run the same.
+    """
+
+    basin: str = "global"
+    basin_threshold: float = 0.01
+    basin_starts: int = 12
+    basin_segments: int = 10
+    basin_seed: int = 0
+
+    def __post_init__(self):
+        if self.basin not in BASIN_RULES:
+            raise InputError(f"{WHERE}.basin", f"must be one of {', '.join(repr(r) for r in BASIN_RULES)} (a "
+                             f"global phase at every re-plan may change basin; always warm), got {self.basin!r}")
+        threshold = self.basin_threshold
+        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold < math.inf:
+            raise InputError(f"{WHERE}.basin_threshold", f"must be a number >= 0 (in units of the criterion: "
+                             f"0.01 in Psi_D is 1% in det M), got {threshold!r}")
+        for name, low, high in (("basin_starts", 1, 10_000), ("basin_segments", 1, 1000), ("basin_seed", 0, 2**31)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise InputError(f"{WHERE}.{name}", f"must be an integer in [{low}, {high}], got {value!r}")
+
+    def search_options(self, index: int):
+        """The global phase of re-plan `index` (small: see the class docstring)."""
+        from oed.search import SearchOptions
+
+        return SearchOptions(starts=self.basin_starts, seed=self.basin_seed + index, segments=self.basin_segments,
+                             iterations=15, converge=2, hop_from=0, hops=0, polish=1)
 
 
 class Loop(Strategy):
     """The loop shared by every strategy; a strategy says for which theta it plans and when it estimates and
     re-plans (`plan_theta`, `estimates_at`, `replans`)."""
 
-    Options = NoOptions  # a strategy is named by [online] strategy and takes no table of options
+    Options = NoOptions  # a strategy that re-plans may declare `BasinOptions` (its [online.strategy] table)
 
     replans = True
+
+    def __init__(self, **options):
+        self.options = self.Options(**options)
+
+    @property
+    def basin_rule(self) -> BasinOptions | None:
+        """The basin rule's options, when the strategy has one and it may change basin (None: always warm)."""
+        options = getattr(self, "options", None)
+        return options if isinstance(options, BasinOptions) and options.basin != "warm" else None
 
     def plan_theta(self) -> np.ndarray:
         """The theta the next plan is made for."""
@@ -124,11 +193,16 @@ class Loop(Strategy):
             prior = prior + fisher_information(solution, self.planning_sensors(active), Window(t, begins))
         prior_seconds = time.perf_counter() - clock
         warm = self.last_made if self.last_made is not None else active
-        plan, failure = None, ""
-        try:
-            plan = self.planner.make_step(theta, Window(begins, self.horizon), active.state_at(begins), prior, warm)
-        except SolverError as exc:
-            failure = str(exc)
+        window, start = Window(begins, self.horizon), active.state_at(begins)
+        basin, start_from = None, warm
+        if self.basin_rule is not None:
+            basin, start_from = self.basin_start(k, theta, window, start, prior, warm, solution)
+            segment.seconds["basin"] = round(basin.seconds, 4)
+            log.info(f"t = {t:g}: {basin.describe()}")
+        plan, failure = self.plan_from(theta, window, start, prior, start_from)
+        if start_from is not warm and (plan is None or not plan.optimal):  # the global start failed: warm
+            basin = dataclasses.replace(basin, fallback=True)
+            plan, failure = self.plan_from(theta, window, start, prior, warm)
         wall = time.perf_counter() - clock
         adopted = plan is not None and plan.optimal
         if adopted:
@@ -148,12 +222,68 @@ class Loop(Strategy):
             iterations=plan.iterations if plan is not None else 0, adopted=adopted,
             criterion=self.problem.criterion.name,
             criterion_hifi=plan.criteria_hifi.get(plan.criterion) if plan is not None else None,
-            criterion_model=plan.criteria_model.get(plan.criterion) if plan is not None else None)
+            criterion_model=plan.criteria_model.get(plan.criterion) if plan is not None else None, basin=basin)
         if not adopted:
             why = failure or f"{plan.status} after {plan.iterations} iterations"
             segment.notes.append(f"t = {t:g}: the re-plan failed ({why}); the vehicles keep the plan made at "
                                  f"t = {self.made_at(active):g}")
         return plan
+
+    def plan_from(self, theta, window: Window, start, prior, warm) -> tuple[Plan | None, str]:
+        """The planner's plan from `warm` (a plan or a `Guess`), or None and why when it raised."""
+        try:
+            return self.planner.make_step(theta, window, start, prior, warm), ""
+        except SolverError as exc:
+            return None, str(exc)
+
+    def basin_start(self, index: int, theta: np.ndarray, window: Window, start, prior: np.ndarray, warm: Plan,
+                    solution) -> tuple[BasinRecord, "Plan | Guess"]:
+        """The basin rule (`BasinOptions`): (its record, the start of the polish: `warm`, or the best of a fresh
+        cheap global phase when `warm` is behind it by more than the threshold)."""
+        from oed.search import global_phase
+
+        options = self.basin_rule
+        clock = time.perf_counter()
+        criterion = self.problem.criterion.name
+        warm_psi = self.problem.recheck(warm.trajectories, theta, window, prior).criteria.get(criterion)
+
+        def kept(note: str) -> tuple[BasinRecord, Plan]:
+            return BasinRecord(options.basin, options.basin_threshold, warm_psi, None, None, False,
+                               seconds=time.perf_counter() - clock, note=note), warm
+
+        try:
+            here = self.problem_from(start)
+        except InputError as exc:  # e.g. the vehicles closer than a minimum distance allows, to rounding
+            return kept(f"the vehicles' positions make no design problem: {exc}")
+        here.remember(solution)  # the estimator's solve at theta serves the global phase too
+        phase = global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
+        if phase is None or not phase.landscape.optima:
+            return kept("no cheap model of this problem" if phase is None else "the global phase found no optimum")
+        best = phase.landscape.optima[0]
+        if phase.exact:  # the cheap model is the high-fidelity one (sensor designs)
+            global_psi = best.psi
+        else:
+            global_psi = self.problem.recheck(Trajectories(best.times, best.knots), theta, window,
+                                              prior).criteria.get(criterion)
+        if global_psi is None:
+            return kept("the global phase's best is singular at high fidelity")
+        gap = math.inf if warm_psi is None else warm_psi - global_psi  # a singular warm plan is behind any
+        changed = gap > options.basin_threshold
+        record = BasinRecord(options.basin, options.basin_threshold, warm_psi, global_psi,
+                             gap if math.isfinite(gap) else None, changed, phase.landscape.starts,
+                             len(phase.landscape.optima), time.perf_counter() - clock)
+        return record, (phase.guesses[0] if changed else warm)
+
+    def problem_from(self, start) -> "DesignProblem":
+        """The design problem with every designed vehicle starting at its state `start` (a re-plan's start)."""
+        vehicles, designed = [], iter(start)
+        for v in self.problem.vehicles:
+            if v.designed:
+                state = np.asarray(next(designed), dtype=float)
+                position = state[list(v.dynamics.position_indices)]
+                v = dataclasses.replace(v, path=Path.static(position))
+            vehicles.append(v)
+        return self.problem.with_vehicles(vehicles)
 
     def information_so_far(self, theta: np.ndarray, solution) -> np.ndarray:
         """The FIM of all samples so far at theta (the next plan's prior): the estimator's own J^T J when its

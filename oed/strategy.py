@@ -16,7 +16,7 @@ from oed.estimator import Estimate
 if TYPE_CHECKING:
     from oed.experiment import Experiment
 
-__all__ = ["EstimateRecord", "PlanRecord", "Segment", "Strategy"]
+__all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment", "Strategy"]
 
 
 @dataclass(frozen=True)
@@ -56,10 +56,53 @@ class EstimateRecord:
 
 
 @dataclass(frozen=True)
+class BasinRecord:
+    """The basin rule at one re-plan (`oed.loop.BasinOptions`): the plan the re-plan would start from (`warm`,
+    its rest of the horizon) and a fresh cheap global phase from where the vehicles are, both scored by the
+    criterion at the new estimate at high fidelity (prior included), and whether the polish started from the
+    global phase's best (`changed`: when the warm plan is behind it by more than `threshold`). `global_psi` is
+    None when no global phase ran (`note` says why); `fallback`: the polish from the global start failed and
+    the warm re-plan ran instead."""
+
+    rule: str
+    threshold: float
+    warm_psi: float | None
+    global_psi: float | None
+    gap: float | None  # warm_psi - global_psi: > threshold changes basin
+    changed: bool
+    starts: int = 0
+    optima: int = 0  # distinct local optima of the global phase
+    seconds: float = 0.0
+    fallback: bool = False
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BasinRecord":
+        return cls(data["rule"], float(data["threshold"]), _optional_number(data["warm_psi"]),
+                   _optional_number(data["global_psi"]), _optional_number(data["gap"]), bool(data["changed"]),
+                   int(data.get("starts", 0)), int(data.get("optima", 0)), float(data.get("seconds", 0.0)),
+                   bool(data.get("fallback", False)), data.get("note", ""))
+
+    def describe(self) -> str:
+        """One line for the log and the segment's line."""
+        if self.global_psi is None:
+            return f"basin kept (no global phase: {self.note})"
+        verb = "changed" if self.changed else "kept"
+        warm = "singular" if self.warm_psi is None else f"{self.warm_psi:.4f}"
+        gap = "inf" if self.gap is None else f"{self.gap:+.4f}"
+        return (f"basin {verb}: warm plan {warm}, global phase {self.global_psi:.4f} ({self.starts} starts, "
+                f"{self.optima} optima, {self.seconds:.2f} s), gap {gap} vs threshold {self.threshold:g}"
+                + ("; the polish from it failed, re-planned warm" if self.fallback else ""))
+
+
+@dataclass(frozen=True)
 class PlanRecord:
     """One re-plan as a segment keeps it: made at `made_at` for `theta`, over `window` (from when it acts to
-    tf), the solver's word, whether the vehicles adopted it, and its criterion (planner's model and high
-    fidelity; None when the planner failed to return a plan, status "error")."""
+    tf), the solver's word, whether the vehicles adopted it, its criterion (planner's model and high
+    fidelity; None when the planner failed to return a plan, status "error"), and the basin rule's word."""
 
     made_at: float
     window: tuple[float, float]
@@ -71,10 +114,12 @@ class PlanRecord:
     criterion: str
     criterion_hifi: float | None
     criterion_model: float | None
+    basin: BasinRecord | None = None  # the basin rule's word, when the strategy has one
 
     def to_dict(self) -> dict:
         data = dataclasses.asdict(self)
-        data.update(window=list(self.window), theta=list(self.theta))
+        data.update(window=list(self.window), theta=list(self.theta),
+                    basin=None if self.basin is None else self.basin.to_dict())
         return data
 
     @classmethod
@@ -82,7 +127,8 @@ class PlanRecord:
         return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
                    tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
                    int(data["iterations"]), bool(data["adopted"]), data["criterion"],
-                   _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]))
+                   _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]),
+                   None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]))
 
 
 @dataclass
