@@ -198,7 +198,7 @@ class Loop(Strategy):
         if self.basin_rule is not None:
             basin, start_from = self.basin_start(k, theta, window, start, prior, warm, solution)
             segment.seconds["basin"] = round(basin.seconds, 4)
-            log.info(f"t = {t:g}: {basin.describe()}")
+            log.info(f"re-plan at {t:g}: {basin.describe()}")  # not "t = ...:", the segment line's start
         plan, failure = self.plan_from(theta, window, start, prior, start_from)
         if start_from is not warm and (plan is None or not plan.optimal):  # the global start failed: warm
             basin = dataclasses.replace(basin, fallback=True)
@@ -256,7 +256,10 @@ class Loop(Strategy):
         except InputError as exc:  # e.g. the vehicles closer than a minimum distance allows, to rounding
             return kept(f"the vehicles' positions make no design problem: {exc}")
         here.remember(solution)  # the estimator's solve at theta serves the global phase too
-        phase = global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
+        try:
+            phase = global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
+        except (SolverError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # the warm re-plan, noted
+            return kept(f"the global phase failed ({type(exc).__name__}: {exc})")
         if phase is None or not phase.landscape.optima:
             return kept("no cheap model of this problem" if phase is None else "the global phase found no optimum")
         best = phase.landscape.optima[0]

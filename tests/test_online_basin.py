@@ -109,7 +109,16 @@ def psi_here(problem, plan: Plan, theta, window: Window, prior) -> float:
     return -logdet
 
 
-def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, caplog):
+class Recorder(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.INFO)
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+
+
+def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, monkeypatch):
     experiment = experiment_of(tmp_path, FAR)
     strategy = experiment.strategy
     strategy.setup(experiment)
@@ -158,13 +167,36 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, ca
     record, start_from = strategy.basin_start(1, theta, window, start, prior, polished, solution)
     assert not record.changed and start_from is polished  # nor the polished plan of the better basin
 
+    # no cheap model, or a global phase that fails: the warm re-plan, and the record says why
+    import oed.search
+
+    monkeypatch.setattr(oed.search, "global_phase", lambda *args, **kw: None)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse, solution)
+    assert start_from is in_worse and not record.changed and record.global_psi is None
+    assert record.note == "no cheap model of this problem" and "no global phase" in record.describe()
+
+    def failing(*args, **kw):
+        raise np.linalg.LinAlgError("singular matrix")
+
+    monkeypatch.setattr(oed.search, "global_phase", failing)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse, solution)
+    assert start_from is in_worse and not record.changed and "LinAlgError: singular matrix" in record.note
+    monkeypatch.undo()
+
     # the loop's own re-plan at t = 0.5 records and logs the rule's word, and the record survives JSON
-    with caplog.at_level(logging.INFO, logger="oed"):
+    seen = Recorder()
+    logger = logging.getLogger("oed")
+    level = logger.level
+    logger.addHandler(seen)  # the logger's own handler: whatever another test did to propagation
+    logger.setLevel(logging.INFO)
+    try:
         segment = strategy.make_step()
+    finally:
+        logger.removeHandler(seen)
+        logger.setLevel(level)
     basin = segment.plan.basin
     assert basin is not None and basin.global_psi is not None and "basin" in segment.seconds
-    assert any(r.getMessage().startswith(f"t = 0.5: basin {'changed' if basin.changed else 'kept'}")
-               for r in caplog.records)
+    assert f"re-plan at 0.5: {basin.describe()}" in seen.messages
     assert Segment.from_dict(segment.to_dict()).plan.basin == basin
 
 
