@@ -23,14 +23,18 @@ from pathlib import Path
 from typing import Callable
 
 from oed.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
+from oed.case import search_options
 from oed.case import planner_from_case, planner_table
 from oed.design import DesignResult, load_result, optimize as _optimize
 from oed.errors import InputError
 from oed.evaluation import Evaluation, evaluate_case
 from oed.plugins import Registry, default_registry
 from oed.problem import DesignProblem
+from oed.search import SearchOptions
 
 log = logging.getLogger("oed")
+
+FROM_CASE = "case"  # `search=` default: the case's [design.search] (the global phase on unless enabled = false)
 
 __all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
            "plot_result", "summary", "online"]
@@ -94,13 +98,17 @@ def build_planner(case: Case, registry: Registry | None = None):
 
 def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None = None,
              on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None,
-             search=None, client=None) -> DesignResult:
+             search=FROM_CASE, client=None) -> DesignResult:
     """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion.
-    `search` (`oed.search.SearchOptions`): the global phase first, its best distinct optima as the starts."""
+    `search` (`oed.search.SearchOptions`): the global phase first, its best distinct optima as the starts; by
+    default the case's `[design.search]` (on, 200 starts; `oed.search.SearchOptions()` for a DesignProblem);
+    None: the planner's own starts only."""
     if isinstance(case, DesignProblem):
         if planner is None:
             raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
+        search = SearchOptions() if search == FROM_CASE else search
         return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
+    search = search_options(case) if search == FROM_CASE else search
     design = design_problem(case, registry)
     return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop,
                      only_start=only_start(case), search=search, client=client)
@@ -116,8 +124,12 @@ def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict
 
 def run(case_path: str | Path, output: str | Path | None = None, *, criterion: str | None = None,
         overwrite: bool = False, registry: Registry | None = None, command: list[str] | None = None,
-        plot: bool = True, search=None, client=None):
+        plot: bool = True, search=FROM_CASE, client=None):
     """What `oed run` does: validate, solve every start into a run folder, save, plot.
+
+    `search`: the global phase's `oed.search.SearchOptions`; by default the case's `[design.search]` (on unless
+    `enabled = false`); a dict: that table with these fields over it (`oed run --starts/--seed/--no-search`,
+    None values ignored); None: the planner's own starts only.
 
     Returns (case, result, files). Stops cleanly on the first Ctrl-C/SIGTERM
     after the current solver call (the result is then marked interrupted); the
@@ -143,6 +155,8 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                                            title=f"{case.title} [run with criterion {criterion}]")
             design = design_problem(case, registry)
             chosen = build_planner(case, registry)
+            if search == FROM_CASE or isinstance(search, dict):
+                search = search_options(case, **(search if isinstance(search, dict) else {}))
 
             def save_start(plan, report):  # an interrupted run keeps every finished start
                 stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)

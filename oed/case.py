@@ -236,7 +236,7 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 # -- the [design] table ---------------------------------------------------------
 
 DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "obstacles", "prior_fim", "vehicle",
-               "transcription", "planner", "optimize", "actuators", "window", "only_start"}
+               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
 DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
@@ -257,6 +257,29 @@ def only_start(case: Case) -> int | None:
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
         raise InputError("design.only_start", f"must be an integer >= 0 (a start's index), got {value!r}")
     return value
+
+
+SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "iterations", "converge", "hop_from", "hops", "polish"}
+
+
+def search_options(case: Case, **overrides):
+    """`[design.search]`: the global phase of a design run (`oed.search.SearchOptions`), on by default; None
+    when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
+    the table; `enabled=False` among them turns the phase off."""
+    from oed.search import SearchOptions
+
+    table = validate_table(case.design, "search", where="design")
+    no_unknown_keys(table, SEARCH_KEYS, "design.search")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    enabled = given.pop("enabled", table.get("enabled", True))
+    if not isinstance(enabled, bool):
+        raise InputError("design.search.enabled", f"must be true or false, got {enabled!r}")
+    settings = {**{k: v for k, v in table.items() if k != "enabled"}, **given}
+    try:
+        options = SearchOptions(**settings)
+    except InputError as exc:  # SearchOptions names its fields search.*; say it as the case does
+        raise renamed(exc, "search", "design.search") from None
+    return options if enabled else None
 
 
 @dataclass(frozen=True)
@@ -305,6 +328,7 @@ def read_design(case: Case, registry) -> DesignSpec:
     table = case.design
     no_unknown_keys(table, DESIGN_KEYS, "design")
     only_start(case)
+    search_options(case)
     criterion = registry.criterion(table.get("criterion", "D"), "design.criterion")
     optimize = table.get("optimize", ["sensors"])
     if (not isinstance(optimize, list) or not optimize or any(r not in ("sensors", "actuators") for r in optimize)

@@ -113,7 +113,7 @@ def _plot_top(args, case, out) -> int:
     folder = Path(args.result or Path("results") / case.name)
     result = oed.load_result(folder)
     if result.landscape is None:
-        raise InputError("--top", f"the result in {folder} has no landscape: run the case with `oed run --search`")
+        raise InputError("--top", f"the result in {folder} has no landscape: run the case with `oed run` (without --no-search)")
     shown = min(args.top, len(result.landscape.optima))
     plot_landscape(result, shown, title=f"{case.title}: the {shown} best distinct designs of the global phase",
                    out=out)
@@ -124,25 +124,25 @@ def _plot_top(args, case, out) -> int:
 def cmd_run(args) -> int:
     import oed
 
-    from oed.search import SearchOptions
-
     if args.workers is not None and args.scheduler:
         raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
-    given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
-    if not args.search and (given or args.workers is not None or args.scheduler):
+    if args.no_search and args.search:
+        raise InputError("--no-search", "turns off the global phase that --search asks for: give one of them")
+    if args.no_search and (args.starts is not None or args.seed is not None or args.workers is not None
+                           or args.scheduler):
         flag = next(f for f, v in (("--starts", args.starts), ("--seed", args.seed), ("--workers", args.workers),
                                    ("--scheduler", args.scheduler)) if v is not None)
-        raise InputError(flag, "sets the global phase: add --search")
-    search = SearchOptions(**given) if args.search else None
-    if search is not None and (args.workers is not None or args.scheduler):
+        raise InputError(flag, "sets the global phase, which --no-search turns off")
+    # the case's [design.search] (on by default) with the command line's --starts / --seed / --no-search over it
+    search = {"starts": args.starts, "seed": args.seed, "enabled": False if args.no_search else None}
+    run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search)
+    if not args.no_search and (args.workers is not None or args.scheduler):
         from oed.study import dask_client
 
         with dask_client(args.scheduler, args.workers) as client:
-            case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                          command=["oed", *args.argv], search=search, client=client)
+            case, result, files = oed.run(args.case, args.output, **run, client=client)
     else:
-        case, result, files = oed.run(args.case, args.output, criterion=args.criterion, overwrite=args.overwrite,
-                                      command=["oed", *args.argv], search=search)
+        case, result, files = oed.run(args.case, args.output, **run)
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))
@@ -302,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"figure file (.png, .pdf or .svg; default {DEFAULT_PLOT} in the current folder)")
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
     p.add_argument("--top", type=int, default=None, metavar="K",
-                   help="the K best distinct designs of the result's global phase (oed run --search) side by side")
+                   help="the K best distinct designs of the result's global phase (oed run) side by side")
     p.add_argument("--result", default=None, metavar="DIR", help="the result folder for --top (default results/CASE)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
@@ -313,7 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.add_argument("--criterion", default=None, help="override design.criterion (D, A, E, turing, or a plugin's)")
     p.add_argument("--search", action="store_true",
-                   help="a global phase first: many seeded starts on a cheap model, the planner polishes the best few")
+                   help="kept for old commands: the global phase runs by default (many seeded starts on a cheap "
+                        "model, the planner polishing the best few)")
+    p.add_argument("--no-search", action="store_true",
+                   help="no global phase: the planner's own starts only (as [design.search] enabled = false)")
     p.add_argument("--starts", type=int, default=None,
                    help="seeded starts of the global phase (default: oed.search.SearchOptions, 200)")
     p.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")

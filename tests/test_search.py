@@ -189,7 +189,14 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     png = tmp_path / "top.png"
     assert main(["plot", str(case), "--top", "2", "--result", str(tmp_path / "a"), "-o", str(png)]) == 0
     assert png.stat().st_size > 10_000
-    assert main(["run", str(case), "--seed", "1", "-o", str(tmp_path / "c")]) == 2
+    # on by default: the same landscape without the old --search flag; --no-search turns it off
+    assert main(["run", str(case), "--starts", "12", "-o", str(tmp_path / "d")]) == 0
+    default = json.loads((tmp_path / "d" / "design.json").read_text())["landscape"]
+    default.pop("seconds")
+    assert default == saved[0]
+    assert main(["run", str(case), "--no-search", "-o", str(tmp_path / "e")]) == 0
+    assert json.loads((tmp_path / "e" / "design.json").read_text())["landscape"] is None
+    assert main(["run", str(case), "--no-search", "--seed", "1", "-o", str(tmp_path / "c")]) == 2
     assert "--seed" in capsys.readouterr().err
 
 
@@ -210,3 +217,24 @@ def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
     for report, optimum in zip(found, landscape.optima):
         assert report.criterion_hifi == pytest.approx(optimum.psi, abs=1e-9)
     assert result.plan.value_hifi <= landscape.optima[0].psi + 1e-9
+
+
+def test_the_case_file_sets_or_turns_off_the_global_phase():
+    """`[design.search]`: on by default with 200 starts; its fields set the options, `enabled = false` turns it
+    off, the command line's values win, and bad values are refused naming the case's field."""
+    import oed
+    from oed.case import search_options
+    from oed.errors import InputError
+
+    text = (Path_(__file__).parent.parent / "cases" / "table1" / "case3_1act.toml").read_text()
+    assert search_options(oed.parse_case(text)) == SearchOptions()
+    assert SearchOptions().starts >= 200
+    tuned = oed.parse_case(text + "\n[design.search]\nstarts = 12\nseed = 3\n")
+    assert search_options(tuned) == SearchOptions(starts=12, seed=3)
+    assert search_options(tuned, starts=40, seed=None) == SearchOptions(starts=40, seed=3)
+    assert search_options(tuned, enabled=False) is None
+    assert search_options(oed.parse_case(text + "\n[design.search]\nenabled = false\n")) is None
+    for table, field in (("starts = 0", r"design\.search\.starts.*>= 1"), ("enabled = 1", r"design\.search\.enabled"),
+                         ("start = 5", r"design\.search.*start")):
+        with pytest.raises(InputError, match=field):
+            oed.parse_case(text + f"\n[design.search]\n{table}\n")
