@@ -4,13 +4,17 @@
     python benchmarks/bench_table1.py --planner reduced_space                            # another planner, same cells
     python benchmarks/bench_table1.py --quick                                            # coarse grid, 1 start (a test)
     python benchmarks/bench_table1.py --no-search                                        # the planner's starts only
+    python benchmarks/bench_table1.py --workers 1                                        # one cell after the other
 
 Each cell runs the global phase first (`oed.search`: 200 seeded starts on the cheap model, the landscape) and
-the case's planner polishes its best distinct few; `--no-search` leaves the planner's own multi-start.
+the case's planner polishes its best distinct few (those within `polish_within` of the best); where there is no
+cheap model yet (setups 4 and 5: the given sensors move) the planner's own multi-start runs, as with
+`--no-search` everywhere.
 
 Each cell is what `oed run cases/table1/<cell>.toml` does (the case's planner and
-starts, re-check at high fidelity, design.json/png into OUT/<cell>/), run one
-after the other in this process. Written: OUT/table.json (every number) and
+starts, re-check at high fidelity, design.json/png into OUT/<cell>/). The cells are tasks on a local Dask
+cluster of `--workers` processes (default 2; the same numbers as one after the other in this process with
+`--workers 1`: every cell is seeded and runs in one process), the most expensive first. Written: OUT/table.json (every number) and
 OUT/table.md (the table against the paper's, the scale-free comparisons, the
 time split). Speed is reported as wall seconds per cell and per stage, and as
 multiples of one PDE + sensitivities solve with one actuator measured first in
@@ -230,6 +234,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-search", action="store_true", help="the planner's own starts only (no global phase)")
     parser.add_argument("--starts", type=int, default=None, help="the global phase's starts (default 200)")
     parser.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
+    parser.add_argument("--workers", type=int, default=None, help="cells run as tasks on this many local Dask "
+                        "workers (default 2; 1, and the default with --quick: one after the other in this process)")
     args = parser.parse_args(argv)
     if args.render:
         data = json.loads((Path(args.output) / "table.json").read_text())
@@ -250,19 +256,41 @@ def main(argv=None) -> int:
     given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
     # --quick (the test of this script) keeps the planner's own starts unless --starts asks for a global phase
     search = None if args.no_search or (args.quick and not given) else SearchOptions(**given)
+    if args.workers is None:
+        args.workers = 1 if args.quick else 2
     unit = unit_seconds(args.quick)
     total = time.perf_counter()
     rows = []
-    for s, a in cells:
-        row = run_cell(s, a, out, args.planner, options, args.quick, search)
-        rows.append(row)
+
+    def report(row):
         print(f"{row['cell']:<12} {row['planner']:<14} Psi_D {row['psi_hifi']:9.4f} (paper {row['paper']:g})  "
               f"pgn {row['projected_gradient_norm'] if row['projected_gradient_norm'] is None else format(row['projected_gradient_norm'], '.1e')}  "
               f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s", flush=True)
+
+    if args.workers <= 1:
+        for s, a in cells:
+            rows.append(run_cell(s, a, out, args.planner, options, args.quick, search))
+            report(rows[-1])
+    else:
+        from distributed import as_completed
+
+        from oed.study import client as dask_client
+
+        # the most expensive cells first (more actuators; setups 4 and 5 have no global phase), so that the last
+        # task to finish is a short one
+        order = sorted(cells, key=lambda c: (-c[1], c[0] in (4, 5)))
+        with dask_client(workers=args.workers) as client:
+            futures = {client.submit(run_cell, s, a, out, args.planner, options, args.quick, search,
+                                     pure=False, key=f"cell-{s}x{a}"): (s, a) for s, a in order}
+            done = {}
+            for future in as_completed(futures):
+                done[futures[future]] = future.result()
+                report(done[futures[future]])
+        rows = [done[c] for c in cells]
     meta = {"command": "python benchmarks/bench_table1.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "date": time.strftime("%Y-%m-%d %H:%M"), "unit_seconds": unit, "total_seconds": time.perf_counter() - total,
             "machine": f"{platform.machine()}, Python {platform.python_version()}",
-            "planner": args.planner or "the case files' planner",
+            "planner": args.planner or "the case files' planner", "workers": args.workers,
             "search": None if search is None else search.__dict__}
     comp = comparisons(rows)
     (out / "table.json").write_text(json.dumps({"meta": meta, "cells": rows, "comparisons": comp}, indent=1,

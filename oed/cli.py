@@ -137,9 +137,9 @@ def cmd_run(args) -> int:
     search = {"starts": args.starts, "seed": args.seed, "enabled": False if args.no_search else None}
     run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search)
     if not args.no_search and (args.workers is not None or args.scheduler):
-        from oed.study import dask_client
+        from oed.study import client as dask_client
 
-        with dask_client(args.scheduler, args.workers) as client:
+        with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
             case, result, files = oed.run(args.case, args.output, **run, client=client)
     else:
         case, result, files = oed.run(args.case, args.output, **run)

@@ -40,6 +40,10 @@ class Guess:
     #: a feasible design to descend from at full fidelity (e.g. `stacked_guess`): a planner that polishes its own
     #: plans at full fidelity polishes this start as it is, too, and keeps the better
     exact: bool = False
+    #: a local optimum already, of a model within a stated small error of the full one (the global phase's on
+    #: response kernels, `oed.search`): a planner that polishes at full fidelity polishes it as it is, without
+    #: first solving its own coarser model from it (which could only move it by that model's error)
+    polish_only: bool = False
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,7 @@ WHERE = "search"
 KINDS = ("walk", "line", "circle", "spiral", "static")
 DERIVED = ("hop",)
 CONVERGE_ITERATIONS = 500  # optima reached from other optima, not counted as starts of a basin
+CONVERGE_FTOL = 1e-8  # SLSQP's goal on Psi when converging an optimum: far below psi_tolerance, the polish does the rest
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,10 @@ class SearchOptions:
     converge: int = 12  # groups of screened optima converged (SLSQP to its tolerance)
     hop_from: int = 3  # distinct optima basin hopping starts from
     hops: int = 6  # perturbations tried from each
-    polish: int = 3  # distinct optima handed to the planner
+    polish: int = 3  # distinct optima handed to the planner, at most ...
+    polish_within: float = 0.05  # ... and only those whose cheap Psi is within this of the best one (absolute):
+    # far above the cheap model's error (1e-5) and the control grid's (`Landscape.refinement`, ~1e-3), so an
+    # optimum left out cannot overtake the best in the polish
     psi_tolerance: float = 1e-3  # two optima with Psi this close (absolute) ...
     path_tolerance: float = 0.05  # ... and paths this close (max over knots) are one optimum
     refine_tolerance: float = 1e-3  # the control grid is refined while K -> 2K changes Psi by more
@@ -76,6 +80,10 @@ class SearchOptions:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 < value < 1):
                 raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {value!r}")
+        value = self.polish_within
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            raise InputError(f"{WHERE}.polish_within", f"must be a number >= 0 (inf: every one of `polish`), "
+                             f"got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -175,6 +183,10 @@ class Knots:
                     rows.append(row)
         self.rows = np.array(rows)
         self.low, self.high = self.speed_low.ravel(), self.speed_high.ravel()
+        # SLSQP's inequality constraints [A z - low, high - A z] >= 0 and their (constant) Jacobian, built once
+        self.jacobian = np.vstack([self.rows, -self.rows])
+        self.offset = np.concatenate([-self.low, self.high])
+        self.bounds = list(zip(self.lower, self.upper))
 
     def feasible(self, knots: np.ndarray) -> np.ndarray:
         """The nearest-by-construction feasible knots: each step clipped to the speed bounds, then into the box
@@ -261,31 +273,36 @@ def best_static(space: Knots, model: CheapModel, rng, grid: int = 9, keep: int =
 
 # -- local optimization ------------------------------------------------------------------
 
-def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int) -> tuple[float, np.ndarray, bool]:
-    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, whether SLSQP converged)."""
+def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int,
+                  ftol: float = CONVERGE_FTOL) -> tuple[float, np.ndarray, bool]:
+    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, whether SLSQP converged).
+
+    SLSQP asks for the value and the gradient at the same point: both come from one evaluation of the cheap
+    model, and the start's and the end's evaluations are reused rather than repeated."""
     from scipy.optimize import minimize
 
-    cache = {}
+    seen: dict = {}  # the last points evaluated: bytes of z -> (value, gradient)
 
-    def fun(z):
+    def evaluate(z):
         key = z.tobytes()
-        if key not in cache:
-            cache.clear()
+        if key not in seen:
+            if len(seen) >= 3:
+                del seen[next(iter(seen))]
             value, grad = model.value_and_gradient(space.times, z.reshape(space.shape))
-            cache[key] = (value if math.isfinite(value) else 1e30, grad.ravel())
-        return cache[key]
+            seen[key] = (value if math.isfinite(value) else 1e30, grad.ravel())
+        return seen[key]
 
-    a = space.rows
-    constraints = [{"type": "ineq", "fun": lambda z: np.concatenate([a @ z - space.low, space.high - a @ z]),
-                    "jac": lambda z: np.vstack([a, -a])}]
-    z0 = knots.ravel()
-    result = minimize(lambda z: fun(z)[0], z0, jac=lambda z: fun(z)[1], method="SLSQP",
-                      bounds=list(zip(space.lower, space.upper)), constraints=constraints,
-                      options={"maxiter": iterations, "ftol": 1e-10})
+    jacobian, offset = space.jacobian, space.offset
+    constraints = [{"type": "ineq", "fun": lambda z: jacobian @ z + offset, "jac": lambda z: jacobian}]
+    z0 = np.ascontiguousarray(knots, dtype=float).ravel()
+    start_value = evaluate(z0)[0]
+    result = minimize(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1], method="SLSQP",
+                      bounds=space.bounds, constraints=constraints,
+                      options={"maxiter": iterations, "ftol": ftol})
     z = space.feasible(np.clip(result.x, space.lower, space.upper))
-    value = model.value_and_gradient(space.times, z)[0]
-    if not value <= fun(z0)[0]:  # SLSQP may stop on a worse point; keep the start then
-        z, value = knots.reshape(space.shape), fun(z0)[0]
+    value = evaluate(np.ascontiguousarray(z).ravel())[0]
+    if not value <= start_value:  # SLSQP may stop on a worse point; keep the start then
+        z, value = knots.reshape(space.shape), start_value
     return float(value), z, bool(result.success)
 
 
@@ -362,14 +379,18 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
     rest = [(g.psi, g.knots, g.kinds[0], g.count) for g in groups[options.converge:]]
     optima = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
-    # basin hopping from the best few: perturb, re-optimize, keep when better
+    # basin hopping from the best few: perturb, screen, converge only a trial that screens near or below the
+    # optimum it came from, keep when better
     rng = np.random.default_rng(options.seed + 1)
     hopped = []
     for optimum in optima[:options.hop_from]:
         current_value, current = optimum.psi, optimum.knots
         for _ in range(options.hops):
             trial = space.feasible(current + rng.normal(scale=0.08, size=space.shape))
-            value, knots, success = local_optimum(model, space, trial, CONVERGE_ITERATIONS)
+            value, knots, _ = local_optimum(model, space, trial, options.iterations)
+            if value > current_value + 10 * options.psi_tolerance:
+                continue  # screened well above where it hopped from: another, worse basin
+            value, knots, success = local_optimum(model, space, knots, CONVERGE_ITERATIONS)
             hopped.append((value, knots, "hop" if success else "hop (not converged)", 0))
             if value < current_value:
                 current_value, current = value, knots
@@ -385,11 +406,15 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
                           time.perf_counter() - clock, refinement, asdict(options))
     log.info(landscape.describe())
     guesses = []
-    for o in merged[:options.polish]:
+    polished = [o for o in merged[:options.polish] if o.psi <= best.psi + options.polish_within]
+    if len(polished) < min(options.polish, len(merged)):
+        log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
+                 f"polish_within = {options.polish_within:g} above the best")
+    for o in polished:
         states = tuple(np.array(k) for k in o.knots)
         dt = np.diff(o.times)
         controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in o.knots)
-        guesses.append(Guess(o.times, states, controls, exact=True))
+        guesses.append(Guess(o.times, states, controls, exact=True, polish_only=True))
     return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel))
 
 

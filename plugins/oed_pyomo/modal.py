@@ -622,6 +622,20 @@ class PyomoModalPlanner(PyomoDaePlanner):
         self.build(theta, window)
         return {"rebuild": time.perf_counter() - clock}
 
+    def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
+        """One plan (the template of PyomoDaePlanner); a warm start that is a local optimum already
+        (`Guess.polish_only`, the global phase's) is polished at full fidelity as it is, without the modal NLP,
+        whose model error (`reduced_model`, percent) could only move it off."""
+        if not (getattr(warm, "polish_only", False) and self.polisher is not None):
+            return super().make_step(theta, window, start_state, prior_fim, warm)
+        theta = np.asarray(self.problem.theta if theta is None else theta, dtype=float)
+        final = self.polisher.make_step(theta, window, start_state, prior_fim, warm=warm)
+        stage = {"polished": True, "from": "the warm start as given (a local optimum of the global phase; "
+                                          "no modal NLP solve)"}
+        self.best_polished = min(self.best_polished, final.value_hifi)
+        return replace(final, timings={f"polish_{k}": v for k, v in final.timings.items()},
+                       info={**final.info, "pyomo_modal": stage})
+
     def finish_step(self, plan: Plan, theta, window: Window, start_state, prior_fim, warm) -> Plan:
         """The NLP's plan polished at full fidelity (when near the best polished so far), and an exact warm start
         polished as it is too."""
