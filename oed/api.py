@@ -30,7 +30,6 @@ from oed.errors import InputError
 from oed.evaluation import Evaluation, evaluate_case
 from oed.plugins import Registry, default_registry
 from oed.problem import DesignProblem
-from oed.search import SearchOptions
 
 log = logging.getLogger("oed")
 
@@ -101,12 +100,12 @@ def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None
              search=FROM_CASE, client=None) -> DesignResult:
     """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion.
     `search` (`oed.search.SearchOptions`): the global phase first, its best distinct optima as the starts; by
-    default the case's `[design.search]` (on, 200 starts; `oed.search.SearchOptions()` for a DesignProblem);
-    None: the planner's own starts only."""
+    default the case's `[design.search]` (on, 200 starts), and for a DesignProblem none (pass
+    `oed.search.SearchOptions()` for one); None: the planner's own starts only."""
     if isinstance(case, DesignProblem):
         if planner is None:
             raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
-        search = SearchOptions() if search == FROM_CASE else search
+        search = None if search == FROM_CASE else search
         return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
     search = search_options(case) if search == FROM_CASE else search
     design = design_problem(case, registry)

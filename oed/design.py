@@ -215,6 +215,9 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     """
     planner.require_available("design.planner")
     timings = _set_up(problem, planner, is_set_up)
+    if search is not None and not planner.descends_from_starts:
+        log.info(f"global phase skipped: the planner ({type(planner).__name__}) solves its problem from no start")
+        search = None
     landscape, starts = _search_starts(problem, search, client, timings) if search is not None else (None, [])
     if landscape is None:
         starts = _planner_starts(problem, planner, grow)

@@ -154,6 +154,10 @@ class Planner(ABC):
     #: an axis-aligned box: a polygon domain, obstacles cut out of a region. A planner that bounds only its knots
     #: by a box leaves it False and `check_regions` refuses such problems.
     keeps_paths_in_nonconvex_regions: bool = False
+    #: whether the planner descends from the start it is given (`make_step(warm=...)`), so that a global phase
+    #: ahead of it (`oed.search`) can choose its starts; one that solves its own problem from no start (a convex
+    #: relaxation of stationary positions) leaves it False and the global phase is skipped for it
+    descends_from_starts: bool = True
 
     def check_regions(self, problem: DesignProblem) -> None:
         """InputError naming the region field if the problem's regions need a capability this planner lacks."""

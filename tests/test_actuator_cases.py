@@ -98,7 +98,7 @@ def coarse_cell(tmp_path, setup=1, actuators=2, planner='name = "pyomo_modal"\nm
 
 def test_oed_run_one_cell_end_to_end(tmp_path, capsys):
     path = coarse_cell(tmp_path)
-    code = main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"])
+    code = main(["run", "--no-search", str(path), "-o", str(tmp_path / "out"), "--json", "-q"])
     out = json.loads(capsys.readouterr().out)
     assert code == 0
     assert out["status"] == "Solve_Succeeded" and out["optimal"]
@@ -122,7 +122,7 @@ def test_oed_run_one_cell_end_to_end(tmp_path, capsys):
 
 def test_oed_run_prints_the_reduced_model_error_and_the_gradient_norm(tmp_path, capsys):
     path = coarse_cell(tmp_path, setup=2, actuators=1)
-    assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 0
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out")]) == 0
     text = capsys.readouterr().out
     assert "projected_gradient_norm:" in text
     assert "reduced_model: formulation balanced" in text and "nlp_g_error" in text and "fim_error" in text
@@ -133,7 +133,7 @@ def test_oed_run_reduced_space_with_constraints(tmp_path, capsys):
     """min_distance between actuators and to the sensor, checked by the run at 2001 times and here at 20001."""
     path = coarse_cell(tmp_path, planner='name = "reduced_space"\nsegments = 6\nstarts = 1\nsolver = "ipopt"',
                        extra_design="min_distance = 0.3\nmin_distance_to_sensors = 0.2\n")
-    assert main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     traj = out["trajectories"]
     t = np.linspace(0, 1, 20001)
@@ -166,7 +166,7 @@ def test_bad_actuator_input_exits_2_naming_the_field_before_any_solve(what, tmp_
         raise AssertionError("a PDE solve started before the input was checked")
 
     monkeypatch.setattr("oed_diffusion.model.Diffusion2D.solve", no_solve)
-    assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"oed: error: {field}:"), err
 
@@ -181,7 +181,7 @@ def test_full_cell_single_sensor_stacks_the_actuators(setup, tmp_path, capsys):
     Psi_D(2 stacked) = Psi_D(1) - 3 log 4: checked by `oed evaluate` on the one-actuator design's path.
     (The two-actuator cell is not run here: its optimum is at least that good by construction, as its
     last start is that stacked design.)"""
-    one = main(["run", str(TABLE1 / f"case{setup}_1act.toml"), "-o", str(tmp_path / "one"), "--json", "-q"])
+    one = main(["run", "--no-search", str(TABLE1 / f"case{setup}_1act.toml"), "-o", str(tmp_path / "one"), "--json", "-q"])
     first = json.loads(capsys.readouterr().out)
     assert one == 0
     assert first["projected_gradient_norm"] <= 1e-3 * first["info"]["reduced_space"]["gradient_norm"]
@@ -217,7 +217,7 @@ def test_pyomo_modal_designs_sensors_and_actuators_jointly(tmp_path, capsys):
     path.write_text(text)
     assert main(["evaluate", str(path), "--json"]) == 0
     at_rest = json.loads(capsys.readouterr().out)["criteria"]["D"]
-    assert main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["status"] == "Solve_Succeeded" and out["optimal"]
     model = out["info"]["reduced_model"]

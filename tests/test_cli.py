@@ -237,12 +237,12 @@ def test_run_into_an_existing_file_names_the_option(tmp_path, capsys):
     path.write_text(GOOD)
     taken = tmp_path / "taken"
     taken.write_text("")
-    assert main(["run", str(path), "-q", "-o", str(taken)]) == 2
+    assert main(["run", "--no-search", str(path), "-q", "-o", str(taken)]) == 2
     assert _error_line(capsys).startswith("oed: error: --output: ")
 
 
 def test_run_criterion_override_is_validated(tmp_path, capsys):
     path = tmp_path / "good.toml"
     path.write_text(GOOD)
-    assert main(["run", str(path), "-q", "--criterion", "Q", "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(path), "-q", "--criterion", "Q", "-o", str(tmp_path / "out")]) == 2
     assert _error_line(capsys).startswith("oed: error: design.criterion: unknown criterion 'Q'")

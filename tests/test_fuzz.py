@@ -192,7 +192,7 @@ def test_the_generator_starts_from_a_valid_case(tmp_path, capsys, monkeypatch):
     case.write_text(to_toml(BASE))
     assert main(["evaluate", str(case), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["criteria"]["D"] is not None
-    assert main(["run", str(case), "-q", "-o", str(tmp_path / "out")]) == 0
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(tmp_path / "out")]) == 0
     assert json.loads((tmp_path / "out" / "design.json").read_text())["optimal"] is True
 
 
@@ -232,7 +232,7 @@ def test_malformed_and_extreme_case_files(tmp_path, capsys, monkeypatch):
         where = f"case {k} ({command}):\n{text[:3000]}"
         argv = {"evaluate": ["evaluate", str(case), "--json"],
                 "plot": ["plot", str(case), "-o", str(work / "plot.png")],
-                "run": ["run", str(case), "-q", "--json", "-o", str(work / "out")]}[command]
+                "run": ["run", "--no-search", str(case), "-q", "--json", "-o", str(work / "out")]}[command]
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             code = main(argv)  # an exception here fails the test with the case in the traceback

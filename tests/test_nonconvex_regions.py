@@ -80,7 +80,7 @@ def test_the_reduced_space_plan_in_the_l_stays_inside_on_every_knot_and_segment(
     text = coarse_lshape(planner='name = "reduced_space"\nsolver = "slsqp"\nsegments = 8\nstarts = 1\nmax_iter = 60\n')
     text = text.replace("[[0.25, 0.9], [0.25, 0.25], [0.9, 0.25]]", "[[0.45, 0.7], [0.25, 0.25]]")
     text = text.replace("static = [0.2, 0.8]", "static = [0.9, 0.1]")
-    plan = oed.optimize(oed.parse_case(text)).plan
+    plan = oed.optimize(oed.parse_case(text), search=None).plan
     knots = plan.positions[0]
     domain = PolygonDomain(L_SHAPE)
     assert plan.optimal and domain.contains_path(knots, 1e-8).all()
@@ -100,12 +100,12 @@ def test_an_obstacle_polygon_is_cut_out_of_the_region_and_a_box_only_planner_ref
     region = problem.designed[0].region
     assert not region.contains(np.array([[0.2, 0.42]]))[0] and region.contains(np.array([[0.2, 0.3]]))[0]
     with pytest.raises(InputError) as info:
-        oed.optimize(oed.parse_case(text))
+        oed.optimize(oed.parse_case(text), search=None)
     assert info.value.field == "design.actuators.region"
     assert "PyomoModalPlanner" in str(info.value) and "keeps_paths_in_nonconvex_regions" in str(info.value)
     ipopt = coarse_lshape(OBSTACLE, planner='name = "reduced_space"\nsolver = "ipopt"\n')
     with pytest.raises(InputError) as info:
-        oed.optimize(oed.parse_case(ipopt))
+        oed.optimize(oed.parse_case(ipopt), search=None)
     assert info.value.field == "design.planner.solver" and "slsqp" in str(info.value)
 
 
@@ -142,7 +142,7 @@ def test_the_reduced_space_plan_keeps_out_of_an_obstacle_polygon_on_its_way():
                          planner='name = "reduced_space"\nsolver = "slsqp"\nsegments = 8\nstarts = 1\nmax_iter = 60\n')
     text = text.replace("[[0.25, 0.9], [0.25, 0.25], [0.9, 0.25]]", "[[0.15, 0.7], [0.25, 0.25]]")
     text = text.replace("static = [0.2, 0.8]", "static = [0.1, 0.1]")
-    plan = oed.optimize(oed.parse_case(text)).plan
+    plan = oed.optimize(oed.parse_case(text), search=None).plan
     knots = plan.positions[0]
     obstacle = shapely.Polygon(wall)
     segments = shapely.linestrings(np.stack([knots[:-1], knots[1:]], axis=1))

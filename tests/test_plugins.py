@@ -267,7 +267,7 @@ name = "stay_put"
 def test_installed_planner_runs_through_oed_run(demo_site, tmp_path):
     case = tmp_path / "stay.toml"
     case.write_text(STAY_PUT)
-    run = _run(["-m", "oed.cli", "run", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    run = _run(["-m", "oed.cli", "run", "--no-search", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site)
     assert run.returncode == 0, run.stderr
     evaluate = _run(["-m", "oed.cli", "evaluate", str(case), "--json"], site=demo_site)
     assert evaluate.returncode == 0, evaluate.stderr
@@ -278,7 +278,7 @@ def test_installed_planner_runs_through_oed_run(demo_site, tmp_path):
 def test_option_to_a_planner_without_options_names_the_field(demo_site, tmp_path):
     case = tmp_path / "stay.toml"
     case.write_text(STAY_PUT.replace("[design.planner]", "[design.transcription]") + "nfe = 3\n")
-    run = _run(["-m", "oed.cli", "run", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    run = _run(["-m", "oed.cli", "run", "--no-search", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines() == [
         "oed: error: design.transcription.nfe: unknown option of planner 'stay_put'; allowed: none"]
@@ -289,7 +289,7 @@ def test_a_planner_whose_package_is_missing_is_named_in_one_line(demo_site, tmp_
     assert listing.returncode == 0 and "needs_missing" in listing.stdout  # discovery imports nothing
     case = tmp_path / "missing.toml"
     case.write_text(STAY_PUT.replace('"stay_put"', '"needs_missing"'))
-    run = _run(["-m", "oed.cli", "run", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
+    run = _run(["-m", "oed.cli", "run", "--no-search", str(case), "-q", "-o", str(tmp_path / "out")], site=demo_site)
     assert run.returncode == 1 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines() == [
         "oed: error: planner 'needs_missing' (plugin 'demo' from oed-demo-plugin 0.0.1) needs the Python package "
@@ -353,7 +353,7 @@ nfe = 8
 ncp = 2
 starts = 1
 """)
-    run = _run(["-m", "oed.cli", "run", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site,
+    run = _run(["-m", "oed.cli", "run", "--no-search", str(case), "--json", "-q", "-o", str(tmp_path / "out")], site=demo_site,
                timeout=300)
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout)

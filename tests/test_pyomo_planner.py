@@ -262,7 +262,7 @@ def test_bad_design_input_exits_2_with_one_line(tmp_path, capsys):
     path = tmp_path / "bad.toml"
     path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
                     '[design.vehicle]\nname = "single_integrator"\nmax_speed = 0\n')
-    assert main(["run", str(path), "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "design.vehicle.max_speed" in err[0] and "> 0" in err[0]
 
@@ -300,7 +300,7 @@ def test_an_unavailable_solver_is_reported_before_any_work(tmp_path, capsys, mon
                     '[design.transcription]\nsolver = "casadi-ipopt"\n')
     assert main(["evaluate", str(path)]) == 0  # evaluate does not need the solver
     capsys.readouterr()
-    assert main(["run", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("oed: error: design.transcription.solver: 'casadi-ipopt' cannot run")
     assert not (tmp_path / "out").exists()  # refused before the PDE solve and any output
@@ -310,7 +310,7 @@ def test_an_unknown_solver_names_the_installed_ones(tmp_path, capsys):
     path = tmp_path / "case.toml"
     path.write_text('[model]\nname = "diffusion2d"\nnx = 12\nnt = 12\n[[sensors]]\nstatic = [0.5, 0.5]\n'
                     '[design.transcription]\nsolver = "ipopt"\n')
-    assert main(["run", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(path), "-q", "-o", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("oed: error: design.transcription.solver:") and "casadi-ipopt" in err and "\n" not in err
 

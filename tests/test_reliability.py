@@ -192,7 +192,7 @@ def test_strict_json_writes_non_finite_values_as_null_with_a_note():
 
 def count_writes_of_a_run(tmp_path, monkeypatch, case) -> int:
     calls = full_disk_after(monkeypatch, 10**9)
-    assert main(["run", str(case), "-q", "-o", str(tmp_path / "counted")]) == 0
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(tmp_path / "counted")]) == 0
     monkeypatch.undo()
     return len(calls)
 
@@ -210,7 +210,7 @@ def test_a_run_that_cannot_write_names_the_path_and_leaves_whole_files(tmp_path,
     for k in range(writes):  # the write that fails is each one in turn
         out = tmp_path / f"full{k}"
         calls = full_disk_after(monkeypatch, k, once)
-        code = main(["run", str(case), "-q", "-o", str(out)])
+        code = main(["run", "--no-search", str(case), "-q", "-o", str(out)])
         monkeypatch.undo()
         captured = capsys.readouterr()
         assert code == 1, (k, captured.err)
@@ -264,7 +264,7 @@ def test_a_full_disk_keeps_the_earlier_file(tiny_disk):
 def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(tiny_disk, tmp_path, capsys):
     case = tiny_case(tmp_path, starts=2)
     out = tiny_disk / "out"
-    assert main(["run", str(case), "-q", "-o", str(out)]) == 1
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 1
     line = one_error_line(capsys.readouterr().err)
     assert line.startswith(f"oed: error: {out}/") and "No space left on device" in line, line
     check_files_complete(out)
@@ -277,7 +277,7 @@ def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
     if done.returncode != 0:
         pytest.skip(f"cannot remount the tmpfs read-only: {done.stderr.strip()}")
     case = tiny_case(tmp_path)
-    assert main(["run", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
     line = one_error_line(capsys.readouterr().err)
     assert line.startswith(f"oed: error: {tiny_disk / 'out'}/") and "Read-only file system" in line, line
     assert main(["plot", str(case), "-o", str(tiny_disk / "out" / "x.png")]) == 1
@@ -291,11 +291,11 @@ def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
 def test_a_folder_with_another_runs_results_is_refused(tmp_path, capsys):
     case = tiny_case(tmp_path)
     out = tmp_path / "out"
-    assert main(["run", str(case), "-q", "-o", str(out)]) == 0
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     capsys.readouterr()
-    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert line.startswith(f"oed: error: --output: {out} holds the results of an earlier run (run "
                            f"{manifest['run_id']} of {case}, done)"), line
@@ -305,7 +305,7 @@ def test_a_folder_with_another_runs_results_is_refused(tmp_path, capsys):
 def test_manifest_and_start_files_say_which_run_and_case(tmp_path, capsys):
     case = tiny_case(tmp_path)
     out = tmp_path / "out"
-    argv = ["run", str(case), "-q", "-o", str(out)]
+    argv = ["run", "--no-search", str(case), "-q", "-o", str(out)]
     assert main(argv) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     sha = hashlib.sha256(case.read_bytes()).hexdigest()
@@ -325,11 +325,11 @@ def test_manifest_and_start_files_say_which_run_and_case(tmp_path, capsys):
 
 def test_overwrite_clears_the_earlier_run_and_only_its_files(tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-q", "-o", str(out)]) == 0
+    assert main(["run", "--no-search", str(tiny_case(tmp_path, starts=3)), "-q", "-o", str(out)]) == 0
     first = json.loads((out / "manifest.json").read_text())["run_id"]
     (out / "my notes.txt").write_text("mine")
     (out / ".design.json.x1y2.tmp").write_text("left by a killed write")
-    assert main(["run", str(tiny_case(tmp_path, starts=1, name="one.toml")), "-q", "-o", str(out),
+    assert main(["run", "--no-search", str(tiny_case(tmp_path, starts=1, name="one.toml")), "-q", "-o", str(out),
                  "--overwrite"]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["run_id"] != first
@@ -343,7 +343,7 @@ def test_a_run_that_fails_before_writing_leaves_the_folder_as_it_was(tmp_path, c
     from oed_diffusion.model import Diffusion2D
 
     out = tmp_path / "out"
-    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 0
+    assert main(["run", "--no-search", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 0
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     solves = []
     real = Diffusion2D.solve
@@ -353,7 +353,7 @@ def test_a_run_that_fails_before_writing_leaves_the_folder_as_it_was(tmp_path, c
                                                       '[design.planner]\nname = "static_convex"\n')
     capsys.readouterr()
     for target in (out, tmp_path / "new" / "folder"):
-        assert main(["run", str(bad), "-q", "-o", str(target), "--overwrite"]) == 2
+        assert main(["run", "--no-search", str(bad), "-q", "-o", str(target), "--overwrite"]) == 2
         line = one_error_line(capsys.readouterr().err)
         assert line.startswith("oed: error: design.initial_positions: static_convex chooses"), line
     assert solves == []  # refused before any PDE solve
@@ -366,7 +366,7 @@ def test_a_folder_locked_by_a_running_run_is_refused(tmp_path, capsys):
     out.mkdir()
     with open(out / ".oed.lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)  # what a running `oed run` holds
-        assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out), "--overwrite"]) == 2
+        assert main(["run", "--no-search", str(tiny_case(tmp_path)), "-q", "-o", str(out), "--overwrite"]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert line == f"oed: error: --output: {out} is being written by another run right now; wait for it or " \
                    f"choose another folder"
@@ -380,9 +380,9 @@ def test_a_killed_run_is_named_and_overwrite_replaces_it(tmp_path, capsys):
                                                "files": ["starts/start0.json"]})
     storage.write_json(out / "starts" / "start0.json", {})
     case = tiny_case(tmp_path, starts=1)
-    assert main(["run", str(case), "-q", "-o", str(out)]) == 2
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 2
     assert "(run abc of x.toml, running when it ended: it was killed)" in one_error_line(capsys.readouterr().err)
-    assert main(["run", str(case), "-q", "-o", str(out), "--overwrite"]) == 0
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out), "--overwrite"]) == 0
     assert json.loads((out / "manifest.json").read_text())["status"] == "done"
 
 
@@ -472,7 +472,7 @@ def _signal_in_start(monkeypatch, start: int, signals: int) -> None:
 def test_ctrl_c_in_a_start_lets_it_finish_and_keeps_the_result(tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     _signal_in_start(monkeypatch, start=1, signals=1)
-    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    assert main(["run", "--no-search", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
     captured = capsys.readouterr()
     assert "SIGINT: stopping after the current solver call" in captured.err
     assert "interrupted: the best of 2 finished start(s) is kept" in captured.out
@@ -487,7 +487,7 @@ def test_ctrl_c_in_a_start_lets_it_finish_and_keeps_the_result(tmp_path, monkeyp
 def test_ctrl_c_twice_stops_at_once(tmp_path, monkeypatch, capsys):
     out = tmp_path / "out"
     _signal_in_start(monkeypatch, start=1, signals=2)
-    assert main(["run", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
+    assert main(["run", "--no-search", str(tiny_case(tmp_path, starts=3)), "-o", str(out)]) == 130
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line == f"oed: interrupted: stopped at once; the 1 finished start(s) are in {out / 'starts'}; " \
                    f"no design.json was written"
@@ -509,7 +509,7 @@ def test_ctrl_c_before_any_start_leaves_the_folder_untouched(tmp_path, monkeypat
         return real_setup(self, problem)
 
     monkeypatch.setattr(PyomoDaePlanner, "setup", setup)
-    assert main(["run", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 130
+    assert main(["run", "--no-search", str(tiny_case(tmp_path)), "-q", "-o", str(out)]) == 130
     assert capsys.readouterr().err.strip().splitlines()[-1] == "oed: interrupted before any start finished"
     assert not out.exists()
 
@@ -517,7 +517,7 @@ def test_ctrl_c_before_any_start_leaves_the_folder_untouched(tmp_path, monkeypat
 # -- interruption: real `oed run` processes -----------------------------------------
 
 def _start_run(case: Path, out: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out)], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "oed.cli", "run", "--no-search", str(case), "-o", str(out)], cwd=ROOT,
                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -546,7 +546,7 @@ def test_one_signal_stops_the_run_after_the_current_start(tmp_path, signum):
     run = _start_run(case, out)
     _wait_for(out / "starts" / "start0.json", run)
     if signum == signal.SIGINT:  # meanwhile a second run into the same folder is refused at once
-        second = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(case), "-o", str(out), "--overwrite"],
+        second = subprocess.run([sys.executable, "-m", "oed.cli", "run", "--no-search", str(case), "-o", str(out), "--overwrite"],
                                 cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
         assert second.returncode == 2 and "is being written by another run right now" in one_error_line(second.stderr)
         assert run.poll() is None, "the first run ended before the second was tried"
@@ -652,7 +652,7 @@ def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, 
     tracemalloc.start()
     try:
         for command in (["evaluate", str(case)], ["plot", str(case), "-o", str(tmp_path / "x.png")],
-                        ["run", str(case), "-o", str(tmp_path / "out")]):
+                        ["run", "--no-search", str(case), "-o", str(tmp_path / "out")]):
             assert main(command) == 2
             line = one_error_line(capsys.readouterr().err)
             assert line.startswith(f"oed: error: {fields}: one solve with nx = ") and f"needs about {needs}" in line
@@ -714,7 +714,7 @@ def test_planner_sizes_are_bounded_before_any_solve(tmp_path, capsys, options):
     case = tmp_path / "case.toml"
     case.write_text(TINY.split("[design.planner]")[0] + f"[design]\ninitial_positions = \"free\"\n"
                     f"[design.planner]\n{options}\n")
-    for command in (["evaluate", str(case)], ["run", str(case), "-o", str(tmp_path / "out")]):
+    for command in (["evaluate", str(case)], ["run", "--no-search", str(case), "-o", str(tmp_path / "out")]):
         assert main(command) == 2
         line = one_error_line(capsys.readouterr().err)
         assert line.startswith(f"oed: error: {field}: {message}"), line
@@ -797,7 +797,7 @@ def test_a_fim_that_is_not_finite_is_an_error(tmp_path, capsys, monkeypatch):
 
 
 def test_run_json_is_strict(tmp_path, capsys):
-    assert main(["run", str(tiny_case(tmp_path, starts=1)), "-q", "--json", "-o", str(tmp_path / "out")]) == 0
+    assert main(["run", "--no-search", str(tiny_case(tmp_path, starts=1)), "-q", "--json", "-o", str(tmp_path / "out")]) == 0
     out = capsys.readouterr().out
     assert len(out.splitlines()) == 1
     data = _strict(out)
@@ -838,7 +838,7 @@ def test_terminal_control_characters_are_never_printed(tmp_path, capsys):
     outputs = []
     assert main(["evaluate", str(case)]) == 0
     outputs.append(capsys.readouterr())
-    assert main(["run", str(case), "-o", str(tmp_path / "out")]) == 0
+    assert main(["run", "--no-search", str(case), "-o", str(tmp_path / "out")]) == 0
     outputs.append(capsys.readouterr())
     (tmp_path / "key.toml").write_text(f'"{evil}" = 1\n')
     assert main(["evaluate", str(tmp_path / "key.toml")]) == 2
@@ -1055,7 +1055,7 @@ def test_a_case_file_that_would_block_or_read_forever_is_refused_at_once(tmp_pat
     path = tmp_path / "case.toml" if kind == "fifo" else Path("/dev/zero")
     if kind == "fifo":
         os.mkfifo(path)
-    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(path), "-o", str(tmp_path / "out")],
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", "--no-search", str(path), "-o", str(tmp_path / "out")],
                           capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=120)
     assert done.returncode == 2, done.stderr
     line = one_error_line(done.stderr)
@@ -1071,7 +1071,7 @@ def test_a_folder_or_a_huge_file_as_the_case_is_refused(tmp_path, capsys, kind):
     else:
         path = tmp_path / "case.toml"
         path.write_text("title = 'large'\n" + "# padding\n" * 120_000)
-    for argv in (["evaluate", str(path)], ["run", str(path), "-o", str(tmp_path / "out")],
+    for argv in (["evaluate", str(path)], ["run", "--no-search", str(path), "-o", str(tmp_path / "out")],
                  ["study", str(path), "--check"]):
         assert main(argv) == 2
         line = one_error_line(capsys.readouterr().err)
@@ -1162,7 +1162,7 @@ def test_messages_show_numbers_as_numbers(tmp_path, capsys):
     assert str(InputError("x", f"got {[np.float64(0.5), np.int64(3)]}")) == "x: got [0.5, 3]"
     case = tiny_case(tmp_path)
     case.write_text(case.read_text() + "[design]\nwindow = [0.5, 0.25]\n")
-    assert main(["run", str(case), "-o", str(tmp_path / "out")]) == 2
+    assert main(["run", "--no-search", str(case), "-o", str(tmp_path / "out")]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert "got [0.5, 0.25]" in line and "np." not in line, line
 
@@ -1189,7 +1189,7 @@ def test_a_busy_folder_is_refused_before_the_case_is_even_read(tmp_path, capsys,
 
     monkeypatch.setattr(oed.api, "load_case", no_setup)
     try:
-        assert main(["run", str(tiny_case(tmp_path)), "-o", str(out)]) == 2
+        assert main(["run", "--no-search", str(tiny_case(tmp_path)), "-o", str(out)]) == 2
     finally:
         os.close(holder)
     assert "is being written by another run right now" in one_error_line(capsys.readouterr().err)

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 
 def run(case: str, out: Path) -> dict:
-    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(ROOT / "cases" / case), "--json", "-q",
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", "--no-search", str(ROOT / "cases" / case), "--json", "-q",
                            "-o", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)

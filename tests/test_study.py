@@ -612,7 +612,7 @@ def test_a_multistart_fans_out_as_tasks_with_the_same_starts(tmp_path, client, c
     multi-start that one `oed run` makes (same start index, same Psi_D at high fidelity)."""
     base = RUN_BASE.replace("starts = 1", "starts = 3")
     (tmp_path / "base.toml").write_text(base)
-    assert main(["run", str(tmp_path / "base.toml"), "-o", str(tmp_path / "whole"), "--json", "-q"]) == 0
+    assert main(["run", "--no-search", str(tmp_path / "base.toml"), "-o", str(tmp_path / "whole"), "--json", "-q"]) == 0
     whole = json.loads(capsys.readouterr().out)
     by_start = {r["start"]: r["criterion_hifi"] for r in whole["starts"]}
     study = load_study(write(tmp_path, 'base = "base.toml"\n[sweep]\n"design.only_start" = [0, 1, 2]\n', base=base))
@@ -629,6 +629,6 @@ def test_only_start_out_of_range_is_named(tmp_path, capsys, value, words):
     path = tmp_path / "case.toml"
     path.write_text(RUN_BASE.replace("starts = 1", "starts = 3").replace("[design.vehicle]",
                                                                         f"[design]\nonly_start = {json.dumps(value)}\n[design.vehicle]"))
-    assert main(["run", str(path), "-o", str(tmp_path / "out"), "-q"]) == 2
+    assert main(["run", "--no-search", str(path), "-o", str(tmp_path / "out"), "-q"]) == 2
     err = capsys.readouterr().err
     assert "design.only_start" in err and words in err

@@ -104,6 +104,7 @@ class StaticConvexPlanner(Planner):
     """Stationary sensors by convex relaxation on a candidate grid, rounded to N points."""
 
     Options = StaticOptions
+    descends_from_starts = False  # the convex relaxation needs no start; a global phase's paths would move them
 
     def __init__(self, registry=None, **options):
         self.options = StaticOptions(**options)  # names and types checked by Registry.create, ranges by it

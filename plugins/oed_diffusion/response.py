@@ -77,6 +77,7 @@ class GaussianResponse(SourceResponse):
         rows = np.concatenate([(j + l + 1)[first], (j + l)[second]])
         cols = np.concatenate([p[first], p[second]])
         self.to_steps = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(nt + 1, p.size))
+        self.from_steps = self.to_steps.T.tocsr()  # the pullback's, built once rather than per call
         self.error = ("response kernels of the same Crank-Nicolson scheme (one adjoint sweep), a cubic spline in the "
                       f"source position on {self.position_nodes.size}^2 nodes: error O(h^4), h = {1 / self.n_intervals:.4g}")
 
@@ -185,7 +186,7 @@ class GaussianResponse(SourceResponse):
         positions = np.asarray(positions, dtype=float)
         s_count = self.g0.shape[0]
         steps_bar = self.observe.T @ np.asarray(g_bar).transpose(1, 0, 2).reshape(-1, s_count * self.m)
-        pair_bar = (self.to_steps.T @ steps_bar).reshape(positions.shape[1], -1)  # (T, nt S m)
+        pair_bar = (self.from_steps @ steps_bar).reshape(positions.shape[1], -1)  # (T, nt S m)
         out = np.zeros_like(positions)
         for k, ((amplitude, width), a) in enumerate(zip(self.sources, positions)):
             _, d = self._cached(k, width, a)
