@@ -32,6 +32,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import platform
 import sys
 import time
@@ -72,12 +73,12 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
     from oed.design import optimize
 
     path = cell_path(setup, actuators)
-    clock = time.perf_counter()
+    clock, cpu = time.perf_counter(), time.process_time()
     case = load(path, planner, planner_options, quick)
     problem = oed.design_problem(case)
     chosen = oed.build_planner(case)
     result = optimize(problem, chosen, search=search, client=client)
-    wall_design = time.perf_counter() - clock
+    wall_design, cpu_design = time.perf_counter() - clock, time.process_time() - cpu
     folder = out / path.stem
     folder.mkdir(parents=True, exist_ok=True)
     result.save(folder)
@@ -93,7 +94,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
         "projected_gradient_norm": info.get("projected_gradient_norm"),
         "relative_gradient": info.get("reduced_space", {}).get("relative_gradient"),
         "reduced_model": info.get("reduced_model"),
-        "spread": spread, "wall_seconds": wall_design, "pde_solves": problem.stats["pde_solves"],
+        "spread": spread, "wall_seconds": wall_design, "cpu_seconds": cpu_design, "pde_solves": problem.stats["pde_solves"],
         "timings": {k: round(v, 3) for k, v in result.timings.items()},
         "starts": [{"psi_hifi": r.criterion_hifi, "status": r.status} for r in result.starts],
         "constraints": info.get("constraints"),
@@ -165,7 +166,9 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     by = {(r["setup"], r["actuators"]): r for r in rows}
     lines = [f"# Table 1, reproduced ({meta['planner']})", "",
              f"`{meta['command']}` on {meta['date']} ({meta['machine']}); one PDE + sensitivities solve = "
-             f"{meta['unit_seconds']:.3f} s; total wall {meta['total_seconds']:.0f} s.", "",
+             f"{meta['unit_seconds']:.3f} s; total wall {meta['total_seconds']:.0f} s on {meta.get('workers', 1)} "
+             f"worker(s); 1-minute load average {meta.get('load_average', ['?'])[0]} before, "
+             f"{meta.get('load_average', ['?', '?'])[-1]} after.", "",
              "Psi_D at high fidelity (the paper's value in brackets; its FIM is scaled differently, so compare "
              "differences):", "",
              "| actuators | " + " | ".join(f"case {s}" for s in SETUPS) + " |",
@@ -218,7 +221,9 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     for r in rows:
         for k, v in stage_split(r["timings"], r["wall_seconds"]).items():
             totals[k] = totals.get(k, 0.0) + v
-    lines += ["", f"All {len(rows)} cells: {sum(r['wall_seconds'] for r in rows):.0f} s of design, by stage: "
+    cpu = sum(r.get("cpu_seconds", 0.0) for r in rows)
+    lines += ["", f"All {len(rows)} cells: {sum(r['wall_seconds'] for r in rows):.0f} s of design wall time "
+              f"({cpu:.0f} s of CPU time in the processes that ran them), by stage: "
               + ", ".join(f"{k} {v:.0f} s" for k, v in sorted(totals.items(), key=lambda kv: -kv[1])) + "."]
     return "\n".join(lines) + "\n"
 
@@ -258,6 +263,7 @@ def main(argv=None) -> int:
     search = None if args.no_search or (args.quick and not given) else SearchOptions(**given)
     if args.workers is None:
         args.workers = 1 if args.quick else 2
+    load_before = os.getloadavg()[0]
     unit = unit_seconds(args.quick)
     total = time.perf_counter()
     rows = []
@@ -265,7 +271,8 @@ def main(argv=None) -> int:
     def report(row):
         print(f"{row['cell']:<12} {row['planner']:<14} Psi_D {row['psi_hifi']:9.4f} (paper {row['paper']:g})  "
               f"pgn {row['projected_gradient_norm'] if row['projected_gradient_norm'] is None else format(row['projected_gradient_norm'], '.1e')}  "
-              f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s", flush=True)
+              f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s "
+              f"(CPU {row['cpu_seconds']:.1f} s)", flush=True)
 
     if args.workers <= 1:
         for s, a in cells:
@@ -291,12 +298,13 @@ def main(argv=None) -> int:
             "date": time.strftime("%Y-%m-%d %H:%M"), "unit_seconds": unit, "total_seconds": time.perf_counter() - total,
             "machine": f"{platform.machine()}, Python {platform.python_version()}",
             "planner": args.planner or "the case files' planner", "workers": args.workers,
+            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
             "search": None if search is None else search.__dict__}
     comp = comparisons(rows)
     (out / "table.json").write_text(json.dumps({"meta": meta, "cells": rows, "comparisons": comp}, indent=1,
                                                default=float))
     (out / "table.md").write_text(markdown(rows, comp, meta))
-    print(f"total {meta['total_seconds']:.0f} s; wrote {out / 'table.md'} and {out / 'table.json'}")
+    print(f"total {meta['total_seconds']:.0f} s on {args.workers} worker(s), load average {meta['load_average']}; wrote {out / 'table.md'} and {out / 'table.json'}")
     return 0
 
 
