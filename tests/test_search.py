@@ -185,6 +185,10 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     result = oed.load_result(tmp_path / "a")
     assert result.landscape.starts == 12 and result.landscape.optima[0].knots.shape == (1, 21, 2)
     assert result.starts[0].origin.startswith("global optimum 1")
+    # polished: the best distinct optima (at most 3) whose cheap Psi is within polish_within = 0.05 of the best
+    optima = result.landscape.optima
+    assert [r.origin.split(",")[0] for r in result.starts] == [
+        f"global optimum {j + 1}" for j, o in enumerate(optima[:3]) if o.psi <= optima[0].psi + 0.05]
     assert result.plan.value_hifi <= result.landscape.optima[0].psi + 1e-3
     png = tmp_path / "top.png"
     assert main(["plot", str(case), "--top", "2", "--result", str(tmp_path / "a"), "-o", str(png)]) == 0
@@ -210,7 +214,7 @@ def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
     model = Diffusion2D(nx=14, nt=24)
     problem = sensor_problem(model, [[0.2, 0.3], [0.7, 0.6]])
     result = optimize(problem, ReducedSpacePlanner(segments=10), search=SearchOptions(starts=16, segments=10,
-                                                                                     polish=2))
+                                                                                     polish=2, polish_within=1.0))
     landscape = result.landscape
     found = [r for r in result.starts if "as found" in r.origin]
     assert len(found) == 2

@@ -75,6 +75,8 @@ max_speed = 0.7
 [design.transcription]
 nfe = 5
 starts = 1
+[design.search]
+enabled = false
 """
 
 SIGMA_STUDY = """\
