@@ -81,9 +81,9 @@ class SearchOptions:
             if not (isinstance(value, (int, float)) and 0 < value < 1):
                 raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {value!r}")
         value = self.polish_within
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-            raise InputError(f"{WHERE}.polish_within", f"must be a number >= 0 (inf: every one of `polish`), "
-                             f"got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+            raise InputError(f"{WHERE}.polish_within", f"must be a finite number >= 0 (a large one: all of "
+                             f"`polish`), got {value!r}")
 
 
 @dataclass(frozen=True)

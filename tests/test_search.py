@@ -101,6 +101,8 @@ def test_search_options_name_the_bad_field():
         SearchOptions(starts=0)
     with pytest.raises(InputError, match=r"search\.path_tolerance.*\(0, 1\)"):
         SearchOptions(path_tolerance=2.0)
+    with pytest.raises(InputError, match=r"search\.polish_within.*finite number >= 0"):
+        SearchOptions(polish_within=float("inf"))
 
 
 def test_knots_are_made_feasible_exactly():
@@ -214,7 +216,7 @@ def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
     model = Diffusion2D(nx=14, nt=24)
     problem = sensor_problem(model, [[0.2, 0.3], [0.7, 0.6]])
     result = optimize(problem, ReducedSpacePlanner(segments=10), search=SearchOptions(starts=16, segments=10,
-                                                                                     polish=2, polish_within=1.0))
+                                                                                     polish=2, polish_within=1e3))
     landscape = result.landscape
     found = [r for r in result.starts if "as found" in r.origin]
     assert len(found) == 2
