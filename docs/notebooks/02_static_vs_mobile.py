@@ -71,6 +71,10 @@ nfe = 8                      # coarse collocation (default 20)
 ncp = 2
 degree = 16
 starts = {starts}
+
+[design.search]
+enabled = false              # the global phase ahead of the planner (on by default, docs/actuators.md) left
+                             # out: this notebook shows the planner's own starts, and stays short
 """, name=f"mobile_{max_speed}")
 
 

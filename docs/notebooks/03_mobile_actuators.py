@@ -132,6 +132,10 @@ modes = 12                   # coarse reduced model (default 40)
 nfe = 6                      # (default 10)
 starts = {starts}
 polish = ""                  # no full-fidelity polish, for speed
+
+[design.search]
+enabled = false              # the global phase ahead of the planner (on by default, docs/actuators.md) left
+                             # out: this notebook shows the planner's own starts, and stays short
 """
 
 
