@@ -4,13 +4,17 @@
     python benchmarks/bench_table1.py --planner reduced_space                            # another planner, same cells
     python benchmarks/bench_table1.py --quick                                            # coarse grid, 1 start (a test)
     python benchmarks/bench_table1.py --no-search                                        # the planner's starts only
+    python benchmarks/bench_table1.py --workers 1                                        # one cell after the other
 
 Each cell runs the global phase first (`oed.search`: 200 seeded starts on the cheap model, the landscape) and
-the case's planner polishes its best distinct few; `--no-search` leaves the planner's own multi-start.
+the case's planner polishes its best distinct few (those within `polish_within` of the best); where there is no
+cheap model yet (setups 4 and 5: the given sensors move) the planner's own multi-start runs, as with
+`--no-search` everywhere.
 
 Each cell is what `oed run cases/table1/<cell>.toml` does (the case's planner and
-starts, re-check at high fidelity, design.json/png into OUT/<cell>/), run one
-after the other in this process. Written: OUT/table.json (every number) and
+starts, re-check at high fidelity, design.json/png into OUT/<cell>/). The cells are tasks on a local Dask
+cluster of `--workers` processes (default 2; the same numbers as one after the other in this process with
+`--workers 1`: every cell is seeded and runs in one process), the most expensive first. Written: OUT/table.json (every number) and
 OUT/table.md (the table against the paper's, the scale-free comparisons, the
 time split). Speed is reported as wall seconds per cell and per stage, and as
 multiples of one PDE + sensitivities solve with one actuator measured first in
@@ -28,6 +32,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import platform
 import sys
 import time
@@ -68,12 +73,12 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
     from oed.design import optimize
 
     path = cell_path(setup, actuators)
-    clock = time.perf_counter()
+    clock, cpu = time.perf_counter(), time.process_time()
     case = load(path, planner, planner_options, quick)
     problem = oed.design_problem(case)
     chosen = oed.build_planner(case)
     result = optimize(problem, chosen, search=search, client=client)
-    wall_design = time.perf_counter() - clock
+    wall_design, cpu_design = time.perf_counter() - clock, time.process_time() - cpu
     folder = out / path.stem
     folder.mkdir(parents=True, exist_ok=True)
     result.save(folder)
@@ -89,7 +94,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
         "projected_gradient_norm": info.get("projected_gradient_norm"),
         "relative_gradient": info.get("reduced_space", {}).get("relative_gradient"),
         "reduced_model": info.get("reduced_model"),
-        "spread": spread, "wall_seconds": wall_design, "pde_solves": problem.stats["pde_solves"],
+        "spread": spread, "wall_seconds": wall_design, "cpu_seconds": cpu_design, "pde_solves": problem.stats["pde_solves"],
         "timings": {k: round(v, 3) for k, v in result.timings.items()},
         "starts": [{"psi_hifi": r.criterion_hifi, "status": r.status} for r in result.starts],
         "constraints": info.get("constraints"),
@@ -161,7 +166,9 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     by = {(r["setup"], r["actuators"]): r for r in rows}
     lines = [f"# Table 1, reproduced ({meta['planner']})", "",
              f"`{meta['command']}` on {meta['date']} ({meta['machine']}); one PDE + sensitivities solve = "
-             f"{meta['unit_seconds']:.3f} s; total wall {meta['total_seconds']:.0f} s.", "",
+             f"{meta['unit_seconds']:.3f} s; total wall {meta['total_seconds']:.0f} s on {meta.get('workers', 1)} "
+             f"worker(s); 1-minute load average {meta.get('load_average', ['?'])[0]} before, "
+             f"{meta.get('load_average', ['?', '?'])[-1]} after.", "",
              "Psi_D at high fidelity (the paper's value in brackets; its FIM is scaled differently, so compare "
              "differences):", "",
              "| actuators | " + " | ".join(f"case {s}" for s in SETUPS) + " |",
@@ -214,7 +221,9 @@ def markdown(rows: list[dict], comp: dict, meta: dict) -> str:
     for r in rows:
         for k, v in stage_split(r["timings"], r["wall_seconds"]).items():
             totals[k] = totals.get(k, 0.0) + v
-    lines += ["", f"All {len(rows)} cells: {sum(r['wall_seconds'] for r in rows):.0f} s of design, by stage: "
+    cpu = sum(r.get("cpu_seconds", 0.0) for r in rows)
+    lines += ["", f"All {len(rows)} cells: {sum(r['wall_seconds'] for r in rows):.0f} s of design wall time "
+              f"({cpu:.0f} s of CPU time in the processes that ran them), by stage: "
               + ", ".join(f"{k} {v:.0f} s" for k, v in sorted(totals.items(), key=lambda kv: -kv[1])) + "."]
     return "\n".join(lines) + "\n"
 
@@ -230,6 +239,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-search", action="store_true", help="the planner's own starts only (no global phase)")
     parser.add_argument("--starts", type=int, default=None, help="the global phase's starts (default 200)")
     parser.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
+    parser.add_argument("--workers", type=int, default=None, help="cells run as tasks on this many local Dask "
+                        "workers (default 2; 1, and the default with --quick: one after the other in this process)")
     args = parser.parse_args(argv)
     if args.render:
         data = json.loads((Path(args.output) / "table.json").read_text())
@@ -250,25 +261,50 @@ def main(argv=None) -> int:
     given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
     # --quick (the test of this script) keeps the planner's own starts unless --starts asks for a global phase
     search = None if args.no_search or (args.quick and not given) else SearchOptions(**given)
+    if args.workers is None:
+        args.workers = 1 if args.quick else 2
+    load_before = os.getloadavg()[0]
     unit = unit_seconds(args.quick)
     total = time.perf_counter()
     rows = []
-    for s, a in cells:
-        row = run_cell(s, a, out, args.planner, options, args.quick, search)
-        rows.append(row)
+
+    def report(row):
         print(f"{row['cell']:<12} {row['planner']:<14} Psi_D {row['psi_hifi']:9.4f} (paper {row['paper']:g})  "
               f"pgn {row['projected_gradient_norm'] if row['projected_gradient_norm'] is None else format(row['projected_gradient_norm'], '.1e')}  "
-              f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s", flush=True)
+              f"{row['spread'].get('distinct_optima', '?')} optima  {row['wall_seconds']:.1f} s "
+              f"(CPU {row['cpu_seconds']:.1f} s)", flush=True)
+
+    if args.workers <= 1:
+        for s, a in cells:
+            rows.append(run_cell(s, a, out, args.planner, options, args.quick, search))
+            report(rows[-1])
+    else:
+        from distributed import as_completed
+
+        from oed.study import client as dask_client
+
+        # the most expensive cells first (more actuators; setups 4 and 5 have no global phase), so that the last
+        # task to finish is a short one
+        order = sorted(cells, key=lambda c: (-c[1], c[0] in (4, 5)))
+        with dask_client(workers=args.workers) as client:
+            futures = {client.submit(run_cell, s, a, out, args.planner, options, args.quick, search,
+                                     pure=False, key=f"cell-{s}x{a}"): (s, a) for s, a in order}
+            done = {}
+            for future in as_completed(futures):
+                done[futures[future]] = future.result()
+                report(done[futures[future]])
+        rows = [done[c] for c in cells]
     meta = {"command": "python benchmarks/bench_table1.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "date": time.strftime("%Y-%m-%d %H:%M"), "unit_seconds": unit, "total_seconds": time.perf_counter() - total,
             "machine": f"{platform.machine()}, Python {platform.python_version()}",
-            "planner": args.planner or "the case files' planner",
+            "planner": args.planner or "the case files' planner", "workers": args.workers,
+            "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)],
             "search": None if search is None else search.__dict__}
     comp = comparisons(rows)
     (out / "table.json").write_text(json.dumps({"meta": meta, "cells": rows, "comparisons": comp}, indent=1,
                                                default=float))
     (out / "table.md").write_text(markdown(rows, comp, meta))
-    print(f"total {meta['total_seconds']:.0f} s; wrote {out / 'table.md'} and {out / 'table.json'}")
+    print(f"total {meta['total_seconds']:.0f} s on {args.workers} worker(s), load average {meta['load_average']}; wrote {out / 'table.md'} and {out / 'table.json'}")
     return 0
 
 
