@@ -78,7 +78,9 @@ class ActuatorCheapModel(CheapModel):
 def _psi_and_g_bar(criterion, weights, precision, g, prior):
     """Psi of eq. 8 from g at the sensors (S, Q, m) with quadrature `weights` (Q) and 1/sigma^2 `precision` (S),
     plus a prior, and dPsi/dg; (inf, None) where Psi is not finite."""
-    fim = np.einsum("q,s,sqa,sqb->ab", weights, precision, g, g)
+    scale = (precision[:, None] * weights[None, :])[:, :, None]  # (S, Q, 1): each sample's weight in eq. 8
+    rows = g.reshape(-1, g.shape[-1])
+    fim = (scale * g).reshape(rows.shape).T @ rows  # one matrix product, not a four-operand einsum
     if prior is not None:
         fim = fim + prior
     value = float(criterion.value(fim))
@@ -86,7 +88,7 @@ def _psi_and_g_bar(criterion, weights, precision, g, prior):
         return math.inf, None
     grad_m = criterion.gradient(fim)
     grad_m = (grad_m + grad_m.T) / 2
-    return value, 2 * np.einsum("q,s,sqa,ab->sqb", weights, precision, g, grad_m)
+    return value, 2 * scale * (g @ grad_m)
 
 
 class SensorCheapModel(CheapModel):
@@ -117,7 +119,7 @@ class SensorCheapModel(CheapModel):
         x = np.empty((n_sensors, q, knots.shape[-1]))
         for j, p in self.given.items():
             x[j] = p
-        x[self.designed] = np.einsum("qk,nkd->nqd", w_pos, knots)
+        x[self.designed] = np.matmul(w_pos, knots)  # (Q, K+1) @ (N, K+1, d)
         for k, region in self.walls.items():
             x[self.designed[k]] = region.nearest_inside(x[self.designed[k]], margin=1e-9)
         values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
@@ -126,8 +128,8 @@ class SensorCheapModel(CheapModel):
         value, g_bar = _psi_and_g_bar(self.criterion, self.weights, self.precision, g, self.prior)
         if g_bar is None:
             return math.inf, np.zeros_like(knots)
-        d_position = np.einsum("sqa,sqac->sqc", g_bar, dg)[self.designed]
-        return value, np.einsum("qk,nqc->nkc", w_pos, d_position)
+        d_position = np.matmul(g_bar[self.designed][:, :, None, :], dg[self.designed])[:, :, 0]  # (N, Q, d)
+        return value, np.matmul(w_pos.T, d_position)
 
 
 def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[CheapModel | None, str]:

@@ -589,20 +589,26 @@ class DiffusionSolution(Solution):
     def evaluate(self, x, t, gradient=False) -> FieldValues:
         at = self._locate(x, t)
         n, w = self.n_intervals, at.w
-        r = np.arange(4)
-        idx1, idx2 = (at.i1[:, None] + r)[:, :, None], (at.i2[:, None] + r)[:, None, :]
-        block = (1 - w)[:, None, None, None] * self._coef[at.k[:, None, None], idx1, idx2]
-        block += w[:, None, None, None] * self._coef[(at.k + 1)[:, None, None], idx1, idx2]
-        values = np.einsum("pa,pb,pabf->pf", at.b1, at.b2, block)
+        # the 4 x 4 coefficient block of every point at t_k and t_k+1, gathered by flat index (one take each)
+        _, c1, c2, fields = self._coef.shape
+        flat = self._coef.reshape(-1, fields)
+        block_offsets = (np.arange(4)[:, None] * c2 + np.arange(4)).ravel()  # (16,)
+        first = ((at.k * c1 + at.i1) * c2 + at.i2)[:, None] + block_offsets  # (P, 16)
+        block = (1 - w)[:, None, None] * flat[first]
+        block += w[:, None, None] * flat[first + c1 * c2]
+        # the tensor-product bases (value, d/dx1, d/dx2) as rows: one batched product gives all three
+        rows = [at.b1[:, :, None] * at.b2[:, None, :]]
+        if gradient:
+            rows += [n * at.db1[:, :, None] * at.b2[:, None, :], n * at.b1[:, :, None] * at.db2[:, None, :]]
+        both = np.matmul(np.stack(rows, axis=1).reshape(w.size, len(rows), 16), block)  # (P, 1 or 3, F)
+        values = both[:, 0]
         # Dirichlet data: y = g = 0 on the boundary exactly, not up to the spline's roundoff
         # (which would make a boundary sensor's FIM 1e-33 instead of singular)
         values[at.on_boundary] = 0.0
         out = FieldValues(y=values[:, 0], g=values[:, 1:])
         if gradient:
-            d1 = np.einsum("pa,pb,pabf->pf", at.db1, at.b2, block) * n
-            d2 = np.einsum("pa,pb,pabf->pf", at.b1, at.db2, block) * n
-            out.dy = np.stack([d1[:, 0], d2[:, 0]], axis=-1)
-            out.dg = np.stack([d1[:, 1:], d2[:, 1:]], axis=-1)
+            out.dy = both[:, 1:, 0]
+            out.dg = both[:, 1:, 1:].transpose(0, 2, 1)
         return out
 
     def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
