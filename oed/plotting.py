@@ -25,6 +25,17 @@ def _pyplot():
     return plt
 
 
+def _figure(**kw):
+    """A figure drawn by Agg without pyplot (importing pyplot and its backend machinery costs more than the
+    drawing), for figures that are only written to a file."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kw)
+    FigureCanvasAgg(fig)
+    return fig
+
+
 def _drawable(text: str) -> str:
     """Text from a case file without control characters (no font has them; escapes show as \\x1b...)."""
     return "".join(c if c.isprintable() or c in "\n\t" else repr(c)[1:-1] for c in text)
@@ -51,7 +62,6 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     """
     from oed.geometry import Box
 
-    plt = _pyplot()
     t = solution.times[-1] if time is None else time
     domain = Box((0.0, 0.0), (1.0, 1.0)) if domain is None else domain
     (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
@@ -62,7 +72,8 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     y[inside] = solution.evaluate(points[inside], np.full(int(inside.sum()), t)).y
     y = y.reshape(x1.shape)
     width = 5.6 * min(2.0, max(0.6, (hi1 - lo1) / (hi2 - lo2)))
-    fig, ax = plt.subplots(figsize=(width, 5))
+    fig = _figure(figsize=(width, 5))
+    ax = fig.add_subplot()
     contour = ax.contourf(x1, x2, np.ma.masked_invalid(y), levels=20, cmap="viridis")
     if not isinstance(domain, Box):
         domain.draw(ax)
@@ -75,12 +86,13 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     ax.set_title(textwrap.fill(_drawable(title), 48), fontsize=9)
     if len(sensor_paths) or len(actuator_paths):
         ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
+    # fixed margins: room for the axis labels, the colorbar's label and a title of up to three lines
+    # (tight_layout measured every text for the same result, and cost about as much as the drawing)
+    fig.subplots_adjust(left=0.62 / width, right=1 - 0.22 / width, bottom=0.1, top=0.86)
     if out is not None:
         from oed import storage
 
         storage.write_figure(out, fig)
-        plt.close(fig)
     return fig
 
 
