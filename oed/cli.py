@@ -154,6 +154,13 @@ def cmd_run(args) -> int:
     if result.landscape is not None:
         print(result.landscape.describe())
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
+    polish = result.info.get("polish")
+    if polish and polish["by"] == "global phase":
+        print(f"polish: {polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations "
+              f"({polish['message']}); no NLP built: the cheap model is the high-fidelity one and the knots express "
+              "the whole problem")
+    elif polish and polish.get("why"):
+        print(f"polish: the planner's NLP ({polish['why']})")
     print(f"criterion {plan.criterion}: high fidelity {_fmt(plan.criteria_hifi.get(plan.criterion))}, "
           f"model {_fmt(plan.criteria_model.get(plan.criterion))}")
     for name in plan.criteria_hifi:

@@ -197,7 +197,11 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     With `search` (`oed.search.SearchOptions`), the global phase runs first (`oed.search.global_phase`: many
     seeded starts on a cheap model, the landscape of local optima), and the planner polishes its best distinct
     few at full fidelity instead of its own guesses; `client` fans its starts out on Dask. Where the problem has
-    no cheap model, the planner's own starts are used (logged).
+    no cheap model, the planner's own starts are used (logged). Where the cheap model is the high-fidelity one
+    and the knots express the whole problem (`knots_cannot_express` is None: sensor designs of velocity-controlled
+    vehicles in box regions, no minimum distance or keep-out disc), the polish is the global phase's own: its
+    best optimum converged by SLSQP on the refined control grid (2K segments), re-checked at high fidelity, and
+    the planner is never set up (no NLP is built); `result.info["polish"]` says which polish ran.
 
     Without the global phase, with `grow` and two or more actuators that may share a path
     (`oed.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
@@ -214,8 +218,14 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     `progress(optimal, other, total)` is told the counts of finished starts.
     """
     planner.require_available("design.planner")
-    timings = _set_up(problem, planner, is_set_up)
-    landscape, starts = _search_starts(problem, search, client, timings) if search is not None else (None, [])
+    timings: dict[str, float] = {}
+    landscape, starts, polish = None, [], {"by": "planner"}
+    if search is not None:
+        if not is_set_up:
+            planner.check_regions(problem)
+        landscape, starts, polish = _search_starts(problem, search, client, timings)
+    if polish["by"] == "planner":
+        timings.update(_set_up(problem, planner, is_set_up))
     if landscape is None:
         starts = _planner_starts(problem, planner, grow)
     indices, planned = list(range(len(starts))), len(starts)
@@ -254,6 +264,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     best = _best(problem, plans, reports, interrupted)
     timings["pde"] = problem.stats["pde_seconds"]
     info = {"spread": _spread(plans, reports, len(starts))}
+    if search is not None:
+        info["polish"] = polish
     if interrupted:
         log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
     return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape)
@@ -268,19 +280,58 @@ def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[s
     return {"setup": time.perf_counter() - clock, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
 
 
+def knots_cannot_express(problem: DesignProblem) -> str | None:
+    """Why the global phase's knots (piecewise-constant velocities, per-axis speed bounds, box regions) do not
+    express every constraint of the problem, or None when they do: then an optimum on the knots is admissible as it
+    is and needs no NLP."""
+    from oed.search_models import velocity_controlled
+
+    reason = velocity_controlled(problem)
+    if reason:
+        return reason
+    for v in problem.designed:
+        if not v.region.is_convex_box():
+            return f"the region of {v.name} is not a box"
+    used = [f for f, d in (("design.min_distance", problem.distances.sensors),
+                           ("design.actuators.min_distance", problem.distances.actuators),
+                           ("design.actuators.min_distance_to_sensors", problem.distances.actuator_sensor)) if d > 0]
+    if used:
+        return f"a minimum distance ({used[0]})"
+    if problem.keep_out:
+        return "keep-out discs (design.keep_out)"
+    return None
+
+
 def _search_starts(problem: DesignProblem, search: SearchOptions, client, timings: dict):
-    """The global phase's landscape and its best distinct optima as starts (None, [] without a cheap model)."""
+    """The global phase's landscape, its best distinct optima as starts (None, [] without a cheap model), and the
+    polish they need: by the planner, or (an exact cheap model whose knots express the problem) by the global
+    phase's refined optimum itself."""
     clock = time.perf_counter()
     phase = global_phase(problem, search, client=client)
     timings["global_phase"] = time.perf_counter() - clock
     if phase is None:
-        return None, []
+        return None, [], {"by": "planner"}
     optima = phase.landscape.optima
+    why_not = knots_cannot_express(problem) if phase.exact else "the cheap model is not the high-fidelity one"
+    if why_not is None and phase.refined is not None:
+        fine = phase.refined_report
+        polish = {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the exact model",
+                  "segments": fine["segments"], "iterations": fine["iterations"], "converged": fine["converged"],
+                  "message": fine["message"]}
+        log.info(f"polish: the best optimum converged on {fine['segments']} segments (SLSQP, {fine['iterations']} "
+                 f"iterations: {fine['message']}); the cheap model is the high-fidelity one and the knots express "
+                 "the whole problem, so no NLP is built")
+        starts = [Start(AsFound(phase.refined, fine["converged"], fine["iterations"], fine["message"]),
+                        f"global optimum 1 converged on {fine['segments']} segments, re-checked")]
+        # the next distinct optima as found, for the record (the first is the refined one's coarser self)
+        starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
+                   for j, (g, o) in enumerate(zip(phase.guesses, optima)) if j > 0]
+        return phase.landscape, starts, polish
     starts = [Start(g, f"global optimum {j + 1}, cheap Psi {o.psi:.5g}") for j, (g, o) in enumerate(zip(phase.guesses, optima))]
     if phase.exact:  # the optima themselves are candidates too: the planner's own model may lead it away
         starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
                    for j, (g, o) in enumerate(zip(phase.guesses, optima))]
-    return phase.landscape, starts
+    return phase.landscape, starts, {"by": "planner", "why": why_not}
 
 
 def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> list[Start]:
@@ -298,6 +349,8 @@ class AsFound:
 
     guess: object  # `oed.planner.Guess`
     converged: bool
+    iterations: int = 0  # of the SLSQP run that ended on it (0: not recorded)
+    message: str = ""  # SLSQP's last word
 
 
 def as_found(problem: DesignProblem, found: AsFound) -> Plan:
@@ -308,11 +361,11 @@ def as_found(problem: DesignProblem, found: AsFound) -> Plan:
     guess = found.guess
     positions = np.array(guess.states)
     check = problem.recheck(Trajectories(guess.times, positions))
-    status = "Solve_Succeeded" if found.converged else "global phase: not converged"
+    status = "Solve_Succeeded" if found.converged else f"global phase: not converged ({found.message or 'SLSQP'})"
     return Plan(window=problem.window, times=guess.times, names=problem.names,
                 roles=tuple(v.role for v in problem.designed), states=tuple(guess.states),
                 controls=tuple(guess.controls), positions=positions, theta=problem.theta,
-                criterion=problem.criterion.name, status=status, optimal=found.converged, iterations=0,
+                criterion=problem.criterion.name, status=status, optimal=found.converged, iterations=found.iterations,
                 fim_model=check.fim, fim_hifi=check.fim, criteria_model=check.criteria, criteria_hifi=check.criteria,
                 timings={"hifi_check": check.seconds}, info={"as_found": "the global phase's optimum (SLSQP on the "
                                                              "knots of the exact cheap model), not re-planned"})

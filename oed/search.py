@@ -261,8 +261,10 @@ def best_static(space: Knots, model: CheapModel, rng, grid: int = 9, keep: int =
 
 # -- local optimization ------------------------------------------------------------------
 
-def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int) -> tuple[float, np.ndarray, bool]:
-    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, whether SLSQP converged)."""
+def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations: int,
+                  report: dict | None = None) -> tuple[float, np.ndarray, bool]:
+    """SLSQP on the knots from `knots`, exact speed rows and box bounds: (Psi, knots, whether SLSQP converged);
+    `report`, if given, receives SLSQP's iterations and message."""
     from scipy.optimize import minimize
 
     cache = {}
@@ -282,6 +284,8 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     result = minimize(lambda z: fun(z)[0], z0, jac=lambda z: fun(z)[1], method="SLSQP",
                       bounds=list(zip(space.lower, space.upper)), constraints=constraints,
                       options={"maxiter": iterations, "ftol": 1e-10})
+    if report is not None:
+        report.update(iterations=int(result.nit), message=str(result.message), converged=bool(result.success))
     z = space.feasible(np.clip(result.x, space.lower, space.upper))
     value = model.value_and_gradient(space.times, z)[0]
     if not value <= fun(z0)[0]:  # SLSQP may stop on a worse point; keep the start then
@@ -332,14 +336,14 @@ class GlobalPhase:
     landscape: Landscape
     guesses: list  # `oed.planner.Guess`, best first
     exact: bool = False  # the cheap model is the high-fidelity one (sensor designs): its optima are the problem's
+    refined: object = None  # `oed.planner.Guess`: the best optimum converged on the refined grid (2K segments)
+    refined_report: dict = field(default_factory=dict)  # its SLSQP iterations, message, whether it converged
 
 
 def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, window: Window | None = None,
                  prior=None, client=None) -> GlobalPhase | None:
     """Seeded starts on the cheap model, locally optimized, hopped from, clustered; None (logged) when the
     problem has no cheap model. `client`: a `distributed.Client` to fan the starts out on (same result)."""
-    from oed.planner import Guess
-
     clock = time.perf_counter()
     theta = problem.theta if theta is None else np.asarray(theta, dtype=float)
     window = window or problem.window
@@ -378,19 +382,27 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     merged.sort(key=lambda o: o.psi)
     best = merged[0]
     fine, fine_knots = space.refined(problem, window, best.knots)
-    fine_value, _, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS)
+    fine_report = {}
+    fine_value, fine_best, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, fine_report)
     refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
                   "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
     landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
                           time.perf_counter() - clock, refinement, asdict(options))
     log.info(landscape.describe())
-    guesses = []
-    for o in merged[:options.polish]:
-        states = tuple(np.array(k) for k in o.knots)
-        dt = np.diff(o.times)
-        controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in o.knots)
-        guesses.append(Guess(o.times, states, controls, exact=True))
-    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel))
+    guesses = [knots_guess(o.times, o.knots) for o in merged[:options.polish]]
+    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel), knots_guess(fine.times, fine_best),
+                       {**fine_report, "segments": fine.segments, "psi": fine_value})
+
+
+def knots_guess(times: np.ndarray, knots: np.ndarray):
+    """The planner's `Guess` of paths through `knots` (N, K+1, d): states at the knots, the constant control of
+    each interval (the first repeated at t0)."""
+    from oed.planner import Guess
+
+    states = tuple(np.array(k) for k in knots)
+    dt = np.diff(times)
+    controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in knots)
+    return Guess(times, states, controls, exact=True)
 
 
 def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, client) -> list:

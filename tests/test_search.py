@@ -193,20 +193,86 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     assert "--seed" in capsys.readouterr().err
 
 
-def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima():
-    """For designed sensors the cheap model is the solved field itself: its Psi is the high-fidelity re-check's
-    (a full solve and eq. 8) to roundoff, and the best plan is never worse than the global phase's optimum."""
-    from oed.design import optimize
-    from oed_adjoint.planner import ReducedSpacePlanner
+class CountingPlanner:
+    """A real planner (reduced_space) whose set-ups are counted: whether the driver built it at all."""
+
+    def __new__(cls, **options):
+        from oed_adjoint.planner import ReducedSpacePlanner
+
+        class Counting(ReducedSpacePlanner):
+            setups = 0
+
+            def setup(self, problem):
+                type(self).setups += 1
+                super().setup(problem)
+
+        return Counting(**options)
+
+
+def small_sensor_problem(**kw):
     from support import sensor_problem
 
-    model = Diffusion2D(nx=14, nt=24)
-    problem = sensor_problem(model, [[0.2, 0.3], [0.7, 0.6]])
-    result = optimize(problem, ReducedSpacePlanner(segments=10), search=SearchOptions(starts=16, segments=10,
-                                                                                     polish=2))
+    return sensor_problem(Diffusion2D(nx=14, nt=24), [[0.2, 0.3], [0.7, 0.6]], **kw)
+
+
+SMALL_SEARCH = SearchOptions(starts=16, segments=10, polish=2)
+
+
+@pytest.fixture(scope="module")
+def exact_search():
+    from oed.design import optimize
+
+    problem, planner = small_sensor_problem(), CountingPlanner(segments=10)
+    return problem, planner, optimize(problem, planner, search=SMALL_SEARCH)
+
+
+def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima(exact_search):
+    """For designed sensors the cheap model is the solved field itself: its Psi is the high-fidelity re-check's
+    (a full solve and eq. 8) to roundoff, and the best plan is never worse than the global phase's optimum."""
+    _, _, result = exact_search
     landscape = result.landscape
     found = [r for r in result.starts if "as found" in r.origin]
-    assert len(found) == 2
-    for report, optimum in zip(found, landscape.optima):
+    assert len(found) == min(2, len(landscape.optima)) - 1  # the first optimum is polished, the next kept as found
+    for report, optimum in zip(found, landscape.optima[1:]):
         assert report.criterion_hifi == pytest.approx(optimum.psi, abs=1e-9)
     assert result.plan.value_hifi <= landscape.optima[0].psi + 1e-9
+
+
+def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_building_the_planner(exact_search):
+    """Sensors on a box with no distances: the knots express the whole problem and the cheap model is the
+    high-fidelity Psi, so the design is the best optimum converged on 2K segments: the planner is never set up,
+    the result says so, the design is admissible (fixed starts, speed bound, region), and its Psi is that of an
+    independent full solve and eq. 8 along its paths."""
+    problem, planner, result = exact_search
+    assert type(planner).setups == 0 and "setup" not in result.timings
+    polish = result.info["polish"]
+    assert polish["by"] == "global phase" and polish["nlp_built"] is False and polish["segments"] == 20
+    plan = result.plan
+    assert plan.optimal and plan.status == "Solve_Succeeded" and plan.iterations == polish["iterations"] > 0
+    assert result.starts[0].origin.startswith("global optimum 1 converged on 20 segments")
+    assert plan.times.size == 21  # the refined grid
+    np.testing.assert_allclose(plan.positions[:, 0], [[0.2, 0.3], [0.7, 0.6]], atol=1e-12)
+    speeds = np.abs(np.diff(plan.positions, axis=1)) / np.diff(plan.times)[None, :, None]
+    assert speeds.max() <= np.max(problem.designed[0].dynamics.control_bounds.upper) * (1 + 1e-6)
+    assert plan.positions.min() >= 0.0 and plan.positions.max() <= 1.0
+    solution = problem.model.solve(problem.theta, problem.horizon)
+    fim = fisher_information(solution, [v.sensor(Path(plan.times, p)) for v, p in zip(problem.designed,
+                                                                                      plan.positions)])
+    assert plan.value_hifi == pytest.approx(problem.criterion.value(fim), abs=1e-9)
+    # converging on the finer grid can only help: its start is the coarse optimum itself
+    assert plan.value_hifi <= result.landscape.optima[0].psi + 1e-9
+    assert plan.value_hifi == pytest.approx(result.landscape.refinement["psi_refined"], abs=1e-9)
+
+
+def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
+    """A minimum distance is not expressed by the knots: the planner is set up and polishes, and the result
+    says why."""
+    from oed.design import optimize
+
+    problem = small_sensor_problem(min_distance=0.1)
+    planner = CountingPlanner(segments=10)
+    result = optimize(problem, planner, search=SMALL_SEARCH)
+    assert type(planner).setups == 1
+    assert result.info["polish"] == {"by": "planner", "why": "a minimum distance (design.min_distance)"}
+    polished = result.starts[0]  # the planner's solve from the best optimum
+    assert polished.origin.startswith("global optimum 1, cheap Psi") and polished.iterations > 0
