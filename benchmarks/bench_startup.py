@@ -4,16 +4,22 @@ multiple of `oed evaluate cases/fig2a.toml` measured in the same run.
     python benchmarks/bench_startup.py [--rounds 2] [--case cases/fig2a.toml]
 
 Each round, in this order: `oed evaluate CASE` (the baseline: interpreter, imports, case, one PDE solve);
-`oed run CASE` with OED_CACHE_DIR an empty folder (cold: the NLP is written and built, then stored); and
-`oed run CASE` again with the same folder (warm: the NLP file comes from the cache). Every command is a new
+`oed run CASE --search` with OED_CACHE_DIR an empty folder (cold: an NLP the polish needs is written and
+built, then stored); and the same run again with the same folder (warm: the NLP file comes from the cache).
+The run has the global phase on (`--search`, its defaults: 200 seeded starts), as `oed run` will by default;
+for a sensor design such as Fig. 2a it polishes without an NLP (`result.info["polish"]`, printed), so cold and
+warm differ only by the noise. Every command is a new
 process, timed from its start to its exit (wall time), and its CPU time (user + system of the child) is
 printed beside it, since on a shared machine the wall time carries other processes' load. The ratios of
 each round are printed and the medians over rounds. Goal: warm <= 5x evaluate, cold <= 10x.
 
 The run's Psi_D at high fidelity is checked to be the same in both runs (the cached NLP gives the same plan).
+The stages of the last run (its `timings`: the global phase, the PDE solves, the NLP's set-up if any) are
+printed after the table.
 
-Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker:
-the first builds the NLP, the second reuses it from the process's NLP cache (wall and CPU seconds of each).
+Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker
+(what a polish by the planner costs): the first builds the NLP, the second reuses it from the process's NLP
+cache (wall and CPU seconds of each).
 
 Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 """
@@ -34,6 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OED = [sys.executable, "-m", "oed.cli"]
+RUN_FLAGS = ["--search"]  # the global phase, as `oed run` does by default once it is the default
 
 
 def timed(args: list[str], env: dict) -> tuple[float, float, str]:
@@ -68,7 +75,8 @@ def main(argv=None) -> int:
             evaluate = timed([*OED, "evaluate", args.case], env)
             runs = {}
             for name in ("cold", "warm"):
-                runs[name] = timed([*OED, "run", args.case, "--json", "-o", str(Path(out) / name)], run_env)
+                runs[name] = timed([*OED, "run", args.case, *RUN_FLAGS, "--json", "-o", str(Path(out) / name)],
+                                   run_env)
                 summary = json.loads(runs[name][2])
                 psi.add(round(summary["criteria_hifi"][summary["criterion"]], 9))
             row = [f"{k + 1:>5}", f"{evaluate[0]:6.2f} s (cpu {evaluate[1]:5.2f})"]
@@ -82,6 +90,12 @@ def main(argv=None) -> int:
     print(f"median over rounds: cold {statistics.median(ratios['cold']):.1f}x, warm "
           f"{statistics.median(ratios['warm']):.1f}x of `oed evaluate` (goal: warm <= 5x, cold <= 10x); "
           f"load average after: {os.getloadavg()[0]:.1f}")
+    polish = summary["info"].get("polish", {})
+    print("last run: " + ", ".join(f"{k} {v:.2f} s" for k, v in summary["timings"].items()
+                                   if not k.startswith("setup.")))
+    print(f"last run's polish: {polish.get('by', 'planner')}"
+          + (f" ({polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations; no NLP built)"
+             if polish.get("by") == "global phase" else f" ({polish.get('why', 'its NLP')})"))
     in_process(args.case)
     if len(psi) != 1:
         print(f"the runs disagree: Psi at high fidelity {sorted(psi)}")

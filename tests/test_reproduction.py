@@ -19,9 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
 
 
-def run(case: str, out: Path) -> dict:
-    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(ROOT / "cases" / case), "--json", "-q",
-                           "-o", str(out)], capture_output=True, text=True, timeout=600)
+def run(case: str, out: Path, *flags: str) -> dict:
+    done = subprocess.run([sys.executable, "-m", "oed.cli", "run", str(ROOT / "cases" / case), *flags, "--json",
+                           "-q", "-o", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
 
@@ -35,7 +35,7 @@ def evaluate(case: str) -> dict:
 
 @pytest.fixture(scope="module")
 def fig2a(tmp_path_factory):
-    return run("fig2a.toml", tmp_path_factory.mktemp("fig2a"))
+    return run("fig2a.toml", tmp_path_factory.mktemp("fig2a"), "--search")  # the global phase, as by default
 
 
 @pytest.fixture(scope="module")
@@ -48,6 +48,12 @@ def test_fig2a(fig2a):
     static = evaluate("fig2a.toml")["criteria"]["D"]  # the same sensors kept at their starts
     assert fig2a["criteria_hifi"]["D"] < static - 5  # measured 3.675 against 10.50
     assert abs(fig2a["criteria_nlp"]["D"] - fig2a["criteria_hifi"]["D"]) < 5e-3
+    # sensors on a box with no distances, the cheap model the solved field: the global phase's refined optimum
+    # is the design, no NLP built; never worse than the Pyomo.dae planner's polish before (3.675371)
+    polish = fig2a["info"]["polish"]
+    assert polish["by"] == "global phase" and polish["converged"] and fig2a["iterations"] == polish["iterations"] > 0
+    assert "setup" not in fig2a["timings"]
+    assert fig2a["criteria_hifi"]["D"] <= 3.675371 + 1e-6
     paths = np.array(list(fig2a["trajectories"]["sensors"].values()))
     np.testing.assert_allclose(paths[:, 0], [[0.1, 0.1], [0.1, 0.5], [0.1, 0.9]], atol=1e-9)
     # the sensors follow the wave 20 exp(-50 (x1 - t)^2) along x1 (section 6.3)

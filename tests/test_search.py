@@ -8,6 +8,10 @@ PDE solves run on coarse grids, so the file takes seconds.
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path as Path_
 
 import numpy as np
@@ -276,3 +280,23 @@ def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
     assert result.info["polish"] == {"by": "planner", "why": "a minimum distance (design.min_distance)"}
     polished = result.starts[0]  # the planner's solve from the best optimum
     assert polished.origin.startswith("global optimum 1, cheap Psi") and polished.iterations > 0
+
+
+def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
+    """The case's planner (pyomo_dae) is built and checked before any work, but an exact sensor search needs no
+    NLP: the whole run, picture included, imports neither Pyomo nor CasADi nor pyplot (a new process)."""
+    text = (Path_(__file__).parent.parent / "cases" / "fig2a.toml").read_text()
+    case = tmp_path / "c.toml"
+    case.write_text(text.replace("[model]\n", "[model]\nnx = 14\nnt = 24\n"))
+    script = ("import json, sys, oed\n"
+              "from oed.search import SearchOptions\n"
+              f"_, result, _ = oed.run({str(case)!r}, {str(tmp_path / 'out')!r}, "
+              "search=SearchOptions(starts=4, segments=6, polish=1, converge=1, hops=0))\n"
+              "print(json.dumps({'polish': result.info['polish']['by'], "
+              "'imported': sorted(m for m in ('pyomo', 'casadi', 'matplotlib.pyplot') if m in sys.modules)}))\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "MPLBACKEND": "Agg"})
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    assert out == {"polish": "global phase", "imported": []}
+    assert (tmp_path / "out" / "design.png").stat().st_size > 10_000

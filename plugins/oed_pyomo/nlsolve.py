@@ -51,6 +51,8 @@ derivative functions, so its build costs a fraction of the first).
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import math
 import os
 import tempfile
@@ -61,12 +63,23 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyomo.environ as pyo
-from pyomo.common.errors import InfeasibleConstraintException
-from pyomo.repn.plugins.nl_writer import NLWriter
 
 from oed.plugins import NoOptions
 from oed.errors import InputError
+
+
+class _Module:
+    """A module imported on first attribute access: loading this solver (a case's planner is built before any
+    work) must not import Pyomo (about 1 s) when the planner is never set up."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attribute):
+        return getattr(importlib.import_module(self._name), attribute)
+
+
+pyo = _Module("pyomo.environ")
 
 __all__ = [
     'SolveResult',
@@ -310,6 +323,12 @@ class CasadiIpopt:
 
     Options = NoOptions  # a solver has no case-file table: its planner hands it Ipopt's options
 
+    @staticmethod
+    def unavailable_reason() -> str | None:
+        """Why this solver cannot run here (None if it can), asked without importing Pyomo or CasADi."""
+        missing = [name for name in ("pyomo", "casadi") if importlib.util.find_spec(name) is None]
+        return f"needs the Python package(s) {', '.join(missing)} (pip install {' '.join(missing)})" if missing else None
+
     def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None, cache_key=None):
         self.model = model
         self.objective = _single_active_objective(model)
@@ -344,6 +363,9 @@ class CasadiIpopt:
         with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
             nl_path = os.path.join(tmp, 'model.nl')
             t0 = time.perf_counter()
+            from pyomo.common.errors import InfeasibleConstraintException
+            from pyomo.repn.plugins.nl_writer import NLWriter
+
             try:
                 with _hide_export_suffixes(model), _bounds_lifted(lifted), \
                         open(nl_path, 'w', newline='\n', encoding='utf-8') as f:
