@@ -79,6 +79,19 @@ class _Module:
         return getattr(importlib.import_module(self._name), attribute)
 
 
+def _require(*packages: str) -> None:
+    """ModuleNotFoundError for the first of `packages` that is not installed, found without importing it: the
+    registry reports it as this solver's missing package (`oed.plugins.Entry.factory`) before any work."""
+    for name in packages:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except ValueError:  # in sys.modules as None: blocked
+            found = False
+        if not found:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+
+_require("pyomo", "casadi")
 pyo = _Module("pyomo.environ")
 
 __all__ = [
@@ -322,12 +335,6 @@ class CasadiIpopt:
     """
 
     Options = NoOptions  # a solver has no case-file table: its planner hands it Ipopt's options
-
-    @staticmethod
-    def unavailable_reason() -> str | None:
-        """Why this solver cannot run here (None if it can), asked without importing Pyomo or CasADi."""
-        missing = [name for name in ("pyomo", "casadi") if importlib.util.find_spec(name) is None]
-        return f"needs the Python package(s) {', '.join(missing)} (pip install {' '.join(missing)})" if missing else None
 
     def __init__(self, model, *, parameters=(), options=None, tee=False, writer_config=None, cache_key=None):
         self.model = model
