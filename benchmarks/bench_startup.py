@@ -15,7 +15,7 @@ each round are printed and the medians over rounds. Goal: warm <= 5x evaluate, c
 
 The run's Psi_D at high fidelity is checked to be the same in both runs (the cached NLP gives the same plan).
 The stages of the last run (its `timings`: the global phase, the PDE solves, the NLP's set-up if any) are
-printed after the table.
+printed after the table, and when each run's first progress line reached stderr (goal: within 2 s).
 
 Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker
 (what a polish by the planner costs): the first builds the NLP, the second reuses it from the process's NLP
@@ -43,17 +43,33 @@ OED = [sys.executable, "-m", "oed.cli"]
 RUN_FLAGS = ["--search"]  # the global phase, as `oed run` does by default once it is the default
 
 
-def timed(args: list[str], env: dict) -> tuple[float, float, str]:
-    """(wall seconds, CPU seconds of the child, stdout) of one process."""
+def timed(args: list[str], env: dict) -> tuple[float, float, str, float | None]:
+    """(wall seconds, CPU seconds of the child, stdout, seconds to its first progress line on stderr or None)
+    of one process."""
+    import threading
+
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run(args, env=env, cwd=ROOT, capture_output=True, text=True)
+    child = subprocess.Popen(args, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first, errors = [], []
+
+    def read_stderr():  # the progress lines, with the time the first one arrived
+        for line in child.stderr:
+            if not first:
+                first.append(time.perf_counter() - start)
+            errors.append(line)
+
+    reader = threading.Thread(target=read_stderr)
+    reader.start()
+    stdout = child.stdout.read()
+    child.wait()
+    reader.join()
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode != 0:
-        sys.exit(f"{' '.join(args)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    if child.returncode != 0:
+        sys.exit(f"{' '.join(args)} failed ({child.returncode}):\n{''.join(errors)[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, done.stdout
+    return wall, cpu, stdout, first[0] if first else None
 
 
 def main(argv=None) -> int:
@@ -67,6 +83,7 @@ def main(argv=None) -> int:
     print(f"{'round':>5} {'evaluate':>16} {'run, cold cache':>22} {'run, warm cache':>22} "
           f"{'cold/eval':>10} {'warm/eval':>10}")
     ratios = {"cold": [], "warm": []}
+    first_lines = []
     psi = set()
     for k in range(args.rounds):
         with tempfile.TemporaryDirectory(prefix="oed_bench_cache_") as cache, \
@@ -78,6 +95,7 @@ def main(argv=None) -> int:
                 runs[name] = timed([*OED, "run", args.case, *RUN_FLAGS, "--json", "-o", str(Path(out) / name)],
                                    run_env)
                 summary = json.loads(runs[name][2])
+                first_lines.append(runs[name][3])
                 psi.add(round(summary["criteria_hifi"][summary["criterion"]], 9))
             row = [f"{k + 1:>5}", f"{evaluate[0]:6.2f} s (cpu {evaluate[1]:5.2f})"]
             for name in ("cold", "warm"):
@@ -90,6 +108,8 @@ def main(argv=None) -> int:
     print(f"median over rounds: cold {statistics.median(ratios['cold']):.1f}x, warm "
           f"{statistics.median(ratios['warm']):.1f}x of `oed evaluate` (goal: warm <= 5x, cold <= 10x); "
           f"load average after: {os.getloadavg()[0]:.1f}")
+    shown = [f"{t:.2f} s" if t is not None else "none" for t in first_lines]
+    print(f"first progress line of each run after: {', '.join(shown)} (goal: within 2 s)")
     polish = summary["info"].get("polish", {})
     print("last run: " + ", ".join(f"{k} {v:.2f} s" for k, v in summary["timings"].items()
                                    if not k.startswith("setup.")))
