@@ -596,19 +596,17 @@ class DiffusionSolution(Solution):
         first = ((at.k * c1 + at.i1) * c2 + at.i2)[:, None] + block_offsets  # (P, 16)
         block = (1 - w)[:, None, None] * flat[first]
         block += w[:, None, None] * flat[first + c1 * c2]
-        # the tensor-product bases (value, d/dx1, d/dx2) as rows: one batched product gives all three
-        rows = [at.b1[:, :, None] * at.b2[:, None, :]]
-        if gradient:
-            rows += [n * at.db1[:, :, None] * at.b2[:, None, :], n * at.b1[:, :, None] * at.db2[:, None, :]]
-        both = np.matmul(np.stack(rows, axis=1).reshape(w.size, len(rows), 16), block)  # (P, 1 or 3, F)
-        values = both[:, 0]
+        # the values summed as they always were (fits such as the estimator's follow their roundoff)
+        values = np.einsum("pa,pb,pabf->pf", at.b1, at.b2, block.reshape(w.size, 4, 4, fields))
         # Dirichlet data: y = g = 0 on the boundary exactly, not up to the spline's roundoff
         # (which would make a boundary sensor's FIM 1e-33 instead of singular)
         values[at.on_boundary] = 0.0
         out = FieldValues(y=values[:, 0], g=values[:, 1:])
-        if gradient:
-            out.dy = both[:, 1:, 0]
-            out.dg = both[:, 1:, 1:].transpose(0, 2, 1)
+        if gradient:  # the tensor-product bases of d/dx1 and d/dx2 as rows: one batched product gives both
+            rows = np.stack([at.db1[:, :, None] * at.b2[:, None, :], at.b1[:, :, None] * at.db2[:, None, :]], axis=1)
+            both = n * np.matmul(rows.reshape(w.size, 2, 16), block)  # (P, 2, F)
+            out.dy = both[:, :, 0]
+            out.dg = both[:, :, 1:].transpose(0, 2, 1)
         return out
 
     def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
