@@ -201,7 +201,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     and the knots express the whole problem (`knots_cannot_express` is None: sensor designs of velocity-controlled
     vehicles in box regions, no minimum distance or keep-out disc), the polish is the global phase's own: its
     best optimum converged by SLSQP on the refined control grid (2K segments), re-checked at high fidelity, and
-    the planner is never set up (no NLP is built); `result.info["polish"]` says which polish ran.
+    the planner is never set up (no NLP is built; if SLSQP did not converge there, the planner polishes);
+    `result.info["polish"]` says which polish ran, and why the planner's.
 
     Without the global phase, with `grow` and two or more actuators that may share a path
     (`oed.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
@@ -313,7 +314,10 @@ def _search_starts(problem: DesignProblem, search: SearchOptions, client, timing
         return None, [], {"by": "planner"}
     optima = phase.landscape.optima
     why_not = knots_cannot_express(problem) if phase.exact else "the cheap model is not the high-fidelity one"
-    if why_not is None and phase.refined is not None:
+    if why_not is None and not phase.refined_report.get("converged", False):
+        why_not = (f"SLSQP did not converge on the refined grid "
+                   f"({phase.refined_report.get('message', 'no refined optimum')})")
+    if why_not is None:
         fine = phase.refined_report
         polish = {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the exact model",
                   "segments": fine["segments"], "iterations": fine["iterations"], "converged": fine["converged"],

@@ -282,6 +282,21 @@ def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
     assert polished.origin.startswith("global optimum 1, cheap Psi") and polished.iterations > 0
 
 
+def test_an_unconverged_refined_optimum_is_left_to_the_planner(monkeypatch):
+    """SLSQP cut to one iteration on the refined grid does not converge: the planner is set up and polishes,
+    and the result names SLSQP's message as the reason."""
+    import oed.search
+    from oed.design import optimize
+
+    monkeypatch.setattr(oed.search, "CONVERGE_ITERATIONS", 1)
+    planner = CountingPlanner(segments=10)
+    result = optimize(small_sensor_problem(), planner, search=SearchOptions(starts=4, segments=10, polish=1,
+                                                                            hops=0, converge=1))
+    assert type(planner).setups == 1 and result.info["polish"]["by"] == "planner"
+    assert result.info["polish"]["why"].startswith("SLSQP did not converge on the refined grid (Iteration limit")
+    assert result.starts[0].iterations > 0  # the planner's own solve
+
+
 def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
     """The case's planner (pyomo_dae) is built and checked before any work, but an exact sensor search needs no
     NLP: the whole run, picture included, imports neither Pyomo nor CasADi nor pyplot (a new process)."""
