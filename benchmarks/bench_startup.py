@@ -4,16 +4,22 @@ multiple of `oed evaluate cases/fig2a.toml` measured in the same run.
     python benchmarks/bench_startup.py [--rounds 2] [--case cases/fig2a.toml]
 
 Each round, in this order: `oed evaluate CASE` (the baseline: interpreter, imports, case, one PDE solve);
-`oed run CASE` with OED_CACHE_DIR an empty folder (cold: the NLP is written and built, then stored); and
-`oed run CASE` again with the same folder (warm: the NLP file comes from the cache). Every command is a new
+`oed run CASE --search` with OED_CACHE_DIR an empty folder (cold: an NLP the polish needs is written and
+built, then stored); and the same run again with the same folder (warm: the NLP file comes from the cache).
+The run has the global phase on (`--search`, its defaults: 200 seeded starts), as `oed run` will by default;
+for a sensor design such as Fig. 2a it polishes without an NLP (`result.info["polish"]`, printed), so cold and
+warm differ only by the noise. Every command is a new
 process, timed from its start to its exit (wall time), and its CPU time (user + system of the child) is
 printed beside it, since on a shared machine the wall time carries other processes' load. The ratios of
 each round are printed and the medians over rounds. Goal: warm <= 5x evaluate, cold <= 10x.
 
 The run's Psi_D at high fidelity is checked to be the same in both runs (the cached NLP gives the same plan).
+The stages of the last run (its `timings`: the global phase, the PDE solves, the NLP's set-up if any) are
+printed after the table, and when each run's first progress line reached stderr (goal: within 2 s).
 
-Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker:
-the first builds the NLP, the second reuses it from the process's NLP cache (wall and CPU seconds of each).
+Then, in this process, the planner's set-up twice on the same case, as two tasks of a study on one worker
+(what a polish by the planner costs): the first builds the NLP, the second reuses it from the process's NLP
+cache (wall and CPU seconds of each).
 
 Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 """
@@ -34,19 +40,36 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OED = [sys.executable, "-m", "oed.cli"]
+RUN_FLAGS = ["--search"]  # the global phase, as `oed run` does by default once it is the default
 
 
-def timed(args: list[str], env: dict) -> tuple[float, float, str]:
-    """(wall seconds, CPU seconds of the child, stdout) of one process."""
+def timed(args: list[str], env: dict) -> tuple[float, float, str, float | None]:
+    """(wall seconds, CPU seconds of the child, stdout, seconds to its first progress line on stderr or None)
+    of one process."""
+    import threading
+
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    done = subprocess.run(args, env=env, cwd=ROOT, capture_output=True, text=True)
+    child = subprocess.Popen(args, env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first, errors = [], []
+
+    def read_stderr():  # the progress lines, with the time the first one arrived
+        for line in child.stderr:
+            if not first:
+                first.append(time.perf_counter() - start)
+            errors.append(line)
+
+    reader = threading.Thread(target=read_stderr)
+    reader.start()
+    stdout = child.stdout.read()
+    child.wait()
+    reader.join()
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    if done.returncode != 0:
-        sys.exit(f"{' '.join(args)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    if child.returncode != 0:
+        sys.exit(f"{' '.join(args)} failed ({child.returncode}):\n{''.join(errors)[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, done.stdout
+    return wall, cpu, stdout, first[0] if first else None
 
 
 def main(argv=None) -> int:
@@ -60,6 +83,7 @@ def main(argv=None) -> int:
     print(f"{'round':>5} {'evaluate':>16} {'run, cold cache':>22} {'run, warm cache':>22} "
           f"{'cold/eval':>10} {'warm/eval':>10}")
     ratios = {"cold": [], "warm": []}
+    first_lines = []
     psi = set()
     for k in range(args.rounds):
         with tempfile.TemporaryDirectory(prefix="oed_bench_cache_") as cache, \
@@ -68,8 +92,10 @@ def main(argv=None) -> int:
             evaluate = timed([*OED, "evaluate", args.case], env)
             runs = {}
             for name in ("cold", "warm"):
-                runs[name] = timed([*OED, "run", args.case, "--json", "-o", str(Path(out) / name)], run_env)
+                runs[name] = timed([*OED, "run", args.case, *RUN_FLAGS, "--json", "-o", str(Path(out) / name)],
+                                   run_env)
                 summary = json.loads(runs[name][2])
+                first_lines.append(runs[name][3])
                 psi.add(round(summary["criteria_hifi"][summary["criterion"]], 9))
             row = [f"{k + 1:>5}", f"{evaluate[0]:6.2f} s (cpu {evaluate[1]:5.2f})"]
             for name in ("cold", "warm"):
@@ -82,6 +108,14 @@ def main(argv=None) -> int:
     print(f"median over rounds: cold {statistics.median(ratios['cold']):.1f}x, warm "
           f"{statistics.median(ratios['warm']):.1f}x of `oed evaluate` (goal: warm <= 5x, cold <= 10x); "
           f"load average after: {os.getloadavg()[0]:.1f}")
+    shown = [f"{t:.2f} s" if t is not None else "none" for t in first_lines]
+    print(f"first progress line of each run after: {', '.join(shown)} (goal: within 2 s)")
+    polish = summary["info"].get("polish", {})
+    print("last run: " + ", ".join(f"{k} {v:.2f} s" for k, v in summary["timings"].items()
+                                   if not k.startswith("setup.")))
+    print(f"last run's polish: {polish.get('by', 'planner')}"
+          + (f" ({polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations; no NLP built)"
+             if polish.get("by") == "global phase" else f" ({polish.get('why', 'its NLP')})"))
     in_process(args.case)
     if len(psi) != 1:
         print(f"the runs disagree: Psi at high fidelity {sorted(psi)}")

@@ -51,6 +51,8 @@ derivative functions, so its build costs a fraction of the first).
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import math
 import os
 import tempfile
@@ -61,12 +63,36 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-import pyomo.environ as pyo
-from pyomo.common.errors import InfeasibleConstraintException
-from pyomo.repn.plugins.nl_writer import NLWriter
 
 from oed.plugins import NoOptions
 from oed.errors import InputError
+
+
+class _Module:
+    """A module imported on first attribute access: loading this solver (a case's planner is built before any
+    work) must not import Pyomo (about 1 s) when the planner is never set up."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attribute):
+        return getattr(importlib.import_module(self._name), attribute)
+
+
+def _require(*packages: str) -> None:
+    """ModuleNotFoundError for the first of `packages` that is not installed, found without importing it: the
+    registry reports it as this solver's missing package (`oed.plugins.Entry.factory`) before any work."""
+    for name in packages:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except ValueError:  # in sys.modules as None: blocked
+            found = False
+        if not found:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+
+_require("pyomo", "casadi")
+pyo = _Module("pyomo.environ")
 
 __all__ = [
     'SolveResult',
@@ -344,6 +370,9 @@ class CasadiIpopt:
         with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
             nl_path = os.path.join(tmp, 'model.nl')
             t0 = time.perf_counter()
+            from pyomo.common.errors import InfeasibleConstraintException
+            from pyomo.repn.plugins.nl_writer import NLWriter
+
             try:
                 with _hide_export_suffixes(model), _bounds_lifted(lifted), \
                         open(nl_path, 'w', newline='\n', encoding='utf-8') as f:
