@@ -4,6 +4,8 @@ Truth is shapely's: the exact distance to each convex piece of the region's comp
 of every knot and segment (`PolygonDomain.contains_path`), which the rows never call.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import shapely
@@ -17,6 +19,9 @@ ANGLES = np.linspace(0.0, 2 * np.pi, 7)[:-1] + 0.1
 HEXAGON = PolygonDomain(0.5 + 0.5 * np.column_stack([np.cos(ANGLES), np.sin(ANGLES)]),
                         [[[0.35, 0.4], [0.65, 0.38], [0.5, 0.65]]])
 # a notch that is not convex: its pieces come from a triangulation
+ROOT = Path(__file__).resolve().parents[1]
+# the planners' own NLPs are what these tests check: the global phase is off
+NO_SEARCH = "\n[design.search]\nenabled = false\n"
 NOTCHED = PolygonDomain([[0, 0], [4, 0], [4, 4], [3, 4], [3, 1.5], [2, 3], [1, 1.5], [1, 4], [0, 4]])
 
 
@@ -50,8 +55,8 @@ def test_the_rows_imply_the_margin_in_shapely_distance_and_the_pieces_are_the_co
     np.testing.assert_array_equal((tops.min(axis=1) >= 0)[clear], region.contains(x)[clear])
 
 
-FIG2A = open("cases/fig2a.toml").read() + ('\n[design.planner]\nname = "pyomo_dae"\nnfe = 10\nncp = 2\nstarts = 1\n'
-                                           'cache = false\n')
+FIG2A = open(ROOT / "cases/fig2a.toml").read() + ('\n[design.planner]\nname = "pyomo_dae"\nnfe = 10\nncp = 2\nstarts = 1\n'
+                                           'cache = false\n') + NO_SEARCH
 TRIANGLE = [[0.3, 0.55], [0.5, 0.5], [0.45, 0.72]]  # on the way of two of Fig. 2a's sensors
 
 
@@ -77,11 +82,11 @@ def test_pyomo_dae_keeps_fig2a_sensors_out_of_a_slanted_obstacle_on_every_segmen
 
 def coarse_lshape_sensors() -> str:
     """cases/fem/lshape_sensors.toml on a coarse P1 mesh, fewer collocation points, one start."""
-    text = open("cases/fem/lshape_sensors.toml").read()
+    text = open(ROOT / "cases/fem/lshape_sensors.toml").read()
     text = text.replace("h = 0.05", 'h = 0.1\nelement = "P1"\nnt = 40')
     head = text.split("[design.planner]")[0]
     planner = 'name = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\ncache = false\n'
-    return head + "[design.planner]\n" + planner
+    return head + "[design.planner]\n" + planner + NO_SEARCH
 
 
 def test_pyomo_dae_plans_fem_sensors_inside_the_l_from_a_surrogate_fitted_inside_it():
@@ -102,7 +107,7 @@ def test_pyomo_dae_plans_fem_sensors_inside_the_l_from_a_surrogate_fitted_inside
 
 
 def test_pyomo_modal_keeps_a_free_actuator_out_of_an_obstacle_polygon():
-    text = open("cases/table1/case3_1act.toml").read()
+    text = open(ROOT / "cases/table1/case3_1act.toml").read()
     text = text.replace("actuator_width = 50.0        # eq. 54", "actuator_width = 50.0\nnx = 12\nnt = 20")
     text = text.replace('[design.planner]\nname = "pyomo_modal"',
                         '[design.planner]\nname = "pyomo_modal"\nmodes = 12\nnfe = 6\nstarts = 1\npolish = ""')
@@ -120,7 +125,7 @@ def test_the_online_loop_re_plans_by_pyomo_dae_inside_the_l(tmp_path):
 
     from oed.cli import main
 
-    text = open("cases/fem/online_lshape.toml").read()
+    text = open(ROOT / "cases/fem/online_lshape.toml").read()
     head, rest = text.split("[design.planner]")
     text = (head + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\n\n'
             + rest[rest.index("[online]"):])
