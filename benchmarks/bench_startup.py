@@ -4,9 +4,9 @@ multiple of `oed evaluate cases/fig2a.toml` measured in the same run.
     python benchmarks/bench_startup.py [--rounds 2] [--case cases/fig2a.toml]
 
 Each round, in this order: `oed evaluate CASE` (the baseline: interpreter, imports, case, one PDE solve);
-`oed run CASE --search` with OED_CACHE_DIR an empty folder (cold: an NLP the polish needs is written and
+`oed run CASE` with OED_CACHE_DIR an empty folder (cold: an NLP the polish needs is written and
 built, then stored); and the same run again with the same folder (warm: the NLP file comes from the cache).
-The run has the global phase on (`--search`, its defaults: 200 seeded starts), as `oed run` will by default;
+The run has the global phase on (its defaults: 200 seeded starts), as `oed run` has by default;
 for a sensor design such as Fig. 2a it polishes without an NLP (`result.info["polish"]`, printed), so cold and
 warm differ only by the noise. Every command is a new
 process, timed from its start to its exit (wall time), and its CPU time (user + system of the child) is
@@ -40,7 +40,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 OED = [sys.executable, "-m", "oed.cli"]
-RUN_FLAGS = ["--search"]  # the global phase, as `oed run` does by default once it is the default
+RUN_FLAGS: list[str] = []  # `oed run` as a user types it: the global phase on, by default
 
 
 def timed(args: list[str], env: dict) -> tuple[float, float, str, float | None]:
