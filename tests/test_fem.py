@@ -277,12 +277,13 @@ def test_planning_in_a_polygon_domain_needs_a_planner_that_keeps_paths_in_it_or_
     without_region = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
     problem = oed.design_problem(oed.parse_case(without_region))
     assert not problem.designed[0].region.is_convex_box()  # the room itself, pillars and all
-    box_only = without_region.split("[design.planner]")[0] + '[design.planner]\nname = "static_convex"\n'
-    from oed_convex.static import StaticConvexPlanner
+    from oed_adjoint.planner import ReducedSpacePlanner
 
-    assert not StaticConvexPlanner.keeps_paths_in_nonconvex_regions  # stationary points on a grid over a box
+    class BoxOnly(ReducedSpacePlanner):  # a third party's planner that keeps vehicles in a box only
+        keeps_paths_in_nonconvex_regions = False
+
     with pytest.raises(InputError) as info:
-        oed.optimize(oed.parse_case(box_only))
+        BoxOnly().check_regions(problem)
     assert info.value.field == "design.region" and "keeps_paths_in_nonconvex_regions" in str(info.value)
     over_a_pillar = text.replace("upper = [0.55, 0.95]", "upper = [0.9, 0.95]")
     with pytest.raises(InputError) as info:
@@ -298,3 +299,30 @@ def test_a_pickled_solution_evaluates_as_the_original():
     x, t = np.array([[0.3, 0.4], [0.71, 0.52]]), np.array([0.5, 0.95])
     copy = pickle.loads(pickle.dumps(solution))
     np.testing.assert_array_equal(copy.evaluate(x, t, gradient=True).dg, solution.evaluate(x, t, gradient=True).dg)
+
+
+def test_static_sensors_in_the_room_stay_off_the_pillars_and_out_of_the_walls():
+    """static_convex in a polygon with holes: candidates inside the room only, the off-grid refinement held
+    inside by signed-distance rows. Truth: shapely's containment of every point in the floor plan, and the
+    plan's Psi against eq. 8 of an independent solve at those points."""
+    import shapely
+
+    from oed.fim import fisher_information
+    from oed.geometry import Path
+
+    text = open("cases/fem/room.toml").read()
+    text = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
+    text = text.replace('initial_positions = "fixed"', 'initial_positions = "free"')
+    text = text.split("[design.planner]")[0] + '[design.planner]\nname = "static_convex"\ncandidates = 11\n'
+    text = text.replace("h = 0.05", "h = 0.1\nnt = 40", 1)  # a coarse mesh: the test is about the region
+    case = oed.parse_case(text)
+    problem = oed.design_problem(case)
+    plan = oed.optimize(case).plan
+    room = problem.model.domain.polygon
+    points = plan.positions[:, 0]
+    assert all(shapely.covers(room.buffer(1e-9), shapely.Point(p)) for p in points)
+    refine = plan.info["relaxation"]["refine"]
+    assert refine["psi_refined"] <= refine["psi_grid"]
+    solution = problem.model.solve(problem.theta, problem.horizon, tuple(v.input() for v in problem.of_role("actuator")))
+    sensors = [v.sensor(Path(np.array([0.0, problem.horizon]), np.array([p, p]))) for v, p in zip(problem.designed, points)]
+    assert plan.value_hifi == pytest.approx(problem.criterion.value(fisher_information(solution, sensors)), rel=1e-9)

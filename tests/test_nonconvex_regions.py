@@ -95,14 +95,19 @@ OBSTACLE = '[[design.obstacles]]\npolygon = [[0.1, 0.4], [0.4, 0.4], [0.4, 0.45]
 
 
 def test_an_obstacle_polygon_is_cut_out_of_the_region_and_a_box_only_planner_refuses_it():
-    text = coarse_lshape(OBSTACLE, planner='name = "static_convex"\n')
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    class BoxOnly(ReducedSpacePlanner):  # a third party's planner that keeps vehicles in a box only
+        keeps_paths_in_nonconvex_regions = False
+
+    text = coarse_lshape(OBSTACLE, planner='name = "reduced_space"\n')
     problem = oed.design_problem(oed.parse_case(text))
     region = problem.designed[0].region
     assert not region.contains(np.array([[0.2, 0.42]]))[0] and region.contains(np.array([[0.2, 0.3]]))[0]
     with pytest.raises(InputError) as info:
-        oed.optimize(oed.parse_case(text), search=None)
+        BoxOnly().check_regions(problem)
     assert info.value.field == "design.actuators.region"
-    assert "StaticConvexPlanner" in str(info.value) and "keeps_paths_in_nonconvex_regions" in str(info.value)
+    assert "BoxOnly" in str(info.value) and "keeps_paths_in_nonconvex_regions" in str(info.value)
     # pyomo_modal keeps paths in such regions, but fits its reduced model on the region's bounding box, where
     # the FEM model has no field: refused, naming the region and the planner to use
     modal = coarse_lshape(OBSTACLE, planner='name = "pyomo_modal"\n')

@@ -32,7 +32,10 @@ with the high-fidelity FIM (eq. 8 through the real solution) like any other
 planner's. `Plan.optimal` is the conic solver's word on the relaxation; the
 relaxation's bound and the rounding loss are in ``plan.info["relaxation"]``.
 
-Keep-out discs (eq. 14) remove the candidates inside them; a minimum distance
+In a region that is not a box (a polygon domain with holes, obstacles) the candidates are the grid's
+points inside it, and the off-grid refinement keeps every sensor inside by the rows
+signed_distance(x_j) >= 0 (the domain's exact distance and its gradient); a refined point that still
+lies outside keeps the design on the grid. Keep-out discs (eq. 14) remove the candidates inside them; a minimum distance
 (eq. 16) is refused, since the relaxation lets sensors share a point. Static
 sensors never move, so the vehicle model is not used (a sensor at rest
 is admissible for every vehicle whose zero control holds it still).
@@ -49,7 +52,7 @@ import numpy as np
 
 from oed.errors import InputError, SolverError
 from oed.fim import trapezoid_weights
-from oed.geometry import Box, Window
+from oed.geometry import Domain, Window
 from oed.planner import Plan, Planner
 from oed.problem import DesignProblem, Trajectories
 
@@ -68,7 +71,7 @@ class StaticSetting:
     """What the baseline needs of a problem at one plan: the solution, region, sensors, criterion, window."""
 
     solution: object
-    region: Box
+    region: Domain  # a box, or a polygon with holes (`oed.geometry.Domain`)
     sigmas: np.ndarray
     criterion: object
     keep_out: tuple
@@ -105,6 +108,7 @@ class StaticConvexPlanner(Planner):
 
     Options = StaticOptions
     descends_from_starts = False  # the convex relaxation needs no start; a global phase's paths would move them
+    keeps_paths_in_nonconvex_regions = True  # candidates inside the region, signed-distance rows in the refinement
 
     def __init__(self, registry=None, **options):
         self.options = StaticOptions(**options)  # names and types checked by Registry.create, ranges by it
@@ -156,6 +160,11 @@ class StaticConvexPlanner(Planner):
         axes = [np.linspace(lo[i], hi[i], self.options.candidates) for i in range(lo.size)]
         points = np.column_stack([g.ravel() for g in np.meshgrid(*axes, indexing="ij")])
         points = np.clip(np.round(points, 12), lo, hi)  # 0.3, not 0.30000000000000004
+        if not problem.region.is_convex_box():
+            points = points[problem.region.contains(points, 0.0)]
+            if len(points) == 0:
+                raise InputError("design.planner.candidates", f"no point of the {self.options.candidates} x "
+                                 f"{self.options.candidates} grid lies in the region {problem.region}: use more")
         for centre, radius in getattr(problem, "keep_out", ()):
             points = points[np.linalg.norm(points - np.asarray(centre, float), axis=1) >= radius]
         if len(points) == 0:
@@ -436,28 +445,50 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     # where M is singular (e.g. on the Dirichlet boundary) finite and informative
     ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
 
+    walled = not problem.region.is_convex_box()
+
     def value_and_gradient(z, ridge=ridge):
-        fim, dfim = static_fim_and_gradient(problem.solution, z.reshape(n, d), problem.sigmas, problem.window)
+        x = z.reshape(n, d)
+        if walled:  # a line search's trial point may leave the region, where a model may have no field: read
+            x = problem.region.nearest_inside(x, margin=1e-9)  # it at the nearest point inside (the rows push back)
+        fim, dfim = static_fim_and_gradient(problem.solution, x, problem.sigmas, problem.window)
         fim = fim + prior + ridge
         return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
 
     psi_grid = float(criterion.value(fim0))
     bounds = [(lo[k], hi[k]) for _ in range(n) for k in range(d)]
     keep_out = tuple(getattr(problem, "keep_out", ()))
-    if keep_out:
+    region = problem.region
+    if keep_out or walled:
         constraints = [{"type": "ineq", "fun": lambda z, j=j, c=np.asarray(c, float), r=r:
                         float(np.sum((z.reshape(n, d)[j] - c) ** 2) - r**2)}
                        for j in range(n) for c, r in keep_out]
+        if walled:  # every sensor inside the region: its signed distance, exact with its gradient
+            def inside(z):
+                return region.signed_distance(z.reshape(n, d))
+
+            def inside_jacobian(z):
+                grad = region.signed_distance_gradient(z.reshape(n, d))
+                jac = np.zeros((n, n * d))
+                for j in range(n):
+                    jac[j, j * d:(j + 1) * d] = grad[j]
+                return jac
+
+            constraints.append({"type": "ineq", "fun": inside, "jac": inside_jacobian})
         result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
                           constraints=constraints, options={"maxiter": 200, "ftol": 1e-12})
     else:
         result = minimize(value_and_gradient, z0, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": 200, "gtol": 1e-9})
     z = np.clip(result.x, np.tile(lo, n), np.tile(hi, n))
+    outside = False
+    if walled:  # SLSQP meets its rows to its tolerance: a point that far outside goes to the nearest inside
+        outside = not bool(np.all(region.contains(z.reshape(n, d), 1e-6)))
+        z = region.nearest_inside(z.reshape(n, d)).ravel()
     psi = value_and_gradient(z, ridge=0.0)[0]
-    kept = psi <= psi_grid
+    kept = psi <= psi_grid and not outside  # a point SLSQP left outside the region keeps the grid's design
     report = {
-        "method": "SLSQP" if keep_out else "L-BFGS-B",
+        "method": "SLSQP" if keep_out or walled else "L-BFGS-B",
         "success": bool(result.success),
         "message": str(result.message),
         "iterations": int(result.nit),
@@ -465,6 +496,8 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
         "psi_refined": psi if kept else psi_grid,
         "max_move": float(np.abs(z - z0).max()) if kept else 0.0,
     }
+    if outside:
+        report["message"] += " (a refined point lay outside the region: the grid's design kept)"
     return (z.reshape(n, d) if kept else points), report
 
 
