@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import platform
 import statistics
 import sys
-import time
 from pathlib import Path
+
+from timing import machine_line, timed_online_run
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
 
@@ -37,14 +36,8 @@ def run(case, registry, rule: str, seed: int):
 
     online = {**case.online, "strategy": {"name": "interlaced", "basin": rule}}
     experiment = build_experiment(dataclasses.replace(case, online=online), registry, seed)
-    strategy = experiment.strategy
-    clock = time.perf_counter()
-    strategy.setup(experiment)
-    setup = time.perf_counter() - clock
-    rows = []
-    while not strategy.done:
-        rows.append(strategy.make_step())
-    summary, _ = strategy.result()
+    setup, rows = timed_online_run(experiment)
+    summary, _ = experiment.strategy.result()
     return setup, rows, summary
 
 
@@ -63,9 +56,7 @@ def main() -> int:
     if args.theta_true != "case":
         case = dataclasses.replace(case, online={**case.online,
                                                  "theta_true": [float(v) for v in args.theta_true.split(",")]})
-    print(f"oed {oed.__version__}, Python {platform.python_version()}, {os.cpu_count()} cores, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, load average "
-          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    print(machine_line())
     print(f"case {Path(args.case).name}: {case.title}; theta_true = {case.online['theta_true']}, seed {args.seed}")
     results = {}
     for rule in ("warm", "global"):

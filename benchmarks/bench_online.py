@@ -21,12 +21,12 @@ Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
 from pathlib import Path
+
+from timing import machine_line, timed_online_run
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
 
@@ -65,15 +65,7 @@ def run(case, registry, rebuild: bool, seed: int):
     experiment = build_experiment(case, registry, seed)
     if rebuild:
         experiment.planner = Rebuilding(case, registry, experiment.problem)
-    strategy = experiment.strategy
-    clock = time.perf_counter()
-    strategy.setup(experiment)
-    setup = time.perf_counter() - clock
-    rows = []
-    while not strategy.done:
-        segment = strategy.make_step()
-        rows.append(segment)
-    return setup, rows
+    return timed_online_run(experiment)
 
 
 def main() -> int:
@@ -87,9 +79,7 @@ def main() -> int:
 
     registry = default_registry()
     case = oed.load_case(args.case, registry, check_design=False)
-    print(f"oed {oed.__version__}, Python {platform.python_version()}, {os.cpu_count()} cores, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, load average "
-          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    print(machine_line())
     print(f"case {Path(args.case).name}: {case.title}")
     results = {}
     for route in ("loop", "rebuild"):

@@ -16,17 +16,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from timing import best_of
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def best_of(fn, repeat: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        clock = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - clock)
-    return best
 
 
 def main(argv=None) -> int:

@@ -20,18 +20,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from timing import best_of
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ("cases/table1/case4_1act.toml", "cases/table1/case5_1act.toml", "cases/joint/wave_1act.toml")
-
-
-def best_of(fn, repeat: int = 5) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        clock = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - clock)
-    return best
 
 
 def report(problem, space, cheap, modes, label, designs):

@@ -1,12 +1,14 @@
-"""Timing helper shared by the benchmark scripts."""
+"""Timing helpers shared by the benchmark scripts."""
 
 import gc
+import os
+import platform
 import time
 
 import numpy as np
 
 
-def best_of(fn, repeats: int) -> float:
+def best_of(fn, repeats: int = 5) -> float:
     """The shortest wall time of `repeats` calls of `fn`, each after a garbage collection."""
     best = np.inf
     for _ in range(repeats):
@@ -15,3 +17,24 @@ def best_of(fn, repeats: int) -> float:
         fn()
         best = min(best, time.perf_counter() - start)
     return best
+
+
+def machine_line() -> str:
+    """The package, Python, cores, thread setting and load average a timing was taken with."""
+    import oed
+
+    return (f"oed {oed.__version__}, Python {platform.python_version()}, {os.cpu_count()} cores, "
+            f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, load average "
+            f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
+
+
+def timed_online_run(experiment) -> tuple[float, list]:
+    """An online experiment run through its strategy: (seconds of the strategy's set-up, the segment records)."""
+    strategy = experiment.strategy
+    clock = time.perf_counter()
+    strategy.setup(experiment)
+    setup = time.perf_counter() - clock
+    rows = []
+    while not strategy.done:
+        rows.append(strategy.make_step())
+    return setup, rows

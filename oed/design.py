@@ -223,10 +223,10 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     if search is not None and not planner.descends_from_starts:
         log.info(f"global phase skipped: the planner ({type(planner).__name__}) solves its problem from no start")
         search = None
+    if not is_set_up:  # refused before any work, the global phase's included
+        planner.check_regions(problem)
     landscape, starts, polish = None, [], {"by": "planner"}
     if search is not None:
-        if not is_set_up:
-            planner.check_regions(problem)
         landscape, starts, polish = _search_starts(problem, search, client, timings)
     if polish["by"] == "planner":
         timings.update(_set_up(problem, planner, is_set_up))
@@ -279,7 +279,6 @@ def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[s
     """The planner set up (unless it is), and the seconds it took, by stage."""
     clock = time.perf_counter()
     if not is_set_up:
-        planner.check_regions(problem)
         planner.setup(problem)
     return {"setup": time.perf_counter() - clock, **{f"setup.{k}": v for k, v in planner.setup_timings.items()}}
 

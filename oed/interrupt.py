@@ -130,14 +130,20 @@ def sigterm_as_interrupt():
 
 
 @contextmanager
-def ctrl_c_raises():
-    """Inside the block SIGINT raises KeyboardInterrupt, also in a process that inherited it ignored (a script
-    that starts a command in the background with `&` leaves SIGINT ignored in it); main thread only."""
+def sigint_handled_by(handler):
+    """Inside the block SIGINT goes to `handler`, the previous handler restored after; main thread only (signals
+    can be set nowhere else)."""
     if not _in_main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    previous = signal.signal(signal.SIGINT, handler)
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def ctrl_c_raises():
+    """Inside the block SIGINT raises KeyboardInterrupt, also in a process that inherited it ignored (a script
+    that starts a command in the background with `&` leaves SIGINT ignored in it); main thread only."""
+    return sigint_handled_by(signal.default_int_handler)

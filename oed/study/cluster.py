@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -64,16 +63,10 @@ def client(workers: int | None = None, scheduler: str | None = None) -> Iterator
         yield local
 
 
-@contextmanager
-def _workers_ignore_ctrl_c() -> Iterator[None]:
+def _workers_ignore_ctrl_c():
     """Worker processes started inside inherit SIGINT ignored (the module docstring says why)."""
     import signal
 
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    from oed.interrupt import sigint_handled_by
+
+    return sigint_handled_by(signal.SIG_IGN)
