@@ -259,8 +259,8 @@ def only_start(case: Case) -> int | None:
     return value
 
 
-SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "iterations", "converge", "hop_from", "hops", "polish",
-               "polish_within"}
+SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "first_iterations", "followed", "iterations",
+               "converge", "hop_from", "hops", "polish", "polish_within"}
 
 
 def search_options(case: Case, **overrides):

@@ -72,6 +72,12 @@ class ModalModel(ABC):
         (`offers_position_gradients`)."""
         raise NotImplementedError(f"{type(self).__name__} offers no derivative of its source projection in a")
 
+    def in_single_precision(self) -> "ModalModel":
+        """The same model with its costliest products (e.g. the source projection) in single precision: for the
+        screening of many starts, where a relative error of ~1e-6 is far below the truncation's. Optional: the
+        default is the model itself."""
+        return self
+
     @abstractmethod
     def forcing_projection(self, t: np.ndarray) -> np.ndarray:
         """V^T F_0(t) of the fixed forcing at times t (T,): shape (T, r) (zeros without one)."""

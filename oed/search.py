@@ -18,9 +18,12 @@ leave it (`Domain.hold_inside`); the walls themselves, minimum distances and kee
 
 Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-constant controls), lines, circles and
 spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
-actuators the stacked start (all on one path). Each is optimized locally (SLSQP, at most
-`SearchOptions.iterations` iterations); the best few distinct optima are hopped from (perturbed, re-optimized,
-kept when better) and converged; then the optima are clustered by criterion and path distance
+actuators the stacked start (all on one path). The screening runs on a coarser control grid
+(`SearchOptions.screen_segments`, 10): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
+`followed` (30) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
+or two of the cheap model, so both the coarser grid and the stopped starts save. The screened optima are grouped,
+the best groups converged on the K segments (SLSQP to its tolerance), the best few distinct optima hopped from
+(perturbed, re-optimized, kept when better); then the optima are clustered by criterion and path distance
 (`Landscape`). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
 refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`).
 """
@@ -56,10 +59,13 @@ class SearchOptions:
     starts: int = 200  # seeded starts, each locally optimized on the cheap model
     seed: int = 0
     segments: int = 20  # K: intervals of constant control per vehicle
-    iterations: int = 15  # SLSQP iterations per start (screening: Psi within ~1e-2 of its local optimum)
-    converge: int = 12  # groups of screened optima converged (SLSQP to its tolerance)
-    hop_from: int = 3  # distinct optima basin hopping starts from
-    hops: int = 6  # perturbations tried from each
+    screen_segments: int = 10  # the screening's coarser control grid (its SLSQP subproblems are ~4x smaller)
+    first_iterations: int = 3  # SLSQP iterations of every start on the screening grid ...
+    followed: int = 30  # ... after which the best this many go on ...
+    iterations: int = 15  # ... for this many more SLSQP iterations (Psi within ~1e-2 of their local optimum)
+    converge: int = 4  # groups of screened optima converged (SLSQP to its tolerance), then distinct optima on K
+    hop_from: int = 1  # distinct optima basin hopping starts from
+    hops: int = 3  # perturbations tried from each
     polish: int = 3  # distinct optima handed to the planner, at most ...
     polish_within: float = 0.05  # ... and only those whose cheap Psi is within this of the best one (absolute):
     # far above the cheap model's error (1e-5) and the control grid's (`Landscape.refinement`, ~1e-3), so an
@@ -69,8 +75,9 @@ class SearchOptions:
     refine_tolerance: float = 1e-3  # the control grid is refined while K -> 2K changes Psi by more
 
     def __post_init__(self):
-        for name, low in (("starts", 1), ("segments", 1), ("iterations", 1), ("converge", 1), ("hop_from", 0),
-                          ("hops", 0), ("polish", 1)):
+        for name, low in (("starts", 1), ("segments", 1), ("screen_segments", 1), ("first_iterations", 1),
+                          ("followed", 1), ("iterations", 1), ("converge", 1), ("hop_from", 0), ("hops", 0),
+                          ("polish", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
@@ -122,10 +129,13 @@ class Landscape:
     seconds: float
     refinement: dict = field(default_factory=dict)  # Psi at K and 2K segments, and the K used
     options: dict = field(default_factory=dict)
+    followed: int = 0  # starts followed to an optimum (the rest stopped after their first iterations) ...
+    stopped_psi: float = math.inf  # ... the best cheap Psi among those stopped, where they stopped
 
     @property
     def best_share(self) -> float:
-        return self.optima[0].count / self.starts if self.optima else 0.0
+        """The share of the followed starts that ended in the best basin."""
+        return self.optima[0].count / (self.followed or self.starts) if self.optima else 0.0
 
     def describe(self) -> str:
         """One line: starts, distinct optima, the best basin's share, the best few values."""
@@ -135,12 +145,16 @@ class Landscape:
         ref = self.refinement
         grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
                 if ref else "")
-        return (f"global phase: {self.starts} starts, {len(self.optima)} distinct optima, best basin "
-                f"{100 * self.best_share:.0f}% of starts; cheap Psi_{self.criterion} {values}{grid} "
+        followed = (f" (the best {self.followed} followed, the others stopped at Psi_{self.criterion} >= "
+                    f"{self.stopped_psi:.4f})" if self.followed and self.followed < self.starts else "")
+        return (f"global phase: {self.starts} starts{followed}, {len(self.optima)} distinct optima, best basin "
+                f"{100 * self.best_share:.0f}% of those followed; cheap Psi_{self.criterion} {values}{grid} "
                 f"({self.seconds:.1f} s)")
 
     def to_dict(self) -> dict:
-        return {"starts": self.starts, "best_share": self.best_share, "model": self.model,
+        return {"starts": self.starts, "followed": self.followed,
+                "stopped_psi": self.stopped_psi if math.isfinite(self.stopped_psi) else None,
+                "best_share": self.best_share, "model": self.model,
                 "criterion": self.criterion, "seconds": round(self.seconds, 3), "refinement": self.refinement,
                 "options": self.options, "optima": [o.to_dict() for o in self.optima]}
 
@@ -148,7 +162,8 @@ class Landscape:
     def from_dict(cls, data: dict) -> "Landscape":
         return cls(int(data["starts"]), tuple(Optimum.from_dict(o) for o in data["optima"]), data["model"],
                    data["criterion"], float(data["seconds"]), dict(data.get("refinement", {})),
-                   dict(data.get("options", {})))
+                   dict(data.get("options", {})), int(data.get("followed", 0)),
+                   math.inf if data.get("stopped_psi") is None else float(data["stopped_psi"]))
 
 
 # -- the feasible knots ---------------------------------------------------------------
@@ -205,10 +220,13 @@ class Knots:
                 out[j] = v.region.hold_inside(out[j])
         return out
 
-    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray) -> tuple["Knots", np.ndarray]:
-        """The same paths on twice as many segments."""
-        fine = Knots(problem, window, 2 * self.segments)
-        return fine, np.array([Path(self.times, k).position(fine.times) for k in knots.reshape(self.shape)])
+    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray,
+                segments: int | None = None) -> tuple["Knots", np.ndarray]:
+        """The same paths on `segments` (default twice as many) segments: feasible there too (each new step's
+        velocity is an average of the old ones', each new knot a point of the old path)."""
+        fine = Knots(problem, window, 2 * self.segments if segments is None else segments)
+        return fine, fine.feasible(np.array([Path(self.times, k).position(fine.times)
+                                             for k in knots.reshape(self.shape)]))
 
 
 # -- starts --------------------------------------------------------------------------
@@ -343,6 +361,20 @@ def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: 
     return [(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
 
 
+def screen(model: CheapModel, space: Knots, starts: list, options: SearchOptions, client) -> tuple[list, list]:
+    """Every start's first SLSQP iterations, then the best `followed` of them on for `iterations` more:
+    (followed results, the others' results), each (Psi, knots, kind). A start's iterations cost one or two
+    evaluations of the cheap model and one SLSQP subproblem each; most starts show within their first few
+    which basins they can reach, so the budget goes to those that look best."""
+    if options.followed >= len(starts):  # every start followed: no reason to stop them after their first
+        return _fan_out(model, space, starts, options.iterations, client), []
+    first = _fan_out(model, space, starts, options.first_iterations, client)
+    order = sorted(range(len(first)), key=lambda i: first[i][0])  # stable: ties keep the seeded order
+    chosen = sorted(order[:options.followed])
+    followed = _fan_out(model, space, [(first[i][2], first[i][1]) for i in chosen], options.iterations, client)
+    return followed, [first[i] for i in sorted(order[options.followed:])]
+
+
 # -- the phase -------------------------------------------------------------------------
 
 @dataclass
@@ -368,22 +400,63 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     if model is None:
         log.info(f"global phase skipped: {description}")
         return None
+    coarse = Knots(problem, window, min(options.screen_segments, options.segments))
     space = Knots(problem, window, options.segments)
-    starts = seed_knots(problem, space, options, model)
-    log.info(f"global phase: {len(starts)} starts on the cheap model ({description})")
-    screened = _fan_out(model, space, starts, options.iterations, client)
+    screening = model.for_screening()
+    starts = seed_knots(problem, coarse, options, screening)
+    log.info(f"global phase: {len(starts)} starts on the cheap model ({description}), {coarse.segments} segments")
+    followed, screened_out = screen(screening, coarse, starts, options, client)
     roles = tuple(v.role for v in problem.designed)
-    # the screened optima grouped loosely, the best groups converged, then grouped again: a basin's count is
-    # the number of starts whose screening ended in a group that converged to it
-    groups = cluster(screened, space.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
-    converged = []
+
+    def lifted(knots):  # a screened path on the K segments
+        return coarse.refined(problem, window, knots, options.segments)[1]
+
+    # the followed optima grouped loosely, the best groups converged and hopped from on the screening grid
+    # (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
+    # segments. A basin's count is the number of followed starts whose screening ended in a group that
+    # converged to it.
+    groups = cluster(followed, coarse.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
+    coarse_converged = []
     for g in groups[:options.converge]:
-        value, knots, success = local_optimum(model, space, g.knots, CONVERGE_ITERATIONS)
-        converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
-    rest = [(g.psi, g.knots, g.kinds[0], g.count) for g in groups[options.converge:]]
-    optima = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
-    # basin hopping from the best few: perturb, screen, converge only a trial that screens near or below the
-    # optimum it came from, keep when better
+        value, knots, success = local_optimum(screening, coarse, g.knots, CONVERGE_ITERATIONS)
+        coarse_converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
+    rest = [(g.psi, lifted(g.knots), f"{g.kinds[0]} (not converged)", g.count) for g in groups[options.converge:]]
+    hopped = _hops(screening, coarse, cluster(coarse_converged, coarse.times, roles, options.psi_tolerance,
+                                               options.path_tolerance), options)
+    coarse_optima = cluster(coarse_converged + hopped, coarse.times, roles, options.psi_tolerance,
+                            options.path_tolerance)
+    converged = []
+    for o in coarse_optima[:options.converge]:
+        value, knots, success = local_optimum(model, space, lifted(o.knots), CONVERGE_ITERATIONS)
+        kind = o.kinds[0].removesuffix(" (not converged)")
+        converged.append((value, knots, kind if success else f"{kind} (not converged)", o.count))
+    rest += [(o.psi, lifted(o.knots), f"{o.kinds[0]}, on {coarse.segments} segments (not converged)", o.count)
+             for o in coarse_optima[options.converge:]]
+    merged = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
+    merged += cluster(rest, space.times, roles, options.psi_tolerance, options.path_tolerance)
+    merged.sort(key=lambda o: o.psi)
+    best = merged[0]
+    fine, fine_knots = space.refined(problem, window, best.knots)
+    fine_report = {}
+    fine_value, fine_best, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=fine_report)
+    refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
+                  "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
+    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
+                          time.perf_counter() - clock, refinement, asdict(options), len(followed),
+                          min((r[0] for r in screened_out), default=math.inf))
+    log.info(landscape.describe())
+    polished = [o for o in merged[:options.polish] if o.psi <= best.psi + options.polish_within]
+    if len(polished) < min(options.polish, len(merged)):
+        log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
+                 f"polish_within = {options.polish_within:g} above the best")
+    guesses = [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
+    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel), knots_guess(fine.times, fine_best),
+                       {**fine_report, "segments": fine.segments, "psi": fine_value})
+
+
+def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: SearchOptions) -> list:
+    """Basin hopping from the best `hop_from` optima: perturb, screen, converge only a trial that screens near
+    or below the optimum it came from, go on from it when better. The converged trials (Psi, knots, kind, 0)."""
     rng = np.random.default_rng(options.seed + 1)
     hopped = []
     for optimum in optima[:options.hop_from]:
@@ -397,25 +470,7 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
             hopped.append((value, knots, "hop" if success else "hop (not converged)", 0))
             if value < current_value:
                 current_value, current = value, knots
-    merged = cluster(converged + hopped, space.times, roles, options.psi_tolerance, options.path_tolerance)
-    merged += cluster(rest, space.times, roles, options.psi_tolerance, options.path_tolerance)
-    merged.sort(key=lambda o: o.psi)
-    best = merged[0]
-    fine, fine_knots = space.refined(problem, window, best.knots)
-    fine_report = {}
-    fine_value, fine_best, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=fine_report)
-    refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
-                  "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
-    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
-                          time.perf_counter() - clock, refinement, asdict(options))
-    log.info(landscape.describe())
-    polished = [o for o in merged[:options.polish] if o.psi <= best.psi + options.polish_within]
-    if len(polished) < min(options.polish, len(merged)):
-        log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
-                 f"polish_within = {options.polish_within:g} above the best")
-    guesses = [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
-    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel), knots_guess(fine.times, fine_best),
-                       {**fine_report, "segments": fine.segments, "psi": fine_value})
+    return hopped
 
 
 def knots_guess(times: np.ndarray, knots: np.ndarray, polish_only: bool = False):

@@ -43,6 +43,11 @@ class CheapModel:
     def value_and_gradient(self, knots_times: np.ndarray, knots: np.ndarray) -> tuple[float, np.ndarray]:
         raise NotImplementedError
 
+    def for_screening(self) -> "CheapModel":
+        """The model the screening of many starts uses: this one, or a faster copy whose extra error is far
+        below this one's (the optima are converged on this one)."""
+        return self
+
 
 _WEIGHTS: dict = {}
 
@@ -253,6 +258,15 @@ class ModalCheapModel(CheapModel):
             for (k, _), ds in zip(self.sources, derivatives):
                 gradient[k] += w_step.T @ np.einsum("tr,trc->tc", forcing_bar, ds)
         return value, gradient
+
+    def for_screening(self) -> "ModalCheapModel":
+        """A copy on the modal model in single precision (`ModalModel.in_single_precision`): Psi within ~1e-5
+        of this model's, against its 2e-2 of the full PDE."""
+        import copy
+
+        single = copy.copy(self)
+        single.modal = self.modal.in_single_precision()
+        return single
 
     def _inside(self, j: int, x: np.ndarray) -> np.ndarray:
         """A designed sensor's trial points, moved to the nearest points inside a region that is not a box."""

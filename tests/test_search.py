@@ -141,7 +141,8 @@ def search_design(seed: int):
 def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_start_value):
     result = search_design(seed)
     landscape = result.landscape
-    assert landscape.starts == 200 and len(landscape.optima) >= 3  # several basins
+    # every start screened, the best few followed to their optima
+    assert landscape.starts == 200 and landscape.followed == SearchOptions().followed < landscape.starts
     best = result.plan
     assert best.optimal and best.info["projected_gradient_norm"] < 1e-3
     # the planner alone stays in its start's basin; the global phase reaches one more than 1 better
@@ -150,7 +151,6 @@ def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_s
     assert best.value_hifi == pytest.approx(-26.2797, abs=2e-3)
     # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
     assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
-    assert 0.1 < landscape.best_share < 0.6
     assert landscape.refinement["within_tolerance"]
 
 

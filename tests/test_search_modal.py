@@ -117,6 +117,24 @@ def test_the_gradient_is_the_derivative_of_the_cheap_psi(make):
         assert gradient[index] == pytest.approx(fd, rel=1e-5, abs=1e-7 * np.abs(gradient).max())
 
 
+@pytest.mark.parametrize("make", [case4_like, joint])
+def test_the_screening_copy_in_single_precision_keeps_psi_and_gradient(make):
+    """The global phase screens on `for_screening()`: the modal model's source projection in float32. Against
+    the double-precision model on random walks: Psi within 1e-5 and the gradient within 1e-4 of its largest
+    entry, far below the model's own error against the full PDE (AT_OPTIMA)."""
+    problem = make()
+    cheap = ModalCheapModel(problem, problem.theta, problem.window, None, modes=60)
+    single = cheap.for_screening()
+    assert single is not cheap and single.modal is not cheap.modal
+    times = np.linspace(0.0, 1.0, 11)
+    for seed in range(3):
+        knots = walks(problem, seed)
+        value, gradient = cheap.value_and_gradient(times, knots)
+        value_single, gradient_single = single.value_and_gradient(times, knots)
+        assert value_single == pytest.approx(value, abs=1e-5) and value_single != value
+        np.testing.assert_allclose(gradient_single, gradient, atol=1e-4 * np.abs(gradient).max())
+
+
 def test_cheap_model_chooses_kernels_for_static_sensors_and_modes_otherwise():
     problem = case4_like()
     model, why = cheap_model(problem, problem.theta, problem.window, None)

@@ -57,6 +57,14 @@ class DiffusionModal(ModalModel):
         self._modes = solution_type(np.array([0.0, 1.0]), fields, self.theta, tuple(f"mode{r}" for r in range(modes)),
                                         None)
 
+    def in_single_precision(self):
+        """A copy whose source projection's products run in float32 (twice as fast; ~1e-6 relative)."""
+        import copy
+
+        single = copy.copy(self)
+        single._by_x1 = self._by_x1.astype(np.float32)
+        return single
+
     def mode_values(self, x):
         x = np.atleast_2d(np.asarray(x, dtype=float))
         return self._modes.evaluate(x, np.zeros(x.shape[0])).g
@@ -81,15 +89,17 @@ class DiffusionModal(ModalModel):
         p, n, r = x.shape[0], self.n, self.modes
         d1 = self.nodes[None, :] - x[:, :1]  # (P, n): x_i - a_1
         d2 = self.nodes[None, :] - x[:, 1:]
+        dtype = self._by_x1.dtype  # float64, or float32 in a copy for screening (`in_single_precision`)
         e1, e2 = np.exp(-actuator.width * d1 ** 2), np.exp(-actuator.width * d2 ** 2)
         rows = np.vstack([e1, 2 * actuator.width * d1 * e1]) if gradient else e1
-        half = (rows @ self._by_x1).reshape(-1, r, n)  # sum over x1: (P or 2P, r, n)
-        values = actuator.amplitude * np.einsum("prj,pj->pr", half[:p], e2)
+        half = (rows.astype(dtype, copy=False) @ self._by_x1).reshape(-1, r, n)  # sum over x1: (P or 2P, r, n)
+        e2 = e2.astype(dtype, copy=False)
+        values = actuator.amplitude * np.einsum("prj,pj->pr", half[:p], e2).astype(float, copy=False)
         if not gradient:
             return values, None
         da1 = np.einsum("prj,pj->pr", half[p:], e2)
-        da2 = np.einsum("prj,pj->pr", half[:p], 2 * actuator.width * d2 * e2)
-        return values, actuator.amplitude * np.stack([da1, da2], axis=-1)
+        da2 = np.einsum("prj,pj->pr", half[:p], (2 * actuator.width * d2).astype(dtype, copy=False) * e2)
+        return values, actuator.amplitude * np.stack([da1, da2], axis=-1).astype(float, copy=False)
 
     def forcing_projection(self, t):
         t = np.atleast_1d(np.asarray(t, dtype=float))
