@@ -196,6 +196,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_online(args) -> int:
+    from oed.experiment import FROM_CASE
     from oed.online_run import run_online
 
     shown = []  # segments printed as they finished (the summary prints the rest: those of a resumed run's past)
@@ -207,9 +208,10 @@ def cmd_online(args) -> int:
             print(_segment_line(segment), flush=True)
             shown.append(segment.t)
 
+    # the first plan: the case's [design.search] as `oed run` reads it, or the planner's own starts only
     result = run_online(args.case, args.output, seed=args.seed, resume=args.resume, overwrite=args.overwrite,
                         command=["oed", *sys.argv[1:]] if sys.argv[1:] else None, plot=not args.no_plot,
-                        on_segment=progress)
+                        on_segment=progress, search=None if args.no_search else FROM_CASE)
     code = 130 if result.interrupted else 0
     summary = result.summary
     if args.json:
@@ -217,6 +219,11 @@ def cmd_online(args) -> int:
         return code
     print(f"case: {_safe(summary['title'])}   strategy: {summary['strategy']}   seed: {summary['seed']}")
     print(f"theta_true = {_vector(summary['theta_true'])}   theta^0 = {_vector(summary['theta0'])}")
+    first = result.first_plan
+    if first is not None:
+        how = first.landscape.describe() if first.landscape is not None else "no global phase, the planner's own starts"
+        print(f"first plan [{first.window[0]:g}, {first.window[1]:g}]: Psi_{first.criterion} "
+              f"{_fmt(first.criterion_hifi)} at high fidelity; {_safe(how)}")
     for segment in summary["segments"]:
         if segment["t"] not in shown:
             print(_segment_line(segment))
@@ -338,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the interrupted run in DIR")
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in the folder")
     p.add_argument("--no-plot", action="store_true", help="write no online.png")
+    p.add_argument("--no-search", action="store_true",
+                   help="no global phase for the first plan: the planner's own starts only (as [design.search] "
+                        "enabled = false)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=cmd_online)
     p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")

@@ -44,6 +44,7 @@ if TYPE_CHECKING:
     from oed.estimator import Estimator
     from oed.planner import Planner
     from oed.problem import DesignProblem
+    from oed.search import SearchOptions
     from oed.simulator import Simulator
 
 __all__ = ["Experiment", "OnlineSettings", "build_experiment", "online_settings"]
@@ -56,6 +57,7 @@ ONLINE_KEYS = {"theta_true", "replan_every", "replan_times", "sample_every", "la
 DEFAULT_SIMULATOR = "pde"
 DEFAULT_ESTIMATOR = "least_squares"
 DEFAULT_STRATEGY = "interlaced"
+FROM_CASE = "case"  # `build_experiment(search=...)` default: the case's [design.search], as `oed run` reads it
 DEFAULT_REPLAN_EVERY = 0.1  # fraction of the horizon (section 6.3 does not say; our choice)
 DEFAULT_SAMPLE_EVERY = 0.01  # fraction of the horizon (not stated in the paper; our choice)
 #: bounds on the work of one run, checked before any solve: every segment re-plans and re-estimates (about
@@ -188,17 +190,24 @@ class Experiment:
     estimator: Estimator
     strategy: "Strategy"  # oed.strategy.Strategy, not imported: its setup() receives this record
     sigmas: tuple[float, ...]
+    #: the global phase of the first plan (`oed.search.SearchOptions`: the case's [design.search], as `oed run`
+    #: runs it), None: the planner's own starts only (enabled = false, `oed online --no-search`)
+    search: "SearchOptions | None" = None
 
     @property
     def horizon(self) -> float:
         return self.settings.boundaries[-1]
 
 
-def build_experiment(case, registry, seed: int | None = None) -> Experiment:
-    """The experiment a case describes ([online] and [design]), every field checked before any solve."""
-    from oed.case import design_problem, planner_from_case, planner_table
+def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) -> Experiment:
+    """The experiment a case describes ([online] and [design]), every field checked before any solve.
+
+    `search`: the first plan's global phase, by default the case's `[design.search]` (on unless
+    `enabled = false`, as for `oed run`); None: the planner's own starts only; or `oed.search.SearchOptions`."""
+    from oed.case import design_problem, planner_from_case, planner_table, search_options
 
     settings = online_settings(case, registry, seed)
+    search = search_options(case) if isinstance(search, str) and search == FROM_CASE else search
     problem = design_problem(case, registry, sigma_scale=settings.planning_scale, scaled_by="online.sample_every")
     planner = planner_from_case(case, registry)
     planner.require_available(f"{planner_table(case)[0]}.solver")
@@ -229,7 +238,7 @@ def build_experiment(case, registry, seed: int | None = None) -> Experiment:
         given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
     strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
     sigmas = tuple(float(s.sigma) for s in case.sensors)
-    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas)
+    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search)
 
 
 def _renamed(build):

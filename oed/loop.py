@@ -17,6 +17,12 @@ planned from where the vehicles will be then, with the information of
 prior. A failed estimate keeps the previous one, a failed re-plan the previous
 plan; both are recorded in the segment's notes and logged, never silent.
 
+The first plan, over [0, tf] before any data, is the design `oed run` makes of the
+case's problem (at the planning sigma): `oed.design.optimize` with the case's
+global phase (`[design.search]`; `enabled = false` or `oed online --no-search`:
+the planner's own starts), its landscape kept in `Loop.first_record` and the
+checkpoint, so a resumed run never makes it again.
+
 A warm re-plan stays in the basin of the plan it starts from. A strategy whose
 `Options` are `BasinOptions` (the interlaced one) may change basin at each
 re-plan by a stated rule: a small cheap global phase (`oed.search.global_phase`)
@@ -313,6 +319,7 @@ class Loop(Strategy):
         self.schedule: list[tuple[float, int, float]] = []  # (acts from, plan index, made at)
         self.last_made: Plan | None = None
         self.warm_is_last = False  # whether the planner's last plan is `last_made` (its multipliers apply)
+        self.first_record: PlanRecord | None = None  # the first plan's record, its global phase's landscape too
         self.setup_seconds: dict = {}
 
     def setup(self, experiment: Experiment) -> None:
@@ -326,14 +333,41 @@ class Loop(Strategy):
         built = time.perf_counter() - clock
         self.estimator.setup()
         clock = time.perf_counter()
-        plan = self.planner.make_step(self.plan_theta(), Window(0.0, self.horizon))
+        plan, timings = self.first_plan()
+        self.adopt(plan, 0.0, 0.0)
+        self.setup_seconds = {"truth": round(truth, 3), "planner_setup": round(built, 3),
+                              "first_plan": round(time.perf_counter() - clock, 3)}
+        if "global_phase" in timings:
+            self.setup_seconds["global_phase"] = round(timings["global_phase"], 3)
+
+    def first_plan(self) -> tuple[Plan, dict]:
+        """The plan over [0, tf] before any data, for `plan_theta()`: the design `oed run` makes of the case's
+        problem (at the planning sigma), by the same driver, `oed.design.optimize`, with the experiment's
+        global phase (`Experiment.search`: the case's [design.search]; None, the planner's own starts). Its
+        seed is the global phase's own, not the noise's: every noise seed starts from the same plan. Returns
+        the plan and the driver's timings; `first_record` keeps its record (landscape included)."""
+        from oed.design import optimize
+
+        problem = self.problem.at(self.plan_theta(), Window(0.0, self.horizon))
+        made: list[Plan] = []  # the plans the planner made, in order: is the adopted one its last?
+        result = optimize(problem, self.planner, is_set_up=True, search=self.experiment.search,
+                          on_start=lambda plan, report: made.append(plan))
+        plan = result.plan
         if not plan.optimal:
             raise SolverError(f"the first plan failed ({plan.status} after {plan.iterations} iterations): an online "
                               f"experiment needs one to start")
-        self.adopt(plan, 0.0, 0.0)
-        self.warm_is_last = True
-        self.setup_seconds = {"truth": round(truth, 3), "planner_setup": round(built, 3),
-                              "first_plan": round(time.perf_counter() - clock, 3)}
+        # the planner's multipliers belong to the last plan it made; a global-phase optimum taken as found
+        # (`oed.design.as_found`) is not the planner's
+        self.warm_is_last = bool(made) and plan is made[-1] and "as_found" not in plan.info
+        self.first_record = PlanRecord(
+            made_at=0.0, window=(plan.window.t0, plan.window.tf), theta=tuple(plan.theta.tolist()),
+            status=plan.status, optimal=plan.optimal, iterations=plan.iterations, adopted=True,
+            criterion=plan.criterion, criterion_hifi=plan.criteria_hifi.get(plan.criterion),
+            criterion_model=plan.criteria_model.get(plan.criterion), landscape=result.landscape,
+            polish=result.info.get("polish"))
+        if result.landscape is None:
+            log.info(f"first plan: the planner's own starts ({len(result.starts)}), no global phase")
+        return plan, result.timings
 
     @property
     def done(self) -> bool:
@@ -385,7 +419,8 @@ class Loop(Strategy):
                  "estimate": None if estimate is None else estimate.to_dict(),
                  "plans": plans, "schedule": [list(s) for s in self.schedule],
                  "last_made": None if self.last_made is None else self.plans.index(self.last_made),
-                 "warm": sorted(warm) if warm else None, "setup_seconds": self.setup_seconds}
+                 "warm": sorted(warm) if warm else None, "setup_seconds": self.setup_seconds,
+                 "first_plan": None if self.first_record is None else self.first_record.to_dict()}
         return state, arrays
 
     def restore(self, experiment: Experiment, state: dict, arrays: dict[str, np.ndarray]) -> None:
@@ -396,6 +431,8 @@ class Loop(Strategy):
         self.data = Measurements.from_arrays(arrays, "data_")
         self.given = int(state["given"])
         self.setup_seconds = dict(state.get("setup_seconds", {}))
+        first = state.get("first_plan")  # the first plan is never made again: it is in the checkpoint
+        self.first_record = None if first is None else PlanRecord.from_dict(first)
         self.simulator.setup()
         self.simulator.resume_at(self.boundaries[len(self._segments)])
         self.planner.setup(self.problem)
@@ -445,6 +482,7 @@ class Loop(Strategy):
                        "iterations": self.plans[i].iterations,
                        "criterion_hifi": self.plans[i].criteria_hifi.get(self.plans[i].criterion)}
                       for begins, i, made in self.schedule],
+            "first_plan": None if self.first_record is None else self.first_record.to_dict(),
             "segments": [s.to_dict() for s in self._segments],
             "timing": {"setup": self.setup_seconds,
                        "median_segment_seconds": statistics.median(s["total"] for s in timed) if timed else None,

@@ -13,7 +13,8 @@ estimates, the plans and the planner's warm start), written atomically, so a
 run killed at any moment resumes from its last finished segment; `--resume DIR`
 continues it and, for the same seed, reproduces the uninterrupted run (the
 noise is a function of the sampling clock, the planner is rebuilt and warm
-started exactly as it was). The first Ctrl-C (or SIGTERM) stops after the
+started exactly as it was; the first plan, the design `oed run` makes of the
+case with its global phase, is in the checkpoint and never made again). The first Ctrl-C (or SIGTERM) stops after the
 current segment, keeping everything; the second at once (the last checkpoint
 stays).
 
@@ -25,8 +26,10 @@ or "interrupted"), ``theta_true``, ``theta_hat``, ``covariance`` and
 ``standard_errors`` (final), ``segments`` (per segment ``t``, ``theta_hat``,
 ``covariance``, ``seconds`` split by stage, ``estimate`` and ``plan`` with their
 solver's word, ``notes``), ``fim_true`` (the samples' information at theta_true)
-and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``, and the
-settings.
+and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``,
+``first_plan`` (the first plan's record, `oed.strategy.PlanRecord`, with the
+global phase's landscape and which polish ran: `OnlineRun.first_plan` reads it
+typed), and the settings.
 """
 
 from __future__ import annotations
@@ -43,8 +46,8 @@ import numpy as np
 
 from oed import storage
 from oed.errors import InputError
-from oed.experiment import build_experiment
-from oed.strategy import Segment
+from oed.experiment import FROM_CASE, build_experiment
+from oed.strategy import PlanRecord, Segment
 
 if TYPE_CHECKING:
     from oed.case import Case
@@ -63,15 +66,23 @@ class OnlineRun:
     interrupted: bool
     already_complete: bool = False  # a --resume of a finished run: its saved results, nothing recomputed
 
+    @property
+    def first_plan(self) -> PlanRecord | None:
+        """The first plan's record (online.json's `first_plan`): its criterion, and the global phase's
+        `Landscape` (`oed.search`) when it ran; None in a run written before it was recorded."""
+        data = self.summary.get("first_plan")
+        return None if data is None else PlanRecord.from_dict(data)
+
 
 def run_online(case: Case | str | Path | None = None, output: str | Path | None = None, *, seed: int | None = None,
                resume: str | Path | None = None, overwrite: bool = False, registry=None,
                command: list[str] | None = None, plot: bool = True,
                should_stop: Callable[[], bool] | None = None,
-               on_segment: Callable[[Segment], None] | None = None) -> OnlineRun:
+               on_segment: Callable[[Segment], None] | None = None, search=FROM_CASE) -> OnlineRun:
     """What `oed online` does (module docstring). `case` is a `oed.case.Case` read by `oed.case.load_case` (which
     keeps the text a checkpoint needs to resume) or its file's path. `should_stop()` is asked between segments
-    besides Ctrl-C."""
+    besides Ctrl-C. `search`: the first plan's global phase, by default the case's `[design.search]` (as `oed
+    run`); None: the planner's own starts only (`oed online --no-search`); a resumed run keeps its first plan."""
     from oed.case import Case, case_from_dict, load_case, parse_toml
     from oed.interrupt import stop_requests
     from oed.plugins import default_registry
@@ -105,6 +116,9 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
                              f"{other.path or other.name}); resume without CASE, or start a new run")
         if seed is not None and seed != meta["seed"]:
             raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
+        if not (isinstance(search, str) and search == FROM_CASE):
+            raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
+                             "checkpoint); a resumed run keeps it")
         seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
         case = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
     else:
@@ -113,7 +127,7 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
             raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
         text, case_path = case.text, case.path or case.name
         out = Path(output) if output is not None else Path("results") / case.name
-    experiment = build_experiment(case, registry, seed)  # every field checked: nothing solved yet
+    experiment = build_experiment(case, registry, seed, search)  # every field checked: nothing solved yet
     strategy = experiment.strategy
     folder = RunFolder(out, case_path=str(case_path), case_text=text,
                        command=command or ["oed", "online", str(case_path)], overwrite=overwrite,

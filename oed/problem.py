@@ -158,6 +158,17 @@ class DesignProblem:
                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
                              distances=self.distances, cache_size=self._cache_size)
 
+    def at(self, theta: Sequence[float], window: Window | None = None) -> "DesignProblem":
+        """The same problem for the estimate `theta` (and over `window`, default its own), e.g. an online plan
+        for an estimate other than theta^0. It shares this problem's solutions and solve counts: the cache is
+        keyed by theta, so a solve of either serves both."""
+        other = DesignProblem(self.model, self.vehicles, self.criterion, theta=theta,
+                              window=self.window if window is None else window, criteria=self.criteria,
+                              prior_fim=self.prior_fim, keep_out=self.keep_out, distances=self.distances,
+                              cache_size=self._cache_size)
+        other._cache, other.stats = self._cache, self.stats
+        return other
+
     @classmethod
     def for_sensors(cls, model: PDEModel, starts, criterion: Criterion, vehicle: VehicleDynamics, *,
                     sigmas=1.0, fixed_start: bool = True, region: Box | None = None, min_distance: float = 0.0,

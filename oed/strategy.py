@@ -15,6 +15,7 @@ from oed.estimator import Estimate
 
 if TYPE_CHECKING:
     from oed.experiment import Experiment
+    from oed.search import Landscape
 
 __all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment", "Strategy"]
 
@@ -100,9 +101,12 @@ class BasinRecord:
 
 @dataclass(frozen=True)
 class PlanRecord:
-    """One re-plan as a segment keeps it: made at `made_at` for `theta`, over `window` (from when it acts to
+    """One plan as the run keeps it: made at `made_at` for `theta`, over `window` (from when it acts to
     tf), the solver's word, whether the vehicles adopted it, its criterion (planner's model and high
-    fidelity; None when the planner failed to return a plan, status "error"), and the basin rule's word."""
+    fidelity; None when the planner failed to return a plan, status "error"), and the basin rule's word (a
+    re-plan's, `Segment.plan`). The first plan (`Loop.first_record`, online.json's `first_plan`) also keeps
+    what `oed.design.optimize` says of it: the global phase's `landscape` (None when it did not run) and
+    `polish` (which polish ran: the planner's NLP, or the global phase's own refined optimum, and why)."""
 
     made_at: float
     window: tuple[float, float]
@@ -115,20 +119,28 @@ class PlanRecord:
     criterion_hifi: float | None
     criterion_model: float | None
     basin: BasinRecord | None = None  # the basin rule's word, when the strategy has one
+    landscape: "Landscape | None" = None  # the global phase ahead of the plan (the first plan's), if it ran
+    polish: dict | None = None  # the first plan's polish (`oed.design.optimize`: result.info["polish"])
 
     def to_dict(self) -> dict:
-        data = dataclasses.asdict(self)
+        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data.update(window=list(self.window), theta=list(self.theta),
-                    basin=None if self.basin is None else self.basin.to_dict())
+                    basin=None if self.basin is None else self.basin.to_dict(),
+                    landscape=None if self.landscape is None else self.landscape.to_dict(),
+                    polish=None if self.polish is None else dict(self.polish))
         return data
 
     @classmethod
     def from_dict(cls, data: dict) -> "PlanRecord":
+        from oed.search import Landscape
+
         return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
                    tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
                    int(data["iterations"]), bool(data["adopted"]), data["criterion"],
                    _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]),
-                   None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]))
+                   None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]),
+                   None if data.get("landscape") is None else Landscape.from_dict(data["landscape"]),
+                   None if data.get("polish") is None else dict(data["polish"]))
 
 
 @dataclass

@@ -118,6 +118,11 @@ max_speed = 0.7
 [design.planner]
 nfe = 6
 ncp = 2
+[design.search]
+starts = 12
+segments = 10
+converge = 3
+hops = 0
 [online]
 theta_true = [0.15, 0.5, 0.7]
 replan_every = 0.25

@@ -133,10 +133,16 @@ def test_bad_obstacles_name_their_field(polygon, field, words):
     assert info.value.field == field and words in str(info.value)
 
 
+#: a small global phase for the first plan (the case's default is `oed run`'s, 200 starts): the test stays short
+SMALL_SEARCH = "[design.search]\nstarts = 12\nsegments = 5\nconverge = 3\nhops = 0\n\n"
+
+
 def test_the_online_loop_in_the_l_keeps_its_mobile_sensors_inside(tmp_path):
     from oed.cli import main
 
-    assert main(["online", "cases/fem/online_lshape.toml", "-o", str(tmp_path / "out"), "--no-plot", "-q"]) == 0
+    text = open("cases/fem/online_lshape.toml").read().replace("[design.planner]", SMALL_SEARCH + "[design.planner]")
+    (tmp_path / "online_l.toml").write_text(text)
+    assert main(["online", str(tmp_path / "online_l.toml"), "-o", str(tmp_path / "out"), "--no-plot", "-q"]) == 0
     data = np.load(tmp_path / "out" / "online.npz")
     domain = PolygonDomain(L_SHAPE)
     for path in data["path_positions"]:  # the executed paths, knots and segments

@@ -127,7 +127,8 @@ def test_the_online_loop_re_plans_by_pyomo_dae_inside_the_l(tmp_path):
 
     text = open(ROOT / "cases/fem/online_lshape.toml").read()
     head, rest = text.split("[design.planner]")
-    text = (head + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\n\n'
+    text = (head + '[design.search]\nstarts = 12\nsegments = 5\nconverge = 3\nhops = 0\n\n'  # a small first global phase
+            + '[design.planner]\nname = "pyomo_dae"\nnfe = 8\nncp = 2\ndegree = 12\nrank = 6\nstarts = 1\n\n'
             + rest[rest.index("[online]"):])
     case = tmp_path / "online_l.toml"
     case.write_text(text)
