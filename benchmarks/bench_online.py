@@ -26,19 +26,18 @@ import sys
 import time
 from pathlib import Path
 
+from oed.planner import Planner
 from timing import machine_line, timed_online_run
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
 
 
-class Rebuilding:
-    """A planner that is built anew for every plan (on a new design problem): the baseline."""
+class Rebuilding(Planner):
+    """A planner that is built anew for every plan (on a new design problem): the baseline. A `Planner`, so that
+    the first plan's driver (`oed.design.optimize`) takes it as any other."""
 
     def __init__(self, case, registry, problem):
         self.case, self.registry, self.given = case, registry, problem
-
-    def unavailable_reason(self):
-        return None
 
     def setup(self, problem):
         self.problem = problem

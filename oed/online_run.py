@@ -105,6 +105,9 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
         if output is not None:
             raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
         out = Path(resume)
+        if not (isinstance(search, str) and search == FROM_CASE):
+            raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
+                             "checkpoint); a resumed run keeps it")
         finished = finished_run(out)
         if finished is not None:  # nothing to continue: no rebuild, the folder untouched
             log.info(f"the run in {out} is complete (status done); nothing to resume")
@@ -116,9 +119,6 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
                              f"{other.path or other.name}); resume without CASE, or start a new run")
         if seed is not None and seed != meta["seed"]:
             raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
-        if not (isinstance(search, str) and search == FROM_CASE):
-            raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
-                             "checkpoint); a resumed run keeps it")
         seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
         case = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
     else:

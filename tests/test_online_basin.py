@@ -8,7 +8,7 @@ basins exist, and the planner's polish from either start at high fidelity.
 
 Constructed case: the coarse online case (tests/support.py) with a truth far from theta^0, (0.5, -0.2, 0.1);
 after the first segment (t = 0.25, estimate from 15 samples) the D-criterion over [0.25, 1] on 10 intervals
-of constant control has two basins, -51.945 and -51.825 (a local optimum, 0.12 worse: det M 13% smaller).
+of constant control has two basins, -52.315 and -52.191 (a local optimum, 0.12 worse: det M 12% smaller).
 A plan on the worse optimum is a warm plan in a worse basin: the rule fires; on the better one it does not.
 """
 

@@ -1,0 +1,186 @@
+"""The online experiment's first plan (`oed.loop.Loop.first_plan`): the design `oed run` makes of the case.
+
+Before any data the loop plans [0, tf] for theta^0 (the oracle: for the truth) by the core's driver,
+`oed.design.optimize`, with the case's global phase (`[design.search]`), and keeps its landscape.
+
+Truths:
+- an independent call of `oed.design.optimize` on the same design problem (the planning sigma, a planner of
+  its own) with the same global phase: the same Psi to solver tolerance; and eq. 8 along the first plan's
+  paths computed here from a PDE solve (its Psi is the high-fidelity one);
+- the two-basin problem of tests/test_search.py (one actuator, Table 1's setup 3, coarse grid): the planner
+  from its default start ends in a basin about 1.3 worse than the best known one, -26.2797 (a dense scan of
+  200 starts at seeds 0..4); the loop's first plan reaches the best one, the planner's own starts alone do
+  not;
+- the coarse online case (tests/support.py, 12 starts): the planner's own starts (pyomo_dae from rest at the
+  fixed starts, and three random constant controls) end at Psi_D -46.640, the global phase's best basin is
+  -46.681 (det M 4% larger);
+- the uninterrupted run for a resumed one: the first plan is never made again, its record is kept.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from oed.case import design_problem, load_case, planner_from_case
+from oed.design import optimize
+from oed.experiment import Experiment, OnlineSettings, build_experiment
+from oed.fim import fisher_information
+from oed.geometry import Window
+from oed.plugins import default_registry
+from oed.search import Landscape, SearchOptions
+from oed.strategy import PlanRecord
+from support import ONLINE_TINY
+
+REGISTRY = default_registry()
+#: the coarse case's [design.search] (tests/support.py), written out here: the independent call's options
+TINY_SEARCH = SearchOptions(starts=12, segments=10, converge=3, hops=0)
+
+
+def tiny_case(tmp_path, text: str = ONLINE_TINY):
+    path = tmp_path / "tiny.toml"
+    path.write_text(text)
+    return load_case(path, REGISTRY)
+
+
+def first_plan_of(experiment):
+    strategy = experiment.strategy
+    strategy.setup(experiment)
+    return strategy, strategy.plans[0]
+
+
+def without_seconds(record: PlanRecord) -> dict:
+    """A record's plain values without the global phase's wall time (which no rerun reproduces)."""
+    data = record.to_dict()
+    if data["landscape"] is not None:
+        data["landscape"].pop("seconds")
+    return data
+
+
+def psi_along(problem, plan, theta) -> float:
+    """-log det of eq. 8 along the plan's paths at theta over [0, tf], from a PDE solve made here."""
+    solution = problem.model.solve(np.asarray(theta), problem.horizon)
+    sensors, _ = problem.fleet_along(plan.trajectories)
+    sign, logdet = np.linalg.slogdet(fisher_information(solution, sensors, Window(0.0, problem.horizon)))
+    assert sign > 0
+    return -logdet
+
+
+# -- the coarse online case: sensors, pyomo_dae ------------------------------------------------------------
+
+def test_the_first_online_plan_is_oed_runs_design_at_the_planning_sigma_and_beats_the_local_one(tmp_path):
+    case = tiny_case(tmp_path)
+    experiment = build_experiment(case, REGISTRY)
+    assert experiment.search == TINY_SEARCH  # the case's [design.search], as `oed run` reads it
+    strategy, first = first_plan_of(experiment)
+
+    # an independent call: the case's problem at the planning sigma, a planner of its own, the same options
+    settings = experiment.settings
+    problem = design_problem(case, REGISTRY, sigma_scale=math.sqrt(settings.sample_every))
+    planner = planner_from_case(case, REGISTRY)  # a new one, not the experiment's
+    offline = optimize(problem, planner, search=TINY_SEARCH)
+    assert first.optimal and first.value_hifi == pytest.approx(offline.plan.value_hifi, abs=1e-6)
+    assert first.value_hifi == pytest.approx(psi_along(problem, first, case.theta), abs=1e-8)
+    np.testing.assert_allclose(first.theta, case.theta)
+
+    # the planner's own starts only (`enabled = false`, `oed online --no-search`): a worse basin here
+    local_experiment = build_experiment(case, REGISTRY, search=None)
+    local_strategy, local = first_plan_of(local_experiment)
+    assert local.optimal and local.value_hifi == pytest.approx(-46.640, abs=2e-3)
+    assert first.value_hifi <= local.value_hifi - 0.03
+    assert local_strategy.first_record.landscape is None
+    assert local_strategy.first_record.criterion_hifi == pytest.approx(local.value_hifi, abs=1e-12)
+
+    # the record: the landscape and the polish, typed, through JSON and back
+    record = strategy.first_record
+    assert record.window == (0.0, 1.0) and record.adopted and record.criterion == "D"
+    assert record.criterion_hifi == pytest.approx(first.value_hifi, abs=1e-12)
+    assert isinstance(record.landscape, Landscape) and record.landscape.starts == TINY_SEARCH.starts
+    assert record.landscape.optima[0].psi == pytest.approx(offline.landscape.optima[0].psi, abs=1e-9)
+    assert record.polish == offline.info["polish"]
+    again = PlanRecord.from_dict(record.to_dict())
+    assert again.landscape.to_dict() == record.landscape.to_dict() and again.polish == record.polish
+
+
+def test_the_first_plan_of_a_resumed_run_is_not_made_again(tmp_path, monkeypatch):
+    """A run stopped after its first plan resumes from the checkpoint: no global phase and no planner start runs
+    for the first plan again, and the record and plan are those of the uninterrupted run."""
+    import oed.design
+    from oed.online_run import run_online
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(ONLINE_TINY.replace("replan_every = 0.25", "replan_every = 0.5"))
+    whole = run_online(path, tmp_path / "whole", plot=False)
+    stopped = run_online(path, tmp_path / "out", plot=False, should_stop=lambda: True)
+    assert stopped.interrupted and stopped.summary["segments"] == []
+    assert without_seconds(stopped.first_plan) == without_seconds(whole.first_plan)  # seeded: the same phase
+
+    def no_first_plan(*args, **kwargs):
+        raise AssertionError("the first plan was made again")
+
+    monkeypatch.setattr(oed.design, "optimize", no_first_plan)
+    resumed = run_online(resume=tmp_path / "out", plot=False)
+    assert resumed.summary["status"] == "done"
+    assert resumed.first_plan.to_dict() == stopped.first_plan.to_dict()  # kept, not made again
+    assert resumed.summary["plans"] == whole.summary["plans"]
+    np.testing.assert_allclose(resumed.summary["theta_hat"], whole.summary["theta_hat"], rtol=1e-10)
+    landscape = resumed.first_plan.landscape
+    assert landscape.starts == 12 and resumed.first_plan.criterion_hifi <= landscape.optima[0].psi + 1e-9
+
+
+def test_oed_online_no_search_plans_first_from_the_planners_own_starts(tmp_path, capsys):
+    from oed.cli import main
+
+    path = tmp_path / "tiny.toml"
+    path.write_text(ONLINE_TINY.replace("replan_every = 0.25", "replan_every = 0.5"))
+    assert main(["online", str(path), "-o", str(tmp_path / "out"), "--no-plot", "--no-search"]) == 0
+    printed = capsys.readouterr().out
+    assert "first plan [0, 1]: Psi_D -46.64" in printed and "no global phase" in printed
+    assert main(["online", "--resume", str(tmp_path / "out"), "--no-search"]) == 2  # a finished run, but asked
+    assert capsys.readouterr().err.startswith("oed: error: --no-search: ")
+
+
+# -- the two-basin problem of tests/test_search.py: one actuator, reduced_space ------------------------------
+
+class NoTruth:
+    """The first plan needs neither the true system nor data: a simulator that is never asked to measure."""
+
+    def setup(self):
+        return self
+
+
+class FirstEstimate:
+    """An estimator before any data: theta^0 (the loop plans the first plan for it)."""
+
+    def __init__(self, theta):
+        self.theta, self.estimate = np.asarray(theta, dtype=float), None
+
+    def setup(self):
+        return self
+
+
+def two_basin_experiment(search):
+    from oed_adjoint.planner import ReducedSpacePlanner
+    from oed_online.strategies import Interlaced
+    from test_search import basins_problem
+
+    problem = basins_problem()
+    settings = OnlineSettings(np.asarray(problem.theta), (0.0, 0.5, 1.0), 0.05, 0, 0, "interlaced",
+                              ("pde", {}), ("least_squares", {}))
+    return Experiment(None, settings, problem, ReducedSpacePlanner(), NoTruth(), FirstEstimate(problem.theta),
+                      Interlaced(), (1.0,) * 3, search)
+
+
+def test_on_two_basins_the_first_plan_reaches_the_best_one_where_the_local_start_does_not():
+    search = SearchOptions(starts=30, converge=4, hops=0)  # small: the best basin holds about a quarter of starts
+    _, first = first_plan_of(two_basin_experiment(search))
+    _, local = first_plan_of(two_basin_experiment(None))
+    from oed_adjoint.planner import ReducedSpacePlanner
+    from test_search import basins_problem
+
+    offline = optimize(basins_problem(), ReducedSpacePlanner(), search=search)  # independent: its own planner
+    assert first.optimal and first.value_hifi == pytest.approx(offline.plan.value_hifi, abs=1e-6)
+    assert first.value_hifi == pytest.approx(-26.2797, abs=2e-3)  # the best known basin (tests/test_search.py)
+    assert local.optimal and first.value_hifi <= local.value_hifi - 0.5  # the planner's own starts miss it
