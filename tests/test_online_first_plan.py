@@ -14,6 +14,8 @@ Truths:
 - the coarse online case (tests/support.py, 12 starts): the planner's own starts (pyomo_dae from rest at the
   fixed starts, and three random constant controls) end at Psi_D -46.640, the global phase's best basin is
   -46.681 (det M 4% larger);
+- the oracle's first plan: the design of the case with theta^0 set to the truth; another noise seed: the
+  same first plan, exactly;
 - the uninterrupted run for a resumed one: the first plan is never made again, its record is kept.
 """
 
@@ -102,6 +104,28 @@ def test_the_first_online_plan_is_oed_runs_design_at_the_planning_sigma_and_beat
     assert record.polish == offline.info["polish"]
     again = PlanRecord.from_dict(record.to_dict())
     assert again.landscape.to_dict() == record.landscape.to_dict() and again.polish == record.polish
+
+
+def test_the_first_plan_depends_on_the_global_phases_seed_not_the_noises_and_the_oracle_plans_for_the_truth(
+        tmp_path):
+    """Every noise seed of a Monte Carlo study starts from the same first plan (the global phase has its own
+    seed); the oracle's first plan is the design for theta_true, by the same driver."""
+    case = tiny_case(tmp_path)
+    _, first = first_plan_of(build_experiment(case, REGISTRY))
+    _, other_noise = first_plan_of(build_experiment(case, REGISTRY, seed=7))
+    np.testing.assert_array_equal(other_noise.positions, first.positions)
+
+    oracle_case = tiny_case(tmp_path, ONLINE_TINY.replace('strategy = "interlaced"', 'strategy = "oracle"'))
+    experiment = build_experiment(oracle_case, REGISTRY)
+    _, oracle = first_plan_of(experiment)
+    truth = experiment.settings.theta_true
+    np.testing.assert_allclose(oracle.theta, truth)
+    assert oracle.value_hifi == pytest.approx(psi_along(experiment.problem, oracle, truth), abs=1e-8)
+    # independent: the case with theta^0 set to the truth, its problem at the planning sigma
+    at_truth = tiny_case(tmp_path, ONLINE_TINY.replace("theta = [0.1, 0.6, 0.8]", "theta = [0.15, 0.5, 0.7]"))
+    problem = design_problem(at_truth, REGISTRY, sigma_scale=math.sqrt(experiment.settings.sample_every))
+    offline = optimize(problem, planner_from_case(at_truth, REGISTRY), search=TINY_SEARCH)
+    assert oracle.value_hifi == pytest.approx(offline.plan.value_hifi, abs=1e-6)
 
 
 def test_the_first_plan_of_a_resumed_run_is_not_made_again(tmp_path, monkeypatch):
