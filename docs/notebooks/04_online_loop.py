@@ -28,7 +28,8 @@
 # Coarse settings, so that it needs about 5 s of CPU time: the model and the "true"
 # system on an 11 x 11 grid with 20 time steps (Fig. 10's case uses 61 x 61 and
 # 200, and a finer truth), a re-plan every 0.25 (Fig. 10: 0.1), samples every
-# 0.05 (0.01), 6 collocation elements. The truth is solved on the model's own
+# 0.05 (0.01), 6 collocation elements, 12 starts of the first plan's global
+# phase (200). The truth is solved on the model's own
 # grid, so the model is exact here: what remains is the noise alone.
 
 # %%
@@ -87,6 +88,10 @@ MOBILE = """
 [design.vehicle]
 name = "single_integrator"    # eq. 50
 max_speed = 0.7               # eq. 51
+
+[design.search]                # the first plan's global phase, as `oed run` (docs/online.md)
+starts = 12                    # a small one, for speed (the default: 200)
+segments = 10
 
 [design.planner]
 name = "pyomo_dae"
