@@ -14,9 +14,9 @@ run killed at any moment resumes from its last finished segment; `--resume DIR`
 continues it and, for the same seed, reproduces the uninterrupted run (the
 noise is a function of the sampling clock, the planner is rebuilt and warm
 started exactly as it was; the first plan, the design `oed run` makes of the
-case with its global phase, is in the checkpoint and never made again). The first Ctrl-C (or SIGTERM) stops after the
-current segment, keeping everything; the second at once (the last checkpoint
-stays).
+case with its global phase, is in the checkpoint and never made again). The
+first Ctrl-C (or SIGTERM) stops after the current segment, keeping everything;
+the second at once (the last checkpoint stays).
 
 What it writes: ``online.json`` (the summary `oed online --json` prints),
 ``online.npz`` (measurements, the model at theta_hat at them, the executed paths,
