@@ -20,7 +20,7 @@ Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-consta
 spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
 actuators the stacked start (all on one path). The screening runs on a coarser control grid
 (`SearchOptions.screen_segments`, 10): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
-`followed` (30) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
+`followed` (20) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
 or two of the cheap model, so both the coarser grid and the stopped starts save. The screened optima are grouped,
 the best groups converged on the K segments (SLSQP to its tolerance), the best few distinct optima hopped from
 (perturbed, re-optimized, kept when better); then the optima are clustered by criterion and path distance
@@ -61,7 +61,7 @@ class SearchOptions:
     segments: int = 20  # K: intervals of constant control per vehicle
     screen_segments: int = 10  # the screening's coarser control grid (its SLSQP subproblems are ~4x smaller)
     first_iterations: int = 3  # SLSQP iterations of every start on the screening grid ...
-    followed: int = 30  # ... after which the best this many go on ...
+    followed: int = 20  # ... after which the best this many go on ...
     iterations: int = 15  # ... for this many more SLSQP iterations (Psi within ~1e-2 of their local optimum)
     converge: int = 4  # groups of screened optima converged (SLSQP to its tolerance), then distinct optima on K
     hop_from: int = 1  # distinct optima basin hopping starts from
