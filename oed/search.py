@@ -22,9 +22,9 @@ actuators the stacked start (all on one path). The screening runs on a coarser c
 (`SearchOptions.screen_segments`, 10): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
 `followed` (20) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
 or two of the cheap model, so both the coarser grid and the stopped starts save. The screened optima are grouped,
-the best groups converged on the K segments (SLSQP to its tolerance), the best few distinct optima hopped from
-(perturbed, re-optimized, kept when better); then the optima are clustered by criterion and path distance
-(`Landscape`). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
+the best groups converged on the screening grid (SLSQP to its tolerance) and the best distinct optimum hopped
+from there (perturbed, re-optimized, kept when better); the best distinct few are converged on the K segments;
+then the optima are clustered by criterion and path distance (`Landscape`: the followed starts' basins). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
 refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`).
 """
 
