@@ -30,7 +30,9 @@ from where the vehicles are, over the rest of the horizon, at the new estimate,
 with the information so far as prior; when the warm plan's criterion there (its
 rest of the horizon, at high fidelity) is behind the global phase's best by more
 than `basin_threshold`, the polish starts from that best instead of the warm
-plan. Each re-plan's `PlanRecord.basin` says what the rule saw and did.
+plan. The global phase runs only when the estimate has moved by more than
+`basin_trigger` since the last one ran (`relative_change`); otherwise the
+re-plan is warm. Each re-plan's `PlanRecord.basin` says what the rule saw and did.
 """
 
 from __future__ import annotations
@@ -62,12 +64,20 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("oed")
 
-__all__ = ["BasinOptions", "Loop", "TIME_TOLERANCE"]
+__all__ = ["BasinOptions", "Loop", "TIME_TOLERANCE", "relative_change"]
 
 TIME_TOLERANCE = 1e-9  # boundaries closer than this are the same time
 PATH_SAMPLES = 11  # points per segment of the executed paths in the results
 BASIN_RULES = ("global", "warm")
 WHERE = "online.strategy"
+
+
+def relative_change(theta, before) -> float:
+    """max_i |theta_i - before_i| / max(|theta_i|, |before_i|) (0 where both are 0): how far an estimate moved."""
+    theta, before = np.asarray(theta, dtype=float), np.asarray(before, dtype=float)
+    scale = np.maximum(np.abs(theta), np.abs(before))
+    change = np.abs(theta - before)
+    return float(np.max(np.where(scale > 0, change / np.where(scale > 0, scale, 1.0), 0.0), initial=0.0))
 
 
 @dataclass(frozen=True)
@@ -82,6 +92,11 @@ class BasinOptions:
     warm as before. Where the problem has no cheap model (`oed.search_models`), the re-plan is warm (logged).
     `basin = "warm"`: always warm (the paper's scheme).
 
+    A re-plan runs the global phase only when the estimate has moved by more than `basin_trigger` since the
+    last one ran (the first plan's, or a re-plan's): max over the components of |theta_i - theta'_i| /
+    max(|theta_i|, |theta'_i|); 0: at every re-plan. An estimate that hardly moved leaves the landscape, and so
+    the best basin, where the last global phase found it; the warm re-plan then costs a tenth.
+
     The global phase is kept small online, so that a re-plan stays fast: `basin_starts` seeded starts (the
     offline default is 200) on `basin_segments` intervals of constant control, 15 SLSQP iterations each, the
     best 2 groups converged, no basin hopping (`oed.search.SearchOptions`); the seed is
@@ -93,6 +108,7 @@ class BasinOptions:
     basin_starts: int = 12
     basin_segments: int = 10
     basin_seed: int = 0
+    basin_trigger: float = 0.01
 
     def __post_init__(self):
         if self.basin not in BASIN_RULES:
@@ -102,6 +118,10 @@ class BasinOptions:
         if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold < math.inf:
             raise InputError(f"{WHERE}.basin_threshold", f"must be a number >= 0 (in units of the criterion: "
                              f"0.01 in Psi_D is 1% in det M), got {threshold!r}")
+        trigger = self.basin_trigger
+        if isinstance(trigger, bool) or not isinstance(trigger, (int, float)) or not 0 <= trigger < math.inf:
+            raise InputError(f"{WHERE}.basin_trigger", f"must be a number >= 0 (the estimate's relative change "
+                             f"since the last global phase; 0: one at every re-plan), got {trigger!r}")
         for name, low, high in (("basin_starts", 1, 10_000), ("basin_segments", 1, 1000), ("basin_seed", 0, 2**31)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
@@ -257,6 +277,12 @@ class Loop(Strategy):
             return BasinRecord(options.basin, options.basin_threshold, warm_psi, None, None, False,
                                seconds=time.perf_counter() - clock, note=note), warm
 
+        last = self.last_global_theta()
+        if last is not None:
+            moved = relative_change(theta, last)
+            if moved <= options.basin_trigger:
+                return kept(f"the estimate moved by {moved:.2g} since the last global phase (basin_trigger = "
+                            f"{options.basin_trigger:g}): the warm re-plan")
         try:
             here = self.problem_from(start)
         except InputError as exc:  # e.g. the vehicles closer than a minimum distance allows, to rounding
@@ -282,6 +308,18 @@ class Loop(Strategy):
                              gap if math.isfinite(gap) else None, changed, phase.landscape.starts,
                              len(phase.landscape.optima), time.perf_counter() - clock)
         return record, (phase.guesses[0] if changed else warm)
+
+    def last_global_theta(self) -> np.ndarray | None:
+        """The estimate the last global phase ran at: the last re-plan's whose basin rule ran one, else the first
+        plan's when it had one; None when none ran. Read from the records, so a resumed run sees the same."""
+        for segment in reversed(self._segments):
+            record = segment.plan
+            if record is not None and record.basin is not None and record.basin.global_psi is not None:
+                return np.asarray(record.theta, dtype=float)
+        first = self.first_record
+        if first is not None and first.landscape is not None:
+            return np.asarray(first.theta, dtype=float)
+        return None
 
     def problem_from(self, start) -> "DesignProblem":
         """The design problem with every designed vehicle starting at its state `start` (a re-plan's start)."""

@@ -25,7 +25,7 @@ from oed.errors import InputError
 from oed.experiment import build_experiment
 from oed.fim import fisher_information
 from oed.geometry import Window
-from oed.loop import BasinOptions
+from oed.loop import BasinOptions, relative_change
 from oed.planner import Guess, Plan
 from oed.plugins import default_registry
 from oed.search import SearchOptions, global_phase, path_distance
@@ -56,6 +56,8 @@ def with_strategy(table: str) -> str:
     ({"basin_starts": 0}, "online.strategy.basin_starts", "[1, 10000]"),
     ({"basin_segments": 2.5}, "online.strategy.basin_segments", "[1, 1000]"),
     ({"basin_seed": -1}, "online.strategy.basin_seed", "[0, 2147483648]"),
+    ({"basin_trigger": -0.01}, "online.strategy.basin_trigger", ">= 0"),
+    ({"basin_trigger": "often"}, "online.strategy.basin_trigger", ">= 0"),
 ])
 def test_bad_basin_options_name_the_field_and_the_allowed_range(options, field, words):
     with pytest.raises(InputError) as caught:
@@ -208,3 +210,43 @@ def test_warm_strategy_makes_no_global_phase(tmp_path):
     segment = strategy.make_step()
     assert segment.plan is not None and segment.plan.optimal and segment.plan.basin is None
     assert "basin" not in segment.seconds
+
+
+def test_relative_change_of_an_estimate():
+    assert relative_change([1.0, -2.0, 0.0], [1.1, -2.0, 0.0]) == pytest.approx(0.1 / 1.1, rel=1e-15)
+    assert relative_change([0.5, -0.2, 0.1], [0.5, -0.2, 0.1]) == 0.0
+    assert relative_change([0.0, 0.3], [-0.3, 0.3]) == pytest.approx(1.0)  # a sign change is a full move
+
+
+def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_trigger(tmp_path, monkeypatch):
+    """After the first plan (its global phase at theta^0) an estimate within `basin_trigger` of theta^0 keeps
+    the warm re-plan without a global phase; one beyond it runs one, and that re-plan's estimate becomes the
+    reference of the next."""
+    import oed.search
+
+    experiment = experiment_of(tmp_path, FAR)
+    strategy = experiment.strategy
+    strategy.setup(experiment)
+    first = np.asarray(strategy.first_record.theta)
+    assert strategy.first_record.landscape is not None  # the first plan ran the global phase
+    np.testing.assert_array_equal(strategy.last_global_theta(), first)
+    trigger = strategy.basin_rule.basin_trigger
+    window = Window(0.25, 1.0)
+    start = strategy.active_plan(0.25).state_at(0.25)
+    warm = strategy.last_made
+    prior = 1e-3 * np.eye(first.size)
+
+    calls = []
+    real = oed.search.global_phase
+    monkeypatch.setattr(oed.search, "global_phase", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    near = first * (1 + 0.5 * trigger)
+    record, start_from = strategy.basin_start(1, near, window, start, prior, warm, strategy.problem.solve(near))
+    assert not calls and start_from is warm and record.global_psi is None and not record.changed
+    assert "since the last global phase" in record.note and record.warm_psi is not None
+    far = first * (1 + 3 * trigger)
+    record, _ = strategy.basin_start(1, far, window, start, prior, warm, strategy.problem.solve(far))
+    assert calls == [1] and record.global_psi is not None
+
+    segment = strategy.make_step()  # the loop's re-plan at t = 0.25, at an estimate far from theta^0
+    assert relative_change(segment.plan.theta, first) > trigger and segment.plan.basin.global_psi is not None
+    np.testing.assert_array_equal(strategy.last_global_theta(), np.asarray(segment.plan.theta))
