@@ -220,13 +220,15 @@ class Knots:
                 out[j] = v.region.hold_inside(out[j])
         return out
 
-    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray,
-                segments: int | None = None) -> tuple["Knots", np.ndarray]:
-        """The same paths on `segments` (default twice as many) segments: feasible there too (each new step's
-        velocity is an average of the old ones', each new knot a point of the old path)."""
-        fine = Knots(problem, window, 2 * self.segments if segments is None else segments)
-        return fine, fine.feasible(np.array([Path(self.times, k).position(fine.times)
-                                             for k in knots.reshape(self.shape)]))
+    def on(self, other: "Knots", knots: np.ndarray) -> np.ndarray:
+        """The same paths on `other`'s grid: feasible there too (each new step's velocity is an average of the
+        old ones', each new knot a point of the old path)."""
+        return other.feasible(np.array([Path(self.times, k).position(other.times) for k in knots.reshape(self.shape)]))
+
+    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray) -> tuple["Knots", np.ndarray]:
+        """The same paths on twice as many segments."""
+        fine = Knots(problem, window, 2 * self.segments)
+        return fine, self.on(fine, knots)
 
 
 # -- starts --------------------------------------------------------------------------
@@ -409,7 +411,7 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     roles = tuple(v.role for v in problem.designed)
 
     def lifted(knots):  # a screened path on the K segments
-        return coarse.refined(problem, window, knots, options.segments)[1]
+        return coarse.on(space, knots)
 
     # the followed optima grouped loosely, the best groups converged and hopped from on the screening grid
     # (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
