@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 from oed.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
-from oed.case import search_options
+from oed.case import FROM_CASE, search_options
 from oed.case import planner_from_case, planner_table
 from oed.design import DesignResult, load_result, optimize as _optimize
 from oed.errors import InputError
@@ -33,7 +33,6 @@ from oed.problem import DesignProblem
 
 log = logging.getLogger("oed")
 
-FROM_CASE = "case"  # `search=` default: the case's [design.search] (the global phase on unless enabled = false)
 
 __all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
            "plot_result", "summary", "online"]

@@ -263,6 +263,9 @@ SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "firs
                "converge", "hop_from", "hops", "polish", "polish_within"}
 
 
+FROM_CASE = "case"  # a `search=` default: the case's [design.search] (the global phase on unless enabled = false)
+
+
 def search_options(case: Case, **overrides):
     """`[design.search]`: the global phase of a design run (`oed.search.SearchOptions`), on by default; None
     when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over

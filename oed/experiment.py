@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oed.case import FROM_CASE
 from oed.errors import InputError
 
 if TYPE_CHECKING:
@@ -57,7 +58,6 @@ ONLINE_KEYS = {"theta_true", "replan_every", "replan_times", "sample_every", "la
 DEFAULT_SIMULATOR = "pde"
 DEFAULT_ESTIMATOR = "least_squares"
 DEFAULT_STRATEGY = "interlaced"
-FROM_CASE = "case"  # `build_experiment(search=...)` default: the case's [design.search], as `oed run` reads it
 DEFAULT_REPLAN_EVERY = 0.1  # fraction of the horizon (section 6.3 does not say; our choice)
 DEFAULT_SAMPLE_EVERY = 0.01  # fraction of the horizon (not stated in the paper; our choice)
 #: bounds on the work of one run, checked before any solve: every segment re-plans and re-estimates (about

@@ -222,7 +222,7 @@ class Loop(Strategy):
         window, start = Window(begins, self.horizon), active.state_at(begins)
         basin, start_from = None, warm
         if self.basin_rule is not None:
-            basin, start_from = self.basin_start(k, theta, window, start, prior, warm, solution)
+            basin, start_from = self.basin_start(k, theta, window, start, prior, warm)
             segment.seconds["basin"] = round(basin.seconds, 4)
             log.info(f"re-plan at {t:g}: {basin.describe()}")  # not "t = ...:", the segment line's start
         plan, failure = self.plan_from(theta, window, start, prior, start_from)
@@ -262,8 +262,8 @@ class Loop(Strategy):
         except SolverError as exc:
             return None, str(exc)
 
-    def basin_start(self, index: int, theta: np.ndarray, window: Window, start, prior: np.ndarray, warm: Plan,
-                    solution) -> tuple[BasinRecord, "Plan | Guess"]:
+    def basin_start(self, index: int, theta: np.ndarray, window: Window, start, prior: np.ndarray,
+                    warm: Plan) -> tuple[BasinRecord, "Plan | Guess"]:
         """The basin rule (`BasinOptions`): (its record, the start of the polish: `warm`, or the best of a fresh
         cheap global phase when `warm` is behind it by more than the threshold)."""
         from oed.search import global_phase
@@ -287,7 +287,6 @@ class Loop(Strategy):
             here = self.problem_from(start)
         except InputError as exc:  # e.g. the vehicles closer than a minimum distance allows, to rounding
             return kept(f"the vehicles' positions make no design problem: {exc}")
-        here.remember(solution)  # the estimator's solve at theta serves the global phase too
         try:
             phase = global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
         except (SolverError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # the warm re-plan, noted
@@ -330,7 +329,7 @@ class Loop(Strategy):
                 position = state[list(v.dynamics.position_indices)]
                 v = dataclasses.replace(v, path=Path.static(position))
             vehicles.append(v)
-        return self.problem.with_vehicles(vehicles)
+        return self.problem.with_vehicles(vehicles, share_solutions=True)  # the estimator's solve serves it
 
     def information_so_far(self, theta: np.ndarray, solution) -> np.ndarray:
         """The FIM of all samples so far at theta (the next plan's prior): the estimator's own J^T J when its

@@ -152,21 +152,23 @@ class DesignProblem:
         self.stats = {"pde_solves": 0, "pde_seconds": 0.0}
         self._validate()
 
-    def with_vehicles(self, vehicles: Sequence[Vehicle]) -> "DesignProblem":
-        """The same problem (model, theta, criterion, window, prior, constraints) for another fleet."""
-        return DesignProblem(self.model, vehicles, self.criterion, theta=self.theta, window=self.window,
-                             criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
-                             distances=self.distances, cache_size=self._cache_size)
+    def with_vehicles(self, vehicles: Sequence[Vehicle], share_solutions: bool = False) -> "DesignProblem":
+        """The same problem (model, theta, criterion, window, prior, constraints) for another fleet;
+        `share_solutions`: with this problem's solutions and solve counts (`at`)."""
+        return self._derived(vehicles, self.theta, self.window, share_solutions)
 
     def at(self, theta: Sequence[float], window: Window | None = None) -> "DesignProblem":
         """The same problem for the estimate `theta` (and over `window`, default its own), e.g. an online plan
         for an estimate other than theta^0. It shares this problem's solutions and solve counts: the cache is
-        keyed by theta, so a solve of either serves both."""
-        other = DesignProblem(self.model, self.vehicles, self.criterion, theta=theta,
-                              window=self.window if window is None else window, criteria=self.criteria,
-                              prior_fim=self.prior_fim, keep_out=self.keep_out, distances=self.distances,
-                              cache_size=self._cache_size)
-        other._cache, other.stats = self._cache, self.stats
+        keyed by theta and the given inputs' paths, so a solve of either serves both."""
+        return self._derived(self.vehicles, theta, self.window if window is None else window, True)
+
+    def _derived(self, vehicles, theta, window: Window, share_solutions: bool) -> "DesignProblem":
+        other = DesignProblem(self.model, vehicles, self.criterion, theta=theta, window=window,
+                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
+                              distances=self.distances, cache_size=self._cache_size)
+        if share_solutions:
+            other._cache, other.stats = self._cache, self.stats
         return other
 
     @classmethod

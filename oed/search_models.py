@@ -185,7 +185,7 @@ class ModalCheapModel(CheapModel):
         self.step_times = np.asarray(self.base.times, dtype=float)
         self.times = quadrature_nodes(self.base, window)
         self.weights = trapezoid_weights(self.times)
-        self.observe = Path(self.step_times, np.zeros((self.step_times.size, 1))).interpolation_weights(self.times)
+        self.observe = _weights(self.step_times, self.times)
         self.propagator = _crank_nicolson_propagator(self.modal.eigenvalues, self.step_times)
         designed = {v.name: k for k, v in enumerate(problem.designed)}
         sensors = problem.of_role("sensor")

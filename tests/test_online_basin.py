@@ -149,7 +149,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     in_worse = plan_on(worse, theta, window)
     warm_psi = psi_here(problem, in_worse, theta, window, prior)
     assert warm_psi == pytest.approx(worse.psi, abs=1e-9)  # the landscape's Psi is eq. 8 at high fidelity
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse, solution)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
     assert record.changed and record.rule == "global" and record.threshold == threshold
     assert record.warm_psi == pytest.approx(warm_psi, abs=1e-9)
     assert record.global_psi == pytest.approx(best.psi, abs=1e-3)  # 12 starts find the best basin here
@@ -162,18 +162,18 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
 
     # the plan already best: the rule keeps it (the warm re-plan as without the rule)
     in_best = plan_on(best, theta, window)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_best, solution)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_best)
     assert not record.changed and start_from is in_best
     assert record.gap <= threshold and record.warm_psi == pytest.approx(psi_here(problem, in_best, theta, window,
                                                                                  prior), abs=1e-9)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, polished, solution)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, polished)
     assert not record.changed and start_from is polished  # nor the polished plan of the better basin
 
     # no cheap model, or a global phase that fails: the warm re-plan, and the record says why
     import oed.search
 
     monkeypatch.setattr(oed.search, "global_phase", lambda *args, **kw: None)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse, solution)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
     assert start_from is in_worse and not record.changed and record.global_psi is None
     assert record.note == "no cheap model of this problem" and "no global phase" in record.describe()
 
@@ -181,7 +181,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
         raise np.linalg.LinAlgError("singular matrix")
 
     monkeypatch.setattr(oed.search, "global_phase", failing)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse, solution)
+    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
     assert start_from is in_worse and not record.changed and "LinAlgError: singular matrix" in record.note
     monkeypatch.undo()
 
@@ -240,11 +240,11 @@ def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_t
     real = oed.search.global_phase
     monkeypatch.setattr(oed.search, "global_phase", lambda *a, **kw: calls.append(1) or real(*a, **kw))
     near = first * (1 + 0.5 * trigger)
-    record, start_from = strategy.basin_start(1, near, window, start, prior, warm, strategy.problem.solve(near))
+    record, start_from = strategy.basin_start(1, near, window, start, prior, warm)
     assert not calls and start_from is warm and record.global_psi is None and not record.changed
     assert "since the last global phase" in record.note and record.warm_psi is not None
     far = first * (1 + 3 * trigger)
-    record, _ = strategy.basin_start(1, far, window, start, prior, warm, strategy.problem.solve(far))
+    record, _ = strategy.basin_start(1, far, window, start, prior, warm)
     assert calls == [1] and record.global_psi is not None
 
     segment = strategy.make_step()  # the loop's re-plan at t = 0.25, at an estimate far from theta^0

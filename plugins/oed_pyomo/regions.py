@@ -143,7 +143,7 @@ class RegionRows:
             z = self.rho * piece.values(x)
             top = z.max(axis=1)
             lse = (top + np.log(np.exp(z - top[:, None]).sum(axis=1))) / self.rho
-            out[:, k] = lse - self.margin - math.log(piece.normals.shape[0]) / self.rho
+            out[:, k] = lse - self.bound(k)
         return out
 
     def expression(self, k: int, point):
