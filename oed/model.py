@@ -134,6 +134,11 @@ class Solution(ABC):
     def evaluate(self, x: np.ndarray, t: np.ndarray, gradient: bool = False) -> FieldValues:
         """y and g at points x (P, d) and times t (P,), vectorized; gradients if asked."""
 
+    def readout(self, times: np.ndarray) -> "Readout":
+        """g and its gradient in x at points that move while `times` stay (`Readout`): the sensor cheap
+        model's inner loop. Models may return a faster one; this one calls `evaluate`."""
+        return Readout(self, times)
+
     def pullback(self, x: np.ndarray, t: np.ndarray, g_bar: np.ndarray, y_bar: np.ndarray | None = None) -> list[np.ndarray]:
         """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) with respect to each
         actuator's path points: a list of arrays shaped like `actuator.path.points`.
@@ -142,6 +147,20 @@ class Solution(ABC):
         Models whose solutions cannot do it raise NotImplementedError.
         """
         raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
+
+
+class Readout:
+    """A solution's g and d g / d x at S points for each of Q fixed times: `readout(x)` with x (S, Q, d) gives
+    g (S, Q, m) and dg (S, Q, m, d), what `Solution.evaluate` gives at those points and times (a model's own
+    readout equal to it up to roundoff, faster by what it computes once for the times)."""
+
+    def __init__(self, solution: "Solution", times: np.ndarray):
+        self.solution, self.times = solution, np.asarray(times, dtype=float)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s, q, d = x.shape
+        values = self.solution.evaluate(x.reshape(-1, d), np.tile(self.times, s), gradient=True)
+        return values.g.reshape(s, q, -1), values.dg.reshape(s, q, values.g.shape[-1], d)
 
 
 class SourceResponse(ABC):

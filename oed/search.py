@@ -198,10 +198,35 @@ class Knots:
                     rows.append(row)
         self.rows = np.array(rows)
         self.low, self.high = self.speed_low.ravel(), self.speed_high.ravel()
-        # SLSQP's inequality constraints [A z - low, high - A z] >= 0 and their (constant) Jacobian, built once
-        self.jacobian = np.vstack([self.rows, -self.rows])
-        self.offset = np.concatenate([-self.low, self.high])
-        self.bounds = list(zip(self.lower, self.upper))
+        self._slsqp_problem(lower, upper)
+
+    def _slsqp_problem(self, lower: np.ndarray, upper: np.ndarray, slack: float = 1e-6) -> None:
+        """What SLSQP is given: the free knots only (`free`; a fixed start is a constant, not a variable with
+        equal bounds, which makes SLSQP's QP subproblems degenerate: their steps then leave the speed rows),
+        the inequality rows [A z - low, high - A z] >= 0 in them with their constant Jacobian, and the box
+        bounds without those the speed rows already imply from the bounds before them (a fixed start cannot
+        reach a wall in its first steps, nor ever a far one): every bound is a row of the QP subproblem, whose
+        cost grows with the rows. The feasible set is the same; `slack` keeps the implied chain's roundoff away
+        from a dropped bound."""
+        self.free = lower.ravel() < upper.ravel()
+        self.fixed_values = lower.ravel()[~self.free]
+        rows = np.vstack([self.rows, -self.rows])
+        offset = np.concatenate([-self.low, self.high]) + rows[:, ~self.free] @ self.fixed_values
+        keep = np.any(rows[:, self.free] != 0, axis=1)  # a row between two fixed knots is a constant
+        self.jacobian, self.offset = rows[keep][:, self.free], offset[keep]
+        reach_low, reach_high = lower.copy(), upper.copy()  # how far the knots can reach under the speed rows
+        for k in range(self.segments):
+            reach_low[:, k + 1] = np.maximum(reach_low[:, k] + self.speed_low[:, k], lower[:, k + 1])
+            reach_high[:, k + 1] = np.minimum(reach_high[:, k] + self.speed_high[:, k], upper[:, k + 1])
+        low = np.where(reach_low > lower + slack, None, lower).ravel()[self.free]
+        high = np.where(reach_high < upper - slack, None, upper).ravel()[self.free]
+        self.bounds = list(zip(low, high))
+
+    def full(self, free_values: np.ndarray) -> np.ndarray:
+        """The knots (N, K+1, d) from the values of the free ones."""
+        z = np.empty(self.lower.size)
+        z[self.free], z[~self.free] = free_values, self.fixed_values
+        return z.reshape(self.shape)
 
     def feasible(self, knots: np.ndarray) -> np.ndarray:
         """The nearest-by-construction feasible knots: each step clipped to the speed bounds, then into the box
@@ -302,30 +327,34 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     model, and the start's and the end's evaluations are reused rather than repeated."""
     from scipy.optimize import minimize
 
-    seen: dict = {}  # the last points evaluated: bytes of z -> (value, gradient)
+    seen: dict = {}  # the last points evaluated: bytes of the free knots -> (value, gradient in them)
+    free = space.free
 
     def evaluate(z):
         key = z.tobytes()
         if key not in seen:
             if len(seen) >= 3:
                 del seen[next(iter(seen))]
-            value, grad = model.value_and_gradient(space.times, z.reshape(space.shape))
-            seen[key] = (value if math.isfinite(value) else 1e30, grad.ravel())
+            # clipped into the box: an SLSQP step may leave a bound it was not given (the model has no field
+            # outside the region); every step that keeps the speed rows keeps them, so this is the identity
+            knots = np.clip(space.full(z), space.lower.reshape(space.shape), space.upper.reshape(space.shape))
+            value, grad = model.value_and_gradient(space.times, knots)
+            seen[key] = (value if math.isfinite(value) else 1e30, grad.ravel()[free])
         return seen[key]
 
     jacobian, offset = space.jacobian, space.offset
     constraints = [{"type": "ineq", "fun": lambda z: jacobian @ z + offset, "jac": lambda z: jacobian}]
-    z0 = np.ascontiguousarray(knots, dtype=float).ravel()
+    z0 = np.ascontiguousarray(space.feasible(knots).ravel()[free])
     start_value = evaluate(z0)[0]
     result = minimize(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1], method="SLSQP",
                       bounds=space.bounds, constraints=constraints,
                       options={"maxiter": iterations, "ftol": ftol})
     if report is not None:
         report.update(iterations=int(result.nit), message=str(result.message), converged=bool(result.success))
-    z = space.feasible(np.clip(result.x, space.lower, space.upper))
-    value = evaluate(np.ascontiguousarray(z).ravel())[0]
+    z = space.feasible(np.clip(space.full(result.x).ravel(), space.lower, space.upper))
+    value = evaluate(np.ascontiguousarray(z.ravel()[free]))[0]
     if not value <= start_value:  # SLSQP may stop on a worse point; keep the start then
-        z, value = knots.reshape(space.shape), start_value
+        z, value = space.feasible(knots), start_value
     return float(value), z, bool(result.success)
 
 

@@ -115,6 +115,7 @@ class SensorCheapModel(CheapModel):
         self.solution = problem.solve(theta)
         self.times = quadrature_nodes(self.solution, window)
         self.weights = trapezoid_weights(self.times)
+        self.readout = self.solution.readout(self.times)
         sensors = problem.of_role("sensor")
         self.designed = [j for j, v in enumerate(sensors) if v.designed]
         self.given = {j: v.path.position(self.times) for j, v in enumerate(sensors) if not v.designed}
@@ -134,9 +135,7 @@ class SensorCheapModel(CheapModel):
         x[self.designed] = np.matmul(w_pos, knots)  # (Q, K+1) @ (N, K+1, d)
         for k, region in self.walls.items():
             x[self.designed[k]] = region.nearest_inside(x[self.designed[k]], margin=1e-9)
-        values = self.solution.evaluate(x.reshape(-1, x.shape[-1]), np.tile(self.times, n_sensors), gradient=True)
-        g = values.g.reshape(n_sensors, q, -1)
-        dg = values.dg.reshape(n_sensors, q, g.shape[-1], -1)
+        g, dg = self.readout(x)
         value, g_bar = _psi_and_g_bar(self.criterion, self.weights, self.precision, g, self.prior)
         if g_bar is None:
             return math.inf, np.zeros_like(knots)

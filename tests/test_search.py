@@ -335,3 +335,75 @@ def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out == {"polish": "global phase", "imported": []}
     assert (tmp_path / "out" / "design.png").stat().st_size > 10_000
+
+
+# -- what SLSQP is given, and the sensor cheap model's readout ----------------------------------------------
+
+def test_slsqp_gets_the_free_knots_and_only_the_bounds_the_speed_rows_leave_open():
+    """Fixed starts are constants, not variables with equal bounds; a region bound is left out exactly where a
+    vehicle from its fixed start at full speed cannot reach it by that knot (s - v t_k > 0, s + v t_k < 1),
+    worked out here by hand from the starts and the speed bound."""
+    problem = small_sensor_problem()
+    space = Knots(problem, problem.window, 10)
+    free = space.free.reshape(space.shape)
+    assert not free[:, 0].any() and free[:, 1:].all()
+    np.testing.assert_array_equal(space.fixed_values, [0.2, 0.3, 0.7, 0.6])
+    speed = np.max(problem.designed[0].dynamics.control_bounds.upper)
+    bounds = np.array(space.bounds, dtype=object).reshape(space.shape[0], space.segments, 2, 2)  # free knots
+    for j, start in enumerate([[0.2, 0.3], [0.7, 0.6]]):
+        for k, t in enumerate(space.times[1:]):
+            for c in range(2):
+                low, high = bounds[j, k, c]
+                assert (low is None) == (start[c] - speed * t > 1e-6), (j, k, c)
+                assert (high is None) == (start[c] + speed * t < 1 - 1e-6), (j, k, c)
+
+
+def test_slsqp_steps_keep_the_speed_rows_from_fixed_starts():
+    """Every point SLSQP asks the cheap model about keeps the speed rows, from Fig. 2a's fixed starts and the
+    global phase's 200 seeded starts (3 iterations each, as screened): its QP subproblems are not degenerate.
+    With the fixed starts given as variables with equal bounds, some steps left the rows by 0.33."""
+    import oed
+    from oed.search import cheap_model, local_optimum, seed_knots
+
+    problem = oed.design_problem(oed.load_case(Path_(__file__).parent.parent / "cases" / "fig2a.toml"))
+    space = Knots(problem, problem.window, 10)
+    model, _ = cheap_model(problem, problem.theta, problem.window, None)
+    asked = []
+
+    class Recording:
+        def value_and_gradient(self, times, knots):
+            asked.append(np.array(knots))
+            return model.value_and_gradient(times, knots)
+
+    for _, knots in seed_knots(problem, space, SearchOptions(), model):
+        local_optimum(Recording(), space, knots, 3)
+    steps = np.array([space.rows @ k.ravel() for k in asked])
+    assert len(asked) > 1000
+    assert np.all(steps >= space.low - 1e-9) and np.all(steps <= space.high + 1e-9)
+
+
+def test_the_diffusion_readout_is_evaluate_at_fixed_times():
+    """`DiffusionSolution.readout`: g and dg/dx at moving points for fixed times equal `evaluate` at those
+    points and times to roundoff (boundary zeros included), and dg/dx is the derivative of its own g
+    (central differences)."""
+    model = Diffusion2D(nx=14, nt=24)
+    solution = model.solve(None, 1.0)
+    times = np.linspace(0.0, 1.0, 37)  # between the solve's steps too
+    readout = solution.readout(times)
+    rng = np.random.default_rng(2)
+    x = rng.uniform(0.0, 1.0, size=(3, times.size, 2))
+    x[0, 5] = [0.0, 0.4]  # on the boundary
+    g, dg = readout(x)
+    values = solution.evaluate(x.reshape(-1, 2), np.tile(times, 3), gradient=True)
+    scale = np.abs(values.g).max()
+    np.testing.assert_allclose(g.reshape(-1, 3), values.g, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(dg.reshape(-1, 3, 2), values.dg, rtol=0, atol=1e-12 * np.abs(values.dg).max())
+    assert np.all(g[0, 5] == 0.0)
+    h = 1e-6
+    inner = x.copy()
+    inner[0, 5] = [0.3, 0.4]
+    for c in range(2):
+        e = np.zeros_like(inner)
+        e[..., c] = h
+        fd = (readout(inner + e)[0] - readout(inner - e)[0]) / (2 * h)
+        np.testing.assert_allclose(readout(inner)[1][..., c], fd, rtol=0, atol=1e-6 * np.abs(fd).max())

@@ -57,7 +57,7 @@ from oed import spline
 from oed.errors import InputError, SolverError
 from oed.geometry import Box, Path
 from oed.model import (Actuator, Discretization, FieldValues, LinearConstraints, MemoryEstimate, Parameter, PDEModel,
-                       Solution)
+                       Readout, Solution)
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
@@ -586,6 +586,9 @@ class DiffusionSolution(Solution):
         b2, db2 = spline.basis(u2)
         return _Location(k, w, i1, i2, b1, b2, db1, db2, np.any((x <= 0.0) | (x >= 1.0), axis=1))
 
+    def readout(self, times) -> "DiffusionReadout":
+        return DiffusionReadout(self, times)
+
     def evaluate(self, x, t, gradient=False) -> FieldValues:
         at = self._locate(x, t)
         n, w = self.n_intervals, at.w
@@ -703,3 +706,42 @@ class DiffusionSolution(Solution):
         f_bar[1] = half * (lam + lam_next)
         f_bar[0] = half * lam
         return f_bar
+
+
+class DiffusionReadout(Readout):
+    """g and its gradient at points that move, at fixed times: `DiffusionSolution.evaluate` with the work that
+    depends only on the times done once. The sensitivities' spline coefficients are blended in time for each
+    of the Q times (the solution's linear interpolation between its steps) into one slab, viewed as every
+    4 x 4 block of coefficients a point can need; a call gathers each point's block (one fancy index) and
+    contracts it with the bases [b, b'] along x2, then along x1 (two batched products). Equal to `evaluate` up to
+    roundoff (its sums are ordered differently); the Dirichlet zeros on the boundary as there."""
+
+    def __init__(self, solution: DiffusionSolution, times):
+        super().__init__(solution, times)
+        tf, nt = solution.times[-1], solution.times.size - 1
+        if np.any((self.times < -1e-12) | (self.times > tf * (1 + 1e-12))):
+            raise InputError("t", f"times must lie in [0, {tf}]")
+        k, w = spline.locate(self.times / tf * nt, nt)
+        coef = solution._coef[..., 1:]  # (nt+1, c1, c2, m): g only
+        slab = (1 - w)[:, None, None, None] * coef[k]
+        slab += w[:, None, None, None] * coef[k + 1]
+        # (Q, c1 - 3, c2 - 3, m, 4, 4): the block whose corner is each coefficient, a view (nothing copied)
+        self._blocks = np.lib.stride_tricks.sliding_window_view(slab, (4, 4), axis=(1, 2))
+        self._time_index = np.arange(self.times.size)
+        self._n = solution.n_intervals
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if np.any((x < -1e-9) | (x > 1 + 1e-9)):
+            bad = x[np.any((x < -1e-9) | (x > 1 + 1e-9), axis=-1)][0]
+            raise InputError("x", f"point {bad.tolist()} lies outside the domain [0, 1]^2")
+        n = self._n
+        scaled = x * n
+        cell = np.clip(np.floor(scaled).astype(np.intp), 0, n - 1)
+        block = self._blocks[self._time_index, cell[..., 0], cell[..., 1]]  # (S, Q, m, 4, 4)
+        b, db = spline.basis(scaled - cell)  # (S, Q, 2, 4)
+        along_x2 = np.stack([b[..., 1, :], n * db[..., 1, :]], axis=-1)[:, :, None]  # (S, Q, 1, 4, 2)
+        along_x1 = np.stack([b[..., 0, :], n * db[..., 0, :]], axis=-2)[:, :, None]  # (S, Q, 1, 2, 4)
+        both = np.matmul(along_x1, np.matmul(block, along_x2))  # (S, Q, m, 2, 2): [[g, dg/dx2], [dg/dx1, .]]
+        g = both[..., 0, 0]
+        g[np.any((x <= 0.0) | (x >= 1.0), axis=-1)] = 0.0
+        return g, np.stack([both[..., 1, 0], both[..., 0, 1]], axis=-1)
