@@ -19,7 +19,7 @@ leave it (`Domain.hold_inside`); the walls themselves, minimum distances and kee
 Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-constant controls), lines, circles and
 spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
 actuators the stacked start (all on one path). The screening runs on a coarser control grid
-(`SearchOptions.screen_segments`, 10): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
+(`SearchOptions.screen_segments`, 5): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
 `followed` (20) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
 or two of the cheap model, so both the coarser grid and the stopped starts save. The screened optima are grouped,
 the best groups converged on the screening grid (SLSQP to its tolerance) and the best distinct optimum hopped
@@ -59,7 +59,7 @@ class SearchOptions:
     starts: int = 200  # seeded starts, each locally optimized on the cheap model
     seed: int = 0
     segments: int = 20  # K: intervals of constant control per vehicle
-    screen_segments: int = 10  # the screening's coarser control grid (its SLSQP subproblems are ~4x smaller)
+    screen_segments: int = 5  # the screening's coarser grid: SLSQP's QP subproblems cost ~1/15 of those on 20
     first_iterations: int = 3  # SLSQP iterations of every start on the screening grid ...
     followed: int = 20  # ... after which the best this many go on ...
     iterations: int = 15  # ... for this many more SLSQP iterations (Psi within ~1e-2 of their local optimum)

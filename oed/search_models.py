@@ -124,7 +124,25 @@ class SensorCheapModel(CheapModel):
         # are read at the nearest points inside (the gradient exact wherever the path is inside)
         self.walls = {k: sensors[j].region for k, j in enumerate(self.designed) if not sensors[j].region.is_convex_box()}
         self.description = (f"the PDE solution at theta, solved once ({self.solution.discretization.describe()}); "
-                            "the designed sensors do not change it, so this is the high-fidelity Psi")
+                            "the designed sensors do not change it, so this is the high-fidelity Psi; the screening "
+                            "reads every other time node")
+
+    def for_screening(self) -> "SensorCheapModel":
+        """A copy on every other quadrature node (the window's ends kept; the trapezoid rule of those): half the
+        points to read. Its Psi_D differs from this model's by 2e-4 (median) along random walks and 5e-4 at the
+        optima of Figs. 2a and 2b (at most 1e-2 on walks whose M is near singular; tests/test_search.py), below
+        the differences the screening ranks by; the optima it finds are converged on this model."""
+        import copy
+
+        from oed.fim import trapezoid_weights
+
+        coarse = copy.copy(self)
+        keep = np.unique(np.r_[np.arange(0, self.times.size, 2), self.times.size - 1])
+        coarse.times = self.times[keep]
+        coarse.weights = trapezoid_weights(coarse.times)
+        coarse.readout = self.solution.readout(coarse.times)
+        coarse.given = {j: p[keep] for j, p in self.given.items()}
+        return coarse
 
     def value_and_gradient(self, knot_times, knots):
         w_pos = _weights(knot_times, self.times)  # (Q, K+1)

@@ -407,3 +407,26 @@ def test_the_diffusion_readout_is_evaluate_at_fixed_times():
         e[..., c] = h
         fd = (readout(inner + e)[0] - readout(inner - e)[0]) / (2 * h)
         np.testing.assert_allclose(readout(inner)[1][..., c], fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+
+
+def test_the_sensor_screening_copy_keeps_psi_within_its_stated_error():
+    """`SensorCheapModel.for_screening` reads every other time node: on Fig. 2a's case its Psi_D is within
+    1e-3 of the full quadrature's (the solved field's eq. 8) at the median of 50 seeded starts and at the
+    optimum the global phase converges to, and the window's ends are kept."""
+    import oed
+    from oed.search import cheap_model, local_optimum, seed_knots
+
+    problem = oed.design_problem(oed.load_case(Path_(__file__).parent.parent / "cases" / "fig2a.toml"))
+    model, _ = cheap_model(problem, problem.theta, problem.window, None)
+    screening = model.for_screening()
+    assert screening.times[0] == model.times[0] and screening.times[-1] == model.times[-1]
+    assert screening.times.size == (model.times.size + 1) // 2 + (model.times.size % 2 == 0)
+    space = Knots(problem, problem.window, 20)
+    starts = seed_knots(problem, space, SearchOptions(starts=50), model)
+    errors = [abs(model.value_and_gradient(space.times, k)[0] - screening.value_and_gradient(space.times, k)[0])
+              for _, k in starts]
+    assert np.median(errors) <= 1e-3
+    _, optimum, converged = local_optimum(model, space, starts[0][1], 500)
+    assert converged
+    assert abs(model.value_and_gradient(space.times, optimum)[0]
+               - screening.value_and_gradient(space.times, optimum)[0]) <= 1e-3
