@@ -122,8 +122,11 @@ def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict
 
 def run(case_path: str | Path, output: str | Path | None = None, *, criterion: str | None = None,
         overwrite: bool = False, registry: Registry | None = None, command: list[str] | None = None,
-        plot: bool = True, search=FROM_CASE, client=None):
+        plot: bool = True, search=FROM_CASE, client=None, figures=None):
     """What `oed run` does: validate, solve every start into a run folder, save, plot.
+
+    `figures`: the `oed.plotting.FigureWriter` that draws design.png (`oed run` starts one first, so its
+    matplotlib import overlaps the design); by default it is drawn here.
 
     `search`: the global phase's `oed.search.SearchOptions`; by default the case's `[design.search]` (on unless
     `enabled = false`); a dict: that table with these fields over it (`oed run --starts/--seed/--no-search`,
@@ -189,7 +192,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
             saved.append("design")
             if plot:
                 files["png"] = out / "design.png"
-                plot_result(design, result, files["png"], title=case.title)
+                plot_result(design, result, files["png"], title=case.title, figures=figures)
                 folder.wrote(files["png"])
             folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
             files["manifest"] = out / "manifest.json"
@@ -218,10 +221,15 @@ def plot_case(case: Case, out: str | Path, time: float | None = None):
                                 time=time, title=case.title, out=out, domain=case.model.domain)
 
 
-def plot_result(case_or_problem, result: DesignResult, out: str | Path | None = None, title: str = ""):
-    """A design's trajectories over the field they produce (actuators moved as designed)."""
-    from oed.plotting import plot_design
+def plot_result(case_or_problem, result: DesignResult, out: str | Path | None = None, title: str = "",
+                figures=None):
+    """A design's trajectories over the field they produce (actuators moved as designed). `figures`: an
+    `oed.plotting.FigureWriter` that writes `out` (then nothing is returned)."""
+    from oed.plotting import design_picture, draw_field_picture
 
     design = case_or_problem if isinstance(case_or_problem, DesignProblem) else design_problem(case_or_problem)
     title = title or (getattr(case_or_problem, "title", "") if not isinstance(case_or_problem, DesignProblem) else "")
-    return plot_design(design, result, title=title, out=out)
+    picture = design_picture(design, result, title=title)
+    if figures is not None and out is not None:
+        return figures.write(picture, out)
+    return draw_field_picture(picture, out)

@@ -135,14 +135,18 @@ def cmd_run(args) -> int:
         raise InputError(flag, "sets the global phase, which --no-search turns off")
     # the case's [design.search] (on by default) with the command line's --starts / --seed / --no-search over it
     search = {"starts": args.starts, "seed": args.seed, "enabled": False if args.no_search else None}
-    run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search)
-    if not args.no_search and (args.workers is not None or args.scheduler):
-        from oed.study import client as dask_client
+    from oed.plotting import FigureWriter
 
-        with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
-            case, result, files = oed.run(args.case, args.output, **run, client=client)
-    else:
-        case, result, files = oed.run(args.case, args.output, **run)
+    with FigureWriter() as figures:  # first: its helper process imports matplotlib while the design runs
+        run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search,
+                   figures=figures)
+        if not args.no_search and (args.workers is not None or args.scheduler):
+            from oed.study import client as dask_client
+
+            with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
+                case, result, files = oed.run(args.case, args.output, **run, client=client)
+        else:
+            case, result, files = oed.run(args.case, args.output, **run)
     code = 130 if result.interrupted else 0
     if args.json:
         print(_json(oed.summary(case, result, files)))

@@ -7,6 +7,8 @@ Static vehicles are an x; a moving vehicle's start is marked o and its end v
 from __future__ import annotations
 
 import textwrap
+from dataclasses import dataclass
+from pathlib import Path as Path_
 from typing import Sequence
 
 import numpy as np
@@ -53,13 +55,27 @@ def draw_paths(ax, paths: Sequence[Path], color: str, label: str, times: np.ndar
         ax.plot(*xy[-1], "v", color=color, ms=8)
 
 
-def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths: Sequence[Path] = (),
-                         time: float | None = None, title: str = "", out=None, window=None, domain=None):
-    """Contours of the state y at `time` (default: the final time) with the fleet's paths over `window`.
+@dataclass(frozen=True)
+class FieldPicture:
+    """What a field-and-paths figure shows, computed without matplotlib (so it can be drawn elsewhere,
+    `FigureWriter`): the state y on a grid at one time (NaN outside the domain), the paths and the times
+    they are drawn at, the title, the domain."""
 
-    `domain` (default the unit square): the field is drawn where it contains the plotting grid, and
-    its boundary and holes over it.
-    """
+    x1: np.ndarray  # (101, 101)
+    x2: np.ndarray
+    y: np.ndarray
+    time: float
+    sensor_paths: tuple
+    actuator_paths: tuple
+    path_times: np.ndarray
+    title: str
+    domain: object
+
+
+def field_picture(solution, sensor_paths: Sequence[Path], actuator_paths: Sequence[Path] = (),
+                  time: float | None = None, title: str = "", window=None, domain=None) -> FieldPicture:
+    """The state y at `time` (default: the final time) on a 101 x 101 grid over `domain` (default the unit
+    square; NaN outside it), with the fleet's paths over `window`."""
     from oed.geometry import Box
 
     t = solution.times[-1] if time is None else time
@@ -70,21 +86,29 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     inside = domain.contains(points)
     y = np.full(x1.size, np.nan)
     y[inside] = solution.evaluate(points[inside], np.full(int(inside.sum()), t)).y
-    y = y.reshape(x1.shape)
+    t0, tf = (solution.times[0], solution.times[-1]) if window is None else (window.t0, window.tf)
+    return FieldPicture(x1, x2, y.reshape(x1.shape), float(t), tuple(sensor_paths), tuple(actuator_paths),
+                        np.linspace(t0, tf, 201), title, domain)
+
+
+def draw_field_picture(picture: FieldPicture, out=None):
+    """Contours of the state with the paths over them (sensors red, actuators blue); written to `out` if given."""
+    from oed.geometry import Box
+
+    domain = picture.domain
+    (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
     width = 5.6 * min(2.0, max(0.6, (hi1 - lo1) / (hi2 - lo2)))
     fig = _figure(figsize=(width, 5))
     ax = fig.add_subplot()
-    contour = ax.contourf(x1, x2, np.ma.masked_invalid(y), levels=20, cmap="viridis")
+    contour = ax.contourf(picture.x1, picture.x2, np.ma.masked_invalid(picture.y), levels=20, cmap="viridis")
     if not isinstance(domain, Box):
         domain.draw(ax)
-    fig.colorbar(contour, ax=ax, label=f"state y(x, t={t:.3g})")
-    t0, tf = (solution.times[0], solution.times[-1]) if window is None else (window.t0, window.tf)
-    times = np.linspace(t0, tf, 201)
-    draw_paths(ax, sensor_paths, "red", "sensors", times)
-    draw_paths(ax, actuator_paths, "blue", "actuators", times)
+    fig.colorbar(contour, ax=ax, label=f"state y(x, t={picture.time:.3g})")
+    draw_paths(ax, picture.sensor_paths, "red", "sensors", picture.path_times)
+    draw_paths(ax, picture.actuator_paths, "blue", "actuators", picture.path_times)
     ax.set(xlim=(lo1, hi1), ylim=(lo2, hi2), xlabel="$x_1$", ylabel="$x_2$", aspect="equal")
-    ax.set_title(textwrap.fill(_drawable(title), 48), fontsize=9)
-    if len(sensor_paths) or len(actuator_paths):
+    ax.set_title(textwrap.fill(_drawable(picture.title), 48), fontsize=9)
+    if len(picture.sensor_paths) or len(picture.actuator_paths):
         ax.legend(loc="upper right", fontsize=8)
     # fixed margins: room for the axis labels, the colorbar's label and a title of up to three lines
     # (tight_layout measured every text for the same result, and cost about as much as the drawing)
@@ -96,7 +120,18 @@ def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths:
     return fig
 
 
-def plot_design(problem, result, title: str = "", out=None):
+def plot_field_and_paths(solution, sensor_paths: Sequence[Path], actuator_paths: Sequence[Path] = (),
+                         time: float | None = None, title: str = "", out=None, window=None, domain=None):
+    """Contours of the state y at `time` (default: the final time) with the fleet's paths over `window`.
+
+    `domain` (default the unit square): the field is drawn where it contains the plotting grid, and
+    its boundary and holes over it.
+    """
+    return draw_field_picture(field_picture(solution, sensor_paths, actuator_paths, time, title, window, domain),
+                              out)
+
+
+def design_picture(problem, result, title: str = "") -> FieldPicture:
     """The optimized trajectories over the field they produce, with the vehicles that were given."""
     plan = result.plan
     sensors, actuators = problem.fleet_along(plan.trajectories)
@@ -105,8 +140,90 @@ def plot_design(problem, result, title: str = "", out=None):
     label = title
     if value is not None:
         label = f"{title}\nPsi_{plan.criterion} = {value:.5g} (high fidelity), {plan.status}"
-    return plot_field_and_paths(solution, [s.path for s in sensors], [a.path for a in actuators], title=label,
-                                out=out, window=plan.window, domain=problem.model.domain)
+    return field_picture(solution, [s.path for s in sensors], [a.path for a in actuators], title=label,
+                         window=plan.window, domain=problem.model.domain)
+
+
+def plot_design(problem, result, title: str = "", out=None):
+    """The optimized trajectories over the field they produce, with the vehicles that were given."""
+    return draw_field_picture(design_picture(problem, result, title), out)
+
+
+class FigureWriter:
+    """Writes field pictures from a helper process started ahead of the work they show, so that importing
+    matplotlib (about 0.4 s, more than drawing one) overlaps that work on another core: `oed run` starts one
+    before its design and hands it the picture at the end. Where a process cannot be forked safely (not
+    Linux, one core, or this process already runs other threads, which a fork would copy mid-work), or the
+    helper stops, the picture is drawn here instead; the file is the same either way."""
+
+    def __init__(self):
+        import os
+        import sys
+        import threading
+
+        self._pool = None
+        if sys.platform.startswith("linux") and (os.cpu_count() or 1) > 1 and threading.active_count() == 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            try:
+                self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
+                                                 initializer=_figure_helper_ready)
+                self._pool.submit(int)  # starts the helper now: its initializer imports matplotlib
+            except OSError:
+                self._pool = None
+
+    @property
+    def in_helper(self) -> bool:
+        return self._pool is not None
+
+    def write(self, picture: FieldPicture, out) -> None:
+        """`out` drawn (its format from the suffix) and written here, atomically (`oed.storage`): the helper only
+        renders the bytes."""
+        from oed import storage
+
+        suffix = Path_(out).suffix
+        if self._pool is not None:
+            from concurrent.futures.process import BrokenProcessPool
+
+            try:
+                storage.write_bytes(out, self._pool.submit(field_picture_bytes, picture, suffix).result())
+                return
+            except BrokenProcessPool:  # the helper died (killed, out of memory): draw here
+                self._pool = None
+        storage.write_bytes(out, field_picture_bytes(picture, suffix))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _figure_helper_ready() -> None:
+    """The helper process's start: Ctrl-C is for the run (which stops it), then matplotlib's import."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    import io
+
+    fig = _figure(figsize=(1, 1))  # a small figure drawn once: the fonts and the contour code loaded too
+    ax = fig.add_subplot()
+    fig.colorbar(ax.contourf(np.arange(4.0).reshape(2, 2), levels=3), ax=ax, label="y")
+    ax.set_title("y")
+    fig.savefig(io.BytesIO(), format="png", dpi=20)
+
+
+def field_picture_bytes(picture: FieldPicture, suffix: str) -> bytes:
+    """The picture drawn and encoded (png, pdf or svg, by `suffix`), what the helper process sends back."""
+    from oed import storage
+
+    return storage.figure_bytes(draw_field_picture(picture), suffix)
 
 
 def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
