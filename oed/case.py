@@ -259,7 +259,7 @@ def only_start(case: Case) -> int | None:
     return value
 
 
-SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "first_iterations", "followed", "iterations",
+SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "first_segments", "first_iterations", "followed", "iterations",
                "converge", "hop_from", "hops", "polish", "polish_within"}
 
 

@@ -19,9 +19,10 @@ leave it (`Domain.hold_inside`); the walls themselves, minimum distances and kee
 Starts (`SearchOptions.starts`, seeded): random feasible walks (piecewise-constant controls), lines, circles and
 spirals about the sensors or the domain's centre, the best static positions on a grid, and for two or more
 actuators the stacked start (all on one path). The screening runs on a coarser control grid
-(`SearchOptions.screen_segments`, 5): every start gets a few SLSQP iterations (`first_iterations`, 3), the best
-`followed` (20) of them `iterations` (15) more; an SLSQP iteration's cost is its QP subproblem and an evaluation
-or two of the cheap model, so both the coarser grid and the stopped starts save. The screened optima are grouped,
+(`SearchOptions.screen_segments`, 10): every start gets a few SLSQP iterations (`first_iterations`, 3) on a
+coarser one still (`first_segments`, 5), the best `followed` (20) of them `iterations` (15) more on the screening
+grid; an SLSQP iteration's cost is its QP subproblem and an evaluation or two of the cheap model, so both the
+coarser grids and the stopped starts save. The screened optima are grouped,
 the best groups converged on the screening grid (SLSQP to its tolerance) and the best distinct optimum hopped
 from there (perturbed, re-optimized, kept when better); the best distinct few are converged on the K segments;
 then the optima are clustered by criterion and path distance (`Landscape`: the followed starts' basins). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
@@ -59,9 +60,10 @@ class SearchOptions:
     starts: int = 200  # seeded starts, each locally optimized on the cheap model
     seed: int = 0
     segments: int = 20  # K: intervals of constant control per vehicle
-    screen_segments: int = 5  # the screening's coarser grid: SLSQP's QP subproblems cost ~1/15 of those on 20
-    first_iterations: int = 3  # SLSQP iterations of every start on the screening grid ...
-    followed: int = 20  # ... after which the best this many go on ...
+    screen_segments: int = 10  # the screening's coarser control grid (its SLSQP subproblems ~4x smaller than on K)
+    first_segments: int = 5  # the first round's grid, coarser still (its QP subproblems ~1/4 of those on 10) ...
+    first_iterations: int = 3  # ... and its SLSQP iterations of every start ...
+    followed: int = 20  # ... after which the best this many go on, on the screening grid, ...
     iterations: int = 15  # ... for this many more SLSQP iterations (Psi within ~1e-2 of their local optimum)
     converge: int = 4  # groups of screened optima converged (SLSQP to its tolerance), then distinct optima on K
     hop_from: int = 1  # distinct optima basin hopping starts from
@@ -75,7 +77,8 @@ class SearchOptions:
     refine_tolerance: float = 1e-3  # the control grid is refined while K -> 2K changes Psi by more
 
     def __post_init__(self):
-        for name, low in (("starts", 1), ("segments", 1), ("screen_segments", 1), ("first_iterations", 1),
+        for name, low in (("starts", 1), ("segments", 1), ("screen_segments", 1), ("first_segments", 1),
+                          ("first_iterations", 1),
                           ("followed", 1), ("iterations", 1), ("converge", 1), ("hop_from", 0), ("hops", 0),
                           ("polish", 1)):
             value = getattr(self, name)
@@ -392,17 +395,20 @@ def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: 
     return [(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
 
 
-def screen(model: CheapModel, space: Knots, starts: list, options: SearchOptions, client) -> tuple[list, list]:
-    """Every start's first SLSQP iterations, then the best `followed` of them on for `iterations` more:
-    (followed results, the others' results), each (Psi, knots, kind). A start's iterations cost one or two
-    evaluations of the cheap model and one SLSQP subproblem each; most starts show within their first few
-    which basins they can reach, so the budget goes to those that look best."""
+def screen(model: CheapModel, first_space: Knots, space: Knots, starts: list, options: SearchOptions,
+           client) -> tuple[list, list]:
+    """Every start's first SLSQP iterations on `first_space`, then the best `followed` of them on for
+    `iterations` more on `space`: (followed results, the others' results), each (Psi, knots, kind). A start's
+    iterations cost one or two evaluations of the cheap model and one SLSQP subproblem each; most starts show
+    within their first few which basins they can reach, so the budget goes to those that look best."""
     if options.followed >= len(starts):  # every start followed: no reason to stop them after their first
-        return _fan_out(model, space, starts, options.iterations, client), []
-    first = _fan_out(model, space, starts, options.first_iterations, client)
+        return _fan_out(model, space, [(kind, first_space.on(space, k)) for kind, k in starts], options.iterations,
+                        client), []
+    first = _fan_out(model, first_space, starts, options.first_iterations, client)
     order = sorted(range(len(first)), key=lambda i: first[i][0])  # stable: ties keep the seeded order
     chosen = sorted(order[:options.followed])
-    followed = _fan_out(model, space, [(first[i][2], first[i][1]) for i in chosen], options.iterations, client)
+    followed = _fan_out(model, space, [(first[i][2], first_space.on(space, first[i][1])) for i in chosen],
+                        options.iterations, client)
     return followed, [first[i] for i in sorted(order[options.followed:])]
 
 
@@ -432,11 +438,13 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         log.info(f"global phase skipped: {description}")
         return None
     coarse = Knots(problem, window, min(options.screen_segments, options.segments))
+    first_grid = Knots(problem, window, min(options.first_segments, coarse.segments))
     space = Knots(problem, window, options.segments)
     screening = model.for_screening()
-    starts = seed_knots(problem, coarse, options, screening)
-    log.info(f"global phase: {len(starts)} starts on the cheap model ({description}), {coarse.segments} segments")
-    followed, screened_out = screen(screening, coarse, starts, options, client)
+    starts = seed_knots(problem, first_grid, options, screening)
+    log.info(f"global phase: {len(starts)} starts on the cheap model ({description}), screened on "
+             f"{first_grid.segments} then {coarse.segments} segments")
+    followed, screened_out = screen(screening, first_grid, coarse, starts, options, client)
     roles = tuple(v.role for v in problem.designed)
 
     def lifted(knots):  # a screened path on the K segments
