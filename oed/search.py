@@ -347,7 +347,8 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
 
     jacobian, offset = space.jacobian, space.offset
     constraints = [{"type": "ineq", "fun": lambda z: jacobian @ z + offset, "jac": lambda z: jacobian}]
-    z0 = np.ascontiguousarray(space.feasible(knots).ravel()[free])
+    start = space.feasible(knots)
+    z0 = np.ascontiguousarray(start.ravel()[free])
     start_value = evaluate(z0)[0]
     result = minimize(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1], method="SLSQP",
                       bounds=space.bounds, constraints=constraints,
@@ -357,7 +358,7 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     z = space.feasible(np.clip(space.full(result.x).ravel(), space.lower, space.upper))
     value = evaluate(np.ascontiguousarray(z.ravel()[free]))[0]
     if not value <= start_value:  # SLSQP may stop on a worse point; keep the start then
-        z, value = space.feasible(knots), start_value
+        z, value = start, start_value
     return float(value), z, bool(result.success)
 
 

@@ -569,16 +569,25 @@ class DiffusionSolution(Solution):
         c = np.matmul(self._fit, values.reshape(nt1, n2, n2 * f)).reshape(nt1 * (n2 + 2), n2, f)
         self._coef = np.matmul(self._fit, c).reshape(nt1, n2 + 2, n2 + 2, f)
 
-    def _locate(self, x, t) -> _Location:
-        x = np.atleast_2d(np.asarray(x, dtype=float))
-        t = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
-        if np.any((x < -1e-9) | (x > 1 + 1e-9)):
-            bad = x[np.any((x < -1e-9) | (x > 1 + 1e-9), axis=1)][0]
-            raise InputError("x", f"point {bad.tolist()} lies outside the domain [0, 1]^2")
+    @staticmethod
+    def _check_points(x: np.ndarray) -> None:
+        """Points (..., 2) inside the unit square, to roundoff; the first outside named."""
+        outside = np.any((x < -1e-9) | (x > 1 + 1e-9), axis=-1)
+        if np.any(outside):
+            raise InputError("x", f"point {x[outside][0].tolist()} lies outside the domain [0, 1]^2")
+
+    def _time_location(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step k and weight w of times t inside the solve's span (linear in time between its steps)."""
         tf, nt = self.times[-1], self.times.size - 1
         if np.any((t < -1e-12) | (t > tf * (1 + 1e-12))):
             raise InputError("t", f"times must lie in [0, {tf}]")
-        k, w = spline.locate(t / tf * nt, nt)
+        return spline.locate(t / tf * nt, nt)
+
+    def _locate(self, x, t) -> _Location:
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        t = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
+        self._check_points(x)
+        k, w = self._time_location(t)
         n = self.n_intervals
         i1, u1 = spline.locate(x[:, 0] * n, n)
         i2, u2 = spline.locate(x[:, 1] * n, n)
@@ -718,10 +727,7 @@ class DiffusionReadout(Readout):
 
     def __init__(self, solution: DiffusionSolution, times):
         super().__init__(solution, times)
-        tf, nt = solution.times[-1], solution.times.size - 1
-        if np.any((self.times < -1e-12) | (self.times > tf * (1 + 1e-12))):
-            raise InputError("t", f"times must lie in [0, {tf}]")
-        k, w = spline.locate(self.times / tf * nt, nt)
+        k, w = solution._time_location(self.times)
         coef = solution._coef[..., 1:]  # (nt+1, c1, c2, m): g only
         slab = (1 - w)[:, None, None, None] * coef[k]
         slab += w[:, None, None, None] * coef[k + 1]
@@ -731,9 +737,7 @@ class DiffusionReadout(Readout):
         self._n = solution.n_intervals
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if np.any((x < -1e-9) | (x > 1 + 1e-9)):
-            bad = x[np.any((x < -1e-9) | (x > 1 + 1e-9), axis=-1)][0]
-            raise InputError("x", f"point {bad.tolist()} lies outside the domain [0, 1]^2")
+        self.solution._check_points(x)
         n = self._n
         scaled = x * n
         cell = np.clip(np.floor(scaled).astype(np.intp), 0, n - 1)
