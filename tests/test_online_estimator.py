@@ -235,6 +235,31 @@ def test_the_admissible_set_is_declared_as_the_corners_of_kappa():
         assert np.isclose(constraints.slack(theta).min() + constraints.lower[0], kappa_min(theta))
 
 
+def test_points_left_outside_by_rounding_are_projected_inside_exactly():
+    """Points a hair outside the admissible set (as a step's rounding leaves them: 1e-16 to 1e-9 past a bound,
+    at an edge or a vertex) end inside, every slack >= 0 as computed, at the Euclidean projection: on the edge
+    kappa(0, 0) = 1e-6 it is theta_1 = 1e-6 exactly; at the vertex, the projection cvxpy computes."""
+    import cvxpy as cp
+    from oed_online.estimator import project_inside
+
+    constraints = Diffusion2D(**GRID).admissible_constraints()
+    rng = np.random.default_rng(7)
+    for size in (1e-16, 1e-12, 1e-9):
+        theta = np.array([1e-6, 0.4, 0.3]) - [size, 0.0, 0.0]  # past the edge kappa(0, 0) = 1e-6 only
+        inside = project_inside(constraints, theta)
+        assert np.all(constraints.slack(inside) >= 0), constraints.slack(inside)
+        assert np.abs(inside - [1e-6, 0.4, 0.3]).max() <= 4 * np.finfo(float).eps
+        vertex = np.array([1e-6, 0.0, 0.0])  # kappa = 1e-6 at all four corners: G vertex = b
+        away = -rng.uniform(0.1, 1.0, 3)
+        inside = project_inside(constraints, vertex + size * away)
+        assert np.all(constraints.slack(inside) >= 0), constraints.slack(inside)
+        cone = cp.Variable(3)  # vertex + size * cone: the set is the cone G q >= 0 there, in units of `size`
+        cp.Problem(cp.Minimize(cp.sum_squares(cone - away)), [constraints.matrix @ cone >= 0]).solve()
+        assert np.linalg.norm(inside - (vertex + size * cone.value)) <= 1e-5 * size + 1e-21
+    inside_already = np.array([0.1, 0.6, 0.8])
+    assert project_inside(constraints, inside_already) is inside_already
+
+
 def test_a_step_across_kappa_zero_is_cut_at_the_boundary_without_a_solve_outside():
     """kappa_min(theta_true) = 0.005: the first Gauss-Newton step from theta0 lands at kappa(0, 0) < 0; the
     constrained step stops at kappa(0, 0) = 1e-6 instead, and the fit goes on from there to the truth."""
@@ -253,7 +278,7 @@ def test_data_that_pull_out_of_the_admissible_set_end_at_a_constrained_minimum()
     doubled = Measurements(data.times, data.sensor, data.positions, 2 * data.values, data.sigma)
     model = SpyDiffusion(**GRID)
     estimate = LeastSquaresEstimator(model, np.array([0.02, 0.6, 0.8])).setup().make_step(doubled)
-    assert all(kappa_min(t) > 0 for t in model.solved)
+    assert all(np.all(model.admissible_constraints().slack(t) >= 0) for t in model.solved)  # not even by rounding
     assert estimate.success and estimate.status.endswith("bound") and "kappa(0, 0) >= 1e-06" in estimate.message
     assert abs(kappa_min(estimate.theta_hat) - 1e-6) < 1e-9
     mu, mismatch = kkt_multipliers(estimate, doubled, model)
@@ -405,7 +430,7 @@ def test_first_fits_near_the_boundary_reach_a_constrained_minimum(theta_true):
         model = SpyDiffusion(**GRID)
         quick = LeastSquaresEstimator(model, THETA0, step_tolerance=0.01).setup().make_step(data)
         assert quick.success, (seed, quick.summary())
-        assert all(kappa_min(t) > 1e-6 - 1e-12 for t in model.solved)
+        assert all(np.all(model.admissible_constraints().slack(t) >= 0) for t in model.solved)  # not by 1e-12
         tight = LeastSquaresEstimator(Diffusion2D(**GRID), THETA0).setup().make_step(data)
         assert tight.success, (seed, tight.summary())
         assert low < tight.residual_norm ** 2 < high, (seed, tight.residual_norm ** 2, low, high)

@@ -76,7 +76,7 @@ from oed.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed.estimator import Estimate, Estimator
 from oed.measurements import Measurements
 
-__all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step"]
+__all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
 
 STEP_TOLERANCE = "step_tolerance"  # the status of the statistical stop
 # A step along the Gauss-Newton direction is accepted when ||r||^2 falls by at least this share of what the
@@ -314,7 +314,7 @@ class LeastSquaresEstimator(Estimator):
                                          f"{self.settings.max_evaluations} residual evaluations spent at theta = "
                                          f"{theta.tolist()} (||r||^2 = {cost:.6g})", attempted=theta,
                                          iterations=iterations)
-                trial = theta + alpha * delta
+                trial = self._inside(theta + alpha * delta)
                 trial_residual = self.residual(trial)
                 trial_cost = float(trial_residual @ trial_residual)
                 predicted = cost - float(np.sum((residual + alpha * jd) ** 2))
@@ -353,6 +353,12 @@ class LeastSquaresEstimator(Estimator):
         delta, active = constrained_gauss_newton_step(jac, residual, self.constraints, theta)
         gain = float(residual @ residual - np.sum((residual + jac @ delta) ** 2))
         return delta, max(gain, 0.0), active
+
+    def _inside(self, theta: np.ndarray) -> np.ndarray:
+        """theta moved into the model's linear admissible set if rounding left it outside: the step is
+        computed in floating point (the least-distance program's error is ~1e-11 in theta), so its end can miss
+        a bound it lies on by that much, on one CPU's BLAS kernels and not on another's."""
+        return theta if self.constraints is None else project_inside(self.constraints, theta)
 
     def _success(self, theta_hat: np.ndarray, started: float, status: str, message: str, iterations: int) -> Estimate:
         """The estimate at theta_hat after checking that it is a minimum with a regular J^T J."""
@@ -436,19 +442,54 @@ def constrained_gauss_newton_step(jac: np.ndarray, residual: np.ndarray, constra
     if np.all(constraints.matrix @ free + slack >= 0):
         return free, ()
     g = np.linalg.solve(r.T, constraints.matrix.T).T  # G R^-1
-    h = -slack + g @ qtr
-    m = jac.shape[1]
-    e_matrix = np.vstack([g.T, h[None, :]])
+    z = least_distance(g, -slack + g @ qtr)
+    delta = np.linalg.solve(r, z - qtr)
+    activity = constraints.matrix @ delta + slack
+    # A row is active where the step ends on it to the precision the step is computed with: its error is
+    # relative to the sizes of theta and of the free step (all of theta enters every row's slack through the
+    # solve), not to the row's own terms, which may be tiny (kappa(0, 0) = theta_1 = 1e-6).
+    scale = np.linalg.norm(constraints.matrix, axis=1) * (np.linalg.norm(theta) + np.linalg.norm(free)) \
+        + np.abs(constraints.lower)
+    active = tuple(label for label, a, s in zip(constraints.labels, activity, scale)
+                   if a <= 1e-9 * max(s, 1e-300))
+    return delta, active
+
+
+def least_distance(matrix: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """z minimizing ||z|| subject to matrix @ z >= h, by Lawson and Hanson's reduction to non-negative least
+    squares: z = -e[:m] / e[m] with e = E u - f, u = argmin_{u >= 0} ||E u - f||, E = [matrix^T; h^T],
+    f = (0, ..., 0, 1)."""
+    m = matrix.shape[1]
+    e_matrix = np.vstack([matrix.T, h[None, :]])
     f = np.zeros(m + 1)
     f[-1] = 1.0
     u, _ = nnls(e_matrix, f, maxiter=50 * (m + 1) + 10 * len(h))
     e = e_matrix @ u - f
     if not abs(e[-1]) > 1e-14:  # E u = f solvable: the constraints contradict each other
         raise InputError("model.admissible_constraints", "the admissible set is empty")
-    z = -e[:m] / e[-1]
-    delta = np.linalg.solve(r, z - qtr)
-    activity = constraints.matrix @ delta + slack
-    scale = np.abs(constraints.matrix) @ np.abs(theta + delta) + np.abs(constraints.lower)
-    active = tuple(label for label, a, s in zip(constraints.labels, activity, scale)
-                   if a <= 1e-9 * max(s, 1e-300))
-    return delta, active
+    return -e[:m] / e[-1]
+
+
+def project_inside(constraints: LinearConstraints, theta: np.ndarray) -> np.ndarray:
+    """The point of {G theta >= b} nearest to theta, with every slack >= 0 as `constraints.slack` computes it.
+
+    The Euclidean projection is a least-distance program (`least_distance`); what its rounding leaves
+    outside is pushed in along the violated rows' normals by a margin that doubles from one ulp of the
+    row's size until every row holds (a few ulps in practice).
+    """
+    theta = np.asarray(theta, dtype=float)
+    slack = constraints.slack(theta)
+    if np.all(slack >= 0):
+        return theta
+    inside = theta + least_distance(constraints.matrix, -slack)
+    row_size = np.abs(constraints.matrix) @ np.abs(inside) + np.abs(constraints.lower)
+    for doubling in range(60):
+        slack = constraints.slack(inside)
+        violated = slack < 0
+        if not np.any(violated):
+            return inside
+        margin = np.finfo(float).eps * row_size[violated] * 2.0 ** doubling
+        push, *_ = np.linalg.lstsq(constraints.matrix[violated], margin - slack[violated], rcond=None)
+        inside = inside + push
+    raise InputError("model.admissible_constraints", f"theta = {theta.tolist()} cannot be brought inside the "
+                     "admissible set (its rows may contradict each other)")
