@@ -200,6 +200,32 @@ def test_separations_hold_densely_on_the_final_paths(coarse_model):
     assert plan.info["reduced_space"]["active_constraints"]["separation"] > 0  # the constraints were binding
 
 
+def test_a_stop_outside_the_constraints_is_restored_not_handed_back(coarse_model, monkeypatch):
+    """SLSQP can stop outside its own rows (its linearized constraints turn incompatible near a degenerate vertex:
+    seen with some BLAS kernels on the separations case above). Made to happen here on purpose, by moving its
+    first answer 0.05 outside a speed row: the planner restores feasibility and goes on to the same optimum as
+    an undisturbed solve, instead of handing back a plan that breaks its constraints."""
+    problem = actuator_problem(coarse_model, [[0.5, 0.5]], 1)
+    undisturbed = plan_of(problem)
+    real, calls = ReducedSpacePlanner._slsqp_run, []
+
+    def disturbed(self, value, gradient, feasible, z0, max_iter):
+        result = real(self, value, gradient, feasible, z0, max_iter)
+        calls.append(1)
+        if len(calls) == 1:
+            row = feasible.speed_rows[np.argmax(np.abs(feasible.speed_rows).sum(axis=1) > 0)]
+            result.x = result.x + (feasible.speed_high.max() + 0.05 - row @ result.x) * row / (row @ row)
+            result.success, result.message = False, "Inequality constraints incompatible"
+        return result
+
+    monkeypatch.setattr(ReducedSpacePlanner, "_slsqp_run", disturbed)
+    plan = plan_of(problem)
+    assert len(calls) == 3  # the solve, the restoration, the solve from the restored point
+    assert plan.info["constraints"]["feasible"] and plan.info["constraints"]["speed_excess"] <= 1e-9
+    assert plan.optimal and "restoring feasibility" in plan.status, plan.status
+    assert plan.criteria_hifi["D"] == pytest.approx(undisturbed.criteria_hifi["D"], abs=1e-6)
+
+
 def test_region_per_role_is_kept(coarse_model):
     region = Box((0.55, 0.0), (1.0, 0.45))
     problem = actuator_problem(coarse_model, [[0.5, 0.5]], 1, starts=[[0.7, 0.2]], region=region)

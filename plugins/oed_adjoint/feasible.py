@@ -264,6 +264,15 @@ class FeasibleSet:
 
     # -- checks --------------------------------------------------------------------
 
+    def violation(self, z: np.ndarray) -> float:
+        """The largest amount by which z breaks a row of the NLP (box, speed, separation or wall rows; 0 if none)."""
+        worst = [np.max(self.lower - z, initial=0.0), np.max(z - self.upper, initial=0.0)]
+        if self.speed_rows.size:
+            speed = self.speed_rows @ z
+            worst += [np.max(self.speed_low - speed, initial=0.0), np.max(speed - self.speed_high, initial=0.0)]
+        worst += [np.max(-self.separation_values(z), initial=0.0), np.max(-self.wall_values(z), initial=0.0)]
+        return float(max(worst))
+
     def project_into_box(self, z: np.ndarray) -> np.ndarray:
         return np.clip(z, self.lower, self.upper)
 

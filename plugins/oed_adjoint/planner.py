@@ -30,6 +30,7 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from oed.errors import InputError, SolverError
 from oed.fim import fisher_information
@@ -37,7 +38,7 @@ from oed.geometry import Path, Window
 from oed.gradients import criterion_gradient
 from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
 from oed.problem import DesignProblem, Trajectories, criteria_values
-from oed_adjoint.feasible import FeasibleSet, check_vehicles
+from oed_adjoint.feasible import FEASIBILITY_TOLERANCE, FeasibleSet, check_vehicles
 
 log = logging.getLogger("oed")
 
@@ -295,9 +296,42 @@ class ReducedSpacePlanner(Planner):
     # -- the NLP solvers ------------------------------------------------------------
 
     def _slsqp(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
-        from scipy.optimize import minimize
-
+        """SLSQP on the knots. Where it stops outside its own rows (its linearized constraints can turn
+        incompatible near a degenerate vertex, which depends on the rounding of the QP, so on the CPU's BLAS
+        kernels), feasibility is restored: the nearest point that satisfies every row, from which SLSQP goes on
+        with the iterations left. A plan that still breaks a row is reported so (`make_step`)."""
         opts = self.options
+        result = self._slsqp_run(objective.value, objective.gradient, feasible, z0, opts.max_iter)
+        z, iterations = self._clean(feasible, result.x), int(result.nit)
+        status = "Solve_Succeeded" if result.success else f"SLSQP: {result.message}"
+        if feasible.violation(z) > FEASIBILITY_TOLERANCE:
+            outside = feasible.violation(z)
+            nearest = self._slsqp_run(lambda y: 0.5 * float((y - z) @ (y - z)), lambda y: y - z, feasible, z,
+                                      opts.max_iter)
+            restored = self._clean(feasible, nearest.x)
+            if feasible.violation(restored) <= FEASIBILITY_TOLERANCE:
+                left = max(opts.max_iter - iterations, 1)
+                again = self._slsqp_run(objective.value, objective.gradient, feasible, restored, left)
+                polished = self._clean(feasible, again.x)
+                iterations += int(again.nit)
+                if feasible.violation(polished) <= FEASIBILITY_TOLERANCE:
+                    z, result = polished, again
+                    status = "Solve_Succeeded" if again.success else f"SLSQP: {again.message}"
+                else:
+                    z, status = restored, f"SLSQP: {again.message}"
+                log.info("  SLSQP stopped %.3g outside its constraints (%s); restored feasibility and went on: %s",
+                         outside, result.message, status)
+                status += f" (after restoring feasibility: {outside:.3g} outside)"
+        return z, status, bool(result.success) and status.startswith("Solve_Succeeded"), iterations
+
+    @staticmethod
+    def _clean(feasible: FeasibleSet, z: np.ndarray) -> np.ndarray:
+        z = np.clip(z, feasible.lower, feasible.upper)
+        free = feasible.free()
+        z[~free] = feasible.lower[~free]
+        return z
+
+    def _slsqp_run(self, value, gradient, feasible: FeasibleSet, z0: np.ndarray, max_iter: int):
         a, low, high = feasible.speed_rows, feasible.speed_low, feasible.speed_high
         constraints = []
         if a.size:
@@ -308,15 +342,10 @@ class ReducedSpacePlanner(Planner):
                                 "jac": feasible.separation_jacobian})
         if feasible.walls:
             constraints.append({"type": "ineq", "fun": feasible.wall_values, "jac": feasible.wall_jacobian})
-        free = feasible.free()
         bounds = list(zip(feasible.lower, feasible.upper))
         # SLSQP wants values and gradients at the same points it tries; both come from one cached solve
-        result = minimize(objective.value, z0, jac=objective.gradient, method="SLSQP", bounds=bounds,
-                          constraints=constraints, options={"maxiter": opts.max_iter, "ftol": opts.tol})
-        z = np.clip(result.x, feasible.lower, feasible.upper)
-        z[~free] = feasible.lower[~free]
-        status = "Solve_Succeeded" if result.success else f"SLSQP: {result.message}"
-        return z, status, bool(result.success), int(result.nit)
+        return minimize(value, z0, jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
+                        options={"maxiter": max_iter, "ftol": self.options.tol})
 
     def _ipopt(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
         from oed_adjoint.ipopt import solve_with_ipopt
