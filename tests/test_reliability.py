@@ -400,22 +400,32 @@ def _ipopt(n: int = 40_000):
 
 
 def _signal_during(solver, x0, delays, stop: StopRequest):
+    """Solve with SIGINTs sent from another thread: the k-th `delays[k]` seconds after the handler ran for the
+    one before (the first: after the start). Chained so that two signals never wait together, which would merge
+    them into one (a process has one pending SIGINT): on a loaded machine CasADi checks for signals rarely."""
     seen = []
+    handled = threading.Semaphore(0)
     real = stop.handle
 
     def handle(signum, frame):
         seen.append(time.perf_counter())
+        handled.release()
         real(signum, frame)
 
+    def send():
+        for k, delay in enumerate(delays):
+            if k and not handled.acquire(timeout=30):
+                return
+            time.sleep(delay)
+            os.kill(os.getpid(), signal.SIGINT)
+
     signal.signal(signal.SIGINT, handle)
-    timers = [threading.Timer(d, os.kill, (os.getpid(), signal.SIGINT)) for d in delays]
+    sender = threading.Thread(target=send)
     start = time.perf_counter()
-    for t in timers:
-        t.start()
+    sender.start()
     solver(x0=x0)
     end = time.perf_counter()
-    for t in timers:
-        t.join()
+    sender.join()
     return solver.stats(), seen, start, end
 
 
@@ -431,9 +441,13 @@ def test_the_first_signal_does_not_abort_ipopt_inside_casadi():
 def test_the_second_signal_stops_at_once_even_where_casadi_swallows_it():
     solver, x0 = _ipopt()
     with stop_requests() as stop:
-        stats, seen, start, end = _signal_during(solver, x0, [0.05, 0.2], stop)
-        assert len(seen) == 2 and end - seen[1] < 0.2  # the solve ended right after the second signal
-        # CasADi catches the KeyboardInterrupt raised in its signal check and returns a status instead ...
+        stats, seen, start, end = _signal_during(solver, x0, [0.05, 0.05], stop)
+        assert len(seen) == 2 and start < seen[0] < seen[1] < end, (start, seen, end)
+        # The solve ended right after the second signal: within three of its iterations (timed in this very solve,
+        # so the bound holds on a loaded machine too) ...
+        per_iteration = (end - start) / max(stats["iter_count"], 1)
+        assert end - seen[1] < 3 * per_iteration + 0.05, (end - seen[1], per_iteration)
+        # ... but CasADi catches the KeyboardInterrupt raised in its signal check and returns a status instead ...
         assert stats["return_status"] == "NonIpopt_Exception_Thrown"
         assert stop.forced
         with pytest.raises(KeyboardInterrupt):  # ... so the next stop() raises it again
