@@ -56,7 +56,7 @@ def table1(results: Path, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     import oed
-    from oed.design import load_result
+    from oed.design.multistart import load_result
 
     for setup in range(1, 6):
         fig, axes = plt.subplots(1, 3, figsize=(6.6, 2.5))
@@ -76,7 +76,7 @@ def joint(results: Path, out: Path) -> None:
     import matplotlib.pyplot as plt
 
     import oed
-    from oed.design import load_result
+    from oed.design.multistart import load_result
 
     names = sorted(p.name for p in results.iterdir() if (p / "design.json").exists())
     fig, axes = plt.subplots(1, len(names), figsize=(2.2 * len(names), 2.5))

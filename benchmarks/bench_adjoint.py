@@ -11,7 +11,7 @@ Measured, best of N with the paths interleaved:
   forward     `Diffusion2D.solve` with the actuators: the unit of cost
   pullback    `DiffusionSolution.pullback` of the criterion's cotangents (transposed
               evaluation, one backward sweep with the forward LU, the Gaussian's derivative)
-  gradient    `oed.gradients.criterion_gradient` without the solve: FIM, dPsi/dM, the
+  gradient    `oed.core.gradients.criterion_gradient` without the solve: FIM, dPsi/dM, the
               sensor gradient and the pullback
   value       `fisher_information` + Psi without the solve
   FD          central differences in every actuator path coordinate: 2 x A x K x 2 solves,
@@ -37,9 +37,9 @@ import time
 import numpy as np
 import scipy
 
-from oed.fim import fisher_information, trapezoid_weights
-from oed.fleet import Path, Sensor
-from oed.gradients import criterion_gradient
+from oed.core.fim import fisher_information, trapezoid_weights
+from oed.core.fleet import Path, Sensor
+from oed.core.gradients import criterion_gradient
 from oed_criteria import CRITERIA
 from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, Diffusion2D, GaussianSource
 from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path

@@ -5,7 +5,7 @@
 Runs the interlaced strategy on the case twice in one process, with the same seed and truth:
 
   warm     every re-plan warm from the last plan (`[online.strategy] basin = "warm"`, the scheme before)
-  global   the default rule (`oed.loop.BasinOptions`): a small cheap global phase from where the vehicles are
+  global   the default rule (`oed.closedloop.loop.BasinOptions`): a small cheap global phase from where the vehicles are
            at every re-plan; the polish starts from its best when the warm plan is behind it by more than
            `basin_threshold`
 
@@ -32,7 +32,7 @@ CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
 
 
 def run(case, registry, rule: str, seed: int):
-    from oed.experiment import build_experiment
+    from oed.closedloop.experiment import build_experiment
 
     online = {**case.online, "strategy": {"name": "interlaced", "basin": rule}}
     experiment = build_experiment(dataclasses.replace(case, online=online), registry, seed)

@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed_diffusion.model import Diffusion2D
 from oed_fem.model import FEMModel
 

@@ -26,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-from oed.planner import Planner
+from oed.design.planner import Planner
 from timing import machine_line, timed_online_run
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
@@ -43,7 +43,7 @@ class Rebuilding(Planner):
         self.problem = problem
 
     def make_step(self, theta, window, start_state=None, prior_fim=None, warm=None):
-        from oed.experiment import build_experiment
+        from oed.closedloop.experiment import build_experiment
 
         clock = time.perf_counter()
         fresh = build_experiment(self.case, self.registry)
@@ -59,7 +59,7 @@ class Rebuilding(Planner):
 
 
 def run(case, registry, rebuild: bool, seed: int):
-    from oed.experiment import build_experiment
+    from oed.closedloop.experiment import build_experiment
 
     experiment = build_experiment(case, registry, seed)
     if rebuild:

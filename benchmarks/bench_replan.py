@@ -48,9 +48,9 @@ def main() -> int:
     args = parser.parse_args()
 
     import oed
-    from oed.fim import fisher_information
-    from oed.geometry import Window
-    from oed.planner import Guess
+    from oed.core.fim import fisher_information
+    from oed.core.geometry import Window
+    from oed.design.planner import Guess
 
     text = CASE.read_text()
     if args.quick:

@@ -1,10 +1,10 @@
-"""The cheap model of the global phase (oed/search.py) against the full PDE: error and cost, in one run.
+"""The cheap model of the global phase (oed/design/search.py) against the full PDE: error and cost, in one run.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_search.py [--case cases/table1/case3_1act.toml]
 
 For a case with designed actuators and given static sensors (default: Table 1, setup 3, one actuator), on the
 case's grid: the response kernels' g at the sensors, Psi and dPsi/d knots against a full PDE solve and its
-discrete adjoint (`oed.gradients.criterion_gradient`) along random feasible walks, and the time of one cheap
+discrete adjoint (`oed.core.gradients.criterion_gradient`) along random feasible walks, and the time of one cheap
 evaluation (value and gradient) as a fraction of one full solve + adjoint, both measured here (best of 5).
 """
 
@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv=None) -> int:
     import oed
-    from oed.geometry import Path as Trajectory
-    from oed.gradients import criterion_gradient
-    from oed.search import ActuatorCheapModel, Knots, SearchOptions, seed_knots
+    from oed.core.geometry import Path as Trajectory
+    from oed.core.gradients import criterion_gradient
+    from oed.design.search import ActuatorCheapModel, Knots, SearchOptions, seed_knots
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", default=str(ROOT / "cases" / "table1" / "case3_1act.toml"))

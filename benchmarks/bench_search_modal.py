@@ -1,4 +1,4 @@
-"""The modal cheap model of the global phase (`oed.search_models.ModalCheapModel`) against the full PDE.
+"""The modal cheap model of the global phase (`oed.design.search_models.ModalCheapModel`) against the full PDE.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_search_modal.py [--modes 40,60,100,150]
         [--cases cases/table1/case4_1act.toml,...] [--paths 4]
@@ -8,7 +8,7 @@ wave case), on the case's own grid: Psi of the case's criterion along random fea
 vehicle (the global phase's `walk` starts), from the modal cheap model at each mode count and from the full PDE
 (`DesignProblem.recheck`); the largest error in Psi, the largest error in a difference of Psi between two walks
 (what ranking needs), whether the designs rank as at full fidelity (pairs more than 1e-3 apart there); the same at the local optima SLSQP reaches
-from those walks on the cheap model with the most modes (`oed.search.local_optimum`; good designs, where the
+from those walks on the cheap model with the most modes (`oed.design.search.local_optimum`; good designs, where the
 global phase's ranking matters); the cost of one cheap evaluation (value and
 gradient, best of 5) and of building the cheap model, all measured in this run.
 """
@@ -27,7 +27,7 @@ CASES = ("cases/table1/case4_1act.toml", "cases/table1/case5_1act.toml", "cases/
 
 
 def report(problem, space, cheap, modes, label, designs):
-    from oed.problem import Trajectories
+    from oed.core.problem import Trajectories
 
     full = np.array([problem.recheck(Trajectories(space.times, k)).criteria[problem.criterion.name] for k in designs])
     print(f"  {label}: full-PDE Psi_{problem.criterion.name} " + ", ".join(f"{v:.4f}" for v in full))
@@ -52,8 +52,8 @@ def report(problem, space, cheap, modes, label, designs):
 
 def main(argv=None) -> int:
     import oed
-    from oed.search import Knots, SearchOptions, local_optimum, seed_knots
-    from oed.search_models import ModalCheapModel
+    from oed.design.search import Knots, SearchOptions, local_optimum, seed_knots
+    from oed.design.search_models import ModalCheapModel
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=",".join(CASES))

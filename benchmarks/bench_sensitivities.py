@@ -8,7 +8,7 @@ MMD_AT_PLUS_A ordering, the spline fit as two batched products. "previous": the
 stepping it replaced, kept here as `previous_solve`: COLAMD ordering (SuperLU's
 default), per step a 1-column solve for the state and then a 3-column solve for
 the sensitivities, explicit products with I + dt/2 A, and the spline fit by
-`oed.spline.fit_coefficients` plus a moveaxis copy. Both yield the same fields
+`oed.core.spline.fit_coefficients` plus a moveaxis copy. Both yield the same fields
 (checked here to 1e-12 relative) and the same spline coefficients. "floor": one
 factorization + nt 4-column triangular solve pairs (L then U) with the solve's
 LU, nothing else. The time split times each part of the solve on its own.
@@ -28,7 +28,7 @@ with d_i = eps^(1/3) max(|theta_i|, 1) (central) and eps^(1/2) max(|theta_i|, 1)
 time step and shared by all its solves.
 
 Both paths end in the same post-processing (cubic-spline fit of the fields and
-the FIM quadrature of `oed.fim.fisher_information`), so "time to FIM" compares
+the FIM quadrature of `oed.core.fim.fisher_information`), so "time to FIM" compares
 what a user waits for; the solver-only times subtract the measured
 post-processing. The operators are assembled once, outside all timings.
 
@@ -63,9 +63,9 @@ import scipy
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from oed import spline
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core import spline
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, PERMC_SPEC, Diffusion2D, DiffusionSolution
 from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path
 

@@ -6,7 +6,7 @@
     python benchmarks/bench_table1.py --no-search                                        # the planner's starts only
     python benchmarks/bench_table1.py --workers 1                                        # one cell after the other
 
-Each cell runs the global phase first (`oed.search`: 200 seeded starts on the cheap model, the landscape) and
+Each cell runs the global phase first (`oed.design.search`: 200 seeded starts on the cheap model, the landscape) and
 the case's planner polishes its best distinct few (those within `polish_within` of the best); where there is no
 cheap model yet (setups 4 and 5: the given sensors move) the planner's own multi-start runs, as with
 `--no-search` everywhere.
@@ -50,7 +50,7 @@ def cell_path(setup: int, actuators: int) -> Path:
 
 
 def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
-    from oed.case import case_from_dict, parse_toml, read_design
+    from oed.cases.case import case_from_dict, parse_toml, read_design
 
     data = parse_toml(path.read_text(), str(path))
     if quick:  # a coarse grid and one start: the whole flow in seconds (the test of this script)
@@ -70,7 +70,7 @@ def load(path: Path, planner: str | None, planner_options: dict, quick: bool):
 def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner_options: dict, quick: bool,
              search=None, client=None) -> dict:
     import oed
-    from oed.design import optimize
+    from oed.design.multistart import optimize
 
     path = cell_path(setup, actuators)
     clock, cpu = time.perf_counter(), time.process_time()
@@ -256,7 +256,7 @@ def main(argv=None) -> int:
         cells = [tuple(int(v) for v in c.split("x")) for c in args.cells.split(",")]
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    from oed.search import SearchOptions
+    from oed.design.search import SearchOptions
 
     given = {k: v for k, v in (("starts", args.starts), ("seed", args.seed)) if v is not None}
     # --quick (the test of this script) keeps the planner's own starts unless --starts asks for a global phase

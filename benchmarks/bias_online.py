@@ -27,7 +27,7 @@ SIGMA = 1e-4
 
 
 def main() -> int:
-    from oed.measurements import Measurements
+    from oed.closedloop.measurements import Measurements
     from oed_diffusion.model import Diffusion2D
     from oed_online import LeastSquaresEstimator
 

@@ -39,8 +39,8 @@ import numpy as np
 import scipy
 from scipy.optimize import brentq
 
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed_diffusion.model import GaussianSource
 from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, Diffusion2D
 

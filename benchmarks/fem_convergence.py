@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from convergence import CONFIGS, SOLVES, d_criterion, richardson, scaled_error  # noqa: E402
 
-from oed.fim import fisher_information  # noqa: E402
+from oed.core.fim import fisher_information  # noqa: E402
 from oed_diffusion.model import Diffusion2D  # noqa: E402
 from oed_fem.model import FEMModel, GaussianSource  # noqa: E402
 

@@ -33,9 +33,9 @@ CASES = ("fig2a_sensors_1act", "fig2a_sensors_2act", "wave_1act")
 
 def run_case(name: str, out: Path, options: dict, quick: bool, rounds: int = 8) -> dict:
     import oed
-    from oed.case import case_from_dict, parse_toml
-    from oed.design import DesignResult, optimize
-    from oed.geometry import Path as GeoPath
+    from oed.cases.case import case_from_dict, parse_toml
+    from oed.design.multistart import DesignResult, optimize
+    from oed.core.geometry import Path as GeoPath
     from oed.plugins import default_registry
     from oed_adjoint.alternation import alternate, guess_from, paths_of, role_problem
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.fim import fisher_information
-from oed.fleet import Sensor
-from oed.geometry import Path, Window
+from oed.core.fim import fisher_information
+from oed.core.fleet import Sensor
+from oed.core.geometry import Path, Window
 from oed_diffusion.model import Diffusion2D
 
 SENSORS = [Sensor(Path.static(p), 1.0) for p in ([0.3, 0.4], [0.7, 0.6], [0.5, 0.2])]

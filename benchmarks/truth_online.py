@@ -68,7 +68,7 @@ def main() -> int:
 def chi2_consistency() -> None:
     from scipy import stats
 
-    from oed.fleet import Path, Sensor
+    from oed.core.fleet import Path, Sensor
     from oed_diffusion.model import Diffusion2D
     from oed_online import LeastSquaresEstimator, PDESimulator
 

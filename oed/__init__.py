@@ -33,12 +33,12 @@ _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner"
         "summary", "online")
 
 _EXPORTS = {  # name -> the module that defines it, imported on first use
-    "Criterion": "oed.criteria",
-    "PDEModel": "oed.model", "Solution": "oed.model", "Parameter": "oed.model", "FieldValues": "oed.model",
-    "Discretization": "oed.model",
-    "Box": "oed.geometry", "Window": "oed.geometry", "Path": "oed.geometry",
-    "Sensor": "oed.fleet",
-    "fisher_information": "oed.fim",
+    "Criterion": "oed.core.criteria",
+    "PDEModel": "oed.core.model", "Solution": "oed.core.model", "Parameter": "oed.core.model", "FieldValues": "oed.core.model",
+    "Discretization": "oed.core.model",
+    "Box": "oed.core.geometry", "Window": "oed.core.geometry", "Path": "oed.core.geometry",
+    "Sensor": "oed.core.fleet",
+    "fisher_information": "oed.core.fim",
     "discover": "oed.plugins", "default_registry": "oed.plugins", "lazy": "oed.plugins",
     "InputError": "oed.errors",
 }

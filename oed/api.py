@@ -22,14 +22,14 @@ import logging
 from pathlib import Path
 from typing import Callable
 
-from oed.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
-from oed.case import FROM_CASE, search_options
-from oed.case import planner_from_case, planner_table
-from oed.design import DesignResult, load_result, optimize as _optimize
+from oed.cases.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
+from oed.cases.case import FROM_CASE, search_options
+from oed.cases.case import planner_from_case, planner_table
+from oed.design.multistart import DesignResult, load_result, optimize as _optimize
 from oed.errors import InputError
-from oed.evaluation import Evaluation, evaluate_case
+from oed.core.evaluation import Evaluation, evaluate_case
 from oed.plugins import Registry, default_registry
-from oed.problem import DesignProblem
+from oed.core.problem import DesignProblem
 
 log = logging.getLogger("oed")
 
@@ -57,14 +57,14 @@ def _check_tables(case: Case, registry: Registry) -> None:
         read_design(case, registry)
         planner_from_case(case, registry)
     if case.online:
-        from oed.experiment import online_settings
+        from oed.closedloop.experiment import online_settings
 
         online_settings(case, registry)
 
 
 def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
     """A case from TOML text (what a case file holds), validated like `load_case`."""
-    from oed.case import case_from_dict, parse_toml
+    from oed.cases.case import case_from_dict, parse_toml
 
     registry = _registry(registry)
     case = case_from_dict(parse_toml(text, name), name=name, registry=registry)
@@ -98,9 +98,9 @@ def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None
              on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None,
              search=FROM_CASE, client=None) -> DesignResult:
     """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion.
-    `search` (`oed.search.SearchOptions`): the global phase first, its best distinct optima as the starts; by
+    `search` (`oed.design.search.SearchOptions`): the global phase first, its best distinct optima as the starts; by
     default the case's `[design.search]` (on, 200 starts), and for a DesignProblem none (pass
-    `oed.search.SearchOptions()` for one); None: the planner's own starts only."""
+    `oed.design.search.SearchOptions()` for one); None: the planner's own starts only."""
     if isinstance(case, DesignProblem):
         if planner is None:
             raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
@@ -128,7 +128,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     `figures`: the `oed.plotting.FigureWriter` that draws design.png (`oed run` starts one first, so its
     matplotlib import overlaps the design); by default it is drawn here.
 
-    `search`: the global phase's `oed.search.SearchOptions`; by default the case's `[design.search]` (on unless
+    `search`: the global phase's `oed.design.search.SearchOptions`; by default the case's `[design.search]` (on unless
     `enabled = false`); a dict: that table with these fields over it (`oed run --starts/--seed/--no-search`,
     None values ignored); None: the planner's own starts only.
 
@@ -137,9 +137,9 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     second stops at once and raises `Interrupted` (the finished starts are kept).
     """
     from oed.errors import Interrupted
-    from oed.interrupt import stop_requests
-    from oed.case import read_case_text
-    from oed.runs import RunFolder
+    from oed.io.interrupt import stop_requests
+    from oed.cases.case import read_case_text
+    from oed.io.runs import RunFolder
 
     registry = _registry(registry)
     case_text = read_case_text(case_path)  # for the manifest's hash; a FIFO or huge file is refused here
@@ -172,7 +172,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                 nonlocal bar
                 import sys
 
-                from oed.progress import ProgressBar
+                from oed.io.progress import ProgressBar
 
                 if bar is None and sys.stderr.isatty() and log.isEnabledFor(logging.INFO):
                     bar = ProgressBar(total, label="starts")
@@ -206,8 +206,8 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
 
 def online(case_path: str | Path | None = None, output: str | Path | None = None, **options):
     """What `oed online` does: the case's online experiment (section 5) into a run folder, checkpointed after
-    every segment; `resume=DIR` continues one. Returns an `oed.online_run.OnlineRun` (summary, arrays, files)."""
-    from oed.online_run import run_online
+    every segment; `resume=DIR` continues one. Returns an `oed.closedloop.online_run.OnlineRun` (summary, arrays, files)."""
+    from oed.closedloop.online_run import run_online
 
     return run_online(case_path, output, **options)
 

@@ -24,7 +24,7 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
 
 
 def _json(obj) -> str:
-    from oed.storage import dumps
+    from oed.io.storage import dumps
 
     return dumps(obj, note=True)  # strict: non-finite numbers as null, listed under "non_finite"
 
@@ -200,8 +200,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_online(args) -> int:
-    from oed.experiment import FROM_CASE
-    from oed.online_run import run_online
+    from oed.closedloop.experiment import FROM_CASE
+    from oed.closedloop.online_run import run_online
 
     shown = []  # segments printed as they finished (the summary prints the rest: those of a resumed run's past)
 
@@ -272,7 +272,7 @@ def _vector(values, spec: str = ".6g") -> str:
 
 
 def cmd_study(args) -> int:
-    from oed.case import read_case_text
+    from oed.cases.case import read_case_text
     from oed.study.cli import main as study_main
 
     read_case_text(args.study, "study file")  # a FIFO, a device or a huge file is refused before it is read
@@ -336,7 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-search", action="store_true",
                    help="no global phase: the planner's own starts only (as [design.search] enabled = false)")
     p.add_argument("--starts", type=int, default=None,
-                   help="seeded starts of the global phase (default: oed.search.SearchOptions, 200)")
+                   help="seeded starts of the global phase (default: oed.design.search.SearchOptions, 200)")
     p.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="the global phase's starts on a local Dask cluster")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="... or on an existing Dask scheduler")
@@ -374,7 +374,7 @@ class _Stderr(logging.StreamHandler):
         pass
 
     def emit(self, record):
-        from oed.progress import ProgressBar
+        from oed.io.progress import ProgressBar
 
         bar = ProgressBar.active
         if bar is not None and bar.stream is sys.stderr:
@@ -400,7 +400,7 @@ def _configure_logging(quiet: bool) -> None:
 
 
 def main(argv=None) -> int:
-    from oed.interrupt import sigterm_as_interrupt
+    from oed.io.interrupt import sigterm_as_interrupt
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)

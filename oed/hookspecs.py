@@ -26,7 +26,7 @@ hookspec = pluggy.HookspecMarker("oed")
 
 @hookspec
 def oed_models():
-    """Return {name: factory}; ``factory(**options)`` builds an `oed.model.PDEModel`.
+    """Return {name: factory}; ``factory(**options)`` builds an `oed.core.model.PDEModel`.
 
     ``options`` are the keys of a case file's ``[model]`` and ``[grid]`` tables
     other than ``name`` and ``theta``. The factory raises `oed.errors.InputError`
@@ -39,7 +39,7 @@ def oed_models():
 
 @hookspec
 def oed_criteria():
-    """Return {name: factory}; ``factory()`` builds an `oed.criteria.Criterion`.
+    """Return {name: factory}; ``factory()`` builds an `oed.core.criteria.Criterion`.
 
     The criterion is posed for minimization and provides value and gradient
     dPsi/dM; a smooth NLP form (`nlp_objective`) makes it usable by the Pyomo.dae
@@ -51,7 +51,7 @@ def oed_criteria():
 
 @hookspec
 def oed_vehicles():
-    """Return {name: factory}; ``factory(**options)`` builds an `oed.vehicles.VehicleDynamics`.
+    """Return {name: factory}; ``factory(**options)`` builds an `oed.core.vehicles.VehicleDynamics`.
 
     ``options`` are the keys of a case file's vehicle table (``[design.vehicle]``,
     ``[design.actuators.vehicle]``) other than ``name`` (e.g. bounds on the controls).
@@ -62,14 +62,14 @@ def oed_vehicles():
 
 @hookspec
 def oed_planners():
-    """Return {name: factory}; ``factory(registry, **options)`` builds an `oed.planner.Planner`.
+    """Return {name: factory}; ``factory(registry, **options)`` builds an `oed.design.planner.Planner`.
 
     ``registry`` is the `oed.plugins.Registry` in use (for a planner that needs
     other plugins, e.g. an NLP solver); ``options`` are the case file's
     ``[design.planner]`` table (formerly ``[design.transcription]``) other than
-    ``name``. The planner follows the lifecycle of `oed.planner.Planner`:
+    ``name``. The planner follows the lifecycle of `oed.design.planner.Planner`:
     ``setup(problem)`` once, then ``make_step(theta, window, start_state,
-    prior_fim, warm)`` per plan, each returning a frozen `oed.planner.Plan`
+    prior_fim, warm)`` per plan, each returning a frozen `oed.design.planner.Plan`
     with the solver's status and the criterion re-checked at high fidelity.
     """
 
@@ -108,12 +108,12 @@ def oed_simulators():
     case's; ``options`` are the keys of the case's simulator table other than
     ``name`` (e.g. ``sample_every``, ``seed``, ``grid``). ``setup()`` prepares
     the truth (e.g. one PDE solve). ``make_step(t_start, t_end, sensors)``
-    returns the measurements (`oed.measurements.Measurements`: times, sensor index,
-    positions, values, sigma) each `oed.fleet.Sensor` of the list takes along
+    returns the measurements (`oed.closedloop.measurements.Measurements`: times, sensor index,
+    positions, values, sigma) each `oed.core.fleet.Sensor` of the list takes along
     its path on (t_start, t_end], with zero-mean Gaussian noise of its sigma;
     a step starts where the last one ended, and steps never repeat or skip a
     sample. The noise is reproducible from the options (a seed), and
-    ``resume_at(t)`` continues a run at t (the interface: `oed.simulator.Simulator`).
+    ``resume_at(t)`` continues a run at t (the interface: `oed.closedloop.simulator.Simulator`).
     Bad options raise `oed.errors.InputError` naming them.
     """
 
@@ -122,30 +122,30 @@ def oed_simulators():
 def oed_estimators():
     """Return {name: factory}; ``factory(model, theta0=, horizon=, actuators=, **options)`` builds an estimator.
 
-    ``model`` is the design's `oed.model.PDEModel` (the planner's grid),
+    ``model`` is the design's `oed.core.model.PDEModel` (the planner's grid),
     ``theta0`` the first estimate. ``setup()``, then ``make_step(measurements)``
     adds the new measurements to all data so far and re-estimates theta from
-    the last estimate, returning an `oed.estimator.Estimate`: theta_hat, its
+    the last estimate, returning an `oed.closedloop.estimator.Estimate`: theta_hat, its
     covariance, success, status and message, residual norm, iterations,
     evaluations and solves, seconds, and the model's `Solution` at theta_hat
     (for the next plan, without another solve). It never solves the model
     where ``model.check_admissible`` refuses theta. A failed fit is returned
     with success False and the previous estimate kept, never silently.
     ``restore(data, estimate)`` continues from a checkpoint (the interface:
-    `oed.estimator.Estimator`).
+    `oed.closedloop.estimator.Estimator`).
     """
 
 
 @hookspec
 def oed_strategies():
-    """Return {name: factory}; ``factory()`` builds an `oed.strategy.Strategy`: what drives an online experiment.
+    """Return {name: factory}; ``factory()`` builds an `oed.closedloop.strategy.Strategy`: what drives an online experiment.
 
     A strategy decides, segment by segment, when to estimate and when to
     re-plan, and for which theta (interlaced: re-plan for each new estimate;
     open loop: plan once for theta^0; oracle: plan once for the true theta).
     ``setup(experiment)`` sets up the experiment's planner, simulator and
     estimator and makes the first plan; ``make_step()`` runs one segment and
-    returns its `oed.strategy.Segment`; ``checkpoint()``/``restore(...)`` save
+    returns its `oed.closedloop.strategy.Segment`; ``checkpoint()``/``restore(...)`` save
     and continue a run; ``result()`` is its summary. A failed estimate or
     re-plan keeps the previous one and says so in the segment, never silently.
     """

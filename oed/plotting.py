@@ -1,7 +1,7 @@
 """Figures in the paper's style: the field, sensor paths in red, actuator paths in blue.
 
 Static vehicles are an x; a moving vehicle's start is marked o and its end v
-(Figs. 2 and 4-8). Figures are written atomically (`oed.storage`).
+(Figs. 2 and 4-8). Figures are written atomically (`oed.io.storage`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.geometry import Path
+from oed.core.geometry import Path
 
 FORMATS = ("png", "pdf", "svg")
 
@@ -76,7 +76,7 @@ def field_picture(solution, sensor_paths: Sequence[Path], actuator_paths: Sequen
                   time: float | None = None, title: str = "", window=None, domain=None) -> FieldPicture:
     """The state y at `time` (default: the final time) on a 101 x 101 grid over `domain` (default the unit
     square; NaN outside it), with the fleet's paths over `window`."""
-    from oed.geometry import Box
+    from oed.core.geometry import Box
 
     t = solution.times[-1] if time is None else time
     domain = Box((0.0, 0.0), (1.0, 1.0)) if domain is None else domain
@@ -93,7 +93,7 @@ def field_picture(solution, sensor_paths: Sequence[Path], actuator_paths: Sequen
 
 def draw_field_picture(picture: FieldPicture, out=None):
     """Contours of the state with the paths over them (sensors red, actuators blue); written to `out` if given."""
-    from oed.geometry import Box
+    from oed.core.geometry import Box
 
     domain = picture.domain
     (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
@@ -114,7 +114,7 @@ def draw_field_picture(picture: FieldPicture, out=None):
     # (tight_layout measured every text for the same result, and cost about as much as the drawing)
     fig.subplots_adjust(left=0.62 / width, right=1 - 0.22 / width, bottom=0.1, top=0.86)
     if out is not None:
-        from oed import storage
+        from oed.io import storage
 
         storage.write_figure(out, fig)
     return fig
@@ -178,9 +178,9 @@ class FigureWriter:
         return self._pool is not None
 
     def write(self, picture: FieldPicture, out) -> None:
-        """`out` drawn (its format from the suffix) and written here, atomically (`oed.storage`): the helper only
+        """`out` drawn (its format from the suffix) and written here, atomically (`oed.io.storage`): the helper only
         renders the bytes."""
-        from oed import storage
+        from oed.io import storage
 
         suffix = Path_(out).suffix
         if self._pool is not None:
@@ -221,13 +221,13 @@ def _figure_helper_ready() -> None:
 
 def field_picture_bytes(picture: FieldPicture, suffix: str) -> bytes:
     """The picture drawn and encoded (png, pdf or svg, by `suffix`), what the helper process sends back."""
-    from oed import storage
+    from oed.io import storage
 
     return storage.figure_bytes(draw_field_picture(picture), suffix)
 
 
 def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
-    """The three panels of Figs. 9-11 from an online run's summary and arrays (`oed.online_run`):
+    """The three panels of Figs. 9-11 from an online run's summary and arrays (`oed.closedloop.online_run`):
 
     (a) the sensors' executed trajectories, one colour per segment (o start, v end);
     (b) theta_hat over time with +-2 standard-deviation bands, theta_true dashed;
@@ -296,7 +296,7 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         fig.suptitle(textwrap.fill(title, 120), fontsize=10)
     fig.tight_layout()
     if out is not None:
-        from oed import storage
+        from oed.io import storage
 
         storage.write_figure(out, fig)
         plt.close(fig)
@@ -327,7 +327,7 @@ def plot_landscape(result, count: int, title: str = "", out=None):
         fig.suptitle(textwrap.fill(_drawable(title), 120), fontsize=10)
     fig.tight_layout()
     if out is not None:
-        from oed import storage
+        from oed.io import storage
 
         storage.write_figure(out, fig)
         plt.close(fig)

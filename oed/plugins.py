@@ -190,7 +190,7 @@ class Registry:
         planner's registry); `given` are keyword arguments the caller sets itself (an online experiment's
         horizon, seed, ...): not the user's options, so never offered as one.
         """
-        from oed.validate import check_options
+        from oed.cases.validate import check_options
 
         options = dict(options or {})
         given = dict(given or {})

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.design import optimize
+from oed.design.multistart import optimize
 from oed.plugins import default_registry
-from oed.problem import DesignProblem
-from oed.problem import criteria_values as _criteria_values
+from oed.core.problem import DesignProblem
+from oed.core.problem import criteria_values as _criteria_values
 
 REGISTRY = default_registry()
 CRITERIA = REGISTRY.criteria()

@@ -137,7 +137,7 @@ def test_oed_run_reduced_space_with_constraints(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     traj = out["trajectories"]
     t = np.linspace(0, 1, 20001)
-    a1, a2 = (oed.geometry.Path(traj["times"], traj["actuators"][n]).position(t) for n in ("a1", "a2"))
+    a1, a2 = (oed.core.geometry.Path(traj["times"], traj["actuators"][n]).position(t) for n in ("a1", "a2"))
     assert np.linalg.norm(a1 - a2, axis=1).min() >= 0.3 * (1 - 1e-9)
     for a in (a1, a2):
         assert np.linalg.norm(a - [0.5, 0.5], axis=1).min() >= 0.2 * (1 - 1e-9)
@@ -195,7 +195,7 @@ def test_full_cell_single_sensor_stacks_the_actuators(setup, tmp_path, capsys):
 
 def test_max_separation_known_values():
     """The largest minimum distance of n points in the unit square (known optima: Schaer 1965 and others)."""
-    from oed.packing import max_separation
+    from oed.core.packing import max_separation
 
     known = {2: math.sqrt(2), 3: math.sqrt(6) - math.sqrt(2), 4: 1.0, 5: math.sqrt(2) / 2, 6: 0.600925212577}
     for n, value in known.items():

@@ -129,7 +129,7 @@ min_distance = 0.05
 def test_a_case_is_frozen_and_its_design_table_reads_into_a_design_spec():
     import dataclasses
 
-    from oed.case import read_design
+    from oed.cases.case import read_design
 
     case = oed.parse_case(SPEC_CASE)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -152,6 +152,6 @@ def test_oed_online_stays_the_function_once_an_online_case_is_loaded():
     import oed
 
     oed.load_case(ROOT / "cases" / "fig10.toml")
-    import oed.experiment  # noqa: F401  (the [online] table's module)
+    import oed.closedloop.experiment  # noqa: F401  (the [online] table's module)
 
     assert callable(oed.online) and oed.online.__module__ == "oed.api"

@@ -7,7 +7,7 @@ independently), gradients against central finite differences of the value.
 import numpy as np
 import pytest
 
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.plugins import default_registry
 
 NAMES = ("D", "A", "E", "turing")

@@ -16,11 +16,11 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-import oed.fleet
-from oed import spline
+import oed.core.fleet
+from oed.core import spline
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 
 from oed_diffusion.model import Diffusion2D, DiffusionSolution, GaussianSource
 
@@ -175,7 +175,7 @@ def test_sensitivities_match_finite_differences_wave():
 
 
 def test_sensitivities_match_finite_differences_moving_actuator():
-    actuator = GaussianSource(oed.fleet.Path.waypoints([[0.2, 0.3], [0.7, 0.6]], 0, 1))
+    actuator = GaussianSource(oed.core.fleet.Path.waypoints([[0.2, 0.3], [0.7, 0.6]], 0, 1))
     model = Diffusion2D(forcing="none", nx=16, nt=32)
     theta = (0.1, -0.05, 0.2)
     worst = fd_sensitivity_disagreement(model, theta, [actuator])

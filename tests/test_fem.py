@@ -11,8 +11,8 @@ import pytest
 
 import oed
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed_fem.model import FEMModel, GaussianSource
 
 THETA = np.array([0.1, 0.6, 0.8])
@@ -217,7 +217,7 @@ def test_fig2a_optimal_design_scored_by_both_models_differs_by_less_than_one_per
 
 
 def test_box_and_polygon_domains_agree_with_geometry():
-    from oed.geometry import Box, PolygonDomain
+    from oed.core.geometry import Box, PolygonDomain
 
     box = Box((0.0, 0.0), (1.0, 1.0))
     np.testing.assert_allclose(box.signed_distance(np.array([[0.5, 0.4], [1.3, 0.5], [1.3, 1.4], [0.1, 0.9]])),
@@ -307,8 +307,8 @@ def test_static_sensors_in_the_room_stay_off_the_pillars_and_out_of_the_walls():
     plan's Psi against eq. 8 of an independent solve at those points."""
     import shapely
 
-    from oed.fim import fisher_information
-    from oed.geometry import Path
+    from oed.core.fim import fisher_information
+    from oed.core.geometry import Path
 
     text = open("cases/fem/room.toml").read()
     text = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oed.geometry import Path as Trajectory, Window
+from oed.core.geometry import Path as Trajectory, Window
 from oed.plotting import FigureWriter, draw_field_picture, field_picture
 from oed_diffusion.model import Diffusion2D
 

@@ -1,4 +1,4 @@
-"""Tests of the Fisher information matrix (oed/fim.py, eq. 8) and svec/smat (eq. 32).
+"""Tests of the Fisher information matrix (oed/core/fim.py, eq. 8) and svec/smat (eq. 32).
 
 Truths: direct quadrature of the grid sensitivities (independent of the spline
 and of `information_rate`), the exact integral of their piecewise-linear time
@@ -11,9 +11,9 @@ import pytest
 from scipy.integrate import simpson
 
 from oed.errors import InputError
-from oed.fim import fisher_information, information_rate, lower_triangle_indices, smat, svec
-from oed.fleet import Path, Sensor
-from oed.geometry import Window
+from oed.core.fim import fisher_information, information_rate, lower_triangle_indices, smat, svec
+from oed.core.fleet import Path, Sensor
+from oed.core.geometry import Window
 
 try:
     from oed_diffusion.model import Diffusion2D
@@ -153,7 +153,7 @@ def test_sensor_sigma_must_be_positive(sigma):
 
 
 def test_static_fim_gradient_matches_central_differences(solution):
-    from oed.fim import static_fim_and_gradient
+    from oed.core.fim import static_fim_and_gradient
 
     points, sigmas, h = np.array([[0.3, 0.4], [0.7, 0.2]]), np.array([1.0, 0.5]), 1e-6
     fim, dfim = static_fim_and_gradient(solution, points, sigmas)

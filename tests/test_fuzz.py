@@ -297,7 +297,7 @@ def test_malformed_online_tables_are_refused_before_any_solve(tmp_path, monkeypa
     no warning is raised, and no message shows a numpy repr or lists an internal argument as an option."""
     from oed.api import parse_case
     from oed.errors import InputError
-    from oed.experiment import build_experiment
+    from oed.closedloop.experiment import build_experiment
     from oed.plugins import default_registry
     from oed_diffusion.model import Diffusion2D
 
@@ -334,9 +334,9 @@ def test_malformed_online_tables_are_refused_before_any_solve(tmp_path, monkeypa
 # -- damaged checkpoints: random truncations and changed bytes --------------------------------------------------
 
 def test_randomly_damaged_checkpoints_are_one_input_error(tmp_path):
-    from oed import storage
+    from oed.io import storage
     from oed.errors import InputError
-    from oed.online_run import CHECKPOINT, FORMAT, read_checkpoint
+    from oed.closedloop.online_run import CHECKPOINT, FORMAT, read_checkpoint
 
     meta = {"format": FORMAT, "case_text": "title = 'x'", "case_name": "x", "case_path": "x.toml", "seed": 0}
     path = storage.write_npz(tmp_path / CHECKPOINT, _state=np.array(storage.dumps({"meta": meta, "state": {}})),

@@ -1,4 +1,4 @@
-"""Tests of oed/gradients.py: exact path gradients of Psi(M + prior).
+"""Tests of oed/core/gradients.py: exact path gradients of Psi(M + prior).
 
 Truth: central finite differences of the very same computed Psi (every perturbed
 actuator path is a new PDE solve; a perturbed sensor path a new FIM), on a coarse
@@ -9,13 +9,13 @@ O(step^2) truncation: halving the step divides it by 4 (test below).
 import numpy as np
 import pytest
 
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
-from oed.geometry import Window
-from oed.gradients import CriterionGradient, criterion_gradient
-from oed.model import FieldValues, Solution
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
+from oed.core.geometry import Window
+from oed.core.gradients import CriterionGradient, criterion_gradient
+from oed.core.model import FieldValues, Solution
 from oed_criteria import CRITERIA
 from oed_diffusion.model import Diffusion2D, GaussianSource
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oed.geometry import Path
+from oed.core.geometry import Path
 from oed_diffusion.model import Diffusion2D, GaussianSource
 from oed_pyomo.response import BalancedResponse
 

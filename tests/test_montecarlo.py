@@ -1,4 +1,4 @@
-"""The Monte Carlo table of online runs (oed/montecarlo.py) on synthetic runs of known statistics.
+"""The Monte Carlo table of online runs (oed/study/montecarlo.py) on synthetic runs of known statistics.
 
 Truth: estimates drawn from N(theta_true + b, C) with each run's covariance C and the FIM inv(C): the
 error is at the Cramer-Rao bound (RMSE / CRB sd = 1, efficiency 1), the 95% intervals cover 95% of the time
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from oed.montecarlo import markdown, report, statistics_of
+from oed.study.montecarlo import markdown, report, statistics_of
 
 TRUTH = np.array([0.15, 0.5, 0.7])
 C = np.array([[4.0, 1.0, 0.5], [1.0, 9.0, -2.0], [0.5, -2.0, 16.0]]) * 1e-8
@@ -83,7 +83,7 @@ def test_report_groups_by_sigma_and_strategy(tmp_path):
 def test_the_efficiency_of_20_runs_at_the_bound_is_what_the_wishart_law_says():
     """Draw many sets of n = 20 errors at the bound: their efficiencies scatter about the stated centre and
     fall inside the stated 95% range about 95% of the time."""
-    from oed.montecarlo import efficiency_at_the_bound
+    from oed.study.montecarlo import efficiency_at_the_bound
 
     n, m, sets = 20, 3, 4000
     rng = np.random.default_rng(7)

@@ -8,7 +8,7 @@ under a second.
 import numpy as np
 import pytest
 
-from oed import cache
+from oed.io import cache
 from oed_diffusion.model import Diffusion2D
 from oed_pyomo.nlsolve import _NLPCache
 from oed_pyomo.planner import PyomoDaePlanner

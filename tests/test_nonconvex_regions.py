@@ -9,7 +9,7 @@ import pytest
 
 import oed
 from oed.errors import InputError
-from oed.geometry import Path, PolygonDomain, Window
+from oed.core.geometry import Path, PolygonDomain, Window
 
 L_SHAPE = [[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.5, 0.5], [0.5, 1.0], [0.0, 1.0]]
 
@@ -60,7 +60,7 @@ def test_the_region_rows_jacobian_matches_finite_differences():
 
 
 def test_any_guess_is_made_admissible_in_the_l_for_the_planner_and_the_global_phase():
-    from oed.search import Knots
+    from oed.design.search import Knots
 
     problem = oed.design_problem(oed.parse_case(coarse_lshape()))
     domain = PolygonDomain(L_SHAPE)

@@ -1,4 +1,4 @@
-"""The basin rule of the online re-plan (`oed.loop.BasinOptions`, `Loop.basin_start`).
+"""The basin rule of the online re-plan (`oed.closedloop.loop.BasinOptions`, `Loop.basin_start`).
 
 At a re-plan a small cheap global phase runs from where the vehicles are; when the plan the re-plan would
 start from is behind its best by more than the threshold, the polish starts from that best. Truths: the
@@ -20,16 +20,16 @@ import math
 import numpy as np
 import pytest
 
-from oed.case import load_case
+from oed.cases.case import load_case
 from oed.errors import InputError
-from oed.experiment import build_experiment
-from oed.fim import fisher_information
-from oed.geometry import Window
-from oed.loop import BasinOptions, relative_change
-from oed.planner import Guess, Plan
+from oed.closedloop.experiment import build_experiment
+from oed.core.fim import fisher_information
+from oed.core.geometry import Window
+from oed.closedloop.loop import BasinOptions, relative_change
+from oed.design.planner import Guess, Plan
 from oed.plugins import default_registry
-from oed.search import SearchOptions, global_phase, path_distance
-from oed.strategy import Segment
+from oed.design.search import SearchOptions, global_phase, path_distance
+from oed.closedloop.strategy import Segment
 from support import ONLINE_TINY
 
 FAR = ONLINE_TINY.replace("theta_true = [0.15, 0.5, 0.7]", "theta_true = [0.5, -0.2, 0.1]")
@@ -170,9 +170,9 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     assert not record.changed and start_from is polished  # nor the polished plan of the better basin
 
     # no cheap model, or a global phase that fails: the warm re-plan, and the record says why
-    import oed.search
+    import oed.design.search
 
-    monkeypatch.setattr(oed.search, "global_phase", lambda *args, **kw: None)
+    monkeypatch.setattr(oed.design.search, "global_phase", lambda *args, **kw: None)
     record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
     assert start_from is in_worse and not record.changed and record.global_psi is None
     assert record.note == "no cheap model of this problem" and "no global phase" in record.describe()
@@ -180,7 +180,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     def failing(*args, **kw):
         raise np.linalg.LinAlgError("singular matrix")
 
-    monkeypatch.setattr(oed.search, "global_phase", failing)
+    monkeypatch.setattr(oed.design.search, "global_phase", failing)
     record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
     assert start_from is in_worse and not record.changed and "LinAlgError: singular matrix" in record.note
     monkeypatch.undo()
@@ -222,7 +222,7 @@ def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_t
     """After the first plan (its global phase at theta^0) an estimate within `basin_trigger` of theta^0 keeps
     the warm re-plan without a global phase; one beyond it runs one, and that re-plan's estimate becomes the
     reference of the next."""
-    import oed.search
+    import oed.design.search
 
     experiment = experiment_of(tmp_path, FAR)
     strategy = experiment.strategy
@@ -237,8 +237,8 @@ def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_t
     prior = 1e-3 * np.eye(first.size)
 
     calls = []
-    real = oed.search.global_phase
-    monkeypatch.setattr(oed.search, "global_phase", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    real = oed.design.search.global_phase
+    monkeypatch.setattr(oed.design.search, "global_phase", lambda *a, **kw: calls.append(1) or real(*a, **kw))
     near = first * (1 + 0.5 * trigger)
     record, start_from = strategy.basin_start(1, near, window, start, prior, warm)
     assert not calls and start_from is warm and record.global_psi is None and not record.changed

@@ -20,7 +20,7 @@ import pytest
 from scipy import stats
 
 from oed.errors import InputError, SolverError
-from oed.fleet import Path, Sensor
+from oed.core.fleet import Path, Sensor
 from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import LeastSquaresEstimator, Measurements, PDESimulator, sample_information

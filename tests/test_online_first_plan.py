@@ -1,4 +1,4 @@
-"""The online experiment's first plan (`oed.loop.Loop.first_plan`): the design `oed run` makes of the case.
+"""The online experiment's first plan (`oed.closedloop.loop.Loop.first_plan`): the design `oed run` makes of the case.
 
 Before any data the loop plans [0, tf] for theta^0 (the oracle: for the truth) by the core's driver,
 `oed.design.optimize`, with the case's global phase (`[design.search]`), and keeps its landscape.
@@ -26,14 +26,14 @@ import math
 import numpy as np
 import pytest
 
-from oed.case import design_problem, load_case, planner_from_case
-from oed.design import optimize
-from oed.experiment import Experiment, OnlineSettings, build_experiment
-from oed.fim import fisher_information
-from oed.geometry import Window
+from oed.cases.case import design_problem, load_case, planner_from_case
+from oed.design.multistart import optimize
+from oed.closedloop.experiment import Experiment, OnlineSettings, build_experiment
+from oed.core.fim import fisher_information
+from oed.core.geometry import Window
 from oed.plugins import default_registry
-from oed.search import Landscape, SearchOptions
-from oed.strategy import PlanRecord
+from oed.design.search import Landscape, SearchOptions
+from oed.closedloop.strategy import PlanRecord
 from support import ONLINE_TINY
 
 REGISTRY = default_registry()
@@ -131,8 +131,8 @@ def test_the_first_plan_depends_on_the_global_phases_seed_not_the_noises_and_the
 def test_the_first_plan_of_a_resumed_run_is_not_made_again(tmp_path, monkeypatch):
     """A run stopped after its first plan resumes from the checkpoint: no global phase and no planner start runs
     for the first plan again, and the record and plan are those of the uninterrupted run."""
-    import oed.design
-    from oed.online_run import run_online
+    import oed.design.multistart
+    from oed.closedloop.online_run import run_online
 
     path = tmp_path / "tiny.toml"
     path.write_text(ONLINE_TINY.replace("replan_every = 0.25", "replan_every = 0.5"))
@@ -144,7 +144,7 @@ def test_the_first_plan_of_a_resumed_run_is_not_made_again(tmp_path, monkeypatch
     def no_first_plan(*args, **kwargs):
         raise AssertionError("the first plan was made again")
 
-    monkeypatch.setattr(oed.design, "optimize", no_first_plan)
+    monkeypatch.setattr(oed.design.multistart, "optimize", no_first_plan)
     resumed = run_online(resume=tmp_path / "out", plot=False)
     assert resumed.summary["status"] == "done"
     assert resumed.first_plan.to_dict() == stopped.first_plan.to_dict()  # kept, not made again

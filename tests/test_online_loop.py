@@ -1,4 +1,4 @@
-"""Tests of the online experiment's loop (oed/experiment.py, oed/loop.py, oed/online_run.py, plugins/oed_online/strategies.py).
+"""Tests of the online experiment's loop (oed/closedloop/experiment.py, oed/closedloop/loop.py, oed/closedloop/online_run.py, plugins/oed_online/strategies.py).
 
 Truths: the exact relation of the trapezoidal rule to a right Riemann sum on the same nodes (the planned
 FIM counts the samples the plan takes), counts of PDE solves, the uninterrupted run of the same seed (for
@@ -19,16 +19,16 @@ import signal
 import numpy as np
 import pytest
 
-import oed.online_run as online_run
+import oed.closedloop.online_run as online_run
 from oed.cli import main
 from oed.errors import SolverError
-from oed.fim import fisher_information, information_rate
-from oed.geometry import Path, Window
-from oed.experiment import build_experiment
-from oed.measurements import Measurements, sample_information
-from oed.online_run import run_online
+from oed.core.fim import fisher_information, information_rate
+from oed.core.geometry import Path, Window
+from oed.closedloop.experiment import build_experiment
+from oed.closedloop.measurements import Measurements, sample_information
+from oed.closedloop.online_run import run_online
 from oed.plugins import default_registry
-from oed.problem import Trajectories
+from oed.core.problem import Trajectories
 from support import ONLINE_TINY
 
 TINY = ONLINE_TINY
@@ -98,7 +98,7 @@ def test_each_plan_adds_the_samples_so_far_at_theta_hat_as_prior(finished, tmp_p
     problem = experiment.problem
     data = Measurements.from_arrays(arrays, "data_")
     state, plan_arrays = online_run.read_checkpoint(finished.files["json"].parent)[1:]
-    from oed.planner import Plan
+    from oed.design.planner import Plan
 
     plans = [Plan.from_record(meta, plan_arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
     for plan, record in zip(plans[1:], summary["plans"][1:]):

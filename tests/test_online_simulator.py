@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from oed.errors import InputError
-from oed.fim import fisher_information, information_rate
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information, information_rate
+from oed.core.fleet import Path, Sensor
 from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import Measurements, PDESimulator, sample_information
@@ -193,7 +193,7 @@ def test_sample_fim_is_the_sum_of_outer_products(design_solution):
 
 
 def test_sample_fim_on_the_time_nodes_is_eq8_plus_the_end_term(design_solution):
-    """With samples on the solution's time nodes, dt * sum = trapezoid (eq. 8 as oed.fim computes it)
+    """With samples on the solution's time nodes, dt * sum = trapezoid (eq. 8 as oed.core.fim computes it)
     + dt/2 rate(1) - dt/2 rate(0), exactly (rate(0) = 0: zero initial state)."""
     sensors = fleet((1e-3, 2e-3, 4e-3))
     dt = 1.0 / GRID["nt"]

@@ -1,4 +1,4 @@
-"""A strategy written outside the plugin: a subclass of the core's loop (`oed.loop.Loop`) runs an online
+"""A strategy written outside the plugin: a subclass of the core's loop (`oed.closedloop.loop.Loop`) runs an online
 experiment, given a `Case` (not a path).
 
 The strategy here estimates at every segment but never re-plans (the vehicles follow the first plan, made
@@ -17,10 +17,10 @@ import numpy as np
 
 from oed import hookimpl
 from oed.api import load_case
-from oed.loop import Loop
-from oed.measurements import sample_information
-from oed.experiment import build_experiment
-from oed.online_run import run_online
+from oed.closedloop.loop import Loop
+from oed.closedloop.measurements import sample_information
+from oed.closedloop.experiment import build_experiment
+from oed.closedloop.online_run import run_online
 from oed.plugins import discover
 from support import ONLINE_TINY
 

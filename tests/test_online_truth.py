@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from oed.fleet import Path, Sensor
+from oed.core.fleet import Path, Sensor
 from oed_diffusion.model import Diffusion2D
 from oed_online import LeastSquaresEstimator, Measurements, PDESimulator
 

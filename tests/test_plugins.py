@@ -134,7 +134,7 @@ def test_installed_plugin_is_listed_next_to_builtins(demo_listing):
 EVALUATE_G = r"""
 import json, sys
 import numpy as np
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.plugins import default_registry
 
 entry = default_registry().get("criteria", "G", "criterion")

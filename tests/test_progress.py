@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from oed.progress import ProgressBar, format_seconds
+from oed.io.progress import ProgressBar, format_seconds
 
 
 class FakeClock:

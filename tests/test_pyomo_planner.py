@@ -9,12 +9,12 @@ defaults in the slow reproduction tests.
 import numpy as np
 import pytest
 
-from oed.case import case_from_dict, design_problem, planner_from_case
+from oed.cases.case import case_from_dict, design_problem, planner_from_case
 from oed.cli import main
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
-from oed.geometry import Box, Window
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
+from oed.core.geometry import Box, Window
 from oed_diffusion.model import Diffusion2D
 from oed_pyomo.planner import PyomoDaePlanner
 from oed_pyomo.surrogate import ChebyshevField
@@ -197,7 +197,7 @@ def test_surrogate_is_exact_on_a_polynomial_field():
         parameter_names = ("a",)
 
         def evaluate(self, x, t):
-            from oed.model import FieldValues
+            from oed.core.model import FieldValues
 
             x = np.atleast_2d(x)
             g = (x[:, 0] ** 3 * x[:, 1] - 2 * x[:, 1] ** 4 + 0.5) * np.asarray(t)
@@ -280,7 +280,7 @@ def test_keep_out_disc_is_avoided(solution, d_design):
 
 def test_free_starts_with_an_unreachable_minimum_distance_name_the_field(solution):
     # 3 sensors 1.3 apart pass the area bound but cannot fit in the unit square (at most sqrt(6) - sqrt(2) =
-    # 1.035): refused when the problem is built (oed/packing.py), before the solver is asked
+    # 1.035): refused when the problem is built (oed/core/packing.py), before the solver is asked
     with pytest.raises(InputError) as info:
         optimize(problem(solution, fixed_start=False, min_distance=1.3))
     assert info.value.field == "design.min_distance" and "at most 1.035 apart" in info.value.message
@@ -359,8 +359,8 @@ def test_replan_agrees_with_a_fresh_build_for_that_window(solution):
 
 
 def test_a_criterion_without_a_declared_nlp_form_is_refused_naming_the_capability():
-    from oed.criteria import Criterion
-    from oed.problem import DesignProblem
+    from oed.core.criteria import Criterion
+    from oed.core.problem import DesignProblem
     from oed_pyomo.modal import PyomoModalPlanner
     from support import CRITERIA, vehicle
 

@@ -11,7 +11,7 @@ import pytest
 import shapely
 
 import oed
-from oed.geometry import PolygonDomain
+from oed.core.geometry import PolygonDomain
 from oed_pyomo.regions import RegionRows, exterior_pieces
 
 L_SHAPE = [[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.5, 0.5], [0.5, 1.0], [0.0, 1.0]]

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oed.geometry import Box, Path, Window
-from oed.planner import default_guesses
-from oed.problem import DesignProblem, Distances, Vehicle
+from oed.core.geometry import Box, Path, Window
+from oed.design.planner import default_guesses
+from oed.core.problem import DesignProblem, Distances, Vehicle
 from oed_adjoint.feasible import FeasibleSet
 from oed_adjoint.planner import Objective, ReducedSpacePlanner
 from oed_diffusion.model import Diffusion2D
@@ -277,7 +277,7 @@ def test_ipopt_and_slsqp_reach_the_same_optimum(coarse_model):
 
 
 def test_the_last_start_stacks_the_actuators():
-    from oed.planner import with_stacked_actuators
+    from oed.design.planner import with_stacked_actuators
 
     model = Diffusion2D(forcing="none", nx=8, nt=8)
     problem = actuator_problem(model, [[0.2, 0.8]], 3)
@@ -314,8 +314,8 @@ def test_the_driver_starts_last_from_the_one_actuator_design_stacked(coarse_mode
     two actuators must reach Psi_D(one actuator) - 6 log 2; the driver's last start begins there."""
     import math
 
-    from oed.design import optimize
-    from oed.planner import one_actuator_problem, stacked_guess
+    from oed.design.multistart import optimize
+    from oed.design.planner import one_actuator_problem, stacked_guess
 
     problem = actuator_problem(coarse_model, [[0.2, 0.8]], 2)
     single = one_actuator_problem(problem)
@@ -324,7 +324,7 @@ def test_the_driver_starts_last_from_the_one_actuator_design_stacked(coarse_mode
     one = optimize(single, ReducedSpacePlanner(REGISTRY, **options))
     guess = stacked_guess(problem, one.plan)
     np.testing.assert_array_equal(guess.states[0], guess.states[1])
-    from oed.problem import Trajectories
+    from oed.core.problem import Trajectories
 
     stacked = problem.recheck(Trajectories(guess.times, np.stack(guess.states))).criteria["D"]  # exactly
     assert stacked == pytest.approx(one.plan.value_hifi - 6 * math.log(2), abs=1e-8)
@@ -335,7 +335,7 @@ def test_the_driver_starts_last_from_the_one_actuator_design_stacked(coarse_mode
 
 
 def test_no_stacked_start_when_actuators_must_keep_apart(coarse_model):
-    from oed.planner import one_actuator_problem
+    from oed.design.planner import one_actuator_problem
 
     assert one_actuator_problem(actuator_problem(coarse_model, [[0.2, 0.8]], 2, min_distance=0.1)) is None
     assert one_actuator_problem(actuator_problem(coarse_model, [[0.2, 0.8]], 1)) is None

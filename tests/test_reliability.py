@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed import storage
+from oed.io import storage
 from oed.cli import main
 from oed.errors import OutputError
-from oed.interrupt import StopRequest, deferred, stop_requests
+from oed.io.interrupt import StopRequest, deferred, stop_requests
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
@@ -679,7 +679,7 @@ def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, 
 
 
 def test_the_memory_limit_defaults_to_half_the_machine_and_can_be_set(tmp_path, capsys, monkeypatch):
-    from oed.validate import machine_memory, memory_limit
+    from oed.cases.validate import machine_memory, memory_limit
 
     monkeypatch.delenv("OED_MEMORY_LIMIT", raising=False)
     limit, source = memory_limit()
@@ -799,9 +799,9 @@ def test_a_singular_fim_is_marked_in_strict_json(tmp_path, capsys):
 
 
 def test_a_fim_that_is_not_finite_is_an_error(tmp_path, capsys, monkeypatch):
-    import oed.evaluation
+    import oed.core.evaluation
 
-    monkeypatch.setattr(oed.evaluation, "fisher_information", lambda *a, **k: np.full((3, 3), np.nan))
+    monkeypatch.setattr(oed.core.evaluation, "fisher_information", lambda *a, **k: np.full((3, 3), np.nan))
     case = tmp_path / "case.toml"
     case.write_text(SMALL.replace("SIGMA", "1.0"))
     assert main(["evaluate", str(case), "--json"]) == 1
@@ -884,7 +884,7 @@ def test_a_sampled_path_holds_its_end_points_outside_its_times(tmp_path):
 
 def test_json_is_written_only_through_the_strict_writer():
     """`json.dump(s)` writes NaN as an invalid token by default: every JSON oed prints or saves goes through
-    `oed.storage.dumps` (a guard for commands added later, e.g. `oed online`, `oed study`)."""
+    `oed.io.storage.dumps` (a guard for commands added later, e.g. `oed online`, `oed study`)."""
     offenders = [f"{p.relative_to(ROOT)}:{n}" for folder in ("oed", "plugins") for p in (ROOT / folder).rglob("*.py")
                  if p.name != "storage.py" for n, line in enumerate(p.read_text().splitlines(), 1)
                  if "json.dump" in line]
@@ -941,7 +941,7 @@ def refuse_any_solve(monkeypatch):
 
 def a_checkpoint(folder: Path) -> Path:
     """A well-formed checkpoint file (its state is not a real run's: these tests damage it before it is read)."""
-    from oed.online_run import CHECKPOINT, FORMAT
+    from oed.closedloop.online_run import CHECKPOINT, FORMAT
 
     meta = {"format": FORMAT, "case_text": ONLINE, "case_name": "online", "case_path": "online.toml", "seed": 0}
     return storage.write_npz(folder / CHECKPOINT, _state=np.array(storage.dumps({"meta": meta, "state": {}})),
@@ -975,7 +975,7 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(tmp_path, capsys, damag
 
 def test_resume_of_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys, monkeypatch):
     """A finished run: `oed online` prints each segment line once; --resume then neither rebuilds nor rewrites."""
-    import oed.online_run
+    import oed.closedloop.online_run
 
     out = tmp_path / "out"
     assert main(["online", str(online_case(tmp_path)), "-o", str(out), "--no-plot"]) == 0
@@ -990,7 +990,7 @@ def test_resume_of_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys, 
     def no_rebuild(*args, **kwargs):
         raise AssertionError("a finished run was rebuilt")
 
-    monkeypatch.setattr(oed.online_run, "build_experiment", no_rebuild)
+    monkeypatch.setattr(oed.closedloop.online_run, "build_experiment", no_rebuild)
     assert main(["online", "--resume", str(out)]) == 0
     captured = capsys.readouterr()
     assert "complete" in captured.err and "nothing resumed" in captured.out
@@ -1123,9 +1123,9 @@ def test_a_time_step_far_beyond_the_stated_accuracy_is_refused(tmp_path, capsys)
 
 def test_the_time_step_bound_is_where_the_fim_error_grows_past_a_few_percent():
     """The bound's reason, measured: Crank-Nicolson's error in the FIM against nt = 2560, second order in dt."""
-    from oed.fim import fisher_information
-    from oed.fleet import Sensor
-    from oed.geometry import Path as SensorPath, Window
+    from oed.core.fim import fisher_information
+    from oed.core.fleet import Sensor
+    from oed.core.geometry import Path as SensorPath, Window
     from oed_diffusion.model import MAX_TIME_STEP, Diffusion2D
 
     sensors = [Sensor(SensorPath.static(p), 1.0) for p in ([0.3, 0.4], [0.7, 0.6], [0.5, 0.2])]
@@ -1212,11 +1212,11 @@ def test_a_busy_folder_is_refused_before_the_case_is_even_read(tmp_path, capsys,
 def test_sigma_has_one_rule_everywhere():
     """Case files, sensors, vehicles, samples and the simulator refuse the same sigmas with the same message."""
     from oed.errors import InputError
-    from oed.fleet import Sensor
-    from oed.geometry import Path as SensorPath
-    from oed.measurements import Measurements
-    from oed.problem import Vehicle
-    from oed.validate import sigma
+    from oed.core.fleet import Sensor
+    from oed.core.geometry import Path as SensorPath
+    from oed.closedloop.measurements import Measurements
+    from oed.core.problem import Vehicle
+    from oed.cases.validate import sigma
 
     static = SensorPath.static([0.5, 0.5])
     for bad in (0.0, -1.0, 1e13, 1e-13, float("nan"), float("inf")):
@@ -1232,7 +1232,7 @@ def test_sigma_has_one_rule_everywhere():
 
 def test_a_planners_availability_is_asked_once():
     """api.build_planner asks (naming the case's table); the optimizer and an online experiment reuse its word."""
-    from oed.planner import Planner
+    from oed.design.planner import Planner
 
     class Counting(Planner):
         asked = 0

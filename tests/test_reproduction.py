@@ -79,8 +79,8 @@ def test_fig2b_free_starts_and_the_shared_trajectory(fig2a, fig2b):
     assert not fig2b["shared_trajectories"], "the best design shares a trajectory: the README's Fig. 2b rows are stale"
     # the best and the best sharing design, re-evaluated on a grid 3x finer in space and time
     from support import criteria_values
-    from oed.fim import fisher_information
-    from oed.fleet import Path as SensorPath, Sensor
+    from oed.core.fim import fisher_information
+    from oed.core.fleet import Path as SensorPath, Sensor
     from oed_diffusion.model import Diffusion2D
 
     fine = Diffusion2D(nx=180, nt=360).solve([0.1, 0.6, 0.8], 1.0)

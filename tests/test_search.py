@@ -1,4 +1,4 @@
-"""The global phase (oed/search.py) and its cheap models.
+"""The global phase (oed/design/search.py) and its cheap models.
 
 Truth: the full PDE solve and its discrete adjoint (the response kernels must reproduce g at the sensors,
 Psi and dPsi/d knots of the same scheme), central finite differences of the kernels' own Psi, and, for the
@@ -17,10 +17,10 @@ from pathlib import Path as Path_
 import numpy as np
 import pytest
 
-from oed.fim import fisher_information
-from oed.geometry import Path, Window
-from oed.gradients import criterion_gradient
-from oed.search import ActuatorCheapModel, Knots, SearchOptions
+from oed.core.fim import fisher_information
+from oed.core.geometry import Path, Window
+from oed.core.gradients import criterion_gradient
+from oed.design.search import ActuatorCheapModel, Knots, SearchOptions
 from oed_diffusion.model import Diffusion2D
 from oed_diffusion.response import GaussianResponse
 from test_reduced_space import actuator_problem
@@ -129,7 +129,7 @@ def default_start_value():
 
 
 def search_design(seed: int):
-    from oed.design import optimize
+    from oed.design.multistart import optimize
     from oed_adjoint.planner import ReducedSpacePlanner
 
     problem = basins_problem()
@@ -223,7 +223,7 @@ SMALL_SEARCH = SearchOptions(starts=16, segments=10, polish=2, polish_within=1e3
 
 @pytest.fixture(scope="module")
 def exact_search():
-    from oed.design import optimize
+    from oed.design.multistart import optimize
 
     problem, planner = small_sensor_problem(), CountingPlanner(segments=10)
     return problem, planner, optimize(problem, planner, search=SMALL_SEARCH)
@@ -245,7 +245,7 @@ def test_the_case_file_sets_or_turns_off_the_global_phase():
     """`[design.search]`: on by default with 200 starts; its fields set the options, `enabled = false` turns it
     off, the command line's values win, and bad values are refused naming the case's field."""
     import oed
-    from oed.case import search_options
+    from oed.cases.case import search_options
     from oed.errors import InputError
 
     text = (Path_(__file__).parent.parent / "cases" / "table1" / "case3_1act.toml").read_text()
@@ -291,7 +291,7 @@ def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_buildin
 def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
     """A minimum distance is not expressed by the knots: the planner is set up and polishes, and the result
     says why."""
-    from oed.design import optimize
+    from oed.design.multistart import optimize
 
     problem = small_sensor_problem(min_distance=0.1)
     planner = CountingPlanner(segments=10)
@@ -305,10 +305,10 @@ def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
 def test_an_unconverged_refined_optimum_is_left_to_the_planner(monkeypatch):
     """SLSQP cut to one iteration on the refined grid does not converge: the planner is set up and polishes,
     and the result names SLSQP's message as the reason."""
-    import oed.search
-    from oed.design import optimize
+    import oed.design.search
+    from oed.design.multistart import optimize
 
-    monkeypatch.setattr(oed.search, "CONVERGE_ITERATIONS", 1)
+    monkeypatch.setattr(oed.design.search, "CONVERGE_ITERATIONS", 1)
     planner = CountingPlanner(segments=10)
     result = optimize(small_sensor_problem(), planner, search=SearchOptions(starts=4, segments=10, polish=1,
                                                                             hops=0, converge=1))
@@ -324,7 +324,7 @@ def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
     case = tmp_path / "c.toml"
     case.write_text(text.replace("[model]\n", "[model]\nnx = 14\nnt = 24\n"))
     script = ("import json, sys, oed\n"
-              "from oed.search import SearchOptions\n"
+              "from oed.design.search import SearchOptions\n"
               f"_, result, _ = oed.run({str(case)!r}, {str(tmp_path / 'out')!r}, "
               "search=SearchOptions(starts=4, segments=6, polish=1, converge=1, hops=0))\n"
               "print(json.dumps({'polish': result.info['polish']['by'], "
@@ -363,7 +363,7 @@ def test_slsqp_steps_keep_the_speed_rows_from_fixed_starts():
     global phase's 200 seeded starts (3 iterations each, as screened): its QP subproblems are not degenerate.
     With the fixed starts given as variables with equal bounds, some steps left the rows by 0.33."""
     import oed
-    from oed.search import cheap_model, local_optimum, seed_knots
+    from oed.design.search import cheap_model, local_optimum, seed_knots
 
     problem = oed.design_problem(oed.load_case(Path_(__file__).parent.parent / "cases" / "fig2a.toml"))
     space = Knots(problem, problem.window, 10)
@@ -414,7 +414,7 @@ def test_the_sensor_screening_copy_keeps_psi_within_its_stated_error():
     1e-3 of the full quadrature's (the solved field's eq. 8) at the median of 50 seeded starts and at the
     optimum the global phase converges to, and the window's ends are kept."""
     import oed
-    from oed.search import cheap_model, local_optimum, seed_knots
+    from oed.design.search import cheap_model, local_optimum, seed_knots
 
     problem = oed.design_problem(oed.load_case(Path_(__file__).parent.parent / "cases" / "fig2a.toml"))
     model, _ = cheap_model(problem, problem.theta, problem.window, None)

@@ -1,4 +1,4 @@
-"""The modal cheap model of the global phase (`oed.search_models.ModalCheapModel`): moving given sensors and joint
+"""The modal cheap model of the global phase (`oed.design.search_models.ModalCheapModel`): moving given sensors and joint
 designs.
 
 Truth: the full PDE solve (`DesignProblem.recheck`, eq. 8 at high fidelity). With every mode kept the modal
@@ -15,9 +15,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from oed.geometry import Path
-from oed.problem import Trajectories
-from oed.search_models import MODAL_MODES, ActuatorCheapModel, ModalCheapModel, cheap_model
+from oed.core.geometry import Path
+from oed.core.problem import Trajectories
+from oed.design.search_models import MODAL_MODES, ActuatorCheapModel, ModalCheapModel, cheap_model
 from oed_diffusion.model import Diffusion2D
 from test_reduced_space import actuator_problem
 

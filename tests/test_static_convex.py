@@ -1,7 +1,7 @@
 """Tests of the stationary-sensor baseline, transcription `static_convex` (plugins/oed_convex).
 
 Truths used, independent of the plugin's own code paths:
-- the candidate FIMs against `oed.fim.fisher_information` of one static sensor per point;
+- the candidate FIMs against `oed.core.fim.fisher_information` of one static sensor per point;
 - the equivalence theorem of Kiefer & Wolfowitz for D (max_k tr(M(xi)^-1 M_k) <= m,
   equality on the support) and its A analogue (max_k tr(M^-2 M_k) <= tr M^-1),
   checked from the reported weights and our own M_k;
@@ -20,10 +20,10 @@ from pathlib import Path as FilePath
 import numpy as np
 import pytest
 
-from oed.case import design_problem, load_case, planner_from_case
+from oed.cases.case import design_problem, load_case, planner_from_case
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Path, Sensor
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed_convex.static import StaticConvexPlanner, efficient_rounding
 from oed_diffusion.model import Diffusion2D
 from support import REGISTRY, criteria_values, planner, run, sensor_problem
@@ -286,7 +286,7 @@ def test_off_grid_refinement_reaches_a_stationary_point(model, solution, designs
 def test_a_criterion_enters_through_its_convex_form_not_its_name(model, solution, designs):
     """A third party's criterion with the D form under another name gives the D design; one without a convex
     form is refused by name, with the criteria that have one."""
-    from oed.problem import DesignProblem
+    from oed.core.problem import DesignProblem
     from oed_criteria import CRITERIA, DOptimal, Turing
     from support import vehicle
 

@@ -21,13 +21,13 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from oed.errors import InputError
-from oed.fleet import Sensor
-from oed.geometry import Box, Path, Window
-from oed.model import Actuator, PDEModel
-from oed.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
-from oed.validate import SIGMA_RANGE
-from oed.validate import sigma as check_sigma
-from oed.validate import table as validate_table
+from oed.core.fleet import Sensor
+from oed.core.geometry import Box, Path, Window
+from oed.core.model import Actuator, PDEModel
+from oed.cases.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.cases.validate import SIGMA_RANGE
+from oed.cases.validate import sigma as check_sigma
+from oed.cases.validate import table as validate_table
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online", "published"}
 PUBLISHED_KEYS = {"value", "criterion", "note"}
@@ -51,7 +51,7 @@ class Case:
     design: dict = field(default_factory=dict)
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
-    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.experiment)
+    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.closedloop.experiment)
     published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)
@@ -267,10 +267,10 @@ FROM_CASE = "case"  # a `search=` default: the case's [design.search] (the globa
 
 
 def search_options(case: Case, **overrides):
-    """`[design.search]`: the global phase of a design run (`oed.search.SearchOptions`), on by default; None
+    """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
     when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
     the table; `enabled=False` among them turns the phase off."""
-    from oed.search import SearchOptions
+    from oed.design.search import SearchOptions
 
     table = validate_table(case.design, "search", where="design")
     no_unknown_keys(table, SEARCH_KEYS, "design.search")
@@ -291,14 +291,14 @@ class DesignSpec:
     """A case file's [design] table, validated: what a `DesignProblem` is built from (docs/case-files.md)."""
 
     model: PDEModel
-    vehicles: list  # oed.problem.Vehicle: every sensor and actuator, designed or on its given path
-    criterion: Any  # the criterion minimized (oed.criteria.Criterion)
+    vehicles: list  # oed.core.problem.Vehicle: every sensor and actuator, designed or on its given path
+    criterion: Any  # the criterion minimized (oed.core.criteria.Criterion)
     theta: np.ndarray
     window: Window
     criteria: dict  # every installed criterion, reported beside it
     prior_fim: np.ndarray | None
     keep_out: list  # (centre, radius) discs
-    distances: Any  # oed.problem.Distances
+    distances: Any  # oed.core.problem.Distances
 
     @property
     def designed(self) -> list:
@@ -316,7 +316,7 @@ class DesignSpec:
 
     def problem(self):
         """The `DesignProblem`: this spec and the fleet's geometry checked (feasible starts, distances)."""
-        from oed.problem import DesignProblem
+        from oed.core.problem import DesignProblem
 
         return DesignProblem(self.model, self.vehicles, self.criterion, theta=self.theta, window=self.window,
                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
@@ -327,7 +327,7 @@ def read_design(case: Case, registry) -> DesignSpec:
     """Everything of a case file's [design] table, validated (docs/case-files.md). Checks the table alone:
     whether the fleet's starts are feasible is `DesignProblem`'s check, so `oed evaluate` and `oed plot` can
     check the table without it."""
-    from oed.problem import Distances, Vehicle, check_prior
+    from oed.core.problem import Distances, Vehicle, check_prior
 
     table = case.design
     no_unknown_keys(table, DESIGN_KEYS, "design")
@@ -410,7 +410,7 @@ def cut_out(region, obstacles: list):
     import shapely
     from shapely.geometry import box
 
-    from oed.geometry import PolygonDomain
+    from oed.core.geometry import PolygonDomain
 
     shape = region.polygon if isinstance(region, PolygonDomain) else box(*region.lower, *region.upper)
     free = shape.difference(shapely.union_all(obstacles))
@@ -445,7 +445,7 @@ def design_problem(case: Case, registry, sigma_scale: float = 1.0, scaled_by: st
     """The `DesignProblem` a case file describes: [design] validated, then the fleet's geometry.
 
     Each sensor's sigma is multiplied by `sigma_scale` (an online experiment plans with sigma sqrt(dt):
-    `oed.experiment.OnlineSettings.planning_scale`); `scaled_by` names the field the scale comes from, for the
+    `oed.closedloop.experiment.OnlineSettings.planning_scale`); `scaled_by` names the field the scale comes from, for the
     error when a scaled sigma leaves the range every sigma must keep."""
     spec = read_design(case, registry)
     if sigma_scale != 1.0:

@@ -271,7 +271,7 @@ def format_bytes(size: float) -> str:
 
 
 def check_memory(estimate, tables: dict[str, str] | None = None) -> None:
-    """InputError naming the options of `estimate` (an `oed.model.MemoryEstimate`) if it exceeds the limit."""
+    """InputError naming the options of `estimate` (an `oed.core.model.MemoryEstimate`) if it exceeds the limit."""
     if estimate is None:
         return
     limit, source = memory_limit()

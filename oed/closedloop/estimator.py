@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.measurements import Measurements
-from oed.model import Solution
+from oed.closedloop.measurements import Measurements
+from oed.core.model import Solution
 
 __all__ = ["Estimate", "Estimator"]
 
@@ -32,7 +32,7 @@ class Estimate:
     failed (no solve).
 
     information is the Fisher information of the n_data samples at theta_hat,
-    J^T J of the standardized residuals (= `oed.measurements.sample_information`),
+    J^T J of the standardized residuals (= `oed.closedloop.measurements.sample_information`),
     when the estimator has it at hand (None otherwise, and on failure): the loop
     takes it as the next plan's prior instead of computing it again.
     """

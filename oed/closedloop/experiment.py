@@ -4,19 +4,19 @@ Section 5.2's interlaced scheme is a loop over segments [t_k, t_k+1] of the
 horizon, of three components, each with one lifecycle (configure, ``setup()``,
 then ``make_step(...)`` once per segment)::
 
-    planner    oed.planner.Planner  trajectories for an estimate of theta over the rest [t_k, tf]
+    planner    oed.design.planner.Planner  trajectories for an estimate of theta over the rest [t_k, tf]
     simulator  Simulator            the true system, measured along the vehicles' actual paths (eq. 4, sampled)
     estimator  Estimator            theta re-estimated from all data so far (eqs. 44-45)
 
-A `Strategy` (core interface `oed.strategy.Strategy`; the loop itself,
-`oed.loop.Loop`, is the class a strategy subclasses) drives them, one segment
+A `Strategy` (core interface `oed.closedloop.strategy.Strategy`; the loop itself,
+`oed.closedloop.loop.Loop`, is the class a strategy subclasses) drives them, one segment
 per ``make_step()``: measure along the active plan, estimate, re-plan. Each
-interface has its module (`oed.simulator`, `oed.estimator`, `oed.strategy`;
-the samples are `oed.measurements`); this module holds the case file's
+interface has its module (`oed.closedloop.simulator`, `oed.closedloop.estimator`, `oed.closedloop.strategy`;
+the samples are `oed.closedloop.measurements`); this module holds the case file's
 ``[online]`` table (`OnlineSettings`) and the assembly of an `Experiment` from
 a case, every field checked before any solve.
 The run itself (run folder, checkpoints, resume, Ctrl-C, results) is
-`oed.online_run`.
+`oed.closedloop.online_run`.
 
 One scale for past and planned information. The estimator's data are samples
 every dt = ``sample_every`` with noise sigma each; their Fisher information is
@@ -37,16 +37,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.case import FROM_CASE
+from oed.cases.case import FROM_CASE
 from oed.errors import InputError
 
 if TYPE_CHECKING:
-    from oed.case import Case
-    from oed.estimator import Estimator
-    from oed.planner import Planner
-    from oed.problem import DesignProblem
-    from oed.search import SearchOptions
-    from oed.simulator import Simulator
+    from oed.cases.case import Case
+    from oed.closedloop.estimator import Estimator
+    from oed.design.planner import Planner
+    from oed.core.problem import DesignProblem
+    from oed.design.search import SearchOptions
+    from oed.closedloop.simulator import Simulator
 
 __all__ = ["Experiment", "OnlineSettings", "build_experiment", "online_settings"]
 
@@ -102,7 +102,7 @@ class OnlineSettings:
 
 def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     """The [online] table of a case, every field checked; `seed` (e.g. --seed) replaces online.seed."""
-    from oed.validate import no_unknown_keys, number, table, text, vector
+    from oed.cases.validate import no_unknown_keys, number, table, text, vector
 
     if not case.online:
         raise InputError("online", "required: the [online] table (theta_true, replan_every, sample_every, ...; "
@@ -188,9 +188,9 @@ class Experiment:
     planner: Planner  # not yet set up
     simulator: Simulator
     estimator: Estimator
-    strategy: "Strategy"  # oed.strategy.Strategy, not imported: its setup() receives this record
+    strategy: "Strategy"  # oed.closedloop.strategy.Strategy, not imported: its setup() receives this record
     sigmas: tuple[float, ...]
-    #: the global phase of the first plan (`oed.search.SearchOptions`: the case's [design.search], as `oed run`
+    #: the global phase of the first plan (`oed.design.search.SearchOptions`: the case's [design.search], as `oed run`
     #: runs it), None: the planner's own starts only (enabled = false, `oed online --no-search`)
     search: "SearchOptions | None" = None
 
@@ -203,8 +203,8 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
     """The experiment a case describes ([online] and [design]), every field checked before any solve.
 
     `search`: the first plan's global phase, by default the case's `[design.search]` (on unless
-    `enabled = false`, as for `oed run`); None: the planner's own starts only; or `oed.search.SearchOptions`."""
-    from oed.case import design_problem, planner_from_case, planner_table, search_options
+    `enabled = false`, as for `oed run`); None: the planner's own starts only; or `oed.design.search.SearchOptions`."""
+    from oed.cases.case import design_problem, planner_from_case, planner_table, search_options
 
     settings = online_settings(case, registry, seed)
     search = search_options(case) if isinstance(search, str) and search == FROM_CASE else search

@@ -25,7 +25,7 @@ checkpoint, so a resumed run never makes it again.
 
 A warm re-plan stays in the basin of the plan it starts from. A strategy whose
 `Options` are `BasinOptions` (the interlaced one) may change basin at each
-re-plan by a stated rule: a small cheap global phase (`oed.search.global_phase`)
+re-plan by a stated rule: a small cheap global phase (`oed.design.search.global_phase`)
 from where the vehicles are, over the rest of the horizon, at the new estimate,
 with the information so far as prior; when the warm plan's criterion there (its
 rest of the horizon, at high fidelity) is behind the global phase's best by more
@@ -48,19 +48,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oed.errors import InputError, SolverError
-from oed.estimator import Estimate
-from oed.fim import fisher_information
-from oed.fleet import Sensor
-from oed.geometry import Path, Window
-from oed.measurements import Measurements, sample_information
-from oed.planner import Guess, Plan
+from oed.closedloop.estimator import Estimate
+from oed.core.fim import fisher_information
+from oed.core.fleet import Sensor
+from oed.core.geometry import Path, Window
+from oed.closedloop.measurements import Measurements, sample_information
+from oed.design.planner import Guess, Plan
 from oed.plugins import NoOptions
-from oed.problem import Trajectories
-from oed.strategy import BasinRecord, EstimateRecord, PlanRecord, Segment, Strategy
+from oed.core.problem import Trajectories
+from oed.closedloop.strategy import BasinRecord, EstimateRecord, PlanRecord, Segment, Strategy
 
 if TYPE_CHECKING:
-    from oed.experiment import Experiment
-    from oed.problem import DesignProblem
+    from oed.closedloop.experiment import Experiment
+    from oed.core.problem import DesignProblem
 
 log = logging.getLogger("oed")
 
@@ -89,7 +89,7 @@ class BasinOptions:
     the re-plan would start from (the last one made) has a criterion, over its rest of the horizon at the new
     estimate at high fidelity, higher than the global phase's best by more than `basin_threshold` (in units of
     the criterion: for Psi_D = -log det M, 0.01 is det M 1% larger), the polish starts from that best, else
-    warm as before. Where the problem has no cheap model (`oed.search_models`), the re-plan is warm (logged).
+    warm as before. Where the problem has no cheap model (`oed.design.search_models`), the re-plan is warm (logged).
     `basin = "warm"`: always warm (the paper's scheme).
 
     A re-plan runs the global phase only when the estimate has moved by more than `basin_trigger` since the
@@ -99,7 +99,7 @@ class BasinOptions:
 
     The global phase is kept small online, so that a re-plan stays fast: `basin_starts` seeded starts (the
     offline default is 200) on `basin_segments` intervals of constant control, 15 SLSQP iterations each, the
-    best 2 groups converged, no basin hopping (`oed.search.SearchOptions`); the seed is
+    best 2 groups converged, no basin hopping (`oed.design.search.SearchOptions`); the seed is
     `basin_seed` plus the re-plan's index, so a run is reproducible and a resumed run the same.
     """
 
@@ -129,7 +129,7 @@ class BasinOptions:
 
     def search_options(self, index: int):
         """The global phase of re-plan `index` (small: see the class docstring)."""
-        from oed.search import SearchOptions
+        from oed.design.search import SearchOptions
 
         return SearchOptions(starts=self.basin_starts, seed=self.basin_seed + index, segments=self.basin_segments,
                              iterations=15, converge=2, hop_from=0, hops=0, polish=1)
@@ -266,7 +266,7 @@ class Loop(Strategy):
                     warm: Plan) -> tuple[BasinRecord, "Plan | Guess"]:
         """The basin rule (`BasinOptions`): (its record, the start of the polish: `warm`, or the best of a fresh
         cheap global phase when `warm` is behind it by more than the threshold)."""
-        from oed.search import global_phase
+        from oed.design.search import global_phase
 
         options = self.basin_rule
         clock = time.perf_counter()
@@ -383,7 +383,7 @@ class Loop(Strategy):
         global phase (`Experiment.search`: the case's [design.search]; None, the planner's own starts). Its
         seed is the global phase's own, not the noise's: every noise seed starts from the same plan. Returns
         the plan and the driver's timings; `first_record` keeps its record (landscape included)."""
-        from oed.design import optimize
+        from oed.design.multistart import optimize
 
         problem = self.problem.at(self.plan_theta(), Window(0.0, self.horizon))
         made: list[Plan] = []  # the plans the planner made, in order: is the adopted one its last?

@@ -1,7 +1,7 @@
 """The samples an online experiment takes, and their Fisher information.
 
-`Measurements` are what a `oed.simulator.Simulator` returns and an
-`oed.estimator.Estimator` fits; `sample_information` is their FIM at a
+`Measurements` are what a `oed.closedloop.simulator.Simulator` returns and an
+`oed.closedloop.estimator.Estimator` fits; `sample_information` is their FIM at a
 solution, the prior of the next plan (its relation to eq. 8:
 `oed_online.measurements`).
 """
@@ -14,8 +14,8 @@ from typing import Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.model import Solution
-from oed.validate import sigmas as check_sigmas
+from oed.core.model import Solution
+from oed.cases.validate import sigmas as check_sigmas
 
 __all__ = ["Measurements", "sample_information"]
 

@@ -4,8 +4,8 @@
     run = run_online(resume="results/fig10")        # continue an interrupted run
 
 The case's [online] table and [design] table are checked first (every field,
-before any solve: `oed.experiment.build_experiment`). Then, in the run folder
-(`oed.runs.RunFolder`: manifest, lock, refusal or --overwrite), the strategy
+before any solve: `oed.closedloop.experiment.build_experiment`). Then, in the run folder
+(`oed.io.runs.RunFolder`: manifest, lock, refusal or --overwrite), the strategy
 sets up (the truth, the planner's NLP, the first plan) and runs segment by
 segment. After setup and after every segment, `checkpoint/state.npz` holds
 everything needed to continue (the case text, the seed, the measurements, the
@@ -27,7 +27,7 @@ or "interrupted"), ``theta_true``, ``theta_hat``, ``covariance`` and
 ``covariance``, ``seconds`` split by stage, ``estimate`` and ``plan`` with their
 solver's word, ``notes``), ``fim_true`` (the samples' information at theta_true)
 and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``,
-``first_plan`` (the first plan's record, `oed.strategy.PlanRecord`, with the
+``first_plan`` (the first plan's record, `oed.closedloop.strategy.PlanRecord`, with the
 global phase's landscape and which polish ran: `OnlineRun.first_plan` reads it
 typed), and the settings.
 """
@@ -44,13 +44,13 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from oed import storage
+from oed.io import storage
 from oed.errors import InputError
-from oed.experiment import FROM_CASE, build_experiment
-from oed.strategy import PlanRecord, Segment
+from oed.closedloop.experiment import FROM_CASE, build_experiment
+from oed.closedloop.strategy import PlanRecord, Segment
 
 if TYPE_CHECKING:
-    from oed.case import Case
+    from oed.cases.case import Case
 
 log = logging.getLogger("oed")
 
@@ -69,7 +69,7 @@ class OnlineRun:
     @property
     def first_plan(self) -> PlanRecord | None:
         """The first plan's record (online.json's `first_plan`): its criterion, and the global phase's
-        `Landscape` (`oed.search`) when it ran; None in a run written before it was recorded."""
+        `Landscape` (`oed.design.search`) when it ran; None in a run written before it was recorded."""
         data = self.summary.get("first_plan")
         return None if data is None else PlanRecord.from_dict(data)
 
@@ -79,14 +79,14 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
                command: list[str] | None = None, plot: bool = True,
                should_stop: Callable[[], bool] | None = None,
                on_segment: Callable[[Segment], None] | None = None, search=FROM_CASE) -> OnlineRun:
-    """What `oed online` does (module docstring). `case` is a `oed.case.Case` read by `oed.case.load_case` (which
+    """What `oed online` does (module docstring). `case` is a `oed.cases.case.Case` read by `oed.cases.case.load_case` (which
     keeps the text a checkpoint needs to resume) or its file's path. `should_stop()` is asked between segments
     besides Ctrl-C. `search`: the first plan's global phase, by default the case's `[design.search]` (as `oed
     run`); None: the planner's own starts only (`oed online --no-search`); a resumed run keeps its first plan."""
-    from oed.case import Case, case_from_dict, load_case, parse_toml
-    from oed.interrupt import stop_requests
+    from oed.cases.case import Case, case_from_dict, load_case, parse_toml
+    from oed.io.interrupt import stop_requests
     from oed.plugins import default_registry
-    from oed.runs import RunFolder, sha256
+    from oed.io.runs import RunFolder, sha256
 
     registry = default_registry() if registry is None else registry
 
@@ -97,7 +97,7 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
             loaded = load_case(case, registry)
         if loaded is not None and not loaded.text:
             raise InputError("case", f"the case {loaded.name!r} comes without its TOML text, which the checkpoint "
-                             "keeps to resume: read it with oed.case.load_case")
+                             "keeps to resume: read it with oed.cases.case.load_case")
         return loaded
 
     state = arrays = None
@@ -215,7 +215,7 @@ def read_checkpoint(folder: Path) -> tuple[dict, dict, dict]:
 
 def finished_run(folder: Path) -> OnlineRun | None:
     """The saved result of a completed run in `folder` (its manifest says done), None if it is not one."""
-    from oed.runs import MANIFEST
+    from oed.io.runs import MANIFEST
 
     try:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())

@@ -5,7 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Sequence
 
-from oed.measurements import Measurements
+from oed.closedloop.measurements import Measurements
 
 __all__ = ["Simulator"]
 
@@ -19,7 +19,7 @@ class Simulator(ABC):
 
     @abstractmethod
     def make_step(self, t_start: float, t_end: float, sensors: Sequence) -> Measurements:
-        """The samples each `oed.fleet.Sensor` takes along its path on (t_start, t_end], with noise of its sigma.
+        """The samples each `oed.core.fleet.Sensor` takes along its path on (t_start, t_end], with noise of its sigma.
 
         A step starts where the last one ended; steps never repeat or skip a sample.
         """

@@ -11,18 +11,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.estimator import Estimate
+from oed.closedloop.estimator import Estimate
 
 if TYPE_CHECKING:
-    from oed.experiment import Experiment
-    from oed.search import Landscape
+    from oed.closedloop.experiment import Experiment
+    from oed.design.search import Landscape
 
 __all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment", "Strategy"]
 
 
 @dataclass(frozen=True)
 class EstimateRecord:
-    """The estimator's word on one re-estimation, as a segment keeps it (the `oed.estimator.Estimate` without
+    """The estimator's word on one re-estimation, as a segment keeps it (the `oed.closedloop.estimator.Estimate` without
     its solution and covariance, which the segment holds as theta_hat and covariance)."""
 
     success: bool
@@ -58,7 +58,7 @@ class EstimateRecord:
 
 @dataclass(frozen=True)
 class BasinRecord:
-    """The basin rule at one re-plan (`oed.loop.BasinOptions`): the plan the re-plan would start from (`warm`,
+    """The basin rule at one re-plan (`oed.closedloop.loop.BasinOptions`): the plan the re-plan would start from (`warm`,
     its rest of the horizon) and a fresh cheap global phase from where the vehicles are, both scored by the
     criterion at the new estimate at high fidelity (prior included), and whether the polish started from the
     global phase's best (`changed`: when the warm plan is behind it by more than `threshold`). `global_psi` is
@@ -132,7 +132,7 @@ class PlanRecord:
 
     @classmethod
     def from_dict(cls, data: dict) -> "PlanRecord":
-        from oed.search import Landscape
+        from oed.design.search import Landscape
 
         return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
                    tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
@@ -231,4 +231,4 @@ class Strategy(ABC):
 
     @abstractmethod
     def result(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """(summary, arrays) of the run so far: see `oed.online_run` for the keys `oed online --json` promises."""
+        """(summary, arrays) of the run so far: see `oed.closedloop.online_run` for the keys `oed online --json` promises."""

@@ -9,11 +9,11 @@ from typing import Sequence
 import numpy as np
 
 from oed.errors import SolverError
-from oed.fim import fisher_information
-from oed.fleet import Sensor
-from oed.geometry import Window
-from oed.model import Solution
-from oed.problem import criteria_values
+from oed.core.fim import fisher_information
+from oed.core.fleet import Sensor
+from oed.core.geometry import Window
+from oed.core.model import Solution
+from oed.core.problem import criteria_values
 
 
 @dataclass

@@ -15,9 +15,9 @@ from typing import Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.fleet import Sensor
-from oed.geometry import Window
-from oed.model import Solution
+from oed.core.fleet import Sensor
+from oed.core.geometry import Window
+from oed.core.model import Solution
 
 
 def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarray) -> np.ndarray:
@@ -39,7 +39,7 @@ def quadrature_nodes(solution: Solution, window: Window | None = None) -> np.nda
     if window is None:
         return np.asarray(solution.times, dtype=float)
     if not isinstance(window, Window):
-        raise InputError("window", f"must be an oed.geometry.Window, got {type(window).__name__}")
+        raise InputError("window", f"must be an oed.core.geometry.Window, got {type(window).__name__}")
     span = solution.window
     tol = 1e-12 * max(1.0, abs(span.tf))
     if window.t0 < span.t0 - tol or window.tf > span.tf + tol:

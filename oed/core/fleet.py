@@ -1,15 +1,15 @@
-"""The sensors of a fleet; actuators are the model's typed inputs (`oed.model.Actuator`).
+"""The sensors of a fleet; actuators are the model's typed inputs (`oed.core.model.Actuator`).
 
-Both follow a `Path` (`oed.geometry`).
+Both follow a `Path` (`oed.core.geometry`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from oed.geometry import Path
-from oed.model import Actuator
-from oed.validate import sigma as check_sigma
+from oed.core.geometry import Path
+from oed.core.model import Actuator
+from oed.cases.validate import sigma as check_sigma
 
 __all__ = ["Actuator", "Path", "Sensor"]
 

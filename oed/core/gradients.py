@@ -1,6 +1,6 @@
 """Exact gradients of a design criterion with respect to sensor and actuator paths.
 
-With M the FIM of eq. 8 by the trapezoidal rule of `oed.fim` (time nodes t_q,
+With M the FIM of eq. 8 by the trapezoidal rule of `oed.core.fim` (time nodes t_q,
 weights w_q of the solution or of a window), the criterion Psi(M + prior) and
 G = dPsi/dM (symmetric),
 
@@ -23,12 +23,12 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.errors import InputError
-from oed.fim import fisher_information, quadrature_nodes, trapezoid_weights
-from oed.fleet import Sensor
-from oed.geometry import Window
-from oed.model import Solution
+from oed.core.fim import fisher_information, quadrature_nodes, trapezoid_weights
+from oed.core.fleet import Sensor
+from oed.core.geometry import Window
+from oed.core.model import Solution
 
 __all__ = ["CriterionGradient", "criterion_gradient"]
 

@@ -20,7 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Box, Domain, Path, Window
+from oed.core.geometry import Box, Domain, Path, Window
 
 __all__ = ["Actuator", "Box", "Discretization", "Domain", "FieldValues", "LinearConstraints", "MemoryEstimate",
            "Parameter", "PDEModel", "Solution", "SourceResponse"]
@@ -70,7 +70,7 @@ class MemoryEstimate:
 
     `options` are the model options that set it, with their values (e.g.
     {"nx": 60, "nt": 120}); `formula` says how it is computed (shown when a
-    solve is refused, with the limit of `oed.validate.memory_limit`).
+    solve is refused, with the limit of `oed.cases.validate.memory_limit`).
     """
 
     bytes: int
@@ -143,7 +143,7 @@ class Solution(ABC):
         """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) with respect to each
         actuator's path points: a list of arrays shaped like `actuator.path.points`.
 
-        This is how a criterion's gradient reaches the inputs (`oed.gradients`).
+        This is how a criterion's gradient reaches the inputs (`oed.core.gradients`).
         Models whose solutions cannot do it raise NotImplementedError.
         """
         raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
@@ -245,7 +245,7 @@ class PDEModel(ABC):
         return set()
 
     def modal_model(self, theta: Sequence[float], modes: int):
-        """A modal reduced model of the (y, g) system at theta (`oed.reduced.ModalModel`), for planners whose
+        """A modal reduced model of the (y, g) system at theta (`oed.core.reduced.ModalModel`), for planners whose
         NLP must carry the field's dependence on moving sources. Default: the model has none."""
         raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
 
@@ -280,7 +280,7 @@ class PDEModel(ABC):
         `tables` says where each option was given (e.g. {"nx": "grid"}), for the field names; the case
         loader calls this before anything is solved, and a model's `solve` should too.
         """
-        from oed.validate import check_memory
+        from oed.cases.validate import check_memory
 
         check_memory(self.memory_estimate(), tables)
 

@@ -6,7 +6,7 @@ or an actuator, either designed (it has dynamics, eq. 11, and a start that is
 fixed or free, eqs. 17-18) or following a given path, the criterion object
 (eq. 10 or another plugin's), the time window, a prior FIM, the admissible
 regions per role (eqs. 13-15), keep-out discs (eq. 14) and minimum distances
-(eq. 16). A planner (`oed.planner`) turns it into trajectories; the problem
+(eq. 16). A planner (`oed.design.planner`) turns it into trajectories; the problem
 re-checks any trajectories at high fidelity: one PDE solve with the actuators
 on their paths, then eq. 8 over the window, then every criterion.
 
@@ -25,14 +25,14 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.errors import InputError
-from oed.fim import fisher_information
-from oed.fleet import Sensor
-from oed.geometry import Box, Domain, Path, Window
-from oed.model import Actuator, PDEModel, Solution
-from oed.validate import sigma as check_sigma
-from oed.vehicles import VehicleDynamics
+from oed.core.fim import fisher_information
+from oed.core.fleet import Sensor
+from oed.core.geometry import Box, Domain, Path, Window
+from oed.core.model import Actuator, PDEModel, Solution
+from oed.cases.validate import sigma as check_sigma
+from oed.core.vehicles import VehicleDynamics
 
 ROLES = ("sensor", "actuator")
 PLURAL = {"sensor": "sensors", "actuator": "actuators"}
@@ -256,11 +256,11 @@ class DesignProblem:
         if r == 0 or not a or not b or (role_a == role_b and len(a) < 2):
             return
         if role_a == role_b:
-            from oed.packing import max_separation
+            from oed.core.packing import max_separation
 
             region = a[0].region
             n = len(a)
-            fits = max_separation(region.lower, region.upper, n)  # at most this far apart, all of them (oed.packing)
+            fits = max_separation(region.lower, region.upper, n)  # at most this far apart, all of them (oed.core.packing)
             if r > fits * (1 + 1e-9):
                 raise InputError(name, f"{r} is infeasible: {n} {PLURAL[role_a]} {r} apart do not fit in the region "
                                  f"{region} (at most {fits:.4g} apart)")

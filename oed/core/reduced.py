@@ -22,7 +22,7 @@ planner's report), never assumed.
 A `PDEModel` offers such a model by `modal_model(theta, modes)` (optional). A
 model that also states the exact derivatives of the two maps in the positions,
 d psi/dx and d s/da (`offers_position_gradients`), gives the global phase its
-cheap model of moving sensors and joint designs (`oed.search_models.ModalCheapModel`).
+cheap model of moving sensors and joint designs (`oed.design.search_models.ModalCheapModel`).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.model import Actuator
+from oed.core.model import Actuator
 
 __all__ = ["ModalModel"]
 

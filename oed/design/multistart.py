@@ -19,11 +19,11 @@ from typing import Callable
 
 import numpy as np
 
-from oed import storage
+from oed.io import storage
 from oed.errors import InputError, Interrupted, SolverError
-from oed.planner import Plan, Planner, one_actuator_problem, stacked_guess
-from oed.problem import DesignProblem
-from oed.search import Landscape, SearchOptions, global_phase
+from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
+from oed.core.problem import DesignProblem
+from oed.design.search import Landscape, SearchOptions, global_phase
 
 log = logging.getLogger("oed")
 
@@ -40,7 +40,7 @@ class DesignResult:
     info: dict = field(default_factory=dict)
     interrupted: bool = False
     given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
-    landscape: Landscape | None = None  # what the global phase found (`oed.search`), if it ran
+    landscape: Landscape | None = None  # what the global phase found (`oed.design.search`), if it ran
 
     # the plan's main fields, for convenience
     @property
@@ -101,7 +101,7 @@ class DesignResult:
         }
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
-        """design.json and design.npz in `folder`, written atomically together (`oed.storage.write_group`)."""
+        """design.json and design.npz in `folder`, written atomically together (`oed.io.storage.write_group`)."""
         folder = FilePath(folder)
         plan = self.plan
         _, arrays = plan.to_record()
@@ -194,7 +194,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
              only_start: int | None = None, search: SearchOptions | None = None, client=None) -> DesignResult:
     """Every starting point of the planner solved over the problem's window; the best optimal plan kept.
 
-    With `search` (`oed.search.SearchOptions`), the global phase runs first (`oed.search.global_phase`: many
+    With `search` (`oed.design.search.SearchOptions`), the global phase runs first (`oed.design.search.global_phase`: many
     seeded starts on a cheap model, the landscape of local optima), and the planner polishes its best distinct
     few at full fidelity instead of its own guesses; `client` fans its starts out on Dask. Where the problem has
     no cheap model, the planner's own starts are used (logged). Where the cheap model is the high-fidelity one
@@ -205,7 +205,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     `result.info["polish"]` says which polish ran, and why the planner's.
 
     Without the global phase, with `grow` and two or more actuators that may share a path
-    (`oed.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
+    (`oed.design.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
     problem with one actuator is optimized (its own multi-start) and every actuator starts on that design.
     k actuators on one path give M = k^2 M_1 (Psi_D lowered by 6 log k), so the planner descends from a design
     that is already that good instead of having to find it (`Guess.exact`).
@@ -287,7 +287,7 @@ def knots_cannot_express(problem: DesignProblem) -> str | None:
     """Why the global phase's knots (piecewise-constant velocities, per-axis speed bounds, box regions) do not
     express every constraint of the problem, or None when they do: then an optimum on the knots is admissible as it
     is and needs no NLP."""
-    from oed.search_models import velocity_controlled
+    from oed.design.search_models import velocity_controlled
 
     reason = velocity_controlled(problem)
     if reason:
@@ -353,7 +353,7 @@ def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> lis
 class AsFound:
     """A global-phase optimum taken as it is (re-checked at high fidelity), not planned from."""
 
-    guess: object  # `oed.planner.Guess`
+    guess: object  # `oed.design.planner.Guess`
     converged: bool
     iterations: int = 0  # of the SLSQP run that ended on it (0: not recorded)
     message: str = ""  # SLSQP's last word
@@ -362,7 +362,7 @@ class AsFound:
 def as_found(problem: DesignProblem, found: AsFound) -> Plan:
     """The plan of a global-phase optimum of an exact cheap model (sensor designs), re-checked at high fidelity:
     optimal when the cheap model's SLSQP converged on it (a local optimum of the problem on that control grid)."""
-    from oed.problem import Trajectories
+    from oed.core.problem import Trajectories
 
     guess = found.guess
     positions = np.array(guess.states)
@@ -386,7 +386,7 @@ def _plan_start(problem: DesignProblem, planner: Planner, start: Start, should_s
         warm = _stacked_start(problem, one_actuator_problem(problem), planner.sibling(), should_stop, timings)
     plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, warm)
     if should_stop is not None:
-        should_stop()  # an `oed.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
+        should_stop()  # an `oed.io.interrupt.StopRequest` raises here after a second Ctrl-C the solver swallowed
     for key, value in plan.timings.items():
         timings[key] = timings.get(key, 0.0) + value
     return plan

@@ -26,8 +26,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Path, Window
-from oed.problem import DesignProblem, Trajectories
+from oed.core.geometry import Path, Window
+from oed.core.problem import DesignProblem, Trajectories
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class Guess:
     #: plans at full fidelity polishes this start as it is, too, and keeps the better
     exact: bool = False
     #: a local optimum already, of a model within a stated small error of the full one (the global phase's on
-    #: response kernels, `oed.search`): a planner that polishes at full fidelity polishes it as it is, without
+    #: response kernels, `oed.design.search`): a planner that polishes at full fidelity polishes it as it is, without
     #: first solving its own coarser model from it (which could only move it by that model's error)
     polish_only: bool = False
 
@@ -155,7 +155,7 @@ class Planner(ABC):
     #: by a box leaves it False and `check_regions` refuses such problems.
     keeps_paths_in_nonconvex_regions: bool = False
     #: whether the planner descends from the start it is given (`make_step(warm=...)`), so that a global phase
-    #: ahead of it (`oed.search`) can choose its starts; one that solves its own problem from no start (a convex
+    #: ahead of it (`oed.design.search`) can choose its starts; one that solves its own problem from no start (a convex
     #: relaxation of stationary positions) leaves it False and the global phase is skipped for it
     descends_from_starts: bool = True
 

@@ -2,12 +2,12 @@
 
 Every planner is local; the design problems here have many local optima. Ahead of the planner's full-fidelity
 polish (`oed.design.optimize`), `global_phase` searches on a model cheap enough for hundreds of local
-optimizations and exact enough to rank designs (`oed.search_models`):
+optimizations and exact enough to rank designs (`oed.design.search_models`):
 
 - actuator designs with given sensors: the model's `SourceResponse` (`PDEModel.source_response`: g at the
   sensors as a function of the sources' positions, e.g. response kernels from one adjoint sweep);
 - sensor designs: the PDE solution itself, solved once (the designed sensors do not change the field), its
-  spline evaluated at the sensors with its exact spatial derivatives (`oed.gradients.criterion_gradient`).
+  spline evaluated at the sensors with its exact spatial derivatives (`oed.core.gradients.criterion_gradient`).
 
 Both give Psi and its exact gradient over the path knots. The variables are the knots of every designed
 vehicle at K + 1 equally spaced times of the window (the path linear between knots, the control constant on each
@@ -40,9 +40,9 @@ from itertools import permutations
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Path, Window
-from oed.problem import DesignProblem
-from oed.search_models import ActuatorCheapModel, CheapModel, SensorCheapModel, cheap_model, velocity_controlled
+from oed.core.geometry import Path, Window
+from oed.core.problem import DesignProblem
+from oed.design.search_models import ActuatorCheapModel, CheapModel, SensorCheapModel, cheap_model, velocity_controlled
 
 log = logging.getLogger("oed")
 
@@ -420,9 +420,9 @@ class GlobalPhase:
     """The landscape and the starts it hands to the planner."""
 
     landscape: Landscape
-    guesses: list  # `oed.planner.Guess`, best first
+    guesses: list  # `oed.design.planner.Guess`, best first
     exact: bool = False  # the cheap model is the high-fidelity one (sensor designs): its optima are the problem's
-    refined: object = None  # `oed.planner.Guess`: the best optimum converged on the refined grid (2K segments)
+    refined: object = None  # `oed.design.planner.Guess`: the best optimum converged on the refined grid (2K segments)
     refined_report: dict = field(default_factory=dict)  # its SLSQP iterations, message, whether it converged
 
 
@@ -516,7 +516,7 @@ def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: Searc
 def knots_guess(times: np.ndarray, knots: np.ndarray, polish_only: bool = False):
     """The planner's `Guess` of paths through `knots` (N, K+1, d): states at the knots, the constant control of
     each interval (the first repeated at t0); `polish_only`: a global-phase optimum the planner only polishes."""
-    from oed.planner import Guess
+    from oed.design.planner import Guess
 
     states = tuple(np.array(k) for k in knots)
     dt = np.diff(times)

@@ -1,4 +1,4 @@
-"""The cheap models of the global phase (`oed.search`): Psi over the knots of the designed vehicles and its exact
+"""The cheap models of the global phase (`oed.design.search`): Psi over the knots of the designed vehicles and its exact
 gradient, without a PDE solve per evaluation.
 
 - actuator designs with given sensors: the model's `SourceResponse` (`PDEModel.source_response`, declared by
@@ -6,7 +6,7 @@ gradient, without a PDE solve per evaluation.
 - sensor designs: the PDE solution, solved once (the designed sensors do not change the field), evaluated with
   its spatial derivatives at every sensor and time: the high-fidelity Psi itself;
 - everything else that moves a source (given sensors that move, joint designs of sensors and actuators): the
-  model's modal reduced model (`PDEModel.modal_model`, `oed.reduced.ModalModel` with
+  model's modal reduced model (`PDEModel.modal_model`, `oed.core.reduced.ModalModel` with
   `offers_position_gradients`) for the designed sources' part, the PDE solution for the given inputs' part
   (`ModalCheapModel`). Its only error is the truncation to MODAL_MODES = 100 modes: at the local optima of
   Table 1's setups 4 and 5 and the joint wave case on the default grid Psi_D within 2.0e-2 of the full PDE,
@@ -21,8 +21,8 @@ import math
 import numpy as np
 
 from oed.errors import InputError
-from oed.geometry import Path, Window
-from oed.problem import DesignProblem
+from oed.core.geometry import Path, Window
+from oed.core.problem import DesignProblem
 
 
 def velocity_controlled(problem: DesignProblem) -> str | None:
@@ -71,7 +71,7 @@ class ActuatorCheapModel(CheapModel):
         sources = [v.input() for v in problem.designed]
         self.response = problem.model.source_response(theta, problem.horizon, sensors, window, given, sources)
         self.criterion, self.prior = problem.criterion, prior
-        from oed.fim import trapezoid_weights
+        from oed.core.fim import trapezoid_weights
 
         self.weights = trapezoid_weights(self.response.observation_times)
         self.description = self.response.error
@@ -105,11 +105,11 @@ def _psi_and_g_bar(criterion, weights, precision, g, prior):
 
 class SensorCheapModel(CheapModel):
     """Designed sensors: the field solved once, its spline at the sensors (exact at high fidelity): eq. 8 by the
-    trapezoid rule of `oed.fim` and its gradient as `oed.gradients.criterion_gradient` takes it, in one evaluation
+    trapezoid rule of `oed.core.fim` and its gradient as `oed.core.gradients.criterion_gradient` takes it, in one evaluation
     of the solution at every sensor and time."""
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior):
-        from oed.fim import quadrature_nodes, trapezoid_weights
+        from oed.core.fim import quadrature_nodes, trapezoid_weights
 
         self.criterion, self.prior = problem.criterion, prior
         self.solution = problem.solve(theta)
@@ -134,7 +134,7 @@ class SensorCheapModel(CheapModel):
         the differences the screening ranks by; the optima it finds are converged on this model."""
         import copy
 
-        from oed.fim import trapezoid_weights
+        from oed.core.fim import trapezoid_weights
 
         coarse = copy.copy(self)
         keep = np.unique(np.r_[np.arange(0, self.times.size, 2), self.times.size - 1])
@@ -162,7 +162,7 @@ class SensorCheapModel(CheapModel):
 
 
 class ModalCheapModel(CheapModel):
-    """Designed actuators and/or sensors on the model's modal reduced model (`oed.reduced.ModalModel`, from
+    """Designed actuators and/or sensors on the model's modal reduced model (`oed.core.reduced.ModalModel`, from
     `PDEModel.modal_model`), for what the response kernels cannot do: given sensors that move, joint designs.
 
     The field splits by linearity: the given inputs' part (the fixed forcing, given actuators) is the PDE
@@ -185,7 +185,7 @@ class ModalCheapModel(CheapModel):
     """
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior, modes: int | None = None):
-        from oed.fim import quadrature_nodes, trapezoid_weights
+        from oed.core.fim import quadrature_nodes, trapezoid_weights
 
         modes = MODAL_MODES if modes is None else modes
         unknowns = problem.model.spatial_unknowns

@@ -49,7 +49,7 @@ def _version() -> str:
 
 def key(description: Any) -> str:
     """The SHA-256 (hex) of the package version and `description` (anything JSON can write, in a stable order)."""
-    from oed.storage import dumps
+    from oed.io.storage import dumps
 
     text = dumps([_version(), description], sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()
@@ -111,7 +111,7 @@ def load(kind: str, entry_key: str) -> Entry | None:
 
 def store(kind: str, entry_key: str, payload: bytes, **meta) -> Path | None:
     """Write the entry atomically; a cache that cannot be written is logged, never an error (returns None)."""
-    from oed import storage
+    from oed.io import storage
     from oed.errors import OutputError
 
     header = {**meta, "version": _version(), "key": entry_key, "length": len(payload),

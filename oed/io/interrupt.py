@@ -16,7 +16,7 @@ NonIpopt_Exception_Thrown and swallow the exception: the start looked failed
 and the run went on.) The run keeps what finished and exits with status 130.
 
 The second signal raises KeyboardInterrupt, which unwinds through the atomic
-writers (`oed.storage`), so no file is left half written. Where C code
+writers (`oed.io.storage`), so no file is left half written. Where C code
 swallows it (CasADi, as above), the next `stop()` raises it again, so a loop
 that asks `stop()` after each solver call stops at once all the same.
 `deferred()` holds signals back for the few milliseconds a run needs to close

@@ -29,9 +29,11 @@ import shutil
 import uuid
 from pathlib import Path
 
-from oed import __version__, storage
+from oed import __version__
+
+from oed.io import storage
 from oed.errors import InputError, Interrupted, OutputError
-from oed.interrupt import deferred
+from oed.io.interrupt import deferred
 
 MANIFEST = "manifest.json"
 LOCK = ".oed.lock"

@@ -67,6 +67,6 @@ def _workers_ignore_ctrl_c():
     """Worker processes started inside inherit SIGINT ignored (the module docstring says why)."""
     import signal
 
-    from oed.interrupt import sigint_handled_by
+    from oed.io.interrupt import sigint_handled_by
 
     return sigint_handled_by(signal.SIG_IGN)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from oed import storage
+from oed.io import storage
 from oed.errors import InputError
 
 
@@ -38,7 +38,7 @@ def as_printed(summary: dict) -> dict:
 
 def _check_evaluate(case) -> None:
     """What `oed evaluate` checks before its PDE solve (its [design] table too)."""
-    from oed.case import planner_from_case, read_design
+    from oed.cases.case import planner_from_case, read_design
 
     if not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
@@ -71,7 +71,7 @@ def _run(case_file: Path, out: Path) -> dict:
 
 def _check_online(case) -> None:
     """What `oed online` checks before its first solve: [online], [design], the planner and its solver."""
-    from oed.experiment import build_experiment
+    from oed.closedloop.experiment import build_experiment
 
     build_experiment(case, case.registry)
 
@@ -83,7 +83,7 @@ def _online(case_file: Path, out: Path) -> dict:
 
 
 def _online_report(study, rows, out):
-    from oed.montecarlo import report
+    from oed.study.montecarlo import report
 
     return report(study, rows, out)
 
@@ -91,6 +91,6 @@ def _online_report(study, rows, out):
 COMMANDS: dict[str, Command] = {
     "run": Command("run", _check_run, _run, files=("design.json", "design.npz", "design.png")),
     "evaluate": Command("evaluate", _check_evaluate, _evaluate, criteria_key="criteria"),
-    # criteria of the samples' FIM at theta_true; report: the Monte Carlo table (oed.montecarlo)
+    # criteria of the samples' FIM at theta_true; report: the Monte Carlo table (oed.study.montecarlo)
     "online": Command("online", _check_online, _online, files=("online.json",), report=_online_report),
 }

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-from oed import storage
+from oed.io import storage
 from oed.errors import InputError
 
 _KEY = r"[A-Za-z0-9_-]+"

@@ -28,7 +28,7 @@ but the seed) and, over the seeds of a group, computes:
   sum_i ((theta_hat_i - theta_true_i) / CRB sd_i)^2, with their standard errors.
 
 It writes online_mc.json, online_mc.md (the table) and online_mc.png next to
-the study's own table. `python -m oed.montecarlo STUDY_FOLDER` recomputes it.
+the study's own table. `python -m oed.study.montecarlo STUDY_FOLDER` recomputes it.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oed import storage
+from oed.io import storage
 
 COVERAGE = 0.95
 Z = 1.959963984540054  # the standard normal's 97.5% quantile
@@ -271,10 +271,10 @@ def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
 
 
 def main(argv=None) -> int:
-    """python -m oed.montecarlo STUDY_FOLDER: the table again from a finished study's study.json."""
+    """python -m oed.study.montecarlo STUDY_FOLDER: the table again from a finished study's study.json."""
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
-        print("usage: python -m oed.montecarlo STUDY_FOLDER", file=sys.stderr)
+        print("usage: python -m oed.study.montecarlo STUDY_FOLDER", file=sys.stderr)
         return 2
     out = Path(argv[0])
     document = json.loads((out / "study.json").read_text())

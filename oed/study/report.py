@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from oed import storage
+from oed.io import storage
 from oed.study.fields import label
 from oed.study.spec import Study
 

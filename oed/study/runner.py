@@ -1,6 +1,6 @@
 """Running a study: its tasks on Dask, each one's files stored as it finishes, then the table and the plot.
 
-The output folder is a run folder (`oed.runs.RunFolder`): a lock keeps a
+The output folder is a run folder (`oed.io.runs.RunFolder`): a lock keeps a
 second study out while one writes, and `manifest.json` lists every file the
 study wrote. A folder that holds an earlier study's results is refused unless
 `resume` (keep the tasks whose results are complete and intact, run the rest)
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from oed.errors import InputError
-from oed.runs import MANIFEST, RunFolder
+from oed.io.runs import MANIFEST, RunFolder
 from oed.study.cluster import client as dask_client
 from oed.study.commands import COMMANDS
 from oed.study.report import plot_study, write_table
@@ -57,7 +57,7 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
     the others go on; Ctrl-C keeps the finished ones and returns with
     `interrupted` set.
     """
-    from oed.progress import ProgressBar
+    from oed.io.progress import ProgressBar
 
     if resume and overwrite:
         raise InputError("--overwrite", "replaces the results that --resume keeps; give one of them")

@@ -20,7 +20,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from oed import storage
+from oed.io import storage
 from oed.study.commands import COMMANDS
 from oed.study.tasks import Task, TaskOutcome
 

@@ -31,7 +31,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from oed import storage
+from oed.io import storage
 from oed.errors import InputError, Interrupted, OedError
 from oed.study.commands import COMMANDS
 from oed.study.fields import label, set_field
@@ -142,7 +142,7 @@ class TaskInputError(InputError):
 
 def validate_tasks(tasks: list[Task]) -> None:
     """Every task as its command would check it before solving; the first bad one raises TaskInputError."""
-    from oed.case import case_from_dict
+    from oed.cases.case import case_from_dict
 
     for task in tasks:
         try:

@@ -16,9 +16,9 @@ from typing import Callable
 
 import numpy as np
 
-from oed.geometry import Path
-from oed.planner import Guess, Plan
-from oed.problem import DesignProblem, Vehicle
+from oed.core.geometry import Path
+from oed.design.planner import Guess, Plan
+from oed.core.problem import DesignProblem, Vehicle
 
 
 def role_problem(problem: DesignProblem, role: str, paths: dict[str, Path]) -> DesignProblem:

@@ -39,8 +39,8 @@ import numpy as np
 from scipy.optimize import nnls
 
 from oed.errors import InputError
-from oed.geometry import Path, Window
-from oed.problem import DesignProblem, Vehicle
+from oed.core.geometry import Path, Window
+from oed.core.problem import DesignProblem, Vehicle
 
 
 # Feasible on the continuous paths means within this (length, or speed) of every constraint: the solvers' own

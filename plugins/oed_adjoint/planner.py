@@ -8,7 +8,7 @@ continuous path). The objective is the criterion of the high-fidelity FIM,
     Psi(z) = Psi( M(sensors(z), PDE solution driven by actuators(z)) + prior ),
 
 one PDE solve per new actuator position (`DesignProblem.solve`, cached), and
-its gradient is `oed.gradients.criterion_gradient`: the spatial derivatives of
+its gradient is `oed.core.gradients.criterion_gradient`: the spatial derivatives of
 the solution for the sensors' knots and the discrete adjoint (about 0.7 of a
 forward solve) for the actuators' knots, the exact derivative of the computed
 Psi. The NLP is solved by SLSQP (scipy; quasi-Newton on the Lagrangian, the
@@ -33,11 +33,11 @@ import numpy as np
 from scipy.optimize import minimize
 
 from oed.errors import InputError, SolverError
-from oed.fim import fisher_information
-from oed.geometry import Path, Window
-from oed.gradients import criterion_gradient
-from oed.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
-from oed.problem import DesignProblem, Trajectories, criteria_values
+from oed.core.fim import fisher_information
+from oed.core.geometry import Path, Window
+from oed.core.gradients import criterion_gradient
+from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
+from oed.core.problem import DesignProblem, Trajectories, criteria_values
 from oed_adjoint.feasible import FEASIBILITY_TOLERANCE, FeasibleSet, check_vehicles
 
 log = logging.getLogger("oed")
@@ -128,7 +128,7 @@ class Objective:
         time nodes moved to the nearest points inside, so Psi stays defined and continuous there; returns the
         interpolation weights W (nodes, K+1) of each such sensor, whose path gradient is pulled back as W^T g
         (the projection's own derivative left out: exact wherever the path is inside, as at every feasible z)."""
-        from oed.fim import quadrature_nodes
+        from oed.core.fim import quadrature_nodes
 
         retracted = {}
         for j, i in self.walled_sensors.items():
@@ -201,7 +201,7 @@ class ReducedSpacePlanner(Planner):
         return ReducedSpacePlanner(self.registry, **asdict(self.options))
 
     def initial_guesses(self) -> list:
-        """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""
+        """`starts` default guesses, the last with the actuators stacked (`oed.design.planner.with_stacked_actuators`)."""
         return with_stacked_actuators(self.problem, default_guesses(self.problem, self.options.starts,
                                                                     self.options.seed))
 

@@ -15,7 +15,7 @@ which contains every assignment of the N sensors (u_k = the share of the total
 precision at point k), so its optimum bounds the best stationary design: the
 criterion of the relaxed optimum is <= that of any N stationary sensors on the
 grid. With equal sigmas, w = N u are "sensor counts" (reported as `weight`).
-The criterion enters through its convex form (`oed.criteria.ConvexForm`, declared as
+The criterion enters through its convex form (`oed.core.criteria.ConvexForm`, declared as
 `Criterion.convex`): log det (D), -trace M^-1 (A) and lambda_min (E) are concave in u;
 a criterion without one (Turing's measure) is refused by name. Several sensors may share a point: the
 noise is uncorrelated (section 2.2), so two sensors at one point simply double
@@ -51,10 +51,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed.errors import InputError, SolverError
-from oed.fim import trapezoid_weights
-from oed.geometry import Domain, Window
-from oed.planner import Plan, Planner
-from oed.problem import DesignProblem, Trajectories
+from oed.core.fim import trapezoid_weights
+from oed.core.geometry import Domain, Window
+from oed.design.planner import Plan, Planner
+from oed.core.problem import DesignProblem, Trajectories
 
 log = logging.getLogger("oed")
 WHERE = "design.planner"
@@ -71,7 +71,7 @@ class StaticSetting:
     """What the baseline needs of a problem at one plan: the solution, region, sensors, criterion, window."""
 
     solution: object
-    region: Domain  # a box, or a polygon with holes (`oed.geometry.Domain`)
+    region: Domain  # a box, or a polygon with holes (`oed.core.geometry.Domain`)
     sigmas: np.ndarray
     criterion: object
     keep_out: tuple
@@ -177,7 +177,7 @@ class StaticConvexPlanner(Planner):
 
         One `solution.evaluate` per block of times covers all points (at most
         `batch` evaluations a call); the time rule is the trapezoid on the
-        solution's nodes, as in `oed.fim.fisher_information`.
+        solution's nodes, as in `oed.core.fim.fisher_information`.
         """
         t = np.asarray(solution.times if window is None else window.nodes(solution.times), float)
         weights = trapezoid_weights(t)
@@ -379,7 +379,7 @@ class StaticConvexPlanner(Planner):
 
     def relax(self, form, unit: np.ndarray, prior: np.ndarray, cap: float | None):
         """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior, with the criterion's
-        convex form (`oed.criteria.ConvexForm`) as objective.
+        convex form (`oed.core.criteria.ConvexForm`) as objective.
 
         Returns (u, cvxpy status, iterations, the form's constraints as solved (their duals set), solver used,
         note).
@@ -427,13 +427,13 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     """Move N stationary sensors off the grid to a local optimum of the criterion.
 
     The criterion of M(x) + prior and its exact gradient (chain rule through
-    `oed.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
+    `oed.core.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
     SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
     report; the points are kept if the local method makes things worse.
     """
     from scipy.optimize import minimize
 
-    from oed.fim import static_fim_and_gradient
+    from oed.core.fim import static_fim_and_gradient
 
     criterion = problem.criterion
     n, d = points.shape

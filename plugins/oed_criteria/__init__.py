@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from oed import hookimpl
-from oed.criteria import ConvexForm, Criterion
+from oed.core.criteria import ConvexForm, Criterion
 
 
 # -- smooth NLP formulations (eqs. 39-43 need Psi of the terminal FIM states) --

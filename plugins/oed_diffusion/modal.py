@@ -1,4 +1,4 @@
-"""The modal reduced model of the diffusion model (oed.reduced), on the model's own grid.
+"""The modal reduced model of the diffusion model (oed.core.reduced), on the model's own grid.
 
 A(theta) = sum_i theta_i A_i is the model's 5-point operator on the n^2 interior
 nodes (symmetric), so its eigenvectors are orthonormal and the projection is
@@ -24,7 +24,7 @@ import numpy as np
 from scipy.sparse.linalg import eigsh
 
 from oed.errors import InputError
-from oed.reduced import ModalModel
+from oed.core.reduced import ModalModel
 
 
 class DiffusionModal(ModalModel):

@@ -53,10 +53,10 @@ from scipy.sparse.linalg import splu
 
 from dataclasses import dataclass
 
-from oed import spline
+from oed.core import spline
 from oed.errors import InputError, SolverError
-from oed.geometry import Box, Path
-from oed.model import (Actuator, Discretization, FieldValues, LinearConstraints, MemoryEstimate, Parameter, PDEModel,
+from oed.core.geometry import Box, Path
+from oed.core.model import (Actuator, Discretization, FieldValues, LinearConstraints, MemoryEstimate, Parameter, PDEModel,
                        Readout, Solution)
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]

@@ -10,7 +10,7 @@ of the scheme from the sensor's observation at the last step gives every lag at 
 transposed Crank-Nicolson system with the forward LU, batched over sensors and parameters). A Gaussian
 source amplitude * exp(-width |x - a|^2) is separable, so the kernel's response to a source at a,
 R(l, a) = <T(l), G_a>, is E T(l) E^T at the grid nodes a (E the 1-D Gaussians), and between nodes a
-tensor cubic B-spline in a (oed.spline, not-a-knot): with the source at a(t_k) sampled at the solve's times as
+tensor cubic B-spline in a (oed.core.spline, not-a-knot): with the source at a(t_k) sampled at the solve's times as
 `Diffusion2D.solve` does,
 
     g_i(x_s, t_q) = g0 + amplitude sum_{k<q} [R(q-1-k, a(t_k)) + R(q-1-k, a(t_k+1))].
@@ -32,10 +32,10 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from oed import spline
-from oed.fleet import Sensor
-from oed.geometry import Path, Window
-from oed.model import SourceResponse
+from oed.core import spline
+from oed.core.fleet import Sensor
+from oed.core.geometry import Path, Window
+from oed.core.model import SourceResponse
 
 
 POSITION_NODES = 61  # the source-position grid of the kernels' spline: h = 1/60 (or the model's)
@@ -47,7 +47,7 @@ class GaussianResponse(SourceResponse):
 
     def __init__(self, model, theta: np.ndarray, horizon: float, sensors: Sequence[Sensor], window: Window,
                  given_actuators: Sequence, sources: Sequence, precision=np.float32):
-        from oed.fim import quadrature_nodes
+        from oed.core.fim import quadrature_nodes
 
         base = model.solve(theta, horizon, tuple(given_actuators))
         self.times = np.asarray(base.times, dtype=float)  # where the sources' positions are sampled

@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.model import Actuator, Discretization, FieldValues, Solution
+from oed.core.model import Actuator, Discretization, FieldValues, Solution
 
 __all__ = ["RichardsonSolution", "extrapolated_solve"]
 

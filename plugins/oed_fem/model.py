@@ -40,8 +40,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from oed.errors import InputError, SolverError
-from oed.geometry import Box, Path, PolygonDomain
-from oed.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
+from oed.core.geometry import Box, Path, PolygonDomain
+from oed.core.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
 
 from oed_fem import mesh as meshes
 

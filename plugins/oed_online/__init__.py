@@ -8,10 +8,10 @@
   constrained to the admissible set the model states (linear inequalities in theta).
 - strategies ``interlaced`` (section 5.2), ``open_loop`` and ``oracle``
   (`oed_online.strategies`): small subclasses of the core's loop plan -> measure -> estimate -> re-plan
-  (`oed.loop.Loop`).
+  (`oed.closedloop.loop.Loop`).
 - `Measurements`, the samples they speak, and `sample_information`, their
   Fisher information (the prior of the next plan), with its relation to eq. 8
-  (`oed_online.measurements`); the types themselves are the core's (`oed.measurements`).
+  (`oed_online.measurements`); the types themselves are the core's (`oed.closedloop.measurements`).
 
 Each component follows one lifecycle: construct with settings, ``setup()``,
 then ``make_step(...)`` once per segment of the experiment::
@@ -23,7 +23,7 @@ then ``make_step(...)`` once per segment of the experiment::
         estimate = estimator.make_step(truth.make_step(t_start, t_end, sensors))
         prior = sample_information(estimate.solution, estimator.data)  # past data at theta_hat
 
-which `oed online CASE.toml` runs from a case file (`oed.online_run`).
+which `oed online CASE.toml` runs from a case file (`oed.closedloop.online_run`).
 """
 
 from oed import hookimpl

@@ -72,9 +72,9 @@ import numpy as np
 from scipy.optimize import nnls
 
 from oed.errors import InputError, SolverError
-from oed.model import Actuator, LinearConstraints, PDEModel, Solution
-from oed.estimator import Estimate, Estimator
-from oed.measurements import Measurements
+from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
+from oed.closedloop.estimator import Estimate, Estimator
+from oed.closedloop.measurements import Measurements
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
 

@@ -11,13 +11,13 @@ them, the estimator fits them, and they concatenate along an experiment.
 
 exactly (no quadrature: one term per sample; g from the `Solution`, i.e. with
 its discretization error). It relates to the continuous FIM of eq. 8
-(`oed.fim.fisher_information`, which scales each sensor by 1/sigma^2) through
+(`oed.core.fim.fisher_information`, which scales each sensor by 1/sigma^2) through
 the sampling interval dt: samples every dt of noise variance sigma^2 carry the
 information of white noise of intensity sigma^2 dt (eq. 5), and
 
     dt * M_samples = M_eq8 + (dt / 2) * rate(t_end) - (dt / 2) * rate(t_start) + O(dt^2),
 
-the right Riemann sum of eq. 8's integrand `oed.fim.information_rate` on the
+the right Riemann sum of eq. 8's integrand `oed.core.fim.information_rate` on the
 sampling clock (samples at t_start + dt, ..., t_end). So dt * M_samples / M_eq8
 tends to 1 at first order in dt, and at second order once the end terms are
 added (tests/test_online_simulator.py measures both). A planner that adds the
@@ -28,6 +28,6 @@ unit: dt * M_samples in eq. 8's, or M_samples with the window's FIM divided by d
 from __future__ import annotations
 
 # The types live in the core, which the loop and the plugins share; this module keeps their story.
-from oed.measurements import Measurements, sample_information
+from oed.closedloop.measurements import Measurements, sample_information
 
 __all__ = ["Measurements", "sample_information"]

@@ -74,8 +74,8 @@ def observe(folder: Path) -> dict:
 
 def _plan_changes(summary: dict, folder: Path) -> list[float]:
     """Largest distance between each plan and the one before it, over the new plan's window."""
-    from oed.online_run import read_checkpoint
-    from oed.planner import Plan
+    from oed.closedloop.online_run import read_checkpoint
+    from oed.design.planner import Plan
 
     _, state, arrays = read_checkpoint(folder)
     plans = [Plan.from_record(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]

@@ -36,11 +36,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from oed.errors import InputError
-from oed.fleet import Sensor
-from oed.model import Actuator, PDEModel, Solution
-from oed.measurements import Measurements
-from oed.simulator import Simulator
-from oed.validate import sigma as check_sigma
+from oed.core.fleet import Sensor
+from oed.core.model import Actuator, PDEModel, Solution
+from oed.closedloop.measurements import Measurements
+from oed.closedloop.simulator import Simulator
+from oed.cases.validate import sigma as check_sigma
 
 __all__ = ["PDESimulator", "SimulatorSettings", "TRUTH_GRID"]
 

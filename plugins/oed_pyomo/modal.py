@@ -2,7 +2,7 @@
 
 When actuators move, the sensitivities depend on the design, so a fixed
 surrogate of g (the `pyomo_dae` planner) no longer describes the problem. This
-planner puts the modal reduced model of `oed.reduced` (r eigenmodes of
+planner puts the modal reduced model of `oed.core.reduced` (r eigenmodes of
 A(theta)) into the NLP, with the vehicles and the FIM states of eqs. 35-43 on
 tau in [0, 1], t = T tau (collocation by pyomo.dae, Radau by default):
 
@@ -51,11 +51,11 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from oed.errors import InputError, SolverError
-from oed.fim import smat
-from oed.geometry import Box, Path, Window
-from oed.model import FieldValues
-from oed.planner import Plan, default_guesses, resample, with_stacked_actuators
-from oed.problem import DesignProblem, Trajectories
+from oed.core.fim import smat
+from oed.core.geometry import Box, Path, Window
+from oed.core.model import FieldValues
+from oed.design.planner import Plan, default_guesses, resample, with_stacked_actuators
+from oed.core.problem import DesignProblem, Trajectories
 from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, check_region_margin,
                                checked_in_regions, collocate, cumulative_fim, dynamics_constraint, fim_constraint,
                                pin_scale_and_prior, region_constraint, require_nlp_form, trajectory_model)
@@ -183,7 +183,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
         return PyomoModalPlanner(self.registry, **asdict(self.options))
 
     def initial_guesses(self) -> list:
-        """`starts` default guesses, the last with the actuators stacked (`oed.planner.with_stacked_actuators`)."""
+        """`starts` default guesses, the last with the actuators stacked (`oed.design.planner.with_stacked_actuators`)."""
         return with_stacked_actuators(self.problem, default_guesses(self.problem, self.options.starts,
                                                                     self.options.seed))
 

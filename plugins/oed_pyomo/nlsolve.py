@@ -646,7 +646,7 @@ class _Built:
 
 class _NLPCache:
     """NLPs already built, found by their structure's key: in this process (the CasADi functions, so that a
-    study's tasks on one worker build each structure once) and in the user cache folder (`oed.cache`: the NL
+    study's tasks on one worker build each structure once) and in the user cache folder (`oed.io.cache`: the NL
     file and its columns, which saves writing the NL file; CasADi's own serialization of this NLP's expanded
     derivatives is larger and slower to read than a rebuild).
 
@@ -671,7 +671,7 @@ class _NLPCache:
         import casadi
         import pyomo.version
 
-        from oed import cache
+        from oed.io import cache
 
         model = nlp.model
         kinds = (pyo.Var, pyo.Constraint, pyo.Objective, pyo.Expression)
@@ -687,7 +687,7 @@ class _NLPCache:
     @classmethod
     def reuse(cls, nlp) -> bool:
         """Adopt a cached NLP of `nlp`'s structure (True), or leave `nlp` to build its own (False)."""
-        from oed import cache
+        from oed.io import cache
 
         t0 = time.perf_counter()
         entry, where = cls.built.get(nlp.cache_key), 'memory'
@@ -726,7 +726,7 @@ class _NLPCache:
     @classmethod
     def store(cls, nlp, nl_path, param_cols, decision_cols) -> None:
         """Keep the NLP just built: in this process, and its NL file and columns on disk."""
-        from oed import cache
+        from oed.io import cache
 
         layout = {'decision': [_ref(v) for v in nlp.decision_variables],
                   'rows': [_ref(c) for c in nlp.info.constraints],
@@ -740,7 +740,7 @@ class _NLPCache:
 
     @classmethod
     def _from_disk(cls, nlp):
-        from oed import cache
+        from oed.io import cache
 
         stored = cache.load(cls.KIND, nlp.cache_key)
         if stored is None:

@@ -34,12 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.criteria import Criterion
+from oed.core.criteria import Criterion
 from oed.errors import InputError, SolverError
-from oed.fim import lower_triangle_indices, smat, svec
-from oed.geometry import Window
-from oed.planner import Plan, Planner, default_guesses, resample
-from oed.problem import DesignProblem, Trajectories
+from oed.core.fim import lower_triangle_indices, smat, svec
+from oed.core.geometry import Window
+from oed.design.planner import Plan, Planner, default_guesses, resample
+from oed.core.problem import DesignProblem, Trajectories
 from oed_pyomo import regions
 from oed_pyomo.surrogate import ChebyshevField
 
@@ -191,7 +191,9 @@ class PyomoDaePlanner(Planner):
         vehicle types, and the code that writes them."""
         import sys
 
-        from oed import cache, fim
+        from oed.io import cache
+
+        from oed.core import fim
 
         vehicles = problem.designed
         kinds = [type(problem.criterion), type(vehicles[0].dynamics)]

@@ -1,7 +1,7 @@
 """A balanced reduced model of what given sensors read: few states, exact where it matters.
 
 With the sensors on given paths, the NLP needs only the sensitivities they read.
-The modal system of `oed.reduced`, z = (y_hat, g_hat_1..g_hat_m) in R^{(m+1) r},
+The modal system of `oed.core.reduced`, z = (y_hat, g_hat_1..g_hat_m) in R^{(m+1) r},
 
     z' = Acal z + Bcal f(t),   Acal = [[Lambda, 0], [C_i, Lambda]],   Bcal = [I; 0],   f = V^T F (the forcing),
 
@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import eigh, solve_continuous_lyapunov, svd
 
-from oed.reduced import ModalModel
+from oed.core.reduced import ModalModel
 
 
 def _square_root(matrix: np.ndarray) -> np.ndarray:

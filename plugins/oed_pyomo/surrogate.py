@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import chebyshev
 
-from oed.model import Box, Solution
+from oed.core.model import Box, Solution
 
 # the weight of the points outside a domain that is not a box, relative to the inside points (module docstring)
 EXTENSION_WEIGHT = 0.1

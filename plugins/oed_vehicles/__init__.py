@@ -8,7 +8,7 @@ import numpy as np
 
 from oed import hookimpl
 from oed.errors import InputError
-from oed.vehicles import Bounds, VehicleDynamics
+from oed.core.vehicles import Bounds, VehicleDynamics
 
 
 def _positive(field: str, value: float) -> float:

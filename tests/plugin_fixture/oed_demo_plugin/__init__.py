@@ -17,12 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed import hookimpl
-from oed.criteria import Criterion
-from oed.geometry import Box, Window
-from oed.model import Discretization, FieldValues, Parameter, PDEModel, Solution
-from oed.planner import Plan, Planner
+from oed.core.criteria import Criterion
+from oed.core.geometry import Box, Window
+from oed.core.model import Discretization, FieldValues, Parameter, PDEModel, Solution
+from oed.design.planner import Plan, Planner
 from oed.plugins import NoOptions, lazy
-from oed.problem import Trajectories
+from oed.core.problem import Trajectories
 
 
 class GLike(Criterion):
