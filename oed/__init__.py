@@ -25,9 +25,9 @@ import importlib
 
 import pluggy
 
-hookimpl = pluggy.HookimplMarker("oed")
+from oed._version import __version__  # noqa: F401  (the package's version, read by pyproject.toml too)
 
-__version__ = "0.2.0"
+hookimpl = pluggy.HookimplMarker("oed")
 
 _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case", "plot_result",
         "summary", "online")
@@ -46,7 +46,7 @@ _EXPORTS = {  # name -> the module that defines it, imported on first use
 
 def __getattr__(name):
     if name in _API:
-        from oed import api
+        from oed import api  # deferred: the interface imports the whole core, and `import oed` stays light
 
         return getattr(api, name)
     if name in _EXPORTS:

@@ -121,7 +121,7 @@ def test_cache_entries_are_keyed_by_version_and_checked(folder, monkeypatch):
     assert cache.load("x", key) is None
     cache.store("x", key, b"payload", note="test")
     assert cache.load("x", key).payload == b"payload"
-    monkeypatch.setattr("oed.__version__", "another")
+    monkeypatch.setattr("oed._version.__version__", "another")
     assert cache.load("x", key) is None  # written by another version: not used, and removed
     assert not cache.path_of("x", key).exists()
     assert cache.key({"n": 1}) != key

@@ -26,6 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import oed._version as package_version
+from oed.errors import OutputError
+from oed.io import storage
+
 ENVIRONMENT_VARIABLE = "OED_CACHE_DIR"
 SUFFIX = ".entry"
 
@@ -42,16 +46,12 @@ def cache_dir() -> Path:
 
 
 def _version() -> str:
-    from oed import __version__
-
-    return __version__
+    return package_version.__version__  # read at each call
 
 
 def key(description: Any) -> str:
     """The SHA-256 (hex) of the package version and `description` (anything JSON can write, in a stable order)."""
-    from oed.io.storage import dumps
-
-    text = dumps([_version(), description], sort_keys=True, separators=(",", ":"), default=repr)
+    text = storage.dumps([_version(), description], sort_keys=True, separators=(",", ":"), default=repr)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -111,9 +111,6 @@ def load(kind: str, entry_key: str) -> Entry | None:
 
 def store(kind: str, entry_key: str, payload: bytes, **meta) -> Path | None:
     """Write the entry atomically; a cache that cannot be written is logged, never an error (returns None)."""
-    from oed.io import storage
-    from oed.errors import OutputError
-
     header = {**meta, "version": _version(), "key": entry_key, "length": len(payload),
               "sha256": hashlib.sha256(payload).hexdigest()}
     path = path_of(kind, entry_key)

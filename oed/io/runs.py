@@ -29,11 +29,15 @@ import shutil
 import uuid
 from pathlib import Path
 
-from oed import __version__
-
-from oed.io import storage
+from oed._version import __version__
 from oed.errors import InputError, Interrupted, OutputError
+from oed.io import storage
 from oed.io.interrupt import deferred
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no lock, the manifest still refuses an occupied folder
+    fcntl = None
 
 MANIFEST = "manifest.json"
 LOCK = ".oed.lock"
@@ -187,9 +191,7 @@ class RunFolder:
                 raise OutputError(str(target), f"cannot remove the earlier result ({exc.strerror})") from None
 
     def _acquire_lock(self) -> None:
-        try:
-            import fcntl
-        except ImportError:  # not POSIX: no lock, the manifest still refuses an occupied folder
+        if fcntl is None:
             return
         lock = self.path / LOCK
         for _ in range(10):
@@ -216,8 +218,6 @@ class RunFolder:
         if self._lock is None:
             return
         try:
-            import fcntl
-
             try:
                 os.unlink(self.path / LOCK)  # while still holding it: see _acquire_lock
             except OSError:
