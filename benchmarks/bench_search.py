@@ -25,7 +25,8 @@ def main(argv=None) -> int:
     import oed
     from oed.core.geometry import Path as Trajectory
     from oed.core.gradients import criterion_gradient
-    from oed.design.search import ActuatorCheapModel, Knots, SearchOptions, seed_knots
+    from oed.design.search import Knots, SearchOptions, seed_knots
+    from oed.design.search_models import ActuatorCheapModel
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--case", default=str(ROOT / "cases" / "table1" / "case3_1act.toml"))

@@ -19,17 +19,24 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 from pathlib import Path
 from typing import Callable
 
 from oed.cases.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
 from oed.cases.case import FROM_CASE, search_options
-from oed.cases.case import planner_from_case, planner_table
-from oed.design.multistart import DesignResult, load_result, optimize as _optimize
-from oed.errors import InputError
+from oed.cases.case import case_from_dict, parse_toml, planner_from_case, planner_table, read_case_text
+from oed.closedloop.experiment import online_settings
+from oed.closedloop.online_run import run_online
 from oed.core.evaluation import Evaluation, evaluate_case
-from oed.plugins import Registry, default_registry
 from oed.core.problem import DesignProblem
+from oed.design.multistart import DesignResult, load_result, optimize as _optimize
+from oed.errors import InputError, Interrupted
+from oed.io.interrupt import stop_requests
+from oed.io.progress import ProgressBar
+from oed.io.runs import RunFolder
+from oed.plotting import design_picture, draw_field_picture, plot_field_and_paths
+from oed.plugins import Registry, default_registry
 
 log = logging.getLogger("oed")
 
@@ -57,15 +64,11 @@ def _check_tables(case: Case, registry: Registry) -> None:
         read_design(case, registry)
         planner_from_case(case, registry)
     if case.online:
-        from oed.closedloop.experiment import online_settings
-
         online_settings(case, registry)
 
 
 def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
     """A case from TOML text (what a case file holds), validated like `load_case`."""
-    from oed.cases.case import case_from_dict, parse_toml
-
     registry = _registry(registry)
     case = case_from_dict(parse_toml(text, name), name=name, registry=registry)
     if check_design:
@@ -136,11 +139,6 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     after the current solver call (the result is then marked interrupted); the
     second stops at once and raises `Interrupted` (the finished starts are kept).
     """
-    from oed.errors import Interrupted
-    from oed.io.interrupt import stop_requests
-    from oed.cases.case import read_case_text
-    from oed.io.runs import RunFolder
-
     registry = _registry(registry)
     case_text = read_case_text(case_path)  # for the manifest's hash; a FIFO or huge file is refused here
     out = Path(output or Path("results") / (Path(case_path).stem + (f"_{criterion}" if criterion else "")))
@@ -170,10 +168,6 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
 
             def progress(optimal, other, total):  # a bar on a terminal, when progress is shown at all
                 nonlocal bar
-                import sys
-
-                from oed.io.progress import ProgressBar
-
                 if bar is None and sys.stderr.isatty() and log.isEnabledFor(logging.INFO):
                     bar = ProgressBar(total, label="starts")
                 if bar is not None:
@@ -207,15 +201,11 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
 def online(case_path: str | Path | None = None, output: str | Path | None = None, **options):
     """What `oed online` does: the case's online experiment (section 5) into a run folder, checkpointed after
     every segment; `resume=DIR` continues one. Returns an `oed.closedloop.online_run.OnlineRun` (summary, arrays, files)."""
-    from oed.closedloop.online_run import run_online
-
     return run_online(case_path, output, **options)
 
 
 def plot_case(case: Case, out: str | Path, time: float | None = None):
     """The case's field with its sensors (red) and actuators (blue) on their given paths."""
-    from oed.plotting import plot_field_and_paths
-
     solution = case.solve()
     return plot_field_and_paths(solution, [s.path for s in case.sensors], [a.path for a in case.actuators],
                                 time=time, title=case.title, out=out, domain=case.model.domain)
@@ -225,8 +215,6 @@ def plot_result(case_or_problem, result: DesignResult, out: str | Path | None = 
                 figures=None):
     """A design's trajectories over the field they produce (actuators moved as designed). `figures`: an
     `oed.plotting.FigureWriter` that writes `out` (then nothing is returned)."""
-    from oed.plotting import design_picture, draw_field_picture
-
     design = case_or_problem if isinstance(case_or_problem, DesignProblem) else design_problem(case_or_problem)
     title = title or (getattr(case_or_problem, "title", "") if not isinstance(case_or_problem, DesignProblem) else "")
     picture = design_picture(design, result, title=title)

@@ -8,11 +8,26 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
+import oed
+from oed._version import __version__
+from oed.cases.case import read_case_text
+from oed.closedloop.experiment import FROM_CASE
+from oed.closedloop.online_run import run_online
 from oed.errors import InputError, Interrupted, OedError
+from oed.io.interrupt import sigterm_as_interrupt
+from oed.io.progress import ProgressBar
+from oed.io.storage import dumps
+from oed.plotting import FORMATS, FigureWriter, plot_landscape
+from oed.plugins import KINDS, default_registry
+from oed.study import client as dask_client
+from oed.study.cli import add_arguments as add_study_arguments
+from oed.study.cli import main as study_main
 
 log = logging.getLogger("oed")
 
@@ -24,14 +39,10 @@ def _print_matrix(name: str, m: np.ndarray) -> None:
 
 
 def _json(obj) -> str:
-    from oed.io.storage import dumps
-
     return dumps(obj, note=True)  # strict: non-finite numbers as null, listed under "non_finite"
 
 
 def cmd_plugins(args) -> int:
-    from oed.plugins import KINDS, default_registry
-
     reg = default_registry()
     for kind in KINDS:
         print(f"{kind}:")
@@ -43,8 +54,6 @@ def cmd_plugins(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    import oed
-
     case = oed.load_case(args.case)
     evaluation = oed.evaluate(case)
     if args.json:
@@ -65,10 +74,6 @@ def cmd_evaluate(args) -> int:
 
 
 def _figure_file(path: str):
-    from pathlib import Path
-
-    from oed.plotting import FORMATS
-
     out = Path(path)
     if out.is_dir():
         raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
@@ -88,8 +93,6 @@ DEFAULT_PLOT = "oed-plot.png"
 
 
 def cmd_plot(args) -> int:
-    import oed
-
     case = oed.load_case(args.case)
     if args.time is not None and not 0 <= args.time <= case.horizon:
         raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
@@ -103,11 +106,6 @@ def cmd_plot(args) -> int:
 
 def _plot_top(args, case, out) -> int:
     """`oed plot CASE --top K`: the K best distinct designs of the global phase of the case's result."""
-    from pathlib import Path
-
-    import oed
-    from oed.plotting import plot_landscape
-
     if args.top < 1:
         raise InputError("--top", f"must be an integer >= 1, got {args.top}")
     folder = Path(args.result or Path("results") / case.name)
@@ -122,8 +120,6 @@ def _plot_top(args, case, out) -> int:
 
 
 def cmd_run(args) -> int:
-    import oed
-
     if args.workers is not None and args.scheduler:
         raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
     if args.no_search and args.search:
@@ -135,14 +131,10 @@ def cmd_run(args) -> int:
         raise InputError(flag, "sets the global phase, which --no-search turns off")
     # the case's [design.search] (on by default) with the command line's --starts / --seed / --no-search over it
     search = {"starts": args.starts, "seed": args.seed, "enabled": False if args.no_search else None}
-    from oed.plotting import FigureWriter
-
     with FigureWriter() as figures:  # first: its helper process imports matplotlib while the design runs
         run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search,
                    figures=figures)
         if not args.no_search and (args.workers is not None or args.scheduler):
-            from oed.study import client as dask_client
-
             with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
                 case, result, files = oed.run(args.case, args.output, **run, client=client)
         else:
@@ -200,9 +192,6 @@ def cmd_run(args) -> int:
 
 
 def cmd_online(args) -> int:
-    from oed.closedloop.experiment import FROM_CASE
-    from oed.closedloop.online_run import run_online
-
     shown = []  # segments printed as they finished (the summary prints the rest: those of a resumed run's past)
 
     def progress(segment) -> None:
@@ -272,9 +261,6 @@ def _vector(values, spec: str = ".6g") -> str:
 
 
 def cmd_study(args) -> int:
-    from oed.cases.case import read_case_text
-    from oed.study.cli import main as study_main
-
     read_case_text(args.study, "study file")  # a FIFO, a device or a huge file is refused before it is read
     return study_main(args)
 
@@ -303,8 +289,6 @@ def _safe(text: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from oed import __version__
-
     parser = argparse.ArgumentParser(prog="oed", description="Optimal experiment design for PDE systems")
     parser.add_argument("--version", action="version", version=f"oed {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -355,8 +339,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
     p.set_defaults(func=cmd_online)
     p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
-    from oed.study.cli import add_arguments as add_study_arguments
-
     add_study_arguments(p)
     p.set_defaults(func=cmd_study)
     return parser
@@ -374,8 +356,6 @@ class _Stderr(logging.StreamHandler):
         pass
 
     def emit(self, record):
-        from oed.io.progress import ProgressBar
-
         bar = ProgressBar.active
         if bar is not None and bar.stream is sys.stderr:
             bar.message(self.format(record))
@@ -400,8 +380,6 @@ def _configure_logging(quiet: bool) -> None:
 
 
 def main(argv=None) -> int:
-    from oed.io.interrupt import sigterm_as_interrupt
-
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv
@@ -435,8 +413,6 @@ def main(argv=None) -> int:
 def _silence_stdout() -> None:
     """Point stdout at /dev/null, so that the interpreter's flush at exit meets no closed pipe (the recipe of the
     Python documentation's signal module notes)."""
-    import os
-
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

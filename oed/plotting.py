@@ -6,20 +6,29 @@ Static vehicles are an x; a moving vehicle's start is marked o and its end v
 
 from __future__ import annotations
 
+import io
+import multiprocessing
+import os
+import signal
+import sys
 import textwrap
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path as Path_
 from typing import Sequence
 
 import numpy as np
 
-from oed.core.geometry import Path
+from oed.core.geometry import Box, Path
+from oed.io import storage
 
 FORMATS = ("png", "pdf", "svg")
 
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # deferred, as every matplotlib import here: about 0.4 s, and a run may draw nothing
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -76,8 +85,6 @@ def field_picture(solution, sensor_paths: Sequence[Path], actuator_paths: Sequen
                   time: float | None = None, title: str = "", window=None, domain=None) -> FieldPicture:
     """The state y at `time` (default: the final time) on a 101 x 101 grid over `domain` (default the unit
     square; NaN outside it), with the fleet's paths over `window`."""
-    from oed.core.geometry import Box
-
     t = solution.times[-1] if time is None else time
     domain = Box((0.0, 0.0), (1.0, 1.0)) if domain is None else domain
     (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
@@ -93,8 +100,6 @@ def field_picture(solution, sensor_paths: Sequence[Path], actuator_paths: Sequen
 
 def draw_field_picture(picture: FieldPicture, out=None):
     """Contours of the state with the paths over them (sensors red, actuators blue); written to `out` if given."""
-    from oed.core.geometry import Box
-
     domain = picture.domain
     (lo1, lo2), (hi1, hi2) = domain.lower, domain.upper
     width = 5.6 * min(2.0, max(0.6, (hi1 - lo1) / (hi2 - lo2)))
@@ -114,8 +119,6 @@ def draw_field_picture(picture: FieldPicture, out=None):
     # (tight_layout measured every text for the same result, and cost about as much as the drawing)
     fig.subplots_adjust(left=0.62 / width, right=1 - 0.22 / width, bottom=0.1, top=0.86)
     if out is not None:
-        from oed.io import storage
-
         storage.write_figure(out, fig)
     return fig
 
@@ -157,15 +160,8 @@ class FigureWriter:
     helper stops, the picture is drawn here instead; the file is the same either way."""
 
     def __init__(self):
-        import os
-        import sys
-        import threading
-
         self._pool = None
         if sys.platform.startswith("linux") and (os.cpu_count() or 1) > 1 and threading.active_count() == 1:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
             try:
                 self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
                                                  initializer=_figure_helper_ready)
@@ -180,12 +176,8 @@ class FigureWriter:
     def write(self, picture: FieldPicture, out) -> None:
         """`out` drawn (its format from the suffix) and written here, atomically (`oed.io.storage`): the helper only
         renders the bytes."""
-        from oed.io import storage
-
         suffix = Path_(out).suffix
         if self._pool is not None:
-            from concurrent.futures.process import BrokenProcessPool
-
             try:
                 storage.write_bytes(out, self._pool.submit(field_picture_bytes, picture, suffix).result())
                 return
@@ -207,11 +199,7 @@ class FigureWriter:
 
 def _figure_helper_ready() -> None:
     """The helper process's start: Ctrl-C is for the run (which stops it), then matplotlib's import."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import io
-
     fig = _figure(figsize=(1, 1))  # a small figure drawn once: the fonts and the contour code loaded too
     ax = fig.add_subplot()
     fig.colorbar(ax.contourf(np.arange(4.0).reshape(2, 2), levels=3), ax=ax, label="y")
@@ -221,8 +209,6 @@ def _figure_helper_ready() -> None:
 
 def field_picture_bytes(picture: FieldPicture, suffix: str) -> bytes:
     """The picture drawn and encoded (png, pdf or svg, by `suffix`), what the helper process sends back."""
-    from oed.io import storage
-
     return storage.figure_bytes(draw_field_picture(picture), suffix)
 
 
@@ -296,8 +282,6 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         fig.suptitle(textwrap.fill(title, 120), fontsize=10)
     fig.tight_layout()
     if out is not None:
-        from oed.io import storage
-
         storage.write_figure(out, fig)
         plt.close(fig)
     return fig
@@ -327,8 +311,6 @@ def plot_landscape(result, count: int, title: str = "", out=None):
         fig.suptitle(textwrap.fill(_drawable(title), 120), fontsize=10)
     fig.tight_layout()
     if out is not None:
-        from oed.io import storage
-
         storage.write_figure(out, fig)
         plt.close(fig)
     return fig

@@ -37,6 +37,7 @@ from typing import Any, Callable
 import pluggy
 
 from oed import hookspecs
+from oed.cases.validate import check_options
 from oed.errors import InputError, PluginError
 
 GROUP = "oed"
@@ -190,8 +191,6 @@ class Registry:
         planner's registry); `given` are keyword arguments the caller sets itself (an online experiment's
         horizon, seed, ...): not the user's options, so never offered as one.
         """
-        from oed.cases.validate import check_options
-
         options = dict(options or {})
         given = dict(given or {})
         entry = self.get(kind, name, f"{where}.name")

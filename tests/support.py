@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.design.multistart import optimize
-from oed.plugins import default_registry
 from oed.core.problem import DesignProblem
 from oed.core.problem import criteria_values as _criteria_values
+from oed.design.multistart import optimize
+from oed.plugins import default_registry
 
 REGISTRY = default_registry()
 CRITERIA = REGISTRY.criteria()

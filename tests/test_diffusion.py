@@ -18,9 +18,9 @@ from scipy.sparse.linalg import splu
 
 import oed.core.fleet
 from oed.core import spline
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
+from oed.errors import InputError
 
 from oed_diffusion.model import Diffusion2D, DiffusionSolution, GaussianSource
 

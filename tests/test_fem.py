@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 import oed
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
+from oed.errors import InputError
 from oed_fem.model import FEMModel, GaussianSource
 
 THETA = np.array([0.1, 0.6, 0.8])

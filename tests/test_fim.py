@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.integrate import simpson
 
-from oed.errors import InputError
 from oed.core.fim import fisher_information, information_rate, lower_triangle_indices, smat, svec
 from oed.core.fleet import Path, Sensor
 from oed.core.geometry import Window
+from oed.errors import InputError
 
 try:
     from oed_diffusion.model import Diffusion2D

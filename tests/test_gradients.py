@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from oed.core.criteria import Criterion
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
 from oed.core.geometry import Window
 from oed.core.gradients import CriterionGradient, criterion_gradient
 from oed.core.model import FieldValues, Solution
+from oed.errors import InputError
 from oed_criteria import CRITERIA
 from oed_diffusion.model import Diffusion2D, GaussianSource
 

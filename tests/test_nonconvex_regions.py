@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import oed
-from oed.errors import InputError
 from oed.core.geometry import Path, PolygonDomain, Window
+from oed.errors import InputError
 
 L_SHAPE = [[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.5, 0.5], [0.5, 1.0], [0.0, 1.0]]
 

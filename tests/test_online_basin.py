@@ -21,15 +21,15 @@ import numpy as np
 import pytest
 
 from oed.cases.case import load_case
-from oed.errors import InputError
 from oed.closedloop.experiment import build_experiment
+from oed.closedloop.loop import BasinOptions, relative_change
+from oed.closedloop.strategy import Segment
 from oed.core.fim import fisher_information
 from oed.core.geometry import Window
-from oed.closedloop.loop import BasinOptions, relative_change
 from oed.design.planner import Guess, Plan
-from oed.plugins import default_registry
 from oed.design.search import SearchOptions, global_phase, path_distance
-from oed.closedloop.strategy import Segment
+from oed.errors import InputError
+from oed.plugins import default_registry
 from support import ONLINE_TINY
 
 FAR = ONLINE_TINY.replace("theta_true = [0.15, 0.5, 0.7]", "theta_true = [0.5, -0.2, 0.1]")

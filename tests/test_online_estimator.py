@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from oed.errors import InputError, SolverError
 from oed.core.fleet import Path, Sensor
+from oed.errors import InputError, SolverError
 from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import LeastSquaresEstimator, Measurements, PDESimulator, sample_information

@@ -27,13 +27,13 @@ import numpy as np
 import pytest
 
 from oed.cases.case import design_problem, load_case, planner_from_case
-from oed.design.multistart import optimize
 from oed.closedloop.experiment import Experiment, OnlineSettings, build_experiment
+from oed.closedloop.strategy import PlanRecord
 from oed.core.fim import fisher_information
 from oed.core.geometry import Window
-from oed.plugins import default_registry
+from oed.design.multistart import optimize
 from oed.design.search import Landscape, SearchOptions
-from oed.closedloop.strategy import PlanRecord
+from oed.plugins import default_registry
 from support import ONLINE_TINY
 
 REGISTRY = default_registry()

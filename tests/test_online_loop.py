@@ -21,14 +21,14 @@ import pytest
 
 import oed.closedloop.online_run as online_run
 from oed.cli import main
-from oed.errors import SolverError
-from oed.core.fim import fisher_information, information_rate
-from oed.core.geometry import Path, Window
 from oed.closedloop.experiment import build_experiment
 from oed.closedloop.measurements import Measurements, sample_information
 from oed.closedloop.online_run import run_online
-from oed.plugins import default_registry
+from oed.core.fim import fisher_information, information_rate
+from oed.core.geometry import Path, Window
 from oed.core.problem import Trajectories
+from oed.errors import SolverError
+from oed.plugins import default_registry
 from support import ONLINE_TINY
 
 TINY = ONLINE_TINY

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oed.errors import InputError
 from oed.core.fim import fisher_information, information_rate
 from oed.core.fleet import Path, Sensor
+from oed.errors import InputError
 from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_online import Measurements, PDESimulator, sample_information

@@ -17,9 +17,9 @@ import numpy as np
 
 from oed import hookimpl
 from oed.api import load_case
+from oed.closedloop.experiment import build_experiment
 from oed.closedloop.loop import Loop
 from oed.closedloop.measurements import sample_information
-from oed.closedloop.experiment import build_experiment
 from oed.closedloop.online_run import run_online
 from oed.plugins import discover
 from support import ONLINE_TINY

@@ -11,10 +11,10 @@ import pytest
 
 from oed.cases.case import case_from_dict, design_problem, planner_from_case
 from oed.cli import main
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
 from oed.core.geometry import Box, Window
+from oed.errors import InputError
 from oed_diffusion.model import Diffusion2D
 from oed_pyomo.planner import PyomoDaePlanner
 from oed_pyomo.surrogate import ChebyshevField

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from oed.core.geometry import Box, Path, Window
-from oed.design.planner import default_guesses
 from oed.core.problem import DesignProblem, Distances, Vehicle
+from oed.design.planner import default_guesses
 from oed_adjoint.feasible import FeasibleSet
 from oed_adjoint.planner import Objective, ReducedSpacePlanner
 from oed_diffusion.model import Diffusion2D

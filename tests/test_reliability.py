@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oed.io import storage
 from oed.cli import main
 from oed.errors import OutputError
+from oed.io import storage
 from oed.io.interrupt import StopRequest, deferred, stop_requests
 
 ROOT = Path(__file__).resolve().parents[1]

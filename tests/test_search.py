@@ -20,7 +20,8 @@ import pytest
 from oed.core.fim import fisher_information
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient
-from oed.design.search import ActuatorCheapModel, Knots, SearchOptions
+from oed.design.search import Knots, SearchOptions
+from oed.design.search_models import ActuatorCheapModel
 from oed_diffusion.model import Diffusion2D
 from oed_diffusion.response import GaussianResponse
 from test_reduced_space import actuator_problem

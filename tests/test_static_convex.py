@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from oed.cases.case import design_problem, load_case, planner_from_case
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
+from oed.errors import InputError
 from oed_convex.static import StaticConvexPlanner, efficient_rounding
 from oed_diffusion.model import Diffusion2D
 from support import REGISTRY, criteria_values, planner, run, sensor_problem

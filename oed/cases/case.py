@@ -20,14 +20,17 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from oed.errors import InputError
-from oed.core.fleet import Sensor
-from oed.core.geometry import Box, Path, Window
-from oed.core.model import Actuator, PDEModel
 from oed.cases.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
 from oed.cases.validate import SIGMA_RANGE
 from oed.cases.validate import sigma as check_sigma
 from oed.cases.validate import table as validate_table
+from oed.core.fleet import Sensor
+from oed.core.geometry import Box, Path, PolygonDomain, Window
+from oed.core.model import Actuator, PDEModel
+from oed.core.problem import DesignProblem, Distances, Vehicle, check_prior
+from oed.design.search import SearchOptions
+from oed.errors import InputError
+from oed.plugins import default_registry
 
 TOP_LEVEL = {"title", "source", "model", "grid", "horizon", "sensors", "actuators", "design", "online", "published"}
 PUBLISHED_KEYS = {"value", "criterion", "note"}
@@ -115,8 +118,6 @@ def parse_toml(text: str, where: str) -> dict:
 def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
     """A case from parsed TOML; plugins come from `registry` (default: every installed one)."""
     if registry is None:
-        from oed.plugins import default_registry
-
         registry = default_registry()
     no_unknown_keys(data, TOP_LEVEL, "")
     model_table = dict(table(data, "model", required=True))
@@ -270,8 +271,6 @@ def search_options(case: Case, **overrides):
     """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
     when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
     the table; `enabled=False` among them turns the phase off."""
-    from oed.design.search import SearchOptions
-
     table = validate_table(case.design, "search", where="design")
     no_unknown_keys(table, SEARCH_KEYS, "design.search")
     given = {k: v for k, v in overrides.items() if v is not None}
@@ -316,8 +315,6 @@ class DesignSpec:
 
     def problem(self):
         """The `DesignProblem`: this spec and the fleet's geometry checked (feasible starts, distances)."""
-        from oed.core.problem import DesignProblem
-
         return DesignProblem(self.model, self.vehicles, self.criterion, theta=self.theta, window=self.window,
                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
                              distances=self.distances)
@@ -327,8 +324,6 @@ def read_design(case: Case, registry) -> DesignSpec:
     """Everything of a case file's [design] table, validated (docs/case-files.md). Checks the table alone:
     whether the fleet's starts are feasible is `DesignProblem`'s check, so `oed evaluate` and `oed plot` can
     check the table without it."""
-    from oed.core.problem import Distances, Vehicle, check_prior
-
     table = case.design
     no_unknown_keys(table, DESIGN_KEYS, "design")
     only_start(case)
@@ -384,7 +379,7 @@ def read_design(case: Case, registry) -> DesignSpec:
 def obstacle_polygons(table: dict, domain) -> list:
     """[[design.obstacles]] polygon = [[x1, x2], ...]: regions no designed vehicle may enter (shapely polygons,
     each valid, with area > 0, meeting the domain's bounding box)."""
-    from shapely.geometry import Polygon, box
+    from shapely.geometry import Polygon, box  # deferred: shapely, for obstacle polygons only
 
     out = []
     for k, entry in enumerate(list_of_tables(table, "obstacles", where="design")):
@@ -407,10 +402,8 @@ def obstacle_polygons(table: dict, domain) -> list:
 
 def cut_out(region, obstacles: list):
     """The region without the obstacles: a `PolygonDomain` (one connected piece, else an InputError)."""
-    import shapely
+    import shapely  # deferred: shapely, for obstacle polygons only
     from shapely.geometry import box
-
-    from oed.core.geometry import PolygonDomain
 
     shape = region.polygon if isinstance(region, PolygonDomain) else box(*region.lower, *region.upper)
     free = shape.difference(shapely.union_all(obstacles))

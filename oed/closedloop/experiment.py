@@ -37,7 +37,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.cases.case import FROM_CASE
+from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, search_options
+from oed.cases.validate import no_unknown_keys, number, table, text, vector
 from oed.errors import InputError
 
 if TYPE_CHECKING:
@@ -102,8 +103,6 @@ class OnlineSettings:
 
 def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     """The [online] table of a case, every field checked; `seed` (e.g. --seed) replaces online.seed."""
-    from oed.cases.validate import no_unknown_keys, number, table, text, vector
-
     if not case.online:
         raise InputError("online", "required: the [online] table (theta_true, replan_every, sample_every, ...; "
                          "docs/case-files.md)")
@@ -204,8 +203,6 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
 
     `search`: the first plan's global phase, by default the case's `[design.search]` (on unless
     `enabled = false`, as for `oed run`); None: the planner's own starts only; or `oed.design.search.SearchOptions`."""
-    from oed.cases.case import design_problem, planner_from_case, planner_table, search_options
-
     settings = online_settings(case, registry, seed)
     search = search_options(case) if isinstance(search, str) and search == FROM_CASE else search
     problem = design_problem(case, registry, sigma_scale=settings.planning_scale, scaled_by="online.sample_every")

@@ -47,16 +47,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.errors import InputError, SolverError
 from oed.closedloop.estimator import Estimate
+from oed.closedloop.measurements import Measurements, sample_information
+from oed.closedloop.strategy import BasinRecord, EstimateRecord, PlanRecord, Segment, Strategy
 from oed.core.fim import fisher_information
 from oed.core.fleet import Sensor
 from oed.core.geometry import Path, Window
-from oed.closedloop.measurements import Measurements, sample_information
-from oed.design.planner import Guess, Plan
-from oed.plugins import NoOptions
 from oed.core.problem import Trajectories
-from oed.closedloop.strategy import BasinRecord, EstimateRecord, PlanRecord, Segment, Strategy
+from oed.design import multistart, search  # as modules: a test stands in for their functions
+from oed.design.planner import Guess, Plan
+from oed.errors import InputError, SolverError
+from oed.plugins import NoOptions
 
 if TYPE_CHECKING:
     from oed.closedloop.experiment import Experiment
@@ -129,10 +130,9 @@ class BasinOptions:
 
     def search_options(self, index: int):
         """The global phase of re-plan `index` (small: see the class docstring)."""
-        from oed.design.search import SearchOptions
-
-        return SearchOptions(starts=self.basin_starts, seed=self.basin_seed + index, segments=self.basin_segments,
-                             iterations=15, converge=2, hop_from=0, hops=0, polish=1)
+        return search.SearchOptions(starts=self.basin_starts, seed=self.basin_seed + index,
+                                    segments=self.basin_segments, iterations=15, converge=2, hop_from=0, hops=0,
+                                    polish=1)
 
 
 class Loop(Strategy):
@@ -266,8 +266,6 @@ class Loop(Strategy):
                     warm: Plan) -> tuple[BasinRecord, "Plan | Guess"]:
         """The basin rule (`BasinOptions`): (its record, the start of the polish: `warm`, or the best of a fresh
         cheap global phase when `warm` is behind it by more than the threshold)."""
-        from oed.design.search import global_phase
-
         options = self.basin_rule
         clock = time.perf_counter()
         criterion = self.problem.criterion.name
@@ -288,7 +286,7 @@ class Loop(Strategy):
         except InputError as exc:  # e.g. the vehicles closer than a minimum distance allows, to rounding
             return kept(f"the vehicles' positions make no design problem: {exc}")
         try:
-            phase = global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
+            phase = search.global_phase(here, options.search_options(index), theta=theta, window=window, prior=prior)
         except (SolverError, ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # the warm re-plan, noted
             return kept(f"the global phase failed ({type(exc).__name__}: {exc})")
         if phase is None or not phase.landscape.optima:
@@ -383,12 +381,10 @@ class Loop(Strategy):
         global phase (`Experiment.search`: the case's [design.search]; None, the planner's own starts). Its
         seed is the global phase's own, not the noise's: every noise seed starts from the same plan. Returns
         the plan and the driver's timings; `first_record` keeps its record (landscape included)."""
-        from oed.design.multistart import optimize
-
         problem = self.problem.at(self.plan_theta(), Window(0.0, self.horizon))
         made: list[Plan] = []  # the plans the planner made, in order: is the adopted one its last?
-        result = optimize(problem, self.planner, is_set_up=True, search=self.experiment.search,
-                          on_start=lambda plan, report: made.append(plan))
+        result = multistart.optimize(problem, self.planner, is_set_up=True, search=self.experiment.search,
+                                     on_start=lambda plan, report: made.append(plan))
         plan = result.plan
         if not plan.optimal:
             raise SolverError(f"the first plan failed ({plan.status} after {plan.iterations} iterations): an online "

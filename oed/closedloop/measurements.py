@@ -13,9 +13,9 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.errors import InputError
-from oed.core.model import Solution
 from oed.cases.validate import sigmas as check_sigmas
+from oed.core.model import Solution
+from oed.errors import InputError
 
 __all__ = ["Measurements", "sample_information"]
 

@@ -40,17 +40,19 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
 import numpy as np
 
-from oed.io import storage
-from oed.errors import InputError
+from oed.cases.case import Case, case_from_dict, load_case, parse_toml
 from oed.closedloop.experiment import FROM_CASE, build_experiment
 from oed.closedloop.strategy import PlanRecord, Segment
-
-if TYPE_CHECKING:
-    from oed.cases.case import Case
+from oed.errors import InputError
+from oed.io import storage
+from oed.io.interrupt import stop_requests
+from oed.io.runs import MANIFEST, RunFolder, sha256
+from oed.plotting import plot_online
+from oed.plugins import default_registry
 
 log = logging.getLogger("oed")
 
@@ -83,11 +85,6 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
     keeps the text a checkpoint needs to resume) or its file's path. `should_stop()` is asked between segments
     besides Ctrl-C. `search`: the first plan's global phase, by default the case's `[design.search]` (as `oed
     run`); None: the planner's own starts only (`oed online --no-search`); a resumed run keeps its first plan."""
-    from oed.cases.case import Case, case_from_dict, load_case, parse_toml
-    from oed.io.interrupt import stop_requests
-    from oed.plugins import default_registry
-    from oed.io.runs import RunFolder, sha256
-
     registry = default_registry() if registry is None else registry
 
     def given_case() -> Case | None:
@@ -161,8 +158,6 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
                    "interrupted": interrupted, **summary, "run": folder.stamp()}
         files = {"json": out / "online.json", "npz": out / "online.npz"}
         if plot:
-            from oed.plotting import plot_online
-
             files["png"] = out / "online.png"
             plot_online(summary, result_arrays, files["png"], title=case.title)
         summary["files"] = {k: str(v) for k, v in files.items()}
@@ -215,8 +210,6 @@ def read_checkpoint(folder: Path) -> tuple[dict, dict, dict]:
 
 def finished_run(folder: Path) -> OnlineRun | None:
     """The saved result of a completed run in `folder` (its manifest says done), None if it is not one."""
-    from oed.io.runs import MANIFEST
-
     try:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())
     except (OSError, ValueError):

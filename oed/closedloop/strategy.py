@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oed.closedloop.estimator import Estimate
+from oed.design.search import Landscape
 
 if TYPE_CHECKING:
     from oed.closedloop.experiment import Experiment
-    from oed.design.search import Landscape
 
 __all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment", "Strategy"]
 
@@ -132,8 +132,6 @@ class PlanRecord:
 
     @classmethod
     def from_dict(cls, data: dict) -> "PlanRecord":
-        from oed.design.search import Landscape
-
         return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
                    tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
                    int(data["iterations"]), bool(data["adopted"]), data["criterion"],

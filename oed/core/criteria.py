@@ -83,11 +83,3 @@ class Criterion(ABC):
 
     def nlp_initialize(self, block, guess: np.ndarray) -> None:
         """Re-initialize the auxiliary variables of `nlp_objective` for a new guess."""
-
-
-def is_positive_definite(fim: np.ndarray) -> bool:
-    try:
-        np.linalg.cholesky(fim)
-        return True
-    except np.linalg.LinAlgError:
-        return False

@@ -8,12 +8,12 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.errors import SolverError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Sensor
 from oed.core.geometry import Window
 from oed.core.model import Solution
 from oed.core.problem import criteria_values
+from oed.errors import SolverError
 
 
 @dataclass

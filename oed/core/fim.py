@@ -14,10 +14,10 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.errors import InputError
 from oed.core.fleet import Sensor
 from oed.core.geometry import Window
 from oed.core.model import Solution
+from oed.errors import InputError
 
 
 def information_rate(solution: Solution, sensors: Sequence[Sensor], t: np.ndarray) -> np.ndarray:

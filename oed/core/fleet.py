@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from oed.cases.validate import sigma as check_sigma
 from oed.core.geometry import Path
 from oed.core.model import Actuator
-from oed.cases.validate import sigma as check_sigma
 
 __all__ = ["Actuator", "Path", "Sensor"]
 

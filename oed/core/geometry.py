@@ -14,6 +14,7 @@ point after it ends (docs/case-files.md).
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Sequence
@@ -60,8 +61,6 @@ class Domain(ABC):
 
         Default: its corners inside, which suffices for a convex domain.
         """
-        import itertools
-
         return bool(np.all(self.contains(np.array(list(itertools.product(*zip(box.lower, box.upper)))))))
 
     def is_convex_box(self) -> bool:
@@ -162,7 +161,7 @@ class Box(Domain):
         return np.where(outside > 0, -outside, inner.min(axis=1))
 
     def draw(self, ax, **style) -> None:
-        from matplotlib.patches import Rectangle
+        from matplotlib.patches import Rectangle  # deferred: matplotlib, for drawing only
 
         ax.add_patch(Rectangle(self.lower, *self.width, fill=False, **{"edgecolor": "black", **style}))
 
@@ -174,7 +173,7 @@ class PolygonDomain(Domain):
     """
 
     def __init__(self, outer: Sequence[Sequence[float]], holes: Sequence[Sequence[Sequence[float]]] = ()):
-        from shapely.geometry import Polygon
+        from shapely.geometry import Polygon  # deferred: shapely, for polygon domains only
 
         self.outer = np.asarray(outer, dtype=float)
         self.holes = tuple(np.asarray(h, dtype=float) for h in holes)
@@ -198,7 +197,7 @@ class PolygonDomain(Domain):
         return self.signed_distance(points) >= -tol
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         p = np.atleast_2d(points)
         distance = shapely.distance(self.polygon.boundary, shapely.points(p))
@@ -206,7 +205,7 @@ class PolygonDomain(Domain):
         return np.where(inside, distance, -distance)
 
     def within(self, other: Domain) -> bool:
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         if isinstance(other, PolygonDomain):
             return bool(shapely.covered_by(self.polygon, other.polygon.buffer(1e-12)))
@@ -214,7 +213,7 @@ class PolygonDomain(Domain):
 
     def signed_distance_gradient(self, points: np.ndarray) -> np.ndarray:
         """Exact: (p - q) / |p - q| for the nearest boundary point q, negated outside (shapely's shortest line)."""
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         p = np.atleast_2d(np.asarray(points, dtype=float))
         lines = shapely.shortest_line(self.polygon.boundary, shapely.points(p))
@@ -230,7 +229,7 @@ class PolygonDomain(Domain):
         return out
 
     def nearest_inside(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
         from shapely.ops import nearest_points
 
         p = np.atleast_2d(np.asarray(points, dtype=float)).copy()
@@ -245,12 +244,12 @@ class PolygonDomain(Domain):
         return p
 
     def contains_box(self, box: Box) -> bool:
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         return bool(shapely.covered_by(shapely.box(*box.lower, *box.upper), self.polygon.buffer(1e-12)))
 
     def contains_path(self, points: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         p = np.atleast_2d(points)
         ok = self.contains(p, tol)
@@ -261,7 +260,7 @@ class PolygonDomain(Domain):
         return ok
 
     def draw(self, ax, **style) -> None:
-        from matplotlib.patches import Polygon as Patch
+        from matplotlib.patches import Polygon as Patch  # deferred: matplotlib, for drawing only
 
         style = {"edgecolor": "black", "lw": 1.5, **style}
         ax.add_patch(Patch(self.outer, closed=True, fill=False, **style))

@@ -24,11 +24,11 @@ from typing import Sequence
 import numpy as np
 
 from oed.core.criteria import Criterion
-from oed.errors import InputError
 from oed.core.fim import fisher_information, quadrature_nodes, trapezoid_weights
 from oed.core.fleet import Sensor
 from oed.core.geometry import Window
 from oed.core.model import Solution
+from oed.errors import InputError
 
 __all__ = ["CriterionGradient", "criterion_gradient"]
 

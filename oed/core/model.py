@@ -19,8 +19,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from oed.errors import InputError
+from oed.cases.validate import check_memory
 from oed.core.geometry import Box, Domain, Path, Window
+from oed.errors import InputError
 
 __all__ = ["Actuator", "Box", "Discretization", "Domain", "FieldValues", "LinearConstraints", "MemoryEstimate",
            "Parameter", "PDEModel", "Solution", "SourceResponse"]
@@ -280,8 +281,6 @@ class PDEModel(ABC):
         `tables` says where each option was given (e.g. {"nx": "grid"}), for the field names; the case
         loader calls this before anything is solved, and a model's `solve` should too.
         """
-        from oed.cases.validate import check_memory
-
         check_memory(self.memory_estimate(), tables)
 
     def check_time_step(self, horizon: float, tables: dict[str, str] | None = None) -> None:

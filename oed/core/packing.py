@@ -42,7 +42,7 @@ def max_separation(lower, upper, n: int) -> float:
 
 
 def _maximin(lower, width, n: int) -> float:
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
     pairs = list(itertools.combinations(range(n), 2))
     rng = np.random.default_rng(0)

@@ -25,14 +25,15 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.cases.validate import sigma as check_sigma
 from oed.core.criteria import Criterion
-from oed.errors import InputError
 from oed.core.fim import fisher_information
 from oed.core.fleet import Sensor
 from oed.core.geometry import Box, Domain, Path, Window
 from oed.core.model import Actuator, PDEModel, Solution
-from oed.cases.validate import sigma as check_sigma
+from oed.core.packing import max_separation
 from oed.core.vehicles import VehicleDynamics
+from oed.errors import InputError
 
 ROLES = ("sensor", "actuator")
 PLURAL = {"sensor": "sensors", "actuator": "actuators"}
@@ -256,8 +257,6 @@ class DesignProblem:
         if r == 0 or not a or not b or (role_a == role_b and len(a) < 2):
             return
         if role_a == role_b:
-            from oed.core.packing import max_separation
-
             region = a[0].region
             n = len(a)
             fits = max_separation(region.lower, region.upper, n)  # at most this far apart, all of them (oed.core.packing)

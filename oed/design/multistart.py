@@ -10,20 +10,23 @@ starts when `should_stop()` says so (Ctrl-C), keeping what finished.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
 from dataclasses import dataclass, field
+from itertools import permutations
 from pathlib import Path as FilePath
 from typing import Callable
 
 import numpy as np
 
-from oed.io import storage
-from oed.errors import InputError, Interrupted, SolverError
+from oed.core.problem import DesignProblem, Trajectories
 from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
-from oed.core.problem import DesignProblem
 from oed.design.search import Landscape, SearchOptions, global_phase
+from oed.design.search_models import velocity_controlled
+from oed.errors import InputError, Interrupted, SolverError
+from oed.io import storage
 
 log = logging.getLogger("oed")
 
@@ -119,8 +122,6 @@ class DesignResult:
 
 def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
     """A result saved by `DesignResult.save` (e.g. by `oed run`), with its arrays."""
-    import json
-
     folder = FilePath(folder)
     try:
         data = json.loads((folder / f"{stem}.json").read_text())
@@ -287,8 +288,6 @@ def knots_cannot_express(problem: DesignProblem) -> str | None:
     """Why the global phase's knots (piecewise-constant velocities, per-axis speed bounds, box regions) do not
     express every constraint of the problem, or None when they do: then an optimum on the knots is admissible as it
     is and needs no NLP."""
-    from oed.design.search_models import velocity_controlled
-
     reason = velocity_controlled(problem)
     if reason:
         return reason
@@ -362,8 +361,6 @@ class AsFound:
 def as_found(problem: DesignProblem, found: AsFound) -> Plan:
     """The plan of a global-phase optimum of an exact cheap model (sensor designs), re-checked at high fidelity:
     optimal when the cheap model's SLSQP converged on it (a local optimum of the problem on that control grid)."""
-    from oed.core.problem import Trajectories
-
     guess = found.guess
     positions = np.array(guess.states)
     check = problem.recheck(Trajectories(guess.times, positions))
@@ -441,8 +438,6 @@ def distinct_optima(plans: list[Plan], psi_tolerance: float = 1e-4, path_toleran
     """The distinct local optima among plans, best first: two plans are the same optimum when their Psi at high
     fidelity agree within `psi_tolerance` (relative, at least absolute) and their paths within `path_tolerance`
     at every time, up to a relabelling of vehicles of the same role (interchangeable actuators)."""
-    from itertools import permutations
-
     def same(a: Plan, b: Plan) -> bool:
         if abs(a.value_hifi - b.value_hifi) > psi_tolerance * max(1.0, abs(b.value_hifi)):
             return False

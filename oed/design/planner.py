@@ -25,9 +25,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from oed.errors import InputError
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem, Trajectories
+from oed.errors import InputError
 
 
 @dataclass(frozen=True)

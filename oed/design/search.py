@@ -39,10 +39,11 @@ from itertools import permutations
 
 import numpy as np
 
-from oed.errors import InputError
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
-from oed.design.search_models import ActuatorCheapModel, CheapModel, SensorCheapModel, cheap_model, velocity_controlled
+from oed.design.planner import Guess
+from oed.design.search_models import CheapModel, SensorCheapModel, cheap_model
+from oed.errors import InputError
 
 log = logging.getLogger("oed")
 
@@ -328,7 +329,7 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
 
     SLSQP asks for the value and the gradient at the same point: both come from one evaluation of the cheap
     model, and the start's and the end's evaluations are reused rather than repeated."""
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
     seen: dict = {}  # the last points evaluated: bytes of the free knots -> (value, gradient in them)
     free = space.free
@@ -516,8 +517,6 @@ def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: Searc
 def knots_guess(times: np.ndarray, knots: np.ndarray, polish_only: bool = False):
     """The planner's `Guess` of paths through `knots` (N, K+1, d): states at the knots, the constant control of
     each interval (the first repeated at t0); `polish_only`: a global-phase optimum the planner only polishes."""
-    from oed.design.planner import Guess
-
     states = tuple(np.array(k) for k in knots)
     dt = np.diff(times)
     controls = tuple(np.vstack([np.diff(k, axis=0)[:1] / dt[0], np.diff(k, axis=0) / dt[:, None]]) for k in knots)

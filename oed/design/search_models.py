@@ -16,11 +16,12 @@ gradient, without a PDE solve per evaluation.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 
-from oed.errors import InputError
+from oed.core.fim import quadrature_nodes, trapezoid_weights
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
 
@@ -71,8 +72,6 @@ class ActuatorCheapModel(CheapModel):
         sources = [v.input() for v in problem.designed]
         self.response = problem.model.source_response(theta, problem.horizon, sensors, window, given, sources)
         self.criterion, self.prior = problem.criterion, prior
-        from oed.core.fim import trapezoid_weights
-
         self.weights = trapezoid_weights(self.response.observation_times)
         self.description = self.response.error
 
@@ -109,8 +108,6 @@ class SensorCheapModel(CheapModel):
     of the solution at every sensor and time."""
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior):
-        from oed.core.fim import quadrature_nodes, trapezoid_weights
-
         self.criterion, self.prior = problem.criterion, prior
         self.solution = problem.solve(theta)
         self.times = quadrature_nodes(self.solution, window)
@@ -132,10 +129,6 @@ class SensorCheapModel(CheapModel):
         points to read. Its Psi_D differs from this model's by 2e-4 (median) along random walks and 5e-4 at the
         optima of Figs. 2a and 2b (at most 1e-2 on walks whose M is near singular; tests/test_search.py), below
         the differences the screening ranks by; the optima it finds are converged on this model."""
-        import copy
-
-        from oed.core.fim import trapezoid_weights
-
         coarse = copy.copy(self)
         keep = np.unique(np.r_[np.arange(0, self.times.size, 2), self.times.size - 1])
         coarse.times = self.times[keep]
@@ -185,8 +178,6 @@ class ModalCheapModel(CheapModel):
     """
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior, modes: int | None = None):
-        from oed.core.fim import quadrature_nodes, trapezoid_weights
-
         modes = MODAL_MODES if modes is None else modes
         unknowns = problem.model.spatial_unknowns
         if unknowns is not None:
@@ -279,8 +270,6 @@ class ModalCheapModel(CheapModel):
     def for_screening(self) -> "ModalCheapModel":
         """A copy on the modal model in single precision (`ModalModel.in_single_precision`): Psi within ~1e-5
         of this model's, against its 2e-2 of the full PDE."""
-        import copy
-
         single = copy.copy(self)
         single.modal = self.modal.in_single_precision()
         return single

@@ -6,6 +6,7 @@ from __future__ import annotations
 import sys
 
 from oed.io import storage
+from oed.io.interrupt import ctrl_c_raises
 from oed.study.cluster import check_options
 from oed.study.fields import label
 from oed.study.report import markdown_table, table_json
@@ -33,8 +34,6 @@ def add_arguments(parser) -> None:
 
 def main(args) -> int:
     """`oed study` (the module docstring gives the exit statuses)."""
-    from oed.io.interrupt import ctrl_c_raises
-
     check_options(args.workers, args.scheduler)
     study = load_study(args.study)
     tasks = expand(study)

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from contextlib import contextmanager
 from typing import Iterator
 
 from oed.errors import InputError
+from oed.io.interrupt import sigint_handled_by
 
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 CONNECT_TIMEOUT = "10s"  # to reach a --scheduler
@@ -44,7 +46,7 @@ def check_options(workers: int | None, scheduler: str | None) -> None:
 def client(workers: int | None = None, scheduler: str | None = None) -> Iterator:
     """A `distributed.Client` of the Dask scheduler at `scheduler`, or of a local cluster of `workers`
     processes (default: one per core this process may use)."""
-    from distributed import Client, LocalCluster
+    from distributed import Client, LocalCluster  # deferred: Dask takes about a second to import
 
     check_options(workers, scheduler)
     if scheduler:
@@ -65,8 +67,4 @@ def client(workers: int | None = None, scheduler: str | None = None) -> Iterator
 
 def _workers_ignore_ctrl_c():
     """Worker processes started inside inherit SIGINT ignored (the module docstring says why)."""
-    import signal
-
-    from oed.io.interrupt import sigint_handled_by
-
     return sigint_handled_by(signal.SIG_IGN)

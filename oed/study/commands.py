@@ -10,8 +10,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from oed.io import storage
+from oed import api
+from oed.cases.case import planner_from_case, read_design
+from oed.closedloop.experiment import build_experiment
 from oed.errors import InputError
+from oed.io import storage
+from oed.study import montecarlo
 
 
 @dataclass(frozen=True)
@@ -38,8 +42,6 @@ def as_printed(summary: dict) -> dict:
 
 def _check_evaluate(case) -> None:
     """What `oed evaluate` checks before its PDE solve (its [design] table too)."""
-    from oed.cases.case import planner_from_case, read_design
-
     if not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
     if case.design:
@@ -48,44 +50,32 @@ def _check_evaluate(case) -> None:
 
 
 def _evaluate(case_file: Path, out: Path) -> dict:
-    from oed import api
-
     case = api.load_case(case_file)
     return as_printed({"case": case.name, **api.evaluate(case).to_dict()})
 
 
 def _check_run(case) -> None:
     """What `oed run` checks before its PDE solve: the design problem, the planner and its solver."""
-    from oed.api import build_planner, design_problem
-
-    design_problem(case)
-    build_planner(case)
+    api.design_problem(case)
+    api.build_planner(case)
 
 
 def _run(case_file: Path, out: Path) -> dict:
-    from oed import api
-
     case, result, files = api.run(case_file, out, command=["oed", "run", str(case_file)])
     return as_printed(api.summary(case, result, files))
 
 
 def _check_online(case) -> None:
     """What `oed online` checks before its first solve: [online], [design], the planner and its solver."""
-    from oed.closedloop.experiment import build_experiment
-
     build_experiment(case, case.registry)
 
 
 def _online(case_file: Path, out: Path) -> dict:
-    from oed import api
-
     return as_printed(api.online(case_file, out, command=["oed", "online", str(case_file)], plot=False).summary)
 
 
 def _online_report(study, rows, out):
-    from oed.study.montecarlo import report
-
-    return report(study, rows, out)
+    return montecarlo.report(study, rows, out)
 
 
 COMMANDS: dict[str, Command] = {

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import re
 
-from oed.io import storage
 from oed.errors import InputError
+from oed.io import storage
 
 _KEY = r"[A-Za-z0-9_-]+"
 _PART = re.compile(rf"({_KEY})((?:\[\d+\])*)")

@@ -48,14 +48,14 @@ Z = 1.959963984540054  # the standard normal's 97.5% quantile
 
 
 def _chi2_95(m: int) -> float:
-    from scipy import stats
+    from scipy import stats  # deferred: scipy.stats takes about a second to import
 
     return float(stats.chi2.ppf(COVERAGE, m))
 
 
 def _binomial_range(n: int) -> tuple[float, float]:
     """The central 95% range of the fraction of n intervals that cover, if each covers with probability 0.95."""
-    from scipy import stats
+    from scipy import stats  # deferred: scipy.stats takes about a second to import
 
     low, high = stats.binom.ppf([0.025, 0.975], n, COVERAGE)
     return float(low) / n, float(high) / n
@@ -65,7 +65,7 @@ def efficiency_at_the_bound(n: int, m: int) -> tuple[float, float, float]:
     """(centre, low, high) of (det CRB / det MSE)^(1/m) over n runs whose errors are N(0, CRB): n MSE ~
     Wishart(n, CRB), E log det(n MSE) = log det CRB + m log 2 + sum psi((n - i + 1)/2), with variance
     sum psi'((n - i + 1)/2) (log-normal to first order: the range is +-1.96 of its sd)."""
-    from scipy.special import digamma, polygamma
+    from scipy.special import digamma, polygamma  # deferred: as scipy.stats above
 
     halves = [(n - i + 1) / 2 for i in range(1, m + 1)]
     mean = m * math.log(2) + sum(digamma(h) for h in halves) - m * math.log(n)
@@ -227,7 +227,7 @@ def _bound(g: dict) -> str:
 
 def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
     """log10 det M(theta_true) relative to the oracle's, and RMSE / CRB sd, against sigma, per strategy."""
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # deferred: matplotlib, for the plot only
 
     used = [g for g in table if g.get("used")]
     if not used:
@@ -249,7 +249,7 @@ def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
     low, high = used[0]["coverage_range"]
     n = used[0]["used"]
     ax_cover.axhspan(100 * low, 100 * high, color="0.85", label=f"95% +- binomial range (n = {n})")
-    from scipy import stats
+    from scipy import stats  # deferred: scipy.stats takes about a second to import
 
     chi = np.sqrt(stats.chi2.ppf([0.025, 0.975], n) / n)  # an sd ratio of n draws at the bound
     ax_rmse.axhspan(chi[0], chi[1], color="0.85", label=f"one ratio at the bound, 95% (n = {n})")

@@ -10,6 +10,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from oed.io import storage
 from oed.study.fields import label
 from oed.study.spec import Study
@@ -104,8 +106,7 @@ def markdown_table(study: Study, rows: list[dict], axes: list[str] | None = None
 def plot_study(study: Study, rows: list[dict], out: Path) -> Path | None:
     """The criterion at high fidelity against the swept value (one axis), or lines and a heat map (two axes,
     combined as a product). Returns None, drawing nothing, for other sweeps."""
-    import numpy as np
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # deferred: matplotlib, for the plot only
 
     axes = study.plot_axes
     if study.combine == "zip" and len(study.axes) > 1:  # zipped axes move together: draw against the first

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from oed.errors import InputError
+from oed.io.progress import ProgressBar
 from oed.io.runs import MANIFEST, RunFolder
 from oed.study.cluster import client as dask_client
 from oed.study.commands import COMMANDS
@@ -57,8 +58,6 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
     the others go on; Ctrl-C keeps the finished ones and returns with
     `interrupted` set.
     """
-    from oed.io.progress import ProgressBar
-
     if resume and overwrite:
         raise InputError("--overwrite", "replaces the results that --resume keeps; give one of them")
     tasks = expand(study) if tasks is None else tasks
@@ -125,7 +124,7 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
 
 
 def _run_tasks(client, tasks: list[Task], out: Path, rows: dict, folder: RunFolder, bar) -> None:
-    from distributed import as_completed
+    from distributed import as_completed  # deferred: Dask takes about a second to import
 
     futures = {client.submit(execute_task, task, key=f"oed-{task.id}-{uuid.uuid4().hex[:8]}", pure=False): task
                for task in tasks}

@@ -31,8 +31,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from oed.io import storage
+from oed.cases.case import case_from_dict
 from oed.errors import InputError, Interrupted, OedError
+from oed.io import storage
 from oed.study.commands import COMMANDS
 from oed.study.fields import label, set_field
 from oed.study.spec import Study
@@ -142,8 +143,6 @@ class TaskInputError(InputError):
 
 def validate_tasks(tasks: list[Task]) -> None:
     """Every task as its command would check it before solving; the first bad one raises TaskInputError."""
-    from oed.cases.case import case_from_dict
-
     for task in tasks:
         try:
             case = case_from_dict(tomllib.loads(task.case_text), name=task.id)

@@ -20,9 +20,9 @@ from oed import hookimpl
 from oed.core.criteria import Criterion
 from oed.core.geometry import Box, Window
 from oed.core.model import Discretization, FieldValues, Parameter, PDEModel, Solution
+from oed.core.problem import Trajectories
 from oed.design.planner import Plan, Planner
 from oed.plugins import NoOptions, lazy
-from oed.core.problem import Trajectories
 
 
 class GLike(Criterion):
