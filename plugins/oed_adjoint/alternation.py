@@ -17,8 +17,8 @@ from typing import Callable
 import numpy as np
 
 from oed.core.geometry import Path
-from oed.design.planner import Guess, Plan
 from oed.core.problem import DesignProblem, Vehicle
+from oed.design.planner import Guess, Plan
 
 
 def role_problem(problem: DesignProblem, role: str, paths: dict[str, Path]) -> DesignProblem:

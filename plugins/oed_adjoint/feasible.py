@@ -38,9 +38,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import nnls
 
-from oed.errors import InputError
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem, Vehicle
+from oed.errors import InputError
 
 
 # Feasible on the continuous paths means within this (length, or speed) of every constraint: the solvers' own

@@ -15,7 +15,7 @@ import numpy as np
 
 
 def _callbacks(objective, n: int):
-    import casadi as ca
+    import casadi as ca  # deferred (all CasADi imports here): only a solve needs it
 
     class Gradient(ca.Callback):
         def __init__(self, name, opts=None):

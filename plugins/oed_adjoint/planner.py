@@ -32,13 +32,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from oed.errors import InputError, SolverError
-from oed.core.fim import fisher_information
+from oed.core.fim import fisher_information, quadrature_nodes
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient
-from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
+from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
+from oed.errors import InputError, SolverError
 from oed_adjoint.feasible import FEASIBILITY_TOLERANCE, FeasibleSet, check_vehicles
+from oed_adjoint.ipopt import solve_with_ipopt
 
 log = logging.getLogger("oed")
 
@@ -128,8 +129,6 @@ class Objective:
         time nodes moved to the nearest points inside, so Psi stays defined and continuous there; returns the
         interpolation weights W (nodes, K+1) of each such sensor, whose path gradient is pulled back as W^T g
         (the projection's own derivative left out: exact wherever the path is inside, as at every feasible z)."""
-        from oed.core.fim import quadrature_nodes
-
         retracted = {}
         for j, i in self.walled_sensors.items():
             region = self.problem.designed[j].region
@@ -348,6 +347,4 @@ class ReducedSpacePlanner(Planner):
                         options={"maxiter": max_iter, "ftol": self.options.tol})
 
     def _ipopt(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
-        from oed_adjoint.ipopt import solve_with_ipopt
-
         return solve_with_ipopt(objective, feasible, z0, self.options)

@@ -50,11 +50,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.errors import InputError, SolverError
-from oed.core.fim import trapezoid_weights
+from oed.core.fim import static_fim_and_gradient, trapezoid_weights
 from oed.core.geometry import Domain, Window
-from oed.design.planner import Plan, Planner
 from oed.core.problem import DesignProblem, Trajectories
+from oed.design.planner import Plan, Planner
+from oed.errors import InputError, SolverError
 
 log = logging.getLogger("oed")
 WHERE = "design.planner"
@@ -130,7 +130,7 @@ class StaticConvexPlanner(Planner):
         """Why the chosen cvxpy solver cannot run here (None if it can); `oed run` asks before any work."""
         if self.solver is not None:
             return None
-        import cvxpy as cp
+        import cvxpy as cp  # deferred (all cvxpy imports here): only the convex solve needs it
 
         return f"cvxpy solver {self.options.solver!r} is not installed; installed: {', '.join(cp.installed_solvers())}"
 
@@ -431,9 +431,7 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
     report; the points are kept if the local method makes things worse.
     """
-    from scipy.optimize import minimize
-
-    from oed.core.fim import static_fim_and_gradient
+    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
     criterion = problem.criterion
     n, d = points.shape

@@ -23,7 +23,7 @@ from oed.core.criteria import ConvexForm, Criterion
 
 def _cholesky_factor(block, fim, shift=None):
     """Lower-triangular L with fim - shift I = L L^T; L_ii >= 0 keeps it unique."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred (all Pyomo imports here): only an NLP needs it
 
     m = len(fim)
     pairs = [(a, b) for a in range(m) for b in range(a + 1)]

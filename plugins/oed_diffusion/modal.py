@@ -20,11 +20,13 @@ planner's collocation are separate errors.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 from scipy.sparse.linalg import eigsh
 
-from oed.errors import InputError
 from oed.core.reduced import ModalModel
+from oed.errors import InputError
 
 
 class DiffusionModal(ModalModel):
@@ -59,8 +61,6 @@ class DiffusionModal(ModalModel):
 
     def in_single_precision(self):
         """A copy whose source projection's products run in float32 (twice as fast; ~1e-6 relative)."""
-        import copy
-
         single = copy.copy(self)
         single._by_x1 = self._by_x1.astype(np.float32)
         return single

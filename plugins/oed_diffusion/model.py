@@ -54,10 +54,13 @@ from scipy.sparse.linalg import splu
 from dataclasses import dataclass
 
 from oed.core import spline
-from oed.errors import InputError, SolverError
 from oed.core.geometry import Box, Path
+from oed.errors import InputError, SolverError
 from oed.core.model import (Actuator, Discretization, FieldValues, LinearConstraints, MemoryEstimate, Parameter, PDEModel,
-                       Readout, Solution)
+                            Readout, Solution)
+from oed_diffusion.modal import DiffusionModal
+from oed_diffusion.response import GaussianResponse
+from oed_diffusion.richardson import extrapolated_solve
 
 Basis = Sequence[Callable[[np.ndarray, np.ndarray], np.ndarray]]
 
@@ -221,8 +224,6 @@ class Diffusion2D(PDEModel):
 
     def source_response(self, theta, horizon, sensors, window, given_actuators, sources):
         """Response kernels of static sensors to moving Gaussian sources (`oed_diffusion.response`)."""
-        from oed_diffusion.response import GaussianResponse
-
         moving = [s for s in sensors if np.ptp(s.path.points, axis=0).max() > 0]
         if moving:
             raise NotImplementedError(f"response kernels need static sensors; {len(moving)} of the given sensors move")
@@ -365,8 +366,6 @@ class Diffusion2D(PDEModel):
 
     def modal_model(self, theta, modes: int):
         """The projection on the `modes` slowest eigenvectors of A(theta) (`oed_diffusion.modal`)."""
-        from oed_diffusion.modal import DiffusionModal
-
         theta = self.check_theta(theta, "model.theta")
         self._check_kappa(theta)
         return DiffusionModal(self, theta, modes, solution_type=DiffusionSolution, source_type=GaussianSource)
@@ -381,8 +380,6 @@ class Diffusion2D(PDEModel):
         try:
             with np.errstate(over="raise", invalid="raise"):  # an overflow is an error here, not a warning
                 if self.richardson:
-                    from oed_diffusion.richardson import extrapolated_solve
-
                     return extrapolated_solve(self, theta, horizon, actuators)
                 return self.solve_on_grid(theta, horizon, actuators)
         except FloatingPointError as exc:

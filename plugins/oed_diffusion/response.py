@@ -33,6 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from oed.core import spline
+from oed.core.fim import quadrature_nodes
 from oed.core.fleet import Sensor
 from oed.core.geometry import Path, Window
 from oed.core.model import SourceResponse
@@ -47,8 +48,6 @@ class GaussianResponse(SourceResponse):
 
     def __init__(self, model, theta: np.ndarray, horizon: float, sensors: Sequence[Sensor], window: Window,
                  given_actuators: Sequence, sources: Sequence, precision=np.float32):
-        from oed.core.fim import quadrature_nodes
-
         base = model.solve(theta, horizon, tuple(given_actuators))
         self.times = np.asarray(base.times, dtype=float)  # where the sources' positions are sampled
         self.observation_times = quadrature_nodes(base, window)

@@ -39,9 +39,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from oed.errors import InputError, SolverError
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
+from oed.errors import InputError, SolverError
 
 from oed_fem import mesh as meshes
 

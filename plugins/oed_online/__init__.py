@@ -26,6 +26,8 @@ then ``make_step(...)`` once per segment of the experiment::
 which `oed online CASE.toml` runs from a case file (`oed.closedloop.online_run`).
 """
 
+import importlib
+
 from oed import hookimpl
 from oed.plugins import lazy
 
@@ -57,8 +59,6 @@ def __getattr__(name):  # the package's classes, imported on first use (discover
                "sample_information": "measurements", "PDESimulator": "simulator", "Interlaced": "strategies",
                "OpenLoop": "strategies", "Oracle": "strategies"}
     if name in modules:
-        import importlib
-
         return getattr(importlib.import_module(f"oed_online.{modules[name]}"), name)
     raise AttributeError(f"module 'oed_online' has no attribute {name!r}")
 

@@ -71,10 +71,10 @@ from typing import Sequence
 import numpy as np
 from scipy.optimize import nnls
 
-from oed.errors import InputError, SolverError
-from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements
+from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
+from oed.errors import InputError, SolverError
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
 

@@ -26,6 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from oed.closedloop.online_run import read_checkpoint
+from oed.design.planner import Plan
+
 RELATIVE = 0.01  # a converged estimate: 2 sd within 1% of the value (our criterion; the paper gives none)
 
 
@@ -74,9 +77,6 @@ def observe(folder: Path) -> dict:
 
 def _plan_changes(summary: dict, folder: Path) -> list[float]:
     """Largest distance between each plan and the one before it, over the new plan's window."""
-    from oed.closedloop.online_run import read_checkpoint
-    from oed.design.planner import Plan
-
     _, state, arrays = read_checkpoint(folder)
     plans = [Plan.from_record(meta, arrays, f"plan{i}_") for i, meta in enumerate(state["plans"])]
     changes = []

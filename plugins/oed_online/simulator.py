@@ -35,12 +35,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from oed.errors import InputError
-from oed.core.fleet import Sensor
-from oed.core.model import Actuator, PDEModel, Solution
+from oed.cases.validate import sigma as check_sigma
 from oed.closedloop.measurements import Measurements
 from oed.closedloop.simulator import Simulator
-from oed.cases.validate import sigma as check_sigma
+from oed.core.fleet import Sensor
+from oed.core.model import Actuator, PDEModel, Solution
+from oed.errors import InputError
 
 __all__ = ["PDESimulator", "SimulatorSettings", "TRUTH_GRID"]
 

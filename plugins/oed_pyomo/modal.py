@@ -50,12 +50,12 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from oed.errors import InputError, SolverError
 from oed.core.fim import smat
 from oed.core.geometry import Box, Path, Window
 from oed.core.model import FieldValues
-from oed.design.planner import Plan, default_guesses, resample, with_stacked_actuators
 from oed.core.problem import DesignProblem, Trajectories
+from oed.design.planner import Plan, default_guesses, resample, with_stacked_actuators
+from oed.errors import InputError, SolverError
 from oed_pyomo.planner import (SCHEMES, PyomoDaePlanner, apply_trajectory_guess, bound_vehicles, check_region_margin,
                                checked_in_regions, collocate, cumulative_fim, dynamics_constraint, fim_constraint,
                                pin_scale_and_prior, region_constraint, require_nlp_form, trajectory_model)
@@ -362,7 +362,7 @@ class PyomoModalPlanner(PyomoDaePlanner):
 
     def collocation_points(self) -> np.ndarray:
         """The points of tau in [0, 1] that `discretize` will use (from a one-variable model)."""
-        import pyomo.dae as dae
+        import pyomo.dae as dae  # deferred (all Pyomo imports here): only an NLP needs it
         import pyomo.environ as pyo
 
         probe = pyo.ConcreteModel()

@@ -53,8 +53,10 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import logging
 import math
 import os
+import sys
 import tempfile
 import time
 import warnings
@@ -64,8 +66,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from oed.plugins import NoOptions
 from oed.errors import InputError
+from oed.io import cache
+from oed.plugins import NoOptions
 
 
 class _Module:
@@ -162,7 +165,7 @@ def _single_active_objective(model):
 
 
 def _check_dae_discretized(model):
-    from pyomo.dae import ContinuousSet, DerivativeVar
+    from pyomo.dae import ContinuousSet, DerivativeVar  # deferred (all Pyomo imports here): only an NLP needs it
 
     if next(model.component_data_objects(DerivativeVar), None) is None:
         return
@@ -402,7 +405,7 @@ class CasadiIpopt:
 
     def _build(self, nl_path, param_cols, decision_cols, check_rows=True):
         """CasADi's Ipopt function from the NL file: decision columns x, parameter columns p (expanded to SX)."""
-        import casadi as ca
+        import casadi as ca  # deferred (all CasADi imports here): only a solve needs it
 
         nlp = ca.NlpBuilder()
         try:
@@ -666,12 +669,8 @@ class _NLPCache:
 
     @staticmethod
     def key(nlp, description, writer_config) -> str:
-        import sys
-
         import casadi
         import pyomo.version
-
-        from oed.io import cache
 
         model = nlp.model
         kinds = (pyo.Var, pyo.Constraint, pyo.Objective, pyo.Expression)
@@ -687,8 +686,6 @@ class _NLPCache:
     @classmethod
     def reuse(cls, nlp) -> bool:
         """Adopt a cached NLP of `nlp`'s structure (True), or leave `nlp` to build its own (False)."""
-        from oed.io import cache
-
         t0 = time.perf_counter()
         entry, where = cls.built.get(nlp.cache_key), 'memory'
         if entry is None:
@@ -703,8 +700,6 @@ class _NLPCache:
         except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError, OverflowError) as exc:
             reason = f"its columns do not fit the model ({type(exc).__name__}: {exc})"
         if reason is not None:
-            import logging
-
             logging.getLogger('oed').info(f"NLP cache: the entry for this structure is not used ({reason}); "
                                           "building anew")
             cls.built.pop(nlp.cache_key, None)
@@ -726,8 +721,6 @@ class _NLPCache:
     @classmethod
     def store(cls, nlp, nl_path, param_cols, decision_cols) -> None:
         """Keep the NLP just built: in this process, and its NL file and columns on disk."""
-        from oed.io import cache
-
         layout = {'decision': [_ref(v) for v in nlp.decision_variables],
                   'rows': [_ref(c) for c in nlp.info.constraints],
                   'param_cols': param_cols, 'decision_cols': decision_cols,
@@ -740,8 +733,6 @@ class _NLPCache:
 
     @classmethod
     def _from_disk(cls, nlp):
-        from oed.io import cache
-
         stored = cache.load(cls.KIND, nlp.cache_key)
         if stored is None:
             return None
@@ -756,8 +747,6 @@ class _NLPCache:
             try:
                 nlp._build(nl_path, layout['param_cols'], layout['decision_cols'], check_rows=False)
             except (RuntimeError, KeyError, IndexError, TypeError) as exc:
-                import logging
-
                 logging.getLogger('oed').info(f"NLP cache: the stored NL file does not import ({exc}); building anew")
                 cache.discard(cls.KIND, nlp.cache_key)
                 nlp.solver = None

@@ -29,17 +29,20 @@ from __future__ import annotations
 import logging
 import math
 import dataclasses
+import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+import oed.core.fim
+import oed.io.cache
 from oed.core.criteria import Criterion
-from oed.errors import InputError, SolverError
 from oed.core.fim import lower_triangle_indices, smat, svec
 from oed.core.geometry import Window
-from oed.design.planner import Plan, Planner, default_guesses, resample
 from oed.core.problem import DesignProblem, Trajectories
+from oed.design.planner import Plan, Planner, default_guesses, resample
+from oed.errors import InputError, SolverError
 from oed_pyomo import regions
 from oed_pyomo.surrogate import ChebyshevField
 
@@ -189,12 +192,6 @@ class PyomoDaePlanner(Planner):
         """What the NLP's structure and constants depend on beyond its components' sizes (the NLP cache's key):
         the collocation, the surrogate's size, the sigmas, keep-out discs and distances, the criterion and
         vehicle types, and the code that writes them."""
-        import sys
-
-        from oed.io import cache
-
-        from oed.core import fim
-
         vehicles = problem.designed
         kinds = [type(problem.criterion), type(vehicles[0].dynamics)]
         return {"planner": type(self).__name__, "nfe": self.options.nfe, "ncp": self.options.ncp,
@@ -202,8 +199,8 @@ class PyomoDaePlanner(Planner):
                 "sigmas": [float(v.sigma) for v in vehicles], "keep_out": repr(problem.keep_out),
                 "regions": [rows.describe() for rows in self.region_rows],
                 "distances": repr(problem.distances), "types": [f"{k.__module__}.{k.__qualname__}" for k in kinds],
-                "code": cache.source_digest(sys.modules[__name__], fim, regions,
-                                            *(sys.modules[k.__module__] for k in kinds))}
+                "code": oed.io.cache.source_digest(sys.modules[__name__], oed.core.fim, regions,
+                                                   *(sys.modules[k.__module__] for k in kinds))}
 
     def check(self, problem: DesignProblem) -> None:
         designed = problem.designed
@@ -224,7 +221,7 @@ class PyomoDaePlanner(Planner):
 
     def declare_parameters(self, model, field: ChebyshevField) -> None:
         """The NLP parameters: surrogate coefficients (power form), T, scale, prior (in units of scale)."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred (all Pyomo imports here): only an NLP needs it
 
         n, rank = self.degree + 1, self.rank
         later = [k for k, t in enumerate(self.tau) if t > 0.0]  # Radau never uses tau = 0, and g(x, 0) = 0
@@ -426,7 +423,7 @@ class PyomoDaePlanner(Planner):
         return {"lam_x": np.asarray(self._last[1].lam_x), "lam_g": np.asarray(self._last[1].lam_g)}
 
     def restore_warm_state(self, plan: Plan, state: dict[str, np.ndarray] | None) -> None:
-        from oed_pyomo.nlsolve import WarmStart
+        from oed_pyomo.nlsolve import WarmStart  # deferred: nlsolve needs Pyomo and CasADi at import
 
         warm = None if state is None else WarmStart(np.asarray(state["lam_x"], dtype=float),
                                                      np.asarray(state["lam_g"], dtype=float))

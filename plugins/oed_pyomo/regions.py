@@ -61,7 +61,7 @@ def _is_convex(polygon) -> bool:
 
 def _convex_parts(polygon) -> list:
     """Convex polygons whose union is `polygon`: itself if convex, else its triangles merged greedily."""
-    import shapely
+    import shapely  # deferred (all shapely imports here): polygon regions only
 
     polygon = shapely.normalize(polygon.simplify(0.0))
     if _is_convex(polygon):
@@ -148,7 +148,7 @@ class RegionRows:
 
     def expression(self, k: int, point):
         """Row k's left-hand side minus its constant, (1/rho) log sum exp(rho (a_i . x - b_i)), for Pyomo `point`."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred (all Pyomo imports here): only an NLP needs it
 
         piece = self.pieces[k]
         terms = [pyo.exp(self.rho * (float(a[0]) * point[0] + float(a[1]) * point[1] - float(b)))

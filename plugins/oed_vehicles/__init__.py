@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from oed import hookimpl
-from oed.errors import InputError
 from oed.core.vehicles import Bounds, VehicleDynamics
+from oed.errors import InputError
 
 
 def _positive(field: str, value: float) -> float:
