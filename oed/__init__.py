@@ -1,9 +1,11 @@
 """oed: optimal experiment design for PDE systems with mobile sensors and actuators.
 
-The data flow, one module per stage::
+The data flow, one subpackage per stage::
 
-    model (PDE) -> Solution (y, g = dy/dtheta) -> fim -> criteria -> problem -> planner -> plan
-                -> (online) measurements -> estimator -> next plan
+    core:       model (PDE) -> Solution (y, g = dy/dtheta) -> fim -> criteria -> problem
+    design:     planner, global search, the multi-start driver -> plan
+    closedloop: (online) simulator -> measurements -> estimator -> next plan
+    cases (case files in), io (files, run folders, cache out), study (sweeps of cases)
 
 Plugins add models, criteria, vehicles, planners and solvers through the
 hooks in `oed.hookspecs`, marked with `oed.hookimpl`. The Python interface
