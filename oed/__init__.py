@@ -28,6 +28,9 @@ import importlib
 import pluggy
 
 from oed._version import __version__  # noqa: F401  (the package's version, read by pyproject.toml too)
+from oed import _moved
+
+_moved.install()  # the modules' old paths (`oed._moved.MOVED`) still import, with a warning
 
 hookimpl = pluggy.HookimplMarker("oed")
 

@@ -60,14 +60,17 @@ def test_an_old_path_warns_where_it_went_and_gives_the_same_objects(old, new):
     assert namespace["found"] is getattr(target, defined[0])
 
 
-def test_every_module_of_a_subpackage_has_its_old_path_if_it_had_one():
-    """The map above is the whole move: every module at oed's top level is a shim in it, or stayed."""
-    stayed = {"__init__", "_moved", "_version", "api", "cli", "errors", "hookspecs", "plotting", "plugins"}
-    top = {p.stem for p in (ROOT / "oed").glob("*.py")}
-    assert top - stayed == {old.split(".", 1)[1] for old in MOVED}
-    for old in MOVED:
-        source = (ROOT / "oed" / f"{old.split('.', 1)[1]}.py").read_text()
-        assert f'"{MOVED[old]}"' in source and len(source.splitlines()) <= 15  # a shim, not a copy
+def test_the_top_floor_holds_the_front_only_and_every_old_path_is_in_the_table():
+    """No file stands at an old path: oed's top level is the front (and the two private helpers), and each
+    module of a subpackage that used to sit at the top answers to its old name through `oed._moved.MOVED`."""
+    from oed._moved import MOVED as table
+
+    assert table == MOVED
+    front = {"__init__", "_moved", "_version", "api", "cli", "errors", "hookspecs", "plotting", "plugins"}
+    assert {p.stem for p in (ROOT / "oed").glob("*.py")} == front
+    for old, new in MOVED.items():
+        assert (ROOT / (new.replace(".", "/") + ".py")).is_file(), new
+        assert not (ROOT / (old.replace(".", "/") + ".py")).exists(), old
 
 
 def test_the_design_package_still_offers_the_drivers_names_without_a_warning():

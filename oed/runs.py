@@ -1,5 +1,0 @@
-"""Moved to `oed.io.runs`: this old path warns (DeprecationWarning) and gives that module."""
-
-from oed._moved import relocated
-
-relocated(__name__, "oed.io.runs")

@@ -1,5 +1,0 @@
-"""Moved to `oed.core.spline`: this old path warns (DeprecationWarning) and gives that module."""
-
-from oed._moved import relocated
-
-relocated(__name__, "oed.core.spline")
