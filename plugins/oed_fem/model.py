@@ -29,7 +29,6 @@ to the actuators. Between nodes, values and gradients are the finite-element
 functions themselves (error O(h^{p+1}) in L2 for P_p, gradients O(h^p)),
 linear in time (O(dt^2)).
 """
-
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -41,26 +40,20 @@ from scipy.sparse.linalg import splu
 
 from oed.errors import InputError, SolverError
 from oed.geometry import Box, Path, PolygonDomain
-from oed.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
+from oed.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 
 from oed_fem import mesh as meshes
+from oed_fem.assembly import Assembly
+from oed_fem.options import BASES, DEFAULT_NT, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.solution import FEMSolution, Stepping
 
-BASES = {
-    # kappa basis (eq. 47) and the nominal theta of section 6.1
-    "linear": (("1", "x1", "x2"), (0.1, 0.6, 0.8)),
-    "constant": (("1",), (0.5,)),
-}
-ELEMENTS = ("P1", "P2")
-FORCINGS = ("wave", "none")
-EXTRA_UNKNOWNS = ("b1", "b2", "r")
+__all__ = ["FEMModel", "FEMOptions", "FEMSolution", "GaussianSource"]
+
 THETA_BOUND = 1e6
-DOMAINS = ("unit_square", "polygon", "file")
 # Squares per side of the unit square's default mesh (P2: 2 n^2 triangles, (2n+1)^2 nodes): the mesh whose
 # FIM entries are within 0.5% of the converged value in the paper's settings, at about the FD default's
 # cost (docs/fem.md)
 DEFAULT_N = {"P1": 96, "P2": 24}
-DEFAULT_NT = 120
-QUADRATURE_ORDER = 6
 # Memory of a solve beside the fields, per triangle (see FEMModel.memory_estimate)
 BYTES_PER_TRIANGLE = {"P1": 4000, "P2": 10500}
 PERMC_SPEC = "MMD_AT_PLUS_A"
@@ -97,152 +90,57 @@ class GaussianSource(Actuator):
         return self.path.interpolation_weights(times).T @ d_position
 
 
-def _number(value, field, low=None, low_open=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise InputError(field, f"must be a finite number, got {value!r}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise InputError(field, f"must be {'>' if low_open else '>='} {low}, got {value!r}")
-    return float(value)
-
-
-@dataclass(frozen=True)
-class FEMOptions:
-    """The options of `FEMModel`, as a case file's [model] table sets them (ranges checked by the model)."""
-
-    domain: str = "unit_square"
-    element: str = "P2"
-    n: int | None = None
-    h: float | None = None
-    nt: int = DEFAULT_NT
-    polygon: list | None = None
-    holes: list | None = None
-    pieces: dict | None = None
-    mesher: str = "auto"
-    mesh_file: str = ""
-    basis: str = "linear"
-    nominal: list | None = None
-    forcing: str = "wave"
-    wave_amplitude: float = 20.0
-    wave_width: float = 50.0
-    actuator_amplitude: float = 1000.0
-    actuator_width: float = 50.0
-    wind: list | None = None
-    reaction: float = 0.0
-    unknown: list | None = None
-    neumann: list | None = None
-
-
 class FEMModel(PDEModel):
     """Advection-diffusion-reaction on P1/P2 triangles, exact forward sensitivities, discrete adjoint."""
 
     name = "fem"
-    Options = FEMOptions  # the options a case file may set (the constructor's keywords)
+    Options = FEMOptions  # the options a case file may set (the constructor's keywords, declared there once)
     offers_pullback = True  # FEMSolution.pullback: the discrete adjoint of the Crank-Nicolson steps
 
-    def __init__(
-        self,
-        domain: str = "unit_square",
-        element: str = "P2",
-        n: int | None = None,
-        h: float | None = None,
-        nt: int = DEFAULT_NT,
-        polygon: list | None = None,
-        holes: list | None = None,
-        pieces: dict | None = None,
-        mesher: str = "auto",
-        mesh_file: str = "",
-        basis: str = "linear",
-        nominal: list | None = None,
-        forcing: str = "wave",
-        wave_amplitude: float = 20.0,
-        wave_width: float = 50.0,
-        actuator_amplitude: float = 1000.0,
-        actuator_width: float = 50.0,
-        wind: list | None = None,
-        reaction: float = 0.0,
-        unknown: list | None = None,
-        neumann: list | None = None,
-    ):
-        if element not in ELEMENTS:
-            raise InputError("model.element", f"must be one of {', '.join(ELEMENTS)}, got {element!r}")
-        self.element = element
-        if domain not in DOMAINS:
-            raise InputError("model.domain", f"must be one of {', '.join(DOMAINS)}, got {domain!r}")
-        if not isinstance(nt, (int, np.integer)) or isinstance(nt, bool) or nt < 2:
-            raise InputError("model.nt", f"must be an integer >= 2, got {nt!r}")
-        self.nt = int(nt)
-        if n is not None and (not isinstance(n, (int, np.integer)) or isinstance(n, bool) or not 2 <= n <= 2000):
-            raise InputError("model.n", f"must be an integer in [2, 2000] (squares per side), got {n!r}")
-        if h is not None:
-            h = _number(h, "model.h", 0.0, low_open=True)
-        if domain == "unit_square":
-            if polygon is not None or holes is not None or pieces is not None or mesh_file or mesher != "auto":
-                raise InputError("model.domain", "is 'unit_square': give polygon/holes (and mesher) with domain = "
-                                 "'polygon', mesh_file with domain = 'file'")
-            self.n = int(n) if n is not None else (max(2, int(np.ceil(1 / h))) if h is not None else DEFAULT_N[element])
-            self.mesh = meshes.unit_square(self.n)
-            self.domain = Box((0.0, 0.0), (1.0, 1.0))
-        else:
-            if n is not None:
-                raise InputError("model.n", "applies to domain = 'unit_square'; give the grid spacing h instead")
-            if domain == "polygon":
-                if polygon is None:
-                    raise InputError("model.polygon", "required with domain = 'polygon': a list of [x, y] vertices")
-                if h is None:
-                    raise InputError("model.h", "required with domain = 'polygon': the grid spacing (> 0)")
-                if pieces is not None and not isinstance(pieces, dict):
-                    raise InputError("model.pieces", f"must be a table of name = [[x0, y0], [x1, y1]], got {pieces!r}")
-                self.mesh = meshes.polygon_mesh(polygon, holes or [], h, "model", pieces, mesher)
-            else:
-                if mesher != "auto":
-                    raise InputError("model.mesher", "applies to domain = 'polygon' (a mesh file comes meshed)")
-                if not isinstance(mesh_file, str) or not mesh_file:
-                    raise InputError("model.mesh_file", "required with domain = 'file': a path meshio reads")
-                self.mesh = meshes.from_file(mesh_file, "model")
-            self.n = None
-            if self.mesh.polygon.geom_type != "Polygon":
-                raise InputError(f"model.{'polygon' if domain == 'polygon' else 'mesh_file'}",
-                                 "the mesh must cover one connected polygon (with holes)")
-            self.domain = PolygonDomain.from_shapely(self.mesh.polygon)
-        if basis not in BASES:
-            raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {basis!r}")
-        self.basis_name = basis
-        self.kappa_terms, default_nominal = BASES[basis]
-        if not callable(forcing) and forcing not in FORCINGS:
-            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable f(x1, x2, t) "
-                             f"in Python), got {forcing!r}")
-        self.forcing = forcing
-        for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width),
-                                  ("model.actuator_amplitude", actuator_amplitude)):
-            _number(value, field_name, 0.0, low_open=True)
-        self.wave = (_number(wave_amplitude, "model.wave_amplitude"), float(wave_width))
-        self.source_defaults = (float(actuator_amplitude), float(actuator_width))
-        wind = [0.0, 0.0] if wind is None else wind
-        if not isinstance(wind, (list, tuple)) or len(wind) != 2:
-            raise InputError("model.wind", f"must be [b1, b2], got {wind!r}")
-        self.wind = tuple(_number(v, f"model.wind[{i}]") for i, v in enumerate(wind))
-        self.reaction = _number(reaction, "model.reaction")
-        unknown = [] if unknown is None else unknown
-        if not isinstance(unknown, (list, tuple)) or any(u not in EXTRA_UNKNOWNS for u in unknown) \
-                or len(set(unknown)) != len(unknown):
-            raise InputError("model.unknown", f"must be a list of distinct names among {', '.join(EXTRA_UNKNOWNS)} "
-                             f"(wind b1, b2 and reaction r to estimate beside theta), got {unknown!r}")
-        self.unknown = tuple(u for u in EXTRA_UNKNOWNS if u in unknown)
-        nominal = list(default_nominal) if nominal is None else nominal
-        if not isinstance(nominal, (list, tuple)) or len(nominal) != len(self.kappa_terms):
-            raise InputError("model.nominal", f"needs {len(self.kappa_terms)} values (kappa's theta), got {nominal!r}")
+    def __init__(self, **options):
+        opts = FEMOptions(**options)
+        self.options = opts
+        self.element = opts.element
+        self.nt = int(opts.nt)
+        self._build_mesh(opts)
+        self.basis_name = opts.basis
+        self.kappa_terms = BASES[opts.basis][0]
+        self.forcing = opts.forcing
+        self.wave = (float(opts.wave_amplitude), float(opts.wave_width))
+        self.source_defaults = (float(opts.actuator_amplitude), float(opts.actuator_width))
+        self.wind = tuple(float(v) for v in opts.wind_vector)
+        self.reaction = float(opts.reaction)
+        self.unknown = opts.unknowns
         extra = {"b1": self.wind[0], "b2": self.wind[1], "r": self.reaction}
-        self.parameters = tuple(Parameter(f"theta{i + 1}", _number(v, f"model.nominal[{i}]"), -THETA_BOUND, THETA_BOUND)
-                                for i, v in enumerate(nominal)) + tuple(
+        self.parameters = tuple(Parameter(f"theta{i + 1}", float(v), -THETA_BOUND, THETA_BOUND)
+                                for i, v in enumerate(opts.nominal_values)) + tuple(
             Parameter(u, extra[u], -THETA_BOUND, THETA_BOUND) for u in self.unknown)
-        neumann = [] if neumann is None else neumann
-        pieces = sorted(self.mesh.boundaries)
-        if not isinstance(neumann, (list, tuple)) or any(p not in self.mesh.boundaries for p in neumann):
-            raise InputError("model.neumann", f"must be a list of boundary pieces among {', '.join(pieces)}, "
-                             f"got {neumann!r}")
+        neumann = list(opts.neumann or [])
+        if any(p not in self.mesh.boundaries for p in neumann):
+            raise InputError("model.neumann", f"must be a list of boundary pieces among "
+                             f"{', '.join(sorted(self.mesh.boundaries))}, got {opts.neumann!r}")
         self.neumann = tuple(neumann)
         self._assembled = None
         self.check_admissible(self.nominal_theta, "model.nominal")
+
+    def _build_mesh(self, opts: FEMOptions) -> None:
+        """The mesh of the options' domain, and the domain its paths are checked against."""
+        if opts.domain == "unit_square":
+            h = opts.h
+            self.n = int(opts.n) if opts.n is not None else (max(2, int(np.ceil(1 / h))) if h is not None
+                                                             else DEFAULT_N[opts.element])
+            self.mesh = meshes.unit_square(self.n)
+            self.domain = Box((0.0, 0.0), (1.0, 1.0))
+            return
+        if opts.domain == "polygon":
+            self.mesh = meshes.polygon_mesh(opts.polygon, opts.holes or [], opts.h, "model", opts.pieces, opts.mesher)
+        else:
+            self.mesh = meshes.from_file(opts.mesh_file, "model")
+        self.n = None
+        if self.mesh.polygon.geom_type != "Polygon":
+            raise InputError(f"model.{'polygon' if opts.domain == 'polygon' else 'mesh_file'}",
+                             "the mesh must cover one connected polygon (with holes)")
+        self.domain = PolygonDomain.from_shapely(self.mesh.polygon)
 
     # -- size ------------------------------------------------------------
 
@@ -279,7 +177,7 @@ class FEMModel(PDEModel):
                 raise InputError(f"{where}.{key}", f"unknown option of a {self.name} actuator; allowed: amplitude, width")
         values = {}
         for key, default in (("amplitude", self.source_defaults[0]), ("width", self.source_defaults[1])):
-            values[key] = _number(options.get(key, default), f"{where}.{key}", 0.0, low_open=True)
+            values[key] = number(options.get(key, default), f"{where}.{key}", 0.0, low_open=True)
         path.check_inside(self.domain, where, "the domain")
         return GaussianSource(path, name, **values)
 
@@ -395,266 +293,3 @@ class FEMModel(PDEModel):
             notes=f"values O(h^{p + 1}), gradients O(h^{p}); sensitivities: exact derivative of the discrete scheme")
         stepping = Stepping(lu, explicit, stack, dt)
         return FEMSolution(times, fields, theta, self.parameter_names, discretization, actuators, asm, stepping)
-
-
-class Assembly:
-    """What does not depend on the parameters: the mesh, its basis, the operators, the quadrature of f."""
-
-    def __init__(self, model: FEMModel):
-        from skfem import Basis, BilinearForm, ElementTriP1, ElementTriP2
-        from skfem.helpers import dot, grad
-
-        mesh = model.mesh.mesh
-        element = ElementTriP2() if model.element == "P2" else ElementTriP1()
-        basis = Basis(mesh, element, intorder=QUADRATURE_ORDER)
-        self.mesh = mesh
-        self.polygon = model.mesh.polygon
-        self.element = model.element
-        self.n_dofs = basis.N
-        self.element_dofs = basis.element_dofs  # (k, T)
-
-        def kappa_form(term):
-            def form(u, v, w):
-                phi = {"1": 1.0, "x1": w.x[0], "x2": w.x[1]}[term]
-                return phi * dot(grad(u), grad(v))
-            return BilinearForm(form)
-
-        operators = [kappa_form(term).assemble(basis) for term in model.kappa_terms]
-        # advection in conservative form, (b . grad y, v) = -(y, b . grad v) for constant b up to the boundary
-        # term, which vanishes on Dirichlet pieces: on Neumann pieces the total flux (kappa grad y - b y) . n is 0
-        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[0]).assemble(basis))
-        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[1]).assemble(basis))
-        self.mass = BilinearForm(lambda u, v, w: u * v).assemble(basis)
-        operators.append(self.mass)
-        self.operators = [op.tocsr() for op in operators]
-        nk = len(model.kappa_terms)
-        self.parameter_operator = {f"theta{i + 1}": i for i in range(nk)} | {"b1": nk, "b2": nk + 1, "r": nk + 2}
-        dirichlet = [f for name, f in model.mesh.boundaries.items() if name not in model.neumann]
-        facets = np.unique(np.concatenate(dirichlet)) if dirichlet else np.array([], dtype=int)
-        fixed = basis.get_dofs(facets).all() if facets.size else np.array([], dtype=int)
-        self.free = np.setdiff1d(np.arange(basis.N), fixed)
-        # quadrature: points x_q, weights w_q and B[q, dof] = phi_dof(x_q), so F = B^T W f(x_q)
-        xq = basis.mapping.F(basis.X)  # (2, T, nq)
-        weights = basis.dx  # (T, nq)
-        cells, nq = weights.shape
-        self.xq = xq.reshape(2, -1)
-        rows = np.arange(cells * nq).reshape(cells, nq)
-        r, c, v = [], [], []
-        for local in range(len(basis.basis)):
-            r.append(rows.ravel())
-            c.append(np.repeat(basis.element_dofs[local], nq))
-            v.append(basis.basis[local][0].value.ravel())
-        b = sp.csr_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(c))), shape=(cells * nq, basis.N))
-        weighted = sp.diags(weights.ravel()) @ b
-        self.load_free = weighted[:, self.free].T.tocsr()  # (N_f, Q)
-        # per triangle: vertex 0 and the inverse Jacobian of x = p0 + J (l1, l2), for barycentric coordinates
-        p = mesh.p[:, mesh.t]  # (2, 3, T)
-        jac = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=1)  # (2, 2, T): columns p1 - p0, p2 - p0
-        self.origin = p[:, 0].T  # (T, 2)
-        self.inverse = np.linalg.inv(np.moveaxis(jac, 2, 0))  # (T, 2, 2)
-        self._buckets = _TriangleBuckets(mesh.p, mesh.t)
-
-    def locate(self, x: np.ndarray):
-        """(element, local basis values (P, k), their gradients (P, k, 2)) at points x (P, 2)."""
-        cells = self._buckets.find(x, self.origin, self.inverse)
-        if np.any(cells < 0):
-            bad = x[np.argmax(cells < 0)]
-            raise InputError("x", f"point {bad.tolist()} lies outside the mesh")
-        lam12 = np.einsum("pij,pj->pi", self.inverse[cells], x - self.origin[cells])  # (P, 2)
-        l1, l2 = lam12[:, 0], lam12[:, 1]
-        l0 = 1 - l1 - l2
-        grads = np.stack([-self.inverse[cells].sum(axis=1), self.inverse[cells][:, 0], self.inverse[cells][:, 1]],
-                         axis=1)  # (P, 3, 2): grad l0, l1, l2
-        lam = np.stack([l0, l1, l2], axis=1)
-        if self.element == "P1":
-            return cells, lam, grads
-        # P2, scikit-fem's local order: vertices 0, 1, 2, then edges (0,1), (1,2), (0,2)
-        values = np.empty((x.shape[0], 6))
-        dvalues = np.empty((x.shape[0], 6, 2))
-        for i in range(3):
-            values[:, i] = lam[:, i] * (2 * lam[:, i] - 1)
-            dvalues[:, i] = (4 * lam[:, i] - 1)[:, None] * grads[:, i]
-        for e, (i, j) in enumerate(((0, 1), (1, 2), (0, 2))):
-            values[:, 3 + e] = 4 * lam[:, i] * lam[:, j]
-            dvalues[:, 3 + e] = 4 * (lam[:, i, None] * grads[:, j] + lam[:, j, None] * grads[:, i])
-        return cells, values, dvalues
-
-
-class _TriangleBuckets:
-    """Point location: a uniform grid of buckets over the bounding box, each listing the triangles whose
-    bounding box meets it; a point is in the candidate whose barycentric coordinates are all >= -1e-10."""
-
-    def __init__(self, p: np.ndarray, t: np.ndarray):
-        corners = p[:, t]  # (2, 3, T)
-        self.lower, upper = p.min(axis=1), p.max(axis=1)
-        cells = t.shape[1]
-        self.shape = np.maximum(1, np.round(np.sqrt(cells / 2) * (upper - self.lower)
-                                            / max(upper - self.lower))).astype(int)
-        self.size = (upper - self.lower) / self.shape
-        lo = np.clip(((corners.min(axis=1).T - self.lower) / self.size - 1e-9).astype(int), 0, self.shape - 1)
-        hi = np.clip(((corners.max(axis=1).T - self.lower) / self.size + 1e-9).astype(int), 0, self.shape - 1)
-        lists = [[] for _ in range(int(np.prod(self.shape)))]
-        for e in range(cells):
-            for i in range(lo[e, 0], hi[e, 0] + 1):
-                for j in range(lo[e, 1], hi[e, 1] + 1):
-                    lists[i * self.shape[1] + j].append(e)
-        width = max(len(c) for c in lists)
-        self.candidates = np.full((len(lists), width), -1)
-        for b, c in enumerate(lists):
-            self.candidates[b, :len(c)] = c
-
-    def find(self, x: np.ndarray, origin: np.ndarray, inverse: np.ndarray) -> np.ndarray:
-        """The triangle of each point (P,), -1 outside the mesh."""
-        ij = np.floor((x - self.lower) / self.size).astype(int)
-        outside_box = np.any((ij < 0) | (ij >= self.shape), axis=1) & np.any(
-            (x < self.lower - 1e-12) | (x > self.lower + self.size * self.shape + 1e-12), axis=1)
-        ij = np.clip(ij, 0, self.shape - 1)
-        candidates = self.candidates[ij[:, 0] * self.shape[1] + ij[:, 1]]  # (P, C)
-        safe = np.maximum(candidates, 0)
-        lam = np.einsum("pcij,pcj->pci", inverse[safe], x[:, None, :] - origin[safe])
-        inside = (candidates >= 0) & (lam[..., 0] >= -1e-10) & (lam[..., 1] >= -1e-10) & (lam.sum(axis=2) <= 1 + 1e-10)
-        found = np.where(inside.any(axis=1), candidates[np.arange(x.shape[0]), np.argmax(inside, axis=1)], -1)
-        found[outside_box] = -1
-        return found
-
-
-class Stepping:
-    """What the adjoint sweep reuses of a forward solve: the LU of M + dt/2 S, M - dt/2 S, the S_j, dt."""
-
-    def __init__(self, lu, explicit, stack, dt):
-        self.lu = lu
-        self.explicit = explicit
-        self.stack = stack  # [S_1; ...; S_m] on the free dofs
-        self.dt = dt
-
-    def __getstate__(self):
-        raise TypeError("a FEM solution's factorization cannot be pickled; solve again where it is needed")
-
-
-@dataclass(frozen=True)
-class _Location:
-    k: np.ndarray
-    w: np.ndarray
-    dofs: np.ndarray  # (P, k)
-    values: np.ndarray  # (P, k)
-    gradients: np.ndarray  # (P, k, 2)
-
-
-class FEMSolution(Solution):
-    """y, g_1..g_m at every degree of freedom and time step, evaluated as finite-element functions.
-
-    `fields` is (nt+1, m+1, N). Point lookups (triangle and basis values) are cached for the last
-    few point sets, as the FIM and the planners evaluate the same points at many times.
-    """
-
-    CACHE = 8
-
-    def __init__(self, times, fields, theta, parameter_names, discretization, actuators, assembly, stepping=None):
-        self.times = times
-        self.fields = fields
-        self.theta = theta
-        self.parameter_names = tuple(parameter_names)
-        self.discretization = discretization
-        self.actuators = tuple(actuators)
-        self.assembly = assembly
-        self._stepping = stepping
-        self._cache: dict = {}
-
-    def __getstate__(self):
-        return {**self.__dict__, "_stepping": None, "_cache": {}}  # the LU stays behind: pullback needs a new solve
-
-    def _space(self, x: np.ndarray):
-        key = x.tobytes()
-        hit = self._cache.get(key)
-        if hit is None:
-            cells, values, gradients = self.assembly.locate(x)
-            hit = (self.assembly.element_dofs[:, cells].T, values, gradients)
-            if len(self._cache) >= self.CACHE:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = hit
-        return hit
-
-    def _locate(self, x, t) -> _Location:
-        x = np.atleast_2d(np.asarray(x, dtype=float))
-        if x.ndim != 2 or x.shape[1] != 2:
-            raise InputError("x", f"must be points (P, 2), got shape {x.shape}")
-        t = np.broadcast_to(np.asarray(t, dtype=float), (x.shape[0],))
-        tf, nt = self.times[-1], self.times.size - 1
-        if np.any((t < -1e-12) | (t > tf * (1 + 1e-12))) or not np.all(np.isfinite(t)):
-            raise InputError("t", f"times must lie in [0, {tf}]")
-        s = np.clip(t / tf * nt, 0, nt)
-        k = np.minimum(np.floor(s).astype(int), nt - 1)
-        dofs, values, gradients = self._space(x)
-        return _Location(k, s - k, dofs, values, gradients)
-
-    def evaluate(self, x, t, gradient=False) -> FieldValues:
-        at = self._locate(x, t)
-        w = at.w[:, None, None]
-        # (P, m+1, k): the fields at each point's dofs, interpolated in time
-        local = (1 - w) * self.fields[at.k[:, None], :, at.dofs].transpose(0, 2, 1) \
-            + w * self.fields[(at.k + 1)[:, None], :, at.dofs].transpose(0, 2, 1)
-        values = np.einsum("pfk,pk->pf", local, at.values)
-        out = FieldValues(y=values[:, 0], g=values[:, 1:])
-        if gradient:
-            d = np.einsum("pfk,pkd->pfd", local, at.gradients)
-            out.dy, out.dg = d[:, 0], d[:, 1:]
-        return out
-
-    def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
-        """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) w.r.t. each actuator's points.
-
-        The discrete adjoint of `evaluate` and `FEMModel.solve`: (1) the evaluation transposed gives
-        cotangents c^k of the fields at the free dofs; (2) a backward sweep with the forward LU
-        (A = M + dt/2 S, E = M - dt/2 S, mu^{nt+1} = lambda^{nt+1} = 0):
-
-            A^T mu_j^k   = c_gj^k + E^T mu_j^{k+1}
-            A^T lambda^k = c_y^k  + E^T lambda^{k+1} - dt/2 sum_j S_j^T (mu_j^k + mu_j^{k+1});
-
-        (3) dJ/dF^k = dt/2 (lambda^k + lambda^{k+1}) reaches the forcing at the quadrature points
-        through F = B^T W f, and each Gaussian source's position through its derivative and the
-        path's interpolation weights. Cost: about one forward solve.
-        """
-        at = self._locate(x, t)
-        p, m = at.k.size, len(self.parameter_names)
-        g_bar = np.asarray(g_bar, dtype=float)
-        if g_bar.shape != (p, m):
-            raise InputError("g_bar", f"must have shape ({p}, {m}) (points x parameters), got {g_bar.shape}")
-        cotangent = np.zeros((p, m + 1))
-        cotangent[:, 1:] = g_bar
-        if y_bar is not None:
-            y_bar = np.asarray(y_bar, dtype=float)
-            if y_bar.shape != (p,):
-                raise InputError("y_bar", f"must have shape ({p},), got {y_bar.shape}")
-            cotangent[:, 0] = y_bar
-        if not self.actuators:
-            return []
-        if self._stepping is None:
-            raise NotImplementedError("this solution does not carry the forward factorization: solve it with "
-                                      "FEMModel.solve to pull gradients back")
-        nt = self.times.size - 1
-        c = np.zeros((nt + 1, m + 1, self.assembly.n_dofs))
-        for weight, k in ((1 - at.w, at.k), (at.w, at.k + 1)):
-            contribution = (weight[:, None, None] * cotangent[:, :, None] * at.values[:, None, :])  # (P, m+1, k)
-            np.add.at(c, (k[:, None, None], np.arange(m + 1)[None, :, None], at.dofs[:, None, :]), contribution)
-        c = c[:, :, self.assembly.free]
-        f_bar = self._adjoint_sweep(c)  # (nt+1, N_f): dJ/dF^k
-        q_bar = (self.assembly.load_free.T @ f_bar.T).T  # (nt+1, Q): dJ/df(x_q, t_k)
-        return [a.forcing_pullback(self.times, self.assembly.xq, q_bar) for a in self.actuators]
-
-    def _adjoint_sweep(self, c: np.ndarray) -> np.ndarray:
-        st = self._stepping
-        half, nt = st.dt / 2, self.times.size - 1
-        m, nf = c.shape[1] - 1, c.shape[2]
-        explicit_t = st.explicit.T.tocsr()
-        stack_t = st.stack.T.tocsr()
-        lam_next = np.zeros(nf)
-        mu_next = np.zeros((nf, m))
-        f_bar = np.zeros((nt + 1, nf))
-        for k in range(nt, 0, -1):
-            mu = st.lu.solve(np.asfortranarray(c[k, 1:].T + explicit_t @ mu_next), trans="T")
-            lam = st.lu.solve(c[k, 0] + explicit_t @ lam_next - half * (stack_t @ (mu + mu_next).T.ravel()),
-                              trans="T")
-            f_bar[k] = half * (lam + lam_next)
-            lam_next, mu_next = lam, mu
-        f_bar[0] = half * lam_next
-        return f_bar

@@ -1,0 +1,146 @@
+"""The FEM model's options, declared once: names, types and defaults (`FEMOptions`), and their value ranges.
+
+`FEMModel(**options)` builds a `FEMOptions` from its keywords, so a case file's [model] table, the
+registry's check of names and types, and the Python constructor share this one declaration. What can be
+checked without the mesh is checked here (`FEMOptions.__post_init__`), each bad value as an `InputError`
+naming its field; what needs the mesh (the Neumann pieces, kappa > 0 on it) is the model's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from oed.errors import InputError
+
+BASES = {
+    # kappa basis (eq. 47) and the nominal theta of section 6.1
+    "linear": (("1", "x1", "x2"), (0.1, 0.6, 0.8)),
+    "constant": (("1",), (0.5,)),
+}
+ELEMENTS = ("P1", "P2")
+FORCINGS = ("wave", "none")
+EXTRA_UNKNOWNS = ("b1", "b2", "r")
+DOMAINS = ("unit_square", "polygon", "file")
+DEFAULT_NT = 120
+
+
+def number(value, field, low=None, low_open=False) -> float:
+    """A finite number (not a bool) as float, >= low (> low if `low_open`), or an InputError naming `field`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise InputError(field, f"must be a finite number, got {value!r}")
+    if low is not None and (value <= low if low_open else value < low):
+        raise InputError(field, f"must be {'>' if low_open else '>='} {low}, got {value!r}")
+    return float(value)
+
+
+def _integer(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class FEMOptions:
+    """The options of `FEMModel`, as a case file's [model] table sets them (docs/fem.md, docs/case-files.md)."""
+
+    domain: str = "unit_square"
+    element: str = "P2"
+    n: int | None = None
+    h: float | None = None
+    nt: int = DEFAULT_NT
+    polygon: list | None = None
+    holes: list | None = None
+    pieces: dict | None = None
+    mesher: str = "auto"
+    mesh_file: str = ""
+    basis: str = "linear"
+    nominal: list | None = None
+    forcing: str = "wave"
+    wave_amplitude: float = 20.0
+    wave_width: float = 50.0
+    actuator_amplitude: float = 1000.0
+    actuator_width: float = 50.0
+    wind: list | None = None
+    reaction: float = 0.0
+    unknown: list | None = None
+    neumann: list | None = None
+
+    def __post_init__(self):
+        if self.element not in ELEMENTS:
+            raise InputError("model.element", f"must be one of {', '.join(ELEMENTS)}, got {self.element!r}")
+        if self.domain not in DOMAINS:
+            raise InputError("model.domain", f"must be one of {', '.join(DOMAINS)}, got {self.domain!r}")
+        if not _integer(self.nt) or self.nt < 2:
+            raise InputError("model.nt", f"must be an integer >= 2, got {self.nt!r}")
+        if self.n is not None and (not _integer(self.n) or not 2 <= self.n <= 2000):
+            raise InputError("model.n", f"must be an integer in [2, 2000] (squares per side), got {self.n!r}")
+        if self.h is not None:
+            number(self.h, "model.h", 0.0, low_open=True)
+        self._check_domain()
+        if self.basis not in BASES:
+            raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {self.basis!r}")
+        if not callable(self.forcing) and self.forcing not in FORCINGS:
+            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable f(x1, x2, t) "
+                             f"in Python), got {self.forcing!r}")
+        for field_name in ("wave_width", "actuator_width", "actuator_amplitude"):
+            number(getattr(self, field_name), f"model.{field_name}", 0.0, low_open=True)
+        number(self.wave_amplitude, "model.wave_amplitude")
+        wind = self.wind_vector
+        for i, v in enumerate(wind):
+            number(v, f"model.wind[{i}]")
+        number(self.reaction, "model.reaction")
+        unknown = [] if self.unknown is None else self.unknown
+        if not isinstance(unknown, (list, tuple)) or any(u not in EXTRA_UNKNOWNS for u in unknown) \
+                or len(set(unknown)) != len(unknown):
+            raise InputError("model.unknown", f"must be a list of distinct names among {', '.join(EXTRA_UNKNOWNS)} "
+                             f"(wind b1, b2 and reaction r to estimate beside theta), got {unknown!r}")
+        terms, _ = BASES[self.basis]
+        nominal = self.nominal_values
+        if not isinstance(nominal, (list, tuple)) or len(nominal) != len(terms):
+            raise InputError("model.nominal", f"needs {len(terms)} values (kappa's theta), got {nominal!r}")
+        for i, v in enumerate(nominal):
+            number(v, f"model.nominal[{i}]")
+        if self.neumann is not None and not isinstance(self.neumann, (list, tuple)):
+            raise InputError("model.neumann", f"must be a list of boundary pieces, got {self.neumann!r}")
+
+    def _check_domain(self) -> None:
+        """The options that go with the domain: n for the unit square, polygon/holes/pieces/mesher for a
+        polygon, mesh_file for a file."""
+        if self.domain == "unit_square":
+            if self.polygon is not None or self.holes is not None or self.pieces is not None or self.mesh_file \
+                    or self.mesher != "auto":
+                raise InputError("model.domain", "is 'unit_square': give polygon/holes (and mesher) with domain = "
+                                 "'polygon', mesh_file with domain = 'file'")
+            return
+        if self.n is not None:
+            raise InputError("model.n", "applies to domain = 'unit_square'; give the grid spacing h instead")
+        if self.domain == "polygon":
+            if self.polygon is None:
+                raise InputError("model.polygon", "required with domain = 'polygon': a list of [x, y] vertices")
+            if self.h is None:
+                raise InputError("model.h", "required with domain = 'polygon': the grid spacing (> 0)")
+            if self.pieces is not None and not isinstance(self.pieces, dict):
+                raise InputError("model.pieces", f"must be a table of name = [[x0, y0], [x1, y1]], got {self.pieces!r}")
+        else:
+            if self.mesher != "auto":
+                raise InputError("model.mesher", "applies to domain = 'polygon' (a mesh file comes meshed)")
+            if not isinstance(self.mesh_file, str) or not self.mesh_file:
+                raise InputError("model.mesh_file", "required with domain = 'file': a path meshio reads")
+
+    # -- the values as the model uses them ------------------------------------
+
+    @property
+    def wind_vector(self) -> tuple[float, float]:
+        wind = [0.0, 0.0] if self.wind is None else self.wind
+        if not isinstance(wind, (list, tuple)) or len(wind) != 2:
+            raise InputError("model.wind", f"must be [b1, b2], got {wind!r}")
+        return tuple(wind)
+
+    @property
+    def nominal_values(self):
+        return list(BASES[self.basis][1]) if self.nominal is None else self.nominal
+
+    @property
+    def unknowns(self) -> tuple[str, ...]:
+        """The extra unknowns among b1, b2, r, in that order."""
+        return tuple(u for u in EXTRA_UNKNOWNS if u in (self.unknown or []))
