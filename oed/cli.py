@@ -58,10 +58,26 @@ def cmd_evaluate(args) -> int:
     if evaluation.rank < evaluation.fim.shape[0]:
         print(f"FIM rank {evaluation.rank} of {evaluation.fim.shape[0]}: singular (these sensors cannot identify "
               f"every parameter)")
+    _print_error(evaluation.error, evaluation.fim)
     for name, value in evaluation.criteria.items():
-        print(f"  {name:<7} = {'singular FIM' if value is None else f'{value:.6g}'}")
+        print(f"  Psi_{name:<6} = {'singular FIM' if value is None else f'{value:.6g}'}"
+              f"{_plus_minus(evaluation.error, name, value)}")
     print(f"({evaluation.seconds:.2f} s)")
     return 0
+
+
+def _print_error(error, fim) -> None:
+    """The estimated error of a FIM against the converged model's (`oed.fim_error`), in one line."""
+    if error is None:
+        print("error: not estimated (the model offers no estimate of its discretization error here)")
+        return
+    print(f"error against the converged model: FIM entries up to {float(np.max(error.relative(fim))):.2g} of "
+          f"sqrt(M_ii M_jj) ({_safe(error.method)}; {error.seconds:.2f} s)")
+
+
+def _plus_minus(error, name: str, value) -> str:
+    bound = None if error is None or value is None else error.criteria.get(name)
+    return "" if bound is None else f" +- {bound:.2g}"
 
 
 def _figure_file(path: str):

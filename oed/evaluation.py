@@ -1,4 +1,8 @@
-"""Evaluate sensors at high fidelity: PDE solve -> FIM (eq. 8) -> every criterion."""
+"""Evaluate sensors at high fidelity: PDE solve -> FIM (eq. 8) -> every criterion, each with its estimated error.
+
+The error against the converged model is the model's own estimate (`PDEModel.fim_error`, `oed.fim_error`);
+None for a model that offers none.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ import numpy as np
 
 from oed.errors import SolverError
 from oed.fim import fisher_information
+from oed.fim_error import FIMError, estimate_for
 from oed.fleet import Sensor
 from oed.geometry import Window
 from oed.model import Solution
@@ -22,6 +27,7 @@ class Evaluation:
     criteria: dict[str, float | None]
     discretization: str
     seconds: float
+    error: FIMError | None = None  # the estimated error of `fim` and of each criterion
 
     @property
     def rank(self) -> int:
@@ -36,6 +42,7 @@ class Evaluation:
             "criteria": self.criteria,
             "discretization": self.discretization,
             "seconds": round(self.seconds, 4),
+            "error": None if self.error is None else self.error.to_dict(),
         }
         undefined = [name for name, value in self.criteria.items() if value is None]
         if undefined:
@@ -45,20 +52,22 @@ class Evaluation:
 
 
 def evaluate_sensors(solution: Solution, sensors: Sequence[Sensor], criteria: dict,
-                     window: Window | None = None) -> Evaluation:
+                     window: Window | None = None, model=None) -> Evaluation:
+    """FIM and criteria of the sensors; with the `model` that solved `solution`, their estimated errors too."""
     start = time.perf_counter()
     fim = fisher_information(solution, sensors, window)
     if not np.all(np.isfinite(fim)):  # never reported as if it were a FIM
         raise SolverError(f"the FIM has non-finite entries ({fim.tolist()}): the solution or the sensors' sigma "
                           f"are outside the range double precision holds")
-    return Evaluation(fim, criteria_values(fim, criteria), solution.discretization.describe(),
-                      time.perf_counter() - start)
+    error = estimate_for(model, solution, lambda s: fisher_information(s, sensors, window), criteria, fim)
+    discretization = solution.discretization.describe(None if error is None else error.describe_orders())
+    return Evaluation(fim, criteria_values(fim, criteria), discretization, time.perf_counter() - start, error)
 
 
 def evaluate_case(case, criteria: dict) -> tuple[Evaluation, Solution]:
     """The case's sensors on their given paths, driven by its actuators on theirs."""
     start = time.perf_counter()
     solution = case.solve()
-    evaluation = evaluate_sensors(solution, case.sensors, criteria)
+    evaluation = evaluate_sensors(solution, case.sensors, criteria, model=case.model)
     evaluation.seconds = time.perf_counter() - start
     return evaluation, solution

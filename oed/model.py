@@ -15,7 +15,7 @@ import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -59,9 +59,12 @@ class Discretization:
     order_time: int
     notes: str = ""
 
-    def describe(self) -> str:
+    def describe(self, observed: str | None = None) -> str:
+        """The method, grid and orders; `observed` (e.g. `oed.fim_error.FIMError.describe_orders()`) replaces
+        the orders of smooth solutions by the ones measured."""
         grid = ", ".join(f"{k}={v}" for k, v in self.grid.items())
-        return f"{self.method} ({grid}); order {self.order_space} in space, {self.order_time} in time. {self.notes}".strip()
+        orders = observed or f"order {self.order_space} in space, {self.order_time} in time"
+        return f"{self.method} ({grid}); {orders}. {self.notes}".strip()
 
 
 @dataclass(frozen=True)
@@ -261,6 +264,17 @@ class PDEModel(ABC):
         `given_actuators` on their paths. Raises NotImplementedError saying why for a model (or a fleet) it
         does not cover; `offers_source_response` says whether the model has one at all."""
         raise NotImplementedError(f"model '{self.name}' offers no source response (cheap actuator model)")
+
+    #: the model estimates the error of a FIM against its converged value (`fim_error`), declared
+    offers_error_estimate: bool = False
+
+    def fim_error(self, solution: Solution, fim: Callable[[Solution], np.ndarray]):
+        """An `oed.fim_error.FIMError`: the estimated error of fim(solution) against the FIM of the converged
+        model (the same experiment on ever finer discretizations), e.g. by `oed.fim_error.richardson_estimate`
+        of the same experiment solved on coarser ones. `fim` maps any solution of this model (same theta,
+        horizon and actuators as `solution`) to the FIM of the same sensors. Models that offer it set
+        `offers_error_estimate`."""
+        raise NotImplementedError(f"model '{self.name}' offers no estimate of its discretization error")
 
     @property
     def spatial_unknowns(self) -> int | None:

@@ -87,9 +87,10 @@ def test_evaluate_text_shows_fim_criteria_and_discretization(evaluate_json, caps
     rows = [[float(v) for v in re.findall(r"[-+]?\d\.\d+e[-+]\d+", line)] for line in lines[start + 1:start + 4]]
     np.testing.assert_allclose(np.array(rows), np.array(evaluate_json["fim"]), rtol=1e-6)
     for name in CRITERIA:
-        match = re.search(rf"^\s+{re.escape(name)}\s+= (\S+)$", out, re.MULTILINE)
+        match = re.search(rf"^\s+Psi_{re.escape(name)}\s+= (\S+) \+- (\S+)$", out, re.MULTILINE)
         assert match, f"criterion {name} missing from:\n{out}"
         assert float(match.group(1)) == pytest.approx(evaluate_json["criteria"][name], rel=1e-5)
+        assert float(match.group(2)) == pytest.approx(evaluate_json["error"]["criteria"][name], rel=0.05)
 
 
 # -- bad input: exit status 2, one line naming the field --------------------------

@@ -232,6 +232,16 @@ class Diffusion2D(PDEModel):
             raise NotImplementedError("response kernels are of Gaussian sources (eq. 54)")
         return GaussianResponse(self, self.check_theta(theta), horizon, sensors, window, given_actuators, sources)
 
+    # -- the error of a FIM ---------------------------------------------------
+
+    offers_error_estimate = True
+
+    def fim_error(self, solution, fim):
+        """Richardson from three coarser grids with the space order observed (`oed_diffusion.error`)."""
+        from oed_diffusion.error import fim_error
+
+        return fim_error(self, solution, fim)
+
     # -- size ------------------------------------------------------------
 
     @property
