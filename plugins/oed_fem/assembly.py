@@ -20,8 +20,7 @@ class Assembly:
     """What does not depend on the parameters: the mesh, its basis, the operators, the quadrature of f."""
 
     def __init__(self, model):
-        from skfem import Basis, BilinearForm, ElementTriP1, ElementTriP2
-        from skfem.helpers import dot, grad
+        from skfem import Basis, ElementTriP1, ElementTriP2
 
         mesh = model.mesh.mesh
         element = ElementTriP2() if model.element == "P2" else ElementTriP1()
@@ -31,19 +30,18 @@ class Assembly:
         self.element = model.element
         self.n_dofs = basis.N
         self.element_dofs = basis.element_dofs  # (k, T)
-
-        def kappa_form(term):
-            def form(u, v, w):
-                phi = {"1": 1.0, "x1": w.x[0], "x2": w.x[1]}[term]
-                return phi * dot(grad(u), grad(v))
-            return BilinearForm(form)
-
-        operators = [kappa_form(term).assemble(basis) for term in model.kappa_terms]
+        xq = basis.mapping.F(basis.X)  # (2, T, nq)
+        weights = basis.dx  # (T, nq)
+        values = np.array([np.asarray(b[0]) for b in basis.basis])  # (k, T, nq): u_i at the quadrature points
+        gradients = np.array([b[0].grad for b in basis.basis])  # (k, 2, T, nq)
+        phi = {"1": np.ones_like(weights), "x1": xq[0], "x2": xq[1]}
+        operators = [self._matrix(np.einsum("idtq,jdtq,tq->ijt", gradients, gradients, weights * phi[term]))
+                     for term in model.kappa_terms]
         # advection in conservative form, (b . grad y, v) = -(y, b . grad v) for constant b up to the boundary
         # term, which vanishes on Dirichlet pieces: on Neumann pieces the total flux (kappa grad y - b y) . n is 0
-        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[0]).assemble(basis))
-        operators.append(BilinearForm(lambda u, v, w: -u * grad(v)[1]).assemble(basis))
-        self.mass = BilinearForm(lambda u, v, w: u * v).assemble(basis)
+        for d in range(2):
+            operators.append(self._matrix(-np.einsum("jtq,itq,tq->ijt", values, gradients[:, d], weights)))
+        self.mass = self._matrix(np.einsum("itq,jtq,tq->ijt", values, values, weights))
         operators.append(self.mass)
         self.operators = [op.tocsr() for op in operators]
         nk = len(model.kappa_terms)
@@ -52,9 +50,10 @@ class Assembly:
         facets = np.unique(np.concatenate(dirichlet)) if dirichlet else np.array([], dtype=int)
         fixed = basis.get_dofs(facets).all() if facets.size else np.array([], dtype=int)
         self.free = np.setdiff1d(np.arange(basis.N), fixed)
+        # the operators on the free degrees of freedom, restricted once rather than at every solve
+        self.free_operators = [op[self.free][:, self.free].tocsr() for op in self.operators]
+        self.free_mass = self.mass[self.free][:, self.free].tocsr()
         # quadrature: points x_q, weights w_q and B[q, dof] = phi_dof(x_q), so F = B^T W f(x_q)
-        xq = basis.mapping.F(basis.X)  # (2, T, nq)
-        weights = basis.dx  # (T, nq)
         cells, nq = weights.shape
         self.xq = xq.reshape(2, -1)
         rows = np.arange(cells * nq).reshape(cells, nq)
@@ -62,7 +61,7 @@ class Assembly:
         for local in range(len(basis.basis)):
             r.append(rows.ravel())
             c.append(np.repeat(basis.element_dofs[local], nq))
-            v.append(basis.basis[local][0].value.ravel())
+            v.append(values[local].ravel())
         b = sp.csr_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(c))), shape=(cells * nq, basis.N))
         weighted = sp.diags(weights.ravel()) @ b
         self.load_free = weighted[:, self.free].T.tocsr()  # (N_f, Q)
@@ -72,6 +71,21 @@ class Assembly:
         self.origin = p[:, 0].T  # (T, 2)
         self.inverse = np.linalg.inv(np.moveaxis(jac, 2, 0))  # (T, 2, 2)
         self._buckets = _TriangleBuckets(mesh.p, mesh.t)
+
+    def _matrix(self, local: np.ndarray) -> sp.csr_matrix:
+        """The global matrix of local ones, local[i, j, t] = a(u_j, v_i) on triangle t (row: the test function's
+        degree of freedom), as scikit-fem's BilinearForm assembles it (the same quadrature; the loops of its
+        Python kernels over basis pairs vectorized: 6 operators of a 288-triangle mesh in 2 ms instead of 30)."""
+        if getattr(self, "_pattern", None) is None:  # the sparsity pattern, shared by every operator
+            dofs, n = self.element_dofs.astype(np.int64), self.n_dofs  # keys up to N^2: beyond int32 at N > 46340
+            keys = (np.broadcast_to(dofs[:, None, :], local.shape) * n
+                    + np.broadcast_to(dofs[None, :, :], local.shape)).ravel()
+            unique, where = np.unique(keys, return_inverse=True)
+            indptr = np.searchsorted(unique // n, np.arange(n + 1))
+            self._pattern = (indptr, unique % n, where)
+        indptr, indices, where = self._pattern
+        data = np.bincount(where, weights=local.ravel(), minlength=indices.size)
+        return sp.csr_matrix((data, indices, indptr), shape=(self.n_dofs, self.n_dofs))
 
     def locate(self, x: np.ndarray):
         """(element, local basis values (P, k), their gradients (P, k, 2)) at points x (P, 2)."""
@@ -112,15 +126,21 @@ class _TriangleBuckets:
         self.size = (upper - self.lower) / self.shape
         lo = np.clip(((corners.min(axis=1).T - self.lower) / self.size - 1e-9).astype(int), 0, self.shape - 1)
         hi = np.clip(((corners.max(axis=1).T - self.lower) / self.size + 1e-9).astype(int), 0, self.shape - 1)
-        lists = [[] for _ in range(int(np.prod(self.shape)))]
-        for e in range(cells):
-            for i in range(lo[e, 0], hi[e, 0] + 1):
-                for j in range(lo[e, 1], hi[e, 1] + 1):
-                    lists[i * self.shape[1] + j].append(e)
-        width = max(len(c) for c in lists)
-        self.candidates = np.full((len(lists), width), -1)
-        for b, c in enumerate(lists):
-            self.candidates[b, :len(c)] = c
+        # every (triangle, bucket) pair of the triangles' bounding boxes, then per bucket its triangles in order
+        counts = hi - lo + 1  # (T, 2)
+        per = counts[:, 0] * counts[:, 1]
+        cell = np.repeat(np.arange(cells), per)
+        k = np.arange(per.sum()) - np.repeat(np.cumsum(per) - per, per)  # the pair's index within its triangle
+        i = lo[cell, 0] + k // counts[cell, 1]
+        j = lo[cell, 1] + k % counts[cell, 1]
+        bucket = i * self.shape[1] + j
+        order = np.lexsort((cell, bucket))
+        bucket, cell = bucket[order], cell[order]
+        buckets = int(np.prod(self.shape))
+        sizes = np.bincount(bucket, minlength=buckets)
+        slot = np.arange(bucket.size) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        self.candidates = np.full((buckets, max(int(sizes.max()), 1)), -1)
+        self.candidates[bucket, slot] = cell
 
     def find(self, x: np.ndarray, origin: np.ndarray, inverse: np.ndarray) -> np.ndarray:
         """The triangle of each point (P,), -1 outside the mesh."""
