@@ -276,6 +276,14 @@ class PDEModel(ABC):
         `offers_error_estimate`."""
         raise NotImplementedError(f"model '{self.name}' offers no estimate of its discretization error")
 
+    def meet_tolerance(self, fim: Callable[[Solution], np.ndarray], theta: Sequence[float] | None = None,
+                       horizon: float = 1.0, actuators: Sequence[Actuator] = ()):
+        """For a model that chooses its discretization by a tolerance on the FIM's error and has not chosen
+        it yet: choose it for fim (the FIM of the experiment it is evaluated for, solved at theta over the
+        horizon with the actuators) and return (the last solution, its `oed.fim_error.FIMError`). Default,
+        and once chosen: None (the caller solves as usual)."""
+        return None
+
     @property
     def spatial_unknowns(self) -> int | None:
         """The number of unknowns of the spatial discretization (reduced models keep fewer modes), or None."""

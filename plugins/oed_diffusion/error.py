@@ -1,10 +1,10 @@
 """The diffusion model's estimate of a FIM's discretization error (`Diffusion2D.fim_error`).
 
 The same experiment is solved on three coarser grids: nx' = (nx + 1) / 2 - 1 interior nodes (h' = 1/(nx'+1),
-about 2h) with nt/2 and nt/4 steps, and nx'' = (nx' + 1) / 2 - 1 with nt/2; `oed.fim_error.richardson_estimate`
+about 2h) with nt/2 steps, and nx'' = (nx' + 1) / 2 - 1 with nt/4 and nt/2; `oed.fim_error.richardson_estimate`
 turns their FIMs into the signed space and time parts of M - M* with the space order observed (capped at 2,
-the 5-point scheme's order; the FIM converges at 2.00 in docs/convergence.md). Cost: about 1/8 + 1/16 + 1/32
-of the solve, measured in docs/convergence.md.
+the 5-point scheme's order; the FIM converges at 2.00 in docs/convergence.md). Cost: about 1/8 + 1/64 + 1/32
+of the solve plus each grid's set-up, measured in docs/convergence.md.
 
 With `richardson = true` the reported FIM is the extrapolation (4 M_h - M_2h)/3 of two grids, whose error is of
 higher order than coarser grids resolve: the estimate given is that of the finer plain grid (its coarse
@@ -35,14 +35,28 @@ def coarser(model, nx: int, nt: int):
         out.startup_steps = max(1, min(nt - 1, round(model.startup_steps * nt / model.nt)))
     out._operators = out._stacked = None
     out.__dict__.pop("_coarse_model", None)
+    out.__dict__.pop("_error_levels", None)
     return out
 
 
 def _level(model, nx, nt, theta, horizon, actuators, fim, solution=None) -> Level:
     clock = time.perf_counter()
     if solution is None:
-        solution = coarser(model, nx, nt).solve_on_grid(theta, horizon, actuators)
+        solution = _coarse(model, nx, nt).solve_on_grid(theta, horizon, actuators)
     return Level(fim(solution), 1.0 / (nx + 1), horizon / nt, {"nx": nx, "nt": nt}, time.perf_counter() - clock)
+
+
+def _coarse(model, nx: int, nt: int):
+    """The coarser copy, kept on the model with its operators (levels of one nx share them, and a later
+    estimate on the same grid builds none)."""
+    cache = model.__dict__.setdefault("_error_levels", {})
+    key = (model.nx, model.nt, nx, nt)
+    if key not in cache:
+        sibling = next((c for (a, b, x, _), c in cache.items() if (a, b, x) == key[:3]), None)
+        cache[key] = coarser(model, nx, nt)
+        if sibling is not None:
+            cache[key]._operators, cache[key]._stacked = sibling.operators(), sibling._stacked_operators()
+    return cache[key]
 
 
 def fim_error(model, solution, fim) -> FIMError | None:
@@ -59,9 +73,9 @@ def fim_error(model, solution, fim) -> FIMError | None:
     levels = [Level(fim(fine), 1.0 / (nx + 1), horizon / nt, {"nx": nx, "nt": nt})]
     levels.append(_level(model, nx1, nt // 2, theta, horizon, actuators, fim,
                          solution.coarse if extrapolated else None))
-    levels.append(_level(model, nx1, nt // 4, theta, horizon, actuators, fim))
+    levels.append(_level(model, nx3, nt // 4, theta, horizon, actuators, fim))
     levels.append(_level(model, nx3, nt // 2, theta, horizon, actuators, fim))
-    method = (f"Richardson from 3 coarser grids (nx = {nx1}/{nx1}/{nx3}, nt = {nt // 2}/{nt // 4}/{nt // 2}), "
+    method = (f"Richardson from 3 coarser grids (nx = {nx1}/{nx3}/{nx3}, nt = {nt // 2}/{nt // 4}/{nt // 2}), "
               f"space order observed (cap {ORDER:g}), time order 2")
     if extrapolated:
         method = "upper bound: the finer grid's error (the extrapolation's is of higher order); " + method

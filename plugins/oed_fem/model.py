@@ -42,9 +42,13 @@ from oed.errors import InputError, SolverError
 from oed.geometry import Box, Path, PolygonDomain
 from oed.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 
-from oed_fem import mesh as meshes
+from oed_fem import grading
+from oed_fem import tolerance as tolerance_loop
 from oed_fem.assembly import Assembly
-from oed_fem.options import BASES, DEFAULT_NT, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.error import fim_error as error_estimate
+from oed_fem.family import MeshFamily
+from oed_fem.options import BASES, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.tolerance import start_spacing
 from oed_fem.solution import FEMSolution, Stepping
 
 __all__ = ["FEMModel", "FEMOptions", "FEMSolution", "GaussianSource"]
@@ -54,9 +58,13 @@ THETA_BOUND = 1e6
 # FIM entries are within 0.5% of the converged value in the paper's settings, at about the FD default's
 # cost (docs/fem.md)
 DEFAULT_N = {"P1": 96, "P2": 24}
+#: a tolerance on the unit square starts from n = START_N squares per side
+START_N = 8
 # Memory of a solve beside the fields, per triangle (see FEMModel.memory_estimate)
 BYTES_PER_TRIANGLE = {"P1": 4000, "P2": 10500}
 PERMC_SPEC = "MMD_AT_PLUS_A"
+#: time steps whose loads F^k are computed together (one sparse product; 32 columns of Q quadrature values)
+LOAD_BLOCK = 32
 
 
 @dataclass(frozen=True)
@@ -115,32 +123,75 @@ class FEMModel(PDEModel):
         self.parameters = tuple(Parameter(f"theta{i + 1}", float(v), -THETA_BOUND, THETA_BOUND)
                                 for i, v in enumerate(opts.nominal_values)) + tuple(
             Parameter(u, extra[u], -THETA_BOUND, THETA_BOUND) for u in self.unknown)
-        neumann = list(opts.neumann or [])
-        if any(p not in self.mesh.boundaries for p in neumann):
-            raise InputError("model.neumann", f"must be a list of boundary pieces among "
-                             f"{', '.join(sorted(self.mesh.boundaries))}, got {opts.neumann!r}")
-        self.neumann = tuple(neumann)
         self._assembled = None
         self.check_admissible(self.nominal_theta, "model.nominal")
 
     def _build_mesh(self, opts: FEMOptions) -> None:
-        """The mesh of the options' domain, and the domain its paths are checked against."""
+        """The mesh family of the options' domain (`oed_fem.family`), the mesh (a tolerance's first), the
+        Neumann pieces, and the domain its paths are checked against."""
+        self.tolerance = opts.resolved_tolerance
+        self.family = MeshFamily(opts, graded=opts.resolved_refinement == "graded")
         if opts.domain == "unit_square":
-            h = opts.h
-            self.n = int(opts.n) if opts.n is not None else (max(2, int(np.ceil(1 / h))) if h is not None
-                                                             else DEFAULT_N[opts.element])
-            self.mesh = meshes.unit_square(self.n)
+            n = opts.n if opts.n is not None else (max(2, int(np.ceil(1 / opts.h))) if opts.h is not None
+                                                   else DEFAULT_N[opts.element])
+            self.spacing = 1.0 / (START_N if self.tolerance is not None else n)
+        elif opts.domain == "polygon":
+            self.spacing = opts.h
+        else:
+            self.spacing = None  # the file's own mesh
+        if self.tolerance is not None and opts.domain != "unit_square":  # a coarse first mesh: the rounds refine
+            outline = self.family.base(None).mesh.p.T if opts.domain == "file" else opts.polygon
+            self.spacing = start_spacing(outline)
+        base = self.family.base(self.spacing)
+        neumann = list(opts.neumann or [])
+        if any(p not in base.boundaries for p in neumann):
+            raise InputError("model.neumann", f"must be a list of boundary pieces among "
+                             f"{', '.join(sorted(base.boundaries))}, got {opts.neumann!r}")
+        self.neumann = self.family.neumann = tuple(neumann)
+        self.mesh = grading.graded(base, self.family.corners(base), self.family.order) if self.family.graded \
+            else base
+        self.n = None if opts.domain != "unit_square" else max(2, int(np.ceil(1 / self.spacing - 1e-9)))
+        self._pending = self.tolerance is not None  # the mesh is chosen at the first solve (meet_tolerance)
+        self.adaptation = None
+        if opts.domain == "unit_square":
             self.domain = Box((0.0, 0.0), (1.0, 1.0))
             return
-        if opts.domain == "polygon":
-            self.mesh = meshes.polygon_mesh(opts.polygon, opts.holes or [], opts.h, "model", opts.pieces, opts.mesher)
-        else:
-            self.mesh = meshes.from_file(opts.mesh_file, "model")
-        self.n = None
         if self.mesh.polygon.geom_type != "Polygon":
             raise InputError(f"model.{'polygon' if opts.domain == 'polygon' else 'mesh_file'}",
                              "the mesh must cover one connected polygon (with holes)")
         self.domain = PolygonDomain.from_shapely(self.mesh.polygon)
+
+    # -- the error of a FIM, and a tolerance on it ---------------------------------
+
+    offers_error_estimate = True
+
+    def fim_error(self, solution, fim):
+        """Richardson from the family's meshes at 2h and 4h, the space order observed (`oed_fem.error`)."""
+        return error_estimate(self, solution, fim)
+
+    def meet_tolerance(self, fim, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()):
+        """With a tolerance not yet met: refine the mesh and nt until the estimated error of every entry of
+        fim(solution) is within it (`oed_fem.tolerance`), keep them, and return (solution, FIMError); else None."""
+        if not self._pending:
+            return None
+        theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
+        self._pending = False  # the rounds solve as they are
+        try:
+            solution, error, self.adaptation = tolerance_loop.meet(self, fim, theta, float(horizon), tuple(actuators))
+        except BaseException:
+            self._pending = True
+            raise
+        return solution, error
+
+    def use(self, other: "FEMModel") -> None:
+        """Take the mesh, spacing and time steps of `other` (a copy of this model on another mesh)."""
+        self.mesh, self.spacing, self.nt, self.n, self._assembled = (other.mesh, other.spacing, other.nt, other.n,
+                                                                    other._assembled)
+        self.__dict__.pop("_error_levels", None)  # the coarser levels of the old mesh
+
+    @property
+    def bytes_per_triangle(self) -> int:
+        return BYTES_PER_TRIANGLE[self.element]
 
     # -- size ------------------------------------------------------------
 
@@ -212,6 +263,14 @@ class FEMModel(PDEModel):
     # -- the solve -----------------------------------------------------------
 
     def solve(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
+        """The solve; a model with a tolerance not yet met first meets it for the FIM of observing the whole
+        domain (`FEMSolution.domain_fim`), unless `meet_tolerance` was given the experiment's FIM before."""
+        if self._pending:
+            return self.meet_tolerance(lambda s: s.domain_fim(), theta, horizon, actuators)[0]
+        return self.solve_as_is(theta, horizon, actuators)
+
+    def solve_as_is(self, theta=None, horizon: float = 1.0, actuators: Sequence[Actuator] = ()) -> Solution:
+        """One solve on the model's mesh and time steps as they are."""
         self.check_memory({"n": "model", "nt": "model", "element": "model"})
         theta = self.nominal_theta if theta is None else self.check_theta(theta, "model.theta")
         self.check_admissible(theta)
@@ -240,41 +299,47 @@ class FEMModel(PDEModel):
             f += actuator.forcing(t, xq)
         return f
 
+    def _loads(self, times: np.ndarray, actuators, asm) -> np.ndarray:
+        """F^k = B^T W f(x_q, t_k) for a block of times, (N_f, K): one sparse product per block, not per step."""
+        sources = np.column_stack([self._source(t, actuators, asm.xq) for t in times])
+        return asm.load_free @ sources
+
     def _solve(self, theta, horizon, actuators) -> "FEMSolution":
         asm = self.assembled()
         nt, dt = self.nt, horizon / self.nt
         half = dt / 2
         coefficients = self.coefficients(theta)
-        stiffness = sum(c * op for c, op in zip(coefficients, asm.operators) if c != 0)
-        if not sp.issparse(stiffness):
-            stiffness = 0 * asm.mass
-        free = asm.free
-        lhs = (asm.mass + half * stiffness)[free][:, free].tocsc()
-        explicit = (asm.mass - half * stiffness)[free][:, free].tocsr()
+        stiffness = sum((c * op for c, op in zip(coefficients, asm.free_operators) if c != 0), 0 * asm.free_mass)
+        lhs = (asm.free_mass + half * stiffness).tocsc()
+        explicit = (asm.free_mass - half * stiffness).tocsr()
         try:
             lu = splu(lhs, permc_spec=PERMC_SPEC)
         except RuntimeError as exc:
             raise SolverError(f"the Crank-Nicolson matrix M + dt/2 S cannot be factorized for theta = "
                               f"{theta.tolist()} ({exc})") from None
         # the parameters' operators S_j on the free dofs, stacked (m N_f, N_f)
-        sens_ops = [asm.operators[asm.parameter_operator[name]][free][:, free] for name in self.parameter_names]
-        stack = sp.vstack(sens_ops, format="csr")
+        stack = sp.vstack([asm.free_operators[asm.parameter_operator[name]] for name in self.parameter_names],
+                          format="csr")
+        free = asm.free
         m, nf = len(theta), free.size
         times = np.linspace(0.0, horizon, nt + 1)
-        load = asm.load_free  # (N_f, Q): F = load @ f(x_q)
         fields = np.zeros((nt + 1, m + 1, asm.n_dofs))
         y_old = np.zeros(nf)
         g_old = np.zeros((nf, m))
-        f_old = load @ self._source(0.0, actuators, asm.xq)
-        f_new = load @ self._source(times[1], actuators, asm.xq)
+        loads = self._loads(times[:2], actuators, asm)
+        f_old, f_new = loads[:, 0], loads[:, 1]
         y = lu.solve(half * (f_old + f_new))
         fields[1, 0, free] = y
-        rhs = np.empty((nf, m + 1), order="F")
+        state = np.empty((nf, m + 1), order="F")  # [y^k, g^(k-1)]: the explicit half step as one product
         for k in range(1, nt):  # [y^{k+1}, g^k] as one right-hand side
-            f_old, f_new = f_new, load @ self._source(times[k + 1], actuators, asm.xq)
-            rhs[:, 0] = explicit @ y + half * (f_old + f_new)
-            rhs[:, 1:] = explicit @ g_old - half * (stack @ (y_old + y)).reshape(m, nf).T
-            x = lu.solve(rhs)
+            if (k - 1) % LOAD_BLOCK == 0:
+                loads = self._loads(times[k + 1:k + 1 + LOAD_BLOCK], actuators, asm)
+            f_old, f_new = f_new, loads[:, (k - 1) % LOAD_BLOCK]
+            state[:, 0], state[:, 1:] = y, g_old
+            rhs = explicit @ state
+            rhs[:, 0] += half * (f_old + f_new)
+            rhs[:, 1:] -= half * (stack @ (y_old + y)).reshape(m, nf).T
+            x = lu.solve(np.asfortranarray(rhs))
             y_old, y, g_old = y, x[:, 0], x[:, 1:]
             fields[k + 1, 0, free] = y
             fields[k, 1:, free] = g_old  # (N_f, m): the advanced index comes first
@@ -286,10 +351,15 @@ class FEMModel(PDEModel):
                 "h": round(self.mesh.h, 6), "nt": nt, "dt": round(dt, 6)}
         if self.n is not None:
             grid = {"n": self.n, **grid}
+        if self.tolerance is not None:
+            grid["tolerance"] = self.tolerance
+        graded = self.family.graded and bool(self.family.corners(self.mesh))
         p = 2 if self.element == "P2" else 1
         discretization = Discretization(
-            method=f"finite elements ({self.element} triangles, scikit-fem) + Crank-Nicolson",
+            method=f"finite elements ({self.element} triangles, scikit-fem{', graded towards corners' if graded else ''}"
+                   f") + Crank-Nicolson",
             grid=grid, order_space=p + 1, order_time=2,
-            notes=f"values O(h^{p + 1}), gradients O(h^{p}); sensitivities: exact derivative of the discrete scheme")
+            notes="orders of smooth solutions (a corner lowers the space order: the error estimate observes it); "
+                  "sensitivities: exact derivative of the discrete scheme")
         stepping = Stepping(lu, explicit, stack, dt)
         return FEMSolution(times, fields, theta, self.parameter_names, discretization, actuators, asm, stepping)

@@ -24,6 +24,10 @@ FORCINGS = ("wave", "none")
 EXTRA_UNKNOWNS = ("b1", "b2", "r")
 DOMAINS = ("unit_square", "polygon", "file")
 DEFAULT_NT = 120
+#: the tolerance of a polygon without h: the largest estimated error of a FIM entry relative to sqrt(M_ii M_jj)
+DEFAULT_TOLERANCE = 1e-3
+TOLERANCE_RANGE = (1e-6, 0.1)
+REFINEMENTS = ("graded", "uniform")
 
 
 def number(value, field, low=None, low_open=False) -> float:
@@ -64,6 +68,8 @@ class FEMOptions:
     reaction: float = 0.0
     unknown: list | None = None
     neumann: list | None = None
+    tolerance: float | None = None
+    refinement: str | None = None
 
     def __post_init__(self):
         if self.element not in ELEMENTS:
@@ -77,6 +83,7 @@ class FEMOptions:
         if self.h is not None:
             number(self.h, "model.h", 0.0, low_open=True)
         self._check_domain()
+        self._check_tolerance()
         if self.basis not in BASES:
             raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {self.basis!r}")
         if not callable(self.forcing) and self.forcing not in FORCINGS:
@@ -117,8 +124,6 @@ class FEMOptions:
         if self.domain == "polygon":
             if self.polygon is None:
                 raise InputError("model.polygon", "required with domain = 'polygon': a list of [x, y] vertices")
-            if self.h is None:
-                raise InputError("model.h", "required with domain = 'polygon': the grid spacing (> 0)")
             if self.pieces is not None and not isinstance(self.pieces, dict):
                 raise InputError("model.pieces", f"must be a table of name = [[x0, y0], [x1, y1]], got {self.pieces!r}")
         else:
@@ -127,7 +132,36 @@ class FEMOptions:
             if not isinstance(self.mesh_file, str) or not self.mesh_file:
                 raise InputError("model.mesh_file", "required with domain = 'file': a path meshio reads")
 
+    def _check_tolerance(self) -> None:
+        if self.tolerance is not None:
+            low, high = TOLERANCE_RANGE
+            value = number(self.tolerance, "model.tolerance")
+            if not low <= value <= high:
+                raise InputError("model.tolerance", f"must be a number in [{low:g}, {high:g}] (the largest estimated "
+                                 f"error of a FIM entry relative to sqrt(M_ii M_jj)), got {self.tolerance!r}")
+            if self.h is not None or self.n is not None:
+                size = "h" if self.h is not None else "n"
+                raise InputError("model.tolerance", f"chooses the mesh by its error, model.{size} by its size: give "
+                                 f"one of them")
+        if self.refinement is not None and self.refinement not in REFINEMENTS:
+            raise InputError("model.refinement", f"must be one of {', '.join(REFINEMENTS)}, got {self.refinement!r}")
+
     # -- the values as the model uses them ------------------------------------
+
+    @property
+    def resolved_tolerance(self) -> float | None:
+        """The tolerance the mesh is refined to: the given one; for a polygon without h, DEFAULT_TOLERANCE;
+        None where the mesh is given by its size (n, h) or as a file."""
+        if self.tolerance is not None:
+            return float(self.tolerance)
+        return DEFAULT_TOLERANCE if self.domain == "polygon" and self.h is None else None
+
+    @property
+    def resolved_refinement(self) -> str:
+        """Graded towards singular corners with a tolerance, uniform with a given size, unless said."""
+        if self.refinement is not None:
+            return self.refinement
+        return "graded" if self.resolved_tolerance is not None else "uniform"
 
     @property
     def wind_vector(self) -> tuple[float, float]:

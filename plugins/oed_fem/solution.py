@@ -60,6 +60,14 @@ class FEMSolution(Solution):
     def __getstate__(self):
         return {**self.__dict__, "_stepping": None, "_cache": {}}  # the LU stays behind: pullback needs a new solve
 
+    def domain_fim(self) -> np.ndarray:
+        """int_0^T int_Omega g g^T dx dt: the FIM of observing the whole domain (mass matrix in space, the
+        trapezoidal rule on the solution's times as eq. 8), the goal of a tolerance met without sensors."""
+        g = self.fields[:, 1:, :]  # (K, m, N)
+        mass_g = (self.assembly.mass @ g.reshape(-1, g.shape[-1]).T).T.reshape(g.shape)
+        rate = np.einsum("kin,kjn->kij", g, mass_g)
+        return np.trapezoid(rate, self.times, axis=0)
+
     def _space(self, x: np.ndarray):
         key = x.tobytes()
         hit = self._cache.get(key)
