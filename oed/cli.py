@@ -181,10 +181,13 @@ def cmd_run(args) -> int:
               "the whole problem")
     elif polish and polish.get("why"):
         print(f"polish: the planner's NLP ({polish['why']})")
-    print(f"criterion {plan.criterion}: high fidelity {_fmt(plan.criteria_hifi.get(plan.criterion))}, "
-          f"model {_fmt(plan.criteria_model.get(plan.criterion))}")
+    value = plan.criteria_hifi.get(plan.criterion)
+    print(f"criterion {plan.criterion}: high fidelity Psi_{plan.criterion} = {_fmt(value)}"
+          f"{_plus_minus(result.error, plan.criterion, value)}, model {_fmt(plan.criteria_model.get(plan.criterion))}")
+    _print_error(result.error, plan.fim_hifi)
     for name in plan.criteria_hifi:
-        print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}   model {_fmt(plan.criteria_model.get(name))}")
+        print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}{_plus_minus(result.error, name, plan.criteria_hifi[name])}"
+              f"   model {_fmt(plan.criteria_model.get(name))}")
     spread = result.info.get("spread")
     if spread and spread.get("best") is not None:
         distinct = f"; {spread['distinct_optima']} distinct local optima" if "distinct_optima" in spread else ""

@@ -21,6 +21,7 @@ import numpy as np
 
 from oed import storage
 from oed.errors import InputError, Interrupted, SolverError
+from oed.fim_error import FIMError, meet_tolerance_for, plan_error
 from oed.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.problem import DesignProblem
 from oed.search import Landscape, SearchOptions, global_phase
@@ -41,6 +42,7 @@ class DesignResult:
     interrupted: bool = False
     given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
     landscape: Landscape | None = None  # what the global phase found (`oed.search`), if it ran
+    error: FIMError | None = None  # the estimated error of the plan's high-fidelity FIM and criteria
 
     # the plan's main fields, for convenience
     @property
@@ -96,6 +98,7 @@ class DesignResult:
                                     for a, b, gap in plan.coinciding()],
             "starts": [r.to_dict() for r in self.starts],
             "landscape": None if self.landscape is None else self.landscape.to_dict(),
+            "error": None if self.error is None else self.error.to_dict(),
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "info": {**plan.info, **self.info},
         }
@@ -133,9 +136,11 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
             "criteria_hifi": data["criteria_hifi"]}
     plan = Plan.from_record(meta, {**arrays, "fim_model": arrays["fim_nlp"]})
     landscape = data.get("landscape")
+    error = data.get("error")
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
                         data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
-                        None if landscape is None else Landscape.from_dict(landscape))
+                        None if landscape is None else Landscape.from_dict(landscape),
+                        None if error is None else FIMError.from_dict(error))
 
 
 @dataclass(frozen=True)
@@ -219,6 +224,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     `progress(optimal, other, total)` is told the counts of finished starts.
     """
     planner.require_available("design.planner")
+    meet_tolerance_for(problem)  # a model with a tolerance chooses its mesh for the fleet's starts first
     timings: dict[str, float] = {}
     if search is not None and not planner.descends_from_starts:
         log.info(f"global phase skipped: the planner ({type(planner).__name__}) solves its problem from no start")
@@ -272,7 +278,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         info["polish"] = polish
     if interrupted:
         log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
-    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape)
+    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape,
+                        plan_error(problem, best))
 
 
 def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[str, float]:

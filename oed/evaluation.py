@@ -52,14 +52,18 @@ class Evaluation:
 
 
 def evaluate_sensors(solution: Solution, sensors: Sequence[Sensor], criteria: dict,
-                     window: Window | None = None, model=None) -> Evaluation:
-    """FIM and criteria of the sensors; with the `model` that solved `solution`, their estimated errors too."""
+                     window: Window | None = None, model=None, error: FIMError | None = None) -> Evaluation:
+    """FIM and criteria of the sensors; with the `model` that solved `solution`, their estimated errors too
+    (or with `error`, that estimate of this FIM: a tolerance's last round made it)."""
     start = time.perf_counter()
     fim = fisher_information(solution, sensors, window)
     if not np.all(np.isfinite(fim)):  # never reported as if it were a FIM
         raise SolverError(f"the FIM has non-finite entries ({fim.tolist()}): the solution or the sensors' sigma "
                           f"are outside the range double precision holds")
-    error = estimate_for(model, solution, lambda s: fisher_information(s, sensors, window), criteria, fim)
+    if error is not None:
+        error.with_criteria(criteria)
+    else:
+        error = estimate_for(model, solution, lambda s: fisher_information(s, sensors, window), criteria, fim)
     discretization = solution.discretization.describe(None if error is None else error.describe_orders())
     return Evaluation(fim, criteria_values(fim, criteria), discretization, time.perf_counter() - start, error)
 
@@ -67,7 +71,9 @@ def evaluate_sensors(solution: Solution, sensors: Sequence[Sensor], criteria: di
 def evaluate_case(case, criteria: dict) -> tuple[Evaluation, Solution]:
     """The case's sensors on their given paths, driven by its actuators on theirs."""
     start = time.perf_counter()
-    solution = case.solve()
-    evaluation = evaluate_sensors(solution, case.sensors, criteria, model=case.model)
+    met = case.model.meet_tolerance(lambda s: fisher_information(s, case.sensors), case.theta, case.horizon,
+                                    case.actuators)  # a model with a tolerance refines for these sensors first
+    solution, error = met if met is not None else (case.solve(), None)
+    evaluation = evaluate_sensors(solution, case.sensors, criteria, model=case.model, error=error)
     evaluation.seconds = time.perf_counter() - start
     return evaluation, solution
