@@ -16,7 +16,8 @@ Richardson extrapolation,
 
     space part  S = a h0^p = -D1 / ((h1/h0)^p - 1),      time part  T = b dt0^2,
 
-signed estimates of M(h, dt) - M*. The coarse levels cost 1/8 + 1/64 + 1/32 of the evaluation's solve
+signed estimates of M(h, dt) - M* (S, entry by entry, is the larger of this and the same from L3 alone,
+-(c0 - c3) / ((h3/h0)^p - 1): `_Parts.space` says why). The coarse levels cost 1/8 + 1/64 + 1/32 of the evaluation's solve
 where the solve's cost grows like (unknowns x steps), plus each level's fixed cost (assembly, set-up).
 The time part from the 4h mesh was within 11-27% of the true time error on the unit square (0-7% from the
 2h mesh), well inside the safety factor.
@@ -27,9 +28,10 @@ What is reported, each times the safety factor SAFETY:
 * `criteria`: each criterion by the same estimate applied to its own values Psi(M_k) at the four levels
   (its order observed on them where its differences fall monotonically, else the FIM's). Not by
   propagating the matrix estimate to first order, <grad Psi, S + T>: a FIM of few sensors is ill-conditioned
-  (condition 1e5 for one centre sensor), and an estimate of M - M* right to 5% in every entry still gave
-  2.5e-3 for an error of Psi_D of 2.0e-2 (docs/convergence.md); bounding with |grad Psi| |dM| entry by entry
-  overstates it 10-100 times. The values Psi(M_k) carry the criterion's own convergence.
+  (condition 8.7e4, scaled, for one centre sensor), and on the 40 x 40 grid an estimate of M - M* within 16%
+  of every entry gave Psi_D's error as 2.5e-3 where it is 2.0e-2; the bound sum_ij |grad Psi|_ij |dM|_ij
+  overstates it 27 to 3800 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
+  criterion's own convergence.
 The estimate holds where the coarse levels are in the asymptotic range; where they are not (a coarse
 mesh that does not resolve the forcing) it overstates the error, as docs/fem.md measures.
 """
@@ -155,11 +157,13 @@ def observed_order(ratio: float, h: Sequence[float]) -> float:
 
 @dataclass(frozen=True)
 class _Parts:
-    """The time part, the time-corrected space differences D1, D2 of one quantity at the four levels."""
+    """The time part, the time-corrected space differences D1 = c0 - c1, D2 = c1 - c3 and D3 = c0 - c3 of one
+    quantity at the four levels."""
 
     time: np.ndarray | float
     d1: np.ndarray | float
     d2: np.ndarray | float
+    d3: np.ndarray | float
 
     @classmethod
     def of(cls, values: Sequence, levels: Sequence[Level]) -> "_Parts":
@@ -168,10 +172,17 @@ class _Parts:
         pair = 1 if np.isclose(levels[2].h, levels[1].h) else 3
         b = (values[pair] - values[2]) / (dt[pair] ** 2 - dt[2] ** 2)
         corrected = [v - b * t**2 for v, t in zip(values, dt)]
-        return cls(b * dt[0] ** 2, corrected[0] - corrected[1], corrected[1] - corrected[3])
+        return cls(b * dt[0] ** 2, corrected[0] - corrected[1], corrected[1] - corrected[3],
+                   corrected[0] - corrected[3])
 
     def space(self, order: float, levels: Sequence[Level]):
-        return -self.d1 / ((levels[1].h / levels[0].h) ** order - 1.0)
+        """-D / ((h_k/h0)^p - 1) from L1 and from L3 alone, the larger in magnitude (entry by entry): point
+        values of P2 fields depend on where the point falls in its triangle, so the error is not smooth in h
+        (docs/fem.md: Psi_D's error changes sign five times between h = 0.09 and 0.03 on a graded L-shape)
+        and one coarser level can agree with the evaluation by chance."""
+        from_l1 = -self.d1 / ((levels[1].h / levels[0].h) ** order - 1.0)
+        from_l3 = -self.d3 / ((levels[3].h / levels[0].h) ** order - 1.0)
+        return np.where(np.abs(from_l3) > np.abs(from_l1), from_l3, from_l1)
 
 
 def _used(order: float, cap: float) -> float:
@@ -219,7 +230,7 @@ def criteria_errors(error: FIMError, criteria: dict, prior: np.ndarray | None = 
         parts = _Parts.of(values, levels)
         own = observed_order(parts.d2 / parts.d1, h) if parts.d1 != 0 else math.nan
         order = _used(own, cap) if math.isfinite(own) else fallback
-        out[name] = float(error.safety * (abs(parts.space(order, levels)) + abs(parts.time)))
+        out[name] = float(error.safety * (abs(float(parts.space(order, levels))) + abs(parts.time)))
     return out
 
 

@@ -91,9 +91,11 @@ def test_case_evaluate_and_result_round_trip(tmp_path):
     problem = oed.design_problem(case)
     assert problem.names == ("s1", "s2", "s3") and problem.criterion.name == "D"
     result = oed.optimize(problem, oed.build_planner(case))
+    assert result.error is not None and set(result.error.criteria) == set(result.plan.criteria_hifi)
     result.save(tmp_path)
     again = oed.load_result(tmp_path)
     assert again.plan.criteria_hifi == result.plan.criteria_hifi
+    assert again.error.criteria == result.error.criteria  # the re-check's error bars are saved with it
     np.testing.assert_array_equal(again.plan.positions, result.plan.positions)
     assert again.plan.names == result.plan.names and again.plan.window == result.plan.window
 

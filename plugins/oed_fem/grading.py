@@ -26,7 +26,7 @@ import numpy as np
 from oed_fem.mesh import Mesh, _longest_edge
 
 #: the grading radius, as a fraction of the domain's diameter (its bounding box's diagonal)
-RADIUS = 0.2
+RADIUS = 0.1
 #: the refinement passes allowed (each halves the marked triangles: 2^-40 is far below any useful size)
 MAX_PASSES = 40
 

@@ -6,9 +6,10 @@ solved alone, the FIM of observing the whole domain, int_0^T int_Omega g g^T dx 
 From a coarse start (spacing diameter / START_CELLS, the given nt) each round solves on the family's mesh
 (graded towards singular corners unless `refinement = "uniform"`), estimates the error
 (`oed_fem.error`: space part S and time part T, each entry relative to sqrt(M_ii M_jj)), and stops when
-every entry's estimate is within the tolerance. Otherwise the part over half the tolerance is refined by
-what its observed order says it needs (h by (tol / 2 / S)^(1/p), nt by (T / (tol / 2))^(1/2)), by at least
-1.25 and at most 4 times per round. Before a mesh is built its size is predicted from the last one
+every entry's estimate is within the tolerance. Otherwise a part over what the other leaves of the tolerance
+(with a 20% margin) is refined by what its observed order says it needs (h by (target / S)^(1/p), nt by
+(T / target)^(1/2)), by at least 1.25 and at most 4 times per round (2 while the observed space order is
+below half of what the mesh can reach: the levels are not yet asymptotic and overstate the error). Before a mesh is built its size is predicted from the last one
 (degrees of freedom ~ h^-2) and checked against the memory limit, so an unreachable tolerance is refused
 with its field named instead of exhausting the machine.
 """
@@ -84,11 +85,17 @@ def meet(model, fim, theta, horizon: float, actuators):
         if np.max(error.relative(computed)) <= tol:  # every entry, space and time parts together
             return solution, error, {"rounds": rounds, "seconds": time.perf_counter() - clock}
         new_spacing, new_nt = spacing, nt
-        if space > tol / 2:
-            p = error.orders.get("space_used", 1.0)
-            new_spacing = spacing / min(MAX_STEP, max(MIN_STEP, (space / (tol / 2)) ** (1 / p)))
-        if time_part > tol / 2:
-            new_nt = 4 * math.ceil(nt * min(MAX_STEP, max(MIN_STEP, math.sqrt(time_part / (tol / 2)))) / 4)
+        # each part aims at what the other leaves of the tolerance (at least half), with a 20% margin
+        space_target = 0.8 * (tol - min(time_part, tol / 2))
+        time_target = 0.8 * (tol - min(space, tol / 2))
+        if space > space_target:
+            p, observed, cap = (error.orders.get(k, math.nan) for k in ("space_used", "space", "space_cap"))
+            # an order observed far below what the mesh can reach says the levels are not yet asymptotic and
+            # the estimate overstates: refine by at most 2 then, and look again
+            largest = MAX_STEP if observed >= cap / 2 else 2.0
+            new_spacing = spacing / min(largest, max(MIN_STEP, (space / space_target) ** (1 / p)))
+        if time_part > time_target:
+            new_nt = 4 * math.ceil(nt * min(MAX_STEP, max(MIN_STEP, math.sqrt(time_part / time_target))) / 4)
         _check_size(model, new_spacing, new_nt, model.n_dofs, spacing)
         spacing, nt = new_spacing, new_nt
         model.use(with_mesh(model, model.family.at(spacing), spacing, nt))
