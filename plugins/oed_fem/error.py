@@ -22,6 +22,8 @@ from oed_fem.family import effective_h
 
 #: the fewest steps the coarsest level may have
 MIN_STEPS = 2
+#: each level's h_eff at least this many times the finer one's: closer levels are the same mesh, or nearly
+MIN_RATIO = 1.25
 #: the coarser levels (spacing factor, time-step factor): L1 = (2h, 2dt), L2 = (4h, 4dt), L3 = (4h, 2dt)
 LEVELS = ((2, 2), (4, 4), (4, 2))
 
@@ -58,7 +60,8 @@ def _level(model, solution, fim, grid: dict) -> Level:
 
 
 def fim_error(model, solution, fim) -> FIMError | None:
-    """The estimate of the module docstring; None where nt is too small for nt/4 steps."""
+    """The estimate of the module docstring; None where nt is too small for nt/4 steps, or the coarser meshes
+    are not coarser (a mesh file already near the coarsest mesh of its polygon)."""
     nt = solution.times.size - 1
     if nt // 4 < MIN_STEPS:
         return None
@@ -71,6 +74,8 @@ def fim_error(model, solution, fim) -> FIMError | None:
         level_model = _coarse(model, factor * spacing, steps)
         level = _level(level_model, level_model.solve(theta, horizon, actuators), fim, {"nt": steps})
         levels.append(Level(level.fim, level.h, level.dt, level.grid, time.perf_counter() - clock))
+    if not levels[0].h * MIN_RATIO < levels[1].h < levels[3].h / MIN_RATIO:
+        return None  # a mesh (a coarse file's) whose coarser meshes are no coarser: nothing to extrapolate from
     cap = model.family.order_cap(model.mesh)
     dofs = "/".join(str(lv.grid["dofs"]) for lv in levels[1:])
     steps = "/".join(str(lv.grid["nt"]) for lv in levels[1:])

@@ -139,6 +139,9 @@ class FEMOptions:
             if not low <= value <= high:
                 raise InputError("model.tolerance", f"must be a number in [{low:g}, {high:g}] (the largest estimated "
                                  f"error of a FIM entry relative to sqrt(M_ii M_jj)), got {self.tolerance!r}")
+            if self.nt < 8:
+                raise InputError("model.nt", f"must be >= 8 with a tolerance (nt / 4 steps on the coarsest level of "
+                                 f"its error estimate), got {self.nt}")
             if self.h is not None or self.n is not None:
                 size = "h" if self.h is not None else "n"
                 raise InputError("model.tolerance", f"chooses the mesh by its error, model.{size} by its size: give "

@@ -72,13 +72,16 @@ def meet(model, fim, theta, horizon: float, actuators):
     tol = model.tolerance
     spacing, nt = model.spacing, model.nt
     rounds, clock = [], time.perf_counter()
+    space = time_part = math.nan
     for _ in range(MAX_ROUNDS):
         solution = model.solve_as_is(theta, horizon, actuators)
         computed = fim(solution)
         error = fim_error(model, solution, lambda s: computed if s is solution else fim(s))
-        if error is None:
-            raise SolverError(f"model.tolerance: no error estimate with nt = {nt} (nt / 4 steps on the coarsest "
-                              f"level); give nt >= 8")
+        if error is None:  # the mesh is too coarse to have two coarser ones: halve it and look again
+            _check_size(model, spacing / 2, nt, model.n_dofs, spacing)
+            spacing /= 2
+            model.use(with_mesh(model, model.family.at(spacing), spacing, nt))
+            continue
         space, time_part = _shares(error, computed)
         rounds.append({"spacing": round(spacing, 6), "nt": nt, "dofs": model.n_dofs, "space": space,
                        "time": time_part, "order": error.orders.get("space")})
