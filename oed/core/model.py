@@ -15,7 +15,7 @@ import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -60,9 +60,12 @@ class Discretization:
     order_time: int
     notes: str = ""
 
-    def describe(self) -> str:
+    def describe(self, observed: str | None = None) -> str:
+        """The method, grid and orders; `observed` (e.g. `oed.core.fim_error.FIMError.describe_orders()`) replaces
+        the orders of smooth solutions by the ones measured."""
         grid = ", ".join(f"{k}={v}" for k, v in self.grid.items())
-        return f"{self.method} ({grid}); order {self.order_space} in space, {self.order_time} in time. {self.notes}".strip()
+        orders = observed or f"order {self.order_space} in space, {self.order_time} in time"
+        return f"{self.method} ({grid}); {orders}. {self.notes}".strip()
 
 
 @dataclass(frozen=True)
@@ -262,6 +265,25 @@ class PDEModel(ABC):
         `given_actuators` on their paths. Raises NotImplementedError saying why for a model (or a fleet) it
         does not cover; `offers_source_response` says whether the model has one at all."""
         raise NotImplementedError(f"model '{self.name}' offers no source response (cheap actuator model)")
+
+    #: the model estimates the error of a FIM against its converged value (`fim_error`), declared
+    offers_error_estimate: bool = False
+
+    def fim_error(self, solution: Solution, fim: Callable[[Solution], np.ndarray]):
+        """An `oed.core.fim_error.FIMError`: the estimated error of fim(solution) against the FIM of the converged
+        model (the same experiment on ever finer discretizations), e.g. by `oed.core.fim_error.richardson_estimate`
+        of the same experiment solved on coarser ones. `fim` maps any solution of this model (same theta,
+        horizon and actuators as `solution`) to the FIM of the same sensors. Models that offer it set
+        `offers_error_estimate`."""
+        raise NotImplementedError(f"model '{self.name}' offers no estimate of its discretization error")
+
+    def meet_tolerance(self, fim: Callable[[Solution], np.ndarray], theta: Sequence[float] | None = None,
+                       horizon: float = 1.0, actuators: Sequence[Actuator] = ()):
+        """For a model that chooses its discretization by a tolerance on the FIM's error and has not chosen
+        it yet: choose it for fim (the FIM of the experiment it is evaluated for, solved at theta over the
+        horizon with the actuators) and return (the last solution, its `oed.core.fim_error.FIMError`). Default,
+        and once chosen: None (the caller solves as usual)."""
+        return None
 
     @property
     def spatial_unknowns(self) -> int | None:
