@@ -49,6 +49,10 @@ class Criterion(ABC):
     convex: ConvexForm | None = None
     #: declared by criteria that implement `nlp_objective` and `nlp_initialize` (the Pyomo.dae planners need them)
     nlp_form: bool = False
+    #: declared by criteria convex in M on the positive definite matrices whose `gradient` is a (sub)gradient
+    #: there: Psi(M') >= Psi(M) + trace(G(M) (M' - M)) for every positive definite M'. Certificates of sensor
+    #: designs (`oed.certify`) need exactly that inequality, and refuse a criterion that does not declare it.
+    convex_in_fim: bool = False
 
     @abstractmethod
     def value(self, fim: np.ndarray) -> float: ...

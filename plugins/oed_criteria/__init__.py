@@ -129,6 +129,7 @@ class DOptimal(Criterion):
 
     name = "D"
     nlp_form = True
+    convex_in_fim = True  # -log det is convex on the positive definite matrices; G = -M^-1 exactly
     description = "-log det M (eq. 10)"
     convex = LogDet()
 
@@ -161,6 +162,7 @@ class AOptimal(Criterion):
 
     name = "A"
     nlp_form = True
+    convex_in_fim = True  # trace M^-1 is convex on the positive definite matrices; G = -M^-2 exactly
     description = "trace M^-1"
     convex = TraceInverse()
 
@@ -190,6 +192,7 @@ class EOptimal(Criterion):
 
     name = "E"
     nlp_form = True
+    convex_in_fim = True  # -lambda_min is convex; -v v^T for any unit eigenvector v of lambda_min is a subgradient
     description = "-lambda_min(M) (maximizes the smallest eigenvalue)"
     convex = SmallestEigenvalue()
 
