@@ -125,6 +125,8 @@ class Solution(ABC):
     parameter_names: tuple[str, ...]
     #: the actuators the solve was driven by, in the order `pullback` returns gradients
     actuators: tuple[Actuator, ...] = ()
+    #: the solution states bounds on g's second derivatives over pieces of the domain (`field_bounds`), declared
+    offers_field_bounds: bool = False
 
     @property
     def window(self) -> Window:
@@ -138,6 +140,14 @@ class Solution(ABC):
         """g and its gradient in x at points that move while `times` stay (`Readout`): the sensor cheap
         model's inner loop. Models may return a faster one; this one calls `evaluate`."""
         return Readout(self, times)
+
+    def field_bounds(self, times: np.ndarray, points1: np.ndarray, points2: np.ndarray):
+        """g and dg/dx on the tensor grid points1 x points2 of a 2-d domain at `times`, with bounds on the
+        second derivatives of g over the pieces of a partition of the domain's bounding box: an
+        `oed.certificate.field.FieldBounds`, what a certificate of a sensor design needs of the field (`oed.certify`).
+        The bounds must hold for the field as `evaluate` computes it, everywhere in each piece. Models whose
+        solutions cannot state them leave `offers_field_bounds` False and raise NotImplementedError."""
+        raise NotImplementedError(f"{type(self).__name__} states no bounds on its field's derivatives")
 
     def pullback(self, x: np.ndarray, t: np.ndarray, g_bar: np.ndarray, y_bar: np.ndarray | None = None) -> list[np.ndarray]:
         """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) with respect to each
@@ -253,6 +263,9 @@ class PDEModel(ABC):
     offers_pullback: bool = False
     #: the model offers `source_response` (declared, not found by trying)
     offers_source_response: bool = False
+    #: its solutions state bounds on the field's derivatives (`Solution.field_bounds`), declared: certificates
+    #: of sensor designs need them (`oed.certify`)
+    offers_field_bounds: bool = False
 
     def source_response(self, theta: Sequence[float], horizon: float, sensors: Sequence, window: Window,
                         given_actuators: Sequence[Actuator], sources: Sequence[Actuator]) -> SourceResponse:
