@@ -218,6 +218,7 @@ class Diffusion2D(PDEModel):
 
     offers_pullback = True  # DiffusionSolution.pullback: the discrete adjoint (and its Richardson combination)
     offers_source_response = True
+    offers_field_bounds = True  # DiffusionSolution.field_bounds: the spline's own (oed_diffusion.bounds)
 
     def source_response(self, theta, horizon, sensors, window, given_actuators, sources):
         """Response kernels of static sensors to moving Gaussian sources (`oed_diffusion.response`)."""
@@ -597,6 +598,14 @@ class DiffusionSolution(Solution):
 
     def readout(self, times) -> "DiffusionReadout":
         return DiffusionReadout(self, times)
+
+    offers_field_bounds = True
+
+    def field_bounds(self, times, points1, points2):
+        """g, dg/dx on a tensor grid and the spline's second-derivative bounds (`oed_diffusion.bounds`)."""
+        from oed_diffusion.bounds import field_bounds
+
+        return field_bounds(self, times, points1, points2)
 
     def evaluate(self, x, t, gradient=False) -> FieldValues:
         at = self._locate(x, t)

@@ -75,6 +75,28 @@ class RichardsonSolution(Solution):
             out.dy, out.dg = _combine(a.dy, b.dy), _combine(a.dg, b.dg)
         return out
 
+    offers_field_bounds = True
+
+    def field_bounds(self, times, points1, points2):
+        """The combination of both grids' (`oed_diffusion.bounds`): values combined, and on each fine spline
+        interval the second-derivative bound (4 D_h + D_2h) / 3 with D_2h the largest over the coarse intervals
+        it meets (|4 a - b| / 3 <= (4 |a| + |b|) / 3)."""
+        from oed.certificate.field import FieldBounds
+
+        a = self.fine.field_bounds(times, points1, points2)
+        b = self.coarse.field_bounds(times, points1, points2)
+        coarse = b.curvature
+        for axis, (fine_edges, coarse_edges) in enumerate(((a.edges1, b.edges1), (a.edges2, b.edges2)), start=1):
+            count = coarse_edges.size - 1
+            lo = np.clip(np.searchsorted(coarse_edges, fine_edges[:-1], side="left") - 1, 0, count - 1)
+            hi = np.clip(np.searchsorted(coarse_edges, fine_edges[1:], side="right") - 1, 0, count - 1)
+            widest = np.take(coarse, lo, axis=axis)
+            for offset in range(1, int((hi - lo).max()) + 1):
+                widest = np.maximum(widest, np.take(coarse, np.minimum(lo + offset, hi), axis=axis))
+            coarse = widest
+        return FieldBounds(_combine(a.g, b.g), _combine(a.dg1, b.dg1), _combine(a.dg2, b.dg2), a.edges1, a.edges2,
+                           (4.0 * a.curvature + coarse) / 3.0, a.how + "; Richardson's combination (4 D_h + D_2h) / 3")
+
     def pullback(self, x, t, g_bar, y_bar=None) -> list[np.ndarray]:
         a = self.fine.pullback(x, t, g_bar, y_bar)
         b = self.coarse.pullback(x, t, g_bar, y_bar)
