@@ -41,6 +41,7 @@ class DesignResult:
     interrupted: bool = False
     given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
     landscape: Landscape | None = None  # what the global phase found (`oed.search`), if it ran
+    certificate: object = None  # the lower bound beside the design (`oed.certificate.Certificate`), if asked for
 
     # the plan's main fields, for convenience
     @property
@@ -77,7 +78,7 @@ class DesignResult:
         actuators = {n: p.tolist() for n, p in self.positions_of("actuator").items()}
         if actuators:
             trajectories["actuators"] = actuators
-        return {
+        out = {
             "criterion": plan.criterion,
             "status": plan.status,
             "optimal": plan.optimal,
@@ -99,6 +100,9 @@ class DesignResult:
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "info": {**plan.info, **self.info},
         }
+        if self.certificate is not None:
+            out["certificate"] = self.certificate.to_dict()
+        return out
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
         """design.json and design.npz in `folder`, written atomically together (`oed.storage.write_group`)."""
@@ -110,6 +114,8 @@ class DesignResult:
         if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
             arrays["states"] = np.array(plan.states)
             arrays["controls"] = np.array(plan.controls)
+        if self.certificate is not None:
+            arrays.update(self.certificate.arrays())
         paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
         # one group: a failed write leaves neither file of this result (nor half of one)
         storage.write_group({paths["json"]: storage.json_bytes(self.to_dict()),
@@ -133,9 +139,14 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
             "criteria_hifi": data["criteria_hifi"]}
     plan = Plan.from_record(meta, {**arrays, "fim_model": arrays["fim_nlp"]})
     landscape = data.get("landscape")
+    certificate = None
+    if data.get("certificate") is not None:
+        from oed.certificate import Certificate
+
+        certificate = Certificate.from_dict(data["certificate"], arrays)
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
                         data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
-                        None if landscape is None else Landscape.from_dict(landscape))
+                        None if landscape is None else Landscape.from_dict(landscape), certificate)
 
 
 @dataclass(frozen=True)
