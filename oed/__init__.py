@@ -7,8 +7,8 @@ The data flow, one module per stage::
 
 Plugins add models, criteria, vehicles, planners and solvers through the
 hooks in `oed.hookspecs`, marked with `oed.hookimpl`. The Python interface
-(`oed.load_case`, `oed.evaluate`, `oed.optimize`, `oed.run`, `oed.load_result`,
-`oed.plot_result`, ...) is `oed.api`, imported on first use so that
+(`oed.load_case`, `oed.evaluate`, `oed.optimize`, `oed.run`, `oed.certify`,
+`oed.load_result`, `oed.plot_result`, ...) is `oed.api`, imported on first use so that
 ``import oed`` stays light.
 
 The building blocks a plugin or a notebook needs are exported here too, each
@@ -30,7 +30,7 @@ hookimpl = pluggy.HookimplMarker("oed")
 __version__ = "0.2.0"
 
 _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case", "plot_result",
-        "summary", "online")
+        "summary", "online", "certify")
 
 _EXPORTS = {  # name -> the module that defines it, imported on first use
     "Criterion": "oed.criteria",

@@ -35,7 +35,7 @@ log = logging.getLogger("oed")
 
 
 __all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
-           "plot_result", "summary", "online"]
+           "plot_result", "summary", "online", "certify"]
 
 
 def _registry(registry: Registry | None) -> Registry:
@@ -112,6 +112,23 @@ def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None
                      only_start=only_start(case), search=search, client=client)
 
 
+def certify(problem: Case | DesignProblem, design, registry: Registry | None = None, options=None, **settings):
+    """The certificate of a sensor trajectory design (`oed.certificate`): a rigorous lower bound on the best Psi any
+    admissible design reaches, and the design's gap to it. `problem`: a case (its [design] table) or a DesignProblem;
+    `design`: a DesignResult, Plan or Trajectories of it; `options` an `oed.certificate.CertifyOptions`, or its fields as
+    keywords (cells, block, refine, iterations, tolerance). Raises InputError for what cannot be certified
+    (designed actuators, a criterion not convex in M, a grid beyond the memory limit)."""
+    from oed.certificate import CertifyOptions, certify as _certify
+
+    if not isinstance(problem, DesignProblem):
+        problem = design_problem(problem, registry)
+    if options is None:
+        options = CertifyOptions(**settings)
+    elif settings:
+        raise InputError("certify", "give the options either as CertifyOptions or as keywords, not both")
+    return _certify(problem, design, options)
+
+
 def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict:
     """The JSON summary `oed run --json` prints."""
     out = {"case": case.name, **result.to_dict()}
@@ -122,8 +139,12 @@ def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict
 
 def run(case_path: str | Path, output: str | Path | None = None, *, criterion: str | None = None,
         overwrite: bool = False, registry: Registry | None = None, command: list[str] | None = None,
-        plot: bool = True, search=FROM_CASE, client=None, figures=None):
+        plot: bool = True, search=FROM_CASE, client=None, figures=None, certify=FROM_CASE):
     """What `oed run` does: validate, solve every start into a run folder, save, plot.
+
+    `certify`: a certificate beside the design (`oed.certificate`, saved in design.json); by default as the case's
+    `[design] certify` says; True on (with the case's options, if any), False off, a dict: those options over the
+    case's (`oed run --certify-refine`). What cannot be certified is refused before the design runs.
 
     `figures`: the `oed.plotting.FigureWriter` that draws design.png (`oed run` starts one first, so its
     matplotlib import overlaps the design); by default it is drawn here.
@@ -156,6 +177,11 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                                            title=f"{case.title} [run with criterion {criterion}]")
             design = design_problem(case, registry)
             chosen = build_planner(case, registry)
+            certificate = _certify_options(case, certify)
+            if certificate is not None:  # refused before any work
+                from oed.certificate.bound import preflight
+
+                preflight(design, certificate, "design.certify")
             if search == FROM_CASE or isinstance(search, dict):
                 search = search_options(case, **(search if isinstance(search, dict) else {}))
 
@@ -186,6 +212,11 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                 if bar is not None:
                     bar.close()
             result.info["run"] = folder.stamp()
+            if certificate is not None and not result.interrupted:
+                from oed.certificate import certify as _certify
+
+                log.info("certifying the design (a lower bound on Psi over every admissible design)")
+                result.certificate = _certify(design, result, certificate, "design.certify")
             folder.claim()
             files = result.save(out)
             folder.wrote(*files.values())
@@ -202,6 +233,17 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
         design_file = f"{out / 'design.json'} was written" if "design" in saved else "no design.json was written"
         raise Interrupted(f"interrupted: stopped at once; {kept}; {design_file}") from None
     return case, result, files
+
+
+def _certify_options(case: Case, certify):
+    """The certificate's options of a run: the case's [design] certify, or `certify` (True, False, a dict) over it."""
+    from oed.case import certify_options
+
+    if certify == FROM_CASE:
+        return certify_options(case)
+    if isinstance(certify, dict):
+        return certify_options(case, True, **certify)
+    return certify_options(case, bool(certify))
 
 
 def online(case_path: str | Path | None = None, output: str | Path | None = None, **options):

@@ -236,7 +236,7 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 # -- the [design] table ---------------------------------------------------------
 
 DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "obstacles", "prior_fim", "vehicle",
-               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search"}
+               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search", "certify"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
 DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
@@ -286,6 +286,23 @@ def search_options(case: Case, **overrides):
     return options if enabled else None
 
 
+def certify_options(case: Case, enabled: bool | None = None, **overrides):
+    """`[design] certify = true` or a `[design.certify]` table: a certificate beside the design
+    (`oed.certificate.CertifyOptions`), None when absent or false. `enabled` (the command line's `--certify`) turns
+    it on or off whatever the table says; `overrides` (None values ignored) win over the table's options."""
+    from oed.certificate import CertifyOptions
+
+    value = case.design.get("certify")
+    table = CertifyOptions.from_value(value, "design.certify")  # checked even when the command line turns it off
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if enabled is False:
+        return None
+    if enabled or given:
+        options = dict(value) if isinstance(value, dict) else {}
+        return CertifyOptions.from_value({**options, **given}, "design.certify")
+    return table
+
+
 @dataclass(frozen=True)
 class DesignSpec:
     """A case file's [design] table, validated: what a `DesignProblem` is built from (docs/case-files.md)."""
@@ -333,6 +350,7 @@ def read_design(case: Case, registry) -> DesignSpec:
     no_unknown_keys(table, DESIGN_KEYS, "design")
     only_start(case)
     search_options(case)
+    certify_options(case)
     criterion = registry.criterion(table.get("criterion", "D"), "design.criterion")
     optimize = table.get("optimize", ["sensors"])
     if (not isinstance(optimize, list) or not optimize or any(r not in ("sensors", "actuators") for r in optimize)
