@@ -94,8 +94,12 @@ def cmd_plot(args) -> int:
     if args.time is not None and not 0 <= args.time <= case.horizon:
         raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
     out = _figure_file(args.output or DEFAULT_PLOT)
+    if args.top is not None and args.certificate:
+        raise InputError("--certificate", "draws the certificate of a result; --top its landscape: give one of them")
     if args.top is not None:
         return _plot_top(args, case, out)
+    if args.certificate:
+        return _plot_certificate(args, case, out)
     oed.plot_case(case, out, time=args.time)
     print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
     return 0
@@ -121,6 +125,23 @@ def _plot_top(args, case, out) -> int:
     return 0
 
 
+def _plot_certificate(args, case, out) -> int:
+    """`oed plot CASE --certificate`: the design's paths beside the relaxed optimum of its certificate."""
+    from pathlib import Path
+
+    import oed
+    from oed.certificate.picture import plot_certificate
+
+    folder = Path(args.result or Path("results") / case.name)
+    result = oed.load_result(folder)
+    if result.certificate is None or result.certificate.density is None:
+        raise InputError("--certificate", f"the result in {folder} has no certificate: run the case with "
+                         "`oed run --certify`")
+    plot_certificate(result, out, title=f"{case.title}: the design and where the relaxation puts sensors")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_run(args) -> int:
     import oed
 
@@ -139,7 +160,7 @@ def cmd_run(args) -> int:
 
     with FigureWriter() as figures:  # first: its helper process imports matplotlib while the design runs
         run = dict(criterion=args.criterion, overwrite=args.overwrite, command=["oed", *args.argv], search=search,
-                   figures=figures)
+                   figures=figures, certify=_certify_request(args))
         if not args.no_search and (args.workers is not None or args.scheduler):
             from oed.study import client as dask_client
 
@@ -194,9 +215,21 @@ def cmd_run(args) -> int:
     for key, value in info.items():
         if key not in ("surrogate", "collocation", "nlp_size", "solver"):
             _print_info(key, value)
+    if result.certificate is not None:
+        print(result.certificate.describe())
     print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
     print("wrote " + ", ".join(str(v) for v in files.values()))
     return code
+
+
+def _certify_request(args):
+    """`oed run`'s certificate: --certify (on, with the case's [design.certify] options), --certify-refine K (on,
+    refined K times), neither (as the case says)."""
+    from oed.case import FROM_CASE
+
+    if args.certify_refine is not None:
+        return {"refine": args.certify_refine}
+    return True if args.certify else FROM_CASE
 
 
 def cmd_online(args) -> int:
@@ -321,7 +354,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
     p.add_argument("--top", type=int, default=None, metavar="K",
                    help="the K best distinct designs of the result's global phase (oed run) side by side")
-    p.add_argument("--result", default=None, metavar="DIR", help="the result folder for --top (default results/CASE)")
+    p.add_argument("--certificate", action="store_true",
+                   help="the result's design beside the occupation density of its certificate's relaxed optimum "
+                        "(oed run --certify)")
+    p.add_argument("--result", default=None, metavar="DIR",
+                   help="the result folder for --top and --certificate (default results/CASE)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
     p.add_argument("case")
@@ -340,6 +377,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="the global phase's seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="the global phase's starts on a local Dask cluster")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS", help="... or on an existing Dask scheduler")
+    p.add_argument("--certify", action="store_true",
+                   help="a lower bound on the best Psi beside the design, and the gap (sensor designs; as [design] "
+                        "certify = true)")
+    p.add_argument("--certify-refine", type=int, default=None, metavar="K",
+                   help="certify on the grid halved K times (each bound at least the coarser one's)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
     p.add_argument("case", nargs="?", help="the case file (with an [online] table); not needed with --resume")
