@@ -374,7 +374,7 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
         gradient = (gradient + gradient.T) / 2
         bound_nodes, centre_nodes, centre_values = level.node_bounds(gradient)
         certified_layers, centre_layers = level.layer_sum(bound_nodes), level.layer_sum(centre_nodes)
-        total, error, linear, scale = 0.0, 0.0, 0.0, 0.0
+        total, error, linear = 0.0, 0.0, 0.0
         new = []
         for gi, group in enumerate(level.groups):
             n = len(group.names)
@@ -383,7 +383,6 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
             on_path = certified_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
             centre_on_path = centre_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
             error += n * group.precision * float(np.sum(centre_on_path - on_path))
-            scale += n * group.precision * float(np.sum(np.abs(on_path)))
             if add_vertices:
                 low_c, cells_c = sweep(centre_layers, group.footprints, group.allowed, group.start)
                 node_cells = level.node_cells(cells_c, centre_values)
@@ -391,7 +390,9 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
                 linear += n * float(np.sum(gradient * vertex))
                 new.append((gi, vertex, node_cells))
         constant = value + float(np.sum(gradient * (base - fim)))
-        allowance = ROUNDOFF * (abs(value) + float(np.sum(np.abs(gradient * (base - fim)))) + scale)
+        # roundoff of the sums is relative to |<G, M>|-sized terms; the allowance depends on M_bar alone, not on the
+        # grid, so that a refined grid's bound at the same M_bar is never below the coarser one's
+        allowance = ROUNDOFF * (abs(value) + float(np.sum(np.abs(gradient * fim)) + np.sum(np.abs(gradient * base))))
         bound = constant + total - allowance
         if bound > best["bound"]:
             best.update(bound=bound, fim=np.array(fim), error_term=error)

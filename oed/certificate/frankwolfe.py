@@ -40,11 +40,14 @@ class Relaxation:
                 out += n * np.tensordot(w, np.array(vertices), axes=1)
         return out
 
-    def correct(self, criterion, sweeps: int = 400, tolerance: float = 1e-12) -> None:
-        """Re-optimize the weights (pairwise Frank-Wolfe steps with an exact line search, group by group)."""
+    def correct(self, criterion, sweeps: int = 60, tolerance: float = 1e-12) -> None:
+        """Re-optimize the weights (pairwise Frank-Wolfe steps with an exact line search, group by group), for at
+        most `sweeps` passes or until a pass gains less than `tolerance` (relative): a nonsmooth criterion (E)
+        would otherwise creep on for many passes, where the iterate only needs to be near the optimum."""
         fim = self.fim()
         for _ in range(sweeps):
             moved = False
+            before = float(criterion.value(fim))
             gradient = _gradient(criterion, fim)
             if gradient is None:
                 return
@@ -71,7 +74,7 @@ class Relaxation:
                 gradient = _gradient(criterion, fim)
                 if gradient is None:
                     return
-            if not moved:
+            if not moved or before - float(criterion.value(fim)) <= tolerance * max(1.0, abs(before)):
                 return
 
     def occupation(self, shape: tuple[int, int], node_weights: np.ndarray) -> np.ndarray:
@@ -96,7 +99,7 @@ def _gradient(criterion, fim):
     return (g + g.T) / 2
 
 
-def line_search(criterion, fim: np.ndarray, direction: np.ndarray, longest: float, steps: int = 60) -> float:
+def line_search(criterion, fim: np.ndarray, direction: np.ndarray, longest: float, steps: int = 40) -> float:
     """The minimizer in [0, longest] of Psi(fim + s direction) (convex in s), by bisection on its derivative."""
     def slope(s: float) -> float:
         g = _gradient(criterion, fim + s * direction)
@@ -113,6 +116,6 @@ def line_search(criterion, fim: np.ndarray, direction: np.ndarray, longest: floa
             hi = mid
         else:
             lo = mid
-        if hi - lo <= 1e-13 * longest:
+        if hi - lo <= 1e-10 * longest:
             break
     return (lo + hi) / 2
