@@ -115,8 +115,8 @@ def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None
 def certify(problem: Case | DesignProblem, design, registry: Registry | None = None, options=None, **settings):
     """The certificate of a sensor trajectory design (`oed.certificate`): a rigorous lower bound on the best Psi any
     admissible design reaches, and the design's gap to it. `problem`: a case (its [design] table) or a DesignProblem;
-    `design`: a DesignResult, Plan or Trajectories of it; `options` an `oed.certificate.CertifyOptions`, or its fields as
-    keywords (cells, block, refine, iterations, tolerance). Raises InputError for what cannot be certified
+    `design`: a DesignResult, Plan or Trajectories of it; `options` an `oed.certificate.CertifyOptions`, or its fields
+    as keywords (cells, block, refine, iterations, tolerance). Raises InputError for what cannot be certified
     (designed actuators, a criterion not convex in M, a grid beyond the memory limit)."""
     from oed.certificate import CertifyOptions, certify as _certify
 

@@ -129,6 +129,26 @@ def test_grid_moves_cover_every_continuous_move(per_axis):
         assert np.all(footprint[offset[:, 0] + q[0], offset[:, 1] + q[1]])
 
 
+def test_cells_that_touch_the_region_are_kept():
+    """Every admissible point's cell is kept (a polygon with a hole, a keep-out disc); cells wholly outside go."""
+    from oed.certificate.grid import cell_mask
+    from oed.geometry import PolygonDomain
+
+    region = PolygonDomain([[0, 0], [1, 0], [1, 1], [0, 1]], [[[0.3, 0.3], [0.6, 0.3], [0.6, 0.6], [0.3, 0.6]]])
+    keep_out = [((0.8, 0.2), 0.1)]
+    grid = CellGrid((0.0, 0.0), (1.0, 1.0), (50, 50))
+    mask = cell_mask(grid, region, keep_out)
+    rng = np.random.default_rng(8)
+    x = region.sample(200000, rng)
+    x = x[np.linalg.norm(x - np.array(keep_out[0][0]), axis=1) >= keep_out[0][1]]
+    edges = np.linspace(0.3, 0.6, 16)  # points on the hole's and the disc's boundaries are admissible too
+    x = np.vstack([x, np.column_stack([edges, np.full(16, 0.3)]), [[0.8, 0.3], [0.7, 0.2]]])
+    cells = grid.cells_of(x)
+    assert np.all(mask[cells[:, 0], cells[:, 1]])
+    assert not mask[22, 22] and not mask[40, 10]  # inside the hole, inside the disc
+    assert mask.sum() <= 50 * 50 - 13 * 13 - 40  # the hole's 13 x 13 inner cells and most of the disc's go
+
+
 # -- the error term -----------------------------------------------------------------------------------------------
 
 def test_error_term_bounds_the_sampled_spline(fig2a):
@@ -240,6 +260,8 @@ def test_bound_lies_below_every_design_found(name, text, speed):
     result = oed.optimize(problem, oed.build_planner(case), search=SEARCH)
     cert = certify(problem, result)
     found = [result.plan.value_hifi] + [psi_of(problem, o.times, o.knots) for o in result.landscape.optima]
+    planner = oed.build_planner(coarse_case(text + '\n[design.planner]\nname = "reduced_space"\n', "rs", speed))
+    found += [r.criterion_hifi for r in oed.optimize(problem, planner, search=None).starts]
     found += [psi_of(problem, t, p) for t, p in random_designs(problem, 20, np.random.default_rng(4))]
     assert cert.lower_bound < min(found)
     assert cert.gap < 0.5
@@ -334,7 +356,8 @@ def write_case(tmp_path, text: str, name: str = "case") -> Path:
 def test_oed_run_certify_json_design_json_and_plot(tmp_path, capsys):
     from oed.cli import main
 
-    path = write_case(tmp_path, FIG2A + "\n[design.search]\nstarts = 12\nfollowed = 4\n\n[design.certify]\ncells = 60\n")
+    small = "\n[design.search]\nstarts = 12\nfollowed = 4\n\n[design.certify]\ncells = 60\n"
+    path = write_case(tmp_path, FIG2A + small)
     assert main(["run", str(path), "-o", str(tmp_path / "out"), "--certify", "--json", "-q"]) == 0
     printed = json.loads(capsys.readouterr().out)["certificate"]
     saved = json.loads((tmp_path / "out" / "design.json").read_text())["certificate"]

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from oed.certificate.field import CellField
 from oed.certificate.frankwolfe import Relaxation
 from oed.certificate.grid import CellGrid, Layers, Reach, automatic_grid, cell_mask, check_cells, node_boxes
 from oed.certificate.sweep import node_minimum, sweep
-from oed.errors import InputError
+from oed.errors import InputError, SolverError
 
 #: cells along the longer side of the region that the automatic grid aims at (then moved so that a layer's reach is
 #: just below a whole number of cells)
@@ -370,6 +370,8 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
 
     def evaluate(fim, add_vertices: bool):
         value = float(criterion.value(fim))
+        if not math.isfinite(value):  # a singular M_bar gives no linearization
+            return -math.inf, [], None
         gradient = criterion.gradient(fim)
         gradient = (gradient + gradient.T) / 2
         bound_nodes, centre_nodes, centre_values = level.node_bounds(gradient)
@@ -411,11 +413,14 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
         fim = relaxation.fim()
         _, new, relaxed_gap = evaluate(fim, add_vertices=True)
         relaxed_psi = float(criterion.value(fim))
-        if relaxed_gap is not None and relaxed_gap <= options.tolerance:
+        if relaxed_gap is None or relaxed_gap <= options.tolerance:
             break
         for gi, vertex, cells in new:
             relaxation.add(gi, vertex, cells, 0.0)
         relaxation.correct(criterion)
+    if not math.isfinite(best["bound"]):
+        raise SolverError(f"no certificate: Psi_{criterion.name} is infinite at the design's FIM and at the "
+                          "relaxation's first iterate (a singular FIM: these sensors cannot identify every parameter)")
     return {"bound": best["bound"], "best_fim": best["fim"], "error_term": best["error_term"],
             "design_bound": design_bound, "relaxed_psi": relaxed_psi, "iterations": iterations,
             "cells": level.grid.shape, "density": relaxation.occupation(level.grid.shape, level.weights)}

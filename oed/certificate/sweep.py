@@ -48,8 +48,8 @@ def _best_in(values: np.ndarray, centre: np.ndarray, footprint: np.ndarray) -> n
     i0, j0 = int(centre[0]), int(centre[1])
     lo1, lo2 = max(i0 - q1, 0), max(j0 - q2, 0)
     window = values[lo1:i0 + q1 + 1, lo2:j0 + q2 + 1]
-    shape = footprint[lo1 - (i0 - q1):lo1 - (i0 - q1) + window.shape[0], lo2 - (j0 - q2):lo2 - (j0 - q2) + window.shape[1]]
-    masked = np.where(shape, window, np.inf)
+    s1, s2 = lo1 - (i0 - q1), lo2 - (j0 - q2)  # where the window starts in the footprint (cut at the grid's edge)
+    masked = np.where(footprint[s1:s1 + window.shape[0], s2:s2 + window.shape[1]], window, np.inf)
     i, j = np.unravel_index(int(np.argmin(masked)), masked.shape)
     return np.array([lo1 + i, lo2 + j])
 
