@@ -30,6 +30,7 @@ nav:
       - Architecture: architecture.md
       - Writing a plugin: plugins.md
       - Mobile actuators: actuators.md
+      - Certificates: certificates.md
       - The online experiment: online.md
       - Studies on Dask: studies.md
       - Grid convergence: convergence.md
