@@ -305,6 +305,39 @@ def test_other_criteria_and_a_declared_plugin_criterion(fig2a):
     assert not Turing.convex_in_fim
 
 
+def test_a_prior_given_sensors_and_a_vehicle_known_by_its_speed_bound(fig2a):
+    """A prior FIM and a given static sensor join M0; a differential drive is certified through its speed bound (a
+    relaxation, said so): the bound lies below its driven random paths (its own dynamics, simulated)."""
+    from oed.geometry import Path
+    from oed.problem import DesignProblem, Vehicle
+    from oed_vehicles import DifferentialDrive
+
+    case, problem, _, _ = fig2a
+    drive = DifferentialDrive(max_speed=0.7)
+    designed = [Vehicle("sensor", f"s{j}", Path.static(p), drive, True, 1.0, None, case.model.domain, j)
+                for j, p in enumerate([[0.1, 0.1], [0.1, 0.9]])]
+    given = Vehicle("sensor", "fixed", Path.static([0.5, 0.5]), None, True, 1.0, None, None, 2)
+    prior = np.diag([1.0, 0.5, 0.5])
+    other = DesignProblem(case.model, designed + [given], problem.criterion, prior_fim=prior)
+    rng = np.random.default_rng(6)
+    times = np.linspace(0.0, 1.0, 41)
+    driven = []
+    for _ in range(12):
+        paths = []
+        for v in designed:
+            controls = np.column_stack([rng.uniform(0, 0.7, 40), rng.uniform(-6, 6, 40)])
+            states = drive.simulate(np.r_[v.start(), rng.uniform(0, 2 * np.pi)], times, controls)
+            paths.append(np.clip(states[:, :2], 0.0, 1.0))  # the walls only shorten a move
+        driven.append(np.array(paths))
+    cert = certify(other, Trajectories(times, driven[0]), CertifyOptions(cells=85))
+    assert cert.psi == pytest.approx(other.recheck(Trajectories(times, driven[0])).criteria["D"])
+    assert cert.lower_bound < min(psi_of(other, times, p) for p in driven)
+    assert any("relaxation of its dynamics" in a for a in cert.assumptions)
+    without = DesignProblem(case.model, designed, problem.criterion)
+    # the prior and the given sensor add information: a far lower Psi_D* (and bound) with them
+    assert certify(without, Trajectories(times, driven[0]), CertifyOptions(cells=85)).lower_bound > cert.lower_bound + 1
+
+
 def test_at_speed_zero_the_gap_is_the_error_term(fig2a):
     """max_speed = 0, fixed starts at cell centres: the relaxation holds one path, the design's, so the bound is
     Psi(design) minus the error term exactly."""
