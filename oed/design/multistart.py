@@ -21,12 +21,13 @@ from typing import Callable
 
 import numpy as np
 
+from oed.certificate import Certificate
+from oed.core.fim_error import FIMError, meet_tolerance_for, plan_error
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.design.search import Landscape, SearchOptions, global_phase
 from oed.design.search_models import velocity_controlled
 from oed.errors import InputError, Interrupted, SolverError
-from oed.core.fim_error import FIMError, meet_tolerance_for, plan_error
 from oed.io import storage
 
 log = logging.getLogger("oed")
@@ -46,6 +47,7 @@ class DesignResult:
     given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
     landscape: Landscape | None = None  # what the global phase found (`oed.design.search`), if it ran
     error: FIMError | None = None  # the estimated error of the plan's high-fidelity FIM and criteria
+    certificate: Certificate | None = None  # the lower bound beside the design (`oed.certify`), if asked for
 
     # the plan's main fields, for convenience
     @property
@@ -82,7 +84,7 @@ class DesignResult:
         actuators = {n: p.tolist() for n, p in self.positions_of("actuator").items()}
         if actuators:
             trajectories["actuators"] = actuators
-        return {
+        out = {
             "criterion": plan.criterion,
             "status": plan.status,
             "optimal": plan.optimal,
@@ -105,6 +107,9 @@ class DesignResult:
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "info": {**plan.info, **self.info},
         }
+        if self.certificate is not None:
+            out["certificate"] = self.certificate.to_dict()
+        return out
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
         """design.json and design.npz in `folder`, written atomically together (`oed.io.storage.write_group`)."""
@@ -116,6 +121,8 @@ class DesignResult:
         if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
             arrays["states"] = np.array(plan.states)
             arrays["controls"] = np.array(plan.controls)
+        if self.certificate is not None:
+            arrays.update(self.certificate.arrays())
         paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
         # one group: a failed write leaves neither file of this result (nor half of one)
         storage.write_group({paths["json"]: storage.json_bytes(self.to_dict()),
@@ -138,10 +145,13 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
     plan = Plan.from_record(meta, {**arrays, "fim_model": arrays["fim_nlp"]})
     landscape = data.get("landscape")
     error = data.get("error")
+    certificate = None
+    if data.get("certificate") is not None:
+        certificate = Certificate.from_dict(data["certificate"], arrays)
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
                         data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
                         None if landscape is None else Landscape.from_dict(landscape),
-                        None if error is None else FIMError.from_dict(error))
+                        error=None if error is None else FIMError.from_dict(error), certificate=certificate)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
 from oed.core.geometry import Box, Path, PolygonDomain
-from oed.core.model import Actuator, Discretization, FieldValues, MemoryEstimate, Parameter, PDEModel, Solution
+from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError
 
 from oed_fem import grading
