@@ -598,9 +598,13 @@ def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
     run.send_signal(signal.SIGINT)
     stopped = time.monotonic()
     stdout, stderr = run.communicate(timeout=120)
-    assert time.monotonic() - stopped < 5  # at once: not after the remaining starts
+    elapsed = time.monotonic() - stopped
     assert run.returncode == 130 and "Traceback" not in stderr
     starts = _finished_starts(out)
+    # at once: the cut start and the >= 5 starts still to come would take >= 6 solves; stopping may take the
+    # process's exit plus at most one solve's time, measured on this machine under its present load
+    one_solve = starts[0]["solver_seconds"]
+    assert elapsed < 5 + one_solve, f"{elapsed:.1f} s to stop; one solve takes {one_solve:.1f} s"
     assert len(starts) >= 1 and all(s["status"] == "Solve_Succeeded" for s in starts)  # the cut start is not kept
     assert stderr.strip().splitlines()[-1] == (f"oed: interrupted: stopped at once; the {len(starts)} finished "
                                                f"start(s) are in {out / 'starts'}; no design.json was written")

@@ -495,10 +495,12 @@ def test_ctrl_c_keeps_what_finished_and_a_second_study_is_locked_out(tmp_path, c
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=tmp_path,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
-        deadline = time.monotonic() + 60
-        while not list(out.glob("*/complete.json")) and time.monotonic() < deadline:
+        # a wait for the first task, not a speed test: a loaded machine starts the cluster slowly
+        deadline = time.monotonic() + 600
+        while not list(out.glob("*/complete.json")) and time.monotonic() < deadline and process.poll() is None:
             time.sleep(0.05)
-        assert list(out.glob("*/complete.json")), "no task finished within a minute"
+        assert list(out.glob("*/complete.json")), "no task finished within ten minutes"
+        assert process.poll() is None, "the study ended before it was interrupted"
         # a second study into the same folder, even with --resume, is refused while the first writes
         assert main(["study", str(path), "-o", str(out), "--resume", "--workers", "1"]) == 2
         err = capsys.readouterr().err
