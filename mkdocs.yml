@@ -1,11 +1,14 @@
 # The documentation site: `pip install -e ".[docs]"`, then `mkdocs serve` (http://127.0.0.1:8000)
-# or `mkdocs build --strict` (into site/). The notebooks are rendered as stored, not executed here:
-# tests/test_notebooks.py executes them.
+# or `mkdocs build --strict` (into site/). Building executes the notebooks (docs/notebooks/*.py), so their
+# pages show their outputs and plots; OED_DOCS_EXECUTE=false renders them as stored. .ci/run builds it.
 site_name: oed
 site_description: Optimal experiment design for PDE systems with mobile sensors and actuators
 docs_dir: docs
 site_dir: site
 strict: true
+validation:
+  nav:
+    omitted_files: warn  # a page of docs/ missing from the nav fails the strict build
 hooks:
   - mkdocs_hooks.py
 
@@ -33,6 +36,7 @@ nav:
       - Certificates: certificates.md
       - The online experiment: online.md
       - Studies on Dask: studies.md
+      - Finite elements: fem.md
       - Grid convergence: convergence.md
       - Benchmarks: benchmarks.md
   - API reference:
@@ -49,7 +53,11 @@ plugins:
   - search
   - mkdocs-jupyter:
       include: ["notebooks/*.py"]
-      execute: false
+      # every notebook runs when the site is built: its outputs and plots are on the page (OED_DOCS_EXECUTE=false
+      # renders them as stored, for a quick look at the other pages)
+      execute: !ENV [OED_DOCS_EXECUTE, true]
+      allow_errors: false    # a cell that raises (a check that fails) stops the build
+      cache: false           # never a stored result of an earlier build: the page shows what this code computes
       include_source: true
   - mkdocstrings:
       handlers:

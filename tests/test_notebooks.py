@@ -8,18 +8,19 @@ numbers drift from their independent values, fails here with the cell's
 traceback.
 """
 
+import html
+import importlib.util
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
+import jupytext  # the dev extra (README's install): missing, this file fails rather than skips
+import nbclient
 import pytest
-
-jupytext = pytest.importorskip("jupytext")
-nbclient = pytest.importorskip("nbclient")
-pytest.importorskip("ipykernel")
-
-from jupyter_client.kernelspec import KernelSpecManager  # noqa: E402
-from jupyter_client.manager import KernelManager  # noqa: E402
+from jupyter_client.kernelspec import KernelSpecManager
+from jupyter_client.manager import KernelManager
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "docs" / "notebooks").glob("[0-9]*.py"))
 TIMEOUT = 240  # seconds per cell: far above the 10-30 s a notebook takes, for a busy machine
@@ -68,17 +69,37 @@ def test_the_building_blocks_oed_exports_are_those_of_their_modules():
         assert name in dir(oed)
 
 
-def test_the_documentation_site_builds_without_warnings(tmp_path):
-    """`mkdocs build --strict` (mkdocs.yml): every page, notebook and API page, any warning an error."""
-    pytest.importorskip("mkdocs")
-    pytest.importorskip("mkdocs_jupyter")
-    pytest.importorskip("mkdocstrings")
-    import subprocess
+def _docs_tools_or_skip():
+    """The docs extra's build tools; where CI runs (CI set, as .ci/run does, which installs the extra) a missing
+    one fails the test, elsewhere (the dev extra alone) it is skipped with the install that brings it."""
+    tools = ("mkdocs", "mkdocs_jupyter", "mkdocstrings", "material")
+    missing = [m for m in tools if importlib.util.find_spec(m) is None]
+    if missing and os.environ.get("CI"):
+        pytest.fail(f"CI without the docs extra ({', '.join(missing)} missing): pip install -e '.[docs]'")
+    if missing:
+        pytest.skip(f"the docs extra is not installed ({', '.join(missing)}): pip install -e '.[docs]'")
 
+
+def test_the_documentation_site_builds_without_warnings(tmp_path):
+    """`mkdocs build --strict` (mkdocs.yml): every page and API page, any warning an error, no page of docs/ left
+    out of the nav, every notebook a page. The notebooks are rendered as stored here (OED_DOCS_EXECUTE=false):
+    the test above executes them, and .ci/run builds the site with them executed and checks their plots."""
+    _docs_tools_or_skip()
     root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OED_DOCS_EXECUTE": "false"}
     done = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-                          cwd=root, capture_output=True, text=True, timeout=600)
+                          cwd=root, capture_output=True, text=True, timeout=600, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
-    for page in ("index.html", "notebooks/03_mobile_actuators/index.html", "api/model/index.html"):
-        assert (tmp_path / "site" / page).is_file(), page
-    assert "PDEModel" in (tmp_path / "site" / "api" / "model" / "index.html").read_text()
+    site = tmp_path / "site"
+    for path in NOTEBOOKS:  # every notebook is a page of the site, its markdown cells on it
+        page = site / "notebooks" / path.stem / "index.html"
+        title = next(line for line in path.read_text().splitlines() if line.startswith("# # "))[4:]
+        assert page.is_file() and html.escape(title, quote=False) in page.read_text(), path.name
+    # mkdocs.yml makes a page of docs/ left out of the nav a warning, which --strict turns into the failure above
+    assert "not included in the \"nav\"" not in done.stderr
+    # the API reference is generated from the docstrings: the model interface's own docstring is on its page
+    from oed.core.model import PDEModel
+
+    first_line = PDEModel.__doc__.strip().splitlines()[0]
+    api = (site / "api" / "model" / "index.html").read_text()
+    assert "PDEModel" in api and first_line.split()[-1] in api
