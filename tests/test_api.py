@@ -87,7 +87,8 @@ def test_version(capsys):
 def test_case_evaluate_and_result_round_trip(tmp_path):
     case = oed.load_case(ROOT / "cases" / "fig2a_static.toml")
     evaluation = oed.evaluate(case)
-    assert evaluation.criteria["D"] == pytest.approx(10.4951, abs=1e-4)
+    # independent truth: the FIM from central finite differences of y (no sensitivity equations), eq. 8
+    assert evaluation.criteria["D"] == pytest.approx(_fd_psi_d(ROOT / "cases" / "fig2a_static.toml"), abs=1e-6)
     problem = oed.design_problem(case)
     assert problem.names == ("s1", "s2", "s3") and problem.criterion.name == "D"
     result = oed.optimize(problem, oed.build_planner(case))
@@ -100,11 +101,15 @@ def test_case_evaluate_and_result_round_trip(tmp_path):
     assert again.plan.names == result.plan.names and again.plan.window == result.plan.window
 
 
-def test_result_json_is_strict(tmp_path):
-    # a singular FIM has infinite criteria: written as null, never as the invalid token Infinity
+def test_result_json_is_strict(tmp_path, capsys):
+    """A sensor on the boundary x1 = 0, where y is held by the boundary condition, sees no sensitivity: M = 0,
+    so D, A and Turing are infinite. They are written as null, never as the invalid JSON token Infinity."""
     case = tmp_path / "edge.toml"
     case.write_text('[model]\nname = "diffusion2d"\nnx = 8\nnt = 8\n[[sensors]]\nstatic = [0.0, 0.5]\n')
     assert main(["evaluate", str(case), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out, parse_constant=lambda token: pytest.fail(f"{token} in the JSON"))
+    assert np.array_equal(out["fim"], np.zeros((3, 3))) and out["singular"] and out["fim_rank"] == 0
+    assert {name: out["criteria"][name] for name in ("A", "D", "turing")} == {"A": None, "D": None, "turing": None}
 
 
 SPEC_CASE = """

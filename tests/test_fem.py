@@ -6,6 +6,8 @@ scikit-fem's own evaluation; and on the unit square the FIM against the finite-d
 within the two models' stated discretization errors.
 """
 
+from pathlib import Path as FilePath
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,8 @@ from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
 from oed.errors import InputError
 from oed_fem.model import FEMModel, GaussianSource
+
+ROOT = FilePath(__file__).resolve().parents[1]  # the repository: case files are opened from here, not the cwd
 
 THETA = np.array([0.1, 0.6, 0.8])
 WIND = (0.3, -0.2)
@@ -153,9 +157,9 @@ def test_fem_and_fd_fims_agree_within_their_stated_errors_on_the_unit_square():
 
 
 def test_a_diffusion2d_case_runs_on_fem_by_changing_the_model_name():
-    text = open("cases/fig2a.toml").read().replace('name = "diffusion2d"', 'name = "fem"')
+    text = (ROOT / "cases" / "fig2a.toml").read_text().replace('name = "diffusion2d"', 'name = "fem"')
     fem = oed.evaluate(oed.parse_case(text))
-    fd = oed.evaluate(oed.parse_case(open("cases/fig2a.toml").read()))
+    fd = oed.evaluate(oed.parse_case((ROOT / "cases" / "fig2a.toml").read_text()))
     assert "P2 triangles" in fem.discretization
     # D = -log det M: FD's default grid is within 5.7e-3 of its converged value (docs/convergence.md)
     assert abs(fem.criteria["D"] - fd.criteria["D"]) < 1e-2
@@ -208,7 +212,7 @@ def test_fig2a_optimal_design_scored_by_both_models_differs_by_less_than_one_per
 
     from oed_diffusion.model import Diffusion2D
 
-    design = json.load(open("tests/data/fig2a_design.json"))
+    design = json.loads((ROOT / "tests" / "data" / "fig2a_design.json").read_text())
     times = np.array(design["trajectories"]["times"])
     sensors = [Sensor(Path(times, np.array(points))) for points in design["trajectories"]["sensors"].values()]
     det_fem = np.linalg.det(fisher_information(FEMModel().solve(THETA), sensors))
@@ -234,7 +238,7 @@ def test_box_and_polygon_domains_agree_with_geometry():
 
 
 def test_the_room_case_meshes_the_floor_plan_and_keeps_sensors_out_of_the_pillars():
-    text = open("cases/fem/room.toml").read()
+    text = (ROOT / "cases" / "fem" / "room.toml").read_text()
     case = oed.parse_case(text)
     model = case.model
     from skfem import Basis, ElementTriP1
@@ -273,7 +277,7 @@ def test_a_closed_room_with_an_open_door_loses_mass_only_through_the_door():
 
 
 def test_planning_in_a_polygon_domain_needs_a_planner_that_keeps_paths_in_it_or_a_box_region():
-    text = open("cases/fem/room.toml").read()
+    text = (ROOT / "cases" / "fem" / "room.toml").read_text()
     without_region = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
     problem = oed.design_problem(oed.parse_case(without_region))
     assert not problem.designed[0].region.is_convex_box()  # the room itself, pillars and all
@@ -310,7 +314,7 @@ def test_static_sensors_in_the_room_stay_off_the_pillars_and_out_of_the_walls():
     from oed.core.fim import fisher_information
     from oed.core.geometry import Path
 
-    text = open("cases/fem/room.toml").read()
+    text = (ROOT / "cases" / "fem" / "room.toml").read_text()
     text = text.replace("[design.region]\nlower = [0.05, 0.05]\nupper = [0.55, 0.95]\n", "")
     text = text.replace('initial_positions = "fixed"', 'initial_positions = "free"')
     text = text.split("[design.planner]")[0] + '[design.planner]\nname = "static_convex"\ncandidates = 11\n'

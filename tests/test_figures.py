@@ -61,17 +61,20 @@ def test_the_helper_process_writes_the_figure_drawn_here(tmp_path):
 
 
 def test_a_process_with_threads_draws_here(tmp_path):
-    """A fork would copy other threads mid-work: with a second thread running, the picture is drawn here."""
+    """A fork would copy other threads mid-work: with a second thread running, the picture is drawn here, and the
+    file is the very picture `draw_field_picture` draws (byte for byte)."""
     import threading
 
+    shown = picture()
+    draw_field_picture(shown, tmp_path / "reference.png")
     stop = threading.Event()
     other = threading.Thread(target=stop.wait)
     other.start()
     try:
         with FigureWriter() as writer:
             assert not writer.in_helper
-            writer.write(picture(), tmp_path / "p.png")
+            writer.write(shown, tmp_path / "p.png")
     finally:
         stop.set()
         other.join()
-    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "p.png").read_bytes() == (tmp_path / "reference.png").read_bytes()
