@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.core.problem import DesignProblem
+from oed.core.geometry import Path
+from oed.core.problem import DesignProblem, Distances, Vehicle
 from oed.core.problem import criteria_values as _criteria_values
 from oed.design.multistart import optimize
 from oed.plugins import default_registry
+from oed_diffusion.model import Diffusion2D
 
 REGISTRY = default_registry()
 CRITERIA = REGISTRY.criteria()
+SECTION_6_2_THETA = (0.1, -0.05, 0.2)  # theta of section 6.2 (the actuator cases)
 
 
 def criteria_values(fim, names=None) -> dict:
@@ -33,6 +36,34 @@ def sensor_problem(model, starts, criterion="D", vehicle_name="single_integrator
         problem.remember(solution)
     return problem
 
+
+
+def actuator_problem(model, sensors, n_actuators, starts=None, fixed=False, min_distance=0.0, to_sensors=0.0,
+                     keep_out=(), designed_sensors=False, region=None):
+    """Given (or designed) sensors and free (or fixed) actuators on `model` (section 6.2's theta)."""
+    region = region or model.domain
+    starts = starts if starts is not None else [[0.3, 0.3], [0.7, 0.7], [0.3, 0.7]][:n_actuators]
+    vehicles = []
+    for j, p in enumerate(sensors):
+        vehicles.append(Vehicle("sensor", f"s{j + 1}", Path.static(p), vehicle() if designed_sensors else None,
+                                True, 1.0, None, region if designed_sensors else None, j))
+    for k in range(n_actuators):
+        source = model.actuator(Path.static(starts[k]), f"a{k + 1}", {}, f"actuators[{k}]")
+        vehicles.append(Vehicle("actuator", f"a{k + 1}", source.path, vehicle(), fixed, 1.0, source, region, k))
+    return DesignProblem(model, vehicles, CRITERIA["D"], theta=SECTION_6_2_THETA, criteria=CRITERIA,
+                         keep_out=keep_out, distances=Distances(0.0, min_distance, to_sensors))
+
+
+TABLE1_SETUP3_SENSORS = [[0.1, 0.7], [0.5, 0.2], [0.6, 0.4]]  # Table 1, setup 3: three static sensors
+
+
+def basins_problem():
+    """Table 1's setup 3 on a coarse grid (one actuator, free start): a dense scan (200 starts) finds the best
+    basin at Psi_D ~ -26.28 (the actuator ending at the sensor (0.1, 0.7)) with about a quarter of the starts;
+    the reduced-space planner from its default start, the actuator at rest at (0.3, 0.3), ends in a basin about
+    1.3 worse, and random starts end in one of three others about 0.9 worse."""
+    model = Diffusion2D(forcing="none", nominal=(0.1, -0.05, 0.2), nx=9, nt=20)
+    return actuator_problem(model, TABLE1_SETUP3_SENSORS, 1, starts=[[0.3, 0.3]])
 
 def planner(name, **options):
     return REGISTRY.create("planners", name, "design.planner", options, REGISTRY)

@@ -12,30 +12,14 @@ import numpy as np
 import pytest
 
 from oed.core.geometry import Box, Path, Window
-from oed.core.problem import DesignProblem, Distances, Vehicle
+from oed.core.problem import DesignProblem, Vehicle
 from oed.design.planner import default_guesses
 from oed_adjoint.feasible import FeasibleSet
 from oed_adjoint.planner import Objective, ReducedSpacePlanner
 from oed_diffusion.model import Diffusion2D
-from support import CRITERIA, REGISTRY, vehicle
+from support import CRITERIA, REGISTRY, actuator_problem, vehicle
 
 THETA = (0.1, -0.05, 0.2)  # section 6.2
-
-
-def actuator_problem(model, sensors, n_actuators, starts=None, fixed=False, min_distance=0.0, to_sensors=0.0,
-                     keep_out=(), designed_sensors=False, region=None):
-    """Given (or designed) sensors and free (or fixed) actuators on `model` (section 6.2's theta)."""
-    region = region or model.domain
-    starts = starts if starts is not None else [[0.3, 0.3], [0.7, 0.7], [0.3, 0.7]][:n_actuators]
-    vehicles = []
-    for j, p in enumerate(sensors):
-        vehicles.append(Vehicle("sensor", f"s{j + 1}", Path.static(p), vehicle() if designed_sensors else None,
-                                True, 1.0, None, region if designed_sensors else None, j))
-    for k in range(n_actuators):
-        source = model.actuator(Path.static(starts[k]), f"a{k + 1}", {}, f"actuators[{k}]")
-        vehicles.append(Vehicle("actuator", f"a{k + 1}", source.path, vehicle(), fixed, 1.0, source, region, k))
-    return DesignProblem(model, vehicles, CRITERIA["D"], theta=THETA, criteria=CRITERIA, keep_out=keep_out,
-                         distances=Distances(0.0, min_distance, to_sensors))
 
 
 # -- the feasible set (no PDE) --------------------------------------------------------

@@ -24,9 +24,8 @@ from oed.design.search import Knots, SearchOptions
 from oed.design.search_models import ActuatorCheapModel
 from oed_diffusion.model import Diffusion2D
 from oed_diffusion.response import GaussianResponse
-from test_reduced_space import actuator_problem
-
-SENSORS = [[0.1, 0.7], [0.5, 0.2], [0.6, 0.4]]  # Table 1, setup 3
+from support import TABLE1_SETUP3_SENSORS as SENSORS
+from support import actuator_problem, basins_problem  # noqa: F401  (basins_problem: the shared problem)
 
 
 def coarse_model(**kw):
@@ -109,14 +108,6 @@ def test_knots_are_made_feasible_exactly():
 
 # -- the search: a problem with several basins, the default start in a worse one -------------------------
 
-def basins_problem():
-    """Table 1's setup 3 on a coarse grid (one actuator, free start): a dense scan (200 starts) finds the best
-    basin at Psi_D ~ -26.28 (the actuator ending at the sensor (0.1, 0.7)) with about a quarter of the starts;
-    the reduced-space planner from its default start, the actuator at rest at (0.3, 0.3), ends in a basin about
-    1.3 worse, and random starts end in one of three others about 0.9 worse."""
-    return actuator_problem(coarse_model(nx=9, nt=20), SENSORS, 1, starts=[[0.3, 0.3]])
-
-
 @pytest.fixture(scope="module")
 def default_start_value():
     from oed_adjoint.planner import ReducedSpacePlanner
@@ -126,6 +117,20 @@ def default_start_value():
     planner.setup(problem)
     plan = planner.make_step(problem.theta, problem.window)
     assert plan.optimal
+    return plan.value_hifi
+
+
+@pytest.fixture(scope="module")
+def best_basin_value():
+    """The best basin's Psi found without the global phase: the reduced-space planner started inside it, the
+    actuator at rest on the sensor (0.1, 0.7) where the best basin's path ends."""
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = actuator_problem(coarse_model(nx=9, nt=20), SENSORS, 1, starts=[[0.1, 0.7]])
+    planner = ReducedSpacePlanner()
+    planner.setup(problem)
+    plan = planner.make_step(problem.theta, problem.window)
+    assert plan.optimal and np.linalg.norm(plan.positions[0, -1] - [0.1, 0.7]) < 0.01
     return plan.value_hifi
 
 
@@ -139,7 +144,7 @@ def search_design(seed: int):
 
 @pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow),
                                   pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
-def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_start_value):
+def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_start_value, best_basin_value):
     result = search_design(seed)
     landscape = result.landscape
     # every start screened, the best few followed to their optima
@@ -148,8 +153,8 @@ def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_s
     assert best.optimal and best.info["projected_gradient_norm"] < 1e-3
     # the planner alone stays in its start's basin; the global phase reaches one more than 1 better
     assert best.value_hifi < default_start_value - 1.0
-    # every seed reaches the same best basin: the best known value of this problem, -26.2797 (seed 0..4 agree)
-    assert best.value_hifi == pytest.approx(-26.2797, abs=2e-3)
+    # every seed reaches the best basin: the value of the planner started inside it (no global phase)
+    assert best.value_hifi == pytest.approx(best_basin_value, abs=2e-3)
     # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
     assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
     assert landscape.refinement["within_tolerance"]
@@ -177,6 +182,11 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     assert saved[0] == saved[1]  # seeded: the same landscape twice
     result = oed.load_result(tmp_path / "a")
     assert result.landscape.starts == 12 and result.landscape.optima[0].knots.shape == (1, 21, 2)
+    # every stored optimum's Psi is that of a full PDE solve along its actuator path (eq. 8 at the sensors)
+    problem = oed.design_problem(oed.load_case(case))
+    for optimum in result.landscape.optima:
+        _, psi, _ = full_psi_and_gradient(problem, optimum.times, optimum.knots)
+        assert optimum.psi == pytest.approx(psi, abs=1e-5)
     assert result.starts[0].origin.startswith("global optimum 1")
     # polished: the best distinct optima (at most 3) whose cheap Psi is within polish_within = 0.05 of the best
     optima = result.landscape.optima
@@ -185,7 +195,8 @@ def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, c
     assert result.plan.value_hifi <= result.landscape.optima[0].psi + 1e-3
     png = tmp_path / "top.png"
     assert main(["plot", str(case), "--top", "2", "--result", str(tmp_path / "a"), "-o", str(png)]) == 0
-    assert png.stat().st_size > 10_000
+    shown = min(2, len(optima))
+    assert f"wrote {png} ({shown} of {len(optima)} distinct optima)" in capsys.readouterr().out
     # on by default: the same landscape without the old --search flag; --no-search turns it off
     assert main(["run", str(case), "--starts", "12", "-o", str(tmp_path / "d")]) == 0
     default = json.loads((tmp_path / "d" / "design.json").read_text())["landscape"]
@@ -233,12 +244,17 @@ def exact_search():
 def test_sensor_designs_search_on_the_solved_field_and_keep_its_optima(exact_search):
     """For designed sensors the cheap model is the solved field itself: its Psi is the high-fidelity re-check's
     (a full solve and eq. 8) to roundoff, and the best plan is never worse than the global phase's optimum."""
-    _, _, result = exact_search
+    problem, _, result = exact_search
     landscape = result.landscape
+    assert len(landscape.optima) >= 2  # two sensors from two starts: more than one basin, so one is kept as found
     found = [r for r in result.starts if "as found" in r.origin]
-    assert len(found) == min(2, len(landscape.optima)) - 1  # the first optimum is polished, the next kept as found
-    for report, optimum in zip(found, landscape.optima[1:]):
-        assert report.criterion_hifi == pytest.approx(optimum.psi, abs=1e-9)
+    assert len(found) == 1  # polish = 2: the first optimum is polished, the second kept as found
+    solution = problem.model.solve(problem.theta, problem.horizon)
+    for optimum, report in zip(landscape.optima[1:], found):
+        fim = fisher_information(solution, [v.sensor(Path(optimum.times, k)) for v, k in zip(problem.designed,
+                                                                                             optimum.knots)])
+        psi = problem.criterion.value(fim)  # a full solve and eq. 8 along the optimum's paths
+        assert optimum.psi == pytest.approx(psi, abs=1e-9) and report.criterion_hifi == pytest.approx(psi, abs=1e-9)
     assert result.plan.value_hifi <= landscape.optima[0].psi + 1e-9
 
 
@@ -335,7 +351,12 @@ def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout.strip().splitlines()[-1])
     assert out == {"polish": "global phase", "imported": []}
-    assert (tmp_path / "out" / "design.png").stat().st_size > 10_000
+    # the picture is the design's: drawn here from the saved result, it equals design.png byte for byte
+    import oed
+
+    case_ = oed.load_case(case)
+    oed.plot_result(case_, oed.load_result(tmp_path / "out"), tmp_path / "here.png", title=case_.title)
+    assert (tmp_path / "out" / "design.png").read_bytes() == (tmp_path / "here.png").read_bytes()
 
 
 # -- what SLSQP is given, and the sensor cheap model's readout ----------------------------------------------

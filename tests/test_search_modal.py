@@ -19,7 +19,7 @@ from oed.core.geometry import Path
 from oed.core.problem import Trajectories
 from oed.design.search_models import MODAL_MODES, ActuatorCheapModel, ModalCheapModel, cheap_model
 from oed_diffusion.model import Diffusion2D
-from test_reduced_space import actuator_problem
+from support import actuator_problem
 
 NX = 15  # 225 unknowns: every mode is affordable
 MOVING = Path(np.array([0.0, 1.0]), np.array([[0.1, 0.2], [0.6, 0.7]]))  # Table 1, setup 4's sensor
