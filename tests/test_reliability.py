@@ -4,9 +4,11 @@ Interruption: what CasADi does with a pending Python signal, on an Ipopt
 solve in this process; the whole `oed run` flow in this process (the signals
 sent from inside a start); and, marked slow, real `oed run` subprocesses
 signalled once the first start's file exists, with a second run tried into
-the same folder meanwhile. Write failures: on a 12 KiB tmpfs (skipped where
-mounting is not permitted) and, always, by making the low-level write fail
-like a full disk at every write of a run in turn. Then run folders
+the same folder meanwhile. Write failures: on a 12 KiB tmpfs where mounting
+is permitted, under a 12 KiB file size limit for every user, into a read-only
+tmpfs (root) or a folder without write permission (other users), and, always,
+by making the low-level write fail like a full disk at every write of a run
+in turn. Then run folders
 (manifest, refusal, --overwrite, lock), the memory estimate of a solve
 against the measured peak of a fresh process, the planners' size bounds, and
 the smaller kinds of hostile input.
@@ -14,11 +16,14 @@ the smaller kinds of hostile input.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
 import json
 import os
+import re
+import resource
 import signal
 import subprocess
 import sys
@@ -235,55 +240,116 @@ def test_a_run_that_cannot_write_names_the_path_and_leaves_whole_files(tmp_path,
 
 # -- atomic writes: a real full disk and a read-only folder -------------------------
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A 12 KiB tmpfs (root only); skipped where mounting is not permitted."""
-    mount_point = tmp_path / "disk"
+class FullDisk:
+    """A folder in which writing a file beyond 12 KiB fails with `reason`, while `filling()` is active."""
+
+    def __init__(self, folder: Path, reason: str, file_size_limit: bool):
+        self.folder, self.reason, self._limit = folder, reason, file_size_limit
+
+    @contextlib.contextmanager
+    def filling(self):
+        if not self._limit:  # a real 12 KiB file system is full by itself
+            yield
+            return
+        # RLIMIT_FSIZE: a write past 12 KiB fails with EFBIG (SIGXFSZ ignored, as a full disk fails with ENOSPC)
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (12 * 1024, hard))
+        try:
+            yield
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+            signal.signal(signal.SIGXFSZ, handler)
+
+
+def _mount_tmpfs(mount_point: Path) -> str | None:
+    """Mount a 12 KiB tmpfs (needs root); None, or why it cannot be mounted here."""
     mount_point.mkdir()
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12k", "tmpfs", str(mount_point)],
                           capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip() or done.returncode}")
+    return None if done.returncode == 0 else (done.stderr.strip() or str(done.returncode))
+
+
+@pytest.fixture(params=["tmpfs", "file size limit"])
+def full_disk(request, tmp_path):
+    """A 12 KiB tmpfs where mounting is permitted (root), and, for every user, a file size limit on this
+    process: each write failure is a real one of the operating system, so at least one variant runs anywhere."""
+    folder = tmp_path / "disk"
+    if request.param == "file size limit":
+        folder.mkdir()
+        yield FullDisk(folder, "File too large", True)
+        return
+    why = _mount_tmpfs(folder)
+    if why is not None:
+        pytest.skip(f"cannot mount a tmpfs here ({why}); the file size limit variant covers a full disk")
     try:
-        yield mount_point
+        yield FullDisk(folder, "No space left on device", False)
     finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
+        subprocess.run(["umount", "-l", str(folder)], check=False)
 
 
-def test_a_full_disk_keeps_the_earlier_file(tiny_disk):
-    target = tiny_disk / "design.json"
+@pytest.fixture(params=["read-only tmpfs", "no write permission"])
+def read_only_folder(request, tmp_path):
+    """An empty folder no file can be written into, and the operating system's words for it: a tmpfs remounted
+    read-only where mounting is permitted (root), a folder without write permission for other users (root
+    writes regardless of permissions)."""
+    if request.param == "no write permission":
+        if os.geteuid() == 0:
+            pytest.skip("root writes regardless of permissions; the read-only tmpfs variant covers root")
+        folder = tmp_path / "out"
+        folder.mkdir()
+        folder.chmod(0o555)
+        try:
+            yield folder, "Permission denied"
+        finally:
+            folder.chmod(0o755)
+        return
+    disk = tmp_path / "disk"
+    why = _mount_tmpfs(disk)
+    if why is not None:
+        pytest.skip(f"cannot mount a tmpfs here ({why}); the permission variant covers other users")
+    try:
+        (disk / "out").mkdir()
+        done = subprocess.run(["mount", "-o", "remount,ro", str(disk)], capture_output=True, text=True)
+        assert done.returncode == 0, f"a tmpfs mounted here could not be remounted read-only: {done.stderr}"
+        yield disk / "out", "Read-only file system"
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_full_disk_keeps_the_earlier_file(full_disk):
+    target = full_disk.folder / "design.json"
     storage.write_json(target, {"small": True})
     before = target.read_bytes()
-    with pytest.raises(OutputError) as failure:
+    with pytest.raises(OutputError) as failure, full_disk.filling():
         storage.write_bytes(target, os.urandom(64 * 1024))
-    assert str(target) in str(failure.value) and "No space left on device" in str(failure.value)
+    assert str(target) in str(failure.value) and full_disk.reason in str(failure.value)
     assert target.read_bytes() == before
-    assert sorted(p.name for p in tiny_disk.iterdir()) == ["design.json"]
+    assert sorted(p.name for p in full_disk.folder.iterdir()) == ["design.json"]
 
 
-def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(tiny_disk, tmp_path, capsys):
+def test_oed_run_on_a_full_disk_gives_one_line_and_whole_files(full_disk, tmp_path, capsys):
     case = tiny_case(tmp_path, starts=2)
-    out = tiny_disk / "out"
-    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 1
+    out = full_disk.folder / "out"
+    with full_disk.filling():
+        code = main(["run", "--no-search", str(case), "-q", "-o", str(out)])
+    assert code == 1
     line = one_error_line(capsys.readouterr().err)
-    assert line.startswith(f"oed: error: {out}/") and "No space left on device" in line, line
+    assert line.startswith(f"oed: error: {out}/") and full_disk.reason in line, line
     check_files_complete(out)
     assert not (out / ".oed.lock").exists()
 
 
-def test_oed_run_and_plot_into_a_read_only_folder(tiny_disk, tmp_path, capsys):
-    (tiny_disk / "out").mkdir()
-    done = subprocess.run(["mount", "-o", "remount,ro", str(tiny_disk)], capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot remount the tmpfs read-only: {done.stderr.strip()}")
+def test_oed_run_and_plot_into_a_read_only_folder(read_only_folder, tmp_path, capsys):
+    out, reason = read_only_folder
     case = tiny_case(tmp_path)
-    assert main(["run", "--no-search", str(case), "-q", "-o", str(tiny_disk / "out")]) == 1
+    assert main(["run", "--no-search", str(case), "-q", "-o", str(out)]) == 1
     line = one_error_line(capsys.readouterr().err)
-    assert line.startswith(f"oed: error: {tiny_disk / 'out'}/") and "Read-only file system" in line, line
-    assert main(["plot", str(case), "-o", str(tiny_disk / "out" / "x.png")]) == 1
+    assert line.startswith(f"oed: error: {out}/") and reason in line, line
+    assert main(["plot", str(case), "-o", str(out / "x.png")]) == 1
     line = one_error_line(capsys.readouterr().err)
-    assert line.startswith(f"oed: error: {tiny_disk / 'out' / 'x.png'}: cannot write (Read-only"), line
-    assert list((tiny_disk / "out").iterdir()) == []
+    assert line.startswith(f"oed: error: {out / 'x.png'}: cannot write ({reason}"), line
+    assert list(out.iterdir()) == []
 
 
 # -- one run, one folder -----------------------------------------------------------
@@ -652,13 +718,25 @@ def _sized_case(tmp_path, grid: str, where: str = "grid") -> Path:
     return path
 
 
-@pytest.mark.parametrize("grid, where, fields, needs", [
-    ("nx = 100000", "grid", "grid.nx, grid.nt", "121 TiB"),
-    ("nx = 3000", "model", "model.nx, grid.nt", "112 GiB"),
-    ("nx = 8\nnt = 100000000", "grid", "grid.nx, grid.nt", "1.06 TiB"),
+def solve_bytes(nx: int, nt: int, m: int = 3) -> int:
+    """The stated peak of one solve (docs, and the measured test above): three arrays of 8 (m+1)(nt+1) bytes per
+    (nx+2)^2, (nx+2)(nx+4) and (nx+4)^2 nodes, and 1700 bytes per interior node for the operators and the LU."""
+    return 8 * (m + 1) * (nt + 1) * ((nx + 2) ** 2 + (nx + 2) * (nx + 4) + (nx + 4) ** 2) + 1700 * nx * nx
+
+
+def stated_size(line: str) -> float:
+    """The bytes of "needs about 1.06 TiB" in an error line."""
+    number, unit = re.search(r"needs about ([0-9.]+) (B|KiB|MiB|GiB|TiB)", line).groups()
+    return float(number) * 1024 ** ["B", "KiB", "MiB", "GiB", "TiB"].index(unit)
+
+
+@pytest.mark.parametrize("grid, where, fields, nx, nt", [
+    ("nx = 100000", "grid", "grid.nx, grid.nt", 100000, 120),  # nt: the default 120
+    ("nx = 3000", "model", "model.nx, grid.nt", 3000, 120),
+    ("nx = 8\nnt = 100000000", "grid", "grid.nx, grid.nt", 8, 100000000),
 ])
 def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, capsys, monkeypatch, grid, where,
-                                                                      fields, needs):
+                                                                      fields, nx, nt):
     import tracemalloc
 
     monkeypatch.setenv("OED_MEMORY_LIMIT", "8GiB")
@@ -669,7 +747,8 @@ def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, 
                         ["run", "--no-search", str(case), "-o", str(tmp_path / "out")]):
             assert main(command) == 2
             line = one_error_line(capsys.readouterr().err)
-            assert line.startswith(f"oed: error: {fields}: one solve with nx = ") and f"needs about {needs}" in line
+            assert line.startswith(f"oed: error: {fields}: one solve with nx = {nx}, nt = {nt} needs about "), line
+            assert stated_size(line) == pytest.approx(solve_bytes(nx, nt), rel=5e-3)  # 3 significant digits
             assert "more than the memory limit of 8 GiB (OED_MEMORY_LIMIT=8GiB)" in line, line
         peak = tracemalloc.get_traced_memory()[1]
     finally:
@@ -687,10 +766,11 @@ def test_the_memory_limit_defaults_to_half_the_machine_and_can_be_set(tmp_path, 
         total = int(f.readline().split()[1]) * 1024  # MemTotal, an independent reading
     assert machine_memory() <= total * 1.01 and limit == pytest.approx(machine_memory() / 2, rel=1e-9)
     assert "0.5 of this machine's" in source
-    case = _sized_case(tmp_path, "nx = 60\nnt = 120")  # 49.8 MiB by the estimate
+    case = _sized_case(tmp_path, "nx = 60\nnt = 120")
+    assert 49 * 2 ** 20 < solve_bytes(60, 120) < 50 * 2 ** 20  # 49.8 MiB: between the two limits below
     monkeypatch.setenv("OED_MEMORY_LIMIT", "49MiB")
     assert main(["evaluate", str(case)]) == 2
-    assert "needs about 49.8 MiB" in one_error_line(capsys.readouterr().err)
+    assert stated_size(one_error_line(capsys.readouterr().err)) == pytest.approx(solve_bytes(60, 120), rel=5e-3)
     monkeypatch.setenv("OED_MEMORY_LIMIT", "50MiB")
     assert main(["evaluate", str(case)]) == 0
     capsys.readouterr()
