@@ -102,4 +102,4 @@ def test_the_documentation_site_builds_without_warnings(tmp_path):
 
     first_line = PDEModel.__doc__.strip().splitlines()[0]
     api = (site / "api" / "model" / "index.html").read_text()
-    assert "PDEModel" in api and first_line.split()[-1] in api
+    assert "PDEModel" in api and html.escape(first_line, quote=False) in api, first_line

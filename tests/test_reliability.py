@@ -660,13 +660,17 @@ def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
     _wait_for(out / "starts" / "start0.json", run)
     time.sleep(0.2)
     run.send_signal(signal.SIGINT)
-    time.sleep(0.3)
+    # two SIGINTs the run has not yet seen are one to Python (a signal's handler runs once however often it was
+    # raised meanwhile): on a loaded machine give the run a second to see the first before the next
+    time.sleep(1.0)
     run.send_signal(signal.SIGINT)
-    stopped = time.monotonic()
+    finished_then = len(list((out / "starts").glob("start*.json")))  # the starts done at the second signal
     stdout, stderr = run.communicate(timeout=120)
-    assert time.monotonic() - stopped < 5  # at once: not after the remaining starts
     assert run.returncode == 130 and "Traceback" not in stderr
     starts = _finished_starts(out)
+    # at once: the start running at the second signal is cut (one more may have ended as the signal arrived),
+    # and none of the remaining of the case's 8 starts is begun
+    assert len(starts) <= finished_then + 1 and len(starts) < 8, (finished_then, len(starts))
     assert len(starts) >= 1 and all(s["status"] == "Solve_Succeeded" for s in starts)  # the cut start is not kept
     assert stderr.strip().splitlines()[-1] == (f"oed: interrupted: stopped at once; the {len(starts)} finished "
                                                f"start(s) are in {out / 'starts'}; no design.json was written")
