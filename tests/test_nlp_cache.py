@@ -10,7 +10,7 @@ import pytest
 
 from oed.io import cache
 from oed_diffusion.model import Diffusion2D
-from oed_pyomo.nlsolve import _NLPCache
+from oed_pyomo.nlcache import NLPCache
 from oed_pyomo.planner import PyomoDaePlanner
 from support import REGISTRY, sensor_problem
 
@@ -28,7 +28,7 @@ def solution():
 def folder(tmp_path, monkeypatch):
     """An empty cache folder and an empty in-process cache for each test."""
     monkeypatch.setenv(cache.ENVIRONMENT_VARIABLE, str(tmp_path))
-    monkeypatch.setattr(_NLPCache, "built", {})
+    monkeypatch.setattr(NLPCache, "built", {})
     return tmp_path
 
 
@@ -44,7 +44,7 @@ def plan_of(problem, planner):
 
 
 def entries(folder):
-    return sorted((folder / _NLPCache.KIND).glob(f"*{cache.SUFFIX}"))
+    return sorted((folder / NLPCache.KIND).glob(f"*{cache.SUFFIX}"))
 
 
 def test_same_structure_is_reused_and_every_change_of_structure_builds_anew(folder, solution):
@@ -58,7 +58,7 @@ def test_same_structure_is_reused_and_every_change_of_structure_builds_anew(fold
         assert planner.solver.cache_key != first.solver.cache_key, name
         assert len(planner.solver.decision_variables) != len(first.solver.decision_variables) or name == "rank"
     assert len(entries(folder)) == 1 + len(variants)
-    _NLPCache.built.clear()  # a new process: the NL files on disk
+    NLPCache.built.clear()  # a new process: the NL files on disk
     for change in ({}, *variants.values()):
         assert set_up(solution, **change)[1].solver.cache == "disk"
 
@@ -66,7 +66,7 @@ def test_same_structure_is_reused_and_every_change_of_structure_builds_anew(fold
 def test_a_reused_nlp_gives_the_plan_of_a_fresh_build(folder, solution):
     fresh = plan_of(*set_up(solution, cache=False))
     built = plan_of(*set_up(solution))
-    _NLPCache.built.clear()
+    NLPCache.built.clear()
     problem, planner = set_up(solution)
     assert planner.solver.cache == "disk"
     from_disk = plan_of(problem, planner)
@@ -86,7 +86,7 @@ def test_an_entry_under_the_same_key_for_other_constants_is_caught_and_rebuilt(f
     assert set_up(solution, sigmas=1.0)[1].solver.cache == "built"
     problem, planner = set_up(solution, sigmas=2.0)
     assert planner.solver.cache == "built"
-    _NLPCache.built.clear()
+    NLPCache.built.clear()
     assert set_up(solution, sigmas=1.0)[1].solver.cache == "built"  # the disk entry (sigma 2) is refused too
     reused = plan_of(*set_up(solution, sigmas=1.0))
     fresh = plan_of(*set_up(solution, sigmas=1.0, cache=False))
@@ -108,7 +108,7 @@ def test_a_damaged_entry_is_ignored_and_rebuilt(folder, solution, damage):
     else:
         data = b"{not json" + data[data.index(b"\n"):]
     path.write_bytes(data)
-    _NLPCache.built.clear()
+    NLPCache.built.clear()
     problem, planner = set_up(solution)
     assert planner.solver.cache == "built"
     assert plan_of(problem, planner).criteria_hifi["D"] == pytest.approx(expected.criteria_hifi["D"], abs=1e-8)
