@@ -12,7 +12,7 @@ import shapely
 
 import oed
 from oed.core.geometry import PolygonDomain
-from oed_pyomo.regions import RegionRows, exterior_pieces
+from oed_pyomo.regions import RegionRows, checked_in_regions, exterior_pieces
 
 L_SHAPE = [[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.5, 0.5], [0.5, 1.0], [0.0, 1.0]]
 ANGLES = np.linspace(0.0, 2 * np.pi, 7)[:-1] + 0.1
@@ -144,8 +144,6 @@ def test_the_online_loop_re_plans_by_pyomo_dae_inside_the_l(tmp_path):
 
 def test_a_plan_cutting_the_corner_between_collocation_points_is_reported_and_rechecked_inside():
     from types import SimpleNamespace
-
-    from oed_pyomo.planner import checked_in_regions
 
     domain = PolygonDomain(L_SHAPE)
     vehicle = SimpleNamespace(name="s1", region=domain)

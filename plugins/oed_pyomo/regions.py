@@ -33,7 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.core.problem import Trajectories
 from oed.errors import InputError
+from oed_pyomo.options import WHERE
+from oed_pyomo.trajectory import pin
 
 # rho in units of the bounding box's diameter D: exponents rho (a . x - b) stay below RHO_TIMES_DIAMETER inside B
 # (no overflow), and the rows are conservative by at most log(n) D / RHO_TIMES_DIAMETER (0.7% of D for n = 4)
@@ -215,3 +218,58 @@ def retracted(vehicles, times: np.ndarray, positions: np.ndarray, samples: int =
         if not v.region.is_convex_box():
             out[j] = v.region.nearest_inside(out[j], margin=1e-9)
     return dense, out
+
+
+# the right-hand side of a start's region rows when the start is pinned (the rows then say nothing): below any
+# log-sum-exp inside the bounding box, whose half-plane values are at least minus its diameter
+REGION_ROW_OFF = 1e6
+
+
+def region_constraint(model, vehicles, tau: np.ndarray, duration: float, margin_option: float) -> list:
+    """The log-sum-exp rows that keep each vehicle whose region is not a box outside every convex piece of its
+    complement (py) at every collocation point; a free start is held by the same rows through the pinned
+    `region_start_margin[j]` (the margin, or -REGION_ROW_OFF where the start is given). Returns each vehicle's
+    `RegionRows` (none for a box: its bounds suffice)."""
+    import pyomo.environ as pyo
+
+    rows = []
+    for v in vehicles:
+        if v.region.is_convex_box():
+            rows.append(RegionRows((), 1.0, 0.0))
+        else:
+            margin = collocation_margin(v, tau, duration, margin_option, WHERE)
+            rows.append(RegionRows.of(v.region, margin))
+    walled = [j for j, r in enumerate(rows) if r.pieces]
+    if not walled:
+        return rows
+    pos = vehicles[0].dynamics.position_indices
+    index = [(j, k) for j in walled for k in range(len(rows[j].pieces))]
+    model.region_start_margin = pyo.Var(walled, initialize=0.0)
+    for j in walled:
+        pin(model.region_start_margin[j], -REGION_ROW_OFF)
+
+    def rule(mdl, j, k, t):
+        point = [mdl.s[j, c, t] for c in pos]
+        lse = rows[j].expression(k, point)
+        if t == 0.0:
+            return lse >= mdl.region_start_margin[j] + (rows[j].bound(k) - rows[j].margin)
+        return lse >= rows[j].bound(k)
+
+    model.region = pyo.Constraint(index, model.t, rule=rule)
+    return rows
+
+
+def checked_in_regions(vehicles, times, positions, result):
+    """(trajectories to re-check, the region report, status, optimal) of a plan's positions: a plan whose path
+    leaves a region between (or at) its collocation points is reported in its status and not optimal, and is
+    re-checked along the nearest points inside (the model may have no field outside its domain)."""
+    report = check_plan(vehicles, times, positions)
+    if report["segments_inside"]:
+        return Trajectories(times, positions), report, result.status, result.optimal
+    dense, inside = retracted(vehicles, times, positions)
+    report["rechecked_along"] = "the nearest points inside"
+    status = (f"{result.status}; the path of {', '.join(report['vehicles_outside'])} leaves its region by up to "
+              f"{-report['min_distance_dense']:.2e} between collocation points (re-checked along the nearest points "
+              f"inside)")
+    return Trajectories(dense, inside), report, status, False
+

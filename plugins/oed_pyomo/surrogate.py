@@ -26,6 +26,9 @@ the domain; at the points outside, weight EXTENSION_WEIGHT and the value at the
 nearest point inside, which only keeps the polynomial near the field's size where
 a solver's iterate may stray before the region rows pull it back (regions.py).
 The error is measured at the check points inside the domain only.
+
+`fit_vector_field` fits functions of position alone the same way (an actuator's source projection s(a), the
+modes psi(x) a designed sensor reads: `oed_pyomo.modal`), to a measured tolerance.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import chebyshev
 
-from oed.core.model import Box, Solution
+from oed.core.model import Box, FieldValues, Solution
+from oed_pyomo.trajectory import pin
 
 # the weight of the points outside a domain that is not a box, relative to the inside points (module docstring)
 EXTENSION_WEIGHT = 0.1
@@ -200,4 +204,122 @@ def _horner(coefficients, z):
     expr = float(coefficients[-1])
     for c in coefficients[-2::-1]:
         expr = expr * z + float(c)
+    return expr
+
+
+class _Sampled:
+    """A vector field given as a function of position, dressed as a `Solution` for `ChebyshevField.fit`."""
+
+    def __init__(self, function):
+        self.function = function
+
+    def evaluate(self, x, t, gradient=False):
+        values = self.function(np.atleast_2d(x))
+        return FieldValues(y=np.zeros(values.shape[0]), g=values)
+
+
+def fit_vector_field(function, region: Box, tolerance: float, degree: int = 0, rank: int = 0,
+                     degrees=(8, 12, 16, 20, 24, 28, 32, 40)) -> tuple[ChebyshevField, dict]:
+    """Chebyshev fit of r functions of position over `region`: the lowest degree, then rank, whose error is
+    within `tolerance`. Error: max over an offset 37 x 37 grid of |fit - f|_2 / max |f|_2 (vector norms
+    over the r components), i.e. relative to the size of the whole vector, not of each component."""
+    sampled = _Sampled(function)
+    s = (np.arange(37) + 0.5) / 37
+    lo, hi = np.array(region.lower), np.array(region.upper)
+    x1, x2 = np.meshgrid(lo[0] + s * (hi[0] - lo[0]), lo[1] + s * (hi[1] - lo[1]), indexing="ij")
+    exact = function(np.column_stack([x1.ravel(), x2.ravel()]))  # (P, r)
+    size = np.linalg.norm(exact, axis=1).max()
+
+    def error(field):
+        approx = field.on_grid(s, s)[0].reshape(exact.shape[1], -1).T  # (P, r)
+        return float(np.linalg.norm(approx - exact, axis=1).max() / size) if size > 0 else 0.0
+
+    for p in ((degree,) if degree else degrees):
+        full = ChebyshevField.fit(sampled, np.array([0.0]), p, region)
+        err = error(full)
+        if err <= tolerance or degree:
+            break
+    best, best_err = full, err
+    for q in ((rank,) if rank else range(1, p + 1)):
+        if q >= p + 1:
+            break
+        field = full.compressed(q)
+        e = error(field)
+        if e <= max(tolerance, err) or rank:
+            best, best_err = field, e
+            break
+    return best, {"degree": best.degree, "rank": min(best.rank, best.degree + 1), "max_rel_error": best_err,
+                  "check_points": int(exact.shape[0])}
+
+
+# -- the surrogate in the pyomo_dae planner's NLP ---------------------------------------------------------------
+
+
+def declare_coefficients(model, tau: np.ndarray, degree: int, rank: int) -> list:
+    """The surrogate's coefficients in power form as NLP parameters, cu (modes) and cw (the m components), at the
+    collocation times after tau = 0; returns their indices k (`pin_coefficients` sets them per plan)."""
+    import pyomo.environ as pyo  # deferred (all Pyomo imports here): only an NLP needs it
+
+    n = degree + 1
+    later = [k for k, t in enumerate(tau) if t > 0.0]  # Radau never uses tau = 0, and g(x, 0) = 0
+    m = len(model.P)
+    model.cu = pyo.Var(later, range(n), range(rank), initialize=0.0)
+    model.cw = pyo.Var(later, range(m), range(n), range(rank), initialize=0.0)
+    return later
+
+
+def pin_coefficients(model, later: list, field: ChebyshevField, degree: int, rank: int) -> None:
+    """The coefficients of `field` (power form) into the parameters of `declare_coefficients`."""
+    u, w = field.power_form()
+    for k in later:
+        for a in range(degree + 1):
+            for r in range(rank):
+                pin(model.cu[k, a, r], u[k, a, r])
+                for i in model.P:
+                    pin(model.cw[k, i, a, r], w[k, i, a, r])
+
+
+def field_rows(model, field: ChebyshevField, tau: np.ndarray, degree: int, rank: int, pos) -> None:
+    """g_j(t) = sum_r u_r(xi_1) w_ir(xi_2) at vehicle j's position (coordinates `pos` of its state) at every
+    collocation time, from the coefficient parameters (Horner's scheme): the rows `model.field`."""
+    import pyomo.environ as pyo
+
+    t_index = {t: k for k, t in enumerate(tau)}
+    cache = {}  # each rule builds all components of a (sensor, time) at once
+
+    def coefficients_u(k, r):
+        return [model.cu[k, a, r] for a in range(degree + 1)]
+
+    def coefficients_w(k, i, r):
+        return [model.cw[k, i, a, r] for a in range(degree + 1)]
+
+    def modes_rule(mdl, j, t, r):
+        k = t_index[t]
+        return _horner_of_parameters(coefficients_u(k, r), mdl.field_xi[j, 0, t])
+
+    # Named expressions are written once and shared (the NL writer copies out anything
+    # else): the reference coordinates, and the modes u_r(xi_1) used by all m components of g.
+    later = [t for t in model.t if t != 0.0]
+    model.field_xi = pyo.Expression(model.J, [0, 1], later,
+                                    rule=lambda mdl, j, a, t: field.reference(mdl.s[j, pos[a], t], a))
+    model.field_modes = pyo.Expression(model.J, later, range(rank), rule=modes_rule)
+
+    def field_rule(mdl, j, i, t):
+        if t == 0.0:
+            return pyo.Constraint.Skip
+        k = t_index[t]
+        if ("g", j, t) not in cache:
+            xi2 = mdl.field_xi[j, 1, t]
+            cache["g", j, t] = [sum(mdl.field_modes[j, t, r] * _horner_of_parameters(coefficients_w(k, c, r), xi2)
+                                    for r in range(rank)) for c in mdl.P]
+        return mdl.g[j, i, t] == cache["g", j, t][i]
+
+    model.field = pyo.Constraint(model.J, model.P, model.t, rule=field_rule)
+
+
+def _horner_of_parameters(coefficients, z):
+    """Horner's scheme over coefficients that are NLP parameters (`_horner` makes numbers constants)."""
+    expr = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        expr = expr * z + c
     return expr
