@@ -66,7 +66,8 @@ from scipy.sparse.linalg import splu
 from oed.core import spline
 from oed.core.fim import fisher_information
 from oed.core.fleet import Path, Sensor
-from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, PERMC_SPEC, Diffusion2D, DiffusionSolution
+from oed_diffusion.model import DEFAULT_NT, DEFAULT_NX, Diffusion2D, DiffusionSolution
+from oed_diffusion.stepping import PERMC_SPEC
 from timing import best_of  # benchmarks/timing.py: the script's folder is on sys.path
 
 THETA = np.array([0.1, 0.6, 0.8])

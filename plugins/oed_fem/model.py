@@ -31,7 +31,6 @@ linear in time (O(dt^2)).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
@@ -41,6 +40,7 @@ from scipy.sparse.linalg import splu
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError
+from oed_diffusion.source import GaussianSource  # the paper's eq. 54: one class for both models
 
 from oed_fem import grading
 from oed_fem import tolerance as tolerance_loop
@@ -65,37 +65,6 @@ BYTES_PER_TRIANGLE = {"P1": 4000, "P2": 10500}
 PERMC_SPEC = "MMD_AT_PLUS_A"
 #: time steps whose loads F^k are computed together (one sparse product; 32 columns of Q quadrature values)
 LOAD_BLOCK = 32
-
-
-@dataclass(frozen=True)
-class GaussianSource(Actuator):
-    """A mobile source amplitude * exp(-width |x - x_a(t)|^2) (eq. 54)."""
-
-    amplitude: float = 1000.0
-    width: float = 50.0
-
-    def __post_init__(self):
-        where = self.name or "actuator"
-        for key in ("amplitude", "width"):
-            value = getattr(self, key)
-            if not (np.isfinite(value) and value > 0):
-                raise InputError(f"{where}.{key}", f"must be a number > 0, got {value}")
-
-    def forcing(self, t: float, xq: np.ndarray) -> np.ndarray:
-        a = self.path.position(t)[0]
-        return self.amplitude * np.exp(-self.width * ((xq[0] - a[0]) ** 2 + (xq[1] - a[1]) ** 2))
-
-    def forcing_pullback(self, times: np.ndarray, xq: np.ndarray, f_bar: np.ndarray) -> np.ndarray:
-        """Gradient of sum_kq f_bar[k, q] forcing(times[k], xq[:, q]) w.r.t. path.points.
-
-        d forcing / d a = forcing * 2 width (x - a).
-        """
-        a = self.path.position(times)  # (K, 2)
-        d1 = xq[0][None, :] - a[:, :1]
-        d2 = xq[1][None, :] - a[:, 1:]
-        weighted = f_bar * self.amplitude * np.exp(-self.width * (d1 ** 2 + d2 ** 2)) * 2 * self.width
-        d_position = np.column_stack([np.sum(weighted * d1, axis=1), np.sum(weighted * d2, axis=1)])
-        return self.path.interpolation_weights(times).T @ d_position
 
 
 class FEMModel(PDEModel):
