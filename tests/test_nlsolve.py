@@ -6,25 +6,18 @@ optimal-control solutions, or Pyomo's own evaluation of the model.
 
 import math
 import os
-import sys
 import tempfile
 
+import casadi as ca
 import numpy as np
+import pyomo.environ as pyo
 import pytest
-
-
-pyo = pytest.importorskip("pyomo.environ")
-ca = pytest.importorskip("casadi")
-
-try:
-    from oed_pyomo import nlsolve
-except ImportError:  # plugin not installed: use the source tree
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "plugins"))
-    from oed_pyomo import nlsolve
-
 from pyomo.common.collections import ComponentMap
 from pyomo.dae import ContinuousSet, DerivativeVar
 from pyomo.repn.plugins.nl_writer import NLWriter
+
+from oed.errors import InputError
+from oed_pyomo import nlsolve
 
 solve = nlsolve.solve_casadi_ipopt
 TIGHT = {"tol": 1e-10}
@@ -399,9 +392,6 @@ def test_all_fixed_and_trivially_infeasible():
 
 
 # --- parameters: one build, many parameter values ------------------------------
-
-InputError = pytest.importorskip("oed.errors").InputError
-
 
 def param_var(value):
     """A parameter as the NLP layer wants it: a Var with lb = ub = value, not fixed."""
