@@ -45,7 +45,8 @@ def run(problem, planner_, **kw):
 
 def given_actuators_case(case_path, trajectories: dict, out, model: dict | None = None):
     """The case file with its actuators on given paths (`trajectories`: "times" and "actuators" {name: points},
-    as design.json holds them) and `model` keys changed, written to `out` (for `oed evaluate`)."""
+    as design.json holds them), and the sensors named in its "sensors" too, and `model` keys changed, written to
+    `out` (for `oed evaluate`)."""
     import sys
     from pathlib import Path
 
@@ -63,6 +64,12 @@ def given_actuators_case(case_path, trajectories: dict, out, model: dict | None 
             entry.pop(key, None)
         entry["times"] = list(trajectories["times"])
         entry["points"] = trajectories["actuators"][entry["name"]]
+    for entry in data["sensors"]:
+        if entry["name"] in trajectories.get("sensors", {}):
+            for key in ("static", "waypoints"):
+                entry.pop(key, None)
+            entry["times"] = list(trajectories["times"])
+            entry["points"] = trajectories["sensors"][entry["name"]]
     Path(out).write_text(tomli_w.dumps(data))
     return Path(out)
 

@@ -12,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 TABLE1 = ROOT / "cases" / "table1"
 QUICK_GRID = {"nx": 14, "nt": 24}  # bench_table1.py --quick
+QUICK_JOINT_GRID = {"nx": 12, "nt": 20}  # joint_designs.py --quick
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from oed.cli import main  # noqa: E402
@@ -51,7 +52,7 @@ def test_table1_benchmark_quick(tmp_path, capsys):
     assert psi_stacked == pytest.approx(cells["case1_1act"]["psi_hifi"] - 3 * math.log(4), abs=1e-9)
 
 
-def test_joint_benchmark_quick(tmp_path):
+def test_joint_benchmark_quick(tmp_path, capsys):
     import joint_designs
 
     assert joint_designs.main(["--quick", "--starts", "1", "--segments", "4", "--cases", "fig2a_sensors_1act",
@@ -63,4 +64,12 @@ def test_joint_benchmark_quick(tmp_path):
         assert joint <= row[key]["psi_hifi"] + 1e-9
     stages = [s["psi_hifi"] for s in row["alternation"]["stages"]]
     assert row["alternation"]["psi_hifi"] == pytest.approx(min(stages))
-    assert (tmp_path / "fig2a_sensors_1act" / "design.png").exists()
+    # the joint design the benchmark keeps (design.json beside its picture) is the one in its table: both roles'
+    # paths, through the model's own solve and eq. 8 (`oed evaluate`, no planner), give the tabled Psi_D
+    saved = json.loads((tmp_path / "fig2a_sensors_1act" / "design.json").read_text())["trajectories"]
+    assert set(saved["sensors"]) == {"s1", "s2", "s3"} and set(saved["actuators"]) == {"a1"}
+    given = given_actuators_case(ROOT / "cases" / "joint" / "fig2a_sensors_1act.toml", saved, tmp_path / "given.toml",
+                                 model=QUICK_JOINT_GRID)
+    capsys.readouterr()  # the benchmark's own lines
+    assert main(["evaluate", str(given), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["criteria"]["D"] == pytest.approx(joint, rel=1e-9)

@@ -117,7 +117,12 @@ def test_oed_run_one_cell_end_to_end(tmp_path, capsys):
     measured = {modes: modal_g_error(given, modes) for modes in (12, 48)}
     assert 0.5 < measured[12] / reported < 2 and measured[48] < measured[12] / 5, (reported, measured)
     assert out["info"]["spread"]["distinct_optima"] >= 1
-    assert (tmp_path / "out" / "design.png").stat().st_size > 1000
+    # the design the run folder keeps (design.json, what a later `oed evaluate` or report reads) is the design
+    # reported: its paths, through the model's own solve and eq. 8, give the run's Psi_D
+    saved = json.loads((tmp_path / "out" / "design.json").read_text())["trajectories"]
+    kept = given_actuators_case(path, saved, tmp_path / "kept.toml")
+    assert main(["evaluate", str(kept), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["criteria"]["D"] == pytest.approx(out["criteria_hifi"]["D"], rel=1e-9)
 
 
 def test_oed_run_prints_the_reduced_model_error_and_the_gradient_norm(tmp_path, capsys):
