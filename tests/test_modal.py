@@ -36,6 +36,18 @@ def modal_readings(modal, actuators, points, steps):
 POINTS = np.array([[0.5, 0.5], [0.1, 0.7], [0.33, 0.81]])  # between grid nodes
 
 
+def test_the_reduced_model_is_the_same_in_every_build(setting):
+    """Two builds of one reduced model are the same to the last bit (the eigensolver starts from a fixed vector):
+    with a start drawn from the operating system's entropy the modes' signs and last bits changed from build to
+    build, and a pyomo_modal plan from one start ended in one of several local optima (Psi_D -28.56 to -30.44 on
+    the joint case's coarse grid)."""
+    model = setting[0]
+    first, second = (model.modal_model(THETA, 10) for _ in range(2))
+    np.testing.assert_array_equal(first.eigenvalues, second.eigenvalues)
+    np.testing.assert_array_equal(first.vectors, second.vectors)
+    np.testing.assert_array_equal(first.couplings, second.couplings)
+
+
 def test_eigenpairs_and_couplings(setting):
     model = setting[0]
     modal = model.modal_model(THETA, 25)

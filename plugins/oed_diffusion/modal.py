@@ -28,6 +28,9 @@ from scipy.sparse.linalg import eigsh
 from oed.core.reduced import ModalModel
 from oed.errors import InputError
 
+#: the seed of the eigensolver's start vector (`DiffusionModal`): the reduced model is the same in every run
+START_SEED = 0
+
 
 class DiffusionModal(ModalModel):
     offers_position_gradients = True
@@ -44,7 +47,12 @@ class DiffusionModal(ModalModel):
         self._source_type = source_type
         ops = model.operators()
         a = sum(t * op for t, op in zip(self.theta, ops)).tocsc()
-        lam, vectors = eigsh(a, k=modes, sigma=0, which="LM")
+        # A fixed start vector (a pseudo-random one, with a component along every mode): without one, scipy draws
+        # ARPACK's from the operating system's entropy, so the modes (their signs, their last bits) and with them
+        # every plan built on this model changed from run to run, a nonconvex pyomo_modal NLP then ending in
+        # another local optimum
+        start = np.random.default_rng(START_SEED).uniform(-1.0, 1.0, n * n)
+        lam, vectors = eigsh(a, k=modes, sigma=0, which="LM", v0=start)
         order = np.argsort(-lam)
         self.eigenvalues = lam[order]
         self.vectors = vectors[:, order]  # (n^2, r), orthonormal
