@@ -31,7 +31,8 @@ from oed.closedloop.experiment import online_settings
 from oed.closedloop.online_run import run_online
 from oed.core.evaluation import Evaluation, evaluate_case
 from oed.core.problem import DesignProblem
-from oed.design.multistart import DesignResult, load_result, optimize as _optimize
+from oed.design.multistart import DesignResult, load_result
+from oed.design.robust import optimize as _optimize  # the nominal driver without [design.robust]
 from oed.errors import InputError, Interrupted
 from oed.io.interrupt import stop_requests
 from oed.io.progress import ProgressBar

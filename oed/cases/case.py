@@ -28,6 +28,7 @@ from oed.core.fleet import Sensor
 from oed.core.geometry import Box, Path, PolygonDomain, Window
 from oed.core.model import Actuator, PDEModel
 from oed.core.problem import DesignProblem, Distances, Vehicle, check_prior
+from oed.core.robust import robust_spec
 from oed.design.search import SearchOptions
 from oed.errors import InputError
 from oed.plugins import default_registry
@@ -237,7 +238,8 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 # -- the [design] table ---------------------------------------------------------
 
 DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "obstacles", "prior_fim", "vehicle",
-               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search", "certify"}
+               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search", "certify",
+               "robust"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
 DEFAULT_PLANNER = "pyomo_dae"
 DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
@@ -315,6 +317,7 @@ class DesignSpec:
     prior_fim: np.ndarray | None
     keep_out: list  # (centre, radius) discs
     distances: Any  # oed.core.problem.Distances
+    robust: Any = None  # oed.core.robust.RobustSpec of [design.robust], None without it
 
     @property
     def designed(self) -> list:
@@ -334,7 +337,7 @@ class DesignSpec:
         """The `DesignProblem`: this spec and the fleet's geometry checked (feasible starts, distances)."""
         return DesignProblem(self.model, self.vehicles, self.criterion, theta=self.theta, window=self.window,
                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
-                             distances=self.distances)
+                             distances=self.distances, robust=self.robust)
 
 
 def read_design(case: Case, registry) -> DesignSpec:
@@ -389,9 +392,10 @@ def read_design(case: Case, registry) -> DesignSpec:
     for role in optimize:
         if not any(v.role == role[:-1] for v in vehicles):
             raise InputError("design.optimize", f"asks to design {role}, but the case has no [[{role}]]")
+    robust = robust_spec(validate_table(table, "robust", where="design"), case.model, sum(v.designed for v in vehicles))
     return DesignSpec(model=case.model, vehicles=vehicles, criterion=criterion, theta=case.theta, window=window,
                       criteria=registry.criteria(), prior_fim=prior, keep_out=keep_out,
-                      distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors))
+                      distances=Distances(sensors.min_distance, actuators.min_distance, to_sensors), robust=robust)
 
 
 def obstacle_polygons(table: dict, domain) -> list:

@@ -32,6 +32,7 @@ from oed.core.fleet import Sensor
 from oed.core.geometry import Box, Domain, Path, Window
 from oed.core.model import Actuator, PDEModel, Solution
 from oed.core.packing import max_separation
+from oed.core.robust import RobustSpec
 from oed.core.vehicles import VehicleDynamics
 from oed.errors import InputError
 
@@ -136,7 +137,7 @@ class DesignProblem:
                  theta: Sequence[float] | None = None, window: Window | None = None,
                  criteria: dict[str, Criterion] | None = None, prior_fim: np.ndarray | None = None,
                  keep_out: Sequence[tuple[Sequence[float], float]] = (), distances: Distances = Distances(),
-                 cache_size: int = 4):
+                 cache_size: int = 4, robust: RobustSpec | None = None):
         self.model = model
         self.theta = model.nominal_theta if theta is None else model.check_theta(theta, "model.theta")
         self.vehicles = tuple(vehicles)
@@ -151,7 +152,13 @@ class DesignProblem:
         self._cache: OrderedDict = OrderedDict()
         self._cache_size = cache_size
         self.stats = {"pde_solves": 0, "pde_seconds": 0.0}
+        self.robust = robust  # [design.robust]: plan over its samples (oed.design.robust), None: at theta alone
+        self._sample_problems = None
+        self.robust_reference = None  # Psi*(theta_k) at the planning samples, once found (relative scores)
         self._validate()
+        if robust is not None and robust.lose >= len(self.designed):
+            raise InputError("design.robust.lose", f"must be below the {len(self.designed)} designed vehicles, "
+                             f"got {robust.lose}")
 
     def with_vehicles(self, vehicles: Sequence[Vehicle], share_solutions: bool = False) -> "DesignProblem":
         """The same problem (model, theta, criterion, window, prior, constraints) for another fleet;
@@ -163,6 +170,20 @@ class DesignProblem:
         for an estimate other than theta^0. It shares this problem's solutions and solve counts: the cache is
         keyed by theta and the given inputs' paths, so a solve of either serves both."""
         return self._derived(self.vehicles, theta, self.window if window is None else window, True)
+
+    def nominal(self) -> "DesignProblem":
+        """This problem at theta^0 alone (no [design.robust]), sharing its solutions."""
+        return self._derived(self.vehicles, self.theta, self.window, True)
+
+    def sample_problems(self) -> tuple["DesignProblem", ...]:
+        """One nominal problem per planning sample theta_k of [design.robust], each with its own solutions (a
+        sensor design solves once per sample); made once."""
+        if self.robust is None:
+            raise InputError("design.robust", "this problem has no [design.robust] table")
+        if self._sample_problems is None:
+            self._sample_problems = tuple(self._derived(self.vehicles, theta, self.window, False)
+                                          for theta in self.robust.draw().thetas)
+        return self._sample_problems
 
     def _derived(self, vehicles, theta, window: Window, share_solutions: bool) -> "DesignProblem":
         other = DesignProblem(self.model, vehicles, self.criterion, theta=theta, window=window,

@@ -48,6 +48,7 @@ class DesignResult:
     landscape: Landscape | None = None  # what the global phase found (`oed.design.search`), if it ran
     error: FIMError | None = None  # the estimated error of the plan's high-fidelity FIM and criteria
     certificate: Certificate | None = None  # the lower bound beside the design (`oed.certify`), if asked for
+    robust: dict | None = None  # [design.robust]: the design and the nominal one scored on the samples (oed.design.robust)
 
     # the plan's main fields, for convenience
     @property
@@ -109,6 +110,8 @@ class DesignResult:
         }
         if self.certificate is not None:
             out["certificate"] = self.certificate.to_dict()
+        if self.robust is not None:
+            out["robust"] = self.robust
         return out
 
     def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
@@ -151,7 +154,8 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
                         data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
                         None if landscape is None else Landscape.from_dict(landscape),
-                        error=None if error is None else FIMError.from_dict(error), certificate=certificate)
+                        error=None if error is None else FIMError.from_dict(error), certificate=certificate,
+                        robust=data.get("robust"))
 
 
 @dataclass(frozen=True)
@@ -235,6 +239,9 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     `progress(optimal, other, total)` is told the counts of finished starts.
     """
     planner.require_available("design.planner")
+    if problem.robust is not None:
+        raise InputError("design.robust", "a robust design runs through `oed run` / oed.optimize "
+                         "(oed.design.robust.optimize); this command plans at theta^0 only")
     meet_tolerance_for(problem)  # a model with a tolerance chooses its mesh for the fleet's starts first
     timings: dict[str, float] = {}
     if search is not None and not planner.descends_from_starts:

@@ -42,7 +42,7 @@ import numpy as np
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
 from oed.design.planner import Guess
-from oed.design.search_models import CheapModel, SensorCheapModel, cheap_model
+from oed.design.search_models import CheapModel, cheap_model
 from oed.errors import InputError
 
 log = logging.getLogger("oed")
@@ -491,7 +491,7 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
         log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
                  f"polish_within = {options.polish_within:g} above the best")
     guesses = [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
-    return GlobalPhase(landscape, guesses, isinstance(model, SensorCheapModel), knots_guess(fine.times, fine_best),
+    return GlobalPhase(landscape, guesses, model.exact, knots_guess(fine.times, fine_best),
                        {**fine_report, "segments": fine.segments, "psi": fine_value})
 
 

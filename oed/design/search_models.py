@@ -24,6 +24,8 @@ import numpy as np
 from oed.core.fim import quadrature_nodes, trapezoid_weights
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
+from oed.core.robust import combine, lost_sets
+from oed.errors import InputError
 
 
 def velocity_controlled(problem: DesignProblem) -> str | None:
@@ -40,6 +42,7 @@ class CheapModel:
     """Psi over the knots of the designed vehicles and its exact gradient, without a PDE solve per evaluation."""
 
     description: str
+    exact: bool = False  # whether its Psi is the high-fidelity one (its optima are the problem's)
 
     def value_and_gradient(self, knots_times: np.ndarray, knots: np.ndarray) -> tuple[float, np.ndarray]:
         raise NotImplementedError
@@ -136,6 +139,14 @@ class SensorCheapModel(CheapModel):
         coarse.readout = self.solution.readout(coarse.times)
         coarse.given = {j: p[keep] for j, p in self.given.items()}
         return coarse
+
+    def without(self, lost) -> "SensorCheapModel":
+        """A copy without the designed sensors `lost` (indices among the designed ones): their 1/sigma^2 is 0, so
+        they add nothing to M and their knots get no gradient ([design.robust] lose)."""
+        other = copy.copy(self)
+        other.precision = self.precision.copy()
+        other.precision[[self.designed[j] for j in lost]] = 0.0
+        return other
 
     def value_and_gradient(self, knot_times, knots):
         w_pos = _weights(knot_times, self.times)  # (Q, K+1)
@@ -306,6 +317,9 @@ def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[C
     reason = velocity_controlled(problem)
     if reason:
         return None, reason
+    if problem.robust is not None:
+        model = RobustCheapModel(problem, window, prior, problem.robust_reference)
+        return model, model.description
     roles = {v.role for v in problem.designed}
     if not problem.moves_the_source:
         model = SensorCheapModel(problem, theta, window, prior)
@@ -326,3 +340,45 @@ def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[C
     except NotImplementedError as exc:
         return None, f"no response kernels ({kernels}) and no modal model ({exc})"
     return model, f"{model.description} (no response kernels: {kernels})"
+
+
+class RobustCheapModel(CheapModel):
+    """[design.robust]: one cheap model per planning sample theta_k (`DesignProblem.sample_problems`) and per lost
+    set of designed vehicles, and the smooth surrogate of the risk measure over their Psi
+    (`oed.core.robust.combine`); its gradient is the sum of the per-sample gradients times dR/dPsi_{k,l}.
+    K samples cost K evaluations of the nominal cheap model (times the lost sets)."""
+
+    def __init__(self, problem: DesignProblem, window: Window, prior, reference=None):
+        spec = problem.robust
+        self.aggregate, self.weights = spec.aggregate, spec.draw().weights
+        self.reference = None if reference is None else np.asarray(reference, dtype=float)
+        self.lost = lost_sets(len(problem.designed), spec.lose)
+        if spec.lose and problem.moves_the_source:
+            raise InputError("design.robust.lose", "losing designed actuators is not implemented (only designed "
+                             "sensors may be lost: their FIM terms drop out of M)")
+        self.models = []
+        for sub in problem.sample_problems():
+            base, why = cheap_model(sub, sub.theta, window, prior)
+            if base is None:
+                raise InputError("design.robust", f"the global phase has no cheap model here ({why})")
+            self.models.append([base.without(lost) if lost else base for lost in self.lost])
+        self.exact = self.models[0][0].exact
+        self.description = (f"{spec.aggregate.describe()} (smoothing {spec.aggregate.smoothing:g}) over "
+                            f"{len(self.models)} samples x {len(self.lost)} lost sets of: {self.models[0][0].description}")
+
+    def value_and_gradient(self, knot_times, knots):
+        psi = np.empty((len(self.models), len(self.lost)))
+        grads = []
+        for k, row in enumerate(self.models):
+            for j, model in enumerate(row):
+                psi[k, j], g = model.value_and_gradient(knot_times, knots)
+                grads.append(g)
+        value, coefficients, _ = combine(psi, self.weights, self.aggregate, self.reference, smooth=True)
+        if not math.isfinite(value):
+            return math.inf, np.zeros_like(knots)
+        return value, sum(c * g for c, g in zip(coefficients.ravel(), grads))
+
+    def for_screening(self) -> "RobustCheapModel":
+        screening = copy.copy(self)
+        screening.models = [[m.for_screening() for m in row] for row in self.models]
+        return screening

@@ -1,0 +1,308 @@
+"""Robust designs: a distribution over theta, its samples, and a risk measure over the per-sample criteria.
+
+Every design elsewhere is optimal at one guess theta^0 (eq. 9). A robust design minimizes a risk measure
+R of the criterion over what is believed about theta, sampled at K points theta_k with weights w_k:
+
+    R( s_1, ..., s_K ),   s_k = max over lost sets L of Psi(M(design, theta_k) without L) [- Psi*(theta_k)]
+
+- `Distribution`: uniform(low, high), normal(mean, std or cov), lognormal (log theta normal: mean, std or
+  cov of log theta) or given samples(points, weights); quadrature points by scrambled Sobol
+  (scipy.stats.qmc) mapped through the inverse CDF, seeded.
+- `Aggregate`: "expected" (sum w_k s_k, the ED-optimal design), "worst" (max_k s_k) or "cvar" (the mean of the
+  worst `alpha` share of the weight). The risk measure is formed here from per-sample criterion values, so every
+  criterion plugin is robust without knowing it (ROL's split of risk measure and objective).
+- `relative`: s_k is the loss Psi(design, theta_k) - Psi*(theta_k) against the design optimal at theta_k
+  (maximin-efficiency designs); `lose = k`: s_k is the worst over every way of losing k designed vehicles.
+
+Gradients. "expected" is smooth. "worst", "cvar" and the max over lost sets are not: their exact values come
+with a subgradient (`combine(..., smoothing=0)`: the coefficients dR/dPsi_{k,l} of the active samples, exact
+wherever the active set is unique), and the planners (SLSQP on path knots) minimize a smooth surrogate of
+temperature tau = `smoothing` (default 0.01, in the criterion's units):
+worst and the max over lost sets by tau log sum exp(s / tau) (above the max by at most tau log K), CVaR by
+Rockafellar-Uryasev's min_t t + (1/alpha) sum w_k tau log(1 + exp((s_k - t)/tau)) (above the exact CVaR by
+at most tau log 2 / alpha), whose gradient is exact (envelope theorem at the optimal t). Every reported value
+is the exact one.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+from scipy.optimize import brentq
+from scipy.special import expit, logsumexp
+from scipy.stats import norm, qmc
+
+from oed.cases.validate import matrix, no_unknown_keys, number, points, vector
+from oed.errors import InputError
+
+WHERE = "design.robust"
+DISTRIBUTIONS = ("uniform", "normal", "lognormal", "samples")
+AGGREGATES = ("expected", "worst", "cvar")
+KEYS = {"distribution", "low", "high", "mean", "std", "cov", "points", "weights", "samples", "seed", "aggregate",
+        "alpha", "relative", "lose", "smoothing", "reference_starts"}
+DEFAULT_SAMPLES = 16
+MAX_SAMPLES = 4096
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Quadrature of a distribution: points theta_k (K, m) and weights w_k (K,) that sum to 1."""
+
+    thetas: np.ndarray
+    weights: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.weights)
+
+    def to_dict(self) -> dict:
+        return {"thetas": self.thetas.tolist(), "weights": self.weights.tolist()}
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """What is believed about theta: `kind` in DISTRIBUTIONS and its parameters (arrays, validated)."""
+
+    kind: str
+    low: np.ndarray | None = None
+    high: np.ndarray | None = None
+    mean: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    points: np.ndarray | None = None
+    weights: np.ndarray | None = None
+
+    def draw(self, count: int, seed: int) -> Samples:
+        """`count` scrambled-Sobol points mapped through the inverse CDF (equal weights), or the given points."""
+        if self.kind == "samples":
+            return Samples(self.points, self.weights)
+        m = (self.low if self.kind == "uniform" else self.mean).size
+        with warnings.catch_warnings():  # a count that is not a power of 2 only loses Sobol's balance property
+            warnings.simplefilter("ignore", UserWarning)
+            u = qmc.Sobol(d=m, scramble=True, seed=seed).random(count)
+        if self.kind == "uniform":
+            thetas = self.low + u * (self.high - self.low)
+        else:
+            z = norm.ppf(np.clip(u, 1e-12, 1 - 1e-12))
+            values, vectors = np.linalg.eigh(self.cov)  # cov = L L^T with L = V sqrt(Lambda): PSD (singular) too
+            thetas = self.mean + z @ (vectors * np.sqrt(np.clip(values, 0.0, None))).T
+            if self.kind == "lognormal":
+                thetas = np.exp(thetas)
+        return Samples(thetas, np.full(count, 1.0 / count))
+
+    def to_dict(self) -> dict:
+        out = {"distribution": self.kind}
+        for name in ("low", "high", "mean", "cov", "points", "weights"):
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = value.tolist()
+        return out
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """The risk measure over per-sample scores: expected, worst or cvar(alpha); `smoothing` tau for planners."""
+
+    kind: str = "expected"
+    alpha: float = 0.25
+    smoothing: float = 0.01
+
+    def describe(self) -> str:
+        return f"cvar_{self.alpha:g}" if self.kind == "cvar" else self.kind
+
+    def value(self, scores: np.ndarray, weights: np.ndarray) -> float:
+        return self.weights_of(scores, weights)[0]
+
+    def weights_of(self, scores: np.ndarray, weights: np.ndarray, smooth: bool = False) -> tuple[float, np.ndarray]:
+        """(R, dR/ds_k): exact with a subgradient (ties shared evenly), or the smooth surrogate (`smooth`)."""
+        s, w = np.asarray(scores, dtype=float), np.asarray(weights, dtype=float)
+        if not np.all(np.isfinite(s)):
+            return math.inf, np.zeros_like(s)
+        tau = self.smoothing if smooth else 0.0
+        if self.kind == "expected":
+            return float(w @ s), w.copy()
+        if self.kind == "worst":
+            return soft_max(s, tau, w > 0)
+        return cvar(s, w, self.alpha, tau)
+
+
+def soft_max(s: np.ndarray, tau: float, support: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """max s over `support` and a subgradient (tau = 0), or tau log sum exp(s / tau) and its gradient."""
+    support = np.ones(s.size, dtype=bool) if support is None else support
+    out = np.zeros(s.size)
+    if tau <= 0:
+        top = s[support].max()
+        ties = support & (s == top)
+        out[ties] = 1.0 / ties.sum()
+        return float(top), out
+    value = float(tau * logsumexp(s[support] / tau))
+    out[support] = np.exp(s[support] / tau - value / tau)
+    return value, out
+
+
+def cvar(s: np.ndarray, w: np.ndarray, alpha: float, tau: float) -> tuple[float, np.ndarray]:
+    """The mean of the worst `alpha` share of the weight and its subgradient (tau = 0), or Rockafellar-Uryasev's
+    smoothed form min_t t + (1/alpha) sum w_k tau log(1 + exp((s_k - t)/tau)) and its exact gradient."""
+    if tau <= 0:
+        order = np.argsort(-s, kind="stable")
+        before = np.concatenate([[0.0], np.cumsum(w[order])[:-1]])
+        share = np.clip(np.minimum(w[order], alpha - before), 0.0, None) / alpha
+        out = np.zeros(s.size)
+        out[order] = share
+        return float(out @ s), out
+
+    def excess(t):  # F'(t) alpha = alpha - sum w_k sigmoid((s_k - t)/tau): increasing in t
+        return alpha - float(w @ expit((s - t) / tau))
+
+    lo, hi = s.min() - 60 * tau, s.max() + 60 * tau
+    t = brentq(excess, lo, hi, xtol=1e-14 * max(1.0, abs(hi)), rtol=1e-15)
+    value = t + float(w @ (tau * np.logaddexp(0.0, (s - t) / tau))) / alpha
+    return float(value), w * expit((s - t) / tau) / alpha
+
+
+def combine(psi: np.ndarray, weights: np.ndarray, aggregate: Aggregate, reference: np.ndarray | None = None,
+            smooth: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
+    """The robust objective of per-sample, per-lost-set criterion values `psi` (K, L): (R, dR/dpsi (K, L),
+    the per-sample scores s_k). s_k = max over l of psi[k, l] (minus reference[k] when relative)."""
+    psi = np.atleast_2d(np.asarray(psi, dtype=float))
+    if not np.all(np.isfinite(psi)):
+        return math.inf, np.zeros_like(psi), np.full(psi.shape[0], math.inf)
+    tau = aggregate.smoothing if smooth else 0.0
+    scores, inner = np.empty(psi.shape[0]), np.zeros_like(psi)
+    for k, row in enumerate(psi):
+        scores[k], inner[k] = soft_max(row, tau) if row.size > 1 else (float(row[0]), np.ones(1))
+    if reference is not None:
+        scores = scores - reference
+    value, outer = aggregate.weights_of(scores, weights, smooth)
+    return value, outer[:, None] * inner, scores
+
+
+def lost_sets(count: int, lose: int) -> list[tuple[int, ...]]:
+    """Every way of losing `lose` of `count` designed vehicles (indices); [()] for lose = 0."""
+    return [tuple(c) for c in combinations(range(count), lose)]
+
+
+@dataclass(frozen=True)
+class RobustSpec:
+    """`[design.robust]`, validated: the distribution, how many samples and their seed, the aggregate, relative
+    scores, vehicles that may be lost, and the global phase's starts per sample for Psi*(theta_k)."""
+
+    distribution: Distribution
+    samples: int
+    seed: int
+    aggregate: Aggregate
+    relative: bool = False
+    lose: int = 0
+    reference_starts: int | None = None  # None: the design's own [design.search] starts
+    drawn: Samples = field(default=None, compare=False)  # the planning samples, checked
+
+    def draw(self, seed: int | None = None, count: int | None = None) -> Samples:
+        """The planning samples (default), or fresh ones of another seed (`oed evaluate --robust-seed`)."""
+        if seed is None and count is None and self.drawn is not None:
+            return self.drawn
+        return self.distribution.draw(self.samples if count is None else count, self.seed if seed is None else seed)
+
+    def describe(self) -> str:
+        extra = (", relative to Psi*(theta_k)" if self.relative else "") + (f", lose {self.lose}" if self.lose else "")
+        return f"robust: {self.aggregate.describe()} over {self.samples} {self.distribution.kind} samples{extra}"
+
+    def to_dict(self) -> dict:
+        return {**self.distribution.to_dict(), "samples": self.samples, "seed": self.seed,
+                "aggregate": self.aggregate.kind, "alpha": self.aggregate.alpha, "smoothing": self.aggregate.smoothing,
+                "relative": self.relative, "lose": self.lose}
+
+
+def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) -> RobustSpec | None:
+    """`[design.robust]` validated against the model (each sample theta checked as model.theta is) and the number
+    of designed vehicles (`lose` below it); None without the table. Each failure names its field in one line."""
+    if not table:
+        return None
+    if not isinstance(table, dict):
+        raise InputError(where, f"must be a table, got {type(table).__name__}")
+    no_unknown_keys(table, KEYS, where)
+    m = len(model.parameters)
+    distribution = _distribution(table, m, where)
+    count = table.get("samples", len(distribution.points) if distribution.points is not None else DEFAULT_SAMPLES)
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLES:
+        raise InputError(f"{where}.samples", f"must be an integer in [1, {MAX_SAMPLES}], got {count!r}")
+    if distribution.points is not None and count != len(distribution.points):
+        raise InputError(f"{where}.samples", f"is {count}, but {len(distribution.points)} points are given")
+    seed = table.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"{where}.seed", f"must be an integer >= 0, got {seed!r}")
+    kind = table.get("aggregate", "expected")
+    if kind not in AGGREGATES:
+        raise InputError(f"{where}.aggregate", f"must be one of {', '.join(AGGREGATES)}, got {kind!r}")
+    alpha = number(table.get("alpha", 0.25), f"{where}.alpha", low=0.0, low_open=True, high=1.0)
+    smoothing = number(table.get("smoothing", 0.01), f"{where}.smoothing", low=0.0, low_open=True)
+    relative = table.get("relative", False)
+    if not isinstance(relative, bool):
+        raise InputError(f"{where}.relative", f"must be true or false, got {relative!r}")
+    lose = table.get("lose", 0)
+    if isinstance(lose, bool) or not isinstance(lose, int) or not 0 <= lose < designed:
+        raise InputError(f"{where}.lose", f"must be an integer in [0, {designed - 1}]: at least one of the "
+                         f"{designed} designed vehicles must remain, got {lose!r}")
+    starts = table.get("reference_starts")
+    if starts is not None and (isinstance(starts, bool) or not isinstance(starts, int) or starts < 1):
+        raise InputError(f"{where}.reference_starts", f"must be an integer >= 1, got {starts!r}")
+    spec = RobustSpec(distribution, count, seed, Aggregate(kind, alpha, smoothing), relative, lose, starts)
+    drawn = spec.draw()
+    check_samples(drawn, model, where)
+    return RobustSpec(distribution, count, seed, spec.aggregate, relative, lose, starts, drawn)
+
+
+def check_samples(samples: Samples, model, where: str = WHERE) -> None:
+    """Every sample theta checked as model.theta is (its range, then the model's admissibility: kappa > 0)."""
+    for k, theta in enumerate(samples.thetas):
+        name = f"{where} sample {k} (theta = {np.round(theta, 6).tolist()})"
+        model.check_theta(theta, name)
+        model.check_admissible(theta, name)
+
+
+def _distribution(table: dict, m: int, where: str) -> Distribution:
+    kind = table.get("distribution")
+    if kind not in DISTRIBUTIONS:
+        raise InputError(f"{where}.distribution", f"required: one of {', '.join(DISTRIBUTIONS)}, got {kind!r}")
+    allowed = {"uniform": {"low", "high"}, "normal": {"mean", "std", "cov"}, "lognormal": {"mean", "std", "cov"},
+               "samples": {"points", "weights"}}[kind]
+    for key in ("low", "high", "mean", "std", "cov", "points", "weights"):
+        if key in table and key not in allowed:
+            raise InputError(f"{where}.{key}", f"is not a parameter of distribution = \"{kind}\" (it takes "
+                             f"{', '.join(sorted(allowed))})")
+    if kind == "uniform":
+        low, high = (vector(table.get(k), f"{where}.{k}", m) for k in ("low", "high"))
+        bad = np.flatnonzero(~(low <= high))
+        if bad.size:
+            raise InputError(f"{where}.low", f"must be <= high in every entry: low[{bad[0]}] = {low[bad[0]]} > "
+                             f"high[{bad[0]}] = {high[bad[0]]}")
+        return Distribution(kind, low=low, high=high)
+    if kind == "samples":
+        pts = points(table.get("points"), f"{where}.points", m)
+        if len(pts) == 0:
+            raise InputError(f"{where}.points", "must hold at least 1 sample theta, got 0")
+        weights = np.full(len(pts), 1.0)
+        if "weights" in table:
+            weights = vector(table["weights"], f"{where}.weights", len(pts))
+            if np.any(weights < 0) or weights.sum() <= 0:
+                raise InputError(f"{where}.weights", f"must be >= 0 with a positive sum, got {weights.tolist()}")
+        return Distribution(kind, points=pts, weights=weights / weights.sum())
+    mean = vector(table.get("mean"), f"{where}.mean", m)
+    if ("std" in table) == ("cov" in table):
+        raise InputError(f"{where}.std", f"give one of std (m = {m} values) or cov ({m}x{m}) for a {kind} distribution")
+    if "std" in table:
+        std = vector(table["std"], f"{where}.std", m)
+        if np.any(std < 0):
+            raise InputError(f"{where}.std", f"must be >= 0 in every entry, got {std.tolist()}")
+        cov = np.diag(std ** 2)
+    else:
+        cov = matrix(table["cov"], f"{where}.cov", (m, m))
+        scale = max(1.0, float(np.abs(cov).max()))
+        if not np.allclose(cov, cov.T, atol=1e-12 * scale):
+            raise InputError(f"{where}.cov", "must be symmetric")
+        low = float(np.linalg.eigvalsh((cov + cov.T) / 2)[0])
+        if low < -1e-12 * scale:
+            raise InputError(f"{where}.cov", f"must be positive semidefinite: its smallest eigenvalue is {low:.4g}")
+        cov = (cov + cov.T) / 2
+    return Distribution(kind, mean=mean, cov=cov)

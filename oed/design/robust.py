@@ -1,0 +1,251 @@
+"""Robust designs through the planning stack ([design.robust], `oed.core.robust`): the nominal design first,
+Psi*(theta_k) where scores are relative, the global phase on the robust aggregate, the polish, the score.
+
+`optimize(problem, planner)` is `oed.design.multistart.optimize` for a problem with `problem.robust`, else that
+function itself:
+
+1. the nominal design: the problem at theta^0 alone, optimized as any design is (it is scored on the same
+   samples as the robust design, and it is one of the robust design's starts);
+2. `relative = true`: the global phase at every planning sample theta_k (the nominal problem there), whose best
+   optimum is Psi*(theta_k) (an upper bound on the true Psi*: a loss may be slightly negative where the robust
+   search finds better than the per-sample search did; reported as found);
+3. the global phase on the robust cheap model (`oed.design.search_models.RobustCheapModel`: one cheap model per
+   sample, the smooth surrogate of the aggregate), and SLSQP on its knots from the nominal design;
+4. the polish: for sensor designs whose knots express the problem the global phase's own optima (the cheap
+   model is the high-fidelity one); otherwise the planner from each candidate, which must declare
+   `Planner.plans_robust` (reduced_space does: the exact gradient of the aggregate from per-sample adjoints);
+5. every candidate, the nominal design among them, scored at high fidelity by the exact aggregate (`score`);
+   the best kept. So the robust design's in-sample value is never above the nominal design's.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from oed.core.fim import fisher_information
+from oed.core.problem import DesignProblem, Trajectories, criteria_values
+from oed.core.robust import Samples, check_samples, combine, lost_sets
+from oed.design.multistart import AsFound, DesignResult, StartReport, as_found, knots_cannot_express
+from oed.design.multistart import optimize as optimize_nominal
+from oed.design.planner import Plan, Planner
+from oed.design.search import Knots, SearchOptions, global_phase, knots_guess, local_optimum
+from oed.design.search_models import cheap_model
+from oed.errors import InputError
+
+log = logging.getLogger("oed")
+
+
+@dataclass(frozen=True)
+class RobustScore:
+    """A design scored over samples: psi (K, L) per sample and lost set, scores s_k, the exact aggregate R."""
+
+    aggregate: str
+    value: float
+    per_sample: np.ndarray
+    psi: np.ndarray
+    samples: Samples
+
+    def to_dict(self) -> dict:
+        return {"aggregate": self.aggregate, "value": _finite(self.value), "per_sample": _list(self.per_sample),
+                "psi": [_list(row) for row in self.psi], "samples": self.samples.to_dict()}
+
+
+def sample_values(problem: DesignProblem, trajectories: Trajectories, samples: Samples | None = None) -> np.ndarray:
+    """Psi (K, L) of the trajectories at high fidelity at each sample theta_k (default: the planning samples),
+    without each lost set of designed sensors (L = 1 without `lose`): one PDE solve per sample and actuator path."""
+    spec = problem.robust
+    subs = (problem.sample_problems() if samples is None else
+            [problem.nominal().at(theta) for theta in samples.thetas])
+    designed = [v.name for v in problem.designed]
+    lost = lost_sets(len(designed), spec.lose)
+    criterion = {problem.criterion.name: problem.criterion}
+    out = np.empty((len(subs), len(lost)))
+    for k, sub in enumerate(subs):
+        sensors, actuators = sub.fleet_along(trajectories)
+        solution = sub.solve(None, actuators)
+        terms = [fisher_information(solution, [s], sub.window) for s in sensors]
+        for j, gone in enumerate(lost):
+            names = {designed[i] for i in gone}
+            fim = sum(t for t, s in zip(terms, sensors) if s.name not in names)
+            if problem.prior_fim is not None:
+                fim = fim + problem.prior_fim
+            value = criteria_values(fim, criterion)[problem.criterion.name]
+            out[k, j] = math.inf if value is None else value
+    return out
+
+
+def score(problem: DesignProblem, trajectories: Trajectories, samples: Samples | None = None,
+          reference: np.ndarray | None = None) -> RobustScore:
+    """The exact aggregate of [design.robust] of trajectories over `samples` (default: the planning ones, and
+    Psi*(theta_k) found for them where scores are relative)."""
+    spec = problem.robust
+    drawn = spec.draw() if samples is None else samples
+    if reference is None and samples is None:
+        reference = problem.robust_reference
+    if spec.relative and reference is None:
+        raise InputError("design.robust.relative", "relative scores need Psi*(theta_k) at each sample")
+    psi = sample_values(problem, trajectories, samples)
+    value, _, scores = combine(psi, drawn.weights, spec.aggregate, reference if spec.relative else None)
+    return RobustScore(spec.aggregate.describe(), value, scores, psi, drawn)
+
+
+def fresh_samples(problem: DesignProblem, seed: int, count: int | None = None) -> Samples:
+    """Samples of the case's distribution not used to plan (another seed), each checked as model.theta is."""
+    drawn = problem.robust.draw(seed=seed, count=count)
+    check_samples(drawn, problem.model, "evaluate.robust")
+    return drawn
+
+
+def check_planner(problem: DesignProblem, planner: Planner, search: SearchOptions | None) -> None:
+    """InputError naming the planner when the robust problem needs a polish it cannot do; before any work."""
+    if search is None:
+        raise InputError("design.search.enabled", "robust designs ([design.robust]) need the global phase")
+    if problem.robust.lose and knots_cannot_express(problem) is not None:
+        raise InputError("design.robust.lose", f"lose needs the global phase's own polish (velocity-controlled "
+                         f"sensors in box regions): here {knots_cannot_express(problem)}")
+    if own_polish(problem) or getattr(planner, "plans_robust", False):
+        return
+    raise InputError("design.planner", f"planner {type(planner).__name__} cannot plan robust designs "
+                     "([design.robust]): its transcription holds one theta; use name = \"reduced_space\" (the "
+                     "exact gradient of the aggregate), or a sensor design the global phase polishes itself")
+
+
+def own_polish(problem: DesignProblem) -> bool:
+    """Whether the global phase's optima need no planner: sensor designs, knots expressing the problem."""
+    return not problem.moves_the_source and knots_cannot_express(problem) is None
+
+
+def references(problem: DesignProblem, search: SearchOptions, client=None) -> np.ndarray:
+    """Psi*(theta_k): the global phase's best optimum of the nominal problem at each planning sample."""
+    starts = problem.robust.reference_starts or search.starts
+    options = SearchOptions(**{**search.__dict__, "starts": starts, "followed": min(search.followed, starts)})
+    out = []
+    for k, sub in enumerate(problem.sample_problems()):
+        phase = global_phase(sub, options, client=client)
+        best = phase.landscape.optima[0].psi
+        refined = phase.refined_report.get("psi", math.inf)
+        out.append(min(best, refined))
+        log.info(f"Psi*(theta_{k}) = {out[-1]:.5g} (global phase at theta = {np.round(sub.theta, 4).tolist()})")
+    return np.array(out)
+
+
+def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions | None = None, client=None,
+             **options) -> DesignResult:
+    """The robust design of `problem` (module docstring), or `oed.design.multistart.optimize` without
+    [design.robust]. `options` go to the nominal run (on_start, should_stop, progress, only_start, ...)."""
+    if problem.robust is None:
+        return optimize_nominal(problem, planner, search=search, client=client, **options)
+    check_planner(problem, planner, search)
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+    nominal = optimize_nominal(problem.nominal(), planner, search=search, client=client, **options)
+    timings["nominal"] = time.perf_counter() - clock
+    nominal_phase = nominal.timings.get("global_phase", math.nan)
+    if problem.robust.relative:
+        clock = time.perf_counter()
+        problem.robust_reference = references(problem, search, client)
+        timings["references"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    phase = global_phase(problem, search, client=client)
+    timings["robust_global_phase"] = time.perf_counter() - clock
+    candidates = _candidates(problem, phase, nominal.plan, search)
+    clock = time.perf_counter()
+    plans, reports = _polish(problem, planner, candidates, options.get("should_stop"))
+    timings["polish"] = time.perf_counter() - clock
+    clock = time.perf_counter()
+    nominal_score = score(problem, nominal.plan.trajectories)
+    scored = [(score(problem, p.trajectories), p) for p in plans]
+    timings["scoring"] = time.perf_counter() - clock
+    best_score, best = min(scored + [(nominal_score, nominal.plan)], key=lambda sp: sp[0].value)
+    for (s, p), report in zip(scored, reports):
+        log.info(f"  {report.origin}: {problem.robust.aggregate.describe()} {s.value:.5g}")
+    robust = _summary(problem, best_score, nominal_score, timings, nominal_phase, best is nominal.plan)
+    log.info(describe(robust))
+    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": _polish_info(problem)},
+                          nominal.interrupted, nominal.given, phase.landscape, nominal.error)
+    result.robust = robust
+    return result
+
+
+def _candidates(problem: DesignProblem, phase, nominal: Plan, search: SearchOptions) -> list[tuple]:
+    """(Guess, origin, converged) of the robust design: the global phase's refined best and distinct optima, and the
+    nominal design descended on the robust cheap model (the K-segment grid)."""
+    out = [(phase.refined, f"robust global optimum 1 converged on {phase.refined_report.get('segments')} segments",
+            bool(phase.refined_report.get("converged", False)))]
+    out += [(g, f"robust global optimum {j + 1}", o.converged)
+            for j, (g, o) in enumerate(zip(phase.guesses, phase.landscape.optima))]
+    space = Knots(problem, problem.window, search.segments)
+    knots = np.array([np.array([np.interp(space.times, nominal.times, nominal.positions[j][:, c])
+                                for c in range(space.d)]).T for j in range(space.n)])
+    model, _ = cheap_model(problem, problem.theta, problem.window, problem.prior_fim)
+    value, found, converged = local_optimum(model, space, knots, 500)
+    out.append((knots_guess(space.times, found), f"nominal design descended on the robust model (cheap {value:.5g})",
+                converged))
+    return out
+
+
+def _polish(problem: DesignProblem, planner: Planner, candidates, should_stop) -> tuple[list[Plan], list]:
+    """The candidates as found (own polish) or polished by the planner (with the robust objective)."""
+    plans, reports = [], []
+    nominal = problem.nominal()
+    if not own_polish(problem):
+        planner.setup(problem)
+    for k, (guess, origin, converged) in enumerate(candidates):
+        if should_stop is not None and should_stop():
+            break
+        if own_polish(problem):
+            plan = as_found(nominal, AsFound(guess, converged))
+        else:
+            plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, guess)
+        plans.append(plan)
+        reports.append(StartReport.of(k, plan, origin))
+    return plans, reports
+
+
+def _polish_info(problem: DesignProblem) -> dict:
+    if own_polish(problem):
+        return {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the robust model"}
+    return {"by": "planner", "objective": "the smoothed robust aggregate, exact per-sample gradients"}
+
+
+def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,
+             kept_nominal: bool) -> dict:
+    spec = problem.robust
+    out = {"aggregate": robust.aggregate, "value": _finite(robust.value), "samples": robust.samples.to_dict(),
+           "per_sample": _list(robust.per_sample), "nominal_value": _finite(nominal.value),
+           "nominal_per_sample": _list(nominal.per_sample), "relative": spec.relative, "lose": spec.lose,
+           "smoothing": spec.aggregate.smoothing, "psi": [_list(r) for r in robust.psi],
+           "nominal_psi": [_list(r) for r in nominal.psi], "kept_nominal": kept_nominal,
+           "distribution": spec.to_dict(), "seconds": {k: round(v, 3) for k, v in timings.items()},
+           "nominal_global_phase_seconds": round(nominal_phase, 3)}
+    if problem.robust_reference is not None:
+        out["reference"] = _list(problem.robust_reference)
+    return out
+
+
+def describe(robust: dict) -> str:
+    """One line: the robust design's aggregate against the nominal design's on the same samples."""
+    what = "loss against Psi*" if robust.get("relative") else "Psi"
+    lose = f", losing {robust['lose']}" if robust.get("lose") else ""
+    worst = max(robust["per_sample"], default=math.nan, key=lambda v: -math.inf if v is None else v)
+    nominal_worst = max(robust["nominal_per_sample"], default=math.nan, key=lambda v: -math.inf if v is None else v)
+    return (f"robust {robust['aggregate']} of {what} over {len(robust['per_sample'])} samples{lose}: "
+            f"{_fmt(robust['value'])} (the nominal design: {_fmt(robust['nominal_value'])}); worst sample "
+            f"{_fmt(worst)} (nominal {_fmt(nominal_worst)})")
+
+
+def _list(values) -> list:
+    return [_finite(float(v)) for v in np.ravel(values)]
+
+
+def _finite(value):
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.5g}"
