@@ -158,6 +158,9 @@ class Planner(ABC):
     #: ahead of it (`oed.design.search`) can choose its starts; one that solves its own problem from no start (a convex
     #: relaxation of stationary positions) leaves it False and the global phase is skipped for it
     descends_from_starts: bool = True
+    #: whether the planner minimizes the aggregate of [design.robust] over its samples (`oed.design.robust`)
+    #: when the problem has one; a planner without it is refused for robust designs it would have to polish
+    plans_robust: bool = False
 
     def check_regions(self, problem: DesignProblem) -> None:
         """InputError naming the region field if the problem's regions need a capability this planner lacks."""

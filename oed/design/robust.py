@@ -108,7 +108,12 @@ def check_planner(problem: DesignProblem, planner: Planner, search: SearchOption
     if problem.robust.lose and knots_cannot_express(problem) is not None:
         raise InputError("design.robust.lose", f"lose needs the global phase's own polish (velocity-controlled "
                          f"sensors in box regions): here {knots_cannot_express(problem)}")
-    if own_polish(problem) or getattr(planner, "plans_robust", False):
+    if planner.plans_robust:
+        return
+    if not planner.descends_from_starts:
+        raise InputError("design.planner", f"planner {type(planner).__name__} cannot plan robust designs "
+                         "([design.robust]): it solves its own problem at theta^0 without the global phase")
+    if own_polish(problem):
         return
     raise InputError("design.planner", f"planner {type(planner).__name__} cannot plan robust designs "
                      "([design.robust]): its transcription holds one theta; use name = \"reduced_space\" (the "

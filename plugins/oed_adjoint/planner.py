@@ -40,6 +40,7 @@ from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stack
 from oed.errors import InputError, SolverError
 from oed_adjoint.feasible import FEASIBILITY_TOLERANCE, FeasibleSet, check_vehicles
 from oed_adjoint.ipopt import solve_with_ipopt
+from oed_adjoint.robust import RobustObjective
 
 log = logging.getLogger("oed")
 
@@ -165,6 +166,7 @@ class ReducedSpacePlanner(Planner):
     """Knots of every designed vehicle, exact Psi and gradient from the PDE and its adjoint, SLSQP or Ipopt."""
 
     keeps_paths_in_nonconvex_regions = True  # signed-distance rows on the knots and along every segment (feasible.py)
+    plans_robust = True  # [design.robust]: the aggregate over per-sample objectives (robust.py)
     Options = ReducedSpaceOptions
 
     def __init__(self, registry=None, **options):
@@ -248,7 +250,10 @@ class ReducedSpacePlanner(Planner):
         z0 = self.initial_point(feasible, warm, window, start_state)
         if fixed.any():  # a warm plan of another planner may start a hair away from a pinned start
             z0 = np.where(feasible.free(), z0, feasible.lower)
-        objective = Objective(problem, feasible, theta, window, prior)
+        if problem.robust is not None:  # the aggregate over the planning samples; theta is theirs
+            objective = RobustObjective(problem, feasible, window, prior, Objective)
+        else:
+            objective = Objective(problem, feasible, theta, window, prior)
         psi0 = objective.value(z0)
         if not math.isfinite(psi0):
             raise SolverError(f"Psi_{problem.criterion.name} is not finite at the starting point (singular FIM)")

@@ -1,0 +1,46 @@
+"""The reduced-space objective of a robust design ([design.robust], `oed.core.robust`): one `Objective` per
+planning sample theta_k (each its own PDE solves and adjoints), the smooth surrogate of the aggregate over their
+Psi, and its exact gradient sum_k dR/dPsi_k grad Psi_k (`oed.core.robust.combine`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from oed.core.problem import DesignProblem
+from oed.core.robust import combine
+from oed.errors import InputError
+
+
+class RobustObjective:
+    """R(Psi(z, theta_1), ..., Psi(z, theta_K)) and its gradient, as `Objective` offers Psi and its gradient."""
+
+    def __init__(self, problem: DesignProblem, feasible, window, prior, objective_type):
+        spec = problem.robust
+        if spec.lose:
+            raise InputError("design.robust.lose", "the reduced_space planner plans no lost vehicles: lose needs "
+                             "the global phase's own polish (sensor designs whose knots express the problem)")
+        self.parts = [objective_type(sub, feasible, sub.theta, window, prior) for sub in problem.sample_problems()]
+        self.weights, self.aggregate = spec.draw().weights, spec.aggregate
+        self.reference = problem.robust_reference if spec.relative else None
+        if spec.relative and self.reference is None:
+            raise InputError("design.robust.relative", "relative scores need Psi*(theta_k) at each sample first")
+
+    def _combined(self, z):
+        psi = np.array([[part.value(z)] for part in self.parts])
+        value, coefficients, _ = combine(psi, self.weights, self.aggregate, self.reference, smooth=True)
+        return value, coefficients[:, 0]
+
+    def value(self, z) -> float:
+        return self._combined(z)[0]
+
+    def gradient(self, z) -> np.ndarray:
+        _, coefficients = self._combined(z)
+        return sum(c * part.gradient(z) for c, part in zip(coefficients, self.parts) if c != 0.0)
+
+    @property
+    def counts(self) -> dict:
+        return {key: sum(p.counts[key] for p in self.parts) for key in self.parts[0].counts}
+
+    @property
+    def seconds(self) -> dict:
+        return {key: sum(p.seconds[key] for p in self.parts) for key in self.parts[0].seconds}
