@@ -110,6 +110,8 @@ class SensorCheapModel(CheapModel):
     trapezoid rule of `oed.core.fim` and its gradient as `oed.core.gradients.criterion_gradient` takes it, in one evaluation
     of the solution at every sensor and time."""
 
+    exact = True
+
     def __init__(self, problem: DesignProblem, theta, window: Window, prior):
         self.criterion, self.prior = problem.criterion, prior
         self.solution = problem.solve(theta)

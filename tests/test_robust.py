@@ -1,0 +1,217 @@
+"""Robust designs ([design.robust], oed.core.robust, oed.design.robust).
+
+Truth: the definitions of the risk measures (the mean of the worst alpha share, the maximum), central finite
+differences of the smoothed aggregate and of the robust cheap model over the knots, the nominal design's own
+Psi at theta^0, and a mirror symmetry of the diffusion problem: with the wave forcing (a function of x1 alone)
+the reflection x2 -> 1 - x2 maps the field at theta = (a, b, c) to the field at T theta = (a + c, b, -c), a
+linear reparametrization with |det T| = 1, so Psi_D(x1, x2; theta) = Psi_D(x1, 1 - x2; T theta) exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import oed
+from oed.core.problem import Trajectories
+from oed.core.robust import Aggregate, combine
+from oed.design import robust
+from oed.design.search import Knots, SearchOptions
+from oed.design.search_models import RobustCheapModel
+from oed.errors import InputError
+
+CASE = """
+title = "robust test"
+[model]
+name = "diffusion2d"
+theta = [0.1, 0.6, 0.8]
+forcing = "wave"
+[grid]
+nx = 13
+nt = 20
+[horizon]
+tf = 1.0
+{sensors}
+[design]
+criterion = "D"
+initial_positions = "{starts}"
+[design.vehicle]
+name = "single_integrator"
+max_speed = 0.7
+[design.robust]
+{robust}
+"""
+THREE = "\n".join(f"[[sensors]]\nname = \"s{j + 1}\"\nstatic = [0.1, {x2}]" for j, x2 in enumerate((0.1, 0.5, 0.9)))
+ONE = "[[sensors]]\nname = \"s1\"\nstatic = [0.5, 0.5]"
+BOX = 'distribution = "uniform"\nlow = [0.05, 0.2, 0.4]\nhigh = [0.15, 1.0, 1.2]'
+
+
+def case(robust_table: str, sensors: str = THREE, starts: str = "fixed"):
+    return oed.parse_case(CASE.format(sensors=sensors, starts=starts, robust=robust_table))
+
+
+def problem(robust_table: str, **kw):
+    return oed.design_problem(case(robust_table, **kw))
+
+
+# -- the risk measures -------------------------------------------------------------
+
+def test_worst_above_cvar_above_expected_and_cvar_is_the_worst_share():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        s = rng.normal(size=16)
+        w = np.full(16, 1 / 16)
+        expected = Aggregate("expected").value(s, w)
+        worst = Aggregate("worst").value(s, w)
+        cvar = Aggregate("cvar", alpha=0.25).value(s, w)
+        assert worst >= cvar >= expected
+        assert cvar == pytest.approx(np.sort(s)[-4:].mean(), abs=1e-14)  # the worst 4 of 16, by definition
+        assert worst == s.max() and expected == pytest.approx(s.mean(), abs=1e-14)
+        # the smoothed forms above the exact ones by at most their stated bounds
+        tau = 0.01
+        smooth_worst = Aggregate("worst", smoothing=tau).weights_of(s, w, smooth=True)[0]
+        smooth_cvar = Aggregate("cvar", 0.25, tau).weights_of(s, w, smooth=True)[0]
+        assert worst <= smooth_worst <= worst + tau * np.log(16) + 1e-12
+        assert cvar <= smooth_cvar <= cvar + tau * np.log(2) / 0.25 + 1e-12
+
+
+@pytest.mark.parametrize("kind", ["expected", "worst", "cvar"])
+@pytest.mark.parametrize("relative", [False, True])
+def test_combine_gradient_against_finite_differences(kind, relative):
+    """dR/dpsi (K, L) of the smoothed aggregate (lost sets included) against central differences."""
+    rng = np.random.default_rng(7)
+    psi = rng.normal(scale=0.05, size=(6, 3))  # close values: the smoothing is active
+    w = rng.uniform(0.5, 1.5, 6)
+    w /= w.sum()
+    reference = rng.normal(scale=0.02, size=6) if relative else None
+    aggregate = Aggregate(kind, alpha=0.3, smoothing=0.02)
+    _, grad, _ = combine(psi, w, aggregate, reference, smooth=True)
+    h = 1e-6
+    fd = np.zeros_like(psi)
+    for idx in np.ndindex(*psi.shape):
+        e = np.zeros_like(psi)
+        e[idx] = h
+        fd[idx] = (combine(psi + e, w, aggregate, reference, smooth=True)[0]
+                   - combine(psi - e, w, aggregate, reference, smooth=True)[0]) / (2 * h)
+    np.testing.assert_allclose(grad, fd, atol=1e-7)
+    # the exact aggregate's subgradient, away from ties, is its derivative too
+    _, exact, _ = combine(psi, w, aggregate, reference)
+    fd_exact = np.zeros_like(psi)
+    for idx in np.ndindex(*psi.shape):
+        e = np.zeros_like(psi)
+        e[idx] = 1e-9
+        fd_exact[idx] = (combine(psi + e, w, aggregate, reference)[0] - combine(psi - e, w, aggregate, reference)[0]) / 2e-9
+    np.testing.assert_allclose(exact, fd_exact, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind,lose", [("expected", 0), ("worst", 0), ("cvar", 1)])
+def test_robust_cheap_model_gradient_against_finite_differences(kind, lose):
+    """The global phase's robust model: per-sample Psi over the knots, the smoothed aggregate, its gradient."""
+    p = problem(f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\nlose = {lose}\nsmoothing = 0.05")
+    model = RobustCheapModel(p, p.window, None)
+    space = Knots(p, p.window, 4)
+    rng = np.random.default_rng(1)
+    starts = p.starts()[:, None, :]
+    steps = 0.08 * (0.5 - starts) / np.abs(0.5 - starts).clip(0.1) + rng.normal(scale=0.02, size=space.shape)
+    steps[:, 0] = 0.0
+    knots = space.feasible(starts + np.cumsum(steps, axis=1))  # walks toward the centre, well inside
+    value, grad = model.value_and_gradient(space.times, knots)
+    assert np.isfinite(value)
+    h = 1e-6
+    for idx in [(0, 2, 0), (1, 3, 1), (2, 4, 0), (2, 1, 1)]:
+        e = np.zeros_like(knots)
+        e[idx] = h
+        fd = (model.value_and_gradient(space.times, knots + e)[0] - model.value_and_gradient(space.times, knots - e)[0]) / (2 * h)
+        assert grad[idx] == pytest.approx(fd, rel=1e-4, abs=1e-6)
+
+
+# -- designs -----------------------------------------------------------------------
+
+SEARCH = SearchOptions(starts=6, followed=3, converge=2, hops=0, polish=1)
+
+
+def test_one_sample_at_theta0_reproduces_the_nominal_design():
+    c = case('distribution = "samples"\npoints = [[0.1, 0.6, 0.8]]')
+    result = oed.optimize(c, search=SEARCH)
+    r = result.robust
+    nominal_psi = oed.optimize(oed.design_problem(c).nominal(), oed.build_planner(c), search=SEARCH).value_hifi
+    assert r["nominal_value"] == pytest.approx(nominal_psi, abs=1e-6)
+    assert r["value"] == pytest.approx(nominal_psi, abs=1e-6)
+    assert result.value_hifi == pytest.approx(nominal_psi, abs=1e-6)  # the plan's own Psi at theta^0
+
+
+def test_robust_design_beats_the_nominal_design_in_sample():
+    """Worst relative loss over 4 samples of the box: the robust design's value at or below the nominal
+    design's on the same samples, every loss >= 0 up to the reference's search error, and worst >= expected."""
+    c = case(f"{BOX}\nsamples = 4\naggregate = \"worst\"\nrelative = true")
+    result = oed.optimize(c, search=SEARCH)
+    r = result.robust
+    assert r["value"] <= r["nominal_value"] + 1e-12
+    assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
+    assert min(r["per_sample"]) > -1e-2 and min(r["nominal_per_sample"]) > -1e-2
+    assert len(r["reference"]) == 4
+    # the same design scored by the other aggregates on the same samples
+    p = oed.design_problem(c)
+    p.robust_reference = np.array(r["reference"])
+    traj = result.plan.trajectories
+    values = {}
+    for kind in ("expected", "cvar", "worst"):
+        spec = p.robust.__class__(p.robust.distribution, 4, 0, Aggregate(kind, 0.5), True, 0, None, p.robust.drawn)
+        p.robust = spec
+        values[kind] = robust.score(p, traj).value
+    assert values["worst"] >= values["cvar"] >= values["expected"]
+    assert values["worst"] == pytest.approx(r["value"], abs=1e-9)
+
+
+def test_symmetry_puts_the_worst_case_static_sensor_on_the_axis():
+    """Two samples mirrored by x2 -> 1 - x2: the worst case over them of a static sensor at (0.5, x2) is
+    symmetric in x2 and smallest on the axis x2 = 0.5, while the design optimal at theta alone is not there."""
+    theta = np.array([0.1, 0.6, 0.8])
+    mirrored = np.array([theta[0] + theta[2], theta[1], -theta[2]])
+    p = problem(f'distribution = "samples"\npoints = [{theta.tolist()}, {mirrored.tolist()}]\naggregate = "worst"',
+                sensors=ONE, starts="free")
+    grid = np.linspace(0.3, 0.7, 9)  # x2 = 0.5 at the centre
+
+    def at(x2):
+        return Trajectories(np.array([0.0]), np.array([[[0.5, x2]]]))
+
+    psi = np.array([robust.sample_values(p, at(x2))[:, 0] for x2 in grid])  # (x2, sample)
+    np.testing.assert_allclose(psi[:, 0], psi[::-1, 1], rtol=1e-9)  # Psi(x2; theta) = Psi(1 - x2; T theta)
+    worst = psi.max(axis=1)
+    assert np.argmin(worst) == 4  # x2 = 0.5
+    assert np.argmin(psi[:, 0]) != 4  # the nominal optimum along the line lies off the axis
+
+
+# -- refusals ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("table,field", [
+    ('distribution = "uniform"\nlow = [0.15, 0.2, 0.4]\nhigh = [0.05, 1.0, 1.2]', "design.robust.low"),
+    ('distribution = "normal"\nmean = [0.1, 0.6, 0.8]\ncov = [[1, 2, 0], [2, 1, 0], [0, 0, 1]]', "design.robust.cov"),
+    (f"{BOX}\nsamples = 0", "design.robust.samples"),
+    ('distribution = "samples"\npoints = []', "design.robust.points"),
+    (f"{BOX}\nlose = 3", "design.robust.lose"),
+    ('distribution = "uniform"\nlow = [-0.5, 0.2, 0.4]\nhigh = [-0.4, 0.3, 0.5]', "design.robust sample 0"),
+    ('distribution = "gamma"', "design.robust.distribution"),
+    (f"{BOX}\naggregate = \"median\"", "design.robust.aggregate"),
+])
+def test_bad_distributions_refused_in_one_line(table, field):
+    with pytest.raises(InputError) as info:
+        case(table)
+    assert info.value.field.startswith(field)
+    assert "\n" not in str(info.value)
+
+
+def test_planners_that_cannot_plan_robust_designs_are_refused():
+    """A keep-out disc needs the planner's polish; pyomo_dae holds one theta and is refused, naming it."""
+    text = CASE.format(sensors=THREE, starts="fixed", robust=BOX) + (
+        '[[design.keep_out]]\ncentre = [0.5, 0.5]\nradius = 0.1\n[design.planner]\nname = "pyomo_dae"\n')
+    with pytest.raises(InputError) as info:
+        oed.optimize(oed.parse_case(text), search=SEARCH)
+    assert info.value.field == "design.planner" and "cannot plan robust designs" in str(info.value)
+
+
+def test_fresh_samples_differ_from_the_planning_ones():
+    p = problem(f"{BOX}\nsamples = 8")
+    fresh = robust.fresh_samples(p, seed=1)
+    assert fresh.thetas.shape == (8, 3) and not np.allclose(fresh.thetas, p.robust.draw().thetas)
+    assert np.all(fresh.thetas >= [0.05, 0.2, 0.4]) and np.all(fresh.thetas <= [0.15, 1.0, 1.2])
