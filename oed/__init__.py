@@ -35,7 +35,7 @@ _moved.install()  # the modules' old paths (`oed._moved.MOVED`) still import, wi
 hookimpl = pluggy.HookimplMarker("oed")
 
 _API = ("load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case", "plot_result",
-        "summary", "online", "certify")
+        "summary", "online", "certify", "robust_score")
 
 _EXPORTS = {  # name -> the module that defines it, imported on first use
     "Criterion": "oed.core.criteria",

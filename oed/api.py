@@ -32,7 +32,9 @@ from oed.closedloop.online_run import run_online
 from oed.core.evaluation import Evaluation, evaluate_case
 from oed.core.problem import DesignProblem
 from oed.design.multistart import DesignResult, load_result
+from oed.design import robust as _robust
 from oed.design.robust import optimize as _optimize  # the nominal driver without [design.robust]
+from oed.design.search import SearchOptions
 from oed.errors import InputError, Interrupted
 from oed.io.interrupt import stop_requests
 from oed.io.progress import ProgressBar
@@ -44,7 +46,7 @@ log = logging.getLogger("oed")
 
 
 __all__ = ["load_case", "parse_case", "evaluate", "design_problem", "build_planner", "optimize", "run", "load_result", "plot_case",
-           "plot_result", "summary", "online", "certify"]
+           "plot_result", "summary", "online", "certify", "robust_score"]
 
 
 def _registry(registry: Registry | None) -> Registry:
@@ -130,6 +132,25 @@ def certify(problem: Case | DesignProblem, design, registry: Registry | None = N
     elif settings:
         raise InputError("certify", "give the options either as CertifyOptions or as keywords, not both")
     return _certify(problem, design, options)
+
+
+def robust_score(case: Case | DesignProblem, design, seed: int = 1, samples: int | None = None,
+                 losses: bool = False, search=None, registry: Registry | None = None) -> dict:
+    """A saved design (a DesignResult, Plan or Trajectories) scored over the case's [design.robust] distribution on
+    fresh samples (scrambled Sobol of `seed`, not the planning seed; `samples` of them, default as many as the
+    case plans with): Psi per sample, its mean, worst and CVaR_0.25; `losses`: also the losses against Psi*(theta)
+    found by the global phase at each sample (`search`, default 20 starts: a search per sample)."""
+    problem = case if isinstance(case, DesignProblem) else design_problem(case, registry)
+    if problem.robust is None:
+        raise InputError("design.robust", "the case has no [design.robust] table: no distribution to score over")
+    trajectories = getattr(design, "plan", design)
+    trajectories = getattr(trajectories, "trajectories", trajectories)
+    drawn = _robust.fresh_samples(problem, seed, samples)
+    reference = None
+    if losses:
+        reference = _robust.fresh_references(problem, drawn, search or SearchOptions(starts=20, followed=10))
+    out = _robust.held_out(problem, trajectories, drawn, reference)
+    return {"seed": seed, "distribution": problem.robust.to_dict(), **out, "thetas": drawn.thetas.tolist()}
 
 
 def summary(case: Case, result: DesignResult, files: dict | None = None) -> dict:

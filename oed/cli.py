@@ -20,6 +20,7 @@ from oed.cases.case import read_case_text
 from oed.certificate.picture import plot_certificate
 from oed.closedloop.experiment import FROM_CASE
 from oed.closedloop.online_run import run_online
+from oed.design.robust import describe as describe_robust
 from oed.errors import InputError, Interrupted, OedError
 from oed.io.interrupt import sigterm_as_interrupt
 from oed.io.progress import ProgressBar
@@ -56,6 +57,8 @@ def cmd_plugins(args) -> int:
 
 def cmd_evaluate(args) -> int:
     case = oed.load_case(args.case)
+    if args.robust_seed is not None or args.result is not None:
+        return _evaluate_robust(args, case)
     evaluation = oed.evaluate(case)
     if args.json:
         print(_json({"case": case.name, **evaluation.to_dict()}))
@@ -73,6 +76,25 @@ def cmd_evaluate(args) -> int:
         print(f"  Psi_{name:<6} = {'singular FIM' if value is None else f'{value:.6g}'}"
               f"{_plus_minus(evaluation.error, name, value)}")
     print(f"({evaluation.seconds:.2f} s)")
+    return 0
+
+
+def _evaluate_robust(args, case) -> int:
+    """A saved design over the case's [design.robust] distribution on fresh samples (oed.robust_score)."""
+    if args.result is None:
+        raise InputError("--robust-seed", "scores a saved design: give its folder with --result DIR (oed run's output)")
+    seed = 1 if args.robust_seed is None else args.robust_seed
+    score = oed.robust_score(case, oed.load_result(args.result), seed=seed, samples=args.samples,
+                             losses=args.losses)
+    if args.json:
+        print(_json({"case": case.name, "result": args.result, **score}))
+        return 0
+    line = (f"robust: Psi_{case.design.get('criterion', 'D')} of {args.result} over {score['samples']} fresh samples "
+            f"(seed {seed}): mean {_fmt(score['mean'])}, worst {_fmt(score['worst'])}, "
+            f"CVaR_0.25 {_fmt(score['cvar_0.25'])}")
+    if args.losses:
+        line += f"; loss against Psi*: mean {_fmt(score['loss_mean'])}, worst {_fmt(score['loss_worst'])}"
+    print(line)
     return 0
 
 
@@ -182,6 +204,8 @@ def cmd_run(args) -> int:
         print(f"interrupted: the best of {len(result.starts)} finished start(s) is kept")
     if result.landscape is not None:
         print(result.landscape.describe())
+    if result.robust is not None:
+        print(describe_robust(result.robust))
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
     polish = result.info.get("polish")
     if polish and polish["by"] == "global phase":
@@ -343,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="FIM and criteria of the sensors in a case file")
     p.add_argument("case")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--result", default=None, metavar="DIR",
+                   help="score this saved design over the case's [design.robust] distribution on fresh samples")
+    p.add_argument("--robust-seed", type=int, default=None, help="the fresh samples' seed (default 1)")
+    p.add_argument("--samples", type=int, default=None, help="how many fresh samples (default: the case's)")
+    p.add_argument("--losses", action="store_true", help="also the losses against Psi* (a global phase per sample)")
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
     p.add_argument("case")

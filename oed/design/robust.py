@@ -29,7 +29,7 @@ import numpy as np
 
 from oed.core.fim import fisher_information
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
-from oed.core.robust import Samples, check_samples, combine, lost_sets
+from oed.core.robust import MAX_SAMPLES, Aggregate, Samples, check_samples, combine, lost_sets
 from oed.design.multistart import AsFound, DesignResult, StartReport, as_found, knots_cannot_express
 from oed.design.multistart import optimize as optimize_nominal
 from oed.design.planner import Plan, Planner
@@ -96,9 +96,40 @@ def score(problem: DesignProblem, trajectories: Trajectories, samples: Samples |
 
 def fresh_samples(problem: DesignProblem, seed: int, count: int | None = None) -> Samples:
     """Samples of the case's distribution not used to plan (another seed), each checked as model.theta is."""
+    if count is not None and (isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLES):
+        raise InputError("evaluate.samples", f"must be an integer in [1, {MAX_SAMPLES}], got {count!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError("evaluate.robust_seed", f"must be an integer >= 0, got {seed!r}")
     drawn = problem.robust.draw(seed=seed, count=count)
     check_samples(drawn, problem.model, "evaluate.robust")
     return drawn
+
+
+def fresh_references(problem: DesignProblem, samples: Samples, search: SearchOptions, client=None) -> np.ndarray:
+    """Psi*(theta) at samples not used to plan: the global phase's best at each (for losses on held-out samples)."""
+    out = []
+    for theta in samples.thetas:
+        phase = global_phase(problem.nominal().at(theta), search, client=client)
+        out.append(min(phase.landscape.optima[0].psi, phase.refined_report.get("psi", math.inf)))
+    return np.array(out)
+
+
+def held_out(problem: DesignProblem, trajectories: Trajectories, samples: Samples,
+             reference: np.ndarray | None = None, alpha: float = 0.25) -> dict:
+    """A design over samples not used to plan: Psi per sample (the worst lost set where [design.robust] loses
+    vehicles), its mean, worst and CVaR_alpha, and with `reference` (Psi*(theta_k)) the same of the losses."""
+    psi = sample_values(problem, trajectories, samples).max(axis=1)
+    out = {"samples": len(samples), "psi": _list(psi), **_statistics(psi, samples.weights, alpha, "")}
+    if reference is not None:
+        loss = psi - reference
+        out.update(loss=_list(loss), **_statistics(loss, samples.weights, alpha, "loss_"))
+    return out
+
+
+def _statistics(values: np.ndarray, weights: np.ndarray, alpha: float, prefix: str) -> dict:
+    return {f"{prefix}mean": _finite(Aggregate("expected").value(values, weights)),
+            f"{prefix}worst": _finite(Aggregate("worst").value(values, weights)),
+            f"{prefix}cvar_{alpha:g}": _finite(Aggregate("cvar", alpha).value(values, weights))}
 
 
 def check_planner(problem: DesignProblem, planner: Planner, search: SearchOptions | None) -> None:
@@ -171,7 +202,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
         log.info(f"  {report.origin}: {problem.robust.aggregate.describe()} {s.value:.5g}")
     robust = _summary(problem, best_score, nominal_score, timings, nominal_phase, best is nominal.plan)
     log.info(describe(robust))
-    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": _polish_info(problem)},
+    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": _polish_info(problem, phase)},
                           nominal.interrupted, nominal.given, phase.landscape, nominal.error)
     result.robust = robust
     return result
@@ -212,10 +243,13 @@ def _polish(problem: DesignProblem, planner: Planner, candidates, should_stop) -
     return plans, reports
 
 
-def _polish_info(problem: DesignProblem) -> dict:
+def _polish_info(problem: DesignProblem, phase) -> dict:
+    fine = phase.refined_report
     if own_polish(problem):
-        return {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the robust model"}
-    return {"by": "planner", "objective": "the smoothed robust aggregate, exact per-sample gradients"}
+        return {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the robust model",
+                "segments": fine.get("segments"), "iterations": fine.get("iterations"), "converged": fine.get("converged"),
+                "message": fine.get("message")}
+    return {"by": "planner", "why": "the planner's robust objective: the smoothed aggregate, exact per-sample gradients"}
 
 
 def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,
