@@ -25,7 +25,7 @@ from oed.errors import InputError, Interrupted, OedError
 from oed.io.interrupt import sigterm_as_interrupt
 from oed.io.progress import ProgressBar
 from oed.io.storage import dumps
-from oed.plotting import FORMATS, FigureWriter, plot_landscape
+from oed.plotting import FORMATS, FigureWriter, plot_landscape, plot_robust
 from oed.plugins import KINDS, default_registry
 from oed.study import client as dask_client
 from oed.study.cli import add_arguments as add_study_arguments
@@ -142,6 +142,8 @@ def cmd_plot(args) -> int:
         return _plot_top(args, case, out)
     if args.certificate:
         return _plot_certificate(args, case, out)
+    if args.robust:
+        return _plot_robust(args, case, out)
     oed.plot_case(case, out, time=args.time)
     print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
     return 0
@@ -159,6 +161,17 @@ def _plot_top(args, case, out) -> int:
     plot_landscape(result, shown, title=f"{case.title}: the {shown} best distinct designs of the global phase",
                    out=out)
     print(f"wrote {out} ({shown} of {len(result.landscape.optima)} distinct optima)")
+    return 0
+
+
+def _plot_robust(args, case, out) -> int:
+    """`oed plot CASE --robust`: the robust design's paths beside the nominal one's, and their per-sample scores."""
+    folder = Path(args.result or Path("results") / case.name)
+    result = oed.load_result(folder)
+    if result.robust is None:
+        raise InputError("--robust", f"the result in {folder} is not a robust design: run a case with [design.robust]")
+    plot_robust(result, title=f"{case.title}: robust and nominal designs", out=out)
+    print(f"wrote {out}")
     return 0
 
 
@@ -383,8 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--certificate", action="store_true",
                    help="the result's design beside the occupation density of its certificate's relaxed optimum "
                         "(oed run --certify)")
+    p.add_argument("--robust", action="store_true",
+                   help="a robust design's paths beside the nominal design's, and their per-sample scores")
     p.add_argument("--result", default=None, metavar="DIR",
-                   help="the result folder for --top and --certificate (default results/CASE)")
+                   help="the result folder for --top, --certificate and --robust (default results/CASE)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
     p.add_argument("case")

@@ -314,3 +314,38 @@ def plot_landscape(result, count: int, title: str = "", out=None):
         storage.write_figure(out, fig)
         plt.close(fig)
     return fig
+
+
+def plot_robust(result, title: str = "", out=None):
+    """A robust design ([design.robust], `DesignResult.robust`) beside the nominal one: their paths (robust
+    solid, nominal dashed; sensors red, actuators blue) and, on the right, each design's per-sample scores on
+    the planning samples, sorted (the distribution the aggregate is taken over)."""
+    plt = _pyplot()
+    robust, plan = result.robust, result.plan
+    fig, (left, right) = plt.subplots(1, 2, figsize=(8.4, 3.9))
+    times = np.linspace(plan.window.t0, plan.window.tf, 201)
+    colours = {"sensor": "red", "actuator": "blue"}
+    nominal = robust.get("nominal_trajectories")
+    for j, role in enumerate(plan.roles):
+        left.plot(*plan.path(plan.names[j]).position(times).T, "-", color=colours[role], lw=2,
+                  label="robust" if j == 0 else None)
+        if nominal is not None:
+            path = Path(np.array(nominal["times"]), np.array(nominal["positions"][j]))
+            left.plot(*path.position(times).T, "--", color=colours[role], lw=1.2, alpha=0.7,
+                      label="nominal" if j == 0 else None)
+    left.set(xlim=(0, 1), ylim=(0, 1), aspect="equal", xticks=[0, 0.5, 1], yticks=[0, 0.5, 1])
+    left.legend(fontsize=8, loc="best")
+    what = "loss against Psi*" if robust.get("relative") else "Psi"
+    for key, style, name in (("per_sample", "o-", "robust"), ("nominal_per_sample", "s--", "nominal")):
+        values = np.sort([np.nan if v is None else v for v in robust[key]])
+        right.plot(np.arange(1, values.size + 1), values, style, ms=4, label=f"{name}: {robust['aggregate']} "
+                   f"{robust['value' if name == 'robust' else 'nominal_value']:.4g}")
+    right.set(xlabel="sample, sorted", ylabel=what + (f" (losing {robust['lose']})" if robust.get("lose") else ""))
+    right.legend(fontsize=8)
+    if title:
+        fig.suptitle(textwrap.fill(_drawable(title), 100), fontsize=10)
+    fig.tight_layout()
+    if out is not None:
+        storage.write_figure(out, fig)
+        plt.close(fig)
+    return fig

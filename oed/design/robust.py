@@ -201,6 +201,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
     for (s, p), report in zip(scored, reports):
         log.info(f"  {report.origin}: {problem.robust.aggregate.describe()} {s.value:.5g}")
     robust = _summary(problem, best_score, nominal_score, timings, nominal_phase, best is nominal.plan)
+    robust["nominal_trajectories"] = {"times": nominal.plan.times.tolist(), "positions": nominal.plan.positions.tolist()}
     log.info(describe(robust))
     result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": _polish_info(problem, phase)},
                           nominal.interrupted, nominal.given, phase.landscape, nominal.error)
