@@ -20,12 +20,13 @@ from oed.cases.case import read_case_text
 from oed.certificate.picture import plot_certificate
 from oed.closedloop.experiment import FROM_CASE
 from oed.closedloop.online_run import run_online
+from oed import robust_commands
 from oed.design.robust import describe as describe_robust
 from oed.errors import InputError, Interrupted, OedError
 from oed.io.interrupt import sigterm_as_interrupt
 from oed.io.progress import ProgressBar
 from oed.io.storage import dumps
-from oed.plotting import FORMATS, FigureWriter, plot_landscape, plot_robust
+from oed.plotting import FORMATS, FigureWriter, plot_landscape
 from oed.plugins import KINDS, default_registry
 from oed.study import client as dask_client
 from oed.study.cli import add_arguments as add_study_arguments
@@ -58,7 +59,7 @@ def cmd_plugins(args) -> int:
 def cmd_evaluate(args) -> int:
     case = oed.load_case(args.case)
     if args.robust_seed is not None or args.result is not None:
-        return _evaluate_robust(args, case)
+        return robust_commands.evaluate(args, case)
     evaluation = oed.evaluate(case)
     if args.json:
         print(_json({"case": case.name, **evaluation.to_dict()}))
@@ -76,25 +77,6 @@ def cmd_evaluate(args) -> int:
         print(f"  Psi_{name:<6} = {'singular FIM' if value is None else f'{value:.6g}'}"
               f"{_plus_minus(evaluation.error, name, value)}")
     print(f"({evaluation.seconds:.2f} s)")
-    return 0
-
-
-def _evaluate_robust(args, case) -> int:
-    """A saved design over the case's [design.robust] distribution on fresh samples (oed.robust_score)."""
-    if args.result is None:
-        raise InputError("--robust-seed", "scores a saved design: give its folder with --result DIR (oed run's output)")
-    seed = 1 if args.robust_seed is None else args.robust_seed
-    score = oed.robust_score(case, oed.load_result(args.result), seed=seed, samples=args.samples,
-                             losses=args.losses)
-    if args.json:
-        print(_json({"case": case.name, "result": args.result, **score}))
-        return 0
-    line = (f"robust: Psi_{case.design.get('criterion', 'D')} of {args.result} over {score['samples']} fresh samples "
-            f"(seed {seed}): mean {_fmt(score['mean'])}, worst {_fmt(score['worst'])}, "
-            f"CVaR_0.25 {_fmt(score['cvar_0.25'])}")
-    if args.losses:
-        line += f"; loss against Psi*: mean {_fmt(score['loss_mean'])}, worst {_fmt(score['loss_worst'])}"
-    print(line)
     return 0
 
 
@@ -143,7 +125,7 @@ def cmd_plot(args) -> int:
     if args.certificate:
         return _plot_certificate(args, case, out)
     if args.robust:
-        return _plot_robust(args, case, out)
+        return robust_commands.plot(args, case, out)
     oed.plot_case(case, out, time=args.time)
     print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
     return 0
@@ -161,17 +143,6 @@ def _plot_top(args, case, out) -> int:
     plot_landscape(result, shown, title=f"{case.title}: the {shown} best distinct designs of the global phase",
                    out=out)
     print(f"wrote {out} ({shown} of {len(result.landscape.optima)} distinct optima)")
-    return 0
-
-
-def _plot_robust(args, case, out) -> int:
-    """`oed plot CASE --robust`: the robust design's paths beside the nominal one's, and their per-sample scores."""
-    folder = Path(args.result or Path("results") / case.name)
-    result = oed.load_result(folder)
-    if result.robust is None:
-        raise InputError("--robust", f"the result in {folder} is not a robust design: run a case with [design.robust]")
-    plot_robust(result, title=f"{case.title}: robust and nominal designs", out=out)
-    print(f"wrote {out}")
     return 0
 
 
@@ -380,11 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="FIM and criteria of the sensors in a case file")
     p.add_argument("case")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--result", default=None, metavar="DIR",
-                   help="score this saved design over the case's [design.robust] distribution on fresh samples")
-    p.add_argument("--robust-seed", type=int, default=None, help="the fresh samples' seed (default 1)")
-    p.add_argument("--samples", type=int, default=None, help="how many fresh samples (default: the case's)")
-    p.add_argument("--losses", action="store_true", help="also the losses against Psi* (a global phase per sample)")
+    robust_commands.add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
     p.add_argument("case")

@@ -1,0 +1,186 @@
+"""Robust designs against the nominal design on fresh samples, and their cost as a multiple of the nominal run.
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_robust.py [--quick] [--json out.json]
+
+Fig. 2a (cases/fig2a.toml, three mobile sensors) and Table 1 setup 1 with one actuator
+(cases/table1/case1_1act.toml, planner reduced_space: the pyomo planners hold one theta), theta uniform on the
+box [0.05, 0.15] x [0.2, 1.0] x [0.4, 1.2] (for Table 1 a box away from its theta^0 = (0.1, -0.05, 0.2): the
+guess is off). Designs: nominal (theta^0 alone), expected Psi, worst loss against Psi*(theta_k) (relative), and
+for Fig. 2a the worst Psi when any one sensor may be lost (lose = 1; a single actuator cannot be lost and
+losing actuators is not implemented). Each is planned on K scrambled-Sobol samples (seed 0) and scored on
+FRESH samples of seed 1 not used to plan: mean, worst and CVaR_0.25 of Psi, the worst loss against Psi*(theta)
+(the global phase's best at each fresh sample, REFERENCE_STARTS starts), and for Fig. 2a the worst Psi over
+the drop-one fleets. Time: wall and CPU seconds of each design run (its nominal run included) over the nominal
+run's, and the robust global phase's over the nominal global phase's (K samples should cost about K times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# -- settings (our choices) ----------------------------------------------------------
+BOX = {"distribution": "uniform", "low": [0.05, 0.2, 0.4], "high": [0.15, 1.0, 1.2]}
+SAMPLES = {"fig2a": 8, "table1 setup 1": 4}  # K planning samples (seed 0); fewer for the actuator case, whose
+# polish (reduced_space: a PDE solve and an adjoint per sample and iteration) dominates its time
+FRESH = 64  # held-out samples (seed 1)
+STARTS = 30  # global phase starts of every design run (and of Psi*(theta_k) at the planning samples)
+REFERENCE_STARTS = 6  # global phase starts of Psi*(theta) at each fresh sample (Fig. 2a: one basin at 20 starts)
+CASES = {
+    "fig2a": (ROOT / "cases" / "fig2a.toml", {}, [("expected", {"aggregate": "expected"}),
+                                                  ("worst relative", {"aggregate": "worst", "relative": True}),
+                                                  ("lose 1 (worst)", {"aggregate": "worst", "lose": 1})]),
+    "table1 setup 1": (ROOT / "cases" / "table1" / "case1_1act.toml", {"planner": {"name": "reduced_space"}},
+                       [("expected", {"aggregate": "expected"}),
+                        ("worst relative", {"aggregate": "worst", "relative": True})]),
+}
+
+
+def with_robust(case, extra: dict, robust: dict | None, samples: int = 8):
+    design = {**case.design, **extra}
+    if robust is not None:
+        design["robust"] = {**BOX, "samples": samples, "seed": 0, **robust}
+    return dataclasses.replace(case, design=design)
+
+
+def timed(fn):
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def run_case(name: str, path: Path, extra: dict, designs: list, search) -> dict:
+    import oed
+    from oed.design import robust as rb
+
+    case = with_robust(oed.load_case(path), extra, None)
+    nominal, wall0, cpu0 = timed(lambda: oed.optimize(case, search=search))
+    phase0 = nominal.timings.get("global_phase", math.nan)
+    print(f"{name}: nominal Psi_D {nominal.value_hifi:.5g} at theta^0, {wall0:.1f} s wall, {cpu0:.1f} s CPU "
+          f"(global phase {phase0:.1f} s)", flush=True)
+    scoring = oed.design_problem(with_robust(case, {}, {"aggregate": "expected"}))
+    fresh = rb.fresh_samples(scoring, seed=1, count=FRESH)
+    from oed.design.search import SearchOptions
+
+    ref, ref_wall, _ = timed(lambda: rb.fresh_references(scoring, fresh, SearchOptions(
+        starts=REFERENCE_STARTS, followed=min(10, REFERENCE_STARTS), polish=1)))
+    print(f"{name}: Psi* at {FRESH} fresh samples in {ref_wall:.1f} s", flush=True)
+    drop = None
+    if any(r.get("lose") for _, r in designs):
+        drop = oed.design_problem(with_robust(case, {}, {"aggregate": "worst", "lose": 1}))
+    rows = [_row("nominal", nominal.plan, scoring, drop, fresh, ref, 1.0, 1.0, 1.0, 0.0, None)]
+    pictures = {}
+    for label, robust in designs:
+        c = with_robust(case, {}, robust, SAMPLES[name])
+        result, wall, cpu = timed(lambda: oed.optimize(c, search=search))
+        r = result.robust
+        seconds = r["seconds"]
+        phase_ratio = seconds["robust_global_phase"] / r["nominal_global_phase_seconds"]
+        rows.append(_row(label, result.plan, scoring, drop, fresh, ref, wall / wall0, cpu / cpu0, phase_ratio,
+                         seconds.get("references", 0.0) / r["nominal_global_phase_seconds"], r))
+        pictures[label] = result
+        print(f"{name}: {label}: {rb.describe(r)}; {wall:.1f} s wall ({wall / wall0:.2f}x), {cpu:.1f} s CPU "
+              f"({cpu / cpu0:.2f}x); robust global phase {phase_ratio:.2f}x the nominal one", flush=True)
+    return {"case": name, "rows": rows, "results": pictures, "problem": scoring}
+
+
+def _row(label, plan, scoring, drop, fresh, reference, wall_ratio, cpu_ratio, phase_ratio, reference_ratio, robust):
+    from oed.design import robust as rb
+
+    score = rb.held_out(scoring, plan.trajectories, fresh, reference)
+    out = {"design": label, "psi_theta0": plan.value_hifi, "mean": score["mean"], "worst": score["worst"],
+           "cvar_0.25": score["cvar_0.25"], "worst_loss": score["loss_worst"], "mean_loss": score["loss_mean"],
+           "wall_x_nominal": wall_ratio, "cpu_x_nominal": cpu_ratio, "global_phase_x_nominal": phase_ratio,
+           "references_x_nominal_phase": reference_ratio}
+    if drop is not None:
+        out["worst_drop_one"] = rb.held_out(drop, plan.trajectories, fresh)["worst"]
+    if robust is not None:
+        out["in_sample"] = robust["value"]
+        out["in_sample_nominal"] = robust["nominal_value"]
+    return out
+
+
+def table(report: dict) -> str:
+    keys = ["psi_theta0", "mean", "worst", "cvar_0.25", "worst_loss", "worst_drop_one", "in_sample",
+            "in_sample_nominal", "wall_x_nominal", "cpu_x_nominal", "global_phase_x_nominal"]
+    keys = [k for k in keys if any(k in r for r in report["rows"])]
+    lines = [f"| {report['case']} | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for r in report["rows"]:
+        cells = [("" if r.get(k) is None else f"{r[k]:.4g}") for k in keys]
+        lines.append(f"| {r['design']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def picture(reports: list, out: Path) -> None:
+    """Per case: each design's Psi_D on the fresh samples, sorted (the distribution the table summarizes)."""
+    from oed.plotting import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(reports), figsize=(5.2 * len(reports), 3.8), squeeze=False)
+    for ax, report in zip(axes[0], reports):
+        for label, values in report["fresh_psi"].items():
+            row = next(r for r in report["rows"] if r["design"] == label)
+            values = np.sort(values)
+            ax.plot(np.arange(1, values.size + 1), values, "--" if label == "nominal" else "-",
+                    label=f"{label} (mean {row['mean']:.3f}, worst {row['worst']:.3f})")
+        ax.set(xlabel=f"fresh sample, sorted ({FRESH}, seed 1)", ylabel="Psi_D", title=report["case"])
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
+def main(argv=None) -> int:
+    import oed  # noqa: F401
+    from oed.design import robust as rb
+    from oed.design.search import SearchOptions
+
+    global SAMPLES, FRESH, STARTS, REFERENCE_STARTS
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="4 planning and 16 fresh samples, 10 starts")
+    parser.add_argument("--only", default=None, help="one case: fig2a or table1")
+    parser.add_argument("--json", default=None, help="write the table as JSON here")
+    parser.add_argument("--picture", default=str(ROOT / "docs" / "images" / "robust.png"))
+    args = parser.parse_args(argv)
+    if args.quick:
+        SAMPLES, FRESH, STARTS, REFERENCE_STARTS = {k: 4 for k in SAMPLES}, 16, 10, 6
+    logging.basicConfig(level=logging.WARNING)
+    search = SearchOptions(starts=STARTS, followed=min(20, STARTS), polish=1)
+    print(f"K = {SAMPLES} planning samples, {FRESH} fresh, {STARTS} starts per global phase, {REFERENCE_STARTS} "
+          "per Psi* at a fresh sample", flush=True)
+    reports = []
+    for name, (path, extra, designs) in CASES.items():
+        if args.only and not name.startswith(args.only):
+            continue
+        report = run_case(name, path, extra, designs, search)
+        fresh = rb.fresh_samples(report["problem"], seed=1, count=FRESH)
+        report["fresh_psi"] = {}
+        nominal_traj = None
+        for label, result in report["results"].items():
+            report["fresh_psi"][label] = rb.sample_values(report["problem"], result.plan.trajectories, fresh)[:, 0]
+            nominal_traj = result.robust["nominal_trajectories"]
+        from oed.core.problem import Trajectories
+
+        report["fresh_psi"]["nominal"] = rb.sample_values(report["problem"], Trajectories(
+            np.array(nominal_traj["times"]), np.array(nominal_traj["positions"])), fresh)[:, 0]
+        print(table(report), flush=True)
+        reports.append(report)
+    if args.picture and reports:
+        picture(reports, Path(args.picture))
+        print(f"wrote {args.picture}")
+    if args.json:
+        Path(args.json).write_text(json.dumps([{"case": r["case"], "rows": r["rows"]} for r in reports], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
