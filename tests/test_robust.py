@@ -140,7 +140,7 @@ def test_one_sample_at_theta0_reproduces_the_nominal_design():
     assert result.value_hifi == pytest.approx(nominal_psi, abs=1e-6)  # the plan's own Psi at theta^0
 
 
-def test_robust_design_beats_the_nominal_design_in_sample():
+def test_robust_design_beats_the_nominal_design_in_sample(tmp_path):
     """Worst relative loss over 4 samples of the box: the robust design's value at or below the nominal
     design's on the same samples, every loss >= 0 up to the reference's search error, and worst >= expected."""
     c = case(f"{BOX}\nsamples = 4\naggregate = \"worst\"\nrelative = true")
@@ -161,6 +161,17 @@ def test_robust_design_beats_the_nominal_design_in_sample():
         values[kind] = robust.score(p, traj).value
     assert values["worst"] >= values["cvar"] >= values["expected"]
     assert values["worst"] == pytest.approx(r["value"], abs=1e-9)
+    # design.json carries the comparison; a saved design is scored on fresh samples by the API
+    result.save(tmp_path)
+    saved = oed.load_result(tmp_path).robust
+    assert {"aggregate", "value", "samples", "per_sample", "nominal_value", "nominal_per_sample"} <= set(saved)
+    assert saved["value"] == pytest.approx(r["value"], abs=1e-12)
+    fresh = oed.robust_score(c, oed.load_result(tmp_path), seed=5, samples=6)
+    nominal = p.nominal()  # the whole fleet's FIM at each fresh theta, as any design is re-checked
+    direct = np.array([nominal.recheck(traj, theta).criteria["D"] for theta in np.array(fresh["thetas"])])
+    np.testing.assert_allclose(fresh["psi"], direct, rtol=1e-10)
+    assert not np.allclose(np.array(fresh["thetas"])[:4], p.robust.draw().thetas)  # another seed
+    assert fresh["worst"] == pytest.approx(direct.max()) and fresh["mean"] == pytest.approx(direct.mean())
 
 
 def test_symmetry_puts_the_worst_case_static_sensor_on_the_axis():
