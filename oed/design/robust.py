@@ -136,6 +136,9 @@ def check_planner(problem: DesignProblem, planner: Planner, search: SearchOption
     """InputError naming the planner when the robust problem needs a polish it cannot do; before any work."""
     if search is None:
         raise InputError("design.search.enabled", "robust designs ([design.robust]) need the global phase")
+    if problem.robust.lose and problem.moves_the_source:
+        raise InputError("design.robust.lose", "losing designed actuators is not implemented (only designed "
+                         "sensors may be lost: their FIM terms drop out of M)")
     if problem.robust.lose and knots_cannot_express(problem) is not None:
         raise InputError("design.robust.lose", f"lose needs the global phase's own polish (velocity-controlled "
                          f"sensors in box regions): here {knots_cannot_express(problem)}")
