@@ -140,7 +140,6 @@ def picture(reports: list, out: Path) -> None:
 
 
 def main(argv=None) -> int:
-    import oed  # noqa: F401
     from oed.design import robust as rb
     from oed.design.search import SearchOptions
 
