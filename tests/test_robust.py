@@ -226,3 +226,64 @@ def test_fresh_samples_differ_from_the_planning_ones():
     fresh = robust.fresh_samples(p, seed=1)
     assert fresh.thetas.shape == (8, 3) and not np.allclose(fresh.thetas, p.robust.draw().thetas)
     assert np.all(fresh.thetas >= [0.05, 0.2, 0.4]) and np.all(fresh.thetas <= [0.15, 1.0, 1.2])
+
+
+ACTUATOR_CASE = """
+title = "robust actuator test"
+[model]
+name = "diffusion2d"
+theta = [0.1, -0.05, 0.2]
+forcing = "none"
+actuator_amplitude = 1000.0
+actuator_width = 50.0
+[grid]
+nx = 11
+nt = 16
+[horizon]
+tf = 1.0
+[[sensors]]
+name = "s1"
+static = [0.5, 0.5]
+[[actuators]]
+name = "a1"
+static = [0.3, 0.3]
+[design]
+criterion = "D"
+optimize = ["actuators"]
+[design.actuators]
+initial_positions = "free"
+[design.actuators.vehicle]
+name = "single_integrator"
+max_speed = 0.7
+[design.planner]
+name = "reduced_space"
+segments = 4
+[design.robust]
+{robust}
+"""
+
+
+@pytest.mark.parametrize("kind", ["expected", "cvar"])
+def test_reduced_space_robust_gradient_against_finite_differences(kind):
+    """The reduced_space polish of a robust actuator design: per-sample PDE solves and adjoints, the smoothed
+    aggregate, its gradient in the knots against central differences of the same objective."""
+    from oed_adjoint.planner import Objective
+    from oed_adjoint.robust import RobustObjective
+
+    c = oed.parse_case(ACTUATOR_CASE.format(robust=f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\n"
+                                                   "smoothing = 0.05"))
+    p = oed.design_problem(c)
+    planner = oed.build_planner(c)
+    planner.setup(p)
+    starts = p.starts()
+    feasible = planner.feasible_set(p.window, np.zeros(1, dtype=bool), starts)
+    z = planner.initial_point(feasible, None, p.window, None)
+    z = z + np.random.default_rng(2).uniform(0.0, 0.1, z.size)  # off the start's symmetric rest point
+    objective = RobustObjective(p, feasible, p.window, None, Objective)
+    grad = objective.gradient(z)
+    h = 1e-6
+    for i in (0, 3, 6, z.size - 1):
+        e = np.zeros_like(z)
+        e[i] = h
+        fd = (objective.value(z + e) - objective.value(z - e)) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-6 * np.abs(grad).max())
