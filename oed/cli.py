@@ -20,6 +20,8 @@ from oed.cases.case import read_case_text
 from oed.certificate.picture import plot_certificate
 from oed.closedloop.experiment import FROM_CASE
 from oed.closedloop.online_run import run_online
+from oed import robust_commands
+from oed.design.robust import describe as describe_robust
 from oed.errors import InputError, Interrupted, OedError
 from oed.io.interrupt import sigterm_as_interrupt
 from oed.io.progress import ProgressBar
@@ -56,6 +58,8 @@ def cmd_plugins(args) -> int:
 
 def cmd_evaluate(args) -> int:
     case = oed.load_case(args.case)
+    if args.robust_seed is not None or args.result is not None:
+        return robust_commands.evaluate(args, case)
     evaluation = oed.evaluate(case)
     if args.json:
         print(_json({"case": case.name, **evaluation.to_dict()}))
@@ -120,6 +124,8 @@ def cmd_plot(args) -> int:
         return _plot_top(args, case, out)
     if args.certificate:
         return _plot_certificate(args, case, out)
+    if args.robust:
+        return robust_commands.plot(args, case, out)
     oed.plot_case(case, out, time=args.time)
     print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
     return 0
@@ -182,6 +188,8 @@ def cmd_run(args) -> int:
         print(f"interrupted: the best of {len(result.starts)} finished start(s) is kept")
     if result.landscape is not None:
         print(result.landscape.describe())
+    if result.robust is not None:
+        print(describe_robust(result.robust))
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
     polish = result.info.get("polish")
     if polish and polish["by"] == "global phase":
@@ -343,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="FIM and criteria of the sensors in a case file")
     p.add_argument("case")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    robust_commands.add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
     p.add_argument("case")
@@ -354,8 +363,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--certificate", action="store_true",
                    help="the result's design beside the occupation density of its certificate's relaxed optimum "
                         "(oed run --certify)")
+    p.add_argument("--robust", action="store_true",
+                   help="a robust design's paths beside the nominal design's, and their per-sample scores")
     p.add_argument("--result", default=None, metavar="DIR",
-                   help="the result folder for --top and --certificate (default results/CASE)")
+                   help="the result folder for --top, --certificate and --robust (default results/CASE)")
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
     p.add_argument("case")
