@@ -34,6 +34,7 @@ nav:
       - Writing a plugin: plugins.md
       - Mobile actuators: actuators.md
       - Certificates: certificates.md
+      - Robust designs: robust.md
       - The online experiment: online.md
       - Studies on Dask: studies.md
       - Finite elements: fem.md
