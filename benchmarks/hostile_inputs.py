@@ -236,6 +236,8 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     where = folder("run-into-busy-folder")
     entries[-1].argv = ["run", str(case_file(where)), "-o", str(where / "out")]
 
+    third_round_inputs(work, add)
+
     # -- older categories -------------------------------------------------------------------------------------
     add("missing-case", lambda w: ["evaluate", str(w / "nothing.toml")], codes=(2,))
     add("binary-case", lambda w: ["evaluate", str((w / "c.toml").write_bytes(b"\xff\xfe\x00") and w / "c.toml")],
@@ -259,6 +261,21 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
                     "run": ["run", str(path), "-q", "--json", "-o", str(where / "out")]}[command]
         add(f"fuzz-{k}-{command}", argv, env={"OED_MEMORY_LIMIT": "64MiB"})
     return entries
+
+
+# -- the third round: inputs (case fields, FEM geometry, plugins that break their contract, the API) --------------
+
+FIG2A = (ROOT / "cases" / "fig2a.toml").read_text(encoding="utf-8")
+
+
+def third_round_inputs(work: Path, add) -> None:
+    """The third hostile round's inputs: each refused in one line naming its field (exit 2), or handled right."""
+    add("run-starts-1e7", lambda w: ["run", str(case_file(w)), "--starts", "10000000", "-o", str(w / "out")],
+        codes=(2,), check=names_field("design.search.starts: must be an integer in [1, "))
+    add("search-segments-3000", lambda w: ["run", str(case_file(w, text=FIG2A + "[design.search]\nsegments = 3000\n")),
+                                           "-o", str(w / "out")], codes=(2,),
+        check=all_of(names_field("design.search.segments"),
+                     lambda o: "" if o.seconds < 30 else f"refused after {o.seconds:.0f} s, not before allocating"))
 
 
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
@@ -312,6 +329,7 @@ def main() -> int:
     parser.add_argument("--fuzz", type=int, default=40, help="cases of the fuzz generator (default 40)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per input (default 120)")
     parser.add_argument("--jobs", type=int, default=2, help="inputs run at a time (default 2)")
+    parser.add_argument("--select", default="", help="only the inputs whose name contains this text")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="oed-hostile-") as tmp:
         work = Path(tmp)
@@ -320,7 +338,7 @@ def main() -> int:
               file=sys.stderr, flush=True)
         subprocess.run([sys.executable, "-m", "oed.cli", "online", str(case_file(work / "base")), "-q", "--no-plot",
                         "-o", str(work / "finished")], check=True, env=ENV, capture_output=True, timeout=600)
-        entries = catalogue(work, args.fuzz)
+        entries = [e for e in catalogue(work, args.fuzz) if args.select in e.name]
         failures = []
         start = time.perf_counter()
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:

@@ -39,6 +39,7 @@ from itertools import permutations
 
 import numpy as np
 
+from oed.cases.validate import format_bytes, memory_limit
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
 from oed.design.planner import Guess
@@ -52,6 +53,9 @@ KINDS = ("walk", "line", "circle", "spiral", "static")
 DERIVED = ("hop",)
 CONVERGE_ITERATIONS = 500  # optima reached from other optima, not counted as starts of a basin
 CONVERGE_FTOL = 1e-8  # SLSQP's goal on Psi when converging an optimum: far below psi_tolerance, the polish does the rest
+#: the most seeded starts: each is a few SLSQP iterations on the cheap model (about 10-100 ms), so 10^4 starts
+#: are already hours of screening, and every start's knots are held until it is screened
+MAX_STARTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,9 @@ class SearchOptions:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
+        if self.starts > MAX_STARTS:
+            raise InputError(f"{WHERE}.starts", f"must be an integer in [1, {MAX_STARTS}] (each start is a few "
+                             f"SLSQP iterations on the cheap model), got {self.starts}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
         for name in ("psi_tolerance", "path_tolerance", "refine_tolerance"):
@@ -258,6 +265,25 @@ class Knots:
         """The same paths on twice as many segments."""
         fine = Knots(problem, window, 2 * self.segments)
         return fine, self.on(fine, knots)
+
+
+def knots_memory(vehicles: int, dim: int, segments: int) -> int:
+    """Bytes of one SLSQP run on `segments` intervals: V = N (K+1) d knots, R = N K d speed rows, held dense
+    (the rows, [A; -A] and its Jacobian: 5 R V doubles) and SLSQP's workspace (scipy's formula for V variables
+    and 2R inequality rows plus 2V bounds, about V (8.5 V + 6 R) doubles)."""
+    variables, rows = vehicles * (segments + 1) * dim, vehicles * segments * dim
+    return 8 * (5 * rows * variables + variables * (17 * variables // 2 + 6 * rows))
+
+
+def check_segments(problem: DesignProblem, segments: int) -> None:
+    """InputError naming search.segments when the refined control grid (2K segments, the largest the global
+    phase builds) would need more than the memory limit (`oed.cases.validate.memory_limit`)."""
+    need = knots_memory(len(problem.designed), problem.model.domain.dim, 2 * segments)
+    limit, source = memory_limit()
+    if need > limit:
+        raise InputError(f"design.{WHERE}.segments", f"the global phase on {segments} segments (refined to "
+                         f"{2 * segments}) needs about {format_bytes(need)} of dense SLSQP rows, more than the memory "
+                         f"limit of {format_bytes(limit)} ({source}); use fewer segments")
 
 
 # -- starts --------------------------------------------------------------------------
@@ -439,6 +465,7 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     if model is None:
         log.info(f"global phase skipped: {description}")
         return None
+    check_segments(problem, options.segments)
     coarse = Knots(problem, window, min(options.screen_segments, options.segments))
     first_grid = Knots(problem, window, min(options.first_segments, coarse.segments))
     space = Knots(problem, window, options.segments)

@@ -1,0 +1,52 @@
+"""Inputs of the third hostile round (benchmarks/hostile_inputs.py, its "third round: inputs" section), each
+refused with an InputError naming its field, or handled right, where a test is cheap.
+
+Truth: the stated ranges themselves, array sizes measured on the objects the code builds (a memory estimate
+must cover them), and properties of the result (a finer h gives more triangles; a NaN never reaches a FIM).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import oed
+from oed.cases.case import case_from_dict
+from oed.design.search import MAX_STARTS, Knots, SearchOptions, knots_memory
+from oed.errors import InputError
+
+CASE = {
+    "model": {"name": "diffusion2d", "theta": [0.1, 0.6, 0.8], "nx": 8, "nt": 10},
+    "horizon": {"tf": 1.0},
+    "sensors": [{"name": "s1", "static": [0.1, 0.1]}, {"name": "s2", "static": [0.1, 0.9]}],
+    "design": {"criterion": "D", "initial_positions": "fixed",
+               "vehicle": {"name": "single_integrator", "max_speed": 0.7}},
+}
+
+
+# -- the global phase's sizes -------------------------------------------------------------------------------
+
+def test_starts_beyond_the_bound_are_refused_with_the_range():
+    SearchOptions(starts=MAX_STARTS)
+    with pytest.raises(InputError, match=rf"search.starts: must be an integer in \[1, {MAX_STARTS}\]"):
+        SearchOptions(starts=10**7)
+
+
+def test_the_segments_estimate_covers_the_dense_rows_the_knots_hold():
+    """The estimate of one SLSQP run covers at least the arrays `Knots` builds (rows, Jacobian), measured."""
+    problem = oed.design_problem(case_from_dict(CASE))
+    for segments in (5, 20, 60):
+        space = Knots(problem, problem.window, segments)
+        held = space.rows.nbytes + space.jacobian.nbytes
+        estimate = knots_memory(len(problem.designed), 2, segments)
+        assert held <= estimate <= 40 * held, (segments, held, estimate)
+
+
+def test_segments_that_need_more_than_the_memory_limit_are_refused_before_allocating(monkeypatch):
+    from oed.design.search import global_phase
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "64MiB")
+    problem = oed.design_problem(case_from_dict(CASE))
+    with pytest.raises(InputError, match=r"design.search.segments: .* needs about .* more than the memory limit "
+                                         r"of 64 MiB"):
+        global_phase(problem, SearchOptions(segments=3000, starts=1))
