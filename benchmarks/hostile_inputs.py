@@ -268,6 +268,34 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
 FIG2A = (ROOT / "cases" / "fig2a.toml").read_text(encoding="utf-8")
 
 
+FEM_TRIANGLE = """\
+title = "hostile fem triangle"
+[model]
+name = "fem"
+domain = "polygon"
+polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]
+mesher = "triangle"
+element = "P1"
+h = 0.015
+nt = 4
+[horizon]
+tf = 1.0
+[[sensors]]
+name = "s1"
+static = [0.5, 0.3]
+"""
+
+
+def triangles_at_least(count: int) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        try:
+            got = int(json.loads(o.out)["discretization"].split("triangles=")[1].split(",")[0])
+        except (ValueError, KeyError, IndexError, AttributeError):
+            return f"no triangle count in the output: {o.out[:200]}"
+        return "" if got >= count else f"{got} triangles, fewer than the area bound allows ({count})"
+    return check
+
+
 def third_round_inputs(work: Path, add) -> None:
     """The third hostile round's inputs: each refused in one line naming its field (exit 2), or handled right."""
     add("run-starts-1e7", lambda w: ["run", str(case_file(w)), "--starts", "10000000", "-o", str(w / "out")],
@@ -276,6 +304,9 @@ def third_round_inputs(work: Path, add) -> None:
                                            "-o", str(w / "out")], codes=(2,),
         check=all_of(names_field("design.search.segments"),
                      lambda o: "" if o.seconds < 30 else f"refused after {o.seconds:.0f} s, not before allocating"))
+    # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
+    add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
+        check=triangles_at_least(2309))
 
 
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:

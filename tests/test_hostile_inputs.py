@@ -50,3 +50,32 @@ def test_segments_that_need_more_than_the_memory_limit_are_refused_before_alloca
     with pytest.raises(InputError, match=r"design.search.segments: .* needs about .* more than the memory limit "
                                          r"of 64 MiB"):
         global_phase(problem, SearchOptions(segments=3000, starts=1))
+
+
+# -- the FEM model's meshes and sizes -----------------------------------------------------------------------
+
+TRIANGLE = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]  # not axis-parallel: always meshed by Triangle
+
+
+@pytest.mark.parametrize("h", [0.03, 0.015, 0.004])
+def test_triangle_keeps_its_area_bound_below_the_exponent_switch(h):
+    """Every triangle within the area bound sqrt(3)/4 h^2 (so at least area / bound of them), for h on both
+    sides of 0.0152, where the bound's text once turned to an exponent Triangle does not read."""
+    pytest.importorskip("triangle")
+    from oed_fem.mesh import polygon_mesh
+
+    mesh = polygon_mesh(TRIANGLE, [], h, "model", mesher="triangle").mesh
+    p = mesh.p[:, mesh.t]
+    areas = 0.5 * np.abs((p[0, 1] - p[0, 0]) * (p[1, 2] - p[1, 0]) - (p[0, 2] - p[0, 0]) * (p[1, 1] - p[1, 0]))
+    bound = np.sqrt(3.0) / 4.0 * h**2
+    assert areas.max() <= bound * (1 + 1e-9)
+    assert np.isclose(areas.sum(), 0.45) and mesh.t.shape[1] >= 0.45 / bound
+
+
+def test_triangle_count_grows_as_h_falls():
+    pytest.importorskip("triangle")
+    from oed_fem.mesh import polygon_mesh
+
+    counts = [polygon_mesh(TRIANGLE, [], h, "model", mesher="triangle").mesh.t.shape[1]
+              for h in (0.032, 0.016, 0.008)]
+    assert all(3.0 < b / a < 5.0 for a, b in zip(counts, counts[1:])), counts  # ~ h^-2

@@ -137,6 +137,13 @@ def _split_ring(ring: np.ndarray, spacing: float, extra: np.ndarray) -> np.ndarr
     return np.array(out)
 
 
+def triangle_area(spacing: float) -> str:
+    """Triangle's area bound (the equilateral triangle of side `spacing`) in fixed notation, 12 significant
+    digits: Triangle reads no exponent (in 'a1e-05' it would read the area 1 and a switch 'e')."""
+    area = np.sqrt(3.0) / 4.0 * spacing**2
+    return np.format_float_positional(area, precision=12, unique=False, fractional=False, trim="-")
+
+
 def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: str) -> Mesh:
     """A quality mesh of the polygon by Triangle (module docstring)."""
     try:
@@ -159,8 +166,7 @@ def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: 
     data = {"vertices": np.concatenate(vertices), "segments": np.concatenate(edges)}
     if holes:
         data["holes"] = np.array(holes)
-    area = np.sqrt(3.0) / 4.0 * spacing**2  # the equilateral triangle of side `spacing`
-    out = triangle.triangulate(data, f"pq{MIN_ANGLE:g}a{area:.12g}")
+    out = triangle.triangulate(data, f"pq{MIN_ANGLE:g}a{triangle_area(spacing)}")
     mesh = MeshTri(np.ascontiguousarray(out["vertices"].T), np.ascontiguousarray(out["triangles"].T))
     return _with_boundaries(mesh, rings, polygon, segments, where)
 
