@@ -307,6 +307,19 @@ def third_round_inputs(work: Path, add) -> None:
     # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))
+    # FEM sizes refused by their memory estimate before the mesh is built (once: after 13-39 s of meshing)
+    for name, old, new, field_name in (("fem-n-2000", 'domain = "polygon"', 'domain = "unit_square"\nn = 2000', "model.n"),
+                                       ("fem-triangle-h-1e-6", "h = 0.015", "h = 1e-6", "model.h"),
+                                       ("fem-grid-h-2e-3", 'mesher = "triangle"', 'mesher = "grid"', "model.h")):
+        text = FEM_TRIANGLE.replace(old, new)
+        if name == "fem-n-2000":
+            text = "\n".join(line for line in text.splitlines() if not line.startswith(("polygon", "mesher", "h ")))
+        elif name == "fem-grid-h-2e-3":
+            text = text.replace("[[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]", "[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]")
+            text = text.replace("h = 0.015", "h = 2e-3").replace("nt = 4", "nt = 400").replace('"P1"', '"P2"')
+        add(name, lambda w, text=text: ["evaluate", str(case_file(w, text=text))], codes=(2,),
+            check=all_of(names_field(field_name), lambda o: "" if o.seconds < 20 else
+                         f"refused after {o.seconds:.0f} s: the mesh was built before the estimate"))
 
 
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:

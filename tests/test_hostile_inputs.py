@@ -79,3 +79,41 @@ def test_triangle_count_grows_as_h_falls():
     counts = [polygon_mesh(TRIANGLE, [], h, "model", mesher="triangle").mesh.t.shape[1]
               for h in (0.032, 0.016, 0.008)]
     assert all(3.0 < b / a < 5.0 for a, b in zip(counts, counts[1:])), counts  # ~ h^-2
+
+
+ROOM = dict(domain="polygon", polygon=[[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [0.0, 1.0]],
+            holes=[[[0.6, 0.3], [0.8, 0.3], [0.8, 0.5], [0.6, 0.5]]], nt=4, element="P1")
+
+
+@pytest.mark.parametrize("options", [dict(n=6, nt=4), dict(h=0.2, nt=4, element="P1"), dict(ROOM, h=0.2),
+                                     dict(ROOM, h=0.1, mesher="triangle", element="P2")])
+def test_the_estimate_before_meshing_matches_the_mesh(options):
+    """Before the mesh is built: the unit square's estimate is the built mesh's (its counts are exact); a
+    polygon's is a lower estimate within a factor 2 of the built mesh's (Triangle makes more triangles)."""
+    from oed_fem.model import FEMModel
+
+    model = FEMModel(**options)
+    before = FEMModel.estimate_before_meshing(model.options, model.spacing).bytes
+    after = model.memory_estimate().bytes
+    if options.get("domain") != "polygon":
+        assert before == after
+    else:
+        assert 0.5 * after <= before <= 1.05 * after, (before, after)
+
+
+@pytest.mark.parametrize("options, field", [(dict(n=2000), "model.n"), (dict(ROOM, h=1e-6), "model.h"),
+                                            (dict(ROOM, h=2e-3, mesher="triangle"), "model.h")])
+def test_a_mesh_beyond_the_memory_limit_is_refused_before_it_is_built(monkeypatch, options, field):
+    from oed_fem import mesh as meshes
+    from oed_fem.model import FEMModel
+
+    def never(*args, **kwargs):
+        raise AssertionError("meshed before the estimate refused it")
+
+    for name in ("unit_square", "polygon_mesh"):
+        monkeypatch.setattr(meshes, name, never)
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "1GiB")
+    with pytest.raises(InputError, match=rf"^{field}, model.nt, model.element: .* estimated before meshing.* more "
+                                         rf"than the memory limit of 1 GiB"):
+        FEMModel(**options)
+

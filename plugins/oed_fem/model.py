@@ -38,6 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from oed.cases.validate import check_memory
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError
@@ -46,7 +47,7 @@ from oed_fem import grading
 from oed_fem import tolerance as tolerance_loop
 from oed_fem.assembly import Assembly
 from oed_fem.error import fim_error as error_estimate
-from oed_fem.family import MeshFamily
+from oed_fem.family import DOFS_PER_AREA, MeshFamily
 from oed_fem.options import BASES, EXTRA_UNKNOWNS, FEMOptions, number
 from oed_fem.tolerance import start_spacing
 from oed_fem.solution import FEMSolution, Stepping
@@ -142,6 +143,8 @@ class FEMModel(PDEModel):
         if self.tolerance is not None and opts.domain != "unit_square":  # a coarse first mesh: the rounds refine
             outline = self.family.base(None).mesh.p.T if opts.domain == "file" else opts.polygon
             self.spacing = start_spacing(outline)
+        check_memory(self.estimate_before_meshing(opts, self.spacing),
+                     {"n": "model", "h": "model", "nt": "model", "element": "model"})
         base = self.family.base(self.spacing)
         neumann = list(opts.neumann or [])
         if any(p not in base.boundaries for p in neumann):
@@ -160,6 +163,34 @@ class FEMModel(PDEModel):
             raise InputError(f"model.{'polygon' if opts.domain == 'polygon' else 'mesh_file'}",
                              "the mesh must cover one connected polygon (with holes)")
         self.domain = PolygonDomain.from_shapely(self.mesh.polygon)
+
+    @staticmethod
+    def estimate_before_meshing(opts: FEMOptions, spacing: float | None) -> MemoryEstimate | None:
+        """`memory_estimate` of the mesh at `spacing` before it is built, for a refusal that costs no meshing:
+        the unit square's n x n squares exactly (2 n^2 triangles), a polygon's at least 2 area / h^2 triangles and
+        area DOFS_PER_AREA / h^2 degrees of freedom (a structured grid at spacing h; Triangle makes more). None
+        for a mesh file and for the first mesh of a tolerance (its rounds check their own sizes)."""
+        if spacing is None or opts.resolved_tolerance is not None:
+            return None
+        m = len(opts.nominal_values) + len(opts.unknowns)
+        if opts.domain == "unit_square":
+            n = max(2, int(np.ceil(1 / spacing - 1e-9)))
+            cells, dofs = 2 * n * n, (n + 1) ** 2 if opts.element == "P1" else (2 * n + 1) ** 2
+            size = {"h": opts.h} if opts.h is not None else {"n": n}
+        else:
+            try:
+                from shapely.geometry import Polygon  # deferred, as in oed_fem.mesh: only polygons need it
+
+                area = float(Polygon(opts.polygon, opts.holes or []).area)
+            except Exception:  # a malformed polygon: the mesher names it
+                return None
+            cells, dofs = 2 * area / spacing**2, DOFS_PER_AREA[opts.element] * area / spacing**2
+            size = {"h": opts.h}
+        per_cell = BYTES_PER_TRIANGLE[opts.element]
+        total = 8 * (m + 1) * (opts.nt + 1) * dofs + per_cell * cells
+        return MemoryEstimate(int(min(total, 2**62)), {**size, "nt": opts.nt, "element": opts.element},
+                              f"8 (m+1)(nt+1) N + {per_cell} T bytes, about N = {dofs:.3g} degrees of freedom, "
+                              f"T = {cells:.3g} triangles, m = {m}; estimated before meshing")
 
     # -- the error of a FIM, and a tolerance on it ---------------------------------
 
