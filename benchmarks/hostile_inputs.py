@@ -320,6 +320,24 @@ def third_round_inputs(work: Path, add) -> None:
         add(name, lambda w, text=text: ["evaluate", str(case_file(w, text=text))], codes=(2,),
             check=all_of(names_field(field_name), lambda o: "" if o.seconds < 20 else
                          f"refused after {o.seconds:.0f} s: the mesh was built before the estimate"))
+    add("fem-reaction-1e308", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE.replace("nt = 4", "nt = 4\n"
+                                                                                                "reaction = 1e308")))],
+        codes=(2,), check=names_field("model.reaction: must lie in [-1e6, 1e6]"))
+    file_case = FEM_TRIANGLE.replace('domain = "polygon"', 'domain = "file"\nmesh_file = "mesh.vtk"').replace(
+        "h = 0.015\n", "").replace('mesher = "triangle"\n', "").replace("polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]\n", "")
+
+    def fifo_mesh(where):
+        os.mkfifo(where / "mesh.vtk")
+        return ["evaluate", str(case_file(where, text=file_case))]
+    add("fem-mesh-file-fifo", fifo_mesh, codes=(2,), check=names_field("model.mesh_file: cannot read"))
+
+    def relative_mesh(where):  # the case in case/, the mesh beside it, the command run from the entry's folder
+        import meshio
+
+        (where / "case").mkdir()
+        meshio.write(where / "case" / "mesh.vtk", meshio.Mesh([[0, 0, 0], [1, 0, 0], [0.5, 0.9, 0]], [("triangle", [[0, 1, 2]])]))
+        return ["evaluate", str(case_file(where / "case", text=file_case))]
+    add("fem-mesh-file-relative", relative_mesh, codes=(0,))
 
 
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:

@@ -117,3 +117,54 @@ def test_a_mesh_beyond_the_memory_limit_is_refused_before_it_is_built(monkeypatc
                                          rf"than the memory limit of 1 GiB"):
         FEMModel(**options)
 
+
+def _mesh_file(path):
+    """The unit square in 2 x 4 x 4 triangles, written by meshio."""
+    import meshio
+    from oed_fem.mesh import unit_square
+
+    mesh = unit_square(4).mesh
+    meshio.write(path, meshio.Mesh(np.vstack([mesh.p, np.zeros(mesh.p.shape[1])]).T, [("triangle", mesh.t.T)]))
+    return mesh.t.shape[1]
+
+
+FILE_CASE = """\
+[model]
+name = "fem"
+domain = "file"
+mesh_file = "{mesh}"
+element = "P1"
+nt = 4
+[[sensors]]
+static = [0.5, 0.5]
+"""
+
+
+def test_a_relative_mesh_file_is_read_from_the_case_files_folder(tmp_path, monkeypatch):
+    pytest.importorskip("meshio")
+    (tmp_path / "case").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    triangles = _mesh_file(tmp_path / "case" / "square.vtk")
+    (tmp_path / "case" / "c.toml").write_text(FILE_CASE.format(mesh="square.vtk"))
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    case = oed.load_case(tmp_path / "case" / "c.toml")
+    assert case.model.mesh.mesh.t.shape[1] == triangles == 32
+    assert case.model_options["mesh_file"] == str(tmp_path / "case" / "square.vtk")  # rebuilt from any folder
+
+
+def test_a_fifo_as_mesh_file_is_refused_unread(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "mesh.vtk")
+    (tmp_path / "c.toml").write_text(FILE_CASE.format(mesh="mesh.vtk"))
+    with pytest.raises(InputError, match=r"model.mesh_file: cannot read .*mesh.vtk.*: it is not a regular file"):
+        oed.load_case(tmp_path / "c.toml")
+
+
+def test_a_reaction_beyond_the_coefficient_bound_is_refused_with_the_range():
+    from oed_fem.model import FEMModel
+
+    with pytest.raises(InputError, match=r"model.reaction: must lie in \[-1e6, 1e6\]"):
+        FEMModel(n=4, nt=4, reaction=1e308)
+    with pytest.raises(InputError, match=r"model.wind\[0\]: must lie in \[-1e6, 1e6\]"):
+        FEMModel(n=4, nt=4, wind=[-2e6, 0.0])

@@ -101,7 +101,7 @@ def read_case_text(path: str | FilePath, what: str = "case file") -> str:
 def load_case(path: str | FilePath, registry=None) -> Case:
     path = FilePath(path)
     text = read_case_text(path)
-    case = case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry)
+    case = case_from_dict(parse_toml(text, str(path)), name=path.stem, registry=registry, folder=path.parent)
     return dataclasses.replace(case, text=text, path=str(path))
 
 
@@ -115,8 +115,9 @@ def parse_toml(text: str, where: str) -> dict:
         raise InputError(where, "malformed TOML: nested too deeply to read") from None
 
 
-def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
-    """A case from parsed TOML; plugins come from `registry` (default: every installed one)."""
+def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | FilePath | None = None) -> Case:
+    """A case from parsed TOML; plugins come from `registry` (default: every installed one). `folder`: the case
+    file's, against which a relative path in the model's `path_options` is read (None: the working folder)."""
     if registry is None:
         registry = default_registry()
     no_unknown_keys(data, TOP_LEVEL, "")
@@ -132,6 +133,10 @@ def case_from_dict(data: dict, name: str = "case", registry=None) -> Case:
         if key in model_table:
             raise InputError(f"grid.{key}", f"is also given as model.{key}; give it once")
     options = {**model_table, **grid}
+    for key in getattr(registry.get("models", model_name, "model.name").factory, "path_options", ()):
+        value = options.get(key)
+        if folder is not None and isinstance(value, str) and value and not FilePath(value).is_absolute():
+            options[key] = str(FilePath(folder) / value)
     model_options = dict(options)
     try:
         model = registry.create("models", model_name, "model", options)

@@ -210,6 +210,9 @@ class PDEModel(ABC):
     name: str
     parameters: tuple[Parameter, ...]
     domain: Domain
+    #: the options that name files (e.g. a mesh): a case file's relative path there is read from the case
+    #: file's folder, not the working folder (`oed.cases.case.case_from_dict`)
+    path_options: tuple[str, ...] = ()
 
     @property
     def nominal_theta(self) -> np.ndarray:

@@ -17,6 +17,8 @@ for those and Triangle for every other polygon. Mesh files: meshio (Gmsh, VTK, .
 
 from __future__ import annotations
 
+import os
+import stat
 from dataclasses import dataclass
 
 import numpy as np
@@ -223,6 +225,13 @@ def from_file(path: str, where: str) -> Mesh:
     from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise InputError(f"{where}.mesh_file", f"cannot read {path!r} ({exc.strerror})") from None
+    if not stat.S_ISREG(info.st_mode):  # a FIFO or a device would be read without end
+        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file (a pipe, socket or device)"
+        raise InputError(f"{where}.mesh_file", f"cannot read {path!r}: it is {kind}")
     try:
         data = meshio.read(path)
     except Exception as exc:  # meshio raises many kinds (missing file, unknown format, parse errors)

@@ -48,13 +48,13 @@ from oed_fem import tolerance as tolerance_loop
 from oed_fem.assembly import Assembly
 from oed_fem.error import fim_error as error_estimate
 from oed_fem.family import DOFS_PER_AREA, MeshFamily
-from oed_fem.options import BASES, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.options import BASES, COEFFICIENT_BOUND, EXTRA_UNKNOWNS, FEMOptions, number
 from oed_fem.tolerance import start_spacing
 from oed_fem.solution import FEMSolution, Stepping
 
 __all__ = ["FEMModel", "FEMOptions", "FEMSolution", "GaussianSource"]
 
-THETA_BOUND = 1e6
+THETA_BOUND = COEFFICIENT_BOUND
 # Squares per side of the unit square's default mesh (P2: 2 n^2 triangles, (2n+1)^2 nodes): the mesh whose
 # FIM entries are within 0.5% of the converged value in the paper's settings, at about the FD default's
 # cost (docs/fem.md)
@@ -104,6 +104,7 @@ class FEMModel(PDEModel):
 
     name = "fem"
     Options = FEMOptions  # the options a case file may set (the constructor's keywords, declared there once)
+    path_options = ("mesh_file",)  # a case file's relative mesh_file is read from its folder
     offers_pullback = True  # FEMSolution.pullback: the discrete adjoint of the Crank-Nicolson steps
 
     def __init__(self, **options):

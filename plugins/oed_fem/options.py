@@ -28,6 +28,9 @@ DEFAULT_NT = 120
 DEFAULT_TOLERANCE = 1e-3
 TOLERANCE_RANGE = (1e-6, 0.1)
 REFINEMENTS = ("graded", "uniform")
+#: the largest |value| of a coefficient (theta, the wind b1, b2, the reaction r): the bound of the parameters the
+#: design estimates; far beyond it the operators' entries leave the range where Crank-Nicolson's steps are exact
+COEFFICIENT_BOUND = 1e6
 
 
 def number(value, field, low=None, low_open=False) -> float:
@@ -37,6 +40,15 @@ def number(value, field, low=None, low_open=False) -> float:
     if low is not None and (value <= low if low_open else value < low):
         raise InputError(field, f"must be {'>' if low_open else '>='} {low}, got {value!r}")
     return float(value)
+
+
+def bounded(value, field) -> float:
+    """A finite number within [-COEFFICIENT_BOUND, COEFFICIENT_BOUND], or an InputError naming `field` and the range."""
+    value = number(value, field)
+    if abs(value) > COEFFICIENT_BOUND:
+        raise InputError(field, f"must lie in [-1e6, 1e6] (the bound of an "
+                         f"estimated coefficient), got {value:g}")
+    return value
 
 
 def _integer(value) -> bool:
@@ -94,8 +106,8 @@ class FEMOptions:
         number(self.wave_amplitude, "model.wave_amplitude")
         wind = self.wind_vector
         for i, v in enumerate(wind):
-            number(v, f"model.wind[{i}]")
-        number(self.reaction, "model.reaction")
+            bounded(v, f"model.wind[{i}]")
+        bounded(self.reaction, "model.reaction")
         unknown = [] if self.unknown is None else self.unknown
         if not isinstance(unknown, (list, tuple)) or any(u not in EXTRA_UNKNOWNS for u in unknown) \
                 or len(set(unknown)) != len(unknown):
