@@ -304,6 +304,10 @@ def third_round_inputs(work: Path, add) -> None:
                                            "-o", str(w / "out")], codes=(2,),
         check=all_of(names_field("design.search.segments"),
                      lambda o: "" if o.seconds < 30 else f"refused after {o.seconds:.0f} s, not before allocating"))
+    add("reduced-space-segments-100000", lambda w: ["run", str(case_file(w, text=FIG2A + '[design.planner]\nname = '
+                                                                                 '"reduced_space"\nsegments = 100000\n')),
+                                                    "--no-search", "-o", str(w / "out")], codes=(2,),
+        check=names_field("design.planner.segments"))
     # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))

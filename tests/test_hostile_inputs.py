@@ -168,3 +168,15 @@ def test_a_reaction_beyond_the_coefficient_bound_is_refused_with_the_range():
         FEMModel(n=4, nt=4, reaction=1e308)
     with pytest.raises(InputError, match=r"model.wind\[0\]: must lie in \[-1e6, 1e6\]"):
         FEMModel(n=4, nt=4, wind=[-2e6, 0.0])
+
+
+def test_reduced_space_segments_beyond_the_memory_limit_are_refused_at_setup(monkeypatch):
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    monkeypatch.setenv("OED_MEMORY_LIMIT", "256MiB")
+    problem = oed.design_problem(case_from_dict(CASE))
+    ReducedSpacePlanner(segments=20).setup(problem)
+    with pytest.raises(InputError, match=r"design.planner.segments: 100000 segments of 2 vehicle\(s\) need about "
+                                         r".* more than the memory limit of 256 MiB"):
+        ReducedSpacePlanner(segments=100000).setup(problem)
+

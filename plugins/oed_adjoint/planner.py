@@ -32,11 +32,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.optimize import minimize
 
+from oed.cases.validate import format_bytes, memory_limit
 from oed.core.fim import fisher_information, quadrature_nodes
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
 from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
+from oed.design.search import knots_memory
 from oed.errors import InputError, SolverError
 from oed_adjoint.feasible import FEASIBILITY_TOLERANCE, FeasibleSet, check_vehicles
 from oed_adjoint.ipopt import solve_with_ipopt
@@ -181,10 +183,23 @@ class ReducedSpacePlanner(Planner):
                 return "solver 'ipopt' needs the Python package casadi (pip install casadi)"
         return None
 
+    def _check_segments(self, problem: DesignProblem) -> None:
+        """Refuse, naming design.planner.segments, a control grid whose dense speed rows (R = N K d rows of
+        V = N (K+1) d knots, `FeasibleSet`) and, with SLSQP, its workspace exceed the memory limit
+        (`oed.design.search.knots_memory`, the same rows), before any is built."""
+        n, d, k = len(problem.designed), problem.model.domain.dim, self.options.segments
+        need = knots_memory(n, d, k) if self.options.solver == "slsqp" else 16 * (n * k * d) * (n * (k + 1) * d)
+        limit, source = memory_limit()
+        if need > limit:
+            raise InputError(f"{WHERE}.segments", f"{k} segments of {n} vehicle(s) need about {format_bytes(need)} of "
+                             f"dense constraint rows ({self.options.solver}), more than the memory limit of "
+                             f"{format_bytes(limit)} ({source}); use fewer segments")
+
     def setup(self, problem: DesignProblem) -> None:
         if not problem.designed:
             raise InputError("design.optimize", "nothing to design: no vehicle of the fleet is designed")
         check_vehicles(problem, "reduced_space")
+        self._check_segments(problem)
         walled = [v for v in problem.designed if not v.region.is_convex_box()]
         if walled and self.options.solver != "slsqp":
             raise InputError(f"{WHERE}.solver", f"the region of {walled[0].name} is not a box; solver "
