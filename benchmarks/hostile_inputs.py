@@ -296,6 +296,16 @@ def triangles_at_least(count: int) -> Callable[[Outcome], str]:
     return check
 
 
+def plugin_site(where: Path, entry_point: str) -> dict:
+    """The environment of a process in which `entry_point` ("name = module", a module of tests/plugin_broken) is
+    an installed plugin of group oed: a dist-info folder on PYTHONPATH."""
+    info = where / "site" / "oed_hostile_plugin-0.0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: oed-hostile-plugin\nVersion: 0.0.1\n")
+    (info / "entry_points.txt").write_text(f"[oed]\n{entry_point}\n")
+    return {"PYTHONPATH": os.pathsep.join([str(where / "site"), str(ROOT / "tests" / "plugin_broken")])}
+
+
 def third_round_inputs(work: Path, add) -> None:
     """The third hostile round's inputs: each refused in one line naming its field (exit 2), or handled right."""
     add("run-starts-1e7", lambda w: ["run", str(case_file(w)), "--starts", "10000000", "-o", str(w / "out")],
@@ -308,6 +318,23 @@ def third_round_inputs(work: Path, add) -> None:
                                                                                  '"reduced_space"\nsegments = 100000\n')),
                                                     "--no-search", "-o", str(w / "out")], codes=(2,),
         check=names_field("design.planner.segments"))
+    # model plugins that break the contract: one line naming the plugin (exit 1), never a traceback or exit 0
+    for how, says in (("nan", "non-finite g"), ("shape", "returned g of shape"), ("transposed", "returned g of shape"),
+                      ("dict", "must return oed.core.model.FieldValues"), ("raises", "solve raised KeyError")):
+        for command in ("evaluate", "run"):
+            name = f"plugin-{how}-{command}"
+            env = plugin_site(work / "sites" / name, "contract = oed_broken_plugin.contract")
+            text = CASE.replace('name = "diffusion2d"', f'name = "{how}2d"')
+            add(name, lambda w, text=text, command=command: [command, str(case_file(w, text=text)), "--no-search",
+                                                             "-o", str(w / "out")] if command == "run" else
+                [command, str(case_file(w, text=text))], codes=(1,), env=env,
+                check=lambda o, how=how, says=says: "" if f"model '{how}2d'" in o.err and says in o.err
+                else f"does not name the plugin and the fault: {o.err.strip()[:200]}")
+    # a third-party plugin whose module fails to import: a case that does not use it runs (one warning)
+    name = "plugin-import-fails-evaluate"
+    add(name, lambda w: ["evaluate", str(case_file(w))], codes=(0,),
+        env=plugin_site(work / "sites" / name, "broken_import = oed_broken_plugin.import_fails"),
+        check=lambda o: "" if o.err.count("broken_import") == 1 else f"not one warning: {o.err.strip()[:300]}")
     # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))

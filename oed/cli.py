@@ -25,7 +25,7 @@ from oed.io.interrupt import sigterm_as_interrupt
 from oed.io.progress import ProgressBar
 from oed.io.storage import dumps
 from oed.plotting import FORMATS, FigureWriter, plot_landscape
-from oed.plugins import KINDS, default_registry
+from oed.plugins import KINDS, discover
 from oed.study import client as dask_client
 from oed.study.cli import add_arguments as add_study_arguments
 from oed.study.cli import main as study_main
@@ -44,7 +44,7 @@ def _json(obj) -> str:
 
 
 def cmd_plugins(args) -> int:
-    reg = default_registry()
+    reg = discover()  # strict: the listing of plugins names a broken one instead of leaving it out
     for kind in KINDS:
         print(f"{kind}:")
         if not reg.entries[kind]:

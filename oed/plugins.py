@@ -8,7 +8,9 @@ group ``oed``::
     ... register every entry point ...
 
 A plugin that fails to import or breaks a hook contract is named in a
-`PluginError`. Factories may be lazy (`lazy`), so discovery imports no heavy
+`PluginError`: at once by `discover()` (and `oed plugins`); the registry of
+every other command (`default_registry`) leaves it out with one warning, and
+only a command that asks for a name it does not have then fails, naming it. Factories may be lazy (`lazy`), so discovery imports no heavy
 package; a factory is imported when it is first used, and a missing package
 is named in one line. The `Registry` is passed explicitly to whatever needs
 plugins; `default_registry()` is the one the command line and `oed.api` use.
@@ -29,6 +31,7 @@ import dataclasses
 import functools
 import importlib
 import inspect
+import logging
 import warnings
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -41,6 +44,7 @@ from oed.cases.validate import check_options
 from oed.errors import InputError, PluginError
 
 GROUP = "oed"
+log = logging.getLogger("oed")
 KINDS = ("models", "criteria", "vehicles", "planners", "solvers", "simulators", "estimators", "strategies")
 NOUN = {"models": "model", "criteria": "criterion", "vehicles": "vehicle", "planners": "planner",
         "solvers": "solver", "simulators": "simulator", "estimators": "estimator",
@@ -144,8 +148,9 @@ class Entry:
 class Registry:
     """All models, criteria, vehicles, planners and solvers, by name."""
 
-    def __init__(self, manager: pluggy.PluginManager, packages: dict[str, str]):
+    def __init__(self, manager: pluggy.PluginManager, packages: dict[str, str], broken: dict[str, str] | None = None):
         self.manager = manager
+        self.broken = dict(broken or {})  # entry point -> why it was left out (`discover(strict=False)`)
         self.entries: dict[str, dict[str, Entry]] = {kind: {} for kind in KINDS}
         for kind in KINDS:
             hook = getattr(manager.hook, f"oed_{kind}")
@@ -177,6 +182,9 @@ class Registry:
     def get(self, kind: str, name: Any, field: str) -> Entry:
         if not isinstance(name, str) or name not in self.entries[kind]:
             allowed = ", ".join(sorted(self.entries[kind])) or "(none installed)"
+            if self.broken:  # perhaps the broken plugin's: a plugin's fault, named, not the user's input
+                raise PluginError(f"{field}: unknown {NOUN[kind]} {name!r}; installed: {allowed}; left out: "
+                                  + "; ".join(self.broken.values()))
             raise InputError(field, f"unknown {NOUN[kind]} {name!r}; installed: {allowed}")
         return self.entries[kind][name]
 
@@ -229,33 +237,30 @@ def _keywords(function) -> tuple[list[str] | None, bool]:
                                                        for p in parameters.values())
 
 
-def discover(extra: dict[str, Any] | None = None) -> Registry:
+def discover(extra: dict[str, Any] | None = None, strict: bool = True) -> Registry:
     """Load every plugin of the entry-point group and collect what it provides.
 
     `extra` registers more plugins by name (modules or objects with hook
     implementations), e.g. one being written in a notebook, before packaging it.
+    `strict`: an entry point that fails to load or breaks a hook contract raises `PluginError`; otherwise it
+    is left out, its reason kept in `Registry.broken`.
     """
     manager = pluggy.PluginManager(GROUP)
     packages: dict[str, str] = {}
+    broken: dict[str, str] = {}
     manager.add_hookspecs(hookspecs)
     # Our own loop instead of load_setuptools_entrypoints: it can name the
     # entry point whose import fails.
     for ep in entry_points(group=GROUP):
         if manager.get_plugin(ep.name) is not None:
             continue
-        origin = f"entry point '{ep.name} = {ep.value}'" + (f" of package {ep.dist.name}" if ep.dist else "")
         try:
-            plugin = ep.load()
-        except Exception as exc:
-            raise PluginError(f"plugin {origin} failed to load: {type(exc).__name__}: {exc}") from exc
-        try:
-            manager.register(plugin, name=ep.name)
-        except pluggy.PluginValidationError as exc:
-            raise PluginError(f"plugin {origin} breaks a hook contract: {_one_line(exc)}") from exc
-        unknown = [caller.name for caller in manager.get_hookcallers(plugin) or [] if not caller.has_spec()]
-        if unknown:  # pluggy would only notice at check_pending(), without naming the entry point
-            raise PluginError(f"plugin {origin} implements unknown hook(s) {', '.join(unknown)}; "
-                              f"known hooks: {', '.join(_hook_names())}")
+            _register(manager, ep)
+        except PluginError as exc:
+            if strict:
+                raise
+            broken[ep.name] = str(exc)
+            continue
         packages[ep.name] = f"{ep.dist.name} {ep.dist.version}" if ep.dist else "?"
     for name, plugin in (extra or {}).items():
         try:
@@ -263,7 +268,25 @@ def discover(extra: dict[str, Any] | None = None) -> Registry:
         except (pluggy.PluginValidationError, ValueError) as exc:
             raise PluginError(f"plugin '{name}' breaks a hook contract: {_one_line(exc)}") from exc
         packages[name] = "(registered in this process)"
-    return Registry(manager, packages)
+    return Registry(manager, packages, broken)
+
+
+def _register(manager: pluggy.PluginManager, ep) -> None:
+    """Import entry point `ep` and register it; PluginError naming it (and nothing registered) if it fails."""
+    origin = f"entry point '{ep.name} = {ep.value}'" + (f" of package {ep.dist.name}" if ep.dist else "")
+    try:
+        plugin = ep.load()
+    except Exception as exc:
+        raise PluginError(f"plugin {origin} failed to load: {type(exc).__name__}: {exc}") from exc
+    try:
+        manager.register(plugin, name=ep.name)
+    except pluggy.PluginValidationError as exc:
+        raise PluginError(f"plugin {origin} breaks a hook contract: {_one_line(exc)}") from exc
+    unknown = [caller.name for caller in manager.get_hookcallers(plugin) or [] if not caller.has_spec()]
+    if unknown:  # pluggy would only notice at check_pending(), without naming the entry point
+        manager.unregister(plugin)
+        raise PluginError(f"plugin {origin} implements unknown hook(s) {', '.join(unknown)}; "
+                          f"known hooks: {', '.join(_hook_names())}")
 
 
 def _one_line(exc: Exception) -> str:
@@ -276,5 +299,9 @@ def _hook_names() -> list[str]:
 
 @functools.lru_cache(maxsize=1)
 def default_registry() -> Registry:
-    """The registry of every installed plugin, built on first use (the command line's and `oed.api`'s)."""
-    return discover()
+    """The registry of every installed plugin, built on first use (the command line's and `oed.api`'s). A
+    plugin that fails to load is left out with one warning: only what asks for it fails (`Registry.get`)."""
+    registry = discover(strict=False)
+    for message in registry.broken.values():
+        log.warning(f"{message}; left out (only what uses it fails)")
+    return registry

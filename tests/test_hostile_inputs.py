@@ -7,6 +7,8 @@ must cover them), and properties of the result (a finer h gives more triangles; 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -179,4 +181,96 @@ def test_reduced_space_segments_beyond_the_memory_limit_are_refused_at_setup(mon
     with pytest.raises(InputError, match=r"design.planner.segments: 100000 segments of 2 vehicle\(s\) need about "
                                          r".* more than the memory limit of 256 MiB"):
         ReducedSpacePlanner(segments=100000).setup(problem)
+
+
+# -- plugins that break their contract ----------------------------------------------------------------------
+
+TESTS = Path(__file__).resolve().parent
+STATIC_CASE = """\
+[model]
+name = "{model}"
+nx = 8
+nt = 10
+[[sensors]]
+static = [0.3, 0.4]
+"""
+
+
+@pytest.fixture
+def broken_import(monkeypatch):
+    """An entry point whose module fails to import (tests/plugin_broken), beside the real ones."""
+    import sys
+    from importlib.metadata import EntryPoint, entry_points
+
+    import oed.plugins
+
+    monkeypatch.syspath_prepend(str(TESTS / "plugin_broken"))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    real = list(entry_points(group="oed"))
+    fake = EntryPoint(name="broken_import", value="oed_broken_plugin.import_fails", group="oed")
+    monkeypatch.setattr(oed.plugins, "entry_points", lambda group: [*real, fake] if group == "oed" else [])
+    oed.plugins.default_registry.cache_clear()
+    yield
+    oed.plugins.default_registry.cache_clear()
+    for module in [m for m in sys.modules if m.startswith("oed_broken_plugin")]:
+        del sys.modules[module]
+
+
+def test_a_plugin_that_fails_to_import_stops_only_what_uses_it(broken_import, tmp_path, capsys):
+    from oed.cli import main
+
+    good, other = tmp_path / "good.toml", tmp_path / "other.toml"
+    good.write_text(STATIC_CASE.format(model="diffusion2d"))
+    other.write_text(STATIC_CASE.format(model="from_the_broken_plugin"))
+    assert main(["evaluate", str(good), "--json"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len([line for line in err if "broken_import" in line]) == 1 and err[0].startswith("[oed] plugin ")
+    assert main(["evaluate", str(other)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("oed: error: model.name: unknown model 'from_the_broken_plugin'")
+    assert "broken_import" in err[0] and "ModuleNotFoundError" in err[0]
+
+
+@pytest.fixture(scope="module")
+def contract_registry():
+    import sys
+
+    sys.path.insert(0, str(TESTS / "plugin_broken"))
+    try:
+        from oed_broken_plugin import contract
+    finally:
+        sys.path.remove(str(TESTS / "plugin_broken"))
+    return oed.plugins.discover(extra={"contract": contract})
+
+
+@pytest.mark.parametrize("how, says", [
+    ("nan", r"returned a non-finite g \(NaN or inf\) at (\d+) of \1 points"),
+    ("shape", r"returned g of shape \(\d+, 2\), expected \(\d+, 3\)"),
+    ("transposed", r"returned g of shape \(3, \d+\), expected \(\d+, 3\)"),
+    ("dict", r"must return oed.core.model.FieldValues, got dict"),
+    ("raises", r"solve raised KeyError: .a bug inside the plugin's solve."),
+])
+def test_a_model_that_breaks_the_contract_is_named_in_one_line(contract_registry, how, says):
+    from oed.errors import PluginError
+
+    case = case_from_dict({"model": {"name": f"{how}2d", "nx": 8, "nt": 10}, "sensors": [{"static": [0.3, 0.4]}]},
+                          registry=contract_registry)
+    with pytest.raises(PluginError, match=rf"^model '{how}2d' \(oed_broken_plugin.contract.{how.capitalize()}Model\)"
+                                          rf": .*{says}") as info:
+        oed.evaluate(case)
+    assert "\n" not in str(info.value)
+
+
+# -- the API --------------------------------------------------------------------------------------------------
+
+def test_solution_evaluate_refuses_nan_points_and_points_of_another_dimension():
+    solution = case_from_dict(CASE).solve()
+    good = solution.evaluate(np.array([[0.5, 0.5]]), np.array([0.5]))
+    assert np.all(np.isfinite(good.g))
+    with pytest.raises(InputError, match=r"^x: must be finite"):
+        solution.evaluate(np.array([[np.nan, 0.5]]), np.array([0.5]))
+    with pytest.raises(InputError, match=r"^x: must be an array \(P, 2\) of points of the domain, got shape \(1, 3\)"):
+        solution.evaluate(np.array([[0.5, 0.5, 0.5]]), np.array([0.5]))
+    with pytest.raises(InputError, match=r"^t: must be an array \(1,\) of times"):
+        solution.evaluate(np.array([[0.5, 0.5]]), np.array([0.5, 0.6]))
 

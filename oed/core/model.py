@@ -7,11 +7,17 @@ sensitivities g = dy/dtheta at arbitrary points (x, t), with spatial
 gradients, and pulls gradients with respect to those values back to the
 actuators' paths. Everything downstream (FIM, criteria, optimizers) only uses
 this interface.
+
+What a model plugin returns is checked at this seam, in one place: every subclass's `solve` and `evaluate`
+are wrapped where the class is defined (`__init_subclass__`), so a result of the wrong type or shape, a NaN,
+or an exception inside the plugin is one line naming the plugin (`PluginError`). The module is over 400
+lines because those checks belong with the interface they check.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -21,7 +27,7 @@ import numpy as np
 
 from oed.cases.validate import check_memory
 from oed.core.geometry import Box, Domain, Path, Window
-from oed.errors import InputError
+from oed.errors import InputError, OedError, PluginError
 
 __all__ = ["Actuator", "Box", "Discretization", "Domain", "FieldValues", "LinearConstraints", "MemoryEstimate",
            "Parameter", "PDEModel", "Solution", "SourceResponse"]
@@ -132,6 +138,11 @@ class Solution(ABC):
     #: the solution states bounds on g's second derivatives over pieces of the domain (`field_bounds`), declared
     offers_field_bounds: bool = False
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "evaluate" in cls.__dict__:  # every model's own evaluate, checked where the core calls it
+            cls.evaluate = _checked_evaluate(cls.__dict__["evaluate"])
+
     @property
     def window(self) -> Window:
         return Window(self.times[0], self.times[-1])
@@ -213,6 +224,11 @@ class PDEModel(ABC):
     #: the options that name files (e.g. a mesh): a case file's relative path there is read from the case
     #: file's folder, not the working folder (`oed.cases.case.case_from_dict`)
     path_options: tuple[str, ...] = ()
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "solve" in cls.__dict__:  # every model's own solve, checked where the core calls it
+            cls.solve = _checked_solve(cls.__dict__["solve"])
 
     @property
     def nominal_theta(self) -> np.ndarray:
@@ -332,3 +348,104 @@ class PDEModel(ABC):
         The initial state is the model's own (t = 0); a plan over a later window
         [t0, tf] uses the part of this solution inside it.
         """
+
+
+# -- the seam between the core and a model plugin: what a plugin returns is checked, and a failure names it ------
+
+def _label(obj) -> str:
+    kind = type(obj)
+    return f"{kind.__module__}.{kind.__qualname__}"
+
+
+def model_label(model) -> str:
+    """How a message names a model plugin: its name and class."""
+    return f"model '{getattr(model, 'name', '?')}' ({_label(model)})"
+
+
+def _checked_solve(solve):
+    """`solve` whose exceptions other than oed's own name the model, and whose result must be a Solution."""
+    if getattr(solve, "_oed_checked", False):
+        return solve
+
+    @functools.wraps(solve)
+    def checked(self, *args, **kwargs):
+        try:
+            solution = solve(self, *args, **kwargs)
+        except (OedError, MemoryError):
+            raise
+        except Exception as exc:  # a plugin's bug: one line naming it, not a traceback from inside it
+            raise PluginError(f"{model_label(self)}: solve raised {type(exc).__name__}: {exc}") from exc
+        if not isinstance(solution, Solution):
+            raise PluginError(f"{model_label(self)}: solve must return an oed.core.model.Solution, got "
+                              f"{type(solution).__name__}")
+        try:  # for the checks and messages of its evaluate
+            solution._oed_model, solution._oed_dim = model_label(self), self.domain.dim
+        except (AttributeError, TypeError):  # a frozen or slotted solution: named by its class
+            pass
+        return solution
+
+    checked._oed_checked = True
+    return checked
+
+
+def _checked_evaluate(evaluate):
+    """`evaluate` whose result must be FieldValues of the shapes of its points, all finite (`check_field`)."""
+    if getattr(evaluate, "_oed_checked", False):
+        return evaluate
+
+    @functools.wraps(evaluate)
+    def checked(self, x, t, gradient=False, *args, **kwargs):
+        check_points(x, t, getattr(self, "_oed_dim", None))
+        try:
+            values = evaluate(self, x, t, gradient, *args, **kwargs)
+        except (OedError, MemoryError):
+            raise
+        except Exception as exc:
+            raise PluginError(f"{getattr(self, '_oed_model', _label(self))}: Solution.evaluate raised "
+                              f"{type(exc).__name__}: {exc}") from exc
+        check_field(self, values, np.shape(x), gradient)
+        return values
+
+    checked._oed_checked = True
+    return checked
+
+
+def check_points(x, t, dim: int | None) -> None:
+    """InputError naming x or t unless x is (P, dim) and t (P,), all finite (`Solution.evaluate`'s arguments)."""
+    x_shape, t_shape = np.shape(x), np.shape(t)
+    if len(x_shape) != 2 or (dim is not None and x_shape[1] != dim):
+        raise InputError("x", f"must be an array (P, {dim or 'd'}) of points of the domain, got shape {x_shape}")
+    if t_shape != (x_shape[0],):
+        raise InputError("t", f"must be an array ({x_shape[0]},) of times, one per point of x, got shape {t_shape}")
+    for name, value in (("x", x), ("t", t)):
+        if not np.all(np.isfinite(value)):
+            raise InputError(name, "must be finite (a NaN or inf among them)")
+
+
+def check_field(solution: Solution, values, x_shape: tuple, gradient: bool) -> None:
+    """PluginError naming the model unless `values` are FieldValues with y (P,), g (P, m) (dg (P, m, d) and dy
+    (P, d) or None with gradients) for P points of dimension d, m parameters, every entry finite."""
+    who = getattr(solution, "_oed_model", _label(solution))
+    if not isinstance(values, FieldValues):
+        raise PluginError(f"{who}: Solution.evaluate must return oed.core.model.FieldValues, got "
+                          f"{type(values).__name__}")
+    p = x_shape[0] if len(x_shape) else 0
+    d = x_shape[1] if len(x_shape) > 1 else None
+    names = getattr(solution, "parameter_names", None)
+    m = len(names) if names is not None else np.shape(values.g)[-1] if np.ndim(values.g) == 2 else None
+    expected = {"y": (p,), "g": (p, m)}
+    if gradient:
+        expected.update(dy=(p, d), dg=(p, m, d))
+    for key, shape in expected.items():
+        value = getattr(values, key)
+        if key == "dy" and value is None:  # the state's gradient is not used by the FIM: a model may skip it
+            continue
+        got = np.shape(value) if value is not None else None
+        if got is None or len(got) != len(shape) or any(s is not None and g != s for g, s in zip(got, shape)):
+            raise PluginError(f"{who}: Solution.evaluate returned {key} of shape {got}, expected "
+                              f"{tuple('?' if s is None else s for s in shape)} for {p} points"
+                              f"{f' and {m} parameters' if key != 'y' else ''}")
+        if not np.all(np.isfinite(value)):
+            bad = int(np.count_nonzero(~np.isfinite(np.reshape(value, (p, -1))).any(axis=1)))
+            raise PluginError(f"{who}: Solution.evaluate returned a non-finite {key} (NaN or inf) at {bad} of "
+                              f"{p} points")
