@@ -266,6 +266,7 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
 # -- the third round: inputs (case fields, FEM geometry, plugins that break their contract, the API) --------------
 
 FIG2A = (ROOT / "cases" / "fig2a.toml").read_text(encoding="utf-8")
+OPTIMIZE_PLANNER = '[design.planner]\nname = "reduced_space"\nsegments = 4\nmax_iter = 50\nstarts = 1\n'
 
 
 FEM_TRIANGLE = """\
@@ -306,6 +307,12 @@ def plugin_site(where: Path, entry_point: str) -> dict:
     return {"PYTHONPATH": os.pathsep.join([str(where / "site"), str(ROOT / "tests" / "plugin_broken")])}
 
 
+def api_call(call: str) -> list[str]:
+    """argv of a Python process that makes one call of the API, an InputError reported as the command line does."""
+    return ["-c", "import sys, numpy as np, oed\nfrom oed.errors import InputError\ntry:\n    " + call
+            + "\nexcept InputError as exc:\n    print(f'oed: error: {exc}', file=sys.stderr)\n    sys.exit(2)\n"]
+
+
 def third_round_inputs(work: Path, add) -> None:
     """The third hostile round's inputs: each refused in one line naming its field (exit 2), or handled right."""
     add("run-starts-1e7", lambda w: ["run", str(case_file(w)), "--starts", "10000000", "-o", str(w / "out")],
@@ -335,6 +342,23 @@ def third_round_inputs(work: Path, add) -> None:
     add(name, lambda w: ["evaluate", str(case_file(w))], codes=(0,),
         env=plugin_site(work / "sites" / name, "broken_import = oed_broken_plugin.import_fails"),
         check=lambda o: "" if o.err.count("broken_import") == 1 else f"not one warning: {o.err.strip()[:300]}")
+    # the API: arguments of the wrong kind named; a path where a case is meant read as the case file
+    for name, call, field_name in (("api-evaluate-none", "oed.evaluate(None)", "case"),
+                                   ("api-parse-case-none", "oed.parse_case(None)", "text"),
+                                   ("api-solution-nan-point", "oed.load_case('case.toml').solve().evaluate("
+                                    "np.array([[np.nan, 0.5]]), np.array([0.5]))", "x"),
+                                   ("api-solution-3-columns", "oed.load_case('case.toml').solve().evaluate("
+                                    "np.array([[0.5, 0.5, 0.5]]), np.array([0.5]))", "x")):
+        add(name, lambda w, call=call: (case_file(w), api_call(call))[1], codes=(2,), check=names_field(field_name))
+    add("api-optimize-path-shows-progress", lambda w: api_call(
+        f"oed.optimize({str(case_file(w, text=FIG2A + OPTIMIZE_PLANNER))!r}, search=None)"), codes=(0,),
+        check=lambda o: "" if "[oed] start 1/1" in o.err else f"no progress line on stderr: {o.err.strip()[:200]}")
+
+    def wrong_start(where):
+        path = case_file(where, text=FIG2A + OPTIMIZE_PLANNER)
+        return api_call(f"p = oed.design_problem({str(path)!r}); planner = oed.build_planner({str(path)!r}); "
+                        "planner.setup(p); planner.make_step(p.theta, p.window, [np.zeros(3)] * 3)")
+    add("api-make-step-start-of-3", wrong_start, codes=(2,), check=names_field("start_state[0]"))
     # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))
@@ -374,7 +398,7 @@ def third_round_inputs(work: Path, add) -> None:
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
     where = work / entry.name
     held = entry.before(where) if entry.before else None
-    command = [sys.executable, "-m", "oed.cli", *entry.argv]
+    command = [sys.executable, *entry.argv] if entry.argv[:1] == ["-c"] else [sys.executable, "-m", "oed.cli", *entry.argv]
     env = {**ENV, **entry.env}
     start = time.perf_counter()
     try:

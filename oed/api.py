@@ -12,11 +12,14 @@
 `run` is what `oed run` does: the same, into a run folder with a manifest,
 each start saved as it finishes, stopped cleanly by Ctrl-C. Plugins come from
 `registry` (default: every installed one, `oed.plugins.default_registry()`).
-Progress goes to `logging.getLogger("oed")`.
+Progress goes to `logging.getLogger("oed")`; `optimize` shows it on stderr
+unless logging is configured or `progress=False`. Where a case is asked for,
+the path of a case file will do.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import sys
@@ -70,6 +73,9 @@ def _check_tables(case: Case, registry: Registry) -> None:
 
 def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
     """A case from TOML text (what a case file holds), validated like `load_case`."""
+    if not isinstance(text, str):
+        raise InputError("text", f"must be the TOML text of a case (a str), got {type(text).__name__}; a case file "
+                         f"is read by oed.load_case(path)")
     registry = _registry(registry)
     case = case_from_dict(parse_toml(text, name), name=name, registry=registry)
     if check_design:
@@ -77,43 +83,82 @@ def parse_case(text: str, name: str = "case", registry: Registry | None = None, 
     return case
 
 
-def evaluate(case: Case, registry: Registry | None = None) -> Evaluation:
-    """FIM (eq. 8) and every installed criterion of the case's sensors on their given paths."""
+def _as_case(case, registry: Registry | None, argument: str = "case") -> Case:
+    """`case` if it is a Case; the case file it names if it is a path (str or Path); else InputError naming it."""
+    if isinstance(case, Case):
+        return case
+    if isinstance(case, (str, Path)):
+        return load_case(case, registry)
+    raise InputError(argument, f"must be a Case (oed.load_case, oed.parse_case) or the path of a case file, got "
+                     f"{type(case).__name__}")
+
+
+def evaluate(case: Case | str | Path, registry: Registry | None = None) -> Evaluation:
+    """FIM (eq. 8) and every installed criterion of the case's sensors on their given paths (`case`: a Case or
+    the path of a case file)."""
+    case = _as_case(case, registry)
     registry = _registry(registry or getattr(case, "registry", None))
     if not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
     return evaluate_case(case, registry.criteria())[0]
 
 
-def design_problem(case: Case, registry: Registry | None = None) -> DesignProblem:
+def design_problem(case: Case | str | Path, registry: Registry | None = None) -> DesignProblem:
     """The design problem of the case's [design] table (validated, geometry included, before any solve)."""
+    case = _as_case(case, registry)
     return _design_problem(case, _registry(registry or getattr(case, "registry", None)))
 
 
-def build_planner(case: Case, registry: Registry | None = None):
+def build_planner(case: Case | str | Path, registry: Registry | None = None):
     """The case's planner ([design.planner], default pyomo_dae), not yet set up."""
+    case = _as_case(case, registry)
     registry = _registry(registry or getattr(case, "registry", None))
     built = planner_from_case(case, registry)
     built.require_available(f"{planner_table(case)[0]}.solver")  # before any work
     return built
 
 
-def optimize(case: Case | DesignProblem, planner=None, registry: Registry | None = None,
+def optimize(case: Case | DesignProblem | str | Path, planner=None, registry: Registry | None = None,
              on_start: Callable | None = None, should_stop: Callable[[], bool] | None = None,
-             search=FROM_CASE, client=None) -> DesignResult:
+             search=FROM_CASE, client=None, progress: bool = True) -> DesignResult:
     """Every start of the planner over the problem's window; the best plan by its high-fidelity criterion.
+    `case`: a Case, the path of a case file, or a DesignProblem (then with its `planner`).
     `search` (`oed.design.search.SearchOptions`): the global phase first, its best distinct optima as the starts; by
     default the case's `[design.search]` (on, 200 starts), and for a DesignProblem none (pass
-    `oed.design.search.SearchOptions()` for one); None: the planner's own starts only."""
-    if isinstance(case, DesignProblem):
-        if planner is None:
-            raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
-        search = None if search == FROM_CASE else search
-        return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
-    search = search_options(case) if search == FROM_CASE else search
-    design = design_problem(case, registry)
-    return _optimize(design, planner or build_planner(case, registry), on_start=on_start, should_stop=should_stop,
-                     only_start=only_start(case), search=search, client=client)
+    `oed.design.search.SearchOptions()` for one); None: the planner's own starts only.
+    `progress`: lines "[oed] ..." on stderr as the command line shows them (unless logging of "oed" is configured
+    already, which then has them); False: none."""
+    with _progress_on_stderr(progress):
+        if isinstance(case, DesignProblem):
+            if planner is None:
+                raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
+            search = None if search == FROM_CASE else search
+            return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
+        case = _as_case(case, registry)
+        search = search_options(case) if search == FROM_CASE else search
+        design = design_problem(case, registry)
+        return _optimize(design, planner or build_planner(case, registry), on_start=on_start,
+                         should_stop=should_stop, only_start=only_start(case), search=search, client=client)
+
+
+@contextlib.contextmanager
+def _progress_on_stderr(enabled: bool):
+    """Progress (logger "oed", INFO) on stderr while the block runs, unless off or logging is set up already."""
+    configured = log.handlers or logging.getLogger().handlers or log.level != logging.NOTSET
+    if not enabled or configured:
+        yield
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("[oed] %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    propagate, log.propagate = log.propagate, False
+    try:
+        yield
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(logging.NOTSET)
+        log.propagate = propagate
 
 
 def certify(problem: Case | DesignProblem, design, registry: Registry | None = None, options=None, **settings):

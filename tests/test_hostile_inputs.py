@@ -274,3 +274,54 @@ def test_solution_evaluate_refuses_nan_points_and_points_of_another_dimension():
     with pytest.raises(InputError, match=r"^t: must be an array \(1,\) of times"):
         solution.evaluate(np.array([[0.5, 0.5]]), np.array([0.5, 0.6]))
 
+
+def test_a_wrongly_shaped_start_state_is_named():
+    from oed_adjoint.planner import ReducedSpacePlanner
+
+    problem = oed.design_problem(case_from_dict(CASE))
+    planner = ReducedSpacePlanner(segments=4, max_iter=1)
+    planner.setup(problem)
+    with pytest.raises(InputError, match=r"^start_state: must give one state per designed vehicle \(2: s1, s2\), got 1"):
+        planner.make_step(problem.theta, problem.window, [np.zeros(2)])
+    with pytest.raises(InputError, match=r"^start_state\[1\]: the state of s2 must be 2 finite numbers \(x1, x2\), "
+                                         r"got shape \(3,\)"):
+        planner.make_step(problem.theta, problem.window, [np.zeros(2), np.zeros(3)])
+
+
+@pytest.mark.parametrize("call, says", [
+    (lambda: oed.evaluate(None), r"^case: must be a Case \(oed.load_case, oed.parse_case\) or the path of a case "
+                                 r"file, got NoneType"),
+    (lambda: oed.optimize(3), r"^case: must be a Case .* got int"),
+    (lambda: oed.parse_case(None), r"^text: must be the TOML text of a case \(a str\), got NoneType"),
+    (lambda: oed.design_problem([1]), r"^case: must be a Case .* got list"),
+])
+def test_the_api_names_an_argument_of_the_wrong_kind(call, says):
+    with pytest.raises(InputError, match=says):
+        call()
+
+
+def test_the_api_takes_the_path_of_a_case_file(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text(STATIC_CASE.format(model="diffusion2d"))
+    by_path, by_case = oed.evaluate(str(path)), oed.evaluate(oed.load_case(path))
+    np.testing.assert_array_equal(by_path.fim, by_case.fim)
+
+
+OPTIMIZE_CASE = dict(CASE, design={**CASE["design"], "planner": {"name": "reduced_space", "segments": 4,
+                                                                  "max_iter": 50, "starts": 1}})
+
+
+@pytest.mark.parametrize("progress", [True, False])
+def test_optimize_shows_progress_on_stderr_unless_told_not_to(monkeypatch, capsys, progress):
+    import logging
+
+    monkeypatch.setattr(logging.getLogger(), "handlers", [])  # as in a plain script: no logging configured
+    oed_log = logging.getLogger("oed")
+    for key, value in (("handlers", []), ("level", logging.NOTSET), ("propagate", True)):
+        monkeypatch.setattr(oed_log, key, value)
+    result = oed.optimize(case_from_dict(OPTIMIZE_CASE), search=None, progress=progress)
+    assert result.plan is not None
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("[oed] ")]
+    assert (len(lines) >= 1) == progress, err
+    assert not logging.getLogger("oed").handlers  # nothing left behind

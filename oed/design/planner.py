@@ -18,6 +18,7 @@ own model and re-checked at high fidelity (`DesignProblem.recheck`).
 
 from __future__ import annotations
 
+import functools
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -159,6 +160,18 @@ class Planner(ABC):
     #: relaxation of stationary positions) leaves it False and the global phase is skipped for it
     descends_from_starts: bool = True
 
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "make_step" in cls.__dict__:  # every planner's own make_step: its start_state checked first
+            make_step = cls.__dict__["make_step"]
+
+            @functools.wraps(make_step)
+            def checked(self, theta, window, start_state=None, *args, **kwargs):
+                check_start_state(getattr(self, "problem", None), start_state)
+                return make_step(self, theta, window, start_state, *args, **kwargs)
+
+            cls.make_step = checked
+
     def check_regions(self, problem: DesignProblem) -> None:
         """InputError naming the region field if the problem's regions need a capability this planner lacks."""
         if self.keeps_paths_in_nonconvex_regions:
@@ -221,6 +234,23 @@ class Planner(ABC):
     def restore_warm_state(self, plan: Plan, state: dict[str, np.ndarray] | None) -> None:
         """After `setup`, continue as if `plan` were the last plan made, with `state` from `warm_state()` then:
         `make_step(..., warm=plan)` starts as it would have in the run that made it (a resumed run)."""
+
+
+def check_start_state(problem: DesignProblem | None, start_state) -> None:
+    """InputError naming start_state unless it is None or one finite state per designed vehicle, each with as
+    many entries as the vehicle's dynamics has states."""
+    if start_state is None or problem is None:
+        return
+    vehicles = problem.designed
+    if len(start_state) != len(vehicles):
+        raise InputError("start_state", f"must give one state per designed vehicle ({len(vehicles)}: "
+                         f"{', '.join(v.name for v in vehicles)}), got {len(start_state)}")
+    for j, (state, v) in enumerate(zip(start_state, vehicles)):
+        names = v.dynamics.state_names
+        shape = np.shape(state)
+        if shape != (len(names),) or not np.all(np.isfinite(np.asarray(state, dtype=float))):
+            raise InputError(f"start_state[{j}]", f"the state of {v.name} must be {len(names)} finite numbers "
+                             f"({', '.join(names)}), got shape {shape}")
 
 
 # -- starting points -------------------------------------------------------------
