@@ -77,6 +77,7 @@ class Entry:
     before: Callable[[Path], object] | None = None  # prepares the situation (returns something to release)
     pipe_closed: bool = False
     env: dict = field(default_factory=dict)
+    stop_after: float | None = None  # stopped after this many seconds, as expected; judged by `check` alone
 
 
 @dataclass
@@ -359,6 +360,12 @@ def third_round_inputs(work: Path, add) -> None:
         return api_call(f"p = oed.design_problem({str(path)!r}); planner = oed.build_planner({str(path)!r}); "
                         "planner.setup(p); planner.make_step(p.theta, p.window, [np.zeros(3)] * 3)")
     add("api-make-step-start-of-3", wrong_start, codes=(2,), check=names_field("start_state[0]"))
+    # the documented minimum replan_every = tf/1000 runs for minutes: it says so before the first segment
+    add("online-replan-every-tf-1000", lambda w: ["online", str(case_file(w, **{"replan_every = 0.5": "replan_every = "
+                                                                                 "0.001"})), "--no-plot", "-o",
+                                                   str(w / "out")],
+        stop_after=30, check=lambda o: "" if "[oed] online: 1000 segments" in o.err and "minutes" in o.err
+        else f"no cost stated: {o.err.strip()[:200]}")
     # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))
@@ -401,6 +408,13 @@ def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
     command = [sys.executable, *entry.argv] if entry.argv[:1] == ["-c"] else [sys.executable, "-m", "oed.cli", *entry.argv]
     env = {**ENV, **entry.env}
     start = time.perf_counter()
+    if entry.stop_after is not None:
+        try:
+            subprocess.run(command, capture_output=True, cwd=where, env=env, timeout=entry.stop_after)
+            return entry, f"ended within {entry.stop_after:g} s"
+        except subprocess.TimeoutExpired as exc:
+            err = (exc.stderr or b"").decode(errors="replace")
+            return entry, entry.check(Outcome(None, "", err, time.perf_counter() - start, where))
     try:
         if entry.pipe_closed:
             read, write = os.pipe()

@@ -325,3 +325,21 @@ def test_optimize_shows_progress_on_stderr_unless_told_not_to(monkeypatch, capsy
     lines = [line for line in err.splitlines() if line.startswith("[oed] ")]
     assert (len(lines) >= 1) == progress, err
     assert not logging.getLogger("oed").handlers  # nothing left behind
+
+
+# -- online ---------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("every, warned", [(0.001, True), (0.01, False)])
+def test_many_online_segments_state_their_cost_before_the_first(caplog, every, warned):
+    import logging
+
+    from oed.closedloop.experiment import build_experiment
+
+    data = dict(CASE, online={"theta_true": [0.15, 0.5, 0.7], "replan_every": every, "sample_every": 0.01})
+    case = case_from_dict(data)
+    with caplog.at_level(logging.WARNING, logger="oed"):
+        build_experiment(case, case.registry, search=None)
+    lines = [r.getMessage() for r in caplog.records if "segments, each a re-estimate" in r.getMessage()]
+    assert bool(lines) == warned
+    if warned:  # 1000 segments at the measured 0.3 to 3 s each
+        assert lines[0].startswith("online: 1000 segments") and "expect about 5 to 50 minutes" in lines[0]

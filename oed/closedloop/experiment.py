@@ -31,6 +31,7 @@ unit.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -52,6 +53,9 @@ if TYPE_CHECKING:
 __all__ = ["Experiment", "OnlineSettings", "build_experiment", "online_settings"]
 
 
+log = logging.getLogger("oed")
+
+
 # -- the [online] table -----------------------------------------------------------------------------
 
 ONLINE_KEYS = {"theta_true", "replan_every", "replan_times", "sample_every", "latency", "seed", "strategy",
@@ -64,6 +68,7 @@ DEFAULT_SAMPLE_EVERY = 0.01  # fraction of the horizon (not stated in the paper;
 #: bounds on the work of one run, checked before any solve: every segment re-plans and re-estimates (about
 #: a second each), and each sensor's samples are held in memory and fitted together
 MAX_SEGMENTS = 1000
+WARN_SEGMENTS = 100  # beyond, a run takes minutes: its cost is stated first
 MAX_SAMPLES_PER_SENSOR = 100_000
 # keys the loop passes to the simulator and estimator itself; a plugin table must not repeat them
 _GIVEN = {"simulator": {"theta_true", "sample_every", "seed", "horizon", "actuators", "model_factory"},
@@ -204,6 +209,12 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
     `search`: the first plan's global phase, by default the case's `[design.search]` (on unless
     `enabled = false`, as for `oed run`); None: the planner's own starts only; or `oed.design.search.SearchOptions`."""
     settings = online_settings(case, registry, seed)
+    segments = len(settings.boundaries) - 1
+    if segments > WARN_SEGMENTS:  # allowed, but say what it costs before the first of them
+        low, high = segments * 0.3 / 60, segments * 3 / 60
+        log.warning(f"online: {segments} segments, each a re-estimate and a re-plan (measured: 0.3 s each on an "
+                    f"8 x 8 grid, 3 s for cases/fig10.toml): expect about {low:.0f} to {high:.0f} minutes; a larger "
+                    f"online.replan_every runs fewer")
     search = search_options(case) if isinstance(search, str) and search == FROM_CASE else search
     problem = design_problem(case, registry, sigma_scale=settings.planning_scale, scaled_by="online.sample_every")
     planner = planner_from_case(case, registry)
