@@ -16,6 +16,11 @@ study, a finished run resumed, a busy folder), a set of older ones (missing, bin
 characters, extreme sigma), and `--fuzz` cases of the fuzz suite's generator (tests/test_fuzz.py: mutated
 and stretched case files for evaluate, plot and run). A grid the fuzzing makes huge is refused by
 OED_MEMORY_LIMIT = 64MiB, as in the fuzz suite.
+
+The third round's inputs (`third_round_inputs`): unbounded global-phase starts and segments, FEM sizes refused
+before meshing, Triangle's area bound, FEM coefficients and mesh files (a FIFO, a relative path), model plugins
+that break their contract (installed from tests/plugin_broken), the API called with arguments of the wrong kind,
+and the cost of many online segments. `--select TEXT` runs only the inputs whose name contains TEXT.
 """
 
 from __future__ import annotations
@@ -322,9 +327,9 @@ def third_round_inputs(work: Path, add) -> None:
                                            "-o", str(w / "out")], codes=(2,),
         check=all_of(names_field("design.search.segments"),
                      lambda o: "" if o.seconds < 30 else f"refused after {o.seconds:.0f} s, not before allocating"))
-    add("reduced-space-segments-100000", lambda w: ["run", str(case_file(w, text=FIG2A + '[design.planner]\nname = '
-                                                                                 '"reduced_space"\nsegments = 100000\n')),
-                                                    "--no-search", "-o", str(w / "out")], codes=(2,),
+    planner = '[design.planner]\nname = "reduced_space"\nsegments = 100000\n'
+    add("reduced-space-segments-100000", lambda w: ["run", str(case_file(w, text=FIG2A + planner)), "--no-search",
+                                                    "-o", str(w / "out")], codes=(2,),
         check=names_field("design.planner.segments"))
     # model plugins that break the contract: one line naming the plugin (exit 1), never a traceback or exit 0
     for how, says in (("nan", "non-finite g"), ("shape", "returned g of shape"), ("transposed", "returned g of shape"),
@@ -370,14 +375,16 @@ def third_round_inputs(work: Path, add) -> None:
     add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
         check=triangles_at_least(2309))
     # FEM sizes refused by their memory estimate before the mesh is built (once: after 13-39 s of meshing)
-    for name, old, new, field_name in (("fem-n-2000", 'domain = "polygon"', 'domain = "unit_square"\nn = 2000', "model.n"),
+    for name, old, new, field_name in (("fem-n-2000", 'domain = "polygon"', 'domain = "unit_square"\nn = 2000',
+                                        "model.n"),
                                        ("fem-triangle-h-1e-6", "h = 0.015", "h = 1e-6", "model.h"),
                                        ("fem-grid-h-2e-3", 'mesher = "triangle"', 'mesher = "grid"', "model.h")):
         text = FEM_TRIANGLE.replace(old, new)
         if name == "fem-n-2000":
             text = "\n".join(line for line in text.splitlines() if not line.startswith(("polygon", "mesher", "h ")))
         elif name == "fem-grid-h-2e-3":
-            text = text.replace("[[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]", "[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]")
+            text = text.replace("[[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]",
+                                "[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]")
             text = text.replace("h = 0.015", "h = 2e-3").replace("nt = 4", "nt = 400").replace('"P1"', '"P2"')
         add(name, lambda w, text=text: ["evaluate", str(case_file(w, text=text))], codes=(2,),
             check=all_of(names_field(field_name), lambda o: "" if o.seconds < 20 else
@@ -385,8 +392,9 @@ def third_round_inputs(work: Path, add) -> None:
     add("fem-reaction-1e308", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE.replace("nt = 4", "nt = 4\n"
                                                                                                 "reaction = 1e308")))],
         codes=(2,), check=names_field("model.reaction: must lie in [-1e6, 1e6]"))
-    file_case = FEM_TRIANGLE.replace('domain = "polygon"', 'domain = "file"\nmesh_file = "mesh.vtk"').replace(
-        "h = 0.015\n", "").replace('mesher = "triangle"\n', "").replace("polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]\n", "")
+    file_case = FEM_TRIANGLE.replace('domain = "polygon"', 'domain = "file"\nmesh_file = "mesh.vtk"')
+    for line in ("h = 0.015\n", 'mesher = "triangle"\n', "polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]\n"):
+        file_case = file_case.replace(line, "")
 
     def fifo_mesh(where):
         os.mkfifo(where / "mesh.vtk")
@@ -397,7 +405,8 @@ def third_round_inputs(work: Path, add) -> None:
         import meshio
 
         (where / "case").mkdir()
-        meshio.write(where / "case" / "mesh.vtk", meshio.Mesh([[0, 0, 0], [1, 0, 0], [0.5, 0.9, 0]], [("triangle", [[0, 1, 2]])]))
+        meshio.write(where / "case" / "mesh.vtk", meshio.Mesh([[0, 0, 0], [1, 0, 0], [0.5, 0.9, 0]],
+                                                              [("triangle", [[0, 1, 2]])]))
         return ["evaluate", str(case_file(where / "case", text=file_case))]
     add("fem-mesh-file-relative", relative_mesh, codes=(0,))
 
@@ -405,7 +414,8 @@ def third_round_inputs(work: Path, add) -> None:
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
     where = work / entry.name
     held = entry.before(where) if entry.before else None
-    command = [sys.executable, *entry.argv] if entry.argv[:1] == ["-c"] else [sys.executable, "-m", "oed.cli", *entry.argv]
+    python = [sys.executable] if entry.argv[:1] == ["-c"] else [sys.executable, "-m", "oed.cli"]  # an API call: -c
+    command = [*python, *entry.argv]
     env = {**ENV, **entry.env}
     start = time.perf_counter()
     if entry.stop_after is not None:

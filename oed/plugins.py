@@ -10,9 +10,10 @@ group ``oed``::
 A plugin that fails to import or breaks a hook contract is named in a
 `PluginError`: at once by `discover()` (and `oed plugins`); the registry of
 every other command (`default_registry`) leaves it out with one warning, and
-only a command that asks for a name it does not have then fails, naming it. Factories may be lazy (`lazy`), so discovery imports no heavy
-package; a factory is imported when it is first used, and a missing package
-is named in one line. The `Registry` is passed explicitly to whatever needs
+only a command that asks for a name it does not have then fails, naming it.
+Factories may be lazy (`lazy`), so discovery imports no heavy package; a
+factory is imported when it is first used, and a missing package is named in
+one line. The `Registry` is passed explicitly to whatever needs
 plugins; `default_registry()` is the one the command line and `oed.api` use.
 
 A plugin declares the options it takes: a class attribute ``Options``, a

@@ -281,7 +281,8 @@ def test_a_wrongly_shaped_start_state_is_named():
     problem = oed.design_problem(case_from_dict(CASE))
     planner = ReducedSpacePlanner(segments=4, max_iter=1)
     planner.setup(problem)
-    with pytest.raises(InputError, match=r"^start_state: must give one state per designed vehicle \(2: s1, s2\), got 1"):
+    with pytest.raises(InputError, match=r"^start_state: must give one state per designed vehicle \(2: s1, s2\), "
+                                         r"got 1"):
         planner.make_step(problem.theta, problem.window, [np.zeros(2)])
     with pytest.raises(InputError, match=r"^start_state\[1\]: the state of s2 must be 2 finite numbers \(x1, x2\), "
                                          r"got shape \(3,\)"):
