@@ -331,10 +331,12 @@ def test_optimize_shows_progress_on_stderr_unless_told_not_to(monkeypatch, capsy
 # -- online ---------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("every, warned", [(0.001, True), (0.01, False)])
-def test_many_online_segments_state_their_cost_before_the_first(caplog, every, warned):
+def test_many_online_segments_state_their_cost_before_the_first(caplog, monkeypatch, every, warned):
     import logging
 
     from oed.closedloop.experiment import build_experiment
+
+    monkeypatch.setattr(logging.getLogger("oed"), "propagate", True)  # to caplog, whatever an earlier CLI test set
 
     data = dict(CASE, online={"theta_true": [0.15, 0.5, 0.7], "replan_every": every, "sample_every": 0.01})
     case = case_from_dict(data)

@@ -411,11 +411,12 @@ def _checked_evaluate(evaluate):
 
 
 def check_points(x, t, dim: int | None) -> None:
-    """InputError naming x or t unless x is (P, dim) and t (P,), all finite (`Solution.evaluate`'s arguments)."""
+    """InputError naming x or t unless x is (P, dim) and t (P,) (or one time for all points), all finite
+    (`Solution.evaluate`'s arguments)."""
     x_shape, t_shape = np.shape(x), np.shape(t)
     if len(x_shape) != 2 or (dim is not None and x_shape[1] != dim):
         raise InputError("x", f"must be an array (P, {dim or 'd'}) of points of the domain, got shape {x_shape}")
-    if t_shape != (x_shape[0],):
+    if t_shape not in ((x_shape[0],), ()):
         raise InputError("t", f"must be an array ({x_shape[0]},) of times, one per point of x, got shape {t_shape}")
     for name, value in (("x", x), ("t", t)):
         if not np.all(np.isfinite(value)):
