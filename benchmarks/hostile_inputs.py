@@ -16,6 +16,11 @@ study, a finished run resumed, a busy folder), a set of older ones (missing, bin
 characters, extreme sigma), and `--fuzz` cases of the fuzz suite's generator (tests/test_fuzz.py: mutated
 and stretched case files for evaluate, plot and run). A grid the fuzzing makes huge is refused by
 OED_MEMORY_LIMIT = 64MiB, as in the fuzz suite.
+
+The third round's inputs (`third_round_inputs`): unbounded global-phase starts and segments, FEM sizes refused
+before meshing, Triangle's area bound, FEM coefficients and mesh files (a FIFO, a relative path), model plugins
+that break their contract (installed from tests/plugin_broken), the API called with arguments of the wrong kind,
+and the cost of many online segments. `--select TEXT` runs only the inputs whose name contains TEXT.
 """
 
 from __future__ import annotations
@@ -77,6 +82,7 @@ class Entry:
     before: Callable[[Path], object] | None = None  # prepares the situation (returns something to release)
     pipe_closed: bool = False
     env: dict = field(default_factory=dict)
+    stop_after: float | None = None  # stopped after this many seconds, as expected; judged by `check` alone
 
 
 @dataclass
@@ -236,6 +242,8 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     where = folder("run-into-busy-folder")
     entries[-1].argv = ["run", str(case_file(where)), "-o", str(where / "out")]
 
+    third_round_inputs(work, add)
+
     # -- older categories -------------------------------------------------------------------------------------
     add("missing-case", lambda w: ["evaluate", str(w / "nothing.toml")], codes=(2,))
     add("binary-case", lambda w: ["evaluate", str((w / "c.toml").write_bytes(b"\xff\xfe\x00") and w / "c.toml")],
@@ -261,12 +269,162 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     return entries
 
 
+# -- the third round: inputs (case fields, FEM geometry, plugins that break their contract, the API) --------------
+
+FIG2A = (ROOT / "cases" / "fig2a.toml").read_text(encoding="utf-8")
+OPTIMIZE_PLANNER = '[design.planner]\nname = "reduced_space"\nsegments = 4\nmax_iter = 50\nstarts = 1\n'
+
+
+FEM_TRIANGLE = """\
+title = "hostile fem triangle"
+[model]
+name = "fem"
+domain = "polygon"
+polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]
+mesher = "triangle"
+element = "P1"
+h = 0.015
+nt = 4
+[horizon]
+tf = 1.0
+[[sensors]]
+name = "s1"
+static = [0.5, 0.3]
+"""
+
+
+def triangles_at_least(count: int) -> Callable[[Outcome], str]:
+    def check(o: Outcome) -> str:
+        try:
+            got = int(json.loads(o.out)["discretization"].split("triangles=")[1].split(",")[0])
+        except (ValueError, KeyError, IndexError, AttributeError):
+            return f"no triangle count in the output: {o.out[:200]}"
+        return "" if got >= count else f"{got} triangles, fewer than the area bound allows ({count})"
+    return check
+
+
+def plugin_site(where: Path, entry_point: str) -> dict:
+    """The environment of a process in which `entry_point` ("name = module", a module of tests/plugin_broken) is
+    an installed plugin of group oed: a dist-info folder on PYTHONPATH."""
+    info = where / "site" / "oed_hostile_plugin-0.0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: oed-hostile-plugin\nVersion: 0.0.1\n")
+    (info / "entry_points.txt").write_text(f"[oed]\n{entry_point}\n")
+    return {"PYTHONPATH": os.pathsep.join([str(where / "site"), str(ROOT / "tests" / "plugin_broken")])}
+
+
+def api_call(call: str) -> list[str]:
+    """argv of a Python process that makes one call of the API, an InputError reported as the command line does."""
+    return ["-c", "import sys, numpy as np, oed\nfrom oed.errors import InputError\ntry:\n    " + call
+            + "\nexcept InputError as exc:\n    print(f'oed: error: {exc}', file=sys.stderr)\n    sys.exit(2)\n"]
+
+
+def third_round_inputs(work: Path, add) -> None:
+    """The third hostile round's inputs: each refused in one line naming its field (exit 2), or handled right."""
+    add("run-starts-1e7", lambda w: ["run", str(case_file(w)), "--starts", "10000000", "-o", str(w / "out")],
+        codes=(2,), check=names_field("design.search.starts: must be an integer in [1, "))
+    add("search-segments-3000", lambda w: ["run", str(case_file(w, text=FIG2A + "[design.search]\nsegments = 3000\n")),
+                                           "-o", str(w / "out")], codes=(2,),
+        check=all_of(names_field("design.search.segments"),
+                     lambda o: "" if o.seconds < 30 else f"refused after {o.seconds:.0f} s, not before allocating"))
+    planner = '[design.planner]\nname = "reduced_space"\nsegments = 100000\n'
+    add("reduced-space-segments-100000", lambda w: ["run", str(case_file(w, text=FIG2A + planner)), "--no-search",
+                                                    "-o", str(w / "out")], codes=(2,),
+        check=names_field("design.planner.segments"))
+    # model plugins that break the contract: one line naming the plugin (exit 1), never a traceback or exit 0
+    for how, says in (("nan", "non-finite g"), ("shape", "returned g of shape"), ("transposed", "returned g of shape"),
+                      ("dict", "must return oed.core.model.FieldValues"), ("raises", "solve raised KeyError")):
+        for command in ("evaluate", "run"):
+            name = f"plugin-{how}-{command}"
+            env = plugin_site(work / "sites" / name, "contract = oed_broken_plugin.contract")
+            text = CASE.replace('name = "diffusion2d"', f'name = "{how}2d"')
+            add(name, lambda w, text=text, command=command: [command, str(case_file(w, text=text)), "--no-search",
+                                                             "-o", str(w / "out")] if command == "run" else
+                [command, str(case_file(w, text=text))], codes=(1,), env=env,
+                check=lambda o, how=how, says=says: "" if f"model '{how}2d'" in o.err and says in o.err
+                else f"does not name the plugin and the fault: {o.err.strip()[:200]}")
+    # a third-party plugin whose module fails to import: a case that does not use it runs (one warning)
+    name = "plugin-import-fails-evaluate"
+    add(name, lambda w: ["evaluate", str(case_file(w))], codes=(0,),
+        env=plugin_site(work / "sites" / name, "broken_import = oed_broken_plugin.import_fails"),
+        check=lambda o: "" if o.err.count("broken_import") == 1 else f"not one warning: {o.err.strip()[:300]}")
+    # the API: arguments of the wrong kind named; a path where a case is meant read as the case file
+    for name, call, field_name in (("api-evaluate-none", "oed.evaluate(None)", "case"),
+                                   ("api-parse-case-none", "oed.parse_case(None)", "text"),
+                                   ("api-solution-nan-point", "oed.load_case('case.toml').solve().evaluate("
+                                    "np.array([[np.nan, 0.5]]), np.array([0.5]))", "x"),
+                                   ("api-solution-3-columns", "oed.load_case('case.toml').solve().evaluate("
+                                    "np.array([[0.5, 0.5, 0.5]]), np.array([0.5]))", "x")):
+        add(name, lambda w, call=call: (case_file(w), api_call(call))[1], codes=(2,), check=names_field(field_name))
+    add("api-optimize-path-shows-progress", lambda w: api_call(
+        f"oed.optimize({str(case_file(w, text=FIG2A + OPTIMIZE_PLANNER))!r}, search=None)"), codes=(0,),
+        check=lambda o: "" if "[oed] start 1/1" in o.err else f"no progress line on stderr: {o.err.strip()[:200]}")
+
+    def wrong_start(where):
+        path = case_file(where, text=FIG2A + OPTIMIZE_PLANNER)
+        return api_call(f"p = oed.design_problem({str(path)!r}); planner = oed.build_planner({str(path)!r}); "
+                        "planner.setup(p); planner.make_step(p.theta, p.window, [np.zeros(3)] * 3)")
+    add("api-make-step-start-of-3", wrong_start, codes=(2,), check=names_field("start_state[0]"))
+    # the documented minimum replan_every = tf/1000 runs for minutes: it says so before the first segment
+    add("online-replan-every-tf-1000", lambda w: ["online", str(case_file(w, **{"replan_every = 0.5": "replan_every = "
+                                                                                 "0.001"})), "--no-plot", "-o",
+                                                   str(w / "out")],
+        stop_after=30, check=lambda o: "" if "[oed] online: 1000 segments" in o.err and "minutes" in o.err
+        else f"no cost stated: {o.err.strip()[:200]}")
+    # Triangle's area switch in fixed notation: h = 0.015 gives at least area / (sqrt(3)/4 h^2) = 2309 triangles
+    add("fem-triangle-h-0.015", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE)), "--json"], codes=(0,),
+        check=triangles_at_least(2309))
+    # FEM sizes refused by their memory estimate before the mesh is built (once: after 13-39 s of meshing)
+    for name, old, new, field_name in (("fem-n-2000", 'domain = "polygon"', 'domain = "unit_square"\nn = 2000',
+                                        "model.n"),
+                                       ("fem-triangle-h-1e-6", "h = 0.015", "h = 1e-6", "model.h"),
+                                       ("fem-grid-h-2e-3", 'mesher = "triangle"', 'mesher = "grid"', "model.h")):
+        text = FEM_TRIANGLE.replace(old, new)
+        if name == "fem-n-2000":
+            text = "\n".join(line for line in text.splitlines() if not line.startswith(("polygon", "mesher", "h ")))
+        elif name == "fem-grid-h-2e-3":
+            text = text.replace("[[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]",
+                                "[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]")
+            text = text.replace("h = 0.015", "h = 2e-3").replace("nt = 4", "nt = 400").replace('"P1"', '"P2"')
+        add(name, lambda w, text=text: ["evaluate", str(case_file(w, text=text))], codes=(2,),
+            check=all_of(names_field(field_name), lambda o: "" if o.seconds < 20 else
+                         f"refused after {o.seconds:.0f} s: the mesh was built before the estimate"))
+    add("fem-reaction-1e308", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE.replace("nt = 4", "nt = 4\n"
+                                                                                                "reaction = 1e308")))],
+        codes=(2,), check=names_field("model.reaction: must lie in [-1e6, 1e6]"))
+    file_case = FEM_TRIANGLE.replace('domain = "polygon"', 'domain = "file"\nmesh_file = "mesh.vtk"')
+    for line in ("h = 0.015\n", 'mesher = "triangle"\n', "polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]\n"):
+        file_case = file_case.replace(line, "")
+
+    def fifo_mesh(where):
+        os.mkfifo(where / "mesh.vtk")
+        return ["evaluate", str(case_file(where, text=file_case))]
+    add("fem-mesh-file-fifo", fifo_mesh, codes=(2,), check=names_field("model.mesh_file: cannot read"))
+
+    def relative_mesh(where):  # the case in case/, the mesh beside it, the command run from the entry's folder
+        import meshio
+
+        (where / "case").mkdir()
+        meshio.write(where / "case" / "mesh.vtk", meshio.Mesh([[0, 0, 0], [1, 0, 0], [0.5, 0.9, 0]],
+                                                              [("triangle", [[0, 1, 2]])]))
+        return ["evaluate", str(case_file(where / "case", text=file_case))]
+    add("fem-mesh-file-relative", relative_mesh, codes=(0,))
+
+
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
     where = work / entry.name
     held = entry.before(where) if entry.before else None
-    command = [sys.executable, "-m", "oed.cli", *entry.argv]
+    python = [sys.executable] if entry.argv[:1] == ["-c"] else [sys.executable, "-m", "oed.cli"]  # an API call: -c
+    command = [*python, *entry.argv]
     env = {**ENV, **entry.env}
     start = time.perf_counter()
+    if entry.stop_after is not None:
+        try:
+            subprocess.run(command, capture_output=True, cwd=where, env=env, timeout=entry.stop_after)
+            return entry, f"ended within {entry.stop_after:g} s"
+        except subprocess.TimeoutExpired as exc:
+            err = (exc.stderr or b"").decode(errors="replace")
+            return entry, entry.check(Outcome(None, "", err, time.perf_counter() - start, where))
     try:
         if entry.pipe_closed:
             read, write = os.pipe()
@@ -312,6 +470,7 @@ def main() -> int:
     parser.add_argument("--fuzz", type=int, default=40, help="cases of the fuzz generator (default 40)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per input (default 120)")
     parser.add_argument("--jobs", type=int, default=2, help="inputs run at a time (default 2)")
+    parser.add_argument("--select", default="", help="only the inputs whose name contains this text")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="oed-hostile-") as tmp:
         work = Path(tmp)
@@ -320,7 +479,7 @@ def main() -> int:
               file=sys.stderr, flush=True)
         subprocess.run([sys.executable, "-m", "oed.cli", "online", str(case_file(work / "base")), "-q", "--no-plot",
                         "-o", str(work / "finished")], check=True, env=ENV, capture_output=True, timeout=600)
-        entries = catalogue(work, args.fuzz)
+        entries = [e for e in catalogue(work, args.fuzz) if args.select in e.name]
         failures = []
         start = time.perf_counter()
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:

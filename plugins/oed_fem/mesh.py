@@ -17,6 +17,8 @@ for those and Triangle for every other polygon. Mesh files: meshio (Gmsh, VTK, .
 
 from __future__ import annotations
 
+import os
+import stat
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,6 +139,13 @@ def _split_ring(ring: np.ndarray, spacing: float, extra: np.ndarray) -> np.ndarr
     return np.array(out)
 
 
+def triangle_area(spacing: float) -> str:
+    """Triangle's area bound (the equilateral triangle of side `spacing`) in fixed notation, 12 significant
+    digits: Triangle reads no exponent (in 'a1e-05' it would read the area 1 and a switch 'e')."""
+    area = np.sqrt(3.0) / 4.0 * spacing**2
+    return np.format_float_positional(area, precision=12, unique=False, fractional=False, trim="-")
+
+
 def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: str) -> Mesh:
     """A quality mesh of the polygon by Triangle (module docstring)."""
     try:
@@ -159,8 +168,7 @@ def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: 
     data = {"vertices": np.concatenate(vertices), "segments": np.concatenate(edges)}
     if holes:
         data["holes"] = np.array(holes)
-    area = np.sqrt(3.0) / 4.0 * spacing**2  # the equilateral triangle of side `spacing`
-    out = triangle.triangulate(data, f"pq{MIN_ANGLE:g}a{area:.12g}")
+    out = triangle.triangulate(data, f"pq{MIN_ANGLE:g}a{triangle_area(spacing)}")
     mesh = MeshTri(np.ascontiguousarray(out["vertices"].T), np.ascontiguousarray(out["triangles"].T))
     return _with_boundaries(mesh, rings, polygon, segments, where)
 
@@ -217,6 +225,13 @@ def from_file(path: str, where: str) -> Mesh:
     from shapely.geometry import Polygon
     from shapely.ops import unary_union
 
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise InputError(f"{where}.mesh_file", f"cannot read {path!r} ({exc.strerror})") from None
+    if not stat.S_ISREG(info.st_mode):  # a FIFO or a device would be read without end
+        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file (a pipe, socket or device)"
+        raise InputError(f"{where}.mesh_file", f"cannot read {path!r}: it is {kind}")
     try:
         data = meshio.read(path)
     except Exception as exc:  # meshio raises many kinds (missing file, unknown format, parse errors)
