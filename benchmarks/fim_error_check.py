@@ -1,6 +1,6 @@
 """The estimated error of a FIM and of Psi_D (`oed.core.fim_error`) against the true error, and what it costs.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/fim_error_check.py
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/fim_error_check.py [--part square|corners]
 
 On the unit square, docs/convergence.md's configurations (a-static: Fig. 2's three static sensors;
 a-moving: one sensor moving with the wave; c-centre: one centre sensor), for the finite-difference model
@@ -11,21 +11,33 @@ constant (0.5), f = sin(pi x1) sin(pi x2), so y = c(t) sin(pi x1) sin(pi x2) wit
 lambda = 2 pi^2 theta, and g = dc/dtheta sin sin in closed form; M = sin^2(pi x_s) ... int_0^1 (dc/dtheta)^2 dt
 by adaptive quadrature (scipy.integrate.quad, to 1e-13), for a sensor at (0.3, 0.6).
 
+Domains with re-entrant corners (`--part corners`), bench_fem_tolerance.py's: the L-shape (one corner of
+3 pi / 2) and the unit square with the hole [0.4, 0.6]^2 (four), each with three static sensors beside the
+corners, P2 with nt = 120 on uniform meshes of h = 0.05, 0.025, 0.0125 and corner-graded ones of h = 0.05,
+0.025. The truth: P2 on the corner-graded mesh of h = 0.0125, its time error of nt = 120 removed by
+Richardson from the graded mesh of h = 0.025 at nt = 120 and 240 (the space change from 0.025 to 0.0125 is
+printed: it bounds the reference's own error).
+
 Then two checks of the method's choices. (1) The time part from the 4h mesh against the true time error
 (M(nt) - M(2 nt)) * 4/3 on the evaluated grid, beside the same from the 2h mesh. (2) Psi_D's error by
 first-order propagation of the signed matrix estimate, <grad Psi_D, S + T> (S as reported, and S from the 2h
 level alone), and by the entrywise bound sum |grad Psi_D|_ij |dM|_ij, beside the criterion's own estimate
 (what `oed.core.fim_error` reports) and the truth.
 
-Columns: est_rel / true_rel, the largest FIM entry error relative to sqrt(M_ii M_jj), estimated and true;
-entries, the range of est / true over the entries whose true error is above 1e-3 of the largest; est_D /
-true_D, Psi_D's; cost, the CPU seconds of the estimate over those of the solve and FIM it qualifies
-(assembly included: a fresh model).
+Columns: p_obs, the space order the estimate observed; true_rel / est_rel, the largest FIM entry error
+relative to sqrt(M_ii M_jj), true (against the reference) and estimated; entries est/true, the range of
+est / true over the entries whose true error is above 1e-3 of the largest (>= 1: covered; the upper end says
+how far it over-estimates); true_D / est_D, Psi_D's absolute error, and D ratio = est_D / true_D; solve_s,
+the CPU seconds of the solve and FIM the estimate qualifies (assembly included: a fresh model); cost, the
+estimate's CPU seconds over those; covers, whether every such entry and Psi_D are covered. A summary line
+closes the table.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -38,6 +50,8 @@ from oed.plugins import default_registry
 from oed_diffusion.model import Diffusion2D
 from oed_fem.model import FEMModel
 
+from bench_fem_tolerance import DOMAINS, model as polygon_model, reference  # this folder's: the same domains
+
 CONFIGS = {
     "a-static": [Sensor(Path.static(p)) for p in ([0.1, 0.1], [0.1, 0.5], [0.1, 0.9])],
     "a-moving": [Sensor(Path.waypoints([[0.1, 0.5], [0.9, 0.5]], 0.0, 1.0))],
@@ -45,6 +59,8 @@ CONFIGS = {
 }
 THETA = 0.5
 MMS_SENSOR = (0.3, 0.6)
+#: the spacing of the corner-graded reference mesh of the domains with corners
+POLYGON_REF = 0.0125
 
 
 def psi_d(fim):
@@ -83,7 +99,8 @@ def exact_mms_fim() -> np.ndarray:
     return np.array([[phi**2 * integral]])
 
 
-def row(label, make, sensors, truth, criteria) -> None:
+def row(label, make, sensors, truth, criteria) -> dict:
+    """One line of the table: the estimate of a fresh model's FIM against `truth`, and its cost."""
     model = make()
     clock = time.process_time()
     solution = model.solve()
@@ -99,18 +116,71 @@ def row(label, make, sensors, truth, criteria) -> None:
     big = true[iu] > 1e-3 * true.max()
     ratios = est[iu][big] / true[iu][big]
     true_d = abs(psi_d(fim) - psi_d(truth))
-    print(f"{label:<26} {error.orders['space']:6.2f} {est.max():10.2e} {true.max():10.2e}  "
-          f"[{ratios.min():5.2f}, {ratios.max():6.2f}] {error.criteria['D']:10.2e} {true_d:10.2e} "
-          f"{error.criteria['D'] / true_d:7.2f} {cost / seconds:6.2f}", flush=True)
+    out = {"label": label, "covered": bool(ratios.min() >= 1 and error.criteria["D"] >= true_d),
+           "ratio_d": error.criteria["D"] / true_d, "ratio_entries": (ratios.min(), ratios.max()),
+           "cost": cost / seconds, "seconds": seconds}
+    print(f"{label:<34} {error.orders['space']:5.2f} {true.max():9.2e} {est.max():9.2e} "
+          f"[{ratios.min():5.2f}, {ratios.max():6.2f}] {true_d:9.2e} {error.criteria['D']:9.2e} "
+          f"{out['ratio_d']:7.2f} {seconds:7.2f} {cost / seconds:5.2f}  {'yes' if out['covered'] else 'NO'}",
+          flush=True)
+    ROWS.append(out)
+    return out
+
+
+HEADER = (f"{'case':<34} {'p_obs':>5} {'true_rel':>9} {'est_rel':>9} {'entries est/true':>16} {'true_D':>9} "
+          f"{'est_D':>9} {'D ratio':>7} {'solve_s':>7} {'cost':>5}  covers")
+#: every row printed, for the summary
+ROWS: list[dict] = []
+
+
+def polygon_rows(criteria) -> None:
+    """The FEM model on domains with re-entrant corners (bench_fem_tolerance's domains and sensors), uniform
+    and corner-graded meshes, against a much finer graded mesh with its time error removed."""
+    for name, spec in DOMAINS.items():
+        sensors = [Sensor(Path.static(p)) for p in spec["sensors"]]
+        print(f"# {name}: sensors at {spec['sensors']}")
+        star = reference(spec, sensors, POLYGON_REF)
+        print(HEADER)
+        for refinement, spacings in (("uniform", (0.05, 0.025, 0.0125)), ("graded", (0.05, 0.025))):
+            for h in spacings:
+                row(f"FEM {name} {refinement} h={h}",
+                    lambda: polygon_model(spec, h=h, nt=120, refinement=refinement), sensors, star, criteria)
+
+
+def summary() -> None:
+    d = np.array([r["ratio_d"] for r in ROWS])
+    entries = np.array([r["ratio_entries"] for r in ROWS])
+    cost = np.array([r["cost"] for r in ROWS])
+    slow = [r for r in ROWS if r["seconds"] >= 0.1]
+    print(f"# summary over {len(ROWS)} rows: the estimate covers the true error (every entry above 1e-3 of the "
+          f"largest, and Psi_D) in {sum(r['covered'] for r in ROWS)}; Psi_D over-estimated by a factor "
+          f"{d.min():.2f} to {d.max():.1f} (median {np.median(d):.2f}); entries by {entries[:, 0].min():.2f} to "
+          f"{entries[:, 1].max():.0f}; cost {cost.min():.2f} to {cost.max():.2f} of the evaluation (median "
+          f"{np.median(cost):.2f}; where the solve takes 0.1 s or more: {max(r['cost'] for r in slow):.2f} at most)")
+    for r in ROWS:
+        if not r["covered"]:
+            print(f"#   not covered: {r['label']}")
 
 
 def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--part", choices=("all", "square", "corners"), default="all",
+                        help="the unit square and the manufactured case, the domains with corners, or both")
+    args = parser.parse_args()
     criteria = default_registry().criteria()
-    print(f"# fim_error_check -- {time.strftime('%Y-%m-%d %H:%M')}; the references take a minute")
+    print(f"# fim_error_check -- {time.strftime('%Y-%m-%d %H:%M')}, load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} cpus; the references take a minute or two")
+    if args.part in ("all", "square"):
+        unit_square_rows(criteria)
+    if args.part in ("all", "corners"):
+        polygon_rows(criteria)
+    summary()
+    return 0
+
+
+def unit_square_rows(criteria) -> None:
     fd_ref, fem_ref = references()
-    header = (f"{'case':<26} {'p_obs':>6} {'est_rel':>10} {'true_rel':>10}  {'entries est/true':>15} "
-              f"{'est_D':>10} {'true_D':>10} {'D ratio':>7} {'cost':>6}")
-    print(header)
+    print(HEADER)
     for nx in (30, 40, 60, 80):
         for name, sensors in CONFIGS.items():
             row(f"FD nx={nx} nt={2 * nx} {name}", lambda: Diffusion2D(nx=nx, nt=2 * nx), sensors, fd_ref[name],
@@ -130,7 +200,6 @@ def main() -> int:
             exact, criteria)
     time_part_check()
     propagation_check(fd_ref, criteria)
-    return 0
 
 
 def time_part_check() -> None:

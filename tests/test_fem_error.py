@@ -7,7 +7,9 @@ largest, and Psi_D) and is within 10 times the largest of it. The tolerance loop
 (true error too) on an L-shape given without h, and bad tolerances are refused naming the field.
 """
 
+import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -217,3 +219,19 @@ def test_a_tolerance_beyond_the_memory_limit_is_refused_before_its_mesh_is_built
     assert refused.value.field == "model.tolerance"
     assert model.mesh.mesh.t.shape[1] < 20000  # the rounds stopped at the prediction, not after meshing
     assert model._pending  # still to be met: a later solve does not pass the unmet tolerance off as met
+
+
+def test_a_case_file_with_corners_and_only_a_tolerance_meets_it_and_reports_its_error_bars(capsys):
+    """cases/fem/tolerance_corners.toml: an L with a square pillar (five re-entrant corners), no h."""
+    path = pathlib.Path(__file__).resolve().parents[1] / "cases" / "fem" / "tolerance_corners.toml"
+    case = oed.load_case(str(path))
+    assert case.model.options.h is None and case.model.tolerance == 2e-3
+    assert main(["evaluate", "--json", str(path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    fim, error = np.array(out["fim"]), out["error"]
+    assert set(error) >= {"fim", "criteria", "method"} and set(error["criteria"]) == set(out["criteria"])
+    assert np.max(FIMError.from_dict(error).relative(fim)) <= 2e-3  # every entry, as the tolerance asks
+    assert error["criteria"]["D"] > 0 and "Richardson" in error["method"]
+    assert "order observed" in out["discretization"] and "graded towards corners" in out["discretization"]
+    model = FEMModel(domain="polygon", polygon=case.model.options.polygon, holes=case.model.options.holes, h=0.1)
+    assert len(singular_corners(model.mesh, (), 2)) == 5  # what the grading refines towards

@@ -24,7 +24,13 @@ The time part from the 4h mesh was within 11-27% of the true time error on the u
 
 What is reported, each times the safety factor SAFETY:
 * `fim`: |S| + |T| entry by entry (an estimate of |M - M*|, not a proof), with the order observed on the
-  FIM as a whole (the ratio of the scaled norms of D2 and D1);
+  FIM as a whole (the ratio of the scaled norms of D2 and D1), and at least FLOOR times the largest such
+  estimate relative to sqrt(M_ii M_jj), times sqrt(M_ii M_jj): the entries do not all converge at the
+  FIM's order, and on meshes that are not nested (Triangle's, graded ones) each carries some of its mesh's
+  own pattern, so an entry whose estimate is small beside the others' is not trusted to be that small
+  (without the floor one entry in 46 checks fell short, 0.74 of its true error, on a graded mesh of a
+  square with a hole; `benchmarks/fim_error_check.py`). The largest relative estimate, which a tolerance
+  bounds, is unchanged by it;
 * `criteria`: each criterion by the same estimate applied to its own values Psi(M_k) at the four levels
   (its order observed on them where its differences fall monotonically, else the FIM's). Not by
   propagating the matrix estimate to first order, <grad Psi, S + T>: a FIM of few sensors is ill-conditioned
@@ -52,6 +58,8 @@ __all__ = ["FIMError", "Level", "SAFETY", "criteria_errors", "estimate_for", "me
 SAFETY = 2.0
 #: the lowest space order used: below it (differences that do not fall) the levels are not asymptotic
 MIN_ORDER = 0.5
+#: every entry's estimate relative to sqrt(M_ii M_jj) is at least this fraction of the largest (module docstring)
+FLOOR = 0.5
 
 
 @dataclass(frozen=True)
@@ -189,6 +197,16 @@ def _used(order: float, cap: float) -> float:
     return min(max(order, MIN_ORDER), cap) if math.isfinite(order) else MIN_ORDER
 
 
+def _floored(bound: np.ndarray, fim: np.ndarray) -> np.ndarray:
+    """The entry estimates raised to FLOOR times the largest, relative to sqrt(M_ii M_jj) (module docstring)."""
+    d = np.sqrt(np.abs(np.diag(fim)))
+    scale = np.outer(d, d)
+    if not np.any(scale > 0):
+        return bound
+    largest = float(np.max(np.divide(bound, scale, out=np.zeros_like(bound), where=scale > 0)))
+    return np.maximum(bound, FLOOR * largest * scale)
+
+
 def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, h_name: str = "h",
                         safety: float = SAFETY) -> FIMError:
     """The estimate of the module docstring from L0 = (h, dt), L1 = (2h, 2dt), L2 = (4h or 2h, 4dt) and
@@ -200,7 +218,7 @@ def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, 
     p = observed_order(norm2 / norm1 if norm1 > 0 else math.inf, h)
     used = _used(p, order_cap)
     space_part = parts.space(used, levels)
-    bound = safety * (np.abs(space_part) + np.abs(parts.time))
+    bound = _floored(safety * (np.abs(space_part) + np.abs(parts.time)), m0)
     grids = [{**lv.grid, "h": round(lv.h, 6), "dt": round(lv.dt, 6), "seconds": round(lv.seconds, 4),
               "fim": np.asarray(lv.fim).tolist()} for lv in levels]
     return FIMError(fim=bound, method=method, space=space_part, time=parts.time,
