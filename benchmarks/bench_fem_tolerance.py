@@ -8,7 +8,7 @@ beside the corners (our choice):
   square with a hole: the unit square without [0.4, 0.6]^2 (four such corners).
 For each tolerance and refinement (`refinement = "uniform"` or `"graded"`), FEMModel(tolerance=...)
 meets its tolerance for the sensors' FIM (`meet_tolerance`: rounds of solve + estimate); the columns are
-its wall time, the final mesh's degrees of freedom and nt, the estimated and the true largest FIM entry
+its wall and CPU time (all rounds), the final mesh's degrees of freedom and nt, the estimated and the true largest FIM entry
 error relative to sqrt(M_ii M_jj), and the estimated and true error of Psi_D = -log det M.
 
 The truth M*: P2 on the graded mesh at h = H_REF with nt = 120, plus the time error of nt = 120 removed by
@@ -79,22 +79,22 @@ def tolerance_rows(spec: dict, sensors, star: np.ndarray, tolerances, criteria) 
     for refinement in ("uniform", "graded"):
         for tol in tolerances:
             m = model(spec, tolerance=tol, refinement=refinement)
-            clock = time.perf_counter()
+            clock, cpu = time.perf_counter(), time.process_time()
             solution, error = m.meet_tolerance(goal)
-            seconds = time.perf_counter() - clock
+            seconds, cpu = time.perf_counter() - clock, time.process_time() - cpu
             fim = goal(solution)
             error.with_criteria(criteria)
             true_d = abs(psi_d(fim) - psi_d(star))
             est_rel, true_rel = float(np.max(error.relative(fim))), relative(fim - star, star)
-            print(f"{refinement:>8} {tol:8.0e} {seconds:8.1f} {m.n_dofs:8d} {m.nt:5d} {len(m.adaptation['rounds']):6d} "
+            print(f"{refinement:>8} {tol:8.0e} {seconds:8.1f} {cpu:7.1f} {m.n_dofs:8d} {m.nt:5d} {len(m.adaptation['rounds']):6d} "
                   f"{est_rel:10.2e} {true_rel:10.2e} {error.criteria['D']:10.2e} {true_d:10.2e} "
                   f"{'yes' if true_rel <= tol else 'NO':>8}", flush=True)
 
 
 def fixed_rows(spec: dict, sensors, star: np.ndarray, criteria) -> None:
     for h in FIXED:
-        m = model(spec, h=h)
         clock = time.process_time()
+        m = model(spec, h=h)  # its mesh, as the estimate builds its coarser ones
         solution = m.solve()
         fim = fisher_information(solution, sensors)
         seconds = time.process_time() - clock
@@ -138,9 +138,9 @@ def main() -> int:
         sensors = [Sensor(Path.static(p)) for p in spec["sensors"]]
         print(f"\n== {name}: sensors at {spec['sensors']}")
         star = reference(spec, sensors, 2 * H_REF if args.quick else H_REF)
-        print("refinement      tol   wall_s     dofs    nt rounds    est_rel   true_rel      est_D     true_D  met")
+        print("refinement      tol   wall_s   cpu_s     dofs    nt rounds    est_rel   true_rel      est_D     true_D  met")
         tolerance_rows(spec, sensors, star, tolerances, criteria)
-        print("uniform h, given: the estimate against the truth; cost = its CPU time / the solve and FIM's")
+        print("uniform h, given: the estimate against the truth; cost = its CPU time / the mesh, solve and FIM's")
         print("       h     dofs  solve_s   cost  p_obs p_used    est_rel   true_rel      est_D     true_D")
         fixed_rows(spec, sensors, star, criteria)
     return 0

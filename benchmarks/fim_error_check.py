@@ -28,8 +28,8 @@ Columns: p_obs, the space order the estimate observed; true_rel / est_rel, the l
 relative to sqrt(M_ii M_jj), true (against the reference) and estimated; entries est/true, the range of
 est / true over the entries whose true error is above 1e-3 of the largest (>= 1: covered; the upper end says
 how far it over-estimates); true_D / est_D, Psi_D's absolute error, and D ratio = est_D / true_D; solve_s,
-the CPU seconds of the solve and FIM the estimate qualifies (assembly included: a fresh model); cost, the
-estimate's CPU seconds over those; covers, whether every such entry and Psi_D are covered. A summary line
+the CPU seconds of the evaluation the estimate qualifies (a fresh model: its mesh and assembly, the solve
+and the FIM, as `oed evaluate` does them); cost, the estimate's CPU seconds over those; covers, whether every such entry and Psi_D are covered. A summary line
 closes the table.
 """
 
@@ -101,8 +101,8 @@ def exact_mms_fim() -> np.ndarray:
 
 def row(label, make, sensors, truth, criteria) -> dict:
     """One line of the table: the estimate of a fresh model's FIM against `truth`, and its cost."""
-    model = make()
     clock = time.process_time()
+    model = make()  # its mesh, as the estimate builds its coarser ones
     solution = model.solve()
     fim = fisher_information(solution, sensors)
     seconds = time.process_time() - clock
@@ -151,7 +151,7 @@ def summary() -> None:
     d = np.array([r["ratio_d"] for r in ROWS])
     entries = np.array([r["ratio_entries"] for r in ROWS])
     cost = np.array([r["cost"] for r in ROWS])
-    slow = [r for r in ROWS if r["seconds"] >= 0.1]
+    slow = [r for r in ROWS if r["seconds"] >= 0.1] or ROWS
     print(f"# summary over {len(ROWS)} rows: the estimate covers the true error (every entry above 1e-3 of the "
           f"largest, and Psi_D) in {sum(r['covered'] for r in ROWS)}; Psi_D over-estimated by a factor "
           f"{d.min():.2f} to {d.max():.1f} (median {np.median(d):.2f}); entries by {entries[:, 0].min():.2f} to "
