@@ -8,8 +8,8 @@ beside the corners (our choice):
   square with a hole: the unit square without [0.4, 0.6]^2 (four such corners).
 For each tolerance and refinement (`refinement = "uniform"` or `"graded"`), FEMModel(tolerance=...)
 meets its tolerance for the sensors' FIM (`meet_tolerance`: rounds of solve + estimate); the columns are
-its wall and CPU time (all rounds), the final mesh's degrees of freedom and nt, the estimated and the true largest FIM entry
-error relative to sqrt(M_ii M_jj), and the estimated and true error of Psi_D = -log det M.
+its wall and CPU time (all rounds), the final mesh's degrees of freedom and nt, the estimated and the true
+largest FIM entry error relative to sqrt(M_ii M_jj), and the estimated and true error of Psi_D = -log det M.
 
 The truth M*: P2 on the graded mesh at h = H_REF with nt = 120, plus the time error of nt = 120 removed by
 Richardson from the graded mesh at 2 H_REF with nt = 120 and 240 (Crank-Nicolson, order 2); printed with

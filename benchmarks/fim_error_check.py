@@ -16,7 +16,9 @@ Domains with re-entrant corners (`--part corners`), bench_fem_tolerance.py's: th
 corners, P2 with nt = 120 on uniform meshes of h = 0.05, 0.025, 0.0125 and corner-graded ones of h = 0.05,
 0.025. The truth: P2 on the corner-graded mesh of h = 0.0125, its time error of nt = 120 removed by
 Richardson from the graded mesh of h = 0.025 at nt = 120 and 240 (the space change from 0.025 to 0.0125 is
-printed: it bounds the reference's own error).
+printed: it bounds the reference's own error). Then the L-shape's sensors moved by (s, s), s = 0.012 and
+0.025, on meshes of h = 0.09 ... 0.04: on coarse meshes a P2 field's point values make the error a
+non-smooth function of h, where the extrapolation is least reliable.
 
 Then two checks of the method's choices. (1) The time part from the 4h mesh against the true time error
 (M(nt) - M(2 nt)) * 4/3 on the evaluated grid, beside the same from the 2h mesh. (2) Psi_D's error by
@@ -29,8 +31,8 @@ relative to sqrt(M_ii M_jj), true (against the reference) and estimated; entries
 est / true over the entries whose true error is above 1e-3 of the largest (>= 1: covered; the upper end says
 how far it over-estimates); true_D / est_D, Psi_D's absolute error, and D ratio = est_D / true_D; solve_s,
 the CPU seconds of the evaluation the estimate qualifies (a fresh model: its mesh and assembly, the solve
-and the FIM, as `oed evaluate` does them); cost, the estimate's CPU seconds over those; covers, whether every such entry and Psi_D are covered. A summary line
-closes the table.
+and the FIM, as `oed evaluate` does them); cost, the estimate's CPU seconds over those; covers, whether
+every such entry and Psi_D are covered. A summary line closes the table.
 """
 
 from __future__ import annotations
@@ -61,6 +63,8 @@ THETA = 0.5
 MMS_SENSOR = (0.3, 0.6)
 #: the spacing of the corner-graded reference mesh of the domains with corners
 POLYGON_REF = 0.0125
+#: the L-shape's sensors moved by (s, s), s in SHIFTS
+SHIFTS = (0.012, 0.025)
 
 
 def psi_d(fim):
@@ -147,6 +151,21 @@ def polygon_rows(criteria) -> None:
                     lambda: polygon_model(spec, h=h, nt=120, refinement=refinement), sensors, star, criteria)
 
 
+def shifted_rows(criteria) -> None:
+    """The L-shape's sensors moved by (s, s): a point value of a P2 field depends on where the point falls in
+    its triangle, so on coarse meshes the error is not a smooth function of h (bench_fem_tolerance.py
+    --alignment), the regime where an extrapolation from coarser meshes is least reliable."""
+    spec = DOMAINS["L-shape"]
+    for shift in SHIFTS:
+        sensors = [Sensor(Path.static([x + shift, y + shift])) for x, y in spec["sensors"]]
+        print(f"# L-shape, sensors moved by ({shift}, {shift})")
+        star = reference(spec, sensors, POLYGON_REF)
+        for refinement in ("uniform", "graded"):
+            for h in (0.09, 0.07, 0.05, 0.04):
+                row(f"FEM L-shape +{shift} {refinement} h={h}",
+                    lambda: polygon_model(spec, h=h, nt=120, refinement=refinement), sensors, star, criteria)
+
+
 def summary() -> None:
     d = np.array([r["ratio_d"] for r in ROWS])
     entries = np.array([r["ratio_entries"] for r in ROWS])
@@ -174,6 +193,7 @@ def main() -> int:
         unit_square_rows(criteria)
     if args.part in ("all", "corners"):
         polygon_rows(criteria)
+        shifted_rows(criteria)
     summary()
     return 0
 

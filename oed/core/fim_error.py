@@ -28,15 +28,15 @@ What is reported, each times the safety factor SAFETY:
   estimate relative to sqrt(M_ii M_jj), times sqrt(M_ii M_jj): the entries do not all converge at the
   FIM's order, and on meshes that are not nested (Triangle's, graded ones) each carries some of its mesh's
   own pattern, so an entry whose estimate is small beside the others' is not trusted to be that small
-  (without the floor one entry in 46 checks fell short, 0.74 of its true error, on a graded mesh of a
-  square with a hole; `benchmarks/fim_error_check.py`). The largest relative estimate, which a tolerance
-  bounds, is unchanged by it;
+  (without the floor one entry of one of the 40 cases of `benchmarks/fim_error_check.py` fell short, 0.74
+  of its true error, on a graded mesh of a square with a hole). The largest relative estimate, which a
+  tolerance bounds, is unchanged by it;
 * `criteria`: each criterion by the same estimate applied to its own values Psi(M_k) at the four levels
   (its order observed on them where its differences fall monotonically, else the FIM's). Not by
   propagating the matrix estimate to first order, <grad Psi, S + T>: a FIM of few sensors is ill-conditioned
   (condition 8.7e4, scaled, for one centre sensor), and on the 40 x 40 grid an estimate of M - M* within 16%
   of every entry gave Psi_D's error as 2.5e-3 where it is 2.0e-2; the bound sum_ij |grad Psi|_ij |dM|_ij
-  overstates it 27 to 3800 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
+  overstates it 31 to 4600 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
   criterion's own convergence.
 The estimate holds where the coarse levels are in the asymptotic range; where they are not (a coarse
 mesh that does not resolve the forcing) it overstates the error, as docs/fem.md measures.
