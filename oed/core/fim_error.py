@@ -17,8 +17,10 @@ Richardson extrapolation,
     space part  S = a h0^p = -D1 / ((h1/h0)^p - 1),      time part  T = b dt0^2,
 
 signed estimates of M(h, dt) - M* (S, entry by entry, is the larger of this and the same from L3 alone,
--(c0 - c3) / ((h3/h0)^p - 1): `_Parts.space` says why). The coarse levels cost 1/8 + 1/64 + 1/32 of the evaluation's solve
-where the solve's cost grows like (unknowns x steps), plus each level's fixed cost (assembly, set-up).
+-(c0 - c3) / ((h3/h0)^p - 1): `_Parts.space` says why). The coarse levels cost 1/8 + 1/64 + 1/32 of the
+evaluation's solve where the solve's cost grows like (unknowns x steps), plus each level's fixed cost
+(meshing, assembly, set-up, per-step overhead): 0.15-0.34 of the evaluation at the models' default grids and
+finer (docs/fem.md, docs/convergence.md).
 The time part from the 4h mesh was within 11-27% of the true time error on the unit square (0-7% from the
 2h mesh), well inside the safety factor.
 
@@ -39,7 +41,9 @@ What is reported, each times the safety factor SAFETY:
   overstates it 31 to 4600 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
   criterion's own convergence.
 The estimate holds where the coarse levels are in the asymptotic range; where they are not (a coarse
-mesh that does not resolve the forcing) it overstates the error, as docs/fem.md measures.
+mesh that does not resolve the forcing) it overstates the error as a rule, and can understate it where the
+error is not smooth in h (point values of P2 fields on very coarse meshes: once in the 56 cases of
+docs/fem.md, 0.52 of Psi_D's error on a graded L at h = 0.09).
 """
 
 from __future__ import annotations
@@ -210,7 +214,8 @@ def _floored(bound: np.ndarray, fim: np.ndarray) -> np.ndarray:
 def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, h_name: str = "h",
                         safety: float = SAFETY) -> FIMError:
     """The estimate of the module docstring from L0 = (h, dt), L1 = (2h, 2dt), L2 = (4h or 2h, 4dt) and
-    L3 = (4h, 2dt); `order_cap` is the highest space order the model's discretization reaches."""
+    L3 = (4h, 2dt); `order_cap` is the highest space order the model's discretization reaches; `method` says
+    how the levels were made (the orders are appended to it)."""
     m0 = np.asarray(levels[0].fim, dtype=float)
     parts = _Parts.of([np.asarray(lv.fim, dtype=float) for lv in levels], levels)
     norm1, norm2 = _scaled_norm(parts.d1, m0), _scaled_norm(parts.d2, m0)
@@ -221,6 +226,9 @@ def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, 
     bound = _floored(safety * (np.abs(space_part) + np.abs(parts.time)), m0)
     grids = [{**lv.grid, "h": round(lv.h, 6), "dt": round(lv.dt, 6), "seconds": round(lv.seconds, 4),
               "fim": np.asarray(lv.fim).tolist()} for lv in levels]
+    observed = f"{p:.2f}" if math.isfinite(p) else "n/a"
+    method = (f"{method}, space order {observed} observed in {h_name} ({used:.2f} used, cap {order_cap:.3g}), "
+              f"time order 2 (assumed)")
     return FIMError(fim=bound, method=method, space=space_part, time=parts.time,
                     orders={"space": p, "space_used": used, "space_cap": order_cap, "time": 2.0, "h": h_name},
                     seconds=sum(lv.seconds for lv in levels[1:]), levels=grids, safety=safety)

@@ -75,8 +75,7 @@ def fim_error(model, solution, fim) -> FIMError | None:
                          solution.coarse if extrapolated else None))
     levels.append(_level(model, nx3, nt // 4, theta, horizon, actuators, fim))
     levels.append(_level(model, nx3, nt // 2, theta, horizon, actuators, fim))
-    method = (f"Richardson from 3 coarser grids (nx = {nx1}/{nx3}/{nx3}, nt = {nt // 2}/{nt // 4}/{nt // 2}), "
-              f"space order observed (cap {ORDER:g}), time order 2")
+    method = f"Richardson from 3 coarser grids (nx = {nx1}/{nx3}/{nx3}, nt = {nt // 2}/{nt // 4}/{nt // 2})"
     if extrapolated:
         method = "upper bound: the finer grid's error (the extrapolation's is of higher order); " + method
     error = richardson_estimate(levels, ORDER, method, "h = 1/(nx+1)")

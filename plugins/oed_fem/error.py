@@ -79,6 +79,5 @@ def fim_error(model, solution, fim) -> FIMError | None:
     cap = model.family.order_cap(model.mesh)
     dofs = "/".join(str(lv.grid["dofs"]) for lv in levels[1:])
     steps = "/".join(str(lv.grid["nt"]) for lv in levels[1:])
-    method = (f"Richardson from 3 coarser meshes ({dofs} dofs, nt = {steps}), space order "
-              f"observed in h_eff (cap {cap:.3g}), time order 2")
+    method = f"Richardson from 3 coarser meshes ({dofs} dofs, nt = {steps})"  # the orders follow
     return richardson_estimate(levels, cap, method, "h_eff = sqrt(area/dofs)")
