@@ -190,7 +190,7 @@ class _Parts:
     def space(self, order: float, levels: Sequence[Level]):
         """-D / ((h_k/h0)^p - 1) from L1 and from L3 alone, the larger in magnitude (entry by entry): point
         values of P2 fields depend on where the point falls in its triangle, so the error is not smooth in h
-        (docs/fem.md: Psi_D's error changes sign five times between h = 0.09 and 0.03 on a graded L-shape)
+        (docs/fem.md: Psi_D's error changes sign four times between h = 0.09 and 0.03 on a graded L-shape)
         and one coarser level can agree with the evaluation by chance."""
         from_l1 = -self.d1 / ((levels[1].h / levels[0].h) ** order - 1.0)
         from_l3 = -self.d3 / ((levels[3].h / levels[0].h) ** order - 1.0)
