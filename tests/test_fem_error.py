@@ -97,6 +97,10 @@ def test_on_a_uniform_mesh_of_an_l_shape_the_estimate_uses_the_order_the_corner_
     assert error.orders["space_cap"] == pytest.approx(4 / 3)  # 2 lambda, lambda = 2/3 at the 3 pi / 2 corner
     assert error.orders["space_used"] <= 4 / 3 + 1e-12
     assert_covers_within_ten(fim, error, lshape_truth)
+    # the order observed is stated where the error is printed, and no entry's estimate is below half the largest
+    assert f"space order {error.orders['space']:.2f} observed" in error.method
+    relative = error.relative(fim)
+    assert relative.min() >= 0.5 * relative.max() - 1e-15
 
 
 def test_a_tolerance_is_met_on_an_l_shape_given_without_h(lshape_truth):
