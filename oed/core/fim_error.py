@@ -30,8 +30,8 @@ What is reported, each times the safety factor SAFETY:
   estimate relative to sqrt(M_ii M_jj), times sqrt(M_ii M_jj): the entries do not all converge at the
   FIM's order, and on meshes that are not nested (Triangle's, graded ones) each carries some of its mesh's
   own pattern, so an entry whose estimate is small beside the others' is not trusted to be that small
-  (without the floor one entry of one of the 40 cases of `benchmarks/fim_error_check.py` fell short, 0.74
-  of its true error, on a graded mesh of a square with a hole). The largest relative estimate, which a
+  (without the floor one entry in the first 40 cases of `benchmarks/fim_error_check.py` fell short, 0.74 of
+  its true error, on a graded mesh of a square with a hole). The largest relative estimate, which a
   tolerance bounds, is unchanged by it;
 * `criteria`: each criterion by the same estimate applied to its own values Psi(M_k) at the four levels
   (its order observed on them where its differences fall monotonically, else the FIM's). Not by
