@@ -17,23 +17,33 @@ Richardson extrapolation,
     space part  S = a h0^p = -D1 / ((h1/h0)^p - 1),      time part  T = b dt0^2,
 
 signed estimates of M(h, dt) - M* (S, entry by entry, is the larger of this and the same from L3 alone,
--(c0 - c3) / ((h3/h0)^p - 1): `_Parts.space` says why). The coarse levels cost 1/8 + 1/64 + 1/32 of the evaluation's solve
-where the solve's cost grows like (unknowns x steps), plus each level's fixed cost (assembly, set-up).
+-(c0 - c3) / ((h3/h0)^p - 1): `_Parts.space` says why). The coarse levels cost 1/8 + 1/64 + 1/32 of the
+evaluation's solve where the solve's cost grows like (unknowns x steps), plus each level's fixed cost
+(meshing, assembly, set-up, per-step overhead): 0.15-0.34 of the evaluation at the models' default grids and
+finer (docs/fem.md, docs/convergence.md).
 The time part from the 4h mesh was within 11-27% of the true time error on the unit square (0-7% from the
 2h mesh), well inside the safety factor.
 
 What is reported, each times the safety factor SAFETY:
 * `fim`: |S| + |T| entry by entry (an estimate of |M - M*|, not a proof), with the order observed on the
-  FIM as a whole (the ratio of the scaled norms of D2 and D1);
+  FIM as a whole (the ratio of the scaled norms of D2 and D1), and at least FLOOR times the largest such
+  estimate relative to sqrt(M_ii M_jj), times sqrt(M_ii M_jj): the entries do not all converge at the
+  FIM's order, and on meshes that are not nested (Triangle's, graded ones) each carries some of its mesh's
+  own pattern, so an entry whose estimate is small beside the others' is not trusted to be that small
+  (without the floor one entry in the first 40 cases of `benchmarks/fim_error_check.py` fell short, 0.74 of
+  its true error, on a graded mesh of a square with a hole). The largest relative estimate, which a
+  tolerance bounds, is unchanged by it;
 * `criteria`: each criterion by the same estimate applied to its own values Psi(M_k) at the four levels
   (its order observed on them where its differences fall monotonically, else the FIM's). Not by
   propagating the matrix estimate to first order, <grad Psi, S + T>: a FIM of few sensors is ill-conditioned
   (condition 8.7e4, scaled, for one centre sensor), and on the 40 x 40 grid an estimate of M - M* within 16%
   of every entry gave Psi_D's error as 2.5e-3 where it is 2.0e-2; the bound sum_ij |grad Psi|_ij |dM|_ij
-  overstates it 27 to 3800 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
+  overstates it 31 to 4600 times (`python benchmarks/fim_error_check.py`). The values Psi(M_k) carry the
   criterion's own convergence.
 The estimate holds where the coarse levels are in the asymptotic range; where they are not (a coarse
-mesh that does not resolve the forcing) it overstates the error, as docs/fem.md measures.
+mesh that does not resolve the forcing) it overstates the error as a rule, and can understate it where the
+error is not smooth in h (point values of P2 fields on very coarse meshes: once in the 56 cases of
+docs/fem.md, 0.52 of Psi_D's error on a graded L at h = 0.09).
 """
 
 from __future__ import annotations
@@ -52,6 +62,8 @@ __all__ = ["FIMError", "Level", "SAFETY", "criteria_errors", "estimate_for", "me
 SAFETY = 2.0
 #: the lowest space order used: below it (differences that do not fall) the levels are not asymptotic
 MIN_ORDER = 0.5
+#: every entry's estimate relative to sqrt(M_ii M_jj) is at least this fraction of the largest (module docstring)
+FLOOR = 0.5
 
 
 @dataclass(frozen=True)
@@ -178,7 +190,7 @@ class _Parts:
     def space(self, order: float, levels: Sequence[Level]):
         """-D / ((h_k/h0)^p - 1) from L1 and from L3 alone, the larger in magnitude (entry by entry): point
         values of P2 fields depend on where the point falls in its triangle, so the error is not smooth in h
-        (docs/fem.md: Psi_D's error changes sign five times between h = 0.09 and 0.03 on a graded L-shape)
+        (docs/fem.md: Psi_D's error changes sign four times between h = 0.09 and 0.03 on a graded L-shape)
         and one coarser level can agree with the evaluation by chance."""
         from_l1 = -self.d1 / ((levels[1].h / levels[0].h) ** order - 1.0)
         from_l3 = -self.d3 / ((levels[3].h / levels[0].h) ** order - 1.0)
@@ -189,10 +201,21 @@ def _used(order: float, cap: float) -> float:
     return min(max(order, MIN_ORDER), cap) if math.isfinite(order) else MIN_ORDER
 
 
+def _floored(bound: np.ndarray, fim: np.ndarray) -> np.ndarray:
+    """The entry estimates raised to FLOOR times the largest, relative to sqrt(M_ii M_jj) (module docstring)."""
+    d = np.sqrt(np.abs(np.diag(fim)))
+    scale = np.outer(d, d)
+    if not np.any(scale > 0):
+        return bound
+    largest = float(np.max(np.divide(bound, scale, out=np.zeros_like(bound), where=scale > 0)))
+    return np.maximum(bound, FLOOR * largest * scale)
+
+
 def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, h_name: str = "h",
                         safety: float = SAFETY) -> FIMError:
     """The estimate of the module docstring from L0 = (h, dt), L1 = (2h, 2dt), L2 = (4h or 2h, 4dt) and
-    L3 = (4h, 2dt); `order_cap` is the highest space order the model's discretization reaches."""
+    L3 = (4h, 2dt); `order_cap` is the highest space order the model's discretization reaches; `method` says
+    how the levels were made (the orders are appended to it)."""
     m0 = np.asarray(levels[0].fim, dtype=float)
     parts = _Parts.of([np.asarray(lv.fim, dtype=float) for lv in levels], levels)
     norm1, norm2 = _scaled_norm(parts.d1, m0), _scaled_norm(parts.d2, m0)
@@ -200,9 +223,12 @@ def richardson_estimate(levels: Sequence[Level], order_cap: float, method: str, 
     p = observed_order(norm2 / norm1 if norm1 > 0 else math.inf, h)
     used = _used(p, order_cap)
     space_part = parts.space(used, levels)
-    bound = safety * (np.abs(space_part) + np.abs(parts.time))
+    bound = _floored(safety * (np.abs(space_part) + np.abs(parts.time)), m0)
     grids = [{**lv.grid, "h": round(lv.h, 6), "dt": round(lv.dt, 6), "seconds": round(lv.seconds, 4),
               "fim": np.asarray(lv.fim).tolist()} for lv in levels]
+    observed = f"{p:.2f}" if math.isfinite(p) else "n/a"
+    method = (f"{method}, space order {observed} observed in {h_name} ({used:.2f} used, cap {order_cap:.3g}), "
+              f"time order 2 (assumed)")
     return FIMError(fim=bound, method=method, space=space_part, time=parts.time,
                     orders={"space": p, "space_used": used, "space_cap": order_cap, "time": 2.0, "h": h_name},
                     seconds=sum(lv.seconds for lv in levels[1:]), levels=grids, safety=safety)
