@@ -70,7 +70,8 @@ class Discretization:
         """The method, grid and orders; `observed` (e.g. `oed.core.fim_error.FIMError.describe_orders()`) replaces
         the orders of smooth solutions by the ones measured."""
         grid = ", ".join(f"{k}={v}" for k, v in self.grid.items())
-        orders = observed or f"order {self.order_space} in space, {self.order_time} in time"
+        orders = observed or (f"order {self.order_space} in space for smooth solutions (not measured here), "
+                              f"{self.order_time} in time")
         return f"{self.method} ({grid}); {orders}. {self.notes}".strip()
 
 

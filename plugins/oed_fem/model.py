@@ -26,7 +26,8 @@ with one LU factorization of M + dt/2 S per parameter vector, shared by the
 state and every sensitivity. The load F^k = B^T W f(x_q, t_k) is a Gauss
 quadrature (degree 6) of the forcing; the same B and W carry the adjoint back
 to the actuators. Between nodes, values and gradients are the finite-element
-functions themselves (error O(h^{p+1}) in L2 for P_p, gradients O(h^p)),
+functions themselves (error O(h^{p+1}) in L2 for P_p, gradients O(h^p), for smooth solutions: re-entrant
+corners lower both, to about O(h^1.3) in the FIM; see plugins/oed_fem/error.py),
 linear in time (O(dt^2)).
 """
 from __future__ import annotations
