@@ -33,11 +33,13 @@ CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
 
 def run(case, registry, rule: str, seed: int):
     from oed.closedloop.experiment import build_experiment
+    from oed.closedloop.loop import Loop
 
     online = {**case.online, "strategy": {"name": "interlaced", "basin": rule}}
     experiment = build_experiment(dataclasses.replace(case, online=online), registry, seed)
-    setup, rows = timed_online_run(experiment)
-    summary, _ = experiment.strategy.result()
+    loop = Loop(experiment)
+    setup, rows = timed_online_run(experiment, loop)
+    summary = loop.result().to_dict()
     return setup, rows, summary
 
 

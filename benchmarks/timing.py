@@ -28,13 +28,16 @@ def machine_line() -> str:
             f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
 
 
-def timed_online_run(experiment) -> tuple[float, list]:
-    """An online experiment run through its strategy: (seconds of the strategy's set-up, the segment records)."""
-    strategy = experiment.strategy
+def timed_online_run(experiment, loop=None) -> tuple[float, list]:
+    """An online experiment run through its loop (`oed.closedloop.loop.Loop`, made here unless given): (seconds of
+    the loop's set-up, the segment records)."""
+    from oed.closedloop.loop import Loop
+
+    loop = Loop(experiment) if loop is None else loop
     clock = time.perf_counter()
-    strategy.setup(experiment)
+    loop.setup()
     setup = time.perf_counter() - clock
     rows = []
-    while not strategy.done:
-        rows.append(strategy.make_step())
+    while not loop.done:
+        rows.append(loop.make_step())
     return setup, rows

@@ -138,14 +138,14 @@ def oed_estimators():
 
 @hookspec
 def oed_strategies():
-    """Return {name: factory}; ``factory()`` builds an `oed.closedloop.strategy.Strategy`: what drives an online experiment.
+    """Return {name: factory}; ``factory(**options)`` builds an `oed.closedloop.strategy.Strategy`: what an online
+    experiment decides.
 
-    A strategy decides, segment by segment, when to estimate and when to
-    re-plan, and for which theta (interlaced: re-plan for each new estimate;
-    open loop: plan once for theta^0; oracle: plan once for the true theta).
-    ``setup(experiment)`` sets up the experiment's planner, simulator and
-    estimator and makes the first plan; ``make_step()`` runs one segment and
-    returns its `oed.closedloop.strategy.Segment`; ``checkpoint()``/``restore(...)`` save
-    and continue a run; ``result()`` is its summary. A failed estimate or
-    re-plan keeps the previous one and says so in the segment, never silently.
+    A strategy decides, segment by segment, when to estimate and whether to
+    re-plan, for which theta, and by which basin rule (interlaced: re-plan for
+    each new estimate; open loop: plan once for theta^0; oracle: plan once for
+    the true theta). The core's loop, `oed.closedloop.loop.Loop`, runs it: the
+    stages, the plans, the checkpoint and the result are the loop's. A failed
+    estimate or re-plan keeps the previous one and says so in the segment,
+    never silently.
     """

@@ -1,4 +1,4 @@
-"""The basin rule of the online re-plan (`oed.closedloop.loop.BasinOptions`, `Loop.basin_start`).
+"""The basin rule of the online re-plan (`oed.closedloop.basin`: the policy `BasinOptions`, the rule `BasinRule`).
 
 At a re-plan a small cheap global phase runs from where the vehicles are; when the plan the re-plan would
 start from is behind its best by more than the threshold, the polish starts from that best. Truths: the
@@ -22,8 +22,10 @@ import pytest
 
 from oed.cases.case import load_case
 from oed.closedloop.experiment import build_experiment
-from oed.closedloop.loop import BasinOptions, relative_change
-from oed.closedloop.strategy import Segment
+from oed.closedloop.basin import BasinOptions, relative_change
+from oed.closedloop.loop import Loop
+from oed.closedloop.records import Segment
+from oed.closedloop.stages import information_so_far
 from oed.core.fim import fisher_information
 from oed.core.geometry import Window
 from oed.design.planner import Guess, Plan
@@ -123,18 +125,21 @@ class Recorder(logging.Handler):
 def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, monkeypatch):
     experiment = experiment_of(tmp_path, FAR)
     strategy = experiment.strategy
-    strategy.setup(experiment)
+    loop = Loop(experiment)
+    loop.setup()
     strategy.replans = False  # the first segment measured and estimated; its re-plan made by hand below
-    strategy.make_step()
+    loop.make_step()
     del strategy.replans
-    theta = strategy.estimator.theta
+    theta = loop.estimator.theta
     window = Window(0.25, 1.0)
-    start = strategy.active_plan(0.25).state_at(0.25)
-    solution = strategy.problem.solve(theta)
-    prior = strategy.information_so_far(theta, solution)
-    problem = strategy.problem
+    start = loop.schedule.active(0.25).state_at(0.25)
+    solution = loop.problem.solve(theta)
+    prior = information_so_far(loop.estimator.estimate, loop.data, theta, solution)
+    problem = loop.problem
+    rule = loop.replanning.basin
+    last = loop.last_global_theta()  # the first plan's theta: its global phase ran there
 
-    here = strategy.problem_from(start)
+    here = rule.problem_from(start)
     np.testing.assert_allclose(here.starts(), np.array(start), atol=1e-12)
     here.remember(solution)
     landscape = global_phase(here, SearchOptions(starts=24, segments=10, seed=0), theta=theta, window=window,
@@ -149,7 +154,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     in_worse = plan_on(worse, theta, window)
     warm_psi = psi_here(problem, in_worse, theta, window, prior)
     assert warm_psi == pytest.approx(worse.psi, abs=1e-9)  # the landscape's Psi is eq. 8 at high fidelity
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
+    record, start_from = rule.step(1, theta, window, start, prior, in_worse, last)
     assert record.changed and record.rule == "global" and record.threshold == threshold
     assert record.warm_psi == pytest.approx(warm_psi, abs=1e-9)
     assert record.global_psi == pytest.approx(best.psi, abs=1e-3)  # 12 starts find the best basin here
@@ -157,23 +162,23 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     assert record.starts == 12 and record.seconds > 0
     assert isinstance(start_from, Guess)
     assert path_distance(np.array(start_from.states), best.knots, roles) < 0.05
-    polished = strategy.planner.make_step(theta, window, start, prior, start_from)
+    polished = loop.planner.make_step(theta, window, start, prior, start_from)
     assert polished.optimal and polished.value_hifi < warm_psi - 10 * threshold
 
     # the plan already best: the rule keeps it (the warm re-plan as without the rule)
     in_best = plan_on(best, theta, window)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_best)
+    record, start_from = rule.step(1, theta, window, start, prior, in_best, last)
     assert not record.changed and start_from is in_best
     assert record.gap <= threshold and record.warm_psi == pytest.approx(psi_here(problem, in_best, theta, window,
                                                                                  prior), abs=1e-9)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, polished)
+    record, start_from = rule.step(1, theta, window, start, prior, polished, last)
     assert not record.changed and start_from is polished  # nor the polished plan of the better basin
 
     # no cheap model, or a global phase that fails: the warm re-plan, and the record says why
     import oed.design.search
 
     monkeypatch.setattr(oed.design.search, "global_phase", lambda *args, **kw: None)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
+    record, start_from = rule.step(1, theta, window, start, prior, in_worse, last)
     assert start_from is in_worse and not record.changed and record.global_psi is None
     assert record.note == "no cheap model of this problem" and "no global phase" in record.describe()
 
@@ -181,7 +186,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
         raise np.linalg.LinAlgError("singular matrix")
 
     monkeypatch.setattr(oed.design.search, "global_phase", failing)
-    record, start_from = strategy.basin_start(1, theta, window, start, prior, in_worse)
+    record, start_from = rule.step(1, theta, window, start, prior, in_worse, last)
     assert start_from is in_worse and not record.changed and "LinAlgError: singular matrix" in record.note
     monkeypatch.undo()
 
@@ -192,7 +197,7 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
     logger.addHandler(seen)  # the logger's own handler: whatever another test did to propagation
     logger.setLevel(logging.INFO)
     try:
-        segment = strategy.make_step()
+        segment = loop.make_step()
     finally:
         logger.removeHandler(seen)
         logger.setLevel(level)
@@ -205,9 +210,10 @@ def test_the_rule_changes_basin_from_a_worse_one_and_keeps_the_best(tmp_path, mo
 def test_warm_strategy_makes_no_global_phase(tmp_path):
     experiment = experiment_of(tmp_path, with_strategy('name = "interlaced"\nbasin = "warm"').replace(
         "replan_every = 0.25", "replan_every = 0.5"))
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    segment = strategy.make_step()
+    loop = Loop(experiment)
+    loop.setup()
+    assert loop.replanning.basin is None
+    segment = loop.make_step()
     assert segment.plan is not None and segment.plan.optimal and segment.plan.basin is None
     assert "basin" not in segment.seconds
 
@@ -225,28 +231,30 @@ def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_t
     import oed.design.search
 
     experiment = experiment_of(tmp_path, FAR)
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    first = np.asarray(strategy.first_record.theta)
-    assert strategy.first_record.landscape is not None  # the first plan ran the global phase
-    np.testing.assert_array_equal(strategy.last_global_theta(), first)
-    trigger = strategy.basin_rule.basin_trigger
+    loop = Loop(experiment)
+    loop.setup()
+    first = np.asarray(loop.first_record.theta)
+    assert loop.first_record.landscape is not None  # the first plan ran the global phase
+    last = loop.last_global_theta()
+    np.testing.assert_array_equal(last, first)
+    trigger = experiment.strategy.basin_rule.basin_trigger
+    rule = loop.replanning.basin
     window = Window(0.25, 1.0)
-    start = strategy.active_plan(0.25).state_at(0.25)
-    warm = strategy.last_made
+    start = loop.schedule.active(0.25).state_at(0.25)
+    warm = loop.schedule.last_made
     prior = 1e-3 * np.eye(first.size)
 
     calls = []
     real = oed.design.search.global_phase
     monkeypatch.setattr(oed.design.search, "global_phase", lambda *a, **kw: calls.append(1) or real(*a, **kw))
     near = first * (1 + 0.5 * trigger)
-    record, start_from = strategy.basin_start(1, near, window, start, prior, warm)
+    record, start_from = rule.step(1, near, window, start, prior, warm, last)
     assert not calls and start_from is warm and record.global_psi is None and not record.changed
     assert "since the last global phase" in record.note and record.warm_psi is not None
     far = first * (1 + 3 * trigger)
-    record, _ = strategy.basin_start(1, far, window, start, prior, warm)
+    record, _ = rule.step(1, far, window, start, prior, warm, last)
     assert calls == [1] and record.global_psi is not None
 
-    segment = strategy.make_step()  # the loop's re-plan at t = 0.25, at an estimate far from theta^0
+    segment = loop.make_step()  # the loop's re-plan at t = 0.25, at an estimate far from theta^0
     assert relative_change(segment.plan.theta, first) > trigger and segment.plan.basin.global_psi is not None
-    np.testing.assert_array_equal(strategy.last_global_theta(), np.asarray(segment.plan.theta))
+    np.testing.assert_array_equal(loop.last_global_theta(), np.asarray(segment.plan.theta))

@@ -28,7 +28,8 @@ import pytest
 
 from oed.cases.case import design_problem, load_case, planner_from_case
 from oed.closedloop.experiment import Experiment, OnlineSettings, build_experiment
-from oed.closedloop.strategy import PlanRecord
+from oed.closedloop.loop import Loop
+from oed.closedloop.records import PlanRecord
 from oed.core.fim import fisher_information
 from oed.core.geometry import Window
 from oed.design.multistart import optimize
@@ -48,9 +49,9 @@ def tiny_case(tmp_path, text: str = ONLINE_TINY):
 
 
 def first_plan_of(experiment):
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    return strategy, strategy.plans[0]
+    loop = Loop(experiment)
+    loop.setup()
+    return loop, loop.schedule.plans[0]
 
 
 def without_seconds(record: PlanRecord) -> dict:
@@ -76,7 +77,7 @@ def test_the_first_online_plan_is_oed_runs_design_at_the_planning_sigma_and_beat
     case = tiny_case(tmp_path)
     experiment = build_experiment(case, REGISTRY)
     assert experiment.search == TINY_SEARCH  # the case's [design.search], as `oed run` reads it
-    strategy, first = first_plan_of(experiment)
+    loop, first = first_plan_of(experiment)
 
     # an independent call: the case's problem at the planning sigma, a planner of its own, the same options
     settings = experiment.settings
@@ -89,14 +90,14 @@ def test_the_first_online_plan_is_oed_runs_design_at_the_planning_sigma_and_beat
 
     # the planner's own starts only (`enabled = false`, `oed online --no-search`): a worse basin here
     local_experiment = build_experiment(case, REGISTRY, search=None)
-    local_strategy, local = first_plan_of(local_experiment)
+    local_loop, local = first_plan_of(local_experiment)
     assert local.optimal and local.value_hifi == pytest.approx(-46.640, abs=2e-3)
     assert first.value_hifi <= local.value_hifi - 0.03
-    assert local_strategy.first_record.landscape is None
-    assert local_strategy.first_record.criterion_hifi == pytest.approx(local.value_hifi, abs=1e-12)
+    assert local_loop.first_record.landscape is None
+    assert local_loop.first_record.criterion_hifi == pytest.approx(local.value_hifi, abs=1e-12)
 
     # the record: the landscape and the polish, typed, through JSON and back
-    record = strategy.first_record
+    record = loop.first_record
     assert record.window == (0.0, 1.0) and record.adopted and record.criterion == "D"
     assert record.criterion_hifi == pytest.approx(first.value_hifi, abs=1e-12)
     assert isinstance(record.landscape, Landscape) and record.landscape.starts == TINY_SEARCH.starts

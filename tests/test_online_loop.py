@@ -22,8 +22,10 @@ import pytest
 import oed.closedloop.online_run as online_run
 from oed.cli import main
 from oed.closedloop.experiment import build_experiment
+from oed.closedloop.loop import Loop
 from oed.closedloop.measurements import Measurements, sample_information
 from oed.closedloop.online_run import run_online
+from oed.closedloop.stages import planning_sensors
 from oed.core.fim import fisher_information, information_rate
 from oed.core.geometry import Path, Window
 from oed.core.problem import Trajectories
@@ -125,12 +127,12 @@ def test_the_estimators_solve_serves_the_planner(tmp_path):
         return original(theta, horizon, actuators)
 
     model.solve = counted
-    strategy = experiment.strategy
-    strategy.setup(experiment)
+    loop = Loop(experiment)
+    loop.setup()
     assert len(calls) == 1  # the first plan's, at theta^0
-    while not strategy.done:
+    while not loop.done:
         before = len(calls)
-        segment = strategy.make_step()
+        segment = loop.make_step()
         assert segment.pde_solves["estimator"] >= 1
         assert segment.pde_solves.get("planner", 0) == 0
         assert len(calls) - before == segment.pde_solves["estimator"], segment.index
@@ -181,23 +183,23 @@ def test_latency_one_segment(tmp_path):
     """A plan made from the data up to t_k acts at t_k+1; until then the vehicles follow the plan they had,
     and that plan's information on [t_k, t_k+1] is in the new plan's prior."""
     experiment = experiment_of(tmp_path, **{"latency = 0": "latency = 1"})
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    first = strategy.active_plan(0.0)
-    segments = [strategy.make_step() for _ in range(4)]
+    loop = Loop(experiment)
+    loop.setup()
+    first = loop.schedule.active(0.0)
+    segments = [loop.make_step() for _ in range(4)]
     windows = [list(s.plan.window) if s.plan else None for s in segments]
     assert windows == [[0.5, 1.0], [0.75, 1.0], None, None]  # made at 0.25 and 0.5; none can act after 0.75
-    assert strategy.active_plan(0.3) is first  # [0.25, 0.5] still follows the first plan
-    second = strategy.active_plan(0.5)
+    assert loop.schedule.active(0.3) is first  # [0.25, 0.5] still follows the first plan
+    second = loop.schedule.active(0.5)
     assert second is not first and second.window == Window(0.5, 1.0)
     np.testing.assert_allclose(second.positions[:, 0], np.stack([first.path(n).position([0.5])[0]
                                                                   for n in first.names]), atol=1e-9)
     problem = experiment.problem
     solution = problem.solve(second.theta)
-    so_far = strategy.data.first(15)  # the samples up to t = 0.25, when the plan was made: 5 per sensor
+    so_far = loop.data.first(15)  # the samples up to t = 0.25, when the plan was made: 5 per sensor
     prior = (sample_information(solution, so_far)
-             + fisher_information(solution, strategy.planning_sensors(first), Window(0.25, 0.5)))
-    future = fisher_information(solution, strategy.planning_sensors(second), second.window)
+             + fisher_information(solution, planning_sensors(problem, first), Window(0.25, 0.5)))
+    future = fisher_information(solution, planning_sensors(problem, second), second.window)
     np.testing.assert_allclose(second.fim_hifi, prior + future, rtol=1e-9)
 
 
@@ -223,12 +225,12 @@ def test_a_failed_replan_keeps_the_previous_plan_and_says_so(tmp_path):
         return plan
 
     planner.make_step = failing
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    segments = [strategy.make_step() for _ in range(4)]
+    loop = Loop(experiment)
+    loop.setup()
+    segments = [loop.make_step() for _ in range(4)]
     assert failures["count"] == 1
-    kept = strategy.active_plan(0.25)
-    assert strategy.active_plan(0.5) is kept and strategy.active_plan(0.75) is kept
+    kept = loop.schedule.active(0.25)
+    assert loop.schedule.active(0.5) is kept and loop.schedule.active(0.75) is kept
     assert not segments[1].plan.adopted and segments[1].plan.status == "Maximum_Iterations_Exceeded"
     assert "re-plan failed (Maximum_Iterations_Exceeded" in segments[1].notes[0]
     assert "keep the plan made at t = 0.25" in segments[1].notes[0]
@@ -236,7 +238,7 @@ def test_a_failed_replan_keeps_the_previous_plan_and_says_so(tmp_path):
     logging.getLogger("oed").removeHandler(handler)
     assert any("re-plan failed" in r.getMessage() for r in records)  # logged, not only recorded
     # the vehicles did follow the kept plan over [0.5, 1]
-    later = strategy.data.after(30)
+    later = loop.data.after(30)
     expected = np.stack([kept.path(n).position(later.times[later.sensor == j]) for j, n in enumerate(kept.names)])
     for j in range(3):
         np.testing.assert_allclose(later.positions[later.sensor == j], expected[j], atol=1e-12)
@@ -245,9 +247,9 @@ def test_a_failed_replan_keeps_the_previous_plan_and_says_so(tmp_path):
 def test_a_failed_estimate_keeps_the_previous_one_and_says_so(tmp_path):
     experiment = experiment_of(tmp_path, **{"[online.simulator]": "[online.estimator]\nmax_evaluations = 1\n\n"
                                                                    "[online.simulator]"})
-    strategy = experiment.strategy
-    strategy.setup(experiment)
-    segment = strategy.make_step()
+    loop = Loop(experiment)
+    loop.setup()
+    segment = loop.make_step()
     assert not segment.estimate.success and segment.estimate.status == "max_evaluations"
     assert segment.theta_hat == [0.1, 0.6, 0.8]  # theta^0 kept
     assert segment.notes and "the estimate failed (max_evaluations" in segment.notes[0]

@@ -1,5 +1,5 @@
-"""A strategy written outside the plugin: a subclass of the core's loop (`oed.closedloop.loop.Loop`) runs an online
-experiment, given a `Case` (not a path).
+"""A strategy written outside the plugin: a subclass of the core's `oed.closedloop.strategy.Strategy`, run by the
+core's loop (`oed.closedloop.loop.Loop`) through an online experiment, given a `Case` (not a path).
 
 The strategy here estimates at every segment but never re-plans (the vehicles follow the first plan, made
 for theta^0). Truths: the sampling clock (t = dt, 2 dt, ..., tf on every sensor), the first plan's own
@@ -19,6 +19,7 @@ from oed import hookimpl
 from oed.api import load_case
 from oed.closedloop.experiment import build_experiment
 from oed.closedloop.loop import Loop
+from oed.closedloop.strategy import Moment, Strategy
 from oed.closedloop.measurements import sample_information
 from oed.closedloop.online_run import run_online
 from oed.plugins import discover
@@ -30,14 +31,14 @@ CASE = (ONLINE_TINY.replace('title = "online, coarse"', 'title = "online, coarse
 THETA_TRUE = np.array([0.15, 0.5, 0.7])
 
 
-class WatchOnly(Loop):
+class WatchOnly(Strategy):
     """Estimate at every segment, never re-plan: theta_hat is watched, the vehicles keep the first plan."""
 
     name = "watch_only"
     replans = False
 
-    def plan_theta(self) -> np.ndarray:
-        return np.asarray(self.problem.theta, dtype=float)
+    def plan_theta(self, moment: Moment) -> np.ndarray:
+        return np.asarray(moment.theta0, dtype=float)
 
 
 class WatchOnlyPlugin:
@@ -57,25 +58,25 @@ def test_a_strategy_subclassing_the_core_loop_runs_an_experiment(tmp_path):
     registry = REGISTRY
     case = load_case(path, registry, check_design=False)
     experiment = build_experiment(case, registry)
-    strategy = experiment.strategy
-    assert isinstance(strategy, WatchOnly)
-    strategy.setup(experiment)
-    first = strategy.active_plan(0.0)
+    assert isinstance(experiment.strategy, WatchOnly)
+    loop = Loop(experiment)
+    loop.setup()
+    first = loop.schedule.active(0.0)
     np.testing.assert_array_equal(first.theta, [0.1, 0.6, 0.8])  # planned for theta^0
     segments = []
-    while not strategy.done:
-        segments.append(strategy.make_step())
+    while not loop.done:
+        segments.append(loop.make_step())
     assert [(s.t0, s.t) for s in segments] == [(0.0, 0.5), (0.5, 1.0)]
     assert all(s.plan is None and s.estimate is not None and s.estimate.success for s in segments)
-    assert len(strategy.plans) == 1 and strategy.active_plan(0.9) is first
+    assert len(loop.schedule.plans) == 1 and loop.schedule.active(0.9) is first
 
-    data = strategy.data
+    data = loop.data
     for j, name in enumerate(first.names):  # every sensor sampled at dt, 2 dt, ..., tf along the first plan
         mine = data.of_sensor(j)
         np.testing.assert_allclose(mine.times, 0.05 * np.arange(1, 21), atol=1e-12)
         np.testing.assert_allclose(mine.positions, first.path(name).position(mine.times), atol=1e-12)
 
-    estimate = strategy.estimator.estimate
+    estimate = experiment.estimator.estimate
     assert estimate.n_data == len(data) == 60
     again = sample_information(experiment.problem.model.solve(estimate.theta_hat, case.horizon, case.actuators),
                                data)

@@ -8,14 +8,14 @@ then ``make_step(...)`` once per segment)::
     simulator  Simulator            the true system, measured along the vehicles' actual paths (eq. 4, sampled)
     estimator  Estimator            theta re-estimated from all data so far (eqs. 44-45)
 
-A `Strategy` (core interface `oed.closedloop.strategy.Strategy`; the loop itself,
-`oed.closedloop.loop.Loop`, is the class a strategy subclasses) drives them, one segment
-per ``make_step()``: measure along the active plan, estimate, re-plan. Each
-interface has its module (`oed.closedloop.simulator`, `oed.closedloop.estimator`, `oed.closedloop.strategy`;
-the samples are `oed.closedloop.measurements`); this module holds the case file's
-``[online]`` table (`OnlineSettings`) and the assembly of an `Experiment` from
-a case, every field checked before any solve.
-The run itself (run folder, checkpoints, resume, Ctrl-C, results) is
+A strategy (`oed.closedloop.strategy.Strategy`) decides for which theta each plan is made, when theta
+is re-estimated and how a re-plan may change basin; the loop (`oed.closedloop.loop.Loop`) runs the
+components through its stages (`oed.closedloop.stages`), one segment per ``make_step()``: measure along the
+active plan, estimate, re-plan. Each interface has its module (`oed.closedloop.simulator`,
+`oed.closedloop.estimator`, `oed.closedloop.strategy`; the samples are `oed.closedloop.measurements`); this
+module holds the case file's ``[online]`` table (`OnlineSettings`), the re-plan's global phase
+(``[online.search]``, `replan_search`) and the assembly of an `Experiment` from a case, every field checked
+before any solve. The run itself (run folder, checkpoints, resume, Ctrl-C, results) is
 `oed.closedloop.online_run`.
 
 One scale for past and planned information. The estimator's data are samples
@@ -31,31 +31,33 @@ unit.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, search_options
+from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed, search_options
 from oed.cases.validate import no_unknown_keys, number, table, text, vector
+from oed.design.search import SearchOptions
 from oed.errors import InputError
 
 if TYPE_CHECKING:
+    from oed.closedloop.strategy import Strategy
     from oed.cases.case import Case
     from oed.closedloop.estimator import Estimator
     from oed.design.planner import Planner
     from oed.core.problem import DesignProblem
-    from oed.design.search import SearchOptions
     from oed.closedloop.simulator import Simulator
 
-__all__ = ["Experiment", "OnlineSettings", "build_experiment", "online_settings"]
+__all__ = ["Experiment", "OnlineSettings", "REPLAN_SEARCH", "build_experiment", "online_settings", "replan_search"]
 
 
 # -- the [online] table -----------------------------------------------------------------------------
 
 ONLINE_KEYS = {"theta_true", "replan_every", "replan_times", "sample_every", "latency", "seed", "strategy",
-               "simulator", "estimator"}
+               "simulator", "estimator", "search"}
 DEFAULT_SIMULATOR = "pde"
 DEFAULT_ESTIMATOR = "least_squares"
 DEFAULT_STRATEGY = "interlaced"
@@ -113,26 +115,7 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
         raise InputError("online.theta_true", "required: the parameters of the true system")
     theta_true = case.model.check_theta(vector(data["theta_true"], "online.theta_true"), "online.theta_true")
     case.model.check_admissible(theta_true, "online.theta_true")
-    if "replan_every" in data and "replan_times" in data:
-        raise InputError("online.replan_times", "give either replan_every or replan_times, not both")
-    if "replan_times" in data:
-        times = vector(data["replan_times"], "online.replan_times") if data["replan_times"] else np.zeros(0)
-        if np.any(times <= 0) or np.any(times >= tf) or np.any(np.diff(times) <= 0):
-            raise InputError("online.replan_times", f"must increase strictly inside the horizon (0, {tf:g}), "
-                             f"got {times.tolist()}")
-        if times.size >= MAX_SEGMENTS:
-            raise InputError("online.replan_times", f"may hold at most {MAX_SEGMENTS - 1} times (at most "
-                             f"{MAX_SEGMENTS} segments), got {times.size}")
-        inner = [float(t) for t in times]
-    else:
-        every = number(data.get("replan_every", DEFAULT_REPLAN_EVERY * tf), "online.replan_every", low=0.0,
-                       low_open=True)
-        if not tf / MAX_SEGMENTS <= every <= tf:
-            raise InputError("online.replan_every", f"must lie in [{tf / MAX_SEGMENTS:g}, {tf:g}] (the horizon / "
-                             f"{MAX_SEGMENTS}, at most {MAX_SEGMENTS} segments, to the horizon), got {every:g}")
-        count = int(math.floor(tf / every * (1 + 1e-12)))
-        inner = [float(f"{k * every:.12g}") for k in range(1, count + 1)]
-        inner = [t for t in inner if t < tf * (1 - 1e-12)]
+    inner = _replan_times(data, tf)
     sample_every = number(data.get("sample_every", DEFAULT_SAMPLE_EVERY * tf), "online.sample_every", low=0.0,
                           low_open=True)
     if not tf / MAX_SAMPLES_PER_SENSOR <= sample_every <= tf:
@@ -147,6 +130,38 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     field_name = "--seed" if seed is not None else "online.seed"
     if isinstance(chosen, bool) or not isinstance(chosen, int) or chosen < 0:
         raise InputError(field_name, f"must be an integer >= 0, got {chosen!r}")
+    strategy, strategy_options = _strategy(data, registry)
+    parts = {kind: _component(data, kind, default, registry)
+             for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR))}
+    return OnlineSettings(theta_true, (0.0, *inner, float(tf)), float(sample_every), int(latency), int(chosen),
+                          strategy, parts["simulator"], parts["estimator"], strategy_options)
+
+
+def _replan_times(data: dict, tf: float) -> list[float]:
+    """The re-plan times inside (0, tf): online.replan_times as given, or every online.replan_every."""
+    if "replan_every" in data and "replan_times" in data:
+        raise InputError("online.replan_times", "give either replan_every or replan_times, not both")
+    if "replan_times" in data:
+        times = vector(data["replan_times"], "online.replan_times") if data["replan_times"] else np.zeros(0)
+        if np.any(times <= 0) or np.any(times >= tf) or np.any(np.diff(times) <= 0):
+            raise InputError("online.replan_times", f"must increase strictly inside the horizon (0, {tf:g}), "
+                             f"got {times.tolist()}")
+        if times.size >= MAX_SEGMENTS:
+            raise InputError("online.replan_times", f"may hold at most {MAX_SEGMENTS - 1} times (at most "
+                             f"{MAX_SEGMENTS} segments), got {times.size}")
+        return [float(t) for t in times]
+    every = number(data.get("replan_every", DEFAULT_REPLAN_EVERY * tf), "online.replan_every", low=0.0,
+                   low_open=True)
+    if not tf / MAX_SEGMENTS <= every <= tf:
+        raise InputError("online.replan_every", f"must lie in [{tf / MAX_SEGMENTS:g}, {tf:g}] (the horizon / "
+                         f"{MAX_SEGMENTS}, at most {MAX_SEGMENTS} segments, to the horizon), got {every:g}")
+    count = int(math.floor(tf / every * (1 + 1e-12)))
+    inner = [float(f"{k * every:.12g}") for k in range(1, count + 1)]
+    return [t for t in inner if t < tf * (1 - 1e-12)]
+
+
+def _strategy(data: dict, registry) -> tuple[str, dict]:
+    """online.strategy: a name, or a table [online.strategy] of its name and the strategy's options."""
     strategy = data.get("strategy", DEFAULT_STRATEGY)
     strategy_options, strategy_field = {}, "online.strategy"
     if isinstance(strategy, dict):  # [online.strategy]: name and the strategy's options (e.g. the basin rule)
@@ -155,18 +170,45 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
         strategy_field = "online.strategy.name"
     strategy = text(strategy, strategy_field)
     registry.get("strategies", strategy, strategy_field)
-    parts = {}
-    for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR)):
-        options = dict(table(data, kind, where="online"))
-        name = options.pop("name", default)
-        registry.get(f"{kind}s", name, f"online.{kind}.name")
-        for key in options:
-            if key in _GIVEN[kind]:
-                raise InputError(f"online.{kind}.{key}", "is set by the experiment (from [online], [model] and "
-                                 "[horizon]); give it there")
-        parts[kind] = (name, options)
-    return OnlineSettings(theta_true, (0.0, *inner, float(tf)), float(sample_every), int(latency), int(chosen),
-                          strategy, parts["simulator"], parts["estimator"], strategy_options)
+    return strategy, strategy_options
+
+
+def _component(data: dict, kind: str, default: str, registry) -> tuple[str, dict]:
+    """[online.simulator] or [online.estimator]: the plugin's name and its options (not those the loop sets)."""
+    options = dict(table(data, kind, where="online"))
+    name = options.pop("name", default)
+    registry.get(f"{kind}s", name, f"online.{kind}.name")
+    for key in options:
+        if key in _GIVEN[kind]:
+            raise InputError(f"online.{kind}.{key}", "is set by the experiment (from [online], [model] and "
+                             "[horizon]); give it there")
+    return name, options
+
+
+# -- the re-plan's global phase ------------------------------------------------------------------------
+
+#: the re-plan's global phase unless the case's [online.search] says otherwise: small, so that a re-plan
+#: stays fast (15 SLSQP iterations per start, the best 2 groups converged, no basin hopping, one polish);
+#: its starts, grid and seed are the strategy's basin rule's (`oed.closedloop.basin.BasinOptions`)
+REPLAN_SEARCH = SearchOptions(starts=12, segments=10, iterations=15, converge=2, hop_from=0, hops=0, polish=1)
+#: the basin rule's own settings, not [online.search]'s
+_BASIN_SETS = {"starts": "basin_starts", "segments": "basin_segments", "seed": "basin_seed"}
+
+
+def replan_search(case) -> SearchOptions:
+    """[online.search]: the global phase a re-plan's basin rule runs (`REPLAN_SEARCH` with the table's
+    values; the keys of [design.search] but `enabled`, `starts`, `segments` and `seed`, which are the basin
+    rule's [online.strategy] basin_starts, basin_segments and basin_seed)."""
+    given = dict(table(case.online or {}, "search", where="online"))
+    for key, instead in _BASIN_SETS.items():
+        if key in given:
+            raise InputError(f"online.search.{key}", f"is the basin rule's: give [online.strategy] {instead}")
+    allowed = {f.name for f in dataclasses.fields(SearchOptions)} - set(_BASIN_SETS)
+    no_unknown_keys(given, allowed, "online.search")
+    try:
+        return dataclasses.replace(REPLAN_SEARCH, **given)
+    except InputError as exc:  # SearchOptions names its fields search.*; say it as the case does
+        raise renamed(exc, "search", "online.search") from None
 
 
 # -- the experiment ----------------------------------------------------------------------------------
@@ -187,11 +229,13 @@ class Experiment:
     planner: Planner  # not yet set up
     simulator: Simulator
     estimator: Estimator
-    strategy: "Strategy"  # oed.closedloop.strategy.Strategy, not imported: its setup() receives this record
+    strategy: "Strategy"  # what the strategy decides; the loop, `oed.closedloop.loop.Loop(experiment)`, runs it
     sigmas: tuple[float, ...]
     #: the global phase of the first plan (`oed.design.search.SearchOptions`: the case's [design.search], as `oed run`
     #: runs it), None: the planner's own starts only (enabled = false, `oed online --no-search`)
     search: "SearchOptions | None" = None
+    #: the global phase of a re-plan's basin rule (the case's [online.search], `replan_search`)
+    replan_search: SearchOptions = REPLAN_SEARCH
 
     @property
     def horizon(self) -> float:
@@ -235,7 +279,8 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
         given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
     strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
     sigmas = tuple(float(s.sigma) for s in case.sensors)
-    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search)
+    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search,
+                      replan_search(case))
 
 
 def _renamed(build):

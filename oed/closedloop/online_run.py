@@ -5,8 +5,8 @@
 
 The case's [online] table and [design] table are checked first (every field,
 before any solve: `oed.closedloop.experiment.build_experiment`). Then, in the run folder
-(`oed.io.runs.RunFolder`: manifest, lock, refusal or --overwrite), the strategy
-sets up (the truth, the planner's NLP, the first plan) and runs segment by
+(`oed.io.runs.RunFolder`: manifest, lock, refusal or --overwrite), the loop
+(`oed.closedloop.loop.Loop`) sets up (the truth, the planner's NLP, the first plan) and runs segment by
 segment. After setup and after every segment, `checkpoint/state.npz` holds
 everything needed to continue (the case text, the seed, the measurements, the
 estimates, the plans and the planner's warm start), written atomically, so a
@@ -27,7 +27,7 @@ or "interrupted"), ``theta_true``, ``theta_hat``, ``covariance`` and
 ``covariance``, ``seconds`` split by stage, ``estimate`` and ``plan`` with their
 solver's word, ``notes``), ``fim_true`` (the samples' information at theta_true)
 and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``,
-``first_plan`` (the first plan's record, `oed.closedloop.strategy.PlanRecord`, with the
+``first_plan`` (the first plan's record, `oed.closedloop.records.PlanRecord`, with the
 global phase's landscape and which polish ran: `OnlineRun.first_plan` reads it
 typed), and the settings.
 """
@@ -46,7 +46,9 @@ import numpy as np
 
 from oed.cases.case import Case, case_from_dict, load_case, parse_toml
 from oed.closedloop.experiment import FROM_CASE, build_experiment
-from oed.closedloop.strategy import PlanRecord, Segment
+from oed.closedloop.loop import Loop
+from oed.closedloop.records import PlanRecord, Segment
+from oed.closedloop.state import LoopState, OnlineResult
 from oed.errors import InputError
 from oed.io import storage
 from oed.io.interrupt import stop_requests
@@ -86,93 +88,126 @@ def run_online(case: Case | str | Path | None = None, output: str | Path | None 
     besides Ctrl-C. `search`: the first plan's global phase, by default the case's `[design.search]` (as `oed
     run`); None: the planner's own starts only (`oed online --no-search`); a resumed run keeps its first plan."""
     registry = default_registry() if registry is None else registry
-
-    def given_case() -> Case | None:
-        if case is None or isinstance(case, Case):
-            loaded = case
-        else:
-            loaded = load_case(case, registry)
-        if loaded is not None and not loaded.text:
-            raise InputError("case", f"the case {loaded.name!r} comes without its TOML text, which the checkpoint "
-                             "keeps to resume: read it with oed.cases.case.load_case")
-        return loaded
-
-    state = arrays = None
     if resume is not None:
-        if output is not None:
-            raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
-        out = Path(resume)
-        if not (isinstance(search, str) and search == FROM_CASE):
-            raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
-                             "checkpoint); a resumed run keeps it")
-        finished = finished_run(out)
-        if finished is not None:  # nothing to continue: no rebuild, the folder untouched
-            log.info(f"the run in {out} is complete (status done); nothing to resume")
-            return finished
-        meta, state, arrays = read_checkpoint(out)
-        other = given_case()
-        if other is not None and sha256(other.text) != sha256(meta["case_text"]):
-            raise InputError("--resume", f"{out} holds a run of another version of the case (its text differs from "
-                             f"{other.path or other.name}); resume without CASE, or start a new run")
-        if seed is not None and seed != meta["seed"]:
-            raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
-        seed, text, case_path = meta["seed"], meta["case_text"], meta["case_path"]
-        case = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
+        start = _resumed_start(case, output, seed, resume, registry, search)
+        if isinstance(start, OnlineRun):  # a finished run: nothing to continue, no rebuild, the folder untouched
+            return start
     else:
-        case = given_case()
-        if case is None:
-            raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
-        text, case_path = case.text, case.path or case.name
-        out = Path(output) if output is not None else Path("results") / case.name
-    experiment = build_experiment(case, registry, seed, search)  # every field checked: nothing solved yet
-    strategy = experiment.strategy
-    folder = RunFolder(out, case_path=str(case_path), case_text=text,
-                       command=command or ["oed", "online", str(case_path)], overwrite=overwrite,
+        start = _new_start(case, output, registry)
+    experiment = build_experiment(start.case, registry, start.seed if resume is not None else seed,
+                                  search)  # every field checked: nothing solved yet
+    out = start.out
+    folder = RunFolder(out, case_path=start.case_path, case_text=start.text,
+                       command=command or ["oed", "online", start.case_path], overwrite=overwrite,
                        option="--resume" if resume is not None else "--output", resume=resume is not None)
-    meta = {"format": FORMAT, "case_text": text, "case_name": case.name, "case_path": str(case_path),
-            "seed": experiment.settings.seed, "strategy": strategy.name}
+    meta = {"format": FORMAT, "case_text": start.text, "case_name": start.case.name, "case_path": start.case_path,
+            "seed": experiment.settings.seed, "strategy": experiment.strategy.name}
     with folder, stop_requests() as stop:
-        def asked() -> bool:
-            return stop() or (should_stop is not None and should_stop())
-
-        if state is not None:
-            try:
-                strategy.restore(experiment, state, arrays)
-            except InputError:
-                raise
-            except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
-                raise InputError("--resume", f"the checkpoint {out / CHECKPOINT} is damaged: its state does not "
-                                 f"fit the run ({type(exc).__name__}: {exc}); start a new run") from None
-            log.info(f"resumed after {len(strategy.segments)} of {len(experiment.settings.boundaries) - 1} segments")
-        else:
-            strategy.setup(experiment)
-            folder.wrote(write_checkpoint(out, meta, strategy))
-        while not strategy.done and not asked():
-            segment = strategy.make_step()
-            folder.wrote(write_checkpoint(out, meta, strategy))
+        loop = _started_loop(experiment, start, out, folder, meta)
+        while not loop.done and not (stop() or (should_stop is not None and should_stop())):
+            segment = loop.make_step()
+            folder.wrote(write_checkpoint(out, meta, loop))
             if on_segment is not None:
                 on_segment(segment)
-        interrupted = not strategy.done
-        summary, result_arrays = strategy.result()
-        summary = {"case": case.name, "title": case.title, "status": "interrupted" if interrupted else "done",
-                   "interrupted": interrupted, **summary, "run": folder.stamp()}
-        files = {"json": out / "online.json", "npz": out / "online.npz"}
-        if plot:
-            files["png"] = out / "online.png"
-            plot_online(summary, result_arrays, files["png"], title=case.title)
-        summary["files"] = {k: str(v) for k, v in files.items()}
-        storage.write_group({files["npz"]: storage.npz_bytes(**result_arrays),  # both or neither
-                             files["json"]: storage.json_bytes(summary)})
-        folder.wrote(*files.values())
+        interrupted = not loop.done
+        summary, result_arrays, files = _write_results(loop.result(), start.case, out, folder, plot, interrupted)
         folder.finish("interrupted" if interrupted else "done")
     if interrupted:
-        log.warning(f"interrupted after {len(strategy.segments)} segments; continue with: oed online --resume {out}")
+        log.warning(f"interrupted after {len(loop.segments)} segments; continue with: oed online --resume {out}")
     return OnlineRun(summary, result_arrays, files, interrupted)
 
 
-def write_checkpoint(folder: Path, meta: dict, strategy) -> Path:
+@dataclass(frozen=True)
+class _Start:
+    """Where a run starts: its case (and text, path), its folder, its seed; a checkpoint's (state, arrays) when
+    resumed."""
+
+    case: Case
+    text: str
+    case_path: str
+    out: Path
+    seed: int | None = None
+    state: tuple[dict, dict] | None = None
+
+
+def _given_case(case, registry) -> Case | None:
+    """The case given (a `Case` or its file's path), with its TOML text, which a checkpoint keeps."""
+    loaded = case if case is None or isinstance(case, Case) else load_case(case, registry)
+    if loaded is not None and not loaded.text:
+        raise InputError("case", f"the case {loaded.name!r} comes without its TOML text, which the checkpoint "
+                         "keeps to resume: read it with oed.cases.case.load_case")
+    return loaded
+
+
+def _new_start(case, output, registry) -> _Start:
+    given = _given_case(case, registry)
+    if given is None:
+        raise InputError("case", "give a case file (CASE.toml), or --resume DIR to continue a run")
+    out = Path(output) if output is not None else Path("results") / given.name
+    return _Start(given, given.text, str(given.path or given.name), out)
+
+
+def _resumed_start(case, output, seed, resume, registry, search) -> "_Start | OnlineRun":
+    """The run in `resume` to continue (its case and seed from the checkpoint), or its saved result when done."""
+    if output is not None:
+        raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
+    out = Path(resume)
+    if not (isinstance(search, str) and search == FROM_CASE):
+        raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
+                         "checkpoint); a resumed run keeps it")
+    finished = finished_run(out)
+    if finished is not None:
+        log.info(f"the run in {out} is complete (status done); nothing to resume")
+        return finished
+    meta, state, arrays = read_checkpoint(out)
+    other = _given_case(case, registry)
+    if other is not None and sha256(other.text) != sha256(meta["case_text"]):
+        raise InputError("--resume", f"{out} holds a run of another version of the case (its text differs from "
+                         f"{other.path or other.name}); resume without CASE, or start a new run")
+    if seed is not None and seed != meta["seed"]:
+        raise InputError("--seed", f"the run in {out} used seed {meta['seed']}; a resumed run keeps it")
+    text = meta["case_text"]
+    resumed = case_from_dict(parse_toml(text, meta["case_name"]), name=meta["case_name"], registry=registry)
+    return _Start(resumed, text, str(meta["case_path"]), out, meta["seed"], (state, arrays))
+
+
+def _started_loop(experiment, start: _Start, out: Path, folder: RunFolder, meta: dict) -> Loop:
+    """The loop set up (and its first checkpoint written), or restored from the checkpoint."""
+    if start.state is None:
+        loop = Loop(experiment)
+        loop.setup()
+        folder.wrote(write_checkpoint(out, meta, loop))
+        return loop
+    try:
+        loop = Loop.restore(experiment, LoopState.from_record(*start.state))
+    except InputError:
+        raise
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        raise InputError("--resume", f"the checkpoint {out / CHECKPOINT} is damaged: its state does not fit the "
+                         f"run ({type(exc).__name__}: {exc}); start a new run") from None
+    log.info(f"resumed after {len(loop.segments)} of {len(experiment.settings.boundaries) - 1} segments")
+    return loop
+
+
+def _write_results(result: OnlineResult, case: Case, out: Path, folder: RunFolder, plot: bool,
+                   interrupted: bool) -> tuple[dict, dict, dict]:
+    """online.json, online.npz (both or neither) and online.png: (summary, arrays, files)."""
+    summary = {"case": case.name, "title": case.title, "status": "interrupted" if interrupted else "done",
+               "interrupted": interrupted, **result.to_dict(), "run": folder.stamp()}
+    files = {"json": out / "online.json", "npz": out / "online.npz"}
+    if plot:
+        files["png"] = out / "online.png"
+        plot_online(summary, result.arrays, files["png"], title=case.title)
+    summary["files"] = {k: str(v) for k, v in files.items()}
+    storage.write_group({files["npz"]: storage.npz_bytes(**result.arrays),  # both or neither
+                         files["json"]: storage.json_bytes(summary)})
+    folder.wrote(*files.values())
+    return summary, result.arrays, files
+
+
+def write_checkpoint(folder: Path, meta: dict, loop: Loop) -> Path:
     """Everything to continue, in one file written atomically (a reader sees the old one or the new one)."""
-    state, arrays = strategy.checkpoint()
+    state, arrays = loop.checkpoint().to_record()
     document = {"meta": meta, "state": state}
     return storage.write_npz(folder / CHECKPOINT, _state=np.array(storage.dumps(document)), **arrays)
 

@@ -1,232 +1,68 @@
-"""The strategy interface of the online experiment and the typed record of one segment (`Segment`, with its
-`EstimateRecord` and `PlanRecord`)."""
+"""The strategy interface of the online experiment: what a strategy decides, nothing more.
+
+A strategy says for which theta each plan is made (`plan_theta`), when theta is re-estimated
+(`estimates_at`), whether it re-plans (`replans`) and how a re-plan may change basin (`basin_rule`, a typed
+policy, `oed.closedloop.basin.BasinOptions`, or None: always warm). It is built from the case's
+``[online.strategy]`` table (its declared `Options`) before the experiment exists; the loop
+(`oed.closedloop.loop.Loop`) asks it at each segment, with what it may look at (`Moment`), and owns
+everything else: the stages, the plans, the checkpoint and the result. The plugin `oed_online` holds the
+paper's strategy (interlaced) and its two baselines (open loop, oracle).
+
+The segments' records (`Segment`, `EstimateRecord`, `PlanRecord`, `BasinRecord`) are `oed.closedloop.records`'s;
+they are named here too, where they were first defined.
+"""
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
-from oed.closedloop.estimator import Estimate
-from oed.design.search import Landscape
+from oed.closedloop.basin import BasinOptions
+from oed.closedloop.records import BasinRecord, EstimateRecord, PlanRecord, Segment  # their first home
+from oed.plugins import NoOptions
 
-if TYPE_CHECKING:
-    from oed.closedloop.experiment import Experiment
+__all__ = ["BasinRecord", "EstimateRecord", "Moment", "PlanRecord", "Segment", "Strategy", "TIME_TOLERANCE"]
 
-__all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment", "Strategy"]
-
-
-@dataclass(frozen=True)
-class EstimateRecord:
-    """The estimator's word on one re-estimation, as a segment keeps it (the `oed.closedloop.estimator.Estimate` without
-    its solution and covariance, which the segment holds as theta_hat and covariance)."""
-
-    success: bool
-    status: str
-    message: str
-    iterations: int
-    solves: int
-    rejected: int
-    residual_norm: float
-    reduced_chi2: float
-    samples: int
-    attempted: tuple[float, ...] | None = None
-
-    @classmethod
-    def of(cls, estimate: Estimate) -> "EstimateRecord":
-        return cls(estimate.success, estimate.status, estimate.message, estimate.iterations, estimate.solves,
-                   estimate.rejected, estimate.residual_norm, estimate.reduced_chi2, estimate.n_data,
-                   None if estimate.attempted is None else tuple(float(v) for v in estimate.attempted))
-
-    def to_dict(self) -> dict:
-        data = dataclasses.asdict(self)
-        data["attempted"] = None if self.attempted is None else list(self.attempted)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "EstimateRecord":
-        attempted = data.get("attempted")
-        return cls(bool(data["success"]), data["status"], data["message"], int(data["iterations"]),
-                   int(data["solves"]), int(data["rejected"]), _number(data["residual_norm"]),
-                   _number(data["reduced_chi2"]), int(data["samples"]),
-                   None if attempted is None else tuple(float(v) for v in attempted))
+TIME_TOLERANCE = 1e-9  # boundaries closer than this are the same time
 
 
 @dataclass(frozen=True)
-class BasinRecord:
-    """The basin rule at one re-plan (`oed.closedloop.loop.BasinOptions`): the plan the re-plan would start from (`warm`,
-    its rest of the horizon) and a fresh cheap global phase from where the vehicles are, both scored by the
-    criterion at the new estimate at high fidelity (prior included), and whether the polish started from the
-    global phase's best (`changed`: when the warm plan is behind it by more than `threshold`). `global_psi` is
-    None when no global phase ran (`note` says why); `fallback`: the polish from the global start failed and
-    the warm re-plan ran instead."""
+class Moment:
+    """What a strategy may look at when it decides, at time `t` of a horizon [0, `horizon`]: the current
+    estimate (theta^0 until one succeeds), the case's theta^0 and the true theta (which only a bound may use)."""
 
-    rule: str
-    threshold: float
-    warm_psi: float | None
-    global_psi: float | None
-    gap: float | None  # warm_psi - global_psi: > threshold changes basin
-    changed: bool
-    starts: int = 0
-    optima: int = 0  # distinct local optima of the global phase
-    seconds: float = 0.0
-    fallback: bool = False
-    note: str = ""
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "BasinRecord":
-        return cls(data["rule"], float(data["threshold"]), _optional_number(data["warm_psi"]),
-                   _optional_number(data["global_psi"]), _optional_number(data["gap"]), bool(data["changed"]),
-                   int(data.get("starts", 0)), int(data.get("optima", 0)), float(data.get("seconds", 0.0)),
-                   bool(data.get("fallback", False)), data.get("note", ""))
-
-    def describe(self) -> str:
-        """One line for the log and the segment's line."""
-        if self.global_psi is None:
-            return f"basin kept (no global phase: {self.note})"
-        verb = "changed" if self.changed else "kept"
-        warm = "singular" if self.warm_psi is None else f"{self.warm_psi:.4f}"
-        gap = "inf" if self.gap is None else f"{self.gap:+.4f}"
-        return (f"basin {verb}: warm plan {warm}, global phase {self.global_psi:.4f} ({self.starts} starts, "
-                f"{self.optima} optima, {self.seconds:.2f} s), gap {gap} vs threshold {self.threshold:g}"
-                + ("; the polish from it failed, re-planned warm" if self.fallback else ""))
-
-
-@dataclass(frozen=True)
-class PlanRecord:
-    """One plan as the run keeps it: made at `made_at` for `theta`, over `window` (from when it acts to
-    tf), the solver's word, whether the vehicles adopted it, its criterion (planner's model and high
-    fidelity; None when the planner failed to return a plan, status "error"), and the basin rule's word (a
-    re-plan's, `Segment.plan`). The first plan (`Loop.first_record`, online.json's `first_plan`) also keeps
-    what `oed.design.optimize` says of it: the global phase's `landscape` (None when it did not run) and
-    `polish` (which polish ran: the planner's NLP, or the global phase's own refined optimum, and why)."""
-
-    made_at: float
-    window: tuple[float, float]
-    theta: tuple[float, ...]
-    status: str
-    optimal: bool
-    iterations: int
-    adopted: bool
-    criterion: str
-    criterion_hifi: float | None
-    criterion_model: float | None
-    basin: BasinRecord | None = None  # the basin rule's word, when the strategy has one
-    landscape: "Landscape | None" = None  # the global phase ahead of the plan (the first plan's), if it ran
-    polish: dict | None = None  # the first plan's polish (`oed.design.optimize`: result.info["polish"])
-
-    def to_dict(self) -> dict:
-        data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        data.update(window=list(self.window), theta=list(self.theta),
-                    basin=None if self.basin is None else self.basin.to_dict(),
-                    landscape=None if self.landscape is None else self.landscape.to_dict(),
-                    polish=None if self.polish is None else dict(self.polish))
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "PlanRecord":
-        return cls(float(data["made_at"]), tuple(float(v) for v in data["window"]),
-                   tuple(float(v) for v in data["theta"]), data["status"], bool(data["optimal"]),
-                   int(data["iterations"]), bool(data["adopted"]), data["criterion"],
-                   _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]),
-                   None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]),
-                   None if data.get("landscape") is None else Landscape.from_dict(data["landscape"]),
-                   None if data.get("polish") is None else dict(data["polish"]))
-
-
-@dataclass
-class Segment:
-    """What happened in one segment (t0, t] of an online experiment: the record a run keeps and prints.
-
-    `estimate` and `plan` are None when the strategy did not estimate or re-plan
-    at t. `seconds` splits the compute time at t by stage (pde, least_squares,
-    refit, ipopt, ...; `total` is estimate + re-plan, `measure` the true system's
-    sampling, which is the world's time, not ours). `notes` say what went wrong
-    and what was kept instead (a failed estimate, a failed re-plan).
-    """
-
-    index: int
-    t0: float
     t: float
-    samples: int
-    samples_total: int
-    theta_hat: list[float]
-    covariance: list | None
-    estimate: EstimateRecord | None = None
-    plan: PlanRecord | None = None
-    seconds: dict[str, float] = field(default_factory=dict)
-    pde_solves: dict[str, int] = field(default_factory=dict)
-    notes: list[str] = field(default_factory=list)
+    horizon: float
+    theta_hat: np.ndarray
+    theta0: np.ndarray
+    theta_true: np.ndarray
 
-    def to_dict(self) -> dict:
-        """Plain JSON values (a checkpoint's and online.json's record of the segment)."""
-        data = dataclasses.asdict(self)
-        data.update(estimate=None if self.estimate is None else self.estimate.to_dict(),
-                    plan=None if self.plan is None else self.plan.to_dict())
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "Segment":
-        data = dict(data)
-        data["estimate"] = None if data.get("estimate") is None else EstimateRecord.from_dict(data["estimate"])
-        data["plan"] = None if data.get("plan") is None else PlanRecord.from_dict(data["plan"])
-        return cls(**data)
+    @property
+    def at_end(self) -> bool:
+        return self.t >= self.horizon - TIME_TOLERANCE
 
 
-def _number(value) -> float:
-    return math.nan if value is None else float(value)  # JSON writes NaN as null
-
-
-def _optional_number(value) -> float | None:
-    return None if value is None else float(value)
-
-
-class Strategy(ABC):
-    """Drives an online experiment segment by segment: ``setup(experiment)``, then ``make_step()`` until `done`.
-
-    ``setup`` prepares the components and makes the first plan; each
-    ``make_step()`` runs one segment (measure along the active plan, and as the
-    strategy decides, estimate and re-plan) and returns its `Segment`.
-    `checkpoint()` is everything needed to continue (plain JSON values and numpy
-    arrays), `restore(experiment, state, arrays)` continues from it as if never
-    stopped, and `result()` is the run's summary and arrays.
-    """
+class Strategy:
+    """What an online strategy decides. The default is the paper's loop: estimate at every segment end,
+    re-plan for the estimate, always warm. `Options` are the strategy's [online.strategy] table (none here)."""
 
     name: str = ""
+    Options = NoOptions
+    replans: bool = True
 
-    @abstractmethod
-    def setup(self, experiment: "Experiment") -> None:
-        """Set the components up and make the first plan (before the experiment starts)."""
-
-    @abstractmethod
-    def make_step(self) -> Segment:
-        """One segment: measure, estimate, re-plan (as the strategy decides)."""
+    def __init__(self, **options):
+        self.options = self.Options(**options)
 
     @property
-    @abstractmethod
-    def done(self) -> bool:
-        """Whether the horizon is over."""
+    def basin_rule(self) -> BasinOptions | None:
+        """The policy by which a re-plan may change basin; None: always warm."""
+        return None
 
-    @property
-    @abstractmethod
-    def segments(self) -> list[Segment]:
-        """The segments so far."""
+    def plan_theta(self, moment: Moment) -> np.ndarray:
+        """The theta the next plan is made for (the first plan's too, at t = 0)."""
+        return np.asarray(moment.theta_hat, dtype=float)
 
-    @abstractmethod
-    def checkpoint(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """(JSON-able state, arrays): all that `restore` needs."""
-
-    @abstractmethod
-    def restore(self, experiment: "Experiment", state: dict, arrays: dict[str, np.ndarray]) -> None:
-        """Instead of `setup`: continue from a checkpoint."""
-
-    @abstractmethod
-    def result(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """(summary, arrays) of the run so far: see `oed.closedloop.online_run` for the keys `oed online --json` promises."""
+    def estimates_at(self, moment: Moment) -> bool:
+        """Whether theta is re-estimated at the end `moment.t` of a segment."""
+        return True

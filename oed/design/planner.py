@@ -47,6 +47,31 @@ class Guess:
 
 
 @dataclass(frozen=True)
+class PlanSeconds:
+    """A plan's wall time by the stages every planner shares (seconds; 0 where a planner has no such stage).
+
+    `Plan.timings` holds each planner's own finer split under its own names; `PlanSeconds.of` reads it into
+    these fields, the one place that knows those names: `pde` the PDE solves for the plan (0 when cached),
+    `model_fit` the planner's model of the solution refitted (a surrogate's `surrogate_fit`), `solver` the
+    NLP solver (`ipopt`, or a planner's `solver`), `model_update` the NLP built or its parameters updated
+    (`model_build` + `parameter_update`), `hifi_check` the high-fidelity re-check of the plan."""
+
+    pde: float = 0.0
+    model_fit: float = 0.0
+    solver: float = 0.0
+    model_update: float = 0.0
+    hifi_check: float = 0.0
+
+    @classmethod
+    def of(cls, timings: dict) -> "PlanSeconds":
+        def sum_of(*keys: str) -> float:
+            return sum(float(timings.get(key, 0.0)) for key in keys)
+
+        return cls(sum_of("pde"), sum_of("surrogate_fit"), sum_of("ipopt", "solver"),
+                   sum_of("model_build", "parameter_update"), sum_of("hifi_check"))
+
+
+@dataclass(frozen=True)
 class Plan:
     """Trajectories of the designed vehicles on a window, with the solver's word and the criterion."""
 
@@ -84,6 +109,11 @@ class Plan:
     def value_model(self) -> float:
         v = self.criteria_model.get(self.criterion)
         return math.inf if v is None else v
+
+    @property
+    def seconds(self) -> PlanSeconds:
+        """The wall time by the stages every planner shares (`PlanSeconds`)."""
+        return PlanSeconds.of(self.timings)
 
     @property
     def trajectories(self) -> Trajectories:

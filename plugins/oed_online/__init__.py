@@ -7,8 +7,9 @@
   over all data so far (eqs. 44-45) with the exact Jacobian of the sensitivities,
   constrained to the admissible set the model states (linear inequalities in theta).
 - strategies ``interlaced`` (section 5.2), ``open_loop`` and ``oracle``
-  (`oed_online.strategies`): small subclasses of the core's loop plan -> measure -> estimate -> re-plan
-  (`oed.closedloop.loop.Loop`).
+  (`oed_online.strategies`): what each decides (`oed.closedloop.strategy.Strategy`: for which theta it
+  plans, when it estimates, whether and how it re-plans); the core's loop plan -> measure -> estimate ->
+  re-plan (`oed.closedloop.loop.Loop`) runs them.
 - `Measurements`, the samples they speak, and `sample_information`, their
   Fisher information (the prior of the next plan), with its relation to eq. 8
   (`oed_online.measurements`); the types themselves are the core's (`oed.closedloop.measurements`).

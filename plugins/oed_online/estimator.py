@@ -1,4 +1,6 @@
 """Re-estimation of theta from all data so far (section 5.1, eqs. 44-45; step 3 of section 5.2).
+(Over 400 lines, as one idea: the fit, its cache of PDE solves, its stopping rules and the checks of its data
+belong to one estimator; the constrained step itself is `oed_online.constrained`.)
 
     theta_hat = argmin_theta 1/2 sum_p r_p(theta)^2,   r_p = (z_p - y(x_p, t_p; theta)) / sigma_p,
 
@@ -69,11 +71,11 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import nnls
 
 from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements
 from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
+from oed_online.constrained import constrained_gauss_newton_step, project_inside  # re-exported: their first home
 from oed.errors import InputError, SolverError
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
@@ -270,19 +272,8 @@ class LeastSquaresEstimator(Estimator):
         if not self._ready:
             raise RuntimeError("LeastSquaresEstimator.make_step: call setup() first")
         started = time.perf_counter()
-        self._check_data(measurements)
-        self.data = Measurements.concatenate([self.data, measurements])
-        self._cache.clear()  # residuals of the old data
-        self._pinned.clear()
-        self._refused.clear()
-        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0, "pde_seconds": 0.0}
-        self._last_failure = ""
-        start = self.theta
-        self._pinned.add(start.tobytes())
-        if self.estimate is not None:  # the warm start's solve is the last estimate's: reuse it
-            self._remember(start.tobytes(), self.estimate.solution, self._residual_of(self.estimate.solution))
+        start = self._add(measurements)
         m = start.size
-
         if len(self.data) < m:
             return self._failure(start, started, "no_data", f"{len(self.data)} samples cannot determine {m} parameters")
         theta, residual = start, self.residual(start)
@@ -306,31 +297,10 @@ class LeastSquaresEstimator(Estimator):
             if float(np.linalg.norm(delta)) <= self.settings.xtol * (self.settings.xtol + float(np.linalg.norm(theta))):
                 return self._success(theta, started, "xtol", f"the Gauss-Newton step {np.linalg.norm(delta):.3g} "
                                      f"<= xtol (xtol + ||theta||)", iterations)
-            # backtracking along the step, which stays in the (convex) admissible set
-            alpha, jd = 1.0, self.jacobian(theta) @ delta
-            while True:
-                if self._counts["evaluations"] >= self.settings.max_evaluations:
-                    return self._failure(start, started, "max_evaluations",
-                                         f"{self.settings.max_evaluations} residual evaluations spent at theta = "
-                                         f"{theta.tolist()} (||r||^2 = {cost:.6g})", attempted=theta,
-                                         iterations=iterations)
-                trial = self._inside(theta + alpha * delta)
-                trial_residual = self.residual(trial)
-                trial_cost = float(trial_residual @ trial_residual)
-                predicted = cost - float(np.sum((residual + alpha * jd) ** 2))
-                if np.isfinite(trial_cost) and cost - trial_cost >= SUFFICIENT_DECREASE * predicted:
-                    break
-                alpha /= 2
-                if alpha < MIN_STEP and gain <= STATIONARITY * max(1.0, cost):  # what is left is roundoff
-                    return self._success(theta, started, "gtol", f"no step lowers ||r||^2 = {cost:.3g} further, "
-                                         f"and a Gauss-Newton step would gain {gain:.3g}: a minimum to roundoff",
-                                         iterations)
-                if alpha < MIN_STEP:
-                    return self._failure(start, started, "no_descent",
-                                         f"no decrease of ||r||^2 = {cost:.6g} along the Gauss-Newton step from "
-                                         f"theta = {theta.tolist()} down to {alpha:.1e} of it"
-                                         + (f" ({self._last_failure})" if self._last_failure else ""),
-                                         attempted=theta, iterations=iterations)
+            found = self._line_search(start, started, theta, residual, cost, delta, gain, iterations)
+            if isinstance(found, Estimate):
+                return found
+            trial, trial_residual, trial_cost = found
             iterations += 1
             moved = float(np.linalg.norm(trial - theta))
             decrease = cost - trial_cost
@@ -341,6 +311,49 @@ class LeastSquaresEstimator(Estimator):
             if moved <= self.settings.xtol * (self.settings.xtol + float(np.linalg.norm(theta))):
                 return self._success(theta, started, "xtol", f"theta moved by {moved:.3g} <= xtol (xtol + ||theta||)",
                                      iterations)
+
+    def _add(self, measurements: Measurements) -> np.ndarray:
+        """Take the new measurements, forget the old data's residuals; the start (the last estimate, pinned)."""
+        self._check_data(measurements)
+        self.data = Measurements.concatenate([self.data, measurements])
+        self._cache.clear()  # residuals of the old data
+        self._pinned.clear()
+        self._refused.clear()
+        self._counts = {"evaluations": 0, "solves": 0, "rejected": 0, "pde_seconds": 0.0}
+        self._last_failure = ""
+        start = self.theta
+        self._pinned.add(start.tobytes())
+        if self.estimate is not None:  # the warm start's solve is the last estimate's: reuse it
+            self._remember(start.tobytes(), self.estimate.solution, self._residual_of(self.estimate.solution))
+        return start
+
+    def _line_search(self, start, started, theta, residual, cost, delta, gain, iterations):
+        """Backtracking along the step, which stays in the (convex) admissible set: (the accepted trial point,
+        its residual, its cost), or the `Estimate` that ends the fit (a minimum to roundoff, or a failure)."""
+        alpha, jd = 1.0, self.jacobian(theta) @ delta
+        while True:
+            if self._counts["evaluations"] >= self.settings.max_evaluations:
+                return self._failure(start, started, "max_evaluations",
+                                     f"{self.settings.max_evaluations} residual evaluations spent at theta = "
+                                     f"{theta.tolist()} (||r||^2 = {cost:.6g})", attempted=theta,
+                                     iterations=iterations)
+            trial = self._inside(theta + alpha * delta)
+            trial_residual = self.residual(trial)
+            trial_cost = float(trial_residual @ trial_residual)
+            predicted = cost - float(np.sum((residual + alpha * jd) ** 2))
+            if np.isfinite(trial_cost) and cost - trial_cost >= SUFFICIENT_DECREASE * predicted:
+                return trial, trial_residual, trial_cost
+            alpha /= 2
+            if alpha < MIN_STEP and gain <= STATIONARITY * max(1.0, cost):  # what is left is roundoff
+                return self._success(theta, started, "gtol", f"no step lowers ||r||^2 = {cost:.3g} further, "
+                                     f"and a Gauss-Newton step would gain {gain:.3g}: a minimum to roundoff",
+                                     iterations)
+            if alpha < MIN_STEP:
+                return self._failure(start, started, "no_descent",
+                                     f"no decrease of ||r||^2 = {cost:.6g} along the Gauss-Newton step from "
+                                     f"theta = {theta.tolist()} down to {alpha:.1e} of it"
+                                     + (f" ({self._last_failure})" if self._last_failure else ""),
+                                     attempted=theta, iterations=iterations)
 
     def _step(self, theta: np.ndarray) -> tuple[np.ndarray, float, tuple[str, ...]] | None:
         """The constrained Gauss-Newton step from theta (solved: cached): delta minimizing ||r + J delta||
@@ -421,75 +434,3 @@ class LeastSquaresEstimator(Estimator):
         if np.any((times < 0) | (times > self.horizon * (1 + 1e-12))):
             bad = times[(times < 0) | (times > self.horizon * (1 + 1e-12))][0]
             raise InputError("measurements.times", f"must lie in [0, {self.horizon:g}], got {bad:g}")
-
-
-def constrained_gauss_newton_step(jac: np.ndarray, residual: np.ndarray, constraints: LinearConstraints | None,
-                                  theta: np.ndarray) -> tuple[np.ndarray, tuple[str, ...]]:
-    """The step delta minimizing ||r + J delta|| subject to G (theta + delta) >= b, and the active rows' labels.
-
-    Lawson and Hanson's reduction (Solving Least Squares Problems, 1974, ch. 23), exact in finitely many
-    steps: with J = Q R and z = R delta + Q^T r, ||r + J delta||^2 = ||z||^2 + const, so the problem is
-    the least-distance program min ||z|| s.t. (G R^-1) z >= h, h = b - G theta + G R^-1 Q^T r; its solution
-    is z = -e[:m] / e[m] with e = E u - f of the non-negative least squares u = argmin_{u >= 0} ||E u - f||,
-    E = [(G R^-1)^T; h^T], f = (0, ..., 0, 1). J must have full column rank.
-    """
-    q, r = np.linalg.qr(jac)
-    qtr = q.T @ residual
-    free = -np.linalg.solve(r, qtr)
-    if constraints is None:
-        return free, ()
-    slack = constraints.slack(theta)
-    if np.all(constraints.matrix @ free + slack >= 0):
-        return free, ()
-    g = np.linalg.solve(r.T, constraints.matrix.T).T  # G R^-1
-    z = least_distance(g, -slack + g @ qtr)
-    delta = np.linalg.solve(r, z - qtr)
-    activity = constraints.matrix @ delta + slack
-    # A row is active where the step ends on it to the precision the step is computed with: its error is
-    # relative to the sizes of theta and of the free step (all of theta enters every row's slack through the
-    # solve), not to the row's own terms, which may be tiny (kappa(0, 0) = theta_1 = 1e-6).
-    scale = np.linalg.norm(constraints.matrix, axis=1) * (np.linalg.norm(theta) + np.linalg.norm(free)) \
-        + np.abs(constraints.lower)
-    active = tuple(label for label, a, s in zip(constraints.labels, activity, scale)
-                   if a <= 1e-9 * max(s, 1e-300))
-    return delta, active
-
-
-def least_distance(matrix: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """z minimizing ||z|| subject to matrix @ z >= h, by Lawson and Hanson's reduction to non-negative least
-    squares: z = -e[:m] / e[m] with e = E u - f, u = argmin_{u >= 0} ||E u - f||, E = [matrix^T; h^T],
-    f = (0, ..., 0, 1)."""
-    m = matrix.shape[1]
-    e_matrix = np.vstack([matrix.T, h[None, :]])
-    f = np.zeros(m + 1)
-    f[-1] = 1.0
-    u, _ = nnls(e_matrix, f, maxiter=50 * (m + 1) + 10 * len(h))
-    e = e_matrix @ u - f
-    if not abs(e[-1]) > 1e-14:  # E u = f solvable: the constraints contradict each other
-        raise InputError("model.admissible_constraints", "the admissible set is empty")
-    return -e[:m] / e[-1]
-
-
-def project_inside(constraints: LinearConstraints, theta: np.ndarray) -> np.ndarray:
-    """The point of {G theta >= b} nearest to theta, with every slack >= 0 as `constraints.slack` computes it.
-
-    The Euclidean projection is a least-distance program (`least_distance`); what its rounding leaves
-    outside is pushed in along the violated rows' normals by a margin that doubles from one ulp of the
-    row's size until every row holds (a few ulps in practice).
-    """
-    theta = np.asarray(theta, dtype=float)
-    slack = constraints.slack(theta)
-    if np.all(slack >= 0):
-        return theta
-    inside = theta + least_distance(constraints.matrix, -slack)
-    row_size = np.abs(constraints.matrix) @ np.abs(inside) + np.abs(constraints.lower)
-    for doubling in range(60):
-        slack = constraints.slack(inside)
-        violated = slack < 0
-        if not np.any(violated):
-            return inside
-        margin = np.finfo(float).eps * row_size[violated] * 2.0 ** doubling
-        push, *_ = np.linalg.lstsq(constraints.matrix[violated], margin - slack[violated], rcond=None)
-        inside = inside + push
-    raise InputError("model.admissible_constraints", f"theta = {theta.tolist()} cannot be brought inside the "
-                     "admissible set (its rows may contradict each other)")

@@ -1,8 +1,9 @@
-"""The paper's online strategies (section 5.2) as small subclasses of the core's loop (`oed.closedloop.loop.Loop`).
+"""The paper's online strategies (section 5.2): what each decides (`oed.closedloop.strategy.Strategy`); the core's
+loop (`oed.closedloop.loop.Loop`) runs them.
 
 - `Interlaced`: the paper's scheme: plan for theta^0 before the experiment, then at each re-plan time t_k
   re-estimate theta from all data so far and re-plan the rest [t_k, tf] for theta_hat; by default each re-plan
-  may change basin (`oed.closedloop.loop.BasinOptions`: its [online.strategy] table);
+  may change basin (`oed.closedloop.basin.BasinOptions`: its [online.strategy] table);
 - `OpenLoop`: planned once for theta^0, estimated at the end (the offline design of section 6.1, used as is);
 - `Oracle`: planned once for the true theta, estimated at the end (what no real experiment can know: the
   best a single plan can do).
@@ -12,30 +13,35 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.closedloop.loop import TIME_TOLERANCE, BasinOptions, Loop
+from oed.closedloop.basin import BasinOptions
+from oed.closedloop.strategy import Moment, Strategy
 
-__all__ = ["Interlaced", "Loop", "OpenLoop", "Oracle"]
+__all__ = ["Interlaced", "OpenLoop", "Oracle"]
 
 
-class Interlaced(Loop):
+class Interlaced(Strategy):
     """Section 5.2: re-estimate at every re-plan time and re-plan the rest of the horizon for theta_hat, from
-    the best of a small cheap global phase when the warm plan is behind it (`oed.closedloop.loop.BasinOptions`)."""
+    the best of a small cheap global phase when the warm plan is behind it (`oed.closedloop.basin.BasinOptions`)."""
 
     name = "interlaced"
     Options = BasinOptions
 
+    @property
+    def basin_rule(self) -> BasinOptions | None:
+        return self.options if self.options.changes_basin else None
 
-class OpenLoop(Loop):
+
+class OpenLoop(Strategy):
     """Baseline: the plan for theta^0, followed to the end; theta estimated once, from all data at the end."""
 
     name = "open_loop"
     replans = False
 
-    def plan_theta(self) -> np.ndarray:
-        return np.asarray(self.problem.theta, dtype=float)
+    def plan_theta(self, moment: Moment) -> np.ndarray:
+        return np.asarray(moment.theta0, dtype=float)
 
-    def estimates_at(self, t: float) -> bool:
-        return t >= self.horizon - TIME_TOLERANCE
+    def estimates_at(self, moment: Moment) -> bool:
+        return moment.at_end
 
 
 class Oracle(OpenLoop):
@@ -43,5 +49,5 @@ class Oracle(OpenLoop):
 
     name = "oracle"
 
-    def plan_theta(self) -> np.ndarray:
-        return np.asarray(self.settings.theta_true, dtype=float)
+    def plan_theta(self, moment: Moment) -> np.ndarray:
+        return np.asarray(moment.theta_true, dtype=float)
