@@ -258,3 +258,28 @@ def test_a_re_plan_runs_the_global_phase_only_when_the_estimate_moved_past_the_t
     segment = loop.make_step()  # the loop's re-plan at t = 0.25, at an estimate far from theta^0
     assert relative_change(segment.plan.theta, first) > trigger and segment.plan.basin.global_psi is not None
     np.testing.assert_array_equal(loop.last_global_theta(), np.asarray(segment.plan.theta))
+
+
+# -- the re-plan's global phase: the case's [online.search] ----------------------------------------------------
+
+def test_the_replan_global_phase_comes_from_the_case(tmp_path):
+    from oed.closedloop.experiment import REPLAN_SEARCH
+
+    default = experiment_of(tmp_path, FAR)
+    assert default.replan_search == REPLAN_SEARCH  # no [online.search]: the small online phase
+    # the policy sets the starts, grid and seed (the seed of re-plan k is basin_seed + k); the rest is the case's
+    assert default.strategy.basin_rule.search_options(default.replan_search, 3) == SearchOptions(
+        starts=12, seed=3, segments=10, iterations=15, converge=2, hop_from=0, hops=0, polish=1)
+    tuned = experiment_of(tmp_path, FAR + "[online.search]\niterations = 20\nconverge = 3\n")
+    assert tuned.replan_search == SearchOptions(starts=12, segments=10, iterations=20, converge=3, hop_from=0,
+                                                hops=0, polish=1)
+    loop = Loop(tuned)
+    assert loop.replanning.basin.search == tuned.replan_search
+    for table, field, words in (("starts = 5", "online.search.starts", "basin_starts"),
+                                ("seed = 1", "online.search.seed", "basin_seed"),
+                                ("iterations = 0", "online.search.iterations", ">= 1"),
+                                ("enabled = false", "online.search.enabled", "unknown key"),
+                                ("iteration = 3", "online.search.iteration", "unknown key")):
+        with pytest.raises(InputError) as caught:
+            experiment_of(tmp_path, FAR + f"[online.search]\n{table}\n")
+        assert caught.value.field == field and words in caught.value.message, (table, caught.value)

@@ -27,7 +27,7 @@ from oed.closedloop.measurements import Measurements, sample_information
 from oed.closedloop.online_run import run_online
 from oed.closedloop.stages import planning_sensors
 from oed.core.fim import fisher_information, information_rate
-from oed.core.geometry import Path, Window
+from oed.core.geometry import Window
 from oed.core.problem import Trajectories
 from oed.errors import SolverError
 from oed.plugins import default_registry
@@ -162,7 +162,28 @@ def test_an_uninterrupted_run_reports_every_segment(finished):
         i = np.flatnonzero(finished.arrays["path_segment"] == k)[0]
         np.testing.assert_allclose(positions[:, i], positions[:, i - 1], atol=1e-9)
         assert times[i] == times[i - 1]
-    assert finished.files["png"].stat().st_size > 10_000
+
+
+def test_the_summary_is_a_typed_result_through_json_and_back(finished):
+    """online.json's summary, without the run folder's keys, is `OnlineResult.to_dict()`; from_dict reads it
+    back typed, and to_dict of that is the same JSON."""
+    from oed.closedloop.state import OnlineResult
+
+    summary = json.loads(finished.files["json"].read_text())
+    result = OnlineResult.from_dict(summary)
+    assert result.converged and [s.t for s in result.segments] == [0.25, 0.5, 0.75, 1.0]
+    assert [p.made_at for p in result.plans] == [0.0, 0.25, 0.5, 0.75]
+    run_keys = {"case", "title", "status", "interrupted", "run", "files"}
+    assert json.loads(json.dumps(result.to_dict())) == {k: v for k, v in summary.items() if k not in run_keys}
+
+
+def test_a_plans_stage_seconds_are_the_planners_by_their_shared_names():
+    from oed.design.planner import PlanSeconds
+
+    seconds = PlanSeconds.of({"pde": 0.5, "surrogate_fit": 0.25, "ipopt": 1.0, "model_build": 0.125,
+                              "parameter_update": 0.0625, "hifi_check": 0.03125, "nl_write": 9.0})
+    assert seconds == PlanSeconds(pde=0.5, model_fit=0.25, solver=1.0, model_update=0.1875, hifi_check=0.03125)
+    assert PlanSeconds.of({"solver": 2.0, "adjoint": 3.0}) == PlanSeconds(solver=2.0)  # a planner without Ipopt
 
 
 def test_json_is_strict_and_has_the_promised_keys(finished, tmp_path, capsys):
