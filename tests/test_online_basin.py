@@ -20,6 +20,7 @@ import math
 import numpy as np
 import pytest
 
+from oed.api import load_case as load_checked_case
 from oed.cases.case import load_case
 from oed.closedloop.experiment import build_experiment
 from oed.closedloop.basin import BasinOptions, relative_change
@@ -42,6 +43,13 @@ def experiment_of(tmp_path, text: str):
     path = tmp_path / "case.toml"
     path.write_text(text)
     return build_experiment(load_case(path, REGISTRY), REGISTRY)
+
+
+def load_case_text(tmp_path, text: str):
+    """The case as `oed.load_case` reads it: its [design] and [online] tables checked."""
+    path = tmp_path / "case.toml"
+    path.write_text(text)
+    return load_checked_case(path, REGISTRY)
 
 
 def with_strategy(table: str) -> str:
@@ -266,20 +274,20 @@ def test_the_replan_global_phase_comes_from_the_case(tmp_path):
     from oed.closedloop.experiment import REPLAN_SEARCH
 
     default = experiment_of(tmp_path, FAR)
-    assert default.replan_search == REPLAN_SEARCH  # no [online.search]: the small online phase
+    assert default.settings.replan_search == REPLAN_SEARCH  # no [online.search]: the small online phase
     # the policy sets the starts, grid and seed (the seed of re-plan k is basin_seed + k); the rest is the case's
-    assert default.strategy.basin_rule.search_options(default.replan_search, 3) == SearchOptions(
+    assert default.strategy.basin_rule.search_options(default.settings.replan_search, 3) == SearchOptions(
         starts=12, seed=3, segments=10, iterations=15, converge=2, hop_from=0, hops=0, polish=1)
     tuned = experiment_of(tmp_path, FAR + "[online.search]\niterations = 20\nconverge = 3\n")
-    assert tuned.replan_search == SearchOptions(starts=12, segments=10, iterations=20, converge=3, hop_from=0,
+    assert tuned.settings.replan_search == SearchOptions(starts=12, segments=10, iterations=20, converge=3, hop_from=0,
                                                 hops=0, polish=1)
     loop = Loop(tuned)
-    assert loop.replanning.basin.search == tuned.replan_search
+    assert loop.replanning.basin.search == tuned.settings.replan_search
     for table, field, words in (("starts = 5", "online.search.starts", "basin_starts"),
                                 ("seed = 1", "online.search.seed", "basin_seed"),
                                 ("iterations = 0", "online.search.iterations", ">= 1"),
                                 ("enabled = false", "online.search.enabled", "unknown key"),
                                 ("iteration = 3", "online.search.iteration", "unknown key")):
-        with pytest.raises(InputError) as caught:
-            experiment_of(tmp_path, FAR + f"[online.search]\n{table}\n")
+        with pytest.raises(InputError) as caught:  # checked when the case is read, before any solve
+            load_case_text(tmp_path, FAR + f"[online.search]\n{table}\n")
         assert caught.value.field == field and words in caught.value.message, (table, caught.value)

@@ -72,6 +72,14 @@ _GIVEN = {"simulator": {"theta_true", "sample_every", "seed", "horizon", "actuat
           "estimator": {"model", "theta0", "horizon", "actuators"}}
 
 
+#: the re-plan's global phase unless the case's [online.search] says otherwise: small, so that a re-plan
+#: stays fast (15 SLSQP iterations per start, the best 2 groups converged, no basin hopping, one polish);
+#: its starts, grid and seed are the strategy's basin rule's (`oed.closedloop.basin.BasinOptions`)
+REPLAN_SEARCH = SearchOptions(starts=12, segments=10, iterations=15, converge=2, hop_from=0, hops=0, polish=1)
+#: the basin rule's own settings, not [online.search]'s
+_BASIN_SETS = {"starts": "basin_starts", "segments": "basin_segments", "seed": "basin_seed"}
+
+
 @dataclass(frozen=True)
 class OnlineSettings:
     """The case's [online] table, checked (docs/case-files.md).
@@ -91,6 +99,8 @@ class OnlineSettings:
     simulator: tuple[str, dict]
     estimator: tuple[str, dict]
     strategy_options: dict = field(default_factory=dict)  # the [online.strategy] table without its name
+    #: the global phase of a re-plan's basin rule: the case's [online.search] (`replan_search`)
+    replan_search: SearchOptions = REPLAN_SEARCH
 
     @property
     def replan_times(self) -> tuple[float, ...]:
@@ -134,7 +144,7 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     parts = {kind: _component(data, kind, default, registry)
              for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR))}
     return OnlineSettings(theta_true, (0.0, *inner, float(tf)), float(sample_every), int(latency), int(chosen),
-                          strategy, parts["simulator"], parts["estimator"], strategy_options)
+                          strategy, parts["simulator"], parts["estimator"], strategy_options, replan_search(case))
 
 
 def _replan_times(data: dict, tf: float) -> list[float]:
@@ -185,16 +195,6 @@ def _component(data: dict, kind: str, default: str, registry) -> tuple[str, dict
     return name, options
 
 
-# -- the re-plan's global phase ------------------------------------------------------------------------
-
-#: the re-plan's global phase unless the case's [online.search] says otherwise: small, so that a re-plan
-#: stays fast (15 SLSQP iterations per start, the best 2 groups converged, no basin hopping, one polish);
-#: its starts, grid and seed are the strategy's basin rule's (`oed.closedloop.basin.BasinOptions`)
-REPLAN_SEARCH = SearchOptions(starts=12, segments=10, iterations=15, converge=2, hop_from=0, hops=0, polish=1)
-#: the basin rule's own settings, not [online.search]'s
-_BASIN_SETS = {"starts": "basin_starts", "segments": "basin_segments", "seed": "basin_seed"}
-
-
 def replan_search(case) -> SearchOptions:
     """[online.search]: the global phase a re-plan's basin rule runs (`REPLAN_SEARCH` with the table's
     values; the keys of [design.search] but `enabled`, `starts`, `segments` and `seed`, which are the basin
@@ -234,8 +234,6 @@ class Experiment:
     #: the global phase of the first plan (`oed.design.search.SearchOptions`: the case's [design.search], as `oed run`
     #: runs it), None: the planner's own starts only (enabled = false, `oed online --no-search`)
     search: "SearchOptions | None" = None
-    #: the global phase of a re-plan's basin rule (the case's [online.search], `replan_search`)
-    replan_search: SearchOptions = REPLAN_SEARCH
 
     @property
     def horizon(self) -> float:
@@ -279,8 +277,7 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
         given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
     strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
     sigmas = tuple(float(s.sigma) for s in case.sensors)
-    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search,
-                      replan_search(case))
+    return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search)
 
 
 def _renamed(build):

@@ -65,7 +65,7 @@ class Loop:
         self.measuring = Measuring(experiment.simulator, self.problem, experiment.sigmas)
         self.estimating = Estimating(experiment.estimator, self.problem, 0 if state is None else state.given)
         self.replanning = Replanning(self.planner, self.problem, None if policy is None else
-                                     BasinRule(policy, experiment.replan_search, self.problem))
+                                     BasinRule(policy, self.settings.replan_search, self.problem))
         if state is None:
             state = LoopState((), Measurements.empty(self.problem.model.domain.dim), 0, None, (), (), None, None,
                               {}, None)
