@@ -40,7 +40,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("oed")
 
-__all__ = ["Estimating", "Measuring", "Replan", "Replanning", "Schedule", "information_so_far"]
+__all__ = ["Estimating", "Measuring", "Replan", "Replanning", "Schedule", "information_so_far", "planning_sensors",
+           "sampling_sensors"]
 
 
 class Schedule:
