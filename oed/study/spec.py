@@ -11,16 +11,11 @@ from __future__ import annotations
 
 import math
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
+from oed.cases.case import parse_toml, read_case_text
 from oed.errors import InputError
 from oed.study.commands import COMMANDS
 from oed.study.fields import parse_name, sweep_field
@@ -55,21 +50,19 @@ class Study:
         return [a.name for a in self.axes] + (["base"] if len(self.bases) > 1 else [])
 
 
-def _read_toml(path: Path, field_name: str) -> dict:
+def _read_toml(path: Path, field_name: str, what: str) -> dict:
+    """The TOML of a study file or a base case, read as a case file is (`read_case_text`: a FIFO, a device or
+    a file over 1 MiB is refused before it is read); an error names `field_name`."""
     try:
-        return tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise InputError(field_name, f"cannot read {path} ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise InputError(field_name, f"{path} is not UTF-8 text (TOML must be)") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(field_name, f"{path}: malformed TOML: {exc}") from None
+        return parse_toml(read_case_text(path, what), str(path))
+    except InputError as exc:
+        raise InputError(field_name, exc.message if exc.field == field_name else f"{exc.field}: {exc.message}") from None
 
 
 def load_study(path: str | Path) -> Study:
     """Read and check a study file; its base cases are read relative to it."""
     path = Path(path)
-    data = _read_toml(path, str(path))
+    data = _read_toml(path, str(path), "study file")
     for key in data:
         if key not in STUDY_KEYS:
             raise InputError(key, f"unknown key of a study file; allowed: {', '.join(sorted(STUDY_KEYS))}")
@@ -92,7 +85,7 @@ def load_study(path: str | Path) -> Study:
         if base_path.stem in bases:
             raise InputError(field_name, f"two bases are named {base_path.stem!r}; the base's file name names its "
                                          "tasks, so give each a different one")
-        bases[base_path.stem] = (base_path, _read_toml(base_path, field_name))
+        bases[base_path.stem] = (base_path, _read_toml(base_path, field_name, "base case"))
     command = data.get("command", "run")
     if command not in COMMANDS:
         raise InputError("command", f"must be one of {', '.join(repr(c) for c in COMMANDS)}, got {command!r}")
