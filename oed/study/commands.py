@@ -15,7 +15,6 @@ from oed.cases.case import planner_from_case, read_design
 from oed.closedloop.experiment import build_experiment
 from oed.errors import InputError
 from oed.io import storage
-from oed.study import montecarlo
 
 
 @dataclass(frozen=True)
@@ -75,6 +74,10 @@ def _online(case_file: Path, out: Path) -> dict:
 
 
 def _online_report(study, rows, out):
+    # deferred on purpose: `python -m oed.study.montecarlo` runs that module as __main__, and a copy imported
+    # already with the package would make runpy warn
+    from oed.study import montecarlo
+
     return montecarlo.report(study, rows, out)
 
 

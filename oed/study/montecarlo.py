@@ -270,19 +270,38 @@ def plot(table: list[dict], out: Path, title: str = "") -> Path | None:
     return out
 
 
+USAGE = """usage: python -m oed.study.montecarlo STUDY_FOLDER
+
+Writes the Monte Carlo table (online_mc.json, .md, .png) again from the study.json of a finished study of
+online experiments. The study itself runs with `oed study STUDY.toml` (command = "online"), which writes
+the table too; see docs/studies.md."""
+
+
 def main(argv=None) -> int:
     """python -m oed.study.montecarlo STUDY_FOLDER: the table again from a finished study's study.json."""
-    argv = sys.argv[1:] if argv is None else argv
-    if len(argv) != 1:
-        print("usage: python -m oed.study.montecarlo STUDY_FOLDER", file=sys.stderr)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0
+    if len(argv) != 1 or argv[0].startswith("-"):
+        print(USAGE.splitlines()[0] + "  (--help says more; a study runs with `oed study STUDY.toml`)",
+              file=sys.stderr)
         return 2
     out = Path(argv[0])
-    document = json.loads((out / "study.json").read_text())
+    try:
+        document = json.loads((out / "study.json").read_text())
+        rows, name, title = document["rows"], document.get("study", ""), document.get("title", "")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
+        print(f"oed: error: {out / 'study.json'}: cannot read the table of a finished study ({why}); give the "
+              "folder of an `oed study` of online experiments", file=sys.stderr)
+        return 2
 
     class _Study:
-        name, title = document.get("study", ""), document.get("title", "")
+        pass
 
-    for path in report(_Study, document["rows"], out):
+    _Study.name, _Study.title = name, title
+    for path in report(_Study, rows, out):
         print(f"wrote {path}")
     print((out / "online_mc.md").read_text())
     return 0
