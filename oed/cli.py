@@ -440,6 +440,7 @@ def main(argv=None) -> int:
     args.argv = argv
     _configure_logging(getattr(args, "quiet", False))
     try:
+        _check_output(args)
         with sigterm_as_interrupt():
             code = args.func(args)
             sys.stdout.flush()  # inside the try: a closed pipe is reported here, not at exit
@@ -463,6 +464,13 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("oed: interrupted", file=sys.stderr)
         return 130
+
+
+def _check_output(args) -> None:
+    """An empty -o is refused (it would mean the default folder, or the current one, unasked)."""
+    output = getattr(args, "output", None)
+    if output is not None and not output.strip():
+        raise InputError("--output", f"is empty ({output!r}); give a folder, or leave -o out for the default")
 
 
 def _silence_stdout() -> None:
