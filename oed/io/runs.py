@@ -22,6 +22,7 @@ saying "running" whose lock nobody holds is a run that was killed.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
 import hashlib
 import json
 import os
@@ -74,6 +75,7 @@ class RunFolder:
     # -- entering: lock, refuse or clear, manifest ---------------------------------
 
     def __enter__(self) -> "RunFolder":
+        self._check_links()
         if self.path.exists() and not self.path.is_dir():
             raise InputError(self.option, f"{self.path} is a file; give a folder for the results")
         self.started = _now()
@@ -142,6 +144,19 @@ class RunFolder:
         return data if isinstance(data, dict) else {}
 
     # -- helpers -----------------------------------------------------------------------
+
+    def _check_links(self) -> None:
+        """A symbolic link on the way that leads nowhere (dangling, or a loop) refused in one line, not as
+        mkdir's "File exists"."""
+        for link in (self.path, *self.path.parents):
+            if not link.is_symlink():
+                continue
+            try:
+                os.stat(link)
+            except OSError as exc:
+                what = ("a symbolic link loop" if exc.errno == errno.ELOOP else
+                        f"a symbolic link to {os.readlink(link)}, which does not exist")
+                raise InputError(self.option, f"{link} is {what}; give a folder for the results") from None
 
     def _make_folder(self) -> None:
         missing = [p for p in (self.path, *self.path.parents) if not p.exists()]
