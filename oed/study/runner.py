@@ -18,7 +18,7 @@ from pathlib import Path
 
 from oed.errors import InputError
 from oed.io.progress import ProgressBar
-from oed.io.runs import MANIFEST, RunFolder
+from oed.io.runs import MANIFEST, RESULT_NAMES, RunFolder
 from oed.study.cluster import client as dask_client
 from oed.study.commands import COMMANDS
 from oed.study.report import plot_study, write_table
@@ -48,6 +48,19 @@ def _earlier_results(out: Path) -> str:
     return ", ".join(name for name in (MANIFEST, "study.json") if (out / name).exists())
 
 
+def _other_command(manifest: dict, out: Path) -> str:
+    """The command (not `oed study`) whose results the folder holds, e.g. "`oed run` (run 3f2a... of fig2a.toml)";
+    "" if none."""
+    command = manifest.get("command")
+    word = command[1] if isinstance(command, list) and len(command) > 1 and isinstance(command[1], str) else ""
+    kept = [n for n in RESULT_NAMES if n not in (MANIFEST, "checkpoint") and (out / n).exists()] + \
+        (["checkpoint"] if (out / "checkpoint").is_dir() else [])
+    if word == "study" or (not kept and word in ("", "study")):
+        return ""
+    name = f"`oed {word}`" if word else "another command"
+    return f"{name} (run {manifest.get('run_id', '?')} of {manifest.get('case', '?')})" if manifest else ", ".join(kept)
+
+
 def run_study(study: Study, output: str | Path | None = None, client=None, scheduler: str | None = None,
               workers: int | None = None, resume: bool = False, overwrite: bool = False, progress: bool = True,
               stream=None, tasks: list[Task] | None = None, command: list[str] | None = None) -> StudyResult:
@@ -72,6 +85,10 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
                        resume=not overwrite, claim_on_write=True)
     stream = stream if stream is not None else sys.stderr
     with folder:  # locked from here on
+        other = _other_command(folder.read_manifest(), out)
+        if other and not overwrite:
+            raise InputError("--output", f"{out} holds the results of {other}, not of a study; give another folder "
+                             f"(--overwrite replaces them)")
         earlier = _earlier_results(out)
         if earlier and not (resume or overwrite):
             raise InputError("--output", f"{out} holds the results of an earlier study ({earlier}); give --resume "

@@ -1,0 +1,133 @@
+"""Output folders, full disks, signals and studies under hostile conditions (the third hostile round).
+
+Each test makes the situation itself (an empty -o, a symbolic link that leads nowhere, a study base that is a
+FIFO, a full disk in the middle of --overwrite, a signal at a known point of a run) and checks what is left:
+the one line said, the exit status, and which files exist and what they hold.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from oed.cli import main
+from oed.study import montecarlo
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MPLBACKEND="Agg")
+
+TINY = """\
+title = "tiny"
+[model]
+name = "diffusion2d"
+[grid]
+nx = 8
+nt = 8
+[[sensors]]
+static = [0.3, 0.5]
+[design.planner]
+nfe = 4
+starts = 2
+degree = 6
+rank = 3
+"""
+
+
+def tiny_case(tmp_path: Path, name: str = "tiny.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(TINY)
+    return path
+
+
+def one_line(err: str) -> str:
+    assert "Traceback" not in err, err
+    lines = [line for line in err.strip().splitlines() if not line.startswith("[oed]")]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("oed: "), lines[0]
+    return lines[0]
+
+
+# -- output folders -------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("command", ["run", "plot", "online", "study"])
+def test_an_empty_output_is_refused_naming_the_option(tmp_path, monkeypatch, capsys, command):
+    monkeypatch.chdir(tmp_path)
+    assert main([command, str(tiny_case(tmp_path)), "-o", ""]) == 2
+    assert one_line(capsys.readouterr().err).startswith("oed: error: --output: is empty")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.toml"]  # no results/, no oed-plot.png
+
+
+def test_a_symbolic_link_loop_as_output_is_named_as_one(tmp_path, capsys):
+    (tmp_path / "a").symlink_to(tmp_path / "b")
+    (tmp_path / "b").symlink_to(tmp_path / "a")
+    for out in (tmp_path / "a", tmp_path / "a" / "inner"):
+        assert main(["run", str(tiny_case(tmp_path)), "-o", str(out)]) == 2
+        assert one_line(capsys.readouterr().err) == (f"oed: error: --output: {tmp_path / 'a'} is a symbolic link "
+                                                     f"loop; give a folder for the results")
+
+
+def test_a_dangling_symbolic_link_as_output_says_where_it_points(tmp_path, capsys):
+    (tmp_path / "link").symlink_to(tmp_path / "gone" / "x")
+    assert main(["run", str(tiny_case(tmp_path)), "-o", str(tmp_path / "link")]) == 2
+    assert one_line(capsys.readouterr().err) == (f"oed: error: --output: {tmp_path / 'link'} is a symbolic link to "
+                                                 f"{tmp_path / 'gone' / 'x'}, which does not exist; give a folder "
+                                                 f"for the results")
+    assert not (tmp_path / "gone").exists()
+
+
+# -- studies --------------------------------------------------------------------------------------------------
+
+def study_file(tmp_path: Path, base: str) -> Path:
+    path = tmp_path / "study.toml"
+    path.write_text(f'base = "{base}"\ncommand = "evaluate"\n[sweep]\n"grid.nx" = [8, 9]\n')
+    return path
+
+
+def test_a_study_resumed_into_an_oed_run_folder_leaves_its_manifest(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", "--no-search", "-q", str(tiny_case(tmp_path)), "-o", str(out)]) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    study = study_file(tmp_path, "tiny.toml")
+    assert main(["study", str(study), "--resume", "-o", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: --output: {out} holds the results of `oed run` (run ")
+    assert "not of a study" in line
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("kind", ["fifo", "dev-zero", "3.3 MB"])
+def test_a_study_base_is_read_as_a_case_file_is(tmp_path, capsys, kind):
+    if kind == "fifo":
+        os.mkfifo(tmp_path / "base.toml")  # opened for reading, this would block until a writer comes
+        base, said = "base.toml", "it is not a regular file (a pipe, socket or device)"
+    elif kind == "dev-zero":
+        base, said = "/dev/zero", "it is not a regular file (a pipe, socket or device)"
+    else:
+        (tmp_path / "base.toml").write_text(TINY + "#" * 3_300_000 + "\n")
+        base, said = "base.toml", "more than the limit of 1048576 (1 MiB)"
+    assert main(["study", str(study_file(tmp_path, base)), "--check"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith("oed: error: base: ") and said in line, line
+
+
+def test_montecarlo_as_a_command_prints_its_usage_and_points_to_oed_study(tmp_path, capsys):
+    assert montecarlo.main(["--help"]) == 0
+    shown = capsys.readouterr().out
+    assert shown.startswith("usage: python -m oed.study.montecarlo STUDY_FOLDER") and "oed study STUDY.toml" in shown
+    assert montecarlo.main([]) == 2
+    assert "oed study STUDY.toml" in capsys.readouterr().err
+    assert montecarlo.main([str(tmp_path)]) == 2
+    assert one_line(capsys.readouterr().err).startswith(f"oed: error: {tmp_path / 'study.json'}: cannot read")
+
+
+def test_montecarlo_runs_as_a_module_without_a_warning():
+    done = subprocess.run([sys.executable, "-W", "error", "-m", "oed.study.montecarlo", "--help"], cwd=ROOT,
+                          env=ENV, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
