@@ -167,7 +167,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
         # the folder's lock first: a second run into a busy folder is refused before its own setup
         with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=case_text,
                                                 command=command or ["oed", "run", str(case_path)],
-                                                overwrite=overwrite, claim_on_write=True) as folder:
+                                                overwrite=overwrite, claim_on_write=True, stage=True) as folder:
             case = load_case(case_path, registry, check_design=False)
             if criterion is not None:  # compare criteria on one case without editing it
                 case = dataclasses.replace(case, design={**case.design, "criterion": criterion},
@@ -186,7 +186,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                 stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
                 folder.claim()
                 start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
-                folder.wrote(*start.save(out / "starts", stem=f"start{report.start}").values())
+                folder.wrote(*start.save(folder.dir / "starts", stem=f"start{report.start}").values())
                 saved.append(report.start)
 
             bar = None
@@ -211,14 +211,15 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                 log.info("certifying the design (a lower bound on Psi over every admissible design)")
                 result.certificate = _certify(design, result, certificate, "design.certify")
             folder.claim()
-            files = result.save(out)
+            files = result.save(folder.dir)  # an overwrite writes beside the earlier results (oed.io.runs)
             folder.wrote(*files.values())
             saved.append("design")
             if plot:
-                files["png"] = out / "design.png"
+                files["png"] = folder.dir / "design.png"
                 plot_result(design, result, files["png"], title=case.title, figures=figures)
                 folder.wrote(files["png"])
             folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
+            files = {key: folder.final(path) for key, path in files.items()}
             files["manifest"] = out / "manifest.json"
     except KeyboardInterrupt:  # the second Ctrl-C: stopped at once, the finished starts are kept
         starts = [k for k in saved if k != "design"]

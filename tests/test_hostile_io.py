@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from oed.cli import main
+from oed.io import storage
 from oed.study import montecarlo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,3 +133,75 @@ def test_montecarlo_runs_as_a_module_without_a_warning():
     done = subprocess.run([sys.executable, "-W", "error", "-m", "oed.study.montecarlo", "--help"], cwd=ROOT,
                           env=ENV, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stderr == "", done.stderr
+
+
+# -- --overwrite on a full disk -------------------------------------------------------------------------------
+
+def files_of(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def disk_full_after(monkeypatch, writes: int) -> list:
+    """Every low-level write after the first `writes` fails like a full disk, half written (None: none fails)."""
+    real = storage._write_data
+    calls = []
+
+    def write(f, data):
+        calls.append(os.readlink(f"/proc/self/fd/{f.fileno()}"))
+        if writes is not None and len(calls) > writes:
+            f.write(data[: len(data) // 2])
+            f.flush()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(f, data)
+
+    monkeypatch.setattr(storage, "_write_data", write)
+    return calls
+
+
+@pytest.fixture(scope="module")
+def earlier_run(tmp_path_factory):
+    """A finished run (two starts, design, figure, manifest) and the number of files an overwrite writes."""
+    where = tmp_path_factory.mktemp("earlier")
+    case = tiny_case(where)
+    assert main(["run", "--no-search", "-q", "--json", str(case), "-o", str(where / "out")]) == 0
+    return case, where / "out"
+
+
+def test_an_overwrite_that_succeeds_replaces_every_earlier_file_and_leaves_no_staging(earlier_run, tmp_path,
+                                                                                        monkeypatch, capsys):
+    case, earlier = earlier_run
+    out = tmp_path / "out"
+    shutil.copytree(earlier, out)
+    (out / "notes.txt").write_text("mine")  # not oed's: stays
+    old = json.loads((out / "manifest.json").read_text())
+    calls = disk_full_after(monkeypatch, None)
+    capsys.readouterr()
+    assert main(["run", "--no-search", "-q", "--json", str(case), "-o", str(out), "--overwrite"]) == 0
+    new = json.loads((out / "manifest.json").read_text())
+    assert new["status"] == "done" and new["run_id"] != old["run_id"]
+    assert sorted(files_of(out)) == sorted(new["files"] + ["manifest.json", "notes.txt"])
+    assert all(json.loads((out / "starts" / f"start{k}.json").read_text())["info"]["run"]["run_id"] == new["run_id"]
+               for k in range(2))
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []  # no staging folder, no lock
+    summary = json.loads(capsys.readouterr().out)
+    assert all(Path(v).parent in (out, out / "starts") for v in summary["files"].values()), summary["files"]
+    assert len(calls) == 9  # the manifest twice, 2 starts x 2 files, design.json/npz, design.png
+
+
+@pytest.mark.parametrize("writes", [0, 1, 5, 7, 8])
+def test_an_overwrite_on_a_full_disk_keeps_the_earlier_results_whole(earlier_run, tmp_path, monkeypatch, capsys,
+                                                                     writes):
+    """The disk fills at the new run's first write (its manifest), at its first start's file, at design.json,
+    at design.png or at its final manifest (writes 0, 1, 5, 7, 8 of the 9 counted above): the earlier files stay byte for byte, and the line says so."""
+    case, earlier = earlier_run
+    out = tmp_path / "out"
+    shutil.copytree(earlier, out)
+    before = files_of(out)
+    disk_full_after(monkeypatch, writes)
+    capsys.readouterr()
+    assert main(["run", "--no-search", "-q", str(case), "-o", str(out), "--overwrite"]) == 1
+    line = one_line(capsys.readouterr().err)
+    assert line.startswith(f"oed: error: {out}/") and "No space left on device" in line, line
+    assert line.endswith(f"the new results were not kept: the earlier run's results in {out} are unchanged")
+    assert files_of(out) == before
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
