@@ -13,8 +13,6 @@ import signal
 import sys
 import textwrap
 import threading
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path as Path_
 from typing import Sequence
@@ -157,38 +155,63 @@ class FigureWriter:
     matplotlib (about 0.4 s, more than drawing one) overlaps that work on another core: `oed run` starts one
     before its design and hands it the picture at the end. Where a process cannot be forked safely (not
     Linux, one core, or this process already runs other threads, which a fork would copy mid-work), or the
-    helper stops, the picture is drawn here instead; the file is the same either way."""
+    helper stops, the picture is drawn here instead; the file is the same either way.
+
+    The helper never outlives the run: it reads its pictures from a pipe and ends when the pipe closes (the
+    run closed it, or died: even by kill -9) or its parent is gone (checked every `HELPER_POLL` s); it ignores
+    Ctrl-C (the run's) and dies of SIGTERM and SIGHUP. `close` ends it at once, whatever it was doing."""
 
     def __init__(self):
-        self._pool = None
+        self._process = self._pipe = None
         if sys.platform.startswith("linux") and (os.cpu_count() or 1) > 1 and threading.active_count() == 1:
+            context = multiprocessing.get_context("fork")
             try:
-                self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork"),
-                                                 initializer=_figure_helper_ready)
-                self._pool.submit(int)  # starts the helper now: its initializer imports matplotlib
+                mine, theirs = context.Pipe()
+                self._process = context.Process(target=_figure_helper, args=(theirs, mine, os.getpid()),
+                                                name="oed-figures", daemon=True)
+                self._process.start()  # its first act is matplotlib's import
+                theirs.close()
+                self._pipe = mine
             except OSError:
-                self._pool = None
+                self._process = self._pipe = None
 
     @property
     def in_helper(self) -> bool:
-        return self._pool is not None
+        return self._pipe is not None
+
+    @property
+    def helper_pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
 
     def write(self, picture: FieldPicture, out) -> None:
         """`out` drawn (its format from the suffix) and written here, atomically (`oed.io.storage`): the helper only
         renders the bytes."""
         suffix = Path_(out).suffix
-        if self._pool is not None:
+        if self._pipe is not None:
             try:
-                storage.write_bytes(out, self._pool.submit(field_picture_bytes, picture, suffix).result())
-                return
-            except BrokenProcessPool:  # the helper died (killed, out of memory): draw here
-                self._pool = None
+                self._pipe.send((picture, suffix))
+                drawn, data = self._pipe.recv()
+            except (EOFError, OSError):  # the helper died (killed, out of memory): draw here
+                self.close()
+            except BaseException:  # interrupted while it draws: its answer would come too late for anyone
+                self.close()
+                raise
+            else:
+                if drawn:
+                    storage.write_bytes(out, data)
+                    return  # otherwise it failed: drawn here, the same error is raised here
         storage.write_bytes(out, field_picture_bytes(picture, suffix))
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        """The helper ended now: its pipe closed (it exits when it sees that), then it is stopped if it has not."""
+        pipe, process, self._pipe, self._process = self._pipe, self._process, None, None
+        if pipe is not None:
+            pipe.close()
+        if process is not None:
+            process.join(HELPER_EXIT)
+            if process.is_alive():  # still importing matplotlib or drawing: nothing of it is wanted any more
+                process.kill()
+                process.join()
 
     def __enter__(self):
         return self
@@ -197,10 +220,40 @@ class FigureWriter:
         self.close()
 
 
-def _figure_helper_ready() -> None:
-    """The helper process's start: Ctrl-C is for the run (which stops it), then matplotlib's import."""
+HELPER_POLL = 1.0  # seconds between the helper's checks that its parent is alive
+HELPER_EXIT = 0.5  # seconds a closed helper gets to exit by itself
+
+
+def _figure_helper(pipe, parents_end, parent: int) -> None:
+    """The helper process: matplotlib imported, then pictures from `pipe` drawn until it closes or the parent
+    is gone. Ctrl-C is for the run (which ends this); SIGTERM and SIGHUP end it as they would any process."""
+    parents_end.close()  # else its own copy would keep the pipe open after the parent died
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    fig = _figure(figsize=(1, 1))  # a small figure drawn once: the fonts and the contour code loaded too
+    for signum in (signal.SIGTERM, signal.SIGHUP):  # not the run's handlers, inherited through the fork
+        signal.signal(signum, signal.SIG_DFL)
+    _warm_up()
+    while True:
+        try:
+            if not pipe.poll(HELPER_POLL):
+                if os.getppid() != parent:
+                    os._exit(0)
+                continue
+            picture, suffix = pipe.recv()
+        except (EOFError, OSError):  # the run closed the pipe, or died
+            os._exit(0)
+        try:
+            answer = (True, field_picture_bytes(picture, suffix))
+        except Exception as exc:  # noqa: BLE001 (the run draws it itself, and meets the error there)
+            answer = (False, f"{type(exc).__name__}: {exc}")
+        try:
+            pipe.send(answer)
+        except OSError:
+            os._exit(0)
+
+
+def _warm_up() -> None:
+    """A small figure drawn once: matplotlib, the fonts and the contour code loaded before the first picture."""
+    fig = _figure(figsize=(1, 1))
     ax = fig.add_subplot()
     fig.colorbar(ax.contourf(np.arange(4.0).reshape(2, 2), levels=3), ax=ax, label="y")
     ax.set_title("y")

@@ -26,8 +26,7 @@ HELPER = textwrap.dedent('''
         print("helper" if writer.in_helper else "here")
         writer.write(picture, sys.argv[2])
         if writer.in_helper:  # the helper killed: the next figure is drawn here
-            for pid in list(writer._pool._processes):
-                os.kill(pid, signal.SIGKILL)
+            os.kill(writer.helper_pid, signal.SIGKILL)
         writer.write(picture, sys.argv[3])
         print("helper" if writer.in_helper else "here")
 ''')
