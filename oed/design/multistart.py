@@ -25,7 +25,7 @@ from oed.certificate import Certificate
 from oed.core.fim_error import FIMError, meet_tolerance_for, plan_error
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
-from oed.design.search import Landscape, SearchOptions, global_phase
+from oed.design.search import Landscape, PhaseStopped, SearchOptions, global_phase, knots_guess
 from oed.design.search_models import velocity_controlled
 from oed.errors import InputError, Interrupted, SolverError
 from oed.io import storage
@@ -229,10 +229,9 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     `only_start = k` runs start k alone (its report keeps the index k): the starts of one design fanned out
     as separate tasks give, together, what the whole multi-start gives.
 
-    `on_start(plan, report)` is called after each start (e.g. to save it). When
-    `should_stop()` turns true, no further start begins; the result is then
-    marked interrupted. Raises `Interrupted` if no start finished.
-    `progress(optimal, other, total)` is told the counts of finished starts.
+    `on_start(plan, report)` is called after each start (e.g. to save it). When `should_stop()` turns true, no further
+    start begins (in the global phase: no further local optimization; its best path so far, re-checked, is the result),
+    the result marked interrupted; `Interrupted` if nothing finished. `progress(optimal, other, total)`: the counts.
     """
     planner.require_available("design.planner")
     meet_tolerance_for(problem)  # a model with a tolerance chooses its mesh for the fleet's starts first
@@ -244,7 +243,10 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         planner.check_regions(problem)
     landscape, starts, polish = None, [], {"by": "planner"}
     if search is not None:
-        landscape, starts, polish = _search_starts(problem, search, client, timings)
+        try:
+            landscape, starts, polish = _search_starts(problem, search, client, timings, should_stop)
+        except PhaseStopped as stopped:  # the first Ctrl-C in the global phase: its best path so far is kept
+            return _kept_from_phase(problem, stopped)
     if polish["by"] == "planner":
         timings.update(_set_up(problem, planner, is_set_up))
     if landscape is None:
@@ -321,12 +323,24 @@ def knots_cannot_express(problem: DesignProblem) -> str | None:
     return None
 
 
-def _search_starts(problem: DesignProblem, search: SearchOptions, client, timings: dict):
+def _kept_from_phase(problem: DesignProblem, stopped: PhaseStopped) -> DesignResult:
+    """A run stopped in the global phase: its best path so far, re-checked at high fidelity, not optimal (no start
+    file: design.json holds it)."""
+    if stopped.best is None:
+        raise Interrupted("interrupted in the global phase before any of its starts finished")
+    why = f"interrupted after {stopped.finished} local optimizations: the best path so far, not polished"
+    plan = as_found(problem, AsFound(knots_guess(*stopped.best[1:]), False, 0, why))
+    report = StartReport.of(0, plan, f"the global phase's best path when interrupted (cheap Psi {stopped.best[0]:.5g})")
+    return DesignResult(plan, [report], {"pde": problem.stats["pde_seconds"]}, {"spread": _spread([plan], [report], 1)},
+                        True, given_paths(problem), None, plan_error(problem, plan))
+
+
+def _search_starts(problem: DesignProblem, search: SearchOptions, client, timings: dict, should_stop=None):
     """The global phase's landscape, its best distinct optima as starts (None, [] without a cheap model), and the
     polish they need: by the planner, or (an exact cheap model whose knots express the problem) by the global
     phase's refined optimum itself."""
     clock = time.perf_counter()
-    phase = global_phase(problem, search, client=client)
+    phase = global_phase(problem, search, client=client, should_stop=should_stop)
     timings["global_phase"] = time.perf_counter() - clock
     if phase is None:
         return None, [], {"by": "planner"}

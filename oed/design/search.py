@@ -331,6 +331,8 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     model, and the start's and the end's evaluations are reused rather than repeated."""
     from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
+    if _WATCH is not None:
+        _WATCH.check()
     seen: dict = {}  # the last points evaluated: bytes of the free knots -> (value, gradient in them)
     free = space.free
 
@@ -360,6 +362,8 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     value = evaluate(np.ascontiguousarray(z.ravel()[free]))[0]
     if not value <= start_value:  # SLSQP may stop on a worse point; keep the start then
         z, value = start, start_value
+    if _WATCH is not None:
+        _WATCH.saw(value, space.times, z)
     return float(value), z, bool(result.success)
 
 
@@ -427,10 +431,49 @@ class GlobalPhase:
     refined_report: dict = field(default_factory=dict)  # its SLSQP iterations, message, whether it converged
 
 
+class PhaseStopped(Exception):
+    """A stop request (the first Ctrl-C) met in the global phase: raised before its next local optimization, with
+    the best path found so far (`best`: (Psi, times, knots), None if none finished) and how many finished."""
+
+    def __init__(self, best, finished: int):
+        super().__init__("the global phase was stopped")
+        self.best, self.finished = best, finished
+
+
+class _Watch:
+    """The running phase's stop request, asked before each local optimization, and its best path so far."""
+
+    def __init__(self, should_stop):
+        self.should_stop, self.best, self.finished = should_stop, None, 0
+
+    def check(self) -> None:
+        if self.should_stop is not None and self.should_stop():
+            raise PhaseStopped(self.best, self.finished)
+
+    def saw(self, value: float, times: np.ndarray, knots: np.ndarray) -> None:
+        self.finished += 1
+        if math.isfinite(value) and (self.best is None or value < self.best[0]):
+            self.best = (float(value), np.array(times), np.array(knots))
+
+
+_WATCH: _Watch | None = None  # the watch of the phase running in this process (set by `global_phase`)
+
+
 def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, window: Window | None = None,
-                 prior=None, client=None) -> GlobalPhase | None:
+                 prior=None, client=None, should_stop=None) -> GlobalPhase | None:
     """Seeded starts on the cheap model, locally optimized, hopped from, clustered; None (logged) when the
-    problem has no cheap model. `client`: a `distributed.Client` to fan the starts out on (same result)."""
+    problem has no cheap model. `client`: a `distributed.Client` to fan the starts out on (same result).
+    `should_stop()` is asked before every local optimization: once true, `PhaseStopped` is raised with the best
+    path so far (the optimization under way finishes first)."""
+    global _WATCH
+    previous, _WATCH = _WATCH, _Watch(should_stop)
+    try:
+        return _global_phase(problem, options, theta, window, prior, client)
+    finally:
+        _WATCH = previous
+
+
+def _global_phase(problem: DesignProblem, options: SearchOptions, theta, window, prior, client) -> GlobalPhase | None:
     clock = time.perf_counter()
     theta = problem.theta if theta is None else np.asarray(theta, dtype=float)
     window = window or problem.window
@@ -533,5 +576,10 @@ def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, cli
                for i in range(0, len(starts), chunk)]
     out = []
     for f in futures:  # in submission order: the same list as without a client
-        out.extend(f.result())
+        if _WATCH is not None:
+            _WATCH.check()  # (the futures not yet gathered are dropped with the client)
+        done = f.result()
+        out.extend(done)
+        for value, knots, _ in done if _WATCH is not None else ():
+            _WATCH.saw(value, space.times, knots)
     return out
