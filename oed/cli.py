@@ -21,7 +21,7 @@ from oed.certificate.picture import plot_certificate
 from oed.closedloop.experiment import FROM_CASE
 from oed.closedloop.online_run import run_online
 from oed.errors import InputError, Interrupted, OedError
-from oed.io.interrupt import sigterm_as_interrupt
+from oed.io.interrupt import sigterm_as_interrupt, signals_ignored
 from oed.io.progress import ProgressBar
 from oed.io.storage import dumps
 from oed.plotting import FORMATS, FigureWriter, plot_landscape
@@ -452,7 +452,8 @@ def main(argv=None) -> int:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except Interrupted as exc:
-        print(f"oed: {_safe(exc)}", file=sys.stderr)
+        with signals_ignored():  # one more Ctrl-C does not cut the final line
+            print(f"oed: {_safe(exc)}", file=sys.stderr)
         return 130
     except OedError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
@@ -462,7 +463,8 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("oed: interrupted", file=sys.stderr)
+        with signals_ignored():
+            print("oed: interrupted", file=sys.stderr)
         return 130
 
 

@@ -1,5 +1,5 @@
-"""Stopping long runs cleanly: the first Ctrl-C (SIGINT) or SIGTERM asks the run to stop after the
-current solver call; the second stops at once.
+"""Stopping long runs cleanly: the first Ctrl-C (SIGINT), SIGTERM or SIGHUP (the terminal closed) asks the run
+to stop after the current solver call; the second stops at once.
 
     with stop_requests() as stop:
         for ...:
@@ -32,11 +32,13 @@ from contextlib import contextmanager
 
 log = logging.getLogger("oed")
 
-SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# SIGHUP (POSIX only): a closed terminal or a lost ssh session stops the run as SIGTERM does
+SIGNALS = (signal.SIGINT, signal.SIGTERM) + ((signal.SIGHUP,) if hasattr(signal, "SIGHUP") else ())
+ENDING = SIGNALS[1:]  # the signals that end a command (SIGINT raises KeyboardInterrupt by itself)
 
 
 class StopRequest:
-    """A flag raised by the first SIGINT/SIGTERM; callable: `stop()` is True once asked.
+    """A flag raised by the first SIGINT/SIGTERM/SIGHUP; callable: `stop()` is True once asked.
 
     `forced` turns true with the second signal, which raises KeyboardInterrupt;
     `stop()` raises it again from then on (in case C code swallowed the first one).
@@ -72,12 +74,14 @@ def _in_main_thread() -> bool:
 
 @contextmanager
 def stop_requests():
-    """Handle SIGINT and SIGTERM as stop requests inside the block (main thread only; elsewhere a no-op flag)."""
+    """Handle SIGINT, SIGTERM and SIGHUP as stop requests inside the block (main thread only; elsewhere a no-op flag).
+    An ignored SIGHUP (`nohup`) stays ignored."""
     stop = StopRequest()
     if not _in_main_thread():
         yield stop
         return
     previous = {s: signal.getsignal(s) for s in SIGNALS}
+    previous = {s: h for s, h in previous.items() if not (s in ENDING[1:] and h is signal.SIG_IGN)}
     for s in previous:
         signal.signal(s, stop.handle)
     try:
@@ -89,7 +93,7 @@ def stop_requests():
 
 @contextmanager
 def deferred():
-    """SIGINT and SIGTERM held back inside the block (delivered when it ends), e.g. while closing a manifest.
+    """SIGINT, SIGTERM and SIGHUP held back inside the block (delivered when it ends), e.g. while closing a manifest.
 
     The handlers are swapped for one that only records the signal, then the
     recorded signals are raised again: unlike a thread's signal mask, this holds
@@ -117,16 +121,20 @@ def _terminate(signum, frame):
 
 @contextmanager
 def sigterm_as_interrupt():
-    """Inside the block SIGTERM raises KeyboardInterrupt like Ctrl-C, so a command stopped by it exits
-    with 130 instead of being killed by the signal (unless someone else already handles SIGTERM)."""
-    if not _in_main_thread() or signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+    """Inside the block SIGTERM and SIGHUP raise KeyboardInterrupt like Ctrl-C, so a command stopped by them
+    exits with 130 instead of being killed by the signal (each unless someone else already handles it, or it is
+    ignored: `nohup` leaves SIGHUP ignored, and then it stays so)."""
+    if not _in_main_thread():
         yield
         return
-    signal.signal(signal.SIGTERM, _terminate)
+    taken = [s for s in ENDING if signal.getsignal(s) in (signal.SIG_DFL, None)]
+    for s in taken:
+        signal.signal(s, _terminate)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for s in taken:
+            signal.signal(s, signal.SIG_DFL)
 
 
 @contextmanager
@@ -147,3 +155,23 @@ def ctrl_c_raises():
     """Inside the block SIGINT raises KeyboardInterrupt, also in a process that inherited it ignored (a script
     that starts a command in the background with `&` leaves SIGINT ignored in it); main thread only."""
     return sigint_handled_by(signal.default_int_handler)
+
+
+@contextmanager
+def signals_ignored():
+    """SIGINT, SIGTERM and SIGHUP ignored inside the block (the handlers restored after, nothing re-raised): a
+    command's last line, printed as it stops, is not cut by one more Ctrl-C."""
+    previous = {s: signal.getsignal(s) for s in SIGNALS}
+    try:
+        for s in previous:
+            signal.signal(s, signal.SIG_IGN)
+    except ValueError:  # not the main thread: signals cannot be set here, nor arrive
+        pass
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            try:
+                signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+            except ValueError:
+                pass
