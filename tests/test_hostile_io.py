@@ -11,13 +11,17 @@ import errno
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from oed.cli import main
+from oed.design import search
 from oed.io import storage
 from oed.study import montecarlo
 
@@ -41,9 +45,9 @@ rank = 3
 """
 
 
-def tiny_case(tmp_path: Path, name: str = "tiny.toml") -> Path:
+def tiny_case(tmp_path: Path, name: str = "tiny.toml", text: str = TINY) -> Path:
     path = tmp_path / name
-    path.write_text(TINY)
+    path.write_text(text)
     return path
 
 
@@ -205,3 +209,113 @@ def test_an_overwrite_on_a_full_disk_keeps_the_earlier_results_whole(earlier_run
     assert line.endswith(f"the new results were not kept: the earlier run's results in {out} are unchanged")
     assert files_of(out) == before
     assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+
+
+# -- signals --------------------------------------------------------------------------------------------------
+
+SEARCHED = TINY + "[design.search]\nstarts = 12\nfollowed = 4\n"
+
+
+def signal_at_local_optimization(monkeypatch, number: int, signals: int, signum=signal.SIGINT) -> list:
+    """Send `signum` to this process `signals` times as the global phase's local optimization number `number`
+    (counting from 1) ends, as if they came while it ran; returns what every finished one gave (Psi, times, knots)."""
+    real, finished = search.local_optimum, []
+
+    def local_optimum(model, space, knots, iterations, *args, **kw):
+        value, z, success = real(model, space, knots, iterations, *args, **kw)
+        finished.append((value, space.times, z))
+        if len(finished) == number:
+            for _ in range(signals):
+                os.kill(os.getpid(), signum)
+                time.sleep(0.01)  # the handler runs here
+        return value, z, success
+
+    monkeypatch.setattr(search, "local_optimum", local_optimum)
+    return finished
+
+
+def test_a_first_ctrl_c_in_the_global_phase_keeps_its_best_path_so_far(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    finished = signal_at_local_optimization(monkeypatch, 6, 1)
+    assert main(["run", str(tiny_case(tmp_path, text=SEARCHED)), "-o", str(out)]) == 130
+    captured = capsys.readouterr()
+    assert "SIGINT: stopping after the current solver call" in captured.err
+    assert len(finished) == 6  # the optimization under way when the signal came finished; none began after it
+    psi, times, knots = min(finished, key=lambda f: f[0])
+    design = json.loads((out / "design.json").read_text())
+    assert design["interrupted"] is True and design["optimal"] is False
+    assert "interrupted after 6 local optimizations" in design["status"]
+    assert f"cheap Psi {psi:.5g}" in design["starts"][0]["from"]
+    with np.load(out / "design.npz") as arrays:
+        assert np.allclose(arrays["times"], times) and np.allclose(arrays["positions"], knots, atol=1e-12)
+    assert json.loads((out / "manifest.json").read_text())["status"] == "interrupted"
+    assert "interrupted: the best of 1 finished start(s) is kept" in captured.out
+
+
+def test_a_second_ctrl_c_in_the_global_phase_stops_at_once_with_a_final_line(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    finished = signal_at_local_optimization(monkeypatch, 3, 2)
+    assert main(["run", str(tiny_case(tmp_path, text=SEARCHED)), "-o", str(out)]) == 130
+    assert len(finished) == 3  # the second signal came as the third ended: nothing more ran
+    assert capsys.readouterr().err.strip().splitlines()[-1] == ("oed: interrupted: stopped at once; no start had "
+                                                                "finished; no design.json was written")
+    assert not out.exists()  # nothing had been written: the folder is left as it was (absent)
+
+
+def test_sighup_stops_a_run_as_sigterm_does(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    signal_at_local_optimization(monkeypatch, 4, 1, signal.SIGHUP)
+    assert main(["run", str(tiny_case(tmp_path, text=SEARCHED)), "-o", str(out)]) == 130
+    assert "SIGHUP: stopping after the current solver call" in capsys.readouterr().err
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "interrupted" and "design.json" in manifest["files"]
+    assert not (out / ".oed.lock").exists()
+    assert signal.getsignal(signal.SIGHUP) is signal.SIG_DFL  # handlers restored
+
+
+HELPER = """
+import os, signal, sys
+from oed.plotting import FigureWriter
+writer = FigureWriter()
+print(writer.helper_pid, flush=True)
+if sys.argv[1] == "kill":
+    sys.stdin.readline()  # the test has read the pid
+    os.kill(os.getpid(), signal.SIGKILL)
+writer.close()  # at once, the helper still importing matplotlib
+print("closed", flush=True)
+"""
+
+
+def gone(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] in ("Z", "X")  # ended, not yet reaped
+    except FileNotFoundError:
+        return True
+
+
+def wait_gone(pid: int, limit: float = 60) -> bool:
+    deadline = time.monotonic() + limit  # a generous bound; the helper sees its parent gone within a second
+    while not gone(pid) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return gone(pid)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or (os.cpu_count() or 1) < 2,
+                    reason="the helper runs only where a process can be forked safely (Linux, two cores or more)")
+@pytest.mark.parametrize("how", ["close", "kill"])
+def test_the_figure_helper_never_outlives_the_run(how):
+    """Closed while it still imports matplotlib, it is ended at once; its parent killed by SIGKILL (no cleanup at
+    all), it notices and exits by itself."""
+    run = subprocess.Popen([sys.executable, "-c", HELPER, how], cwd=ROOT, env=ENV, stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = int(run.stdout.readline())
+    if how == "kill":
+        run.stdin.write("go\n")
+        run.stdin.flush()
+    out, err = run.communicate(timeout=120)
+    if how == "close":
+        assert run.returncode == 0 and out.strip() == "closed" and err == "", err
+        assert gone(pid)  # close() returned after the helper ended
+    else:
+        assert run.returncode == -signal.SIGKILL
+        assert wait_gone(pid), f"the helper {pid} lives on after its parent was killed"
