@@ -24,6 +24,7 @@ import argparse
 import fcntl
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -77,6 +78,8 @@ class Entry:
     before: Callable[[Path], object] | None = None  # prepares the situation (returns something to release)
     pipe_closed: bool = False
     env: dict = field(default_factory=dict)
+    program: list[str] = field(default_factory=lambda: ["-m", "oed.cli"])  # what python runs, argv after it
+    drive: Callable[[list[str], Path, dict, float], tuple[int | None, str, str]] | None = None  # runs it itself
 
 
 @dataclass
@@ -249,6 +252,8 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     add("negative-nx", lambda w: ["evaluate", str(case_file(w, **{"nx = 8": "nx = -8"}))], codes=(2,))
     add("resume-not-a-folder", lambda w: ["online", "--resume", str(w / "none")], codes=(2,))
 
+    third_round_io(work, add)  # output folders, full disks, signals, studies: their own section below
+
     # -- the fuzz suite's generator ---------------------------------------------------------------------------
     from test_fuzz import generate
 
@@ -261,14 +266,196 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     return entries
 
 
+# == the third round: output folders, full disks, signals and studies ==========================================
+# Signals are sent at a point the run announces (its first progress line: the global phase began), never after a
+# fixed delay from the start; fig2a's global phase takes about 8 s, so a signal 3 s into it lands inside, after
+# its first local optimizations (the first imports scipy.optimize, about a second).
+
+FULL_DISK = """
+import errno, os, sys
+from oed.cli import main
+from oed.io import storage
+after, real, count = int(sys.argv[1]), storage._write_data, []
+def write(f, data):  # the disk fills after `after` writes: the next one is half written, then ENOSPC
+    count.append(1)
+    if len(count) > after:
+        f.write(data[: len(data) // 2]); f.flush()
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    real(f, data)
+storage._write_data = write
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def files_of(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def helpers_of(pid: int) -> list[int]:
+    try:
+        return [int(k) for k in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+def signalled(plan: list[tuple[float, int]], seen: dict):
+    """A driver: start the command, wait for its first progress line, then send each (pause, signal) in turn;
+    `seen["helpers"]` gets the run's child processes, `seen["alive"]` those still alive 20 s after it ended."""
+    def drive(command, where, env, timeout):
+        run = subprocess.Popen(command, cwd=where, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        first = run.stderr.readline()
+        seen["helpers"] = helpers_of(run.pid)
+        for pause, signum in plan:
+            time.sleep(pause)
+            run.send_signal(signum)
+        try:
+            out, err = run.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            run.kill()
+            run.communicate()
+            return None, "", ""
+        deadline = time.monotonic() + 20
+        while any(alive(k) for k in seen["helpers"]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        seen["alive"] = [k for k in seen["helpers"] if alive(k)]
+        return run.returncode, out, first + err
+    return drive
+
+
+def third_round_io(work: Path, add) -> None:
+    fig2a = str(ROOT / "cases" / "fig2a.toml")
+
+    def study_of(where, base="case.toml"):
+        path = where / "study.toml"
+        path.write_text(f'base = "{base}"\ncommand = "evaluate"\n[sweep]\n"grid.nx" = [8, 9]\n')
+        return path
+
+    # -- output folders ------------------------------------------------------------------------------------------
+    for command in ("run", "online", "study"):
+        def empty(where, command=command):
+            base = str(case_file(where))
+            return [command, base if command != "study" else str(study_of(where)), "-o", ""]
+        add(f"{command}-output-empty", empty, codes=(2,),
+            check=all_of(names_field("--output: is empty"),
+                         lambda o: "wrote into results/" if (o.folder / "results").exists() else ""))
+
+    def loop(where):
+        (where / "a").symlink_to(where / "b")
+        (where / "b").symlink_to(where / "a")
+        return ["run", str(case_file(where)), "-o", str(where / "a")]
+    add("run-output-symlink-loop", loop, codes=(2,),
+        check=lambda o: "" if "is a symbolic link loop" in o.err else o.err.strip()[:200])
+
+    def dangling(where):
+        (where / "link").symlink_to(where / "nowhere" / "x")
+        return ["run", str(case_file(where)), "-o", str(where / "link" / "sub")]
+    add("run-output-dangling-symlink", dangling, codes=(2,),
+        check=lambda o: "" if "which does not exist" in o.err and "File exists" not in o.err else o.err.strip()[:200])
+
+    # -- --overwrite on a full disk: the earlier results stay whole ---------------------------------------------
+    for after in (0, 1, 3, 6):  # the new manifest, the start's file, design.json, the final manifest (of 7 writes)
+        kept: dict = {}
+
+        def earlier(where, kept=kept):
+            subprocess.run([sys.executable, "-m", "oed.cli", "run", "--no-search", "-q", str(case_file(where)), "-o",
+                            str(where / "out")], cwd=where, env=ENV, check=True, capture_output=True, timeout=600)
+            kept.update(files_of(where / "out"))
+
+        def intact(o, kept=kept):
+            if "are unchanged" not in o.err:
+                return "does not say the earlier results are unchanged: " + o.err.strip()[:200]
+            return "" if files_of(o.folder / "out") == kept else "the earlier results changed"
+        add(f"overwrite-full-disk-after-{after}-writes", lambda w, after=after:
+            [str(after), "run", "--no-search", "-q", str(w / "case.toml"), "-o", str(w / "out"), "--overwrite"],
+            codes=(1,), check=intact, before=earlier, program=["-c", FULL_DISK])
+
+    # -- signals -------------------------------------------------------------------------------------------------
+    def run_in(where):
+        return ["run", fig2a, "-o", str(where / "out")]
+
+    def manifest(o) -> dict:
+        try:
+            return json.loads((o.folder / "out" / "manifest.json").read_text())
+        except (OSError, ValueError):
+            return {}
+
+    for name, plan, code, expect in (
+            ("sighup-in-global-phase", [(3.0, signal.SIGHUP)], 130, "interrupted"),
+            ("first-ctrl-c-in-global-phase", [(3.0, signal.SIGINT)], 130, "interrupted"),
+            ("second-ctrl-c-0.3s-after", [(3.0, signal.SIGINT), (0.3, signal.SIGINT)], 130, None),
+            ("second-ctrl-c-1s-after", [(3.0, signal.SIGINT), (1.0, signal.SIGINT)], 130, None),
+            ("kill-9-in-global-phase", [(3.0, signal.SIGKILL)], -9, None)):
+        seen: dict = {}
+
+        def check(o, seen=seen, expect=expect, name=name):
+            if not seen.get("helpers"):
+                return "no figure helper was seen (nothing to check)"
+            if seen.get("alive"):
+                return f"the figure helper {seen['alive']} lives on after the run ended"
+            status = manifest(o).get("status")
+            if expect == "interrupted":  # the first signal: the global phase's best path so far is kept
+                design = o.folder / "out" / "design.json"
+                if status != "interrupted" or not design.exists():
+                    return f"manifest {status!r}, design.json {'kept' if design.exists() else 'missing'}"
+            elif name.startswith("second"):
+                last = o.err.strip().splitlines()[-1] if o.err.strip() else ""
+                if not last.startswith("oed: interrupted"):
+                    return f"no final line: {last[:200]!r}"
+                if status not in (None, "interrupted"):
+                    return f"manifest {status!r}"
+            return ""
+        add(name, run_in, codes=(code,), check=check, drive=signalled(plan, seen))
+
+    # -- studies ---------------------------------------------------------------------------------------------------
+    def base_fifo(where):
+        os.mkfifo(where / "fifo.toml")
+        return ["study", str(study_of(where, "fifo.toml")), "--check"]
+    add("study-base-fifo", base_fifo, codes=(2,), check=names_field("base"))
+    add("study-base-dev-zero", lambda w: ["study", str(study_of(w, "/dev/zero")), "--check"], codes=(2,),
+        check=names_field("base"))
+
+    def big_base(where):
+        case_file(where, text=CASE + "#" * 3_300_000 + "\n")
+        return ["study", str(study_of(where)), "--check"]
+    add("study-base-3.3MB", big_base, codes=(2,),
+        check=all_of(names_field("base"), lambda o: "" if "1 MiB" in o.err else o.err.strip()[:200]))
+
+    finished = work / "finished"
+
+    def resume_into_online_folder(where):
+        import shutil
+
+        shutil.copytree(finished, where / "run")
+        case_file(where)
+        return ["study", str(study_of(where)), "--resume", "-o", str(where / "run")]
+    add("study-resume-into-online-folder", resume_into_online_folder, codes=(2,),
+        check=lambda o: "" if ("not of a study" in o.err and (o.folder / "run" / "manifest.json").read_bytes()
+                               == (finished / "manifest.json").read_bytes()) else "manifest replaced: " + o.err[:200])
+    add("montecarlo-help", lambda w: ["--help"], codes=(0,), program=["-m", "oed.study.montecarlo"],
+        check=lambda o: "" if o.out.startswith("usage:") and "oed study" in o.out else o.out[:200])
+    add("montecarlo-not-a-study-folder", lambda w: [str(w)], codes=(2,), program=["-m", "oed.study.montecarlo"])
+
+
 def run_entry(entry: Entry, work: Path, timeout: float) -> tuple[Entry, str]:
     where = work / entry.name
     held = entry.before(where) if entry.before else None
-    command = [sys.executable, "-m", "oed.cli", *entry.argv]
+    command = [sys.executable, *entry.program, *entry.argv]
     env = {**ENV, **entry.env}
     start = time.perf_counter()
     try:
-        if entry.pipe_closed:
+        if entry.drive is not None:
+            code, out, err = entry.drive(command, where, env, timeout)
+            if code is None:
+                return entry, f"no answer within {timeout:g} s"
+            done = subprocess.CompletedProcess(command, code, out, err)
+        elif entry.pipe_closed:
             read, write = os.pipe()
             os.close(read)
             try:
@@ -297,7 +484,7 @@ def verdict(entry: Entry, o: Outcome) -> str:
         return "warning: " + next(line for line in o.err.splitlines() if "Warning" in line)[:300]
     if "np.float" in o.out + o.err or "np.int" in o.out + o.err:
         return "numpy repr in a message: " + o.err.strip()[:300]
-    if o.code not in (0, 130) and not entry.pipe_closed:
+    if o.code not in (0, 130) and o.code >= 0 and not entry.pipe_closed:  # (a negative code: killed by a signal)
         lines = [line for line in o.err.strip().splitlines() if not line.startswith("[oed]")]
         if len(lines) != 1 or not lines[0].startswith("oed: "):
             return f"not one line 'oed: ...' on stderr: {o.err.strip()[:300]}"
@@ -312,6 +499,8 @@ def main() -> int:
     parser.add_argument("--fuzz", type=int, default=40, help="cases of the fuzz generator (default 40)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per input (default 120)")
     parser.add_argument("--jobs", type=int, default=2, help="inputs run at a time (default 2)")
+    parser.add_argument("--only", default="", help="only the entries whose names contain one of these "
+                                                   "comma-separated words")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="oed-hostile-") as tmp:
         work = Path(tmp)
@@ -321,6 +510,8 @@ def main() -> int:
         subprocess.run([sys.executable, "-m", "oed.cli", "online", str(case_file(work / "base")), "-q", "--no-plot",
                         "-o", str(work / "finished")], check=True, env=ENV, capture_output=True, timeout=600)
         entries = catalogue(work, args.fuzz)
+        if args.only:
+            entries = [e for e in entries if any(w in e.name for w in args.only.split(","))]
         failures = []
         start = time.perf_counter()
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
