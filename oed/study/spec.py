@@ -56,7 +56,8 @@ def _read_toml(path: Path, field_name: str, what: str) -> dict:
     try:
         return parse_toml(read_case_text(path, what), str(path))
     except InputError as exc:
-        raise InputError(field_name, exc.message if exc.field == field_name else f"{exc.field}: {exc.message}") from None
+        named = exc.message if exc.field == field_name else exc.message.replace(f"the {what}", f"the {what} {exc.field}", 1)
+        raise InputError(field_name, named) from None
 
 
 def load_study(path: str | Path) -> Study:
