@@ -28,6 +28,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -307,25 +308,35 @@ def alive(pid: int) -> bool:
 
 def signalled(plan: list[tuple[float, int]], seen: dict):
     """A driver: start the command, wait for its first progress line, then send each (pause, signal) in turn;
-    `seen["helpers"]` gets the run's child processes, `seen["alive"]` those still alive 20 s after it ended."""
+    `seen["helpers"]` gets the run's child processes, `seen["alive"]` those still alive 20 s after it ended
+    (then killed, so that their copies of its pipes close: the output is read by threads, never to their end)."""
     def drive(command, where, env, timeout):
         run = subprocess.Popen(command, cwd=where, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         first = run.stderr.readline()
         seen["helpers"] = helpers_of(run.pid)
+        out, err = [], []
+        readers = [threading.Thread(target=lambda s=s, into=into: into.extend(s), daemon=True)
+                   for s, into in ((run.stdout, out), (run.stderr, err))]
+        for reader in readers:
+            reader.start()
         for pause, signum in plan:
             time.sleep(pause)
             run.send_signal(signum)
         try:
-            out, err = run.communicate(timeout=timeout)
+            run.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             run.kill()
-            run.communicate()
-            return None, "", ""
+            run.wait()
         deadline = time.monotonic() + 20
         while any(alive(k) for k in seen["helpers"]) and time.monotonic() < deadline:
             time.sleep(0.1)
         seen["alive"] = [k for k in seen["helpers"] if alive(k)]
-        return run.returncode, out, first + err
+        for k in seen["alive"]:  # this probe's own leftovers
+            os.kill(k, signal.SIGKILL)
+        for reader in readers:
+            reader.join(30)
+        return (None if run.returncode == -signal.SIGKILL and not any(s == signal.SIGKILL for _, s in plan)
+                else run.returncode), "".join(out), first + "".join(err)
     return drive
 
 
