@@ -10,25 +10,31 @@ import argparse
 import logging
 import os
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
+from oed.io.interrupt import interrupted_quietly, sigterm_as_interrupt, signals_ignored
 
-import oed
-from oed._version import __version__
-from oed.cases.case import read_case_text
-from oed.certificate.picture import plot_certificate
-from oed.closedloop.experiment import FROM_CASE
-from oed.closedloop.online_run import run_online
-from oed.errors import InputError, Interrupted, OedError
-from oed.io.interrupt import sigterm_as_interrupt, signals_ignored
-from oed.io.progress import ProgressBar
-from oed.io.storage import dumps
-from oed.plotting import FORMATS, FigureWriter, plot_landscape
-from oed.plugins import KINDS, default_registry
-from oed.study import client as dask_client
-from oed.study.cli import add_arguments as add_study_arguments
-from oed.study.cli import main as study_main
+# The modules below take seconds to load on a busy machine: a Ctrl-C meanwhile ends the command with one line
+# ("oed: interrupted", exit 130; nothing is written yet) instead of a traceback, when this is the `oed` command
+# (not a module another program imports).
+with interrupted_quietly() if __name__ == "__main__" or Path(sys.argv[0]).name == "oed" else nullcontext():
+    import numpy as np
+
+    import oed
+    from oed._version import __version__
+    from oed.cases.case import read_case_text
+    from oed.certificate.picture import plot_certificate
+    from oed.closedloop.experiment import FROM_CASE
+    from oed.closedloop.online_run import run_online
+    from oed.errors import InputError, Interrupted, OedError
+    from oed.io.progress import ProgressBar
+    from oed.io.storage import dumps
+    from oed.plotting import FORMATS, FigureWriter, plot_landscape
+    from oed.plugins import KINDS, default_registry
+    from oed.study import client as dask_client
+    from oed.study.cli import add_arguments as add_study_arguments
+    from oed.study.cli import main as study_main
 
 log = logging.getLogger("oed")
 

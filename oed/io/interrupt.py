@@ -26,7 +26,9 @@ its manifest.
 from __future__ import annotations
 
 import logging
+import os
 import signal
+import sys
 import threading
 from contextlib import contextmanager
 
@@ -175,3 +177,29 @@ def signals_ignored():
                 signal.signal(s, handler if handler is not None else signal.SIG_DFL)
             except ValueError:
                 pass
+
+
+@contextmanager
+def interrupted_quietly():
+    """Inside the block SIGINT, SIGTERM and SIGHUP end the process at once with the line "oed: interrupted" and
+    exit status 130 (for a command's start, while it imports its modules and has written nothing); only signals
+    left at their default, main thread only. The handlers are restored after."""
+    if not _in_main_thread():
+        yield
+        return
+
+    def end(signum, frame):
+        try:
+            sys.stderr.write("oed: interrupted\n")
+            sys.stderr.flush()
+        finally:
+            os._exit(130)
+
+    taken = {s: h for s in SIGNALS if (h := signal.getsignal(s)) in (signal.default_int_handler, signal.SIG_DFL)}
+    for s in taken:
+        signal.signal(s, end)
+    try:
+        yield
+    finally:
+        for s, handler in taken.items():
+            signal.signal(s, handler)
