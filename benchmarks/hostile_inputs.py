@@ -306,13 +306,14 @@ def alive(pid: int) -> bool:
         return False
 
 
-def signalled(plan: list[tuple[float, int]], seen: dict):
+def signalled(plan: list[tuple[float, int]], seen: dict, at_start: bool = False):
     """A driver: start the command, wait for its first progress line, then send each (pause, signal) in turn;
     `seen["helpers"]` gets the run's child processes, `seen["alive"]` those still alive 20 s after it ended
-    (then killed, so that their copies of its pipes close: the output is read by threads, never to their end)."""
+    (then killed, so that their copies of its pipes close: the output is read by threads, never to their end).
+    `at_start`: the pauses count from the start (the command still loading its modules)."""
     def drive(command, where, env, timeout):
         run = subprocess.Popen(command, cwd=where, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        first = run.stderr.readline()
+        first = "" if at_start else run.stderr.readline()
         seen["helpers"] = helpers_of(run.pid)
         out, err = [], []
         readers = [threading.Thread(target=lambda s=s, into=into: into.extend(s), daemon=True)
@@ -423,6 +424,10 @@ def third_round_io(work: Path, add) -> None:
                     return f"manifest {status!r}"
             return ""
         add(name, run_in, codes=(code,), check=check, drive=signalled(plan, seen))
+
+    add("ctrl-c-twice-while-starting", run_in, codes=(130,), drive=signalled(
+        [(0.5, signal.SIGINT), (0.3, signal.SIGINT)], {}, at_start=True),
+        check=lambda o: "" if o.err.strip().splitlines()[-1:] == ["oed: interrupted"] else o.err.strip()[-200:])
 
     # -- studies ---------------------------------------------------------------------------------------------------
     def base_fifo(where):

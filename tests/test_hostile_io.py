@@ -319,3 +319,34 @@ def test_the_figure_helper_never_outlives_the_run(how):
     else:
         assert run.returncode == -signal.SIGKILL
         assert wait_gone(pid), f"the helper {pid} lives on after its parent was killed"
+
+
+STARTING = """
+import os, signal, sys
+sys.argv[0] = "oed"  # as the console script is named
+
+
+class SignalOnNumpy:  # Ctrl-C as the command's own imports begin (numpy is the first of them)
+    def find_spec(self, name, path=None, target=None):
+        if name == "numpy":
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+
+sys.meta_path.insert(0, SignalOnNumpy())
+import oed.cli
+print("not stopped")
+"""
+
+
+def test_a_ctrl_c_while_the_command_starts_ends_with_one_line():
+    done = subprocess.run([sys.executable, "-c", STARTING], cwd=ROOT, env=ENV, capture_output=True, text=True,
+                          timeout=120)
+    assert (done.returncode, done.stdout, done.stderr) == (130, "", "oed: interrupted\n")
+
+
+def test_importing_the_command_line_module_leaves_the_signal_handlers_alone():
+    done = subprocess.run([sys.executable, "-c", "import signal, oed.cli; print(signal.getsignal(signal.SIGINT) is "
+                           "signal.default_int_handler, signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)"],
+                          cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["True", "True"], done.stderr
