@@ -8,6 +8,7 @@ the one line said, the exit status, and which files exist and what they hold.
 from __future__ import annotations
 
 import errno
+import io
 import json
 import os
 import shutil
@@ -145,10 +146,14 @@ def files_of(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
+class Calls(list):
+    """The temporary files written, and (`real`) the write that was replaced."""
+
+
 def disk_full_after(monkeypatch, writes: int) -> list:
     """Every low-level write after the first `writes` fails like a full disk, half written (None: none fails)."""
     real = storage._write_data
-    calls = []
+    calls = Calls()
 
     def write(f, data):
         calls.append(os.readlink(f"/proc/self/fd/{f.fileno()}"))
@@ -159,6 +164,7 @@ def disk_full_after(monkeypatch, writes: int) -> list:
         real(f, data)
 
     monkeypatch.setattr(storage, "_write_data", write)
+    calls.real = real
     return calls
 
 
@@ -350,3 +356,39 @@ def test_importing_the_command_line_module_leaves_the_signal_handlers_alone():
                            "signal.default_int_handler, signal.getsignal(signal.SIGTERM) is signal.SIG_DFL)"],
                           cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
     assert done.stdout.split() == ["True", "True"], done.stderr
+
+
+@pytest.fixture(scope="module")
+def study_client():
+    from oed.study import client
+
+    with client(workers=1) as c:
+        yield c
+
+
+@pytest.mark.parametrize("writes", [0, 2, 9])
+def test_a_study_overwrite_on_a_full_disk_keeps_the_earlier_study_whole(tmp_path, monkeypatch, study_client, writes):
+    """The disk fills at the new study's 1st, 3rd or 10th write (its manifest first, then each task's files as
+    the task finishes, the table last): the earlier study's files stay byte for byte; a study that succeeds
+    replaces them all, its table naming the final folders, not the staging one."""
+    from oed.errors import OutputError
+    from oed.study import load_study, run_study
+
+    tiny_case(tmp_path, "base.toml")
+    study = study_file(tmp_path, "base.toml")
+    out = tmp_path / "out"
+    first = run_study(load_study(study), output=out, client=study_client, stream=io.StringIO())
+    before = files_of(out)
+    calls = disk_full_after(monkeypatch, writes)
+    with pytest.raises(OutputError, match="the earlier run's results in .* are unchanged"):
+        run_study(load_study(study), output=out, client=study_client, overwrite=True, stream=io.StringIO())
+    assert files_of(out) == before and [p.name for p in out.iterdir() if p.name.startswith(".")] == []
+    assert len(calls) == writes + 1  # it stopped at the failed write
+    monkeypatch.setattr(storage, "_write_data", calls.real)
+    again = run_study(load_study(study), output=out, client=study_client, overwrite=True, stream=io.StringIO())
+    assert [r["results"] for r in again.rows] == [r["results"] for r in first.rows]
+    assert all(Path(r["results"]).parent == out for r in again.rows)
+    table = json.loads((out / "study.json").read_text())
+    assert [r["results"] for r in table["rows"]] == [r["results"] for r in first.rows]
+    assert json.loads((out / "manifest.json").read_text())["run_id"] != json.loads(before["manifest.json"])["run_id"]
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] == []

@@ -4,7 +4,8 @@ The output folder is a run folder (`oed.io.runs.RunFolder`): a lock keeps a
 second study out while one writes, and `manifest.json` lists every file the
 study wrote. A folder that holds an earlier study's results is refused unless
 `resume` (keep the tasks whose results are complete and intact, run the rest)
-or `overwrite` (remove the earlier study's files, run every task).
+or `overwrite` (run every task; the new files are written beside the earlier
+study's and replace them only when the study ends, so a failure leaves them).
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
         raise InputError(str(study.path), f"cannot read the study file ({exc.strerror})") from None
     folder = RunFolder(out, case_path=str(study.path), case_text=study_text,
                        command=command or ["oed", "study", str(study.path)], overwrite=overwrite,
-                       resume=not overwrite, claim_on_write=True)
+                       resume=not overwrite, claim_on_write=True, stage=True)
     stream = stream if stream is not None else sys.stderr
     with folder:  # locked from here on
         other = _other_command(folder.read_manifest(), out)
@@ -95,10 +96,7 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
                              f"to keep what is complete and run the rest, --overwrite to run every task again, "
                              f"or another folder")
         folder.claim()
-        if overwrite:  # the earlier study's files are gone (those its manifest lists): its task folders too
-            for old in out.iterdir():
-                if old.is_dir() and not any(old.iterdir()):
-                    old.rmdir()
+        work = folder.dir  # with --overwrite: beside the earlier study's files, swapped for them at the end
         rows: dict[str, dict] = {}
         if resume:
             for task in tasks:
@@ -114,30 +112,36 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
             bar = ProgressBar(len(pending), stream, f"oed study {study.name}") if progress else None
             try:
                 if client is not None:
-                    _run_tasks(client, pending, out, rows, folder, bar)
+                    _run_tasks(client, pending, work, rows, folder, bar)
                 else:
                     with dask_client(workers=workers, scheduler=scheduler) as own:
-                        _run_tasks(own, pending, out, rows, folder, bar)
+                        _run_tasks(own, pending, work, rows, folder, bar)
             except KeyboardInterrupt:
                 interrupted = True
                 for task in pending:  # Ctrl-C may land between a task's marker and its row
-                    if task.id not in rows and (complete := completed_row(out, task)) is not None:
+                    if task.id not in rows and (complete := completed_row(work, task)) is not None:
                         rows[task.id] = {k: v for k, v in complete[0].items() if k != "reused"}
                         folder.wrote(*complete[1])
-        ordered = [rows[t.id] for t in tasks if t.id in rows]
-        files = write_table(study, ordered, out)
+        written = [rows[t.id] for t in tasks if t.id in rows]  # their files where they are now ...
+        ordered = [{**row, "results": str(folder.final(row["results"]))} for row in written]  # ... and will be
+        files = write_table(study, ordered, work)
         report = COMMANDS[study.command].report
         if report is not None and ordered and not interrupted:
-            files.extend(report(study, ordered, out))
+            files.extend(report(study, written, work))
         if study.plot and not interrupted:
-            picture = plot_study(study, ordered, out / study.plot)
+            picture = plot_study(study, ordered, work / study.plot)
             if picture is not None:
                 files.append(picture)
         folder.wrote(*files)
-        result = StudyResult(rows=ordered, output=out, files=files, interrupted=interrupted, reused=reused)
+        failed = sum(r["status"] == "failed" for r in ordered)
         folder.finish("interrupted" if interrupted else "done",
-                      note=f"{result.failed} of {len(ordered)} tasks failed" if result.failed else "")
-    return result
+                      note=f"{failed} of {len(ordered)} tasks failed" if failed else "")
+        if overwrite:  # the earlier study's task folders that this one does not have are empty now
+            for old in out.iterdir():
+                if old.is_dir() and not old.is_symlink() and not any(old.iterdir()):
+                    old.rmdir()
+    return StudyResult(rows=ordered, output=out, files=[folder.final(f) for f in files], interrupted=interrupted,
+                       reused=reused)
 
 
 def _run_tasks(client, tasks: list[Task], out: Path, rows: dict, folder: RunFolder, bar) -> None:
