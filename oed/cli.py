@@ -13,12 +13,13 @@ import sys
 from contextlib import nullcontext
 from pathlib import Path
 
-from oed.io.interrupt import interrupted_quietly, sigterm_as_interrupt, signals_ignored
+from oed.io.interrupt import ignore_signals, interrupted_quietly, sigterm_as_interrupt, signals_ignored
 
 # The modules below take seconds to load on a busy machine: a Ctrl-C meanwhile ends the command with one line
 # ("oed: interrupted", exit 130; nothing is written yet) instead of a traceback, when this is the `oed` command
 # (not a module another program imports).
-with interrupted_quietly() if __name__ == "__main__" or Path(sys.argv[0]).name == "oed" else nullcontext():
+AS_COMMAND = __name__ == "__main__" or Path(sys.argv[0]).name == "oed"
+with interrupted_quietly() if AS_COMMAND else nullcontext():
     import numpy as np
 
     import oed
@@ -472,6 +473,9 @@ def main(argv=None) -> int:
         with signals_ignored():
             print("oed: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if AS_COMMAND:  # its last line is out: a signal while the interpreter exits would only kill it unclean
+            ignore_signals()
 
 
 def _check_output(args) -> None:

@@ -203,3 +203,10 @@ def interrupted_quietly():
     finally:
         for s, handler in taken.items():
             signal.signal(s, handler)
+
+
+def ignore_signals() -> None:
+    """SIGINT, SIGTERM and SIGHUP ignored from now on (a command that has said its last word and only exits)."""
+    if _in_main_thread():
+        for s in SIGNALS:
+            signal.signal(s, signal.SIG_IGN)
