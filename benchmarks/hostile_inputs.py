@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import json
+import math
 import os
 import signal
 import subprocess
@@ -268,9 +269,10 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
 
 
 # == the third round: output folders, full disks, signals and studies ==========================================
-# Signals are sent at a point the run announces (its first progress line: the global phase began), never after a
-# fixed delay from the start; fig2a's global phase takes about 8 s, so a signal 3 s into it lands inside, after
-# its first local optimizations (the first imports scipy.optimize, about a second).
+# Signals are sent at a point the run announces (its first progress line: the global phase began) and then after
+# the run's own processor time, never after a fixed wall time: fig2a with 1000 starts spends over 10 s of
+# processor time in its global phase, so a signal 3 processor seconds into it lands inside, after its first local
+# optimizations (the first imports scipy.optimize, about a second), loaded machine or not.
 
 FULL_DISK = """
 import errno, os, sys
@@ -299,6 +301,16 @@ def helpers_of(pid: int) -> list[int]:
         return []
 
 
+def cpu_seconds(pid: int) -> float:
+    """The processor time the process has used so far (user + system): a clock that a loaded machine slows as
+    much as the process itself."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.inf
+
+
 def alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] not in ("Z", "X")
@@ -310,7 +322,9 @@ def signalled(plan: list[tuple[float, int]], seen: dict, at_start: bool = False)
     """A driver: start the command, wait for its first progress line, then send each (pause, signal) in turn;
     `seen["helpers"]` gets the run's child processes, `seen["alive"]` those still alive 20 s after it ended
     (then killed, so that their copies of its pipes close: the output is read by threads, never to their end).
-    `at_start`: the pauses count from the start (the command still loading its modules)."""
+    The first pause is in processor seconds of the run (from its first line, or with `at_start` from its start,
+    while it still loads its modules), so that the signal lands at the same point of its work however loaded the
+    machine is; the later ones are wall seconds (a person pressing Ctrl-C again)."""
     def drive(command, where, env, timeout):
         run = subprocess.Popen(command, cwd=where, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         first = "" if at_start else run.stderr.readline()
@@ -320,8 +334,13 @@ def signalled(plan: list[tuple[float, int]], seen: dict, at_start: bool = False)
                    for s, into in ((run.stdout, out), (run.stderr, err))]
         for reader in readers:
             reader.start()
-        for pause, signum in plan:
-            time.sleep(pause)
+        for k, (pause, signum) in enumerate(plan):
+            if k == 0:
+                begin = cpu_seconds(run.pid)
+                while cpu_seconds(run.pid) < begin + pause and run.poll() is None:
+                    time.sleep(0.01)
+            else:
+                time.sleep(pause)
             run.send_signal(signum)
         try:
             run.wait(timeout=timeout)
@@ -390,7 +409,7 @@ def third_round_io(work: Path, add) -> None:
 
     # -- signals -------------------------------------------------------------------------------------------------
     def run_in(where):
-        return ["run", fig2a, "-o", str(where / "out")]
+        return ["run", fig2a, "--starts", "1000", "-o", str(where / "out")]
 
     def manifest(o) -> dict:
         try:
@@ -416,9 +435,9 @@ def third_round_io(work: Path, add) -> None:
                 design = o.folder / "out" / "design.json"
                 if status != "interrupted" or not design.exists():
                     return f"manifest {status!r}, design.json {'kept' if design.exists() else 'missing'}"
-            elif name.startswith("second"):
+            elif name.startswith("second"):  # stopped at once (a line on stderr), or done with the first (stdout)
                 last = o.err.strip().splitlines()[-1] if o.err.strip() else ""
-                if not last.startswith("oed: interrupted"):
+                if not last.startswith("oed: interrupted") and "interrupted: the best of" not in o.out:
                     return f"no final line: {last[:200]!r}"
                 if status not in (None, "interrupted"):
                     return f"manifest {status!r}"
@@ -426,7 +445,7 @@ def third_round_io(work: Path, add) -> None:
         add(name, run_in, codes=(code,), check=check, drive=signalled(plan, seen))
 
     add("ctrl-c-twice-while-starting", run_in, codes=(130,), drive=signalled(
-        [(0.5, signal.SIGINT), (0.3, signal.SIGINT)], {}, at_start=True),
+        [(0.3, signal.SIGINT), (0.3, signal.SIGINT)], {}, at_start=True),
         check=lambda o: "" if o.err.strip().splitlines()[-1:] == ["oed: interrupted"] else o.err.strip()[-200:])
 
     # -- studies ---------------------------------------------------------------------------------------------------
