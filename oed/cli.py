@@ -10,27 +10,34 @@ import argparse
 import logging
 import os
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
-import numpy as np
+from oed.io.interrupt import ignore_signals, interrupted_quietly, sigterm_as_interrupt, signals_ignored
 
-import oed
-from oed._version import __version__
-from oed.cases.case import read_case_text
-from oed.certificate.picture import plot_certificate
-from oed.closedloop.experiment import FROM_CASE
-from oed.closedloop.online_run import run_online
-from oed import robust_commands
-from oed.design.robust import describe as describe_robust
-from oed.errors import InputError, Interrupted, OedError
-from oed.io.interrupt import sigterm_as_interrupt
-from oed.io.progress import ProgressBar
-from oed.io.storage import dumps
-from oed.plotting import FORMATS, FigureWriter, plot_landscape
-from oed.plugins import KINDS, discover
-from oed.study import client as dask_client
-from oed.study.cli import add_arguments as add_study_arguments
-from oed.study.cli import main as study_main
+# The modules below take seconds to load on a busy machine: a Ctrl-C meanwhile ends the command with one line
+# ("oed: interrupted", exit 130; nothing is written yet) instead of a traceback, when this is the `oed` command
+# (not a module another program imports).
+AS_COMMAND = __name__ == "__main__" or Path(sys.argv[0]).name == "oed"
+with interrupted_quietly() if AS_COMMAND else nullcontext():
+    import numpy as np
+
+    import oed
+    from oed._version import __version__
+    from oed.cases.case import read_case_text
+    from oed.certificate.picture import plot_certificate
+    from oed.closedloop.experiment import FROM_CASE
+    from oed.closedloop.online_run import run_online
+    from oed import robust_commands
+    from oed.design.robust import describe as describe_robust
+    from oed.errors import InputError, Interrupted, OedError
+    from oed.io.progress import ProgressBar
+    from oed.io.storage import dumps
+    from oed.plotting import FORMATS, FigureWriter, plot_landscape
+    from oed.plugins import KINDS, discover
+    from oed.study import client as dask_client
+    from oed.study.cli import add_arguments as add_study_arguments
+    from oed.study.cli import main as study_main
 
 log = logging.getLogger("oed")
 
@@ -451,6 +458,7 @@ def main(argv=None) -> int:
     args.argv = argv
     _configure_logging(getattr(args, "quiet", False))
     try:
+        _check_output(args)
         with sigterm_as_interrupt():
             code = args.func(args)
             sys.stdout.flush()  # inside the try: a closed pipe is reported here, not at exit
@@ -462,7 +470,8 @@ def main(argv=None) -> int:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except Interrupted as exc:
-        print(f"oed: {_safe(exc)}", file=sys.stderr)
+        with signals_ignored():  # one more Ctrl-C does not cut the final line
+            print(f"oed: {_safe(exc)}", file=sys.stderr)
         return 130
     except OedError as exc:
         print(f"oed: error: {_safe(exc)}", file=sys.stderr)
@@ -472,8 +481,19 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("oed: interrupted", file=sys.stderr)
+        with signals_ignored():
+            print("oed: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if AS_COMMAND:  # its last line is out: a signal while the interpreter exits would only kill it unclean
+            ignore_signals()
+
+
+def _check_output(args) -> None:
+    """An empty -o is refused (it would mean the default folder, or the current one, unasked)."""
+    output = getattr(args, "output", None)
+    if output is not None and not output.strip():
+        raise InputError("--output", f"is empty ({output!r}); give a folder, or leave -o out for the default")
 
 
 def _silence_stdout() -> None:
