@@ -39,68 +39,34 @@ lies outside keeps the design on the grid. Keep-out discs (eq. 14) remove the ca
 (eq. 16) is refused, since the relaxation lets sensors share a point. Static
 sensors never move, so the vehicle model is not used (a sensor at rest
 is admissible for every vehicle whose zero control holds it still).
+
+This module is the planner and the stages of one plan; the stages' mathematics are their own modules:
+`oed_convex.setting` (options, the setting of a plan, tolerances), `oed_convex.relax` (the conic program and
+the equivalence theorem), `oed_convex.rounding` (apportionment, exchange polish), `oed_convex.refine`
+(the off-grid refinement).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from oed.core.fim import static_fim_and_gradient, trapezoid_weights
-from oed.core.geometry import Domain, Window
+from oed.core.fim import trapezoid_weights
+from oed.core.geometry import Window
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.planner import Plan, Planner
 from oed.errors import InputError, SolverError
+from oed_convex.refine import refine_off_grid
+from oed_convex.relax import equivalence_check, relaxed_efficiency, solve_relaxation
+from oed_convex.rounding import assign, efficient_rounding, exchange_polish
+from oed_convex.setting import (DEFAULT_SOLVER, FALLBACK_SOLVER, REPORT_TOL, SUPPORT_TOL, WHERE, StaticOptions,
+                                StaticSetting)
 
+__all__ = ["StaticConvexPlanner", "StaticOptions", "StaticSetting", "efficient_rounding", "exchange_polish",
+           "refine_off_grid"]
 log = logging.getLogger("oed")
-WHERE = "design.planner"
-
-SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
-REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
-DEFAULT_SOLVER = "CLARABEL"
-FALLBACK_SOLVER = "SCS"
-MAX_CANDIDATES = 201  # per axis: 40,401 candidate FIMs, one weight each in the relaxation (13 s, 330 MB at nx = 10)
-
-
-@dataclass
-class StaticSetting:
-    """What the baseline needs of a problem at one plan: the solution, region, sensors, criterion, window."""
-
-    solution: object
-    region: Domain  # a box, or a polygon with holes (`oed.core.geometry.Domain`)
-    sigmas: np.ndarray
-    criterion: object
-    keep_out: tuple
-    window: Window
-
-
-@dataclass
-class StaticOptions:
-    candidates: int = 21  # candidate points per axis of the grid over the admissible region
-    solver: str = DEFAULT_SOLVER  # a cvxpy solver with exponential and PSD cones
-    max_per_point: int | None = None  # at most this many sensors at one point (default: no cap)
-    polish: bool = True  # exchange polish of the rounded design
-    refine: bool = True  # then move the points off the grid by a local gradient method
-
-    def __post_init__(self):
-        if (isinstance(self.candidates, bool) or not isinstance(self.candidates, int)
-                or not 2 <= self.candidates <= MAX_CANDIDATES):
-            raise InputError(f"{WHERE}.candidates", f"must be an integer in [2, {MAX_CANDIDATES}] (points per axis; "
-                             f"{MAX_CANDIDATES}^2 candidates are already finer than any practical PDE grid, and the "
-                             f"off-grid refinement moves the points anyway), got {self.candidates!r}")
-        if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
-                                               or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
-            raise InputError(f"{WHERE}.max_per_point",
-                             f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
-        for name in ("polish", "refine"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
-        if not isinstance(self.solver, str) or not self.solver:
-            raise InputError(f"{WHERE}.solver", f"must be a cvxpy solver name, got {self.solver!r}")
 
 
 class StaticConvexPlanner(Planner):
@@ -309,7 +275,7 @@ class StaticConvexPlanner(Planner):
         n = len(prec)
         clock = time.perf_counter()
         counts = efficient_rounding(n * relaxed["u"], n, opts.max_per_point)
-        idx = _assign(counts, relaxed["u"], prec)
+        idx = assign(counts, relaxed["u"], prec)
         psi_apportioned = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
         moves = 0
         if opts.polish:
@@ -317,7 +283,7 @@ class StaticConvexPlanner(Planner):
         timings["rounding"] = time.perf_counter() - clock
         psi_grid = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
         m = fims.shape[1]
-        efficiency = _efficiency(criterion, relaxed["psi"], psi_grid, m)
+        efficiency = relaxed_efficiency(criterion, relaxed["psi"], psi_grid, m)
         self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{criterion.name} {_fmt(psi_apportioned)} "
                   f"apportioned, {_fmt(psi_grid)} polished; loss {_fmt(psi_grid - relaxed['psi'])}, "
                   f"efficiency {_fmt(efficiency)}")
@@ -378,256 +344,10 @@ class StaticConvexPlanner(Planner):
         return report
 
     def relax(self, form, unit: np.ndarray, prior: np.ndarray, cap: float | None):
-        """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior, with the criterion's
-        convex form (`oed.core.criteria.ConvexForm`) as objective.
-
-        Returns (u, cvxpy status, iterations, the form's constraints as solved (their duals set), solver used,
-        note).
-        """
-        import cvxpy as cp
-
-        k, m = unit.shape[0], unit.shape[1]
-        u = cp.Variable(k, nonneg=True)
-        flat = cp.reshape(unit.reshape(k, m * m).T @ u, (m, m), order="C") + prior
-        # symmetric by construction (an extra symmetric variable tied by X == flat made Clarabel stall)
-        x = (flat + flat.T) / 2
-        constraints = [cp.sum(u) == 1]
-        if cap is not None:
-            constraints.append(u <= cap)
-        objective, own = form.program(x, cp)
-        problem = cp.Problem(objective, constraints + own)
-        solver, note = self.solver, ""
-        try:
-            problem.solve(solver=solver)
-        except cp.error.SolverError as exc:
-            if solver == FALLBACK_SOLVER or FALLBACK_SOLVER not in cp.installed_solvers():
-                raise SolverError(f"static_convex: cvxpy solver {solver} failed: {exc}") from None
-            note = f"{solver} failed ({exc}); retried with {FALLBACK_SOLVER}"
-            self._say(note)
-            solver = FALLBACK_SOLVER
-            try:
-                problem.solve(solver=solver)
-            except cp.error.SolverError as exc2:
-                raise SolverError(f"static_convex: cvxpy solvers failed: {note}; {exc2}") from None
-        status = str(problem.status)
-        if u.value is None or status not in ("optimal", "optimal_inaccurate"):
-            raise SolverError(f"static_convex: the relaxation was not solved (cvxpy status: {status})")
-        stats = problem.solver_stats
-        iterations = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
-        weights = np.clip(np.asarray(u.value, float), 0.0, None)
-        if cap is not None:
-            weights = np.minimum(weights, cap)
-        weights /= weights.sum()
-        return weights, status, iterations, own, solver, note
-
-
-# -- rounding ---------------------------------------------------------------------------
-
-def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarray):
-    """Move N stationary sensors off the grid to a local optimum of the criterion.
-
-    The criterion of M(x) + prior and its exact gradient (chain rule through
-    `oed.core.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
-    SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
-    report; the points are kept if the local method makes things worse.
-    """
-    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
-
-    criterion = problem.criterion
-    n, d = points.shape
-    lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
-
-    z0 = points.ravel().astype(float)
-    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas, problem.window)[0] + prior
-    # a ridge far below the design's information keeps trial points of the line search
-    # where M is singular (e.g. on the Dirichlet boundary) finite and informative
-    ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
-
-    walled = not problem.region.is_convex_box()
-
-    def value_and_gradient(z, ridge=ridge):
-        x = z.reshape(n, d)
-        if walled:  # a line search's trial point may leave the region, where a model may have no field: read
-            x = problem.region.nearest_inside(x, margin=1e-9)  # it at the nearest point inside (the rows push back)
-        fim, dfim = static_fim_and_gradient(problem.solution, x, problem.sigmas, problem.window)
-        fim = fim + prior + ridge
-        return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
-
-    psi_grid = float(criterion.value(fim0))
-    bounds = [(lo[k], hi[k]) for _ in range(n) for k in range(d)]
-    keep_out = tuple(getattr(problem, "keep_out", ()))
-    region = problem.region
-    if keep_out or walled:
-        constraints = [{"type": "ineq", "fun": lambda z, j=j, c=np.asarray(c, float), r=r:
-                        float(np.sum((z.reshape(n, d)[j] - c) ** 2) - r**2)}
-                       for j in range(n) for c, r in keep_out]
-        if walled:  # every sensor inside the region: its signed distance, exact with its gradient
-            def inside(z):
-                return region.signed_distance(z.reshape(n, d))
-
-            def inside_jacobian(z):
-                grad = region.signed_distance_gradient(z.reshape(n, d))
-                jac = np.zeros((n, n * d))
-                for j in range(n):
-                    jac[j, j * d:(j + 1) * d] = grad[j]
-                return jac
-
-            constraints.append({"type": "ineq", "fun": inside, "jac": inside_jacobian})
-        result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
-                          constraints=constraints, options={"maxiter": 200, "ftol": 1e-12})
-    else:
-        result = minimize(value_and_gradient, z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                          options={"maxiter": 200, "gtol": 1e-9})
-    z = np.clip(result.x, np.tile(lo, n), np.tile(hi, n))
-    outside = False
-    if walled:  # SLSQP meets its rows to its tolerance: a point that far outside goes to the nearest inside
-        outside = not bool(np.all(region.contains(z.reshape(n, d), 1e-6)))
-        z = region.nearest_inside(z.reshape(n, d)).ravel()
-    psi = value_and_gradient(z, ridge=0.0)[0]
-    kept = psi <= psi_grid and not outside  # a point SLSQP left outside the region keeps the grid's design
-    report = {
-        "method": "SLSQP" if keep_out or walled else "L-BFGS-B",
-        "success": bool(result.success),
-        "message": str(result.message),
-        "iterations": int(result.nit),
-        "psi_grid": psi_grid,
-        "psi_refined": psi if kept else psi_grid,
-        "max_move": float(np.abs(z - z0).max()) if kept else 0.0,
-    }
-    if outside:
-        report["message"] += " (a refined point lay outside the region: the grid's design kept)"
-    return (z.reshape(n, d) if kept else points), report
-
-
-def efficient_rounding(w: np.ndarray, n: int, cap: int | None = None) -> np.ndarray:
-    """Integer counts (sum n) from weights w (sum n): Pukelsheim & Rieder (1992), Biometrika 79, 763-770.
-
-    On the support S (w_k > 1e-3 n, l points): n_k = ceil((n - l/2) w_k / n),
-    then decrease where (n_k - 1)/w_k is largest or increase where n_k/w_k is
-    smallest until the sum is n. With a cap, excess counts move to the point
-    with the smallest n_k/w_k that has room (beyond the support, by weight).
-    """
-    w = np.asarray(w, float)
-    order = np.argsort(-w, kind="stable")
-    support = order[w[order] > SUPPORT_TOL * n]
-    if support.size == 0:
-        support = order[:1]
-    share = w[support] / w[support].sum()
-    counts = np.maximum(np.ceil((n - support.size / 2) * share), 0).astype(int)
-    while counts.sum() > n:  # ties (e.g. all n_k = 1 when l > n): the point with the least weight gives
-        live = np.flatnonzero(counts > 0)
-        j = max(live, key=lambda i: ((counts[i] - 1) / share[i], counts[i] / share[i]))
-        counts[j] -= 1
-    while counts.sum() < n:
-        counts[int(np.argmin(counts / share))] += 1
-    out = np.zeros(w.size, int)
-    out[support] = counts
-    if cap is not None:
-        extra = [i for i in order if out[i] == 0 and i not in set(support.tolist())]
-        while np.any(out > cap):
-            j = int(np.argmax(out - cap))
-            out[j] -= 1
-            room = [i for i in support if out[i] < cap]
-            if room:
-                target = min(room, key=lambda i: (out[i] / max(w[i], 1e-300), -w[i]))
-            else:
-                target = extra.pop(0)
-                support = np.append(support, target)
-            out[target] += 1
-    return out
-
-
-def _assign(counts: np.ndarray, u: np.ndarray, prec: np.ndarray) -> np.ndarray:
-    """Sensor j -> candidate index: the most precise sensors to the points with most weight per sensor."""
-    slots = [(u[k] / c, k) for k in np.flatnonzero(counts) for c in [counts[k]] for _ in range(c)]
-    slots.sort(key=lambda s: (-s[0], s[1]))
-    idx = np.empty(len(prec), int)
-    for (_, k), j in zip(slots, np.argsort(-prec, kind="stable")):
-        idx[j] = k
-    return idx
-
-
-def exchange_polish(criterion, fims, prior, prec, idx, cap=None, max_moves=None):
-    """Steepest descent over single-sensor moves (and swaps of unequal sensors) on the grid, with the
-    criterion's batch values (`Criterion.values`)."""
-    idx = np.array(idx)
-    n, k = len(idx), len(fims)
-    fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-    value = float(criterion.values(fim[None])[0])
-    hetero = not np.allclose(prec, prec[0])
-    moves = 0
-    for _ in range(max_moves or 100 * n):
-        best, action = value, None
-        counts = np.bincount(idx, minlength=k)
-        for j in range(n):
-            rest = fim - prec[j] * fims[idx[j]]
-            vals = criterion.values(rest[None] + prec[j] * fims)
-            if cap is not None:
-                room = counts.copy()
-                room[idx[j]] -= 1
-                vals[room >= cap] = np.inf
-            vals[idx[j]] = np.inf
-            c = int(np.argmin(vals))
-            if _better(vals[c], best):
-                best, action = float(vals[c]), ("move", j, c)
-        if hetero:
-            for a in range(n):
-                for b in range(a + 1, n):
-                    if idx[a] == idx[b] or prec[a] == prec[b]:
-                        continue
-                    trial = fim + (prec[a] - prec[b]) * (fims[idx[b]] - fims[idx[a]])
-                    v = float(criterion.values(trial[None])[0])
-                    if _better(v, best):
-                        best, action = v, ("swap", a, b)
-        if action is None:
-            break
-        if action[0] == "move":
-            idx[action[1]] = action[2]
-        else:
-            idx[action[1]], idx[action[2]] = idx[action[2]], idx[action[1]]
-        fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-        value = float(criterion.values(fim[None])[0])
-        moves += 1
-    return idx, moves
-
-
-def _better(candidate: float, current: float) -> bool:
-    if not math.isfinite(candidate):
-        return False
-    if not math.isfinite(current):
-        return True
-    return candidate < current - 1e-10 * max(1.0, abs(current))
-
-
-# -- criteria on batches and optimality checks --------------------------------------------
-
-def equivalence_check(form, unit, u, prior, solved, cap):
-    """The equivalence theorem (Kiefer & Wolfowitz; general form): at the optimum
-
-        d_k = trace(G unit_k) <= sum_l u_l d_l   for every point k below the cap,
-
-    with equality on the support; G is the convex form's matrix (X^-1 for D, X^-2 for A, the dual of
-    X - t I >= 0 for E). Reported as ratios d_k / sum_l u_l d_l (1 at the optimum).
-    """
-    x = np.einsum("k,kij->ij", u, unit) + prior
-    g = form.equivalence_matrix(x, solved)
-    if g is None:
-        return {"available": False}
-    d = np.einsum("ij,kij->k", g, unit)
-    base = float(u @ d)
-    ratio = d / base
-    free = np.ones(u.size, bool) if cap is None else u < cap * (1 - 1e-6)
-    support = u > SUPPORT_TOL
-    return {"max_ratio": float(ratio[free].max()) if free.any() else None,
-            "support_ratio_min": float(ratio[support].min()), "support_ratio_max": float(ratio[support].max())}
-
-
-def _efficiency(criterion, psi_relaxed, psi, m):
-    """The rounded design's efficiency against the relaxed bound, in (0, 1] (the convex form's measure)."""
-    if psi is None or not math.isfinite(psi):
-        return 0.0
-    return criterion.convex.efficiency(psi_relaxed, psi, m)
+        """`oed_convex.relax.solve_relaxation` with this planner's solver."""
+        return solve_relaxation(form, unit, prior, cap, self.solver, self._say)
 
 
 def _fmt(value):
     return "n/a" if value is None else f"{value:.5g}"
+
