@@ -14,6 +14,8 @@ function itself:
 4. the polish: for sensor designs whose knots express the problem the global phase's own optima (the cheap
    model is the high-fidelity one); otherwise the planner from each candidate, which must declare
    `Planner.plans_robust` (reduced_space does: the exact gradient of the aggregate from per-sample adjoints);
+   a planner that declares it and solves its own problem from no start (static_convex: a convex problem over
+   the samples) skips steps 3-4 and plans once;
 5. every candidate, the nominal design among them, scored at high fidelity by the exact aggregate (`score`);
    the best kept. So the robust design's in-sample value is never above the nominal design's.
 """
@@ -134,8 +136,10 @@ def _statistics(values: np.ndarray, weights: np.ndarray, alpha: float, prefix: s
 
 def check_planner(problem: DesignProblem, planner: Planner, search: SearchOptions | None) -> None:
     """InputError naming the planner when the robust problem needs a polish it cannot do; before any work."""
-    if search is None:
-        raise InputError("design.search.enabled", "robust designs ([design.robust]) need the global phase")
+    solves_own = planner.plans_robust and not planner.descends_from_starts  # one plan of its own robust problem
+    if search is None and (not solves_own or problem.robust.relative):
+        raise InputError("design.search.enabled", "robust designs ([design.robust]) need the global phase"
+                         + (" (for Psi*(theta_k) of relative scores)" if solves_own else ""))
     if problem.robust.lose and problem.moves_the_source:
         raise InputError("design.robust.lose", "losing designed actuators is not implemented (only designed "
                          "sensors may be lost: their FIM terms drop out of M)")
@@ -189,12 +193,19 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
         clock = time.perf_counter()
         problem.robust_reference = references(problem, search, client)
         timings["references"] = time.perf_counter() - clock
+    landscape, polish = None, {"by": "planner", "why": "the planner's own convex problem over the samples"}
     clock = time.perf_counter()
-    phase = global_phase(problem, search, client=client)
-    timings["robust_global_phase"] = time.perf_counter() - clock
-    candidates = _candidates(problem, phase, nominal.plan, search)
-    clock = time.perf_counter()
-    plans, reports = _polish(problem, planner, candidates, options.get("should_stop"))
+    if planner.descends_from_starts:
+        phase = global_phase(problem, search, client=client)
+        timings["robust_global_phase"] = time.perf_counter() - clock
+        landscape, polish = phase.landscape, _polish_info(problem, phase)
+        candidates = _candidates(problem, phase, nominal.plan, search)
+        clock = time.perf_counter()
+        plans, reports = _polish(problem, planner, candidates, options.get("should_stop"))
+    else:  # it solves its own robust problem from no start (static_convex): one plan, no global phase
+        planner.setup(problem)
+        plans = [planner.make_step(problem.theta, problem.window, None, problem.prior_fim)]
+        reports = [StartReport.of(0, plans[0], "the planner's robust problem")]
     timings["polish"] = time.perf_counter() - clock
     clock = time.perf_counter()
     nominal_score = score(problem, nominal.plan.trajectories)
@@ -206,8 +217,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
     robust = _summary(problem, best_score, nominal_score, timings, nominal_phase, best is nominal.plan)
     robust["nominal_trajectories"] = {"times": nominal.plan.times.tolist(), "positions": nominal.plan.positions.tolist()}
     log.info(describe(robust))
-    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": _polish_info(problem, phase)},
-                          nominal.interrupted, nominal.given, phase.landscape, nominal.error)
+    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": polish},
+                          nominal.interrupted, nominal.given, landscape, nominal.error)
     result.robust = robust
     return result
 

@@ -8,6 +8,21 @@ from oed.core.fim import static_fim_and_gradient
 from oed_convex.setting import StaticSetting
 
 
+def fim_and_gradient(problem: StaticSetting, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`static_fim_and_gradient` of the setting's solution, or for a robust setting the samples' FIMs stacked
+    block-diagonally (S m, S m) with their derivatives (N, d, S m, S m)."""
+    if not problem.solutions:
+        return static_fim_and_gradient(problem.solution, points, problem.sigmas, problem.window)
+    parts = [static_fim_and_gradient(s, points, problem.sigmas, problem.window) for s in problem.solutions]
+    m, count = parts[0][0].shape[0], len(parts)
+    fim = np.zeros((count * m, count * m))
+    dfim = np.zeros(parts[0][1].shape[:2] + fim.shape)
+    for k, (f, df) in enumerate(parts):
+        fim[k * m:(k + 1) * m, k * m:(k + 1) * m] = f
+        dfim[:, :, k * m:(k + 1) * m, k * m:(k + 1) * m] = df
+    return fim, dfim
+
+
 def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarray):
     """Move N stationary sensors off the grid to a local optimum of the criterion.
 
@@ -23,7 +38,7 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
 
     z0 = points.ravel().astype(float)
-    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas, problem.window)[0] + prior
+    fim0 = fim_and_gradient(problem, points)[0] + prior
     # a ridge far below the design's information keeps trial points of the line search
     # where M is singular (e.g. on the Dirichlet boundary) finite and informative
     ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
@@ -34,7 +49,7 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
         x = z.reshape(n, d)
         if walled:  # a line search's trial point may leave the region, where a model may have no field: read
             x = problem.region.nearest_inside(x, margin=1e-9)  # it at the nearest point inside (the rows push back)
-        fim, dfim = static_fim_and_gradient(problem.solution, x, problem.sigmas, problem.window)
+        fim, dfim = fim_and_gradient(problem, x)
         fim = fim + prior + ridge
         return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
 

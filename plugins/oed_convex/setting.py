@@ -28,6 +28,7 @@ class StaticSetting:
     criterion: object
     keep_out: tuple
     window: Window
+    solutions: tuple = ()  # robust plans: one solution per sample theta_k, FIMs stacked block-diagonally
 
 
 @dataclass

@@ -56,10 +56,13 @@ import numpy as np
 from oed.core.fim import trapezoid_weights
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem, Trajectories
+from oed.core.robust import combine
 from oed.design.planner import Plan, Planner
+from oed.design.robust import sample_values
 from oed.errors import InputError, SolverError
-from oed_convex.refine import refine_off_grid
+from oed_convex.refine import fim_and_gradient, refine_off_grid
 from oed_convex.relax import equivalence_check, relaxed_efficiency, solve_relaxation
+from oed_convex.robust import robust_criterion, stack
 from oed_convex.rounding import assign, efficient_rounding, exchange_polish
 from oed_convex.setting import (DEFAULT_SOLVER, FALLBACK_SOLVER, REPORT_TOL, SUPPORT_TOL, WHERE, StaticOptions,
                                 StaticSetting)
@@ -75,6 +78,7 @@ class StaticConvexPlanner(Planner):
     Options = StaticOptions
     descends_from_starts = False  # the convex relaxation needs no start; a global phase's paths would move them
     keeps_paths_in_nonconvex_regions = True  # candidates inside the region, signed-distance rows in the refinement
+    plans_robust = True  # [design.robust]: expected, worst, cvar stay convex in the weights (oed_convex.robust)
 
     def __init__(self, registry=None, **options):
         self.options = StaticOptions(**options)  # names and types checked by Registry.create, ranges by it
@@ -178,10 +182,16 @@ class StaticConvexPlanner(Planner):
                              "point); use 0")
         if any(v.region != designed[0].region for v in designed):
             raise InputError("design.region", "static_convex needs one admissible region for all sensors")
+        if problem.robust is not None:  # refused here, before any work (Psi*(theta_k) is checked at the plan)
+            if problem.robust.lose:
+                robust_criterion(problem, criterion, len(problem.model.parameters))
+            if problem.robust.relative and criterion.name != "D":
+                robust_criterion(problem, criterion, len(problem.model.parameters))
         self.problem = problem
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
-        """Relax, solve, round, refine over the window; stationary sensors have no start to keep."""
+        """Relax, solve, round, refine over the window; stationary sensors have no start to keep. With
+        [design.robust] the aggregate over its samples (`oed_convex.robust`), the plan's theta^0 values beside."""
         if self.problem is None:
             raise SolverError("the planner is not set up: call setup(problem) first")
         if start_state is not None:
@@ -192,39 +202,70 @@ class StaticConvexPlanner(Planner):
         clock = time.perf_counter()
         solves = full.stats["pde_solves"]
         solution = full.solve(theta)
+        robust = full.robust is not None
+        solutions = tuple(sub.solve(None) for sub in full.sample_problems()) if robust else ()
         timings = {"pde": time.perf_counter() - clock if full.stats["pde_solves"] > solves else 0.0}
         designed = full.designed
-        problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), full.criterion,
-                                full.keep_out, window)
         m = len(solution.parameter_names)
+        criterion = robust_criterion(full, full.criterion, m) if robust else full.criterion
+        problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), criterion,
+                                full.keep_out, window, solutions)
         prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, float)
+        if robust:
+            prior = stack([prior] * len(solutions))
         if self.solver_note:
             self._say(self.solver_note)
         points, fims = self._candidates(problem, timings)
         relaxed = self._relaxed(problem, fims, prior, timings)
         idx, rounding = self._rounded(problem, fims, prior, relaxed, timings)
         located, refined = self._refined(problem, points[idx], prior, rounding["psi_grid"], timings)
+        if robust and refined is not None and refined["max_move"] > 0:  # refined on the smooth surrogate
+            exact = criterion.values((fim_and_gradient(problem, located)[0] + prior)[None])[0]
+            refined["psi_refined_exact"] = float(exact)
+            if not exact <= rounding["psi_grid"]:
+                located, refined["max_move"] = points[idx], 0.0
+                refined["message"] += " (the exact aggregate is not lower: the grid's design kept)"
+        return self._plan(problem, theta, window, points, fims, idx, located, prior, relaxed, rounding, refined,
+                          timings)
 
+    def _plan(self, problem: StaticSetting, theta, window: Window, points, fims, idx, located, prior, relaxed,
+              rounding, refined, timings) -> Plan:
+        """The design re-checked at high fidelity (at theta, and over the samples of a robust plan) as a Plan."""
+        full, designed = self.problem, self.problem.designed
         clock = time.perf_counter()
         times = np.array([window.t0, window.tf])
         positions = np.repeat(located[:, None, :], 2, axis=1)
-        check = full.recheck(Trajectories(times, positions), theta, window, prior)
-        timings["hifi_check"] = time.perf_counter() - clock
+        m = len(problem.solution.parameter_names)
+        check = full.recheck(Trajectories(times, positions), theta, window, prior[:m, :m])
         crit = full.criterion.name
         psi = check.criteria[crit]
-        fim_grid = prior + np.einsum("j,jab->ab", 1.0 / problem.sigmas**2, fims[idx])
-        fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
-        if refined is not None and refined["max_move"] > 0:  # the check compares the grid design, which has moved
-            fim_check = None
+        fim_check = None
+        if problem.solutions:  # the design's value is the aggregate over the samples, each at high fidelity
+            per_sample = sample_values(full, Trajectories(times, positions))
+            psi, _, scores = combine(per_sample, full.robust.draw().weights, full.robust.aggregate,
+                                     problem.criterion.reference)
+        elif refined is None or refined["max_move"] == 0:  # the grid design's FIM against its re-evaluation
+            fim_grid = prior + np.einsum("j,jab->ab", 1.0 / problem.sigmas**2, fims[idx])
+            fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
+        timings["hifi_check"] = time.perf_counter() - clock
         report = self._report(problem, points, relaxed, rounding, refined, psi, fim_check)
+        fim_model, criteria_model = relaxed["fim"], full.criteria_values(relaxed["fim"])
+        if problem.solutions:
+            report["robust"] = {"aggregate": full.robust.aggregate.describe(), "samples": len(problem.solutions),
+                                "relative": full.robust.relative, "per_sample": scores.tolist(),
+                                "psi_theta0": check.criteria[crit],
+                                "note": "psi_* are the aggregate over the samples (the off-grid refinement's the "
+                                        "smooth surrogate for worst and cvar); the plan's FIM and criteria are at "
+                                        "theta^0"}
+            fim_model, criteria_model = check.fim, check.criteria
         self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
         n = len(designed)
         states = tuple(positions[j].copy() for j in range(n))
         return Plan(window=window, times=times, names=full.names, roles=tuple(v.role for v in designed),
                     states=states, controls=tuple(np.zeros((2, 0)) for _ in range(n)), positions=positions,
                     theta=theta, criterion=crit, status=relaxed["status"], optimal=relaxed["status"] == "optimal",
-                    iterations=relaxed["iterations"], fim_model=relaxed["fim"], fim_hifi=check.fim,
-                    criteria_model=full.criteria_values(relaxed["fim"]), criteria_hifi=check.criteria,
+                    iterations=relaxed["iterations"], fim_model=fim_model, fim_hifi=check.fim,
+                    criteria_model=criteria_model, criteria_hifi=check.criteria,
                     timings=timings, info={"relaxation": report})
 
     # -- the stages of a plan: candidates, relaxation, rounding, refinement, report --------------------
@@ -234,7 +275,10 @@ class StaticConvexPlanner(Planner):
         opts = self.options
         clock = time.perf_counter()
         points = self.candidate_points(problem)
-        fims = self.candidate_fims(problem.solution, points, window=problem.window)
+        if problem.solutions:  # robust: the samples' candidate FIMs stacked block-diagonally (oed_convex.robust)
+            fims = stack([self.candidate_fims(s, points, window=problem.window) for s in problem.solutions])
+        else:
+            fims = self.candidate_fims(problem.solution, points, window=problem.window)
         timings["candidate_fims"] = time.perf_counter() - clock
         k, n = len(points), len(problem.sigmas)
         if opts.max_per_point is not None and n > opts.max_per_point * k:
