@@ -211,3 +211,19 @@ def test_oed_run_plans_a_robust_static_design(tmp_path, capsys):
     scored = robust.score(problem(BOX + '\naggregate = "worst"'), Trajectories(np.array(saved["times"]), positions))
     assert scored.value == pytest.approx(r["value"], abs=1e-9)
     assert scored.value == pytest.approx(max(r["per_sample"]), abs=1e-9)
+
+
+def test_relative_worst_loss_uses_the_drivers_references(tmp_path, capsys):
+    """relative = true through `oed run`: the losses are Psi(design, theta_k) - Psi*(theta_k) with the driver's
+    references, each sample's Psi re-computed here at high fidelity; the worst loss at or below the nominal's."""
+    path = tmp_path / "relative.toml"
+    table = BOX + '\naggregate = "worst"\nrelative = true\nreference_starts = 8'
+    path.write_text(CASE.format(robust=table, criterion="D") + "\n[design.search]\nstarts = 8\nfollowed = 3\n")
+    assert main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
+    r = json.loads(capsys.readouterr().out)["robust"]
+    saved = json.loads((tmp_path / "out" / "design.json").read_text())["trajectories"]
+    positions = np.array([saved["sensors"][name] for name in ("s1", "s2", "s3")])
+    psi = robust.sample_values(problem(table), Trajectories(np.array(saved["times"]), positions))[:, 0]
+    np.testing.assert_allclose(r["per_sample"], psi - np.array(r["reference"]), atol=1e-9)
+    assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
+    assert r["value"] <= r["nominal_value"] + 1e-9
