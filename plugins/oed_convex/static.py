@@ -39,68 +39,37 @@ lies outside keeps the design on the grid. Keep-out discs (eq. 14) remove the ca
 (eq. 16) is refused, since the relaxation lets sensors share a point. Static
 sensors never move, so the vehicle model is not used (a sensor at rest
 is admissible for every vehicle whose zero control holds it still).
+
+This module is the planner and the stages of one plan; the stages' mathematics are their own modules:
+`oed_convex.setting` (options, the setting of a plan, tolerances), `oed_convex.relax` (the conic program and
+the equivalence theorem), `oed_convex.rounding` (apportionment, exchange polish), `oed_convex.refine`
+(the off-grid refinement).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from oed.core.fim import static_fim_and_gradient, trapezoid_weights
-from oed.core.geometry import Domain, Window
+from oed.core.fim import trapezoid_weights
+from oed.core.geometry import Window
 from oed.core.problem import DesignProblem, Trajectories
+from oed.core.robust import combine
 from oed.design.planner import Plan, Planner
+from oed.design.robust import sample_values
 from oed.errors import InputError, SolverError
+from oed_convex.refine import fim_and_gradient, refine_off_grid
+from oed_convex.relax import equivalence_check, relaxed_efficiency, solve_relaxation
+from oed_convex.robust import robust_criterion, stack
+from oed_convex.rounding import assign, efficient_rounding, exchange_polish
+from oed_convex.setting import (DEFAULT_SOLVER, FALLBACK_SOLVER, REPORT_TOL, SUPPORT_TOL, WHERE, StaticOptions,
+                                StaticSetting)
 
+__all__ = ["StaticConvexPlanner", "StaticOptions", "StaticSetting", "efficient_rounding", "exchange_polish",
+           "refine_off_grid"]
 log = logging.getLogger("oed")
-WHERE = "design.planner"
-
-SUPPORT_TOL = 1e-3  # support of the rounding: w_k > SUPPORT_TOL * N (Pukelsheim & Rieder)
-REPORT_TOL = 1e-6  # weights w_k > REPORT_TOL * N are listed in info["relaxation"]["support"]
-DEFAULT_SOLVER = "CLARABEL"
-FALLBACK_SOLVER = "SCS"
-MAX_CANDIDATES = 201  # per axis: 40,401 candidate FIMs, one weight each in the relaxation (13 s, 330 MB at nx = 10)
-
-
-@dataclass
-class StaticSetting:
-    """What the baseline needs of a problem at one plan: the solution, region, sensors, criterion, window."""
-
-    solution: object
-    region: Domain  # a box, or a polygon with holes (`oed.core.geometry.Domain`)
-    sigmas: np.ndarray
-    criterion: object
-    keep_out: tuple
-    window: Window
-
-
-@dataclass
-class StaticOptions:
-    candidates: int = 21  # candidate points per axis of the grid over the admissible region
-    solver: str = DEFAULT_SOLVER  # a cvxpy solver with exponential and PSD cones
-    max_per_point: int | None = None  # at most this many sensors at one point (default: no cap)
-    polish: bool = True  # exchange polish of the rounded design
-    refine: bool = True  # then move the points off the grid by a local gradient method
-
-    def __post_init__(self):
-        if (isinstance(self.candidates, bool) or not isinstance(self.candidates, int)
-                or not 2 <= self.candidates <= MAX_CANDIDATES):
-            raise InputError(f"{WHERE}.candidates", f"must be an integer in [2, {MAX_CANDIDATES}] (points per axis; "
-                             f"{MAX_CANDIDATES}^2 candidates are already finer than any practical PDE grid, and the "
-                             f"off-grid refinement moves the points anyway), got {self.candidates!r}")
-        if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
-                                               or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
-            raise InputError(f"{WHERE}.max_per_point",
-                             f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
-        for name in ("polish", "refine"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")
-        if not isinstance(self.solver, str) or not self.solver:
-            raise InputError(f"{WHERE}.solver", f"must be a cvxpy solver name, got {self.solver!r}")
 
 
 class StaticConvexPlanner(Planner):
@@ -109,6 +78,7 @@ class StaticConvexPlanner(Planner):
     Options = StaticOptions
     descends_from_starts = False  # the convex relaxation needs no start; a global phase's paths would move them
     keeps_paths_in_nonconvex_regions = True  # candidates inside the region, signed-distance rows in the refinement
+    plans_robust = True  # [design.robust]: expected, worst, cvar stay convex in the weights (oed_convex.robust)
 
     def __init__(self, registry=None, **options):
         self.options = StaticOptions(**options)  # names and types checked by Registry.create, ranges by it
@@ -212,10 +182,16 @@ class StaticConvexPlanner(Planner):
                              "point); use 0")
         if any(v.region != designed[0].region for v in designed):
             raise InputError("design.region", "static_convex needs one admissible region for all sensors")
+        if problem.robust is not None:  # refused here, before any work (Psi*(theta_k) is checked at the plan)
+            if problem.robust.lose:
+                robust_criterion(problem, criterion, len(problem.model.parameters))
+            if problem.robust.relative and criterion.name != "D":
+                robust_criterion(problem, criterion, len(problem.model.parameters))
         self.problem = problem
 
     def make_step(self, theta, window: Window, start_state=None, prior_fim=None, warm=None) -> Plan:
-        """Relax, solve, round, refine over the window; stationary sensors have no start to keep."""
+        """Relax, solve, round, refine over the window; stationary sensors have no start to keep. With
+        [design.robust] the aggregate over its samples (`oed_convex.robust`), the plan's theta^0 values beside."""
         if self.problem is None:
             raise SolverError("the planner is not set up: call setup(problem) first")
         if start_state is not None:
@@ -226,39 +202,70 @@ class StaticConvexPlanner(Planner):
         clock = time.perf_counter()
         solves = full.stats["pde_solves"]
         solution = full.solve(theta)
+        robust = full.robust is not None
+        solutions = tuple(sub.solve(None) for sub in full.sample_problems()) if robust else ()
         timings = {"pde": time.perf_counter() - clock if full.stats["pde_solves"] > solves else 0.0}
         designed = full.designed
-        problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), full.criterion,
-                                full.keep_out, window)
         m = len(solution.parameter_names)
+        criterion = robust_criterion(full, full.criterion, m) if robust else full.criterion
+        problem = StaticSetting(solution, designed[0].region, np.array([v.sigma for v in designed]), criterion,
+                                full.keep_out, window, solutions)
         prior = np.zeros((m, m)) if prior_fim is None else np.asarray(prior_fim, float)
+        if robust:
+            prior = stack([prior] * len(solutions))
         if self.solver_note:
             self._say(self.solver_note)
         points, fims = self._candidates(problem, timings)
         relaxed = self._relaxed(problem, fims, prior, timings)
         idx, rounding = self._rounded(problem, fims, prior, relaxed, timings)
         located, refined = self._refined(problem, points[idx], prior, rounding["psi_grid"], timings)
+        if robust and refined is not None and refined["max_move"] > 0:  # refined on the smooth surrogate
+            exact = criterion.values((fim_and_gradient(problem, located)[0] + prior)[None])[0]
+            refined["psi_refined_exact"] = float(exact)
+            if not exact <= rounding["psi_grid"]:
+                located, refined["max_move"] = points[idx], 0.0
+                refined["message"] += " (the exact aggregate is not lower: the grid's design kept)"
+        return self._plan(problem, theta, window, points, fims, idx, located, prior, relaxed, rounding, refined,
+                          timings)
 
+    def _plan(self, problem: StaticSetting, theta, window: Window, points, fims, idx, located, prior, relaxed,
+              rounding, refined, timings) -> Plan:
+        """The design re-checked at high fidelity (at theta, and over the samples of a robust plan) as a Plan."""
+        full, designed = self.problem, self.problem.designed
         clock = time.perf_counter()
         times = np.array([window.t0, window.tf])
         positions = np.repeat(located[:, None, :], 2, axis=1)
-        check = full.recheck(Trajectories(times, positions), theta, window, prior)
-        timings["hifi_check"] = time.perf_counter() - clock
+        m = len(problem.solution.parameter_names)
+        check = full.recheck(Trajectories(times, positions), theta, window, prior[:m, :m])
         crit = full.criterion.name
         psi = check.criteria[crit]
-        fim_grid = prior + np.einsum("j,jab->ab", 1.0 / problem.sigmas**2, fims[idx])
-        fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
-        if refined is not None and refined["max_move"] > 0:  # the check compares the grid design, which has moved
-            fim_check = None
+        fim_check = None
+        if problem.solutions:  # the design's value is the aggregate over the samples, each at high fidelity
+            per_sample = sample_values(full, Trajectories(times, positions))
+            psi, _, scores = combine(per_sample, full.robust.draw().weights, full.robust.aggregate,
+                                     problem.criterion.reference)
+        elif refined is None or refined["max_move"] == 0:  # the grid design's FIM against its re-evaluation
+            fim_grid = prior + np.einsum("j,jab->ab", 1.0 / problem.sigmas**2, fims[idx])
+            fim_check = float(np.abs(check.fim - fim_grid).max() / np.abs(check.fim).max())
+        timings["hifi_check"] = time.perf_counter() - clock
         report = self._report(problem, points, relaxed, rounding, refined, psi, fim_check)
+        fim_model, criteria_model = relaxed["fim"], full.criteria_values(relaxed["fim"])
+        if problem.solutions:
+            report["robust"] = {"aggregate": full.robust.aggregate.describe(), "samples": len(problem.solutions),
+                                "relative": full.robust.relative, "per_sample": scores.tolist(),
+                                "psi_theta0": check.criteria[crit],
+                                "note": "psi_* are the aggregate over the samples (the off-grid refinement's the "
+                                        "smooth surrogate for worst and cvar); the plan's FIM and criteria are at "
+                                        "theta^0"}
+            fim_model, criteria_model = check.fim, check.criteria
         self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
         n = len(designed)
         states = tuple(positions[j].copy() for j in range(n))
         return Plan(window=window, times=times, names=full.names, roles=tuple(v.role for v in designed),
                     states=states, controls=tuple(np.zeros((2, 0)) for _ in range(n)), positions=positions,
                     theta=theta, criterion=crit, status=relaxed["status"], optimal=relaxed["status"] == "optimal",
-                    iterations=relaxed["iterations"], fim_model=relaxed["fim"], fim_hifi=check.fim,
-                    criteria_model=full.criteria_values(relaxed["fim"]), criteria_hifi=check.criteria,
+                    iterations=relaxed["iterations"], fim_model=fim_model, fim_hifi=check.fim,
+                    criteria_model=criteria_model, criteria_hifi=check.criteria,
                     timings=timings, info={"relaxation": report})
 
     # -- the stages of a plan: candidates, relaxation, rounding, refinement, report --------------------
@@ -268,7 +275,10 @@ class StaticConvexPlanner(Planner):
         opts = self.options
         clock = time.perf_counter()
         points = self.candidate_points(problem)
-        fims = self.candidate_fims(problem.solution, points, window=problem.window)
+        if problem.solutions:  # robust: the samples' candidate FIMs stacked block-diagonally (oed_convex.robust)
+            fims = stack([self.candidate_fims(s, points, window=problem.window) for s in problem.solutions])
+        else:
+            fims = self.candidate_fims(problem.solution, points, window=problem.window)
         timings["candidate_fims"] = time.perf_counter() - clock
         k, n = len(points), len(problem.sigmas)
         if opts.max_per_point is not None and n > opts.max_per_point * k:
@@ -309,7 +319,7 @@ class StaticConvexPlanner(Planner):
         n = len(prec)
         clock = time.perf_counter()
         counts = efficient_rounding(n * relaxed["u"], n, opts.max_per_point)
-        idx = _assign(counts, relaxed["u"], prec)
+        idx = assign(counts, relaxed["u"], prec)
         psi_apportioned = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
         moves = 0
         if opts.polish:
@@ -317,7 +327,7 @@ class StaticConvexPlanner(Planner):
         timings["rounding"] = time.perf_counter() - clock
         psi_grid = float(criterion.values((prior + np.einsum("j,jab->ab", prec, fims[idx]))[None])[0])
         m = fims.shape[1]
-        efficiency = _efficiency(criterion, relaxed["psi"], psi_grid, m)
+        efficiency = relaxed_efficiency(criterion, relaxed["psi"], psi_grid, m)
         self._say(f"rounded to {n} sensors ({moves} polish moves): Psi_{criterion.name} {_fmt(psi_apportioned)} "
                   f"apportioned, {_fmt(psi_grid)} polished; loss {_fmt(psi_grid - relaxed['psi'])}, "
                   f"efficiency {_fmt(efficiency)}")
@@ -378,256 +388,10 @@ class StaticConvexPlanner(Planner):
         return report
 
     def relax(self, form, unit: np.ndarray, prior: np.ndarray, cap: float | None):
-        """Solve the scaled relaxation over the simplex: X(u) = sum_k u_k unit_k + prior, with the criterion's
-        convex form (`oed.core.criteria.ConvexForm`) as objective.
-
-        Returns (u, cvxpy status, iterations, the form's constraints as solved (their duals set), solver used,
-        note).
-        """
-        import cvxpy as cp
-
-        k, m = unit.shape[0], unit.shape[1]
-        u = cp.Variable(k, nonneg=True)
-        flat = cp.reshape(unit.reshape(k, m * m).T @ u, (m, m), order="C") + prior
-        # symmetric by construction (an extra symmetric variable tied by X == flat made Clarabel stall)
-        x = (flat + flat.T) / 2
-        constraints = [cp.sum(u) == 1]
-        if cap is not None:
-            constraints.append(u <= cap)
-        objective, own = form.program(x, cp)
-        problem = cp.Problem(objective, constraints + own)
-        solver, note = self.solver, ""
-        try:
-            problem.solve(solver=solver)
-        except cp.error.SolverError as exc:
-            if solver == FALLBACK_SOLVER or FALLBACK_SOLVER not in cp.installed_solvers():
-                raise SolverError(f"static_convex: cvxpy solver {solver} failed: {exc}") from None
-            note = f"{solver} failed ({exc}); retried with {FALLBACK_SOLVER}"
-            self._say(note)
-            solver = FALLBACK_SOLVER
-            try:
-                problem.solve(solver=solver)
-            except cp.error.SolverError as exc2:
-                raise SolverError(f"static_convex: cvxpy solvers failed: {note}; {exc2}") from None
-        status = str(problem.status)
-        if u.value is None or status not in ("optimal", "optimal_inaccurate"):
-            raise SolverError(f"static_convex: the relaxation was not solved (cvxpy status: {status})")
-        stats = problem.solver_stats
-        iterations = int(stats.num_iters) if stats is not None and stats.num_iters is not None else -1
-        weights = np.clip(np.asarray(u.value, float), 0.0, None)
-        if cap is not None:
-            weights = np.minimum(weights, cap)
-        weights /= weights.sum()
-        return weights, status, iterations, own, solver, note
-
-
-# -- rounding ---------------------------------------------------------------------------
-
-def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarray):
-    """Move N stationary sensors off the grid to a local optimum of the criterion.
-
-    The criterion of M(x) + prior and its exact gradient (chain rule through
-    `oed.core.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
-    SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
-    report; the points are kept if the local method makes things worse.
-    """
-    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
-
-    criterion = problem.criterion
-    n, d = points.shape
-    lo, hi = np.array(problem.region.lower), np.array(problem.region.upper)
-
-    z0 = points.ravel().astype(float)
-    fim0 = static_fim_and_gradient(problem.solution, points, problem.sigmas, problem.window)[0] + prior
-    # a ridge far below the design's information keeps trial points of the line search
-    # where M is singular (e.g. on the Dirichlet boundary) finite and informative
-    ridge = 1e-9 * float(np.trace(fim0)) / len(fim0) * np.eye(len(fim0))
-
-    walled = not problem.region.is_convex_box()
-
-    def value_and_gradient(z, ridge=ridge):
-        x = z.reshape(n, d)
-        if walled:  # a line search's trial point may leave the region, where a model may have no field: read
-            x = problem.region.nearest_inside(x, margin=1e-9)  # it at the nearest point inside (the rows push back)
-        fim, dfim = static_fim_and_gradient(problem.solution, x, problem.sigmas, problem.window)
-        fim = fim + prior + ridge
-        return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
-
-    psi_grid = float(criterion.value(fim0))
-    bounds = [(lo[k], hi[k]) for _ in range(n) for k in range(d)]
-    keep_out = tuple(getattr(problem, "keep_out", ()))
-    region = problem.region
-    if keep_out or walled:
-        constraints = [{"type": "ineq", "fun": lambda z, j=j, c=np.asarray(c, float), r=r:
-                        float(np.sum((z.reshape(n, d)[j] - c) ** 2) - r**2)}
-                       for j in range(n) for c, r in keep_out]
-        if walled:  # every sensor inside the region: its signed distance, exact with its gradient
-            def inside(z):
-                return region.signed_distance(z.reshape(n, d))
-
-            def inside_jacobian(z):
-                grad = region.signed_distance_gradient(z.reshape(n, d))
-                jac = np.zeros((n, n * d))
-                for j in range(n):
-                    jac[j, j * d:(j + 1) * d] = grad[j]
-                return jac
-
-            constraints.append({"type": "ineq", "fun": inside, "jac": inside_jacobian})
-        result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
-                          constraints=constraints, options={"maxiter": 200, "ftol": 1e-12})
-    else:
-        result = minimize(value_and_gradient, z0, jac=True, method="L-BFGS-B", bounds=bounds,
-                          options={"maxiter": 200, "gtol": 1e-9})
-    z = np.clip(result.x, np.tile(lo, n), np.tile(hi, n))
-    outside = False
-    if walled:  # SLSQP meets its rows to its tolerance: a point that far outside goes to the nearest inside
-        outside = not bool(np.all(region.contains(z.reshape(n, d), 1e-6)))
-        z = region.nearest_inside(z.reshape(n, d)).ravel()
-    psi = value_and_gradient(z, ridge=0.0)[0]
-    kept = psi <= psi_grid and not outside  # a point SLSQP left outside the region keeps the grid's design
-    report = {
-        "method": "SLSQP" if keep_out or walled else "L-BFGS-B",
-        "success": bool(result.success),
-        "message": str(result.message),
-        "iterations": int(result.nit),
-        "psi_grid": psi_grid,
-        "psi_refined": psi if kept else psi_grid,
-        "max_move": float(np.abs(z - z0).max()) if kept else 0.0,
-    }
-    if outside:
-        report["message"] += " (a refined point lay outside the region: the grid's design kept)"
-    return (z.reshape(n, d) if kept else points), report
-
-
-def efficient_rounding(w: np.ndarray, n: int, cap: int | None = None) -> np.ndarray:
-    """Integer counts (sum n) from weights w (sum n): Pukelsheim & Rieder (1992), Biometrika 79, 763-770.
-
-    On the support S (w_k > 1e-3 n, l points): n_k = ceil((n - l/2) w_k / n),
-    then decrease where (n_k - 1)/w_k is largest or increase where n_k/w_k is
-    smallest until the sum is n. With a cap, excess counts move to the point
-    with the smallest n_k/w_k that has room (beyond the support, by weight).
-    """
-    w = np.asarray(w, float)
-    order = np.argsort(-w, kind="stable")
-    support = order[w[order] > SUPPORT_TOL * n]
-    if support.size == 0:
-        support = order[:1]
-    share = w[support] / w[support].sum()
-    counts = np.maximum(np.ceil((n - support.size / 2) * share), 0).astype(int)
-    while counts.sum() > n:  # ties (e.g. all n_k = 1 when l > n): the point with the least weight gives
-        live = np.flatnonzero(counts > 0)
-        j = max(live, key=lambda i: ((counts[i] - 1) / share[i], counts[i] / share[i]))
-        counts[j] -= 1
-    while counts.sum() < n:
-        counts[int(np.argmin(counts / share))] += 1
-    out = np.zeros(w.size, int)
-    out[support] = counts
-    if cap is not None:
-        extra = [i for i in order if out[i] == 0 and i not in set(support.tolist())]
-        while np.any(out > cap):
-            j = int(np.argmax(out - cap))
-            out[j] -= 1
-            room = [i for i in support if out[i] < cap]
-            if room:
-                target = min(room, key=lambda i: (out[i] / max(w[i], 1e-300), -w[i]))
-            else:
-                target = extra.pop(0)
-                support = np.append(support, target)
-            out[target] += 1
-    return out
-
-
-def _assign(counts: np.ndarray, u: np.ndarray, prec: np.ndarray) -> np.ndarray:
-    """Sensor j -> candidate index: the most precise sensors to the points with most weight per sensor."""
-    slots = [(u[k] / c, k) for k in np.flatnonzero(counts) for c in [counts[k]] for _ in range(c)]
-    slots.sort(key=lambda s: (-s[0], s[1]))
-    idx = np.empty(len(prec), int)
-    for (_, k), j in zip(slots, np.argsort(-prec, kind="stable")):
-        idx[j] = k
-    return idx
-
-
-def exchange_polish(criterion, fims, prior, prec, idx, cap=None, max_moves=None):
-    """Steepest descent over single-sensor moves (and swaps of unequal sensors) on the grid, with the
-    criterion's batch values (`Criterion.values`)."""
-    idx = np.array(idx)
-    n, k = len(idx), len(fims)
-    fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-    value = float(criterion.values(fim[None])[0])
-    hetero = not np.allclose(prec, prec[0])
-    moves = 0
-    for _ in range(max_moves or 100 * n):
-        best, action = value, None
-        counts = np.bincount(idx, minlength=k)
-        for j in range(n):
-            rest = fim - prec[j] * fims[idx[j]]
-            vals = criterion.values(rest[None] + prec[j] * fims)
-            if cap is not None:
-                room = counts.copy()
-                room[idx[j]] -= 1
-                vals[room >= cap] = np.inf
-            vals[idx[j]] = np.inf
-            c = int(np.argmin(vals))
-            if _better(vals[c], best):
-                best, action = float(vals[c]), ("move", j, c)
-        if hetero:
-            for a in range(n):
-                for b in range(a + 1, n):
-                    if idx[a] == idx[b] or prec[a] == prec[b]:
-                        continue
-                    trial = fim + (prec[a] - prec[b]) * (fims[idx[b]] - fims[idx[a]])
-                    v = float(criterion.values(trial[None])[0])
-                    if _better(v, best):
-                        best, action = v, ("swap", a, b)
-        if action is None:
-            break
-        if action[0] == "move":
-            idx[action[1]] = action[2]
-        else:
-            idx[action[1]], idx[action[2]] = idx[action[2]], idx[action[1]]
-        fim = prior + np.einsum("j,jab->ab", prec, fims[idx])
-        value = float(criterion.values(fim[None])[0])
-        moves += 1
-    return idx, moves
-
-
-def _better(candidate: float, current: float) -> bool:
-    if not math.isfinite(candidate):
-        return False
-    if not math.isfinite(current):
-        return True
-    return candidate < current - 1e-10 * max(1.0, abs(current))
-
-
-# -- criteria on batches and optimality checks --------------------------------------------
-
-def equivalence_check(form, unit, u, prior, solved, cap):
-    """The equivalence theorem (Kiefer & Wolfowitz; general form): at the optimum
-
-        d_k = trace(G unit_k) <= sum_l u_l d_l   for every point k below the cap,
-
-    with equality on the support; G is the convex form's matrix (X^-1 for D, X^-2 for A, the dual of
-    X - t I >= 0 for E). Reported as ratios d_k / sum_l u_l d_l (1 at the optimum).
-    """
-    x = np.einsum("k,kij->ij", u, unit) + prior
-    g = form.equivalence_matrix(x, solved)
-    if g is None:
-        return {"available": False}
-    d = np.einsum("ij,kij->k", g, unit)
-    base = float(u @ d)
-    ratio = d / base
-    free = np.ones(u.size, bool) if cap is None else u < cap * (1 - 1e-6)
-    support = u > SUPPORT_TOL
-    return {"max_ratio": float(ratio[free].max()) if free.any() else None,
-            "support_ratio_min": float(ratio[support].min()), "support_ratio_max": float(ratio[support].max())}
-
-
-def _efficiency(criterion, psi_relaxed, psi, m):
-    """The rounded design's efficiency against the relaxed bound, in (0, 1] (the convex form's measure)."""
-    if psi is None or not math.isfinite(psi):
-        return 0.0
-    return criterion.convex.efficiency(psi_relaxed, psi, m)
+        """`oed_convex.relax.solve_relaxation` with this planner's solver."""
+        return solve_relaxation(form, unit, prior, cap, self.solver, self._say)
 
 
 def _fmt(value):
     return "n/a" if value is None else f"{value:.5g}"
+
