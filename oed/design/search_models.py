@@ -53,17 +53,21 @@ class CheapModel:
         return self
 
 
-_WEIGHTS: dict = {}
+class HatWeights:
+    """The hat weights of knots at given times (`Path.interpolation_weights`), kept for the few grids a search
+    uses: each cheap model owns one (its copies for the screening share it: the same grids)."""
 
+    def __init__(self, size: int = 16):
+        self.size = size
+        self.kept: dict = {}
 
-def _weights(knot_times: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """The hat weights of knots at `times` (`Path.interpolation_weights`), kept for the few grids a search uses."""
-    key = (knot_times.tobytes(), times.tobytes())
-    if key not in _WEIGHTS:
-        if len(_WEIGHTS) > 16:
-            _WEIGHTS.clear()
-        _WEIGHTS[key] = Path(knot_times, np.zeros((knot_times.size, 1))).interpolation_weights(times)
-    return _WEIGHTS[key]
+    def __call__(self, knot_times: np.ndarray, times: np.ndarray) -> np.ndarray:
+        key = (knot_times.tobytes(), times.tobytes())
+        if key not in self.kept:
+            if len(self.kept) > self.size:
+                self.kept.clear()
+            self.kept[key] = Path(knot_times, np.zeros((knot_times.size, 1))).interpolation_weights(times)
+        return self.kept[key]
 
 
 class ActuatorCheapModel(CheapModel):
@@ -75,11 +79,12 @@ class ActuatorCheapModel(CheapModel):
         sources = [v.input() for v in problem.designed]
         self.response = problem.model.source_response(theta, problem.horizon, sensors, window, given, sources)
         self.criterion, self.prior = problem.criterion, prior
+        self.hats = HatWeights()
         self.weights = trapezoid_weights(self.response.observation_times)
         self.description = self.response.error
 
     def value_and_gradient(self, knot_times, knots):
-        w_pos = _weights(knot_times, self.response.times)  # (T, K+1)
+        w_pos = self.hats(knot_times, self.response.times)  # (T, K+1)
         positions = np.einsum("tk,nkd->ntd", w_pos, knots)
         g = self.response.sample(positions)  # (S, Q, m)
         value, g_bar = _psi_and_g_bar(self.criterion, self.weights, 1.0 / self.response.sigmas ** 2, g, self.prior)
@@ -114,6 +119,7 @@ class SensorCheapModel(CheapModel):
 
     def __init__(self, problem: DesignProblem, theta, window: Window, prior):
         self.criterion, self.prior = problem.criterion, prior
+        self.hats = HatWeights()
         self.solution = problem.solve(theta)
         self.times = quadrature_nodes(self.solution, window)
         self.weights = trapezoid_weights(self.times)
@@ -151,7 +157,7 @@ class SensorCheapModel(CheapModel):
         return other
 
     def value_and_gradient(self, knot_times, knots):
-        w_pos = _weights(knot_times, self.times)  # (Q, K+1)
+        w_pos = self.hats(knot_times, self.times)  # (Q, K+1)
         n_sensors, q = len(self.precision), self.times.size
         x = np.empty((n_sensors, q, knots.shape[-1]))
         for j, p in self.given.items():
@@ -196,6 +202,7 @@ class ModalCheapModel(CheapModel):
         if unknowns is not None:
             modes = min(modes, unknowns - 1)
         self.criterion, self.prior = problem.criterion, prior
+        self.hats = HatWeights()
         self.modal = problem.model.modal_model(theta, modes)
         if not self.modal.offers_position_gradients:
             raise NotImplementedError(f"the modal model of '{problem.model.name}' offers no derivatives of its "
@@ -206,7 +213,7 @@ class ModalCheapModel(CheapModel):
         self.step_times = np.asarray(self.base.times, dtype=float)
         self.times = quadrature_nodes(self.base, window)
         self.weights = trapezoid_weights(self.times)
-        self.observe = _weights(self.step_times, self.times)
+        self.observe = self.hats(self.step_times, self.times)
         self.propagator = _crank_nicolson_propagator(self.modal.eigenvalues, self.step_times)
         designed = {v.name: k for k, v in enumerate(problem.designed)}
         sensors = problem.of_role("sensor")
@@ -234,7 +241,7 @@ class ModalCheapModel(CheapModel):
         forcing = np.zeros((t_count, r))
         derivatives = []
         if self.sources:
-            w_step = _weights(knot_times, self.step_times)  # (T, K+1)
+            w_step = self.hats(knot_times, self.step_times)  # (T, K+1)
             for k, source in self.sources:
                 s, ds = self.modal.source_projection_and_gradient(source, w_step @ knots[k])
                 forcing += s
@@ -249,7 +256,7 @@ class ModalCheapModel(CheapModel):
         for j, (g_given, psi_j) in self.given.items():
             psi[:, j], g[:, j] = psi_j, g_given
         if self.designed_sensors:
-            w_obs = _weights(knot_times, self.times)  # (Q, K+1)
+            w_obs = self.hats(knot_times, self.times)  # (Q, K+1)
             x = np.concatenate([self._inside(j, w_obs @ knots[k]) for j, k in self.designed_sensors])
             base = self.base.evaluate(x, np.tile(self.times, len(self.designed_sensors)), gradient=True)
             psi_moving, dpsi_moving = self.modal.mode_values_and_gradients(x)
