@@ -15,7 +15,6 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from itertools import permutations
 from pathlib import Path as FilePath
 from typing import Callable
 
@@ -24,6 +23,7 @@ import numpy as np
 from oed.certificate import Certificate
 from oed.core.fim_error import FIMError, meet_tolerance_for, plan_error
 from oed.core.problem import DesignProblem, Trajectories
+from oed.design.landscape import group_optima
 from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
 from oed.design.search import Landscape, SearchOptions, global_phase
 from oed.design.search_models import velocity_controlled
@@ -461,24 +461,15 @@ def _stacked_start(problem: DesignProblem, single: DesignProblem, sub_planner: P
 def distinct_optima(plans: list[Plan], psi_tolerance: float = 1e-4, path_tolerance: float = 0.02) -> list[Plan]:
     """The distinct local optima among plans, best first: two plans are the same optimum when their Psi at high
     fidelity agree within `psi_tolerance` (relative, at least absolute) and their paths within `path_tolerance`
-    at every time, up to a relabelling of vehicles of the same role (interchangeable actuators)."""
-    def same(a: Plan, b: Plan) -> bool:
-        if abs(a.value_hifi - b.value_hifi) > psi_tolerance * max(1.0, abs(b.value_hifi)):
-            return False
-        t = np.linspace(a.window.t0, a.window.tf, 201)
-        pa = np.array([a.path(n).position(t) for n in a.names])
-        pb = np.array([b.path(n).position(t) for n in b.names])
-        for role in set(a.roles):
-            idx = [j for j, r in enumerate(a.roles) if r == role]
-            if not any(np.abs(pa[idx] - pb[list(perm)]).max() <= path_tolerance for perm in permutations(idx)):
-                return False
-        return True
-
-    kept: list[Plan] = []
-    for plan in sorted(plans, key=lambda p: p.value_hifi):
-        if not any(same(plan, other) for other in kept):
-            kept.append(plan)
-    return kept
+    at 201 times of the window, up to a relabelling of vehicles of the same role (interchangeable actuators):
+    `oed.design.landscape.group_optima`."""
+    if not plans:
+        return []
+    t = np.linspace(plans[0].window.t0, plans[0].window.tf, 201)  # the plans of one design share its window
+    paths = [np.array([p.path(n).position(t) for n in p.names]) for p in plans]
+    groups = group_optima([p.value_hifi for p in plans], paths, plans[0].roles, psi_tolerance, path_tolerance,
+                          relative=True)
+    return [plans[g[0]] for g in groups]
 
 
 def given_paths(problem: DesignProblem) -> dict:

@@ -35,13 +35,13 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from itertools import permutations
 
 import numpy as np
 
 from oed.cases.validate import format_bytes, memory_limit
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
+from oed.design.landscape import Landscape, Optimum, cluster, path_distance  # noqa: F401 (importable from here too)
 from oed.design.planner import Guess
 from oed.design.search_models import CheapModel, cheap_model
 from oed.errors import InputError
@@ -50,7 +50,6 @@ log = logging.getLogger("oed")
 
 WHERE = "search"
 KINDS = ("walk", "line", "circle", "spiral", "static")
-DERIVED = ("hop",)
 CONVERGE_ITERATIONS = 500  # optima reached from other optima, not counted as starts of a basin
 CONVERGE_FTOL = 1e-8  # SLSQP's goal on Psi when converging an optimum: far below psi_tolerance, the polish does the rest
 #: the most seeded starts: each is a few SLSQP iterations on the cheap model (about 10-100 ms), so 10^4 starts
@@ -102,79 +101,6 @@ class SearchOptions:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise InputError(f"{WHERE}.polish_within", f"must be a finite number >= 0 (a large one: all of "
                              f"`polish`), got {value!r}")
-
-
-@dataclass(frozen=True)
-class Optimum:
-    """One distinct local optimum of the cheap model: Psi, how many starts ended there, a representative path."""
-
-    psi: float
-    count: int  # seeded starts whose local optimization ended here
-    times: np.ndarray  # (K+1,)
-    knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
-    kinds: tuple[str, ...] = ()  # the kinds of start that reached it (the first: of the representative)
-
-    @property
-    def converged(self) -> bool:
-        """The representative is a local optimum of the cheap model (SLSQP converged on it)."""
-        return bool(self.kinds) and not self.kinds[0].endswith("(not converged)")
-
-    def to_dict(self) -> dict:
-        return {"psi": self.psi, "count": self.count, "times": self.times.tolist(), "knots": self.knots.tolist(),
-                "kinds": sorted(set(self.kinds))}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "Optimum":
-        return cls(float(data["psi"]), int(data["count"]), np.array(data["times"], dtype=float),
-                   np.array(data["knots"], dtype=float), tuple(data.get("kinds", ())))
-
-
-@dataclass(frozen=True)
-class Landscape:
-    """What the global phase found: starts, distinct optima best first, the best basin's share, the cheap model."""
-
-    starts: int
-    optima: tuple[Optimum, ...]
-    model: str  # the cheap model and its stated error
-    criterion: str
-    seconds: float
-    refinement: dict = field(default_factory=dict)  # Psi at K and 2K segments, and the K used
-    options: dict = field(default_factory=dict)
-    followed: int = 0  # starts followed to an optimum (the rest stopped after their first iterations) ...
-    stopped_psi: float = math.inf  # ... the best cheap Psi among those stopped, where they stopped
-
-    @property
-    def best_share(self) -> float:
-        """The share of the followed starts that ended in the best basin."""
-        return self.optima[0].count / (self.followed or self.starts) if self.optima else 0.0
-
-    def describe(self) -> str:
-        """One line: starts, distinct optima, the best basin's share, the best few values."""
-        if not self.optima:
-            return f"global phase: {self.starts} starts, no optimum"
-        values = ", ".join(f"{o.psi:.4f} (x{o.count})" for o in self.optima[:4])
-        ref = self.refinement
-        grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
-                if ref else "")
-        followed = (f" (the best {self.followed} followed, the others stopped at Psi_{self.criterion} >= "
-                    f"{self.stopped_psi:.4f})" if self.followed and self.followed < self.starts else "")
-        return (f"global phase: {self.starts} starts{followed}, {len(self.optima)} distinct optima, best basin "
-                f"{100 * self.best_share:.0f}% of those followed; cheap Psi_{self.criterion} {values}{grid} "
-                f"({self.seconds:.1f} s)")
-
-    def to_dict(self) -> dict:
-        return {"starts": self.starts, "followed": self.followed,
-                "stopped_psi": self.stopped_psi if math.isfinite(self.stopped_psi) else None,
-                "best_share": self.best_share, "model": self.model,
-                "criterion": self.criterion, "seconds": round(self.seconds, 3), "refinement": self.refinement,
-                "options": self.options, "optima": [o.to_dict() for o in self.optima]}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "Landscape":
-        return cls(int(data["starts"]), tuple(Optimum.from_dict(o) for o in data["optima"]), data["model"],
-                   data["criterion"], float(data["seconds"]), dict(data.get("refinement", {})),
-                   dict(data.get("options", {})), int(data.get("followed", 0)),
-                   math.inf if data.get("stopped_psi") is None else float(data["stopped_psi"]))
 
 
 # -- the feasible knots ---------------------------------------------------------------
@@ -387,36 +313,6 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     if not value <= start_value:  # SLSQP may stop on a worse point; keep the start then
         z, value = start, start_value
     return float(value), z, bool(result.success)
-
-
-def path_distance(a: np.ndarray, b: np.ndarray, roles: tuple[str, ...]) -> float:
-    """Max over knots of the distance between two designs, minimized over relabellings within a role."""
-    best = 0.0
-    for role in set(roles):
-        idx = [j for j, r in enumerate(roles) if r == role]
-        best = max(best, min(float(np.abs(a[idx] - b[list(p)]).max()) for p in permutations(idx)))
-    return best
-
-
-def cluster(results: list[tuple], times: np.ndarray, roles: tuple[str, ...], psi_tolerance: float,
-            path_tolerance: float) -> list[Optimum]:
-    """Local optima (Psi, knots, kind[, starts]) grouped, best first: the same optimum when Psi agrees within
-    `psi_tolerance` and the paths within `path_tolerance`; each result counts `starts` seeded starts (default 1
-    for a seeded kind, 0 for one derived from other optima)."""
-    groups: list[list] = []
-    for item in sorted(results, key=lambda r: r[0]):
-        value, knots, kind = item[:3]
-        weight = item[3] if len(item) > 3 else int(not kind.startswith(DERIVED))
-        if not math.isfinite(value):
-            continue
-        for g in groups:
-            if abs(g[0] - value) <= psi_tolerance and path_distance(g[1], knots, roles) <= path_tolerance:
-                g[2] += weight
-                g[3].append(kind)
-                break
-        else:
-            groups.append([value, knots, weight, [kind]])
-    return [Optimum(v, c, times, k, tuple(kinds)) for v, k, c, kinds in groups]
 
 
 def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list:
