@@ -1,7 +1,8 @@
 """Design: from a `DesignProblem` to the best `Plan`.
 
 `planner` is the planner interface and its `Plan`; `search` is the global phase (many cheap starts on the
-cheap models of `search_models`, their optima clustered into a `Landscape`); `multistart` is the driver
+cheap models of `search_models`, over the feasible path knots of `knots`, their optima clustered into the
+`Landscape` of `landscape`); `multistart` is the driver
 `optimize(problem, planner)` behind ``oed run``, with its `DesignResult`. The driver's names are also
 this package's own (`oed.design.optimize`, `oed.design.load_result`, ...), imported on first use.
 """
