@@ -101,7 +101,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
         "landscape": None if result.landscape is None else {
             "line": result.landscape.describe(), "starts": result.landscape.starts,
             "best_share": result.landscape.best_share, "seconds": result.landscape.seconds,
-            "refinement": result.landscape.refinement,
+            "refinement": result.landscape.to_dict()["refinement"],
             "optima": [{"psi": o.psi, "count": o.count} for o in result.landscape.optima]},
     }
 

@@ -157,7 +157,7 @@ def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_s
     assert best.value_hifi == pytest.approx(best_basin_value, abs=2e-3)
     # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
     assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
-    assert landscape.refinement["within_tolerance"]
+    assert landscape.refinement.within_tolerance
 
 
 def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, capsys):
@@ -302,7 +302,7 @@ def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_buildin
     assert plan.value_hifi == pytest.approx(problem.criterion.value(fim), abs=1e-9)
     # converging on the finer grid can only help: its start is the coarse optimum itself
     assert plan.value_hifi <= result.landscape.optima[0].psi + 1e-9
-    assert plan.value_hifi == pytest.approx(result.landscape.refinement["psi_refined"], abs=1e-9)
+    assert plan.value_hifi == pytest.approx(result.landscape.refinement.psi_refined, abs=1e-9)
 
 
 def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():

@@ -181,7 +181,7 @@ class Loop:
                               f"experiment needs one to start")
         # the planner's multipliers belong to the last plan it made; a global-phase optimum taken as found
         # (`oed.design.as_found`) is not the planner's
-        self.warm_is_last = bool(made) and plan is made[-1] and "as_found" not in plan.info
+        self.warm_is_last = bool(made) and plan is made[-1] and not plan.as_found
         self.first_record = PlanRecord(
             made_at=0.0, window=(plan.window.t0, plan.window.tf), theta=tuple(plan.theta.tolist()),
             status=plan.status, optimal=plan.optimal, iterations=plan.iterations, adopted=True,

@@ -13,6 +13,26 @@ import numpy as np
 DERIVED = ("hop",)
 
 
+NOT_CONVERGED = "(not converged)"  # how files written before `Optimum.converged` was stored marked it
+
+
+@dataclass(frozen=True)
+class Found:
+    """Where one local optimization on the cheap model ended: Psi, the knots (N, K+1, d), the kind of start,
+    whether SLSQP converged there, and the seeded starts it counts (None: 1 for a seeded kind, 0 for one derived
+    from other optima, `DERIVED`)."""
+
+    psi: float
+    knots: np.ndarray
+    kind: str
+    converged: bool = False
+    starts: int | None = None
+
+    @property
+    def weight(self) -> int:
+        return int(not self.kind.startswith(DERIVED)) if self.starts is None else self.starts
+
+
 @dataclass(frozen=True)
 class Optimum:
     """One distinct local optimum of the cheap model: Psi, how many starts ended there, a representative path."""
@@ -22,20 +42,38 @@ class Optimum:
     times: np.ndarray  # (K+1,)
     knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
     kinds: tuple[str, ...] = ()  # the kinds of start that reached it (the first: of the representative)
-
-    @property
-    def converged(self) -> bool:
-        """The representative is a local optimum of the cheap model (SLSQP converged on it)."""
-        return bool(self.kinds) and not self.kinds[0].endswith("(not converged)")
+    converged: bool = False  # the representative is a local optimum of the cheap model (SLSQP converged on it)
 
     def to_dict(self) -> dict:
         return {"psi": self.psi, "count": self.count, "times": self.times.tolist(), "knots": self.knots.tolist(),
-                "kinds": sorted(set(self.kinds))}
+                "kinds": sorted(set(self.kinds)), "converged": self.converged}
 
     @classmethod
     def from_dict(cls, data: dict) -> "Optimum":
+        kinds = tuple(data.get("kinds", ()))
+        converged = data["converged"] if "converged" in data else bool(kinds) and not kinds[0].endswith(NOT_CONVERGED)
         return cls(float(data["psi"]), int(data["count"]), np.array(data["times"], dtype=float),
-                   np.array(data["knots"], dtype=float), tuple(data.get("kinds", ())))
+                   np.array(data["knots"], dtype=float), kinds, bool(converged))
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The control grid checked: the best optimum's Psi on K segments and converged again on 2K."""
+
+    segments: int  # K
+    psi: float
+    psi_refined: float
+    change: float
+    within_tolerance: bool  # the change is within `SearchOptions.refine_tolerance`
+
+    def to_dict(self) -> dict:
+        return {"segments": self.segments, "psi": self.psi, "psi_refined": self.psi_refined, "change": self.change,
+                "within_tolerance": self.within_tolerance}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Refinement":
+        return cls(int(data["segments"]), float(data["psi"]), float(data["psi_refined"]), float(data["change"]),
+                   bool(data["within_tolerance"]))
 
 
 @dataclass(frozen=True)
@@ -47,7 +85,7 @@ class Landscape:
     model: str  # the cheap model and its stated error
     criterion: str
     seconds: float
-    refinement: dict = field(default_factory=dict)  # Psi at K and 2K segments, and the K used
+    refinement: Refinement | None = None  # Psi at K and 2K segments, and the K used
     options: dict = field(default_factory=dict)
     followed: int = 0  # starts followed to an optimum (the rest stopped after their first iterations) ...
     stopped_psi: float = math.inf  # ... the best cheap Psi among those stopped, where they stopped
@@ -63,8 +101,8 @@ class Landscape:
             return f"global phase: {self.starts} starts, no optimum"
         values = ", ".join(f"{o.psi:.4f} (x{o.count})" for o in self.optima[:4])
         ref = self.refinement
-        grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
-                if ref else "")
+        grid = (f"; K = {ref.segments}: refining to {2 * ref.segments} changes Psi by {ref.change:.1e}"
+                if ref is not None else "")
         followed = (f" (the best {self.followed} followed, the others stopped at Psi_{self.criterion} >= "
                     f"{self.stopped_psi:.4f})" if self.followed and self.followed < self.starts else "")
         return (f"global phase: {self.starts} starts{followed}, {len(self.optima)} distinct optima, best basin "
@@ -75,13 +113,15 @@ class Landscape:
         return {"starts": self.starts, "followed": self.followed,
                 "stopped_psi": self.stopped_psi if math.isfinite(self.stopped_psi) else None,
                 "best_share": self.best_share, "model": self.model,
-                "criterion": self.criterion, "seconds": round(self.seconds, 3), "refinement": self.refinement,
+                "criterion": self.criterion, "seconds": round(self.seconds, 3),
+                "refinement": {} if self.refinement is None else self.refinement.to_dict(),
                 "options": self.options, "optima": [o.to_dict() for o in self.optima]}
 
     @classmethod
     def from_dict(cls, data: dict) -> "Landscape":
         return cls(int(data["starts"]), tuple(Optimum.from_dict(o) for o in data["optima"]), data["model"],
-                   data["criterion"], float(data["seconds"]), dict(data.get("refinement", {})),
+                   data["criterion"], float(data["seconds"]),
+                   Refinement.from_dict(data["refinement"]) if data.get("refinement") else None,
                    dict(data.get("options", {})), int(data.get("followed", 0)),
                    math.inf if data.get("stopped_psi") is None else float(data["stopped_psi"]))
 
@@ -116,13 +156,11 @@ def group_optima(values: list[float], paths: list[np.ndarray], roles: tuple[str,
     return groups
 
 
-def cluster(results: list[tuple], times: np.ndarray, roles: tuple[str, ...], psi_tolerance: float,
+def cluster(results: list[Found], times: np.ndarray, roles: tuple[str, ...], psi_tolerance: float,
             path_tolerance: float) -> list[Optimum]:
-    """Local optima (Psi, knots, kind[, starts]) grouped, best first (`group_optima`): the same optimum when Psi
-    agrees within `psi_tolerance` and the paths within `path_tolerance`; each result counts `starts` seeded
-    starts (default 1 for a seeded kind, 0 for one derived from other optima)."""
-    results = [r for r in results if math.isfinite(r[0])]
-    weights = [r[3] if len(r) > 3 else int(not r[2].startswith(DERIVED)) for r in results]
-    groups = group_optima([r[0] for r in results], [r[1] for r in results], roles, psi_tolerance, path_tolerance)
-    return [Optimum(results[g[0]][0], sum(weights[i] for i in g), times, results[g[0]][1],
-                    tuple(results[i][2] for i in g)) for g in groups]
+    """Local optima grouped, best first (`group_optima`): the same optimum when Psi agrees within `psi_tolerance`
+    and the paths within `path_tolerance`; each counts its `Found.weight` seeded starts."""
+    results = [r for r in results if math.isfinite(r.psi)]
+    groups = group_optima([r.psi for r in results], [r.knots for r in results], roles, psi_tolerance, path_tolerance)
+    return [Optimum(results[g[0]].psi, sum(results[i].weight for i in g), times, results[g[0]].knots,
+                    tuple(results[i].kind for i in g), results[g[0]].converged) for g in groups]

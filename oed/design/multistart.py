@@ -10,201 +10,41 @@ starts when `should_stop()` says so (Ctrl-C), keeping what finished.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
-from pathlib import Path as FilePath
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from oed.certificate import Certificate
-from oed.core.fim_error import FIMError, meet_tolerance_for, plan_error
+from oed.core.fim_error import meet_tolerance_for, plan_error
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.landscape import group_optima
-from oed.design.planner import Plan, Planner, one_actuator_problem, stacked_guess
-from oed.design.search import Landscape, SearchOptions, global_phase
+from oed.design.planner import AS_FOUND, Guess, Plan, Planner, one_actuator_problem, stacked_guess
+from oed.design.result import DesignResult, Polish, StartReport, _fmt, load_result  # noqa: F401 (importable from here)
+from oed.design.search import SearchOptions, global_phase
 from oed.design.search_models import velocity_controlled
 from oed.errors import InputError, Interrupted, SolverError
-from oed.io import storage
 
 log = logging.getLogger("oed")
 
-STACKED = object()  # the placeholder of the start made from the one-actuator design (`optimize`)
+class Stacked:
+    """The placeholder of the start made from the one-actuator design (`optimize`), made when its turn comes."""
+
+    def __repr__(self) -> str:
+        return "STACKED"
 
 
-@dataclass
-class DesignResult:
-    """The outcome of a design run: the best plan, every start's report, timings and details."""
-
-    plan: Plan
-    starts: list["StartReport"] = field(default_factory=list)
-    timings: dict = field(default_factory=dict)
-    info: dict = field(default_factory=dict)
-    interrupted: bool = False
-    given: dict = field(default_factory=dict)  # paths of the vehicles that were not designed, for plots
-    landscape: Landscape | None = None  # what the global phase found (`oed.design.search`), if it ran
-    error: FIMError | None = None  # the estimated error of the plan's high-fidelity FIM and criteria
-    certificate: Certificate | None = None  # the lower bound beside the design (`oed.certify`), if asked for
-    robust: dict | None = None  # [design.robust]: the design and the nominal one scored on the samples (oed.design.robust)
-
-    # the plan's main fields, for convenience
-    @property
-    def criterion(self) -> str:
-        return self.plan.criterion
-
-    @property
-    def status(self) -> str:
-        return self.plan.status
-
-    @property
-    def optimal(self) -> bool:
-        return self.plan.optimal
-
-    @property
-    def criteria_hifi(self) -> dict:
-        return self.plan.criteria_hifi
-
-    @property
-    def criteria_nlp(self) -> dict:
-        return self.plan.criteria_model
-
-    @property
-    def value_hifi(self) -> float:
-        return self.plan.value_hifi
-
-    def positions_of(self, role: str) -> dict[str, np.ndarray]:
-        return {n: self.plan.positions[j] for j, (n, r) in enumerate(zip(self.plan.names, self.plan.roles)) if r == role}
-
-    def to_dict(self) -> dict:
-        plan = self.plan
-        trajectories = {"times": plan.times.tolist(),
-                        "sensors": {n: p.tolist() for n, p in self.positions_of("sensor").items()}}
-        actuators = {n: p.tolist() for n, p in self.positions_of("actuator").items()}
-        if actuators:
-            trajectories["actuators"] = actuators
-        out = {
-            "criterion": plan.criterion,
-            "status": plan.status,
-            "optimal": plan.optimal,
-            "iterations": plan.iterations,
-            "interrupted": self.interrupted,
-            "window": [plan.window.t0, plan.window.tf],
-            "theta": plan.theta.tolist(),
-            "criteria_hifi": plan.criteria_hifi,
-            "criteria_nlp": plan.criteria_model,
-            "projected_gradient_norm": plan.info.get("projected_gradient_norm"),
-            "fim_hifi": plan.fim_hifi.tolist(),
-            "fim_nlp": plan.fim_model.tolist(),
-            "trajectories": trajectories,
-            "given": self.given,
-            "shared_trajectories": [{"vehicles": [a, b], "sensors": [a, b], "max_gap": gap}
-                                    for a, b, gap in plan.coinciding()],
-            "starts": [r.to_dict() for r in self.starts],
-            "landscape": None if self.landscape is None else self.landscape.to_dict(),
-            "error": None if self.error is None else self.error.to_dict(),
-            "timings": {k: round(v, 4) for k, v in self.timings.items()},
-            "info": {**plan.info, **self.info},
-        }
-        if self.certificate is not None:
-            out["certificate"] = self.certificate.to_dict()
-        if self.robust is not None:
-            out["robust"] = self.robust
-        return out
-
-    def save(self, folder: str | FilePath, stem: str = "design") -> dict[str, FilePath]:
-        """design.json and design.npz in `folder`, written atomically together (`oed.io.storage.write_group`)."""
-        folder = FilePath(folder)
-        plan = self.plan
-        _, arrays = plan.to_record()
-        arrays["fim_nlp"] = arrays.pop("fim_model")  # design.npz's name of it
-        arrays.update(names=np.array(plan.names), roles=np.array(plan.roles))
-        if len({s.shape for s in plan.states}) == 1 and plan.states:  # one vehicle type: the old layout too
-            arrays["states"] = np.array(plan.states)
-            arrays["controls"] = np.array(plan.controls)
-        if self.certificate is not None:
-            arrays.update(self.certificate.arrays())
-        paths = {"json": folder / f"{stem}.json", "npz": folder / f"{stem}.npz"}
-        # one group: a failed write leaves neither file of this result (nor half of one)
-        storage.write_group({paths["json"]: storage.json_bytes(self.to_dict()),
-                             paths["npz"]: storage.npz_bytes(**arrays)})
-        return paths
-
-
-def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
-    """A result saved by `DesignResult.save` (e.g. by `oed run`), with its arrays."""
-    folder = FilePath(folder)
-    try:
-        data = json.loads((folder / f"{stem}.json").read_text())
-        arrays = np.load(folder / f"{stem}.npz")
-    except (OSError, ValueError) as exc:
-        raise InputError(str(folder), f"no readable result there ({exc})") from None
-    meta = {"window": data["window"], "names": [str(n) for n in arrays["names"]],
-            "roles": [str(r) for r in arrays["roles"]], "criterion": data["criterion"], "status": data["status"],
-            "optimal": data["optimal"], "iterations": data["iterations"], "criteria_model": data["criteria_nlp"],
-            "criteria_hifi": data["criteria_hifi"]}
-    plan = Plan.from_record(meta, {**arrays, "fim_model": arrays["fim_nlp"]})
-    landscape = data.get("landscape")
-    error = data.get("error")
-    certificate = None
-    if data.get("certificate") is not None:
-        certificate = Certificate.from_dict(data["certificate"], arrays)
-    return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
-                        data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
-                        None if landscape is None else Landscape.from_dict(landscape),
-                        error=None if error is None else FIMError.from_dict(error), certificate=certificate,
-                        robust=data.get("robust"))
-
-
-@dataclass(frozen=True)
-class StartReport:
-    """One start of a multi-start: the solver's word and the criterion in the planner's model and at high fidelity."""
-
-    start: int
-    status: str
-    optimal: bool
-    iterations: int
-    criterion_nlp: float | None
-    criterion_hifi: float | None
-    solver_seconds: float
-    shared_trajectories: tuple[tuple[str, str], ...] = ()
-    origin: str = ""  # where the start came from beyond the planner's own guesses (e.g. the global phase)
-
-    @classmethod
-    def of(cls, k: int, plan: Plan, origin: str = "") -> "StartReport":
-        return cls(k, plan.status, plan.optimal, plan.iterations, plan.criteria_model.get(plan.criterion),
-                   plan.criteria_hifi.get(plan.criterion),
-                   round(sum(plan.timings.get(key, 0.0) for key in ("ipopt", "solver")), 3),
-                   tuple((a, b) for a, b, _ in plan.coinciding()), origin)
-
-    def describe(self, planned: int, criterion: str) -> str:
-        shared = "".join(f", {a} = {b}" for a, b in self.shared_trajectories)
-        origin = f" [{self.origin}]" if self.origin else ""
-        return (f"start {self.start + 1}/{planned}{origin}: {self.status}, {self.iterations} iterations, "
-                f"Psi_{criterion}: model {_fmt(self.criterion_nlp)}, high fidelity {_fmt(self.criterion_hifi)}{shared}")
-
-    def to_dict(self) -> dict:
-        out = {"start": self.start, "status": self.status, "optimal": self.optimal, "iterations": self.iterations,
-               "criterion_nlp": self.criterion_nlp, "criterion_hifi": self.criterion_hifi,
-               "solver_seconds": self.solver_seconds, "shared_trajectories": [list(p) for p in self.shared_trajectories]}
-        if self.origin:
-            out["from"] = self.origin
-        return out
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "StartReport":
-        return cls(int(data["start"]), data["status"], bool(data["optimal"]), int(data["iterations"]),
-                   data.get("criterion_nlp"), data.get("criterion_hifi"), float(data.get("solver_seconds", 0.0)),
-                   tuple(tuple(p) for p in data.get("shared_trajectories", ())), data.get("from", ""))
+STACKED = Stacked()
 
 
 @dataclass(frozen=True)
 class Start:
-    """A start to plan from: the planner's `warm` argument (None, a Guess, or `STACKED`) and where it came from."""
+    """A start to plan from and where it came from: the planner's own guess (None or a `Guess`, its `warm`
+    argument), `STACKED` (planned from the one-actuator design), or an `AsFound` optimum taken as it is."""
 
-    warm: object
+    warm: Guess | Stacked | AsFound | None
     origin: str = ""
 
 
@@ -238,39 +78,81 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     marked interrupted. Raises `Interrupted` if no start finished.
     `progress(optimal, other, total)` is told the counts of finished starts.
     """
+    search = _checked_search(problem, planner, search, is_set_up)
+    timings: dict[str, float] = {}
+    landscape, starts, polish = None, [], Polish("planner")
+    if search is not None:
+        landscape, starts, polish = _search_starts(problem, search, client, timings)
+    if polish.by == "planner":
+        timings.update(_set_up(problem, planner, is_set_up))
+    if landscape is None:
+        starts = _planner_starts(problem, planner, grow)
+    planned = len(starts)
+    starts, indices = _only(starts, only_start)
+    calls = Callbacks(on_start, should_stop, progress)
+    reports, plans, interrupted = _run_starts(problem, planner, starts, indices, planned, calls, timings)
+    best = _best(problem, plans, reports, interrupted)
+    timings["pde"] = problem.stats["pde_seconds"]
+    info = {"spread": _spread(plans, reports, len(starts))}
+    if search is not None:
+        info["polish"] = polish.to_dict()
+    if interrupted:
+        log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
+    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape,
+                        plan_error(problem, best))
+
+
+@dataclass(frozen=True)
+class Callbacks:
+    """What the caller of `optimize` is told after each start and asked before the next (`optimize`)."""
+
+    on_start: Callable[[Plan, StartReport], None] | None = None
+    should_stop: Callable[[], bool] | None = None
+    progress: Callable[[int, int, int], None] | None = None
+
+    def stop(self) -> bool:
+        return self.should_stop is not None and self.should_stop()
+
+
+def _checked_search(problem: DesignProblem, planner: Planner, search: SearchOptions | None,
+                    is_set_up: bool) -> SearchOptions | None:
+    """The refusals before any work (the global phase's included), and the search to run: None where the
+    planner solves its problem from no start."""
     planner.require_available("design.planner")
     if problem.robust is not None:
         raise InputError("design.robust", "a robust design runs through `oed run` / oed.optimize "
                          "(oed.design.robust.optimize); this command plans at theta^0 only")
     meet_tolerance_for(problem)  # a model with a tolerance chooses its mesh for the fleet's starts first
-    timings: dict[str, float] = {}
     if search is not None and not planner.descends_from_starts:
         log.info(f"global phase skipped: the planner ({type(planner).__name__}) solves its problem from no start")
         search = None
     if not is_set_up:  # refused before any work, the global phase's included
         planner.check_regions(problem)
-    landscape, starts, polish = None, [], {"by": "planner"}
-    if search is not None:
-        landscape, starts, polish = _search_starts(problem, search, client, timings)
-    if polish["by"] == "planner":
-        timings.update(_set_up(problem, planner, is_set_up))
-    if landscape is None:
-        starts = _planner_starts(problem, planner, grow)
-    indices, planned = list(range(len(starts))), len(starts)
-    if only_start is not None:
-        if not 0 <= only_start < len(starts):
-            raise InputError("design.only_start", f"must be in [0, {len(starts) - 1}]: the planner makes "
-                             f"{len(starts)} starts here, got {only_start}")
-        starts, indices = [starts[only_start]], [only_start]
-    if progress is not None:
-        progress(0, 0, len(starts))
+    return search
+
+
+def _only(starts: list["Start"], only_start: int | None) -> tuple[list["Start"], list[int]]:
+    """The starts to run and their indices: all, or start `only_start` alone (keeping its index)."""
+    if only_start is None:
+        return starts, list(range(len(starts)))
+    if not 0 <= only_start < len(starts):
+        raise InputError("design.only_start", f"must be in [0, {len(starts) - 1}]: the planner makes "
+                         f"{len(starts)} starts here, got {only_start}")
+    return [starts[only_start]], [only_start]
+
+
+def _run_starts(problem: DesignProblem, planner: Planner, starts: list["Start"], indices: list[int], planned: int,
+                calls: Callbacks, timings: dict) -> tuple[list[StartReport], list[Plan], bool]:
+    """Each start planned in turn until `calls.stop()`: (reports, plans, whether interrupted)."""
+    if calls.progress is not None:
+        calls.progress(0, 0, len(starts))
     reports, plans, interrupted = [], [], False
     for k, start in zip(indices, starts):
-        if should_stop is not None and should_stop():
+        if calls.stop():
             interrupted = True
             break
         try:
-            plan = _plan_start(problem, planner, start, should_stop, timings)
+            plan = _plan_start(problem, planner, start, calls.should_stop, timings)
         except Interrupted:  # stopped while planning the one-actuator problem
             interrupted = True
             break
@@ -283,21 +165,11 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         reports.append(report)
         plans.append(plan)
         log.info(report.describe(planned, plan.criterion))
-        if on_start is not None:
-            on_start(plan, report)
-        if progress is not None:
-            progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(starts))
-    if should_stop is not None and should_stop():
-        interrupted = True
-    best = _best(problem, plans, reports, interrupted)
-    timings["pde"] = problem.stats["pde_seconds"]
-    info = {"spread": _spread(plans, reports, len(starts))}
-    if search is not None:
-        info["polish"] = polish
-    if interrupted:
-        log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
-    return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape,
-                        plan_error(problem, best))
+        if calls.on_start is not None:
+            calls.on_start(plan, report)
+        if calls.progress is not None:
+            calls.progress(sum(p.optimal for p in plans), sum(not p.optimal for p in plans), len(starts))
+    return reports, plans, calls.stop() or interrupted
 
 
 def _set_up(problem: DesignProblem, planner: Planner, is_set_up: bool) -> dict[str, float]:
@@ -336,22 +208,20 @@ def _search_starts(problem: DesignProblem, search: SearchOptions, client, timing
     phase = global_phase(problem, search, client=client)
     timings["global_phase"] = time.perf_counter() - clock
     if phase is None:
-        return None, [], {"by": "planner"}
+        return None, [], Polish("planner")
     optima = phase.landscape.optima
+    fine = phase.refined_report
     why_not = knots_cannot_express(problem) if phase.exact else "the cheap model is not the high-fidelity one"
-    if why_not is None and not phase.refined_report.get("converged", False):
-        why_not = (f"SLSQP did not converge on the refined grid "
-                   f"({phase.refined_report.get('message', 'no refined optimum')})")
+    if why_not is None and not fine.converged:
+        why_not = f"SLSQP did not converge on the refined grid ({fine.message})"
     if why_not is None:
-        fine = phase.refined_report
-        polish = {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the exact model",
-                  "segments": fine["segments"], "iterations": fine["iterations"], "converged": fine["converged"],
-                  "message": fine["message"]}
-        log.info(f"polish: the best optimum converged on {fine['segments']} segments (SLSQP, {fine['iterations']} "
-                 f"iterations: {fine['message']}); the cheap model is the high-fidelity one and the knots express "
+        polish = Polish("global phase", method="SLSQP on the path knots of the exact model", segments=fine.segments,
+                        iterations=fine.iterations, converged=fine.converged, message=fine.message)
+        log.info(f"polish: the best optimum converged on {fine.segments} segments (SLSQP, {fine.iterations} "
+                 f"iterations: {fine.message}); the cheap model is the high-fidelity one and the knots express "
                  "the whole problem, so no NLP is built")
-        starts = [Start(AsFound(phase.refined, fine["converged"], fine["iterations"], fine["message"]),
-                        f"global optimum 1 converged on {fine['segments']} segments, re-checked")]
+        starts = [Start(AsFound(phase.refined, fine.converged, fine.iterations, fine.message),
+                        f"global optimum 1 converged on {fine.segments} segments, re-checked")]
         # the next distinct optima as found, for the record (the first is the refined one's coarser self)
         starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
                    for j, (g, o) in enumerate(zip(phase.guesses, optima)) if j > 0]
@@ -360,7 +230,7 @@ def _search_starts(problem: DesignProblem, search: SearchOptions, client, timing
     if phase.exact:  # the optima themselves are candidates too: the planner's own model may lead it away
         starts += [Start(AsFound(g, o.converged), f"global optimum {j + 1} as found, re-checked")
                    for j, (g, o) in enumerate(zip(phase.guesses, optima))]
-    return phase.landscape, starts, {"by": "planner", "why": why_not}
+    return phase.landscape, starts, Polish("planner", why_not)
 
 
 def _planner_starts(problem: DesignProblem, planner: Planner, grow: bool) -> list[Start]:
@@ -394,7 +264,7 @@ def as_found(problem: DesignProblem, found: AsFound) -> Plan:
                 controls=tuple(guess.controls), positions=positions, theta=problem.theta,
                 criterion=problem.criterion.name, status=status, optimal=found.converged, iterations=found.iterations,
                 fim_model=check.fim, fim_hifi=check.fim, criteria_model=check.criteria, criteria_hifi=check.criteria,
-                timings={"hifi_check": check.seconds}, info={"as_found": "the global phase's optimum (SLSQP on the "
+                timings={"hifi_check": check.seconds}, info={AS_FOUND: "the global phase's optimum (SLSQP on the "
                                                              "knots of the exact cheap model), not re-planned"})
 
 
@@ -478,7 +348,3 @@ def given_paths(problem: DesignProblem) -> dict:
         if not v.designed:
             out.setdefault(f"{v.role}s", {})[v.name] = {"times": v.path.times.tolist(), "points": v.path.points.tolist()}
     return out
-
-
-def _fmt(value) -> str:
-    return "n/a" if value is None or (isinstance(value, float) and not math.isfinite(value)) else f"{value:.5g}"

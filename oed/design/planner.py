@@ -14,6 +14,9 @@ own model and re-checked at high fidelity (`DesignProblem.recheck`).
 
 `initial_guesses()` lists the starting points of a multi-start (each passed to
 `make_step` as `warm`); `oed.design.optimize` runs them and keeps the best.
+
+(Over 400 lines: the interface, the `Plan` it returns with its one serializer, and the default guesses every
+planner shares are one contract, read together.)
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ class Guess:
     #: response kernels, `oed.design.search`): a planner that polishes at full fidelity polishes it as it is, without
     #: first solving its own coarser model from it (which could only move it by that model's error)
     polish_only: bool = False
+
+
+AS_FOUND = "as_found"  # the key of `Plan.info` that marks a plan taken as the global phase found it
 
 
 @dataclass(frozen=True)
@@ -100,6 +106,12 @@ class Plan:
             value = np.array(getattr(self, name), dtype=float)
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+
+    @property
+    def as_found(self) -> bool:
+        """A global-phase optimum taken as it is and re-checked (`oed.design.multistart.as_found`), not planned by
+        the planner; its record says so under `info[AS_FOUND]`, which a stored plan keeps."""
+        return AS_FOUND in self.info
 
     @property
     def value_hifi(self) -> float:

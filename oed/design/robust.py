@@ -33,6 +33,7 @@ from oed.core.robust import MAX_SAMPLES, Aggregate, Samples, check_samples, comb
 from oed.design.multistart import AsFound, DesignResult, StartReport, as_found, knots_cannot_express
 from oed.design.multistart import optimize as optimize_nominal
 from oed.design.planner import Plan, Planner
+from oed.design.result import Polish
 from oed.design.search import Knots, SearchOptions, global_phase, knots_guess, local_optimum
 from oed.design.search_models import cheap_model
 from oed.errors import InputError
@@ -110,7 +111,7 @@ def fresh_references(problem: DesignProblem, samples: Samples, search: SearchOpt
     out = []
     for theta in samples.thetas:
         phase = global_phase(problem.nominal().at(theta), search, client=client)
-        out.append(min(phase.landscape.optima[0].psi, phase.refined_report.get("psi", math.inf)))
+        out.append(min(phase.landscape.optima[0].psi, phase.refined_report.psi))
     return np.array(out)
 
 
@@ -167,7 +168,7 @@ def references(problem: DesignProblem, search: SearchOptions, client=None) -> np
     for k, sub in enumerate(problem.sample_problems()):
         phase = global_phase(sub, options, client=client)
         best = phase.landscape.optima[0].psi
-        refined = phase.refined_report.get("psi", math.inf)
+        refined = phase.refined_report.psi
         out.append(min(best, refined))
         log.info(f"Psi*(theta_{k}) = {out[-1]:.5g} (global phase at theta = {np.round(sub.theta, 4).tolist()})")
     return np.array(out)
@@ -215,8 +216,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
 def _candidates(problem: DesignProblem, phase, nominal: Plan, search: SearchOptions) -> list[tuple]:
     """(Guess, origin, converged) of the robust design: the global phase's refined best and distinct optima, and the
     nominal design descended on the robust cheap model (the K-segment grid)."""
-    out = [(phase.refined, f"robust global optimum 1 converged on {phase.refined_report.get('segments')} segments",
-            bool(phase.refined_report.get("converged", False)))]
+    out = [(phase.refined, f"robust global optimum 1 converged on {phase.refined_report.segments} segments",
+            phase.refined_report.converged)]
     out += [(g, f"robust global optimum {j + 1}", o.converged)
             for j, (g, o) in enumerate(zip(phase.guesses, phase.landscape.optima))]
     space = Knots(problem, problem.window, search.segments)
@@ -250,10 +251,9 @@ def _polish(problem: DesignProblem, planner: Planner, candidates, should_stop) -
 def _polish_info(problem: DesignProblem, phase) -> dict:
     fine = phase.refined_report
     if own_polish(problem):
-        return {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the robust model",
-                "segments": fine.get("segments"), "iterations": fine.get("iterations"), "converged": fine.get("converged"),
-                "message": fine.get("message")}
-    return {"by": "planner", "why": "the planner's robust objective: the smoothed aggregate, exact per-sample gradients"}
+        return Polish("global phase", method="SLSQP on the path knots of the robust model", segments=fine.segments,
+                      iterations=fine.iterations, converged=fine.converged, message=fine.message).to_dict()
+    return Polish("planner", "the planner's robust objective: the smoothed aggregate, exact per-sample gradients").to_dict()
 
 
 def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,

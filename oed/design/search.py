@@ -26,7 +26,8 @@ coarser grids and the stopped starts save. The screened optima are grouped,
 the best groups converged on the screening grid (SLSQP to its tolerance) and the best distinct optimum hopped
 from there (perturbed, re-optimized, kept when better); the best distinct few are converged on the K segments;
 then the optima are clustered by criterion and path distance (`Landscape`: the followed starts' basins). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
-refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`).
+refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`). The knots and their
+constraints are `oed.design.knots`; the records of what was found and the one clustering, `oed.design.landscape`.
 """
 
 from __future__ import annotations
@@ -34,14 +35,15 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
 from oed.design.knots import Knots, check_segments, knots_memory  # noqa: F401 (importable from here too)
-from oed.design.landscape import Landscape, Optimum, cluster, path_distance  # noqa: F401 (importable from here too)
+from oed.design.landscape import (Found, Landscape, Optimum, Refinement, cluster,  # noqa: F401 (importable from here)
+                                  path_distance)
 from oed.design.planner import Guess
 from oed.design.search_models import CheapModel, cheap_model
 from oed.errors import InputError
@@ -206,28 +208,39 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     return float(value), z, bool(result.success)
 
 
-def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list:
-    return [(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
+def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list[Found]:
+    return [Found(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
 
 
 def screen(model: CheapModel, first_space: Knots, space: Knots, starts: list, options: SearchOptions,
            client) -> tuple[list, list]:
     """Every start's first SLSQP iterations on `first_space`, then the best `followed` of them on for
-    `iterations` more on `space`: (followed results, the others' results), each (Psi, knots, kind). A start's
+    `iterations` more on `space`: (followed results, the others' results), each a `Found`. A start's
     iterations cost one or two evaluations of the cheap model and one SLSQP subproblem each; most starts show
     within their first few which basins they can reach, so the budget goes to those that look best."""
     if options.followed >= len(starts):  # every start followed: no reason to stop them after their first
         return _fan_out(model, space, [(kind, first_space.on(space, k)) for kind, k in starts], options.iterations,
                         client), []
     first = _fan_out(model, first_space, starts, options.first_iterations, client)
-    order = sorted(range(len(first)), key=lambda i: first[i][0])  # stable: ties keep the seeded order
+    order = sorted(range(len(first)), key=lambda i: first[i].psi)  # stable: ties keep the seeded order
     chosen = sorted(order[:options.followed])
-    followed = _fan_out(model, space, [(first[i][2], first_space.on(space, first[i][1])) for i in chosen],
+    followed = _fan_out(model, space, [(first[i].kind, first_space.on(space, first[i].knots)) for i in chosen],
                         options.iterations, client)
     return followed, [first[i] for i in sorted(order[options.followed:])]
 
 
 # -- the phase -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RefinedReport:
+    """SLSQP's run that converged the best optimum on the refined control grid (2K segments)."""
+
+    segments: int
+    psi: float
+    iterations: int
+    message: str
+    converged: bool
+
 
 @dataclass
 class GlobalPhase:
@@ -237,7 +250,7 @@ class GlobalPhase:
     guesses: list  # `oed.design.planner.Guess`, best first
     exact: bool = False  # the cheap model is the high-fidelity one (sensor designs): its optima are the problem's
     refined: object = None  # `oed.design.planner.Guess`: the best optimum converged on the refined grid (2K segments)
-    refined_report: dict = field(default_factory=dict)  # its SLSQP iterations, message, whether it converged
+    refined_report: RefinedReport | None = None  # its SLSQP iterations, message, whether it converged
 
 
 def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, window: Window | None = None,
@@ -262,20 +275,34 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
              f"{first_grid.segments} then {coarse.segments} segments")
     followed, screened_out = screen(screening, first_grid, coarse, starts, options, client)
     roles = tuple(v.role for v in problem.designed)
+    merged = _distinct_optima(model, screening, coarse, space, followed, roles, options)
+    best = merged[0]
+    fine, fine_best, report = _refine(problem, window, model, space, best, options)
+    refinement = Refinement(options.segments, best.psi, report.psi, abs(best.psi - report.psi),
+                            abs(best.psi - report.psi) <= options.refine_tolerance)
+    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
+                          time.perf_counter() - clock, refinement, asdict(options), len(followed),
+                          min((r.psi for r in screened_out), default=math.inf))
+    log.info(landscape.describe())
+    return GlobalPhase(landscape, _polished_guesses(merged, options), model.exact, knots_guess(fine.times, fine_best),
+                       report)
 
+
+def _distinct_optima(model: CheapModel, screening: CheapModel, coarse: Knots, space: Knots, followed: list[Found],
+                     roles: tuple[str, ...], options: SearchOptions) -> list[Optimum]:
+    """The followed optima grouped loosely, the best groups converged and hopped from on the screening grid
+    (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
+    segments, best first. A basin's count is the number of followed starts whose screening ended in a group
+    that converged to it."""
     def lifted(knots):  # a screened path on the K segments
         return coarse.on(space, knots)
 
-    # the followed optima grouped loosely, the best groups converged and hopped from on the screening grid
-    # (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
-    # segments. A basin's count is the number of followed starts whose screening ended in a group that
-    # converged to it.
     groups = cluster(followed, coarse.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
     coarse_converged = []
     for g in groups[:options.converge]:
         value, knots, success = local_optimum(screening, coarse, g.knots, CONVERGE_ITERATIONS)
-        coarse_converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
-    rest = [(g.psi, lifted(g.knots), f"{g.kinds[0]} (not converged)", g.count) for g in groups[options.converge:]]
+        coarse_converged.append(Found(value, knots, g.kinds[0], success, g.count))
+    rest = [Found(g.psi, lifted(g.knots), g.kinds[0], False, g.count) for g in groups[options.converge:]]
     hopped = _hops(screening, coarse, cluster(coarse_converged, coarse.times, roles, options.psi_tolerance,
                                                options.path_tolerance), options)
     coarse_optima = cluster(coarse_converged + hopped, coarse.times, roles, options.psi_tolerance,
@@ -283,35 +310,38 @@ def global_phase(problem: DesignProblem, options: SearchOptions, theta=None, win
     converged = []
     for o in coarse_optima[:options.converge]:
         value, knots, success = local_optimum(model, space, lifted(o.knots), CONVERGE_ITERATIONS)
-        kind = o.kinds[0].removesuffix(" (not converged)")
-        converged.append((value, knots, kind if success else f"{kind} (not converged)", o.count))
-    rest += [(o.psi, lifted(o.knots), f"{o.kinds[0]}, on {coarse.segments} segments (not converged)", o.count)
+        converged.append(Found(value, knots, o.kinds[0], success, o.count))
+    rest += [Found(o.psi, lifted(o.knots), f"{o.kinds[0]}, on {coarse.segments} segments", False, o.count)
              for o in coarse_optima[options.converge:]]
     merged = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
     merged += cluster(rest, space.times, roles, options.psi_tolerance, options.path_tolerance)
     merged.sort(key=lambda o: o.psi)
-    best = merged[0]
+    return merged
+
+
+def _refine(problem: DesignProblem, window: Window, model: CheapModel, space: Knots, best: Optimum,
+            options: SearchOptions) -> tuple[Knots, np.ndarray, RefinedReport]:
+    """The best optimum converged again on twice the segments: the refined grid, its knots, SLSQP's report."""
     fine, fine_knots = space.refined(problem, window, best.knots)
-    fine_report = {}
-    fine_value, fine_best, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=fine_report)
-    refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
-                  "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
-    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
-                          time.perf_counter() - clock, refinement, asdict(options), len(followed),
-                          min((r[0] for r in screened_out), default=math.inf))
-    log.info(landscape.describe())
+    report = {}
+    value, knots, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=report)
+    return fine, knots, RefinedReport(fine.segments, value, report["iterations"], report["message"],
+                                      report["converged"])
+
+
+def _polished_guesses(merged: list[Optimum], options: SearchOptions) -> list:
+    """The planner's starts: the best `polish` distinct optima within `polish_within` of the best one."""
+    best = merged[0]
     polished = [o for o in merged[:options.polish] if o.psi <= best.psi + options.polish_within]
     if len(polished) < min(options.polish, len(merged)):
         log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
                  f"polish_within = {options.polish_within:g} above the best")
-    guesses = [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
-    return GlobalPhase(landscape, guesses, model.exact, knots_guess(fine.times, fine_best),
-                       {**fine_report, "segments": fine.segments, "psi": fine_value})
+    return [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
 
 
-def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: SearchOptions) -> list:
+def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: SearchOptions) -> list[Found]:
     """Basin hopping from the best `hop_from` optima: perturb, screen, converge only a trial that screens near
-    or below the optimum it came from, go on from it when better. The converged trials (Psi, knots, kind, 0)."""
+    or below the optimum it came from, go on from it when better. The converged trials (counting no start)."""
     rng = np.random.default_rng(options.seed + 1)
     hopped = []
     for optimum in optima[:options.hop_from]:
@@ -322,7 +352,7 @@ def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: Searc
             if value > current_value + 10 * options.psi_tolerance:
                 continue  # screened well above where it hopped from: another, worse basin
             value, knots, success = local_optimum(model, space, knots, CONVERGE_ITERATIONS)
-            hopped.append((value, knots, "hop" if success else "hop (not converged)", 0))
+            hopped.append(Found(value, knots, "hop", success, 0))
             if value < current_value:
                 current_value, current = value, knots
     return hopped
