@@ -452,3 +452,23 @@ def test_the_sensor_screening_copy_keeps_psi_within_its_stated_error():
     assert converged
     assert abs(model.value_and_gradient(space.times, optimum)[0]
                - screening.value_and_gradient(space.times, optimum)[0]) <= 1e-3
+
+
+def test_a_landscape_written_before_converged_was_stored_loads_and_round_trips():
+    """design.json files whose optima marked a representative not converged by the text '(not converged)' in
+    its kind load with `Optimum.converged` from that text; a record written now round-trips exactly."""
+    from oed.design.landscape import Landscape
+
+    optimum = {"psi": -1.5, "count": 3, "times": [0.0, 1.0], "knots": [[[0.1, 0.2], [0.3, 0.4]]]}
+    old = {"starts": 4, "followed": 3, "stopped_psi": None, "best_share": 0.75, "model": "m", "criterion": "D",
+           "seconds": 0.5, "options": {}, "optima": [{**optimum, "kinds": ["walk"]},
+                                                     {**optimum, "psi": -1.0, "kinds": ["line (not converged)"]}],
+           "refinement": {"segments": 1, "psi": -1.5, "psi_refined": -1.5004, "change": 4e-4,
+                          "within_tolerance": True}}
+    landscape = Landscape.from_dict(old)
+    assert [o.converged for o in landscape.optima] == [True, False]
+    assert landscape.refinement.segments == 1 and landscape.refinement.change == 4e-4
+    again = Landscape.from_dict(landscape.to_dict())
+    assert again.to_dict() == landscape.to_dict()
+    assert [o.converged for o in again.optima] == [True, False]
+    assert Landscape.from_dict({**old, "refinement": {}}).refinement is None
