@@ -472,3 +472,16 @@ def test_a_landscape_written_before_converged_was_stored_loads_and_round_trips()
     assert again.to_dict() == landscape.to_dict()
     assert [o.converged for o in again.optima] == [True, False]
     assert Landscape.from_dict({**old, "refinement": {}}).refinement is None
+
+
+def test_the_polish_record_reads_back_every_stored_form():
+    """info["polish"] in design.json (three forms: planner, planner with why, the global phase's own) is the
+    typed Polish's stored form: each reads back to the same dict, and its fields are the stored values."""
+    from oed.design.result import Polish
+
+    own = {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the exact model",
+           "segments": 20, "iterations": 7, "converged": True, "message": "Optimization terminated successfully"}
+    for stored in ({"by": "planner"}, {"by": "planner", "why": "a minimum distance (design.min_distance)"}, own):
+        assert Polish.from_dict(stored).to_dict() == stored
+    polish = Polish.from_dict(own)
+    assert (polish.by, polish.segments, polish.iterations, polish.converged) == ("global phase", 20, 7, True)

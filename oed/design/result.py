@@ -84,6 +84,12 @@ class DesignResult:
     def value_hifi(self) -> float:
         return self.plan.value_hifi
 
+    @property
+    def polish(self) -> Polish | None:
+        """Which polish followed the global phase (None: none ran), read from its stored form `info["polish"]`."""
+        data = self.info.get("polish")
+        return None if data is None else Polish.from_dict(data)
+
     def positions_of(self, role: str) -> dict[str, np.ndarray]:
         return {n: self.plan.positions[j] for j, (n, r) in enumerate(zip(self.plan.names, self.plan.roles)) if r == role}
 
