@@ -10,7 +10,7 @@ this package's own (`oed.design.optimize`, `oed.design.load_result`, ...), impor
 import importlib
 
 _DRIVER = ("optimize", "DesignResult", "load_result", "StartReport", "Start", "AsFound", "as_found",
-           "distinct_optima", "given_paths", "knots_cannot_express", "STACKED")
+           "distinct_optima", "given_paths", "knots_cannot_express", "STACKED", "Stacked")
 
 
 def __getattr__(name):

@@ -89,7 +89,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
         starts = _planner_starts(problem, planner, grow)
     planned = len(starts)
     starts, indices = _only(starts, only_start)
-    calls = Callbacks(on_start, should_stop, progress)
+    calls = _Callbacks(on_start, should_stop, progress)
     reports, plans, interrupted = _run_starts(problem, planner, starts, indices, planned, calls, timings)
     best = _best(problem, plans, reports, interrupted)
     timings["pde"] = problem.stats["pde_seconds"]
@@ -103,7 +103,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
 
 
 @dataclass(frozen=True)
-class Callbacks:
+class _Callbacks:
     """What the caller of `optimize` is told after each start and asked before the next (`optimize`)."""
 
     on_start: Callable[[Plan, StartReport], None] | None = None
@@ -142,7 +142,7 @@ def _only(starts: list["Start"], only_start: int | None) -> tuple[list["Start"],
 
 
 def _run_starts(problem: DesignProblem, planner: Planner, starts: list["Start"], indices: list[int], planned: int,
-                calls: Callbacks, timings: dict) -> tuple[list[StartReport], list[Plan], bool]:
+                calls: _Callbacks, timings: dict) -> tuple[list[StartReport], list[Plan], bool]:
     """Each start planned in turn until `calls.stop()`: (reports, plans, whether interrupted)."""
     if calls.progress is not None:
         calls.progress(0, 0, len(starts))
