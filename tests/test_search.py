@@ -157,7 +157,7 @@ def test_the_global_phase_finds_the_best_basin_from_the_defaults(seed, default_s
     assert best.value_hifi == pytest.approx(best_basin_value, abs=2e-3)
     # the cheap model ranked it first, and its Psi is the polished one (the same scheme)
     assert landscape.optima[0].psi == pytest.approx(best.value_hifi, abs=1e-3)
-    assert landscape.refinement["within_tolerance"]
+    assert landscape.refinement.within_tolerance
 
 
 def test_search_through_the_command_line_is_saved_loaded_and_plotted(tmp_path, capsys):
@@ -302,7 +302,7 @@ def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_buildin
     assert plan.value_hifi == pytest.approx(problem.criterion.value(fim), abs=1e-9)
     # converging on the finer grid can only help: its start is the coarse optimum itself
     assert plan.value_hifi <= result.landscape.optima[0].psi + 1e-9
-    assert plan.value_hifi == pytest.approx(result.landscape.refinement["psi_refined"], abs=1e-9)
+    assert plan.value_hifi == pytest.approx(result.landscape.refinement.psi_refined, abs=1e-9)
 
 
 def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
@@ -452,3 +452,36 @@ def test_the_sensor_screening_copy_keeps_psi_within_its_stated_error():
     assert converged
     assert abs(model.value_and_gradient(space.times, optimum)[0]
                - screening.value_and_gradient(space.times, optimum)[0]) <= 1e-3
+
+
+def test_a_landscape_written_before_converged_was_stored_loads_and_round_trips():
+    """design.json files whose optima marked a representative not converged by the text '(not converged)' in
+    its kind load with `Optimum.converged` from that text; a record written now round-trips exactly."""
+    from oed.design.landscape import Landscape
+
+    optimum = {"psi": -1.5, "count": 3, "times": [0.0, 1.0], "knots": [[[0.1, 0.2], [0.3, 0.4]]]}
+    old = {"starts": 4, "followed": 3, "stopped_psi": None, "best_share": 0.75, "model": "m", "criterion": "D",
+           "seconds": 0.5, "options": {}, "optima": [{**optimum, "kinds": ["walk"]},
+                                                     {**optimum, "psi": -1.0, "kinds": ["line (not converged)"]}],
+           "refinement": {"segments": 1, "psi": -1.5, "psi_refined": -1.5004, "change": 4e-4,
+                          "within_tolerance": True}}
+    landscape = Landscape.from_dict(old)
+    assert [o.converged for o in landscape.optima] == [True, False]
+    assert landscape.refinement.segments == 1 and landscape.refinement.change == 4e-4
+    again = Landscape.from_dict(landscape.to_dict())
+    assert again.to_dict() == landscape.to_dict()
+    assert [o.converged for o in again.optima] == [True, False]
+    assert Landscape.from_dict({**old, "refinement": {}}).refinement is None
+
+
+def test_the_polish_record_reads_back_every_stored_form():
+    """info["polish"] in design.json (three forms: planner, planner with why, the global phase's own) is the
+    typed Polish's stored form: each reads back to the same dict, and its fields are the stored values."""
+    from oed.design.result import Polish
+
+    own = {"by": "global phase", "nlp_built": False, "method": "SLSQP on the path knots of the exact model",
+           "segments": 20, "iterations": 7, "converged": True, "message": "Optimization terminated successfully"}
+    for stored in ({"by": "planner"}, {"by": "planner", "why": "a minimum distance (design.min_distance)"}, own):
+        assert Polish.from_dict(stored).to_dict() == stored
+    polish = Polish.from_dict(own)
+    assert (polish.by, polish.segments, polish.iterations, polish.converged) == ("global phase", 20, 7, True)

@@ -26,7 +26,8 @@ coarser grids and the stopped starts save. The screened optima are grouped,
 the best groups converged on the screening grid (SLSQP to its tolerance) and the best distinct optimum hopped
 from there (perturbed, re-optimized, kept when better); the best distinct few are converged on the K segments;
 then the optima are clustered by criterion and path distance (`Landscape`: the followed starts' basins). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
-refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`).
+refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`). The knots and their
+constraints are `oed.design.knots`; the records of what was found and the one clustering, `oed.design.landscape`.
 """
 
 from __future__ import annotations
@@ -34,14 +35,15 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
-from itertools import permutations
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from oed.cases.validate import format_bytes, memory_limit
-from oed.core.geometry import Path, Window
+from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
+from oed.design.knots import Knots, check_segments, knots_memory  # noqa: F401 (importable from here too)
+from oed.design.landscape import (Found, Landscape, Optimum, Refinement, cluster,  # noqa: F401 (importable from here)
+                                  path_distance)
 from oed.design.planner import Guess
 from oed.design.search_models import CheapModel, cheap_model
 from oed.errors import InputError
@@ -50,7 +52,6 @@ log = logging.getLogger("oed")
 
 WHERE = "search"
 KINDS = ("walk", "line", "circle", "spiral", "static")
-DERIVED = ("hop",)
 CONVERGE_ITERATIONS = 500  # optima reached from other optima, not counted as starts of a basin
 CONVERGE_FTOL = 1e-8  # SLSQP's goal on Psi when converging an optimum: far below psi_tolerance, the polish does the rest
 #: the most seeded starts: each is a few SLSQP iterations on the cheap model (about 10-100 ms), so 10^4 starts
@@ -102,188 +103,6 @@ class SearchOptions:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise InputError(f"{WHERE}.polish_within", f"must be a finite number >= 0 (a large one: all of "
                              f"`polish`), got {value!r}")
-
-
-@dataclass(frozen=True)
-class Optimum:
-    """One distinct local optimum of the cheap model: Psi, how many starts ended there, a representative path."""
-
-    psi: float
-    count: int  # seeded starts whose local optimization ended here
-    times: np.ndarray  # (K+1,)
-    knots: np.ndarray  # (N, K+1, d), the designed vehicles in `DesignProblem.designed` order
-    kinds: tuple[str, ...] = ()  # the kinds of start that reached it (the first: of the representative)
-
-    @property
-    def converged(self) -> bool:
-        """The representative is a local optimum of the cheap model (SLSQP converged on it)."""
-        return bool(self.kinds) and not self.kinds[0].endswith("(not converged)")
-
-    def to_dict(self) -> dict:
-        return {"psi": self.psi, "count": self.count, "times": self.times.tolist(), "knots": self.knots.tolist(),
-                "kinds": sorted(set(self.kinds))}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "Optimum":
-        return cls(float(data["psi"]), int(data["count"]), np.array(data["times"], dtype=float),
-                   np.array(data["knots"], dtype=float), tuple(data.get("kinds", ())))
-
-
-@dataclass(frozen=True)
-class Landscape:
-    """What the global phase found: starts, distinct optima best first, the best basin's share, the cheap model."""
-
-    starts: int
-    optima: tuple[Optimum, ...]
-    model: str  # the cheap model and its stated error
-    criterion: str
-    seconds: float
-    refinement: dict = field(default_factory=dict)  # Psi at K and 2K segments, and the K used
-    options: dict = field(default_factory=dict)
-    followed: int = 0  # starts followed to an optimum (the rest stopped after their first iterations) ...
-    stopped_psi: float = math.inf  # ... the best cheap Psi among those stopped, where they stopped
-
-    @property
-    def best_share(self) -> float:
-        """The share of the followed starts that ended in the best basin."""
-        return self.optima[0].count / (self.followed or self.starts) if self.optima else 0.0
-
-    def describe(self) -> str:
-        """One line: starts, distinct optima, the best basin's share, the best few values."""
-        if not self.optima:
-            return f"global phase: {self.starts} starts, no optimum"
-        values = ", ".join(f"{o.psi:.4f} (x{o.count})" for o in self.optima[:4])
-        ref = self.refinement
-        grid = (f"; K = {ref['segments']}: refining to {2 * ref['segments']} changes Psi by {ref['change']:.1e}"
-                if ref else "")
-        followed = (f" (the best {self.followed} followed, the others stopped at Psi_{self.criterion} >= "
-                    f"{self.stopped_psi:.4f})" if self.followed and self.followed < self.starts else "")
-        return (f"global phase: {self.starts} starts{followed}, {len(self.optima)} distinct optima, best basin "
-                f"{100 * self.best_share:.0f}% of those followed; cheap Psi_{self.criterion} {values}{grid} "
-                f"({self.seconds:.1f} s)")
-
-    def to_dict(self) -> dict:
-        return {"starts": self.starts, "followed": self.followed,
-                "stopped_psi": self.stopped_psi if math.isfinite(self.stopped_psi) else None,
-                "best_share": self.best_share, "model": self.model,
-                "criterion": self.criterion, "seconds": round(self.seconds, 3), "refinement": self.refinement,
-                "options": self.options, "optima": [o.to_dict() for o in self.optima]}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> "Landscape":
-        return cls(int(data["starts"]), tuple(Optimum.from_dict(o) for o in data["optima"]), data["model"],
-                   data["criterion"], float(data["seconds"]), dict(data.get("refinement", {})),
-                   dict(data.get("options", {})), int(data.get("followed", 0)),
-                   math.inf if data.get("stopped_psi") is None else float(data["stopped_psi"]))
-
-
-# -- the feasible knots ---------------------------------------------------------------
-
-class Knots:
-    """Knots z (N, K+1, d) flattened, their bounds (region, fixed starts) and the speed rows A z in [low, high]."""
-
-    def __init__(self, problem: DesignProblem, window: Window, segments: int):
-        self.vehicles = problem.designed
-        self.n, self.d, self.segments = len(self.vehicles), problem.model.domain.dim, segments
-        self.times = np.linspace(window.t0, window.tf, segments + 1)
-        self.shape = (self.n, segments + 1, self.d)
-        dt = np.diff(self.times)
-        lower, upper = np.empty(self.shape), np.empty(self.shape)
-        self.speed_low, self.speed_high = np.empty((self.n, segments, self.d)), np.empty((self.n, segments, self.d))
-        for j, v in enumerate(self.vehicles):
-            lower[j], upper[j] = v.region.lower, v.region.upper
-            if v.fixed_start or window.t0 > problem.window.t0:
-                lower[j, 0] = upper[j, 0] = v.start(window.t0)
-            bounds = v.dynamics.control_bounds
-            self.speed_low[j] = np.outer(dt, bounds.lower)
-            self.speed_high[j] = np.outer(dt, bounds.upper)
-        self.lower, self.upper = lower.ravel(), upper.ravel()
-        size = lower.size
-        rows = []
-        for j in range(self.n):
-            for k in range(segments):
-                for c in range(self.d):
-                    row = np.zeros(size)
-                    row[np.ravel_multi_index((j, k + 1, c), self.shape)] = 1.0
-                    row[np.ravel_multi_index((j, k, c), self.shape)] = -1.0
-                    rows.append(row)
-        self.rows = np.array(rows)
-        self.low, self.high = self.speed_low.ravel(), self.speed_high.ravel()
-        self._slsqp_problem(lower, upper)
-
-    def _slsqp_problem(self, lower: np.ndarray, upper: np.ndarray, slack: float = 1e-6) -> None:
-        """What SLSQP is given: the free knots only (`free`; a fixed start is a constant, not a variable with
-        equal bounds, which makes SLSQP's QP subproblems degenerate: their steps then leave the speed rows),
-        the inequality rows [A z - low, high - A z] >= 0 in them with their constant Jacobian, and the box
-        bounds without those the speed rows already imply from the bounds before them (a fixed start cannot
-        reach a wall in its first steps, nor ever a far one): every bound is a row of the QP subproblem, whose
-        cost grows with the rows. The feasible set is the same; `slack` keeps the implied chain's roundoff away
-        from a dropped bound."""
-        self.free = lower.ravel() < upper.ravel()
-        self.fixed_values = lower.ravel()[~self.free]
-        rows = np.vstack([self.rows, -self.rows])
-        offset = np.concatenate([-self.low, self.high]) + rows[:, ~self.free] @ self.fixed_values
-        keep = np.any(rows[:, self.free] != 0, axis=1)  # a row between two fixed knots is a constant
-        self.jacobian, self.offset = rows[keep][:, self.free], offset[keep]
-        reach_low, reach_high = lower.copy(), upper.copy()  # how far the knots can reach under the speed rows
-        for k in range(self.segments):
-            reach_low[:, k + 1] = np.maximum(reach_low[:, k] + self.speed_low[:, k], lower[:, k + 1])
-            reach_high[:, k + 1] = np.minimum(reach_high[:, k] + self.speed_high[:, k], upper[:, k + 1])
-        low = np.where(reach_low > lower + slack, None, lower).ravel()[self.free]
-        high = np.where(reach_high < upper - slack, None, upper).ravel()[self.free]
-        self.bounds = list(zip(low, high))
-
-    def full(self, free_values: np.ndarray) -> np.ndarray:
-        """The knots (N, K+1, d) from the values of the free ones."""
-        z = np.empty(self.lower.size)
-        z[self.free], z[~self.free] = free_values, self.fixed_values
-        return z.reshape(self.shape)
-
-    def feasible(self, knots: np.ndarray) -> np.ndarray:
-        """The nearest-by-construction feasible knots: each step clipped to the speed bounds, then into the box
-        (clipping toward a point inside the box never lengthens a step)."""
-        knots = np.array(knots, dtype=float).reshape(self.shape)
-        lower, upper = self.lower.reshape(self.shape), self.upper.reshape(self.shape)
-        out = np.empty_like(knots)
-        out[:, 0] = np.clip(knots[:, 0], lower[:, 0], upper[:, 0])
-        for k in range(self.segments):
-            step = np.clip(knots[:, k + 1] - knots[:, k], self.speed_low[:, k], self.speed_high[:, k])
-            out[:, k + 1] = np.clip(out[:, k] + step, lower[:, k + 1], upper[:, k + 1])
-        for j, v in enumerate(self.vehicles):  # a region not a box: a free start moved inside, then halts at walls
-            if not v.region.is_convex_box():
-                if lower[j, 0, 0] < upper[j, 0, 0]:
-                    out[j, 0] = v.region.nearest_inside(out[j, :1], margin=1e-6)[0]
-                out[j] = v.region.hold_inside(out[j])
-        return out
-
-    def on(self, other: "Knots", knots: np.ndarray) -> np.ndarray:
-        """The same paths on `other`'s grid: feasible there too (each new step's velocity is an average of the
-        old ones', each new knot a point of the old path)."""
-        return other.feasible(np.array([Path(self.times, k).position(other.times) for k in knots.reshape(self.shape)]))
-
-    def refined(self, problem: DesignProblem, window: Window, knots: np.ndarray) -> tuple["Knots", np.ndarray]:
-        """The same paths on twice as many segments."""
-        fine = Knots(problem, window, 2 * self.segments)
-        return fine, self.on(fine, knots)
-
-
-def knots_memory(vehicles: int, dim: int, segments: int) -> int:
-    """Bytes of one SLSQP run on `segments` intervals: V = N (K+1) d knots, R = N K d speed rows, held dense
-    (the rows, [A; -A] and its Jacobian: 5 R V doubles) and SLSQP's workspace (scipy's formula for V variables
-    and 2R inequality rows plus 2V bounds, about V (8.5 V + 6 R) doubles)."""
-    variables, rows = vehicles * (segments + 1) * dim, vehicles * segments * dim
-    return 8 * (5 * rows * variables + variables * (17 * variables // 2 + 6 * rows))
-
-
-def check_segments(problem: DesignProblem, segments: int) -> None:
-    """InputError naming search.segments when the refined control grid (2K segments, the largest the global
-    phase builds) would need more than the memory limit (`oed.cases.validate.memory_limit`)."""
-    need = knots_memory(len(problem.designed), problem.model.domain.dim, 2 * segments)
-    limit, source = memory_limit()
-    if need > limit:
-        raise InputError(f"design.{WHERE}.segments", f"the global phase on {segments} segments (refined to "
-                         f"{2 * segments}) needs about {format_bytes(need)} of dense SLSQP rows, more than the memory "
-                         f"limit of {format_bytes(limit)} ({source}); use fewer segments")
 
 
 # -- starts --------------------------------------------------------------------------
@@ -393,58 +212,39 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     return float(value), z, bool(result.success)
 
 
-def path_distance(a: np.ndarray, b: np.ndarray, roles: tuple[str, ...]) -> float:
-    """Max over knots of the distance between two designs, minimized over relabellings within a role."""
-    best = 0.0
-    for role in set(roles):
-        idx = [j for j, r in enumerate(roles) if r == role]
-        best = max(best, min(float(np.abs(a[idx] - b[list(p)]).max()) for p in permutations(idx)))
-    return best
-
-
-def cluster(results: list[tuple], times: np.ndarray, roles: tuple[str, ...], psi_tolerance: float,
-            path_tolerance: float) -> list[Optimum]:
-    """Local optima (Psi, knots, kind[, starts]) grouped, best first: the same optimum when Psi agrees within
-    `psi_tolerance` and the paths within `path_tolerance`; each result counts `starts` seeded starts (default 1
-    for a seeded kind, 0 for one derived from other optima)."""
-    groups: list[list] = []
-    for item in sorted(results, key=lambda r: r[0]):
-        value, knots, kind = item[:3]
-        weight = item[3] if len(item) > 3 else int(not kind.startswith(DERIVED))
-        if not math.isfinite(value):
-            continue
-        for g in groups:
-            if abs(g[0] - value) <= psi_tolerance and path_distance(g[1], knots, roles) <= path_tolerance:
-                g[2] += weight
-                g[3].append(kind)
-                break
-        else:
-            groups.append([value, knots, weight, [kind]])
-    return [Optimum(v, c, times, k, tuple(kinds)) for v, k, c, kinds in groups]
-
-
-def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list:
-    return [(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
+def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list[Found]:
+    return [Found(*local_optimum(model, space, knots, iterations)[:2], kind) for kind, knots in starts]
 
 
 def screen(model: CheapModel, first_space: Knots, space: Knots, starts: list, options: SearchOptions,
            client) -> tuple[list, list]:
     """Every start's first SLSQP iterations on `first_space`, then the best `followed` of them on for
-    `iterations` more on `space`: (followed results, the others' results), each (Psi, knots, kind). A start's
+    `iterations` more on `space`: (followed results, the others' results), each a `Found`. A start's
     iterations cost one or two evaluations of the cheap model and one SLSQP subproblem each; most starts show
     within their first few which basins they can reach, so the budget goes to those that look best."""
     if options.followed >= len(starts):  # every start followed: no reason to stop them after their first
         return _fan_out(model, space, [(kind, first_space.on(space, k)) for kind, k in starts], options.iterations,
                         client), []
     first = _fan_out(model, first_space, starts, options.first_iterations, client)
-    order = sorted(range(len(first)), key=lambda i: first[i][0])  # stable: ties keep the seeded order
+    order = sorted(range(len(first)), key=lambda i: first[i].psi)  # stable: ties keep the seeded order
     chosen = sorted(order[:options.followed])
-    followed = _fan_out(model, space, [(first[i][2], first_space.on(space, first[i][1])) for i in chosen],
+    followed = _fan_out(model, space, [(first[i].kind, first_space.on(space, first[i].knots)) for i in chosen],
                         options.iterations, client)
     return followed, [first[i] for i in sorted(order[options.followed:])]
 
 
 # -- the phase -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RefinedReport:
+    """SLSQP's run that converged the best optimum on the refined control grid (2K segments)."""
+
+    segments: int
+    psi: float
+    iterations: int
+    message: str
+    converged: bool
+
 
 @dataclass
 class GlobalPhase:
@@ -454,7 +254,7 @@ class GlobalPhase:
     guesses: list  # `oed.design.planner.Guess`, best first
     exact: bool = False  # the cheap model is the high-fidelity one (sensor designs): its optima are the problem's
     refined: object = None  # `oed.design.planner.Guess`: the best optimum converged on the refined grid (2K segments)
-    refined_report: dict = field(default_factory=dict)  # its SLSQP iterations, message, whether it converged
+    refined_report: RefinedReport | None = None  # its SLSQP iterations, message, whether it converged
 
 
 class PhaseStopped(Exception):
@@ -518,20 +318,34 @@ def _global_phase(problem: DesignProblem, options: SearchOptions, theta, window,
              f"{first_grid.segments} then {coarse.segments} segments")
     followed, screened_out = screen(screening, first_grid, coarse, starts, options, client)
     roles = tuple(v.role for v in problem.designed)
+    merged = _distinct_optima(model, screening, coarse, space, followed, roles, options)
+    best = merged[0]
+    fine, fine_best, report = _refine(problem, window, model, space, best, options)
+    refinement = Refinement(options.segments, best.psi, report.psi, abs(best.psi - report.psi),
+                            abs(best.psi - report.psi) <= options.refine_tolerance)
+    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
+                          time.perf_counter() - clock, refinement, asdict(options), len(followed),
+                          min((r.psi for r in screened_out), default=math.inf))
+    log.info(landscape.describe())
+    return GlobalPhase(landscape, _polished_guesses(merged, options), model.exact, knots_guess(fine.times, fine_best),
+                       report)
 
+
+def _distinct_optima(model: CheapModel, screening: CheapModel, coarse: Knots, space: Knots, followed: list[Found],
+                     roles: tuple[str, ...], options: SearchOptions) -> list[Optimum]:
+    """The followed optima grouped loosely, the best groups converged and hopped from on the screening grid
+    (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
+    segments, best first. A basin's count is the number of followed starts whose screening ended in a group
+    that converged to it."""
     def lifted(knots):  # a screened path on the K segments
         return coarse.on(space, knots)
 
-    # the followed optima grouped loosely, the best groups converged and hopped from on the screening grid
-    # (its SLSQP subproblems are the cheap ones), grouped again; the best distinct few converged on the K
-    # segments. A basin's count is the number of followed starts whose screening ended in a group that
-    # converged to it.
     groups = cluster(followed, coarse.times, roles, 10 * options.psi_tolerance, 2 * options.path_tolerance)
     coarse_converged = []
     for g in groups[:options.converge]:
         value, knots, success = local_optimum(screening, coarse, g.knots, CONVERGE_ITERATIONS)
-        coarse_converged.append((value, knots, g.kinds[0] if success else f"{g.kinds[0]} (not converged)", g.count))
-    rest = [(g.psi, lifted(g.knots), f"{g.kinds[0]} (not converged)", g.count) for g in groups[options.converge:]]
+        coarse_converged.append(Found(value, knots, g.kinds[0], success, g.count))
+    rest = [Found(g.psi, lifted(g.knots), g.kinds[0], False, g.count) for g in groups[options.converge:]]
     hopped = _hops(screening, coarse, cluster(coarse_converged, coarse.times, roles, options.psi_tolerance,
                                                options.path_tolerance), options)
     coarse_optima = cluster(coarse_converged + hopped, coarse.times, roles, options.psi_tolerance,
@@ -539,35 +353,38 @@ def _global_phase(problem: DesignProblem, options: SearchOptions, theta, window,
     converged = []
     for o in coarse_optima[:options.converge]:
         value, knots, success = local_optimum(model, space, lifted(o.knots), CONVERGE_ITERATIONS)
-        kind = o.kinds[0].removesuffix(" (not converged)")
-        converged.append((value, knots, kind if success else f"{kind} (not converged)", o.count))
-    rest += [(o.psi, lifted(o.knots), f"{o.kinds[0]}, on {coarse.segments} segments (not converged)", o.count)
+        converged.append(Found(value, knots, o.kinds[0], success, o.count))
+    rest += [Found(o.psi, lifted(o.knots), f"{o.kinds[0]}, on {coarse.segments} segments", False, o.count)
              for o in coarse_optima[options.converge:]]
     merged = cluster(converged, space.times, roles, options.psi_tolerance, options.path_tolerance)
     merged += cluster(rest, space.times, roles, options.psi_tolerance, options.path_tolerance)
     merged.sort(key=lambda o: o.psi)
-    best = merged[0]
+    return merged
+
+
+def _refine(problem: DesignProblem, window: Window, model: CheapModel, space: Knots, best: Optimum,
+            options: SearchOptions) -> tuple[Knots, np.ndarray, RefinedReport]:
+    """The best optimum converged again on twice the segments: the refined grid, its knots, SLSQP's report."""
     fine, fine_knots = space.refined(problem, window, best.knots)
-    fine_report = {}
-    fine_value, fine_best, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=fine_report)
-    refinement = {"segments": options.segments, "psi": best.psi, "psi_refined": fine_value,
-                  "change": abs(best.psi - fine_value), "within_tolerance": abs(best.psi - fine_value) <= options.refine_tolerance}
-    landscape = Landscape(len(starts), tuple(merged), description, problem.criterion.name,
-                          time.perf_counter() - clock, refinement, asdict(options), len(followed),
-                          min((r[0] for r in screened_out), default=math.inf))
-    log.info(landscape.describe())
+    report = {}
+    value, knots, _ = local_optimum(model, fine, fine_knots, CONVERGE_ITERATIONS, report=report)
+    return fine, knots, RefinedReport(fine.segments, value, report["iterations"], report["message"],
+                                      report["converged"])
+
+
+def _polished_guesses(merged: list[Optimum], options: SearchOptions) -> list:
+    """The planner's starts: the best `polish` distinct optima within `polish_within` of the best one."""
+    best = merged[0]
     polished = [o for o in merged[:options.polish] if o.psi <= best.psi + options.polish_within]
     if len(polished) < min(options.polish, len(merged)):
         log.info(f"polishing {len(polished)} of the distinct optima: the others' cheap Psi lies more than "
                  f"polish_within = {options.polish_within:g} above the best")
-    guesses = [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
-    return GlobalPhase(landscape, guesses, model.exact, knots_guess(fine.times, fine_best),
-                       {**fine_report, "segments": fine.segments, "psi": fine_value})
+    return [knots_guess(o.times, o.knots, polish_only=True) for o in polished]
 
 
-def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: SearchOptions) -> list:
+def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: SearchOptions) -> list[Found]:
     """Basin hopping from the best `hop_from` optima: perturb, screen, converge only a trial that screens near
-    or below the optimum it came from, go on from it when better. The converged trials (Psi, knots, kind, 0)."""
+    or below the optimum it came from, go on from it when better. The converged trials (counting no start)."""
     rng = np.random.default_rng(options.seed + 1)
     hopped = []
     for optimum in optima[:options.hop_from]:
@@ -578,7 +395,7 @@ def _hops(model: CheapModel, space: Knots, optima: list[Optimum], options: Searc
             if value > current_value + 10 * options.psi_tolerance:
                 continue  # screened well above where it hopped from: another, worse basin
             value, knots, success = local_optimum(model, space, knots, CONVERGE_ITERATIONS)
-            hopped.append((value, knots, "hop" if success else "hop (not converged)", 0))
+            hopped.append(Found(value, knots, "hop", success, 0))
             if value < current_value:
                 current_value, current = value, knots
     return hopped
