@@ -21,7 +21,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from oed.cases.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
-from oed.cases.validate import SIGMA_RANGE
+from oed.cases.validate import SIGMA_RANGE, integer
 from oed.cases.validate import sigma as check_sigma
 from oed.cases.validate import table as validate_table
 from oed.core.fleet import Sensor
@@ -262,9 +262,7 @@ def only_start(case: Case) -> int | None:
     """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
     of one design out as the tasks of a study; None (the default): every start."""
     value = case.design.get("only_start")
-    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-        raise InputError("design.only_start", f"must be an integer >= 0 (a start's index), got {value!r}")
-    return value
+    return None if value is None else integer(value, "design.only_start", low=0, note="a start's index")
 
 
 SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "first_segments", "first_iterations", "followed", "iterations",

@@ -81,6 +81,48 @@ def number(value: Any, where: str, low: float = -math.inf, low_open: bool = Fals
     return float(value)
 
 
+
+def _range_text(low: float | None, high: float | None) -> str:
+    if low is not None and high is not None:
+        return f" in [{low}, {high}]"
+    if low is not None:
+        return f" >= {low}"
+    return f" <= {high}" if high is not None else ""
+
+
+def integer(value: Any, where: str, low: int | None = None, high: int | None = None, note: str = "") -> int:
+    """`value` if it is an integer (not a boolean) within [low, high] (a None bound: unbounded); else an
+    InputError naming `where` and the allowed range, `note` (a few words on what the number means) in brackets.
+    A numpy integer counts (as the Python int returned)."""
+    if isinstance(value, np.integer):
+        value = int(value)
+    if (isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low)
+            or (high is not None and value > high)):
+        raise InputError(where, f"must be an integer{_range_text(low, high)}{f' ({note})' if note else ''}, "
+                         f"got {value!r}")
+    return value
+
+
+def choice(value: Any, where: str, allowed: Sequence, note: str = "") -> Any:
+    """`value` if it is one of `allowed`; else an InputError naming `where` and the allowed values."""
+    try:
+        known = value in allowed
+    except TypeError:  # an unhashable value in a set of names: not one of them
+        known = False
+    if not known:
+        raise InputError(where, f"must be one of {', '.join(str(a) for a in allowed)}{f' ({note})' if note else ''}, "
+                         f"got {value!r}")
+    return value
+
+
+def bounded(value: Any, where: str, low: float, high: float) -> float:
+    """`value` as a float if it is a finite number in [low, high]; else an InputError naming the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not low <= value <= high:
+        raise InputError(where, f"must be a number in [{low}, {high}], got {_short(value)}")
+    return float(value)
+
+
 #: a sensor's noise standard deviation: the FIM scales with 1/sigma^2, and far outside this range its
 #: entries and criteria overflow or underflow double precision for states of ordinary size
 SIGMA_RANGE = (1e-12, 1e12)

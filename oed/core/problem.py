@@ -25,6 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.cases.validate import choice
 from oed.cases.validate import sigma as check_sigma
 from oed.core.criteria import Criterion
 from oed.core.fim import fisher_information
@@ -61,8 +62,7 @@ class Vehicle:
     index: int = 0  # position among the case's [[sensors]] or [[actuators]], for error messages
 
     def __post_init__(self):
-        if self.role not in ROLES:
-            raise InputError("role", f"must be one of {', '.join(ROLES)}, got {self.role!r}")
+        choice(self.role, "role", ROLES)
         if self.role == "sensor":
             check_sigma(self.sigma, f"{self.where}.sigma")
         if self.role == "actuator" and self.actuator is None:

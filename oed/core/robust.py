@@ -36,7 +36,7 @@ from scipy.optimize import brentq
 from scipy.special import expit, logsumexp
 from scipy.stats import norm, qmc
 
-from oed.cases.validate import matrix, no_unknown_keys, number, points, vector
+from oed.cases.validate import choice, integer, matrix, no_unknown_keys, number, points, vector
 from oed.errors import InputError
 
 WHERE = "design.robust"
@@ -225,28 +225,23 @@ def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) ->
     m = len(model.parameters)
     distribution = _distribution(table, m, where)
     count = table.get("samples", len(distribution.points) if distribution.points is not None else DEFAULT_SAMPLES)
-    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLES:
-        raise InputError(f"{where}.samples", f"must be an integer in [1, {MAX_SAMPLES}], got {count!r}")
+    integer(count, f"{where}.samples", 1, MAX_SAMPLES)
     if distribution.points is not None and count != len(distribution.points):
         raise InputError(f"{where}.samples", f"is {count}, but {len(distribution.points)} points are given")
     seed = table.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"{where}.seed", f"must be an integer >= 0, got {seed!r}")
-    kind = table.get("aggregate", "expected")
-    if kind not in AGGREGATES:
-        raise InputError(f"{where}.aggregate", f"must be one of {', '.join(AGGREGATES)}, got {kind!r}")
+    integer(seed, f"{where}.seed", low=0)
+    kind = choice(table.get("aggregate", "expected"), f"{where}.aggregate", AGGREGATES)
     alpha = number(table.get("alpha", 0.25), f"{where}.alpha", low=0.0, low_open=True, high=1.0)
     smoothing = number(table.get("smoothing", 0.01), f"{where}.smoothing", low=0.0, low_open=True)
     relative = table.get("relative", False)
     if not isinstance(relative, bool):
         raise InputError(f"{where}.relative", f"must be true or false, got {relative!r}")
     lose = table.get("lose", 0)
-    if isinstance(lose, bool) or not isinstance(lose, int) or not 0 <= lose < designed:
-        raise InputError(f"{where}.lose", f"must be an integer in [0, {designed - 1}]: at least one of the "
-                         f"{designed} designed vehicles must remain, got {lose!r}")
+    integer(lose, f"{where}.lose", 0, designed - 1, note=f"at least one of the {designed} designed vehicles "
+            f"must remain")
     starts = table.get("reference_starts")
-    if starts is not None and (isinstance(starts, bool) or not isinstance(starts, int) or starts < 1):
-        raise InputError(f"{where}.reference_starts", f"must be an integer >= 1, got {starts!r}")
+    if starts is not None:
+        integer(starts, f"{where}.reference_starts", low=1)
     spec = RobustSpec(distribution, count, seed, Aggregate(kind, alpha, smoothing), relative, lose, starts)
     drawn = spec.draw()
     check_samples(drawn, model, where)

@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from oed.cases.validate import format_bytes, memory_limit
+from oed.cases.validate import choice, format_bytes, integer, memory_limit
 from oed.core.fim import fisher_information, quadrature_nodes
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient
@@ -63,13 +63,9 @@ class ReducedSpaceOptions:
 
     def __post_init__(self):
         for name, low in (("segments", 1), ("subdivisions", 1), ("max_iter", 1), ("starts", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
-        if self.solver not in SOLVERS:
-            raise InputError(f"{WHERE}.solver", f"must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+            integer(getattr(self, name), f"{WHERE}.{name}", low=low)
+        integer(self.seed, f"{WHERE}.seed", low=0)
+        choice(self.solver, f"{WHERE}.solver", SOLVERS)
         for name in ("tol", "active_tolerance"):
             if not 0 < getattr(self, name) < 1:
                 raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {getattr(self, name)}")

@@ -54,6 +54,7 @@ from oed.core.fim import static_fim_and_gradient, trapezoid_weights
 from oed.core.geometry import Domain, Window
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.planner import Plan, Planner
+from oed.cases.validate import integer
 from oed.errors import InputError, SolverError
 
 log = logging.getLogger("oed")
@@ -87,15 +88,11 @@ class StaticOptions:
     refine: bool = True  # then move the points off the grid by a local gradient method
 
     def __post_init__(self):
-        if (isinstance(self.candidates, bool) or not isinstance(self.candidates, int)
-                or not 2 <= self.candidates <= MAX_CANDIDATES):
-            raise InputError(f"{WHERE}.candidates", f"must be an integer in [2, {MAX_CANDIDATES}] (points per axis; "
-                             f"{MAX_CANDIDATES}^2 candidates are already finer than any practical PDE grid, and the "
-                             f"off-grid refinement moves the points anyway), got {self.candidates!r}")
-        if self.max_per_point is not None and (isinstance(self.max_per_point, bool)
-                                               or not isinstance(self.max_per_point, int) or self.max_per_point < 1):
-            raise InputError(f"{WHERE}.max_per_point",
-                             f"must be an integer >= 1 (or absent: no cap), got {self.max_per_point!r}")
+        integer(self.candidates, f"{WHERE}.candidates", 2, MAX_CANDIDATES,
+                note=f"points per axis; {MAX_CANDIDATES}^2 candidates are already finer than any practical PDE "
+                     f"grid, and the off-grid refinement moves the points anyway")
+        if self.max_per_point is not None:
+            integer(self.max_per_point, f"{WHERE}.max_per_point", low=1, note="or absent: no cap")
         for name in ("polish", "refine"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"{WHERE}.{name}", f"must be true or false, got {getattr(self, name)!r}")

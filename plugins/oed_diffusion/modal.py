@@ -26,6 +26,7 @@ import numpy as np
 from scipy.sparse.linalg import eigsh
 
 from oed.core.reduced import ModalModel
+from oed.cases.validate import integer
 from oed.errors import InputError
 
 #: the seed of the eigensolver's start vector (`DiffusionModal`): the reduced model is the same in every run
@@ -39,8 +40,7 @@ class DiffusionModal(ModalModel):
         """`solution_type` and `source_type`: the model's DiffusionSolution and GaussianSource (the model hands
         them over, so this module needs no import of the model's)."""
         n = model.nx
-        if not isinstance(modes, int) or not 1 <= modes < n * n:
-            raise InputError("modes", f"must be an integer in [1, {n * n - 1}], got {modes!r}")
+        integer(modes, "modes", 1, n * n - 1)
         self.theta = np.asarray(theta, dtype=float)
         self.parameter_names = model.parameter_names
         self.model = model

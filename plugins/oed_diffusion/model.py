@@ -53,6 +53,7 @@ import scipy.sparse as sp
 from dataclasses import dataclass
 
 from oed.core.geometry import Box, Path
+from oed.cases.validate import choice, integer
 from oed.errors import InputError, SolverError
 from oed.core.model import Actuator, LinearConstraints, MemoryEstimate, Parameter, PDEModel, Solution
 from oed_diffusion.modal import DiffusionModal
@@ -127,8 +128,7 @@ class Diffusion2D(PDEModel):
         store_every: int = 1,
     ):
         if isinstance(basis, str):
-            if basis not in BASES:
-                raise InputError("model.basis", f"must be one of {', '.join(BASES)} (or callables in Python), got '{basis}'")
+            choice(basis, "model.basis", BASES, note="or callables in Python")
             self._basis_name = basis
             basis, default_nominal = BASES[basis]
         else:
@@ -142,12 +142,11 @@ class Diffusion2D(PDEModel):
         self.parameters = tuple(Parameter(f"theta{i + 1}", float(v), -THETA_BOUND, THETA_BOUND)
                                 for i, v in enumerate(nominal))
         self.check_theta(self.nominal_theta, "model.nominal")
-        if not callable(forcing) and forcing not in FORCINGS:
-            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable in Python), got '{forcing}'")
+        if not callable(forcing):
+            choice(forcing, "model.forcing", FORCINGS, note="or a callable in Python")
         self.forcing = forcing
         for field_name, value, low in (("model.nx", nx, 4), ("model.nt", nt, 2)):
-            if not isinstance(value, (int, np.integer)) or value < low:
-                raise InputError(field_name, f"must be an integer >= {low}, got {value!r}")
+            integer(value, field_name, low=low)
         for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width),
                                   ("model.actuator_amplitude", actuator_amplitude)):
             if not value > 0:
@@ -160,10 +159,8 @@ class Diffusion2D(PDEModel):
                              f"nx = 61, nt = 122), got nx = {self.nx}, nt = {self.nt}")
         self.richardson = richardson  # solve twice (h and 2h) and extrapolate: oed_diffusion.richardson
         limit = self.nt // 2 if richardson else self.nt  # the coarse grid of the extrapolation starts the same way
-        if isinstance(startup_steps, bool) or not isinstance(startup_steps, (int, np.integer)) \
-                or not 0 <= startup_steps <= limit:
-            raise InputError("model.startup_steps", f"must be an integer in [0, {limit}] (Crank-Nicolson steps "
-                             f"started by two backward-Euler half steps each), got {startup_steps!r}")
+        integer(startup_steps, "model.startup_steps", 0, limit,
+                note="Crank-Nicolson steps started by two backward-Euler half steps each")
         self.startup_steps = int(startup_steps)
         # keep the fields of every store_every-th step only: a reference solution with many steps needs its
         # values at the sample times, not the memory of every step

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from skfem import MeshTri
 
+from oed.cases.validate import choice
 from oed.errors import InputError
 
 
@@ -106,8 +107,7 @@ def polygon_mesh(outer, holes, spacing: float, where: str, pieces: dict | None =
     `pieces` names boundary segments {name: [[x0, y0], [x1, y1]]} (a door in a wall): their facets form
     that piece and leave outer/holeK.
     """
-    if mesher not in MESHERS:
-        raise InputError(f"{where}.mesher", f"must be one of {', '.join(MESHERS)}, got {mesher!r}")
+    choice(mesher, f"{where}.mesher", MESHERS)
     rings, polygon, segments = _checked_polygon(outer, holes, where, pieces, 3)
     rectilinear = all(_axis_parallel(ring) for ring in rings)
     if mesher == "grid" and not rectilinear:

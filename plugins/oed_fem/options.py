@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.cases.validate import choice, integer
 from oed.errors import InputError
 
 BASES = {
@@ -51,10 +52,6 @@ def bounded(value, field) -> float:
     return value
 
 
-def _integer(value) -> bool:
-    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-
-
 @dataclass(frozen=True)
 class FEMOptions:
     """The options of `FEMModel`, as a case file's [model] table sets them (docs/fem.md, docs/case-files.md)."""
@@ -84,23 +81,18 @@ class FEMOptions:
     refinement: str | None = None
 
     def __post_init__(self):
-        if self.element not in ELEMENTS:
-            raise InputError("model.element", f"must be one of {', '.join(ELEMENTS)}, got {self.element!r}")
-        if self.domain not in DOMAINS:
-            raise InputError("model.domain", f"must be one of {', '.join(DOMAINS)}, got {self.domain!r}")
-        if not _integer(self.nt) or self.nt < 2:
-            raise InputError("model.nt", f"must be an integer >= 2, got {self.nt!r}")
-        if self.n is not None and (not _integer(self.n) or not 2 <= self.n <= 2000):
-            raise InputError("model.n", f"must be an integer in [2, 2000] (squares per side), got {self.n!r}")
+        choice(self.element, "model.element", ELEMENTS)
+        choice(self.domain, "model.domain", DOMAINS)
+        integer(self.nt, "model.nt", low=2)
+        if self.n is not None:
+            integer(self.n, "model.n", 2, 2000, note="squares per side")
         if self.h is not None:
             number(self.h, "model.h", 0.0, low_open=True)
         self._check_domain()
         self._check_tolerance()
-        if self.basis not in BASES:
-            raise InputError("model.basis", f"must be one of {', '.join(BASES)}, got {self.basis!r}")
-        if not callable(self.forcing) and self.forcing not in FORCINGS:
-            raise InputError("model.forcing", f"must be one of {', '.join(FORCINGS)} (or a callable f(x1, x2, t) "
-                             f"in Python), got {self.forcing!r}")
+        choice(self.basis, "model.basis", BASES)
+        if not callable(self.forcing):
+            choice(self.forcing, "model.forcing", FORCINGS, note="or a callable f(x1, x2, t) in Python")
         for field_name in ("wave_width", "actuator_width", "actuator_amplitude"):
             number(getattr(self, field_name), f"model.{field_name}", 0.0, low_open=True)
         number(self.wave_amplitude, "model.wave_amplitude")
@@ -158,8 +150,8 @@ class FEMOptions:
                 size = "h" if self.h is not None else "n"
                 raise InputError("model.tolerance", f"chooses the mesh by its error, model.{size} by its size: give "
                                  f"one of them")
-        if self.refinement is not None and self.refinement not in REFINEMENTS:
-            raise InputError("model.refinement", f"must be one of {', '.join(REFINEMENTS)}, got {self.refinement!r}")
+        if self.refinement is not None:
+            choice(self.refinement, "model.refinement", REFINEMENTS)
 
     # -- the values as the model uses them ------------------------------------
 

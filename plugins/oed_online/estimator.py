@@ -76,6 +76,7 @@ from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements
 from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed_online.constrained import constrained_gauss_newton_step, project_inside  # re-exported: their first home
+from oed.cases.validate import integer
 from oed.errors import InputError, SolverError
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
@@ -112,9 +113,7 @@ class EstimatorSettings:
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not (np.finfo(float).eps <= value < 1):
                 raise InputError(f"estimator.{name}", f"must lie in [2.2e-16, 1), got {value!r}")
-        if isinstance(self.max_evaluations, bool) or not isinstance(self.max_evaluations, (int, np.integer)) \
-                or self.max_evaluations < 1:
-            raise InputError("estimator.max_evaluations", f"must be an integer >= 1, got {self.max_evaluations!r}")
+        integer(self.max_evaluations, "estimator.max_evaluations", low=1)
         if isinstance(self.step_tolerance, bool) or not isinstance(self.step_tolerance, (int, float)) \
                 or not 0 <= self.step_tolerance < 1:
             raise InputError("estimator.step_tolerance", f"must lie in [0, 1) (standard errors), "

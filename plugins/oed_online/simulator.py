@@ -35,6 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from oed.cases.validate import integer
 from oed.cases.validate import sigma as check_sigma
 from oed.closedloop.measurements import Measurements
 from oed.closedloop.simulator import Simulator
@@ -72,8 +73,7 @@ class SimulatorSettings:
         if self.sample_every > self.horizon:
             raise InputError("simulator.sample_every",
                              f"must be <= the horizon {self.horizon}, got {self.sample_every}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise InputError("simulator.seed", f"must be an integer >= 0, got {self.seed!r}")
+        integer(self.seed, "simulator.seed", low=0)
         if not isinstance(self.noise, bool):
             raise InputError("simulator.noise", f"must be true or false, got {self.noise!r}")
         if not isinstance(self.grid, dict):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from oed.cases.validate import choice, integer
 from oed.errors import InputError
 
 SCHEMES = ("LAGRANGE-RADAU", "LAGRANGE-LEGENDRE")
@@ -41,16 +42,13 @@ class PyomoOptions:
     def __post_init__(self):
         for name, (low, high) in SIZE_BOUNDS.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer in [{low}, {high}], got {value!r}")
+            integer(value, f"{WHERE}.{name}", low, high)
         if self.nfe * self.ncp > MAX_COLLOCATION_POINTS:
             raise InputError(f"{WHERE}.nfe", f"nfe x ncp = {self.nfe} x {self.ncp} collocation points, more than "
                              f"{MAX_COLLOCATION_POINTS}: the NLP grows with them (Fig. 2a's with 60 takes 5 s to "
                              f"set up, 180 take 15 s); use fewer elements or points")
-        if self.scheme not in SCHEMES:
-            raise InputError(f"{WHERE}.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+        choice(self.scheme, f"{WHERE}.scheme", SCHEMES)
+        integer(self.seed, f"{WHERE}.seed", low=0)
         if not isinstance(self.cache, bool):
             raise InputError(f"{WHERE}.cache", f"must be true or false, got {self.cache!r}")
         if not 0 < self.tol < 1:
@@ -88,17 +86,12 @@ class ModalOptions:
         for name, low in (("nfe", 1), ("ncp", 1), ("modes", 1), ("starts", 1), ("max_iter", 1), ("degree", 0),
                           ("rank", 0), ("polish_segments", 1), ("polish_iter", 1), ("balanced_order", 1)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
-        if self.scheme not in SCHEMES:
-            raise InputError(f"{WHERE}.scheme", f"must be one of {', '.join(SCHEMES)}, got {self.scheme!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+            integer(value, f"{WHERE}.{name}", low=low)
+        choice(self.scheme, f"{WHERE}.scheme", SCHEMES)
+        integer(self.seed, f"{WHERE}.seed", low=0)
         if self.hessian not in ("limited-memory", "exact"):
             raise InputError(f"{WHERE}.hessian", f"must be \"limited-memory\" or \"exact\", got {self.hessian!r}")
-        if self.formulation not in FORMULATIONS:
-            raise InputError(f"{WHERE}.formulation", f"must be one of {', '.join(FORMULATIONS)}, got "
-                             f"{self.formulation!r}")
+        choice(self.formulation, f"{WHERE}.formulation", FORMULATIONS)
         if not (isinstance(self.polish_margin, (int, float)) and not isinstance(self.polish_margin, bool)
                 and self.polish_margin >= 0):
             raise InputError(f"{WHERE}.polish_margin", f"must be a number >= 0 (or inf), got {self.polish_margin!r}")

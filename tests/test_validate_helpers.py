@@ -1,0 +1,58 @@
+"""The validation helpers integer, choice and bounded: what they accept, and the one line they raise."""
+
+import numpy as np
+import pytest
+
+from oed.cases.validate import bounded, choice, integer
+from oed.errors import InputError
+
+
+def test_integer_accepts_integers_within_the_range_and_returns_them():
+    assert integer(3, "a.n", 1, 5) == 3
+    assert integer(1, "a.n", 1, 5) == 1 and integer(5, "a.n", 1, 5) == 5  # both ends are allowed
+    assert integer(-7, "a.n") == -7  # no bounds: any integer
+    value = integer(np.int64(4), "a.n", low=0)
+    assert value == 4 and type(value) is int
+
+
+@pytest.mark.parametrize("value, low, high, expected", [
+    (0, 1, 5, "a.n: must be an integer in [1, 5], got 0"),
+    (6, 1, 5, "a.n: must be an integer in [1, 5], got 6"),
+    (-1, 0, None, "a.n: must be an integer >= 0, got -1"),
+    (9, None, 8, "a.n: must be an integer <= 8, got 9"),
+    (True, 0, None, "a.n: must be an integer >= 0, got True"),  # a boolean is not a count
+    (2.0, 0, None, "a.n: must be an integer >= 0, got 2.0"),
+    ("3", 0, None, "a.n: must be an integer >= 0, got '3'"),
+])
+def test_integer_names_the_field_and_the_range(value, low, high, expected):
+    with pytest.raises(InputError) as info:
+        integer(value, "a.n", low, high)
+    assert str(info.value) == expected and info.value.field == "a.n"
+
+
+def test_integer_note_says_what_the_number_means():
+    with pytest.raises(InputError, match=r"^a.k: must be an integer >= 0 \(a start's index\), got -2$"):
+        integer(-2, "a.k", low=0, note="a start's index")
+
+
+def test_choice_accepts_a_listed_value_and_names_the_others():
+    assert choice("b", "a.kind", ("a", "b")) == "b"
+    assert choice("y", "a.kind", {"x": 1, "y": 2}) == "y"  # a table of names: its keys
+    with pytest.raises(InputError) as info:
+        choice("c", "a.kind", ("a", "b"))
+    assert str(info.value) == "a.kind: must be one of a, b, got 'c'"
+    with pytest.raises(InputError, match=r"^a.kind: must be one of a, b, got \[1\]$"):
+        choice([1], "a.kind", {"a": 0, "b": 0})  # an unhashable value is not a name
+    with pytest.raises(InputError, match=r"^a.kind: must be one of a, b, got \{\}$"):
+        choice({}, "a.kind", {"a": 0, "b": 0})
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan"), float("inf"), True, "0.5", None])
+def test_bounded_rejects_what_lies_outside_or_is_no_number(value):
+    with pytest.raises(InputError, match=r"^a.x: must be a number in \[0.0, 1.0\], got "):
+        bounded(value, "a.x", 0.0, 1.0)
+
+
+def test_bounded_returns_a_float_within_the_closed_range():
+    assert bounded(0, "a.x", 0.0, 1.0) == 0.0 and type(bounded(1, "a.x", 0.0, 1.0)) is float
+    assert bounded(0.25, "a.x", 0.0, 1.0) == 0.25
