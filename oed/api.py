@@ -27,9 +27,10 @@ from pathlib import Path
 from typing import Callable
 
 from oed.cases.case import Case, design_problem as _design_problem, load_case as _load_case, only_start, read_design
-from oed.cases.case import FROM_CASE, certify_options, search_options
+from oed.cases.run_options import FROM_CASE, resolve_certify, resolve_search
 from oed.cases.case import case_from_dict, parse_toml, planner_from_case, planner_table, read_case_text
 from oed.certificate import CertifyOptions, certify as _certify
+from oed.certificate.bound import preflight
 from oed.closedloop.experiment import online_settings
 from oed.closedloop.online_run import run_online
 from oed.core.evaluation import Evaluation, evaluate_case
@@ -135,10 +136,10 @@ def optimize(case: Case | DesignProblem | str | Path, planner=None, registry: Re
         if isinstance(case, DesignProblem):
             if planner is None:
                 raise InputError("planner", "give the planner for a DesignProblem (or pass the case)")
-            search = None if search == FROM_CASE else search
+            search = resolve_search(None, search)
             return _optimize(case, planner, on_start=on_start, should_stop=should_stop, search=search, client=client)
         case = _as_case(case, registry)
-        search = search_options(case) if search == FROM_CASE else search
+        search = resolve_search(case, search)
         design = design_problem(case, registry)
         return _optimize(design, planner or build_planner(case, registry), on_start=on_start,
                          should_stop=should_stop, only_start=only_start(case), search=search, client=client)
@@ -229,7 +230,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
     registry = _registry(registry)
     case_text = read_case_text(case_path)  # for the manifest's hash; a FIFO or huge file is refused here
     out = Path(output or Path("results") / (Path(case_path).stem + (f"_{criterion}" if criterion else "")))
-    saved = []
+    saved = []  # the starts saved so far, then "design"
     try:
         # the folder's lock first: a second run into a busy folder is refused before its own setup
         with stop_requests() as stop, RunFolder(out, case_path=str(case_path), case_text=case_text,
@@ -239,69 +240,83 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
             if criterion is not None:  # compare criteria on one case without editing it
                 case = dataclasses.replace(case, design={**case.design, "criterion": criterion},
                                            title=f"{case.title} [run with criterion {criterion}]")
-            design = design_problem(case, registry)
-            chosen = build_planner(case, registry)
-            certificate = _certify_options(case, certify)
-            if certificate is not None:  # refused before any work
-                from oed.certificate.bound import preflight
-
-                preflight(design, certificate, "design.certify")
-            if search == FROM_CASE or isinstance(search, dict):
-                search = search_options(case, **(search if isinstance(search, dict) else {}))
-
-            def save_start(plan, report):  # an interrupted run keeps every finished start
-                stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
-                folder.claim()
-                start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
-                folder.wrote(*start.save(out / "starts", stem=f"start{report.start}").values())
-                saved.append(report.start)
-
-            bar = None
-
-            def progress(optimal, other, total):  # a bar on a terminal, when progress is shown at all
-                nonlocal bar
-                if bar is None and sys.stderr.isatty() and log.isEnabledFor(logging.INFO):
-                    bar = ProgressBar(total, label="starts")
-                if bar is not None:
-                    bar.update(done=optimal, failed=other, running=0 if optimal + other == total else 1)
-
-            try:
-                result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress,
-                                   only_start=only_start(case), search=search, client=client)
-            finally:
-                if bar is not None:
-                    bar.close()
-            result.info["run"] = folder.stamp()
+            design, chosen, certificate = _run_setup(case, registry, certify)
+            search = resolve_search(case, search)
+            result = _run_starts(design, chosen, folder, stop, saved, only_start(case), search, client)
             if certificate is not None and not result.interrupted:
-                from oed.certificate import certify as _certify
-
                 log.info("certifying the design (a lower bound on Psi over every admissible design)")
                 result.certificate = _certify(design, result, certificate, "design.certify")
-            folder.claim()
-            files = result.save(out)
-            folder.wrote(*files.values())
-            saved.append("design")
-            if plot:
-                files["png"] = out / "design.png"
-                plot_result(design, result, files["png"], title=case.title, figures=figures)
-                folder.wrote(files["png"])
-            folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
-            files["manifest"] = out / "manifest.json"
+            files = _run_save(case, design, result, folder, saved, plot, figures)
     except KeyboardInterrupt:  # the second Ctrl-C: stopped at once, the finished starts are kept
-        starts = [k for k in saved if k != "design"]
-        kept = f"the {len(starts)} finished start(s) are in {out / 'starts'}" if starts else "no start had finished"
-        design_file = f"{out / 'design.json'} was written" if "design" in saved else "no design.json was written"
-        raise Interrupted(f"interrupted: stopped at once; {kept}; {design_file}") from None
+        raise _interrupted(out, saved) from None
     return case, result, files
 
 
-def _certify_options(case: Case, certify):
-    """The certificate's options of a run: the case's [design] certify, or `certify` (True, False, a dict) over it."""
-    if certify == FROM_CASE:
-        return certify_options(case)
-    if isinstance(certify, dict):
-        return certify_options(case, True, **certify)
-    return certify_options(case, bool(certify))
+def _run_setup(case: Case, registry: Registry, certify):
+    """A run's design problem, planner and certificate options, all checked before any work (what cannot be
+    certified is refused here)."""
+    design = design_problem(case, registry)
+    chosen = build_planner(case, registry)
+    certificate = resolve_certify(case, certify)
+    if certificate is not None:
+        preflight(design, certificate, "design.certify")
+    return design, chosen, certificate
+
+
+def _run_starts(design: DesignProblem, chosen, folder: RunFolder, stop, saved: list, only, search, client):
+    """Every start into the run folder's starts/ as it finishes (an interrupted run keeps them), a progress
+    bar on a terminal; the design result, stamped with the run."""
+    out = folder.path
+
+    def save_start(plan, report):
+        stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
+        folder.claim()
+        start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
+        folder.wrote(*start.save(out / "starts", stem=f"start{report.start}").values())
+        saved.append(report.start)
+
+    bar = None
+
+    def progress(optimal, other, total):  # a bar on a terminal, when progress is shown at all
+        nonlocal bar
+        if bar is None and sys.stderr.isatty() and log.isEnabledFor(logging.INFO):
+            bar = ProgressBar(total, label="starts")
+        if bar is not None:
+            bar.update(done=optimal, failed=other, running=0 if optimal + other == total else 1)
+
+    try:
+        result = _optimize(design, chosen, on_start=save_start, should_stop=stop, progress=progress,
+                           only_start=only, search=search, client=client)
+    finally:
+        if bar is not None:
+            bar.close()
+    result.info["run"] = folder.stamp()
+    return result
+
+
+def _run_save(case: Case, design: DesignProblem, result: DesignResult, folder: RunFolder, saved: list,
+              plot: bool, figures) -> dict:
+    """The design (and its picture) into the run folder, the folder finished with the run's status."""
+    out = folder.path
+    folder.claim()
+    files = result.save(out)
+    folder.wrote(*files.values())
+    saved.append("design")
+    if plot:
+        files["png"] = out / "design.png"
+        plot_result(design, result, files["png"], title=case.title, figures=figures)
+        folder.wrote(files["png"])
+    folder.finish("interrupted" if result.interrupted else ("done" if result.optimal else "not optimal"))
+    files["manifest"] = out / "manifest.json"
+    return files
+
+
+def _interrupted(out: Path, saved: list) -> Interrupted:
+    """What a second Ctrl-C left: the finished starts, and whether design.json was written."""
+    starts = [k for k in saved if k != "design"]
+    kept = f"the {len(starts)} finished start(s) are in {out / 'starts'}" if starts else "no start had finished"
+    design_file = f"{out / 'design.json'} was written" if "design" in saved else "no design.json was written"
+    return Interrupted(f"interrupted: stopped at once; {kept}; {design_file}")
 
 
 def online(case_path: str | Path | None = None, output: str | Path | None = None, **options):

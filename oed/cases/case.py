@@ -20,8 +20,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+# the run options' readers (oed.cases.run_options), also under the names this module has always offered
+from oed.cases.run_options import FROM_CASE, SEARCH_KEYS, certify_options, only_start, search_options  # noqa: F401
 from oed.cases.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
-from oed.cases.validate import SIGMA_RANGE, integer
+from oed.cases.validate import SIGMA_RANGE, renamed
 from oed.cases.validate import sigma as check_sigma
 from oed.cases.validate import table as validate_table
 from oed.core.fleet import Sensor
@@ -29,7 +31,6 @@ from oed.core.geometry import Box, Path, PolygonDomain, Window
 from oed.core.model import Actuator, PDEModel
 from oed.core.problem import DesignProblem, Distances, Vehicle, check_prior
 from oed.core.robust import robust_spec
-from oed.design.search import SearchOptions
 from oed.errors import InputError
 from oed.plugins import default_registry
 
@@ -122,6 +123,47 @@ def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | 
     if registry is None:
         registry = default_registry()
     no_unknown_keys(data, TOP_LEVEL, "")
+    built = _model(data, registry, folder)
+    model = built.model
+    horizon_table = table(data, "horizon")
+    no_unknown_keys(horizon_table, {"tf"}, "horizon")
+    tf = number(horizon_table.get("tf", 1.0), "horizon.tf", low=0.0, low_open=True)
+    model.check_time_step(tf, built.tables)
+    theta = built.theta
+    theta = model.nominal_theta if theta is None else model.check_theta(vector(theta, "model.theta"), "model.theta")
+    sensors, actuators = _sensors(data, tf, model), _actuators(data, tf, model)
+    return Case(
+        name=name,
+        title=text(data.get("title", name), "title", empty=True) or name,
+        model=model,
+        theta=theta,
+        horizon=tf,
+        sensors=sensors,
+        actuators=actuators,
+        design=table(data, "design"),
+        source=text(data["source"], "source", empty=True) if "source" in data else "",
+        registry=registry,
+        online=table(data, "online"),
+        published=published_value(data),
+        model_name=built.name,
+        model_options=built.options,
+    )
+
+
+@dataclass(frozen=True)
+class _BuiltModel:
+    """The case's model as its [model] and [grid] tables build it."""
+
+    model: PDEModel
+    name: str
+    options: dict  # the options it was built with (relative paths read against the case file's folder)
+    tables: dict  # option -> the table that gave it ("model" or "grid"), for messages
+    theta: Any  # [model] theta as given (None: the model's nominal values)
+
+
+def _model(data: dict, registry, folder) -> _BuiltModel:
+    """The model plugin of [model] name, built with the [model] and [grid] options; an option given in [grid]
+    is named there, and the grid's memory is checked before any solve."""
     model_table = dict(table(data, "model", required=True))
     model_name = model_table.pop("name", None)
     if not isinstance(model_name, str):
@@ -144,15 +186,13 @@ def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | 
     except InputError as exc:  # an option given in [grid] is named there
         key = exc.field[len("model."):].split(".")[0].split("[")[0] if exc.field.startswith("model.") else None
         raise (renamed(exc, "model", "grid") if key in grid else exc) from None
-    model.check_memory({**{k: "model" for k in model_table}, **{k: "grid" for k in grid}})  # before any solve
+    tables = {**{k: "model" for k in model_table}, **{k: "grid" for k in grid}}
+    model.check_memory(tables)  # before any solve
+    return _BuiltModel(model, model_name, model_options, tables, theta)
 
-    horizon_table = table(data, "horizon")
-    no_unknown_keys(horizon_table, {"tf"}, "horizon")
-    tf = number(horizon_table.get("tf", 1.0), "horizon.tf", low=0.0, low_open=True)
-    model.check_time_step(tf, {**{k: "model" for k in model_table}, **{k: "grid" for k in grid}})
 
-    theta = model.nominal_theta if theta is None else model.check_theta(vector(theta, "model.theta"), "model.theta")
-
+def _sensors(data: dict, tf: float, model: PDEModel) -> list[Sensor]:
+    """The [[sensors]] on their given paths, with unique names."""
     sensors = []
     for j, entry in enumerate(list_of_tables(data, "sensors")):
         where = f"sensors[{j}]"
@@ -164,6 +204,11 @@ def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | 
     for j, sensor_name in enumerate(names):
         if names.index(sensor_name) != j:
             raise InputError(f"sensors[{j}].name", f"{sensor_name!r} is already the name of sensors[{names.index(sensor_name)}]; names must be unique")
+    return sensors
+
+
+def _actuators(data: dict, tf: float, model: PDEModel) -> list[Actuator]:
+    """The [[actuators]] on their given paths, with the model's actuator options."""
     actuators = []
     for k, entry in enumerate(list_of_tables(data, "actuators")):
         where = f"actuators[{k}]"
@@ -172,22 +217,7 @@ def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | 
         path = _path(entry, where, tf, model)
         actuators.append(model.actuator(path, text(entry.get("name", f"a{k + 1}"), f"{where}.name", limit=NAME_LIMIT),
                                          options, where))
-    return Case(
-        name=name,
-        title=text(data.get("title", name), "title", empty=True) or name,
-        model=model,
-        theta=theta,
-        horizon=tf,
-        sensors=sensors,
-        actuators=actuators,
-        design=table(data, "design"),
-        source=text(data["source"], "source", empty=True) if "source" in data else "",
-        registry=registry,
-        online=table(data, "online"),
-        published=published_value(data),
-        model_name=model_name,
-        model_options=model_options,
-    )
+    return actuators
 
 
 def published_value(data: dict) -> dict:
@@ -256,55 +286,6 @@ class RoleSettings:
     region: Box
     fixed_start: bool
     min_distance: float
-
-
-def only_start(case: Case) -> int | None:
-    """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
-    of one design out as the tasks of a study; None (the default): every start."""
-    value = case.design.get("only_start")
-    return None if value is None else integer(value, "design.only_start", low=0, note="a start's index")
-
-
-SEARCH_KEYS = {"enabled", "starts", "seed", "segments", "screen_segments", "first_segments", "first_iterations", "followed", "iterations",
-               "converge", "hop_from", "hops", "polish", "polish_within"}
-
-
-FROM_CASE = "case"  # a `search=` default: the case's [design.search] (the global phase on unless enabled = false)
-
-
-def search_options(case: Case, **overrides):
-    """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
-    when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
-    the table; `enabled=False` among them turns the phase off."""
-    table = validate_table(case.design, "search", where="design")
-    no_unknown_keys(table, SEARCH_KEYS, "design.search")
-    given = {k: v for k, v in overrides.items() if v is not None}
-    enabled = given.pop("enabled", table.get("enabled", True))
-    if not isinstance(enabled, bool):
-        raise InputError("design.search.enabled", f"must be true or false, got {enabled!r}")
-    settings = {**{k: v for k, v in table.items() if k != "enabled"}, **given}
-    try:
-        options = SearchOptions(**settings)
-    except InputError as exc:  # SearchOptions names its fields search.*; say it as the case does
-        raise renamed(exc, "search", "design.search") from None
-    return options if enabled else None
-
-
-def certify_options(case: Case, enabled: bool | None = None, **overrides):
-    """`[design] certify = true` or a `[design.certify]` table: a certificate beside the design
-    (`oed.certificate.CertifyOptions`), None when absent or false. `enabled` (the command line's `--certify`) turns
-    it on or off whatever the table says; `overrides` (None values ignored) win over the table's options."""
-    from oed.certificate import CertifyOptions
-
-    value = case.design.get("certify")
-    table = CertifyOptions.from_value(value, "design.certify")  # checked even when the command line turns it off
-    given = {k: v for k, v in overrides.items() if v is not None}
-    if enabled is False:
-        return None
-    if enabled or given:
-        options = dict(value) if isinstance(value, dict) else {}
-        return CertifyOptions.from_value({**options, **given}, "design.certify")
-    return table
 
 
 @dataclass(frozen=True)
@@ -500,9 +481,3 @@ def planner_from_case(case: Case, registry):
         return registry.create("planners", name, where, options, registry)
     except InputError as exc:  # planners name their options design.planner.*; say it as the case does
         raise renamed(exc, "design.planner", where) from None
-
-
-def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
-    if alias == prefix or not exc.field.startswith(prefix):
-        return exc
-    return InputError(alias + exc.field[len(prefix):], exc.message)

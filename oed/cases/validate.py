@@ -51,6 +51,14 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
             raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
+
+def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
+    """`exc` with the `prefix` of its field said as `alias` (a component's own names said as the case file says
+    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix`."""
+    if alias == prefix or not exc.field.startswith(prefix):
+        return exc
+    return InputError(alias + exc.field[len(prefix):], exc.message)
+
 #: the longest text a case file may give: titles and sources (TEXT_LIMIT), names of sensors, actuators and
 #: plugins (NAME_LIMIT); they are printed and drawn, and laying out a very long title takes very long
 TEXT_LIMIT = 1000

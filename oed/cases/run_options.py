@@ -1,0 +1,88 @@
+"""A design run's options read from the case: which start to run (`[design] only_start`), the global phase
+(`[design.search]`) and the certificate (`[design] certify`), and the one resolver of the `FROM_CASE` default
+that the Python interface and the online experiment pass for "as the case says".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+from oed.cases.validate import integer, no_unknown_keys, renamed
+from oed.cases.validate import table as validate_table
+from oed.certificate import CertifyOptions
+from oed.design.search import SearchOptions
+from oed.errors import InputError
+
+if TYPE_CHECKING:  # the case module imports this one
+    from oed.cases.case import Case
+
+#: the keys of `[design.search]`: `enabled` and every field of `SearchOptions`
+SEARCH_KEYS = {"enabled"} | {f.name for f in dataclasses.fields(SearchOptions)}
+
+FROM_CASE = "case"  # a `search=` or `certify=` default: as the case's [design] table says
+
+
+def is_from_case(value: Any) -> bool:
+    """Whether `value` is the `FROM_CASE` default (a SearchOptions, dict, bool or None is not)."""
+    return isinstance(value, str) and value == FROM_CASE
+
+
+def only_start(case: Case) -> int | None:
+    """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
+    of one design out as the tasks of a study; None (the default): every start."""
+    value = case.design.get("only_start")
+    return None if value is None else integer(value, "design.only_start", low=0, note="a start's index")
+
+
+def search_options(case: Case, **overrides):
+    """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
+    when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
+    the table; `enabled=False` among them turns the phase off."""
+    table = validate_table(case.design, "search", where="design")
+    no_unknown_keys(table, SEARCH_KEYS, "design.search")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    enabled = given.pop("enabled", table.get("enabled", True))
+    if not isinstance(enabled, bool):
+        raise InputError("design.search.enabled", f"must be true or false, got {enabled!r}")
+    settings = {**{k: v for k, v in table.items() if k != "enabled"}, **given}
+    try:
+        options = SearchOptions(**settings)
+    except InputError as exc:  # SearchOptions names its fields search.*; say it as the case does
+        raise renamed(exc, "search", "design.search") from None
+    return options if enabled else None
+
+
+def resolve_search(case: Case | None, search):
+    """The global phase a run uses: for `FROM_CASE` the case's `[design.search]` (none without a case); for a dict
+    that table with the dict's fields over it; otherwise `search` itself (SearchOptions, or None: no phase)."""
+    if is_from_case(search):
+        return None if case is None else search_options(case)
+    if isinstance(search, dict):
+        return search_options(case, **search)
+    return search
+
+
+def certify_options(case: Case, enabled: bool | None = None, **overrides):
+    """`[design] certify = true` or a `[design.certify]` table: a certificate beside the design
+    (`oed.certificate.CertifyOptions`), None when absent or false. `enabled` (the command line's `--certify`) turns
+    it on or off whatever the table says; `overrides` (None values ignored) win over the table's options."""
+    value = case.design.get("certify")
+    table = CertifyOptions.from_value(value, "design.certify")  # checked even when the command line turns it off
+    given = {k: v for k, v in overrides.items() if v is not None}
+    if enabled is False:
+        return None
+    if enabled or given:
+        options = dict(value) if isinstance(value, dict) else {}
+        return CertifyOptions.from_value({**options, **given}, "design.certify")
+    return table
+
+
+def resolve_certify(case: Case, certify):
+    """The certificate's options of a run: for `FROM_CASE` the case's [design] certify, else `certify` (True, False,
+    or a dict of options) over it."""
+    if is_from_case(certify):
+        return certify_options(case)
+    if isinstance(certify, dict):
+        return certify_options(case, True, **certify)
+    return certify_options(case, bool(certify))
