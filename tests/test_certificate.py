@@ -12,6 +12,7 @@
 The cases run on the coarse grid nx = 30, nt = 60 (the bound's validity does not depend on the grid).
 """
 
+import dataclasses
 import itertools
 import json
 import re
@@ -276,8 +277,7 @@ def test_other_criteria_and_a_declared_plugin_criterion(fig2a):
 
     designs = random_designs(problem, 10, np.random.default_rng(3)) + [(result.plan.times, result.plan.positions)]
     for name in ("A", "E"):
-        other = problem.with_vehicles(problem.vehicles)
-        other.criterion = problem.criteria[name]
+        other = dataclasses.replace(problem, criterion=problem.criteria[name], cache=None)
         cert = certify(other, result, CertifyOptions(cells=85))
         values = [problem.recheck(Trajectories(t, p)).criteria[name] for t, p in designs]
         assert cert.lower_bound < min(values)
@@ -292,13 +292,11 @@ def test_other_criteria_and_a_declared_plugin_criterion(fig2a):
         def gradient(self, fim):
             return 2 * DOptimal().gradient(fim)
 
-    twice = problem.with_vehicles(problem.vehicles)
-    twice.criterion = TwiceD()
+    twice = dataclasses.replace(problem, criterion=TwiceD(), cache=None)
     cert = certify(twice, result, CertifyOptions(cells=85))
     assert cert.lower_bound == pytest.approx(2 * cert_d.lower_bound, abs=0.02)
     assert cert.ratio is None
-    refused = problem.with_vehicles(problem.vehicles)
-    refused.criterion = Turing()
+    refused = dataclasses.replace(problem, criterion=Turing(), cache=None)
     with pytest.raises(InputError, match="does not declare itself convex"):
         certify(refused, result)
     assert DOptimal.convex_in_fim and problem.criteria["A"].convex_in_fim and problem.criteria["E"].convex_in_fim

@@ -9,6 +9,8 @@ linear reparametrization with |det T| = 1, so Psi_D(x1, x2; theta) = Psi_D(x1, 1
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -152,13 +154,13 @@ def test_robust_design_beats_the_nominal_design_in_sample(tmp_path):
     assert len(r["reference"]) == 4
     # the same design scored by the other aggregates on the same samples
     p = oed.design_problem(c)
-    p.robust_reference = np.array(r["reference"])
     traj = result.plan.trajectories
     values = {}
     for kind in ("expected", "cvar", "worst"):
         spec = p.robust.__class__(p.robust.distribution, 4, 0, Aggregate(kind, 0.5), True, 0, None, p.robust.drawn)
-        p.robust = spec
-        values[kind] = robust.score(p, traj).value
+        scored = dataclasses.replace(p, robust=spec)  # a problem does not change: a copy with the other aggregate
+        scored.robust_reference = np.array(r["reference"])
+        values[kind] = robust.score(scored, traj).value
     assert values["worst"] >= values["cvar"] >= values["expected"]
     assert values["worst"] == pytest.approx(r["value"], abs=1e-9)
     # design.json carries the comparison; a saved design is scored on fresh samples by the API

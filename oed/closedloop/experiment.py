@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed, search_options
+from oed.cases.run_options import resolve_search
 from oed.cases.validate import no_unknown_keys, number, table, text, vector
 from oed.design.search import SearchOptions
 from oed.errors import InputError
@@ -257,7 +258,7 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
         log.warning(f"online: {segments} segments, each a re-estimate and a re-plan (measured: 0.3 s each on an "
                     f"8 x 8 grid, 3 s for cases/fig10.toml): expect about {low:.0f} to {high:.0f} minutes; a larger "
                     f"online.replan_every runs fewer")
-    search = search_options(case) if isinstance(search, str) and search == FROM_CASE else search
+    search = resolve_search(case, search)
     problem = design_problem(case, registry, sigma_scale=settings.planning_scale, scaled_by="online.sample_every")
     planner = planner_from_case(case, registry)
     planner.require_available(f"{planner_table(case)[0]}.solver")

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import KW_ONLY, FrozenInstanceError, dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -130,35 +130,103 @@ class Recheck:
     seconds: float
 
 
-class DesignProblem:
-    """What to optimize: model, theta^0, fleet, criterion, window, prior, regions and distances."""
+class SolveCache:
+    """The last `size` PDE solutions of a problem, keyed by theta and the actuators' paths, and the count and
+    seconds of the solves (`stats`). A problem owns one; the problems derived from it for another fleet or
+    estimate (`DesignProblem.at`, `with_vehicles`, a `dataclasses.replace` copy) share it, since the key holds
+    everything the solution depends on; the per-sample problems of a robust design get their own."""
 
-    def __init__(self, model: PDEModel, vehicles: Sequence[Vehicle], criterion: Criterion, *,
-                 theta: Sequence[float] | None = None, window: Window | None = None,
-                 criteria: dict[str, Criterion] | None = None, prior_fim: np.ndarray | None = None,
-                 keep_out: Sequence[tuple[Sequence[float], float]] = (), distances: Distances = Distances(),
-                 cache_size: int = 4, robust: RobustSpec | None = None):
-        self.model = model
-        self.theta = model.nominal_theta if theta is None else model.check_theta(theta, "model.theta")
-        self.vehicles = tuple(vehicles)
-        self.criterion = criterion
-        self.window = Window(0.0, 1.0) if window is None else window
-        self.criteria = dict(criteria) if criteria else {criterion.name: criterion}
-        self.criteria.setdefault(criterion.name, criterion)
-        m = len(model.parameters)
-        self.prior_fim = None if prior_fim is None else check_prior(prior_fim, m)
-        self.keep_out = tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in keep_out)
-        self.distances = distances
-        self._cache: OrderedDict = OrderedDict()
-        self._cache_size = cache_size
+    def __init__(self, size: int = 4):
+        self.size = size
+        self.entries: OrderedDict = OrderedDict()
         self.stats = {"pde_solves": 0, "pde_seconds": 0.0}
-        self.robust = robust  # [design.robust]: plan over its samples (oed.design.robust), None: at theta alone
-        self._sample_problems = None
-        self.robust_reference = None  # Psi*(theta_k) at the planning samples, once found (relative scores)
+
+    def get(self, key) -> Solution | None:
+        if key not in self.entries:
+            return None
+        self.entries.move_to_end(key)
+        return self.entries[key]
+
+    def put(self, key, solution: Solution) -> None:
+        self.entries[key] = solution
+        while len(self.entries) > self.size:
+            self.entries.popitem(last=False)
+
+    def count(self, seconds: float) -> None:
+        """One PDE solve of `seconds` done."""
+        self.stats["pde_solves"] += 1
+        self.stats["pde_seconds"] += seconds
+
+
+class _Found:
+    """What a problem works out once about itself: its per-sample problems and the reference values found at
+    them (`DesignProblem.robust_reference`)."""
+
+    def __init__(self):
+        self.sample_problems = None
+        self.robust_reference = None
+
+
+@dataclass(eq=False, repr=False)
+class DesignProblem:
+    """What to optimize: model, theta^0, fleet, criterion, window, prior, regions and distances.
+
+    Immutable once made: `dataclasses.replace` (or `at`, `with_vehicles`, `nominal`) makes a changed copy, which
+    shares the `cache` of PDE solutions unless given another (`cache=None`: a new one of `cache_size`)."""
+
+    model: PDEModel
+    vehicles: Sequence[Vehicle]
+    criterion: Criterion
+    _: KW_ONLY
+    theta: Sequence[float] | None = None
+    window: Window | None = None
+    criteria: dict[str, Criterion] | None = None
+    prior_fim: np.ndarray | None = None
+    keep_out: Sequence[tuple[Sequence[float], float]] = ()
+    distances: Distances = Distances()
+    cache_size: int = 4
+    robust: RobustSpec | None = None  # [design.robust]: plan over its samples (oed.design.robust), None: at theta alone
+    cache: SolveCache | None = None
+
+    def __post_init__(self):
+        model, criterion = self.model, self.criterion
+        settle = object.__setattr__.__get__(self)
+        settle("theta", model.nominal_theta if self.theta is None else model.check_theta(self.theta, "model.theta"))
+        settle("vehicles", tuple(self.vehicles))
+        settle("window", Window(0.0, 1.0) if self.window is None else self.window)
+        criteria = dict(self.criteria) if self.criteria else {criterion.name: criterion}
+        criteria.setdefault(criterion.name, criterion)
+        settle("criteria", criteria)
+        settle("prior_fim", None if self.prior_fim is None else check_prior(self.prior_fim, len(model.parameters)))
+        settle("keep_out", tuple((tuple(float(c) for c in centre), float(radius)) for centre, radius in self.keep_out))
+        settle("cache", SolveCache(self.cache_size) if self.cache is None else self.cache)
+        settle("_found", _Found())
         self._validate()
-        if robust is not None and robust.lose >= len(self.designed):
+        if self.robust is not None and self.robust.lose >= len(self.designed):
             raise InputError("design.robust.lose", f"must be below the {len(self.designed)} designed vehicles, "
-                             f"got {robust.lose}")
+                             f"got {self.robust.lose}")
+        settle("_sealed", True)
+
+    def __setattr__(self, name, value):
+        if name == "robust_reference" or "_sealed" not in self.__dict__:
+            object.__setattr__(self, name, value)
+            return
+        raise FrozenInstanceError(f"cannot assign to field {name!r}: a DesignProblem does not change once made; "
+                                  f"dataclasses.replace(problem, {name}=...) makes the changed copy")
+
+    @property
+    def stats(self) -> dict:
+        """Count and seconds of the PDE solves of this problem and of those sharing its cache."""
+        return self.cache.stats
+
+    @property
+    def robust_reference(self):
+        """Psi*(theta_k) at the planning samples of [design.robust], once found (relative scores); else None."""
+        return self._found.robust_reference
+
+    @robust_reference.setter
+    def robust_reference(self, value) -> None:
+        self._found.robust_reference = value
 
     def with_vehicles(self, vehicles: Sequence[Vehicle], share_solutions: bool = False) -> "DesignProblem":
         """The same problem (model, theta, criterion, window, prior, constraints) for another fleet;
@@ -180,18 +248,15 @@ class DesignProblem:
         sensor design solves once per sample); made once."""
         if self.robust is None:
             raise InputError("design.robust", "this problem has no [design.robust] table")
-        if self._sample_problems is None:
-            self._sample_problems = tuple(self._derived(self.vehicles, theta, self.window, False)
-                                          for theta in self.robust.draw().thetas)
-        return self._sample_problems
+        if self._found.sample_problems is None:
+            self._found.sample_problems = tuple(self._derived(self.vehicles, theta, self.window, False)
+                                                for theta in self.robust.draw().thetas)
+        return self._found.sample_problems
 
     def _derived(self, vehicles, theta, window: Window, share_solutions: bool) -> "DesignProblem":
-        other = DesignProblem(self.model, vehicles, self.criterion, theta=theta, window=window,
-                              criteria=self.criteria, prior_fim=self.prior_fim, keep_out=self.keep_out,
-                              distances=self.distances, cache_size=self._cache_size)
-        if share_solutions:
-            other._cache, other.stats = self._cache, self.stats
-        return other
+        """A nominal copy (no [design.robust]) for another fleet, estimate or window."""
+        return replace(self, vehicles=vehicles, theta=theta, window=window, robust=None,
+                       cache=self.cache if share_solutions else None)
 
     @classmethod
     def for_sensors(cls, model: PDEModel, starts, criterion: Criterion, vehicle: VehicleDynamics, *,
@@ -303,13 +368,12 @@ class DesignProblem:
         theta = self.theta if theta is None else np.asarray(theta, dtype=float)
         actuators = tuple(v.input() for v in self.of_role("actuator")) if actuators is None else tuple(actuators)
         key = (theta.tobytes(), tuple((a.path.times.tobytes(), a.path.points.tobytes()) for a in actuators))
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
+        cached = self.cache.get(key)
+        if cached is not None:
+            return cached
         clock = time.perf_counter()
         solution = self.model.solve(theta, self.horizon, actuators)
-        self.stats["pde_solves"] += 1
-        self.stats["pde_seconds"] += time.perf_counter() - clock
+        self.cache.count(time.perf_counter() - clock)
         self.remember(solution, actuators)
         return solution
 
@@ -318,9 +382,7 @@ class DesignProblem:
         actuators = tuple(v.input() for v in self.of_role("actuator")) if actuators is None else tuple(actuators)
         key = (np.asarray(solution.theta, float).tobytes(),
                tuple((a.path.times.tobytes(), a.path.points.tobytes()) for a in actuators))
-        self._cache[key] = solution
-        while len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
+        self.cache.put(key, solution)
 
     def fleet_along(self, trajectories: Trajectories | None) -> tuple[list[Sensor], list[Actuator]]:
         """Sensors and actuator inputs of the whole fleet: designed ones on `trajectories`, others as given."""
