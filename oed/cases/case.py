@@ -2,6 +2,9 @@
 
 Loading validates every field and raises `InputError` naming it, so a user
 sees one clear line instead of a traceback deep in a solver.
+
+The module is over 400 lines because it reads the whole file, [design] included, into the core's objects; a
+run's other options (`[design.search]`, `certify`, `only_start`) are read in `oed.cases.run_options`.
 """
 
 from __future__ import annotations

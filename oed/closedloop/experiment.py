@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed, search_options
+from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed
 from oed.cases.run_options import resolve_search
 from oed.cases.validate import no_unknown_keys, number, table, text, vector
 from oed.design.search import SearchOptions

@@ -12,7 +12,10 @@ on their paths, then eq. 8 over the window, then every criterion.
 
 Because actuators move the source, the solution depends on the design: the
 problem solves the PDE for the actuator paths it is given (and caches the
-last few solves, so sensor-only designs solve once per theta).
+last few solves in its `SolveCache`, so sensor-only designs solve once per theta).
+
+The module is over 400 lines because the problem checks its own consistency (regions, starts, distances,
+keep-out discs) where it is made, so every copy is checked as the original was.
 """
 
 from __future__ import annotations
