@@ -51,6 +51,14 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
             raise InputError(name, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
+
+def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
+    """`exc` with the `prefix` of its field said as `alias` (a component's own names said as the case file says
+    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix`."""
+    if alias == prefix or not exc.field.startswith(prefix):
+        return exc
+    return InputError(alias + exc.field[len(prefix):], exc.message)
+
 #: the longest text a case file may give: titles and sources (TEXT_LIMIT), names of sensors, actuators and
 #: plugins (NAME_LIMIT); they are printed and drawn, and laying out a very long title takes very long
 TEXT_LIMIT = 1000
@@ -78,6 +86,48 @@ def number(value: Any, where: str, low: float = -math.inf, low_open: bool = Fals
         raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
     if value > high:
         raise InputError(where, f"must be <= {high}, got {value}")
+    return float(value)
+
+
+
+def _range_text(low: float | None, high: float | None) -> str:
+    if low is not None and high is not None:
+        return f" in [{low}, {high}]"
+    if low is not None:
+        return f" >= {low}"
+    return f" <= {high}" if high is not None else ""
+
+
+def integer(value: Any, where: str, low: int | None = None, high: int | None = None, note: str = "") -> int:
+    """`value` if it is an integer (not a boolean) within [low, high] (a None bound: unbounded); else an
+    InputError naming `where` and the allowed range, `note` (a few words on what the number means) in brackets.
+    A numpy integer counts (as the Python int returned)."""
+    if isinstance(value, np.integer):
+        value = int(value)
+    if (isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low)
+            or (high is not None and value > high)):
+        raise InputError(where, f"must be an integer{_range_text(low, high)}{f' ({note})' if note else ''}, "
+                         f"got {value!r}")
+    return value
+
+
+def choice(value: Any, where: str, allowed: Sequence, note: str = "") -> Any:
+    """`value` if it is one of `allowed`; else an InputError naming `where` and the allowed values."""
+    try:
+        known = value in allowed
+    except TypeError:  # an unhashable value in a set of names: not one of them
+        known = False
+    if not known:
+        raise InputError(where, f"must be one of {', '.join(str(a) for a in allowed)}{f' ({note})' if note else ''}, "
+                         f"got {value!r}")
+    return value
+
+
+def bounded(value: Any, where: str, low: float, high: float) -> float:
+    """`value` as a float if it is a finite number in [low, high]; else an InputError naming the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or not low <= value <= high:
+        raise InputError(where, f"must be a number in [{low}, {high}], got {_short(value)}")
     return float(value)
 
 
