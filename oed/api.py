@@ -266,13 +266,11 @@ def _run_setup(case: Case, registry: Registry, certify):
 def _run_starts(design: DesignProblem, chosen, folder: RunFolder, stop, saved: list, only, search, client):
     """Every start into the run folder's starts/ as it finishes (an interrupted run keeps them), a progress
     bar on a terminal; the design result, stamped with the run."""
-    out = folder.dir  # an overwrite writes beside the earlier results (oed.io.runs)
-
     def save_start(plan, report):
         stop()  # raises at once after a second Ctrl-C that the solver swallowed (the start was cut short)
-        folder.claim()
+        folder.claim()  # from here on `folder.dir`: an overwrite writes beside the earlier results (oed.io.runs)
         start = DesignResult(plan, [report], dict(plan.timings), {"run": folder.stamp()})
-        folder.wrote(*start.save(out / "starts", stem=f"start{report.start}").values())
+        folder.wrote(*start.save(folder.dir / "starts", stem=f"start{report.start}").values())
         saved.append(report.start)
 
     bar = None
@@ -297,8 +295,8 @@ def _run_starts(design: DesignProblem, chosen, folder: RunFolder, stop, saved: l
 def _run_save(case: Case, design: DesignProblem, result: DesignResult, folder: RunFolder, saved: list,
               plot: bool, figures) -> dict:
     """The design (and its picture) into the run folder, the folder finished with the run's status."""
-    out = folder.dir  # an overwrite writes beside the earlier results (oed.io.runs), swapped in by finish()
     folder.claim()
+    out = folder.dir  # an overwrite writes beside the earlier results (oed.io.runs), swapped in by finish()
     files = result.save(out)
     folder.wrote(*files.values())
     saved.append("design")
