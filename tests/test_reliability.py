@@ -661,11 +661,17 @@ def test_a_second_signal_stops_at_once_and_keeps_the_finished_starts(tmp_path):
     time.sleep(0.2)
     run.send_signal(signal.SIGINT)
     # two SIGINTs the run has not yet seen are one to Python (a signal's handler runs once however often it was
-    # raised meanwhile): on a loaded machine give the run a second to see the first before the next
-    time.sleep(1.0)
+    # raised meanwhile): the second is sent once the run has said it saw the first, so it lands in the same solve
+    # on an idle machine as on a loaded one
+    seen = []
+    for line in run.stderr:
+        seen.append(line)
+        if "SIGINT: stopping after the current solver call" in line:
+            break
     run.send_signal(signal.SIGINT)
     finished_then = len(list((out / "starts").glob("start*.json")))  # the starts done at the second signal
-    stdout, stderr = run.communicate(timeout=120)
+    stdout, rest = run.communicate(timeout=120)
+    stderr = "".join(seen) + rest
     assert run.returncode == 130 and "Traceback" not in stderr
     starts = _finished_starts(out)
     # at once: the start running at the second signal is cut (one more may have ended as the signal arrived),
