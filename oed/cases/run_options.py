@@ -6,7 +6,7 @@ that the Python interface and the online experiment pass for "as the case says".
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from oed.cases.validate import integer, no_unknown_keys, renamed
 from oed.cases.validate import table as validate_table
@@ -14,8 +14,12 @@ from oed.certificate import CertifyOptions
 from oed.design.search import SearchOptions
 from oed.errors import InputError
 
-if TYPE_CHECKING:  # the case module imports this one
-    from oed.cases.case import Case
+
+class HasDesignTable(Protocol):
+    """What these readers take of a case (`oed.cases.case.Case`, whose module imports this one): its [design]."""
+
+    design: dict
+
 
 #: the keys of `[design.search]`: `enabled` and every field of `SearchOptions`
 SEARCH_KEYS = {"enabled"} | {f.name for f in dataclasses.fields(SearchOptions)}
@@ -28,14 +32,14 @@ def is_from_case(value: Any) -> bool:
     return isinstance(value, str) and value == FROM_CASE
 
 
-def only_start(case: Case) -> int | None:
+def only_start(case: HasDesignTable) -> int | None:
     """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
     of one design out as the tasks of a study; None (the default): every start."""
     value = case.design.get("only_start")
     return None if value is None else integer(value, "design.only_start", low=0, note="a start's index")
 
 
-def search_options(case: Case, **overrides):
+def search_options(case: HasDesignTable, **overrides):
     """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
     when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
     the table; `enabled=False` among them turns the phase off."""
@@ -53,7 +57,7 @@ def search_options(case: Case, **overrides):
     return options if enabled else None
 
 
-def resolve_search(case: Case | None, search):
+def resolve_search(case: HasDesignTable | None, search):
     """The global phase a run uses: for `FROM_CASE` the case's `[design.search]` (none without a case); for a dict
     that table with the dict's fields over it; otherwise `search` itself (SearchOptions, or None: no phase)."""
     if is_from_case(search):
@@ -63,7 +67,7 @@ def resolve_search(case: Case | None, search):
     return search
 
 
-def certify_options(case: Case, enabled: bool | None = None, **overrides):
+def certify_options(case: HasDesignTable, enabled: bool | None = None, **overrides):
     """`[design] certify = true` or a `[design.certify]` table: a certificate beside the design
     (`oed.certificate.CertifyOptions`), None when absent or false. `enabled` (the command line's `--certify`) turns
     it on or off whatever the table says; `overrides` (None values ignored) win over the table's options."""
@@ -78,7 +82,7 @@ def certify_options(case: Case, enabled: bool | None = None, **overrides):
     return table
 
 
-def resolve_certify(case: Case, certify):
+def resolve_certify(case: HasDesignTable, certify):
     """The certificate's options of a run: for `FROM_CASE` the case's [design] certify, else `certify` (True, False,
     or a dict of options) over it."""
     if is_from_case(certify):
