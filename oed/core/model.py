@@ -174,6 +174,23 @@ class Solution(ABC):
         """
         raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
 
+    @staticmethod
+    def pullback_cotangent(g_bar, y_bar, points: int, parameters: int) -> np.ndarray:
+        """`pullback`'s seeds checked and stacked as one (points, 1 + parameters) array: column 0 y_bar (zero
+        when None), the rest g_bar; what a model's adjoint sweep starts from."""
+        g_bar = np.asarray(g_bar, dtype=float)
+        if g_bar.shape != (points, parameters):
+            raise InputError("g_bar", f"must have shape ({points}, {parameters}) (points x parameters), "
+                             f"got {g_bar.shape}")
+        cotangent = np.zeros((points, parameters + 1))
+        cotangent[:, 1:] = g_bar
+        if y_bar is not None:
+            y_bar = np.asarray(y_bar, dtype=float)
+            if y_bar.shape != (points,):
+                raise InputError("y_bar", f"must have shape ({points},), got {y_bar.shape}")
+            cotangent[:, 0] = y_bar
+        return cotangent
+
 
 class Readout:
     """A solution's g and d g / d x at S points for each of Q fixed times: `readout(x)` with x (S, Q, d) gives

@@ -121,16 +121,7 @@ class FEMSolution(Solution):
         """
         at = self._locate(x, t)
         p, m = at.k.size, len(self.parameter_names)
-        g_bar = np.asarray(g_bar, dtype=float)
-        if g_bar.shape != (p, m):
-            raise InputError("g_bar", f"must have shape ({p}, {m}) (points x parameters), got {g_bar.shape}")
-        cotangent = np.zeros((p, m + 1))
-        cotangent[:, 1:] = g_bar
-        if y_bar is not None:
-            y_bar = np.asarray(y_bar, dtype=float)
-            if y_bar.shape != (p,):
-                raise InputError("y_bar", f"must have shape ({p},), got {y_bar.shape}")
-            cotangent[:, 0] = y_bar
+        cotangent = self.pullback_cotangent(g_bar, y_bar, p, m)
         if not self.actuators:
             return []
         if self._stepping is None:
