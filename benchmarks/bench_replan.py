@@ -86,14 +86,14 @@ def main() -> int:
                                   Window(0.0, t0))
         results = {}
 
-        problem._cache.clear()  # every route pays for its own PDE solve at the new theta
+        problem.cache.clear()  # every route pays for its own PDE solve at the new theta
         planner._last = last_warm  # the previous plan and its multipliers, as in the online loop
         clock = time.perf_counter()
         warm = planner.make_step(theta, window, start, past, warm=executed)
         results["warm"] = (time.perf_counter() - clock, warm)
         last_warm = planner._last
 
-        problem._cache.clear()
+        problem.cache.clear()
         cold_guess = Guess(executed.times, executed.states, executed.controls)  # the same start, no multipliers
         clock = time.perf_counter()
         cold = planner.make_step(theta, window, start, past, warm=cold_guess)

@@ -155,6 +155,10 @@ class SolveCache:
         while len(self.entries) > self.size:
             self.entries.popitem(last=False)
 
+    def clear(self) -> None:
+        """Forget the solutions (the counts stay): the next solve at any key is done again."""
+        self.entries.clear()
+
     def count(self, seconds: float) -> None:
         """One PDE solve of `seconds` done."""
         self.stats["pde_solves"] += 1
