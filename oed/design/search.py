@@ -415,7 +415,9 @@ def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, cli
     if client is None:
         return _optimize_starts(model, space, starts, iterations)
     chunk = max(1, len(starts) // (4 * max(1, len(client.scheduler_info().get("workers", {})))))
-    model_future, space_future = client.scatter([model, space], broadcast=True)
+    # hash=False: a key of its own per call; a second scatter of the same model (the followed round) must not reuse
+    # the key of the first, which the scheduler may be releasing meanwhile ("lost dependencies")
+    model_future, space_future = client.scatter([model, space], broadcast=True, hash=False)
     futures = [client.submit(_optimize_starts, model_future, space_future, starts[i:i + chunk], iterations, pure=False)
                for i in range(0, len(starts), chunk)]
     out = []
@@ -424,6 +426,6 @@ def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, cli
             _WATCH.check()  # (the futures not yet gathered are dropped with the client)
         done = f.result()
         out.extend(done)
-        for value, knots, _ in done if _WATCH is not None else ():
-            _WATCH.saw(value, space.times, knots)
+        for found in done if _WATCH is not None else ():
+            _WATCH.saw(found.psi, space.times, found.knots)
     return out
