@@ -25,10 +25,11 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from oed.cases.validate import integer
 from oed.core.fim import fisher_information
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
 from oed.core.robust import MAX_SAMPLES, Aggregate, Samples, check_samples, combine, lost_sets
@@ -99,24 +100,36 @@ def score(problem: DesignProblem, trajectories: Trajectories, samples: Samples |
 
 def fresh_samples(problem: DesignProblem, seed: int, count: int | None = None) -> Samples:
     """Samples of the case's distribution not used to plan (another seed), each checked as model.theta is."""
-    if count is not None and (isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= MAX_SAMPLES):
-        raise InputError("evaluate.samples", f"must be an integer in [1, {MAX_SAMPLES}], got {count!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError("evaluate.robust_seed", f"must be an integer >= 0, got {seed!r}")
+    if count is not None:
+        count = integer(count, "evaluate.samples", 1, MAX_SAMPLES)
+    seed = integer(seed, "evaluate.robust_seed", 0)
     drawn = problem.robust.draw(seed=seed, count=count)
     check_samples(drawn, problem.model, "evaluate.robust")
     return drawn
 
 
 def fresh_references(problem: DesignProblem, samples: Samples, search: SearchOptions, client=None) -> np.ndarray:
-    """Psi*(theta) at samples not used to plan: the global phase's best at each (for losses on held-out samples)."""
-    out = []
-    for theta in samples.thetas:
-        phase = global_phase(problem.nominal().at(theta), search, client=client)
-        out.append(min(phase.landscape.optima[0].psi, phase.refined_report.psi))
-    return np.array(out)
+    """Psi*(theta) at samples not used to plan: the global phase's best at each (for losses on held-out samples);
+    `client`: one Dask task per sample (`best_at_samples`)."""
+    nominal = problem.nominal()
+    return best_at_samples([replace(nominal, theta=theta, cache=None) for theta in samples.thetas], search, client)
 
 
+def best_psi(problem: DesignProblem, search: SearchOptions) -> float:
+    """The global phase's best Psi on `problem` (its refined optimum included): Psi* at one sample."""
+    phase = global_phase(problem, search)
+    return min(phase.landscape.optima[0].psi, phase.refined_report.psi)
+
+
+def best_at_samples(problems, search: SearchOptions, client=None) -> np.ndarray:
+    """`best_psi` of each problem (one per sample theta_k), here one after the other or, with a Dask `client`,
+    one task per sample, all submitted at once (the same numbers: each task is the same seeded global phase).
+    A sample's global phase is its field solve (or response kernels) and a few hundred SLSQP runs on it, so a
+    task per sample keeps the field on the worker that made it; its starts are not fanned out again."""
+    if client is None:
+        return np.array([best_psi(sub, search) for sub in problems])
+    futures = [client.submit(best_psi, sub, search, pure=False) for sub in problems]
+    return np.array([f.result() for f in futures])  # in sample order
 def held_out(problem: DesignProblem, trajectories: Trajectories, samples: Samples,
              reference: np.ndarray | None = None, alpha: float = 0.25) -> dict:
     """A design over samples not used to plan: Psi per sample (the worst lost set where [design.robust] loses
@@ -165,17 +178,15 @@ def own_polish(problem: DesignProblem) -> bool:
 
 
 def references(problem: DesignProblem, search: SearchOptions, client=None) -> np.ndarray:
-    """Psi*(theta_k): the global phase's best optimum of the nominal problem at each planning sample."""
+    """Psi*(theta_k): the global phase's best optimum of the nominal problem at each planning sample (with a
+    Dask `client` one task per sample, `best_at_samples`)."""
     starts = problem.robust.reference_starts or search.starts
     options = SearchOptions(**{**search.__dict__, "starts": starts, "followed": min(search.followed, starts)})
-    out = []
-    for k, sub in enumerate(problem.sample_problems()):
-        phase = global_phase(sub, options, client=client)
-        best = phase.landscape.optima[0].psi
-        refined = phase.refined_report.psi
-        out.append(min(best, refined))
-        log.info(f"Psi*(theta_{k}) = {out[-1]:.5g} (global phase at theta = {np.round(sub.theta, 4).tolist()})")
-    return np.array(out)
+    subs = problem.sample_problems()
+    out = best_at_samples(subs, options, client)
+    for k, (sub, value) in enumerate(zip(subs, out)):
+        log.info(f"Psi*(theta_{k}) = {value:.5g} (global phase at theta = {np.round(sub.theta, 4).tolist()})")
+    return out
 
 
 def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions | None = None, client=None,

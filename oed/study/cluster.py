@@ -65,6 +65,49 @@ def client(workers: int | None = None, scheduler: str | None = None) -> Iterator
         yield local
 
 
+def on_dask_worker() -> bool:
+    """Whether this code runs inside a task on a Dask worker."""
+    try:
+        from distributed import get_worker  # deferred: Dask takes about a second to import
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
+@contextmanager
+def task_client(wanted: bool = True) -> Iterator:
+    """Inside a task on a Dask worker (and `wanted`): a client of the same cluster, for the task to fan its own
+    work out on, the task's thread seceded from the worker's pool meanwhile (so the work it submits can run on
+    this worker's thread too; `distributed.worker_client`). Otherwise None: the work runs in this thread."""
+    if not (wanted and on_dask_worker()):
+        yield None
+        return
+    from distributed import worker_client
+
+    with worker_client() as inner:
+        yield inner
+
+
+@contextmanager
+def waiting_outside_the_pool(lock) -> Iterator:
+    """`lock` held inside the block; a task on a Dask worker that must wait for it (another task of the process,
+    seceded while its own work runs on the cluster, holds it) waits seceded, without a thread of the pool."""
+    if not lock.acquire(blocking=False):
+        if on_dask_worker():
+            from distributed import rejoin, secede
+
+            secede()
+            lock.acquire()
+            rejoin()
+        else:
+            lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def _workers_ignore_ctrl_c():
     """Worker processes started inside inherit SIGINT ignored (the module docstring says why)."""
     return sigint_handled_by(signal.SIG_IGN)

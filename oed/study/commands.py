@@ -11,10 +11,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from oed import api
-from oed.cases.case import planner_from_case, read_design
+from oed.cases.case import parse_toml, planner_from_case, read_design
 from oed.closedloop.experiment import build_experiment
 from oed.errors import InputError
 from oed.io import storage
+from oed.study.cluster import task_client
 
 
 @dataclass(frozen=True)
@@ -60,7 +61,11 @@ def _check_run(case) -> None:
 
 
 def _run(case_file: Path, out: Path) -> dict:
-    case, result, files = api.run(case_file, out, command=["oed", "run", str(case_file)])
+    """`oed run`; a robust case ([design.robust]) on a Dask worker fans its samples and starts out on the
+    study's cluster (`oed.design.robust.optimize` with a client of it)."""
+    robust = "robust" in parse_toml(case_file.read_text(), str(case_file)).get("design", {})
+    with task_client(robust) as client:
+        case, result, files = api.run(case_file, out, command=["oed", "run", str(case_file)], client=client)
     return as_printed(api.summary(case, result, files))
 
 

@@ -34,6 +34,7 @@ else:  # pragma: no cover
 from oed.cases.case import case_from_dict
 from oed.errors import InputError, Interrupted, OedError
 from oed.io import storage
+from oed.study.cluster import waiting_outside_the_pool
 from oed.study.commands import COMMANDS
 from oed.study.fields import label, set_field
 from oed.study.spec import Study
@@ -175,14 +176,15 @@ def failed_outcome(task: Task, error: str) -> TaskOutcome:
     return TaskOutcome(task.id, task.digest, False, -1, None, " ".join(error.split()), 0.0, 0.0)
 
 
-# the command's printed output goes to StringIOs: tasks of one process run one at a time
+# the command's printed output goes to StringIOs: tasks of one process run one at a time (a robust run fans its
+# samples out on the cluster, oed.study.commands, and the next task waits for it outside the worker's pool)
 _ONE_TASK_AT_A_TIME = threading.Lock()
 
 
 def execute_task(task: Task) -> TaskOutcome:
     """Run one task in this process (its case written to a temporary folder); never raises for a failed task."""
     command = COMMANDS[task.command]
-    with _ONE_TASK_AT_A_TIME, tempfile.TemporaryDirectory(prefix="oed-task-") as tmp:
+    with waiting_outside_the_pool(_ONE_TASK_AT_A_TIME), tempfile.TemporaryDirectory(prefix="oed-task-") as tmp:
         case_file = Path(tmp) / f"{task.id}.toml"
         case_file.write_text(task.case_text)
         out = Path(tmp) / "out"
