@@ -230,6 +230,15 @@ def test_fresh_samples_differ_from_the_planning_ones():
     assert np.all(fresh.thetas >= [0.05, 0.2, 0.4]) and np.all(fresh.thetas <= [0.15, 1.0, 1.2])
 
 
+@pytest.mark.parametrize("seed, count, field, words", [
+    (1, 0, "evaluate.samples", "must be an integer in [1, "), (1, True, "evaluate.samples", "got True"),
+    (-1, 4, "evaluate.robust_seed", "must be an integer >= 0, got -1"), (1.5, 4, "evaluate.robust_seed", "got 1.5")])
+def test_fresh_samples_refuse_bad_counts_and_seeds_naming_the_field(seed, count, field, words):
+    with pytest.raises(InputError) as caught:
+        robust.fresh_samples(problem(f"{BOX}\nsamples = 8"), seed=seed, count=count)
+    assert caught.value.field == field and words in caught.value.message
+
+
 ACTUATOR_CASE = """
 title = "robust actuator test"
 [model]
