@@ -25,7 +25,6 @@ with interrupted_quietly() if AS_COMMAND else nullcontext():
     import oed
     from oed._version import __version__
     from oed.cases.case import read_case_text
-    from oed.certificate.picture import plot_certificate
     from oed.closedloop.experiment import FROM_CASE
     from oed.closedloop.online_run import run_online
     from oed import robust_commands
@@ -33,7 +32,8 @@ with interrupted_quietly() if AS_COMMAND else nullcontext():
     from oed.errors import InputError, Interrupted, OedError
     from oed.io.progress import ProgressBar
     from oed.io.storage import dumps
-    from oed.plotting import FORMATS, FigureWriter, plot_landscape
+    from oed.plot_commands import DEFAULT_PLOT, add_plot_arguments, cmd_plot  # noqa: F401 (oed.cli.DEFAULT_PLOT)
+    from oed.plotting import FigureWriter
     from oed.plugins import KINDS, discover
     from oed.study import client as dask_client
     from oed.study.cli import add_arguments as add_study_arguments
@@ -101,71 +101,19 @@ def _plus_minus(error, name: str, value) -> str:
     return "" if bound is None else f" +- {bound:.2g}"
 
 
-def _figure_file(path: str):
-    out = Path(path)
-    if out.is_dir():
-        raise InputError("--output", f"{path} is a folder; give a file name such as {out / 'plot.png'}")
-    blocking = next((p for p in out.parents if p.exists() and not p.is_dir()), None)
-    if blocking is not None:
-        raise InputError("--output", f"cannot write {path}: {blocking} is a file, not a folder")
-    suffix = out.suffix.lstrip(".").lower()
-    if not suffix:
-        out = out.with_suffix(".png")
-    elif suffix not in FORMATS:
-        raise InputError("--output", f"{path}: a figure is written as {', '.join('.' + f for f in FORMATS)}, "
-                         f"not .{suffix}")
-    return out
-
-
-DEFAULT_PLOT = "oed-plot.png"
-
-
-def cmd_plot(args) -> int:
-    case = oed.load_case(args.case)
-    if args.time is not None and not 0 <= args.time <= case.horizon:
-        raise InputError("--time", f"must lie in [0, {case.horizon}] (the horizon), got {args.time}")
-    out = _figure_file(args.output or DEFAULT_PLOT)
-    if args.top is not None and args.certificate:
-        raise InputError("--certificate", "draws the certificate of a result; --top its landscape: give one of them")
-    if args.top is not None:
-        return _plot_top(args, case, out)
-    if args.certificate:
-        return _plot_certificate(args, case, out)
-    if args.robust:
-        return robust_commands.plot(args, case, out)
-    oed.plot_case(case, out, time=args.time)
-    print(f"wrote {out}" if args.output else f"wrote {out.resolve()} (no -o given: the current folder)")
-    return 0
-
-
-def _plot_top(args, case, out) -> int:
-    """`oed plot CASE --top K`: the K best distinct designs of the global phase of the case's result."""
-    if args.top < 1:
-        raise InputError("--top", f"must be an integer >= 1, got {args.top}")
-    folder = Path(args.result or Path("results") / case.name)
-    result = oed.load_result(folder)
-    if result.landscape is None:
-        raise InputError("--top", f"the result in {folder} has no landscape: run the case with `oed run` (without --no-search)")
-    shown = min(args.top, len(result.landscape.optima))
-    plot_landscape(result, shown, title=f"{case.title}: the {shown} best distinct designs of the global phase",
-                   out=out)
-    print(f"wrote {out} ({shown} of {len(result.landscape.optima)} distinct optima)")
-    return 0
-
-
-def _plot_certificate(args, case, out) -> int:
-    """`oed plot CASE --certificate`: the design's paths beside the relaxed optimum of its certificate."""
-    folder = Path(args.result or Path("results") / case.name)
-    result = oed.load_result(folder)
-    if result.certificate is None or result.certificate.density is None:
-        raise InputError("--certificate", f"the result in {folder} has no certificate: run the case with "
-                         "`oed run --certify`")
-    plot_certificate(result, out, title=f"{case.title}: the design and where the relaxation puts sensors")
-    print(f"wrote {out}")
-    return 0
-
-
 def cmd_run(args) -> int:
+    _check_run_flags(args)
+    case, result, files = _run_case(args)
+    code = 130 if result.interrupted else 0
+    if args.json:
+        print(_json(oed.summary(case, result, files)))
+        return code
+    _print_run(case, result, files)
+    return code
+
+
+def _check_run_flags(args) -> None:
+    """The `oed run` flags that contradict each other, refused naming one of them."""
     if args.workers is not None and args.scheduler:
         raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
     if args.no_search and args.search:
@@ -175,6 +123,10 @@ def cmd_run(args) -> int:
         flag = next(f for f, v in (("--starts", args.starts), ("--seed", args.seed), ("--workers", args.workers),
                                    ("--scheduler", args.scheduler)) if v is not None)
         raise InputError(flag, "sets the global phase, which --no-search turns off")
+
+
+def _run_case(args):
+    """`oed.run` of the case: (case, result, files), on a Dask cluster when --workers or --scheduler asks."""
     # the case's [design.search] (on by default) with the command line's --starts / --seed / --no-search over it
     search = {"starts": args.starts, "seed": args.seed, "enabled": False if args.no_search else None}
     with FigureWriter() as figures:  # first: its helper process imports matplotlib while the design runs
@@ -182,13 +134,12 @@ def cmd_run(args) -> int:
                    figures=figures, certify=_certify_request(args))
         if not args.no_search and (args.workers is not None or args.scheduler):
             with dask_client(workers=args.workers, scheduler=args.scheduler) as client:
-                case, result, files = oed.run(args.case, args.output, **run, client=client)
-        else:
-            case, result, files = oed.run(args.case, args.output, **run)
-    code = 130 if result.interrupted else 0
-    if args.json:
-        print(_json(oed.summary(case, result, files)))
-        return code
+                return oed.run(args.case, args.output, **run, client=client)
+        return oed.run(args.case, args.output, **run)
+
+
+def _print_run(case, result, files) -> None:
+    """`oed run`'s report: how the design was found, its criteria at both fidelities, the planner's extras."""
     plan = result.plan
     print(f"case: {_safe(case.title)}")
     if result.interrupted:
@@ -198,13 +149,7 @@ def cmd_run(args) -> int:
     if result.robust is not None:
         print(describe_robust(result.robust))
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
-    polish = result.info.get("polish")
-    if polish and polish["by"] == "global phase":
-        print(f"polish: {polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations "
-              f"({polish['message']}); no NLP built: the cheap model is the high-fidelity one and the knots express "
-              "the whole problem")
-    elif polish and polish.get("why"):
-        print(f"polish: the planner's NLP ({polish['why']})")
+    _print_polish(result.info.get("polish"))
     value = plan.criteria_hifi.get(plan.criterion)
     print(f"criterion {plan.criterion}: high fidelity Psi_{plan.criterion} = {_fmt(value)}"
           f"{_plus_minus(result.error, plan.criterion, value)}, model {_fmt(plan.criteria_model.get(plan.criterion))}")
@@ -212,6 +157,26 @@ def cmd_run(args) -> int:
     for name in plan.criteria_hifi:
         print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}{_plus_minus(result.error, name, plan.criteria_hifi[name])}"
               f"   model {_fmt(plan.criteria_model.get(name))}")
+    _print_starts(result, plan)
+    _print_plan_info(plan.info)
+    if result.certificate is not None:
+        print(result.certificate.describe())
+    print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
+    print("wrote " + ", ".join(str(v) for v in files.values()))
+
+
+def _print_polish(polish) -> None:
+    """Which polish the design had: the global phase's own (no NLP built), or why the planner's NLP."""
+    if polish and polish["by"] == "global phase":
+        print(f"polish: {polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations "
+              f"({polish['message']}); no NLP built: the cheap model is the high-fidelity one and the knots express "
+              "the whole problem")
+    elif polish and polish.get("why"):
+        print(f"polish: the planner's NLP ({polish['why']})")
+
+
+def _print_starts(result, plan) -> None:
+    """The spread over the starts, and the vehicles that share a trajectory."""
     spread = result.info.get("spread")
     if spread and spread.get("best") is not None:
         distinct = f"; {spread['distinct_optima']} distinct local optima" if "distinct_optima" in spread else ""
@@ -223,7 +188,10 @@ def cmd_run(args) -> int:
     if sharing and not plan.coinciding():
         print(f"no two vehicles share the best trajectories; {len(sharing)} other optimal start(s) have a shared "
               f"trajectory, best of them {min(r.criterion_hifi for r in sharing):.6g}")
-    info = plan.info
+
+
+def _print_plan_info(info: dict) -> None:
+    """The planner's own report (`Plan.info`): surrogate, collocation, NLP size, then any other table."""
     if "surrogate" in info:
         sur = info["surrogate"]
         print(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error "
@@ -237,11 +205,6 @@ def cmd_run(args) -> int:
     for key, value in info.items():
         if key not in ("surrogate", "collocation", "nlp_size", "solver"):
             _print_info(key, value)
-    if result.certificate is not None:
-        print(result.certificate.describe())
-    print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
-    print("wrote " + ", ".join(str(v) for v in files.values()))
-    return code
 
 
 def _certify_request(args):
@@ -361,21 +324,21 @@ def build_parser() -> argparse.ArgumentParser:
     robust_commands.add_evaluate_arguments(p)
     p.set_defaults(func=cmd_evaluate)
     p = sub.add_parser("plot", help="draw the field with the sensor and actuator paths")
-    p.add_argument("case")
-    p.add_argument("-o", "--output", default=None,
-                   help=f"figure file (.png, .pdf or .svg; default {DEFAULT_PLOT} in the current folder)")
-    p.add_argument("--time", type=float, default=None, help="time of the field shown (default: final)")
-    p.add_argument("--top", type=int, default=None, metavar="K",
-                   help="the K best distinct designs of the result's global phase (oed run) side by side")
-    p.add_argument("--certificate", action="store_true",
-                   help="the result's design beside the occupation density of its certificate's relaxed optimum "
-                        "(oed run --certify)")
-    p.add_argument("--robust", action="store_true",
-                   help="a robust design's paths beside the nominal design's, and their per-sample scores")
-    p.add_argument("--result", default=None, metavar="DIR",
-                   help="the result folder for --top, --certificate and --robust (default results/CASE)")
+    add_plot_arguments(p)
     p.set_defaults(func=cmd_plot)
     p = sub.add_parser("run", help="optimize the design of a case file and re-check it at high fidelity")
+    _add_run_arguments(p)
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
+    _add_online_arguments(p)
+    p.set_defaults(func=cmd_online)
+    p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
+    add_study_arguments(p)
+    p.set_defaults(func=cmd_study)
+    return parser
+
+
+def _add_run_arguments(p) -> None:
     p.add_argument("case")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-o", "--output", default=None, help="output folder (default results/CASE)")
@@ -397,8 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "certify = true)")
     p.add_argument("--certify-refine", type=int, default=None, metavar="K",
                    help="certify on the grid halved K times (each bound at least the coarser one's)")
-    p.set_defaults(func=cmd_run)
-    p = sub.add_parser("online", help="run a case's online experiment: plan, measure, estimate, re-plan (section 5)")
+
+
+def _add_online_arguments(p) -> None:
     p.add_argument("case", nargs="?", help="the case file (with an [online] table); not needed with --resume")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seed", type=int, default=None, help="the noise's seed (overrides online.seed)")
@@ -410,11 +374,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="no global phase for the first plan: the planner's own starts only (as [design.search] "
                         "enabled = false)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress messages")
-    p.set_defaults(func=cmd_online)
-    p = sub.add_parser("study", help="run a sweep of cases on Dask and gather their results in one table")
-    add_study_arguments(p)
-    p.set_defaults(func=cmd_study)
-    return parser
 
 
 class _Stderr(logging.StreamHandler):
