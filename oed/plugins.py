@@ -22,8 +22,9 @@ dataclass whose fields are the options' names, types and defaults
 registered (a lazy one: when first loaded), and `Registry.create` checks a
 case's options against it, once: unknown names and wrong types there, value
 ranges in the dataclass's ``__post_init__``. Criteria take no options (they
-are built as ``factory()``). A factory without a declaration still works
-through its constructor's signature, with a `PluginOptionsWarning` naming it.
+are built as ``factory()``). A factory without a declaration is registered with
+a `PluginOptionsWarning` naming it and takes no options from a case file: the
+declaration is the only source of option names (no signature is read).
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib
-import inspect
 import logging
 import warnings
 from dataclasses import dataclass
@@ -59,7 +59,7 @@ TAKES_OPTIONS = tuple(kind for kind in KINDS if kind != "criteria")
 
 
 class PluginOptionsWarning(FutureWarning):
-    """A plugin whose options are read from its constructor's signature instead of a declared `Options`."""
+    """A plugin that declares no `Options`: it is built with no options from a case file."""
 
 
 @dataclass(frozen=True)
@@ -116,7 +116,7 @@ class Entry:
 
     @property
     def options(self) -> type | None:
-        """The factory's declared `Options` dataclass; None if it declares none (read from its signature)."""
+        """The factory's declared `Options` dataclass; None if it declares none (it takes no options)."""
         declared = getattr(self.factory, "Options", None)
         return declared if self.kind in TAKES_OPTIONS else None
 
@@ -127,9 +127,9 @@ class Entry:
             return
         declared = getattr(self.provided, "Options", None)
         if declared is None:  # every built-in declares its Options; a third party's old plugin still works
-            warnings.warn(f"{self.label} declares no Options: its options are read from its constructor's "
-                          f"signature, which is deprecated; declare a class attribute `Options`, a dataclass of "
-                          f"its options (oed.plugins.NoOptions for none)", PluginOptionsWarning, stacklevel=3)
+            warnings.warn(f"{self.label} declares no Options: it takes no options from a case file; declare a "
+                          f"class attribute `Options`, a dataclass of its options (oed.plugins.NoOptions for "
+                          f"none)", PluginOptionsWarning, stacklevel=3)
         elif not (isinstance(declared, type) and dataclasses.is_dataclass(declared)):
             raise PluginError(f"{self.label}: Options must be a dataclass of its options "
                               f"(oed.plugins.NoOptions for none), got {declared!r}")
@@ -205,18 +205,16 @@ class Registry:
         entry = self.get(kind, name, f"{where}.name")
         factory = entry.factory
         declared = entry.options
+        names = [] if declared is None else [f.name for f in dataclasses.fields(declared)]
+        allowed_names = [k for k in names if k not in given]
+        for key in options:
+            if key not in allowed_names:
+                allowed = ", ".join(allowed_names) or "none"
+                undeclared = " (it declares no Options)" if declared is None and kind in TAKES_OPTIONS else ""
+                raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'{undeclared}; "
+                                 f"allowed: {allowed}")
         if declared is not None:
-            names, takes_any = [f.name for f in dataclasses.fields(declared)], False
-        else:  # the deprecated path: a factory without `Options`, read from its signature
-            names, takes_any = _keywords(factory)
-            names = None if names is None else names[len(args):]
-        if names is not None and not takes_any:
-            allowed_names = [k for k in names if k not in given]
-            for key in options:
-                if key not in allowed_names:
-                    allowed = ", ".join(allowed_names) or "none"
-                    raise InputError(f"{where}.{key}", f"unknown option of {NOUN[kind]} '{name}'; allowed: {allowed}")
-        check_options(declared or factory, options, where)
+            check_options(declared, options, where)
         return factory(*args, **options, **given)
 
     def criterion(self, name: str, field: str = "design.criterion"):
@@ -226,16 +224,6 @@ class Registry:
     def criteria(self) -> dict:
         """Every installed criterion, built: {name: Criterion}."""
         return {name: self.criterion(name, "criteria") for name in self.names("criteria")}
-
-
-def _keywords(function) -> tuple[list[str] | None, bool]:
-    """(parameter names, takes **kwargs) of `function`; (None, False) if it has no signature."""
-    try:
-        parameters = inspect.signature(function).parameters
-    except (TypeError, ValueError):  # some builtins
-        return None, False
-    return [k for k in parameters if k != "self"], any(p.kind is inspect.Parameter.VAR_KEYWORD
-                                                       for p in parameters.values())
 
 
 def discover(extra: dict[str, Any] | None = None, strict: bool = True) -> Registry:

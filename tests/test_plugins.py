@@ -407,16 +407,20 @@ def test_options_that_are_not_a_dataclass_name_the_plugin():
         oed.plugins.discover(extra={"wrongly": _Options({"wrong": Wrong})})
 
 
-def test_a_plugin_without_options_works_with_a_warning_naming_it():
+def test_a_plugin_without_options_works_with_a_warning_naming_it_and_takes_no_options():
+    """Option names come from the declaration only (no signature is read): an undeclared factory is built
+    with its own defaults, and an option given to it is refused naming the key and why."""
     class Undeclared:
         def __init__(self, registry, steps: int = 3):
             self.steps = steps
 
     with pytest.warns(oed.plugins.PluginOptionsWarning, match=r"planner 'old' \(plugin 'older'.*declares no Options"):
         registry = oed.plugins.discover(extra={"older": _Options({"old": Undeclared})})
-    assert registry.create("planners", "old", "design.planner", {"steps": 4}, registry).steps == 4
-    with pytest.raises(InputError, match="allowed: steps"):
-        registry.create("planners", "old", "design.planner", {"step": 4}, registry)
+    assert registry.create("planners", "old", "design.planner", {}, registry).steps == 3
+    with pytest.raises(InputError) as info:
+        registry.create("planners", "old", "design.planner", {"steps": 4}, registry)
+    assert info.value.field == "design.planner.steps"
+    assert "declares no Options" in str(info.value) and "allowed: none" in str(info.value)
 
 
 @pytest.mark.parametrize("kind, name", [("models", "diffusion2d"), ("models", "fem"), ("planners", "static_convex"),
