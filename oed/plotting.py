@@ -273,64 +273,10 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
     (c) the measurements (dots) against the model at the final theta_hat along the paths (lines).
     """
     plt = _pyplot()
-    from matplotlib import colormaps
-
     fig, (ax_a, ax_b, ax_c) = plt.subplots(1, 3, figsize=(16, 4.9))
-    segments = np.asarray(arrays["path_segment"], dtype=int)
-    count = max(len(summary.get("replan_times", [])) + 1, int(segments.max()) + 1 if segments.size else 1)
-    colours = colormaps["viridis"](np.linspace(0.0, 0.92, count))
-    positions = np.asarray(arrays["path_positions"])
-    if "first_plan_positions" in arrays:  # what the vehicles would have done without re-planning
-        first = np.asarray(arrays["first_plan_positions"])
-        for j in range(first.shape[0]):
-            ax_a.plot(first[j, :, 0], first[j, :, 1], "--", color="0.55", lw=1,
-                      label=r"first plan ($\theta^0$)" if j == 0 else None)
-    for j in range(positions.shape[0]):
-        for k in np.unique(segments):
-            xy = positions[j, segments == k]
-            ax_a.plot(xy[:, 0], xy[:, 1], "-", color=colours[k], lw=2.2)
-        if positions.shape[1]:
-            ax_a.plot(*positions[j, 0], "o", color="k", ms=7, mfc="none", mew=1.5)
-            ax_a.plot(*positions[j, -1], "v", color="k", ms=7)
-            ax_a.annotate(str(arrays["names"][j]), positions[j, 0], textcoords="offset points", xytext=(-14, 4),
-                          fontsize=8)
-    bounds = [0.0, *summary.get("replan_times", []), 1.0]
-    for k in range(min(count, len(bounds) - 1)):
-        ax_a.plot([], [], "-", color=colours[k], lw=2.2, label=f"[{bounds[k]:g}, {bounds[k + 1]:g}]")
-    ax_a.set(xlim=(0, 1), ylim=(0, 1), xlabel="$x_1$", ylabel="$x_2$", aspect="equal",
-             title="(a) sensor trajectories, colour = segment")
-    ax_a.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
-
-    times = np.asarray(arrays["estimate_times"])
-    theta = np.asarray(arrays["estimate_theta"])
-    cov = np.asarray(arrays["estimate_covariance"])
-    truth = np.asarray(summary["theta_true"])
-    for i in range(theta.shape[1]):
-        colour = f"C{i}"
-        ax_b.plot(times, theta[:, i], "o-", color=colour, ms=3.5, label=fr"$\hat\theta_{i + 1}$")
-        sd = np.sqrt(np.clip(cov[:, i, i], 0.0, None))
-        ok = np.isfinite(sd)
-        ax_b.fill_between(times[ok], theta[ok, i] - 2 * sd[ok], theta[ok, i] + 2 * sd[ok], color=colour, alpha=0.25,
-                          lw=0)
-        ax_b.axhline(truth[i], color=colour, ls="--", lw=1, label=fr"$\theta_{i + 1}$ true")
-    values = np.concatenate([theta.ravel(), truth])
-    margin = 0.15 * (values.max() - values.min()) + 0.02  # a band wider than that (the first estimates) is cut
-    ax_b.set(xlabel="t", ylabel=r"$\hat\theta$", xlim=(0, 1), ylim=(values.min() - margin, values.max() + margin),
-             title=r"(b) estimates, $\pm 2$ standard deviations")
-    ax_b.legend(fontsize=7, ncol=2)
-
-    t = np.asarray(arrays["data_times"])
-    sensor = np.asarray(arrays["data_sensor"])
-    z = np.asarray(arrays["data_values"])
-    model = np.asarray(arrays["model_values"])
-    for j in np.unique(sensor):
-        mine = sensor == j
-        label = str(arrays["names"][j]) if j < len(arrays["names"]) else f"sensor {j}"
-        ax_c.plot(t[mine], z[mine], ".", color=f"C{j}", ms=3, label=f"{label}: z")
-        ax_c.plot(t[mine], model[mine], "-", color=f"C{j}", lw=1, label=fr"{label}: y($\hat\theta$)")
-    ax_c.set(xlabel="t", ylabel="measurement", xlim=(0, 1), title=r"(c) measurements and the model at $\hat\theta$")
-    if t.size:
-        ax_c.legend(fontsize=7, ncol=2)
+    _online_paths(ax_a, summary, arrays)
+    _online_estimates(ax_b, summary, arrays)
+    _online_measurements(ax_c, arrays)
     if title:
         fig.suptitle(textwrap.fill(title, 120), fontsize=10)
     fig.tight_layout()
@@ -338,6 +284,73 @@ def plot_online(summary: dict, arrays: dict, out=None, title: str = ""):
         storage.write_figure(out, fig)
         plt.close(fig)
     return fig
+
+
+def _online_paths(ax, summary: dict, arrays: dict) -> None:
+    """Panel (a): the executed trajectories, one colour per segment, the first plan dashed."""
+    from matplotlib import colormaps  # deferred with pyplot: matplotlib loads only when a figure is drawn
+
+    segments = np.asarray(arrays["path_segment"], dtype=int)
+    count = max(len(summary.get("replan_times", [])) + 1, int(segments.max()) + 1 if segments.size else 1)
+    colours = colormaps["viridis"](np.linspace(0.0, 0.92, count))
+    positions = np.asarray(arrays["path_positions"])
+    if "first_plan_positions" in arrays:  # what the vehicles would have done without re-planning
+        first = np.asarray(arrays["first_plan_positions"])
+        for j in range(first.shape[0]):
+            ax.plot(first[j, :, 0], first[j, :, 1], "--", color="0.55", lw=1,
+                    label=r"first plan ($\theta^0$)" if j == 0 else None)
+    for j in range(positions.shape[0]):
+        for k in np.unique(segments):
+            xy = positions[j, segments == k]
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=colours[k], lw=2.2)
+        if positions.shape[1]:
+            ax.plot(*positions[j, 0], "o", color="k", ms=7, mfc="none", mew=1.5)
+            ax.plot(*positions[j, -1], "v", color="k", ms=7)
+            ax.annotate(str(arrays["names"][j]), positions[j, 0], textcoords="offset points", xytext=(-14, 4),
+                        fontsize=8)
+    bounds = [0.0, *summary.get("replan_times", []), 1.0]
+    for k in range(min(count, len(bounds) - 1)):
+        ax.plot([], [], "-", color=colours[k], lw=2.2, label=f"[{bounds[k]:g}, {bounds[k + 1]:g}]")
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="$x_1$", ylabel="$x_2$", aspect="equal",
+           title="(a) sensor trajectories, colour = segment")
+    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)
+
+
+def _online_estimates(ax, summary: dict, arrays: dict) -> None:
+    """Panel (b): theta_hat over time with +-2 standard-deviation bands, theta_true dashed."""
+    times = np.asarray(arrays["estimate_times"])
+    theta = np.asarray(arrays["estimate_theta"])
+    cov = np.asarray(arrays["estimate_covariance"])
+    truth = np.asarray(summary["theta_true"])
+    for i in range(theta.shape[1]):
+        colour = f"C{i}"
+        ax.plot(times, theta[:, i], "o-", color=colour, ms=3.5, label=fr"$\hat\theta_{i + 1}$")
+        sd = np.sqrt(np.clip(cov[:, i, i], 0.0, None))
+        ok = np.isfinite(sd)
+        ax.fill_between(times[ok], theta[ok, i] - 2 * sd[ok], theta[ok, i] + 2 * sd[ok], color=colour, alpha=0.25,
+                        lw=0)
+        ax.axhline(truth[i], color=colour, ls="--", lw=1, label=fr"$\theta_{i + 1}$ true")
+    values = np.concatenate([theta.ravel(), truth])
+    margin = 0.15 * (values.max() - values.min()) + 0.02  # a band wider than that (the first estimates) is cut
+    ax.set(xlabel="t", ylabel=r"$\hat\theta$", xlim=(0, 1), ylim=(values.min() - margin, values.max() + margin),
+           title=r"(b) estimates, $\pm 2$ standard deviations")
+    ax.legend(fontsize=7, ncol=2)
+
+
+def _online_measurements(ax, arrays: dict) -> None:
+    """Panel (c): the measurements (dots) against the model at the final theta_hat along the paths (lines)."""
+    t = np.asarray(arrays["data_times"])
+    sensor = np.asarray(arrays["data_sensor"])
+    z = np.asarray(arrays["data_values"])
+    model = np.asarray(arrays["model_values"])
+    for j in np.unique(sensor):
+        mine = sensor == j
+        label = str(arrays["names"][j]) if j < len(arrays["names"]) else f"sensor {j}"
+        ax.plot(t[mine], z[mine], ".", color=f"C{j}", ms=3, label=f"{label}: z")
+        ax.plot(t[mine], model[mine], "-", color=f"C{j}", lw=1, label=fr"{label}: y($\hat\theta$)")
+    ax.set(xlabel="t", ylabel="measurement", xlim=(0, 1), title=r"(c) measurements and the model at $\hat\theta$")
+    if t.size:
+        ax.legend(fontsize=7, ncol=2)
 
 
 def plot_landscape(result, count: int, title: str = "", out=None):

@@ -77,71 +77,105 @@ def run_study(study: Study, output: str | Path | None = None, client=None, sched
     tasks = expand(study) if tasks is None else tasks
     validate_tasks(tasks)
     out = Path(output) if output is not None else Path("results") / study.name
-    try:
-        study_text = study.path.read_bytes()  # for the manifest's hash
-    except OSError as exc:
-        raise InputError(str(study.path), f"cannot read the study file ({exc.strerror})") from None
-    folder = RunFolder(out, case_path=str(study.path), case_text=study_text,
-                       command=command or ["oed", "study", str(study.path)], overwrite=overwrite,
-                       resume=not overwrite, claim_on_write=True, stage=True)
+    folder = _study_folder(study, out, overwrite, command)
     stream = stream if stream is not None else sys.stderr
     with folder:  # locked from here on
-        other = _other_command(folder.read_manifest(), out)
-        if other and not overwrite:
-            raise InputError("--output", f"{out} holds the results of {other}, not of a study; give another folder "
-                             f"(--overwrite replaces them)")
-        earlier = _earlier_results(out)
-        if earlier and not (resume or overwrite):
-            raise InputError("--output", f"{out} holds the results of an earlier study ({earlier}); give --resume "
-                             f"to keep what is complete and run the rest, --overwrite to run every task again, "
-                             f"or another folder")
+        _check_earlier(folder, out, resume, overwrite)
         folder.claim()
         work = folder.dir  # with --overwrite: beside the earlier study's files, swapped for them at the end
-        rows: dict[str, dict] = {}
-        if resume:
-            for task in tasks:
-                if (complete := completed_row(out, task)) is not None:
-                    rows[task.id] = complete[0]
-                    folder.wrote(*complete[1])
+        rows = _complete_rows(out, tasks, folder) if resume else {}
         reused = len(rows)
         pending = [t for t in tasks if t.id not in rows]
-        interrupted = False
         if progress and reused:
             print(f"oed study {study.name}: {reused} of {len(tasks)} tasks complete already (--resume)", file=stream)
+        interrupted = False
         if pending:
             bar = ProgressBar(len(pending), stream, f"oed study {study.name}") if progress else None
-            try:
-                if client is not None:
-                    _run_tasks(client, pending, work, rows, folder, bar)
-                else:
-                    with dask_client(workers=workers, scheduler=scheduler) as own:
-                        _run_tasks(own, pending, work, rows, folder, bar)
-            except KeyboardInterrupt:
-                interrupted = True
-                for task in pending:  # Ctrl-C may land between a task's marker and its row
-                    if task.id not in rows and (complete := completed_row(work, task)) is not None:
-                        rows[task.id] = {k: v for k, v in complete[0].items() if k != "reused"}
-                        folder.wrote(*complete[1])
-        written = [rows[t.id] for t in tasks if t.id in rows]  # their files where they are now ...
-        ordered = [{**row, "results": str(folder.final(row["results"]))} for row in written]  # ... and will be
-        files = write_table(study, ordered, work)
-        report = COMMANDS[study.command].report
-        if report is not None and ordered and not interrupted:
-            files.extend(report(study, written, work))
-        if study.plot and not interrupted:
-            picture = plot_study(study, ordered, work / study.plot)
-            if picture is not None:
-                files.append(picture)
-        folder.wrote(*files)
-        failed = sum(r["status"] == "failed" for r in ordered)
-        folder.finish("interrupted" if interrupted else "done",
-                      note=f"{failed} of {len(ordered)} tasks failed" if failed else "")
-        if overwrite:  # the earlier study's task folders that this one does not have are empty now
-            for old in out.iterdir():
-                if old.is_dir() and not old.is_symlink() and not any(old.iterdir()):
-                    old.rmdir()
+            interrupted = _run_pending(client, scheduler, workers, pending, work, rows, folder, bar)
+        ordered, files = _write_outputs(study, tasks, rows, folder, interrupted)
+        if overwrite:
+            _remove_emptied(out)
     return StudyResult(rows=ordered, output=out, files=[folder.final(f) for f in files], interrupted=interrupted,
                        reused=reused)
+
+
+def _study_folder(study: Study, out: Path, overwrite: bool, command: list[str] | None) -> RunFolder:
+    """The run folder of the study, with the study file's bytes for the manifest's hash."""
+    try:
+        study_text = study.path.read_bytes()
+    except OSError as exc:
+        raise InputError(str(study.path), f"cannot read the study file ({exc.strerror})") from None
+    return RunFolder(out, case_path=str(study.path), case_text=study_text,
+                     command=command or ["oed", "study", str(study.path)], overwrite=overwrite,
+                     resume=not overwrite, claim_on_write=True, stage=True)
+
+
+def _check_earlier(folder: RunFolder, out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse a folder that holds another command's results, or an earlier study's without --resume/--overwrite."""
+    other = _other_command(folder.read_manifest(), out)
+    if other and not overwrite:
+        raise InputError("--output", f"{out} holds the results of {other}, not of a study; give another folder "
+                         f"(--overwrite replaces them)")
+    earlier = _earlier_results(out)
+    if earlier and not (resume or overwrite):
+        raise InputError("--output", f"{out} holds the results of an earlier study ({earlier}); give --resume "
+                         f"to keep what is complete and run the rest, --overwrite to run every task again, "
+                         f"or another folder")
+
+
+def _complete_rows(out: Path, tasks: list[Task], folder: RunFolder) -> dict[str, dict]:
+    """--resume: the rows of the tasks complete in the folder already (their files kept)."""
+    rows: dict[str, dict] = {}
+    for task in tasks:
+        if (complete := completed_row(out, task)) is not None:
+            rows[task.id] = complete[0]
+            folder.wrote(*complete[1])
+    return rows
+
+
+def _run_pending(client, scheduler, workers, pending: list[Task], work: Path, rows: dict, folder: RunFolder,
+                 bar) -> bool:
+    """Run the pending tasks on `client` (or a cluster of its own), their rows into `rows`; True if interrupted."""
+    try:
+        if client is not None:
+            _run_tasks(client, pending, work, rows, folder, bar)
+        else:
+            with dask_client(workers=workers, scheduler=scheduler) as own:
+                _run_tasks(own, pending, work, rows, folder, bar)
+    except KeyboardInterrupt:
+        for task in pending:  # Ctrl-C may land between a task's marker and its row
+            if task.id not in rows and (complete := completed_row(work, task)) is not None:
+                rows[task.id] = {k: v for k, v in complete[0].items() if k != "reused"}
+                folder.wrote(*complete[1])
+        return True
+    return False
+
+
+def _write_outputs(study: Study, tasks: list[Task], rows: dict, folder: RunFolder, interrupted: bool):
+    """The table, the command's report and the study's plot; the folder finished. (rows in task order, files)"""
+    work = folder.dir
+    written = [rows[t.id] for t in tasks if t.id in rows]  # their files where they are now ...
+    ordered = [{**row, "results": str(folder.final(row["results"]))} for row in written]  # ... and will be
+    files = write_table(study, ordered, work)
+    report = COMMANDS[study.command].report
+    if report is not None and ordered and not interrupted:
+        files.extend(report(study, written, work))
+    if study.plot and not interrupted:
+        picture = plot_study(study, ordered, work / study.plot)
+        if picture is not None:
+            files.append(picture)
+    folder.wrote(*files)
+    failed = sum(r["status"] == "failed" for r in ordered)
+    folder.finish("interrupted" if interrupted else "done",
+                  note=f"{failed} of {len(ordered)} tasks failed" if failed else "")
+    return ordered, files
+
+
+def _remove_emptied(out: Path) -> None:
+    """--overwrite: the earlier study's task folders that this one does not have are empty now."""
+    for old in out.iterdir():
+        if old.is_dir() and not old.is_symlink() and not any(old.iterdir()):
+            old.rmdir()
 
 
 def _run_tasks(client, tasks: list[Task], out: Path, rows: dict, folder: RunFolder, bar) -> None:
