@@ -59,7 +59,7 @@ def with_strategy(table: str) -> str:
 # -- options ------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("options, field, words", [
-    ({"basin": "cold"}, "online.strategy.basin", "'global', 'warm'"),
+    ({"basin": "cold"}, "online.strategy.basin", "one of global, warm"),
     ({"basin_threshold": -0.1}, "online.strategy.basin_threshold", ">= 0"),
     ({"basin_threshold": math.inf}, "online.strategy.basin_threshold", ">= 0"),
     ({"basin_threshold": True}, "online.strategy.basin_threshold", ">= 0"),

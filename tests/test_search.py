@@ -87,7 +87,7 @@ def test_response_gradient_matches_finite_differences():
 def test_search_options_name_the_bad_field():
     from oed.errors import InputError
 
-    with pytest.raises(InputError, match=r"search\.starts.*>= 1"):
+    with pytest.raises(InputError, match=r"search\.starts: must be an integer in \[1, 10000\]"):
         SearchOptions(starts=0)
     with pytest.raises(InputError, match=r"search\.path_tolerance.*\(0, 1\)"):
         SearchOptions(path_tolerance=2.0)
@@ -273,7 +273,7 @@ def test_the_case_file_sets_or_turns_off_the_global_phase():
     assert search_options(tuned, starts=40, seed=None) == SearchOptions(starts=40, seed=3)
     assert search_options(tuned, enabled=False) is None
     assert search_options(oed.parse_case(text + "\n[design.search]\nenabled = false\n")) is None
-    for table, field in (("starts = 0", r"design\.search\.starts.*>= 1"), ("enabled = 1", r"design\.search\.enabled"),
+    for table, field in (("starts = 0", r"design\.search\.starts.*\[1, 10000\]"), ("enabled = 1", r"design\.search\.enabled"),
                          ("start = 5", r"design\.search.*start")):
         with pytest.raises(InputError, match=field):
             oed.parse_case(text + f"\n[design.search]\n{table}\n")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from oed.cases.validate import bounded, choice, integer
+from oed.cases.validate import bounded, choice, integer, number, renamed
 from oed.errors import InputError
 
 
@@ -56,3 +56,24 @@ def test_bounded_rejects_what_lies_outside_or_is_no_number(value):
 def test_bounded_returns_a_float_within_the_closed_range():
     assert bounded(0, "a.x", 0.0, 1.0) == 0.0 and type(bounded(1, "a.x", 0.0, 1.0)) is float
     assert bounded(0.25, "a.x", 0.0, 1.0) == 0.25
+
+
+@pytest.mark.parametrize("value, expected", [
+    (-0.5, "a.x: must be a finite number >= 0 (a share), got -0.5"),
+    (float("inf"), "a.x: must be a finite number >= 0 (a share), got inf"),
+    (True, "a.x: must be a finite number >= 0 (a share), got True"),
+    (2, "a.x: must be a finite number >= 0 and <= 1 (a share), got 2"),
+])
+def test_number_with_a_note_says_the_whole_range_in_every_message(value, expected):
+    high = 1 if value == 2 else float("inf")
+    with pytest.raises(InputError) as info:
+        number(value, "a.x", low=0, high=high, note="a share")
+    assert str(info.value) == expected
+
+
+def test_renamed_replaces_a_whole_leading_name_only():
+    error = InputError("simulator.seed", "must be an integer >= 0, got -1")
+    assert renamed(error, "simulator.seed", "online.seed").field == "online.seed"
+    assert renamed(InputError("simulator.seed[0]", "m"), "simulator.seed", "online.seed").field == "online.seed[0]"
+    assert renamed(InputError("simulator.seeds", "m"), "simulator.seed", "online.seed").field == "simulator.seeds"
+    assert renamed(error, "estimator", "online.estimator") is error

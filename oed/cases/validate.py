@@ -54,8 +54,10 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
 
 def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
     """`exc` with the `prefix` of its field said as `alias` (a component's own names said as the case file says
-    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix`."""
-    if alias == prefix or not exc.field.startswith(prefix):
+    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix` (as
+    whole names: "search" is the prefix of search.starts and search[0], not of searches)."""
+    rest = exc.field[len(prefix):]
+    if alias == prefix or not exc.field.startswith(prefix) or rest[:1] not in ("", ".", "["):
         return exc
     return InputError(alias + exc.field[len(prefix):], exc.message)
 
@@ -79,13 +81,21 @@ def _short(value: Any, limit: int = 80) -> str:
     return shown if len(shown) <= limit else shown[:limit] + f"... ({len(shown)} characters)"
 
 
-def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf) -> float:
+def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf,
+           note: str = "") -> float:
+    """`value` as a float if it is a finite number (not a boolean) >= low (> low if `low_open`) and <= high; else
+    an InputError naming `where`. With a `note` (a few words on what the number means), every message says the
+    whole range and the note in brackets."""
+    if note:
+        lower = "" if low == -math.inf else f" {'>' if low_open else '>='} {low}"
+        upper = "" if high == math.inf else (" and" if lower else "") + f" <= {high}"
+        wanted = f"a finite number{lower}{upper} ({note})"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(where, f"must be a finite number, got {_short(value)}")
+        raise InputError(where, f"must be {wanted if note else 'a finite number'}, got {_short(value)}")
     if value < low or (low_open and value == low):
-        raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
+        raise InputError(where, f"must be {wanted if note else ('>' if low_open else '>=') + f' {low}'}, got {value}")
     if value > high:
-        raise InputError(where, f"must be <= {high}, got {value}")
+        raise InputError(where, f"must be {wanted if note else f'<= {high}'}, got {value}")
     return float(value)
 
 

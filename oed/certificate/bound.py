@@ -24,7 +24,7 @@ from oed.certificate.field import CellField
 from oed.certificate.frankwolfe import Relaxation
 from oed.certificate.grid import CellGrid, Layers, Reach, automatic_grid, cell_mask, check_cells, node_boxes
 from oed.certificate.sweep import node_minimum, sweep, window_argmin
-from oed.cases.validate import format_bytes, memory_limit
+from oed.cases.validate import format_bytes, integer, memory_limit, number
 from oed.core.fim import fisher_information, quadrature_nodes, trapezoid_weights
 from oed.core.geometry import Box
 from oed.core.problem import Trajectories
@@ -55,18 +55,13 @@ class CertifyOptions:
         where = "design.certify"
         if self.cells is not None:
             check_cells(self.cells, f"{where}.cells")
-        for name, low in (("block", 1), ("refine", 0), ("iterations", 1)):
-            value = getattr(self, name)
-            if value is None and name == "block":
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise InputError(f"{where}.{name}", f"must be an integer >= {low}, got {value!r}")
-        if self.refine > 4:
-            raise InputError(f"{where}.refine", f"must be an integer in [0, 4] (halvings of the spacing: each "
-                             f"quarters the cells' area and multiplies the memory by 4), got {self.refine}")
-        if isinstance(self.tolerance, bool) or not isinstance(self.tolerance, (int, float)) \
-                or not (math.isfinite(self.tolerance) and self.tolerance > 0):
-            raise InputError(f"{where}.tolerance", f"must be a number > 0, got {self.tolerance!r}")
+        if self.block is not None:
+            integer(self.block, f"{where}.block", low=1)
+        integer(self.refine, f"{where}.refine", low=0, high=4,
+                note="halvings of the spacing: each quarters the cells' area and multiplies the memory by 4")
+        integer(self.iterations, f"{where}.iterations", low=1)
+        number(self.tolerance, f"{where}.tolerance", low=0, low_open=True, note="the relaxed gap that stops the "
+               "iterations")
 
     @classmethod
     def from_value(cls, value, where: str = "design.certify") -> "CertifyOptions | None":
@@ -360,50 +355,18 @@ def preflight(problem, options: CertifyOptions, where: str = "design.certify") -
 def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, earlier_fims, options) -> dict:
     """Frank-Wolfe on one level: the bound at the design's FIM, at the coarser levels' best M_bar, then at each
     iterate; the best is kept."""
-    relaxation = Relaxation(base, [len(g.names) for g in level.groups])
-    index = {name: (gi, g) for gi, g in enumerate(level.groups) for name in g.names}
     best = {"bound": -math.inf}
 
     def evaluate(fim, add_vertices: bool):
-        value = float(criterion.value(fim))
-        if not math.isfinite(value):  # a singular M_bar gives no linearization
-            return -math.inf, [], None
-        gradient = criterion.gradient(fim)
-        gradient = (gradient + gradient.T) / 2
-        bound_nodes, centre_nodes, centre_values = level.node_bounds(gradient)
-        certified_layers, centre_layers = level.layer_sum(bound_nodes), level.layer_sum(centre_nodes)
-        total, error, linear = 0.0, 0.0, 0.0
-        new = []
-        for gi, group in enumerate(level.groups):
-            n = len(group.names)
-            low, cells = sweep(certified_layers, group.footprints, group.allowed, group.start)
-            total += n * group.precision * low
-            on_path = certified_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
-            centre_on_path = centre_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
-            error += n * group.precision * float(np.sum(centre_on_path - on_path))
-            if add_vertices:
-                low_c, cells_c = sweep(centre_layers, group.footprints, group.allowed, group.start)
-                node_cells = level.node_cells(cells_c, centre_values)
-                vertex = level.vertex(node_cells, group.precision)
-                linear += n * float(np.sum(gradient * vertex))
-                new.append((gi, vertex, node_cells))
-        constant = value + float(np.sum(gradient * (base - fim)))
-        # roundoff of the sums is relative to |<G, M>|-sized terms; the allowance depends on M_bar alone, not on the
-        # grid, so that a refined grid's bound at the same M_bar is never below the coarser one's
-        allowance = ROUNDOFF * (abs(value) + float(np.sum(np.abs(gradient * fim)) + np.sum(np.abs(gradient * base))))
-        bound = constant + total - allowance
+        bound, error, new, relaxed_gap = _bound_at(level, criterion, base, fim, add_vertices)
         if bound > best["bound"]:
             best.update(bound=bound, fim=np.array(fim), error_term=error)
-        relaxed_gap = value - (constant + linear) if add_vertices else None
         return bound, new, relaxed_gap
 
     design_bound, _, _ = evaluate(design_fim, add_vertices=False)
     for fim in earlier_fims:  # the coarser grids' best M_bar: this grid's bound there is at least theirs
         evaluate(fim, add_vertices=False)
-    for j, v in enumerate(vehicles):  # the design itself, snapped to the cells, starts the iterates
-        gi, group = index[v.name]
-        cells = level.grid.cells_of(positions[j])
-        relaxation.add(gi, level.vertex(cells, group.precision), cells, 1.0 / (len(relaxation.weights[gi]) + 1))
+    relaxation = _design_relaxation(level, base, positions, vehicles)
     iterations, relaxed_psi = 0, math.nan
     for iterations in range(1, options.iterations + 1):
         fim = relaxation.fim()
@@ -420,6 +383,50 @@ def _run_level(level: _Level, criterion, base, design_fim, positions, vehicles, 
     return {"bound": best["bound"], "best_fim": best["fim"], "error_term": best["error_term"],
             "design_bound": design_bound, "relaxed_psi": relaxed_psi, "iterations": iterations,
             "cells": level.grid.shape, "density": relaxation.occupation(level.grid.shape, level.weights)}
+
+
+def _bound_at(level: _Level, criterion, base, fim, add_vertices: bool):
+    """The certified lower bound linearized at M_bar = fim: (bound, its error term, the relaxation's new vertices
+    if asked, the relaxed gap if asked); -inf and nothing else at a singular M_bar (no linearization)."""
+    value = float(criterion.value(fim))
+    if not math.isfinite(value):
+        return -math.inf, None, [], None
+    gradient = criterion.gradient(fim)
+    gradient = (gradient + gradient.T) / 2
+    bound_nodes, centre_nodes, centre_values = level.node_bounds(gradient)
+    certified_layers, centre_layers = level.layer_sum(bound_nodes), level.layer_sum(centre_nodes)
+    total, error, linear = 0.0, 0.0, 0.0
+    new = []
+    for gi, group in enumerate(level.groups):
+        n = len(group.names)
+        low, cells = sweep(certified_layers, group.footprints, group.allowed, group.start)
+        total += n * group.precision * low
+        on_path = certified_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
+        centre_on_path = centre_layers[np.arange(cells.shape[0]), cells[:, 0], cells[:, 1]]
+        error += n * group.precision * float(np.sum(centre_on_path - on_path))
+        if add_vertices:
+            low_c, cells_c = sweep(centre_layers, group.footprints, group.allowed, group.start)
+            node_cells = level.node_cells(cells_c, centre_values)
+            vertex = level.vertex(node_cells, group.precision)
+            linear += n * float(np.sum(gradient * vertex))
+            new.append((gi, vertex, node_cells))
+    constant = value + float(np.sum(gradient * (base - fim)))
+    # roundoff of the sums is relative to |<G, M>|-sized terms; the allowance depends on M_bar alone, not on the
+    # grid, so that a refined grid's bound at the same M_bar is never below the coarser one's
+    allowance = ROUNDOFF * (abs(value) + float(np.sum(np.abs(gradient * fim)) + np.sum(np.abs(gradient * base))))
+    relaxed_gap = value - (constant + linear) if add_vertices else None
+    return constant + total - allowance, error, new, relaxed_gap
+
+
+def _design_relaxation(level: _Level, base, positions, vehicles) -> Relaxation:
+    """The relaxation's first iterate: the design itself, each vehicle's path snapped to the cells."""
+    relaxation = Relaxation(base, [len(g.names) for g in level.groups])
+    index = {name: (gi, g) for gi, g in enumerate(level.groups) for name in g.names}
+    for j, v in enumerate(vehicles):
+        gi, group = index[v.name]
+        cells = level.grid.cells_of(positions[j])
+        relaxation.add(gi, level.vertex(cells, group.precision), cells, 1.0 / (len(relaxation.weights[gi]) + 1))
+    return relaxation
 
 
 def _trajectories(design):

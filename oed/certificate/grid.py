@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.errors import InputError
+from oed.cases.validate import integer
 from oed.core.geometry import Box
 
 #: a relative allowance on reach radii against roundoff: a reach is never computed shorter than it is
@@ -186,6 +186,4 @@ def automatic_grid(bounds, times: np.ndarray, speed: float, cells: int | None, b
 
 
 def check_cells(value, field: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:
-        raise InputError(field, f"must be an integer >= 2 (cells along the longer side of the region), got {value!r}")
-    return int(value)
+    return integer(value, field, low=2, note="cells along the longer side of the region")

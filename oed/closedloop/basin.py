@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oed.cases.validate import choice, integer, number
 from oed.closedloop.records import BasinRecord
 from oed.core.geometry import Path, Window
 from oed.core.problem import Trajectories
@@ -78,21 +79,14 @@ class BasinOptions:
     basin_trigger: float = 0.01
 
     def __post_init__(self):
-        if self.basin not in BASIN_RULES:
-            raise InputError(f"{WHERE}.basin", f"must be one of {', '.join(repr(r) for r in BASIN_RULES)} (a "
-                             f"global phase at every re-plan may change basin; always warm), got {self.basin!r}")
-        threshold = self.basin_threshold
-        if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold < math.inf:
-            raise InputError(f"{WHERE}.basin_threshold", f"must be a number >= 0 (in units of the criterion: "
-                             f"0.01 in Psi_D is 1% in det M), got {threshold!r}")
-        trigger = self.basin_trigger
-        if isinstance(trigger, bool) or not isinstance(trigger, (int, float)) or not 0 <= trigger < math.inf:
-            raise InputError(f"{WHERE}.basin_trigger", f"must be a number >= 0 (the estimate's relative change "
-                             f"since the last global phase; 0: one at every re-plan), got {trigger!r}")
+        choice(self.basin, f"{WHERE}.basin", BASIN_RULES,
+               note="global: a global phase at every re-plan may change basin; warm: always warm")
+        number(self.basin_threshold, f"{WHERE}.basin_threshold", low=0,
+               note="in units of the criterion: 0.01 in Psi_D is 1% in det M")
+        number(self.basin_trigger, f"{WHERE}.basin_trigger", low=0,
+               note="the estimate's relative change since the last global phase; 0: one at every re-plan")
         for name, low, high in (("basin_starts", 1, 10_000), ("basin_segments", 1, 1000), ("basin_seed", 0, 2**31)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer in [{low}, {high}], got {value!r}")
+            integer(getattr(self, name), f"{WHERE}.{name}", low, high)
 
     @property
     def changes_basin(self) -> bool:

@@ -41,7 +41,7 @@ import numpy as np
 
 from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed
 from oed.cases.run_options import resolve_search
-from oed.cases.validate import no_unknown_keys, number, table, text, vector
+from oed.cases.validate import integer, no_unknown_keys, number, table, text, vector
 from oed.design.search import SearchOptions
 from oed.errors import InputError
 
@@ -138,14 +138,10 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
         raise InputError("online.sample_every", f"must lie in [{tf / MAX_SAMPLES_PER_SENSOR:g}, {tf:g}] (the "
                          f"horizon / {MAX_SAMPLES_PER_SENSOR}, at most {MAX_SAMPLES_PER_SENSOR} samples per "
                          f"sensor, to the horizon), got {sample_every:g}")
-    latency = data.get("latency", 0)
-    if isinstance(latency, bool) or latency not in (0, 1):
-        raise InputError("online.latency", f"must be 0 (a plan acts at once, as in the paper) or 1 (one segment "
-                         f"later), got {latency!r}")
-    chosen = data.get("seed", 0) if seed is None else seed
-    field_name = "--seed" if seed is not None else "online.seed"
-    if isinstance(chosen, bool) or not isinstance(chosen, int) or chosen < 0:
-        raise InputError(field_name, f"must be an integer >= 0, got {chosen!r}")
+    latency = integer(data.get("latency", 0), "online.latency", low=0, high=1,
+                      note="0: a plan acts at once, as in the paper; 1: one segment later")
+    chosen = integer(data.get("seed", 0) if seed is None else seed, "--seed" if seed is not None else "online.seed",
+                     low=0)
     strategy, strategy_options = _strategy(data, registry)
     parts = {kind: _component(data, kind, default, registry)
              for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR))}
@@ -292,16 +288,19 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
     return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search)
 
 
+#: the fields of the online components said as the case file says them: what the experiment gives a component
+#: (the truth, the sampling, the seed; the first estimate, the case's theta^0) and the component's own options
+COMPONENT_FIELDS = (("simulator.theta_true", "online.theta_true"), ("simulator.sample_every", "online.sample_every"),
+                    ("simulator.seed", "online.seed"), ("simulator", "online.simulator"),
+                    ("estimator.theta0", "model.theta"), ("estimator", "online.estimator"))
+
+
 def _renamed(build):
-    """A component's own field names (simulator.sample_every) said as the case file says them (online.*)."""
+    """`build()`, its InputError's field said as the case file says it (`COMPONENT_FIELDS`, by `renamed`)."""
     try:
         return build()
     except InputError as exc:
-        head, _, rest = exc.field.partition(".")
-        if head in ("simulator", "estimator") and rest:
-            key = rest.split(".")[0].split("[")[0]
-            if key == "theta0":  # the first estimate is the case's theta^0
-                raise InputError("model.theta" + rest[len(key):], exc.message) from None
-            where = "online" if key in ("theta_true", "sample_every", "seed") else f"online.{head}"
-            raise InputError(f"{where}.{rest}", exc.message) from None
+        for prefix, alias in COMPONENT_FIELDS:
+            if (said := renamed(exc, prefix, alias)) is not exc:
+                raise said from None
         raise

@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from oed.cases.validate import integer, number
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
 from oed.design.knots import Knots, check_segments, knots_memory  # noqa: F401 (importable from here too)
@@ -87,22 +88,16 @@ class SearchOptions:
                           ("first_iterations", 1),
                           ("followed", 1), ("iterations", 1), ("converge", 1), ("hop_from", 0), ("hops", 0),
                           ("polish", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InputError(f"{WHERE}.{name}", f"must be an integer >= {low}, got {value!r}")
-        if self.starts > MAX_STARTS:
-            raise InputError(f"{WHERE}.starts", f"must be an integer in [1, {MAX_STARTS}] (each start is a few "
-                             f"SLSQP iterations on the cheap model), got {self.starts}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{WHERE}.seed", f"must be an integer >= 0, got {self.seed!r}")
+            if name != "starts":
+                integer(getattr(self, name), f"{WHERE}.{name}", low=low)
+        integer(self.starts, f"{WHERE}.starts", low=1, high=MAX_STARTS,
+                note="each start is a few SLSQP iterations on the cheap model")
+        integer(self.seed, f"{WHERE}.seed", low=0)
         for name in ("psi_tolerance", "path_tolerance", "refine_tolerance"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and 0 < value < 1):
                 raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {value!r}")
-        value = self.polish_within
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
-            raise InputError(f"{WHERE}.polish_within", f"must be a finite number >= 0 (a large one: all of "
-                             f"`polish`), got {value!r}")
+        number(self.polish_within, f"{WHERE}.polish_within", low=0, note="a large one: all of `polish`")
 
 
 # -- starts --------------------------------------------------------------------------

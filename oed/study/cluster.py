@@ -19,6 +19,7 @@ import signal
 from contextlib import contextmanager
 from typing import Iterator
 
+from oed.cases.validate import integer
 from oed.errors import InputError
 from oed.io.interrupt import sigint_handled_by
 
@@ -36,8 +37,8 @@ def default_workers() -> int:
 
 def check_options(workers: int | None, scheduler: str | None) -> None:
     """--workers and --scheduler as a command line gives them; InputError naming the option."""
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InputError("--workers", f"must be an integer >= 1, got {workers!r}")
+    if workers is not None:
+        integer(workers, "--workers", low=1)
     if workers is not None and scheduler:
         raise InputError("--workers", "sizes the local cluster; with --scheduler the cluster has its own workers")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+from oed.cases.validate import integer
 from oed.errors import InputError
 from oed.io import storage
 
@@ -76,8 +77,7 @@ def set_field(data: dict, name: str, value, base: str = "") -> None:
         array = _walk(data, steps + [None], where, base, create=False)
         if not isinstance(array, list):
             raise InputError(where, f"{_describe(steps)} is not an array in the base case {base}")
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise InputError(where, f"the number of entries must be an integer >= 0, got {value!r}")
+        integer(value, where, low=0, note="the number of entries")
         if value > len(array):
             raise InputError(where, f"asks for {value} entries but the base case {base} has {len(array)} in "
                                     f"{_describe(steps)}; give the base at least {value} (len() keeps the first n)")

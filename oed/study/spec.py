@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from oed.cases.case import parse_toml, read_case_text
+from oed.cases.validate import integer
 from oed.errors import InputError
 from oed.study.commands import COMMANDS
 from oed.study.fields import parse_name, sweep_field
@@ -151,17 +152,15 @@ def _axis_values(name: str, spec) -> list:
     start, stop = spec["start"], spec["stop"]
     if "num" in spec:
         num = spec["num"]
-        if not isinstance(num, int) or not 1 <= num <= MAX_TASKS:
-            raise InputError(f"{where}.num", f"must be an integer in [1, {MAX_TASKS}], got {num!r}")
+        integer(num, f"{where}.num", low=1, high=MAX_TASKS)
         if num == 1:
             return [start]
         # 12 significant digits: 0.3..1.0 in 8 steps gives 0.4, not 0.39999999999999997
         return [float(f"{start + (stop - start) * i / (num - 1):.12g}") for i in range(num)]
     step = spec["step"]
     for key in ("start", "stop", "step"):
-        if not isinstance(spec[key], int):
-            raise InputError(f"{where}.{key}", f"must be an integer (step ranges are integers; for numbers between, "
-                                               f"give num instead of step), got {spec[key]!r}")
+        integer(spec[key], f"{where}.{key}", note="step ranges are integers; for numbers between, give num "
+                "instead of step")
     if step == 0 or (stop - start) * step < 0:
         raise InputError(f"{where}.step", f"must be non-zero and lead from start {start} to stop {stop}, got {step}")
     if (stop - start) // step + 1 > MAX_TASKS:
