@@ -149,7 +149,7 @@ def _print_run(case, result, files) -> None:
     if result.robust is not None:
         print(describe_robust(result.robust))
     print(f"status: {plan.status} ({plan.iterations} iterations; optimal: {plan.optimal})")
-    _print_polish(result.info.get("polish"))
+    _print_polish(result.polish)
     value = plan.criteria_hifi.get(plan.criterion)
     print(f"criterion {plan.criterion}: high fidelity Psi_{plan.criterion} = {_fmt(value)}"
           f"{_plus_minus(result.error, plan.criterion, value)}, model {_fmt(plan.criteria_model.get(plan.criterion))}")
@@ -167,12 +167,12 @@ def _print_run(case, result, files) -> None:
 
 def _print_polish(polish) -> None:
     """Which polish the design had: the global phase's own (no NLP built), or why the planner's NLP."""
-    if polish and polish["by"] == "global phase":
-        print(f"polish: {polish['method']}, {polish['segments']} segments, {polish['iterations']} iterations "
-              f"({polish['message']}); no NLP built: the cheap model is the high-fidelity one and the knots express "
+    if polish is not None and polish.by == "global phase":
+        print(f"polish: {polish.method}, {polish.segments} segments, {polish.iterations} iterations "
+              f"({polish.message}); no NLP built: the cheap model is the high-fidelity one and the knots express "
               "the whole problem")
-    elif polish and polish.get("why"):
-        print(f"polish: the planner's NLP ({polish['why']})")
+    elif polish is not None and polish.why:
+        print(f"polish: the planner's NLP ({polish.why})")
 
 
 def _print_starts(result, plan) -> None:

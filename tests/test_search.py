@@ -286,10 +286,11 @@ def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_buildin
     independent full solve and eq. 8 along its paths."""
     problem, planner, result = exact_search
     assert type(planner).setups == 0 and "setup" not in result.timings
-    polish = result.info["polish"]
-    assert polish["by"] == "global phase" and polish["nlp_built"] is False and polish["segments"] == 20
+    polish = result.polish
+    assert polish.by == "global phase" and polish.to_dict()["nlp_built"] is False and polish.segments == 20
+    assert "polish" not in result.info and result.to_dict()["info"]["polish"] == polish.to_dict()  # design.json's
     plan = result.plan
-    assert plan.optimal and plan.status == "Solve_Succeeded" and plan.iterations == polish["iterations"] > 0
+    assert plan.optimal and plan.status == "Solve_Succeeded" and plan.iterations == polish.iterations > 0
     assert result.starts[0].origin.startswith("global optimum 1 converged on 20 segments")
     assert plan.times.size == 21  # the refined grid
     np.testing.assert_allclose(plan.positions[:, 0], [[0.2, 0.3], [0.7, 0.6]], atol=1e-12)
@@ -314,7 +315,7 @@ def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():
     planner = CountingPlanner(segments=10)
     result = optimize(problem, planner, search=SMALL_SEARCH)
     assert type(planner).setups == 1
-    assert result.info["polish"] == {"by": "planner", "why": "a minimum distance (design.min_distance)"}
+    assert result.polish.to_dict() == {"by": "planner", "why": "a minimum distance (design.min_distance)"}
     polished = result.starts[0]  # the planner's solve from the best optimum
     assert polished.origin.startswith("global optimum 1, cheap Psi") and polished.iterations > 0
 
@@ -329,8 +330,8 @@ def test_an_unconverged_refined_optimum_is_left_to_the_planner(monkeypatch):
     planner = CountingPlanner(segments=10)
     result = optimize(small_sensor_problem(), planner, search=SearchOptions(starts=4, segments=10, polish=1,
                                                                             hops=0, converge=1))
-    assert type(planner).setups == 1 and result.info["polish"]["by"] == "planner"
-    assert result.info["polish"]["why"].startswith("SLSQP did not converge on the refined grid (Iteration limit")
+    assert type(planner).setups == 1 and result.polish.by == "planner"
+    assert result.polish.why.startswith("SLSQP did not converge on the refined grid (Iteration limit")
     assert result.starts[0].iterations > 0  # the planner's own solve
 
 
@@ -344,7 +345,7 @@ def test_a_run_polished_by_the_global_phase_never_imports_pyomo(tmp_path):
               "from oed.design.search import SearchOptions\n"
               f"_, result, _ = oed.run({str(case)!r}, {str(tmp_path / 'out')!r}, "
               "search=SearchOptions(starts=4, segments=6, polish=1, converge=1, hops=0))\n"
-              "print(json.dumps({'polish': result.info['polish']['by'], "
+              "print(json.dumps({'polish': result.polish.by, "
               "'imported': sorted(m for m in ('pyomo', 'casadi', 'matplotlib.pyplot') if m in sys.modules)}))\n")
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
                           env={**os.environ, "MPLBACKEND": "Agg"})
@@ -485,3 +486,20 @@ def test_the_polish_record_reads_back_every_stored_form():
         assert Polish.from_dict(stored).to_dict() == stored
     polish = Polish.from_dict(own)
     assert (polish.by, polish.segments, polish.iterations, polish.converged) == ("global phase", 20, 7, True)
+
+
+def test_the_polish_is_stored_where_it_always_was_and_loads_back_typed(exact_search, tmp_path):
+    """design.json keeps the polish under info["polish"] (old results load as before); `load_result` gives it back
+    as the result's typed `polish`, not among the details."""
+    import json
+
+    from oed.design.result import load_result
+
+    _, _, result = exact_search
+    result.save(tmp_path)
+    stored = json.loads((tmp_path / "design.json").read_text())["info"]["polish"]
+    assert stored == {"by": "global phase", "nlp_built": False, "method": result.polish.method,
+                      "segments": 20, "iterations": result.plan.iterations, "converged": True,
+                      "message": result.polish.message}
+    loaded = load_result(tmp_path)
+    assert loaded.polish == result.polish and "polish" not in loaded.info

@@ -187,7 +187,7 @@ class Loop:
             status=plan.status, optimal=plan.optimal, iterations=plan.iterations, adopted=True,
             criterion=plan.criterion, criterion_hifi=plan.criteria_hifi.get(plan.criterion),
             criterion_model=plan.criteria_model.get(plan.criterion), landscape=result.landscape,
-            polish=result.info.get("polish"))
+            polish=result.polish)
         if result.landscape is None:
             log.info(f"first plan: the planner's own starts ({len(result.starts)}), no global phase")
         return plan, result.timings

@@ -9,6 +9,7 @@ import math
 from dataclasses import dataclass, field
 
 from oed.closedloop.estimator import Estimate
+from oed.design.result import Polish
 from oed.design.search import Landscape
 
 __all__ = ["BasinRecord", "EstimateRecord", "PlanRecord", "Segment"]
@@ -114,14 +115,14 @@ class PlanRecord:
     criterion_model: float | None
     basin: BasinRecord | None = None  # the basin rule's word, when the strategy has one
     landscape: "Landscape | None" = None  # the global phase ahead of the plan (the first plan's), if it ran
-    polish: dict | None = None  # the first plan's polish (`oed.design.optimize`: result.info["polish"])
+    polish: Polish | None = None  # the first plan's polish (`oed.design.optimize`: `DesignResult.polish`)
 
     def to_dict(self) -> dict:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data.update(window=list(self.window), theta=list(self.theta),
                     basin=None if self.basin is None else self.basin.to_dict(),
                     landscape=None if self.landscape is None else self.landscape.to_dict(),
-                    polish=None if self.polish is None else dict(self.polish))
+                    polish=None if self.polish is None else self.polish.to_dict())
         return data
 
     @classmethod
@@ -132,7 +133,7 @@ class PlanRecord:
                    _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]),
                    None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]),
                    None if data.get("landscape") is None else Landscape.from_dict(data["landscape"]),
-                   None if data.get("polish") is None else dict(data["polish"]))
+                   None if data.get("polish") is None else Polish.from_dict(data["polish"]))
 
 
 @dataclass

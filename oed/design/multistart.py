@@ -62,7 +62,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     vehicles in box regions, no minimum distance or keep-out disc), the polish is the global phase's own: its
     best optimum converged by SLSQP on the refined control grid (2K segments), re-checked at high fidelity, and
     the planner is never set up (no NLP is built; if SLSQP did not converge there, the planner polishes);
-    `result.info["polish"]` says which polish ran, and why the planner's.
+    `result.polish` says which polish ran, and why the planner's.
 
     Without the global phase, with `grow` and two or more actuators that may share a path
     (`oed.design.planner.one_actuator_problem`), and a planner that offers a `sibling`, one more start comes last: the
@@ -96,12 +96,10 @@ def optimize(problem: DesignProblem, planner: Planner, *, on_start: Callable[[Pl
     best = _best(problem, plans, reports, interrupted)
     timings["pde"] = problem.stats["pde_seconds"]
     info = {"spread": _spread(plans, reports, len(starts))}
-    if search is not None:
-        info["polish"] = polish.to_dict()
     if interrupted:
         log.warning(f"interrupted: keeping the best of {len(reports)} finished start(s)")
     return DesignResult(best, reports, timings, info, interrupted, given_paths(problem), landscape,
-                        plan_error(problem, best))
+                        plan_error(problem, best), polish=polish if search is not None else None)
 
 
 @dataclass(frozen=True)

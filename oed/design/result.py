@@ -58,6 +58,7 @@ class DesignResult:
     error: FIMError | None = None  # the estimated error of the plan's high-fidelity FIM and criteria
     certificate: Certificate | None = None  # the lower bound beside the design (`oed.certify`), if asked for
     robust: dict | None = None  # [design.robust]: the design and the nominal one scored on the samples (oed.design.robust)
+    polish: Polish | None = None  # which polish followed the global phase (None: no global phase ran)
 
     # the plan's main fields, for convenience
     @property
@@ -83,12 +84,6 @@ class DesignResult:
     @property
     def value_hifi(self) -> float:
         return self.plan.value_hifi
-
-    @property
-    def polish(self) -> Polish | None:
-        """Which polish followed the global phase (None: none ran), read from its stored form `info["polish"]`."""
-        data = self.info.get("polish")
-        return None if data is None else Polish.from_dict(data)
 
     def positions_of(self, role: str) -> dict[str, np.ndarray]:
         return {n: self.plan.positions[j] for j, (n, r) in enumerate(zip(self.plan.names, self.plan.roles)) if r == role}
@@ -121,7 +116,7 @@ class DesignResult:
             "landscape": None if self.landscape is None else self.landscape.to_dict(),
             "error": None if self.error is None else self.error.to_dict(),
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
-            "info": {**plan.info, **self.info},
+            "info": {**plan.info, **self.info, **({} if self.polish is None else {"polish": self.polish.to_dict()})},
         }
         if self.certificate is not None:
             out["certificate"] = self.certificate.to_dict()
@@ -166,11 +161,13 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
     certificate = None
     if data.get("certificate") is not None:
         certificate = Certificate.from_dict(data["certificate"], arrays)
+    info = dict(data.get("info", {}))
+    polish = info.pop("polish", None)  # design.json keeps it among the details, as it always did
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
-                        data.get("info", {}), data.get("interrupted", False), data.get("given", {}),
+                        info, data.get("interrupted", False), data.get("given", {}),
                         None if landscape is None else Landscape.from_dict(landscape),
                         error=None if error is None else FIMError.from_dict(error), certificate=certificate,
-                        robust=data.get("robust"))
+                        robust=data.get("robust"), polish=None if polish is None else Polish.from_dict(polish))
 
 
 @dataclass(frozen=True)

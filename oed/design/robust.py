@@ -194,7 +194,7 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
         clock = time.perf_counter()
         problem.robust_reference = references(problem, search, client)
         timings["references"] = time.perf_counter() - clock
-    landscape, polish = None, {"by": "planner", "why": "the planner's own convex problem over the samples"}
+    landscape, polish = None, Polish("planner", "the planner's own convex problem over the samples")
     clock = time.perf_counter()
     if planner.descends_from_starts:
         phase = global_phase(problem, search, client=client)
@@ -218,8 +218,8 @@ def optimize(problem: DesignProblem, planner: Planner, *, search: SearchOptions 
     robust = _summary(problem, best_score, nominal_score, timings, nominal_phase, best is nominal.plan)
     robust["nominal_trajectories"] = {"times": nominal.plan.times.tolist(), "positions": nominal.plan.positions.tolist()}
     log.info(describe(robust))
-    result = DesignResult(best, reports, {**nominal.timings, **timings}, {"polish": polish},
-                          nominal.interrupted, nominal.given, landscape, nominal.error)
+    result = DesignResult(best, reports, {**nominal.timings, **timings}, {}, nominal.interrupted, nominal.given,
+                          landscape, nominal.error, polish=polish)
     result.robust = robust
     return result
 
@@ -259,12 +259,12 @@ def _polish(problem: DesignProblem, planner: Planner, candidates, should_stop) -
     return plans, reports
 
 
-def _polish_info(problem: DesignProblem, phase) -> dict:
+def _polish_info(problem: DesignProblem, phase) -> Polish:
     fine = phase.refined_report
     if own_polish(problem):
         return Polish("global phase", method="SLSQP on the path knots of the robust model", segments=fine.segments,
-                      iterations=fine.iterations, converged=fine.converged, message=fine.message).to_dict()
-    return Polish("planner", "the planner's robust objective: the smoothed aggregate, exact per-sample gradients").to_dict()
+                      iterations=fine.iterations, converged=fine.converged, message=fine.message)
+    return Polish("planner", "the planner's robust objective: the smoothed aggregate, exact per-sample gradients")
 
 
 def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,
