@@ -2,6 +2,10 @@
 
 Exit status: 0 done, 1 a solver or plugin failed (or a write failed), 2 bad
 input (one line naming the field), 130 interrupted (what finished is kept).
+
+(Over 400 lines: the parser, the text each command prints and the one place every error becomes its exit
+status belong to the command; `oed plot` and the robust-design options are `oed.plot_commands` and
+`oed.robust_commands`, `oed study` is `oed.study.cli`.)
 """
 
 from __future__ import annotations

@@ -2,6 +2,9 @@
 
 Static vehicles are an x; a moving vehicle's start is marked o and its end v
 (Figs. 2 and 4-8). Figures are written atomically (`oed.io.storage`).
+
+(Over 400 lines: every figure shares the one deferred matplotlib import and the helper process that draws
+while a design runs (`FigureWriter`); the certificate's picture is `oed.certificate.picture`.)
 """
 
 from __future__ import annotations

@@ -10,6 +10,9 @@ sensor; relaxing each sensor's path to the time-expanded grid (`oed.certificate.
 a lower bound over the cells it may occupy (`oed.certificate.field`) makes it a shortest path (`oed.certificate.sweep`)
 whose value is below the continuous minimum. The design's FIM is the first M_bar; Frank-Wolfe iterates on the
 relaxation (`oed.certificate.frankwolfe`) are the next, and the best bound over them is kept.
+
+(Over 400 lines: the bound, its options and the levels of refinement are one argument, whose assumptions are
+checked where it is made; the grid, the field's bounds, the sweep and Frank-Wolfe are modules of their own.)
 """
 
 from __future__ import annotations

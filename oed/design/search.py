@@ -28,6 +28,9 @@ from there (perturbed, re-optimized, kept when better); the best distinct few ar
 then the optima are clustered by criterion and path distance (`Landscape`: the followed starts' basins). The best distinct few become the planner's starts (`Guess`, `exact`), on a control grid whose
 refinement (K -> 2K, re-optimized) is checked and stated (`Landscape.refinement`). The knots and their
 constraints are `oed.design.knots`; the records of what was found and the one clustering, `oed.design.landscape`.
+
+(Over 400 lines: the starts, the screening, the convergence and the refinement are the stages of one search that
+share its options and its cheap model; the cheap models are `oed.design.search_models`.)
 """
 
 from __future__ import annotations
