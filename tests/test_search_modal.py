@@ -146,12 +146,10 @@ def test_cheap_model_chooses_kernels_for_static_sensors_and_modes_otherwise():
 
 
 class NoModes(Diffusion2D):
-    """A model with neither response kernels nor a modal model."""
+    """A model with neither response kernels nor a modal model (both withdrawn from the diffusion model's)."""
 
-    offers_source_response = False
-
-    def modal_model(self, theta, modes):
-        raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+    source_response = None
+    modal_model = None
 
 
 def test_a_model_without_a_modal_model_is_refused_with_the_reasons():

@@ -2,15 +2,13 @@
 
 The helpers take a value as TOML gives it (numbers, strings, booleans, arrays,
 tables) and the dotted field name to blame. `check_options` checks a plugin's
-options against the annotations of its declared `Options` dataclass (or, for a
-plugin that declares none, of its constructor), so every plugin gets type
-errors as one clear line without writing the checks itself; `Registry.create`
-calls it.
+options against the annotations of its declared `Options` dataclass, so every
+plugin gets type errors as one clear line without writing the checks itself;
+`Registry.create` calls it.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 import os
 import re
@@ -253,20 +251,19 @@ def _describe(hint: Any) -> str:
     return ""
 
 
-def option_hints(factory) -> dict[str, Any]:
-    """The annotated keyword options of a plugin class or function (dataclasses included)."""
-    target = factory.__init__ if inspect.isclass(factory) and not hasattr(factory, "__dataclass_fields__") else factory
+def option_hints(declared: type) -> dict[str, Any]:
+    """The annotated fields of a plugin's declared `Options` dataclass."""
     try:
-        hints = typing.get_type_hints(target)
+        hints = typing.get_type_hints(declared)
     except Exception:  # unresolvable annotations: no type checks, never a crash
         return {}
     hints.pop("return", None)
     return hints
 
 
-def check_options(factory, options: dict, where: str) -> None:
-    """Raise `InputError` for an option whose value does not fit the factory's annotation."""
-    hints = option_hints(factory)
+def check_options(declared: type, options: dict, where: str) -> None:
+    """Raise `InputError` for an option whose value does not fit its annotation in the declared `Options`."""
+    hints = option_hints(declared)
     for key, value in options.items():
         if key in hints and _accepts(value, hints[key]) is False:
             raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {_short(value)}")

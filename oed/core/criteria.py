@@ -11,6 +11,8 @@ from typing import Any
 
 import numpy as np
 
+from oed.core.capability import not_offered, offered
+
 
 class ConvexForm(ABC):
     """A criterion posed as a convex program in a FIM X that is affine in design weights (Kiefer's
@@ -47,8 +49,9 @@ class Criterion(ABC):
     name: str
     description: str
     convex: ConvexForm | None = None
-    #: declared by criteria that implement `nlp_objective` and `nlp_initialize` (the Pyomo.dae planners need them)
-    nlp_form: bool = False
+    #: the criterion implements `nlp_objective` (and, if it declares auxiliary variables, `nlp_initialize`): the
+    #: Pyomo.dae planners need it
+    nlp_form = offered("nlp_objective")
     #: declared by criteria convex in M on the positive definite matrices whose `gradient` is a (sub)gradient
     #: there: Psi(M') >= Psi(M) + trace(G(M) (M' - M)) for every positive definite M'. Certificates of sensor
     #: designs (`oed.certify`) need exactly that inequality, and refuse a criterion that does not declare it.
@@ -80,10 +83,10 @@ class Criterion(ABC):
 
         `fim` is an m x m nested list of Pyomo expressions, `block` a Pyomo
         Block on which auxiliary variables and constraints may be declared, and
-        `guess` a numeric FIM to initialize them. Criteria without one cannot
+        `guess` a numeric FIM to initialize them. Optional (`nlp_form`): criteria without one cannot
         be used as an NLP objective.
         """
-        raise NotImplementedError(f"criterion '{self.name}' has no smooth NLP formulation")
+        raise not_offered(self, "nlp_objective")
 
     def nlp_initialize(self, block, guess: np.ndarray) -> None:
         """Re-initialize the auxiliary variables of `nlp_objective` for a new guess."""

@@ -26,6 +26,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from oed.cases.validate import check_memory
+from oed.core.capability import not_offered, offered
 from oed.core.geometry import Box, Domain, Path, Window
 from oed.errors import InputError, OedError, PluginError
 
@@ -136,8 +137,8 @@ class Solution(ABC):
     parameter_names: tuple[str, ...]
     #: the actuators the solve was driven by, in the order `pullback` returns gradients
     actuators: tuple[Actuator, ...] = ()
-    #: the solution states bounds on g's second derivatives over pieces of the domain (`field_bounds`), declared
-    offers_field_bounds: bool = False
+    #: the solution states bounds on g's second derivatives over pieces of the domain: it implements `field_bounds`
+    offers_field_bounds = offered("field_bounds")
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -161,18 +162,19 @@ class Solution(ABC):
         """g and dg/dx on the tensor grid points1 x points2 of a 2-d domain at `times`, with bounds on the
         second derivatives of g over the pieces of a partition of the domain's bounding box: an
         `oed.certificate.field.FieldBounds`, what a certificate of a sensor design needs of the field (`oed.certify`).
-        The bounds must hold for the field as `evaluate` computes it, everywhere in each piece. Models whose
-        solutions cannot state them leave `offers_field_bounds` False and raise NotImplementedError."""
-        raise NotImplementedError(f"{type(self).__name__} states no bounds on its field's derivatives")
+        The bounds must hold for the field as `evaluate` computes it, everywhere in each piece. Optional: a solution
+        that implements it offers it (`offers_field_bounds`)."""
+        raise not_offered(self, "field_bounds")
 
     def pullback(self, x: np.ndarray, t: np.ndarray, g_bar: np.ndarray, y_bar: np.ndarray | None = None) -> list[np.ndarray]:
         """Gradients of J = sum_p g_bar[p] . g(x_p, t_p) + y_bar[p] y(x_p, t_p) with respect to each
         actuator's path points: a list of arrays shaped like `actuator.path.points`.
 
-        This is how a criterion's gradient reaches the inputs (`oed.core.gradients`).
-        Models whose solutions cannot do it raise NotImplementedError.
+        This is how a criterion's gradient reaches the inputs (`oed.core.gradients`). Optional: a model whose
+        solution types implement it offers it (`PDEModel.offers_pullback`); one may still refuse a solution it
+        cannot pull back (NotImplementedError saying why).
         """
-        raise NotImplementedError(f"{type(self).__name__} cannot pull gradients back to its actuators")
+        raise not_offered(self, "pullback")
 
     @staticmethod
     def pullback_cotangent(g_bar, y_bar, points: int, parameters: int) -> np.ndarray:
@@ -297,35 +299,39 @@ class PDEModel(ABC):
 
     def modal_model(self, theta: Sequence[float], modes: int):
         """A modal reduced model of the (y, g) system at theta (`oed.core.reduced.ModalModel`), for planners whose
-        NLP must carry the field's dependence on moving sources. Default: the model has none."""
-        raise NotImplementedError(f"model '{self.name}' offers no modal reduced model")
+        NLP must carry the field's dependence on moving sources. Optional (`offers_modal_model`)."""
+        raise not_offered(self, "modal_model")
 
-    #: its solutions pull gradients back to the actuators' paths (`Solution.pullback`), declared
-    offers_pullback: bool = False
-    #: the model offers `source_response` (declared, not found by trying)
-    offers_source_response: bool = False
-    #: its solutions state bounds on the field's derivatives (`Solution.field_bounds`), declared: certificates
-    #: of sensor designs need them (`oed.certify`)
-    offers_field_bounds: bool = False
+    #: the model implements `modal_model`
+    offers_modal_model = offered("modal_model")
+    #: the classes of the solutions `solve` returns: the capabilities of its solutions are theirs
+    solution_types: tuple[type[Solution], ...] = ()
+    #: its solutions pull gradients back to the actuators' paths: every one of `solution_types` implements
+    #: `Solution.pullback`
+    offers_pullback = offered("pullback", provided_by="solution_types", interface=Solution)
+    #: the model implements `source_response`
+    offers_source_response = offered("source_response")
+    #: its solutions state bounds on the field's derivatives: every one of `solution_types` implements
+    #: `Solution.field_bounds`; certificates of sensor designs need them (`oed.certify`)
+    offers_field_bounds = offered("field_bounds", provided_by="solution_types", interface=Solution)
 
     def source_response(self, theta: Sequence[float], horizon: float, sensors: Sequence, window: Window,
                         given_actuators: Sequence[Actuator], sources: Sequence[Actuator]) -> SourceResponse:
         """The cheap model of an actuator design with given sensors: g at the `sensors` over `window` as a
         function of the positions of `sources` (the designed actuators; their paths are ignored), with the
-        `given_actuators` on their paths. Raises NotImplementedError saying why for a model (or a fleet) it
-        does not cover; `offers_source_response` says whether the model has one at all."""
-        raise NotImplementedError(f"model '{self.name}' offers no source response (cheap actuator model)")
+        `given_actuators` on their paths. Optional (`offers_source_response`); a model that implements it raises
+        NotImplementedError saying why for a fleet it does not cover."""
+        raise not_offered(self, "source_response")
 
-    #: the model estimates the error of a FIM against its converged value (`fim_error`), declared
-    offers_error_estimate: bool = False
+    #: the model estimates the error of a FIM against its converged value: it implements `fim_error`
+    offers_error_estimate = offered("fim_error")
 
     def fim_error(self, solution: Solution, fim: Callable[[Solution], np.ndarray]):
         """An `oed.core.fim_error.FIMError`: the estimated error of fim(solution) against the FIM of the converged
         model (the same experiment on ever finer discretizations), e.g. by `oed.core.fim_error.richardson_estimate`
         of the same experiment solved on coarser ones. `fim` maps any solution of this model (same theta,
-        horizon and actuators as `solution`) to the FIM of the same sensors. Models that offer it set
-        `offers_error_estimate`."""
-        raise NotImplementedError(f"model '{self.name}' offers no estimate of its discretization error")
+        horizon and actuators as `solution`) to the FIM of the same sensors. Optional (`offers_error_estimate`)."""
+        raise not_offered(self, "fim_error")
 
     def meet_tolerance(self, fim: Callable[[Solution], np.ndarray], theta: Sequence[float] | None = None,
                        horizon: float = 1.0, actuators: Sequence[Actuator] = ()):

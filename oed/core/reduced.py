@@ -32,6 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.core.capability import not_offered, offered
 from oed.core.model import Actuator
 
 __all__ = ["ModalModel"]
@@ -46,8 +47,8 @@ class ModalModel(ABC):
     couplings: np.ndarray
     parameter_names: tuple[str, ...]
     theta: np.ndarray
-    #: `mode_values_and_gradients` and `source_projection_and_gradient` are implemented (declared, not tried)
-    offers_position_gradients: bool = False
+    #: the model implements both `mode_values_and_gradients` and `source_projection_and_gradient`
+    offers_position_gradients = offered("mode_values_and_gradients", "source_projection_and_gradient")
 
     @property
     def modes(self) -> int:
@@ -64,13 +65,13 @@ class ModalModel(ABC):
     def mode_values_and_gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """psi(x) (P, r) and its exact derivative d psi/dx (P, r, d) at points x (P, d): the derivative of exactly
         what `mode_values` computes. Optional (`offers_position_gradients`)."""
-        raise NotImplementedError(f"{type(self).__name__} offers no derivative of its modes in x")
+        raise not_offered(self, "mode_values_and_gradients")
 
     def source_projection_and_gradient(self, actuator: Actuator, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """s(a) (P, r) and its exact derivative ds/da (P, r, d) for `actuator`'s source placed at the points x
         (P, d): the derivative of exactly what `source_projection` computes. Optional
         (`offers_position_gradients`)."""
-        raise NotImplementedError(f"{type(self).__name__} offers no derivative of its source projection in a")
+        raise not_offered(self, "source_projection_and_gradient")
 
     def in_single_precision(self) -> "ModalModel":
         """The same model with its costliest products (e.g. the source projection) in single precision: for the

@@ -344,9 +344,12 @@ def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[C
                 kernels = str(exc)
             else:
                 return model, model.description
+    if not problem.model.offers_modal_model:
+        return None, (f"no response kernels ({kernels}) and no modal model (model '{problem.model.name}' offers no "
+                      "modal reduced model: PDEModel.modal_model)")
     try:
         model = ModalCheapModel(problem, theta, window, prior)
-    except NotImplementedError as exc:
+    except NotImplementedError as exc:  # a modal model without the derivatives in the positions
         return None, f"no response kernels ({kernels}) and no modal model ({exc})"
     return model, f"{model.description} (no response kernels: {kernels})"
 

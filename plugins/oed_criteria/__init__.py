@@ -128,7 +128,6 @@ class DOptimal(Criterion):
     """D-optimality: -log det M (eq. 10)."""
 
     name = "D"
-    nlp_form = True
     convex_in_fim = True  # -log det is convex on the positive definite matrices; G = -M^-1 exactly
     description = "-log det M (eq. 10)"
     convex = LogDet()
@@ -161,7 +160,6 @@ class AOptimal(Criterion):
     """A-optimality: trace M^-1."""
 
     name = "A"
-    nlp_form = True
     convex_in_fim = True  # trace M^-1 is convex on the positive definite matrices; G = -M^-2 exactly
     description = "trace M^-1"
     convex = TraceInverse()
@@ -191,7 +189,6 @@ class EOptimal(Criterion):
     """E-optimality: -lambda_min(M), minimized."""
 
     name = "E"
-    nlp_form = True
     convex_in_fim = True  # -lambda_min is convex; -v v^T for any unit eigenvector v of lambda_min is a subgradient
     description = "-lambda_min(M) (maximizes the smallest eigenvalue)"
     convex = SmallestEigenvalue()
@@ -226,7 +223,6 @@ class Turing(Criterion):
     """Turing's measure of conditioning (1/m)||M||_F ||M^-1||_F (1 iff M = cI)."""
 
     name = "turing"
-    nlp_form = True
     description = "(1/m) ||M||_F ||M^-1||_F, Turing's measure of conditioning"
 
     def value(self, fim):

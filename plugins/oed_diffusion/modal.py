@@ -34,8 +34,6 @@ START_SEED = 0
 
 
 class DiffusionModal(ModalModel):
-    offers_position_gradients = True
-
     def __init__(self, model, theta, modes: int, *, solution_type, source_type):
         """`solution_type` and `source_type`: the model's DiffusionSolution and GaussianSource (the model hands
         them over, so this module needs no import of the model's)."""

@@ -58,7 +58,7 @@ from oed.errors import InputError, SolverError
 from oed.core.model import Actuator, LinearConstraints, MemoryEstimate, Parameter, PDEModel, Solution
 from oed_diffusion.modal import DiffusionModal
 from oed_diffusion.response import GaussianResponse
-from oed_diffusion.richardson import extrapolated_solve
+from oed_diffusion.richardson import RichardsonSolution, extrapolated_solve
 from oed_diffusion.solution import DiffusionSolution
 from oed_diffusion.source import GaussianSource
 from oed_diffusion.stepping import crank_nicolson
@@ -177,9 +177,9 @@ class Diffusion2D(PDEModel):
 
     # -- the cheap model of actuator designs ----------------------------------------
 
-    offers_pullback = True  # DiffusionSolution.pullback: the discrete adjoint (and its Richardson combination)
-    offers_source_response = True
-    offers_field_bounds = True  # DiffusionSolution.field_bounds: the spline's own (oed_diffusion.bounds)
+    # what `solve` returns: both pull back (the discrete adjoint, and its Richardson combination) and state field
+    # bounds (the spline's own, oed_diffusion.bounds), so the model offers both (oed.core.capability)
+    solution_types = (DiffusionSolution, RichardsonSolution)
 
     def source_response(self, theta, horizon, sensors, window, given_actuators, sources):
         """Response kernels of static sensors to moving Gaussian sources (`oed_diffusion.response`)."""
@@ -193,8 +193,6 @@ class Diffusion2D(PDEModel):
         return GaussianResponse(self, self.check_theta(theta), horizon, sensors, window, given_actuators, sources)
 
     # -- the error of a FIM ---------------------------------------------------
-
-    offers_error_estimate = True
 
     def fim_error(self, solution, fim):
         """Richardson from three coarser grids with the space order observed (`oed_diffusion.error`)."""

@@ -75,8 +75,6 @@ class RichardsonSolution(Solution):
             out.dy, out.dg = _combine(a.dy, b.dy), _combine(a.dg, b.dg)
         return out
 
-    offers_field_bounds = True
-
     def field_bounds(self, times, points1, points2):
         """The combination of both grids' (`oed_diffusion.bounds`): values combined, and on each fine spline
         interval the second-derivative bound (4 D_h + D_2h) / 3 with D_2h the largest over the coarse intervals

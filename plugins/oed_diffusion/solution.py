@@ -83,8 +83,6 @@ class DiffusionSolution(Solution):
     def readout(self, times) -> "DiffusionReadout":
         return DiffusionReadout(self, times)
 
-    offers_field_bounds = True
-
     def field_bounds(self, times, points1, points2):
         """g, dg/dx on a tensor grid and the spline's second-derivative bounds (`oed_diffusion.bounds`)."""
         return spline_field_bounds(self, times, points1, points2)

@@ -75,7 +75,7 @@ class FEMModel(PDEModel):
     name = "fem"
     Options = FEMOptions  # the options a case file may set (the constructor's keywords, declared there once)
     path_options = ("mesh_file",)  # a case file's relative mesh_file is read from its folder
-    offers_pullback = True  # FEMSolution.pullback: the discrete adjoint of the Crank-Nicolson steps
+    solution_types = (FEMSolution,)  # it pulls back (the discrete adjoint of the Crank-Nicolson steps): so does the model
 
     def __init__(self, **options):
         opts = FEMOptions(**options)
@@ -164,8 +164,6 @@ class FEMModel(PDEModel):
                               f"T = {cells:.3g} triangles, m = {m}; estimated before meshing")
 
     # -- the error of a FIM, and a tolerance on it ---------------------------------
-
-    offers_error_estimate = True
 
     def fim_error(self, solution, fim):
         """Richardson from the family's meshes at 2h and 4h, the space order observed (`oed_fem.error`)."""

@@ -116,10 +116,9 @@ class PyomoModalPlanner(ModalNLP, PyomoDaePlanner):
         designed_sensors = [v for v in problem.of_role("sensor") if v.designed]
         if any(v.region != designed_sensors[0].region for v in designed_sensors):
             raise InputError("design.region", "the pyomo_modal planner needs one region for all designed sensors")
-        try:
-            problem.model.modal_model(problem.theta, 1)
-        except NotImplementedError as exc:
-            raise InputError("design.planner", f"{exc}; use the reduced_space planner") from None
+        if not problem.model.offers_modal_model:
+            raise InputError("design.planner", f"model '{problem.model.name}' offers no modal reduced model "
+                             "(PDEModel.modal_model); use the reduced_space planner")
         walled = [v for v in designed if not v.region.is_convex_box()]
         if walled and not problem.model.domain.is_convex_box():
             field = "design.region" if walled[0].role == "sensor" else "design.actuators.region"

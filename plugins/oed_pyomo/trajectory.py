@@ -16,12 +16,12 @@ from oed.errors import InputError
 
 
 def require_nlp_form(criterion: Criterion, planner: str) -> None:
-    """The Pyomo.dae planners' objective is the criterion's smooth NLP form, which a criterion declares."""
+    """The Pyomo.dae planners' objective is the criterion's smooth NLP form (`Criterion.nlp_objective`)."""
     if not criterion.nlp_form:
         kind = type(criterion)
         raise InputError("design.criterion", f"criterion '{criterion.name}' ({kind.__module__}.{kind.__qualname__}) "
-                         f"does not declare a smooth NLP form (nlp_form = True, with nlp_objective and "
-                         f"nlp_initialize), which the {planner} planner optimizes; use the reduced_space planner")
+                         f"has no smooth NLP form (nlp_form: it implements no nlp_objective), which the {planner} "
+                         f"planner optimizes; use the reduced_space planner")
 
 
 def pin(var, value) -> None:
