@@ -30,6 +30,8 @@
 # new model. The notebook runs in a few seconds.
 
 # %%
+from dataclasses import dataclass
+
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -135,13 +137,21 @@ class SourceSolution(oed.Solution):
         return out
 
 
+@dataclass(frozen=True)
+class GrowingSourceOptions:
+    """The options of [model] besides its name: names, types and defaults, checked before the model is built."""
+
+    steps: int = 200
+
+
 class GrowingSource(oed.PDEModel):
     """y = a t exp(-|x - c|^2 / w), c = (0.5, 0.5): a source growing in time, known in closed form."""
 
     name = "growing_source"
     domain = oed.Box((0.0, 0.0), (1.0, 1.0))
+    Options = GrowingSourceOptions  # the options a case file may set (the registry reads them from here)
 
-    def __init__(self, steps: int = 200):  # the options of [model], checked against these annotations
+    def __init__(self, steps: int = 200):
         if not 1 <= steps <= 100_000:
             raise oed.InputError("model.steps", f"must be an integer in [1, 100000], got {steps}")
         self.steps = steps
