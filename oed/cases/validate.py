@@ -2,15 +2,13 @@
 
 The helpers take a value as TOML gives it (numbers, strings, booleans, arrays,
 tables) and the dotted field name to blame. `check_options` checks a plugin's
-options against the annotations of its declared `Options` dataclass (or, for a
-plugin that declares none, of its constructor), so every plugin gets type
-errors as one clear line without writing the checks itself; `Registry.create`
-calls it.
+options against the annotations of its declared `Options` dataclass, so every
+plugin gets type errors as one clear line without writing the checks itself;
+`Registry.create` calls it.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
 import os
 import re
@@ -54,8 +52,10 @@ def no_unknown_keys(data: dict, allowed: set, where: str) -> None:
 
 def renamed(exc: InputError, prefix: str, alias: str) -> InputError:
     """`exc` with the `prefix` of its field said as `alias` (a component's own names said as the case file says
-    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix`."""
-    if alias == prefix or not exc.field.startswith(prefix):
+    them: search.starts -> design.search.starts); `exc` itself when its field does not start with `prefix` (as
+    whole names: "search" is the prefix of search.starts and search[0], not of searches)."""
+    rest = exc.field[len(prefix):]
+    if alias == prefix or not exc.field.startswith(prefix) or rest[:1] not in ("", ".", "["):
         return exc
     return InputError(alias + exc.field[len(prefix):], exc.message)
 
@@ -79,13 +79,21 @@ def _short(value: Any, limit: int = 80) -> str:
     return shown if len(shown) <= limit else shown[:limit] + f"... ({len(shown)} characters)"
 
 
-def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf) -> float:
+def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf,
+           note: str = "") -> float:
+    """`value` as a float if it is a finite number (not a boolean) >= low (> low if `low_open`) and <= high; else
+    an InputError naming `where`. With a `note` (a few words on what the number means), every message says the
+    whole range and the note in brackets."""
+    if note:
+        lower = "" if low == -math.inf else f" {'>' if low_open else '>='} {low}"
+        upper = "" if high == math.inf else (" and" if lower else "") + f" <= {high}"
+        wanted = f"a finite number{lower}{upper} ({note})"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(where, f"must be a finite number, got {_short(value)}")
+        raise InputError(where, f"must be {wanted if note else 'a finite number'}, got {_short(value)}")
     if value < low or (low_open and value == low):
-        raise InputError(where, f"must be {'>' if low_open else '>='} {low}, got {value}")
+        raise InputError(where, f"must be {wanted if note else ('>' if low_open else '>=') + f' {low}'}, got {value}")
     if value > high:
-        raise InputError(where, f"must be <= {high}, got {value}")
+        raise InputError(where, f"must be {wanted if note else f'<= {high}'}, got {value}")
     return float(value)
 
 
@@ -243,20 +251,19 @@ def _describe(hint: Any) -> str:
     return ""
 
 
-def option_hints(factory) -> dict[str, Any]:
-    """The annotated keyword options of a plugin class or function (dataclasses included)."""
-    target = factory.__init__ if inspect.isclass(factory) and not hasattr(factory, "__dataclass_fields__") else factory
+def option_hints(declared: type) -> dict[str, Any]:
+    """The annotated fields of a plugin's declared `Options` dataclass."""
     try:
-        hints = typing.get_type_hints(target)
+        hints = typing.get_type_hints(declared)
     except Exception:  # unresolvable annotations: no type checks, never a crash
         return {}
     hints.pop("return", None)
     return hints
 
 
-def check_options(factory, options: dict, where: str) -> None:
-    """Raise `InputError` for an option whose value does not fit the factory's annotation."""
-    hints = option_hints(factory)
+def check_options(declared: type, options: dict, where: str) -> None:
+    """Raise `InputError` for an option whose value does not fit its annotation in the declared `Options`."""
+    hints = option_hints(declared)
     for key, value in options.items():
         if key in hints and _accepts(value, hints[key]) is False:
             raise InputError(f"{where}.{key}", f"must be {_describe(hints[key]) or hints[key]}, got {_short(value)}")
