@@ -298,3 +298,24 @@ def test_reduced_space_robust_gradient_against_finite_differences(kind):
         e[i] = h
         fd = (objective.value(z + e) - objective.value(z - e)) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-6 * np.abs(grad).max())
+
+
+JOINT_CASE = ACTUATOR_CASE.replace('optimize = ["actuators"]', 'optimize = ["sensors", "actuators"]\n'
+                                   'initial_positions = "fixed"\n[design.vehicle]\nname = "single_integrator"\n'
+                                   'max_speed = 0.7')
+
+
+def test_joint_robust_design_through_the_stack():
+    """Sensors and an actuator designed together over two samples of the box (the modal cheap model per sample,
+    then the reduced_space polish of the robust objective): the kept design is at or below the nominal one on
+    the same samples, and each per-sample value is the design's Psi_D re-checked at that sample's theta."""
+    c = oed.parse_case(JOINT_CASE.format(robust=f"{BOX}\nsamples = 2\naggregate = \"worst\""))
+    result = oed.optimize(c, search=SearchOptions(starts=4, followed=2, converge=2, hops=0, polish=1))
+    r = result.robust
+    assert r["value"] <= r["nominal_value"] + 1e-12
+    assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
+    assert result.plan.roles == ("sensor", "actuator")
+    p = oed.design_problem(c)
+    traj = result.plan.trajectories
+    direct = [p.nominal().recheck(traj, theta).criteria["D"] for theta in p.robust.draw().thetas]
+    np.testing.assert_allclose(r["per_sample"], direct, rtol=1e-9)
