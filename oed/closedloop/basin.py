@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from oed.core.problem import DesignProblem
     from oed.design.planner import Guess, Plan
 
-__all__ = ["BASIN_RULES", "BasinOptions", "BasinRule", "relative_change"]
+__all__ = ["BASIN_RULES", "BasinOptions", "BasinRule", "problem_from", "relative_change"]
 
 BASIN_RULES = ("global", "warm")
 WHERE = "online.strategy"
@@ -161,11 +161,16 @@ class BasinRule:
 
     def problem_from(self, start) -> "DesignProblem":
         """The design problem with every designed vehicle starting at its state `start` (a re-plan's start)."""
-        vehicles, designed = [], iter(start)
-        for v in self.problem.vehicles:
-            if v.designed:
-                state = np.asarray(next(designed), dtype=float)
-                position = state[list(v.dynamics.position_indices)]
-                v = dataclasses.replace(v, path=Path.static(position))
-            vehicles.append(v)
-        return self.problem.with_vehicles(vehicles, share_solutions=True)  # the estimator's solve serves it
+        return problem_from(self.problem, start)
+
+
+def problem_from(problem: "DesignProblem", start) -> "DesignProblem":
+    """`problem` with every designed vehicle starting at its state `start` (a re-plan's start)."""
+    vehicles, designed = [], iter(start)
+    for v in problem.vehicles:
+        if v.designed:
+            state = np.asarray(next(designed), dtype=float)
+            position = state[list(v.dynamics.position_indices)]
+            v = dataclasses.replace(v, path=Path.static(position))
+        vehicles.append(v)
+    return problem.with_vehicles(vehicles, share_solutions=True)  # the estimator's solve serves it

@@ -41,7 +41,10 @@ import numpy as np
 
 from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed
 from oed.cases.run_options import resolve_search
-from oed.cases.validate import no_unknown_keys, number, table, text, vector
+from oed.cases.validate import integer, no_unknown_keys, number, table, text, vector
+from oed.closedloop.robust_replan import DEFAULT_REPLAN_SAMPLES, check_first_plan, check_replan, first_plan_is_robust
+from oed.closedloop.strategy import Moment
+from oed.core.robust import MAX_SAMPLES
 from oed.design.search import SearchOptions
 from oed.errors import InputError
 
@@ -62,7 +65,7 @@ log = logging.getLogger("oed")
 # -- the [online] table -----------------------------------------------------------------------------
 
 ONLINE_KEYS = {"theta_true", "replan_every", "replan_times", "sample_every", "latency", "seed", "strategy",
-               "simulator", "estimator", "search"}
+               "simulator", "estimator", "search", "replan_robust", "replan_samples"}
 DEFAULT_SIMULATOR = "pde"
 DEFAULT_ESTIMATOR = "least_squares"
 DEFAULT_STRATEGY = "interlaced"
@@ -107,6 +110,10 @@ class OnlineSettings:
     strategy_options: dict = field(default_factory=dict)  # the [online.strategy] table without its name
     #: the global phase of a re-plan's basin rule: the case's [online.search] (`replan_search`)
     replan_search: SearchOptions = REPLAN_SEARCH
+    #: ``replan_robust``: each re-plan a robust design over N(theta_hat, inv(M)) of `replan_samples` samples
+    #: (`oed.closedloop.robust_replan`); no effect for a strategy that does not re-plan
+    replan_robust: bool = False
+    replan_samples: int = DEFAULT_REPLAN_SAMPLES
 
     @property
     def replan_times(self) -> tuple[float, ...]:
@@ -149,8 +156,23 @@ def online_settings(case, registry, seed: int | None = None) -> OnlineSettings:
     strategy, strategy_options = _strategy(data, registry)
     parts = {kind: _component(data, kind, default, registry)
              for kind, default in (("simulator", DEFAULT_SIMULATOR), ("estimator", DEFAULT_ESTIMATOR))}
+    robust, samples = _replan_robust(data)
     return OnlineSettings(theta_true, (0.0, *inner, float(tf)), float(sample_every), int(latency), int(chosen),
-                          strategy, parts["simulator"], parts["estimator"], strategy_options, replan_search(case))
+                          strategy, parts["simulator"], parts["estimator"], strategy_options, replan_search(case),
+                          robust, samples)
+
+
+def _replan_robust(data: dict) -> tuple[bool, int]:
+    """online.replan_robust (true or false) and online.replan_samples (K, only with replan_robust = true)."""
+    robust = data.get("replan_robust", False)
+    if not isinstance(robust, bool):
+        raise InputError("online.replan_robust", f"must be true or false (each re-plan robust over the "
+                         f"estimate's normal distribution), got {robust!r}")
+    if "replan_samples" in data and not robust:
+        raise InputError("online.replan_samples", "applies only with online.replan_robust = true")
+    samples = integer(data.get("replan_samples", DEFAULT_REPLAN_SAMPLES), "online.replan_samples", 1, MAX_SAMPLES,
+                      note="samples of the estimate's normal distribution per re-plan")
+    return robust, samples
 
 
 def _replan_times(data: dict, tf: float) -> list[float]:
@@ -263,6 +285,8 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
     planner = planner_from_case(case, registry)
     planner.require_available(f"{planner_table(case)[0]}.solver")
     planner.check_regions(problem)  # a region the planner cannot keep its paths in is refused before any solve
+    strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
+    _check_robust(problem, planner, search, settings, strategy)
 
     def truth_model(**grid):  # the case's model on the simulator's grid, its memory checked before any solve
         try:
@@ -287,9 +311,19 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
     estimator = _renamed(lambda: registry.create(
         "estimators", name, "online.estimator", options, case.model,
         given={"theta0": tuple(case.theta), "horizon": case.horizon, "actuators": tuple(case.actuators)}))
-    strategy = registry.create("strategies", settings.strategy, "online.strategy", settings.strategy_options)
     sigmas = tuple(float(s.sigma) for s in case.sensors)
     return Experiment(case, settings, problem, planner, simulator, estimator, strategy, sigmas, search)
+
+
+def _check_robust(problem, planner, search, settings: OnlineSettings, strategy) -> None:
+    """The robust first plan's refusals (`oed.design.robust.check_planner`) and the robust re-plans'
+    (`oed.closedloop.robust_replan.check_replan`), before any solve."""
+    theta0 = np.asarray(problem.theta, dtype=float)
+    first = strategy.plan_theta(Moment(0.0, settings.boundaries[-1], theta0, theta0, settings.theta_true))
+    if first_plan_is_robust(problem, first):
+        check_first_plan(problem, planner, search)
+    if settings.replan_robust and strategy.replans:
+        check_replan(problem)
 
 
 def _renamed(build):

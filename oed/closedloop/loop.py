@@ -24,6 +24,7 @@ checkpoint, so a resumed run never makes it again. A re-plan may change basin by
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import statistics
@@ -35,11 +36,13 @@ import numpy as np
 from oed.closedloop.basin import BasinOptions, BasinRule, relative_change  # noqa: F401 (their old home)
 from oed.closedloop.measurements import Measurements, sample_information
 from oed.closedloop.records import PlanRecord, Segment
+from oed.closedloop.robust_replan import RobustReplanning, first_plan_is_robust
 from oed.closedloop.stages import Estimating, Measuring, Replan, Replanning, Schedule
 from oed.closedloop.state import ActedPlan, LoopState, OnlineResult
 from oed.closedloop.strategy import TIME_TOLERANCE, Moment
 from oed.core.geometry import Window
 from oed.design import multistart  # as a module: a test stands in for its driver
+from oed.design import robust as robust_design
 from oed.design.planner import Plan
 from oed.errors import SolverError
 
@@ -64,8 +67,12 @@ class Loop:
         policy = self.strategy.basin_rule
         self.measuring = Measuring(experiment.simulator, self.problem, experiment.sigmas)
         self.estimating = Estimating(experiment.estimator, self.problem, 0 if state is None else state.given)
+        robust = (RobustReplanning.of(self.problem, self.settings.replan_samples) if self.settings.replan_robust
+                  else None)
+        search_policy = policy or BasinOptions()  # a robust re-plan's global phase: the basin policy's starts, grid
         self.replanning = Replanning(self.planner, self.problem, None if policy is None else
-                                     BasinRule(policy, self.settings.replan_search, self.problem))
+                                     BasinRule(policy, self.settings.replan_search, self.problem), robust,
+                                     lambda index: search_policy.search_options(self.settings.replan_search, index))
         if state is None:
             state = LoopState((), Measurements.empty(self.problem.model.domain.dim), 0, None, (), (), None, None,
                               {}, None)
@@ -131,7 +138,7 @@ class Loop:
         adopted = plan is not None and plan.optimal
         if adopted:
             self.schedule.adopt(plan, begins, t)
-        self.warm_is_last = adopted
+        self.warm_is_last = adopted and not plan.as_found  # a robust re-plan's optimum is not the planner's
         return plan
 
     def last_global_theta(self) -> np.ndarray | None:
@@ -171,10 +178,14 @@ class Loop:
         experiment's global phase (`Experiment.search`: the case's [design.search]; None, the planner's own
         starts). Its seed is the global phase's own, not the noise's: every noise seed starts from the same
         plan. Returns the plan and the driver's timings; `first_record` keeps its record (landscape included)."""
-        problem = self.problem.at(self.strategy.plan_theta(self.moment(0.0)), Window(0.0, self.horizon))
+        theta = self.strategy.plan_theta(self.moment(0.0))
+        problem = self.problem.at(theta, Window(0.0, self.horizon))
         made: list[Plan] = []  # the plans the planner made, in order: is the adopted one its last?
-        result = multistart.optimize(problem, self.planner, is_set_up=True, search=self.experiment.search,
-                                     on_start=lambda plan, report: made.append(plan))
+        driver = multistart.optimize
+        if first_plan_is_robust(self.problem, theta):  # [design.robust]: `oed run`'s robust design
+            problem, driver = dataclasses.replace(problem, robust=self.problem.robust), robust_design.optimize
+        result = driver(problem, self.planner, is_set_up=True, search=self.experiment.search,
+                        on_start=lambda plan, report: made.append(plan))
         plan = result.plan
         if not plan.optimal:
             raise SolverError(f"the first plan failed ({plan.status} after {plan.iterations} iterations): an online "
@@ -187,7 +198,7 @@ class Loop:
             status=plan.status, optimal=plan.optimal, iterations=plan.iterations, adopted=True,
             criterion=plan.criterion, criterion_hifi=plan.criteria_hifi.get(plan.criterion),
             criterion_model=plan.criteria_model.get(plan.criterion), landscape=result.landscape,
-            polish=result.info.get("polish"))
+            polish=result.info.get("polish"), robust=getattr(result, "robust", None))
         if result.landscape is None:
             log.info(f"first plan: the planner's own starts ({len(result.starts)}), no global phase")
         return plan, result.timings

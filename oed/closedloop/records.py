@@ -115,13 +115,17 @@ class PlanRecord:
     basin: BasinRecord | None = None  # the basin rule's word, when the strategy has one
     landscape: "Landscape | None" = None  # the global phase ahead of the plan (the first plan's), if it ran
     polish: dict | None = None  # the first plan's polish (`oed.design.optimize`: result.info["polish"])
+    #: a robust plan's word (`oed.design.robust`'s record: aggregate, value, nominal_value, per_sample, ...): the
+    #: first plan's over [design.robust], a re-plan's over the estimate's normal (`oed.closedloop.robust_replan`)
+    robust: dict | None = None
 
     def to_dict(self) -> dict:
         data = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         data.update(window=list(self.window), theta=list(self.theta),
                     basin=None if self.basin is None else self.basin.to_dict(),
                     landscape=None if self.landscape is None else self.landscape.to_dict(),
-                    polish=None if self.polish is None else dict(self.polish))
+                    polish=None if self.polish is None else dict(self.polish),
+                    robust=None if self.robust is None else dict(self.robust))
         return data
 
     @classmethod
@@ -132,7 +136,8 @@ class PlanRecord:
                    _optional_number(data["criterion_hifi"]), _optional_number(data["criterion_model"]),
                    None if data.get("basin") is None else BasinRecord.from_dict(data["basin"]),
                    None if data.get("landscape") is None else Landscape.from_dict(data["landscape"]),
-                   None if data.get("polish") is None else dict(data["polish"]))
+                   None if data.get("polish") is None else dict(data["polish"]),
+                   None if data.get("robust") is None else dict(data["robust"]))
 
 
 @dataclass

@@ -19,14 +19,15 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from oed.closedloop.basin import BasinRule
+from oed.closedloop.basin import BasinRule, problem_from
 from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements, sample_information
 from oed.closedloop.records import EstimateRecord, PlanRecord, Segment
+from oed.closedloop.robust_replan import RobustReplanning, describe as describe_robust
 from oed.closedloop.simulator import Simulator
 from oed.closedloop.strategy import TIME_TOLERANCE
 from oed.core.fim import fisher_information
@@ -37,6 +38,7 @@ from oed.errors import SolverError
 if TYPE_CHECKING:
     from oed.core.problem import DesignProblem
     from oed.design.planner import Plan, Planner
+    from oed.design.search import SearchOptions
 
 log = logging.getLogger("oed")
 
@@ -158,6 +160,11 @@ class Replanning:
     planner: "Planner"
     problem: "DesignProblem"
     basin: BasinRule | None = None
+    #: ``[online] replan_robust``: each re-plan over the estimate's normal (`oed.closedloop.robust_replan`);
+    #: `search(index)` is its global phase at re-plan `index` (`BasinOptions.search_options`: the case's
+    #: [online.search] with the basin policy's starts, grid and seed)
+    robust: RobustReplanning | None = None
+    search: "Callable[[int], SearchOptions] | None" = None
 
     def step(self, request: Replan, segment: Segment) -> "Plan | None":
         """The new plan (None when the planner raised), its record in `segment.plan`; adopting it is the loop's."""
@@ -181,12 +188,32 @@ class Replanning:
         if start_from is not request.warm and (plan is None or not plan.optimal):  # the global start failed: warm
             basin = dataclasses.replace(basin, fallback=True)
             plan, failure = self.plan_from(theta, window, start, prior, request.warm)
-        self.record(segment, request, plan, basin, time.perf_counter() - clock, prior_seconds, solves)
+        robust = None
+        if self.robust is not None:
+            plan, robust = self.robust_step(request, window, start, prior, solution, plan, segment)
+        self.record(segment, request, plan, basin, time.perf_counter() - clock, prior_seconds, solves, robust)
         if plan is None or not plan.optimal:
             why = failure or f"{plan.status} after {plan.iterations} iterations"
             segment.notes.append(f"t = {t:g}: the re-plan failed ({why}); the vehicles keep the plan made at "
                                  f"t = {request.active_made_at:g}")
         return plan
+
+    def robust_step(self, request: Replan, window: Window, start, prior, solution, nominal: "Plan | None",
+                    segment: Segment) -> tuple["Plan | None", dict | None]:
+        """The robust re-plan over the estimate's normal and its record, or the nominal re-plan and why not."""
+        clock = time.perf_counter()
+        data_information = information_so_far(request.estimate, request.data, request.theta, solution)
+        try:
+            plan, record = self.robust.step(problem_from(self.problem, start), request.index, request.theta,
+                                            window, prior, data_information, nominal, self.search(request.index))
+        except SolverError as exc:
+            segment.notes.append(f"t = {request.made_at:g}: no robust re-plan ({exc}); the nominal re-plan")
+            return nominal, None
+        segment.seconds["robust"] = round(time.perf_counter() - clock, 4)
+        log.info(f"re-plan at {request.made_at:g}: {describe_robust(record)}")
+        if record.get("note"):
+            segment.notes.append(f"t = {request.made_at:g}: {record['note']}")
+        return (plan if plan is not None else nominal), record
 
     def plan_from(self, theta, window: Window, start, prior, warm) -> tuple["Plan | None", str]:
         """The planner's plan from `warm` (a plan or a `Guess`), or None and why when it raised."""
@@ -196,7 +223,7 @@ class Replanning:
             return None, str(exc)
 
     def record(self, segment: Segment, request: Replan, plan: "Plan | None", basin, wall: float,
-               prior_seconds: float, solves: int) -> None:
+               prior_seconds: float, solves: int, robust: dict | None = None) -> None:
         """The re-plan's seconds by stage (the planner's `oed.design.planner.PlanSeconds`), solves and record."""
         adopted = plan is not None and plan.optimal
         stages = plan.seconds if plan is not None else None
@@ -214,7 +241,8 @@ class Replanning:
             iterations=plan.iterations if plan is not None else 0, adopted=adopted,
             criterion=self.problem.criterion.name,
             criterion_hifi=plan.criteria_hifi.get(plan.criterion) if plan is not None else None,
-            criterion_model=plan.criteria_model.get(plan.criterion) if plan is not None else None, basin=basin)
+            criterion_model=plan.criteria_model.get(plan.criterion) if plan is not None else None, basin=basin,
+            robust=robust)
 
 
 def _fmt(theta) -> str:
