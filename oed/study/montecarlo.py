@@ -74,7 +74,17 @@ def efficiency_at_the_bound(n: int, m: int) -> tuple[float, float, float]:
 
 
 def group_key(summary: dict) -> tuple[float, str, int]:
-    return (float(summary["sigma"][0]), str(summary["strategy"]), int(summary.get("latency", 0)))
+    """(sigma, the strategy and what of it was robust, latency): runs grouped over their seeds."""
+    return (float(summary["sigma"][0]), str(summary["strategy"]) + robust_label(summary), int(summary.get("latency", 0)))
+
+
+def robust_label(summary: dict) -> str:
+    """", robust first plan", ", robust re-plans" or ", robust" (both): what of a run was planned robustly
+    ([design.robust]'s first plan, online.replan_robust's re-plans); "" for a nominal run."""
+    first = (summary.get("first_plan") or {}).get("robust") is not None
+    replans = any((s.get("plan") or {}).get("robust") is not None for s in summary.get("segments", ()))
+    return {(True, True): ", robust", (True, False): ", robust first plan", (False, True): ", robust re-plans",
+            (False, False): ""}[(first, replans)]
 
 
 def statistics_of(summaries: list[dict]) -> dict:
@@ -181,8 +191,9 @@ def report(study, rows: list[dict], out: Path) -> list[Path]:
     return paths + ([picture] if picture is not None else [])
 
 
-def _order(strategy: str) -> int:
-    return {"interlaced": 0, "open_loop": 1, "oracle": 2}.get(strategy, 3)
+def _order(strategy: str) -> tuple[int, str]:
+    name, _, robust = strategy.partition(", ")
+    return {"interlaced": 0, "open_loop": 1, "oracle": 2}.get(name, 3), robust
 
 
 def _cells(values, spec: str) -> str:
