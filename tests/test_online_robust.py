@@ -204,3 +204,16 @@ def test_a_resumed_robust_run_is_the_uninterrupted_run(robust_run, tmp_path):
             assert sb["plan"]["criterion_hifi"] == pytest.approx(sa["plan"]["criterion_hifi"], rel=1e-10)
     for key in ("data_values", "path_positions", "estimate_theta"):
         np.testing.assert_allclose(resumed.arrays[key], robust_run.arrays[key], rtol=1e-10, atol=1e-14)
+
+
+def test_the_monte_carlo_table_groups_robust_runs_apart_from_nominal_ones():
+    from oed.study.montecarlo import group_key
+
+    def summary(first, replans):
+        return {"sigma": [1e-3], "strategy": "interlaced", "latency": 0,
+                "first_plan": {"robust": {"value": 1.0} if first else None},
+                "segments": [{"plan": {"robust": {"value": 1.0} if replans else None}}, {"plan": None}]}
+
+    keys = [group_key(summary(a, b)) for a, b in ((False, False), (True, False), (False, True), (True, True))]
+    assert [k[1] for k in keys] == ["interlaced", "interlaced, robust first plan", "interlaced, robust re-plans",
+                                    "interlaced, robust"]
