@@ -19,7 +19,9 @@ The first plan, over [0, tf] before any data, is the design `oed run` makes of t
 planning sigma): `oed.design.optimize` with the case's global phase (`[design.search]`; `enabled = false` or
 `oed online --no-search`: the planner's own starts), its landscape kept in `Loop.first_record` and the
 checkpoint, so a resumed run never makes it again. A re-plan may change basin by the strategy's basin rule
-(`oed.closedloop.basin`).
+(`oed.closedloop.basin`). With `[design.robust]` the first plan for theta^0 is `oed run`'s robust design
+(`oed.design.robust.optimize`), and with `[online] replan_robust = true` each re-plan is robust over the
+estimate's normal (`oed.closedloop.robust_replan`).
 """
 
 from __future__ import annotations

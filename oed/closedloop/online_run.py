@@ -28,8 +28,8 @@ or "interrupted"), ``theta_true``, ``theta_hat``, ``covariance`` and
 solver's word, ``notes``), ``fim_true`` (the samples' information at theta_true)
 and ``criteria_hifi`` (every criterion of it), ``timing``, ``plans``,
 ``first_plan`` (the first plan's record, `oed.closedloop.records.PlanRecord`, with the
-global phase's landscape and which polish ran: `OnlineRun.first_plan` reads it
-typed), and the settings.
+global phase's landscape and which polish ran, and `robust`, the robust design's record, when the case
+has `[design.robust]`: `OnlineRun.first_plan` reads it typed), and the settings.
 """
 
 from __future__ import annotations
