@@ -245,6 +245,8 @@ def cmd_online(args) -> int:
         how = first.landscape.describe() if first.landscape is not None else "no global phase, the planner's own starts"
         print(f"first plan [{first.window[0]:g}, {first.window[1]:g}]: Psi_{first.criterion} "
               f"{_fmt(first.criterion_hifi)} at high fidelity; {_safe(how)}")
+        if first.robust is not None:  # [design.robust]: the first plan against the nominal one, as `oed run` says
+            print(describe_robust(first.robust))
     for segment in summary["segments"]:
         if segment["t"] not in shown:
             print(_segment_line(segment))

@@ -18,11 +18,13 @@ Truths (none of them the code's own output read back):
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from oed.cases.case import load_case
+from oed.cli import main
 from oed.closedloop.experiment import build_experiment
 from oed.closedloop.loop import Loop
 from oed.closedloop.online_run import run_online
@@ -217,3 +219,16 @@ def test_the_monte_carlo_table_groups_robust_runs_apart_from_nominal_ones():
     keys = [group_key(summary(a, b)) for a, b in ((False, False), (True, False), (False, True), (True, True))]
     assert [k[1] for k in keys] == ["interlaced", "interlaced, robust first plan", "interlaced, robust re-plans",
                                     "interlaced, robust"]
+
+
+def test_oed_online_prints_the_robust_first_plan_against_the_nominal_one(tmp_path, capsys):
+    """One printed line, as `oed run` prints it, with the values online.json records."""
+    text = case_text(BOX.replace("samples = 4", "samples = 2"))
+    assert main(["online", str(case_file(tmp_path, text)), "-o", str(tmp_path / "out"), "--no-plot"]) == 0
+    record = json.loads((tmp_path / "out" / "online.json").read_text())["first_plan"]["robust"]
+    line = next(row for row in capsys.readouterr().out.splitlines() if row.startswith("robust "))
+    match = re.match(r"robust expected of Psi over 2 samples: (\S+) \(the nominal design: (\S+)\)", line)
+    assert match, line
+    printed, nominal = float(match[1]), float(match[2])
+    assert printed == pytest.approx(record["value"], rel=1e-4)
+    assert nominal == pytest.approx(record["nominal_value"], rel=1e-4)
