@@ -147,7 +147,7 @@ def cell_mask(grid: CellGrid, region, keep_out=()) -> np.ndarray:
         (r1, r2), (s1, s2) = region.lower, region.upper
         mask = (hi1 >= r1) & (lo1 <= s1) & (hi2 >= r2) & (lo2 <= s2)
     else:  # a polygon (holes, obstacles): shapely on the closed cells
-        import shapely
+        import shapely  # deferred: shapely, for polygon domains only
 
         boxes = shapely.box(lo1.ravel(), lo2.ravel(), hi1.ravel(), hi2.ravel())
         mask = shapely.intersects(boxes, region.polygon).reshape(grid.shape)

@@ -6,14 +6,15 @@ import textwrap
 
 import numpy as np
 
+from oed.core.geometry import Path
+from oed.io import storage
+from oed.plotting import _drawable, _figure, draw_paths
+
 
 def plot_certificate(result, out=None, title: str = ""):
     """Two panels: the design's sensor paths, and the occupation density of the relaxed optimum of its certificate
     (sensor-time per unit area, log scale) with the paths over it; written to `out` if given."""
-    from matplotlib.colors import LogNorm
-
-    from oed.core.geometry import Path
-    from oed.plotting import _drawable, _figure, draw_paths
+    from matplotlib.colors import LogNorm  # deferred, as in oed.plotting: matplotlib loads only to draw
 
     cert = result.certificate
     if cert is None or cert.density is None:
@@ -46,7 +47,6 @@ def plot_certificate(result, out=None, title: str = ""):
         fig.suptitle(textwrap.fill(_drawable(title), 110), fontsize=10)
     fig.subplots_adjust(left=0.06, right=0.97, bottom=0.1, top=0.85, wspace=0.25)
     if out is not None:
-        from oed.io import storage
 
         storage.write_figure(out, fig)
     return fig

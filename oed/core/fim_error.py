@@ -54,6 +54,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from oed.core.fim import fisher_information
+
 __all__ = ["FIMError", "Level", "SAFETY", "criteria_errors", "estimate_for", "meet_tolerance_for", "plan_error",
            "richardson_estimate"]
 
@@ -277,8 +279,6 @@ def estimate_for(model, solution, fim: Callable, criteria: dict, computed: np.nd
 def meet_tolerance_for(problem) -> None:
     """A model with a tolerance chooses its mesh for the design problem's fleet at its given (starting) paths,
     before anything is planned on it (`PDEModel.meet_tolerance`)."""
-    from oed.core.fim import fisher_information
-
     sensors, actuators = problem.fleet_along(None)
     problem.model.meet_tolerance(lambda s: fisher_information(s, sensors, problem.window), problem.theta,
                                  problem.horizon, actuators)
@@ -287,8 +287,6 @@ def meet_tolerance_for(problem) -> None:
 def plan_error(problem, plan) -> FIMError | None:
     """The estimated error of a plan's high-fidelity FIM (prior included) and criteria: its re-check's solve
     (cached by the problem) and the model's estimate."""
-    from oed.core.fim import fisher_information
-
     sensors, actuators = problem.fleet_along(plan.trajectories)
     solution = problem.solve(plan.theta, actuators)
 
