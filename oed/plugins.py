@@ -41,7 +41,7 @@ from typing import Any, Callable
 import pluggy
 
 from oed import hookspecs
-from oed.cases.validate import check_options
+from oed.core.validate import check_options
 from oed.errors import InputError, PluginError
 
 GROUP = "oed"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,12 @@ def test_version(capsys):
         main(["--version"])
     assert exit_.value.code == 0
     assert capsys.readouterr().out.strip() == f"oed {oed.__version__}"
+
+
+def test_python_dash_m_oed_is_the_command_line():
+    """``python -m oed`` answers as the ``oed`` script does, with the version pip installed."""
+    done = subprocess.run([sys.executable, "-m", "oed", "--version"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stdout.strip() == f"oed {version('oed')}", done.stderr
 
 
 def test_case_evaluate_and_result_round_trip(tmp_path):

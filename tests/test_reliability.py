@@ -768,7 +768,7 @@ def test_a_grid_too_large_for_the_memory_is_refused_before_allocating(tmp_path, 
 
 
 def test_the_memory_limit_defaults_to_half_the_machine_and_can_be_set(tmp_path, capsys, monkeypatch):
-    from oed.cases.validate import machine_memory, memory_limit
+    from oed.core.validate import machine_memory, memory_limit
 
     monkeypatch.delenv("OED_MEMORY_LIMIT", raising=False)
     limit, source = memory_limit()
@@ -1306,7 +1306,7 @@ def test_sigma_has_one_rule_everywhere():
     from oed.core.geometry import Path as SensorPath
     from oed.closedloop.measurements import Measurements
     from oed.core.problem import Vehicle
-    from oed.cases.validate import sigma
+    from oed.core.validate import sigma
 
     static = SensorPath.static([0.5, 0.5])
     for bad in (0.0, -1.0, 1e13, 1e-13, float("nan"), float("inf")):

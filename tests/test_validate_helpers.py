@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from oed.cases.validate import bounded, choice, integer, number, renamed
+from oed.core.validate import bounded, choice, integer, number, renamed
 from oed.errors import InputError
 
 

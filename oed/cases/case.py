@@ -25,10 +25,10 @@ else:  # pragma: no cover
 
 # the run options' readers (oed.cases.run_options), also under the names this module has always offered
 from oed.cases.run_options import FROM_CASE, SEARCH_KEYS, certify_options, only_start, search_options  # noqa: F401
-from oed.cases.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
-from oed.cases.validate import SIGMA_RANGE, renamed
-from oed.cases.validate import sigma as check_sigma
-from oed.cases.validate import table as validate_table
+from oed.core.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
+from oed.core.validate import SIGMA_RANGE, renamed
+from oed.core.validate import sigma as check_sigma
+from oed.core.validate import table as validate_table
 from oed.core.fleet import Sensor
 from oed.core.geometry import Box, Path, PolygonDomain, Window
 from oed.core.model import Actuator, PDEModel

@@ -8,8 +8,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Protocol
 
-from oed.cases.validate import integer, no_unknown_keys, renamed
-from oed.cases.validate import table as validate_table
+from oed.core.validate import integer, no_unknown_keys, renamed
+from oed.core.validate import table as validate_table
 from oed.certificate import CertifyOptions
 from oed.design.search import SearchOptions
 from oed.errors import InputError

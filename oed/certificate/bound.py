@@ -27,7 +27,7 @@ from oed.certificate.field import CellField
 from oed.certificate.frankwolfe import Relaxation
 from oed.certificate.grid import CellGrid, Layers, Reach, automatic_grid, cell_mask, check_cells, node_boxes
 from oed.certificate.sweep import node_minimum, sweep, window_argmin
-from oed.cases.validate import format_bytes, integer, memory_limit, number
+from oed.core.validate import format_bytes, integer, memory_limit, number
 from oed.core.fim import fisher_information, quadrature_nodes, trapezoid_weights
 from oed.core.geometry import Box
 from oed.core.problem import Trajectories

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.core.geometry import Box
 
 #: a relative allowance on reach radii against roundoff: a reach is never computed shorter than it is

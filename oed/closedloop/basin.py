@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oed.cases.validate import choice, integer, number
+from oed.core.validate import choice, integer, number
 from oed.closedloop.records import BasinRecord
 from oed.core.geometry import Path, Window
 from oed.core.problem import Trajectories

@@ -41,7 +41,7 @@ import numpy as np
 
 from oed.cases.case import FROM_CASE, design_problem, planner_from_case, planner_table, renamed
 from oed.cases.run_options import resolve_search
-from oed.cases.validate import integer, no_unknown_keys, number, table, text, vector
+from oed.core.validate import integer, no_unknown_keys, number, table, text, vector
 from oed.closedloop.robust_replan import DEFAULT_REPLAN_SAMPLES, check_first_plan, check_replan, first_plan_is_robust
 from oed.closedloop.strategy import Moment
 from oed.core.robust import MAX_SAMPLES

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.cases.validate import sigmas as check_sigmas
+from oed.core.validate import sigmas as check_sigmas
 from oed.core.model import Solution
 from oed.errors import InputError
 

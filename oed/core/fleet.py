@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from oed.cases.validate import sigma as check_sigma
+from oed.core.validate import sigma as check_sigma
 from oed.core.geometry import Path
 from oed.core.model import Actuator
 

@@ -25,7 +25,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from oed.cases.validate import check_memory
+from oed.core.validate import check_memory
 from oed.core.capability import not_offered, offered
 from oed.core.geometry import Box, Domain, Path, Window
 from oed.errors import InputError, OedError, PluginError
@@ -82,7 +82,7 @@ class MemoryEstimate:
 
     `options` are the model options that set it, with their values (e.g.
     {"nx": 60, "nt": 120}); `formula` says how it is computed (shown when a
-    solve is refused, with the limit of `oed.cases.validate.memory_limit`).
+    solve is refused, with the limit of `oed.core.validate.memory_limit`).
     """
 
     bytes: int

@@ -28,8 +28,8 @@ from typing import Sequence
 
 import numpy as np
 
-from oed.cases.validate import choice
-from oed.cases.validate import sigma as check_sigma
+from oed.core.validate import choice
+from oed.core.validate import sigma as check_sigma
 from oed.core.criteria import Criterion
 from oed.core.fim import fisher_information
 from oed.core.fleet import Sensor

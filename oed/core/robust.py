@@ -36,7 +36,7 @@ from scipy.optimize import brentq
 from scipy.special import expit, logsumexp
 from scipy.stats import norm, qmc
 
-from oed.cases.validate import choice, integer, matrix, no_unknown_keys, number, points, vector
+from oed.core.validate import choice, integer, matrix, no_unknown_keys, number, points, vector
 from oed.errors import InputError
 
 WHERE = "design.robust"

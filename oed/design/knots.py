@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from oed.cases.validate import format_bytes, memory_limit
+from oed.core.validate import format_bytes, memory_limit
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
 from oed.errors import InputError
@@ -113,7 +113,7 @@ def knots_memory(vehicles: int, dim: int, segments: int) -> int:
 
 def check_segments(problem: DesignProblem, segments: int) -> None:
     """InputError naming search.segments when the refined control grid (2K segments, the largest the global
-    phase builds) would need more than the memory limit (`oed.cases.validate.memory_limit`)."""
+    phase builds) would need more than the memory limit (`oed.core.validate.memory_limit`)."""
     need = knots_memory(len(problem.designed), problem.model.domain.dim, 2 * segments)
     limit, source = memory_limit()
     if need > limit:

@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.core.fim import fisher_information
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
 from oed.core.robust import MAX_SAMPLES, Aggregate, Samples, check_samples, combine, lost_sets

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from oed.cases.validate import integer, number
+from oed.core.validate import integer, number
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
 from oed.design.knots import Knots, check_segments, knots_memory  # noqa: F401 (importable from here too)

@@ -19,7 +19,7 @@ import signal
 from contextlib import contextmanager
 from typing import Iterator
 
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.errors import InputError
 from oed.io.interrupt import sigint_handled_by
 

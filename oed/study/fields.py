@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.errors import InputError
 from oed.io import storage
 

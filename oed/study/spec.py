@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from oed.cases.case import parse_toml, read_case_text
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.errors import InputError
 from oed.study.commands import COMMANDS
 from oed.study.fields import parse_name, sweep_field

@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from oed.cases.validate import choice, format_bytes, integer, memory_limit
+from oed.core.validate import choice, format_bytes, integer, memory_limit
 from oed.core.fim import fisher_information, quadrature_nodes
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient

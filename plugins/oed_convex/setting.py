@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.core.geometry import Domain, Window
 from oed.errors import InputError
 

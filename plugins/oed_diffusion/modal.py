@@ -26,7 +26,7 @@ import numpy as np
 from scipy.sparse.linalg import eigsh
 
 from oed.core.reduced import ModalModel
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.errors import InputError
 
 #: the seed of the eigensolver's start vector (`DiffusionModal`): the reduced model is the same in every run

@@ -53,7 +53,7 @@ import scipy.sparse as sp
 from dataclasses import dataclass
 
 from oed.core.geometry import Box, Path
-from oed.cases.validate import choice, integer
+from oed.core.validate import choice, integer
 from oed.errors import InputError, SolverError
 from oed.core.model import Actuator, LinearConstraints, MemoryEstimate, Parameter, PDEModel, Solution
 from oed_diffusion.modal import DiffusionModal

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from skfem import MeshTri
 
-from oed.cases.validate import choice
+from oed.core.validate import choice
 from oed.errors import InputError
 
 

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from oed.cases.validate import check_memory
+from oed.core.validate import check_memory
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oed.cases.validate import choice, integer
+from oed.core.validate import choice, integer
 from oed.errors import InputError
 
 BASES = {

@@ -53,7 +53,7 @@ def _shares(error, fim: np.ndarray) -> tuple[float, float]:
 
 def _check_size(model, spacing: float, nt: int, dofs_now: int, spacing_now: float) -> None:
     """Refuse, naming model.tolerance, a round whose predicted solve exceeds the memory limit."""
-    from oed.cases.validate import format_bytes, memory_limit
+    from oed.core.validate import format_bytes, memory_limit
 
     dofs = dofs_now * (spacing_now / spacing) ** 2 * 1.2  # the grading adds a little at each halving
     m = len(model.parameters)

@@ -76,7 +76,7 @@ from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements
 from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed_online.constrained import constrained_gauss_newton_step, project_inside  # re-exported: their first home
-from oed.cases.validate import integer
+from oed.core.validate import integer
 from oed.errors import InputError, SolverError
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]

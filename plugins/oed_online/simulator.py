@@ -35,8 +35,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from oed.cases.validate import integer
-from oed.cases.validate import sigma as check_sigma
+from oed.core.validate import integer
+from oed.core.validate import sigma as check_sigma
 from oed.closedloop.measurements import Measurements
 from oed.closedloop.simulator import Simulator
 from oed.core.fleet import Sensor

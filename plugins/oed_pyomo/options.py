@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from oed.cases.validate import choice, integer
+from oed.core.validate import choice, integer
 from oed.errors import InputError
 
 SCHEMES = ("LAGRANGE-RADAU", "LAGRANGE-LEGENDRE")
