@@ -111,6 +111,30 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
 
+def scaling_table(args, scaling, solution, unit: float, n_sensors: int, n_params: int, crit: str) -> None:
+    """The nfe scaling rows: one start each on the run's PDE solution, per-stage minima of --runs."""
+    nfes, sncp = scaling
+    print(f"\n== scaling in the time discretization: ncp={sncp}, one start each, the run's PDE solution reused"
+          f"{f'; per-stage minima of {args.runs} runs' if args.runs > 1 else ''}")
+    print(f"{'nfe':>4} {'pts':>4} {'deg':>4} {'R':>3} {'err':>8} {'vars':>6} {'cons':>6} {'madds':>8} "
+          f"{'fit s':>6} {'build s':>7} {'nl s':>6} {'casadi s':>8} {'ipopt s':>7} {'iter':>5} {'hifi s':>6} "
+          f"{'total s':>7} {'x PDE':>6} {'Psi NLP':>9} {'Psi hifi':>9}")
+    for n in nfes:
+        reps = [one_run(args.case, solution=solution, nfe=n, ncp=sncp, starts=1) for _ in range(args.runs)]
+        d = reps[0][0]
+        s = {k: min(r[1][k] for r in reps) for k in reps[0][1]}
+        w = min(r[2] for r in reps)
+        madds = sum(expression_size(d, n_sensors, n_params)[:2])
+        sz, su = d.info["nlp_size"], d.info["surrogate"]
+        print(f"{n:>4} {d.info['collocation']['points']:>4} {su['degree']:>4} {su.get('rank', su['degree'] + 1):>3} {su['max_rel_error']:8.1e} "
+              f"{sz['variables']:>6} {sz['constraints']:>6} {madds:>8} {s['surrogate_fit']:6.2f} "
+              f"{s['model_build']:7.2f} {s['nl_write']:6.2f} {s['casadi_build']:8.2f} {s['ipopt']:7.2f} "
+              f"{d.iterations:>5} {s['hifi_check']:6.3f} {w:7.2f} {w / unit:6.0f} "
+              f"{d.criteria_nlp[crit]:9.5f} {d.criteria_hifi[crit]:9.5f}")
+    print("columns: pts collocation time points; deg/R/err the surrogate's degree, rank and max relative error; madds")
+    print("         the surrogate's multiply-adds in the NLP; total = wall of the run without the PDE solve (reused)")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--case", type=Path, default=CASE, help="case file (default cases/fig2a.toml)")
@@ -191,26 +215,7 @@ def main(argv=None) -> int:
           f"{spread['worst'] - spread['best']:.1e}")
 
     if not args.no_scaling:
-        nfes, sncp = scaling
-        print(f"\n== scaling in the time discretization: ncp={sncp}, one start each, the run's PDE solution reused"
-              f"{f'; per-stage minima of {args.runs} runs' if args.runs > 1 else ''}")
-        print(f"{'nfe':>4} {'pts':>4} {'deg':>4} {'R':>3} {'err':>8} {'vars':>6} {'cons':>6} {'madds':>8} "
-              f"{'fit s':>6} {'build s':>7} {'nl s':>6} {'casadi s':>8} {'ipopt s':>7} {'iter':>5} {'hifi s':>6} "
-              f"{'total s':>7} {'x PDE':>6} {'Psi NLP':>9} {'Psi hifi':>9}")
-        for n in nfes:
-            reps = [one_run(args.case, solution=solution, nfe=n, ncp=sncp, starts=1) for _ in range(args.runs)]
-            d = reps[0][0]
-            s = {k: min(r[1][k] for r in reps) for k in reps[0][1]}
-            w = min(r[2] for r in reps)
-            madds = sum(expression_size(d, n_sensors, n_params)[:2])
-            sz, su = d.info["nlp_size"], d.info["surrogate"]
-            print(f"{n:>4} {d.info['collocation']['points']:>4} {su['degree']:>4} {su.get('rank', su['degree'] + 1):>3} {su['max_rel_error']:8.1e} "
-                  f"{sz['variables']:>6} {sz['constraints']:>6} {madds:>8} {s['surrogate_fit']:6.2f} "
-                  f"{s['model_build']:7.2f} {s['nl_write']:6.2f} {s['casadi_build']:8.2f} {s['ipopt']:7.2f} "
-                  f"{d.iterations:>5} {s['hifi_check']:6.3f} {w:7.2f} {w / unit:6.0f} "
-                  f"{d.criteria_nlp[crit]:9.5f} {d.criteria_hifi[crit]:9.5f}")
-        print("columns: pts collocation time points; deg/R/err the surrogate's degree, rank and max relative error; madds")
-        print("         the surrogate's multiply-adds in the NLP; total = wall of the run without the PDE solve (reused)")
+        scaling_table(args, scaling, solution, unit, n_sensors, n_params, crit)
     print(f"\npeak RSS of this process: {rss_mb():.0f} MB")
     return 0
 

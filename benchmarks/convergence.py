@@ -140,119 +140,81 @@ def fmt_order(p, exact=False) -> str:
     return f"{p:.2f}" + ("*" if exact else "")
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="few coarse grids (smoke test; errors are not converged)")
-    args = parser.parse_args(argv)
+def report_configuration(name, description, solve_key, results, main_runs, variant_nx, candidate_runs, h, r, r_t):
+    """One configuration's tables (the nt = 2 nx sequence with its observed orders, then space against time at
+    fixed nx) against its Richardson reference: (errors, passes) per run."""
+    m_f, m_c = results[main_runs[-1]][1][name], results[main_runs[-2]][1][name]
+    ref = richardson(m_f, m_c, r)
+    ref_d = richardson(d_criterion(m_f), d_criterion(m_c), r)
+    # How much M* depends on its own assumptions: the dt ratio instead of the
+    # h ratio, and the next-coarser pair of grids.
+    alt_ratio = scaled_error(richardson(m_f, m_c, r_t), ref)
+    m_cc = results[main_runs[-3]][1][name]
+    alt_pair = scaled_error(richardson(m_c, m_cc, h[main_runs[-3]] / h[main_runs[-2]]), ref)
 
-    if args.quick:
-        grids = [10, 20, 30, 40]
-        variant_nx = [20]
-    else:
-        grids = [10, 20, 30, 40, 60, 80, 120, 160]
-        variant_nx = [20, 40, 80]
-    main_runs = [(nx, 2 * nx) for nx in grids]
-    variant_runs = [(nx, nt) for nx in variant_nx for nt in (nx, 4 * nx)]
-    # candidate defaults between the tested nx (not part of the sequence)
-    candidate_runs = [] if args.quick else [(50, 50), (50, 100), (60, 60)]
-
-    print(f"# oed FIM grid convergence, Diffusion2D -- {datetime.datetime.now().isoformat(timespec='seconds')}")
-    print(f"# python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
-          f"{platform.machine()}, {os.cpu_count()} cpus, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
-          f"load average {os.getloadavg()[0]:.1f}")
-    print(f"# command: python {' '.join(sys.argv)}")
-    print("# h = 1/(nx+1), dt = 1/nt, horizon [0, 1]; sigma = 1 for every sensor")
-    if args.quick:
-        print("# --quick: smoke test; the reference comes from coarse grids, so the errors are only indicative")
     print()
-
-    results: dict[tuple[int, int], tuple[dict, dict]] = {}
-    for nx, nt in main_runs + variant_runs + candidate_runs:
-        start = time.perf_counter()
-        results[(nx, nt)] = solve_all(nx, nt)
-        print(f"  solved nx={nx:4d} nt={nt:4d} in {time.perf_counter() - start:7.2f} s (all configurations)", flush=True)
-    print()
-
-    (nx_c, nt_c), (nx_f, nt_f) = main_runs[-2], main_runs[-1]
-    h = {run: 1.0 / (run[0] + 1) for run in results}
-    r = h[main_runs[-2]] / h[main_runs[-1]]
-    r_t = nt_f / nt_c
-    print(f"Reference M*: Richardson, order 2, from nx={nx_c}/nt={nt_c} and nx={nx_f}/nt={nt_f}, "
-          f"r = h_c/h_f = {r:.4f} (dt ratio {r_t:.4f})")
-
-    refs, ref_d = {}, {}
-    passes: dict[str, dict[tuple[int, int], bool]] = {}
-    errors: dict[str, dict[tuple[int, int], float]] = {}
-    for name, (description, solve_key, _) in CONFIGS.items():
-        m_f, m_c = results[main_runs[-1]][1][name], results[main_runs[-2]][1][name]
-        ref = richardson(m_f, m_c, r)
-        refs[name] = ref
-        ref_d[name] = richardson(d_criterion(m_f), d_criterion(m_c), r)
-        # How much M* depends on its own assumptions: the dt ratio instead of the
-        # h ratio, and the next-coarser pair of grids.
-        alt_ratio = scaled_error(richardson(m_f, m_c, r_t), ref)
-        m_cc = results[main_runs[-3]][1][name]
-        alt_pair = scaled_error(richardson(m_c, m_cc, h[main_runs[-3]] / h[main_runs[-2]]), ref)
-
-        print()
-        print(f"== {name}: {description}")
-        with np.printoptions(precision=6, suppress=False, linewidth=150):
-            print(f"   M* = {np.array2string(ref, prefix='        ')}")
-        print(f"   D* = -log det M* = {ref_d[name]:.6f};  M* uncertainty: {alt_ratio:.1e} (dt ratio for r), "
-              f"{alt_pair:.1e} (extrapolated from nx={main_runs[-3][0]}/{main_runs[-2][0]} instead)")
-        header = f"   {'nx':>4} {'nt':>4} {'solve_s':>8} {'err_M':>9} {'err_D':>9} {'p_M':>6} {'p_D':>6} {'p3_M':>6} {'p3_D':>6}  {'<=0.5%':>6}"
-        print(header)
-        errors[name], passes[name] = {}, {}
-        prev = None
-        for k, run in enumerate(main_runs):
+    print(f"== {name}: {description}")
+    with np.printoptions(precision=6, suppress=False, linewidth=150):
+        print(f"   M* = {np.array2string(ref, prefix='        ')}")
+    print(f"   D* = -log det M* = {ref_d:.6f};  M* uncertainty: {alt_ratio:.1e} (dt ratio for r), "
+          f"{alt_pair:.1e} (extrapolated from nx={main_runs[-3][0]}/{main_runs[-2][0]} instead)")
+    header = f"   {'nx':>4} {'nt':>4} {'solve_s':>8} {'err_M':>9} {'err_D':>9} {'p_M':>6} {'p_D':>6} {'p3_M':>6} {'p3_D':>6}  {'<=0.5%':>6}"
+    print(header)
+    errors, passes = {}, {}
+    prev = None
+    for k, run in enumerate(main_runs):
+        seconds, fims = results[run]
+        m = fims[name]
+        e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d)
+        errors[run], passes[run] = e_m, e_m <= TOLERANCE
+        p_m = p_d = p3_m = p3_d = None
+        if prev is not None:
+            last = k == len(main_runs) - 1
+            ratio = math.log(h[prev[0]] / h[run])  # prev[0] is the previous run
+            p_m = math.log(prev[1] / e_m) / ratio if e_m > 0 and prev[1] > 0 else math.nan
+            p_d = math.log(prev[2] / e_d) / ratio if e_d > 0 and prev[2] > 0 else math.nan
+            p_m, p_d = (p_m, last), (p_d, last)
+        if k >= 2:
+            r0, r1, r2 = main_runs[k - 2], main_runs[k - 1], run
+            m0, m1 = results[r0][1][name], results[r1][1][name]
+            scale = np.maximum(np.abs(ref), FLOOR * np.abs(ref).max())
+            d1 = np.max(np.abs(m0 - m1) / scale)
+            d2 = np.max(np.abs(m1 - m) / scale)
+            hh = (h[r0], h[r1], h[r2])
+            p3_m = three_grid_order(d1 / d2, hh)
+            dd1 = d_criterion(m0) - d_criterion(m1)
+            dd2 = d_criterion(m1) - d_criterion(m)
+            p3_d = "osc" if dd1 * dd2 < 0 else three_grid_order(dd1 / dd2, hh)
+        print(f"   {run[0]:4d} {run[1]:4d} {seconds[solve_key]:8.3f} {e_m:9.2e} {e_d:9.2e} "
+              f"{fmt_order(*p_m) if p_m else '-':>6} {fmt_order(*p_d) if p_d else '-':>6} "
+              f"{fmt_order(p3_m):>6} {fmt_order(p3_d):>6}  {'yes' if e_m <= TOLERANCE else 'no':>6}")
+        prev = (run, e_m, e_d)
+    print("   space vs time at fixed nx: nt = nx / 2nx / 4nx, and nt=inf = Richardson in dt from 2nx, 4nx")
+    print("   (err_M at nt=inf is the space error alone; t-part = err_M of M(nx, nt) against M(nx, inf))")
+    print(f"   {'nx':>4} {'nt':>4} {'solve_s':>8} {'err_M':>9} {'err_D':>9} {'t-part':>9}  {'<=0.5%':>6}")
+    for nx in variant_nx:
+        m_space = richardson(results[(nx, 4 * nx)][1][name], results[(nx, 2 * nx)][1][name], 2.0)
+        for run in [(nx, nx), (nx, 2 * nx), (nx, 4 * nx)]:
             seconds, fims = results[run]
             m = fims[name]
-            e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d[name])
-            errors[name][run], passes[name][run] = e_m, e_m <= TOLERANCE
-            p_m = p_d = p3_m = p3_d = None
-            if prev is not None:
-                last = k == len(main_runs) - 1
-                ratio = math.log(h[prev[0]] / h[run])  # prev[0] is the previous run
-                p_m = math.log(prev[1] / e_m) / ratio if e_m > 0 and prev[1] > 0 else math.nan
-                p_d = math.log(prev[2] / e_d) / ratio if e_d > 0 and prev[2] > 0 else math.nan
-                p_m, p_d = (p_m, last), (p_d, last)
-            if k >= 2:
-                r0, r1, r2 = main_runs[k - 2], main_runs[k - 1], run
-                m0, m1 = results[r0][1][name], results[r1][1][name]
-                scale = np.maximum(np.abs(ref), FLOOR * np.abs(ref).max())
-                d1 = np.max(np.abs(m0 - m1) / scale)
-                d2 = np.max(np.abs(m1 - m) / scale)
-                hh = (h[r0], h[r1], h[r2])
-                p3_m = three_grid_order(d1 / d2, hh)
-                dd1 = d_criterion(m0) - d_criterion(m1)
-                dd2 = d_criterion(m1) - d_criterion(m)
-                p3_d = "osc" if dd1 * dd2 < 0 else three_grid_order(dd1 / dd2, hh)
-            print(f"   {run[0]:4d} {run[1]:4d} {seconds[solve_key]:8.3f} {e_m:9.2e} {e_d:9.2e} "
-                  f"{fmt_order(*p_m) if p_m else '-':>6} {fmt_order(*p_d) if p_d else '-':>6} "
-                  f"{fmt_order(p3_m):>6} {fmt_order(p3_d):>6}  {'yes' if e_m <= TOLERANCE else 'no':>6}")
-            prev = (run, e_m, e_d)
-        print("   space vs time at fixed nx: nt = nx / 2nx / 4nx, and nt=inf = Richardson in dt from 2nx, 4nx")
-        print("   (err_M at nt=inf is the space error alone; t-part = err_M of M(nx, nt) against M(nx, inf))")
-        print(f"   {'nx':>4} {'nt':>4} {'solve_s':>8} {'err_M':>9} {'err_D':>9} {'t-part':>9}  {'<=0.5%':>6}")
-        for nx in variant_nx:
-            m_space = richardson(results[(nx, 4 * nx)][1][name], results[(nx, 2 * nx)][1][name], 2.0)
-            for run in [(nx, nx), (nx, 2 * nx), (nx, 4 * nx)]:
-                seconds, fims = results[run]
-                m = fims[name]
-                e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d[name])
-                e_t = float(np.max(np.abs(m - m_space) / np.maximum(np.abs(ref), FLOOR * np.abs(ref).max())))
-                errors[name][run], passes[name][run] = e_m, e_m <= TOLERANCE
-                print(f"   {run[0]:4d} {run[1]:4d} {seconds[solve_key]:8.3f} {e_m:9.2e} {e_d:9.2e} {e_t:9.2e}  "
-                      f"{'yes' if e_m <= TOLERANCE else 'no':>6}")
-            e_s = scaled_error(m_space, ref)
-            print(f"   {nx:4d}  inf {'':>8} {e_s:9.2e} {abs(d_criterion(m_space) - ref_d[name]):9.2e} {'':>9}  "
-                  f"{'yes' if e_s <= TOLERANCE else 'no':>6}")
-        for run in candidate_runs:
-            seconds, fims = results[run]
-            m = fims[name]
-            e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d[name])
-            errors[name][run], passes[name][run] = e_m, e_m <= TOLERANCE
+            e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d)
+            e_t = float(np.max(np.abs(m - m_space) / np.maximum(np.abs(ref), FLOOR * np.abs(ref).max())))
+            errors[run], passes[run] = e_m, e_m <= TOLERANCE
+            print(f"   {run[0]:4d} {run[1]:4d} {seconds[solve_key]:8.3f} {e_m:9.2e} {e_d:9.2e} {e_t:9.2e}  "
+                  f"{'yes' if e_m <= TOLERANCE else 'no':>6}")
+        e_s = scaled_error(m_space, ref)
+        print(f"   {nx:4d}  inf {'':>8} {e_s:9.2e} {abs(d_criterion(m_space) - ref_d):9.2e} {'':>9}  "
+              f"{'yes' if e_s <= TOLERANCE else 'no':>6}")
+    for run in candidate_runs:
+        seconds, fims = results[run]
+        m = fims[name]
+        e_m, e_d = scaled_error(m, ref), abs(d_criterion(m) - ref_d)
+        errors[run], passes[run] = e_m, e_m <= TOLERANCE
+    return errors, passes
 
+
+def summary(results, errors, passes, main_runs, candidate_runs) -> None:
+    """Every configuration's error per grid, the coarsest grid within the tolerance, the default's verdict."""
     print()
     print(f"== Summary (tolerance {TOLERANCE:.1%} on every FIM entry, reference M* above)")
     print("   err_M per configuration; solve_s = one 'wave' + one 'table1' solve")
@@ -311,6 +273,54 @@ def main(argv=None) -> int:
                   f"coarsest tested grid that does: {suggestion}")
     else:
         print(f"   current default nx={DEFAULT_NX}, nt={DEFAULT_NT} is not among the grids run")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="few coarse grids (smoke test; errors are not converged)")
+    args = parser.parse_args(argv)
+
+    if args.quick:
+        grids = [10, 20, 30, 40]
+        variant_nx = [20]
+    else:
+        grids = [10, 20, 30, 40, 60, 80, 120, 160]
+        variant_nx = [20, 40, 80]
+    main_runs = [(nx, 2 * nx) for nx in grids]
+    variant_runs = [(nx, nt) for nx in variant_nx for nt in (nx, 4 * nx)]
+    # candidate defaults between the tested nx (not part of the sequence)
+    candidate_runs = [] if args.quick else [(50, 50), (50, 100), (60, 60)]
+
+    print(f"# oed FIM grid convergence, Diffusion2D -- {datetime.datetime.now().isoformat(timespec='seconds')}")
+    print(f"# python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
+          f"{platform.machine()}, {os.cpu_count()} cpus, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"# command: python {' '.join(sys.argv)}")
+    print("# h = 1/(nx+1), dt = 1/nt, horizon [0, 1]; sigma = 1 for every sensor")
+    if args.quick:
+        print("# --quick: smoke test; the reference comes from coarse grids, so the errors are only indicative")
+    print()
+
+    results: dict[tuple[int, int], tuple[dict, dict]] = {}
+    for nx, nt in main_runs + variant_runs + candidate_runs:
+        start = time.perf_counter()
+        results[(nx, nt)] = solve_all(nx, nt)
+        print(f"  solved nx={nx:4d} nt={nt:4d} in {time.perf_counter() - start:7.2f} s (all configurations)", flush=True)
+    print()
+
+    (nx_c, nt_c), (nx_f, nt_f) = main_runs[-2], main_runs[-1]
+    h = {run: 1.0 / (run[0] + 1) for run in results}
+    r = h[main_runs[-2]] / h[main_runs[-1]]
+    r_t = nt_f / nt_c
+    print(f"Reference M*: Richardson, order 2, from nx={nx_c}/nt={nt_c} and nx={nx_f}/nt={nt_f}, "
+          f"r = h_c/h_f = {r:.4f} (dt ratio {r_t:.4f})")
+
+    passes: dict[str, dict[tuple[int, int], bool]] = {}
+    errors: dict[str, dict[tuple[int, int], float]] = {}
+    for name, (description, solve_key, _) in CONFIGS.items():
+        errors[name], passes[name] = report_configuration(name, description, solve_key, results, main_runs,
+                                                          variant_nx, candidate_runs, h, r, r_t)
+    summary(results, errors, passes, main_runs, candidate_runs)
     return 0
 
 

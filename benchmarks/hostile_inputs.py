@@ -137,6 +137,27 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
         entries.append(Entry(name, argv_of(where), **options))
         return where
 
+    first_round_io(work, add)
+    first_round_messages(work, add)
+    first_run(work, add)
+    third_round_inputs(work, add)
+    older_categories(add)
+    third_round_io(work, add)  # output folders, full disks, signals, studies: their own section below
+
+    # -- the fuzz suite's generator ---------------------------------------------------------------------------
+    from test_fuzz import generate
+
+    for k, command, text in generate(fuzz, 20240611):
+        def argv(where, command=command, text=text):
+            path = case_file(where, text=text)
+            return {"evaluate": ["evaluate", str(path), "--json"], "plot": ["plot", str(path), "-o", str(where / "p.png")],
+                    "run": ["run", str(path), "-q", "--json", "-o", str(where / "out")]}[command]
+        add(f"fuzz-{k}-{command}", argv, env={"OED_MEMORY_LIMIT": "64MiB"})
+    return entries
+
+
+def first_round_io(work: Path, add) -> None:
+    """Damaged checkpoints, closed pipes, and inputs that could hang (item 1, 2)."""
     # -- item 1: damaged checkpoints, closed pipes ---------------------------------------------------------
     finished = work / "finished"
     for damage in ("truncated", "bytes-changed", "empty"):
@@ -183,6 +204,9 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     add("200k-sensor-name", lambda w: ["evaluate", str(case_file(w, **{'"s1"': '"' + "n" * 200_000 + '"'}))],
         codes=(2,), check=names_field("sensors[0].name"))
 
+
+def first_round_messages(work: Path, add) -> None:
+    """What would be silently wrong, and messages that must name their field (items 3, 4)."""
     # -- item 3: silently wrong -----------------------------------------------------------------------------
     add("tf-1e6-nt-40", lambda w: ["evaluate", str(case_file(w, **{"tf = 1.0": "tf = 1e6", "nt = 10": "nt = 40"}))],
         codes=(2,), check=names_field("horizon.tf, grid.nt"))
@@ -222,6 +246,11 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
     add("malformed-study", bad_study, codes=(2,),
         check=lambda o: "" if o.err.count(str(o.folder / "study.toml")) == 1 else "path not named once: " + o.err[:300])
 
+
+def first_run(work: Path, add) -> None:
+    """A first run: a plot without -o, resuming a finished run, a busy folder (item 5)."""
+    finished = work / "finished"
+
     # -- item 5: a first run ---------------------------------------------------------------------------------
     def plot_here(where):
         return ["plot", str(case_file(where))]
@@ -242,14 +271,12 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
         fd = os.open(where / "out" / ".oed.lock", os.O_CREAT | os.O_RDWR)
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         return fd
-    entries.append(Entry("run-into-busy-folder", [], codes=(2,), before=busy,
-                         check=lambda o: "" if "another run" in o.err else o.err[:200]))
-    where = folder("run-into-busy-folder")
-    entries[-1].argv = ["run", str(case_file(where)), "-o", str(where / "out")]
+    add("run-into-busy-folder", lambda w: ["run", str(case_file(w)), "-o", str(w / "out")], codes=(2,),
+        before=busy, check=lambda o: "" if "another run" in o.err else o.err[:200])
 
-    third_round_inputs(work, add)
 
-    # -- older categories -------------------------------------------------------------------------------------
+def older_categories(add) -> None:
+    """Missing, binary, deeply nested cases; control characters; absurd numbers."""
     add("missing-case", lambda w: ["evaluate", str(w / "nothing.toml")], codes=(2,))
     add("binary-case", lambda w: ["evaluate", str((w / "c.toml").write_bytes(b"\xff\xfe\x00") and w / "c.toml")],
         codes=(2,))
@@ -261,19 +288,6 @@ def catalogue(work: Path, fuzz: int) -> list[Entry]:
         codes=(2,), check=names_field("sensors[0].sigma"))
     add("negative-nx", lambda w: ["evaluate", str(case_file(w, **{"nx = 8": "nx = -8"}))], codes=(2,))
     add("resume-not-a-folder", lambda w: ["online", "--resume", str(w / "none")], codes=(2,))
-
-    third_round_io(work, add)  # output folders, full disks, signals, studies: their own section below
-
-    # -- the fuzz suite's generator ---------------------------------------------------------------------------
-    from test_fuzz import generate
-
-    for k, command, text in generate(fuzz, 20240611):
-        def argv(where, command=command, text=text):
-            path = case_file(where, text=text)
-            return {"evaluate": ["evaluate", str(path), "--json"], "plot": ["plot", str(path), "-o", str(where / "p.png")],
-                    "run": ["run", str(path), "-q", "--json", "-o", str(where / "out")]}[command]
-        add(f"fuzz-{k}-{command}", argv, env={"OED_MEMORY_LIMIT": "64MiB"})
-    return entries
 
 
 # -- the third round: inputs (case fields, FEM geometry, plugins that break their contract, the API) --------------
@@ -510,15 +524,21 @@ def signalled(plan: list[tuple[float, int]], seen: dict, at_start: bool = False)
     return drive
 
 
+def study_of(where: Path, base: str = "case.toml") -> Path:
+    """A study of two evaluations over `base` in `where`."""
+    path = where / "study.toml"
+    path.write_text(f'base = "{base}"\ncommand = "evaluate"\n[sweep]\n"grid.nx" = [8, 9]\n')
+    return path
+
+
 def third_round_io(work: Path, add) -> None:
-    fig2a = str(ROOT / "cases" / "fig2a.toml")
+    output_folders(add)
+    signals(add)
+    studies(work, add)
 
-    def study_of(where, base="case.toml"):
-        path = where / "study.toml"
-        path.write_text(f'base = "{base}"\ncommand = "evaluate"\n[sweep]\n"grid.nx" = [8, 9]\n')
-        return path
 
-    # -- output folders ------------------------------------------------------------------------------------------
+def output_folders(add) -> None:
+    """Empty, looping and dangling output folders; --overwrite on a disk that fills."""
     for command in ("run", "online", "study"):
         def empty(where, command=command):
             base = str(case_file(where))
@@ -557,7 +577,11 @@ def third_round_io(work: Path, add) -> None:
             [str(after), "run", "--no-search", "-q", str(w / "case.toml"), "-o", str(w / "out"), "--overwrite"],
             codes=(1,), check=intact, before=earlier, program=["-c", FULL_DISK])
 
-    # -- signals -------------------------------------------------------------------------------------------------
+
+def signals(add) -> None:
+    """SIGHUP, one and two Ctrl-C, kill -9 in the global phase: what is kept, and no helper outlives the run."""
+    fig2a = str(ROOT / "cases" / "fig2a.toml")
+
     def run_in(where):
         return ["run", fig2a, "--starts", "1000", "-o", str(where / "out")]
 
@@ -598,7 +622,9 @@ def third_round_io(work: Path, add) -> None:
         [(0.3, signal.SIGINT), (0.3, signal.SIGINT)], {}, at_start=True),
         check=lambda o: "" if o.err.strip().splitlines()[-1:] == ["oed: interrupted"] else o.err.strip()[-200:])
 
-    # -- studies ---------------------------------------------------------------------------------------------------
+
+def studies(work: Path, add) -> None:
+    """Studies whose base is a FIFO, /dev/zero or too big; --resume into an online run's folder."""
     def base_fifo(where):
         os.mkfifo(where / "fifo.toml")
         return ["study", str(study_of(where, "fifo.toml")), "--check"]

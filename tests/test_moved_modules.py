@@ -69,7 +69,7 @@ def test_the_top_floor_holds_the_front_only_and_every_old_path_is_in_the_table()
     assert table == MOVED
     # robust_commands and plot_commands: the command line's robust-design options and `oed plot`, apart so that
     # cli.py stays under 500 lines
-    front = {"__init__", "_moved", "_version", "api", "cli", "errors", "hookspecs", "plot_commands", "plotting",
+    front = {"__init__", "__main__", "_moved", "_version", "api", "cli", "errors", "hookspecs", "plot_commands", "plotting",
              "plugins", "robust_commands"}
     assert {p.stem for p in (ROOT / "oed").glob("*.py")} == front
     for old, new in MOVED.items():
