@@ -230,6 +230,15 @@ class SourceResponse(ABC):
     def pullback(self, positions: np.ndarray, g_bar: np.ndarray) -> np.ndarray:
         """d/d positions (n_sources, T, d) of sum g_bar * g, the exact derivative of `sample`."""
 
+    #: it implements `without`
+    offers_without = offered("without")
+
+    def without(self, lost: Sequence[int]) -> "SourceResponse":
+        """The response of its sources other than `lost` (their indices), the given inputs' part kept: a lost
+        actuator's source is off ([design.robust] lose); `sample` then takes the remaining sources' positions.
+        Optional (`offers_without`): without it a cheap model asks the model for the remaining sources' response."""
+        raise not_offered(self, "without")
+
 
 class PDEModel(ABC):
     """A PDE whose parameters theta are to be estimated.

@@ -11,8 +11,9 @@ function itself:
    search finds better than the per-sample search did; reported as found);
 3. the global phase on the robust cheap model (`oed.design.search_models.RobustCheapModel`: one cheap model per
    sample, the smooth surrogate of the aggregate), and SLSQP on its knots from the nominal design;
-4. the polish: for sensor designs whose knots express the problem the global phase's own optima (the cheap
-   model is the high-fidelity one); otherwise the planner from each candidate, which must declare
+4. the polish: where the knots express the problem, for sensor designs (the cheap model is the high-fidelity
+   one) and for `lose` (no planner plans lost vehicles; a lost actuator is re-solved at the choice, step 5) the
+   global phase's own optima; otherwise the planner from each candidate, which must declare
    `Planner.plans_robust` (reduced_space does: the exact gradient of the aggregate from per-sample adjoints);
    a planner that declares it and solves its own problem from no start (static_convex: a convex problem over
    the samples) skips steps 3-4 and plans once;
@@ -35,7 +36,7 @@ from oed.core.problem import DesignProblem, Trajectories, criteria_values
 from oed.core.robust import MAX_SAMPLES, Aggregate, Samples, check_samples, combine, lost_sets
 from oed.design.multistart import AsFound, DesignResult, StartReport, as_found, knots_cannot_express
 from oed.design.multistart import optimize as optimize_nominal
-from oed.design.planner import Plan, Planner
+from oed.design.planner import AS_FOUND, Plan, Planner
 from oed.design.result import Polish
 from oed.design.search import Knots, SearchOptions, global_phase, knots_guess, local_optimum
 from oed.design.search_models import cheap_model
@@ -61,7 +62,9 @@ class RobustScore:
 
 def sample_values(problem: DesignProblem, trajectories: Trajectories, samples: Samples | None = None) -> np.ndarray:
     """Psi (K, L) of the trajectories at high fidelity at each sample theta_k (default: the planning samples),
-    without each lost set of designed sensors (L = 1 without `lose`): one PDE solve per sample and actuator path."""
+    without each lost set of designed vehicles (L = 1 without `lose`): a lost sensor's FIM term drops out of M,
+    a lost actuator's source is off (the PDE solved again with the others: one solve per sample and set of
+    actuator paths, cached by the sample's problem)."""
     spec = problem.robust
     subs = (problem.sample_problems() if samples is None else
             [problem.nominal().at(theta) for theta in samples.thetas])
@@ -71,11 +74,16 @@ def sample_values(problem: DesignProblem, trajectories: Trajectories, samples: S
     out = np.empty((len(subs), len(lost)))
     for k, sub in enumerate(subs):
         sensors, actuators = sub.fleet_along(trajectories)
-        solution = sub.solve(None, actuators)
-        terms = [fisher_information(solution, [s], sub.window) for s in sensors]
+        actuator_names = [v.name for v in sub.vehicles if v.role == "actuator"]  # fleet_along's order
+        terms = {}  # each sensor's FIM term, per set of actuators left on (by name)
         for j, gone in enumerate(lost):
             names = {designed[i] for i in gone}
-            fim = sum(t for t, s in zip(terms, sensors) if s.name not in names)
+            key = tuple(name for name in actuator_names if name not in names)
+            on = tuple(a for a, name in zip(actuators, actuator_names) if name not in names)
+            if key not in terms:
+                solution = sub.solve(None, on)
+                terms[key] = [fisher_information(solution, [s], sub.window) for s in sensors]
+            fim = sum(t for t, s in zip(terms[key], sensors) if s.name not in names)
             if problem.prior_fim is not None:
                 fim = fim + problem.prior_fim
             value = criteria_values(fim, criterion)[problem.criterion.name]
@@ -154,12 +162,11 @@ def check_planner(problem: DesignProblem, planner: Planner, search: SearchOption
     if search is None and (not solves_own or problem.robust.relative):
         raise InputError("design.search.enabled", "robust designs ([design.robust]) need the global phase"
                          + (" (for Psi*(theta_k) of relative scores)" if solves_own else ""))
-    if problem.robust.lose and problem.moves_the_source:
-        raise InputError("design.robust.lose", "losing designed actuators is not implemented (only designed "
-                         "sensors may be lost: their FIM terms drop out of M)")
     if problem.robust.lose and knots_cannot_express(problem) is not None:
         raise InputError("design.robust.lose", f"lose needs the global phase's own polish (velocity-controlled "
-                         f"sensors in box regions): here {knots_cannot_express(problem)}")
+                         f"vehicles in box regions): here {knots_cannot_express(problem)}")
+    if problem.robust.lose:
+        _check_lost_sets(problem)
     if planner.plans_robust:
         return
     if not planner.descends_from_starts:
@@ -172,9 +179,30 @@ def check_planner(problem: DesignProblem, planner: Planner, search: SearchOption
                      "exact gradient of the aggregate), or a sensor design the global phase polishes itself")
 
 
+def _check_lost_sets(problem: DesignProblem) -> None:
+    """InputError (design.robust.lose) when a lost set leaves no sensor, or no actuator and no field without
+    them (y = 0 there: M = 0 for every design, nothing to rank); the second costs one PDE solve at theta^0."""
+    designed, lose = problem.designed, problem.robust.lose
+    for role in ("sensor", "actuator"):
+        given = problem.of_role(role, designed=False)
+        count = sum(v.role == role for v in designed)
+        if given or not count or lose < count:
+            continue
+        if role == "actuator":
+            sensors = [v.sensor() for v in problem.of_role("sensor")]
+            solution = problem.solve(None, ())
+            if any(np.any(solution.evaluate(s.path.position(solution.times), solution.times).g) for s in sensors):
+                continue
+        raise InputError("design.robust.lose", f"is {lose}: losing all {count} designed {role}s leaves "
+                         + ("no sensor" if role == "sensor" else "no excitation (the field without actuators is "
+                            "zero)") + f"; lose must be below {count} here")
+
+
 def own_polish(problem: DesignProblem) -> bool:
-    """Whether the global phase's optima need no planner: sensor designs, knots expressing the problem."""
-    return not problem.moves_the_source and knots_cannot_express(problem) is None
+    """Whether the global phase's optima need no planner: knots expressing the problem, and sensor designs (the
+    cheap model is the high-fidelity one) or [design.robust] lose (no planner plans lost vehicles)."""
+    lose = problem.robust is not None and problem.robust.lose > 0
+    return (lose or not problem.moves_the_source) and knots_cannot_express(problem) is None
 
 
 def references(problem: DesignProblem, search: SearchOptions, client=None) -> np.ndarray:
@@ -263,6 +291,9 @@ def _polish(problem: DesignProblem, planner: Planner, candidates, should_stop) -
             break
         if own_polish(problem):
             plan = as_found(nominal, AsFound(guess, converged))
+            if problem.moves_the_source:  # lose: the cheap model is the response kernels or the modal model
+                plan.info[AS_FOUND] = ("the robust global phase's optimum (SLSQP on the knots of its cheap model, "
+                                       "per lost set of vehicles), re-checked at high fidelity, not re-planned")
         else:
             plan = planner.make_step(problem.theta, problem.window, None, problem.prior_fim, guess)
         plans.append(plan)
@@ -286,6 +317,7 @@ def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, 
            "nominal_per_sample": _list(nominal.per_sample), "relative": spec.relative, "lose": spec.lose,
            "smoothing": spec.aggregate.smoothing, "psi": [_list(r) for r in robust.psi],
            "nominal_psi": [_list(r) for r in nominal.psi], "kept_nominal": kept_nominal,
+           "lost_sets": [[problem.names[i] for i in gone] for gone in lost_sets(len(problem.names), spec.lose)],
            "distribution": spec.to_dict(), "seconds": {k: round(v, 3) for k, v in timings.items()},
            "nominal_global_phase_seconds": round(nominal_phase, 3)}
     if problem.robust_reference is not None:

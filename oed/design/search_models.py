@@ -82,16 +82,33 @@ class ActuatorCheapModel(CheapModel):
         self.hats = HatWeights()
         self.weights = trapezoid_weights(self.response.observation_times)
         self.description = self.response.error
+        self.kept = list(range(len(sources)))  # the designed actuators whose sources are on
+        self._made_from = (problem, theta, window, sensors, given, sources)
+
+    def without(self, lost) -> "ActuatorCheapModel":
+        """A copy without the designed actuators `lost` (indices): their sources are off, their terms drop out of
+        g (linear in the sources) and their knots get no gradient ([design.robust] lose)."""
+        other = copy.copy(self)
+        other.kept = [k for k in self.kept if k not in set(lost)]
+        if self.response.offers_without:
+            other.response = self.response.without([self.kept.index(k) for k in lost if k in self.kept])
+        else:  # the model's response to the remaining sources alone
+            problem, theta, window, sensors, given, sources = self._made_from
+            other.response = problem.model.source_response(theta, problem.horizon, sensors, window, given,
+                                                           [sources[k] for k in other.kept])
+        return other
 
     def value_and_gradient(self, knot_times, knots):
         w_pos = self.hats(knot_times, self.response.times)  # (T, K+1)
-        positions = np.einsum("tk,nkd->ntd", w_pos, knots)
+        positions = np.einsum("tk,nkd->ntd", w_pos, knots[self.kept])
         g = self.response.sample(positions)  # (S, Q, m)
         value, g_bar = _psi_and_g_bar(self.criterion, self.weights, 1.0 / self.response.sigmas ** 2, g, self.prior)
+        gradient = np.zeros_like(knots, dtype=float)
         if g_bar is None:
-            return math.inf, np.zeros_like(knots)
+            return math.inf, gradient
         d_positions = self.response.pullback(positions, g_bar)
-        return value, np.einsum("tk,ntd->nkd", w_pos, d_positions)
+        gradient[self.kept] = np.einsum("tk,ntd->nkd", w_pos, d_positions)
+        return value, gradient
 
 
 def _psi_and_g_bar(criterion, weights, precision, g, prior):
@@ -287,6 +304,16 @@ class ModalCheapModel(CheapModel):
                 gradient[k] += w_step.T @ np.einsum("tr,trc->tc", forcing_bar, ds)
         return value, gradient
 
+    def without(self, lost) -> "ModalCheapModel":
+        """A copy without the designed vehicles `lost` (indices among all designed ones, [design.robust] lose):
+        a lost actuator's source is off (its term drops out of the forcing, linear in the sources), a lost
+        sensor's 1/sigma^2 is 0; their knots get no gradient."""
+        other = copy.copy(self)
+        other.sources = [(k, source) for k, source in self.sources if k not in set(lost)]
+        other.precision = self.precision.copy()
+        other.precision[[j for j, k in self.designed_sensors if k in set(lost)]] = 0.0
+        return other
+
     def for_screening(self) -> "ModalCheapModel":
         """A copy on the modal model in single precision (`ModalModel.in_single_precision`): Psi within ~1e-5
         of this model's, against its 2e-2 of the full PDE."""
@@ -364,10 +391,7 @@ class RobustCheapModel(CheapModel):
         spec = problem.robust
         self.aggregate, self.weights = spec.aggregate, spec.draw().weights
         self.reference = None if reference is None else np.asarray(reference, dtype=float)
-        self.lost = lost_sets(len(problem.designed), spec.lose)
-        if spec.lose and problem.moves_the_source:
-            raise InputError("design.robust.lose", "losing designed actuators is not implemented (only designed "
-                             "sensors may be lost: their FIM terms drop out of M)")
+        self.lost = lost_sets(len(problem.designed), spec.lose)  # of every designed vehicle, either role
         self.models = []
         for sub in problem.sample_problems():
             base, why = cheap_model(sub, sub.theta, window, prior)

@@ -18,7 +18,7 @@ class RobustObjective:
         spec = problem.robust
         if spec.lose:
             raise InputError("design.robust.lose", "the reduced_space planner plans no lost vehicles: lose needs "
-                             "the global phase's own polish (sensor designs whose knots express the problem)")
+                             "the global phase's own polish (designs whose knots express the problem)")
         self.parts = [objective_type(sub, feasible, sub.theta, window, prior) for sub in problem.sample_problems()]
         self.weights, self.aggregate = spec.draw().weights, spec.aggregate
         self.reference = problem.robust_reference if spec.relative else None

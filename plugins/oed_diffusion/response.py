@@ -27,6 +27,7 @@ Sensors must be static: a moving sensor's kernel changes with every observation 
 
 from __future__ import annotations
 
+import copy
 from typing import Sequence
 
 import numpy as np
@@ -129,6 +130,14 @@ class GaussianResponse(SourceResponse):
         size = a.size + 2
         # single precision by default: half the memory traffic of an evaluation (the gather), relative error ~1e-7
         return np.ascontiguousarray(c.reshape(nt, f, size, size).transpose(2, 3, 0, 1), dtype=precision)
+
+    def without(self, lost):
+        """The same kernels for the sources other than `lost`: g is g0 plus each source's term, so a lost
+        source's term is dropped (its spline coefficients stay shared)."""
+        other = copy.copy(self)
+        other.sources = [s for k, s in enumerate(self.sources) if k not in set(lost)]
+        other._last = {}  # keyed by source index, which the remaining sources renumber
+        return other
 
     # -- evaluation ---------------------------------------------------------------
 
