@@ -12,6 +12,9 @@ gradient, without a PDE solve per evaluation.
   Table 1's setups 4 and 5 and the joint wave case on the default grid Psi_D within 2.0e-2 of the full PDE,
   differences between designs within 1.2e-2, 0.54 at poor designs (`python benchmarks/bench_search_modal.py`).
   Where the kernels apply they are used: their error is about 1e-5.
+
+(Over 400 lines: the three cheap models and the robust one that stacks them share one interface and one choice,
+`cheap_model`, which reads best beside them.)
 """
 
 from __future__ import annotations
