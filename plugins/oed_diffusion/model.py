@@ -109,24 +109,12 @@ class Diffusion2D(PDEModel):
     """The paper's diffusion model, with exact forward sensitivities."""
 
     name = "diffusion2d"
-    Options = Diffusion2DOptions  # the options a case file may set (the constructor's keywords)
+    Options = Diffusion2DOptions  # the options a case file may set: the constructor's keywords, declared there once
     domain = Box((0.0, 0.0), (1.0, 1.0))
 
-    def __init__(
-        self,
-        basis: str | Basis = "linear",
-        forcing: str | Callable = "wave",
-        nominal: Sequence[float] | None = None,
-        nx: int = DEFAULT_NX,
-        nt: int = DEFAULT_NT,
-        wave_amplitude: float = 20.0,
-        wave_width: float = 50.0,
-        actuator_amplitude: float = 1000.0,
-        actuator_width: float = 50.0,
-        richardson: bool = False,
-        startup_steps: int = 0,
-        store_every: int = 1,
-    ):
+    def __init__(self, **options):
+        opts = Diffusion2DOptions(**options)
+        basis = opts.basis
         if isinstance(basis, str):
             choice(basis, "model.basis", BASES, note="or callables in Python")
             self._basis_name = basis
@@ -135,23 +123,24 @@ class Diffusion2D(PDEModel):
             self._basis_name = None
             default_nominal = (1.0,) + (0.0,) * (len(basis) - 1)
         self.basis = tuple(basis)
-        nominal = tuple(default_nominal if nominal is None else nominal)
+        nominal = tuple(default_nominal if opts.nominal is None else opts.nominal)
         if len(nominal) != len(self.basis):
             raise InputError("model.nominal", f"needs {len(self.basis)} values, got {len(nominal)}")
         # |theta_i| <= THETA_BOUND: beyond, dt * kappa / h^2 makes any practical grid meaningless
         self.parameters = tuple(Parameter(f"theta{i + 1}", float(v), -THETA_BOUND, THETA_BOUND)
                                 for i, v in enumerate(nominal))
         self.check_theta(self.nominal_theta, "model.nominal")
-        if not callable(forcing):
-            choice(forcing, "model.forcing", FORCINGS, note="or a callable in Python")
-        self.forcing = forcing
-        for field_name, value, low in (("model.nx", nx, 4), ("model.nt", nt, 2)):
+        if not callable(opts.forcing):
+            choice(opts.forcing, "model.forcing", FORCINGS, note="or a callable in Python")
+        self.forcing = opts.forcing
+        for field_name, value, low in (("model.nx", opts.nx, 4), ("model.nt", opts.nt, 2)):
             integer(value, field_name, low=low)
-        for field_name, value in (("model.wave_width", wave_width), ("model.actuator_width", actuator_width),
-                                  ("model.actuator_amplitude", actuator_amplitude)):
+        for field_name in ("wave_width", "actuator_width", "actuator_amplitude"):
+            value = getattr(opts, field_name)
             if not value > 0:
-                raise InputError(field_name, f"must be > 0, got {value}")
-        self.nx, self.nt = int(nx), int(nt)
+                raise InputError(f"model.{field_name}", f"must be > 0, got {value}")
+        self.nx, self.nt = int(opts.nx), int(opts.nt)
+        richardson = opts.richardson
         if not isinstance(richardson, bool):
             raise InputError("model.richardson", f"must be true or false, got {richardson!r}")
         if richardson and ((self.nx + 1) % 2 or self.nt % 2 or (self.nx + 1) // 2 - 1 < 4):
@@ -159,21 +148,23 @@ class Diffusion2D(PDEModel):
                              f"nx = 61, nt = 122), got nx = {self.nx}, nt = {self.nt}")
         self.richardson = richardson  # solve twice (h and 2h) and extrapolate: oed_diffusion.richardson
         limit = self.nt // 2 if richardson else self.nt  # the coarse grid of the extrapolation starts the same way
-        integer(startup_steps, "model.startup_steps", 0, limit,
-                note="Crank-Nicolson steps started by two backward-Euler half steps each")
-        self.startup_steps = int(startup_steps)
-        # keep the fields of every store_every-th step only: a reference solution with many steps needs its
-        # values at the sample times, not the memory of every step
-        # (the extrapolation's coarse grid keeps every store_every / 2-th of its steps: the same times)
-        if isinstance(store_every, bool) or not isinstance(store_every, (int, np.integer)) or store_every < 1 \
-                or self.nt % store_every or (richardson and store_every > 1 and store_every % 2):
-            raise InputError("model.store_every", f"must be an integer >= 1 that divides nt = {self.nt}"
-                             + (", and 1 or even with richardson" if richardson else "") + f", got {store_every!r}")
-        self.store_every = int(store_every)
-        self.wave = (float(wave_amplitude), float(wave_width))
-        self.source_defaults = (float(actuator_amplitude), float(actuator_width))
+        self.startup_steps = integer(opts.startup_steps, "model.startup_steps", 0, limit,
+                                     note="Crank-Nicolson steps started by two backward-Euler half steps each")
+        self.store_every = self._checked_store_every(opts.store_every)
+        self.wave = (float(opts.wave_amplitude), float(opts.wave_width))
+        self.source_defaults = (float(opts.actuator_amplitude), float(opts.actuator_width))
         self._operators = None
         self._stacked = None
+
+    def _checked_store_every(self, store_every) -> int:
+        """Keep the fields of every store_every-th step only: a reference solution with many steps needs its
+        values at the sample times, not the memory of every step (the extrapolation's coarse grid keeps every
+        store_every / 2-th of its steps: the same times, so it must be 1 or even with richardson)."""
+        rule = f"that divides nt = {self.nt}" + (", and 1 or even with richardson" if self.richardson else "")
+        store_every = integer(store_every, "model.store_every", low=1, note=rule)
+        if self.nt % store_every or (self.richardson and store_every > 1 and store_every % 2):
+            raise InputError("model.store_every", f"must be an integer >= 1 ({rule}), got {store_every!r}")
+        return store_every
 
     # -- the cheap model of actuator designs ----------------------------------------
 
