@@ -56,6 +56,7 @@ from oed.core.geometry import Box, Path
 from oed.core.validate import choice, integer
 from oed.errors import InputError, SolverError
 from oed.core.model import Actuator, LinearConstraints, MemoryEstimate, Parameter, PDEModel, Solution
+from oed_diffusion.error import fim_error as estimate_fim_error
 from oed_diffusion.modal import DiffusionModal
 from oed_diffusion.response import GaussianResponse
 from oed_diffusion.richardson import RichardsonSolution, extrapolated_solve
@@ -187,9 +188,7 @@ class Diffusion2D(PDEModel):
 
     def fim_error(self, solution, fim):
         """Richardson from three coarser grids with the space order observed (`oed_diffusion.error`)."""
-        from oed_diffusion.error import fim_error
-
-        return fim_error(self, solution, fim)
+        return estimate_fim_error(self, solution, fim)
 
     # -- size ------------------------------------------------------------
 
