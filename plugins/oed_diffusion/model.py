@@ -222,21 +222,11 @@ class Diffusion2D(PDEModel):
     # -- inputs ------------------------------------------------------------
 
     def actuator_options(self) -> set[str]:
-        return {"amplitude", "width"}
+        return set(GaussianSource.OPTIONS)
 
     def actuator(self, path: Path, name: str, options: dict, where: str) -> GaussianSource:
         """A Gaussian source (eq. 54); `amplitude` and `width` default to the model's."""
-        for key in options:
-            if key not in self.actuator_options():
-                raise InputError(f"{where}.{key}", f"unknown option of a {self.name} actuator; allowed: amplitude, width")
-        values = {}
-        for key, default in (("amplitude", self.source_defaults[0]), ("width", self.source_defaults[1])):
-            value = options.get(key, default)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
-                raise InputError(f"{where}.{key}", f"must be a number > 0, got {value!r}")
-            values[key] = float(value)
-        path.check_inside(self.domain, where, "the domain")
-        return GaussianSource(path, name, **values)
+        return GaussianSource.of_model(self, path, name, options, where)
 
     # -- grid and operators ------------------------------------------------
 

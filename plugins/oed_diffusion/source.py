@@ -17,7 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oed.core.geometry import Path
 from oed.core.model import Actuator
+from oed.core.validate import number
 from oed.errors import InputError
 
 
@@ -27,6 +29,22 @@ class GaussianSource(Actuator):
 
     amplitude: float = 1000.0
     width: float = 50.0
+
+    #: what a case file's actuator may set (its [[actuators]] table beside path and name)
+    OPTIONS = ("amplitude", "width")
+
+    @classmethod
+    def of_model(cls, model, path: Path, name: str, options: dict, where: str) -> "GaussianSource":
+        """A case's actuator for `model` (its `actuator`): `amplitude` and `width` from `options`, else the model's
+        `source_defaults`; each a number > 0, and the path inside the model's domain."""
+        for key in options:
+            if key not in cls.OPTIONS:
+                raise InputError(f"{where}.{key}", f"unknown option of a {model.name} actuator; allowed: "
+                                 f"{', '.join(cls.OPTIONS)}")
+        values = {key: number(options.get(key, default), f"{where}.{key}", 0.0, low_open=True)
+                  for key, default in zip(cls.OPTIONS, model.source_defaults)}
+        path.check_inside(model.domain, where, "the domain")
+        return cls(path, name, **values)
 
     def __post_init__(self):
         where = self.name or "actuator"

@@ -49,7 +49,7 @@ from oed_fem import tolerance as tolerance_loop
 from oed_fem.assembly import Assembly
 from oed_fem.error import fim_error as error_estimate
 from oed_fem.family import DOFS_PER_AREA, MeshFamily
-from oed_fem.options import BASES, COEFFICIENT_BOUND, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.options import BASES, COEFFICIENT_BOUND, EXTRA_UNKNOWNS, FEMOptions
 from oed_fem.tolerance import start_spacing
 from oed_fem.solution import FEMSolution, Stepping
 
@@ -223,14 +223,7 @@ class FEMModel(PDEModel):
 
     def actuator(self, path: Path, name: str, options: dict, where: str) -> GaussianSource:
         """A Gaussian source (eq. 54); `amplitude` and `width` default to the model's."""
-        for key in options:
-            if key not in self.actuator_options():
-                raise InputError(f"{where}.{key}", f"unknown option of a {self.name} actuator; allowed: amplitude, width")
-        values = {}
-        for key, default in (("amplitude", self.source_defaults[0]), ("width", self.source_defaults[1])):
-            values[key] = number(options.get(key, default), f"{where}.{key}", 0.0, low_open=True)
-        path.check_inside(self.domain, where, "the domain")
-        return GaussianSource(path, name, **values)
+        return GaussianSource.of_model(self, path, name, options, where)
 
     # -- assembly -------------------------------------------------------------
 
