@@ -110,7 +110,7 @@ class Diffusion2D(PDEModel):
     """The paper's diffusion model, with exact forward sensitivities."""
 
     name = "diffusion2d"
-    Options = Diffusion2DOptions  # the options a case file may set: the constructor's keywords, declared there once
+    Options = Diffusion2DOptions  # a case file's options: the constructor's keywords, declared there once
     domain = Box((0.0, 0.0), (1.0, 1.0))
 
     def __init__(self, **options):

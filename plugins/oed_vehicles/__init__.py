@@ -46,13 +46,14 @@ class SingleIntegrator(VehicleDynamics):
     """dx/dt = u, each |u_k| <= max_speed (eqs. 50-51; the paper's 0.7)."""
 
     name = "single_integrator"
-    Options = SpeedOptions  # the options a case file may set (the constructor's keywords)
+    Options = SpeedOptions  # a case file's options: the constructor's keywords, declared there once
     state_names = ("x1", "x2")
     control_names = ("u1", "u2")
     position_indices = (0, 1)
 
-    def __init__(self, max_speed: float = 0.7):
-        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
+    def __init__(self, **options):
+        opts = SpeedOptions(**options)
+        self.max_speed = _positive("design.vehicle.max_speed", opts.max_speed)
 
     @property
     def control_bounds(self):
@@ -70,15 +71,16 @@ class DoubleIntegrator(VehicleDynamics):
     """d2x/dt2 = u with |u_k| <= max_acceleration and |v_k| <= max_speed; starts at rest."""
 
     name = "double_integrator"
-    Options = DoubleIntegratorOptions  # the options a case file may set (the constructor's keywords)
+    Options = DoubleIntegratorOptions  # a case file's options: the constructor's keywords, declared there once
     state_names = ("x1", "x2", "v1", "v2")
     control_names = ("a1", "a2")
     position_indices = (0, 1)
     initial_conditions = {2: 0.0, 3: 0.0}  # at rest
 
-    def __init__(self, max_acceleration: float = 5.0, max_speed: float = 0.7):
-        self.max_acceleration = _positive("design.vehicle.max_acceleration", max_acceleration)
-        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
+    def __init__(self, **options):
+        opts = DoubleIntegratorOptions(**options)
+        self.max_acceleration = _positive("design.vehicle.max_acceleration", opts.max_acceleration)
+        self.max_speed = _positive("design.vehicle.max_speed", opts.max_speed)
 
     @property
     def control_bounds(self):
@@ -101,15 +103,16 @@ class DifferentialDrive(VehicleDynamics):
     """Unicycle: x1' = v cos(phi), x2' = v sin(phi), phi' = omega (MAS-net robots)."""
 
     name = "differential_drive"
-    Options = DifferentialDriveOptions  # the options a case file may set (the constructor's keywords)
+    Options = DifferentialDriveOptions  # a case file's options: the constructor's keywords, declared there once
     state_names = ("x1", "x2", "phi")
     control_names = ("v", "omega")
     position_indices = (0, 1)
 
-    def __init__(self, max_speed: float = 0.7, max_turn_rate: float = 10.0, reverse: bool = True):
-        self.max_speed = _positive("design.vehicle.max_speed", max_speed)
-        self.max_turn_rate = _positive("design.vehicle.max_turn_rate", max_turn_rate)
-        self.reverse = bool(reverse)
+    def __init__(self, **options):
+        opts = DifferentialDriveOptions(**options)
+        self.max_speed = _positive("design.vehicle.max_speed", opts.max_speed)
+        self.max_turn_rate = _positive("design.vehicle.max_turn_rate", opts.max_turn_rate)
+        self.reverse = bool(opts.reverse)
 
     @property
     def control_bounds(self):
