@@ -82,15 +82,16 @@ class SimulatorSettings:
 
 @dataclass
 class PDESimulatorOptions:
-    """What `PDESimulator` takes: its [online.simulator] table (`noise`, `grid`) and what the loop sets itself
-    (`sample_every`, `seed`, `horizon`, `actuators`: never offered as options of the table)."""
+    """What `PDESimulator` takes after model_factory and theta_true: its [online.simulator] table (`noise`,
+    `grid`) and what the loop sets itself (`sample_every`, `seed`, `horizon`, `actuators`: never offered as
+    options of the table). The fields' order is the order in which they may also be given positionally."""
 
-    noise: bool = True
-    grid: dict | None = None
     sample_every: float = 0.01
     seed: int = 0
     horizon: float = 1.0
     actuators: Sequence[Actuator] = ()
+    noise: bool = True
+    grid: dict | None = None
 
 
 class PDESimulator(Simulator):
@@ -107,20 +108,19 @@ class PDESimulator(Simulator):
 
     Options = PDESimulatorOptions  # after the two positional arguments, model_factory and theta_true
 
-    def __init__(self, model_factory: Callable[..., PDEModel], theta_true: Sequence[float], sample_every: float = 0.01,
-                 seed: int = 0, horizon: float = 1.0, actuators: Sequence[Actuator] = (), noise: bool = True,
-                 grid: dict | None = None):
+    def __init__(self, model_factory: Callable[..., PDEModel], theta_true: Sequence[float], *positional, **options):
+        opts = PDESimulatorOptions(*positional, **options)
         if not callable(model_factory):
             raise InputError("simulator.model_factory", "must build the model: a model class or factory")
         try:
             theta = tuple(float(v) for v in np.atleast_1d(np.asarray(theta_true, dtype=float)))
         except (TypeError, ValueError):
             raise InputError("simulator.theta_true", f"must be an array of numbers, got {theta_true!r}") from None
-        self.settings = SimulatorSettings(theta, sample_every, seed, horizon, noise,
-                                          dict(TRUTH_GRID) if grid is None else grid)
+        self.settings = SimulatorSettings(theta, opts.sample_every, opts.seed, opts.horizon, opts.noise,
+                                          dict(TRUTH_GRID) if opts.grid is None else opts.grid)
         self.model: PDEModel = model_factory(**self.settings.grid)
         self.model.check_admissible(np.asarray(self.settings.theta_true), "simulator.theta_true")
-        self.actuators = tuple(actuators)
+        self.actuators = tuple(opts.actuators)
         self.solution: Solution | None = None
         self.now = 0.0  # the end of the last step: where the next one starts
         self._streams: dict[int, np.ndarray] = {}
