@@ -35,7 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from oed.core.validate import integer
+from oed.core.validate import integer, number
 from oed.core.validate import sigma as check_sigma
 from oed.closedloop.measurements import Measurements
 from oed.closedloop.simulator import Simulator
@@ -64,12 +64,8 @@ class SimulatorSettings:
     grid: dict = field(default_factory=lambda: dict(TRUTH_GRID))
 
     def __post_init__(self):
-        if isinstance(self.sample_every, bool) or not isinstance(self.sample_every, (int, float)) \
-                or not (math.isfinite(self.sample_every) and self.sample_every > 0):
-            raise InputError("simulator.sample_every", f"must be a number > 0 (the sampling interval), "
-                             f"got {self.sample_every!r}")
-        if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0):
-            raise InputError("simulator.horizon", f"must be a number > 0, got {self.horizon!r}")
+        number(self.sample_every, "simulator.sample_every", low=0.0, low_open=True, note="the sampling interval")
+        number(self.horizon, "simulator.horizon", low=0.0, low_open=True)
         if self.sample_every > self.horizon:
             raise InputError("simulator.sample_every",
                              f"must be <= the horizon {self.horizon}, got {self.sample_every}")
@@ -194,10 +190,9 @@ class PDESimulator(Simulator):
         return Measurements(t_all, index, x_all, values, sigma)
 
     def _check_step(self, t_start: Any, t_end: Any) -> tuple[float, float]:
-        for name, value in (("t_start", t_start), ("t_end", t_end)):
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not math.isfinite(value):
-                raise InputError(name, f"must be a finite number, got {value!r}")
-        t_start, t_end = float(t_start), float(t_end)
+        # number() takes int and float (float64 is one); a numpy float32 is a time here too
+        t_start, t_end = (number(float(value) if isinstance(value, np.floating) else value, name)
+                          for name, value in (("t_start", t_start), ("t_end", t_end)))
         tolerance = CLOCK_TOLERANCE * self.dt
         if abs(t_start - self.now) > tolerance:
             raise InputError("t_start", f"must be where the last step ended, t = {self.now:g} (the true system "
