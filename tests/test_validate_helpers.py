@@ -71,6 +71,25 @@ def test_number_with_a_note_says_the_whole_range_in_every_message(value, expecte
     assert str(info.value) == expected
 
 
+@pytest.mark.parametrize("value, note, expected", [
+    (1.0, "", "a.x: must be < 1.0, got 1.0"),  # the open end itself is refused
+    (1.5, "", "a.x: must be < 1.0, got 1.5"),
+    (1.0, "a share", "a.x: must be a finite number >= 0.0 and < 1.0 (a share), got 1.0"),
+    (0.0, "a share", "a.x: must be a finite number > 0.0 and < 1.0 (a share), got 0.0"),
+])
+def test_number_with_open_ends_refuses_the_ends_themselves(value, note, expected):
+    low_open = value == 0.0
+    with pytest.raises(InputError) as info:
+        number(value, "a.x", low=0.0, low_open=low_open, high=1.0, high_open=True, note=note)
+    assert str(info.value) == expected
+
+
+def test_number_with_an_open_upper_end_accepts_what_lies_just_below_it():
+    below = float(np.nextafter(1.0, 0.0))
+    assert number(below, "a.x", high=1.0, high_open=True) == below
+    assert number(1.0, "a.x", high=1.0) == 1.0  # closed by default
+
+
 def test_renamed_replaces_a_whole_leading_name_only():
     error = InputError("simulator.seed", "must be an integer >= 0, got -1")
     assert renamed(error, "simulator.seed", "online.seed").field == "online.seed"
