@@ -30,7 +30,7 @@ linear in time, O(dt^2)).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -56,12 +56,13 @@ CLOCK_TOLERANCE = 1e-9
 class SimulatorSettings:
     """The true system's settings, checked when built."""
 
+    # no defaults: the simulator builds it from its PDESimulatorOptions, where they are declared
     theta_true: tuple[float, ...]
     sample_every: float
-    seed: int = 0
-    horizon: float = 1.0
-    noise: bool = True
-    grid: dict = field(default_factory=lambda: dict(TRUTH_GRID))
+    seed: int
+    horizon: float
+    noise: bool
+    grid: dict
 
     def __post_init__(self):
         number(self.sample_every, "simulator.sample_every", low=0.0, low_open=True, note="the sampling interval")
