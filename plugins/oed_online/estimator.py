@@ -76,7 +76,7 @@ from oed.closedloop.estimator import Estimate, Estimator
 from oed.closedloop.measurements import Measurements
 from oed.core.model import Actuator, LinearConstraints, PDEModel, Solution
 from oed_online.constrained import constrained_gauss_newton_step, project_inside  # re-exported: their first home
-from oed.core.validate import integer
+from oed.core.validate import integer, number
 from oed.errors import InputError, SolverError
 
 __all__ = ["Estimate", "EstimatorSettings", "LeastSquaresEstimator", "constrained_gauss_newton_step", "project_inside"]
@@ -101,29 +101,27 @@ class EstimatorSettings:
     ends the fit at the first point from which a full Gauss-Newton step would move theta by less than that
     many standard errors (0: the tolerances only)."""
 
-    xtol: float = 1e-10
-    ftol: float = 1e-10
-    gtol: float = 1e-10
-    max_evaluations: int = 50
-    step_tolerance: float = 0.0
+    # no defaults: the estimator builds it from its LeastSquaresOptions, where they are declared
+    xtol: float
+    ftol: float
+    gtol: float
+    max_evaluations: int
+    step_tolerance: float
 
     def __post_init__(self):
         for name in ("xtol", "ftol", "gtol"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not (np.finfo(float).eps <= value < 1):
-                raise InputError(f"estimator.{name}", f"must lie in [2.2e-16, 1), got {value!r}")
+            number(getattr(self, name), f"estimator.{name}", low=float(np.finfo(float).eps), high=1.0, high_open=True,
+                   note="a relative tolerance")
         integer(self.max_evaluations, "estimator.max_evaluations", low=1)
-        if isinstance(self.step_tolerance, bool) or not isinstance(self.step_tolerance, (int, float)) \
-                or not 0 <= self.step_tolerance < 1:
-            raise InputError("estimator.step_tolerance", f"must lie in [0, 1) (standard errors), "
-                             f"got {self.step_tolerance!r}")
+        number(self.step_tolerance, "estimator.step_tolerance", low=0.0, high=1.0, high_open=True,
+               note="standard errors")
 
 
 @dataclass
 class LeastSquaresOptions:
     """What `LeastSquaresEstimator` takes after its model: the [online.estimator] table (the stopping rules) and
-    what the loop sets itself (`theta0`, `horizon`, `actuators`: never offered as options of the table)."""
+    what the loop sets itself (`theta0`, `horizon`, `actuators`: never offered as options of the table). The
+    fields' order is the order in which they may also be given positionally (theta0 first)."""
 
     theta0: Sequence[float] | None = None
     horizon: float = 1.0
@@ -144,19 +142,15 @@ class LeastSquaresEstimator(Estimator):
     pass each step only the measurements that are new.
     """
 
-    Options = LeastSquaresOptions  # after the positional argument, the model
+    Options = LeastSquaresOptions  # after the positional argument, the model (theta0 may follow it positionally)
 
-    def __init__(self, model: PDEModel, theta0: Sequence[float] | None = None, horizon: float = 1.0,
-                 actuators: Sequence[Actuator] = (), xtol: float = 1e-10, ftol: float = 1e-10, gtol: float = 1e-10,
-                 max_evaluations: int = 50, step_tolerance: float = 0.0):
+    def __init__(self, model: PDEModel, *positional, **options):
+        opts = LeastSquaresOptions(*positional, **options)
         self.model = model
-        self.settings = EstimatorSettings(xtol, ftol, gtol, max_evaluations, step_tolerance)
-        if not (isinstance(horizon, (int, float)) and math.isfinite(horizon) and horizon > 0):
-            raise InputError("estimator.horizon", f"must be a number > 0, got {horizon!r}")
-        self.horizon = float(horizon)
-        self.actuators = tuple(actuators)
-        if theta0 is None:
-            theta0 = model.nominal_theta
+        self.settings = EstimatorSettings(opts.xtol, opts.ftol, opts.gtol, opts.max_evaluations, opts.step_tolerance)
+        self.horizon = number(opts.horizon, "estimator.horizon", low=0.0, low_open=True)
+        self.actuators = tuple(opts.actuators)
+        theta0 = model.nominal_theta if opts.theta0 is None else opts.theta0
         try:
             theta0 = np.array(theta0, dtype=float).reshape(-1)
         except (TypeError, ValueError):
