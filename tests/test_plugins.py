@@ -27,6 +27,7 @@ import pytest
 import oed.plugins
 from oed.cli import main
 from oed.errors import InputError, PluginError
+from oed_diffusion.model import Diffusion2D
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
@@ -423,18 +424,41 @@ def test_a_plugin_without_options_works_with_a_warning_naming_it_and_takes_no_op
     assert "declares no Options" in str(info.value) and "allowed: none" in str(info.value)
 
 
-@pytest.mark.parametrize("kind, name", [("models", "diffusion2d"), ("models", "fem"), ("planners", "static_convex"),
-                                        ("planners", "reduced_space"), ("vehicles", "single_integrator"),
-                                        ("vehicles", "double_integrator"), ("vehicles", "differential_drive")])
-def test_builtin_options_declare_what_the_constructor_takes(kind, name):
-    """The declared `Options` of a built-in: the constructor's keywords with the same defaults (or, for a
-    planner, the dataclass its constructor builds)."""
-    entry = oed.plugins.default_registry().get(kind, name, "name")
-    fields = {f.name: f.default for f in dataclasses.fields(entry.options)}
+def _positional_arguments(kind: str, registry) -> tuple:
+    """What a plugin of `kind` takes before its options (as `Registry.create` gives it); a kind not listed
+    here fails the test that uses it, so a new kind cannot go unchecked."""
+    return {"models": (), "vehicles": (), "strategies": (), "planners": (registry,),
+            "simulators": (Diffusion2D, Diffusion2D().nominal_theta), "estimators": (Diffusion2D(),)}[kind]
+
+
+def _declared_builtins() -> list[tuple[str, str]]:
+    """Every built-in plugin that declares options (all kinds that take them; NoOptions declares none)."""
+    registry = oed.plugins.default_registry()
+    return [(kind, name) for kind in oed.plugins.TAKES_OPTIONS for name in registry.names(kind)
+            if registry.get(kind, name, "name").options not in (None, oed.plugins.NoOptions)]
+
+
+def test_every_plugin_kind_with_options_has_a_builtin_that_declares_them():
+    """The check below covers models, vehicles, planners, simulators, estimators and strategies."""
+    kinds = {kind for kind, _ in _declared_builtins()}
+    assert kinds == {"models", "vehicles", "planners", "simulators", "estimators", "strategies"}
+
+
+@pytest.mark.parametrize("kind, name", _declared_builtins())
+def test_builtin_options_are_declared_once_in_the_options_dataclass(kind, name):
+    """A built-in's options are the fields of its `Options` dataclass only: its constructor names none of them
+    (no second list of names and defaults to drift apart) and hands every keyword to that dataclass, which
+    refuses an unknown one by its own name; built with no options it has the declared defaults."""
+    registry = oed.plugins.default_registry()
+    entry = registry.get(kind, name, "name")
+    fields = {f.name for f in dataclasses.fields(entry.options)}
     parameters = inspect.signature(entry.factory).parameters
-    keywords = {k: p.default for k, p in parameters.items() if k not in ("self", "registry")
-                and p.kind is not inspect.Parameter.VAR_KEYWORD}
-    if keywords:
-        assert keywords == fields
-    else:
-        assert fields and entry.options() is not None  # built with every default
+    assert not fields & set(parameters), f"{entry.label} repeats {sorted(fields & set(parameters))} in its signature"
+    assert any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters.values())
+    args = _positional_arguments(kind, registry)
+    with pytest.raises(TypeError, match=rf"^{entry.options.__name__}\.__init__\(\) got an unexpected keyword "
+                                        rf"argument 'no_such_option'$"):
+        entry.factory(*args, no_such_option=1)
+    built = entry.factory(*args)
+    if hasattr(built, "options"):
+        assert built.options == entry.options()
