@@ -151,7 +151,8 @@ class GrowingSource(oed.PDEModel):
     domain = oed.Box((0.0, 0.0), (1.0, 1.0))
     Options = GrowingSourceOptions  # the options a case file may set (the registry reads them from here)
 
-    def __init__(self, steps: int = 200):
+    def __init__(self, **options):  # the names and defaults are GrowingSourceOptions', declared once
+        steps = GrowingSourceOptions(**options).steps
         if not 1 <= steps <= 100_000:
             raise oed.InputError("model.steps", f"must be an integer in [1, 100000], got {steps}")
         self.steps = steps
