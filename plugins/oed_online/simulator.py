@@ -30,12 +30,12 @@ linear in time, O(dt^2)).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from oed.core.validate import integer
+from oed.core.validate import integer, number
 from oed.core.validate import sigma as check_sigma
 from oed.closedloop.measurements import Measurements
 from oed.closedloop.simulator import Simulator
@@ -56,20 +56,17 @@ CLOCK_TOLERANCE = 1e-9
 class SimulatorSettings:
     """The true system's settings, checked when built."""
 
+    # no defaults: the simulator builds it from its PDESimulatorOptions, where they are declared
     theta_true: tuple[float, ...]
     sample_every: float
-    seed: int = 0
-    horizon: float = 1.0
-    noise: bool = True
-    grid: dict = field(default_factory=lambda: dict(TRUTH_GRID))
+    seed: int
+    horizon: float
+    noise: bool
+    grid: dict
 
     def __post_init__(self):
-        if isinstance(self.sample_every, bool) or not isinstance(self.sample_every, (int, float)) \
-                or not (math.isfinite(self.sample_every) and self.sample_every > 0):
-            raise InputError("simulator.sample_every", f"must be a number > 0 (the sampling interval), "
-                             f"got {self.sample_every!r}")
-        if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon > 0):
-            raise InputError("simulator.horizon", f"must be a number > 0, got {self.horizon!r}")
+        number(self.sample_every, "simulator.sample_every", low=0.0, low_open=True, note="the sampling interval")
+        number(self.horizon, "simulator.horizon", low=0.0, low_open=True)
         if self.sample_every > self.horizon:
             raise InputError("simulator.sample_every",
                              f"must be <= the horizon {self.horizon}, got {self.sample_every}")
@@ -82,15 +79,16 @@ class SimulatorSettings:
 
 @dataclass
 class PDESimulatorOptions:
-    """What `PDESimulator` takes: its [online.simulator] table (`noise`, `grid`) and what the loop sets itself
-    (`sample_every`, `seed`, `horizon`, `actuators`: never offered as options of the table)."""
+    """What `PDESimulator` takes after model_factory and theta_true: its [online.simulator] table (`noise`,
+    `grid`) and what the loop sets itself (`sample_every`, `seed`, `horizon`, `actuators`: never offered as
+    options of the table). The fields' order is the order in which they may also be given positionally."""
 
-    noise: bool = True
-    grid: dict | None = None
     sample_every: float = 0.01
     seed: int = 0
     horizon: float = 1.0
     actuators: Sequence[Actuator] = ()
+    noise: bool = True
+    grid: dict | None = None
 
 
 class PDESimulator(Simulator):
@@ -107,20 +105,19 @@ class PDESimulator(Simulator):
 
     Options = PDESimulatorOptions  # after the two positional arguments, model_factory and theta_true
 
-    def __init__(self, model_factory: Callable[..., PDEModel], theta_true: Sequence[float], sample_every: float = 0.01,
-                 seed: int = 0, horizon: float = 1.0, actuators: Sequence[Actuator] = (), noise: bool = True,
-                 grid: dict | None = None):
+    def __init__(self, model_factory: Callable[..., PDEModel], theta_true: Sequence[float], *positional, **options):
+        opts = PDESimulatorOptions(*positional, **options)
         if not callable(model_factory):
             raise InputError("simulator.model_factory", "must build the model: a model class or factory")
         try:
             theta = tuple(float(v) for v in np.atleast_1d(np.asarray(theta_true, dtype=float)))
         except (TypeError, ValueError):
             raise InputError("simulator.theta_true", f"must be an array of numbers, got {theta_true!r}") from None
-        self.settings = SimulatorSettings(theta, sample_every, seed, horizon, noise,
-                                          dict(TRUTH_GRID) if grid is None else grid)
+        self.settings = SimulatorSettings(theta, opts.sample_every, opts.seed, opts.horizon, opts.noise,
+                                          dict(TRUTH_GRID) if opts.grid is None else opts.grid)
         self.model: PDEModel = model_factory(**self.settings.grid)
         self.model.check_admissible(np.asarray(self.settings.theta_true), "simulator.theta_true")
-        self.actuators = tuple(actuators)
+        self.actuators = tuple(opts.actuators)
         self.solution: Solution | None = None
         self.now = 0.0  # the end of the last step: where the next one starts
         self._streams: dict[int, np.ndarray] = {}
@@ -194,10 +191,9 @@ class PDESimulator(Simulator):
         return Measurements(t_all, index, x_all, values, sigma)
 
     def _check_step(self, t_start: Any, t_end: Any) -> tuple[float, float]:
-        for name, value in (("t_start", t_start), ("t_end", t_end)):
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating)) or not math.isfinite(value):
-                raise InputError(name, f"must be a finite number, got {value!r}")
-        t_start, t_end = float(t_start), float(t_end)
+        # number() takes int and float (float64 is one); a numpy float32 is a time here too
+        t_start, t_end = (number(float(value) if isinstance(value, np.floating) else value, name)
+                          for name, value in (("t_start", t_start), ("t_end", t_end)))
         tolerance = CLOCK_TOLERANCE * self.dt
         if abs(t_start - self.now) > tolerance:
             raise InputError("t_start", f"must be where the last step ended, t = {self.now:g} (the true system "
