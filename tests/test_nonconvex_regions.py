@@ -4,6 +4,8 @@ Truth is the Domain's own exact containment (`contains_path`: shapely's covered_
 planner's signed-distance rows never call: a row set that admitted a corner-cutting path would fail here.
 """
 
+from pathlib import Path as FilePath
+
 import numpy as np
 import pytest
 
@@ -11,11 +13,12 @@ import oed
 from oed.core.geometry import Path, PolygonDomain, Window
 from oed.errors import InputError
 
+FEM_CASES = FilePath(__file__).resolve().parents[1] / "cases" / "fem"
 L_SHAPE = [[0.0, 0.0], [1.0, 0.0], [1.0, 0.5], [0.5, 0.5], [0.5, 1.0], [0.0, 1.0]]
 
 
 def coarse_lshape(extra: str = "", planner: str = 'name = "reduced_space"\nsolver = "slsqp"\nsegments = 4\nstarts = 1\nmax_iter = 40\n') -> str:
-    text = open("cases/fem/lshape_actuator.toml").read()
+    text = (FEM_CASES / "lshape_actuator.toml").read_text()
     text = text.replace("h = 0.04", 'h = 0.12\nelement = "P1"\nnt = 40')
     head, _ = text.split("[design.planner]")
     return head.replace("[design.actuators]", extra + "[design.actuators]") + "[design.planner]\n" + planner
@@ -140,7 +143,7 @@ SMALL_SEARCH = "[design.search]\nstarts = 12\nsegments = 5\nconverge = 3\nhops =
 def test_the_online_loop_in_the_l_keeps_its_mobile_sensors_inside(tmp_path):
     from oed.cli import main
 
-    text = open("cases/fem/online_lshape.toml").read().replace("[design.planner]", SMALL_SEARCH + "[design.planner]")
+    text = (FEM_CASES / "online_lshape.toml").read_text().replace("[design.planner]", SMALL_SEARCH + "[design.planner]")
     (tmp_path / "online_l.toml").write_text(text)
     assert main(["online", str(tmp_path / "online_l.toml"), "-o", str(tmp_path / "out"), "--no-plot", "-q"]) == 0
     data = np.load(tmp_path / "out" / "online.npz")
