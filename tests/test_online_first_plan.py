@@ -12,8 +12,8 @@ Truths (none of them the driver's own output read back):
 - the coarse online case (tests/support.py, 12 starts) has two basins: the planner's own starts (pyomo_dae
   from rest at the fixed starts, and three random constant controls) end in the worse one, the global phase's
   best has det M at least 3% larger (Psi_D lower by 0.03), on other paths;
-- the two-basin problem of tests/test_search.py (one actuator, Table 1's setup 3, coarse grid): its best basin
-  is the one where the actuator ends at the sensor (0.1, 0.7) (`test_search.basins_problem`); the loop's first
+- the two-basin problem of tests/support.py (one actuator, Table 1's setup 3, coarse grid): its best basin
+  is the one where the actuator ends at the sensor (0.1, 0.7) (`support.basins_problem`); the loop's first
   plan ends there, the planner's default start ends at another sensor, more than 0.5 worse;
 - a noise seed changes no first plan (the global phase has its own seed), and a resumed run's first plan is
   the uninterrupted run's record, never made again; `oed online` prints the first plan's Psi as eq. 8 along
@@ -37,7 +37,7 @@ from oed.core.geometry import Window
 from oed.core.problem import Trajectories
 from oed.design.search import Landscape, SearchOptions
 from oed.plugins import default_registry
-from support import ONLINE_TINY
+from support import ONLINE_TINY, TABLE1_SETUP3_SENSORS, basins_problem
 
 REGISTRY = default_registry()
 #: the coarse case's [design.search] (tests/support.py), written out here: the independent call's options
@@ -182,7 +182,7 @@ def test_oed_online_no_search_plans_first_from_the_planners_own_starts(tmp_path,
     assert capsys.readouterr().err.startswith("oed: error: --no-search: ")
 
 
-# -- the two-basin problem of tests/test_search.py: one actuator, reduced_space ------------------------------
+# -- the two-basin problem of tests/support.py: one actuator, reduced_space ----------------------------------
 
 class NoTruth:
     """The first plan needs neither the true system nor data: a simulator that is never asked to measure."""
@@ -204,7 +204,6 @@ class FirstEstimate:
 def two_basin_experiment(search):
     from oed_adjoint.planner import ReducedSpacePlanner
     from oed_online.strategies import Interlaced
-    from test_search import basins_problem
 
     problem = basins_problem()
     settings = OnlineSettings(np.asarray(problem.theta), (0.0, 0.5, 1.0), 0.05, 0, 0, "interlaced",
@@ -215,8 +214,6 @@ def two_basin_experiment(search):
 
 def test_on_two_basins_the_first_plan_reaches_the_best_one_where_the_local_start_does_not():
     search = SearchOptions(starts=30, converge=4, hops=0)  # small: the best basin holds about a quarter of starts
-    from test_search import SENSORS
-
     loop, first = first_plan_of(two_basin_experiment(search))
     _, local = first_plan_of(two_basin_experiment(None))
     assert first.optimal and first.value_hifi <= loop.first_record.landscape.optima[0].psi + 1e-9
@@ -224,7 +221,7 @@ def test_on_two_basins_the_first_plan_reaches_the_best_one_where_the_local_start
     def nearest_sensor(plan) -> tuple[int, float]:
         """The sensor nearest to where the actuator ends, and its distance."""
         end = plan.path(plan.names[0]).position([1.0])[0]
-        distances = np.linalg.norm(np.asarray(SENSORS) - end, axis=1)
+        distances = np.linalg.norm(np.asarray(TABLE1_SETUP3_SENSORS) - end, axis=1)
         return int(np.argmin(distances)), float(distances.min())
 
     assert nearest_sensor(first)[0] == 0 and nearest_sensor(first)[1] < 0.01  # the best basin: at (0.1, 0.7)

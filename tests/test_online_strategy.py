@@ -7,7 +7,7 @@ paths (where the samples were taken), the estimator's J^T J against the samples'
 model at theta_hat (`sample_information`), and the estimate moved from theta^0 most of the way to theta_true
 (the coarse model's bias against the finer truth is larger than the noise's standard errors).
 
-Choices: the coarse case of tests/test_online_loop.py (11 x 11 nodes, 20 steps; truth 17 x 17, 60 steps),
+Choices: the coarse case of tests/support.py (ONLINE_TINY: 11 x 11 nodes, 20 steps; truth 17 x 17, 60 steps),
 two segments of 0.5, a sample every 0.05: the run takes a few seconds.
 """
 

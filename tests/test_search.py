@@ -25,7 +25,7 @@ from oed.design.search_models import ActuatorCheapModel
 from oed_diffusion.model import Diffusion2D
 from oed_diffusion.response import GaussianResponse
 from support import TABLE1_SETUP3_SENSORS as SENSORS
-from support import actuator_problem, basins_problem  # noqa: F401  (basins_problem: the shared problem)
+from support import actuator_problem, basins_problem
 
 
 def coarse_model(**kw):
