@@ -1,5 +1,7 @@
 """The tests keep their NLP cache in a folder of their own (removed at the end), never in the user's, and run
-with the signal dispositions of a command started at a terminal, however the suite itself was started."""
+with the signal dispositions of a command started at a terminal, however the suite itself was started.
+
+Fixtures shared by several test modules live here: `client`, a local dask cluster."""
 
 import os
 import shutil
@@ -26,3 +28,12 @@ def pytest_configure(config):
 def _remove_test_cache():
     yield
     shutil.rmtree(_CACHE, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def client():
+    """One local cluster of two worker processes for a module's tests, made as `oed study` makes it."""
+    from oed.study import client as dask_client  # deferred: distributed is heavy, and most modules never ask
+
+    with dask_client(workers=2) as c:
+        yield c

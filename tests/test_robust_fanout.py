@@ -17,7 +17,7 @@ from distributed import get_task_stream
 import oed
 from oed.design import robust
 from oed.design.search import SearchOptions
-from oed.study import client as dask_client, load_study, run_study
+from oed.study import load_study, run_study
 
 CASE = """
 title = "robust fan-out test"
@@ -58,12 +58,6 @@ hops = 0
 polish = 1
 """
 SEARCH = SearchOptions(starts=6, followed=3, converge=2, hops=0, polish=1)
-
-
-@pytest.fixture(scope="module")
-def client():
-    with dask_client(workers=2) as c:
-        yield c
 
 
 def test_references_on_the_client_equal_the_sequential_ones(client):

@@ -26,7 +26,7 @@ import pytest
 from oed.cli import main
 import tomli_w
 
-from oed.study import WORKER_ENV, client as dask_client, execute_task, expand, load_study, run_study, validate_tasks
+from oed.study import WORKER_ENV, execute_task, expand, load_study, run_study, validate_tasks
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -332,14 +332,7 @@ base = "base.toml"
     assert "\n" not in failed.error
 
 
-# -- on a local Dask cluster ----------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def client():
-    """One local cluster of two worker processes for the tests below, made as `oed study` makes it."""
-    with dask_client(workers=2) as c:
-        yield c
+# -- on a local Dask cluster (the `client` fixture, tests/conftest.py) ----------------------------
 
 
 def test_local_cluster_has_single_threaded_workers(client):
