@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import meshio
 import numpy as np
 import pytest
 
@@ -63,7 +64,6 @@ TRIANGLE = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]  # not axis-parallel: always mes
 def test_triangle_keeps_its_area_bound_below_the_exponent_switch(h):
     """Every triangle within the area bound sqrt(3)/4 h^2 (so at least area / bound of them), for h on both
     sides of 0.0152, where the bound's text once turned to an exponent Triangle does not read."""
-    pytest.importorskip("triangle")
     from oed_fem.mesh import polygon_mesh
 
     mesh = polygon_mesh(TRIANGLE, [], h, "model", mesher="triangle").mesh
@@ -75,7 +75,6 @@ def test_triangle_keeps_its_area_bound_below_the_exponent_switch(h):
 
 
 def test_triangle_count_grows_as_h_falls():
-    pytest.importorskip("triangle")
     from oed_fem.mesh import polygon_mesh
 
     counts = [polygon_mesh(TRIANGLE, [], h, "model", mesher="triangle").mesh.t.shape[1]
@@ -122,7 +121,6 @@ def test_a_mesh_beyond_the_memory_limit_is_refused_before_it_is_built(monkeypatc
 
 def _mesh_file(path):
     """The unit square in 2 x 4 x 4 triangles, written by meshio."""
-    import meshio
     from oed_fem.mesh import unit_square
 
     mesh = unit_square(4).mesh
@@ -143,7 +141,6 @@ static = [0.5, 0.5]
 
 
 def test_a_relative_mesh_file_is_read_from_the_case_files_folder(tmp_path, monkeypatch):
-    pytest.importorskip("meshio")
     (tmp_path / "case").mkdir()
     (tmp_path / "elsewhere").mkdir()
     triangles = _mesh_file(tmp_path / "case" / "square.vtk")
