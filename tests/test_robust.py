@@ -4,7 +4,10 @@ Truth: the definitions of the risk measures (the mean of the worst alpha share, 
 differences of the smoothed aggregate and of the robust cheap model over the knots, the nominal design's own
 Psi at theta^0, and a mirror symmetry of the diffusion problem: with the wave forcing (a function of x1 alone)
 the reflection x2 -> 1 - x2 maps the field at theta = (a, b, c) to the field at T theta = (a + c, b, -c), a
-linear reparametrization with |det T| = 1, so Psi_D(x1, x2; theta) = Psi_D(x1, 1 - x2; T theta) exactly.
+linear reparametrization with |det T| = 1, so Psi_D(x1, x2; theta) = Psi_D(x1, 1 - x2; T theta) exactly, and a
+fine scan of our own of eq. 8 for one static sensor. The driver keeps the best of its candidates with the
+nominal design among them, so a value at or below the nominal one proves nothing by itself: where the robust
+search must win, the record says the nominal design was not the one kept (`kept_nominal`), by a stated margin.
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ import numpy as np
 import pytest
 
 import oed
-from oed.core.problem import Trajectories
+from oed.core.fim import fisher_information
+from oed.core.fleet import Path, Sensor
 from oed.core.robust import Aggregate, combine
 from oed.design import robust
 from oed.design.search import Knots, SearchOptions
@@ -138,17 +142,21 @@ def test_one_sample_at_theta0_reproduces_the_nominal_design():
     r = result.robust
     nominal_psi = oed.optimize(oed.design_problem(c).nominal(), oed.build_planner(c), search=SEARCH).value_hifi
     assert r["nominal_value"] == pytest.approx(nominal_psi, abs=1e-6)
+    # the design came out of the robust search, not the nominal design (kept only where it scores below every
+    # robust candidate): at one sample the robust cheap model is the nominal one, so its optimum is the same
+    assert not r["kept_nominal"]
     assert r["value"] == pytest.approx(nominal_psi, abs=1e-6)
     assert result.value_hifi == pytest.approx(nominal_psi, abs=1e-6)  # the plan's own Psi at theta^0
 
 
 def test_robust_design_beats_the_nominal_design_in_sample(tmp_path):
-    """Worst relative loss over 4 samples of the box: the robust design's value at or below the nominal
-    design's on the same samples, every loss >= 0 up to the reference's search error, and worst >= expected."""
+    """Worst relative loss over 4 samples of the box: the robust design's value below the nominal design's on
+    the same samples, every loss >= 0 up to the reference's search error, and worst >= expected."""
     c = case(f"{BOX}\nsamples = 4\naggregate = \"worst\"\nrelative = true")
     result = oed.optimize(c, search=SEARCH)
     r = result.robust
-    assert r["value"] <= r["nominal_value"] + 1e-12
+    # the robust search won: worst loss 0.1605 against the nominal design's 0.1752 (measured gain 0.0147)
+    assert not r["kept_nominal"] and r["value"] <= r["nominal_value"] - 0.01
     assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
     assert min(r["per_sample"]) > -1e-2 and min(r["nominal_per_sample"]) > -1e-2
     assert len(r["reference"]) == 4
@@ -176,23 +184,57 @@ def test_robust_design_beats_the_nominal_design_in_sample(tmp_path):
     assert fresh["worst"] == pytest.approx(direct.max()) and fresh["mean"] == pytest.approx(direct.mean())
 
 
+STATIC_PLANNER = '[design.planner]\nname = "static_convex"\ncandidates = 11\n'  # 0.5 on the grid, mirror-symmetric
+
+
+def scan_minimum(f, centre, half_width: float, points: int) -> tuple[np.ndarray, float]:
+    """The smallest value of f on a points x points grid of the square around `centre`, and where it is."""
+    axes = [np.linspace(c - half_width, c + half_width, points) for c in centre]
+    values = np.array([[f(np.array([a, b])) for b in axes[1]] for a in axes[0]])
+    i, j = np.unravel_index(np.argmin(values), values.shape)
+    return np.array([axes[0][i], axes[1][j]]), float(values[i, j])
+
+
 def test_symmetry_puts_the_worst_case_static_sensor_on_the_axis():
-    """Two samples mirrored by x2 -> 1 - x2: the worst case over them of a static sensor at (0.5, x2) is
-    symmetric in x2 and smallest on the axis x2 = 0.5, while the design optimal at theta alone is not there."""
+    """Two samples mirrored by x2 -> 1 - x2: the worst case over them of a static sensor's Psi_D is symmetric in
+    x2. The robust driver (static_convex) plans the one sensor on the axis x2 = 0.5, at the best value of a fine
+    scan of our own (eq. 8 at each sample, the worst of the two), while the design optimal at theta alone is off it."""
     theta = np.array([0.1, 0.6, 0.8])
     mirrored = np.array([theta[0] + theta[2], theta[1], -theta[2]])
-    p = problem(f'distribution = "samples"\npoints = [{theta.tolist()}, {mirrored.tolist()}]\naggregate = "worst"',
-                sensors=ONE, starts="free")
-    grid = np.linspace(0.3, 0.7, 9)  # x2 = 0.5 at the centre
+    table = f'distribution = "samples"\npoints = [{theta.tolist()}, {mirrored.tolist()}]\naggregate = "worst"'
+    c = oed.parse_case(CASE.format(sensors=ONE, starts="free", robust=table) + STATIC_PLANNER)
+    p = oed.design_problem(c)
+    solutions = [sub.solve(None) for sub in p.sample_problems()]
 
-    def at(x2):
-        return Trajectories(np.array([0.0]), np.array([[[0.5, x2]]]))
+    def psi(x):  # (sample,): -log det of eq. 8 for one static sensor (sigma 1) at x
+        return np.array([-np.linalg.slogdet(fisher_information(s, [Sensor(Path.static(x), 1.0)]))[1]
+                         for s in solutions])
 
-    psi = np.array([robust.sample_values(p, at(x2))[:, 0] for x2 in grid])  # (x2, sample)
-    np.testing.assert_allclose(psi[:, 0], psi[::-1, 1], rtol=1e-9)  # Psi(x2; theta) = Psi(1 - x2; T theta)
-    worst = psi.max(axis=1)
-    assert np.argmin(worst) == 4  # x2 = 0.5
-    assert np.argmin(psi[:, 0]) != 4  # the nominal optimum along the line lies off the axis
+    line = np.linspace(0.3, 0.7, 9)  # x2 = 0.5 at the centre
+    along = np.array([psi([0.5, x2]) for x2 in line])
+    np.testing.assert_allclose(along[:, 0], along[::-1, 1], rtol=1e-9)  # Psi(x2; theta) = Psi(1 - x2; T theta)
+
+    def worst(x):
+        return psi(x).max()
+
+    # the scan: spacing 0.05 over the square, then 0.005 and 0.0005 around the best point found
+    best, best_value = scan_minimum(worst, (0.5, 0.5), 0.45, 19)
+    for half_width in (0.05, 0.005):
+        best, best_value = scan_minimum(worst, best, half_width, 21)
+    assert best[1] == pytest.approx(0.5, abs=1e-12)  # the scan's best on the axis (at x1 = 0.2175)
+
+    result = oed.optimize(c, progress=False)
+    r = result.robust
+    planned = result.plan.positions[0, 0]  # static: one point
+    assert planned[1] == pytest.approx(0.5, abs=1e-4)  # measured 3e-8 off the axis
+    assert planned[0] == pytest.approx(best[0], abs=1e-3)  # measured 0.21766: 1.6e-4 from the scan's best
+    # no point of the scan beats the plan, and the plan beats the scan's best by little (measured 2.7e-6)
+    assert best_value - 1e-5 <= r["value"] <= best_value + 1e-9
+    np.testing.assert_allclose(r["per_sample"], psi(planned), rtol=1e-9)
+    # the robust path won, not the kept nominal design: worst case 17.923 against 18.456 (gain 0.53)
+    assert not r["kept_nominal"] and r["value"] <= r["nominal_value"] - 0.4
+    nominal_x2 = np.array(r["nominal_trajectories"]["positions"])[0, 0, 1]
+    assert abs(nominal_x2 - 0.5) > 0.05  # the design optimal at theta alone: x2 = 0.42
 
 
 # -- refusals ----------------------------------------------------------------------
@@ -307,12 +349,13 @@ JOINT_CASE = ACTUATOR_CASE.replace('optimize = ["actuators"]', 'optimize = ["sen
 
 def test_joint_robust_design_through_the_stack():
     """Sensors and an actuator designed together over two samples of the box (the modal cheap model per sample,
-    then the reduced_space polish of the robust objective): the kept design is at or below the nominal one on
+    then the reduced_space polish of the robust objective): the kept design is well below the nominal one on
     the same samples, and each per-sample value is the design's Psi_D re-checked at that sample's theta."""
     c = oed.parse_case(JOINT_CASE.format(robust=f"{BOX}\nsamples = 2\naggregate = \"worst\""))
     result = oed.optimize(c, search=SearchOptions(starts=4, followed=2, converge=2, hops=0, polish=1))
     r = result.robust
-    assert r["value"] <= r["nominal_value"] + 1e-12
+    # the robust search won: worst Psi_D -11.69 against the nominal design's -5.45 (measured gain 6.24)
+    assert not r["kept_nominal"] and r["value"] <= r["nominal_value"] - 4.0
     assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
     assert result.plan.roles == ("sensor", "actuator")
     p = oed.design_problem(c)
