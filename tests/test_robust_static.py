@@ -9,7 +9,8 @@ Truths used, independent of the plugin's code paths:
   concave terms): max_j sum_k w_k P trace(M_k(u)^-1 M_{k,j}) <= m, with equality on the support, from the
   reported weights and our own M_{k,j};
 - the definitions of the aggregates: worst >= expected for every design, so also at the optima;
-- the robust design scored in-sample (`oed.design.robust.score`, high fidelity) at or below the nominal design.
+- the robust design scored in-sample (`oed.design.robust.score`, high fidelity) at or below the nominal design;
+  through `oed run` (which keeps the nominal design where it scores better) the robust plan is the one kept.
 """
 
 from __future__ import annotations
@@ -199,13 +200,14 @@ def test_refused_in_one_line():
 
 def test_oed_run_plans_a_robust_static_design(tmp_path, capsys):
     """A case file with [design.robust] and planner static_convex through `oed run`: the design's aggregate
-    (re-scored here at high fidelity from design.json) at or below the nominal design's on the same samples."""
+    (re-scored here at high fidelity from design.json) below the nominal design's on the same samples."""
     path = tmp_path / "robust_static.toml"
     path.write_text(CASE.format(robust=BOX + '\naggregate = "worst"', criterion="D"))
     assert main(["run", str(path), "-o", str(tmp_path / "out"), "--json", "-q"]) == 0
     r = json.loads(capsys.readouterr().out)["robust"]
     assert r["aggregate"] == "worst" and len(r["per_sample"]) == 4
-    assert r["value"] <= r["nominal_value"] + 1e-9
+    # the robust plan won, not the kept nominal design: worst Psi_D 7.543 against 7.664 (measured gain 0.121)
+    assert not r["kept_nominal"] and r["value"] <= r["nominal_value"] - 0.1
     saved = json.loads((tmp_path / "out" / "design.json").read_text())["trajectories"]
     positions = np.array([saved["sensors"][name] for name in ("s1", "s2", "s3")])
     scored = robust.score(problem(BOX + '\naggregate = "worst"'), Trajectories(np.array(saved["times"]), positions))
@@ -215,7 +217,7 @@ def test_oed_run_plans_a_robust_static_design(tmp_path, capsys):
 
 def test_relative_worst_loss_uses_the_drivers_references(tmp_path, capsys):
     """relative = true through `oed run`: the losses are Psi(design, theta_k) - Psi*(theta_k) with the driver's
-    references, each sample's Psi re-computed here at high fidelity; the worst loss at or below the nominal's."""
+    references, each sample's Psi re-computed here at high fidelity; the worst loss below the nominal's."""
     path = tmp_path / "relative.toml"
     table = BOX + '\naggregate = "worst"\nrelative = true\nreference_starts = 8'
     path.write_text(CASE.format(robust=table, criterion="D") + "\n[design.search]\nstarts = 8\nfollowed = 3\n")
@@ -226,4 +228,5 @@ def test_relative_worst_loss_uses_the_drivers_references(tmp_path, capsys):
     psi = robust.sample_values(problem(table), Trajectories(np.array(saved["times"]), positions))[:, 0]
     np.testing.assert_allclose(r["per_sample"], psi - np.array(r["reference"]), atol=1e-9)
     assert r["value"] == pytest.approx(max(r["per_sample"]), abs=1e-12)
-    assert r["value"] <= r["nominal_value"] + 1e-9
+    # the robust plan won, not the kept nominal design: worst loss 1.981 against 2.111 (measured gain 0.130)
+    assert not r["kept_nominal"] and r["value"] <= r["nominal_value"] - 0.1
