@@ -142,9 +142,10 @@ def test_one_sample_at_theta0_reproduces_the_nominal_design():
     r = result.robust
     nominal_psi = oed.optimize(oed.design_problem(c).nominal(), oed.build_planner(c), search=SEARCH).value_hifi
     assert r["nominal_value"] == pytest.approx(nominal_psi, abs=1e-6)
-    # the design came out of the robust search, not the nominal design (kept only where it scores below every
-    # robust candidate): at one sample the robust cheap model is the nominal one, so its optimum is the same
-    assert not r["kept_nominal"]
+    # the robust search's own candidates (the nominal design is kept only where it scores below every one of
+    # them, and here they tie to ~1e-9, so which is kept is rounding): at one sample the robust cheap model is
+    # the nominal one, so the best candidate is the nominal optimum
+    assert min(start.criterion_hifi for start in result.starts) == pytest.approx(nominal_psi, abs=1e-6)
     assert r["value"] == pytest.approx(nominal_psi, abs=1e-6)
     assert result.value_hifi == pytest.approx(nominal_psi, abs=1e-6)  # the plan's own Psi at theta^0
 
