@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from skfem import Basis, ElementTriP1, ElementTriP2
 
 from oed.errors import InputError
 
@@ -20,8 +21,6 @@ class Assembly:
     """What does not depend on the parameters: the mesh, its basis, the operators, the quadrature of f."""
 
     def __init__(self, model):
-        from skfem import Basis, ElementTriP1, ElementTriP2
-
         mesh = model.mesh.mesh
         element = ElementTriP2() if model.element == "P2" else ElementTriP1()
         basis = Basis(mesh, element, intorder=QUADRATURE_ORDER)

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from oed_fem.mesh import Mesh, _longest_edge
 
@@ -97,8 +98,6 @@ def graded(mesh: Mesh, corners: list[Corner], order: int) -> Mesh:
 
 def _carried_boundaries(old: Mesh, new) -> dict:
     """The new mesh's boundary facets named as the old facets they lie on (refinement splits, never moves, them)."""
-    from scipy.spatial import cKDTree
-
     p = old.mesh.p
     names, segments = [], []
     for name, facets in old.boundaries.items():

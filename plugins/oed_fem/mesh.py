@@ -74,7 +74,7 @@ def _axis_parallel(ring: np.ndarray) -> bool:
 
 def _checked_polygon(outer, holes, where: str, pieces: dict | None, minimum: int):
     """(rings, shapely polygon, named segments) of a polygon given as vertex lists, each checked."""
-    from shapely.geometry import Polygon
+    from shapely.geometry import Polygon  # deferred, as triangle and meshio are: the unit square needs none
 
     rings = []
     for k, ring in enumerate([outer] + list(holes)):
@@ -148,7 +148,7 @@ def triangle_area(spacing: float) -> str:
 
 def triangulated_polygon(rings, polygon, segments: dict, spacing: float, where: str) -> Mesh:
     """A quality mesh of the polygon by Triangle (module docstring)."""
-    try:
+    try:  # deferred, with shapely below: only a polygon meshed by Triangle needs them
         import triangle
     except ImportError:
         raise InputError(f"{where}.mesher", "meshing this polygon needs the Python package triangle "
@@ -179,6 +179,8 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict |
     `pieces` names boundary segments {name: [[x0, y0], [x1, y1]]} (a door in a wall): their facets form
     that piece and leave outer/holeK.
     """
+    from shapely import contains_xy  # deferred: only polygons need shapely
+
     rings, polygon, segments = _checked_polygon(outer, holes, where, pieces, 4)
     for k, ring in enumerate(rings):
         if not _axis_parallel(ring):
@@ -188,8 +190,6 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict |
     xs, ys = _breakpoints(all_vertices[:, 0], spacing), _breakpoints(all_vertices[:, 1], spacing)
     grid = MeshTri.init_tensor(xs, ys)
     centres = grid.p[:, grid.t].mean(axis=1)
-    from shapely import contains_xy
-
     outside = np.flatnonzero(~contains_xy(polygon, centres[0], centres[1]))
     mesh = grid.remove_elements(outside) if outside.size else grid
     return _with_boundaries(mesh, rings, polygon, segments, where)
@@ -197,13 +197,11 @@ def rectilinear_polygon(outer, holes, spacing: float, where: str, pieces: dict |
 
 def _with_boundaries(mesh: MeshTri, rings, polygon, segments: dict, where: str) -> Mesh:
     """The mesh with its named boundary pieces: each named segment's facets, then outer and holeK (the rest)."""
-    from shapely.geometry import Point
+    from shapely.geometry import LinearRing, LineString, Point  # deferred: only polygons need shapely
 
     facets = mesh.boundary_facets()
     mid = mesh.p[:, mesh.facets[:, facets]].mean(axis=1)
     boundaries = {}
-    from shapely.geometry import LinearRing, LineString
-
     taken = np.zeros(facets.size, dtype=bool)
     for name, segment in segments.items():
         line = LineString(segment)
@@ -221,7 +219,7 @@ def _with_boundaries(mesh: MeshTri, rings, polygon, segments: dict, where: str) 
 
 def from_file(path: str, where: str) -> Mesh:
     """The triangles of a mesh file (meshio); one boundary piece, `boundary`."""
-    import meshio
+    import meshio  # deferred, with shapely: only a mesh file needs them
     from shapely.geometry import Polygon
     from shapely.ops import unary_union
 

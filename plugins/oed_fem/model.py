@@ -150,7 +150,7 @@ class FEMModel(PDEModel):
             size = {"h": opts.h} if opts.h is not None else {"n": n}
         else:
             try:
-                from shapely.geometry import Polygon  # deferred, as in oed_fem.mesh: only polygons need it
+                from shapely.geometry import Polygon  # deferred, as in oed_fem.mesh: the unit square needs no shapely
 
                 area = float(Polygon(opts.polygon, opts.holes or []).area)
             except Exception:  # a malformed polygon: the mesher names it

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from oed.core.validate import format_bytes, memory_limit
 from oed.errors import InputError, SolverError
 
 from oed_fem.error import fim_error, with_mesh
@@ -53,8 +54,6 @@ def _shares(error, fim: np.ndarray) -> tuple[float, float]:
 
 def _check_size(model, spacing: float, nt: int, dofs_now: int, spacing_now: float) -> None:
     """Refuse, naming model.tolerance, a round whose predicted solve exceeds the memory limit."""
-    from oed.core.validate import format_bytes, memory_limit
-
     dofs = dofs_now * (spacing_now / spacing) ** 2 * 1.2  # the grading adds a little at each halving
     m = len(model.parameters)
     cells = dofs / (4.0 if model.element == "P2" else 1.0) * 2
