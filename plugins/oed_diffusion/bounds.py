@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from oed.certificate.field import FieldBounds
 from oed.core import spline
 
 HOW = ("the solution's cubic B-spline in space (coefficients linear in time between steps): its second "
@@ -28,8 +29,6 @@ HOW = ("the solution's cubic B-spline in space (coefficients linear in time betw
 
 def field_bounds(solution, times, points1, points2):
     """g and dg/dx at points1 x points2 at `times`, and second-derivative bounds on every spline interval."""
-    from oed.certificate.field import FieldBounds
-
     times = np.asarray(times, dtype=float)
     points1, points2 = np.asarray(points1, dtype=float), np.asarray(points2, dtype=float)
     solution._check_points(np.column_stack([points1, np.full(points1.size, 0.5)]))

@@ -27,6 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
+from oed.certificate.field import FieldBounds
 from oed.core.model import Actuator, Discretization, FieldValues, Solution
 
 __all__ = ["RichardsonSolution", "extrapolated_solve"]
@@ -79,8 +80,6 @@ class RichardsonSolution(Solution):
         """The combination of both grids' (`oed_diffusion.bounds`): values combined, and on each fine spline
         interval the second-derivative bound (4 D_h + D_2h) / 3 with D_2h the largest over the coarse intervals
         it meets (|4 a - b| / 3 <= (4 |a| + |b|) / 3)."""
-        from oed.certificate.field import FieldBounds
-
         a = self.fine.field_bounds(times, points1, points2)
         b = self.coarse.field_bounds(times, points1, points2)
         coarse = b.curvature
