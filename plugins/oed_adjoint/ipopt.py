@@ -68,7 +68,7 @@ def _callbacks(objective, n: int):
 
 
 def solve_with_ipopt(objective, feasible, z0: np.ndarray, options):
-    import casadi as ca
+    import casadi as ca  # deferred: only a solve needs CasADi
 
     n = feasible.size
     psi = _callbacks(objective, n)
@@ -102,7 +102,7 @@ def solve_with_ipopt(objective, feasible, z0: np.ndarray, options):
 
 def _separation_rows(feasible, x):
     """q_i - L_i^2/4 - R^2 at both ends of every sample interval, as `FeasibleSet.separation_values` computes."""
-    import casadi as ca
+    import casadi as ca  # deferred: only a solve needs CasADi
 
     w = ca.DM(feasible.sample_weights)
     d, k = feasible.dim, feasible.n_knots

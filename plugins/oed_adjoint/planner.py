@@ -175,7 +175,7 @@ class ReducedSpacePlanner(Planner):
 
     def unavailable_reason(self) -> str | None:
         if self.options.solver == "ipopt":
-            try:
+            try:  # deferred: only solver 'ipopt' needs CasADi
                 import casadi  # noqa: F401
             except ImportError:
                 return "solver 'ipopt' needs the Python package casadi (pip install casadi)"

@@ -106,7 +106,7 @@ class StaticConvexPlanner(Planner):
 
     @staticmethod
     def _resolve_solver(name: str) -> tuple[str | None, str]:
-        import cvxpy as cp
+        import cvxpy as cp  # deferred: only the convex solve needs cvxpy
 
         installed = cp.installed_solvers()
         upper = name.upper()

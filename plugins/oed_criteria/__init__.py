@@ -47,7 +47,7 @@ def _init_cholesky(block, guess):
 
 def _cholesky_inverse(block, L, m):
     """Lower-triangular W = L^-1 (L W = I), so M^-1 = W^T W; defined wherever L_ii > 0."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     pairs = [(a, b) for a in range(m) for b in range(a + 1)]
     block.W = pyo.Var(pairs)
@@ -144,7 +144,7 @@ class DOptimal(Criterion):
         return -np.linalg.inv(fim)
 
     def nlp_objective(self, fim, block, guess):
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         L = _cholesky_factor(block, fim)
         for a in range(len(fim)):  # log needs L_ii > 0
@@ -206,7 +206,7 @@ class EOptimal(Criterion):
         return -np.outer(v, v)
 
     def nlp_objective(self, fim, block, guess):
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         block.lam = pyo.Var()
         _cholesky_factor(block, fim, shift=block.lam)
@@ -237,7 +237,7 @@ class Turing(Criterion):
         return (norm_inv * fim / norm - norm * (inv @ inv @ inv) / norm_inv) / m
 
     def nlp_objective(self, fim, block, guess):
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         m = len(fim)
         _, W = _positive_definite_inverse(block, fim)

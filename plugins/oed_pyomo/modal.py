@@ -268,7 +268,7 @@ class PyomoModalPlanner(ModalNLP, PyomoDaePlanner):
         criterion_objective(model, problem.criterion, (smat(r[-1]) + prior0) / self.reference_scale)
 
     def discretize(self, problem: DesignProblem):
-        import pyomo.dae as dae
+        import pyomo.dae as dae  # deferred: only an NLP needs Pyomo
         import pyomo.environ as pyo
 
         model = trajectory_model(problem, "modal_design", readers=len(problem.of_role("sensor")))
@@ -358,7 +358,7 @@ class PyomoModalPlanner(ModalNLP, PyomoDaePlanner):
         return replace(final, status=status, iterations=plan.iterations + final.iterations, timings=timings, info=info)
 
     def read_plan(self, model, window, times, theta, scale, prior, result) -> Plan:
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         problem = self.problem
         vehicles = problem.designed

@@ -23,7 +23,7 @@ class ModalNLP:
 
     def constrain(self, model, problem: DesignProblem, window: Window) -> None:
         """Bounds, dynamics, the field (`constrain_balanced` or `constrain_modal`), FIM states, separations."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         vehicles = problem.designed
         pos = list(vehicles[0].dynamics.position_indices)
@@ -68,7 +68,7 @@ class ModalNLP:
 
     def source_expressions(self, model, pos):
         """source(j, t): the list of the kept source coordinates of designed actuator j at collocation time t."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         actuators = [self.designed_index[v.name] for v in self.actuator_vehicles if v.designed]
         self.designed_actuators = actuators
@@ -95,7 +95,7 @@ class ModalNLP:
 
     def constrain_balanced(self, model, source, duration: float) -> None:
         """The balanced states W = w / c_w (`response.BalancedResponse`), collocated, and the given sensors' readings."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         for q in model.B:
             model.W[q, 0.0].fix(0.0)
@@ -123,7 +123,7 @@ class ModalNLP:
 
     def constrain_modal(self, model, source, pos, duration: float) -> None:
         """The collocated modal states (module docstring) and the sensors reading them."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         for r in model.M:
             model.Y[r, 0.0].fix(0.0)

@@ -77,7 +77,7 @@ class NLPCache:
 
     @staticmethod
     def key(nlp, description, writer_config) -> str:
-        import casadi
+        import casadi  # deferred, with Pyomo: loading this solver must not import them
         import pyomo.version
 
         model = nlp.model

@@ -102,7 +102,7 @@ class Parameters:
     """The NLP parameters: Pyomo VarData in the order given, and their values for a solve."""
 
     def __init__(self, parameters, model):
-        from pyomo.core.base.var import VarData
+        from pyomo.core.base.var import VarData  # deferred: only an NLP needs Pyomo
 
         self.vars, seen = [], set()
         for k, obj in enumerate(parameters):

@@ -197,6 +197,7 @@ class CasadiIpopt:
         with tempfile.TemporaryDirectory(prefix='oed_nl_') as tmp:
             nl_path = os.path.join(tmp, 'model.nl')
             t0 = time.perf_counter()
+            # deferred: only a solve needs Pyomo's NL writer (its import counts in nl_write)
             from pyomo.common.errors import InfeasibleConstraintException
             from pyomo.repn.plugins.nl_writer import NLWriter
 
@@ -275,7 +276,7 @@ class CasadiIpopt:
         return param_cols, np.flatnonzero(~is_param).tolist()
 
     def _check_rows_see_decisions(self, g, x):
-        import casadi as ca
+        import casadi as ca  # deferred: only a solve needs CasADi
 
         # A row of parameters only has an empty Jacobian row: Ipopt cannot satisfy it, nor say why.
         blind = [i for i, seen in enumerate(ca.which_depends(g, x, 1, True)) if not seen]
@@ -294,7 +295,7 @@ class CasadiIpopt:
         if self._warm_solver is None and self._built is not None:
             self._warm_solver = self._built.warm_solver
         if self._warm_solver is None:
-            import casadi as ca
+            import casadi as ca  # deferred: only a solve needs CasADi
 
             t0 = time.perf_counter()
             base = self.solver
@@ -407,7 +408,7 @@ def solve_casadi_ipopt(model, *, options=None, tee=False, writer_config=None):
 def available_solvers():
     """Which backends can run here: {'casadi-ipopt': bool}."""
     try:
-        import casadi
+        import casadi  # deferred: only this question needs CasADi
 
         has_casadi = casadi.has_nlpsol('ipopt')
     except ImportError:

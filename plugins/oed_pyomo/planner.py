@@ -188,7 +188,7 @@ class PyomoDaePlanner(Planner):
 
     def constrain(self, model, problem: DesignProblem, field: ChebyshevField) -> None:
         """Bounds, dynamics (eq. 11), FIM states (eq. 35), region and distances (eqs. 13-16)."""
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         vehicles = problem.designed
         region = vehicles[0].region  # one region for all (`check`)
@@ -337,7 +337,7 @@ class PyomoDaePlanner(Planner):
     # -- the plan --------------------------------------------------------------------
 
     def read_plan(self, model, window, times, theta, scale, prior, result) -> Plan:
-        import pyomo.environ as pyo
+        import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
         problem = self.problem
         vehicles = problem.designed

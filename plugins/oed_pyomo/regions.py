@@ -89,7 +89,7 @@ def _convex_parts(polygon) -> list:
 
 
 def _half_planes(part, lower, upper) -> ConvexPiece:
-    from shapely.geometry.polygon import orient
+    from shapely.geometry.polygon import orient  # deferred: polygon regions only
 
     ring = np.asarray(orient(part, sign=1.0).exterior.coords)  # counter-clockwise, closed
     normals, offsets = [], []
@@ -112,7 +112,7 @@ def exterior_pieces(region) -> list[ConvexPiece]:
     """The convex pieces of (bounding box of `region`) minus `region` (module docstring); [] for a box."""
     if region.is_convex_box():
         return []
-    import shapely
+    import shapely  # deferred: polygon regions only
 
     polygon = getattr(region, "polygon", None)
     if polygon is None:
@@ -230,7 +230,7 @@ def region_constraint(model, vehicles, tau: np.ndarray, duration: float, margin_
     complement (py) at every collocation point; a free start is held by the same rows through the pinned
     `region_start_margin[j]` (the margin, or -REGION_ROW_OFF where the start is given). Returns each vehicle's
     `RegionRows` (none for a box: its bounds suffice)."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     rows = []
     for v in vehicles:

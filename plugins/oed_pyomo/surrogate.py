@@ -282,7 +282,7 @@ def pin_coefficients(model, later: list, field: ChebyshevField, degree: int, ran
 def field_rows(model, field: ChebyshevField, tau: np.ndarray, degree: int, rank: int, pos) -> None:
     """g_j(t) = sum_r u_r(xi_1) w_ir(xi_2) at vehicle j's position (coordinates `pos` of its state) at every
     collocation time, from the coefficient parameters (Horner's scheme): the rows `model.field`."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     t_index = {t: k for k, t in enumerate(tau)}
     cache = {}  # each rule builds all components of a (sensor, time) at once

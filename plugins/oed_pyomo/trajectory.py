@@ -72,7 +72,7 @@ def apply_trajectory_guess(model, tau, states, controls, g, r_scaled) -> None:
 def trajectory_model(problem: DesignProblem, name: str, readers: int):
     """The variables every trajectory NLP shares, on tau in [0, 1]: the designed vehicles' states s and
     controls u (eq. 11), the sensitivities g read by `readers` sensors, and the FIM states r (eq. 35)."""
-    import pyomo.dae as dae
+    import pyomo.dae as dae  # deferred: only an NLP needs Pyomo
     import pyomo.environ as pyo
 
     vehicle = problem.designed[0].dynamics
@@ -96,7 +96,7 @@ def trajectory_model(problem: DesignProblem, name: str, readers: int):
 
 def collocate(model, nfe: int, ncp: int, scheme: str) -> np.ndarray:
     """pyomo.dae collocation of `model` (controls piecewise constant: one value per element); the tau grid."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     discretizer = pyo.TransformationFactory("dae.collocation")
     discretizer.apply_to(model, nfe=nfe, ncp=ncp, scheme=scheme)
@@ -142,7 +142,7 @@ def bound_vehicles(model, vehicles) -> None:
 
 def dynamics_constraint(model, vehicles, duration):
     """ds_j/dtau = T f(s_j, u_j) (eq. 11 on tau = t / T); `duration` T a number or an NLP parameter."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     def rule(mdl, j, k, t):
         if t == 0.0:
@@ -155,7 +155,7 @@ def dynamics_constraint(model, vehicles, duration):
 
 def fim_constraint(model, sigmas, duration):
     """eq. 35 in units of `scale`: scale dr/dtau = T svec(sum_n g_n g_n^T / sigma_n^2) over the readers n."""
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     rows, cols = lower_triangle_indices(len(model.P))
     weights = [1.0 / float(sigma) ** 2 for sigma in sigmas]
@@ -183,7 +183,7 @@ def criterion_objective(model, criterion: Criterion, fim_guess_scaled: np.ndarra
     the sigmas), which changes Psi by a constant or a positive factor (D, A,
     E) or not at all (Turing), never the optimal trajectories.
     """
-    import pyomo.environ as pyo
+    import pyomo.environ as pyo  # deferred: only an NLP needs Pyomo
 
     m = len(model.P)
     rows, cols = lower_triangle_indices(m)
