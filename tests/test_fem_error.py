@@ -179,12 +179,19 @@ def test_the_error_is_a_typed_record_that_round_trips_and_reaches_the_evaluation
     assert "order observed" in evaluation.discretization and "order 3 in space" not in evaluation.discretization
 
 
-@pytest.mark.parametrize("value, words", [(0, "in [1e-06, 0.1]"), (-1e-3, "in [1e-06, 0.1]"), (0.5, "in [1e-06, 0.1]"),
-                                          ("tight", "finite number"), (True, "finite number")])
-def test_a_bad_tolerance_is_refused_naming_the_field(value, words):
-    with pytest.raises(InputError, match=r"\[1e-06, 0.1\]|finite number") as refused:
+@pytest.mark.parametrize("value", [0, -1e-3, 0.5, "tight", True])
+def test_a_bad_tolerance_is_refused_naming_the_field_and_the_range(value):
+    with pytest.raises(InputError, match=r"must be a finite number >= 1e-06 and <= 0.1 ") as refused:
         FEMModel(domain="polygon", polygon=LSHAPE, tolerance=value)
-    assert refused.value.field == "model.tolerance" and words in str(refused.value)
+    assert refused.value.field == "model.tolerance"
+
+
+def test_a_tolerance_needs_eight_steps_at_least():
+    """The coarsest level of the error estimate takes nt / 4 steps, so a tolerance asks nt >= 8: 7 is refused."""
+    with pytest.raises(InputError, match=r"must be an integer >= 8 \(with a tolerance") as refused:
+        FEMModel(domain="polygon", polygon=LSHAPE, tolerance=1e-3, nt=7)
+    assert refused.value.field == "model.nt"
+    assert FEMModel(domain="polygon", polygon=LSHAPE, tolerance=1e-3, nt=8).options.nt == 8
 
 
 def test_a_tolerance_and_a_size_together_are_refused():

@@ -166,9 +166,9 @@ def test_a_fifo_as_mesh_file_is_refused_unread(tmp_path):
 def test_a_reaction_beyond_the_coefficient_bound_is_refused_with_the_range():
     from oed_fem.model import FEMModel
 
-    with pytest.raises(InputError, match=r"model.reaction: must lie in \[-1e6, 1e6\]"):
+    with pytest.raises(InputError, match=r"model.reaction: must be a finite number >= -1000000.0 and <= 1000000.0 "):
         FEMModel(n=4, nt=4, reaction=1e308)
-    with pytest.raises(InputError, match=r"model.wind\[0\]: must lie in \[-1e6, 1e6\]"):
+    with pytest.raises(InputError, match=r"model.wind\[0\]: must be a finite number >= -1000000.0 and <= 1000000.0 "):
         FEMModel(n=4, nt=4, wind=[-2e6, 0.0])
 
 

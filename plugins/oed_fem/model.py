@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from oed.core.validate import check_memory
+from oed.core.validate import check_memory, number
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError
@@ -49,7 +49,7 @@ from oed_fem import tolerance as tolerance_loop
 from oed_fem.assembly import Assembly
 from oed_fem.error import fim_error as error_estimate
 from oed_fem.family import DOFS_PER_AREA, MeshFamily
-from oed_fem.options import BASES, COEFFICIENT_BOUND, EXTRA_UNKNOWNS, FEMOptions, number
+from oed_fem.options import BASES, COEFFICIENT_BOUND, EXTRA_UNKNOWNS, FEMOptions
 from oed_fem.tolerance import start_spacing
 from oed_fem.solution import FEMSolution, Stepping
 

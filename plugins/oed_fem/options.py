@@ -10,9 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from oed.core.validate import choice, integer
+from oed.core.validate import choice, integer, number
 from oed.errors import InputError
 
 BASES = {
@@ -34,22 +32,9 @@ REFINEMENTS = ("graded", "uniform")
 COEFFICIENT_BOUND = 1e6
 
 
-def number(value, field, low=None, low_open=False) -> float:
-    """A finite number (not a bool) as float, >= low (> low if `low_open`), or an InputError naming `field`."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise InputError(field, f"must be a finite number, got {value!r}")
-    if low is not None and (value <= low if low_open else value < low):
-        raise InputError(field, f"must be {'>' if low_open else '>='} {low}, got {value!r}")
-    return float(value)
-
-
-def bounded(value, field) -> float:
+def coefficient(value, field) -> float:
     """A finite number within [-COEFFICIENT_BOUND, COEFFICIENT_BOUND], or an InputError naming `field` and the range."""
-    value = number(value, field)
-    if abs(value) > COEFFICIENT_BOUND:
-        raise InputError(field, f"must lie in [-1e6, 1e6] (the bound of an "
-                         f"estimated coefficient), got {value:g}")
-    return value
+    return number(value, field, -COEFFICIENT_BOUND, high=COEFFICIENT_BOUND, note="the bound of an estimated coefficient")
 
 
 @dataclass(frozen=True)
@@ -98,8 +83,8 @@ class FEMOptions:
         number(self.wave_amplitude, "model.wave_amplitude")
         wind = self.wind_vector
         for i, v in enumerate(wind):
-            bounded(v, f"model.wind[{i}]")
-        bounded(self.reaction, "model.reaction")
+            coefficient(v, f"model.wind[{i}]")
+        coefficient(self.reaction, "model.reaction")
         unknown = [] if self.unknown is None else self.unknown
         if not isinstance(unknown, (list, tuple)) or any(u not in EXTRA_UNKNOWNS for u in unknown) \
                 or len(set(unknown)) != len(unknown):
@@ -139,13 +124,10 @@ class FEMOptions:
     def _check_tolerance(self) -> None:
         if self.tolerance is not None:
             low, high = TOLERANCE_RANGE
-            value = number(self.tolerance, "model.tolerance")
-            if not low <= value <= high:
-                raise InputError("model.tolerance", f"must be a number in [{low:g}, {high:g}] (the largest estimated "
-                                 f"error of a FIM entry relative to sqrt(M_ii M_jj)), got {self.tolerance!r}")
-            if self.nt < 8:
-                raise InputError("model.nt", f"must be >= 8 with a tolerance (nt / 4 steps on the coarsest level of "
-                                 f"its error estimate), got {self.nt}")
+            number(self.tolerance, "model.tolerance", low, high=high,
+                   note="the largest estimated error of a FIM entry relative to sqrt(M_ii M_jj)")
+            integer(self.nt, "model.nt", low=8, note="with a tolerance: nt / 4 steps on the coarsest level of its "
+                    "error estimate")
             if self.h is not None or self.n is not None:
                 size = "h" if self.h is not None else "n"
                 raise InputError("model.tolerance", f"chooses the mesh by its error, model.{size} by its size: give "
