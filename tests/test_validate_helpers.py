@@ -1,5 +1,7 @@
 """The validation helpers integer, choice and bounded: what they accept, and the one line they raise."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -69,6 +71,24 @@ def test_number_with_a_note_says_the_whole_range_in_every_message(value, expecte
     with pytest.raises(InputError) as info:
         number(value, "a.x", low=0, high=high, note="a share")
     assert str(info.value) == expected
+
+
+@pytest.mark.parametrize("value, expected", [
+    (0, "a.x: must be a finite number > 0 and < 1 (a share), got 0"),
+    (1, "a.x: must be a finite number > 0 and < 1 (a share), got 1"),
+    ("1", "a.x: must be a finite number > 0 and < 1 (a share), got '1'"),
+])
+def test_number_in_an_open_interval_refuses_both_ends(value, expected):
+    with pytest.raises(InputError) as info:
+        number(value, "a.x", low=0, low_open=True, high=1, high_open=True, note="a share")
+    assert str(info.value) == expected
+
+
+def test_number_in_an_open_interval_takes_what_lies_just_inside():
+    inside = (math.nextafter(0.0, 1.0), 0.5, math.nextafter(1.0, 0.0))
+    assert [number(v, "a.x", low=0, low_open=True, high=1, high_open=True) for v in inside] == list(inside)
+    with pytest.raises(InputError, match=r"^a.x: must be < 1, got 1$"):
+        number(1, "a.x", high=1, high_open=True)
 
 
 def test_renamed_replaces_a_whole_leading_name_only():

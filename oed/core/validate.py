@@ -80,20 +80,21 @@ def _short(value: Any, limit: int = 80) -> str:
 
 
 def number(value: Any, where: str, low: float = -math.inf, low_open: bool = False, high: float = math.inf,
-           note: str = "") -> float:
-    """`value` as a float if it is a finite number (not a boolean) >= low (> low if `low_open`) and <= high; else
-    an InputError naming `where`. With a `note` (a few words on what the number means), every message says the
-    whole range and the note in brackets."""
+           note: str = "", high_open: bool = False) -> float:
+    """`value` as a float if it is a finite number (not a boolean) >= low (> low if `low_open`) and <= high (< high
+    if `high_open`); else an InputError naming `where`. With a `note` (a few words on what the number means), every
+    message says the whole range and the note in brackets."""
+    above, below = (">" if low_open else ">="), ("<" if high_open else "<=")
     if note:
-        lower = "" if low == -math.inf else f" {'>' if low_open else '>='} {low}"
-        upper = "" if high == math.inf else (" and" if lower else "") + f" <= {high}"
+        lower = "" if low == -math.inf else f" {above} {low}"
+        upper = "" if high == math.inf else (" and" if lower else "") + f" {below} {high}"
         wanted = f"a finite number{lower}{upper} ({note})"
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise InputError(where, f"must be {wanted if note else 'a finite number'}, got {_short(value)}")
     if value < low or (low_open and value == low):
-        raise InputError(where, f"must be {wanted if note else ('>' if low_open else '>=') + f' {low}'}, got {value}")
-    if value > high:
-        raise InputError(where, f"must be {wanted if note else f'<= {high}'}, got {value}")
+        raise InputError(where, f"must be {wanted if note else f'{above} {low}'}, got {value}")
+    if value > high or (high_open and value == high):
+        raise InputError(where, f"must be {wanted if note else f'{below} {high}'}, got {value}")
     return float(value)
 
 
