@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from oed.core.validate import choice, integer
+from oed.core.validate import choice, integer, number
 from oed.errors import InputError
 
 SCHEMES = ("LAGRANGE-RADAU", "LAGRANGE-LEGENDRE")
@@ -19,6 +18,7 @@ SIZE_BOUNDS = {"nfe": (1, 500), "ncp": (1, 10), "starts": (1, 1000), "max_iter":
                "degree": (0, 64), "rank": (0, 65)}
 MAX_COLLOCATION_POINTS = 1000
 FORMULATIONS = ("auto", "balanced", "modal")
+HESSIANS = ("limited-memory", "exact")
 
 
 @dataclass
@@ -51,10 +51,8 @@ class PyomoOptions:
         integer(self.seed, f"{WHERE}.seed", low=0)
         if not isinstance(self.cache, bool):
             raise InputError(f"{WHERE}.cache", f"must be true or false, got {self.cache!r}")
-        if not 0 < self.tol < 1:
-            raise InputError(f"{WHERE}.tol", f"must lie in (0, 1), got {self.tol}")
-        if not 0 < self.surrogate_tolerance < 1:
-            raise InputError(f"{WHERE}.surrogate_tolerance", f"must lie in (0, 1), got {self.surrogate_tolerance}")
+        fraction(self.tol, "tol", "Ipopt's KKT tolerance")
+        fraction(self.surrogate_tolerance, "surrogate_tolerance", "the relative error of the fit of g")
         check_region_margin(self.region_margin)
 
 
@@ -89,20 +87,23 @@ class ModalOptions:
             integer(value, f"{WHERE}.{name}", low=low)
         choice(self.scheme, f"{WHERE}.scheme", SCHEMES)
         integer(self.seed, f"{WHERE}.seed", low=0)
-        if self.hessian not in ("limited-memory", "exact"):
-            raise InputError(f"{WHERE}.hessian", f"must be \"limited-memory\" or \"exact\", got {self.hessian!r}")
+        choice(self.hessian, f"{WHERE}.hessian", HESSIANS, note="Ipopt's hessian_approximation")
         choice(self.formulation, f"{WHERE}.formulation", FORMULATIONS)
         if not (isinstance(self.polish_margin, (int, float)) and not isinstance(self.polish_margin, bool)
                 and self.polish_margin >= 0):
             raise InputError(f"{WHERE}.polish_margin", f"must be a number >= 0 (or inf), got {self.polish_margin!r}")
         check_region_margin(self.region_margin)
-        for name in ("tol", "fit_tolerance", "balanced_tolerance"):
-            if not 0 < getattr(self, name) < 1:
-                raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {getattr(self, name)}")
+        fraction(self.tol, "tol", "Ipopt's KKT tolerance")
+        fraction(self.fit_tolerance, "fit_tolerance", "the relative error of the fits")
+        fraction(self.balanced_tolerance, "balanced_tolerance", "balanced states kept: sigma_q / sigma_1 above it")
+
+
+def fraction(value, name: str, note: str) -> None:
+    """A tolerance in (0, 1), or an InputError naming design.planner.`name`, the range and `note`."""
+    number(value, f"{WHERE}.{name}", 0, low_open=True, high=1, high_open=True, note=note)
 
 
 def check_region_margin(value) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InputError(f"{WHERE}.region_margin", f"must be a length >= 0 (or negative for the automatic margin, "
-                         f"half the longest way between two collocation points), got {value!r}")
+    number(value, f"{WHERE}.region_margin", note="a length >= 0, or negative for the automatic margin: half the "
+           "longest way between two collocation points")
 
