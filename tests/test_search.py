@@ -89,7 +89,7 @@ def test_search_options_name_the_bad_field():
 
     with pytest.raises(InputError, match=r"search\.starts: must be an integer in \[1, 10000\]"):
         SearchOptions(starts=0)
-    with pytest.raises(InputError, match=r"search\.path_tolerance.*\(0, 1\)"):
+    with pytest.raises(InputError, match=r"search\.path_tolerance: must be a finite number > 0 and < 1 "):
         SearchOptions(path_tolerance=2.0)
     with pytest.raises(InputError, match=r"search\.polish_within.*finite number >= 0"):
         SearchOptions(polish_within=float("inf"))

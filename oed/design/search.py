@@ -50,7 +50,6 @@ from oed.design.landscape import (Found, Landscape, Optimum, Refinement, cluster
                                   path_distance)
 from oed.design.planner import Guess
 from oed.design.search_models import CheapModel, cheap_model
-from oed.errors import InputError
 
 log = logging.getLogger("oed")
 
@@ -96,10 +95,10 @@ class SearchOptions:
         integer(self.starts, f"{WHERE}.starts", low=1, high=MAX_STARTS,
                 note="each start is a few SLSQP iterations on the cheap model")
         integer(self.seed, f"{WHERE}.seed", low=0)
-        for name in ("psi_tolerance", "path_tolerance", "refine_tolerance"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0 < value < 1):
-                raise InputError(f"{WHERE}.{name}", f"must lie in (0, 1), got {value!r}")
+        for name, meaning in (("psi_tolerance", "two optima this close in Psi are one"),
+                              ("path_tolerance", "two optima this close in their paths are one"),
+                              ("refine_tolerance", "the grid is refined while Psi changes by more")):
+            number(getattr(self, name), f"{WHERE}.{name}", 0, low_open=True, high=1, high_open=True, note=meaning)
         number(self.polish_within, f"{WHERE}.polish_within", low=0, note="a large one: all of `polish`")
 
 
