@@ -259,7 +259,7 @@ def test_run_tasks_get_the_checks_of_oed_run(tmp_path, capsys):
 @pytest.mark.parametrize("study, fragments", [
     ('command = "evaluate"\n', ["base: give exactly one of"]),
     ('base = "missing.toml"\n', ["base: cannot read", "missing.toml"]),
-    ('base = "base.toml"\ncommand = "solve"\n', ["command: must be one of 'run', 'evaluate'"]),
+    ('base = "base.toml"\ncommand = "solve"\n', ["command: must be one of run, evaluate"]),
     ('base = "base.toml"\ncombine = "cross"\n', ["combine:"]),
     ('base = "base.toml"\nsweeps = {}\n', ["sweeps: unknown key"]),
     ('base = "base.toml"\nplot = "a/b.png"\n', ["plot: must be a file name"]),

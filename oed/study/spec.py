@@ -16,13 +16,14 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from oed.cases.case import parse_toml, read_case_text
-from oed.core.validate import integer
+from oed.core.validate import choice, integer, number
 from oed.errors import InputError
 from oed.study.commands import COMMANDS
 from oed.study.fields import parse_name, sweep_field
 
 STUDY_KEYS = {"title", "name", "base", "bases", "command", "combine", "sweep", "plot"}
 RANGE_KEYS = {"start", "stop", "num", "step"}
+COMBINES = ("product", "zip")
 MAX_TASKS = 100_000  # a typo in a range should not fill the disk
 
 
@@ -88,12 +89,8 @@ def load_study(path: str | Path) -> Study:
             raise InputError(field_name, f"two bases are named {base_path.stem!r}; the base's file name names its "
                                          "tasks, so give each a different one")
         bases[base_path.stem] = (base_path, _read_toml(base_path, field_name, "base case"))
-    command = data.get("command", "run")
-    if command not in COMMANDS:
-        raise InputError("command", f"must be one of {', '.join(repr(c) for c in COMMANDS)}, got {command!r}")
-    combine = data.get("combine", "product")
-    if combine not in ("product", "zip"):
-        raise InputError("combine", f'must be "product" or "zip", got {combine!r}')
+    command = choice(data.get("command", "run"), "command", COMMANDS)
+    combine = choice(data.get("combine", "product"), "combine", COMBINES)
     sweep = data.get("sweep", {})
     if not isinstance(sweep, dict):
         raise InputError("sweep", 'must be a table of "dotted.name" = [values]')
@@ -147,8 +144,7 @@ def _axis_values(name: str, spec) -> list:
         raise InputError(where, f"a range has the keys start, stop and one of num (linspace) or step (integers); "
                                 f"got {', '.join(sorted(keys)) or 'none'}")
     for key, value in spec.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise InputError(f"{where}.{key}", f"must be a finite number, got {value!r}")
+        number(value, f"{where}.{key}")
     start, stop = spec["start"], spec["stop"]
     if "num" in spec:
         num = spec["num"]
