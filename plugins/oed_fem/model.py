@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from oed.core.validate import check_memory
+from oed.core.validate import check_memory, number
 from oed.core.geometry import Box, Path, PolygonDomain
 from oed.core.model import Actuator, Discretization, MemoryEstimate, Parameter, PDEModel, Solution
 from oed.errors import InputError, SolverError
@@ -150,7 +150,7 @@ class FEMModel(PDEModel):
             size = {"h": opts.h} if opts.h is not None else {"n": n}
         else:
             try:
-                from shapely.geometry import Polygon  # deferred, as in oed_fem.mesh: only polygons need it
+                from shapely.geometry import Polygon  # deferred, as in oed_fem.mesh: the unit square needs no shapely
 
                 area = float(Polygon(opts.polygon, opts.holes or []).area)
             except Exception:  # a malformed polygon: the mesher names it
