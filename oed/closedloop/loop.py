@@ -200,7 +200,7 @@ class Loop:
             status=plan.status, optimal=plan.optimal, iterations=plan.iterations, adopted=True,
             criterion=plan.criterion, criterion_hifi=plan.criteria_hifi.get(plan.criterion),
             criterion_model=plan.criteria_model.get(plan.criterion), landscape=result.landscape,
-            polish=result.polish, robust=getattr(result, "robust", None))
+            polish=result.polish, robust=result.robust)
         if result.landscape is None:
             log.info(f"first plan: the planner's own starts ({len(result.starts)}), no global phase")
         return plan, result.timings
@@ -245,7 +245,7 @@ class Loop:
         fim_true = sample_information(truth_solution, self.data)
         last = next((s.estimate for s in reversed(self.segments) if s.estimate is not None), None)
         sign, logdet = np.linalg.slogdet(fim_true)
-        simulated = getattr(self.experiment.simulator, "solution", None)  # a simulator that holds a solution
+        simulated = self.experiment.simulator.solution
         return OnlineResult(
             strategy=self.strategy.name, theta_true=theta_true.tolist(), theta0=self.problem.theta.tolist(),
             theta_hat=theta_hat.tolist(), covariance=None if covariance is None else covariance.tolist(),

@@ -6,12 +6,16 @@ from abc import ABC, abstractmethod
 from typing import Sequence
 
 from oed.closedloop.measurements import Measurements
+from oed.core.model import Solution
 
 __all__ = ["Simulator"]
 
 
 class Simulator(ABC):
     """The true system (section 5.2, step 2): ``setup()`` once, ``make_step(t0, t1, sensors)`` per segment."""
+
+    #: the truth's solve, for a simulator that holds one (the run reports its discretization); None otherwise
+    solution: Solution | None = None
 
     @abstractmethod
     def setup(self) -> "Simulator":
