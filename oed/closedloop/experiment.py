@@ -293,10 +293,9 @@ def build_experiment(case, registry, seed: int | None = None, search=FROM_CASE) 
             model.check_time_step(case.horizon, {key: "online.simulator.grid" if key in grid else "grid"
                                                  for key in {**case.model_options, **grid}})
             return model
-        except InputError as exc:
-            if exc.field.startswith("model.") and exc.field[len("model."):].split(".")[0] in grid:
-                raise InputError("online.simulator.grid." + exc.field[len("model."):], exc.message) from None
-            raise
+        except InputError as exc:  # an option of the simulator's grid is named there
+            key = exc.field[len("model."):].split(".")[0] if exc.field.startswith("model.") else None
+            raise (renamed(exc, "model", "online.simulator.grid") if key in grid else exc) from None
 
     name, options = settings.simulator
     simulator = _renamed(lambda: registry.create(

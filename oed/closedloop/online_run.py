@@ -45,6 +45,7 @@ from typing import Callable
 import numpy as np
 
 from oed.cases.case import Case, case_from_dict, load_case, parse_toml
+from oed.cases.run_options import is_from_case
 from oed.closedloop.experiment import FROM_CASE, build_experiment
 from oed.closedloop.loop import Loop
 from oed.closedloop.records import PlanRecord, Segment
@@ -152,7 +153,7 @@ def _resumed_start(case, output, seed, resume, registry, search) -> "_Start | On
     if output is not None:
         raise InputError("--output", "a resumed run writes into its own folder (--resume DIR); leave -o out")
     out = Path(resume)
-    if not (isinstance(search, str) and search == FROM_CASE):
+    if not is_from_case(search):
         raise InputError("--no-search", f"the run in {out} has made its first plan (it is in the "
                          "checkpoint); a resumed run keeps it")
     finished = finished_run(out)
