@@ -5,6 +5,9 @@ names, so no file stands at an old path: importing one (``import oed.loop``, ``f
 once with a DeprecationWarning naming the new place and gives the new module itself, so every object, private
 names included, is the same under both names and a patch through the old name reaches the code.
 ``python -m OLD`` runs the new module as a script.
+
+A name that moved on from a module still standing (`MOVED_NAMES`) is given by that module's ``__getattr__``
+through `moved_name`, with the same kind of warning.
 """
 
 from __future__ import annotations
@@ -33,6 +36,25 @@ MOVED = {
     "oed.interrupt": "oed.io.interrupt", "oed.progress": "oed.io.progress",
     "oed.montecarlo": "oed.study.montecarlo",
 }
+
+#: names that left a module for another one, by the module they left (its new path: `oed.loop` is
+#: `oed.closedloop.loop`): the basin rule's names went to `oed.closedloop.basin`, the kinds of optima that
+#: derive from others to `oed.design.landscape`
+MOVED_NAMES = {
+    "oed.closedloop.loop": {"BASIN_RULES": "oed.closedloop.basin", "WHERE": "oed.closedloop.basin"},
+    "oed.design.search": {"DERIVED": "oed.design.landscape"},
+}
+
+
+def moved_name(module: str, name: str):
+    """A module's ``__getattr__`` for the names that left it (`MOVED_NAMES`): the object from its new module,
+    with a DeprecationWarning naming that place; any other name is an AttributeError, as without it."""
+    new = MOVED_NAMES.get(module, {}).get(name)
+    if new is None:
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+    # stacklevel 3: the line that read the name, past this function and the module's __getattr__
+    warnings.warn(f"{module}.{name} moved to {new}.{name}; import it from there", DeprecationWarning, stacklevel=3)
+    return getattr(importlib.import_module(new), name)
 
 
 class _Relocated(importlib.abc.MetaPathFinder, importlib.abc.InspectLoader):

@@ -105,3 +105,29 @@ def test_python_m_oed_montecarlo_still_runs_the_table_and_says_where_it_went():
     assert result.returncode == 2, result.stderr
     assert "oed.montecarlo moved to oed.study.montecarlo" in result.stderr
     assert "usage: python -m oed.study.montecarlo STUDY_FOLDER" in result.stderr
+
+
+#: names that left their module after it moved (the old path and name -> the module they live in now)
+MOVED_NAMES = {("oed.loop", "BASIN_RULES"): "oed.closedloop.basin", ("oed.loop", "WHERE"): "oed.closedloop.basin",
+               ("oed.search", "DERIVED"): "oed.design.landscape"}
+
+
+@pytest.mark.parametrize("old, name", sorted(MOVED_NAMES))
+def test_a_name_that_moved_on_is_read_through_its_old_path_with_a_warning_naming_its_place(old, name):
+    new = MOVED_NAMES[old, name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        module = importlib.import_module(old)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        found = getattr(module, name)
+    assert found is getattr(importlib.import_module(new), name)
+    assert len(caught) == 1 and issubclass(caught[0].category, DeprecationWarning)
+    assert f"moved to {new}.{name}" in str(caught[0].message) and caught[0].filename == __file__
+    namespace: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        exec(f"from {old} import {name} as found", namespace)
+    assert namespace["found"] is found
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        module.nothing  # noqa: B018

@@ -46,6 +46,7 @@ from oed.core.geometry import Window
 from oed.design import multistart  # as a module: a test stands in for its driver
 from oed.design import robust as robust_design
 from oed.design.planner import Plan
+from oed._moved import moved_name
 from oed.errors import SolverError
 
 if TYPE_CHECKING:
@@ -308,3 +309,8 @@ class Loop:
 def _describe(solution) -> str | None:
     discretization = getattr(solution, "discretization", None)
     return discretization.describe() if discretization is not None else None
+
+
+def __getattr__(name: str):
+    """The names that moved on from here (`oed._moved.MOVED_NAMES`), with a warning naming their new place."""
+    return moved_name(__name__, name)

@@ -50,6 +50,7 @@ from oed.design.landscape import (Found, Landscape, Optimum, Refinement, cluster
                                   path_distance)
 from oed.design.planner import Guess
 from oed.design.search_models import CheapModel, cheap_model
+from oed._moved import moved_name
 from oed.errors import InputError
 
 log = logging.getLogger("oed")
@@ -427,3 +428,8 @@ def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, cli
         for found in done if _WATCH is not None else ():
             _WATCH.saw(found.psi, space.times, found.knots)
     return out
+
+
+def __getattr__(name: str):
+    """The names that moved on from here (`oed._moved.MOVED_NAMES`), with a warning naming their new place."""
+    return moved_name(__name__, name)
