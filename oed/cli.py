@@ -162,7 +162,7 @@ def _print_run(case, result, files) -> None:
         print(f"  {name:<7} hifi {_fmt(plan.criteria_hifi[name])}{_plus_minus(result.error, name, plan.criteria_hifi[name])}"
               f"   model {_fmt(plan.criteria_model.get(name))}")
     _print_starts(result, plan)
-    _print_plan_info(plan.info)
+    _print_plan_info(plan)
     if result.certificate is not None:
         print(result.certificate.describe())
     print("timings [s]: " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
@@ -194,20 +194,13 @@ def _print_starts(result, plan) -> None:
               f"trajectory, best of them {min(r.criterion_hifi for r in sharing):.6g}")
 
 
-def _print_plan_info(info: dict) -> None:
-    """The planner's own report (`Plan.info`): surrogate, collocation, NLP size, then any other table."""
-    if "surrogate" in info:
-        sur = info["surrogate"]
-        print(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error "
-              f"{sur['max_rel_error']:.2e} against the PDE solution ({sur['check_points']} check points)")
-    if "collocation" in info:
-        col = info["collocation"]
-        print(f"collocation: {col['scheme']}, {col['nfe']} elements x {col['ncp']} points")
-    if "nlp_size" in info:
-        print(f"NLP: {info['nlp_size']['variables']} variables, {info['nlp_size']['constraints']} constraints "
-              f"({info.get('solver', '?')})")
-    for key, value in info.items():
-        if key not in ("surrogate", "collocation", "nlp_size", "solver"):
+def _print_plan_info(plan) -> None:
+    """The planner's own lines on the plan (`Plan.details`: its model, discretization, NLP size), then every other
+    table of its info as design.json keeps it (`Plan.stored_info`: a plan taken as found says so)."""
+    for line in plan.details.lines:
+        print(line)
+    for key, value in plan.stored_info().items():
+        if key not in plan.details.told:
             _print_info(key, value)
 
 

@@ -247,3 +247,24 @@ def test_run_criterion_override_is_validated(tmp_path, capsys):
     path.write_text(GOOD)
     assert main(["run", "--no-search", str(path), "-q", "--criterion", "Q", "-o", str(tmp_path / "out")]) == 2
     assert _error_line(capsys).startswith("oed: error: design.criterion: unknown criterion 'Q'")
+
+
+def test_a_plans_details_are_the_planners_lines_and_its_other_tables_follow(capsys):
+    """`oed run` prints the planner's own lines on the plan (`Plan.details`) and then each other table of its info,
+    not the tables its lines already tell."""
+    from oed.cli import _print_plan_info
+    from oed.core.geometry import Window
+    from oed.design.planner import Plan
+    from oed_pyomo.planner import plan_details
+
+    info = {"region": {"inside": True}, "nlp_size": {"variables": 120, "constraints": 80},
+            "collocation": {"scheme": "LAGRANGE-RADAU", "nfe": 6, "ncp": 3, "points": 19}, "solver": "ipopt"}
+    details = plan_details(info)
+    assert details.told == {"nlp_size", "collocation", "solver"}
+    plan = Plan(Window(0.0, 1.0), np.linspace(0, 1, 3), ("s1",), ("sensor",), (np.zeros((3, 2)),),
+                (np.zeros((3, 2)),), np.zeros((1, 3, 2)), np.ones(3), "D", "ok", True, 1, np.eye(3), np.eye(3),
+                {}, {}, info=info, details=details)
+    _print_plan_info(plan)
+    printed = capsys.readouterr().out.splitlines()
+    assert printed == ["collocation: LAGRANGE-RADAU, 6 elements x 3 points",
+                       "NLP: 120 variables, 80 constraints (ipopt)", "region: inside True"]

@@ -8,6 +8,7 @@ PDE solves run on coarse grids, so the file takes seconds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -304,6 +305,29 @@ def test_an_exact_sensor_search_is_polished_on_the_refined_knots_without_buildin
     # converging on the finer grid can only help: its start is the coarse optimum itself
     assert plan.value_hifi <= result.landscape.optima[0].psi + 1e-9
     assert plan.value_hifi == pytest.approx(result.landscape.refinement.psi_refined, abs=1e-9)
+
+
+def test_a_plan_taken_as_found_says_so_in_its_field_and_in_the_files_as_they_always_have(exact_search, tmp_path):
+    """`Plan.as_found` is a field; design.json and a plan's record keep it under info "as_found" (the note files
+    have always held), so a stored plan, old or new, reads back as found, and a planned one does not."""
+    import oed
+    from oed.design.planner import AS_FOUND, AS_FOUND_NOTE, Plan
+
+    _, _, result = exact_search
+    plan = result.plan
+    assert plan.as_found and AS_FOUND not in plan.info
+    assert result.to_dict()["info"][AS_FOUND] == AS_FOUND_NOTE
+    result.save(tmp_path)
+    assert json.loads((tmp_path / "design.json").read_text())["info"][AS_FOUND] == AS_FOUND_NOTE
+    loaded = oed.load_result(tmp_path)
+    assert loaded.plan.as_found and AS_FOUND not in loaded.info
+    assert loaded.to_dict()["info"] == result.to_dict()["info"]  # saved again, the same details
+    meta, arrays = plan.to_record("p_")
+    assert meta["info"] == {AS_FOUND: AS_FOUND_NOTE, **plan.info}
+    assert Plan.from_record(meta, arrays, "p_").as_found
+    planned = dataclasses.replace(plan, as_found=False)
+    meta, arrays = planned.to_record()
+    assert AS_FOUND not in meta["info"] and not Plan.from_record(meta, arrays).as_found
 
 
 def test_a_sensor_search_with_a_minimum_distance_is_polished_by_the_planner():

@@ -21,7 +21,7 @@ import numpy as np
 from oed.core.fim_error import meet_tolerance_for, plan_error
 from oed.core.problem import DesignProblem, Trajectories
 from oed.design.landscape import group_optima
-from oed.design.planner import AS_FOUND, Guess, Plan, Planner, one_actuator_problem, stacked_guess
+from oed.design.planner import Guess, Plan, Planner, one_actuator_problem, stacked_guess
 from oed.design.result import DesignResult, Polish, StartReport, _fmt, load_result  # noqa: F401 (importable from here)
 from oed.design.search import PhaseStopped, SearchOptions, global_phase, knots_guess
 from oed.design.search_models import velocity_controlled
@@ -276,8 +276,7 @@ def as_found(problem: DesignProblem, found: AsFound) -> Plan:
                 controls=tuple(guess.controls), positions=positions, theta=problem.theta,
                 criterion=problem.criterion.name, status=status, optimal=found.converged, iterations=found.iterations,
                 fim_model=check.fim, fim_hifi=check.fim, criteria_model=check.criteria, criteria_hifi=check.criteria,
-                timings={"hifi_check": check.seconds}, info={AS_FOUND: "the global phase's optimum (SLSQP on the "
-                                                             "knots of the exact cheap model), not re-planned"})
+                timings={"hifi_check": check.seconds}, as_found=True)
 
 
 def _plan_start(problem: DesignProblem, planner: Planner, start: Start, should_stop, timings: dict) -> Plan:

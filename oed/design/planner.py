@@ -50,7 +50,10 @@ class Guess:
     polish_only: bool = False
 
 
-AS_FOUND = "as_found"  # the key of `Plan.info` that marks a plan taken as the global phase found it
+#: where a stored plan's record says `Plan.as_found` (in its info, as design.json and checkpoints always have),
+#: and what it says there
+AS_FOUND = "as_found"
+AS_FOUND_NOTE = "the global phase's optimum (SLSQP on the knots of the exact cheap model), not re-planned"
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,16 @@ class PlanSeconds:
 
 
 @dataclass(frozen=True)
+class PlanDetails:
+    """What a planner says of how it made a plan, for the command line: lines it formats itself (its model of the
+    solution, its discretization, the NLP's size, ...) and the entries of `Plan.info` those lines tell (which are
+    not shown again as tables)."""
+
+    lines: tuple[str, ...] = ()
+    told: frozenset[str] = frozenset()
+
+
+@dataclass(frozen=True)
 class Plan:
     """Trajectories of the designed vehicles on a window, with the solver's word and the criterion."""
 
@@ -100,6 +113,10 @@ class Plan:
     criteria_hifi: dict
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    #: a global-phase optimum taken as it is and re-checked (`oed.design.multistart.as_found`), not planned by the
+    #: planner; a stored plan says so under `info[AS_FOUND]` (`stored_info`)
+    as_found: bool = False
+    details: PlanDetails = PlanDetails()  # the planner's own lines on the plan (not stored)
 
     def __post_init__(self):
         for name in ("times", "positions", "theta", "fim_model", "fim_hifi"):
@@ -107,11 +124,15 @@ class Plan:
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 
-    @property
-    def as_found(self) -> bool:
-        """A global-phase optimum taken as it is and re-checked (`oed.design.multistart.as_found`), not planned by
-        the planner; its record says so under `info[AS_FOUND]`, which a stored plan keeps."""
-        return AS_FOUND in self.info
+    def stored_info(self) -> dict:
+        """`info` as a stored plan keeps it: `as_found` said under `AS_FOUND`, where the files have always held it."""
+        return {AS_FOUND: AS_FOUND_NOTE, **self.info} if self.as_found else dict(self.info)
+
+    @staticmethod
+    def read_info(info: dict) -> tuple[dict, bool]:
+        """(info, as_found) of a stored plan's info (`stored_info`)."""
+        info = dict(info)
+        return info, info.pop(AS_FOUND, None) is not None
 
     @property
     def value_hifi(self) -> float:
@@ -150,7 +171,7 @@ class Plan:
         meta = {"window": [self.window.t0, self.window.tf], "names": list(self.names), "roles": list(self.roles),
                 "criterion": self.criterion, "status": self.status, "optimal": self.optimal,
                 "iterations": self.iterations, "criteria_model": self.criteria_model,
-                "criteria_hifi": self.criteria_hifi, "timings": self.timings, "info": self.info}
+                "criteria_hifi": self.criteria_hifi, "timings": self.timings, "info": self.stored_info()}
         arrays = {f"{prefix}{name}": getattr(self, name) for name in self.ARRAYS}
         for j in range(len(self.names)):
             arrays[f"{prefix}states_{j}"] = self.states[j]
@@ -161,6 +182,7 @@ class Plan:
     def from_record(cls, meta: dict, arrays, prefix: str = "") -> "Plan":
         """The plan `to_record` wrote (`timings` and `info` may be missing: empty)."""
         n = len(meta["names"])
+        info, as_found = cls.read_info(meta.get("info", {}))
         return cls(window=Window(*meta["window"]), times=arrays[f"{prefix}times"], names=tuple(meta["names"]),
                    roles=tuple(meta["roles"]),
                    states=tuple(np.asarray(arrays[f"{prefix}states_{j}"]) for j in range(n)),
@@ -170,7 +192,7 @@ class Plan:
                    iterations=meta["iterations"], fim_model=arrays[f"{prefix}fim_model"],
                    fim_hifi=arrays[f"{prefix}fim_hifi"], criteria_model=meta["criteria_model"],
                    criteria_hifi=meta["criteria_hifi"], timings=dict(meta.get("timings", {})),
-                   info=dict(meta.get("info", {})))
+                   info=info, as_found=as_found)
 
     def coinciding(self, tolerance: float = 1e-2) -> list[tuple[str, str, float]]:
         """Pairs of same-role vehicles whose trajectories stay within `tolerance` of each other all the time."""

@@ -4,6 +4,7 @@ polish that ran, timings and details; saved as design.json and design.npz and lo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -116,7 +117,7 @@ class DesignResult:
             "landscape": None if self.landscape is None else self.landscape.to_dict(),
             "error": None if self.error is None else self.error.to_dict(),
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
-            "info": {**plan.info, **self.info, **({} if self.polish is None else {"polish": self.polish.to_dict()})},
+            "info": {**plan.stored_info(), **self.info, **({} if self.polish is None else {"polish": self.polish.to_dict()})},
         }
         if self.certificate is not None:
             out["certificate"] = self.certificate.to_dict()
@@ -161,7 +162,8 @@ def load_result(folder: str | FilePath, stem: str = "design") -> DesignResult:
     certificate = None
     if data.get("certificate") is not None:
         certificate = Certificate.from_dict(data["certificate"], arrays)
-    info = dict(data.get("info", {}))
+    info, as_found = Plan.read_info(data.get("info", {}))  # the plan's mark, kept among the details
+    plan = dataclasses.replace(plan, as_found=as_found)
     polish = info.pop("polish", None)  # design.json keeps it among the details, as it always did
     return DesignResult(plan, [StartReport.from_dict(r) for r in data.get("starts", [])], data.get("timings", {}),
                         info, data.get("interrupted", False), data.get("given", {}),
@@ -188,7 +190,7 @@ class StartReport:
     def of(cls, k: int, plan: Plan, origin: str = "") -> "StartReport":
         return cls(k, plan.status, plan.optimal, plan.iterations, plan.criteria_model.get(plan.criterion),
                    plan.criteria_hifi.get(plan.criterion),
-                   round(sum(plan.timings.get(key, 0.0) for key in ("ipopt", "solver")), 3),
+                   round(plan.seconds.solver, 3),
                    tuple((a, b) for a, b, _ in plan.coinciding()), origin)
 
     def describe(self, planned: int, criterion: str) -> str:

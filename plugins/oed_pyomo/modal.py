@@ -58,7 +58,7 @@ from oed.errors import InputError, SolverError
 from oed_pyomo.modal_error import reduced_model_error
 from oed_pyomo.modal_nlp import ModalNLP
 from oed_pyomo.options import WHERE, ModalOptions
-from oed_pyomo.planner import PyomoDaePlanner
+from oed_pyomo.planner import PyomoDaePlanner, plan_details
 from oed_pyomo.regions import checked_in_regions
 from oed_pyomo.response import BalancedResponse
 from oed_pyomo.surrogate import fit_vector_field
@@ -355,7 +355,8 @@ class PyomoModalPlanner(ModalNLP, PyomoDaePlanner):
         for key, value in final.timings.items():
             timings[f"polish_{key}"] = value
         status = final.status if plan.optimal else f"{final.status} (modal NLP: {plan.status})"
-        return replace(final, status=status, iterations=plan.iterations + final.iterations, timings=timings, info=info)
+        return replace(final, status=status, iterations=plan.iterations + final.iterations, timings=timings, info=info,
+                       details=plan_details(info))
 
     def read_plan(self, model, window, times, theta, scale, prior, result) -> Plan:
         import pyomo.environ as pyo
@@ -389,4 +390,4 @@ class PyomoModalPlanner(ModalNLP, PyomoDaePlanner):
                     criterion=problem.criterion.name, status=status, optimal=optimal,
                     iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
                     criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
-                    timings={}, info=info)
+                    timings={}, info=info, details=plan_details(info))

@@ -38,7 +38,7 @@ import oed.io.cache
 from oed.core.fim import smat
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
-from oed.design.planner import Plan, Planner, default_guesses, resample
+from oed.design.planner import Plan, PlanDetails, Planner, default_guesses, resample
 from oed.errors import InputError, SolverError
 from oed_pyomo import regions, surrogate, trajectory
 from oed_pyomo.options import WHERE, PyomoOptions
@@ -365,4 +365,26 @@ class PyomoDaePlanner(Planner):
                     criterion=problem.criterion.name, status=status, optimal=optimal,
                     iterations=result.iterations, fim_model=fim_model, fim_hifi=check.fim,
                     criteria_model=problem.criteria_values(fim_model), criteria_hifi=check.criteria,
-                    timings={}, info=info)
+                    timings={}, info=info, details=plan_details(info))
+
+
+
+#: the entries of a plan's info that `plan_details` tells
+TOLD = frozenset({"surrogate", "collocation", "nlp_size", "solver"})
+
+
+def plan_details(info: dict) -> PlanDetails:
+    """The lines of a plan's `PlanDetails` from the entries these planners write into its info: the surrogate of
+    g, the collocation, the NLP's size and solver (those present, in that order)."""
+    lines = []
+    if "surrogate" in info:
+        sur = info["surrogate"]
+        lines.append(f"surrogate of g: Chebyshev degree {sur['degree']}, rank {sur['rank']}, max relative error "
+                     f"{sur['max_rel_error']:.2e} against the PDE solution ({sur['check_points']} check points)")
+    if "collocation" in info:
+        col = info["collocation"]
+        lines.append(f"collocation: {col['scheme']}, {col['nfe']} elements x {col['ncp']} points")
+    if "nlp_size" in info:
+        lines.append(f"NLP: {info['nlp_size']['variables']} variables, {info['nlp_size']['constraints']} constraints "
+                     f"({info.get('solver', '?')})")
+    return PlanDetails(tuple(lines), TOLD & set(info))
