@@ -26,6 +26,8 @@ import statistics
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from timing import machine_line, timed_online_run
 
 CASE = Path(__file__).resolve().parents[1] / "cases" / "fig10.toml"
@@ -35,7 +37,7 @@ def run(case, registry, rule: str, seed: int):
     from oed.closedloop.experiment import build_experiment
     from oed.closedloop.loop import Loop
 
-    online = {**case.online, "strategy": {"name": "interlaced", "basin": rule}}
+    online = dataclasses.replace(case.online, strategy="interlaced", strategy_options={"basin": rule})
     experiment = build_experiment(dataclasses.replace(case, online=online), registry, seed)
     loop = Loop(experiment)
     setup, rows = timed_online_run(experiment, loop)
@@ -56,10 +58,11 @@ def main() -> int:
     registry = default_registry()
     case = oed.load_case(args.case, registry, check_design=False)
     if args.theta_true != "case":
-        case = dataclasses.replace(case, online={**case.online,
-                                                 "theta_true": [float(v) for v in args.theta_true.split(",")]})
+        truth = case.model.check_theta(np.array([float(v) for v in args.theta_true.split(",")]), "--theta-true")
+        case.model.check_admissible(truth, "--theta-true")
+        case = dataclasses.replace(case, online=dataclasses.replace(case.online, theta_true=truth))
     print(machine_line())
-    print(f"case {Path(args.case).name}: {case.title}; theta_true = {case.online['theta_true']}, seed {args.seed}")
+    print(f"case {Path(args.case).name}: {case.title}; theta_true = {case.online.theta_true.tolist()}, seed {args.seed}")
     results = {}
     for rule in ("warm", "global"):
         setup, rows, summary = run(case, registry, rule, args.seed)

@@ -69,7 +69,7 @@ def room(path: str) -> None:
 
     case = oed.load_case(path)
     before = os.getloadavg()
-    print(f"{path}: planner {case.design['planner']['name']}, load average {before[0]:.2f} {before[1]:.2f} "
+    print(f"{path}: planner {case.design.planner.name}, load average {before[0]:.2f} {before[1]:.2f} "
           f"{before[2]:.2f} (1, 5, 15 min) on {os.cpu_count()} cores", flush=True)
     start = time.perf_counter()
     result = oed.optimize(case)

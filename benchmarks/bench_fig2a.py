@@ -38,6 +38,7 @@ Set OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 for reproducible timings.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import gc
 import os
@@ -59,11 +60,10 @@ STAGES = ("surrogate_fit", "model_build", "nl_write", "casadi_build", "ipopt", "
 def load(path: Path, **planner):
     """The case with [design.planner] options overridden in memory (the file is not touched)."""
     case = oed.load_case(path)
-    key = "transcription" if "transcription" in case.design else "planner"
-    table = dict(case.design.get(key, {}))
-    table.update({k: v for k, v in planner.items() if v is not None})
-    case.design[key] = table
-    return case
+    chosen = case.design.planner
+    options = {**chosen.options, **{k: v for k, v in planner.items() if v is not None}}
+    design = dataclasses.replace(case.design, planner=dataclasses.replace(chosen, options=options))
+    return dataclasses.replace(case, design=design)
 
 
 class Design:

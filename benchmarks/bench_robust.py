@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import json
 import logging
 import math
@@ -63,10 +62,16 @@ CASES = {
 
 
 def with_robust(case, extra: dict, robust: dict | None, samples: int = 8, box: dict = BOX):
-    design = {**case.design, **extra}
+    """The case read from its file (`oed.load_case`) with `extra` [design] entries and a [design.robust] table: its
+    TOML data changed, then read again (as `oed study` changes a case)."""
+    from oed.cases.case import case_from_dict, parse_toml
+
+    data = parse_toml(case.text, case.path)
+    design = {**data.get("design", {}), **extra}
     if robust is not None:
         design["robust"] = {**box, "samples": samples, "seed": 0, **robust}
-    return dataclasses.replace(case, design=design)
+    data["design"] = design
+    return case_from_dict(data, case.name, case.registry, Path(case.path).parent)
 
 
 def timed(fn):
@@ -80,12 +85,13 @@ def run_case(name: str, path: Path, extra: dict, box: dict, designs: list, searc
     from oed.design import robust as rb
     from oed.design.search import SearchOptions
 
-    case = with_robust(oed.load_case(path), extra, None)
+    loaded = oed.load_case(path)
+    case = with_robust(loaded, extra, None)
     nominal, wall0, cpu0 = timed(lambda: oed.optimize(case, search=search))
     phase0 = nominal.timings.get("global_phase", math.nan)
     print(f"{name}: nominal Psi_D {nominal.value_hifi:.5g} at theta^0, {wall0:.1f} s wall, {cpu0:.1f} s CPU "
           f"(global phase {phase0:.1f} s)", flush=True)
-    scoring = oed.design_problem(with_robust(case, {}, {"aggregate": "expected"}, box=box))
+    scoring = oed.design_problem(with_robust(loaded, extra, {"aggregate": "expected"}, box=box))
     fresh = rb.fresh_samples(scoring, seed=1, count=FRESH)
     ref, ref_wall, ref_cpu = timed(lambda: rb.fresh_references(scoring, fresh, SearchOptions(
         starts=REFERENCE_STARTS, followed=min(10, REFERENCE_STARTS), polish=1), client))
@@ -93,11 +99,11 @@ def run_case(name: str, path: Path, extra: dict, box: dict, designs: list, searc
           + (" (one Dask task per sample)" if client is not None else ""), flush=True)
     drop = None
     if any(r.get("lose") for _, r in designs):
-        drop = oed.design_problem(with_robust(case, {}, {"aggregate": "worst", "lose": 1}, box=box))
+        drop = oed.design_problem(with_robust(loaded, extra, {"aggregate": "worst", "lose": 1}, box=box))
     rows = [_row("nominal", nominal.plan, scoring, drop, fresh, ref, 1.0, 1.0, 1.0, None, None)]
     pictures = {}
     for label, robust in designs:
-        c = with_robust(case, {}, robust, SAMPLES[name], box)
+        c = with_robust(loaded, extra, robust, SAMPLES[name], box)
         result, wall, cpu = timed(lambda: oed.optimize(c, search=search))
         r = result.robust
         seconds = r["seconds"]

@@ -88,7 +88,7 @@ def run_cell(setup: int, actuators: int, out: Path, planner: str | None, planner
     info = plan.info
     return {
         "cell": path.stem, "setup": setup, "actuators": actuators,
-        "planner": case.design.get("planner", {}).get("name", "pyomo_modal"),
+        "planner": case.design.planner.name,
         "psi_hifi": plan.value_hifi, "paper": case.published["value"],
         "status": plan.status, "optimal": plan.optimal,
         "projected_gradient_norm": info.get("projected_gradient_norm"),

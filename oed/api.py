@@ -31,7 +31,6 @@ from oed.cases.run_options import FROM_CASE, resolve_certify, resolve_search
 from oed.cases.case import case_from_dict, parse_toml, planner_from_case, planner_table, read_case_text
 from oed.certificate import CertifyOptions, certify as _certify
 from oed.certificate.bound import preflight
-from oed.closedloop.experiment import online_settings
 from oed.closedloop.online_run import run_online
 from oed.core.evaluation import Evaluation, evaluate_case
 from oed.core.problem import DesignProblem
@@ -58,7 +57,7 @@ def _registry(registry: Registry | None) -> Registry:
 
 
 def load_case(path: str | Path, registry: Registry | None = None, check_design: bool = True) -> Case:
-    """A case file, validated (its [design] table too, unless `check_design` is false)."""
+    """A case file, validated (its [design] table's fleet and planner too, unless `check_design` is false)."""
     registry = _registry(registry)
     case = _load_case(path, registry)  # the case keeps the registry it was built with
     if check_design:
@@ -67,12 +66,11 @@ def load_case(path: str | Path, registry: Registry | None = None, check_design: 
 
 
 def _check_tables(case: Case, registry: Registry) -> None:
-    """The [design] and [online] tables, checked though the command may not use them."""
-    if case.design:
+    """The [design] table's fleet and planner checked against the case, though the command may not use them (the
+    table's own parts and the [online] table were checked when the case was read)."""
+    if case.design.given:
         read_design(case, registry)
         planner_from_case(case, registry)
-    if case.online:
-        online_settings(case, registry)
 
 
 def parse_case(text: str, name: str = "case", registry: Registry | None = None, check_design: bool = True) -> Case:
@@ -238,7 +236,7 @@ def run(case_path: str | Path, output: str | Path | None = None, *, criterion: s
                                                 overwrite=overwrite, claim_on_write=True, stage=True) as folder:
             case = load_case(case_path, registry, check_design=False)
             if criterion is not None:  # compare criteria on one case without editing it
-                case = dataclasses.replace(case, design={**case.design, "criterion": criterion},
+                case = dataclasses.replace(case, design=dataclasses.replace(case.design, criterion=criterion),
                                            title=f"{case.title} [run with criterion {criterion}]")
             design, chosen, certificate = _run_setup(case, registry, certify)
             search = resolve_search(case, search)

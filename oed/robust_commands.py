@@ -30,7 +30,7 @@ def evaluate(args, case) -> int:
     if args.json:
         print(dumps({"case": case.name, "result": args.result, **score}, note=True))
         return 0
-    line = (f"robust: Psi_{case.design.get('criterion', 'D')} of {args.result} over {score['samples']} fresh samples "
+    line = (f"robust: Psi_{case.design.criterion} of {args.result} over {score['samples']} fresh samples "
             f"(seed {seed}): mean {fmt(score['mean'])}, worst {fmt(score['worst'])}, "
             f"CVaR_0.25 {fmt(score['cvar_0.25'])}")
     if args.losses:

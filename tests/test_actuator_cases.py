@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import oed
+from oed.cases.case import read_design
 from oed.cli import main
 from support import given_actuators_case, modal_g_error
 
@@ -34,9 +35,10 @@ def test_table1_case_files_are_section_6_2(setup, actuators):
     assert case.model.forcing == "none" and case.horizon == 1.0
     assert len(case.actuators) == actuators
     assert all(a.amplitude == 1000.0 and a.width == 50.0 for a in case.actuators)  # eq. 54
-    assert case.design["optimize"] == ["actuators"]
-    assert case.design["actuators"]["initial_positions"] == "free"
-    assert case.design["actuators"]["vehicle"] == {"name": "single_integrator", "max_speed": 0.7}
+    assert case.design.optimize == ("actuators",)
+    designed = [v for v in read_design(case, case.registry).vehicles if v.designed]
+    assert len(designed) == actuators and all(v.role == "actuator" and not v.fixed_start for v in designed)
+    assert all(type(v.dynamics).__name__ == "SingleIntegrator" and v.dynamics.max_speed == 0.7 for v in designed)
     assert all(s.sigma == 1.0 for s in case.sensors)
     if setup in SETUP_SENSORS:
         assert [s.path.points[0].tolist() for s in case.sensors] == SETUP_SENSORS[setup]

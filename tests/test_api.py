@@ -156,8 +156,8 @@ def test_a_case_is_frozen_and_its_design_table_reads_into_a_design_spec():
     assert spec.describe() == "design 2 sensors for Psi_A on [0.25, 0.75] (2 vehicles in all, 1 keep-out discs)"
     problem = spec.problem()
     assert problem.criterion.name == "A" and problem.names == ("s1", "s2")
-    renamed = dataclasses.replace(case, design={**case.design, "criterion": "D"})
-    assert read_design(renamed, case.registry).criterion.name == "D" and case.design["criterion"] == "A"
+    renamed = dataclasses.replace(case, design=dataclasses.replace(case.design, criterion="D"))
+    assert read_design(renamed, case.registry).criterion.name == "D" and case.design.criterion == "A"
 
 
 def test_oed_online_stays_the_function_once_an_online_case_is_loaded():

@@ -172,7 +172,7 @@ def test_oed_online_no_search_plans_first_from_the_planners_own_starts(tmp_path,
     with np.load(tmp_path / "out" / "online.npz") as arrays:
         paths = Trajectories(arrays["first_plan_times"], arrays["first_plan_positions"])
     case = load_case(path, REGISTRY)
-    problem = design_problem(case, REGISTRY, sigma_scale=math.sqrt(case.online["sample_every"]))
+    problem = design_problem(case, REGISTRY, sigma_scale=math.sqrt(case.online.sample_every))
     solution = problem.model.solve(np.asarray(case.theta), problem.horizon)
     sensors, _ = problem.fleet_along(paths)
     sign, logdet = np.linalg.slogdet(fisher_information(solution, sensors, Window(0.0, problem.horizon)))

@@ -291,7 +291,7 @@ plt.show()
 #
 # 1. Ask for the width instead (`DsOptimal(subset=(1,))`; register a second
 #    name, `"Ds_w": lambda: DsOptimal((1,))`). Where do the sensors go now?
-# 2. Design the same case for D (`case.design["criterion"] = "D"`) and
+# 2. Design the same case for D (`dataclasses.replace(case.design, criterion="D")`) and
 #    evaluate both designs under both criteria. Which loses more under the
 #    other's criterion?
 # 3. Give `DsOptimal` an `nlp_objective` (see `plugins/oed_criteria`) so that

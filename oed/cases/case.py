@@ -3,8 +3,10 @@
 Loading validates every field and raises `InputError` naming it, so a user
 sees one clear line instead of a traceback deep in a solver.
 
-The module is over 400 lines because it reads the whole file, [design] included, into the core's objects; a
-run's other options (`[design.search]`, `certify`, `only_start`) are read in `oed.cases.run_options`.
+The module is over 400 lines because it reads the whole file, [design] included, into the core's objects; the
+[design] and [online] tables are read into their typed parts by `oed.cases.design_table` and
+`oed.cases.online_table`, a run's options from them (`[design.search]`, `certify`, `only_start`) by
+`oed.cases.run_options`.
 """
 
 from __future__ import annotations
@@ -23,7 +25,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-# the run options' readers (oed.cases.run_options), also under the names this module has always offered
+# the [design] table's parts and the run options' readers, also under the names this module has always offered
+from oed.cases.design_table import (DEFAULT_ACTUATOR_PLANNER, DEFAULT_PLANNER, DESIGN_KEYS,  # noqa: F401
+                                    DesignTable, design_table)
+from oed.cases.online_table import OnlineSettings, read_online
 from oed.cases.run_options import FROM_CASE, SEARCH_KEYS, certify_options, only_start, search_options  # noqa: F401
 from oed.core.validate import NAME_LIMIT, list_of_tables, matrix, no_unknown_keys, number, points, table, text, vector
 from oed.core.validate import SIGMA_RANGE, renamed
@@ -46,8 +51,8 @@ PATH_KEYS = {"static", "waypoints", "times", "points"}
 class Case:
     """One experiment as a case file describes it, validated; frozen (a changed copy: `dataclasses.replace`).
 
-    `design` and `online` are the [design] and [online] tables as read; `read_design` validates the former into
-    a `DesignSpec`."""
+    `design` is the [design] table in typed parts (`DesignTable`), which `read_design` checks against the model and
+    the vehicles into a `DesignSpec`; `online` the [online] table's settings (None without one)."""
 
     name: str
     title: str
@@ -56,10 +61,10 @@ class Case:
     horizon: float
     sensors: list[Sensor]
     actuators: list[Actuator]
-    design: dict = field(default_factory=dict)
+    design: DesignTable = DesignTable()
     source: str = ""
     registry: Any = None  # the plugins the case was loaded with
-    online: dict = field(default_factory=dict)  # the [online] table, for `oed online` (oed.closedloop.experiment)
+    online: OnlineSettings | None = None  # for `oed online` (oed.closedloop.experiment)
     published: dict = field(default_factory=dict)  # [published]: the source's value of the criterion, for tables
     model_name: str = ""  # the model plugin and its options, to build the model again on another grid
     model_options: dict = field(default_factory=dict)
@@ -135,22 +140,13 @@ def case_from_dict(data: dict, name: str = "case", registry=None, folder: str | 
     theta = built.theta
     theta = model.nominal_theta if theta is None else model.check_theta(vector(theta, "model.theta"), "model.theta")
     sensors, actuators = _sensors(data, tf, model), _actuators(data, tf, model)
-    return Case(
-        name=name,
-        title=text(data.get("title", name), "title", empty=True) or name,
-        model=model,
-        theta=theta,
-        horizon=tf,
-        sensors=sensors,
-        actuators=actuators,
-        design=table(data, "design"),
-        source=text(data["source"], "source", empty=True) if "source" in data else "",
-        registry=registry,
-        online=table(data, "online"),
-        published=published_value(data),
-        model_name=built.name,
-        model_options=built.options,
-    )
+    title = text(data.get("title", name), "title", empty=True) or name
+    source = text(data["source"], "source", empty=True) if "source" in data else ""
+    published = published_value(data)
+    return Case(name=name, title=title, model=model, theta=theta, horizon=tf, sensors=sensors, actuators=actuators,
+                design=design_table(data, registry), source=source, registry=registry,
+                online=read_online(data, model, tf, registry), published=published, model_name=built.name,
+                model_options=built.options)
 
 
 @dataclass(frozen=True)
@@ -275,12 +271,7 @@ def _path(table: dict, where: str, tf: float, model: PDEModel) -> Path:
 
 # -- the [design] table ---------------------------------------------------------
 
-DESIGN_KEYS = {"criterion", "initial_positions", "min_distance", "region", "keep_out", "obstacles", "prior_fim", "vehicle",
-               "transcription", "planner", "optimize", "actuators", "window", "only_start", "search", "certify",
-               "robust"}
 ACTUATOR_KEYS = {"vehicle", "region", "initial_positions", "min_distance", "min_distance_to_sensors"}
-DEFAULT_PLANNER = "pyomo_dae"
-DEFAULT_ACTUATOR_PLANNER = "pyomo_modal"  # carries the field's dependence on the actuators (docs/actuators.md)
 
 
 @dataclass
@@ -331,16 +322,9 @@ def read_design(case: Case, registry) -> DesignSpec:
     """Everything of a case file's [design] table, validated (docs/case-files.md). Checks the table alone:
     whether the fleet's starts are feasible is `DesignProblem`'s check, so `oed evaluate` and `oed plot` can
     check the table without it."""
-    table = case.design
-    no_unknown_keys(table, DESIGN_KEYS, "design")
-    only_start(case)
-    search_options(case)
-    certify_options(case)
-    criterion = registry.criterion(table.get("criterion", "D"), "design.criterion")
-    optimize = table.get("optimize", ["sensors"])
-    if (not isinstance(optimize, list) or not optimize or any(r not in ("sensors", "actuators") for r in optimize)
-            or len(set(optimize)) != len(optimize)):
-        raise InputError("design.optimize", f"must be a list of \"sensors\" and/or \"actuators\", got {optimize!r}")
+    table = case.design.fleet_entries()  # the rest of the table (its own parts were checked when it was read)
+    criterion = registry.criterion(case.design.criterion, "design.criterion")
+    optimize = case.design.optimize
     domain = case.model.domain
     sensors = _role_settings(table, "design", registry, domain, default_free=False, keys=None)
     actuator_table = validate_table(table, "actuators", where="design")
@@ -467,20 +451,13 @@ def design_problem(case: Case, registry, sigma_scale: float = 1.0, scaled_by: st
 
 def planner_table(case: Case) -> tuple[str, dict]:
     """(the table's name, its options): [design.planner], or its older name [design.transcription]."""
-    given = [k for k in ("planner", "transcription") if k in case.design]
-    if len(given) == 2:
-        raise InputError("design.transcription", "give the planner once, as [design.planner] "
-                         "([design.transcription] is its older name)")
-    key = given[0] if given else "planner"
-    return f"design.{key}", dict(validate_table(case.design, key, where="design"))
+    return case.design.planner.where, dict(case.design.planner.options)
 
 
 def planner_from_case(case: Case, registry):
     """The planner named in [design.planner] (default pyomo_dae; pyomo_modal when actuators are designed)."""
-    where, options = planner_table(case)
-    designs_actuators = "actuators" in (case.design.get("optimize") or [])
-    name = options.pop("name", DEFAULT_ACTUATOR_PLANNER if designs_actuators else DEFAULT_PLANNER)
+    choice = case.design.planner
     try:
-        return registry.create("planners", name, where, options, registry)
+        return registry.create("planners", choice.name, choice.where, dict(choice.options), registry)
     except InputError as exc:  # planners name their options design.planner.*; say it as the case does
-        raise renamed(exc, "design.planner", where) from None
+        raise renamed(exc, "design.planner", choice.where) from None

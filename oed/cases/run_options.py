@@ -8,21 +8,17 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Protocol
 
-from oed.core.validate import integer, no_unknown_keys, renamed
-from oed.core.validate import table as validate_table
+from oed.cases.design_table import SEARCH_KEYS, DesignTable  # noqa: F401 (SEARCH_KEYS: importable from here too)
+from oed.core.validate import renamed
 from oed.certificate import CertifyOptions
-from oed.design.search import SearchOptions
 from oed.errors import InputError
 
 
 class HasDesignTable(Protocol):
     """What these readers take of a case (`oed.cases.case.Case`, whose module imports this one): its [design]."""
 
-    design: dict
+    design: DesignTable
 
-
-#: the keys of `[design.search]`: `enabled` and every field of `SearchOptions`
-SEARCH_KEYS = {"enabled"} | {f.name for f in dataclasses.fields(SearchOptions)}
 
 FROM_CASE = "case"  # a `search=` or `certify=` default: as the case's [design] table says
 
@@ -35,23 +31,17 @@ def is_from_case(value: Any) -> bool:
 def only_start(case: HasDesignTable) -> int | None:
     """`[design] only_start = k`: run only start k (from 0) of the planner's multi-start, e.g. to fan the starts
     of one design out as the tasks of a study; None (the default): every start."""
-    value = case.design.get("only_start")
-    return None if value is None else integer(value, "design.only_start", low=0, note="a start's index")
+    return case.design.only_start
 
 
 def search_options(case: HasDesignTable, **overrides):
     """`[design.search]`: the global phase of a design run (`oed.design.search.SearchOptions`), on by default; None
     when `enabled = false`. `overrides` (e.g. the command line's `starts`, `seed`; None values ignored) win over
     the table; `enabled=False` among them turns the phase off."""
-    table = validate_table(case.design, "search", where="design")
-    no_unknown_keys(table, SEARCH_KEYS, "design.search")
     given = {k: v for k, v in overrides.items() if v is not None}
-    enabled = given.pop("enabled", table.get("enabled", True))
-    if not isinstance(enabled, bool):
-        raise InputError("design.search.enabled", f"must be true or false, got {enabled!r}")
-    settings = {**{k: v for k, v in table.items() if k != "enabled"}, **given}
+    enabled = given.pop("enabled", case.design.search_enabled)
     try:
-        options = SearchOptions(**settings)
+        options = dataclasses.replace(case.design.search, **given) if given else case.design.search
     except InputError as exc:  # SearchOptions names its fields search.*; say it as the case does
         raise renamed(exc, "search", "design.search") from None
     return options if enabled else None
@@ -71,13 +61,12 @@ def certify_options(case: HasDesignTable, enabled: bool | None = None, **overrid
     """`[design] certify = true` or a `[design.certify]` table: a certificate beside the design
     (`oed.certificate.CertifyOptions`), None when absent or false. `enabled` (the command line's `--certify`) turns
     it on or off whatever the table says; `overrides` (None values ignored) win over the table's options."""
-    value = case.design.get("certify")
-    table = CertifyOptions.from_value(value, "design.certify")  # checked even when the command line turns it off
+    table = case.design.certify
     given = {k: v for k, v in overrides.items() if v is not None}
     if enabled is False:
         return None
     if enabled or given:
-        options = dict(value) if isinstance(value, dict) else {}
+        options = dataclasses.asdict(table or CertifyOptions())  # the table's options, or the defaults
         return CertifyOptions.from_value({**options, **given}, "design.certify")
     return table
 

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oed.cases.online_table import DEFAULT_REPLAN_SAMPLES  # noqa: F401 (its old home)
 from oed.core.robust import Aggregate, Distribution, RobustSpec, Samples
 from oed.design import robust as robust_design
 from oed.design import search  # as a module: as the basin rule's
@@ -53,7 +54,6 @@ __all__ = ["DEFAULT_REPLAN_SAMPLES", "MAX_DRAWS", "RobustReplanning", "check_fir
 
 log = logging.getLogger("oed")
 
-DEFAULT_REPLAN_SAMPLES = 8
 #: rejection's budget: at most this many times K Sobol points drawn for K admissible ones
 MAX_DRAWS = 64
 

@@ -44,7 +44,7 @@ def _check_evaluate(case) -> None:
     """What `oed evaluate` checks before its PDE solve (its [design] table too)."""
     if not case.sensors:
         raise InputError("sensors", "no [[sensors]] given: the FIM needs at least one sensor")
-    if case.design:
+    if case.design.given:
         read_design(case, case.registry)
         planner_from_case(case, case.registry)
 
