@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from oed._moved import moved_name
 from oed.core.validate import integer, number
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
@@ -426,3 +427,8 @@ def _fan_out(model: CheapModel, space: Knots, starts: list, iterations: int, cli
         for found in done if _WATCH is not None else ():
             _WATCH.saw(found.psi, space.times, found.knots)
     return out
+
+
+def __getattr__(name: str):
+    """The names that moved on from here (`oed._moved.MOVED_NAMES`), with a warning naming their new place."""
+    return moved_name(__name__, name)
