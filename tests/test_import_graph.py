@@ -140,3 +140,11 @@ def test_the_architecture_page_names_what_each_plugin_imports():
     assert sorted(rows) == [plugin.name for plugin in plugins]
     for plugin in plugins:
         assert documented_imports(rows[plugin.name]) == plugin_imports(plugin), plugin.name
+
+
+def test_the_architecture_page_names_every_module_of_the_rooms_it_tabulates():
+    page = (PACKAGE.parent / "docs" / "architecture.md").read_text()
+    for room_name in ("core", "design", "closedloop", "cases", "io"):
+        for path in sorted((PACKAGE / room_name).glob("*.py")):
+            if path.name != "__init__.py":
+                assert f"`{path.name}`" in page, f"oed/{room_name}/{path.name}"
