@@ -1,8 +1,9 @@
 """Robust designs ([design.robust], oed.core.robust, oed.design.robust).
 
 Truth: the definitions of the risk measures (the mean of the worst alpha share, the maximum), central finite
-differences of the smoothed aggregate and of the robust cheap model over the knots, the nominal design's own
-Psi at theta^0, and a mirror symmetry of the diffusion problem: with the wave forcing (a function of x1 alone)
+differences of the exact aggregate (away from ties) and of the robust cheap model over the knots, analytic
+minimax optima of quadratics for the epigraph form, a smoothed surrogate's optimum for comparison, the nominal
+design's own Psi at theta^0, and a mirror symmetry of the diffusion problem: with the wave forcing (a function of x1 alone)
 the reflection x2 -> 1 - x2 maps the field at theta = (a, b, c) to the field at T theta = (a + c, b, -c), a
 linear reparametrization with |det T| = 1, so Psi_D(x1, x2; theta) = Psi_D(x1, 1 - x2; T theta) exactly.
 """
@@ -16,7 +17,7 @@ import pytest
 
 import oed
 from oed.core.problem import Trajectories
-from oed.core.robust import Aggregate, combine
+from oed.core.robust import Aggregate, combine, epigraph_minimize, value_at_risk
 from oed.design import robust
 from oed.design.search import Knots, SearchOptions
 from oed.design.search_models import RobustCheapModel
@@ -69,33 +70,21 @@ def test_worst_above_cvar_above_expected_and_cvar_is_the_worst_share():
         assert worst >= cvar >= expected
         assert cvar == pytest.approx(np.sort(s)[-4:].mean(), abs=1e-14)  # the worst 4 of 16, by definition
         assert worst == s.max() and expected == pytest.approx(s.mean(), abs=1e-14)
-        # the smoothed forms above the exact ones by at most their stated bounds
-        tau = 0.01
-        smooth_worst = Aggregate("worst", smoothing=tau).weights_of(s, w, smooth=True)[0]
-        smooth_cvar = Aggregate("cvar", 0.25, tau).weights_of(s, w, smooth=True)[0]
-        assert worst <= smooth_worst <= worst + tau * np.log(16) + 1e-12
-        assert cvar <= smooth_cvar <= cvar + tau * np.log(2) / 0.25 + 1e-12
+        # Rockafellar-Uryasev: at t = the value at risk, t + (1/alpha) sum w max(s - t, 0) is the CVaR
+        t = value_at_risk(s, w, 0.25)
+        assert t + w @ np.maximum(s - t, 0.0) / 0.25 == pytest.approx(cvar, abs=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["expected", "worst", "cvar"])
 @pytest.mark.parametrize("relative", [False, True])
 def test_combine_gradient_against_finite_differences(kind, relative):
-    """dR/dpsi (K, L) of the smoothed aggregate (lost sets included) against central differences."""
+    """dR/dpsi (K, L) of the exact aggregate (lost sets included), away from ties, against central differences."""
     rng = np.random.default_rng(7)
-    psi = rng.normal(scale=0.05, size=(6, 3))  # close values: the smoothing is active
+    psi = rng.normal(scale=0.05, size=(6, 3))
     w = rng.uniform(0.5, 1.5, 6)
     w /= w.sum()
     reference = rng.normal(scale=0.02, size=6) if relative else None
-    aggregate = Aggregate(kind, alpha=0.3, smoothing=0.02)
-    _, grad, _ = combine(psi, w, aggregate, reference, smooth=True)
-    h = 1e-6
-    fd = np.zeros_like(psi)
-    for idx in np.ndindex(*psi.shape):
-        e = np.zeros_like(psi)
-        e[idx] = h
-        fd[idx] = (combine(psi + e, w, aggregate, reference, smooth=True)[0]
-                   - combine(psi - e, w, aggregate, reference, smooth=True)[0]) / (2 * h)
-    np.testing.assert_allclose(grad, fd, atol=1e-7)
+    aggregate = Aggregate(kind, alpha=0.3)
     # the exact aggregate's subgradient, away from ties, is its derivative too
     _, exact, _ = combine(psi, w, aggregate, reference)
     fd_exact = np.zeros_like(psi)
@@ -108,8 +97,9 @@ def test_combine_gradient_against_finite_differences(kind, relative):
 
 @pytest.mark.parametrize("kind,lose", [("expected", 0), ("worst", 0), ("cvar", 1)])
 def test_robust_cheap_model_gradient_against_finite_differences(kind, lose):
-    """The global phase's robust model: per-sample Psi over the knots, the smoothed aggregate, its gradient."""
-    p = problem(f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\nlose = {lose}\nsmoothing = 0.05")
+    """The global phase's robust model: per-sample Psi over the knots and their gradients (the epigraph form's
+    rows), the exact aggregate and its gradient (unique active set at a generic point)."""
+    p = problem(f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\nlose = {lose}")
     model = RobustCheapModel(p, p.window, None)
     space = Knots(p, p.window, 4)
     rng = np.random.default_rng(1)
@@ -125,6 +115,82 @@ def test_robust_cheap_model_gradient_against_finite_differences(kind, lose):
         e[idx] = h
         fd = (model.value_and_gradient(space.times, knots + e)[0] - model.value_and_gradient(space.times, knots - e)[0]) / (2 * h)
         assert grad[idx] == pytest.approx(fd, rel=1e-4, abs=1e-6)
+        psi_up, psi_down = model.per_sample(space.times, knots + e)[0], model.per_sample(space.times, knots - e)[0]
+        psi, grads = model.per_sample(space.times, knots)
+        np.testing.assert_allclose(grads[(...,) + idx], (psi_up - psi_down) / (2 * h), rtol=1e-4, atol=1e-6)
+    assert model.epigraph == (kind != "expected" or lose > 0)
+
+
+# -- the epigraph form ----------------------------------------------------------------
+
+def _quadratics(rows):
+    """psi (K, L) and its Jacobian (K, L, 1) of quadratics a (z - b)^2 given as rows of (a, b) pairs."""
+    def per_sample(z):
+        a, b = (np.array([[pair[i] for pair in row] for row in rows], dtype=float) for i in (0, 1))
+        return a * (z[0] - b) ** 2, (2 * a * (z[0] - b))[..., None]
+    return per_sample
+
+
+@pytest.mark.parametrize("kind,alpha,rows,weights,constraint,z_star,value", [
+    # max((z - 1)^2, 2 (z + 1)^2): the two meet at z^2 + 6 z + 1 = 0, z = -3 + sqrt 8
+    ("worst", 0.25, [[(1, 1)], [(2, -1)]], [0.5, 0.5], None, -3 + np.sqrt(8), (np.sqrt(8) - 4) ** 2),
+    # the same with z >= 0: the minimax on the constraint, where 2 (z + 1)^2 = 2 is the larger
+    ("worst", 0.25, [[(1, 1)], [(2, -1)]], [0.5, 0.5], 0.0, 0.0, 2.0),
+    # CVaR_2/3 of ((z - 1)^2, 2 (z + 1)^2, 0): the mean of the two largest, (3 z^2 + 2 z + 3) / 2, least at -1/3
+    ("cvar", 2 / 3, [[(1, 1)], [(2, -1)], [(0, 0)]], [1 / 3] * 3, None, -1 / 3, 4 / 3),
+    # expected with two lost sets per sample: (|z| + 1)^2 / 2 + (z - 2)^2 (rows 2 (z - 2)^2 and 0), least at z = 1
+    ("expected", 0.25, [[(1, 1), (1, -1)], [(2, 2), (0, 0)]], [0.5, 0.5], None, 1.0, 3.0),
+])
+def test_epigraph_form_reaches_the_analytic_minimax_of_quadratics(kind, alpha, rows, weights, constraint, z_star,
+                                                                   value):
+    constraints = [] if constraint is None else [{"type": "ineq", "fun": lambda z: z - constraint,
+                                                  "jac": lambda z: np.ones((1, 1))}]
+    per_sample = _quadratics(rows)
+    result = epigraph_minimize(per_sample, np.array([0.7]), np.array(weights), Aggregate(kind, alpha),
+                               constraints=constraints, options={"maxiter": 200, "ftol": 1e-14})
+    assert result.x[0] == pytest.approx(z_star, abs=1e-6)
+    exact = combine(per_sample(result.x)[0], np.array(weights), Aggregate(kind, alpha))[0]
+    assert exact == pytest.approx(value, abs=1e-6)
+    assert float(result.fun) == pytest.approx(value, abs=1e-6)  # the form's optimum is the aggregate's
+
+
+def test_epigraph_optimum_of_the_robust_model_no_worse_than_the_smoothed_one_and_minimax():
+    """The worst loss over 4 samples (Psi* per sample from its own SLSQP run) minimized by SLSQP on the knots:
+    in the epigraph form (the global phase's `local_optimum`) and, as the planners did before, on tau log sum
+    exp(s / tau), tau = 0.01, from the same start. The epigraph optimum's exact worst is at or below the smoothed
+    optimum's, and at least two samples are active there (a minimax optimum's property)."""
+    from scipy.optimize import minimize
+    from scipy.special import logsumexp
+
+    from oed.design.search import local_optimum
+
+    p = problem(f"{BOX}\nsamples = 4\naggregate = \"worst\"")
+    space = Knots(p, p.window, 5)
+    knots = space.feasible(np.repeat(p.starts()[:, None, :], space.segments + 1, axis=1))
+    own = RobustCheapModel(p, p.window, None)
+    reference = np.array([local_optimum(row[0], space, knots, 300)[0] for row in own.models])
+    model = RobustCheapModel(p, p.window, None, reference)
+    assert model.epigraph
+    value, found, converged = local_optimum(model, space, knots, 300)
+    losses = model.per_sample(space.times, found)[0][:, 0] - reference
+    assert converged and value == pytest.approx(losses.max(), abs=1e-12)
+    assert np.sum(losses >= losses.max() - 1e-6) >= 2
+
+    free, tau = space.free, 0.01
+    box = space.lower.reshape(space.shape), space.upper.reshape(space.shape)
+
+    def smoothed(z):
+        psi, grads = model.per_sample(space.times, np.clip(space.full(z), *box))
+        s = psi[:, 0] - reference
+        soft = tau * logsumexp(s / tau)
+        return soft, np.exp(s / tau - soft / tau) @ grads.reshape(len(s), -1)[:, free]
+
+    rows = [{"type": "ineq", "fun": lambda z: space.jacobian @ z + space.offset, "jac": lambda z: space.jacobian}]
+    result = minimize(smoothed, np.ascontiguousarray(knots.ravel()[free]), jac=True, method="SLSQP",
+                      bounds=space.bounds, constraints=rows, options={"maxiter": 300, "ftol": 1e-8})
+    smoothed_knots = space.feasible(np.clip(space.full(result.x).ravel(), space.lower, space.upper))
+    smoothed_worst = model.value_and_gradient(space.times, smoothed_knots)[0]
+    assert value <= smoothed_worst + 1e-6
 
 
 # -- designs -----------------------------------------------------------------------
@@ -206,6 +272,7 @@ def test_symmetry_puts_the_worst_case_static_sensor_on_the_axis():
     ('distribution = "uniform"\nlow = [-0.5, 0.2, 0.4]\nhigh = [-0.4, 0.3, 0.5]', "design.robust sample 0"),
     ('distribution = "gamma"', "design.robust.distribution"),
     (f"{BOX}\naggregate = \"median\"", "design.robust.aggregate"),
+    (f"{BOX}\naggregate = \"worst\"\nsmoothing = 0.01", "design.robust.smoothing"),
 ])
 def test_bad_distributions_refused_in_one_line(table, field):
     with pytest.raises(InputError) as info:
@@ -276,13 +343,13 @@ segments = 4
 
 @pytest.mark.parametrize("kind", ["expected", "cvar"])
 def test_reduced_space_robust_gradient_against_finite_differences(kind):
-    """The reduced_space polish of a robust actuator design: per-sample PDE solves and adjoints, the smoothed
-    aggregate, its gradient in the knots against central differences of the same objective."""
+    """The reduced_space polish of a robust actuator design: per-sample PDE solves and adjoints, the exact
+    aggregate's gradient (a generic point: one active set) and the per-sample gradients (the epigraph form's rows)
+    in the knots against central differences of the same objective."""
     from oed_adjoint.planner import Objective
     from oed_adjoint.robust import RobustObjective
 
-    c = oed.parse_case(ACTUATOR_CASE.format(robust=f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\n"
-                                                   "smoothing = 0.05"))
+    c = oed.parse_case(ACTUATOR_CASE.format(robust=f"{BOX}\nsamples = 3\naggregate = \"{kind}\"\nalpha = 0.5\n"))
     p = oed.design_problem(c)
     planner = oed.build_planner(c)
     planner.setup(p)
@@ -298,6 +365,10 @@ def test_reduced_space_robust_gradient_against_finite_differences(kind):
         e[i] = h
         fd = (objective.value(z + e) - objective.value(z - e)) / (2 * h)
         assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-6 * np.abs(grad).max())
+        rows = (objective.per_sample(z + e)[0] - objective.per_sample(z - e)[0])[:, 0] / (2 * h)
+        grads = objective.per_sample(z)[1][:, 0, i]
+        np.testing.assert_allclose(grads, rows, rtol=1e-4, atol=1e-6 * np.abs(grads).max())
+    assert objective.epigraph == (kind != "expected")
 
 
 JOINT_CASE = ACTUATOR_CASE.replace('optimize = ["actuators"]', 'optimize = ["sensors", "actuators"]\n'

@@ -15,13 +15,12 @@ R of the criterion over what is believed about theta, sampled at K points theta_
   (maximin-efficiency designs); `lose = k`: s_k is the worst over every way of losing k designed vehicles.
 
 Gradients. "expected" is smooth. "worst", "cvar" and the max over lost sets are not: their exact values come
-with a subgradient (`combine(..., smoothing=0)`: the coefficients dR/dPsi_{k,l} of the active samples, exact
-wherever the active set is unique), and the planners (SLSQP on path knots) minimize a smooth surrogate of
-temperature tau = `smoothing` (default 0.01, in the criterion's units):
-worst and the max over lost sets by tau log sum exp(s / tau) (above the max by at most tau log K), CVaR by
-Rockafellar-Uryasev's min_t t + (1/alpha) sum w_k tau log(1 + exp((s_k - t)/tau)) (above the exact CVaR by
-at most tau log 2 / alpha), whose gradient is exact (envelope theorem at the optimal t). Every reported value
-is the exact one.
+with a subgradient (`combine`: the coefficients dR/dPsi_{k,l} of the active samples, exact wherever the active
+set is unique), and the planners (SLSQP on path knots) minimize them in their exact epigraph form
+(`epigraph_minimize`): worst by min t subject to t >= s_{k,l}(z) for every sample and lost set, cvar by
+Rockafellar-Uryasev's min t + (1/alpha) sum_k w_k u_k subject to u_k >= s_{k,l}(z) - t, u_k >= 0, and expected
+with lost sets by min sum_k w_k t_k subject to t_k >= s_{k,l}(z): smooth constraints whose Jacobians are the
+per-sample gradients. Every reported value is the exact aggregate.
 """
 
 from __future__ import annotations
@@ -32,8 +31,6 @@ from dataclasses import dataclass, field
 from itertools import combinations
 
 import numpy as np
-from scipy.optimize import brentq
-from scipy.special import expit, logsumexp
 from scipy.stats import norm, qmc
 
 from oed.core.validate import choice, integer, matrix, no_unknown_keys, number, points, vector
@@ -43,7 +40,7 @@ WHERE = "design.robust"
 DISTRIBUTIONS = ("uniform", "normal", "lognormal", "samples")
 AGGREGATES = ("expected", "worst", "cvar")
 KEYS = {"distribution", "low", "high", "mean", "std", "cov", "points", "weights", "samples", "seed", "aggregate",
-        "alpha", "relative", "lose", "smoothing", "reference_starts"}
+        "alpha", "relative", "lose", "reference_starts"}
 DEFAULT_SAMPLES = 16
 MAX_SAMPLES = 4096
 
@@ -103,11 +100,10 @@ class Distribution:
 
 @dataclass(frozen=True)
 class Aggregate:
-    """The risk measure over per-sample scores: expected, worst or cvar(alpha); `smoothing` tau for planners."""
+    """The risk measure over per-sample scores: expected, worst or cvar(alpha)."""
 
     kind: str = "expected"
     alpha: float = 0.25
-    smoothing: float = 0.01
 
     def describe(self) -> str:
         return f"cvar_{self.alpha:g}" if self.kind == "cvar" else self.kind
@@ -115,68 +111,145 @@ class Aggregate:
     def value(self, scores: np.ndarray, weights: np.ndarray) -> float:
         return self.weights_of(scores, weights)[0]
 
-    def weights_of(self, scores: np.ndarray, weights: np.ndarray, smooth: bool = False) -> tuple[float, np.ndarray]:
-        """(R, dR/ds_k): exact with a subgradient (ties shared evenly), or the smooth surrogate (`smooth`)."""
+    def weights_of(self, scores: np.ndarray, weights: np.ndarray) -> tuple[float, np.ndarray]:
+        """(R, dR/ds_k): the exact value and a subgradient (ties shared evenly)."""
         s, w = np.asarray(scores, dtype=float), np.asarray(weights, dtype=float)
         if not np.all(np.isfinite(s)):
             return math.inf, np.zeros_like(s)
-        tau = self.smoothing if smooth else 0.0
         if self.kind == "expected":
             return float(w @ s), w.copy()
         if self.kind == "worst":
-            return soft_max(s, tau, w > 0)
-        return cvar(s, w, self.alpha, tau)
+            return maximum(s, w > 0)
+        return cvar(s, w, self.alpha)
 
 
-def soft_max(s: np.ndarray, tau: float, support: np.ndarray | None = None) -> tuple[float, np.ndarray]:
-    """max s over `support` and a subgradient (tau = 0), or tau log sum exp(s / tau) and its gradient."""
+def maximum(s: np.ndarray, support: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """max s over `support` and a subgradient (ties shared evenly)."""
     support = np.ones(s.size, dtype=bool) if support is None else support
     out = np.zeros(s.size)
-    if tau <= 0:
-        top = s[support].max()
-        ties = support & (s == top)
-        out[ties] = 1.0 / ties.sum()
-        return float(top), out
-    value = float(tau * logsumexp(s[support] / tau))
-    out[support] = np.exp(s[support] / tau - value / tau)
-    return value, out
+    top = s[support].max()
+    ties = support & (s == top)
+    out[ties] = 1.0 / ties.sum()
+    return float(top), out
 
 
-def cvar(s: np.ndarray, w: np.ndarray, alpha: float, tau: float) -> tuple[float, np.ndarray]:
-    """The mean of the worst `alpha` share of the weight and its subgradient (tau = 0), or Rockafellar-Uryasev's
-    smoothed form min_t t + (1/alpha) sum w_k tau log(1 + exp((s_k - t)/tau)) and its exact gradient."""
-    if tau <= 0:
-        order = np.argsort(-s, kind="stable")
-        before = np.concatenate([[0.0], np.cumsum(w[order])[:-1]])
-        share = np.clip(np.minimum(w[order], alpha - before), 0.0, None) / alpha
-        out = np.zeros(s.size)
-        out[order] = share
-        return float(out @ s), out
-
-    def excess(t):  # F'(t) alpha = alpha - sum w_k sigmoid((s_k - t)/tau): increasing in t
-        return alpha - float(w @ expit((s - t) / tau))
-
-    lo, hi = s.min() - 60 * tau, s.max() + 60 * tau
-    t = brentq(excess, lo, hi, xtol=1e-14 * max(1.0, abs(hi)), rtol=1e-15)
-    value = t + float(w @ (tau * np.logaddexp(0.0, (s - t) / tau))) / alpha
-    return float(value), w * expit((s - t) / tau) / alpha
+def cvar(s: np.ndarray, w: np.ndarray, alpha: float) -> tuple[float, np.ndarray]:
+    """The mean of the worst `alpha` share of the weight and its subgradient."""
+    order = np.argsort(-s, kind="stable")
+    before = np.concatenate([[0.0], np.cumsum(w[order])[:-1]])
+    share = np.clip(np.minimum(w[order], alpha - before), 0.0, None) / alpha
+    out = np.zeros(s.size)
+    out[order] = share
+    return float(out @ s), out
 
 
-def combine(psi: np.ndarray, weights: np.ndarray, aggregate: Aggregate, reference: np.ndarray | None = None,
-            smooth: bool = False) -> tuple[float, np.ndarray, np.ndarray]:
-    """The robust objective of per-sample, per-lost-set criterion values `psi` (K, L): (R, dR/dpsi (K, L),
-    the per-sample scores s_k). s_k = max over l of psi[k, l] (minus reference[k] when relative)."""
+def value_at_risk(s: np.ndarray, w: np.ndarray, alpha: float) -> float:
+    """The score at which the worst `alpha` share of the weight begins: Rockafellar-Uryasev's minimizing t, so
+    t + (1/alpha) sum_k w_k max(s_k - t, 0) is the exact CVaR there."""
+    order = np.argsort(-s, kind="stable")
+    reached = np.flatnonzero(np.cumsum(w[order]) >= alpha * (1 - 1e-12))
+    return float(s[order][reached[0] if reached.size else -1])
+
+
+def combine(psi: np.ndarray, weights: np.ndarray, aggregate: Aggregate,
+            reference: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """The exact robust objective of per-sample, per-lost-set criterion values `psi` (K, L): (R, a subgradient
+    dR/dpsi (K, L), the per-sample scores s_k). s_k = max over l of psi[k, l] (minus reference[k] when relative)."""
     psi = np.atleast_2d(np.asarray(psi, dtype=float))
     if not np.all(np.isfinite(psi)):
         return math.inf, np.zeros_like(psi), np.full(psi.shape[0], math.inf)
-    tau = aggregate.smoothing if smooth else 0.0
     scores, inner = np.empty(psi.shape[0]), np.zeros_like(psi)
     for k, row in enumerate(psi):
-        scores[k], inner[k] = soft_max(row, tau) if row.size > 1 else (float(row[0]), np.ones(1))
+        scores[k], inner[k] = maximum(row) if row.size > 1 else (float(row[0]), np.ones(1))
     if reference is not None:
         scores = scores - reference
-    value, outer = aggregate.weights_of(scores, weights, smooth)
+    value, outer = aggregate.weights_of(scores, weights)
     return value, outer[:, None] * inner, scores
+
+
+def needs_epigraph(aggregate: Aggregate, lost_count: int) -> bool:
+    """Whether the aggregate over `lost_count` lost sets per sample is non-smooth (the planners' epigraph form)."""
+    return aggregate.kind != "expected" or lost_count > 1
+
+
+def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate: Aggregate,
+                      reference: np.ndarray | None = None, bounds=None, constraints=(), options: dict | None = None):
+    """SLSQP on the exact epigraph form of the aggregate (module docstring) over the variables z and the
+    epigraph's. `per_sample(z)` gives psi (K, L) and its Jacobian (K, L, n) in z (called once per point, kept);
+    `bounds` and `constraints` (scipy's dicts) are z's, extended here by zero columns. The
+    epigraph variables start where the form equals the exact aggregate at z0 (t the max, or CVaR's value at
+    risk, u_k = max(s_k - t, 0)). Returns SLSQP's result with x cut back to z (`epigraph`: the epigraph's)."""
+    from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
+
+    w = np.asarray(weights, dtype=float)
+    shift = np.zeros(w.size) if reference is None else np.asarray(reference, dtype=float)
+    live = np.flatnonzero(w > 0)
+    n = z0.size
+
+    seen: dict = {}  # the last points evaluated: SLSQP asks for the rows' values and Jacobian at the same z
+
+    def scores(z):  # s_{k,l} of the live samples and their Jacobians; a non-finite Psi far above any other
+        key = z.tobytes()
+        if key not in seen:
+            if len(seen) >= 3:
+                del seen[next(iter(seen))]
+            psi, jac = per_sample(np.ascontiguousarray(z))
+            psi, jac = np.asarray(psi, dtype=float)[live], np.asarray(jac, dtype=float)[live]
+            finite = np.isfinite(psi)
+            seen[key] = (np.where(finite, psi, 1e30) - shift[live, None], np.where(finite[..., None], jac, 0.0))
+        return seen[key]
+
+    s0, _ = scores(z0)
+    cost, rows = _epigraph_layout(aggregate, w[live], s0.shape)
+    start = _epigraph_start(aggregate, w[live], s0)
+    extra = cost.size
+
+    def epigraph_values(x):  # row (k, l): [t or t_k] (+ u_k) - s_{k,l}(z) >= 0
+        return rows @ x[n:] - scores(x[:n])[0].ravel()
+
+    def epigraph_jacobian(x):
+        jac = scores(x[:n])[1]
+        return np.hstack([-jac.reshape(-1, n), rows])
+
+    def widened(c):  # a constraint on z alone (without "jac": scipy's finite differences, over z and the rest)
+        def jacobian(x):
+            jac = np.atleast_2d(c["jac"](x[:n]))
+            return np.hstack([jac, np.zeros((jac.shape[0], extra))])
+        return {"type": c["type"], "fun": lambda x: c["fun"](x[:n]), **({"jac": jacobian} if "jac" in c else {})}
+
+    own = [(None, None)] * extra if aggregate.kind != "cvar" else [(None, None)] + [(0.0, None)] * (extra - 1)
+    all_bounds = (list(bounds) if bounds is not None else [(None, None)] * n) + own
+    result = minimize(lambda x: float(cost @ x[n:]), np.concatenate([z0, start]),
+                      jac=lambda x: np.concatenate([np.zeros(n), cost]), method="SLSQP", bounds=all_bounds,
+                      constraints=[widened(c) for c in constraints]
+                      + [{"type": "ineq", "fun": epigraph_values, "jac": epigraph_jacobian}],
+                      options=options or {})
+    result.epigraph, result.x = result.x[n:], result.x[:n]
+    return result
+
+
+def _epigraph_layout(aggregate: Aggregate, w: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The epigraph variables' cost vector and the rows (K L, extra) of each constraint's epigraph part:
+    worst [t]; expected [t_1..t_K]; cvar [t, u_1..u_K] with cost 1 and w_k / alpha."""
+    count, lost = shape
+    sample = np.repeat(np.arange(count), lost)  # the sample of each row (k, l)
+    if aggregate.kind == "worst":
+        return np.ones(1), np.ones((count * lost, 1))
+    own = np.eye(count)[sample]
+    if aggregate.kind == "expected":
+        return w.copy(), own
+    return np.concatenate([[1.0], w / aggregate.alpha]), np.hstack([np.ones((count * lost, 1)), own])
+
+
+def _epigraph_start(aggregate: Aggregate, w: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """The epigraph variables at which the form equals the exact aggregate of the scores s (K, L)."""
+    worst_lost = s.max(axis=1)
+    if aggregate.kind == "worst":
+        return np.array([worst_lost.max()])
+    if aggregate.kind == "expected":
+        return worst_lost
+    t = value_at_risk(worst_lost, w / w.sum(), aggregate.alpha)
+    return np.concatenate([[t], np.maximum(worst_lost - t, 0.0)])
 
 
 def lost_sets(count: int, lose: int) -> list[tuple[int, ...]]:
@@ -210,8 +283,8 @@ class RobustSpec:
 
     def to_dict(self) -> dict:
         return {**self.distribution.to_dict(), "samples": self.samples, "seed": self.seed,
-                "aggregate": self.aggregate.kind, "alpha": self.aggregate.alpha, "smoothing": self.aggregate.smoothing,
-                "relative": self.relative, "lose": self.lose}
+                "aggregate": self.aggregate.kind, "alpha": self.aggregate.alpha, "relative": self.relative,
+                "lose": self.lose}
 
 
 def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) -> RobustSpec | None:
@@ -221,6 +294,9 @@ def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) ->
         return None
     if not isinstance(table, dict):
         raise InputError(where, f"must be a table, got {type(table).__name__}")
+    if "smoothing" in table:
+        raise InputError(f"{where}.smoothing", "is no longer used: worst, cvar and the max over lost sets are "
+                         "planned in their exact epigraph form, which needs no smoothing; remove it")
     no_unknown_keys(table, KEYS, where)
     m = len(model.parameters)
     distribution = _distribution(table, m, where)
@@ -232,7 +308,6 @@ def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) ->
     integer(seed, f"{where}.seed", low=0)
     kind = choice(table.get("aggregate", "expected"), f"{where}.aggregate", AGGREGATES)
     alpha = number(table.get("alpha", 0.25), f"{where}.alpha", low=0.0, low_open=True, high=1.0)
-    smoothing = number(table.get("smoothing", 0.01), f"{where}.smoothing", low=0.0, low_open=True)
     relative = table.get("relative", False)
     if not isinstance(relative, bool):
         raise InputError(f"{where}.relative", f"must be true or false, got {relative!r}")
@@ -242,7 +317,7 @@ def robust_spec(table: dict | None, model, designed: int, where: str = WHERE) ->
     starts = table.get("reference_starts")
     if starts is not None:
         integer(starts, f"{where}.reference_starts", low=1)
-    spec = RobustSpec(distribution, count, seed, Aggregate(kind, alpha, smoothing), relative, lose, starts)
+    spec = RobustSpec(distribution, count, seed, Aggregate(kind, alpha), relative, lose, starts)
     drawn = spec.draw()
     check_samples(drawn, model, where)
     return RobustSpec(distribution, count, seed, spec.aggregate, relative, lose, starts, drawn)

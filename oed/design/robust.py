@@ -10,10 +10,11 @@ function itself:
    optimum is Psi*(theta_k) (an upper bound on the true Psi*: a loss may be slightly negative where the robust
    search finds better than the per-sample search did; reported as found);
 3. the global phase on the robust cheap model (`oed.design.search_models.RobustCheapModel`: one cheap model per
-   sample, the smooth surrogate of the aggregate), and SLSQP on its knots from the nominal design;
+   sample and lost set, the aggregate in its exact epigraph form where it is not smooth), and SLSQP on its knots
+   from the nominal design;
 4. the polish: for sensor designs whose knots express the problem the global phase's own optima (the cheap
    model is the high-fidelity one); otherwise the planner from each candidate, which must declare
-   `Planner.plans_robust` (reduced_space does: the exact gradient of the aggregate from per-sample adjoints);
+   `Planner.plans_robust` (reduced_space does: the epigraph form's rows from per-sample adjoints);
    a planner that declares it and solves its own problem from no start (static_convex: a convex problem over
    the samples) skips steps 3-4 and plans once;
 5. every candidate, the nominal design among them, scored at high fidelity by the exact aggregate (`score`);
@@ -275,7 +276,8 @@ def _polish_info(problem: DesignProblem, phase) -> Polish:
     if own_polish(problem):
         return Polish("global phase", method="SLSQP on the path knots of the robust model", segments=fine.segments,
                       iterations=fine.iterations, converged=fine.converged, message=fine.message)
-    return Polish("planner", "the planner's robust objective: the smoothed aggregate, exact per-sample gradients")
+    return Polish("planner", "the planner's robust objective: the aggregate (its epigraph form where not smooth), "
+                  "exact per-sample gradients")
 
 
 def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,
@@ -284,7 +286,7 @@ def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, 
     out = {"aggregate": robust.aggregate, "value": _finite(robust.value), "samples": robust.samples.to_dict(),
            "per_sample": _list(robust.per_sample), "nominal_value": _finite(nominal.value),
            "nominal_per_sample": _list(nominal.per_sample), "relative": spec.relative, "lose": spec.lose,
-           "smoothing": spec.aggregate.smoothing, "psi": [_list(r) for r in robust.psi],
+           "psi": [_list(r) for r in robust.psi],
            "nominal_psi": [_list(r) for r in nominal.psi], "kept_nominal": kept_nominal,
            "distribution": spec.to_dict(), "seconds": {k: round(v, 3) for k, v in timings.items()},
            "nominal_global_phase_seconds": round(nominal_phase, 3)}

@@ -45,6 +45,7 @@ import numpy as np
 from oed.core.validate import integer, number
 from oed.core.geometry import Window
 from oed.core.problem import DesignProblem
+from oed.core.robust import epigraph_minimize
 from oed.design.knots import Knots, check_segments, knots_memory  # noqa: F401 (importable from here too)
 from oed.design.landscape import (Found, Landscape, Optimum, Refinement, cluster,  # noqa: F401 (importable from here)
                                   path_distance)
@@ -196,9 +197,12 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     start = space.feasible(knots)
     z0 = np.ascontiguousarray(start.ravel()[free])
     start_value = evaluate(z0)[0]
-    result = minimize(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1], method="SLSQP",
-                      bounds=space.bounds, constraints=constraints,
-                      options={"maxiter": iterations, "ftol": ftol})
+    options = {"maxiter": iterations, "ftol": ftol}
+    if getattr(model, "epigraph", False):  # a non-smooth robust aggregate: its exact epigraph form
+        result = _epigraph_optimum(model, space, z0, constraints, options)
+    else:
+        result = minimize(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1], method="SLSQP",
+                          bounds=space.bounds, constraints=constraints, options=options)
     if report is not None:
         report.update(iterations=int(result.nit), message=str(result.message), converged=bool(result.success))
     z = space.feasible(np.clip(space.full(result.x).ravel(), space.lower, space.upper))
@@ -208,6 +212,20 @@ def local_optimum(model: CheapModel, space: Knots, knots: np.ndarray, iterations
     if _WATCH is not None:
         _WATCH.saw(value, space.times, z)
     return float(value), z, bool(result.success)
+
+
+def _epigraph_optimum(model, space: Knots, z0: np.ndarray, constraints: list, options: dict):
+    """SLSQP on the epigraph form of the robust model's aggregate (`oed.core.robust.epigraph_minimize`) over the
+    free knots: every sample's and lost set's Psi a constraint row, its gradient the row's Jacobian."""
+    free, shape = space.free, space.shape
+    lower, upper = space.lower.reshape(shape), space.upper.reshape(shape)
+
+    def per_sample(z):  # clipped into the box as `local_optimum` evaluates
+        psi, grads = model.per_sample(space.times, np.clip(space.full(z), lower, upper))
+        return psi, grads.reshape(psi.shape + (-1,))[..., free]
+
+    return epigraph_minimize(per_sample, z0, model.weights, model.aggregate, model.reference, space.bounds,
+                             constraints, options)
 
 
 def _optimize_starts(model: CheapModel, space: Knots, starts: list, iterations: int) -> list[Found]:

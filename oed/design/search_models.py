@@ -24,7 +24,7 @@ import numpy as np
 from oed.core.fim import quadrature_nodes, trapezoid_weights
 from oed.core.geometry import Path, Window
 from oed.core.problem import DesignProblem
-from oed.core.robust import combine, lost_sets
+from oed.core.robust import combine, lost_sets, needs_epigraph
 from oed.errors import InputError
 
 
@@ -356,9 +356,11 @@ def cheap_model(problem: DesignProblem, theta, window: Window, prior) -> tuple[C
 
 class RobustCheapModel(CheapModel):
     """[design.robust]: one cheap model per planning sample theta_k (`DesignProblem.sample_problems`) and per lost
-    set of designed vehicles, and the smooth surrogate of the risk measure over their Psi
-    (`oed.core.robust.combine`); its gradient is the sum of the per-sample gradients times dR/dPsi_{k,l}.
-    K samples cost K evaluations of the nominal cheap model (times the lost sets)."""
+    set of designed vehicles (`per_sample`: their Psi and gradients), and the exact risk measure over them
+    (`oed.core.robust.combine`; its gradient the sum of the per-sample gradients times a subgradient
+    dR/dPsi_{k,l}). `epigraph`: the aggregate is not smooth, so `oed.design.search.local_optimum` minimizes its
+    epigraph form over the per-sample values. K samples cost K evaluations of the nominal cheap model (times the
+    lost sets)."""
 
     def __init__(self, problem: DesignProblem, window: Window, prior, reference=None):
         spec = problem.robust
@@ -375,20 +377,26 @@ class RobustCheapModel(CheapModel):
                 raise InputError("design.robust", f"the global phase has no cheap model here ({why})")
             self.models.append([base.without(lost) if lost else base for lost in self.lost])
         self.exact = self.models[0][0].exact
-        self.description = (f"{spec.aggregate.describe()} (smoothing {spec.aggregate.smoothing:g}) over "
-                            f"{len(self.models)} samples x {len(self.lost)} lost sets of: {self.models[0][0].description}")
+        self.epigraph = needs_epigraph(self.aggregate, len(self.lost))
+        form = " (exact epigraph form)" if self.epigraph else ""
+        self.description = (f"{spec.aggregate.describe()}{form} over {len(self.models)} samples x {len(self.lost)} "
+                            f"lost sets of: {self.models[0][0].description}")
 
-    def value_and_gradient(self, knot_times, knots):
+    def per_sample(self, knot_times, knots) -> tuple[np.ndarray, np.ndarray]:
+        """Psi (K, L) per sample and lost set and its gradients over the knots (K, L, *knots.shape)."""
         psi = np.empty((len(self.models), len(self.lost)))
-        grads = []
+        grads = np.empty(psi.shape + knots.shape)
         for k, row in enumerate(self.models):
             for j, model in enumerate(row):
-                psi[k, j], g = model.value_and_gradient(knot_times, knots)
-                grads.append(g)
-        value, coefficients, _ = combine(psi, self.weights, self.aggregate, self.reference, smooth=True)
+                psi[k, j], grads[k, j] = model.value_and_gradient(knot_times, knots)
+        return psi, grads
+
+    def value_and_gradient(self, knot_times, knots):
+        psi, grads = self.per_sample(knot_times, knots)
+        value, coefficients, _ = combine(psi, self.weights, self.aggregate, self.reference)
         if not math.isfinite(value):
             return math.inf, np.zeros_like(knots)
-        return value, sum(c * g for c, g in zip(coefficients.ravel(), grads))
+        return value, sum(c * g for c, g in zip(coefficients.ravel(), grads.reshape((-1,) + knots.shape)))
 
     def for_screening(self) -> "RobustCheapModel":
         screening = copy.copy(self)

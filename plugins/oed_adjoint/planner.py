@@ -37,6 +37,7 @@ from oed.core.fim import fisher_information, quadrature_nodes
 from oed.core.geometry import Path, Window
 from oed.core.gradients import criterion_gradient
 from oed.core.problem import DesignProblem, Trajectories, criteria_values
+from oed.core.robust import epigraph_minimize, needs_epigraph
 from oed.design.planner import Guess, Plan, Planner, default_guesses, with_stacked_actuators
 from oed.design.search import knots_memory
 from oed.errors import InputError, SolverError
@@ -203,6 +204,10 @@ class ReducedSpacePlanner(Planner):
             raise InputError(f"{WHERE}.solver", f"the region of {walled[0].name} is not a box; solver "
                              f"{self.options.solver!r} keeps paths in a box only: use solver = \"slsqp\", whose "
                              "signed-distance rows keep them inside any polygon region")
+        robust = problem.robust
+        if robust is not None and needs_epigraph(robust.aggregate, 1) and self.options.solver != "slsqp":
+            raise InputError(f"{WHERE}.solver", f"the robust aggregate {robust.aggregate.describe()} is not smooth and "
+                             "is planned in its exact epigraph form, which only solver = \"slsqp\" takes here")
         if problem.moves_the_source and not problem.model.offers_pullback:
             raise InputError("design.optimize", f"model '{problem.model.name}' does not offer the capability "
                              "'offers_pullback' (Solution.pullback to its actuators' paths), which the reduced_space "
@@ -316,7 +321,8 @@ class ReducedSpacePlanner(Planner):
         kernels), feasibility is restored: the nearest point that satisfies every row, from which SLSQP goes on
         with the iterations left. A plan that still breaks a row is reported so (`make_step`)."""
         opts = self.options
-        result = self._slsqp_run(objective.value, objective.gradient, feasible, z0, opts.max_iter)
+        robust = objective if getattr(objective, "epigraph", False) else None
+        result = self._slsqp_run(objective.value, objective.gradient, feasible, z0, opts.max_iter, robust)
         z, iterations = self._clean(feasible, result.x), int(result.nit)
         status = "Solve_Succeeded" if result.success else f"SLSQP: {result.message}"
         if feasible.violation(z) > FEASIBILITY_TOLERANCE:
@@ -326,7 +332,7 @@ class ReducedSpacePlanner(Planner):
             restored = self._clean(feasible, nearest.x)
             if feasible.violation(restored) <= FEASIBILITY_TOLERANCE:
                 left = max(opts.max_iter - iterations, 1)
-                again = self._slsqp_run(objective.value, objective.gradient, feasible, restored, left)
+                again = self._slsqp_run(objective.value, objective.gradient, feasible, restored, left, robust)
                 polished = self._clean(feasible, again.x)
                 iterations += int(again.nit)
                 if feasible.violation(polished) <= FEASIBILITY_TOLERANCE:
@@ -346,7 +352,9 @@ class ReducedSpacePlanner(Planner):
         z[~free] = feasible.lower[~free]
         return z
 
-    def _slsqp_run(self, value, gradient, feasible: FeasibleSet, z0: np.ndarray, max_iter: int):
+    def _slsqp_run(self, value, gradient, feasible: FeasibleSet, z0: np.ndarray, max_iter: int, robust=None):
+        """SLSQP on `value` within the feasible set, or with `robust` (a `RobustObjective` whose aggregate is not
+        smooth) on the aggregate's exact epigraph form over its per-sample values (`epigraph_minimize`)."""
         a, low, high = feasible.speed_rows, feasible.speed_low, feasible.speed_high
         constraints = []
         if a.size:
@@ -358,9 +366,13 @@ class ReducedSpacePlanner(Planner):
         if feasible.walls:
             constraints.append({"type": "ineq", "fun": feasible.wall_values, "jac": feasible.wall_jacobian})
         bounds = list(zip(feasible.lower, feasible.upper))
+        options = {"maxiter": max_iter, "ftol": self.options.tol}
+        if robust is not None:
+            return epigraph_minimize(robust.per_sample, z0, robust.weights, robust.aggregate, robust.reference, bounds,
+                                     constraints, options)
         # SLSQP wants values and gradients at the same points it tries; both come from one cached solve
         return minimize(value, z0, jac=gradient, method="SLSQP", bounds=bounds, constraints=constraints,
-                        options={"maxiter": max_iter, "ftol": self.options.tol})
+                        options=options)
 
     def _ipopt(self, objective: Objective, feasible: FeasibleSet, z0: np.ndarray):
         return solve_with_ipopt(objective, feasible, z0, self.options)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from oed.core.fim import static_fim_and_gradient
+from oed.core.robust import epigraph_minimize
 from oed_convex.setting import StaticSetting
 
 
@@ -28,8 +29,9 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
 
     The criterion of M(x) + prior and its exact gradient (chain rule through
     `oed.core.fim.static_fim_and_gradient`) go to L-BFGS-B within the region, or to
-    SLSQP when keep-out discs add |x_j - c|^2 >= r^2. Returns the points and a
-    report; the points are kept if the local method makes things worse.
+    SLSQP when keep-out discs add |x_j - c|^2 >= r^2; a robust worst or cvar goes to SLSQP
+    on its exact epigraph form (`oed.core.robust.epigraph_minimize`). Returns the points
+    and a report; the points are kept if the local method makes things worse.
     """
     from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
@@ -53,11 +55,17 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
         fim = fim + prior + ridge
         return float(criterion.value(fim)), np.einsum("ab,jkab->jk", criterion.gradient(fim), dfim).ravel()
 
+    def per_sample(z):  # a non-smooth robust aggregate's epigraph rows: each sample's Psi and its gradient
+        x = problem.region.nearest_inside(z.reshape(n, d), margin=1e-9) if walled else z.reshape(n, d)
+        fim, dfim = fim_and_gradient(problem, x)
+        return criterion.per_sample_and_gradients(fim + prior + ridge, dfim.reshape((n * d,) + fim.shape))
+
     psi_grid = float(criterion.value(fim0))
     bounds = [(lo[k], hi[k]) for _ in range(n) for k in range(d)]
     keep_out = tuple(getattr(problem, "keep_out", ()))
     region = problem.region
-    if keep_out or walled:
+    epigraph = getattr(criterion, "epigraph", False)
+    if keep_out or walled or epigraph:
         constraints = [{"type": "ineq", "fun": lambda z, j=j, c=np.asarray(c, float), r=r:
                         float(np.sum((z.reshape(n, d)[j] - c) ** 2) - r**2)}
                        for j in range(n) for c, r in keep_out]
@@ -73,8 +81,13 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
                 return jac
 
             constraints.append({"type": "ineq", "fun": inside, "jac": inside_jacobian})
-        result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
-                          constraints=constraints, options={"maxiter": 200, "ftol": 1e-12})
+        options = {"maxiter": 200, "ftol": 1e-12}
+        if epigraph:
+            result = epigraph_minimize(per_sample, z0, criterion.weights, criterion.aggregate, criterion.reference,
+                                       bounds, constraints, options)
+        else:
+            result = minimize(value_and_gradient, z0, jac=True, method="SLSQP", bounds=bounds,
+                              constraints=constraints, options=options)
     else:
         result = minimize(value_and_gradient, z0, jac=True, method="L-BFGS-B", bounds=bounds,
                           options={"maxiter": 200, "gtol": 1e-9})
@@ -86,7 +99,8 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     psi = value_and_gradient(z, ridge=0.0)[0]
     kept = psi <= psi_grid and not outside  # a point SLSQP left outside the region keeps the grid's design
     report = {
-        "method": "SLSQP" if keep_out or walled else "L-BFGS-B",
+        "method": ("SLSQP on the epigraph form" if epigraph else "SLSQP") if keep_out or walled or epigraph
+        else "L-BFGS-B",
         "success": bool(result.success),
         "message": str(result.message),
         "iterations": int(result.nit),
@@ -97,4 +111,5 @@ def refine_off_grid(problem: StaticSetting, points: np.ndarray, prior: np.ndarra
     if outside:
         report["message"] += " (a refined point lay outside the region: the grid's design kept)"
     return (z.reshape(n, d) if kept else points), report
+
 

@@ -17,9 +17,9 @@ shift and are planned for D only.
 The samples' FIMs stacked block-diagonally, diag(M_1, ..., M_S) of size S m, carry the whole problem, so the
 planner's stages run unchanged on the stack: `RobustForm` is the convex form of the aggregate over the diagonal
 blocks (its equivalence matrix diag(lambda_k G_k), lambda_k = w_k for expected, the epigraph rows' duals for
-worst and cvar), and `RobustCriterion` the exact aggregate of the blocks' criterion values for the rounding and
-the exchange polish (its smooth surrogate, `Aggregate.smoothing`, with exact gradients for the off-grid
-refinement).
+worst and cvar), and `RobustCriterion` the exact aggregate of the blocks' criterion values for the rounding, the
+exchange polish and the off-grid refinement, which minimizes worst and cvar in their exact epigraph form over the
+blocks' values and gradients (`RobustCriterion.per_sample_and_gradients`, `oed.core.robust.epigraph_minimize`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from oed.core.criteria import ConvexForm
-from oed.core.robust import Aggregate, combine
+from oed.core.robust import Aggregate, combine, needs_epigraph
 from oed.errors import InputError
 
 
@@ -103,12 +103,14 @@ class RobustForm(ConvexForm):
 
 class RobustCriterion:
     """The exact aggregate of a criterion over the diagonal blocks of stacked FIMs (`values`, for rounding and
-    polish), and its smooth surrogate with its exact gradient (`value`, `gradient`, for the refinement)."""
+    polish; `value` and a subgradient `gradient`), and for the off-grid refinement of a non-smooth aggregate
+    (`epigraph`) the blocks' values and gradients (`per_sample_and_gradients`)."""
 
     def __init__(self, base, m: int, weights: np.ndarray, aggregate: Aggregate, reference: np.ndarray | None,
                  form: RobustForm):
         self.base, self.m, self.weights, self.aggregate, self.reference = base, m, weights, aggregate, reference
         self.name, self.convex = base.name, form
+        self.epigraph = needs_epigraph(aggregate, 1)
 
     def per_sample(self, fims: np.ndarray) -> np.ndarray:
         """Psi of each block: (n, S) from stacked FIMs (n, S m, S m)."""
@@ -120,15 +122,23 @@ class RobustCriterion:
                          for row in self.per_sample(np.asarray(fims, float))])
 
     def value(self, fim: np.ndarray) -> float:
-        return self._smooth(fim)[0]
+        return self._exact(fim)[0]
 
     def gradient(self, fim: np.ndarray) -> np.ndarray:
-        return self._smooth(fim)[1]
+        return self._exact(fim)[1]
 
-    def _smooth(self, fim: np.ndarray) -> tuple[float, np.ndarray]:
+    def per_sample_and_gradients(self, fim: np.ndarray, dfim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Psi (S, 1) of each block of a stacked FIM and its gradient (S, 1, n) through dfim (n, S m, S m)."""
+        blocks, dblocks = blocks_of(np.asarray(fim, float), self.m), blocks_of(np.asarray(dfim, float), self.m)
+        psi = np.array([self.base.value(b) for b in blocks])
+        grads = np.array([np.einsum("ab,jab->j", self.base.gradient(b), dblocks[:, k]) if np.isfinite(v)
+                          else np.zeros(dfim.shape[0]) for k, (b, v) in enumerate(zip(blocks, psi))])
+        return psi[:, None], grads[:, None]
+
+    def _exact(self, fim: np.ndarray) -> tuple[float, np.ndarray]:
         blocks = blocks_of(np.asarray(fim, float), self.m)
         psi = self.base.values(blocks)
-        value, outer, _ = combine(psi[:, None], self.weights, self.aggregate, self.reference, smooth=True)
+        value, outer, _ = combine(psi[:, None], self.weights, self.aggregate, self.reference)
         if not math.isfinite(value):
             return math.inf, np.zeros_like(fim)
         return value, stack([outer[k, 0] * self.base.gradient(blocks[k]) for k in range(len(blocks))])

@@ -60,7 +60,7 @@ from oed.core.robust import combine
 from oed.design.planner import Plan, Planner
 from oed.design.robust import sample_values
 from oed.errors import InputError, SolverError
-from oed_convex.refine import fim_and_gradient, refine_off_grid
+from oed_convex.refine import refine_off_grid
 from oed_convex.relax import equivalence_check, relaxed_efficiency, solve_relaxation
 from oed_convex.robust import robust_criterion, stack
 from oed_convex.rounding import assign, efficient_rounding, exchange_polish
@@ -219,12 +219,6 @@ class StaticConvexPlanner(Planner):
         relaxed = self._relaxed(problem, fims, prior, timings)
         idx, rounding = self._rounded(problem, fims, prior, relaxed, timings)
         located, refined = self._refined(problem, points[idx], prior, rounding["psi_grid"], timings)
-        if robust and refined is not None and refined["max_move"] > 0:  # refined on the smooth surrogate
-            exact = criterion.values((fim_and_gradient(problem, located)[0] + prior)[None])[0]
-            refined["psi_refined_exact"] = float(exact)
-            if not exact <= rounding["psi_grid"]:
-                located, refined["max_move"] = points[idx], 0.0
-                refined["message"] += " (the exact aggregate is not lower: the grid's design kept)"
         return self._plan(problem, theta, window, points, fims, idx, located, prior, relaxed, rounding, refined,
                           timings)
 
@@ -254,9 +248,9 @@ class StaticConvexPlanner(Planner):
             report["robust"] = {"aggregate": full.robust.aggregate.describe(), "samples": len(problem.solutions),
                                 "relative": full.robust.relative, "per_sample": scores.tolist(),
                                 "psi_theta0": check.criteria[crit],
-                                "note": "psi_* are the aggregate over the samples (the off-grid refinement's the "
-                                        "smooth surrogate for worst and cvar); the plan's FIM and criteria are at "
-                                        "theta^0"}
+                                "note": "psi_* are the exact aggregate over the samples (the off-grid refinement "
+                                        "minimizes worst and cvar in their epigraph form); the plan's FIM and "
+                                        "criteria are at theta^0"}
             fim_model, criteria_model = check.fim, check.criteria
         self._say(f"final design: Psi_{crit} {_fmt(psi)} (high fidelity)")
         n = len(designed)
