@@ -19,9 +19,9 @@ over that normal, as `oed.design.robust` plans over [design.robust]:
 3. the global phase on the robust cheap model of the re-plan's problem (from where the vehicles are, over the
    rest of the horizon): one cheap model per sample, each with the prior M(theta_hat), the information of the
    data so far at theta_hat for every sample (not M(theta_k): the normal is built from that same M, and the data
-   are what they are; `docs/online.md`), the aggregate of [design.robust] (its `aggregate`, `alpha`,
-   `smoothing`, `lose`; absolute Psi: relative scores would need a global phase per sample and re-plan), default
-   "expected"; its refined optimum taken as found (sensor designs whose knots express the problem:
+   are what they are; `docs/online.md`), the aggregate of [design.robust] (its `aggregate`, `alpha`, `lose`, in
+   its exact epigraph form where not smooth; absolute Psi: relative scores would need a global phase per sample
+   and re-plan), default "expected"; its refined optimum taken as found (sensor designs whose knots express the problem:
    `check_replan`, else refused naming `online.replan_robust`);
 4. the choice: both candidates scored by the exact aggregate over the samples (`oed.design.robust.score`); the
    better adopted. So a robust re-plan's in-sample value is never above the nominal re-plan's.
