@@ -371,6 +371,21 @@ def test_reduced_space_robust_gradient_against_finite_differences(kind):
     assert objective.epigraph == (kind != "expected")
 
 
+def test_reduced_space_with_ipopt_refuses_a_non_smooth_aggregate_naming_the_solver():
+    """worst and cvar are planned in their epigraph form, which the SLSQP path takes; Ipopt plans expected only."""
+    for kind, refused in (("worst", True), ("cvar", True), ("expected", False)):
+        text = ACTUATOR_CASE.format(robust=f"{BOX}\nsamples = 2\naggregate = \"{kind}\"")
+        c = oed.parse_case(text.replace('name = "reduced_space"', 'name = "reduced_space"\nsolver = "ipopt"'))
+        planner = oed.build_planner(c)
+        if not refused:
+            planner.setup(oed.design_problem(c))
+            continue
+        with pytest.raises(InputError) as info:
+            planner.setup(oed.design_problem(c))
+        assert info.value.field == "design.planner.solver" and "epigraph" in str(info.value)
+        assert "\n" not in str(info.value)
+
+
 JOINT_CASE = ACTUATOR_CASE.replace('optimize = ["actuators"]', 'optimize = ["sensors", "actuators"]\n'
                                    'initial_positions = "fixed"\n[design.vehicle]\nname = "single_integrator"\n'
                                    'max_speed = 0.7')
