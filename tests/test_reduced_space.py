@@ -193,8 +193,8 @@ def test_a_stop_outside_the_constraints_is_restored_not_handed_back(coarse_model
     undisturbed = plan_of(problem)
     real, calls = ReducedSpacePlanner._slsqp_run, []
 
-    def disturbed(self, value, gradient, feasible, z0, max_iter):
-        result = real(self, value, gradient, feasible, z0, max_iter)
+    def disturbed(self, value, gradient, feasible, z0, max_iter, robust=None):
+        result = real(self, value, gradient, feasible, z0, max_iter, robust)
         calls.append(1)
         if len(calls) == 1:
             row = feasible.speed_rows[np.argmax(np.abs(feasible.speed_rows).sum(axis=1) > 0)]
