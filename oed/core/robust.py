@@ -172,13 +172,71 @@ def needs_epigraph(aggregate: Aggregate, lost_count: int) -> bool:
     return aggregate.kind != "expected" or lost_count > 1
 
 
+#: the trust box of `epigraph_minimize`: its first half-width as a share of each variable's bounded range, the
+#: most boxes, and the smallest half-width (as a share) before it stops
+TRUST_SHARE, TRUST_BOXES, TRUST_SMALLEST = 0.1, 30, 1e-6
+
+
 def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate: Aggregate,
                       reference: np.ndarray | None = None, bounds=None, constraints=(), options: dict | None = None):
     """SLSQP on the exact epigraph form of the aggregate (module docstring) over the variables z and the
-    epigraph's. `per_sample(z)` gives psi (K, L) and its Jacobian (K, L, n) in z (called once per point, kept);
-    `bounds` and `constraints` (scipy's dicts) are z's, extended here by zero columns. The
-    epigraph variables start where the form equals the exact aggregate at z0 (t the max, or CVaR's value at
-    risk, u_k = max(s_k - t, 0)). Returns SLSQP's result with x cut back to z (`epigraph`: the epigraph's)."""
+    epigraph's, in a trust box. `per_sample(z)` gives psi (K, L) and its Jacobian (K, L, n) in z (called once per
+    point, kept); `bounds` and `constraints` (scipy's dicts) are z's, extended here by zero columns.
+
+    Why a trust box: SLSQP judges a step of the epigraph form by a merit function of t and the rows' violation,
+    whose penalty starts small, so its first step (t falls as fast as the QP allows) may jump over the kink into
+    another basin and converge there, worse than the start; a local optimizer must stay in its basin (the global
+    phase's landscape counts on it). So each run is held to z +- r (r = TRUST_SHARE of each bounded range): a
+    step that improves the exact aggregate is taken, and the box moves there (and the run goes on) while the step
+    ends on the box's edge; a step that does not halves r. `options["maxiter"]` bounds the iterations of all runs.
+    The epigraph variables start where the form equals the exact aggregate (t the max, or CVaR's value at risk,
+    u_k = max(s_k - t, 0)). Returns the last accepted run's result with x cut back to z (`epigraph`: the
+    epigraph's), `nit` the iterations of every run."""
+    options = dict(options or {})
+    budget = int(options.get("maxiter", 100))
+    z = np.asarray(z0, dtype=float).copy()
+    low, high = _bound_arrays(bounds, z.size)
+    ranged = np.isfinite(low) & np.isfinite(high)
+    radius = TRUST_SHARE * np.where(ranged, high - low, np.inf)
+    radius[ranged & (radius <= 0)] = np.inf
+    value = _aggregate_at(per_sample, z, weights, aggregate, reference)
+    used, best, runs = 0, None, 0
+    while runs == 0 or (used < budget and runs < TRUST_BOXES and ranged.any()
+                        and np.any(radius[ranged] > TRUST_SMALLEST * (high - low)[ranged])):
+        box = list(zip(np.maximum(low, z - radius), np.minimum(high, z + radius)))
+        box = [(None if not math.isfinite(a) else a, None if not math.isfinite(b) else b) for a, b in box]
+        result = _epigraph_slsqp(per_sample, z, weights, aggregate, reference, box, constraints,
+                                 {**options, "maxiter": budget - used})
+        used, runs = used + int(result.nit), runs + 1
+        trial = _aggregate_at(per_sample, result.x, weights, aggregate, reference)
+        if best is None:
+            best = result
+        if not trial < value:
+            radius = np.where(ranged, radius / 2, radius)
+            continue
+        edge = np.any(ranged & (np.abs(result.x - z) >= 0.99 * radius))
+        z, value, best = result.x, trial, result
+        if not edge:
+            break
+    best.nit, best.x = used, z
+    return best
+
+
+def _bound_arrays(bounds, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if bounds is None:
+        return np.full(n, -np.inf), np.full(n, np.inf)
+    pairs = [(-np.inf if a is None else a, np.inf if b is None else b) for a, b in bounds]
+    return np.array([a for a, _ in pairs], dtype=float), np.array([b for _, b in pairs], dtype=float)
+
+
+def _aggregate_at(per_sample, z, weights, aggregate, reference) -> float:
+    value = combine(np.asarray(per_sample(np.ascontiguousarray(z))[0], dtype=float), weights, aggregate, reference)[0]
+    return value if math.isfinite(value) else math.inf
+
+
+def _epigraph_slsqp(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate: Aggregate, reference, bounds,
+                    constraints, options: dict):
+    """One SLSQP run of the epigraph form from z0 within `bounds` (see `epigraph_minimize`)."""
     from scipy.optimize import minimize  # deferred: scipy.optimize takes about a second to import
 
     w = np.asarray(weights, dtype=float)
