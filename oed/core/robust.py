@@ -173,8 +173,8 @@ def needs_epigraph(aggregate: Aggregate, lost_count: int) -> bool:
 
 
 #: the trust box of `epigraph_minimize`: its first half-width as a share of each variable's bounded range, the
-#: most boxes, and the smallest half-width (as a share) before it stops
-TRUST_SHARE, TRUST_BOXES, TRUST_SMALLEST = 0.1, 30, 1e-6
+#: most boxes of one minimization, and the most halvings of the box
+TRUST_SHARE, TRUST_BOXES, TRUST_HALVINGS = 0.1, 30, 4
 
 
 def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate: Aggregate,
@@ -188,7 +188,8 @@ def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate
     another basin and converge there, worse than the start; a local optimizer must stay in its basin (the global
     phase's landscape counts on it). So each run is held to z +- r (r = TRUST_SHARE of each bounded range): a
     step that improves the exact aggregate is taken, and the box moves there (and the run goes on) while the step
-    ends on the box's edge; a step that does not halves r. `options["maxiter"]` bounds the iterations of all runs.
+    ends on the box's edge; a step to the edge that does not improve halves r (at most TRUST_HALVINGS times), and
+    one inside the box that does not ends it (z is the optimum). `options["maxiter"]` bounds all runs' iterations.
     The epigraph variables start where the form equals the exact aggregate (t the max, or CVaR's value at risk,
     u_k = max(s_k - t, 0)). Returns the last accepted run's result with x cut back to z (`epigraph`: the
     epigraph's), `nit` the iterations of every run."""
@@ -200,9 +201,8 @@ def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate
     radius = TRUST_SHARE * np.where(ranged, high - low, np.inf)
     radius[ranged & (radius <= 0)] = np.inf
     value = _aggregate_at(per_sample, z, weights, aggregate, reference)
-    used, best, runs = 0, None, 0
-    while runs == 0 or (used < budget and runs < TRUST_BOXES and ranged.any()
-                        and np.any(radius[ranged] > TRUST_SMALLEST * (high - low)[ranged])):
+    used, best, runs, halved = 0, None, 0, 0
+    while runs == 0 or (used < budget and runs < TRUST_BOXES and ranged.any()):
         box = list(zip(np.maximum(low, z - radius), np.minimum(high, z + radius)))
         box = [(None if not math.isfinite(a) else a, None if not math.isfinite(b) else b) for a, b in box]
         result = _epigraph_slsqp(per_sample, z, weights, aggregate, reference, box, constraints,
@@ -211,10 +211,12 @@ def epigraph_minimize(per_sample, z0: np.ndarray, weights: np.ndarray, aggregate
         trial = _aggregate_at(per_sample, result.x, weights, aggregate, reference)
         if best is None:
             best = result
-        if not trial < value:
-            radius = np.where(ranged, radius / 2, radius)
+        edge = bool(np.any(ranged & (np.abs(result.x - z) >= 0.99 * radius)))
+        if not trial < value:  # a jump to the box's edge that did not pay: a smaller box; else z is the optimum
+            if not edge or halved == TRUST_HALVINGS:
+                break
+            radius, halved = np.where(ranged, radius / 2, radius), halved + 1
             continue
-        edge = np.any(ranged & (np.abs(result.x - z) >= 0.99 * radius))
         z, value, best = result.x, trial, result
         if not edge:
             break
