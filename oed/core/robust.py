@@ -21,6 +21,9 @@ set is unique), and the planners (SLSQP on path knots) minimize them in their ex
 Rockafellar-Uryasev's min t + (1/alpha) sum_k w_k u_k subject to u_k >= s_{k,l}(z) - t, u_k >= 0, and expected
 with lost sets by min sum_k w_k t_k subject to t_k >= s_{k,l}(z): smooth constraints whose Jacobians are the
 per-sample gradients. Every reported value is the exact aggregate.
+
+(Over 400 lines: the distribution, the risk measure and its epigraph form are one definition of what a robust
+design minimizes, read best together; the planners only call it.)
 """
 
 from __future__ import annotations
