@@ -412,7 +412,7 @@ def third_round_inputs(work: Path, add) -> None:
                          f"refused after {o.seconds:.0f} s: the mesh was built before the estimate"))
     add("fem-reaction-1e308", lambda w: ["evaluate", str(case_file(w, text=FEM_TRIANGLE.replace("nt = 4", "nt = 4\n"
                                                                                                 "reaction = 1e308")))],
-        codes=(2,), check=names_field("model.reaction: must lie in [-1e6, 1e6]"))
+        codes=(2,), check=names_field("model.reaction: must be a finite number >= -1000000.0 and <= 1000000.0"))
     file_case = FEM_TRIANGLE.replace('domain = "polygon"', 'domain = "file"\nmesh_file = "mesh.vtk"')
     for line in ("h = 0.015\n", 'mesher = "triangle"\n', "polygon = [[0.0, 0.0], [1.0, 0.0], [0.5, 0.9]]\n"):
         file_case = file_case.replace(line, "")
