@@ -40,6 +40,7 @@ import numpy as np
 from oed.cases.online_table import DEFAULT_REPLAN_SAMPLES  # noqa: F401 (its old home)
 from oed.core.robust import Aggregate, Distribution, RobustSpec, Samples
 from oed.design import robust as robust_design
+from oed.design.robust import finite_list, finite_or_none, format_value
 from oed.design import search  # as a module: as the basin rule's
 from oed.design.multistart import AsFound, as_found, knots_cannot_express
 from oed.errors import InputError, SolverError
@@ -165,15 +166,16 @@ class RobustReplanning:
             scored.append((nominal_score, "nominal", nominal))
         record = {"distribution": "normal", "samples": samples.to_dict(), "rejected": rejected,
                   "aggregate": self.aggregate.describe(), "lose": self.lose,
-                  "nominal_value": None if nominal_score is None else _finite(nominal_score.value),
-                  "nominal_per_sample": None if nominal_score is None else _list(nominal_score.per_sample),
+                  "nominal_value": None if nominal_score is None else finite_or_none(nominal_score.value),
+                  "nominal_per_sample": None if nominal_score is None else finite_list(nominal_score.per_sample),
                   "note": note}
         if not scored:
             record.update(value=None, per_sample=None, kept_nominal=False,
                           seconds=round(time.perf_counter() - clock, 4))
             return None, record
         best, name, plan = min(scored, key=lambda s: s[0].value)
-        record.update(value=_finite(best.value), per_sample=_list(best.per_sample), kept_nominal=name == "nominal",
+        record.update(value=finite_or_none(best.value), per_sample=finite_list(best.per_sample),
+                      kept_nominal=name == "nominal",
                       seconds=round(time.perf_counter() - clock, 4))
         return plan, record
 
@@ -182,17 +184,7 @@ def describe(record: dict) -> str:
     """One line of a robust re-plan: its aggregate against the nominal re-plan's on the same samples."""
     nominal = record.get("nominal_value")
     return (f"robust {record['aggregate']} of Psi over {len(record['samples']['weights'])} samples of the "
-            f"estimate's normal ({record['rejected']} inadmissible rejected): {_fmt(record.get('value'))} (the "
-            f"nominal re-plan: {_fmt(nominal)}){'; kept the nominal re-plan' if record.get('kept_nominal') else ''}")
+            f"estimate's normal ({record['rejected']} inadmissible rejected): {format_value(record.get('value'))} "
+            f"(the nominal re-plan: {format_value(nominal)})"
+            f"{'; kept the nominal re-plan' if record.get('kept_nominal') else ''}")
 
-
-def _list(values) -> list:
-    return [_finite(float(v)) for v in np.ravel(values)]
-
-
-def _finite(value):
-    return float(value) if value is not None and math.isfinite(value) else None
-
-
-def _fmt(value) -> str:
-    return "n/a" if value is None or not math.isfinite(value) else f"{value:.5g}"

@@ -57,8 +57,9 @@ class RobustScore:
     samples: Samples
 
     def to_dict(self) -> dict:
-        return {"aggregate": self.aggregate, "value": _finite(self.value), "per_sample": _list(self.per_sample),
-                "psi": [_list(row) for row in self.psi], "samples": self.samples.to_dict()}
+        return {"aggregate": self.aggregate, "value": finite_or_none(self.value),
+                "per_sample": finite_list(self.per_sample),
+                "psi": [finite_list(row) for row in self.psi], "samples": self.samples.to_dict()}
 
 
 def sample_values(problem: DesignProblem, trajectories: Trajectories, samples: Samples | None = None) -> np.ndarray:
@@ -144,17 +145,17 @@ def held_out(problem: DesignProblem, trajectories: Trajectories, samples: Sample
     """A design over samples not used to plan: Psi per sample (the worst lost set where [design.robust] loses
     vehicles), its mean, worst and CVaR_alpha, and with `reference` (Psi*(theta_k)) the same of the losses."""
     psi = sample_values(problem, trajectories, samples).max(axis=1)
-    out = {"samples": len(samples), "psi": _list(psi), **_statistics(psi, samples.weights, alpha, "")}
+    out = {"samples": len(samples), "psi": finite_list(psi), **_statistics(psi, samples.weights, alpha, "")}
     if reference is not None:
         loss = psi - reference
-        out.update(loss=_list(loss), **_statistics(loss, samples.weights, alpha, "loss_"))
+        out.update(loss=finite_list(loss), **_statistics(loss, samples.weights, alpha, "loss_"))
     return out
 
 
 def _statistics(values: np.ndarray, weights: np.ndarray, alpha: float, prefix: str) -> dict:
-    return {f"{prefix}mean": _finite(Aggregate("expected").value(values, weights)),
-            f"{prefix}worst": _finite(Aggregate("worst").value(values, weights)),
-            f"{prefix}cvar_{alpha:g}": _finite(Aggregate("cvar", alpha).value(values, weights))}
+    return {f"{prefix}mean": finite_or_none(Aggregate("expected").value(values, weights)),
+            f"{prefix}worst": finite_or_none(Aggregate("worst").value(values, weights)),
+            f"{prefix}cvar_{alpha:g}": finite_or_none(Aggregate("cvar", alpha).value(values, weights))}
 
 
 def check_planner(problem: DesignProblem, planner: Planner, search: SearchOptions | None) -> None:
@@ -314,16 +315,16 @@ def _polish_info(problem: DesignProblem, phase) -> Polish:
 def _summary(problem: DesignProblem, robust: RobustScore, nominal: RobustScore, timings: dict, nominal_phase: float,
              kept_nominal: bool) -> dict:
     spec = problem.robust
-    out = {"aggregate": robust.aggregate, "value": _finite(robust.value), "samples": robust.samples.to_dict(),
-           "per_sample": _list(robust.per_sample), "nominal_value": _finite(nominal.value),
-           "nominal_per_sample": _list(nominal.per_sample), "relative": spec.relative, "lose": spec.lose,
-           "psi": [_list(r) for r in robust.psi],
-           "nominal_psi": [_list(r) for r in nominal.psi], "kept_nominal": kept_nominal,
+    out = {"aggregate": robust.aggregate, "value": finite_or_none(robust.value), "samples": robust.samples.to_dict(),
+           "per_sample": finite_list(robust.per_sample), "nominal_value": finite_or_none(nominal.value),
+           "nominal_per_sample": finite_list(nominal.per_sample), "relative": spec.relative, "lose": spec.lose,
+           "psi": [finite_list(r) for r in robust.psi],
+           "nominal_psi": [finite_list(r) for r in nominal.psi], "kept_nominal": kept_nominal,
            "lost_sets": [[problem.names[i] for i in gone] for gone in lost_sets(len(problem.names), spec.lose)],
            "distribution": spec.to_dict(), "seconds": {k: round(v, 3) for k, v in timings.items()},
            "nominal_global_phase_seconds": round(nominal_phase, 3)}
     if problem.robust_reference is not None:
-        out["reference"] = _list(problem.robust_reference)
+        out["reference"] = finite_list(problem.robust_reference)
     return out
 
 
@@ -334,17 +335,19 @@ def describe(robust: dict) -> str:
     worst = max(robust["per_sample"], default=math.nan, key=lambda v: -math.inf if v is None else v)
     nominal_worst = max(robust["nominal_per_sample"], default=math.nan, key=lambda v: -math.inf if v is None else v)
     return (f"robust {robust['aggregate']} of {what} over {len(robust['per_sample'])} samples{lose}: "
-            f"{_fmt(robust['value'])} (the nominal design: {_fmt(robust['nominal_value'])}); worst sample "
-            f"{_fmt(worst)} (nominal {_fmt(nominal_worst)})")
+            f"{format_value(robust['value'])} (the nominal design: {format_value(robust['nominal_value'])}); "
+            "worst sample "
+            f"{format_value(worst)} (nominal {format_value(nominal_worst)})")
 
 
-def _list(values) -> list:
-    return [_finite(float(v)) for v in np.ravel(values)]
+def finite_list(values) -> list:
+    """Floats for JSON: a non-finite entry is None (design.json, a re-plan's record)."""
+    return [finite_or_none(float(v)) for v in np.ravel(values)]
 
 
-def _finite(value):
+def finite_or_none(value):
     return float(value) if value is not None and math.isfinite(value) else None
 
 
-def _fmt(value) -> str:
+def format_value(value) -> str:
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.5g}"
